@@ -1,0 +1,65 @@
+//! `bloodscan-agent`: the command line of the agent that runs on each microscope.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use bloodscan_agent::image_file::ImageFile;
+use bloodscan_focus::Metric;
+use clap::{Parser, Subcommand};
+
+/// The bloodscan agent: drives a microscope and talks to the bloodscan server.
+#[derive(Debug, Parser)]
+#[command(name = "bloodscan-agent", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Score image files (JPEG or PNG) with a sharpness metric: one `PATH<TAB>VALUE` line each.
+    Sharpness {
+        /// Metric name: laplacian, laplacian-ofm, laplacian-variance, normalized-variance,
+        /// brenner, tenengrad, vollath-f4, dct-energy or jpeg-size.
+        #[arg(long, default_value = "laplacian", value_parser = parse_metric)]
+        metric: Metric,
+        /// Average K×K pixel blocks before scoring (1 = full resolution; ignored by jpeg-size).
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+        bin: u32,
+        /// Image files to score.
+        #[arg(required = true)]
+        files: Vec<PathBuf>,
+    },
+}
+
+fn parse_metric(s: &str) -> Result<Metric, String> {
+    s.parse()
+        .map_err(|e: bloodscan_focus::FocusError| e.to_string())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Sharpness { metric, bin, files } => sharpness(metric, bin as usize, &files),
+    }
+}
+
+/// Scores every file; a bad file is reported on stderr and makes the exit status 1.
+fn sharpness(metric: Metric, bin: usize, files: &[PathBuf]) -> ExitCode {
+    let mut failed = false;
+    for path in files {
+        match ImageFile::open(path).and_then(|f| f.score(metric, bin, path)) {
+            // 10 significant digits: enough to compare against NumPy to its last useful place.
+            Ok(value) => println!("{}\t{value:.9e}", path.display()),
+            Err(e) => {
+                eprintln!("bloodscan-agent: {e}");
+                failed = true;
+            }
+        }
+    }
+    if failed {
+        ExitCode::FAILURE
+    } else {
+        ExitCode::SUCCESS
+    }
+}

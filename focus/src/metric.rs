@@ -1,0 +1,409 @@
+//! Sharpness metrics: a score per image that peaks at focus.
+//!
+//! Every pixel metric is a mean over the image (not a sum), so values compare across image
+//! sizes. Borders follow `scipy.ndimage`'s default `reflect` mode (`d c b a | a b c d | d c b a`),
+//! which is what OpenFlexure's NumPy code does; `tests/data/reference.py` computes each metric
+//! independently with NumPy/SciPy and the tests compare against it.
+
+use std::fmt;
+use std::str::FromStr;
+
+use crate::error::{FocusError, Result};
+use crate::image::GreyImage;
+
+/// A focus measure, named by a stable kebab-case string used in configs and command lines.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Metric {
+    /// The paper's Laplacian energy: mean of the squared 5-point Laplacian.
+    Laplacian,
+    /// OpenFlexure's `sharpness_sum_lap2` as coded: mean of the Laplacian to the 4th power.
+    LaplacianOfm,
+    /// Variance of the 5-point Laplacian.
+    LaplacianVariance,
+    /// Σ(g−μ)² / (N·μ): the best general measure in Sun et al. 2004; 0 for a black image.
+    NormalizedVariance,
+    /// Mean of (g(x+2,y) − g(x,y))² over the horizontally valid region.
+    Brenner,
+    /// Mean of Sx² + Sy² with 3×3 Sobel gradients.
+    Tenengrad,
+    /// Vollath F4 autocorrelation: mean of g(x)·g(x+1) − g(x)·g(x+2) over x with both neighbours.
+    VollathF4,
+    /// Mean over complete 8×8 blocks of (ΣC² − C₀₀²)/C₀₀² for the orthonormal DCT; black blocks give 0.
+    DctEnergy,
+    /// Byte length of the encoded JPEG frame: the measure the camera's encoder gives for free.
+    JpegSize,
+}
+
+impl Metric {
+    /// Every metric, in a stable order.
+    pub const ALL: [Metric; 9] = [
+        Metric::Laplacian,
+        Metric::LaplacianOfm,
+        Metric::LaplacianVariance,
+        Metric::NormalizedVariance,
+        Metric::Brenner,
+        Metric::Tenengrad,
+        Metric::VollathF4,
+        Metric::DctEnergy,
+        Metric::JpegSize,
+    ];
+
+    /// The stable kebab-case name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Metric::Laplacian => "laplacian",
+            Metric::LaplacianOfm => "laplacian-ofm",
+            Metric::LaplacianVariance => "laplacian-variance",
+            Metric::NormalizedVariance => "normalized-variance",
+            Metric::Brenner => "brenner",
+            Metric::Tenengrad => "tenengrad",
+            Metric::VollathF4 => "vollath-f4",
+            Metric::DctEnergy => "dct-energy",
+            Metric::JpegSize => "jpeg-size",
+        }
+    }
+
+    /// True for `jpeg-size`, which scores encoded bytes rather than pixels.
+    pub fn needs_encoded_frame(self) -> bool {
+        self == Metric::JpegSize
+    }
+
+    /// The smallest image (width, height) this metric accepts.
+    pub fn min_size(self) -> (usize, usize) {
+        match self {
+            Metric::DctEnergy => (8, 8),
+            Metric::JpegSize => (1, 1),
+            _ => (3, 3),
+        }
+    }
+
+    /// Scores decoded pixels; `jpeg-size` returns [`FocusError::NeedsEncodedFrame`].
+    pub fn score(self, img: &GreyImage) -> Result<f64> {
+        let (min_width, min_height) = self.min_size();
+        if img.width() < min_width || img.height() < min_height {
+            return Err(FocusError::ImageTooSmall {
+                what: self.name(),
+                min_width,
+                min_height,
+                width: img.width(),
+                height: img.height(),
+            });
+        }
+        Ok(match self {
+            Metric::Laplacian => laplacian_energy(img),
+            Metric::LaplacianOfm => laplacian_fourth(img),
+            Metric::LaplacianVariance => laplacian_variance(img),
+            Metric::NormalizedVariance => normalized_variance(img),
+            Metric::Brenner => brenner(img),
+            Metric::Tenengrad => tenengrad(img),
+            Metric::VollathF4 => vollath_f4(img),
+            Metric::DctEnergy => dct_energy(img),
+            Metric::JpegSize => return Err(FocusError::NeedsEncodedFrame),
+        })
+    }
+
+    /// Scores an encoded JPEG frame: its length for `jpeg-size`, else decode, bin `k×k`, score.
+    pub fn score_jpeg(self, jpeg: &[u8], bin: usize) -> Result<f64> {
+        if self == Metric::JpegSize {
+            if jpeg.is_empty() {
+                return Err(FocusError::JpegDecode("empty frame".into()));
+            }
+            return Ok(jpeg.len() as f64);
+        }
+        let img = GreyImage::from_jpeg(jpeg)?.binned(bin)?;
+        self.score(&img)
+    }
+}
+
+impl fmt::Display for Metric {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Metric {
+    type Err = FocusError;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Metric::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| FocusError::UnknownMetric {
+                name: s.to_string(),
+                known: Metric::ALL.map(Metric::name).join(", "),
+            })
+    }
+}
+
+/// Lanes for f32 partial sums: wide enough for LLVM to use full SIMD registers.
+const LANES: usize = 16;
+/// Samples summed in f32 before flushing to f64: bounds rounding error to ~16 adds per lane.
+const FLUSH: usize = 256;
+
+/// Σ f(v) over a slice, f32 lanes flushed to f64 every [`FLUSH`] samples.
+#[inline(always)]
+fn lane_sum(values: &[f32], f: impl Fn(f32) -> f32 + Copy) -> f64 {
+    let mut total = 0.0f64;
+    for block in values.chunks(FLUSH) {
+        let mut acc = [0.0f32; LANES];
+        let chunks = block.chunks_exact(LANES);
+        let rest = chunks.remainder();
+        for c in chunks {
+            for i in 0..LANES {
+                acc[i] += f(c[i]);
+            }
+        }
+        total += acc.iter().map(|&a| f64::from(a)).sum::<f64>();
+        total += rest.iter().map(|&v| f64::from(f(v))).sum::<f64>();
+    }
+    total
+}
+
+/// The three rows around `y`, with `reflect` borders (the edge row is its own neighbour).
+#[inline(always)]
+fn rows3(img: &GreyImage, y: usize) -> (&[f32], &[f32], &[f32]) {
+    let last = img.height() - 1;
+    (
+        img.row(y.saturating_sub(1)),
+        img.row(y),
+        img.row(if y == last { y } else { y + 1 }),
+    )
+}
+
+/// The 5-point Laplacian of one row, `reflect` borders; `mid.len() >= 2`.
+#[inline(always)]
+fn laplacian_row(up: &[f32], mid: &[f32], down: &[f32], out: &mut [f32]) {
+    let w = mid.len();
+    let n = w - 2;
+    // Re-slice everything to one length so bounds checks vanish and the loop vectorises.
+    let (u, d, l, c, r) = (
+        &up[1..w - 1],
+        &down[1..w - 1],
+        &mid[..n],
+        &mid[1..w - 1],
+        &mid[2..],
+    );
+    let o = &mut out[1..w - 1];
+    for i in 0..n {
+        o[i] = (u[i] + d[i]) + (l[i] + r[i]) - 4.0 * c[i];
+    }
+    out[0] = up[0] + down[0] + mid[1] - 3.0 * mid[0];
+    out[w - 1] = up[w - 1] + down[w - 1] + mid[w - 2] - 3.0 * mid[w - 1];
+}
+
+/// Calls `f` with the Laplacian of each row in turn.
+#[inline(always)]
+fn for_each_laplacian_row(img: &GreyImage, mut f: impl FnMut(&[f32])) {
+    let mut out = vec![0.0f32; img.width()];
+    for y in 0..img.height() {
+        let (up, mid, down) = rows3(img, y);
+        laplacian_row(up, mid, down, &mut out);
+        f(&out);
+    }
+}
+
+fn laplacian_energy(img: &GreyImage) -> f64 {
+    let mut sum = 0.0;
+    for_each_laplacian_row(img, |row| sum += lane_sum(row, |v| v * v));
+    sum / img.len() as f64
+}
+
+fn laplacian_fourth(img: &GreyImage) -> f64 {
+    // 4th powers span many decades: accumulate in f64 throughout.
+    let mut sum = 0.0;
+    for_each_laplacian_row(img, |row| {
+        sum += row
+            .iter()
+            .map(|&v| {
+                let s = f64::from(v) * f64::from(v);
+                s * s
+            })
+            .sum::<f64>();
+    });
+    sum / img.len() as f64
+}
+
+fn laplacian_variance(img: &GreyImage) -> f64 {
+    let (mut s1, mut s2) = (0.0, 0.0);
+    for_each_laplacian_row(img, |row| {
+        s1 += lane_sum(row, |v| v);
+        s2 += lane_sum(row, |v| v * v);
+    });
+    let n = img.len() as f64;
+    let mean = s1 / n;
+    (s2 / n - mean * mean).max(0.0)
+}
+
+fn normalized_variance(img: &GreyImage) -> f64 {
+    let n = img.len() as f64;
+    let mean = lane_sum(img.pixels(), |v| v) / n;
+    if mean <= 0.0 {
+        return 0.0;
+    }
+    let m = mean as f32;
+    // Two passes: Σ(g−μ)² directly, no cancellation from E[g²]−μ².
+    let ss = lane_sum(img.pixels(), |v| (v - m) * (v - m));
+    ss / n / mean
+}
+
+fn brenner(img: &GreyImage) -> f64 {
+    let w = img.width();
+    let mut diff = vec![0.0f32; w - 2];
+    let mut sum = 0.0;
+    for y in 0..img.height() {
+        let row = img.row(y);
+        let (a, b) = (&row[..w - 2], &row[2..]);
+        for i in 0..w - 2 {
+            diff[i] = b[i] - a[i];
+        }
+        sum += lane_sum(&diff, |v| v * v);
+    }
+    sum / ((w - 2) * img.height()) as f64
+}
+
+fn vollath_f4(img: &GreyImage) -> f64 {
+    let w = img.width();
+    let mut sum = 0.0f64;
+    for y in 0..img.height() {
+        let row = img.row(y);
+        let (g0, g1, g2) = (&row[..w - 2], &row[1..w - 1], &row[2..]);
+        // Products reach 65 025 and their difference cancels: accumulate in f64.
+        sum += (0..w - 2)
+            .map(|i| f64::from(g0[i]) * (f64::from(g1[i]) - f64::from(g2[i])))
+            .sum::<f64>();
+    }
+    sum / ((w - 2) * img.height()) as f64
+}
+
+fn tenengrad(img: &GreyImage) -> f64 {
+    let w = img.width();
+    let (mut smooth, mut diff) = (vec![0.0f32; w], vec![0.0f32; w]);
+    let (mut sx, mut sy) = (vec![0.0f32; w], vec![0.0f32; w]);
+    let mut sum = 0.0;
+    for y in 0..img.height() {
+        let (up, mid, down) = rows3(img, y);
+        for i in 0..w {
+            smooth[i] = up[i] + 2.0 * mid[i] + down[i];
+            diff[i] = down[i] - up[i];
+        }
+        // Horizontal pass; `reflect` makes the outside neighbour equal to the edge sample.
+        let n = w - 2;
+        let (sl, sr) = (&smooth[..n], &smooth[2..]);
+        let (dl, dc, dr) = (&diff[..n], &diff[1..w - 1], &diff[2..]);
+        let (ox, oy) = (&mut sx[1..w - 1], &mut sy[1..w - 1]);
+        for i in 0..n {
+            ox[i] = sr[i] - sl[i];
+            oy[i] = dl[i] + 2.0 * dc[i] + dr[i];
+        }
+        sx[0] = smooth[1] - smooth[0];
+        sy[0] = 3.0 * diff[0] + diff[1];
+        sx[w - 1] = smooth[w - 1] - smooth[w - 2];
+        sy[w - 1] = diff[w - 2] + 3.0 * diff[w - 1];
+        sum += lane_sum(&sx, |v| v * v) + lane_sum(&sy, |v| v * v);
+    }
+    sum / img.len() as f64
+}
+
+fn dct_energy(img: &GreyImage) -> f64 {
+    const B: usize = 8;
+    let (bw, bh) = (img.width() / B, img.height() / B);
+    let mut total = 0.0f64;
+    let mut sums = vec![0.0f64; bw];
+    let mut sq = vec![0.0f64; bw];
+    for by in 0..bh {
+        sums.fill(0.0);
+        for y in by * B..(by + 1) * B {
+            let row = &img.row(y)[..bw * B];
+            for (s, block) in sums.iter_mut().zip(row.chunks_exact(B)) {
+                *s += block.iter().map(|&v| f64::from(v)).sum::<f64>();
+            }
+        }
+        // By Parseval ΣC² = Σg² and C₀₀ = Σg/8, so the ratio is 64·Σ(g−m)²/(Σg)²: no DCT needed.
+        sq.fill(0.0);
+        for y in by * B..(by + 1) * B {
+            let row = &img.row(y)[..bw * B];
+            for ((q, block), &s) in sq.iter_mut().zip(row.chunks_exact(B)).zip(&sums) {
+                let m = s / (B * B) as f64;
+                *q += block
+                    .iter()
+                    .map(|&v| (f64::from(v) - m) * (f64::from(v) - m))
+                    .sum::<f64>();
+            }
+        }
+        total += sums
+            .iter()
+            .zip(&sq)
+            .filter(|(s, _)| **s > 0.0)
+            .map(|(s, q)| (B * B) as f64 * q / (s * s))
+            .sum::<f64>();
+    }
+    total / (bw * bh) as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn img(w: usize, h: usize, f: impl Fn(usize, usize) -> f32) -> GreyImage {
+        GreyImage::new(w, h, (0..w * h).map(|i| f(i % w, i / w)).collect()).unwrap()
+    }
+
+    #[test]
+    fn names_round_trip() {
+        for m in Metric::ALL {
+            assert_eq!(m.name().parse::<Metric>().unwrap(), m);
+            assert_eq!(m.to_string(), m.name());
+        }
+        let err = "sharpest".parse::<Metric>().unwrap_err();
+        assert!(
+            err.to_string().contains("laplacian, laplacian-ofm"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn flat_image_scores_zero_everywhere() {
+        let flat = img(16, 16, |_, _| 100.0);
+        for m in Metric::ALL.into_iter().filter(|m| !m.needs_encoded_frame()) {
+            assert_eq!(m.score(&flat).unwrap(), 0.0, "{m}");
+        }
+    }
+
+    #[test]
+    fn single_bright_pixel_laplacian_by_hand() {
+        // Centre 1 in a 3×3 of zeros: Laplacian −4 at centre, +1 at the four neighbours.
+        let one = img(3, 3, |x, y| if (x, y) == (1, 1) { 1.0 } else { 0.0 });
+        assert_eq!(Metric::Laplacian.score(&one).unwrap(), (16.0 + 4.0) / 9.0);
+        assert_eq!(
+            Metric::LaplacianOfm.score(&one).unwrap(),
+            (256.0 + 4.0) / 9.0
+        );
+    }
+
+    #[test]
+    fn too_small_and_jpeg_size_are_typed_errors() {
+        let tiny = img(1, 1, |_, _| 5.0);
+        for m in Metric::ALL.into_iter().filter(|m| !m.needs_encoded_frame()) {
+            assert!(
+                matches!(m.score(&tiny), Err(FocusError::ImageTooSmall { .. })),
+                "{m}"
+            );
+        }
+        assert_eq!(
+            Metric::JpegSize.score(&tiny),
+            Err(FocusError::NeedsEncodedFrame)
+        );
+        assert!(Metric::JpegSize.score_jpeg(&[], 1).is_err());
+        assert_eq!(Metric::JpegSize.score_jpeg(&[1, 2, 3], 1).unwrap(), 3.0);
+    }
+
+    #[test]
+    fn lane_sum_matches_f64_sum() {
+        let v: Vec<f32> = (0..10_007)
+            .map(|i| ((i * 7919) % 1000) as f32 * 0.37)
+            .collect();
+        let exact: f64 = v.iter().map(|&x| f64::from(x) * f64::from(x)).sum();
+        let got = lane_sum(&v, |x| x * x);
+        assert!(((got - exact) / exact).abs() < 1e-6, "{got} vs {exact}");
+    }
+}

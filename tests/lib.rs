@@ -1,0 +1,1 @@
+//! End-to-end and workspace-wide tests of bloodscan; the tests live in `tests/tests/`.
