@@ -163,14 +163,64 @@ impl FocusCurve {
                 .then(|| vertex((a.z_um, ya.ln()), (b.z_um, yb.ln()), (c.z_um, yc.ln())))
                 .flatten()
         });
+        let z_fit_um = self.gaussian_fit_above_half(index, background);
         Peak {
             index,
             z_sample_um: p.z_um,
             value: p.value,
             z_parabola_um,
             z_gaussian_um,
-            z_um: z_gaussian_um.or(z_parabola_um).unwrap_or(p.z_um),
+            z_fit_um,
+            z_um: z_fit_um
+                .or(z_gaussian_um)
+                .or(z_parabola_um)
+                .unwrap_or(p.z_um),
         }
+    }
+
+    /// Weighted least-squares fit of ln(value − background) by a parabola over the contiguous
+    /// samples above half height around `index` (weights y², Guo 2011): exact for a Gaussian,
+    /// and it averages noise over the whole top of the peak instead of three samples.
+    fn gaussian_fit_above_half(&self, index: usize, background: f64) -> Option<f64> {
+        let pts = &self.points;
+        let half = background + (pts[index].value - background) / 2.0;
+        let mut lo = index;
+        while lo > 0 && pts[lo - 1].value > half {
+            lo -= 1;
+        }
+        let mut hi = index;
+        while hi + 1 < pts.len() && pts[hi + 1].value > half {
+            hi += 1;
+        }
+        // Both sides must fall below half height inside the range, and enough samples remain.
+        if lo == 0 || hi + 1 == pts.len() || hi - lo + 1 < 4 {
+            return None;
+        }
+        let (z0, scale) = (
+            pts[index].z_um,
+            (pts[hi].z_um - pts[lo].z_um).max(f64::MIN_POSITIVE),
+        );
+        let (mut m, mut r) = (
+            nalgebra::Matrix3::<f64>::zeros(),
+            nalgebra::Vector3::<f64>::zeros(),
+        );
+        for p in &pts[lo..=hi] {
+            let y = p.value - background;
+            if y <= 0.0 {
+                return None;
+            }
+            let u = (p.z_um - z0) / scale;
+            let basis = nalgebra::Vector3::new(1.0, u, u * u);
+            let w = y * y;
+            m += w * basis * basis.transpose();
+            r += w * y.ln() * basis;
+        }
+        let c = m.lu().solve(&r)?;
+        if c[2] >= 0.0 {
+            return None;
+        }
+        let z = z0 + scale * (-c[1] / (2.0 * c[2]));
+        (z >= pts[lo].z_um && z <= pts[hi].z_um).then_some(z)
     }
 
     /// The background level: the lower of the medians of the first and last tenth (≥ 2 samples).
@@ -411,7 +461,9 @@ pub struct Peak {
     pub z_parabola_um: Option<f64>,
     /// Vertex of the parabola through the logarithms above background (exact for a Gaussian).
     pub z_gaussian_um: Option<f64>,
-    /// The best estimate: Gaussian, else parabola, else the sample.
+    /// Centre of a weighted Gaussian fit over all samples above half height (noise-robust).
+    pub z_fit_um: Option<f64>,
+    /// The best estimate: the fit, else the 3-point Gaussian, else the parabola, else the sample.
     pub z_um: f64,
 }
 
@@ -438,7 +490,7 @@ impl Default for PeakCriteria {
             min_prominence_noise: 6.0,
             min_relative_prominence: 0.02,
             edge_fraction: 0.05,
-            max_fwhm_fraction: 0.6,
+            max_fwhm_fraction: 0.5,
             min_samples_above_half: 3,
             max_secondary_ratio: 0.5,
         }

@@ -57,7 +57,15 @@ impl GreyImage {
         let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
         let rgb = decoder
             .decode()
-            .map_err(|e| FocusError::JpegDecode(e.to_string()))?;
+            // The decoder's messages may span lines; ours are one line.
+            .map_err(|e| {
+                FocusError::JpegDecode(
+                    e.to_string()
+                        .split_whitespace()
+                        .collect::<Vec<_>>()
+                        .join(" "),
+                )
+            })?;
         let (width, height) = decoder
             .dimensions()
             .ok_or_else(|| FocusError::JpegDecode("no frame header".into()))?;

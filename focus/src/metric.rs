@@ -18,7 +18,8 @@ pub enum Metric {
     Laplacian,
     /// OpenFlexure's `sharpness_sum_lap2` as coded: mean of the Laplacian to the 4th power.
     LaplacianOfm,
-    /// Variance of the 5-point Laplacian.
+    /// Variance of the 5-point Laplacian over the interior (no border samples): with `reflect`
+    /// borders the Laplacian sums to zero, so the whole-image variance would equal `laplacian`.
     LaplacianVariance,
     /// Σ(g−μ)² / (N·μ): the best general measure in Sun et al. 2004; 0 for a black image.
     NormalizedVariance,
@@ -26,7 +27,9 @@ pub enum Metric {
     Brenner,
     /// Mean of Sx² + Sy² with 3×3 Sobel gradients.
     Tenengrad,
-    /// Vollath F4 autocorrelation: mean of g(x)·g(x+1) − g(x)·g(x+2) over x with both neighbours.
+    /// Vollath F4, R(1) − R(2) along rows, in its symmetric form: the mean over triples of
+    /// ½(g₀g₁ + g₁g₂) − g₀g₂ (the classic sums with the two end pairs half-weighted), which
+    /// removes the one-sided form's boundary term ½Δ(g²) under a brightness gradient.
     VollathF4,
     /// Mean over complete 8×8 blocks of (ΣC² − C₀₀²)/C₀₀² for the orthonormal DCT; black blocks give 0.
     DctEnergy,
@@ -224,14 +227,17 @@ fn laplacian_fourth(img: &GreyImage) -> f64 {
 }
 
 fn laplacian_variance(img: &GreyImage) -> f64 {
-    let (mut s1, mut s2) = (0.0, 0.0);
-    for_each_laplacian_row(img, |row| {
-        s1 += lane_sum(row, |v| v);
-        s2 += lane_sum(row, |v| v * v);
-    });
-    let n = img.len() as f64;
-    let mean = s1 / n;
-    (s2 / n - mean * mean).max(0.0)
+    let (w, h) = (img.width(), img.height());
+    let mut interior = Vec::with_capacity((w - 2) * (h - 2));
+    let mut out = vec![0.0f32; w];
+    for y in 1..h - 1 {
+        laplacian_row(img.row(y - 1), img.row(y), img.row(y + 1), &mut out);
+        interior.extend_from_slice(&out[1..w - 1]);
+    }
+    let n = interior.len() as f64;
+    let mean = lane_sum(&interior, |v| v) / n;
+    let m = mean as f32;
+    lane_sum(&interior, |v| (v - m) * (v - m)) / n
 }
 
 fn normalized_variance(img: &GreyImage) -> f64 {
@@ -269,7 +275,10 @@ fn vollath_f4(img: &GreyImage) -> f64 {
         let (g0, g1, g2) = (&row[..w - 2], &row[1..w - 1], &row[2..]);
         // Products reach 65 025 and their difference cancels: accumulate in f64.
         sum += (0..w - 2)
-            .map(|i| f64::from(g0[i]) * (f64::from(g1[i]) - f64::from(g2[i])))
+            .map(|i| {
+                let (a, b, c) = (f64::from(g0[i]), f64::from(g1[i]), f64::from(g2[i]));
+                0.5 * b * (a + c) - a * c
+            })
             .sum::<f64>();
     }
     sum / ((w - 2) * img.height()) as f64
