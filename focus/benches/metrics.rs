@@ -62,7 +62,7 @@ fn metrics(c: &mut Criterion) {
         });
         for m in [Metric::Laplacian, Metric::LaplacianOfm] {
             group.bench_function(BenchmarkId::from_parameter(m), |b| {
-                b.iter(|| GreyImage::from_rgb8(w, h, black_box(&rgb)).and_then(|g| m.score(&g)))
+                b.iter(|| m.score_rgb8(w, h, black_box(&rgb)))
             });
         }
         group.finish();

@@ -27,9 +27,11 @@ impl GreyImage {
     /// Converts interleaved RGB8 to grey as the mean of the three channels, as OpenFlexure does.
     pub fn from_rgb8(width: usize, height: usize, rgb: &[u8]) -> Result<Self> {
         check_dims(width, height, 3, rgb.len())?;
-        let pixels = rgb
-            .chunks_exact(3)
-            .map(|p| (u16::from(p[0]) + u16::from(p[1]) + u16::from(p[2])) as f32 / 3.0)
+        // Fixed-size pixels (not `chunks_exact`) let LLVM de-interleave with vector shuffles.
+        let (rgb_pixels, _) = rgb.as_chunks::<3>();
+        let pixels = rgb_pixels
+            .iter()
+            .map(|&[r, g, b]| f32::from(u16::from(r) + u16::from(g) + u16::from(b)) / 3.0)
             .collect();
         Ok(Self {
             width,

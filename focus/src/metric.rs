@@ -105,6 +105,26 @@ impl Metric {
         })
     }
 
+    /// Scores interleaved RGB8 pixels, with grey = mean of R, G and B.
+    ///
+    /// The Laplacian metrics stream: each row is converted once into a three-row ring buffer
+    /// of channel sums, so no full grey image is allocated and no per-pixel division is done
+    /// (the Laplacian is linear, so the 1/3 scale is applied to the result). Other metrics
+    /// convert to a [`GreyImage`] first.
+    pub fn score_rgb8(self, width: usize, height: usize, rgb: &[u8]) -> Result<f64> {
+        match self {
+            Metric::Laplacian | Metric::LaplacianOfm => {
+                // Validates the buffer and the minimum size exactly as the grey path does.
+                let (min_width, min_height) = self.min_size();
+                if width < min_width || height < min_height || width * height * 3 != rgb.len() {
+                    return GreyImage::from_rgb8(width, height, rgb).and_then(|g| self.score(&g));
+                }
+                Ok(streaming_rgb_laplacian(self, width, height, rgb))
+            }
+            _ => self.score(&GreyImage::from_rgb8(width, height, rgb)?),
+        }
+    }
+
     /// Scores an encoded JPEG frame: its length for `jpeg-size`, else decode, bin `k×k`, score.
     pub fn score_jpeg(self, jpeg: &[u8], bin: usize) -> Result<f64> {
         if self == Metric::JpegSize {
@@ -203,6 +223,55 @@ fn for_each_laplacian_row(img: &GreyImage, mut f: impl FnMut(&[f32])) {
         laplacian_row(up, mid, down, &mut out);
         f(&out);
     }
+}
+
+/// Channel sums r+g+b of one RGB8 row (exact in f32: at most 765).
+#[inline(always)]
+fn rgb_row_sums(rgb_row: &[u8], out: &mut [f32]) {
+    // Fixed-size pixels (not `chunks_exact`) let LLVM de-interleave with vector shuffles.
+    let (pixels, _) = rgb_row.as_chunks::<3>();
+    for (o, &[r, g, b]) in out.iter_mut().zip(pixels) {
+        *o = f32::from(u16::from(r) + u16::from(g) + u16::from(b));
+    }
+}
+
+/// `laplacian` or `laplacian-ofm` straight from RGB8, one row converted at a time.
+fn streaming_rgb_laplacian(metric: Metric, width: usize, height: usize, rgb: &[u8]) -> f64 {
+    let stride = width * 3;
+    let row = |y: usize| &rgb[y * stride..(y + 1) * stride];
+    let (mut up, mut mid, mut down) = (
+        vec![0.0f32; width],
+        vec![0.0f32; width],
+        vec![0.0f32; width],
+    );
+    let mut lap = vec![0.0f32; width];
+    rgb_row_sums(row(0), &mut mid);
+    up.copy_from_slice(&mid);
+    let mut sum = 0.0f64;
+    for y in 0..height {
+        if y + 1 < height {
+            rgb_row_sums(row(y + 1), &mut down);
+        } else {
+            down.copy_from_slice(&mid);
+        }
+        laplacian_row(&up, &mid, &down, &mut lap);
+        sum += match metric {
+            // Integer sums make the Laplacian exact; squares stay below 2^26, so f32 lanes
+            // flushed to f64 keep ~7 digits.
+            Metric::LaplacianOfm => lane_sum(&lap, |v| {
+                let s = v * v;
+                s * s
+            }),
+            _ => lane_sum(&lap, |v| v * v),
+        };
+        std::mem::swap(&mut up, &mut mid);
+        std::mem::swap(&mut mid, &mut down);
+    }
+    let scale = match metric {
+        Metric::LaplacianOfm => 81.0,
+        _ => 9.0,
+    };
+    sum / scale / (width * height) as f64
 }
 
 fn laplacian_energy(img: &GreyImage) -> f64 {

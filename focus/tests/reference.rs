@@ -19,6 +19,11 @@ fn reference() -> Value {
 }
 
 fn load_png(name: &str) -> GreyImage {
+    let (w, h, rgb) = load_rgb(name);
+    GreyImage::from_rgb8(w, h, &rgb).unwrap()
+}
+
+fn load_rgb(name: &str) -> (usize, usize, Vec<u8>) {
     let bytes = std::fs::read(data(name)).unwrap();
     let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
         .read_info()
@@ -26,12 +31,8 @@ fn load_png(name: &str) -> GreyImage {
     let mut buf = vec![0; reader.output_buffer_size().unwrap()];
     let info = reader.next_frame(&mut buf).unwrap();
     assert_eq!(info.color_type, png::ColorType::Rgb, "{name}");
-    GreyImage::from_rgb8(
-        info.width as usize,
-        info.height as usize,
-        &buf[..info.buffer_size()],
-    )
-    .unwrap()
+    buf.truncate(info.buffer_size());
+    (info.width as usize, info.height as usize, buf)
 }
 
 fn assert_close(what: &str, got: f64, want: f64, rel: f64) {
@@ -59,6 +60,29 @@ fn every_metric_matches_scipy_on_every_image() {
             assert_close(&format!("{name} {m}"), m.score(&img).unwrap(), w, REL);
         }
     }
+}
+
+#[test]
+fn rgb8_path_matches_scipy_for_every_metric() {
+    let r = reference();
+    for (name, want) in r["images"].as_object().unwrap() {
+        let (w, h, rgb) = load_rgb(name);
+        for m in Metric::ALL.into_iter().filter(|m| !m.needs_encoded_frame()) {
+            let got = m.score_rgb8(w, h, &rgb).unwrap();
+            assert_close(
+                &format!("{name} {m} (rgb8)"),
+                got,
+                want[m.name()].as_f64().unwrap(),
+                REL,
+            );
+        }
+    }
+    assert!(Metric::Laplacian.score_rgb8(2, 2, &[0; 12]).is_err());
+    assert!(Metric::Laplacian.score_rgb8(3, 3, &[0; 26]).is_err());
+    assert_eq!(
+        Metric::LaplacianOfm.score_rgb8(3, 3, &[7; 27]).unwrap(),
+        0.0
+    );
 }
 
 #[test]
