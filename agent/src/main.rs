@@ -4,6 +4,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 use bloodscan_agent::image_file::ImageFile;
+use bloodscan_agent::sim::{SimMicroscope, scenario::Scenario, zseries};
 use bloodscan_focus::Metric;
 use clap::{Parser, Subcommand};
 
@@ -30,6 +31,34 @@ enum Command {
         #[arg(required = true)]
         files: Vec<PathBuf>,
     },
+    /// The simulated microscope.
+    Sim {
+        #[command(subcommand)]
+        command: SimCommand,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum SimCommand {
+    /// Render frames at heights relative to true focus at the first site; write curve.csv and
+    /// the stills to OUT.
+    Zseries {
+        /// Scenario TOML (default: the built-in blood smear at 100×).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Lowest height, µm relative to true focus.
+        #[arg(long, allow_hyphen_values = true)]
+        from_um: f64,
+        /// Highest height, µm relative to true focus.
+        #[arg(long, allow_hyphen_values = true)]
+        to_um: f64,
+        /// Step between heights, µm.
+        #[arg(long)]
+        step_um: f64,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn parse_metric(s: &str) -> Result<Metric, String> {
@@ -41,6 +70,42 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Sharpness { metric, bin, files } => sharpness(metric, bin as usize, &files),
+        Command::Sim { command } => match sim(command) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("bloodscan-agent: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
+    }
+}
+
+fn load_scenario(path: Option<&PathBuf>) -> anyhow::Result<Scenario> {
+    Ok(match path {
+        Some(p) => Scenario::load(p)?,
+        None => Scenario::default_blood(),
+    })
+}
+
+fn sim(command: SimCommand) -> anyhow::Result<()> {
+    match command {
+        SimCommand::Zseries {
+            scenario,
+            from_um,
+            to_um,
+            step_um,
+            out,
+        } => {
+            let heights = zseries::heights(from_um, to_um, step_um)?;
+            let microscope = SimMicroscope::new(load_scenario(scenario.as_ref())?);
+            let rows = zseries::write(&microscope, &heights, &out)?;
+            println!(
+                "wrote {} frames and {}",
+                rows.len(),
+                out.join("curve.csv").display()
+            );
+            Ok(())
+        }
     }
 }
 

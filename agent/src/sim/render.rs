@@ -1,0 +1,518 @@
+//! Images of a field at a given defocus: rasterised stain and phase maps, defocus blur,
+//! Beer–Lambert colour, IMX219 shot and read noise, capture failures, and real JPEG encoding.
+//!
+//! Defocus model (see `../shared/reference/focus-science.md`): brightfield with a small
+//! illumination NA blurs absorbing features by σ_ill = √(σ₀² + (NA_ill·Δz)²), which sets the
+//! ~25 µm-wide JPEG-size peak; a fraction `fine_fraction` of the contrast is imaged at the
+//! objective's full NA and blurs by σ_fine = √(σ₀² + (k·Δz)²), which sets the sharp tip that
+//! tells a 0.5 µm stack apart. Red cells also shift phase: a weak-phase term Δz·∇²φ adds
+//! defocus contrast (and, if strong, a dip at focus, as for unstained cells).
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+use super::sample::Feature;
+use super::scenario::{CameraConfig, OpticsConfig, SampleConfig};
+
+/// Optical image grids finer than this fraction of the resolution add nothing: full-resolution
+/// frames are rendered on a coarser grid and interpolated (the optics oversample the sensor).
+const GRID_PER_RESOLUTION: f64 = 0.4;
+/// Number of pre-drawn unit-normal samples used for sensor noise.
+const NOISE_TABLE: usize = 1 << 16;
+
+/// Unblurred maps of one field on one pixel grid.
+#[derive(Debug, Clone)]
+pub struct FieldMaps {
+    /// Grid width.
+    pub width: usize,
+    /// Grid height.
+    pub height: usize,
+    /// µm per grid pixel.
+    pub pixel_um: f64,
+    /// Eosin-like (pink-orange) absorbance.
+    pub eosin: Vec<f32>,
+    /// Azure-like (purple) absorbance: nuclei, chromatin, platelets.
+    pub azure: Vec<f32>,
+    /// Neutral absorbance (beads, edges).
+    pub neutral: Vec<f32>,
+    /// Optical thickness of red cells, for the phase term.
+    pub phase: Vec<f32>,
+}
+
+/// Spectral absorbance per unit stain in R, G, B.
+const EOSIN_RGB: [f32; 3] = [0.22, 1.0, 0.62];
+const AZURE_RGB: [f32; 3] = [0.8, 1.0, 0.3];
+
+/// The grid a frame of `width × height` over a `fov_w × fov_h` µm field is rendered on.
+pub fn grid_for(
+    width: usize,
+    height: usize,
+    fov_w_um: f64,
+    optics: &OpticsConfig,
+) -> (usize, usize, f64) {
+    let pixel_um = fov_w_um / width as f64;
+    let finest = GRID_PER_RESOLUTION * optics.resolution_um();
+    if pixel_um >= finest {
+        (width, height, pixel_um)
+    } else {
+        let scale = finest / pixel_um;
+        let (gw, gh) = (
+            (width as f64 / scale).ceil() as usize,
+            (height as f64 / scale).ceil() as usize,
+        );
+        (gw.max(2), gh.max(2), fov_w_um / gw.max(2) as f64)
+    }
+}
+
+/// Coverage of a pixel at distance `d` from an edge at radius `r` (1 inside, 0 outside, linear
+/// across one pixel): cheap anti-aliasing.
+#[inline]
+fn cover(r: f64, d: f64, px: f64) -> f32 {
+    ((r - d) / px + 0.5).clamp(0.0, 1.0) as f32
+}
+
+/// Rasterises the features around field centre (`cx`, `cy`) µm.
+pub fn rasterize(
+    features: &[Feature],
+    cx: f64,
+    cy: f64,
+    width: usize,
+    height: usize,
+    pixel_um: f64,
+    sample: &SampleConfig,
+) -> FieldMaps {
+    let n = width * height;
+    let mut m = FieldMaps {
+        width,
+        height,
+        pixel_um,
+        eosin: vec![0.0; n],
+        azure: vec![0.0; n],
+        neutral: vec![0.0; n],
+        phase: vec![0.0; n],
+    };
+    let (x0, y0) = (
+        cx - width as f64 * pixel_um / 2.0,
+        cy - height as f64 * pixel_um / 2.0,
+    );
+    // Calls `f(index, dx_um, dy_um)` for every pixel within `r` of (fx, fy).
+    let for_disc = |fx: f64, fy: f64, r: f64, f: &mut dyn FnMut(usize, f64, f64)| {
+        let i0 = (((fx - r - x0) / pixel_um).floor().max(0.0)) as usize;
+        let i1 = (((fx + r - x0) / pixel_um).ceil() as isize).clamp(0, width as isize) as usize;
+        let j0 = (((fy - r - y0) / pixel_um).floor().max(0.0)) as usize;
+        let j1 = (((fy + r - y0) / pixel_um).ceil() as isize).clamp(0, height as isize) as usize;
+        for j in j0..j1 {
+            let py = y0 + (j as f64 + 0.5) * pixel_um;
+            for i in i0..i1 {
+                let px = x0 + (i as f64 + 0.5) * pixel_um;
+                f(j * width + i, px - fx, py - fy);
+            }
+        }
+    };
+    let a_rbc = sample.rbc_absorbance as f32;
+    for feature in features {
+        match feature {
+            Feature::RedCell {
+                x_um,
+                y_um,
+                r_um,
+                ring,
+            } => {
+                let r = *r_um;
+                for_disc(*x_um, *y_um, r + pixel_um, &mut |k, dx, dy| {
+                    let d = (dx * dx + dy * dy).sqrt();
+                    let c = cover(r, d, pixel_um);
+                    if c > 0.0 {
+                        // Biconcave disc: thick rim, pale centre about a third of the diameter.
+                        let pallor = (-(d / (0.36 * r)).powi(4)).exp() as f32;
+                        m.eosin[k] += c * a_rbc * (1.0 - 0.6 * pallor);
+                        m.phase[k] += c * (1.0 - 0.45 * pallor);
+                    }
+                });
+                if let Some((rx, ry, rr)) = ring {
+                    let (ccx, ccy) = (x_um + rx, y_um + ry);
+                    for_disc(ccx, ccy, rr + 0.2 + pixel_um, &mut |k, dx, dy| {
+                        let d = (dx * dx + dy * dy).sqrt();
+                        let band = cover(0.13, (d - rr).abs(), pixel_um);
+                        m.azure[k] += 0.7 * band;
+                    });
+                    // The chromatin dot sits on the ring.
+                    for_disc(ccx + rr, ccy, 0.25 + pixel_um, &mut |k, dx, dy| {
+                        m.azure[k] += 1.6 * cover(0.22, (dx * dx + dy * dy).sqrt(), pixel_um);
+                    });
+                }
+            }
+            Feature::WhiteCell {
+                x_um,
+                y_um,
+                r_um,
+                lobes,
+            } => {
+                for_disc(*x_um, *y_um, r_um + pixel_um, &mut |k, dx, dy| {
+                    let c = cover(*r_um, (dx * dx + dy * dy).sqrt(), pixel_um);
+                    m.eosin[k] += 0.08 * c;
+                    m.azure[k] += 0.12 * c;
+                });
+                for (lx, ly, lr) in lobes {
+                    for_disc(x_um + lx, y_um + ly, lr + pixel_um, &mut |k, dx, dy| {
+                        m.azure[k] += 1.1 * cover(*lr, (dx * dx + dy * dy).sqrt(), pixel_um);
+                    });
+                }
+            }
+            Feature::Platelet { x_um, y_um, r_um } => {
+                for_disc(*x_um, *y_um, r_um + pixel_um, &mut |k, dx, dy| {
+                    m.azure[k] += 0.55 * cover(*r_um, (dx * dx + dy * dy).sqrt(), pixel_um);
+                });
+            }
+            Feature::Bead { x_um, y_um, r_um } => {
+                for_disc(*x_um, *y_um, r_um + pixel_um, &mut |k, dx, dy| {
+                    let d = (dx * dx + dy * dy).sqrt();
+                    let rim = cover(0.35, (d - r_um + 0.35).abs(), pixel_um);
+                    m.neutral[k] += 0.9 * rim + 0.05 * cover(*r_um, d, pixel_um);
+                });
+            }
+            Feature::Edge { x_um, angle_rad } => {
+                let (s, c) = angle_rad.sin_cos();
+                for j in 0..height {
+                    let py = y0 + (j as f64 + 0.5) * pixel_um;
+                    for i in 0..width {
+                        let px = x0 + (i as f64 + 0.5) * pixel_um;
+                        let d = (px - x_um) * c - py * s;
+                        m.neutral[j * width + i] += 2.5 * cover(0.0, -d, pixel_um);
+                    }
+                }
+            }
+        }
+    }
+    m
+}
+
+/// Gaussian blur of a row-major map with clamped edges; σ in grid pixels.
+///
+/// Small σ uses a sampled kernel; large σ three box passes (running sums), O(1) per pixel. The
+/// vertical pass works on whole rows so memory is read contiguously and the loops vectorise.
+pub fn blur(src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32> {
+    let mut out = src.to_vec();
+    if sigma_px < 0.2 {
+        return out;
+    }
+    let mut tmp = Vec::new();
+    for row in out.chunks_exact_mut(w) {
+        blur_line(row, &mut tmp, sigma_px);
+    }
+    blur_rows(&mut out, w, h, sigma_px);
+    out
+}
+
+/// The vertical pass of [`blur`]: every operation combines whole rows.
+fn blur_rows(img: &mut [f32], w: usize, h: usize, sigma: f64) {
+    let clamp = |i: isize| i.clamp(0, h as isize - 1) as usize;
+    let mut result = vec![0.0f32; w * h];
+    if sigma < 1.5 {
+        let r = (3.0 * sigma).ceil() as isize;
+        let k: Vec<f32> = (-r..=r)
+            .map(|i| (-((i * i) as f64) / (2.0 * sigma * sigma)).exp() as f32)
+            .collect();
+        let norm: f32 = k.iter().sum();
+        for (y, out) in result.chunks_exact_mut(w).enumerate() {
+            for (j, kv) in k.iter().enumerate() {
+                let src = &img[clamp(y as isize + j as isize - r) * w..][..w];
+                let kv = kv / norm;
+                for (o, s) in out.iter_mut().zip(src) {
+                    *o += kv * s;
+                }
+            }
+        }
+        img.copy_from_slice(&result);
+        return;
+    }
+    let width = ((4.0 * sigma * sigma + 1.0).sqrt().round() as usize) | 1;
+    let half = (width / 2) as isize;
+    let inv = 1.0 / width as f32;
+    let mut acc = vec![0.0f32; w];
+    let mut src = img.to_vec();
+    for pass in 0..3 {
+        let (from, to) = if pass % 2 == 0 {
+            (&src, &mut result)
+        } else {
+            (&result, &mut src)
+        };
+        acc.fill(0.0);
+        for i in -half..=half {
+            for (a, s) in acc.iter_mut().zip(&from[clamp(i) * w..][..w]) {
+                *a += s;
+            }
+        }
+        for y in 0..h as isize {
+            let out = &mut to[y as usize * w..][..w];
+            for (o, a) in out.iter_mut().zip(&acc) {
+                *o = a * inv;
+            }
+            let (add, sub) = (clamp(y + half + 1) * w, clamp(y - half) * w);
+            for x in 0..w {
+                acc[x] += from[add + x] - from[sub + x];
+            }
+        }
+    }
+    // Three passes end in `result`.
+    img.copy_from_slice(&result);
+}
+
+fn blur_line(line: &mut [f32], tmp: &mut Vec<f32>, sigma: f64) {
+    let n = line.len();
+    if sigma < 1.5 {
+        let r = (3.0 * sigma).ceil() as usize;
+        let k: Vec<f32> = (0..=2 * r)
+            .map(|i| (-((i as f64 - r as f64).powi(2)) / (2.0 * sigma * sigma)).exp() as f32)
+            .collect();
+        let norm: f32 = k.iter().sum();
+        let k: Vec<f32> = k.iter().map(|v| v / norm).collect();
+        // Pad by clamping once, so the inner loop has no bounds logic.
+        tmp.clear();
+        tmp.extend(std::iter::repeat_n(line[0], r));
+        tmp.extend_from_slice(line);
+        tmp.extend(std::iter::repeat_n(line[n - 1], r));
+        for (i, out) in line.iter_mut().enumerate() {
+            let window = &tmp[i..i + 2 * r + 1];
+            *out = window.iter().zip(&k).map(|(a, b)| a * b).sum();
+        }
+        return;
+    }
+    // Three boxes of width ≈ √(4σ² + 1) approximate a Gaussian (Kovesi 2010).
+    let width = ((4.0 * sigma * sigma + 1.0).sqrt().round() as usize) | 1;
+    let half = width / 2;
+    let inv = 1.0 / width as f32;
+    for _ in 0..3 {
+        tmp.clear();
+        tmp.extend(std::iter::repeat_n(line[0], half + 1));
+        tmp.extend_from_slice(line);
+        tmp.extend(std::iter::repeat_n(line[n - 1], half + 1));
+        // tmp[j] = line[j − half − 1] clamped; the window of output i is tmp[i+1 ..= i+width].
+        let mut acc: f32 = tmp[1..=width].iter().sum();
+        for i in 0..n {
+            line[i] = acc * inv;
+            acc += tmp[i + width + 1] - tmp[i + 1];
+        }
+    }
+}
+
+/// The sensor and encoder, with their own seeded noise.
+#[derive(Debug)]
+pub struct Sensor {
+    noise: Vec<f32>,
+    rng: ChaCha8Rng,
+}
+
+/// Per-frame rendering inputs.
+#[derive(Debug, Clone, Copy)]
+pub struct Exposure {
+    /// Defocus, µm (stage z − focal z).
+    pub dz_um: f64,
+    /// Output width.
+    pub width: usize,
+    /// Output height.
+    pub height: usize,
+    /// Sensor pixels averaged into one output pixel (binning and ISP scaling).
+    pub pixels_averaged: f64,
+    /// Draw a capture failure into this frame.
+    pub capture_failure: bool,
+}
+
+impl Sensor {
+    /// A sensor whose noise is drawn from `seed`.
+    pub fn new(seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F5E_750E);
+        let noise = (0..NOISE_TABLE)
+            .map(|_| StandardNormal.sample(&mut rng))
+            .collect();
+        Self { noise, rng }
+    }
+
+    /// Renders RGB8 pixels of `maps` at `exp`.
+    pub fn expose(
+        &mut self,
+        maps: &FieldMaps,
+        optics: &OpticsConfig,
+        camera: &CameraConfig,
+        sample: &SampleConfig,
+        exp: Exposure,
+    ) -> Vec<u8> {
+        let (gw, gh, px) = (maps.width, maps.height, maps.pixel_um);
+        let dz = exp.dz_um;
+        let s0 = optics.sigma0_um();
+        let sigma_ill = (s0 * s0 + (optics.illumination_na * dz).powi(2)).sqrt() / px;
+        let sigma_fine = (s0 * s0 + (optics.sigma_per_um_full_na() * dz).powi(2)).sqrt() / px;
+        let f = optics.fine_fraction as f32;
+        let mix = |map: &[f32]| -> Vec<f32> {
+            if map.iter().all(|&v| v == 0.0) {
+                return vec![0.0; map.len()];
+            }
+            if f == 0.0 {
+                return blur(map, gw, gh, sigma_ill);
+            }
+            let coarse = blur(map, gw, gh, sigma_ill);
+            let fine = blur(map, gw, gh, sigma_fine);
+            coarse
+                .iter()
+                .zip(&fine)
+                .map(|(c, fi)| (1.0 - f) * c + f * fi)
+                .collect()
+        };
+        let (eosin, azure, neutral) = (mix(&maps.eosin), mix(&maps.azure), mix(&maps.neutral));
+        // Weak-phase defocus contrast ∝ Δz·∇²φ (∇² in µm⁻² on the illumination-blurred phase).
+        let phase_gain = (sample.phase_strength * dz) as f32 / (px * px) as f32;
+        let phase = (phase_gain != 0.0 && maps.phase.iter().any(|&v| v != 0.0)).then(|| {
+            let p = blur(&maps.phase, gw, gh, sigma_ill);
+            let mut lap = vec![0.0f32; p.len()];
+            for j in 0..gh {
+                for i in 0..gw {
+                    let at = |ii: usize, jj: usize| p[jj * gw + ii];
+                    let (l, r) = (at(i.saturating_sub(1), j), at((i + 1).min(gw - 1), j));
+                    let (u, d) = (at(i, j.saturating_sub(1)), at(i, (j + 1).min(gh - 1)));
+                    lap[j * gw + i] = (l + r + u + d - 4.0 * at(i, j)) * phase_gain;
+                }
+            }
+            lap
+        });
+
+        // Transmission per channel on the grid.
+        let mut trans = vec![[0.0f32; 3]; gw * gh];
+        for (k, t) in trans.iter_mut().enumerate() {
+            let ph = phase.as_ref().map_or(1.0, |p| (1.0 + p[k]).clamp(0.2, 2.0));
+            for c in 0..3 {
+                let a = eosin[k] * EOSIN_RGB[c] + azure[k] * AZURE_RGB[c] + neutral[k];
+                t[c] = 0.97 * (-a).exp() * ph;
+            }
+        }
+
+        // Resample to the output grid (bilinear), then sensor noise, white balance and gamma.
+        let (w, h) = (exp.width, exp.height);
+        let mut out = vec![0u8; w * h * 3];
+        let electrons =
+            (camera.full_well_e * camera.exposure_fraction * exp.pixels_averaged.max(1.0)) as f32;
+        let read2 =
+            (camera.read_noise_e * camera.read_noise_e * exp.pixels_averaged.max(1.0)) as f32;
+        let mask = NOISE_TABLE - 1;
+        // 1/2.2 gamma as a table: one lookup per sample instead of a `powf`.
+        const LEVELS: usize = 4096;
+        let gamma: Vec<u8> = (0..=LEVELS)
+            .map(|i| (255.0 * (i as f64 / LEVELS as f64).powf(1.0 / 2.2)).round() as u8)
+            .collect();
+        // White balance puts the clear slide near 235 after the gamma.
+        let to_level = 0.86 / 0.97 * LEVELS as f32;
+        let taps = |n_out: usize, n_grid: usize| -> Vec<(usize, usize, f32)> {
+            let scale = n_grid as f64 / n_out as f64;
+            (0..n_out)
+                .map(|i| {
+                    let g = ((i as f64 + 0.5) * scale - 0.5).clamp(0.0, (n_grid - 1) as f64);
+                    let g0 = g.floor() as usize;
+                    (g0, (g0 + 1).min(n_grid - 1), (g - g0 as f64) as f32)
+                })
+                .collect()
+        };
+        let (xs, ys) = (taps(w, gw), taps(h, gh));
+        let mut state = self.rng.random::<u64>() | 1;
+        for (j, &(y0, y1, fy)) in ys.iter().enumerate() {
+            let row = &mut out[j * w * 3..(j + 1) * w * 3];
+            for (px, &(x0, x1, fx)) in row.chunks_exact_mut(3).zip(&xs) {
+                let t = if gw == w && gh == h {
+                    trans[y0 * gw + x0]
+                } else {
+                    let (a, b, c, d) = (
+                        trans[y0 * gw + x0],
+                        trans[y0 * gw + x1],
+                        trans[y1 * gw + x0],
+                        trans[y1 * gw + x1],
+                    );
+                    std::array::from_fn(|ch| {
+                        (a[ch] + (b[ch] - a[ch]) * fx) * (1.0 - fy)
+                            + (c[ch] + (d[ch] - c[ch]) * fx) * fy
+                    })
+                };
+                // xorshift64 for noise-table indices: seeded per frame from the scenario's RNG.
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                for ch in 0..3 {
+                    let mean = t[ch] * electrons;
+                    let z = self.noise[((state >> (ch * 16)) as usize) & mask];
+                    let e = mean + z * (mean + read2).sqrt();
+                    let level = (e / electrons * to_level).clamp(0.0, LEVELS as f32);
+                    px[ch] = gamma[level as usize];
+                }
+            }
+        }
+        if exp.capture_failure {
+            self.capture_failure(&mut out, w, h);
+        }
+        out
+    }
+
+    /// A readout glitch like the paper's: a ~590 × 1 pixel (at full resolution) black line
+    /// with white specks, uncorrelated with the image.
+    fn capture_failure(&mut self, rgb: &mut [u8], w: usize, h: usize) {
+        let len = ((590.0 * w as f64 / 3280.0).round() as usize).clamp(8, w);
+        let y = self.rng.random_range(0..h);
+        let x0 = self.rng.random_range(0..=w - len);
+        for x in x0..x0 + len {
+            let v = if self.rng.random::<f64>() < 0.15 {
+                255
+            } else {
+                0
+            };
+            rgb[(y * w + x) * 3..(y * w + x) * 3 + 3].fill(v);
+        }
+    }
+}
+
+/// JPEG-encodes RGB8 pixels (4:2:0 for the stream, 4:4:4 for stills, as the Pi's encoder).
+pub fn encode_jpeg(
+    rgb: &[u8],
+    width: usize,
+    height: usize,
+    quality: u8,
+    subsample: bool,
+) -> Result<Vec<u8>, String> {
+    let (w, h) = (
+        u16::try_from(width).map_err(|_| "frame too wide".to_string())?,
+        u16::try_from(height).map_err(|_| "frame too tall".to_string())?,
+    );
+    let mut out = Vec::with_capacity(width * height / 4);
+    let mut enc = jpeg_encoder::Encoder::new(&mut out, quality);
+    enc.set_sampling_factor(if subsample {
+        jpeg_encoder::SamplingFactor::R_4_2_0
+    } else {
+        jpeg_encoder::SamplingFactor::R_4_4_4
+    });
+    enc.encode(rgb, w, h, jpeg_encoder::ColorType::Rgb)
+        .map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn box_and_kernel_blurs_preserve_the_mean_and_spread_like_a_gaussian() {
+        for sigma in [1.0, 6.0] {
+            let mut line = vec![0.0f32; 201];
+            line[100] = 1.0;
+            let mut tmp = Vec::new();
+            blur_line(&mut line, &mut tmp, sigma);
+            let total: f32 = line.iter().sum();
+            let var: f32 = line
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v * (i as f32 - 100.0).powi(2))
+                .sum();
+            assert!((total - 1.0).abs() < 1e-4, "{total}");
+            assert!(
+                (var.sqrt() - sigma as f32).abs() < 0.1 * sigma as f32,
+                "σ {} for {sigma}",
+                var.sqrt()
+            );
+        }
+    }
+}
