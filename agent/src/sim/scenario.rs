@@ -73,7 +73,8 @@ pub struct SampleConfig {
     pub bead_diameter_um: f64,
     /// Peak stain absorbance of a red cell (natural log units, green channel).
     pub rbc_absorbance: f64,
-    /// Strength of the red cells' weak-phase defocus term (0 = pure absorbers).
+    /// Strength of the red cells' weak-phase defocus term (0 = pure absorbers, right for a
+    /// stained smear; even 0.005 skews the JPEG peak by µm, as for unstained cells).
     pub phase_strength: f64,
 }
 
@@ -90,7 +91,7 @@ impl Default for SampleConfig {
             beads_per_mm2: 300.0,
             bead_diameter_um: 3.0,
             rbc_absorbance: 0.45,
-            phase_strength: 0.02,
+            phase_strength: 0.0,
         }
     }
 }
@@ -107,7 +108,8 @@ pub struct OpticsConfig {
     pub immersion_index: f64,
     /// Field of view width at the sample for the full sensor, µm (height follows 4:3).
     pub fov_width_um: f64,
-    /// Effective illumination NA: the defocus blur of absorbing features grows as NA_ill·|Δz|.
+    /// Effective illumination NA: the defocus blur of absorbing features grows as NA_ill·|Δz|
+    /// (0.05 gives the paper's ~25 µm JPEG-size FWHM at 100×).
     pub illumination_na: f64,
     /// Fraction of the contrast imaged at the objective's full NA (blurs fast with defocus).
     pub fine_fraction: f64,
@@ -123,8 +125,8 @@ impl OpticsConfig {
             na: 1.25,
             immersion_index: 1.515,
             fov_width_um: 140.0,
-            illumination_na: 0.1,
-            fine_fraction: 0.35,
+            illumination_na: 0.05,
+            fine_fraction: 0.2,
             wavelength_um: 0.55,
         }
     }
@@ -136,8 +138,8 @@ impl OpticsConfig {
             na: 0.65,
             immersion_index: 1.0,
             fov_width_um: 320.0,
-            illumination_na: 0.1,
-            fine_fraction: 0.35,
+            illumination_na: 0.05,
+            fine_fraction: 0.2,
             wavelength_um: 0.55,
         }
     }

@@ -152,10 +152,11 @@ impl StageModel {
         self.motion.is_some_and(|m| t_s < m.end_t_s)
     }
 
-    /// Motor position at `t` (what the controller reports).
+    /// Motor position at `t` (what the controller reports); a move not yet folded in by
+    /// [`StageModel::settle`] counts as finished from its end time on.
     pub fn motor_at(&self, t_s: f64) -> Steps3 {
         match self.motion {
-            Some(m) if t_s < m.end_t_s => {
+            Some(m) => {
                 let u = m.progress(t_s);
                 let lerp = |a: i64, b: i64| a + ((b - a) as f64 * u).round() as i64;
                 Steps3::new(
@@ -175,7 +176,7 @@ impl StageModel {
     /// Physical position (µm) of each axis at `t`.
     pub fn physical_at(&self, t_s: f64) -> [f64; 3] {
         match self.motion {
-            Some(m) if t_s < m.end_t_s => {
+            Some(m) => {
                 let u = m.progress(t_s);
                 let mut out = [0.0; 3];
                 for (i, axis) in self.axes.iter().enumerate() {

@@ -8,10 +8,12 @@ use bloodscan_focus::{GreyImage, Metric};
 use thiserror::Error;
 
 use super::{SimMicroscope, SimTruth};
-use crate::hardware::{Camera, HardwareError, Resolution, Stage, Steps3};
+use crate::hardware::{Camera, Clock, HardwareError, Resolution, Stage, Steps3};
 
 /// Bounded wait for any single simulated move, s.
 const MOVE_TIMEOUT_S: f64 = 120.0;
+/// Wait after each move, longer than the preview stream's latency plus one frame, s.
+const SETTLE_S: f64 = 0.2;
 /// Binning of the 832×624 still for the `laplacian_binned` column.
 pub const LAPLACIAN_BIN: usize = 2;
 
@@ -77,13 +79,16 @@ pub fn heights(from_um: f64, to_um: f64, step_um: f64) -> Result<Vec<f64>, ZSeri
 
 /// Moves upward only (so backlash is taken up once) through `heights` relative to true focus,
 /// capturing a preview frame and a still at each; `on_still` receives each still's JPEG.
+/// `laplacian_binned` is computed on the still after 2×2 binning.
 pub fn run(
     microscope: &SimMicroscope,
     heights: &[f64],
+    still_resolution: Resolution,
     mut on_still: impl FnMut(usize, f64, &[u8]) -> Result<(), ZSeriesError>,
 ) -> Result<Vec<ZSeriesRow>, ZSeriesError> {
     let (mut stage, mut camera, truth) =
         (microscope.stage(), microscope.camera(), microscope.truth());
+    let clock = microscope.clock();
     let step_um = truth.step_um()[2];
     let first = heights.first().copied().unwrap_or(0.0);
     // Come from well below so the upward play is engaged before the first frame.
@@ -96,8 +101,10 @@ pub fn run(
     for (i, &z) in heights.iter().enumerate() {
         let target = target_for(&truth, stage.position()?, z, step_um);
         let reported = stage.move_to(target, MOVE_TIMEOUT_S)?;
+        // Frames in flight were exposed before the stage arrived: settle past the latency.
+        clock.sleep(SETTLE_S);
         let frame = camera.next_preview_frame()?;
-        let still = camera.capture_still(Resolution::DOWNSAMPLED)?;
+        let still = camera.capture_still(still_resolution)?;
         let grey = GreyImage::from_jpeg(&still.jpeg)?.binned(LAPLACIAN_BIN)?;
         let [x, y, _] = truth.physical_um();
         rows.push(ZSeriesRow {
@@ -135,10 +142,15 @@ pub fn write(
         move |source| ZSeriesError::Write { path, source }
     };
     std::fs::create_dir_all(dir).map_err(io(dir))?;
-    let rows = run(microscope, heights, |i, z, jpeg| {
-        let path = dir.join(format!("still_{i:04}_z{z:+08.2}um.jpg"));
-        std::fs::write(&path, jpeg).map_err(io(&path))
-    })?;
+    let rows = run(
+        microscope,
+        heights,
+        Resolution::DOWNSAMPLED,
+        |i, z, jpeg| {
+            let path = dir.join(format!("still_{i:04}_z{z:+08.2}um.jpg"));
+            std::fs::write(&path, jpeg).map_err(io(&path))
+        },
+    )?;
     let path = dir.join("curve.csv");
     let mut csv = String::from(
         "z_um,jpeg_size_bytes,true_focus_um,laplacian_binned,requested_z_um,stage_z_steps,still_jpeg_size_bytes\n",
