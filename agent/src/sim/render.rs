@@ -193,6 +193,23 @@ pub fn rasterize(
 /// Small σ uses a sampled kernel; large σ three box passes (running sums), O(1) per pixel. The
 /// vertical pass works on whole rows so memory is read contiguously and the loops vectorise.
 pub fn blur(src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32> {
+    // A wide blur leaves nothing finer than σ: do it on a decimated grid and interpolate back.
+    let factor = if sigma_px >= 16.0 {
+        4
+    } else if sigma_px >= 6.0 {
+        2
+    } else {
+        1
+    };
+    if factor > 1 && w >= 4 * factor && h >= 4 * factor {
+        let (small, sw, sh) = decimate(src, w, h, factor);
+        // Box-averaging already blurred by σ² = (f² − 1)/12 grid pixels; blur the rest.
+        let rest = (sigma_px * sigma_px - (factor * factor - 1) as f64 / 12.0)
+            .max(0.0)
+            .sqrt();
+        let blurred = blur(&small, sw, sh, rest / factor as f64);
+        return upsample(&blurred, sw, sh, w, h);
+    }
     let mut out = src.to_vec();
     if sigma_px < 0.2 {
         return out;
@@ -202,6 +219,46 @@ pub fn blur(src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32> {
         blur_line(row, &mut tmp, sigma_px);
     }
     blur_rows(&mut out, w, h, sigma_px);
+    out
+}
+
+/// Means over `f × f` blocks (edge blocks partial).
+fn decimate(src: &[f32], w: usize, h: usize, f: usize) -> (Vec<f32>, usize, usize) {
+    let (sw, sh) = (w.div_ceil(f), h.div_ceil(f));
+    let mut sum = vec![0.0f32; sw * sh];
+    let mut count = vec![0.0f32; sw * sh];
+    for y in 0..h {
+        let (row, out_row) = (&src[y * w..(y + 1) * w], (y / f) * sw);
+        for (x, &v) in row.iter().enumerate() {
+            sum[out_row + x / f] += v;
+            count[out_row + x / f] += 1.0;
+        }
+    }
+    for (s, c) in sum.iter_mut().zip(&count) {
+        *s /= c;
+    }
+    (sum, sw, sh)
+}
+
+/// Bilinear interpolation of a `sw × sh` grid of block means back onto `w × h`.
+fn upsample(src: &[f32], sw: usize, sh: usize, w: usize, h: usize) -> Vec<f32> {
+    let (fx, fy) = (w as f64 / sw as f64, h as f64 / sh as f64);
+    let coord = |i: usize, f: f64, n: usize| {
+        let g = ((i as f64 + 0.5) / f - 0.5).clamp(0.0, (n - 1) as f64);
+        let g0 = g.floor() as usize;
+        (g0, (g0 + 1).min(n - 1), (g - g0 as f64) as f32)
+    };
+    let xs: Vec<(usize, usize, f32)> = (0..w).map(|x| coord(x, fx, sw)).collect();
+    let mut out = vec![0.0f32; w * h];
+    for y in 0..h {
+        let (y0, y1, ty) = coord(y, fy, sh);
+        let (r0, r1) = (&src[y0 * sw..(y0 + 1) * sw], &src[y1 * sw..(y1 + 1) * sw]);
+        for (o, &(x0, x1, tx)) in out[y * w..(y + 1) * w].iter_mut().zip(&xs) {
+            let a = r0[x0] + (r0[x1] - r0[x0]) * tx;
+            let b = r1[x0] + (r1[x1] - r1[x0]) * tx;
+            *o = a + (b - a) * ty;
+        }
+    }
     out
 }
 
@@ -268,14 +325,16 @@ fn blur_line(line: &mut [f32], tmp: &mut Vec<f32>, sigma: f64) {
             .collect();
         let norm: f32 = k.iter().sum();
         let k: Vec<f32> = k.iter().map(|v| v / norm).collect();
-        // Pad by clamping once, so the inner loop has no bounds logic.
+        // Pad by clamping once, then add each tap as a shifted row: no bounds logic, vectorises.
         tmp.clear();
         tmp.extend(std::iter::repeat_n(line[0], r));
         tmp.extend_from_slice(line);
         tmp.extend(std::iter::repeat_n(line[n - 1], r));
-        for (i, out) in line.iter_mut().enumerate() {
-            let window = &tmp[i..i + 2 * r + 1];
-            *out = window.iter().zip(&k).map(|(a, b)| a * b).sum();
+        line.fill(0.0);
+        for (j, kv) in k.iter().enumerate() {
+            for (o, v) in line.iter_mut().zip(&tmp[j..j + n]) {
+                *o += kv * v;
+            }
         }
         return;
     }
@@ -376,17 +435,32 @@ impl Sensor {
             lap
         });
 
-        // Transmission per channel on the grid.
-        let mut trans = vec![[0.0f32; 3]; gw * gh];
-        for (k, t) in trans.iter_mut().enumerate() {
-            let ph = phase.as_ref().map_or(1.0, |p| (1.0 + p[k]).clamp(0.2, 2.0));
-            for c in 0..3 {
-                let a = eosin[k] * EOSIN_RGB[c] + azure[k] * AZURE_RGB[c] + neutral[k];
-                t[c] = 0.97 * (-a).exp() * ph;
+        // Transmission per channel on the grid, as three planes; exp(−a) from a table (8-bit
+        // output needs no more precision).
+        const A_MAX: f32 = 16.0;
+        const EXP_STEPS: usize = 4096;
+        let exp_table: Vec<f32> = (0..=EXP_STEPS + 1)
+            .map(|i| 0.97 * (-(i as f32) * A_MAX / EXP_STEPS as f32).exp())
+            .collect();
+        let n = gw * gh;
+        let mut planes = [vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]];
+        for (c, plane) in planes.iter_mut().enumerate() {
+            let (ke, ka) = (EOSIN_RGB[c], AZURE_RGB[c]);
+            for (k, t) in plane.iter_mut().enumerate() {
+                let a = eosin[k] * ke + azure[k] * ka + neutral[k];
+                let x = (a.max(0.0) * (EXP_STEPS as f32 / A_MAX)).min(EXP_STEPS as f32);
+                let i = x as usize;
+                *t = exp_table[i] + (exp_table[i + 1] - exp_table[i]) * (x - i as f32);
+            }
+            if let Some(p) = &phase {
+                for (t, ph) in plane.iter_mut().zip(p) {
+                    *t *= (1.0 + ph).clamp(0.2, 2.0);
+                }
             }
         }
 
-        // Resample to the output grid (bilinear), then sensor noise, white balance and gamma.
+        // Resample to the output grid (bilinear), then sensor noise, white balance and gamma,
+        // all in "levels": 0..LEVELS spans black to the white-balanced clear slide.
         let (w, h) = (exp.width, exp.height);
         let mut out = vec![0u8; w * h * 3];
         let electrons =
@@ -394,13 +468,19 @@ impl Sensor {
         let read2 =
             (camera.read_noise_e * camera.read_noise_e * exp.pixels_averaged.max(1.0)) as f32;
         let mask = NOISE_TABLE - 1;
-        // 1/2.2 gamma as a table: one lookup per sample instead of a `powf`.
         const LEVELS: usize = 4096;
+        // White balance puts the clear slide (transmission 0.97) near 235 after the gamma.
+        let to_level = 0.86 / 0.97 * LEVELS as f32;
         let gamma: Vec<u8> = (0..=LEVELS)
             .map(|i| (255.0 * (i as f64 / LEVELS as f64).powf(1.0 / 2.2)).round() as u8)
             .collect();
-        // White balance puts the clear slide near 235 after the gamma.
-        let to_level = 0.86 / 0.97 * LEVELS as f32;
+        // Shot + read noise σ in levels, by mean level (one lookup instead of a sqrt).
+        let noise_sd: Vec<f32> = (0..=2 * LEVELS)
+            .map(|l| {
+                let mean_e = l as f32 / to_level * electrons;
+                (mean_e + read2).sqrt() / electrons * to_level
+            })
+            .collect();
         let taps = |n_out: usize, n_grid: usize| -> Vec<(usize, usize, f32)> {
             let scale = n_grid as f64 / n_out as f64;
             (0..n_out)
@@ -412,34 +492,36 @@ impl Sensor {
                 .collect()
         };
         let (xs, ys) = (taps(w, gw), taps(h, gh));
+        let same_grid = gw == w && gh == h;
+        let mut row_t = [vec![0.0f32; w], vec![0.0f32; w], vec![0.0f32; w]];
         let mut state = self.rng.random::<u64>() | 1;
         for (j, &(y0, y1, fy)) in ys.iter().enumerate() {
-            let row = &mut out[j * w * 3..(j + 1) * w * 3];
-            for (px, &(x0, x1, fx)) in row.chunks_exact_mut(3).zip(&xs) {
-                let t = if gw == w && gh == h {
-                    trans[y0 * gw + x0]
+            for (c, plane) in planes.iter().enumerate() {
+                let (r0, r1) = (
+                    &plane[y0 * gw..(y0 + 1) * gw],
+                    &plane[y1 * gw..(y1 + 1) * gw],
+                );
+                if same_grid {
+                    row_t[c].copy_from_slice(r0);
                 } else {
-                    let (a, b, c, d) = (
-                        trans[y0 * gw + x0],
-                        trans[y0 * gw + x1],
-                        trans[y1 * gw + x0],
-                        trans[y1 * gw + x1],
-                    );
-                    std::array::from_fn(|ch| {
-                        (a[ch] + (b[ch] - a[ch]) * fx) * (1.0 - fy)
-                            + (c[ch] + (d[ch] - c[ch]) * fx) * fy
-                    })
-                };
-                // xorshift64 for noise-table indices: seeded per frame from the scenario's RNG.
+                    for (o, &(x0, x1, fx)) in row_t[c].iter_mut().zip(&xs) {
+                        let a = r0[x0] + (r0[x1] - r0[x0]) * fx;
+                        let b = r1[x0] + (r1[x1] - r1[x0]) * fx;
+                        *o = a + (b - a) * fy;
+                    }
+                }
+            }
+            let row = &mut out[j * w * 3..(j + 1) * w * 3];
+            for (i, px) in row.chunks_exact_mut(3).enumerate() {
+                // xorshift64 for noise-table indices, seeded per frame from the scenario's RNG.
                 state ^= state << 13;
                 state ^= state >> 7;
                 state ^= state << 17;
                 for ch in 0..3 {
-                    let mean = t[ch] * electrons;
+                    let mean = (row_t[ch][i] * to_level).clamp(0.0, 2.0 * LEVELS as f32);
                     let z = self.noise[((state >> (ch * 16)) as usize) & mask];
-                    let e = mean + z * (mean + read2).sqrt();
-                    let level = (e / electrons * to_level).clamp(0.0, LEVELS as f32);
-                    px[ch] = gamma[level as usize];
+                    let level = mean + z * noise_sd[mean as usize];
+                    px[ch] = gamma[level.clamp(0.0, LEVELS as f32) as usize];
                 }
             }
         }
