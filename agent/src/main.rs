@@ -31,6 +31,24 @@ enum Command {
         #[arg(required = true)]
         files: Vec<PathBuf>,
     },
+    /// Evaluate focus methods on the simulator against ground truth.
+    Evaluate {
+        /// Scenario TOML (default: the built-in blood smear at 100×).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Method: plain, smart-paper or smart.
+        #[arg(long, default_value = "smart")]
+        method: String,
+        /// Sites to scan (snake order).
+        #[arg(long, default_value_t = 100)]
+        sites: usize,
+        /// Seed of the simulated microscope and slide.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output directory for stacks.csv and summary.json.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The simulated microscope.
     Sim {
         #[command(subcommand)]
@@ -70,6 +88,19 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Sharpness { metric, bin, files } => sharpness(metric, bin as usize, &files),
+        Command::Evaluate {
+            scenario,
+            method,
+            sites,
+            seed,
+            out,
+        } => match evaluate(scenario, &method, sites, seed, &out) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("bloodscan-agent: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
         Command::Sim { command } => match sim(command) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
@@ -85,6 +116,25 @@ fn load_scenario(path: Option<&PathBuf>) -> anyhow::Result<Scenario> {
         Some(p) => Scenario::load(p)?,
         None => Scenario::default_blood(),
     })
+}
+
+fn evaluate(
+    scenario: Option<PathBuf>,
+    method: &str,
+    sites: usize,
+    seed: u64,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    let method: bloodscan_agent::evaluate::Method = method.parse()?;
+    let scenario = load_scenario(scenario.as_ref())?;
+    let (rows, _, summary) =
+        bloodscan_agent::evaluate::evaluate(&scenario, method, sites, seed, |done, total| {
+            eprint!("\r{method}: site {done}/{total}");
+        })?;
+    eprintln!();
+    bloodscan_agent::evaluate::write(out, &rows, &summary)?;
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
 }
 
 fn sim(command: SimCommand) -> anyhow::Result<()> {

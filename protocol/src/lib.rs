@@ -8,3 +8,10 @@ pub const API_VERSION: &str = "v1";
 
 /// The path prefix of every API route.
 pub const API_PREFIX: &str = "/api/v1";
+
+pub mod diagnostics;
+
+pub use diagnostics::{
+    CurveRecord, CurveSample, Decision, FitRecord, MoveRecord, StackDiagnostics, StackImage,
+    StackOutcome,
+};

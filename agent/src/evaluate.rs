@@ -1,0 +1,420 @@
+//! Evaluation of focus methods on the simulator against ground truth: the paper's comparison
+//! (position of the sharpest image in the stack) and true focus errors, per method.
+
+use std::fmt;
+use std::path::Path;
+use std::str::FromStr;
+
+use bloodscan_protocol::{StackDiagnostics, StackOutcome};
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::hardware::{
+    Camera, Clock, HardwareError, PreviewFrame, Resolution, Stage, Steps3, Still,
+};
+use crate::procedures::autofocus::FastAutofocus;
+use crate::procedures::smart_stack::{SiteMemory, SmartStackSettings, smart_stack};
+use crate::procedures::stack::{StackSettings, plain_stack};
+use crate::procedures::{Hardware, MOVE_TIMEOUT_S};
+use crate::sim::scenario::Scenario;
+use crate::sim::{SimCamera, SimMicroscope, SimTruth};
+
+/// A focus method the evaluation can run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Fast JPEG autofocus then a plain stack (the paper's historical data).
+    Plain,
+    /// The paper's smart stack, no improvements.
+    SmartPaper,
+    /// bloodscan's smart stack: the paper's plus every improvement.
+    Smart,
+}
+
+impl Method {
+    /// Every method, in the order comparisons draw them.
+    pub const ALL: [Method; 3] = [Method::Plain, Method::SmartPaper, Method::Smart];
+
+    /// The stable name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Plain => "plain",
+            Method::SmartPaper => "smart-paper",
+            Method::Smart => "smart",
+        }
+    }
+}
+
+impl fmt::Display for Method {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Method {
+    type Err = EvaluateError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| {
+                EvaluateError::Invalid(format!(
+                    "unknown method `{s}` (known: plain, smart-paper, smart)"
+                ))
+            })
+    }
+}
+
+/// Why an evaluation could not run.
+#[derive(Debug, Error)]
+pub enum EvaluateError {
+    /// Bad arguments, caught before any motion.
+    #[error("{0}")]
+    Invalid(String),
+    /// The simulated hardware refused something outside a site's procedure.
+    #[error("simulated hardware: {0}")]
+    Hardware(#[from] HardwareError),
+    /// Writing results failed.
+    #[error("cannot write {path}: {message}")]
+    Write {
+        /// The file.
+        path: String,
+        /// What went wrong.
+        message: String,
+    },
+}
+
+/// A camera that notes the true defocus at each still's exposure (for the evaluation only).
+struct TruthTap {
+    inner: SimCamera,
+    truth: SimTruth,
+    log: Vec<(f64, f64)>,
+}
+
+impl Camera for TruthTap {
+    fn capture_still(&mut self, resolution: Resolution) -> Result<Still, HardwareError> {
+        let defocus = self.truth.defocus_um();
+        let still = self.inner.capture_still(resolution)?;
+        self.log.push((still.t_s, defocus));
+        Ok(still)
+    }
+    fn next_preview_frame(&mut self) -> Result<PreviewFrame, HardwareError> {
+        self.inner.next_preview_frame()
+    }
+    fn preview_resolution(&self) -> Resolution {
+        self.inner.preview_resolution()
+    }
+}
+
+/// One evaluated stack (a row of `stacks.csv`).
+#[derive(Debug, Clone, Serialize)]
+pub struct StackRow {
+    /// Site number in scan order.
+    pub site: usize,
+    /// Site x, steps.
+    pub x_steps: i64,
+    /// Site y, steps.
+    pub y_steps: i64,
+    /// How the procedure ended.
+    pub outcome: StackOutcome,
+    /// Position of the largest JPEG size in the final stack.
+    pub sharpest_index: Option<u32>,
+    /// Position of the image marked focused.
+    pub focused_index: Option<u32>,
+    /// True |defocus| of the focused image, µm.
+    pub focus_error_um: Option<f64>,
+    /// True defocus (signed) of the focused image, µm.
+    pub focus_defocus_um: Option<f64>,
+    /// Restarts.
+    pub restarts: u32,
+    /// Extensions.
+    pub extensions: u32,
+    /// Warnings raised.
+    pub warnings: usize,
+    /// Modelled duration of the site including the x/y move, s.
+    pub modelled_s: f64,
+}
+
+/// Median, 95th percentile and maximum.
+#[derive(Debug, Clone, Serialize)]
+pub struct Spread {
+    /// 50th percentile.
+    pub median: f64,
+    /// 95th percentile.
+    pub p95: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct Summary {
+    /// Method name.
+    pub method: Method,
+    /// Stacks evaluated.
+    pub stacks: usize,
+    /// Counts of the sharpest image's position (the paper's comparison figure).
+    pub sharpest_index_histogram: Vec<u64>,
+    /// Fraction with the sharpest image in the central three.
+    pub central_three_fraction: f64,
+    /// True error of the chosen image.
+    pub focus_error_um: Spread,
+    /// Fraction of chosen images within half the depth of field of true focus.
+    pub within_half_dof_fraction: f64,
+    /// Stacks whose chosen image missed focus (beyond one depth of field) with no warning.
+    pub unflagged_misses: usize,
+    /// Restarts in all.
+    pub restarts: u64,
+    /// Extensions in all.
+    pub extensions: u64,
+    /// Failsafe trips in all.
+    pub failsafe_trips: usize,
+    /// Warnings in all.
+    pub warnings: usize,
+    /// Sites whose procedure failed.
+    pub failed: usize,
+    /// Mean modelled time per site, s.
+    pub modelled_s_per_site: f64,
+    /// A 10×10×9 scan at that rate, minutes.
+    pub modelled_min_per_10x10x9_scan: f64,
+    /// Depth of field used for the thresholds, µm.
+    pub depth_of_field_um: f64,
+    /// The seed.
+    pub seed: u64,
+    /// Wall-clock time of the evaluation, s.
+    pub wall_s: f64,
+}
+
+/// Runs `method` over `sites` sites of `scenario` with `seed`; `progress(done, total)` after each.
+pub fn evaluate(
+    scenario: &Scenario,
+    method: Method,
+    sites: usize,
+    seed: u64,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<(Vec<StackRow>, Vec<StackDiagnostics>, Summary), EvaluateError> {
+    if sites == 0 || sites > 10_000 {
+        return Err(EvaluateError::Invalid(format!(
+            "--sites must be 1–10000, got {sites}"
+        )));
+    }
+    let wall = std::time::Instant::now();
+    let mut scenario = scenario.clone();
+    scenario.seed = seed;
+    let dof = scenario.optics.depth_of_field_um();
+    let microscope = SimMicroscope::new(scenario.clone());
+    let (mut stage, clock, truth) = (microscope.stage(), microscope.clock(), microscope.truth());
+    let mut camera = TruthTap {
+        inner: microscope.camera(),
+        truth: truth.clone(),
+        log: Vec::new(),
+    };
+    let grid = grid(&scenario, sites)?;
+    let (stack, af) = (StackSettings::default(), FastAutofocus::default());
+    let settings = match method {
+        Method::Smart => SmartStackSettings::improved(),
+        _ => SmartStackSettings::paper(),
+    };
+    let mut memory = SiteMemory::default();
+    let (mut rows, mut diags) = (Vec::with_capacity(sites), Vec::with_capacity(sites));
+    let mut z = stage.position()?.z_steps;
+    for (site, &(x, y)) in grid.iter().enumerate() {
+        let t0 = clock.now_s();
+        stage.move_to(Steps3::new(x, y, z), MOVE_TIMEOUT_S)?;
+        let first_still = camera.log.len();
+        let (diag, _stills) = {
+            let mut hw = Hardware {
+                stage: &mut stage,
+                camera: &mut camera,
+                clock: &clock,
+            };
+            match method {
+                Method::Plain => plain_stack(&mut hw, &stack, &af),
+                Method::SmartPaper | Method::Smart => {
+                    smart_stack(&mut hw, method.name(), &settings, z, &mut memory)
+                }
+            }
+        };
+        // The chosen image's true defocus: the focused index counts images still in the stack.
+        let in_final: Vec<usize> = diag
+            .stack
+            .iter()
+            .enumerate()
+            .filter(|(_, i)| i.in_final_stack)
+            .map(|(k, _)| k)
+            .collect();
+        let defocus = diag
+            .focused_index
+            .and_then(|f| in_final.get(f as usize))
+            .and_then(|&k| camera.log.get(first_still + k))
+            .map(|&(_, d)| d);
+        if let Some(peak) = diag.fitted_peak_z_steps {
+            z = peak.round() as i64;
+        } else if let Some(&k) = diag.focused_index.and_then(|f| in_final.get(f as usize)) {
+            z = diag.stack[k].z_steps;
+        }
+        rows.push(StackRow {
+            site,
+            x_steps: x,
+            y_steps: y,
+            outcome: diag.outcome,
+            sharpest_index: diag.sharpest_index,
+            focused_index: diag.focused_index,
+            focus_error_um: defocus.map(f64::abs),
+            focus_defocus_um: defocus,
+            restarts: diag.restarts,
+            extensions: diag.extensions,
+            warnings: diag.warnings.len(),
+            modelled_s: clock.now_s() - t0,
+        });
+        diags.push(diag);
+        progress(site + 1, sites);
+    }
+    let summary = summarise(
+        method,
+        &rows,
+        &diags,
+        dof,
+        seed,
+        stack.images,
+        wall.elapsed().as_secs_f64(),
+    );
+    Ok((rows, diags, summary))
+}
+
+/// Snake-order sites around the origin, stepping by the field of view less a 40 % overlap.
+fn grid(scenario: &Scenario, sites: usize) -> Result<Vec<(i64, i64)>, EvaluateError> {
+    let side = (sites as f64).sqrt().ceil() as usize;
+    let step_um = scenario.optics.fov_width_um * 0.6;
+    let step = (step_um / scenario.stage.xy_step_um).round() as i64;
+    let half = (side as i64 - 1) * step / 2;
+    if half > scenario.stage.xy_travel_steps {
+        return Err(EvaluateError::Invalid(format!(
+            "{sites} sites do not fit in the stage travel"
+        )));
+    }
+    Ok((0..sites)
+        .map(|i| {
+            let (row, col) = (i / side, i % side);
+            let col = if row % 2 == 1 { side - 1 - col } else { col };
+            (
+                col as i64 * step - half,
+                row as i64 * (step * 3 / 4) - half * 3 / 4,
+            )
+        })
+        .collect())
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+fn summarise(
+    method: Method,
+    rows: &[StackRow],
+    diags: &[StackDiagnostics],
+    dof: f64,
+    seed: u64,
+    images: usize,
+    wall_s: f64,
+) -> Summary {
+    let mut hist = vec![0u64; images];
+    for r in rows {
+        if let Some(i) = r.sharpest_index.filter(|&i| (i as usize) < images) {
+            hist[i as usize] += 1;
+        }
+    }
+    let counted: u64 = hist.iter().sum();
+    let mid = images / 2;
+    let central: u64 = hist[mid - 1..=mid + 1].iter().sum();
+    let mut errors: Vec<f64> = rows.iter().filter_map(|r| r.focus_error_um).collect();
+    errors.sort_by(f64::total_cmp);
+    let n = rows.len().max(1) as f64;
+    let modelled_s_per_site = rows.iter().map(|r| r.modelled_s).sum::<f64>() / n;
+    Summary {
+        method,
+        stacks: rows.len(),
+        sharpest_index_histogram: hist,
+        central_three_fraction: if counted > 0 {
+            central as f64 / counted as f64
+        } else {
+            0.0
+        },
+        focus_error_um: Spread {
+            median: percentile(&errors, 0.5),
+            p95: percentile(&errors, 0.95),
+            max: errors.last().copied().unwrap_or(f64::NAN),
+        },
+        within_half_dof_fraction: errors.iter().filter(|&&e| e <= dof / 2.0).count() as f64 / n,
+        unflagged_misses: rows
+            .iter()
+            .zip(diags)
+            .filter(|(r, d)| d.warnings.is_empty() && r.focus_error_um.is_none_or(|e| e > dof))
+            .count(),
+        restarts: rows.iter().map(|r| u64::from(r.restarts)).sum(),
+        extensions: rows.iter().map(|r| u64::from(r.extensions)).sum(),
+        failsafe_trips: rows
+            .iter()
+            .filter(|r| r.outcome == StackOutcome::FailsafeTripped)
+            .count(),
+        warnings: rows.iter().map(|r| r.warnings).sum(),
+        failed: rows
+            .iter()
+            .filter(|r| r.outcome == StackOutcome::Failed)
+            .count(),
+        modelled_s_per_site,
+        modelled_min_per_10x10x9_scan: modelled_s_per_site * 100.0 / 60.0,
+        depth_of_field_um: dof,
+        seed,
+        wall_s,
+    }
+}
+
+/// Writes `stacks.csv` and `summary.json` into `dir`.
+pub fn write(dir: &Path, rows: &[StackRow], summary: &Summary) -> Result<(), EvaluateError> {
+    let err = |p: &Path| {
+        let path = p.display().to_string();
+        move |e: std::io::Error| EvaluateError::Write {
+            path,
+            message: e.to_string(),
+        }
+    };
+    std::fs::create_dir_all(dir).map_err(err(dir))?;
+    let mut csv = String::from(
+        "site,x_steps,y_steps,outcome,sharpest_index,focused_index,focus_error_um,focus_defocus_um,restarts,extensions,warnings,modelled_s\n",
+    );
+    let opt = |v: Option<String>| v.unwrap_or_default();
+    for r in rows {
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{:.3}\n",
+            r.site,
+            r.x_steps,
+            r.y_steps,
+            serde_json::to_value(r.outcome)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default(),
+            opt(r.sharpest_index.map(|v| v.to_string())),
+            opt(r.focused_index.map(|v| v.to_string())),
+            opt(r.focus_error_um.map(|v| format!("{v:.4}"))),
+            opt(r.focus_defocus_um.map(|v| format!("{v:.4}"))),
+            r.restarts,
+            r.extensions,
+            r.warnings,
+            r.modelled_s
+        ));
+    }
+    let path = dir.join("stacks.csv");
+    std::fs::write(&path, csv).map_err(err(&path))?;
+    let path = dir.join("summary.json");
+    let json = serde_json::to_string_pretty(summary).map_err(|e| EvaluateError::Write {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    std::fs::write(&path, json + "\n").map_err(err(&path))?;
+    Ok(())
+}

@@ -1,0 +1,563 @@
+//! The paper's smart stack (Knapper et al.), and bloodscan's improvements behind switches.
+//!
+//! 1. An initial sweep of 150 µm centred on the previous stack's height, tested for a tall,
+//!    narrow peak (a warning if absent or misshapen).
+//! 2. Back below focus, a second, shorter curve on the rising flank; the lag between the two
+//!    curves measures backlash and any unexpected shift.
+//! 3. A deliberately undershooting move to the stack start, then the stack upward.
+//! 4. The stack's JPEG sizes are compared with the sweep's peak and fitted with a 4th-order
+//!    Chebyshev series: accept (focused = image closest to the fitted peak), restart when the
+//!    peak is below the stack, extend upward (drop the lowest, add one above) when it is unclear
+//!    or above the centre, and stop at a break height far above the predicted peak.
+//!
+//! Every loop is bounded: restarts, extensions and frames all have maxima.
+
+use bloodscan_focus::{
+    ChebyshevFit, GreyImage, LagMethod, LagSearch, Metric, PeakCriteria, PeakVerdict, TurningKind,
+    curve_lag,
+};
+use bloodscan_protocol::{FitRecord, StackDiagnostics, StackOutcome};
+
+use super::stack::{StackSettings, argmax};
+use super::{Hardware, NOMINAL_Z_STEP_UM, ProcedureError, Recorder, capture, move_z, sweep};
+
+/// The improvements over the paper, each switchable so the evaluation can measure it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Improvements {
+    /// Learn the offset between the sweep's prediction and the stack's fitted peak, site to site.
+    pub carry_offset: bool,
+    /// Predict the next site's focus from a plane fitted to the sites so far, and shrink the sweep.
+    pub surface_prediction: bool,
+    /// Let the stack's binned Laplacian (a sharper discriminator) choose the focused image.
+    pub second_opinion: bool,
+}
+
+impl Improvements {
+    /// The paper's procedure: none of them.
+    pub const NONE: Improvements = Improvements {
+        carry_offset: false,
+        surface_prediction: false,
+        second_opinion: false,
+    };
+    /// All of them.
+    pub const ALL: Improvements = Improvements {
+        carry_offset: true,
+        surface_prediction: true,
+        second_opinion: true,
+    };
+}
+
+/// Settings of the smart stack.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SmartStackSettings {
+    /// The stack.
+    pub stack: StackSettings,
+    /// Initial sweep range, µm.
+    pub sweep_range_um: f64,
+    /// Narrowest sweep once the focal surface predicts well, µm (with `surface_prediction`).
+    pub min_sweep_range_um: f64,
+    /// The second curve starts this far below the sweep's peak, µm.
+    pub second_below_um: f64,
+    /// …and runs this far upward, µm.
+    pub second_range_um: f64,
+    /// How far below the predicted stack start the stack begins, µm.
+    pub undershoot_um: f64,
+    /// Break height above the predicted peak, µm.
+    pub break_above_um: f64,
+    /// Most upward extensions per attempt.
+    pub max_extensions: u32,
+    /// Most restarts.
+    pub max_restarts: u32,
+    /// The tall-narrow-peak test.
+    pub criteria: PeakCriteria,
+    /// Order of the Chebyshev fit.
+    pub fit_order: usize,
+    /// The stack's best preview size must rise this fraction of the sweep's peak above background.
+    pub min_similarity: f64,
+    /// Margin below a target when a reversal is needed before approaching it from below, steps.
+    pub approach_margin_steps: i64,
+    /// The improvements switched on.
+    pub improvements: Improvements,
+}
+
+impl SmartStackSettings {
+    /// The paper's procedure.
+    pub fn paper() -> Self {
+        Self {
+            stack: StackSettings::default(),
+            sweep_range_um: 150.0,
+            min_sweep_range_um: 150.0,
+            second_below_um: 40.0,
+            second_range_um: 20.0,
+            undershoot_um: 2.0,
+            break_above_um: 15.0,
+            max_extensions: 20,
+            max_restarts: 3,
+            criteria: PeakCriteria::default(),
+            fit_order: 4,
+            min_similarity: 0.6,
+            approach_margin_steps: 400,
+            improvements: Improvements::NONE,
+        }
+    }
+
+    /// bloodscan's procedure: the paper's plus every improvement, with a tighter undershoot.
+    pub fn improved() -> Self {
+        Self {
+            improvements: Improvements::ALL,
+            undershoot_um: 1.0,
+            min_sweep_range_um: 60.0,
+            ..Self::paper()
+        }
+    }
+
+    fn validate(&self) -> Result<(), ProcedureError> {
+        self.stack.validate()?;
+        let positive = [
+            ("sweep_range_um", self.sweep_range_um),
+            ("min_sweep_range_um", self.min_sweep_range_um),
+            ("second_range_um", self.second_range_um),
+            ("break_above_um", self.break_above_um),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ProcedureError::Invalid(format!(
+                    "{name} must be positive, got {v}"
+                )));
+            }
+        }
+        if !(self.undershoot_um.is_finite()
+            && self.undershoot_um >= 0.0
+            && self.second_below_um > self.second_range_um)
+        {
+            return Err(ProcedureError::Invalid(
+                "undershoot must be ≥ 0 and the second curve must end below the peak".into(),
+            ));
+        }
+        if self.stack.images < self.fit_order + 1 {
+            return Err(ProcedureError::Invalid(format!(
+                "{} images cannot carry an order-{} fit",
+                self.stack.images, self.fit_order
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What one site leaves for the next (the `smart` improvements' memory).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SiteMemory {
+    /// Learned (stack-fitted peak − sweep prediction), steps.
+    pub offset_steps: Option<f64>,
+    /// Focused sites so far: (x, y, z) steps.
+    pub focused: Vec<(i64, i64, f64)>,
+}
+
+impl SiteMemory {
+    /// The focal plane z = a + b·x + c·y through the focused sites (least squares), if ≥ 3.
+    pub fn predict_z(&self, x_steps: i64, y_steps: i64) -> Option<f64> {
+        if self.focused.len() < 3 {
+            return None;
+        }
+        // Normal equations of a 3-parameter plane: well conditioned after centring.
+        let n = self.focused.len() as f64;
+        let (mx, my) = (
+            self.focused.iter().map(|p| p.0 as f64).sum::<f64>() / n,
+            self.focused.iter().map(|p| p.1 as f64).sum::<f64>() / n,
+        );
+        let mut m = nalgebra::Matrix3::<f64>::zeros();
+        let mut r = nalgebra::Vector3::<f64>::zeros();
+        for &(x, y, z) in &self.focused {
+            let b = nalgebra::Vector3::new(1.0, x as f64 - mx, y as f64 - my);
+            m += b * b.transpose();
+            r += z * b;
+        }
+        // Collinear sites (one row of the snake) leave the plane undetermined across it: fit a line.
+        let c = m
+            .lu()
+            .solve(&r)
+            .filter(|c| c.iter().all(|v| v.is_finite()))?;
+        Some(c[0] + c[1] * (x_steps as f64 - mx) + c[2] * (y_steps as f64 - my))
+    }
+}
+
+/// One image of the current stack.
+#[derive(Debug, Clone)]
+struct Shot {
+    z: i64,
+    still_size: f64,
+    preview_size: f64,
+    jpeg: Vec<u8>,
+    record: usize,
+}
+
+/// Runs the smart stack around `centre_z`; returns the record and the final stack's stills.
+pub fn smart_stack(
+    hw: &mut Hardware<'_>,
+    method: &str,
+    s: &SmartStackSettings,
+    centre_z: i64,
+    memory: &mut SiteMemory,
+) -> (StackDiagnostics, Vec<Vec<u8>>) {
+    let mut rec = Recorder::new(method, hw.clock);
+    match run(hw, &mut rec, s, centre_z, memory) {
+        Ok((outcome, shots)) => (
+            rec.finish(hw.clock, outcome),
+            shots.into_iter().map(|s| s.jpeg).collect(),
+        ),
+        Err(e) => {
+            // Never leave the stage moving after a fault.
+            let _ = hw.stage.stop();
+            (rec.fail(hw.clock, &e), Vec::new())
+        }
+    }
+}
+
+fn um_to_steps(um: f64) -> f64 {
+    um / NOMINAL_Z_STEP_UM
+}
+
+fn run(
+    hw: &mut Hardware<'_>,
+    rec: &mut Recorder,
+    s: &SmartStackSettings,
+    centre_z: i64,
+    memory: &mut SiteMemory,
+) -> Result<(StackOutcome, Vec<Shot>), ProcedureError> {
+    s.validate()?;
+    let imp = s.improvements;
+    let here = hw.stage.position()?;
+
+    // 1. The initial sweep, centred on the previous height (or the focal-plane prediction).
+    let (mut centre, mut range_um) = (centre_z as f64, s.sweep_range_um);
+    if imp.surface_prediction
+        && let Some(z) = memory.predict_z(here.x_steps, here.y_steps)
+    {
+        centre = z;
+        range_um = s.min_sweep_range_um;
+        rec.decide(
+            hw.clock,
+            format!(
+                "focal plane through {} sites predicts z {z:.0}: sweep {range_um} µm",
+                memory.focused.len()
+            ),
+        );
+    }
+    let half = um_to_steps(range_um / 2.0);
+    let (lo, hi) = (
+        (centre - half).round() as i64,
+        (centre + half).round() as i64,
+    );
+    // Approach the sweep start from below so the sweep itself never carries a reversal.
+    move_z(
+        hw,
+        rec,
+        lo - s.approach_margin_steps,
+        "initial sweep: below the range",
+    )?;
+    let sw1 = sweep(hw, rec, lo, hi, "initial sweep")?;
+    let (record1, analysis1) = sw1.record("initial sweep", &s.criteria);
+    rec.diag().initial_sweep = Some(record1);
+    let a1 = analysis1.ok_or_else(|| {
+        ProcedureError::Invalid("initial sweep gave too few frames to analyse".into())
+    })?;
+    if a1.verdict != PeakVerdict::Clear {
+        rec.warn(format!("initial sweep: {}", a1.verdict));
+    }
+    if matches!(
+        a1.verdict,
+        PeakVerdict::Absent | PeakVerdict::Inverted { .. }
+    ) {
+        return Err(ProcedureError::Invalid(format!(
+            "no usable JPEG-size peak: {}",
+            a1.verdict
+        )));
+    }
+    let p1 = um_to_steps(a1.peak.z_um);
+    rec.decide(
+        hw.clock,
+        format!("initial sweep peak at z {p1:.0} ({})", a1.verdict),
+    );
+
+    // 2. Back below focus, then a second, shorter curve on the rising flank.
+    let z2 = (p1 - um_to_steps(s.second_below_um)).round() as i64;
+    let z2_end = z2 + um_to_steps(s.second_range_um).round() as i64;
+    let sw2 = sweep(hw, rec, z2, z2_end, "second curve")?;
+    let (record2, _) = sw2.record("second curve", &s.criteria);
+    rec.diag().second_curve = Some(record2);
+    let lag_um = match (sw1.curve(), sw2.curve()) {
+        (Ok(c1), Ok(c2)) => curve_lag(
+            &c1,
+            &c2,
+            &LagSearch {
+                max_lag_um: 15.0,
+                min_overlap_um: s.second_range_um * 0.5,
+                method: LagMethod::SquaredDifference,
+            },
+        )
+        .map(|l| l.lag_um)
+        .unwrap_or_else(|e| {
+            rec.warn(format!(
+                "second curve: lag not measurable ({e}); assuming none"
+            ));
+            0.0
+        }),
+        _ => {
+            rec.warn("second curve: too few frames; assuming no lag");
+            0.0
+        }
+    };
+    let lag = um_to_steps(lag_um);
+    rec.diag().lag_steps = Some(lag);
+    let offset = if imp.carry_offset {
+        memory.offset_steps.unwrap_or(0.0)
+    } else {
+        0.0
+    };
+    let mut predicted = p1 + lag + offset;
+    rec.decide(
+        hw.clock,
+        format!(
+            "lag {lag:.0} steps, learned offset {offset:.0}: focus predicted at z {predicted:.0}"
+        ),
+    );
+    let sweep_prediction = p1 + lag;
+
+    // 3–4. Stack, judge, and restart or extend, all bounded.
+    let n = s.stack.images;
+    let dz = s.stack.dz_steps;
+    let half_stack = (n as i64 - 1) / 2;
+    for attempt in 0..=s.max_restarts {
+        let start =
+            (predicted - (half_stack * dz) as f64 - um_to_steps(s.undershoot_um)).round() as i64;
+        let break_z = (predicted + um_to_steps(s.break_above_um)).round() as i64;
+        if hw.stage.position()?.z_steps > start {
+            // A restart: go below and come back up, so the stack is approached from below.
+            move_z(
+                hw,
+                rec,
+                start - s.approach_margin_steps,
+                "restart: below the stack",
+            )?;
+        }
+        move_z(hw, rec, start, "undershooting move to the stack start")?;
+        let mut shots: Vec<Shot> = Vec::with_capacity(n + s.max_extensions as usize);
+        for i in 0..n as i64 {
+            shots.push(shoot(hw, rec, s, start + i * dz, i > 0)?);
+        }
+        let mut extensions = 0;
+        loop {
+            let verdict = judge(&shots, s, &a1)?;
+            record_fit(rec, &verdict.fit);
+            match &verdict.action {
+                Action::Accept => {
+                    finish_accepted(hw, rec, s, &shots, &verdict)?;
+                    if let Some(peak) = rec.diag().fitted_peak_z_steps {
+                        let seen = peak - sweep_prediction;
+                        memory.offset_steps =
+                            Some(memory.offset_steps.map_or(seen, |o| 0.5 * o + 0.5 * seen));
+                        let p = hw.stage.position()?;
+                        memory.focused.push((p.x_steps, p.y_steps, peak));
+                    }
+                    return Ok((StackOutcome::Accepted, shots));
+                }
+                Action::Restart(why) => {
+                    rec.decide(hw.clock, format!("restart {}: {why}", attempt + 1));
+                    rec.diag().restarts += 1;
+                    for shot in &shots {
+                        rec.diag().stack[shot.record].in_final_stack = false;
+                    }
+                    // The focus lies below this stack: aim the next one lower.
+                    predicted =
+                        predicted.min(verdict.fit.maximum().z_um) - (half_stack * dz) as f64;
+                    break;
+                }
+                Action::Extend(why) => {
+                    if extensions >= s.max_extensions {
+                        rec.warn(format!("gave up after {extensions} extensions: {why}"));
+                        finish_accepted(hw, rec, s, &shots, &verdict)?;
+                        return Ok((StackOutcome::Unverified, shots));
+                    }
+                    let next = shots[shots.len() - 1].z + dz;
+                    if next > break_z {
+                        rec.warn(format!(
+                            "break height z {break_z} reached while extending: {why}"
+                        ));
+                        finish_accepted(hw, rec, s, &shots, &verdict)?;
+                        return Ok((StackOutcome::FailsafeTripped, shots));
+                    }
+                    rec.decide(hw.clock, format!("extend upward to z {next}: {why}"));
+                    let dropped = shots.remove(0);
+                    rec.diag().stack[dropped.record].in_final_stack = false;
+                    shots.push(shoot(hw, rec, s, next, true)?);
+                    extensions += 1;
+                    rec.diag().extensions += 1;
+                }
+            }
+        }
+    }
+    rec.warn(format!(
+        "no centred stack after {} restarts",
+        s.max_restarts
+    ));
+    Ok((StackOutcome::Unverified, Vec::new()))
+}
+
+/// Moves to `z` (upward), settles, captures a still and a preview frame.
+fn shoot(
+    hw: &mut Hardware<'_>,
+    rec: &mut Recorder,
+    s: &SmartStackSettings,
+    z: i64,
+    moving: bool,
+) -> Result<Shot, ProcedureError> {
+    if moving {
+        move_z(hw, rec, z, "stack: step up")?;
+    }
+    hw.clock.sleep(s.stack.settle_s);
+    let (still_size, jpeg, z_reported) = capture(hw, rec, s.stack.resolution)?;
+    let preview_size = hw.camera.next_preview_frame()?.size_bytes() as f64;
+    Ok(Shot {
+        z: z_reported,
+        still_size: still_size as f64,
+        preview_size,
+        jpeg,
+        record: rec.diag().stack.len() - 1,
+    })
+}
+
+enum Action {
+    Accept,
+    Restart(String),
+    Extend(String),
+}
+
+struct Verdict {
+    fit: ChebyshevFit,
+    action: Action,
+}
+
+/// The paper's criteria over the current stack.
+fn judge(
+    shots: &[Shot],
+    s: &SmartStackSettings,
+    sweep: &bloodscan_focus::CurveAnalysis,
+) -> Result<Verdict, ProcedureError> {
+    let z: Vec<f64> = shots.iter().map(|s| s.z as f64).collect();
+    let v: Vec<f64> = shots.iter().map(|s| s.still_size).collect();
+    let fit = ChebyshevFit::fit(&z, &v, s.fit_order)?;
+    let max = fit.maximum();
+    let dz = s.stack.dz_steps as f64;
+    let centre = z[z.len() / 2];
+    let maxima = fit
+        .turning_points()
+        .iter()
+        .filter(|t| t.kind == TurningKind::Maximum)
+        .count();
+    // Is the stack as sharp as the sweep said focus is? (Preview sizes: the sweep's metric.)
+    let best_preview = shots
+        .iter()
+        .map(|s| s.preview_size)
+        .fold(f64::MIN, f64::max);
+    let similar = best_preview - sweep.background >= s.min_similarity * sweep.prominence;
+    let action = if !max.interior && max.z_um <= z[0] {
+        Action::Restart(format!(
+            "fitted peak at or below the stack bottom (z {:.0})",
+            max.z_um
+        ))
+    } else if !similar && fit.approach_gradient().is_none_or(|g| g <= 0.0) {
+        Action::Restart("stack far less sharp than the sweep's peak and not rising".into())
+    } else if !max.interior {
+        Action::Extend("sharpness still rising at the top of the stack".into())
+    } else if !similar {
+        Action::Extend("stack less sharp than the sweep's peak".into())
+    } else if max.z_um > centre + dz / 2.0 {
+        Action::Extend(format!(
+            "fitted peak z {:.0} above the centre image z {centre:.0}",
+            max.z_um
+        ))
+    } else if maxima > 1
+        || fit.approach_gradient().is_none_or(|g| g <= 0.0)
+        || fit.regression_gradient().is_none_or(|g| g >= 0.0)
+    {
+        Action::Extend(format!("peak unclear ({maxima} maxima)"))
+    } else {
+        Action::Accept
+    };
+    Ok(Verdict { fit, action })
+}
+
+fn record_fit(rec: &mut Recorder, fit: &ChebyshevFit) {
+    let max = fit.maximum();
+    let (z_min, z_max) = fit.domain_um();
+    rec.diag().fit = Some(FitRecord {
+        order: fit.order() as u32,
+        coefficients: fit.coefficients().to_vec(),
+        z_min_steps: z_min,
+        z_max_steps: z_max,
+        turning_points: fit
+            .turning_points()
+            .iter()
+            .map(|t| {
+                (
+                    t.z_um,
+                    if t.kind == TurningKind::Maximum {
+                        "max"
+                    } else {
+                        "min"
+                    }
+                    .to_string(),
+                )
+            })
+            .collect(),
+        peak_z_steps: max.z_um,
+        peak_interior: max.interior,
+        approach_gradient: fit.approach_gradient(),
+        regression_gradient: fit.regression_gradient(),
+        residual_rms: fit.residual_rms(),
+    });
+}
+
+/// Marks the focused image (closest to the fitted peak, or the Laplacian's choice).
+fn finish_accepted(
+    hw: &mut Hardware<'_>,
+    rec: &mut Recorder,
+    s: &SmartStackSettings,
+    shots: &[Shot],
+    verdict: &Verdict,
+) -> Result<(), ProcedureError> {
+    let peak = verdict.fit.maximum().z_um;
+    let sizes: Vec<f64> = shots.iter().map(|s| s.still_size).collect();
+    let closest = (0..shots.len())
+        .min_by(|&a, &b| {
+            (shots[a].z as f64 - peak)
+                .abs()
+                .total_cmp(&(shots[b].z as f64 - peak).abs())
+        })
+        .unwrap_or(0);
+    let mut focused = closest;
+    if s.improvements.second_opinion {
+        let lap: Vec<f64> = shots
+            .iter()
+            .map(|s| {
+                GreyImage::from_jpeg(&s.jpeg)
+                    .and_then(|g| g.binned(2))
+                    .and_then(|g| Metric::Laplacian.score(&g))
+            })
+            .collect::<Result<_, _>>()?;
+        if let Some(best) = argmax(&lap)
+            && best != closest
+        {
+            rec.decide(
+                hw.clock,
+                format!("second opinion: binned Laplacian prefers image {best} over {closest}"),
+            );
+            focused = best;
+        }
+    }
+    let d = rec.diag();
+    d.fitted_peak_z_steps = Some(peak);
+    d.sharpest_index = argmax(&sizes).map(|i| i as u32);
+    d.focused_index = Some(focused as u32);
+    Ok(())
+}

@@ -1,0 +1,160 @@
+//! The per-stack focus diagnostics record: every measurement and decision of one site's focus
+//! procedure, as stored by the server and read by reviewers.
+
+use serde::{Deserialize, Serialize};
+
+/// One sample of a focus curve, in the stage's own units.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CurveSample {
+    /// Stage z the sample is attributed to, steps (interpolated in time during a sweep).
+    pub z_steps: f64,
+    /// Metric value (bytes for JPEG size).
+    pub value: f64,
+    /// When it was taken, s on the procedure clock.
+    pub t_s: f64,
+}
+
+/// A measured focus curve and what the peak test made of it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CurveRecord {
+    /// What it was (e.g. "initial sweep", "second curve").
+    pub label: String,
+    /// Metric name (kebab-case, as `bloodscan-focus`).
+    pub metric: String,
+    /// Commanded start and end of the sweep, steps.
+    pub from_z_steps: i64,
+    /// Commanded end, steps.
+    pub to_z_steps: i64,
+    /// The samples in the order taken.
+    pub samples: Vec<CurveSample>,
+    /// Refined peak position, steps, if the curve has one.
+    pub peak_z_steps: Option<f64>,
+    /// Full width at half height, µm.
+    pub fwhm_um: Option<f64>,
+    /// The tall-narrow-peak verdict, in words.
+    pub verdict: String,
+    /// True when the verdict is a clear peak.
+    pub clear: bool,
+}
+
+/// One image of a z-stack.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StackImage {
+    /// Reported stage z when captured, steps.
+    pub z_steps: i64,
+    /// Its JPEG size (the stack's sharpness), bytes.
+    pub jpeg_size_bytes: u64,
+    /// Capture time, s on the procedure clock.
+    pub t_s: f64,
+    /// Still in the final stack (false once dropped by an extension or a restart).
+    pub in_final_stack: bool,
+}
+
+/// The Chebyshev fit over the final stack.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FitRecord {
+    /// Series order.
+    pub order: u32,
+    /// Coefficients of T₀…Tₙ over z mapped to [−1, 1].
+    pub coefficients: Vec<f64>,
+    /// Fitted z range, steps.
+    pub z_min_steps: f64,
+    /// Fitted z range, steps.
+    pub z_max_steps: f64,
+    /// Turning points inside the range, steps, with "max"/"min".
+    pub turning_points: Vec<(f64, String)>,
+    /// Where the fit is highest, steps.
+    pub peak_z_steps: f64,
+    /// Whether that maximum is a turning point inside the range.
+    pub peak_interior: bool,
+    /// Mean slope from the low end up to the maximum, bytes per step.
+    pub approach_gradient: Option<f64>,
+    /// Mean slope from the maximum to the high end, bytes per step.
+    pub regression_gradient: Option<f64>,
+    /// RMS residual, bytes.
+    pub residual_rms: f64,
+}
+
+/// A commanded stage move.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MoveRecord {
+    /// When it was commanded, s.
+    pub t_s: f64,
+    /// Reported z before, steps.
+    pub from_z_steps: i64,
+    /// Commanded z, steps.
+    pub to_z_steps: i64,
+    /// Why.
+    pub purpose: String,
+}
+
+/// A decision the procedure took, in words, with its time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Decision {
+    /// When, s.
+    pub t_s: f64,
+    /// What and why.
+    pub text: String,
+}
+
+/// How a site's focus procedure ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StackOutcome {
+    /// The stack passed its criteria; `focused_index` is the image to use.
+    Accepted,
+    /// Criteria not met within the allowed restarts and extensions; the best stack is kept, flagged.
+    Unverified,
+    /// The break height was reached; the procedure stopped.
+    FailsafeTripped,
+    /// A capture or stage error ended the site.
+    Failed,
+}
+
+/// Everything one site's focus procedure measured and decided.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StackDiagnostics {
+    /// Procedure name (e.g. "smart", "smart-paper", "plain").
+    pub method: String,
+    /// How it ended.
+    pub outcome: StackOutcome,
+    /// Index in the final stack of the image marked as focused.
+    pub focused_index: Option<u32>,
+    /// Index in the final stack of the largest JPEG size.
+    pub sharpest_index: Option<u32>,
+    /// Peak of the fit, steps.
+    pub fitted_peak_z_steps: Option<f64>,
+    /// The initial sweep.
+    pub initial_sweep: Option<CurveRecord>,
+    /// The second, shorter curve.
+    pub second_curve: Option<CurveRecord>,
+    /// Lag of the second curve behind the first, steps (backlash and unexpected shift).
+    pub lag_steps: Option<f64>,
+    /// Every image captured, in order.
+    pub stack: Vec<StackImage>,
+    /// The fit over the final stack.
+    pub fit: Option<FitRecord>,
+    /// Every move.
+    pub moves: Vec<MoveRecord>,
+    /// Every decision.
+    pub decisions: Vec<Decision>,
+    /// Restarts of the stack.
+    pub restarts: u32,
+    /// Upward extensions of the stack.
+    pub extensions: u32,
+    /// Warnings for reviewers (absent or misshapen peaks, switched metrics, unverified stacks).
+    pub warnings: Vec<String>,
+    /// Modelled (procedure-clock) duration, s.
+    pub modelled_s: f64,
+    /// Wall-clock duration of the computation, s.
+    pub wall_s: f64,
+    /// Error text when the outcome is `failed`.
+    pub error: Option<String>,
+}
