@@ -110,7 +110,13 @@ fn jpeg_size(img: &[f32], w: usize, h: usize) -> usize {
 const SIGMAS: [f64; 4] = [0.8, 1.6, 3.2, 6.4];
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 12, ..ProptestConfig::default() })]
+    // A fixed seed: every run checks the same cases, so a failure reproduces.
+    #![proptest_config(ProptestConfig {
+        cases: 12,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(20261212),
+        failure_persistence: None,
+        ..ProptestConfig::default()
+    })]
 
     #[test]
     fn every_metric_decreases_under_increasing_blur(seed in any::<u64>()) {
@@ -220,8 +226,9 @@ proptest! {
         prop_assert!((got.lag_um - lag).abs() < 0.3, "correlation: {:?} vs {}", got, lag);
         prop_assert!(got.correlation > 0.95);
 
-        // The smart stack's short second curve on the rising flank: absolute levels.
-        let zc: Vec<f64> = (0..40).map(|i| i as f64 * 0.5 - 30.0).collect();
+        // The smart stack's short second curve on the steep part of the rising flank (on the
+        // flat foot of the peak no method can tell a lag): absolute levels.
+        let zc: Vec<f64> = (0..40).map(|i| i as f64 * 0.5 - 22.0).collect();
         let vc: Vec<f64> = zc.iter().map(|&z| f(z - lag) + 3.0 * rng.normal()).collect();
         let search = LagSearch { max_lag_um: 15.0, min_overlap_um: 10.0, method: LagMethod::SquaredDifference };
         let got = curve_lag(&reference, &FocusCurve::from_xy(&zc, &vc).unwrap(), &search).unwrap();

@@ -87,7 +87,7 @@ impl SmartStackSettings {
             stack: StackSettings::default(),
             sweep_range_um: 150.0,
             min_sweep_range_um: 150.0,
-            second_below_um: 40.0,
+            second_below_um: 30.0,
             second_range_um: 20.0,
             undershoot_um: 2.0,
             break_above_um: 15.0,
