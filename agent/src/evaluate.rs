@@ -29,11 +29,21 @@ pub enum Method {
     SmartPaper,
     /// bloodscan's smart stack: the paper's plus every improvement.
     Smart,
+    /// OpenFlexure's 7-point Laplacian autofocus alone (for its duration and accuracy).
+    AutofocusLaplacian,
+    /// OpenFlexure's JPEG-size fast autofocus alone.
+    AutofocusFast,
 }
 
 impl Method {
     /// Every method, in the order comparisons draw them.
-    pub const ALL: [Method; 3] = [Method::Plain, Method::SmartPaper, Method::Smart];
+    pub const ALL: [Method; 5] = [
+        Method::Plain,
+        Method::SmartPaper,
+        Method::Smart,
+        Method::AutofocusLaplacian,
+        Method::AutofocusFast,
+    ];
 
     /// The stable name.
     pub fn name(self) -> &'static str {
@@ -41,7 +51,14 @@ impl Method {
             Method::Plain => "plain",
             Method::SmartPaper => "smart-paper",
             Method::Smart => "smart",
+            Method::AutofocusLaplacian => "autofocus-laplacian",
+            Method::AutofocusFast => "autofocus-fast",
         }
+    }
+
+    /// True for the autofocus-only methods, which take no stack.
+    pub fn is_autofocus_only(self) -> bool {
+        matches!(self, Method::AutofocusLaplacian | Method::AutofocusFast)
     }
 }
 
@@ -59,7 +76,7 @@ impl FromStr for Method {
             .find(|m| m.name() == s)
             .ok_or_else(|| {
                 EvaluateError::Invalid(format!(
-                    "unknown method `{s}` (known: plain, smart-paper, smart)"
+                    "unknown method `{s}` (known: plain, smart-paper, smart, autofocus-laplacian, autofocus-fast)"
                 ))
             })
     }
@@ -85,9 +102,15 @@ pub enum EvaluateError {
 }
 
 /// A camera that notes the true defocus at each still's exposure (for the evaluation only).
+///
+/// Scans keep full-resolution stills; rendering those would make an evaluation slow, so stills
+/// are rendered at 832×624 (same field, same defocus) and the difference in capture time is
+/// charged to the clock, so modelled durations are those of a full-resolution scan.
 struct TruthTap {
     inner: SimCamera,
     truth: SimTruth,
+    clock: crate::sim::SimClock,
+    extra_still_s: f64,
     log: Vec<(f64, f64)>,
 }
 
@@ -95,6 +118,7 @@ impl Camera for TruthTap {
     fn capture_still(&mut self, resolution: Resolution) -> Result<Still, HardwareError> {
         let defocus = self.truth.defocus_um();
         let still = self.inner.capture_still(resolution)?;
+        self.clock.sleep(self.extra_still_s);
         self.log.push((still.t_s, defocus));
         Ok(still)
     }
@@ -133,6 +157,8 @@ pub struct StackRow {
     pub warnings: usize,
     /// Modelled duration of the site including the x/y move, s.
     pub modelled_s: f64,
+    /// Modelled duration of the focus procedure alone, s.
+    pub procedure_s: f64,
 }
 
 /// Median, 95th percentile and maximum.
@@ -173,8 +199,12 @@ pub struct Summary {
     pub warnings: usize,
     /// Sites whose procedure failed.
     pub failed: usize,
-    /// Mean modelled time per site, s.
+    /// Mean modelled time per site (procedure and x/y move), s.
     pub modelled_s_per_site: f64,
+    /// Mean modelled time of the focus procedure alone, s.
+    pub procedure_s_mean: f64,
+    /// Its standard deviation, s.
+    pub procedure_s_sd: f64,
     /// A 10×10×9 scan at that rate, minutes.
     pub modelled_min_per_10x10x9_scan: f64,
     /// Depth of field used for the thresholds, µm.
@@ -204,9 +234,12 @@ pub fn evaluate(
     let dof = scenario.optics.depth_of_field_um();
     let microscope = SimMicroscope::new(scenario.clone());
     let (mut stage, clock, truth) = (microscope.stage(), microscope.clock(), microscope.truth());
+    let extra_still_s = (scenario.timing.still_full_s - scenario.timing.still_small_s).max(0.0);
     let mut camera = TruthTap {
         inner: microscope.camera(),
         truth: truth.clone(),
+        clock: clock.clone(),
+        extra_still_s,
         log: Vec::new(),
     };
     let grid = grid(&scenario, sites)?;
@@ -233,6 +266,9 @@ pub fn evaluate(
                 Method::SmartPaper | Method::Smart => {
                     smart_stack(&mut hw, method.name(), &settings, z, &mut memory)
                 }
+                Method::AutofocusLaplacian | Method::AutofocusFast => {
+                    autofocus_only(&mut hw, method)
+                }
             }
         };
         // The chosen image's true defocus: the focused index counts images still in the stack.
@@ -243,11 +279,16 @@ pub fn evaluate(
             .filter(|(_, i)| i.in_final_stack)
             .map(|(k, _)| k)
             .collect();
-        let defocus = diag
-            .focused_index
-            .and_then(|f| in_final.get(f as usize))
-            .and_then(|&k| camera.log.get(first_still + k))
-            .map(|&(_, d)| d);
+        let defocus = if method.is_autofocus_only() {
+            // An autofocus leaves the stage where it judged focus to be.
+            z = stage.position()?.z_steps;
+            Some(truth.defocus_um())
+        } else {
+            diag.focused_index
+                .and_then(|f| in_final.get(f as usize))
+                .and_then(|&k| camera.log.get(first_still + k))
+                .map(|&(_, d)| d)
+        };
         if let Some(peak) = diag.fitted_peak_z_steps {
             z = peak.round() as i64;
         } else if let Some(&k) = diag.focused_index.and_then(|f| in_final.get(f as usize)) {
@@ -266,6 +307,7 @@ pub fn evaluate(
             extensions: diag.extensions,
             warnings: diag.warnings.len(),
             modelled_s: clock.now_s() - t0,
+            procedure_s: diag.modelled_s,
         });
         diags.push(diag);
         progress(site + 1, sites);
@@ -280,6 +322,22 @@ pub fn evaluate(
         wall.elapsed().as_secs_f64(),
     );
     Ok((rows, diags, summary))
+}
+
+/// One autofocus routine as a site's whole procedure.
+fn autofocus_only(hw: &mut Hardware<'_>, method: Method) -> (StackDiagnostics, Vec<Vec<u8>>) {
+    use crate::procedures::{Recorder, autofocus};
+    let mut rec = Recorder::new(method.name(), hw.clock);
+    let result = match method {
+        Method::AutofocusLaplacian => {
+            autofocus::laplacian_autofocus(hw, &mut rec, &autofocus::LaplacianAutofocus::default())
+        }
+        _ => autofocus::fast_autofocus(hw, &mut rec, &FastAutofocus::default()),
+    };
+    match result {
+        Ok(_) => (rec.finish(hw.clock, StackOutcome::Unverified), Vec::new()),
+        Err(e) => (rec.fail(hw.clock, &e), Vec::new()),
+    }
 }
 
 /// Snake-order sites around the origin, stepping by the field of view less a 40 % overlap.
@@ -335,6 +393,13 @@ fn summarise(
     errors.sort_by(f64::total_cmp);
     let n = rows.len().max(1) as f64;
     let modelled_s_per_site = rows.iter().map(|r| r.modelled_s).sum::<f64>() / n;
+    let procedure_s_mean = rows.iter().map(|r| r.procedure_s).sum::<f64>() / n;
+    let procedure_s_sd = (rows
+        .iter()
+        .map(|r| (r.procedure_s - procedure_s_mean).powi(2))
+        .sum::<f64>()
+        / n)
+        .sqrt();
     Summary {
         method,
         stacks: rows.len(),
@@ -367,6 +432,8 @@ fn summarise(
             .filter(|r| r.outcome == StackOutcome::Failed)
             .count(),
         modelled_s_per_site,
+        procedure_s_mean,
+        procedure_s_sd,
         modelled_min_per_10x10x9_scan: modelled_s_per_site * 100.0 / 60.0,
         depth_of_field_um: dof,
         seed,
@@ -385,12 +452,12 @@ pub fn write(dir: &Path, rows: &[StackRow], summary: &Summary) -> Result<(), Eva
     };
     std::fs::create_dir_all(dir).map_err(err(dir))?;
     let mut csv = String::from(
-        "site,x_steps,y_steps,outcome,sharpest_index,focused_index,focus_error_um,focus_defocus_um,restarts,extensions,warnings,modelled_s\n",
+        "site,x_steps,y_steps,outcome,sharpest_index,focused_index,focus_error_um,focus_defocus_um,restarts,extensions,warnings,modelled_s,procedure_s\n",
     );
     let opt = |v: Option<String>| v.unwrap_or_default();
     for r in rows {
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{:.3}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3}\n",
             r.site,
             r.x_steps,
             r.y_steps,
@@ -405,7 +472,8 @@ pub fn write(dir: &Path, rows: &[StackRow], summary: &Summary) -> Result<(), Eva
             r.restarts,
             r.extensions,
             r.warnings,
-            r.modelled_s
+            r.modelled_s,
+            r.procedure_s
         ));
     }
     let path = dir.join("stacks.csv");

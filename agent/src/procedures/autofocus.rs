@@ -31,7 +31,7 @@ impl Default for LaplacianAutofocus {
             points: 7,
             settle_s: 0.5,
             backlash_steps: 256,
-            score_cost_s: 0.55,
+            score_cost_s: 0.45,
             bin: 2,
         }
     }

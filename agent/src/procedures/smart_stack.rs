@@ -30,6 +30,12 @@ pub struct Improvements {
     pub surface_prediction: bool,
     /// Let the stack's binned Laplacian (a sharper discriminator) choose the focused image.
     pub second_opinion: bool,
+    /// Accept a stack whose fitted peak lies anywhere in the central three images (the paper
+    /// extends until the peak is at or below the centre).
+    pub accept_central_three: bool,
+    /// When the JPEG-size peak is inverted or absent (a sparse sample), search and judge the
+    /// stack with the binned Laplacian instead, and say so.
+    pub sparse_fallback: bool,
 }
 
 impl Improvements {
@@ -38,12 +44,16 @@ impl Improvements {
         carry_offset: false,
         surface_prediction: false,
         second_opinion: false,
+        accept_central_three: false,
+        sparse_fallback: false,
     };
     /// All of them.
     pub const ALL: Improvements = Improvements {
         carry_offset: true,
         surface_prediction: true,
         second_opinion: true,
+        accept_central_three: true,
+        sparse_fallback: true,
     };
 }
 
@@ -105,7 +115,7 @@ impl SmartStackSettings {
     pub fn improved() -> Self {
         Self {
             improvements: Improvements::ALL,
-            undershoot_um: 1.0,
+            undershoot_um: 0.5,
             min_sweep_range_um: 60.0,
             ..Self::paper()
         }
@@ -187,6 +197,8 @@ struct Shot {
     z: i64,
     still_size: f64,
     preview_size: f64,
+    /// The stack metric: the still's JPEG size, or its binned Laplacian on a sparse sample.
+    score: f64,
     jpeg: Vec<u8>,
     record: usize,
 }
@@ -264,64 +276,80 @@ fn run(
     if a1.verdict != PeakVerdict::Clear {
         rec.warn(format!("initial sweep: {}", a1.verdict));
     }
-    if matches!(
+    let sparse = matches!(
         a1.verdict,
         PeakVerdict::Absent | PeakVerdict::Inverted { .. }
-    ) {
+    );
+    if sparse && !imp.sparse_fallback {
         return Err(ProcedureError::Invalid(format!(
             "no usable JPEG-size peak: {}",
             a1.verdict
         )));
     }
-    let p1 = um_to_steps(a1.peak.z_um);
-    rec.decide(
-        hw.clock,
-        format!("initial sweep peak at z {p1:.0} ({})", a1.verdict),
-    );
-
-    // 2. Back below focus, then a second, shorter curve on the rising flank.
-    let z2 = (p1 - um_to_steps(s.second_below_um)).round() as i64;
-    let z2_end = z2 + um_to_steps(s.second_range_um).round() as i64;
-    let sw2 = sweep(hw, rec, z2, z2_end, "second curve")?;
-    let (record2, _) = sw2.record("second curve", &s.criteria);
-    rec.diag().second_curve = Some(record2);
-    let lag_um = match (sw1.curve(), sw2.curve()) {
-        (Ok(c1), Ok(c2)) => curve_lag(
-            &c1,
-            &c2,
-            &LagSearch {
-                max_lag_um: 15.0,
-                min_overlap_um: s.second_range_um * 0.5,
-                method: LagMethod::SquaredDifference,
-            },
-        )
-        .map(|l| l.lag_um)
-        .unwrap_or_else(|e| {
-            rec.warn(format!(
-                "second curve: lag not measurable ({e}); assuming none"
-            ));
-            0.0
-        }),
-        _ => {
-            rec.warn("second curve: too few frames; assuming no lag");
-            0.0
-        }
-    };
-    let lag = um_to_steps(lag_um);
-    rec.diag().lag_steps = Some(lag);
-    let offset = if imp.carry_offset {
-        memory.offset_steps.unwrap_or(0.0)
+    let (metric, reference, mut predicted, sweep_prediction) = if sparse {
+        rec.warn(format!(
+            "JPEG size unusable here ({}): this site is focused with the binned Laplacian",
+            a1.verdict
+        ));
+        let p = laplacian_search(hw, rec, s, centre, range_um)?;
+        (StackMetric::Laplacian, None, p, p)
     } else {
-        0.0
+        let p1 = um_to_steps(a1.peak.z_um);
+        rec.decide(
+            hw.clock,
+            format!("initial sweep peak at z {p1:.0} ({})", a1.verdict),
+        );
+
+        // 2. Back below focus, then a second, shorter curve on the rising flank.
+        let z2 = (p1 - um_to_steps(s.second_below_um)).round() as i64;
+        let z2_end = z2 + um_to_steps(s.second_range_um).round() as i64;
+        let sw2 = sweep(hw, rec, z2, z2_end, "second curve")?;
+        let (record2, _) = sw2.record("second curve", &s.criteria);
+        rec.diag().second_curve = Some(record2);
+        let lag_um = match (sw1.curve(), sw2.curve()) {
+            (Ok(c1), Ok(c2)) => curve_lag(
+                &c1,
+                &c2,
+                &LagSearch {
+                    max_lag_um: 15.0,
+                    min_overlap_um: s.second_range_um * 0.5,
+                    method: LagMethod::SquaredDifference,
+                },
+            )
+            .map(|l| l.lag_um)
+            .unwrap_or_else(|e| {
+                rec.warn(format!(
+                    "second curve: lag not measurable ({e}); assuming none"
+                ));
+                0.0
+            }),
+            _ => {
+                rec.warn("second curve: too few frames; assuming no lag");
+                0.0
+            }
+        };
+        let lag = um_to_steps(lag_um);
+        rec.diag().lag_steps = Some(lag);
+        let offset = if imp.carry_offset {
+            memory.offset_steps.unwrap_or(0.0)
+        } else {
+            0.0
+        };
+        let predicted = p1 + lag + offset;
+        rec.decide(
+            hw.clock,
+            format!(
+                "lag {lag:.0} steps, learned offset {offset:.0}: focus predicted at z {predicted:.0}"
+            ),
+        );
+        let sweep_prediction = p1 + lag;
+        (
+            StackMetric::JpegSize,
+            Some(a1.clone()),
+            predicted,
+            sweep_prediction,
+        )
     };
-    let mut predicted = p1 + lag + offset;
-    rec.decide(
-        hw.clock,
-        format!(
-            "lag {lag:.0} steps, learned offset {offset:.0}: focus predicted at z {predicted:.0}"
-        ),
-    );
-    let sweep_prediction = p1 + lag;
 
     // 3–4. Stack, judge, and restart or extend, all bounded.
     let n = s.stack.images;
@@ -343,33 +371,40 @@ fn run(
         move_z(hw, rec, start, "undershooting move to the stack start")?;
         let mut shots: Vec<Shot> = Vec::with_capacity(n + s.max_extensions as usize);
         for i in 0..n as i64 {
-            shots.push(shoot(hw, rec, s, start + i * dz, i > 0)?);
+            shots.push(shoot(hw, rec, s, metric, start + i * dz, i > 0)?);
         }
         let mut extensions = 0;
         loop {
-            let verdict = judge(&shots, s, &a1)?;
+            let verdict = judge(&shots, s, reference.as_ref())?;
             record_fit(rec, &verdict.fit);
             match &verdict.action {
                 Action::Accept => {
                     finish_accepted(hw, rec, s, &shots, &verdict)?;
                     if let Some(peak) = rec.diag().fitted_peak_z_steps {
-                        let seen = peak - sweep_prediction;
-                        memory.offset_steps =
-                            Some(memory.offset_steps.map_or(seen, |o| 0.5 * o + 0.5 * seen));
+                        // The offset belongs to the JPEG sweep; a Laplacian site teaches nothing about it.
+                        if metric == StackMetric::JpegSize {
+                            let seen = peak - sweep_prediction;
+                            memory.offset_steps =
+                                Some(memory.offset_steps.map_or(seen, |o| 0.5 * o + 0.5 * seen));
+                        }
                         let p = hw.stage.position()?;
                         memory.focused.push((p.x_steps, p.y_steps, peak));
                     }
                     return Ok((StackOutcome::Accepted, shots));
                 }
-                Action::Restart(why) => {
+                Action::Restart(why, target) => {
                     rec.decide(hw.clock, format!("restart {}: {why}", attempt + 1));
                     rec.diag().restarts += 1;
                     for shot in &shots {
                         rec.diag().stack[shot.record].in_final_stack = false;
                     }
-                    // The focus lies below this stack: aim the next one lower.
-                    predicted =
-                        predicted.min(verdict.fit.maximum().z_um) - (half_stack * dz) as f64;
+                    // The focus lies lower than this stack: aim at the target, and on the first
+                    // restart distrust the learned offset (fall back to the sweep's own estimate).
+                    let mut next = predicted.min(*target);
+                    if attempt == 0 {
+                        next = next.min(sweep_prediction);
+                    }
+                    predicted = next;
                     break;
                 }
                 Action::Extend(why) => {
@@ -389,7 +424,7 @@ fn run(
                     rec.decide(hw.clock, format!("extend upward to z {next}: {why}"));
                     let dropped = shots.remove(0);
                     rec.diag().stack[dropped.record].in_final_stack = false;
-                    shots.push(shoot(hw, rec, s, next, true)?);
+                    shots.push(shoot(hw, rec, s, metric, next, true)?);
                     extensions += 1;
                     rec.diag().extensions += 1;
                 }
@@ -403,11 +438,93 @@ fn run(
     Ok((StackOutcome::Unverified, Vec::new()))
 }
 
+/// What the stack is judged by.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum StackMetric {
+    /// JPEG size of the stills (the paper's).
+    JpegSize,
+    /// Laplacian of the stills after 2×2 binning (sparse samples).
+    Laplacian,
+}
+
+/// Binning before the stack's Laplacian: down-sampled frames match the optics (the paper).
+const LAPLACIAN_BIN: usize = 2;
+/// Step of the sparse-sample Laplacian search, µm (the binned Laplacian's peak is ~4 µm wide).
+const LAPLACIAN_SEARCH_STEP_UM: f64 = 2.0;
+/// Wait after each search step: longer than the preview latency, so the frame is fresh, s.
+const LAPLACIAN_SEARCH_SETTLE_S: f64 = 0.1;
+
+fn binned_laplacian(jpeg: &[u8]) -> Result<f64, ProcedureError> {
+    Ok(Metric::Laplacian.score_jpeg(jpeg, LAPLACIAN_BIN)?)
+}
+
+/// The sparse-sample search: steps upward through the range, scoring a preview frame at each
+/// height with the Laplacian (which, unlike JPEG size, peaks at focus on sparse samples).
+fn laplacian_search(
+    hw: &mut Hardware<'_>,
+    rec: &mut Recorder,
+    s: &SmartStackSettings,
+    centre: f64,
+    range_um: f64,
+) -> Result<f64, ProcedureError> {
+    let step = um_to_steps(LAPLACIAN_SEARCH_STEP_UM).round().max(1.0) as i64;
+    let half = um_to_steps(range_um / 2.0).round() as i64;
+    let (lo, hi) = (centre.round() as i64 - half, centre.round() as i64 + half);
+    move_z(
+        hw,
+        rec,
+        lo - s.approach_margin_steps,
+        "laplacian search: below the range",
+    )?;
+    let mut samples = Vec::new();
+    let mut z = lo;
+    while z <= hi {
+        move_z(hw, rec, z, "laplacian search: step")?;
+        hw.clock.sleep(LAPLACIAN_SEARCH_SETTLE_S);
+        let frame = hw.camera.next_preview_frame()?;
+        let value = Metric::Laplacian.score(&GreyImage::from_jpeg(&frame.jpeg)?)?;
+        samples.push(bloodscan_protocol::CurveSample {
+            z_steps: z as f64,
+            value,
+            t_s: frame.t_s,
+        });
+        z += step;
+    }
+    let search = super::Sweep {
+        samples,
+        from_z_steps: lo,
+        to_z_steps: hi,
+    };
+    let (mut record, analysis) = search.record("laplacian search", &s.criteria);
+    record.metric = "laplacian".into();
+    rec.diag().second_curve = Some(record);
+    let a = analysis.ok_or_else(|| ProcedureError::Invalid("laplacian search too short".into()))?;
+    if a.verdict != PeakVerdict::Clear {
+        rec.warn(format!("laplacian search: {}", a.verdict));
+        if matches!(
+            a.verdict,
+            PeakVerdict::Absent | PeakVerdict::Inverted { .. }
+        ) {
+            return Err(ProcedureError::Invalid(format!(
+                "no focus found by JPEG size or Laplacian: {}",
+                a.verdict
+            )));
+        }
+    }
+    let p = um_to_steps(a.peak.z_um);
+    rec.decide(
+        hw.clock,
+        format!("laplacian search peak at z {p:.0} ({})", a.verdict),
+    );
+    Ok(p)
+}
+
 /// Moves to `z` (upward), settles, captures a still and a preview frame.
 fn shoot(
     hw: &mut Hardware<'_>,
     rec: &mut Recorder,
     s: &SmartStackSettings,
+    metric: StackMetric,
     z: i64,
     moving: bool,
 ) -> Result<Shot, ProcedureError> {
@@ -417,10 +534,15 @@ fn shoot(
     hw.clock.sleep(s.stack.settle_s);
     let (still_size, jpeg, z_reported) = capture(hw, rec, s.stack.resolution)?;
     let preview_size = hw.camera.next_preview_frame()?.size_bytes() as f64;
+    let score = match metric {
+        StackMetric::JpegSize => still_size as f64,
+        StackMetric::Laplacian => binned_laplacian(&jpeg)?,
+    };
     Ok(Shot {
         z: z_reported,
         still_size: still_size as f64,
         preview_size,
+        score,
         jpeg,
         record: rec.diag().stack.len() - 1,
     })
@@ -428,7 +550,8 @@ fn shoot(
 
 enum Action {
     Accept,
-    Restart(String),
+    /// Restart with the next stack centred on this z.
+    Restart(String, f64),
     Extend(String),
 }
 
@@ -437,55 +560,94 @@ struct Verdict {
     action: Action,
 }
 
-/// The paper's criteria over the current stack.
+/// The paper's criteria over the current stack, made quantitative: a peak counts only if the
+/// fit rises above both ends of the stack by more than its own residual noise (the paper's
+/// "gradient of the approach to and regression from the peak").
 fn judge(
     shots: &[Shot],
     s: &SmartStackSettings,
-    sweep: &bloodscan_focus::CurveAnalysis,
+    sweep: Option<&bloodscan_focus::CurveAnalysis>,
 ) -> Result<Verdict, ProcedureError> {
     let z: Vec<f64> = shots.iter().map(|s| s.z as f64).collect();
-    let v: Vec<f64> = shots.iter().map(|s| s.still_size).collect();
+    let v: Vec<f64> = shots.iter().map(|s| s.score).collect();
     let fit = ChebyshevFit::fit(&z, &v, s.fit_order)?;
     let max = fit.maximum();
     let dz = s.stack.dz_steps as f64;
+    let (bottom, top) = (z[0], z[z.len() - 1]);
     let centre = z[z.len() / 2];
+    let half_span = (top - bottom) / 2.0;
     let maxima = fit
         .turning_points()
         .iter()
         .filter(|t| t.kind == TurningKind::Maximum)
         .count();
+    let threshold =
+        (PEAK_RISE_RESIDUALS * fit.residual_rms()).max(PEAK_RISE_FRACTION * max.value.abs());
+    let clear = maxima == 1
+        && max.interior
+        && max.value - fit.eval(bottom) > threshold
+        && max.value - fit.eval(top) > threshold;
     // Is the stack as sharp as the sweep said focus is? (Preview sizes: the sweep's metric.)
+    // Without a JPEG reference (a Laplacian site) only the fit's shape is judged.
     let best_preview = shots
         .iter()
         .map(|s| s.preview_size)
         .fold(f64::MIN, f64::max);
-    let similar = best_preview - sweep.background >= s.min_similarity * sweep.prominence;
-    let action = if !max.interior && max.z_um <= z[0] {
-        Action::Restart(format!(
-            "fitted peak at or below the stack bottom (z {:.0})",
-            max.z_um
-        ))
-    } else if !similar && fit.approach_gradient().is_none_or(|g| g <= 0.0) {
-        Action::Restart("stack far less sharp than the sweep's peak and not rising".into())
+    let similar =
+        sweep.is_none_or(|sw| best_preview - sw.background >= s.min_similarity * sw.prominence);
+    // Below the stack: aim the next stack at a clear peak, or a full stack lower.
+    let below = bottom - half_span - dz;
+    let accept_above = if s.improvements.accept_central_three {
+        1.5
+    } else {
+        0.5
+    } * dz;
+    let action = if !max.interior && max.z_um <= bottom {
+        Action::Restart(
+            format!(
+                "fitted peak at or below the stack bottom (z {:.0})",
+                max.z_um
+            ),
+            below,
+        )
     } else if !max.interior {
         Action::Extend("sharpness still rising at the top of the stack".into())
+    } else if !similar && fit.approach_gradient().is_none_or(|g| g <= 0.0) {
+        Action::Restart(
+            "stack far less sharp than the sweep's peak and not rising".into(),
+            below,
+        )
     } else if !similar {
         Action::Extend("stack less sharp than the sweep's peak".into())
-    } else if max.z_um > centre + dz / 2.0 {
+    } else if !clear && max.z_um < centre {
+        Action::Restart(
+            format!("no clear peak ({maxima} maxima, rise under the noise) and the fit leans low"),
+            below,
+        )
+    } else if !clear {
+        Action::Extend(format!(
+            "no clear peak ({maxima} maxima, rise under the noise) and the fit leans high"
+        ))
+    } else if max.z_um > centre + accept_above {
         Action::Extend(format!(
             "fitted peak z {:.0} above the centre image z {centre:.0}",
             max.z_um
         ))
-    } else if maxima > 1
-        || fit.approach_gradient().is_none_or(|g| g <= 0.0)
-        || fit.regression_gradient().is_none_or(|g| g >= 0.0)
-    {
-        Action::Extend(format!("peak unclear ({maxima} maxima)"))
+    } else if s.improvements.accept_central_three && max.z_um < centre - 1.5 * dz {
+        Action::Restart(
+            format!("fitted peak z {:.0} low in the stack: re-centre", max.z_um),
+            max.z_um,
+        )
     } else {
         Action::Accept
     };
     Ok(Verdict { fit, action })
 }
+
+/// A peak must rise above both stack ends by this many residual RMS of the fit…
+const PEAK_RISE_RESIDUALS: f64 = 3.0;
+/// …and by this fraction of its value.
+const PEAK_RISE_FRACTION: f64 = 0.002;
 
 fn record_fit(rec: &mut Recorder, fit: &ChebyshevFit) {
     let max = fit.maximum();
@@ -539,11 +701,7 @@ fn finish_accepted(
     if s.improvements.second_opinion {
         let lap: Vec<f64> = shots
             .iter()
-            .map(|s| {
-                GreyImage::from_jpeg(&s.jpeg)
-                    .and_then(|g| g.binned(2))
-                    .and_then(|g| Metric::Laplacian.score(&g))
-            })
+            .map(|s| binned_laplacian(&s.jpeg))
             .collect::<Result<_, _>>()?;
         if let Some(best) = argmax(&lap)
             && best != closest

@@ -288,8 +288,8 @@ pub struct TimingConfig {
 impl Default for TimingConfig {
     fn default() -> Self {
         Self {
-            z_speed_steps_per_s: 1600.0,
-            xy_speed_steps_per_s: 1600.0,
+            z_speed_steps_per_s: 2000.0,
+            xy_speed_steps_per_s: 2000.0,
             accel_steps_per_s2: 8000.0,
             move_overhead_s: 0.03,
             preview_fps: 25.0,
