@@ -7,5 +7,6 @@
 pub mod evaluate;
 pub mod hardware;
 pub mod image_file;
+pub mod plot;
 pub mod procedures;
 pub mod sim;

@@ -36,9 +36,13 @@ enum Command {
         /// Scenario TOML (default: the built-in blood smear at 100×).
         #[arg(long)]
         scenario: Option<PathBuf>,
-        /// Method: plain, smart-paper or smart.
-        #[arg(long, default_value = "smart")]
-        method: String,
+        /// Method: plain, smart-paper, smart, autofocus-laplacian or autofocus-fast; with
+        /// --compare, a comma-separated list (default plain,smart-paper,smart).
+        #[arg(long)]
+        method: Option<String>,
+        /// Run several methods on the same seed and draw their histograms side by side.
+        #[arg(long)]
+        compare: bool,
         /// Sites to scan (snake order).
         #[arg(long, default_value_t = 100)]
         sites: usize,
@@ -91,10 +95,11 @@ fn main() -> ExitCode {
         Command::Evaluate {
             scenario,
             method,
+            compare,
             sites,
             seed,
             out,
-        } => match evaluate(scenario, &method, sites, seed, &out) {
+        } => match evaluate(scenario, method, compare, sites, seed, &out) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
                 eprintln!("bloodscan-agent: {e:#}");
@@ -120,20 +125,72 @@ fn load_scenario(path: Option<&PathBuf>) -> anyhow::Result<Scenario> {
 
 fn evaluate(
     scenario: Option<PathBuf>,
-    method: &str,
+    method: Option<String>,
+    compare: bool,
     sites: usize,
     seed: u64,
     out: &std::path::Path,
 ) -> anyhow::Result<()> {
-    let method: bloodscan_agent::evaluate::Method = method.parse()?;
+    use bloodscan_agent::evaluate::{self, Method};
+    let names = method.unwrap_or_else(|| {
+        if compare {
+            "plain,smart-paper,smart".into()
+        } else {
+            "smart".into()
+        }
+    });
+    let methods: Vec<Method> = names
+        .split(',')
+        .map(|m| m.trim().parse())
+        .collect::<Result<_, _>>()?;
+    if methods.len() > 1 && !compare {
+        anyhow::bail!("several methods need --compare");
+    }
     let scenario = load_scenario(scenario.as_ref())?;
-    let (rows, _, summary) =
-        bloodscan_agent::evaluate::evaluate(&scenario, method, sites, seed, |done, total| {
-            eprint!("\r{method}: site {done}/{total}");
+    let mut series = Vec::new();
+    let mut summaries = Vec::new();
+    for &m in &methods {
+        let bar = indicatif::ProgressBar::new(sites as u64).with_style(
+            indicatif::ProgressStyle::with_template(
+                "{prefix:>12} [{bar:40}] {pos}/{len} sites {elapsed}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+        );
+        bar.set_prefix(m.name());
+        let (rows, _, summary) = evaluate::evaluate(&scenario, m, sites, seed, |done, _| {
+            bar.set_position(done as u64)
         })?;
-    eprintln!();
-    bloodscan_agent::evaluate::write(out, &rows, &summary)?;
-    println!("{}", serde_json::to_string_pretty(&summary)?);
+        bar.finish();
+        let dir = if compare {
+            out.join(m.name())
+        } else {
+            out.to_path_buf()
+        };
+        evaluate::write(&dir, &rows, &summary)?;
+        series.push((
+            m.name().to_string(),
+            summary.sharpest_index_histogram.clone(),
+        ));
+        summaries.push(summary);
+    }
+    if methods.iter().any(|m| !m.is_autofocus_only()) {
+        let stacks: Vec<_> = series
+            .into_iter()
+            .zip(&methods)
+            .filter(|(_, m)| !m.is_autofocus_only())
+            .map(|(s, _)| s)
+            .collect();
+        bloodscan_agent::plot::histogram_png(&stacks, &out.join("histogram.png"))
+            .map_err(anyhow::Error::msg)?;
+    }
+    if compare {
+        std::fs::write(
+            out.join("comparison.json"),
+            serde_json::to_string_pretty(&summaries)? + "\n",
+        )?;
+    }
+    println!("{}", serde_json::to_string_pretty(&summaries)?);
     Ok(())
 }
 

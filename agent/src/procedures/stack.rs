@@ -58,8 +58,12 @@ pub fn argmax(values: &[f64]) -> Option<usize> {
     (0..values.len()).max_by(|&a, &b| values[a].total_cmp(&values[b]).then(b.cmp(&a)))
 }
 
-/// The historical procedure: fast autofocus, down half a stack, then `images` upward at dz.
-/// Nothing is verified; the centre image is the one used. Returns the record and the stills.
+/// OpenFlexure's software backlash compensation: a move approaches its target from this far below.
+pub const OPENFLEXURE_BACKLASH_STEPS: i64 = 256;
+
+/// The historical procedure: fast autofocus, then `images` upward at dz from half a stack
+/// below, every move approached from below as OpenFlexure's software backlash compensation
+/// does. Nothing is verified; the centre image is the one used. Returns the record and stills.
 pub fn plain_stack(
     hw: &mut Hardware<'_>,
     s: &StackSettings,
@@ -71,21 +75,17 @@ pub fn plain_stack(
         s.validate()?;
         let focus = fast_autofocus(hw, &mut rec, af)?;
         let half = (s.images as i64 - 1) / 2;
-        // A reversal: the stage may not follow, exactly the paper's failure.
+        let start = focus - half * s.dz_steps;
         move_z(
             hw,
             &mut rec,
-            focus - half * s.dz_steps,
-            "plain stack: down to the stack start",
+            start - OPENFLEXURE_BACKLASH_STEPS,
+            "plain stack: below the start (backlash compensation)",
         )?;
+        move_z(hw, &mut rec, start, "plain stack: up to the stack start")?;
         for i in 0..s.images as i64 {
             if i > 0 {
-                move_z(
-                    hw,
-                    &mut rec,
-                    focus - half * s.dz_steps + i * s.dz_steps,
-                    "plain stack: step up",
-                )?;
+                move_z(hw, &mut rec, start + i * s.dz_steps, "plain stack: step up")?;
             }
             hw.clock.sleep(s.settle_s);
             let (_, jpeg, _) = capture(hw, &mut rec, s.resolution)?;
