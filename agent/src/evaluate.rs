@@ -12,10 +12,11 @@ use thiserror::Error;
 use crate::hardware::{
     Camera, Clock, HardwareError, PreviewFrame, Resolution, Stage, Steps3, Still,
 };
+use crate::procedures::Hardware;
 use crate::procedures::autofocus::FastAutofocus;
+use crate::procedures::scan::{MAX_SITES, ScanPlan, SiteFocus, run_scan};
 use crate::procedures::smart_stack::{SiteMemory, SmartStackSettings, smart_stack};
 use crate::procedures::stack::{StackSettings, plain_stack};
-use crate::procedures::{Hardware, MOVE_TIMEOUT_S};
 use crate::sim::scenario::Scenario;
 use crate::sim::{SimCamera, SimMicroscope, SimTruth};
 
@@ -91,6 +92,9 @@ pub enum EvaluateError {
     /// The simulated hardware refused something outside a site's procedure.
     #[error("simulated hardware: {0}")]
     Hardware(#[from] HardwareError),
+    /// The scan itself could not proceed (between sites).
+    #[error("scan: {0}")]
+    Procedure(#[from] crate::procedures::ProcedureError),
     /// Writing results failed.
     #[error("cannot write {path}: {message}")]
     Write {
@@ -111,7 +115,8 @@ struct TruthTap {
     truth: SimTruth,
     clock: crate::sim::SimClock,
     extra_still_s: f64,
-    log: Vec<(f64, f64)>,
+    /// (capture time, true defocus) of every still, shared with the scan's callback.
+    log: std::rc::Rc<std::cell::RefCell<Vec<(f64, f64)>>>,
 }
 
 impl Camera for TruthTap {
@@ -119,7 +124,7 @@ impl Camera for TruthTap {
         let defocus = self.truth.defocus_um();
         let still = self.inner.capture_still(resolution)?;
         self.clock.sleep(self.extra_still_s);
-        self.log.push((still.t_s, defocus));
+        self.log.borrow_mut().push((still.t_s, defocus));
         Ok(still)
     }
     fn next_preview_frame(&mut self) -> Result<PreviewFrame, HardwareError> {
@@ -215,7 +220,8 @@ pub struct Summary {
     pub wall_s: f64,
 }
 
-/// Runs `method` over `sites` sites of `scenario` with `seed`; `progress(done, total)` after each.
+/// Runs `method` over `sites` sites of `scenario`, reproducibly from `seed`; `progress(done, total)`
+/// after each site.
 pub fn evaluate(
     scenario: &Scenario,
     method: Method,
@@ -223,9 +229,9 @@ pub fn evaluate(
     seed: u64,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<StackRow>, Vec<StackDiagnostics>, Summary), EvaluateError> {
-    if sites == 0 || sites > 10_000 {
+    if sites == 0 || sites > MAX_SITES as usize {
         return Err(EvaluateError::Invalid(format!(
-            "--sites must be 1–10000, got {sites}"
+            "--sites must be 1–{MAX_SITES}, got {sites}"
         )));
     }
     let wall = std::time::Instant::now();
@@ -234,45 +240,45 @@ pub fn evaluate(
     let dof = scenario.optics.depth_of_field_um();
     let microscope = SimMicroscope::new(scenario.clone());
     let (mut stage, clock, truth) = (microscope.stage(), microscope.clock(), microscope.truth());
-    let extra_still_s = (scenario.timing.still_full_s - scenario.timing.still_small_s).max(0.0);
+    let log = std::rc::Rc::new(std::cell::RefCell::new(Vec::new()));
     let mut camera = TruthTap {
         inner: microscope.camera(),
         truth: truth.clone(),
         clock: clock.clone(),
-        extra_still_s,
-        log: Vec::new(),
+        extra_still_s: (scenario.timing.still_full_s - scenario.timing.still_small_s).max(0.0),
+        log: log.clone(),
     };
-    let grid = grid(&scenario, sites)?;
-    let (stack, af) = (StackSettings::default(), FastAutofocus::default());
-    let settings = match method {
-        Method::Smart => SmartStackSettings::improved(),
-        _ => SmartStackSettings::paper(),
+    let side = (sites as f64).sqrt().ceil() as u32;
+    let plan = ScanPlan {
+        nx: side,
+        ny: side,
+        overlap: 0.4,
+        fov_um: (
+            scenario.optics.fov_width_um,
+            scenario.optics.fov_width_um * 0.75,
+        ),
+        xy_step_um: scenario.stage.xy_step_um,
+        centre: Steps3::default(),
     };
-    let mut memory = SiteMemory::default();
+    let grid = plan
+        .sites(&stage.travel())
+        .map_err(|e| EvaluateError::Invalid(e.to_string()))?;
+    let mut focus = MethodFocus::new(method, Resolution::DOWNSAMPLED);
     let (mut rows, mut diags) = (Vec::with_capacity(sites), Vec::with_capacity(sites));
-    let mut z = stage.position()?.z_steps;
-    for (site, &(x, y)) in grid.iter().enumerate() {
-        let t0 = clock.now_s();
-        stage.move_to(Steps3::new(x, y, z), MOVE_TIMEOUT_S)?;
-        let first_still = camera.log.len();
-        let (diag, _stills) = {
-            let mut hw = Hardware {
-                stage: &mut stage,
-                camera: &mut camera,
-                clock: &clock,
-            };
-            match method {
-                Method::Plain => plain_stack(&mut hw, &stack, &af),
-                Method::SmartPaper | Method::Smart => {
-                    smart_stack(&mut hw, method.name(), &settings, z, &mut memory)
-                }
-                Method::AutofocusLaplacian | Method::AutofocusFast => {
-                    autofocus_only(&mut hw, method)
-                }
-            }
-        };
+    let (mut seen, mut t_prev) = (0usize, clock.now_s());
+    let z0 = stage.position()?.z_steps;
+    let mut hw = Hardware {
+        stage: &mut stage,
+        camera: &mut camera,
+        clock: &clock,
+    };
+    run_scan::<EvaluateError>(&mut hw, &grid[..sites], 0, z0, &mut focus, |site| {
+        let d = site.diagnostics;
+        let log = log.borrow();
+        let mine = &log[seen.min(log.len())..];
+        seen = log.len();
         // The chosen image's true defocus: the focused index counts images still in the stack.
-        let in_final: Vec<usize> = diag
+        let in_final: Vec<usize> = d
             .stack
             .iter()
             .enumerate()
@@ -281,47 +287,91 @@ pub fn evaluate(
             .collect();
         let defocus = if method.is_autofocus_only() {
             // An autofocus leaves the stage where it judged focus to be.
-            z = stage.position()?.z_steps;
             Some(truth.defocus_um())
         } else {
-            diag.focused_index
+            d.focused_index
                 .and_then(|f| in_final.get(f as usize))
-                .and_then(|&k| camera.log.get(first_still + k))
-                .map(|&(_, d)| d)
+                .and_then(|&k| mine.get(k))
+                .map(|&(_, dz)| dz)
         };
-        if let Some(peak) = diag.fitted_peak_z_steps {
-            z = peak.round() as i64;
-        } else if let Some(&k) = diag.focused_index.and_then(|f| in_final.get(f as usize)) {
-            z = diag.stack[k].z_steps;
-        }
+        let now = clock.now_s();
         rows.push(StackRow {
-            site,
-            x_steps: x,
-            y_steps: y,
-            outcome: diag.outcome,
-            sharpest_index: diag.sharpest_index,
-            focused_index: diag.focused_index,
+            site: site.index,
+            x_steps: site.position.x_steps,
+            y_steps: site.position.y_steps,
+            outcome: d.outcome,
+            sharpest_index: d.sharpest_index,
+            focused_index: d.focused_index,
             focus_error_um: defocus.map(f64::abs),
             focus_defocus_um: defocus,
-            restarts: diag.restarts,
-            extensions: diag.extensions,
-            warnings: diag.warnings.len(),
-            modelled_s: clock.now_s() - t0,
-            procedure_s: diag.modelled_s,
+            restarts: d.restarts,
+            extensions: d.extensions,
+            warnings: d.warnings.len(),
+            modelled_s: now - t_prev,
+            procedure_s: d.modelled_s,
         });
-        diags.push(diag);
-        progress(site + 1, sites);
-    }
+        t_prev = now;
+        diags.push(d);
+        progress(site.index + 1, sites);
+        Ok(true)
+    })?;
     let summary = summarise(
         method,
         &rows,
         &diags,
         dof,
         seed,
-        stack.images,
+        focus.stack.images,
         wall.elapsed().as_secs_f64(),
     );
     Ok((rows, diags, summary))
+}
+
+/// A method as a scan's per-site procedure, with its settings and site-to-site memory.
+pub struct MethodFocus {
+    method: Method,
+    stack: StackSettings,
+    af: FastAutofocus,
+    settings: SmartStackSettings,
+    memory: SiteMemory,
+}
+
+impl MethodFocus {
+    /// The method with its default settings, keeping stills at `resolution`.
+    pub fn new(method: Method, resolution: Resolution) -> Self {
+        let mut settings = match method {
+            Method::Smart => SmartStackSettings::improved(),
+            _ => SmartStackSettings::paper(),
+        };
+        settings.stack.resolution = resolution;
+        let stack = StackSettings {
+            resolution,
+            ..StackSettings::default()
+        };
+        Self {
+            method,
+            stack,
+            af: FastAutofocus::default(),
+            settings,
+            memory: SiteMemory::default(),
+        }
+    }
+}
+
+impl SiteFocus for MethodFocus {
+    fn focus(&mut self, hw: &mut Hardware<'_>, centre_z: i64) -> (StackDiagnostics, Vec<Vec<u8>>) {
+        match self.method {
+            Method::Plain => plain_stack(hw, &self.stack, &self.af),
+            Method::SmartPaper | Method::Smart => smart_stack(
+                hw,
+                self.method.name(),
+                &self.settings,
+                centre_z,
+                &mut self.memory,
+            ),
+            Method::AutofocusLaplacian | Method::AutofocusFast => autofocus_only(hw, self.method),
+        }
+    }
 }
 
 /// One autofocus routine as a site's whole procedure.
@@ -338,29 +388,6 @@ fn autofocus_only(hw: &mut Hardware<'_>, method: Method) -> (StackDiagnostics, V
         Ok(_) => (rec.finish(hw.clock, StackOutcome::Unverified), Vec::new()),
         Err(e) => (rec.fail(hw.clock, &e), Vec::new()),
     }
-}
-
-/// Snake-order sites around the origin, stepping by the field of view less a 40 % overlap.
-fn grid(scenario: &Scenario, sites: usize) -> Result<Vec<(i64, i64)>, EvaluateError> {
-    let side = (sites as f64).sqrt().ceil() as usize;
-    let step_um = scenario.optics.fov_width_um * 0.6;
-    let step = (step_um / scenario.stage.xy_step_um).round() as i64;
-    let half = (side as i64 - 1) * step / 2;
-    if half > scenario.stage.xy_travel_steps {
-        return Err(EvaluateError::Invalid(format!(
-            "{sites} sites do not fit in the stage travel"
-        )));
-    }
-    Ok((0..sites)
-        .map(|i| {
-            let (row, col) = (i / side, i % side);
-            let col = if row % 2 == 1 { side - 1 - col } else { col };
-            (
-                col as i64 * step - half,
-                row as i64 * (step * 3 / 4) - half * 3 / 4,
-            )
-        })
-        .collect())
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {

@@ -62,6 +62,34 @@ enum Command {
 
 #[derive(Debug, Subcommand)]
 enum SimCommand {
+    /// Scan an NX × NY grid on the simulator and write the kept stills (OpenFlexure names and
+    /// metadata) and scan.json (every site's focus diagnostics) to OUT.
+    Scan {
+        /// Scenario TOML (default: the built-in blood smear at 100×).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Sites across.
+        #[arg(long, default_value_t = 3)]
+        nx: u32,
+        /// Sites down.
+        #[arg(long, default_value_t = 3)]
+        ny: u32,
+        /// Fraction of the field shared by neighbours.
+        #[arg(long, default_value_t = 0.4)]
+        overlap: f64,
+        /// Focus method: plain, smart-paper or smart.
+        #[arg(long, default_value = "smart")]
+        method: String,
+        /// Stills kept: all, focused, or focused:K (the focused one ± K).
+        #[arg(long, default_value = "focused:1")]
+        save: String,
+        /// Still resolution, WIDTHxHEIGHT.
+        #[arg(long, default_value = "832x624")]
+        resolution: String,
+        /// Output directory.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Render frames at heights relative to true focus at the first site; write curve.csv and
     /// the stills to OUT.
     Zseries {
@@ -196,6 +224,82 @@ fn evaluate(
 
 fn sim(command: SimCommand) -> anyhow::Result<()> {
     match command {
+        SimCommand::Scan {
+            scenario,
+            nx,
+            ny,
+            overlap,
+            method,
+            save,
+            resolution,
+            out,
+        } => {
+            use bloodscan_agent::hardware::{Clock, Resolution, Stage, Steps3};
+            use bloodscan_agent::procedures::scan::{SavePolicy, ScanPlan, kept_images, run_scan};
+            let method: bloodscan_agent::evaluate::Method = method.parse()?;
+            anyhow::ensure!(
+                !method.is_autofocus_only(),
+                "a scan needs a stack method (plain, smart-paper or smart)"
+            );
+            let save: SavePolicy = save.parse()?;
+            let (w, h) = resolution
+                .split_once('x')
+                .and_then(|(a, b)| Some((a.parse::<u32>().ok()?, b.parse::<u32>().ok()?)))
+                .ok_or_else(|| {
+                    anyhow::anyhow!("--resolution must be WIDTHxHEIGHT, got {resolution}")
+                })?;
+            let scenario = load_scenario(scenario.as_ref())?;
+            let plan = ScanPlan {
+                nx,
+                ny,
+                overlap,
+                fov_um: (
+                    scenario.optics.fov_width_um,
+                    scenario.optics.fov_width_um * 0.75,
+                ),
+                xy_step_um: scenario.stage.xy_step_um,
+                centre: Steps3::default(),
+            };
+            let microscope = SimMicroscope::new(scenario);
+            let (mut stage, mut camera, clock) =
+                (microscope.stage(), microscope.camera(), microscope.clock());
+            let sites = plan.sites(&stage.travel())?;
+            std::fs::create_dir_all(&out)?;
+            let mut focus =
+                bloodscan_agent::evaluate::MethodFocus::new(method, Resolution::new(w, h));
+            let mut hw = bloodscan_agent::procedures::Hardware {
+                stage: &mut stage,
+                camera: &mut camera,
+                clock: &clock,
+            };
+            let bar = indicatif::ProgressBar::new(sites.len() as u64);
+            let mut records = Vec::new();
+            let (mut kept, total) = (0usize, sites.len());
+            run_scan::<anyhow::Error>(&mut hw, &sites, 0, 0, &mut focus, |site| {
+                for img in kept_images(&site, save, &plan, w, h)? {
+                    std::fs::write(out.join(&img.name), &img.jpeg)?;
+                    kept += 1;
+                }
+                records.push(serde_json::json!({ "site": site.index, "position": site.position, "diagnostics": site.diagnostics }));
+                bar.inc(1);
+                Ok(true)
+            })?;
+            bar.finish();
+            let modelled_min = clock.now_s() / 60.0;
+            std::fs::write(
+                out.join("scan.json"),
+                serde_json::to_string_pretty(&serde_json::json!({
+                    "plan": { "nx": nx, "ny": ny, "overlap": overlap, "method": method.name(), "save": save.to_string(), "resolution": [w, h] },
+                    "modelled_min": modelled_min,
+                    "sites": records,
+                }))? + "\n",
+            )?;
+            println!(
+                "{total} sites, {kept} images and scan.json in {} ({modelled_min:.1} modelled minutes)",
+                out.display()
+            );
+            Ok(())
+        }
         SimCommand::Zseries {
             scenario,
             from_um,

@@ -3,6 +3,7 @@
 //! measurement and decision goes into a [`Recorder`] that becomes the site's diagnostics.
 
 pub mod autofocus;
+pub mod scan;
 pub mod smart_stack;
 pub mod stack;
 
