@@ -20,6 +20,25 @@ use super::scenario::{CameraConfig, OpticsConfig, SampleConfig};
 const GRID_PER_RESOLUTION: f64 = 0.4;
 /// Number of pre-drawn unit-normal samples used for sensor noise.
 const NOISE_TABLE: usize = 1 << 16;
+/// Output levels between black and the white-balanced clear slide.
+const LEVELS: usize = 4096;
+
+/// exp(−a) for a ≥ 0 to ~2e-6, from float bits and a polynomial, so loops over it vectorise
+/// (a libm call per sample does not).
+#[inline(always)]
+fn exp_neg(a: f32) -> f32 {
+    // 2^x with x = −a·log2(e) ≤ 0: split into integer i and fraction f ∈ (−1, 0].
+    let x = (-a * std::f32::consts::LOG2_E).max(-126.0);
+    let i = x as i32;
+    let f = x - i as f32;
+    // Taylor polynomial of 2^f on [−1, 0] (Horner), relative error ≲ 2e-6.
+    let p = 1.0
+        + f * (0.693_147_2
+            + f * (0.240_226_5
+                + f * (0.055_504_11
+                    + f * (0.009_618_129 + f * (0.001_333_355 + f * 0.000_154_035)))));
+    p * f32::from_bits(((i + 127) as u32) << 23)
+}
 
 /// Unblurred maps of one field on one pixel grid.
 #[derive(Debug, Clone)]
@@ -188,6 +207,9 @@ pub fn rasterize(
     m
 }
 
+/// A sampled Gaussian kernel reaches this many σ (the 1 % beyond it is below 8-bit output).
+const KERNEL_SIGMAS: f64 = 2.5;
+
 /// Gaussian blur of a row-major map with clamped edges; σ in grid pixels.
 ///
 /// Small σ uses a sampled kernel; large σ three box passes (running sums), O(1) per pixel. The
@@ -267,7 +289,7 @@ fn blur_rows(img: &mut [f32], w: usize, h: usize, sigma: f64) {
     let clamp = |i: isize| i.clamp(0, h as isize - 1) as usize;
     let mut result = vec![0.0f32; w * h];
     if sigma < 1.5 {
-        let r = (3.0 * sigma).ceil() as isize;
+        let r = (KERNEL_SIGMAS * sigma).ceil() as isize;
         let k: Vec<f32> = (-r..=r)
             .map(|i| (-((i * i) as f64) / (2.0 * sigma * sigma)).exp() as f32)
             .collect();
@@ -319,7 +341,7 @@ fn blur_rows(img: &mut [f32], w: usize, h: usize, sigma: f64) {
 fn blur_line(line: &mut [f32], tmp: &mut Vec<f32>, sigma: f64) {
     let n = line.len();
     if sigma < 1.5 {
-        let r = (3.0 * sigma).ceil() as usize;
+        let r = (KERNEL_SIGMAS * sigma).ceil() as usize;
         let k: Vec<f32> = (0..=2 * r)
             .map(|i| (-((i as f64 - r as f64).powi(2)) / (2.0 * sigma * sigma)).exp() as f32)
             .collect();
@@ -359,7 +381,7 @@ fn blur_line(line: &mut [f32], tmp: &mut Vec<f32>, sigma: f64) {
 /// The sensor and encoder, with their own seeded noise.
 #[derive(Debug)]
 pub struct Sensor {
-    noise: Vec<f32>,
+    noise: Box<[f32; NOISE_TABLE]>,
     rng: ChaCha8Rng,
 }
 
@@ -382,9 +404,10 @@ impl Sensor {
     /// A sensor whose noise is drawn from `seed`.
     pub fn new(seed: u64) -> Self {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F5E_750E);
-        let noise = (0..NOISE_TABLE)
-            .map(|_| StandardNormal.sample(&mut rng))
-            .collect();
+        let mut noise = Box::new([0.0f32; NOISE_TABLE]);
+        for v in noise.iter_mut() {
+            *v = StandardNormal.sample(&mut rng);
+        }
         Self { noise, rng }
     }
 
@@ -435,22 +458,13 @@ impl Sensor {
             lap
         });
 
-        // Transmission per channel on the grid, as three planes; exp(−a) from a table (8-bit
-        // output needs no more precision).
-        const A_MAX: f32 = 16.0;
-        const EXP_STEPS: usize = 4096;
-        let exp_table: Vec<f32> = (0..=EXP_STEPS + 1)
-            .map(|i| 0.97 * (-(i as f32) * A_MAX / EXP_STEPS as f32).exp())
-            .collect();
+        // Transmission per channel on the grid, as three planes.
         let n = gw * gh;
         let mut planes = [vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]];
         for (c, plane) in planes.iter_mut().enumerate() {
             let (ke, ka) = (EOSIN_RGB[c], AZURE_RGB[c]);
-            for (k, t) in plane.iter_mut().enumerate() {
-                let a = eosin[k] * ke + azure[k] * ka + neutral[k];
-                let x = (a.max(0.0) * (EXP_STEPS as f32 / A_MAX)).min(EXP_STEPS as f32);
-                let i = x as usize;
-                *t = exp_table[i] + (exp_table[i + 1] - exp_table[i]) * (x - i as f32);
+            for (((t, e), a), nt) in plane.iter_mut().zip(&eosin).zip(&azure).zip(&neutral) {
+                *t = 0.97 * exp_neg(e * ke + a * ka + nt);
             }
             if let Some(p) = &phase {
                 for (t, ph) in plane.iter_mut().zip(p) {
@@ -458,7 +472,6 @@ impl Sensor {
                 }
             }
         }
-
         // Resample to the output grid (bilinear), then sensor noise, white balance and gamma,
         // all in "levels": 0..LEVELS spans black to the white-balanced clear slide.
         let (w, h) = (exp.width, exp.height);
@@ -468,19 +481,19 @@ impl Sensor {
         let read2 =
             (camera.read_noise_e * camera.read_noise_e * exp.pixels_averaged.max(1.0)) as f32;
         let mask = NOISE_TABLE - 1;
-        const LEVELS: usize = 4096;
         // White balance puts the clear slide (transmission 0.97) near 235 after the gamma.
         let to_level = 0.86 / 0.97 * LEVELS as f32;
-        let gamma: Vec<u8> = (0..=LEVELS)
-            .map(|i| (255.0 * (i as f64 / LEVELS as f64).powf(1.0 / 2.2)).round() as u8)
-            .collect();
+        // Fixed-size tables: clamped indices need no bounds checks in the hot loop.
+        let mut gamma = [0u8; LEVELS + 1];
+        for (i, g) in gamma.iter_mut().enumerate() {
+            *g = (255.0 * (i as f64 / LEVELS as f64).powf(1.0 / 2.2)).round() as u8;
+        }
         // Shot + read noise σ in levels, by mean level (one lookup instead of a sqrt).
-        let noise_sd: Vec<f32> = (0..=2 * LEVELS)
-            .map(|l| {
-                let mean_e = l as f32 / to_level * electrons;
-                (mean_e + read2).sqrt() / electrons * to_level
-            })
-            .collect();
+        let mut noise_sd = [0.0f32; 2 * LEVELS + 1];
+        for (l, sd) in noise_sd.iter_mut().enumerate() {
+            let mean_e = l as f32 / to_level * electrons;
+            *sd = (mean_e + read2).sqrt() / electrons * to_level;
+        }
         let taps = |n_out: usize, n_grid: usize| -> Vec<(usize, usize, f32)> {
             let scale = n_grid as f64 / n_out as f64;
             (0..n_out)
@@ -520,8 +533,8 @@ impl Sensor {
                 for ch in 0..3 {
                     let mean = (row_t[ch][i] * to_level).clamp(0.0, 2.0 * LEVELS as f32);
                     let z = self.noise[((state >> (ch * 16)) as usize) & mask];
-                    let level = mean + z * noise_sd[mean as usize];
-                    px[ch] = gamma[level.clamp(0.0, LEVELS as f32) as usize];
+                    let level = mean + z * noise_sd[(mean as usize).min(2 * LEVELS)];
+                    px[ch] = gamma[(level.clamp(0.0, LEVELS as f32) as usize).min(LEVELS)];
                 }
             }
         }
@@ -575,6 +588,19 @@ pub fn encode_jpeg(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn exp_neg_matches_exp() {
+        for i in 0..10_000 {
+            let a = i as f32 * 0.003;
+            let (got, want) = (exp_neg(a), (-a).exp());
+            assert!(
+                ((got - want) / want).abs() < 2e-6,
+                "exp(-{a}): {got} vs {want}"
+            );
+        }
+        assert!(exp_neg(500.0) >= 0.0 && exp_neg(500.0) < 1e-30);
+    }
 
     #[test]
     fn box_and_kernel_blurs_preserve_the_mean_and_spread_like_a_gaussian() {
