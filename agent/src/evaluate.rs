@@ -277,21 +277,13 @@ pub fn evaluate(
         let log = log.borrow();
         let mine = &log[seen.min(log.len())..];
         seen = log.len();
-        // The chosen image's true defocus: the focused index counts images still in the stack.
-        let in_final: Vec<usize> = d
-            .stack
-            .iter()
-            .enumerate()
-            .filter(|(_, i)| i.in_final_stack)
-            .map(|(k, _)| k)
-            .collect();
         let defocus = if method.is_autofocus_only() {
             // An autofocus leaves the stage where it judged focus to be.
             Some(truth.defocus_um())
         } else {
-            d.focused_index
-                .and_then(|f| in_final.get(f as usize))
-                .and_then(|&k| mine.get(k))
+            // The chosen image's true defocus, from this site's share of the truth log.
+            d.focused_record()
+                .and_then(|k| mine.get(k))
                 .map(|&(_, dz)| dz)
         };
         let now = clock.now_s();

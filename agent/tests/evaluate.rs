@@ -3,7 +3,9 @@
 // Helpers in an integration test may panic: a panic is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::process::Command;
+mod common;
+
+use common::agent;
 
 use bloodscan_agent::evaluate::{Method, evaluate};
 use bloodscan_agent::sim::scenario::Scenario;
@@ -45,13 +47,6 @@ fn plain_skews_low_and_the_smart_stacks_centre() {
         smart.modelled_s_per_site,
         paper.modelled_s_per_site
     );
-}
-
-fn agent(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_bloodscan-agent"))
-        .args(args)
-        .output()
-        .unwrap()
 }
 
 #[test]

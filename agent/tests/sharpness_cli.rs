@@ -3,20 +3,16 @@
 // Helpers in an integration test may panic: a panic is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
+use common::agent as run;
+
 use std::path::PathBuf;
-use std::process::{Command, Output};
 
 fn data(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../focus/tests/data")
         .join(name)
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_bloodscan-agent"))
-        .args(args)
-        .output()
-        .unwrap()
 }
 
 fn reference(section: &str, image: &str, metric: &str) -> f64 {

@@ -3,14 +3,9 @@
 // Helpers in an integration test may panic: a panic is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::process::Command;
+mod common;
 
-fn agent(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_bloodscan-agent"))
-        .args(args)
-        .output()
-        .unwrap()
-}
+use common::agent;
 
 #[test]
 fn zseries_writes_a_curve_and_the_stills() {

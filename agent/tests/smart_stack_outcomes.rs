@@ -43,9 +43,7 @@ fn site(
 /// True defocus of the focused image, from the focus motor position now (the stack moved
 /// upward throughout, so the play offset is the one its images had).
 fn focused_error_um(d: &StackDiagnostics, truth: &SimTruth) -> f64 {
-    let finals: Vec<_> = d.stack.iter().filter(|i| i.in_final_stack).collect();
-    let img = finals[d.focused_index.unwrap() as usize];
-    (img.z_steps as f64 - truth.focus_motor_z_steps()) * truth.step_um()[2]
+    (d.focused_z_steps().unwrap() as f64 - truth.focus_motor_z_steps()) * truth.step_um()[2]
 }
 
 /// The most images any run may take: every attempt's stack plus all its extensions.

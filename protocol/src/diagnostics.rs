@@ -158,3 +158,23 @@ pub struct StackDiagnostics {
     /// Error text when the outcome is `failed`.
     pub error: Option<String>,
 }
+
+impl StackDiagnostics {
+    /// Indices into `stack` of the images still in the final stack, in capture order.
+    pub fn final_indices(&self) -> Vec<usize> {
+        (0..self.stack.len())
+            .filter(|&k| self.stack[k].in_final_stack)
+            .collect()
+    }
+
+    /// Index into `stack` of the focused image (`focused_index` counts the final stack only).
+    pub fn focused_record(&self) -> Option<usize> {
+        let f = self.focused_index? as usize;
+        self.final_indices().get(f).copied()
+    }
+
+    /// Reported z of the focused image, steps.
+    pub fn focused_z_steps(&self) -> Option<i64> {
+        self.focused_record().map(|k| self.stack[k].z_steps)
+    }
+}

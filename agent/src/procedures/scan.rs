@@ -152,14 +152,7 @@ impl SiteResult {
         if let Some(peak) = d.fitted_peak_z_steps {
             return Some(peak.round() as i64);
         }
-        let finals: Vec<i64> = d
-            .stack
-            .iter()
-            .filter(|i| i.in_final_stack)
-            .map(|i| i.z_steps)
-            .collect();
-        d.focused_index
-            .and_then(|f| finals.get(f as usize).copied())
+        d.focused_z_steps()
     }
 }
 
@@ -220,10 +213,9 @@ pub fn kept_images(
 ) -> Result<Vec<KeptImage>, MetadataError> {
     let d = &site.diagnostics;
     let finals: Vec<i64> = d
-        .stack
-        .iter()
-        .filter(|i| i.in_final_stack)
-        .map(|i| i.z_steps)
+        .final_indices()
+        .into_iter()
+        .map(|k| d.stack[k].z_steps)
         .collect();
     let focused = d.focused_index.map(|f| f as usize);
     let keep = |i: usize| match (policy, focused) {
