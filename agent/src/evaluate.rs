@@ -245,7 +245,12 @@ pub fn evaluate(
         inner: microscope.camera(),
         truth: truth.clone(),
         clock: clock.clone(),
-        extra_still_s: (scenario.timing.still_full_s - scenario.timing.still_small_s).max(0.0),
+        // Stack stills are kept at full resolution; an autofocus scores 832×624 frames.
+        extra_still_s: if method.is_autofocus_only() {
+            0.0
+        } else {
+            (scenario.timing.still_full_s - scenario.timing.still_small_s).max(0.0)
+        },
         log: log.clone(),
     };
     let side = (sites as f64).sqrt().ceil() as u32;

@@ -123,3 +123,21 @@ fn bad_evaluation_arguments_fail_before_any_motion() {
     }
     assert!(!dir.join("summary.json").exists());
 }
+
+#[test]
+fn autofocus_durations_reproduce_the_papers_within_15_percent() {
+    // Modelled (virtual-clock) durations: deterministic, not a timing of this machine.
+    let sc = Scenario::default_blood();
+    for (method, paper_s) in [
+        (Method::AutofocusFast, 4.1),
+        (Method::AutofocusLaplacian, 14.9),
+    ] {
+        let s = evaluate(&sc, method, 4, 2, |_, _| {}).unwrap().2;
+        let ratio = s.procedure_s_mean / paper_s;
+        assert!(
+            (0.85..=1.15).contains(&ratio),
+            "{method}: {:.2} s vs the paper's {paper_s} s",
+            s.procedure_s_mean
+        );
+    }
+}

@@ -4,7 +4,7 @@
 use std::fmt;
 use std::str::FromStr;
 
-use bloodscan_protocol::StackDiagnostics;
+use bloodscan_protocol::{StackDiagnostics, StackOutcome};
 
 use super::{Hardware, MOVE_TIMEOUT_S, ProcedureError};
 use crate::hardware::{Steps3, Travel};
@@ -179,8 +179,16 @@ pub fn run_scan<E: From<ProcedureError>>(
             diagnostics,
             stills,
         };
+        // Carry focus forward: the stack's peak, else where a successful procedure left the
+        // stage (an autofocus), never the height a failed site or a failsafe stopped at.
+        let usable = !matches!(
+            result.diagnostics.outcome,
+            StackOutcome::Failed | StackOutcome::FailsafeTripped
+        );
         if let Some(next) = result.next_z() {
             z = next;
+        } else if usable {
+            z = hw.stage.position().map_err(ProcedureError::from)?.z_steps;
         }
         done += 1;
         if !on_site(result)? {
