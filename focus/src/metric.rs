@@ -235,6 +235,16 @@ fn rgb_row_sums(rgb_row: &[u8], out: &mut [f32]) {
     }
 }
 
+/// Reads one byte per 64-byte cache line of `bytes`, a portable software prefetch.
+#[inline(always)]
+fn touch_ahead(bytes: &[u8]) {
+    let mut acc = 0u8;
+    for b in bytes.iter().step_by(64) {
+        acc ^= *b;
+    }
+    std::hint::black_box(acc);
+}
+
 /// `laplacian` or `laplacian-ofm` straight from RGB8, one row converted at a time.
 fn streaming_rgb_laplacian(metric: Metric, width: usize, height: usize, rgb: &[u8]) -> f64 {
     let stride = width * 3;
@@ -249,6 +259,11 @@ fn streaming_rgb_laplacian(metric: Metric, width: usize, height: usize, rgb: &[u
     up.copy_from_slice(&mid);
     let mut sum = 0.0f64;
     for y in 0..height {
+        if y + 2 < height {
+            // Touch the row after next, one byte per cache line, so its loads are in flight
+            // while this row computes (frames arrive cold from memory).
+            touch_ahead(row(y + 2));
+        }
         if y + 1 < height {
             rgb_row_sums(row(y + 1), &mut down);
         } else {
