@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::agent;
+use common::{agent, assert_refused};
 
 use bloodscan_agent::evaluate::{Method, evaluate};
 use bloodscan_agent::sim::scenario::Scenario;
@@ -116,10 +116,7 @@ fn bad_evaluation_arguments_fail_before_any_motion() {
         (vec!["--sites", "100000000"], "--sites"),
     ] {
         let out = agent(&[&["evaluate", "--out", dir.to_str().unwrap()][..], &args].concat());
-        assert_eq!(out.status.code(), Some(1), "{args:?}");
-        let stderr = String::from_utf8(out.stderr).unwrap();
-        assert!(stderr.contains(needle), "{stderr}");
-        assert!(!stderr.contains("panicked"));
+        assert_refused(&out, 1, needle);
     }
     assert!(!dir.join("summary.json").exists());
 }

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::agent as run;
+use common::{agent as run, assert_refused, single_value};
 
 use std::path::PathBuf;
 
@@ -63,27 +63,13 @@ fn binning_and_jpeg_size_follow_the_flags() {
         png.to_str().unwrap(),
     ]);
     assert!(out.status.success());
-    let got: f64 = String::from_utf8(out.stdout)
-        .unwrap()
-        .trim()
-        .split('\t')
-        .nth(1)
-        .unwrap()
-        .parse()
-        .unwrap();
+    let got: f64 = single_value(&out);
     let want = reference("binned", "cells.png@2", "tenengrad");
     assert!(((got - want) / want).abs() < 1e-6, "{got} vs SciPy {want}");
 
     let jpg = data("cells.jpg");
     let out = run(&["sharpness", "--metric", "jpeg-size", jpg.to_str().unwrap()]);
-    let got: f64 = String::from_utf8(out.stdout)
-        .unwrap()
-        .trim()
-        .split('\t')
-        .nth(1)
-        .unwrap()
-        .parse()
-        .unwrap();
+    let got: f64 = single_value(&out);
     assert_eq!(got, std::fs::metadata(&jpg).unwrap().len() as f64);
 }
 
@@ -105,11 +91,7 @@ fn bad_input_gives_one_line_and_non_zero_exit() {
         (vec![truncated.to_str().unwrap()], "cannot decode JPEG"),
     ] {
         let out = run(&[&["sharpness"][..], &args].concat());
-        assert_eq!(out.status.code(), Some(1), "{args:?}");
-        let stderr = String::from_utf8(out.stderr).unwrap();
-        assert_eq!(stderr.lines().count(), 1, "{stderr}");
-        assert!(stderr.contains(needle), "{stderr}");
-        assert!(!stderr.contains("panicked"), "{stderr}");
+        assert_refused(&out, 1, needle);
     }
 
     // A bad file among good ones: the good ones are still scored, the exit status says failure.

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::agent;
+use common::{agent, assert_refused};
 
 #[test]
 fn zseries_writes_a_curve_and_the_stills() {
@@ -99,10 +99,7 @@ fn zseries_bad_input_is_a_one_line_error() {
             ]
             .concat(),
         );
-        assert_eq!(out.status.code(), Some(1), "{args:?}");
-        let stderr = String::from_utf8(out.stderr).unwrap();
-        assert_eq!(stderr.lines().count(), 1, "{stderr}");
-        assert!(stderr.contains(needle), "{stderr}");
+        assert_refused(&out, 1, needle);
     }
     std::fs::remove_file(&scenario).unwrap();
 }
