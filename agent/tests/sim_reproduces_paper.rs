@@ -230,3 +230,37 @@ fn the_same_seed_gives_the_same_frames() {
     let grey = GreyImage::from_jpeg(&frames(11)[0]).unwrap();
     assert_eq!((grey.width(), grey.height()), (320, 240));
 }
+
+#[test]
+fn the_40x_objective_peaks_at_focus_too_with_a_broader_curve() {
+    // Within the strike height (150 µm above focus).
+    let heights = zseries::heights(-120.0, 120.0, 4.0).unwrap();
+    let mut dry = Scenario::default_blood();
+    dry.optics = bloodscan_agent::sim::scenario::OpticsConfig::dry_40x();
+    let dof = dry.optics.depth_of_field_um();
+    let (rows40, _) = series(dry, &heights, Resolution::new(320, 240));
+    let a40 = curve(&rows40, |r| r.jpeg_size_bytes as f64)
+        .analyse(&PeakCriteria::default())
+        .unwrap();
+    let (rows100, _) = series(
+        Scenario::default_blood(),
+        &heights,
+        Resolution::new(320, 240),
+    );
+    let a100 = curve(&rows100, |r| r.jpeg_size_bytes as f64)
+        .analyse(&PeakCriteria::default())
+        .unwrap();
+    assert_eq!(a40.verdict, PeakVerdict::Clear, "{a40:?}");
+    // 4 µm sampling: the refined peak within a depth of field plus half a micrometre.
+    assert!(
+        a40.peak.z_um.abs() <= dof + 0.5,
+        "40x peak at {} µm (DoF {dof})",
+        a40.peak.z_um
+    );
+    assert!(
+        a40.fwhm_um.unwrap() > a100.fwhm_um.unwrap(),
+        "40x FWHM {:?} vs 100x {:?}",
+        a40.fwhm_um,
+        a100.fwhm_um
+    );
+}
