@@ -113,12 +113,7 @@ pub fn fast_autofocus(
     let centre = hw.stage.position()?.z_steps;
     let (lo, hi) = (centre - s.dz_steps / 2, centre + s.dz_steps / 2);
     let sw = sweep(hw, rec, lo, hi, "fast autofocus")?;
-    // OpenFlexure takes the z of the largest frame, no interpolation.
-    let peak = sw
-        .samples
-        .iter()
-        .max_by(|a, b| a.value.total_cmp(&b.value))
-        .map_or(centre, |p| p.z_steps.round() as i64);
+    let peak = sw.largest_frame_z().unwrap_or(centre);
     let (record, _) = sw.record("fast autofocus sweep", &PeakCriteria::default());
     if rec.diag().initial_sweep.is_none() {
         rec.diag().initial_sweep = Some(record);
@@ -167,11 +162,7 @@ pub fn looping_autofocus(
         let lo = centre - s.dz_steps / 2;
         move_z(hw, rec, lo - s.backlash_steps, "looping autofocus: below")?;
         let sw = sweep(hw, rec, lo, lo + s.dz_steps, "looping autofocus")?;
-        let peak = sw
-            .samples
-            .iter()
-            .max_by(|a, b| a.value.total_cmp(&b.value))
-            .map_or(centre, |p| p.z_steps.round() as i64);
+        let peak = sw.largest_frame_z().unwrap_or(centre);
         let edge = s.dz_steps / 5;
         if peak - lo < edge || lo + s.dz_steps - peak < edge {
             rec.decide(

@@ -34,14 +34,6 @@ pub enum ProcedureError {
     /// Impossible settings, caught before any motion.
     #[error("invalid settings: {0}")]
     Invalid(String),
-    /// A move would pass the break height above the predicted focus.
-    #[error("failsafe: z {z_steps} would pass the break height {break_steps}")]
-    Failsafe {
-        /// The refused target.
-        z_steps: i64,
-        /// The break height.
-        break_steps: i64,
-    },
 }
 
 /// The hardware a procedure drives.
@@ -168,6 +160,14 @@ impl Sweep {
                 })
                 .collect(),
         )
+    }
+
+    /// The z of the largest frame, as OpenFlexure picks its peak (no interpolation).
+    pub fn largest_frame_z(&self) -> Option<i64> {
+        self.samples
+            .iter()
+            .max_by(|a, b| a.value.total_cmp(&b.value))
+            .map(|p| p.z_steps.round() as i64)
     }
 
     /// Analyses the sweep and packs it as a diagnostics record.

@@ -13,8 +13,7 @@
 //! Every loop is bounded: restarts, extensions and frames all have maxima.
 
 use bloodscan_focus::{
-    ChebyshevFit, GreyImage, LagMethod, LagSearch, Metric, PeakCriteria, PeakVerdict, TurningKind,
-    curve_lag,
+    ChebyshevFit, LagMethod, LagSearch, Metric, PeakCriteria, PeakVerdict, TurningKind, curve_lag,
 };
 use bloodscan_protocol::{FitRecord, StackDiagnostics, StackOutcome};
 
@@ -182,7 +181,8 @@ impl SiteMemory {
             m += b * b.transpose();
             r += z * b;
         }
-        // Collinear sites (one row of the snake) leave the plane undetermined across it: fit a line.
+        // Collinear sites (one row of the snake) leave the plane undetermined: no prediction,
+        // and the sweep stays centred on the previous height.
         let c = m
             .lu()
             .solve(&r)
@@ -379,7 +379,7 @@ fn run(
             record_fit(rec, &verdict.fit);
             match &verdict.action {
                 Action::Accept => {
-                    finish_accepted(hw, rec, s, &shots, &verdict)?;
+                    finish_accepted(hw, rec, s, metric, &shots, &verdict)?;
                     if let Some(peak) = rec.diag().fitted_peak_z_steps {
                         // The offset belongs to the JPEG sweep; a Laplacian site teaches nothing about it.
                         if metric == StackMetric::JpegSize {
@@ -410,7 +410,7 @@ fn run(
                 Action::Extend(why) => {
                     if extensions >= s.max_extensions {
                         rec.warn(format!("gave up after {extensions} extensions: {why}"));
-                        finish_accepted(hw, rec, s, &shots, &verdict)?;
+                        finish_accepted(hw, rec, s, metric, &shots, &verdict)?;
                         return Ok((StackOutcome::Unverified, shots));
                     }
                     let next = shots[shots.len() - 1].z + dz;
@@ -418,7 +418,7 @@ fn run(
                         rec.warn(format!(
                             "break height z {break_z} reached while extending: {why}"
                         ));
-                        finish_accepted(hw, rec, s, &shots, &verdict)?;
+                        finish_accepted(hw, rec, s, metric, &shots, &verdict)?;
                         return Ok((StackOutcome::FailsafeTripped, shots));
                     }
                     rec.decide(hw.clock, format!("extend upward to z {next}: {why}"));
@@ -482,7 +482,7 @@ fn laplacian_search(
         move_z(hw, rec, z, "laplacian search: step")?;
         hw.clock.sleep(LAPLACIAN_SEARCH_SETTLE_S);
         let frame = hw.camera.next_preview_frame()?;
-        let value = Metric::Laplacian.score(&GreyImage::from_jpeg(&frame.jpeg)?)?;
+        let value = Metric::Laplacian.score_jpeg(&frame.jpeg, 1)?;
         samples.push(bloodscan_protocol::CurveSample {
             z_steps: z as f64,
             value,
@@ -685,6 +685,7 @@ fn finish_accepted(
     hw: &mut Hardware<'_>,
     rec: &mut Recorder,
     s: &SmartStackSettings,
+    metric: StackMetric,
     shots: &[Shot],
     verdict: &Verdict,
 ) -> Result<(), ProcedureError> {
@@ -699,10 +700,14 @@ fn finish_accepted(
         .unwrap_or(0);
     let mut focused = closest;
     if s.improvements.second_opinion {
-        let lap: Vec<f64> = shots
-            .iter()
-            .map(|s| binned_laplacian(&s.jpeg))
-            .collect::<Result<_, _>>()?;
+        // A Laplacian-judged stack already holds these scores; only a JPEG-judged one decodes.
+        let lap: Vec<f64> = match metric {
+            StackMetric::Laplacian => shots.iter().map(|s| s.score).collect(),
+            StackMetric::JpegSize => shots
+                .iter()
+                .map(|s| binned_laplacian(&s.jpeg))
+                .collect::<Result<_, _>>()?,
+        };
         if let Some(best) = argmax(&lap)
             && best != closest
         {

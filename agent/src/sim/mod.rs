@@ -97,7 +97,6 @@ struct World {
     /// A collision to report on the next stage call.
     pending_collision: Option<i64>,
     collisions: u64,
-    frames_rendered: u64,
 }
 
 impl World {
@@ -152,7 +151,6 @@ impl World {
             pixels_averaged: (SENSOR_WIDTH / w as f64).powi(2),
             capture_failure,
         };
-        self.frames_rendered += 1;
         let (o, c, s) = (
             &self.scenario.optics,
             &self.scenario.camera,
@@ -217,7 +215,6 @@ impl SimMicroscope {
             last_frame: None,
             pending_collision: None,
             collisions: 0,
-            frames_rendered: 0,
         };
         Self {
             world: Arc::new(Mutex::new(world)),
@@ -489,11 +486,6 @@ impl SimTruth {
     /// How often the objective met the slide.
     pub fn collisions(&self) -> u64 {
         World::lock(&self.world).collisions
-    }
-
-    /// Frames and stills rendered so far.
-    pub fn frames_rendered(&self) -> u64 {
-        World::lock(&self.world).frames_rendered
     }
 
     /// The motor z (steps) at which the stage's physical z equals the focal z here, assuming
