@@ -375,3 +375,67 @@ fn impossible_stacks_are_refused_before_any_motion() {
         assert_eq!(truth.physical_um()[2], 0.0);
     }
 }
+
+#[test]
+fn the_looping_autofocus_recentres_and_stays_within_its_tries() {
+    use bloodscan_agent::procedures::Recorder;
+    use bloodscan_agent::procedures::autofocus::{LoopingAutofocus, looping_autofocus};
+    let settings = LoopingAutofocus::default();
+    let sweeps = |d: &StackDiagnostics| {
+        d.moves
+            .iter()
+            .filter(|m| m.purpose == "looping autofocus: sweep")
+            .count()
+    };
+    for (start_z, needs_recentring) in [(0, false), (-3000, true)] {
+        let m = SimMicroscope::new(Scenario::default_blood());
+        let (mut stage, mut camera, clock, truth) = (m.stage(), m.camera(), m.clock(), m.truth());
+        stage.move_to(Steps3::z(start_z), 60.0).unwrap();
+        let mut hw = Hardware {
+            stage: &mut stage,
+            camera: &mut camera,
+            clock: &clock,
+        };
+        let mut rec = Recorder::new("looping", &clock);
+        let (_, found) = looping_autofocus(&mut hw, &mut rec, &settings).unwrap();
+        let d = rec.finish(&clock, StackOutcome::Unverified);
+        assert!(found, "from z {start_z}: {:?}", d.decisions);
+        assert!(sweeps(&d) <= settings.max_tries);
+        assert_eq!(
+            sweeps(&d) > 1,
+            needs_recentring,
+            "from z {start_z}: {:?}",
+            d.decisions
+        );
+        // Within the fast sweep's frame-latency bias of focus, far inside the 100 µm range.
+        assert!(
+            truth.defocus_um().abs() < 10.0,
+            "from z {start_z}: {} µm",
+            truth.defocus_um()
+        );
+    }
+    // A focus far beyond reach: bounded tries, a warning, no success claimed.
+    let m = SimMicroscope::new(Scenario::default_blood());
+    let (mut stage, mut camera, clock) = (m.stage(), m.camera(), m.clock());
+    let mut hw = Hardware {
+        stage: &mut stage,
+        camera: &mut camera,
+        clock: &clock,
+    };
+    let mut rec = Recorder::new("looping", &clock);
+    let few = LoopingAutofocus {
+        max_tries: 2,
+        ..settings
+    };
+    hw.stage.move_to(Steps3::z(-12_000), 60.0).unwrap();
+    let (_, found) = looping_autofocus(&mut hw, &mut rec, &few).unwrap();
+    let d = rec.finish(&clock, StackOutcome::Unverified);
+    // No peak anywhere in reach: whether it re-centres or not, it must not claim one.
+    assert!(!found, "{:?}", d.decisions);
+    assert!(sweeps(&d) <= few.max_tries);
+    assert!(
+        d.warnings.iter().any(|w| w.contains("no peak")),
+        "{:?}",
+        d.warnings
+    );
+}

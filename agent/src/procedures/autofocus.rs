@@ -146,7 +146,8 @@ impl Default for LoopingAutofocus {
 }
 
 /// Sweeps until the peak is not within dz/5 of either end, re-centring each time; then moves
-/// below and up to the peak. Returns the peak and whether it was found away from the ends.
+/// below and up to the peak. Returns the peak and whether a real peak (above background) was
+/// found away from the ends.
 pub fn looping_autofocus(
     hw: &mut Hardware<'_>,
     rec: &mut Recorder,
@@ -181,6 +182,18 @@ pub fn looping_autofocus(
             "looping autofocus: below the peak",
         )?;
         move_z(hw, rec, peak, "looping autofocus: up to the peak")?;
+        // OpenFlexure moves to the largest frame even when the sweep holds no peak at all (a
+        // noise maximum then passes the edge test): the motion is kept, the claim is not.
+        let absent = sw
+            .record("looping autofocus sweep", &PeakCriteria::default())
+            .1
+            .is_none_or(|a| a.verdict == bloodscan_focus::PeakVerdict::Absent);
+        if absent {
+            rec.warn(format!(
+                "looping autofocus: no peak above background in try {attempt}; moved to the largest frame"
+            ));
+            return Ok((peak, false));
+        }
         rec.decide(
             hw.clock,
             format!("looping autofocus: peak at z {peak} after {attempt} tries"),
