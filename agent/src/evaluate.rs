@@ -258,10 +258,7 @@ pub fn evaluate(
         nx: side,
         ny: side,
         overlap: 0.4,
-        fov_um: (
-            scenario.optics.fov_width_um,
-            scenario.optics.fov_width_um * 0.75,
-        ),
+        fov_um: scenario.optics.fov_um(),
         xy_step_um: scenario.stage.xy_step_um,
         centre: Steps3::default(),
     };

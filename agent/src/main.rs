@@ -253,10 +253,7 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
                 nx,
                 ny,
                 overlap,
-                fov_um: (
-                    scenario.optics.fov_width_um,
-                    scenario.optics.fov_width_um * 0.75,
-                ),
+                fov_um: scenario.optics.fov_um(),
                 xy_step_um: scenario.stage.xy_step_um,
                 centre: Steps3::default(),
             };

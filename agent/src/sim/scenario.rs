@@ -144,6 +144,11 @@ impl OpticsConfig {
         }
     }
 
+    /// Field of view at the sample (width, height), µm: the Pi camera's sensor is 4:3.
+    pub fn fov_um(&self) -> (f64, f64) {
+        (self.fov_width_um, self.fov_width_um * 0.75)
+    }
+
     /// Lateral resolution 0.61 λ / NA, µm.
     pub fn resolution_um(&self) -> f64 {
         0.61 * self.wavelength_um / self.na

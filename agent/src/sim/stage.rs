@@ -236,7 +236,7 @@ impl StageModel {
             end_t_s: end,
             ..motion
         });
-        // Per-move positional error, applied when the move completes.
+        // Per-move positional error: drawn as the move starts, it offsets the mechanism until the next.
         let noise = Normal::new(0.0, self.config.position_noise_um.max(1e-12)).ok();
         for axis in &mut self.axes {
             axis.noise_um = noise.map_or(0.0, |n| n.sample(rng));
