@@ -26,8 +26,6 @@ use crate::hardware::{
 
 /// Virtual cost of one status query (a serial round trip): polling loops always advance time.
 const QUERY_S: f64 = 0.002;
-/// Sensor width in pixels, for how many sensor pixels an output pixel averages.
-const SENSOR_WIDTH: f64 = 3280.0;
 
 /// The focal surface: where the slide is in focus at each place and time.
 #[derive(Debug, Clone)]
@@ -148,7 +146,8 @@ impl World {
             dz_um,
             width: w,
             height: h,
-            pixels_averaged: (SENSOR_WIDTH / w as f64).powi(2),
+            // Sensor pixels averaged into one output pixel (binning and ISP scaling).
+            pixels_averaged: (f64::from(Resolution::FULL.width) / w as f64).powi(2),
             capture_failure,
         };
         let (o, c, s) = (
@@ -344,8 +343,8 @@ impl Camera for SimCamera {
     fn capture_still(&mut self, resolution: Resolution) -> Result<Still, HardwareError> {
         if resolution.width < 16
             || resolution.height < 16
-            || resolution.width > 3280
-            || resolution.height > 2464
+            || resolution.width > Resolution::FULL.width
+            || resolution.height > Resolution::FULL.height
         {
             return Err(HardwareError::Invalid(format!(
                 "still resolution {resolution}"

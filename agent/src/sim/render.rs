@@ -548,7 +548,8 @@ impl Sensor {
     /// A readout glitch like the paper's: a ~590 × 1 pixel (at full resolution) black line
     /// with white specks, uncorrelated with the image.
     fn capture_failure(&mut self, rgb: &mut [u8], w: usize, h: usize) {
-        let len = ((590.0 * w as f64 / 3280.0).round() as usize).clamp(8, w);
+        let full = f64::from(crate::hardware::Resolution::FULL.width);
+        let len = ((590.0 * w as f64 / full).round() as usize).clamp(8, w);
         let y = self.rng.random_range(0..h);
         let x0 = self.rng.random_range(0..=w - len);
         for x in x0..x0 + len {
