@@ -299,14 +299,14 @@ impl<S: Stage> Stage for Failing<S> {
     }
 }
 
-#[test]
-fn a_stage_fault_mid_procedure_ends_the_site_as_failed_and_stops_the_stage() {
-    // Count the stage calls of a clean site, then fail early, midway and at the very last call.
+/// One `smart` site on a fresh microscope whose stage fails after `calls` calls; returns the
+/// record, the calls left, and the microscope (to inspect afterwards).
+fn site_with_failing_stage(calls: usize) -> (StackDiagnostics, usize, SimMicroscope) {
     let m = SimMicroscope::new(Scenario::default_blood());
     let (mut camera, clock) = (m.camera(), m.clock());
     let mut stage = Failing {
         inner: m.stage(),
-        calls_left: usize::MAX,
+        calls_left: calls,
     };
     let mut hw = Hardware {
         stage: &mut stage,
@@ -320,27 +320,17 @@ fn a_stage_fault_mid_procedure_ends_the_site_as_failed_and_stops_the_stage() {
         0,
         &mut SiteMemory::default(),
     );
+    (d, stage.calls_left, m)
+}
+
+#[test]
+fn a_stage_fault_mid_procedure_ends_the_site_as_failed_and_stops_the_stage() {
+    // Count the stage calls of a clean site, then fail early, midway and at the very last call.
+    let (d, left, _) = site_with_failing_stage(usize::MAX);
     assert_eq!(d.outcome, StackOutcome::Accepted);
-    let total = usize::MAX - stage.calls_left;
+    let total = usize::MAX - left;
     for calls in [total / 10, total / 2, total - 1] {
-        let m = SimMicroscope::new(Scenario::default_blood());
-        let (mut camera, clock) = (m.camera(), m.clock());
-        let mut stage = Failing {
-            inner: m.stage(),
-            calls_left: calls,
-        };
-        let mut hw = Hardware {
-            stage: &mut stage,
-            camera: &mut camera,
-            clock: &clock,
-        };
-        let (d, _) = smart_stack(
-            &mut hw,
-            "smart",
-            &SmartStackSettings::improved(),
-            0,
-            &mut SiteMemory::default(),
-        );
+        let (d, _, m) = site_with_failing_stage(calls);
         assert_eq!(d.outcome, StackOutcome::Failed, "after {calls} calls");
         assert!(
             d.error.as_deref().unwrap().contains("disconnected"),
