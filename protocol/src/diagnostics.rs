@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 /// One sample of a focus curve, in the stage's own units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct CurveSample {
     /// Stage z the sample is attributed to, steps (interpolated in time during a sweep).
@@ -17,6 +18,7 @@ pub struct CurveSample {
 
 /// A measured focus curve and what the peak test made of it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct CurveRecord {
     /// What it was (e.g. "initial sweep", "second curve").
@@ -41,6 +43,7 @@ pub struct CurveRecord {
 
 /// One image of a z-stack.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct StackImage {
     /// Reported stage z when captured, steps.
@@ -55,6 +58,7 @@ pub struct StackImage {
 
 /// The Chebyshev fit over the final stack.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct FitRecord {
     /// Series order.
@@ -81,6 +85,7 @@ pub struct FitRecord {
 
 /// A commanded stage move.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct MoveRecord {
     /// When it was commanded, s.
@@ -95,6 +100,7 @@ pub struct MoveRecord {
 
 /// A decision the procedure took, in words, with its time.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Decision {
     /// When, s.
@@ -105,6 +111,7 @@ pub struct Decision {
 
 /// How a site's focus procedure ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum StackOutcome {
     /// The stack passed its criteria; `focused_index` is the image to use.
@@ -119,6 +126,7 @@ pub enum StackOutcome {
 
 /// Everything one site's focus procedure measured and decided.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct StackDiagnostics {
     /// Procedure name (e.g. "smart", "smart-paper", "plain").

@@ -9,6 +9,10 @@ pub const API_VERSION: &str = "v1";
 /// The path prefix of every API route.
 pub const API_PREFIX: &str = "/api/v1";
 
+/// Most sites one scan may have (a 100 × 100 grid already exceeds the 12 mm travel at 40×).
+pub const MAX_SITES: u32 = 10_000;
+
+pub mod api;
 pub mod diagnostics;
 
 pub use diagnostics::{

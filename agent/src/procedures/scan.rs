@@ -66,8 +66,7 @@ pub struct ScanPlan {
     pub centre: Steps3,
 }
 
-/// Most sites one scan may have (a 100 × 100 grid already exceeds the 12 mm travel at 40×).
-pub const MAX_SITES: u32 = 10_000;
+pub use bloodscan_protocol::MAX_SITES;
 
 impl ScanPlan {
     /// The sites in snake order (odd rows reversed), checked against the travel before any motion.

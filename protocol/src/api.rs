@@ -1,0 +1,456 @@
+//! Request and reply bodies of API v1: enrolment, the job queue (claim, heartbeat, completion),
+//! stack uploads, coordinator sessions and jobs, and the error body every failure carries.
+//!
+//! Times on the wire are milliseconds since the Unix epoch (`*_ms`); lengths are in steps.
+
+use serde::{Deserialize, Serialize};
+
+use crate::StackDiagnostics;
+
+/// The body of every error reply: a stable machine code and a sentence for people.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ErrorBody {
+    /// Stable code, e.g. `stale_attempt`, `invalid_request`, `unauthorized`.
+    pub error: String,
+    /// What went wrong, naming the field or object.
+    pub message: String,
+}
+
+/// What a microscope can do, used to match jobs to it.
+#[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct Capabilities {
+    /// The objective fitted, e.g. `100x-oil` or `40x`.
+    pub objective: String,
+}
+
+/// First contact of an agent: trade the one-time enrolment code for a token.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct EnrolRequest {
+    /// The one-time code printed by `bloodscan-server microscope add`.
+    pub code: String,
+    /// The agent's version string.
+    pub agent_version: String,
+    /// What the microscope can do.
+    pub capabilities: Capabilities,
+}
+
+/// The agent's identity after enrolment. The token is shown once and stored hashed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct EnrolResponse {
+    /// The microscope's name.
+    pub microscope: String,
+    /// Bearer token for every later request (prefix `bsm_`).
+    pub token: String,
+}
+
+/// Which microscope may run a job.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum Target {
+    /// This microscope only, by name.
+    Microscope(String),
+    /// Any microscope with this objective.
+    Objective(String),
+}
+
+/// The scan grid.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct Grid {
+    /// Sites across.
+    pub columns: u32,
+    /// Sites down.
+    pub rows: u32,
+    /// Fraction of the field shared by neighbours, in [0, 0.95).
+    pub overlap: f64,
+}
+
+impl Grid {
+    /// Sites in the grid (saturating; validation bounds it).
+    pub fn sites(&self) -> u32 {
+        self.columns.saturating_mul(self.rows)
+    }
+}
+
+/// The z-stack at each site.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct StackSpec {
+    /// Images per stack: odd, 3–31.
+    pub images: u32,
+    /// Spacing, steps (10 = the paper's 0.5 µm).
+    pub dz_steps: u32,
+}
+
+/// Everything a scan needs, as a coordinator submits it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct JobSpec {
+    /// The clinic's sample identifier (1–64 printable characters).
+    pub sample_id: String,
+    /// Where it may run.
+    pub target: Target,
+    /// The grid.
+    pub grid: Grid,
+    /// The stack at each site.
+    pub stack: StackSpec,
+    /// Focus method: `smart`, `smart-paper` or `plain`.
+    pub method: String,
+    /// Images kept per site: `all`, `focused` or `focused:K`.
+    pub save_policy: String,
+    /// Higher runs first; -100..=100.
+    #[serde(default)]
+    pub priority: i32,
+}
+
+/// A coordinator's submission; the key makes a double click one job.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct SubmitJob {
+    /// The scan.
+    pub spec: JobSpec,
+    /// Resubmitting with the same key returns the first job (1–128 characters).
+    pub idempotency_key: Option<String>,
+}
+
+/// The life of a job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    /// Waiting for a microscope.
+    Queued,
+    /// Leased to a microscope.
+    Running,
+    /// Every site done.
+    Succeeded,
+    /// Given up: the agent failed it, or leases expired past the retry limit.
+    Failed,
+    /// Stopped by a coordinator.
+    Cancelled,
+    /// Ran past the hard cap on running time.
+    TimedOut,
+}
+
+impl JobState {
+    /// Every state, in life order.
+    pub const ALL: [JobState; 6] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Succeeded,
+        JobState::Failed,
+        JobState::Cancelled,
+        JobState::TimedOut,
+    ];
+
+    /// The name used on the wire and in the database.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Cancelled => "cancelled",
+            JobState::TimedOut => "timed_out",
+        }
+    }
+
+    /// Parses the wire name.
+    pub fn parse(s: &str) -> Option<JobState> {
+        JobState::ALL.into_iter().find(|state| state.as_str() == s)
+    }
+
+    /// True once nothing more will happen to the job.
+    pub fn is_final(self) -> bool {
+        !matches!(self, JobState::Queued | JobState::Running)
+    }
+}
+
+/// A job as the server reports it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct JobView {
+    /// Job id (UUID).
+    pub id: String,
+    /// Current state.
+    pub state: JobState,
+    /// What was submitted.
+    pub spec: JobSpec,
+    /// Attempts started so far (the current one, while running).
+    pub attempt: u32,
+    /// The microscope holding or last holding the lease.
+    pub microscope: Option<String>,
+    /// Sites with a stored stack.
+    pub sites_done: u32,
+    /// Sites in the grid.
+    pub sites_total: u32,
+    /// Why it failed, was cancelled or timed out.
+    pub reason: Option<String>,
+    /// Submitted, ms since the epoch.
+    pub created_ms: i64,
+    /// First claimed.
+    pub started_ms: Option<i64>,
+    /// Reached a final state.
+    pub finished_ms: Option<i64>,
+}
+
+/// An agent asking for work, waiting up to `wait_s` for one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct ClaimRequest {
+    /// Long-poll for at most this long, s (0–30).
+    #[serde(default)]
+    pub wait_s: u32,
+}
+
+/// A job leased to the claiming microscope.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Lease {
+    /// Job id.
+    pub job_id: String,
+    /// The fencing number: send it with every heartbeat, upload and completion.
+    pub attempt: u32,
+    /// What to scan.
+    pub spec: JobSpec,
+    /// Site indices (snake order) already stored by earlier attempts: skip them.
+    pub completed_sites: Vec<u32>,
+    /// Lease length: heartbeat well within it, s.
+    pub lease_s: u32,
+    /// When the lease ends unless renewed.
+    pub lease_expires_ms: i64,
+}
+
+/// Where a running scan is.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct Progress {
+    /// Sites finished by the agent (stored or spooled).
+    pub sites_done: u32,
+    /// Free text for people, e.g. "site 14: second curve".
+    #[serde(default)]
+    pub message: String,
+}
+
+/// A lease renewal.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct Heartbeat {
+    /// The attempt that holds the lease.
+    pub attempt: u32,
+    /// Progress.
+    pub progress: Progress,
+}
+
+/// The server's answer to a heartbeat: the renewed lease, and whether to stop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct HeartbeatReply {
+    /// New lease end.
+    pub lease_expires_ms: i64,
+    /// A coordinator cancelled the job: stop scanning and complete nothing.
+    pub cancel: bool,
+}
+
+/// One uploaded image of a stack, already sent as a blob.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct ImageRef {
+    /// Lower-case hex SHA-256 of the JPEG bytes.
+    pub sha256: String,
+    /// Index in the stack's diagnostics record (`stack[i]`).
+    pub stack_index: u32,
+    /// Stage z when taken, steps.
+    pub z_steps: i64,
+}
+
+/// A finished site: its diagnostics and the images kept.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct StackUpload {
+    /// The attempt that holds the lease.
+    pub attempt: u32,
+    /// Site index in snake order.
+    pub site_index: u32,
+    /// Stage position of the site, steps.
+    pub x_steps: i64,
+    /// Stage position of the site, steps.
+    pub y_steps: i64,
+    /// The focus procedure's record.
+    pub diagnostics: StackDiagnostics,
+    /// The images kept (may be empty when the site failed).
+    pub images: Vec<ImageRef>,
+}
+
+/// The server's receipt for a stack.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct StackReceipt {
+    /// Stored stack id.
+    pub stack_id: i64,
+    /// True when this site was already stored (a retry): nothing was written.
+    pub duplicate: bool,
+}
+
+/// The receipt for a blob.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct BlobReceipt {
+    /// The verified SHA-256.
+    pub sha256: String,
+    /// Stored size.
+    pub size_bytes: u64,
+    /// True when the blob was already stored.
+    pub duplicate: bool,
+}
+
+/// How an attempt ended, in the agent's words.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum AttemptOutcome {
+    /// Every site is uploaded.
+    Succeeded,
+    /// The agent gives the job up (hardware fault, no space…); `reason` says why.
+    Failed,
+}
+
+/// The end of an attempt.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct Complete {
+    /// The attempt that holds the lease.
+    pub attempt: u32,
+    /// How it ended.
+    pub outcome: AttemptOutcome,
+    /// Why, when it failed.
+    #[serde(default)]
+    pub reason: Option<String>,
+}
+
+/// A coordinator or reviewer logging in to the API.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct Login {
+    /// User name.
+    pub username: String,
+    /// Password.
+    pub password: String,
+}
+
+/// A session token for the API (prefix `bsu_`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Session {
+    /// Bearer token.
+    pub token: String,
+    /// The user's role: `coordinator`, `reviewer` or `admin`.
+    pub role: String,
+    /// When it stops working.
+    pub expires_ms: i64,
+}
+
+/// A cancellation, with a reason for the event log.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct Cancel {
+    /// Why.
+    #[serde(default)]
+    pub reason: Option<String>,
+}
+
+/// One entry of a job's event log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct JobEvent {
+    /// When.
+    pub at_ms: i64,
+    /// What kind, e.g. `claimed`, `lease_expired`, `cancelled`.
+    pub kind: String,
+    /// The attempt it concerns, if any.
+    pub attempt: Option<u32>,
+    /// Details for people.
+    pub detail: String,
+}
+
+/// A stored stack, as listed for review.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct StackSummary {
+    /// Stack id.
+    pub id: i64,
+    /// Site index in snake order.
+    pub site_index: u32,
+    /// Attempt that stored it.
+    pub attempt: u32,
+    /// Site position, steps.
+    pub x_steps: i64,
+    /// Site position, steps.
+    pub y_steps: i64,
+    /// How the focus procedure ended.
+    pub outcome: String,
+    /// Index of the largest JPEG in the final stack.
+    pub sharpest_index: Option<u32>,
+    /// Fitted peak z, steps.
+    pub fitted_peak_z_steps: Option<f64>,
+    /// Warnings raised.
+    pub warnings: Vec<String>,
+    /// Modelled procedure time, s.
+    pub modelled_s: f64,
+    /// SHA-256 of the stored images, in stack order.
+    pub images: Vec<String>,
+}
+
+/// A microscope as listed for coordinators.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct MicroscopeView {
+    /// Name.
+    pub name: String,
+    /// `pending` (not yet enrolled), `active` or `revoked`.
+    pub status: String,
+    /// What it can do (once enrolled).
+    pub capabilities: Option<Capabilities>,
+    /// Agent version it last reported.
+    pub agent_version: Option<String>,
+    /// Last request, ms since the epoch.
+    pub last_seen_ms: Option<i64>,
+}
+
+/// An admin registering a microscope.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct NewMicroscope {
+    /// Its name: 1–64 of `A-Z a-z 0-9 . _ -`.
+    pub name: String,
+}
+
+/// A registered microscope's one-time enrolment code, shown once.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Enrolment {
+    /// The microscope's name.
+    pub name: String,
+    /// Type this into the agent's config; it works once.
+    pub enrolment_code: String,
+}

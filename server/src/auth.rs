@@ -1,0 +1,259 @@
+//! Credentials: agent tokens and user sessions (random bearer tokens stored as SHA-256),
+//! one-time enrolment codes, Argon2id passwords, and the extractors that authenticate a request.
+
+use argon2::{Argon2, PasswordHasher, PasswordVerifier};
+use axum::extract::FromRequestParts;
+use axum::http::header::AUTHORIZATION;
+use axum::http::request::Parts;
+use sha2::{Digest, Sha256};
+
+use crate::AppState;
+use crate::error::ApiError;
+
+/// Prefix of a microscope's token.
+pub const AGENT_TOKEN_PREFIX: &str = "bsm_";
+/// Prefix of a user session token.
+pub const USER_TOKEN_PREFIX: &str = "bsu_";
+/// How long a user session lasts, ms.
+pub const SESSION_MS: i64 = 12 * 3600 * 1000;
+/// Last-seen is written at most this often per microscope, ms (a write per poll would not scale).
+const LAST_SEEN_EVERY_MS: i64 = 10_000;
+
+/// A real Argon2id hash to verify against when the user is unknown, so a login's timing does
+/// not reveal which user names exist.
+pub static DUMMY_PHC: std::sync::LazyLock<String> =
+    std::sync::LazyLock::new(|| hash_password("no such user").unwrap_or_default());
+
+/// Lower-case hex SHA-256.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+/// A new 256-bit bearer token with a recognisable prefix.
+pub fn new_token(prefix: &str) -> String {
+    let mut bytes = [0u8; 32];
+    rand::fill(&mut bytes);
+    format!("{prefix}{}", hex::encode(bytes))
+}
+
+/// A one-time enrolment code a technician can type: 20 characters of Crockford base32 (100 bits)
+/// in groups of five.
+pub fn new_enrolment_code() -> String {
+    const ALPHABET: &[u8; 32] = b"0123456789ABCDEFGHJKMNPQRSTVWXYZ";
+    let mut bytes = [0u8; 20];
+    rand::fill(&mut bytes);
+    let chars: Vec<char> = bytes
+        .iter()
+        .map(|b| char::from(ALPHABET[usize::from(b & 31)]))
+        .collect();
+    chars
+        .chunks(5)
+        .map(|group| group.iter().collect::<String>())
+        .collect::<Vec<_>>()
+        .join("-")
+}
+
+/// The stored form of an enrolment code: case and dashes do not matter when typed.
+pub fn enrolment_code_sha256(code: &str) -> String {
+    let normal: String = code
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric())
+        .map(|c| c.to_ascii_uppercase())
+        .collect();
+    sha256_hex(normal.as_bytes())
+}
+
+/// Argon2id with OWASP's minimum parameters (19 MiB, t = 2, p = 1), as a PHC string.
+pub fn hash_password(password: &str) -> Result<String, ApiError> {
+    Argon2::default()
+        .hash_password(password.as_bytes())
+        .map(|hash| hash.to_string())
+        .map_err(|e| ApiError::Internal(format!("hashing a password: {e}")))
+}
+
+/// True when `password` matches the stored PHC string.
+pub fn verify_password(password: &str, phc: &str) -> bool {
+    Argon2::default()
+        .verify_password(password.as_bytes(), phc)
+        .is_ok()
+}
+
+/// A user's role; each includes the rights of those before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Role {
+    /// Reads jobs, stacks and images.
+    Reviewer,
+    /// Also submits and cancels scans.
+    Coordinator,
+    /// Also manages microscopes and users.
+    Admin,
+}
+
+impl Role {
+    /// Parses the stored name.
+    pub fn parse(s: &str) -> Option<Role> {
+        match s {
+            "reviewer" => Some(Role::Reviewer),
+            "coordinator" => Some(Role::Coordinator),
+            "admin" => Some(Role::Admin),
+            _ => None,
+        }
+    }
+
+    /// The stored name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Role::Reviewer => "reviewer",
+            Role::Coordinator => "coordinator",
+            Role::Admin => "admin",
+        }
+    }
+}
+
+/// An authenticated person.
+#[derive(Debug, Clone)]
+pub struct User {
+    /// Row id.
+    pub id: i64,
+    /// Login name.
+    pub username: String,
+    /// What they may do.
+    pub role: Role,
+}
+
+impl User {
+    /// Refuses (403) unless the user has at least `role`.
+    pub fn require(&self, role: Role) -> Result<(), ApiError> {
+        if self.role >= role {
+            Ok(())
+        } else {
+            Err(ApiError::Forbidden(format!(
+                "{} is a {}; this needs a {}",
+                self.username,
+                self.role.as_str(),
+                role.as_str()
+            )))
+        }
+    }
+}
+
+/// An authenticated, enrolled, unrevoked microscope.
+#[derive(Debug, Clone)]
+pub struct Agent {
+    /// Row id.
+    pub id: i64,
+    /// Its name.
+    pub name: String,
+    /// Its objective, for targeting.
+    pub objective: String,
+}
+
+#[derive(sqlx::FromRow)]
+struct AgentRow {
+    id: i64,
+    name: String,
+    status: String,
+    objective: Option<String>,
+    last_seen_ms: Option<i64>,
+}
+
+/// The bearer token of a request, if it has one.
+fn bearer(parts: &Parts) -> Result<&str, ApiError> {
+    let header = parts
+        .headers
+        .get(AUTHORIZATION)
+        .ok_or_else(|| ApiError::Unauthorized("no Authorization header".into()))?;
+    header
+        .to_str()
+        .ok()
+        .and_then(|v| v.strip_prefix("Bearer "))
+        .map(str::trim)
+        .ok_or_else(|| ApiError::Unauthorized("Authorization must be `Bearer TOKEN`".into()))
+}
+
+impl FromRequestParts<AppState> for Agent {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        let token = bearer(parts)?;
+        if !token.starts_with(AGENT_TOKEN_PREFIX) {
+            return Err(ApiError::Unauthorized(
+                "this route needs a microscope token".into(),
+            ));
+        }
+        // Looked up by hash: the token itself is never stored, and equality of two hashes
+        // leaks nothing useful about the token.
+        let row: Option<AgentRow> = sqlx::query_as(
+            "SELECT id, name, status, objective, last_seen_ms FROM microscopes
+             WHERE token_sha256 = ?",
+        )
+        .bind(sha256_hex(token.as_bytes()))
+        .fetch_optional(state.db.reader())
+        .await?;
+        let Some(AgentRow {
+            id,
+            name,
+            status,
+            objective,
+            last_seen_ms,
+        }) = row
+        else {
+            return Err(ApiError::Unauthorized("unknown microscope token".into()));
+        };
+        if status != "active" {
+            return Err(ApiError::Forbidden(format!(
+                "microscope {name} is {status}"
+            )));
+        }
+        let now_ms = state.clock.now_ms();
+        if last_seen_ms.is_none_or(|seen| now_ms - seen >= LAST_SEEN_EVERY_MS) {
+            let mut tx = state.db.write().await?;
+            sqlx::query("UPDATE microscopes SET last_seen_ms = ? WHERE id = ?")
+                .bind(now_ms)
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+            tx.commit().await?;
+        }
+        Ok(Agent {
+            id,
+            name,
+            objective: objective.unwrap_or_default(),
+        })
+    }
+}
+
+impl FromRequestParts<AppState> for User {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        let token = bearer(parts)?;
+        if !token.starts_with(USER_TOKEN_PREFIX) {
+            return Err(ApiError::Unauthorized(
+                "this route needs a user session".into(),
+            ));
+        }
+        user_for_token(state, token).await
+    }
+}
+
+/// The user a session token belongs to, if the session is live.
+pub async fn user_for_token(state: &AppState, token: &str) -> Result<User, ApiError> {
+    let row: Option<(i64, String, String, i64)> = sqlx::query_as(
+        "SELECT u.id, u.username, u.role, s.expires_ms FROM user_sessions s
+         JOIN users u ON u.id = s.user_id WHERE s.token_sha256 = ?",
+    )
+    .bind(sha256_hex(token.as_bytes()))
+    .fetch_optional(state.db.reader())
+    .await?;
+    let Some((id, username, role, expires_ms)) = row else {
+        return Err(ApiError::Unauthorized("unknown session".into()));
+    };
+    if expires_ms <= state.clock.now_ms() {
+        return Err(ApiError::Unauthorized(
+            "session expired; log in again".into(),
+        ));
+    }
+    let role = Role::parse(&role).ok_or_else(|| ApiError::Internal(format!("role {role}")))?;
+    Ok(User { id, username, role })
+}

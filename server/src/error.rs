@@ -1,0 +1,109 @@
+//! The one error type of the API: every failure becomes a status and a JSON
+//! `{"error": CODE, "message": TEXT}` body.
+
+use axum::Json;
+use axum::extract::rejection::JsonRejection;
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use bloodscan_protocol::api::ErrorBody;
+
+/// A failed request, with the status it deserves.
+#[derive(Debug, thiserror::Error)]
+pub enum ApiError {
+    /// 400: the body or a parameter cannot be read.
+    #[error("{0}")]
+    BadRequest(String),
+    /// 401: no credentials, or wrong ones.
+    #[error("{0}")]
+    Unauthorized(String),
+    /// 403: authenticated, but not allowed.
+    #[error("{0}")]
+    Forbidden(String),
+    /// 404: no such object (or not visible to the caller).
+    #[error("{0}")]
+    NotFound(String),
+    /// 409: the request conflicts with the state, e.g. a stale attempt.
+    #[error("{message}")]
+    Conflict {
+        /// Stable code, e.g. `stale_attempt`.
+        code: &'static str,
+        /// What conflicts.
+        message: String,
+    },
+    /// 413: a body over its limit.
+    #[error("{0}")]
+    TooLarge(String),
+    /// 422: well-formed but invalid, naming the field.
+    #[error("{0}")]
+    Invalid(String),
+    /// 503: the server is shutting down or overloaded.
+    #[error("{0}")]
+    Unavailable(String),
+    /// 500: our fault; details go to the log, not the client.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ApiError {
+    /// The status and stable code.
+    fn status_code(&self) -> (StatusCode, &'static str) {
+        match self {
+            ApiError::BadRequest(_) => (StatusCode::BAD_REQUEST, "bad_request"),
+            ApiError::Unauthorized(_) => (StatusCode::UNAUTHORIZED, "unauthorized"),
+            ApiError::Forbidden(_) => (StatusCode::FORBIDDEN, "forbidden"),
+            ApiError::NotFound(_) => (StatusCode::NOT_FOUND, "not_found"),
+            ApiError::Conflict { code, .. } => (StatusCode::CONFLICT, code),
+            ApiError::TooLarge(_) => (StatusCode::PAYLOAD_TOO_LARGE, "too_large"),
+            ApiError::Invalid(_) => (StatusCode::UNPROCESSABLE_ENTITY, "invalid"),
+            ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable"),
+            ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
+        }
+    }
+
+    /// A 409 for an attempt that no longer holds the lease.
+    pub fn stale(message: String) -> ApiError {
+        ApiError::Conflict {
+            code: "stale_attempt",
+            message,
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let (status, code) = self.status_code();
+        let message = match &self {
+            ApiError::Internal(detail) => {
+                tracing::error!(%detail, "internal error");
+                "internal error; the server log has details".to_owned()
+            }
+            other => other.to_string(),
+        };
+        let body = ErrorBody {
+            error: code.to_owned(),
+            message,
+        };
+        (status, Json(body)).into_response()
+    }
+}
+
+impl From<sqlx::Error> for ApiError {
+    fn from(e: sqlx::Error) -> Self {
+        ApiError::Internal(e.to_string())
+    }
+}
+
+impl From<JsonRejection> for ApiError {
+    fn from(rejection: JsonRejection) -> Self {
+        match rejection {
+            // Valid JSON of the wrong shape: name the field (serde's message does).
+            JsonRejection::JsonDataError(e) => ApiError::Invalid(e.body_text()),
+            JsonRejection::JsonSyntaxError(e) => ApiError::BadRequest(e.body_text()),
+            JsonRejection::MissingJsonContentType(e) => ApiError::BadRequest(e.body_text()),
+            JsonRejection::BytesRejection(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {
+                ApiError::TooLarge(e.body_text())
+            }
+            other => ApiError::BadRequest(other.body_text()),
+        }
+    }
+}

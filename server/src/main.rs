@@ -1,0 +1,247 @@
+//! `bloodscan-server`: serve the API, or administer users and microscopes in the data directory.
+
+use std::io::BufRead;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use bloodscan_server::auth::Role;
+use bloodscan_server::clock::SystemClock;
+use bloodscan_server::db::Db;
+use bloodscan_server::{ServerConfig, admin};
+use clap::{Parser, Subcommand};
+use serde::Deserialize;
+
+/// The bloodscan server: job queue, agent API and image storage.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Cli {
+    /// Directory holding the SQLite database (bloodscan.sqlite3) and the images (blobs/).
+    #[arg(long, global = true, env = "BLOODSCAN_DATA_DIR")]
+    data_dir: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Serve the API until SIGINT or SIGTERM.
+    Serve(ServeArgs),
+    /// Manage people.
+    #[command(subcommand)]
+    User(UserCommand),
+    /// Manage microscopes.
+    #[command(subcommand)]
+    Microscope(MicroscopeCommand),
+}
+
+#[derive(Debug, clap::Args)]
+struct ServeArgs {
+    /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb.
+    /// Flags and environment variables override it.
+    #[arg(long, env = "BLOODSCAN_CONFIG")]
+    config: Option<PathBuf>,
+    /// Address to listen on [default: 127.0.0.1:8080].
+    #[arg(long, env = "BLOODSCAN_LISTEN")]
+    listen: Option<SocketAddr>,
+    /// A lease lasts this long without a heartbeat, s [default: 60].
+    #[arg(long, env = "BLOODSCAN_LEASE_S")]
+    lease_s: Option<u32>,
+    /// Attempts before a job is failed [default: 5].
+    #[arg(long, env = "BLOODSCAN_MAX_ATTEMPTS")]
+    max_attempts: Option<u32>,
+    /// Hard cap on a job's running time, minutes [default: 240].
+    #[arg(long, env = "BLOODSCAN_MAX_RUN_MIN")]
+    max_run_min: Option<u32>,
+    /// Largest image accepted, MiB [default: 32].
+    #[arg(long, env = "BLOODSCAN_BLOB_LIMIT_MB")]
+    blob_limit_mb: Option<u32>,
+}
+
+/// The config file: the same settings as the flags.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ConfigFile {
+    data_dir: Option<PathBuf>,
+    listen: Option<SocketAddr>,
+    lease_s: Option<u32>,
+    max_attempts: Option<u32>,
+    max_run_min: Option<u32>,
+    blob_limit_mb: Option<u32>,
+}
+
+#[derive(Debug, Subcommand)]
+enum UserCommand {
+    /// Add a user; the password is read from the first line of standard input.
+    Add {
+        /// Login name.
+        name: String,
+        /// coordinator (submits and cancels scans), reviewer (reads), or admin (everything).
+        #[arg(long)]
+        role: String,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum MicroscopeCommand {
+    /// Register a microscope and print its one-time enrolment code.
+    Add {
+        /// Its name: 1–64 of A-Z a-z 0-9 . _ -
+        name: String,
+    },
+    /// List microscopes with status, objective and last contact.
+    List,
+    /// Revoke a microscope's token; any job it holds goes back in the queue.
+    Revoke {
+        /// Its name.
+        name: String,
+    },
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let cli = Cli::parse();
+    let runtime = match tokio::runtime::Runtime::new() {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("bloodscan-server: starting the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(run(cli)) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("bloodscan-server: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn data_dir(cli: Option<PathBuf>, file: Option<PathBuf>) -> PathBuf {
+    cli.or(file).unwrap_or_else(|| PathBuf::from("./data"))
+}
+
+async fn open_db(dir: &Path) -> anyhow::Result<Db> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    Db::open(dir)
+        .await
+        .with_context(|| format!("opening the database in {}", dir.display()))
+}
+
+async fn run(cli: Cli) -> anyhow::Result<()> {
+    let clock = SystemClock;
+    match cli.command {
+        Command::Serve(args) => serve(cli.data_dir, args).await,
+        Command::User(UserCommand::Add { name, role }) => {
+            let Some(role) = Role::parse(&role) else {
+                bail!("--role `{role}`: use coordinator, reviewer or admin");
+            };
+            let mut password = String::new();
+            std::io::stdin()
+                .lock()
+                .read_line(&mut password)
+                .context("reading the password from standard input")?;
+            let password = password.trim_end_matches(['\r', '\n']);
+            let db = open_db(&data_dir(cli.data_dir, None)).await?;
+            admin::add_user(&db, &clock, &name, role, password).await?;
+            println!("added {} {name}", role.as_str());
+            Ok(())
+        }
+        Command::Microscope(MicroscopeCommand::Add { name }) => {
+            let db = open_db(&data_dir(cli.data_dir, None)).await?;
+            let enrolment = admin::add_microscope(&db, &clock, &name).await?;
+            println!("{}", enrolment.enrolment_code);
+            eprintln!("enrolment code for {name}: it works once; put it in the agent's config");
+            Ok(())
+        }
+        Command::Microscope(MicroscopeCommand::List) => {
+            let db = open_db(&data_dir(cli.data_dir, None)).await?;
+            println!("name\tstatus\tobjective\tagent_version\tlast_seen_ms");
+            for m in admin::microscopes(&db).await? {
+                println!(
+                    "{}\t{}\t{}\t{}\t{}",
+                    m.name,
+                    m.status,
+                    m.capabilities.map(|c| c.objective).unwrap_or_default(),
+                    m.agent_version.unwrap_or_default(),
+                    m.last_seen_ms.map(|t| t.to_string()).unwrap_or_default()
+                );
+            }
+            Ok(())
+        }
+        Command::Microscope(MicroscopeCommand::Revoke { name }) => {
+            let db = open_db(&data_dir(cli.data_dir, None)).await?;
+            admin::revoke_microscope(&db, &clock, &name).await?;
+            println!("revoked {name}");
+            Ok(())
+        }
+    }
+}
+
+async fn serve(cli_data_dir: Option<PathBuf>, args: ServeArgs) -> anyhow::Result<()> {
+    let file: ConfigFile = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?
+        }
+        None => ConfigFile::default(),
+    };
+    let mut config = ServerConfig::new(data_dir(cli_data_dir, file.data_dir));
+    if let Some(listen) = args.listen.or(file.listen) {
+        config.listen = listen;
+    }
+    if let Some(s) = args.lease_s.or(file.lease_s) {
+        if s < 5 {
+            bail!("lease_s {s}: use at least 5 s");
+        }
+        config.queue.lease_ms = i64::from(s) * 1000;
+    }
+    if let Some(n) = args.max_attempts.or(file.max_attempts) {
+        if n == 0 {
+            bail!("max_attempts must be at least 1");
+        }
+        config.queue.max_attempts = n;
+    }
+    if let Some(min) = args.max_run_min.or(file.max_run_min) {
+        config.queue.max_run_ms = i64::from(min) * 60_000;
+    }
+    if let Some(mb) = args.blob_limit_mb.or(file.blob_limit_mb) {
+        config.blob_limit_bytes = u64::from(mb) * 1024 * 1024;
+    }
+    let server = bloodscan_server::start_with_clock(config, Arc::new(SystemClock)).await?;
+    println!("listening on http://{}", server.addr);
+    shutdown_signal().await;
+    tracing::info!("shutting down");
+    server.stop().await.context("serving")?;
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {}
+        () = term => {}
+    }
+}

@@ -1,0 +1,790 @@
+//! The job queue: submission, claim by long-poll, leases renewed by heartbeat with fencing
+//! attempt numbers, completion, cancellation, and the reaper that re-queues expired leases and
+//! times out jobs past their cap. Every state change is one `BEGIN IMMEDIATE` transaction that
+//! also writes its event.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use bloodscan_protocol::api::{
+    AttemptOutcome, Complete, Heartbeat, HeartbeatReply, JobEvent, JobSpec, JobState, JobView,
+    Lease, SubmitJob, Target,
+};
+use sqlx::{Sqlite, Transaction};
+use tokio::sync::Notify;
+
+use crate::auth::{Agent, User};
+use crate::clock::Clock;
+use crate::db::Db;
+use crate::error::ApiError;
+use crate::validate;
+
+/// Lease and retry policy.
+#[derive(Debug, Clone, Copy)]
+pub struct QueueConfig {
+    /// A lease lasts this long unless renewed, ms.
+    pub lease_ms: i64,
+    /// Attempts before a job whose leases keep expiring (or that agents fail) is failed.
+    pub max_attempts: u32,
+    /// Hard cap from first claim to completion, ms.
+    pub max_run_ms: i64,
+}
+
+impl Default for QueueConfig {
+    fn default() -> Self {
+        Self {
+            lease_ms: 60_000,
+            max_attempts: 5,
+            // Scans take 1–2 hours; four is a hung job.
+            max_run_ms: 4 * 3600 * 1000,
+        }
+    }
+}
+
+/// The queue over the database.
+#[derive(Debug, Clone)]
+pub struct Queue {
+    db: Db,
+    clock: Arc<dyn Clock>,
+    config: QueueConfig,
+    /// Woken whenever a job becomes claimable.
+    claimable: Arc<Notify>,
+}
+
+/// What the reaper did.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Reaped {
+    /// Jobs put back in the queue after a lease expired.
+    pub requeued: u32,
+    /// Jobs failed at the retry limit.
+    pub failed: u32,
+    /// Jobs past the hard cap.
+    pub timed_out: u32,
+}
+
+#[derive(Debug, sqlx::FromRow)]
+struct JobRow {
+    id: String,
+    state: String,
+    spec_json: String,
+    attempt: i64,
+    microscope: Option<String>,
+    sites_done: i64,
+    sites_total: i64,
+    reason: Option<String>,
+    created_ms: i64,
+    started_ms: Option<i64>,
+    finished_ms: Option<i64>,
+}
+
+/// The job view's query, completed by a static tail (sqlx accepts only static SQL).
+macro_rules! job_select {
+    ($tail:literal) => {
+        concat!(
+            "SELECT j.id, j.state, j.spec_json, j.attempt, m.name AS microscope,
+                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id) AS sites_done,
+                    j.sites_total, j.reason, j.created_ms, j.started_ms, j.finished_ms
+               FROM jobs j LEFT JOIN microscopes m ON m.id = j.microscope_id ",
+            $tail
+        )
+    };
+}
+
+impl JobRow {
+    fn view(self) -> Result<JobView, ApiError> {
+        let state = JobState::parse(&self.state)
+            .ok_or_else(|| ApiError::Internal(format!("job state `{}`", self.state)))?;
+        let spec: JobSpec = serde_json::from_str(&self.spec_json)
+            .map_err(|e| ApiError::Internal(format!("stored spec of {}: {e}", self.id)))?;
+        Ok(JobView {
+            id: self.id,
+            state,
+            spec,
+            attempt: u32::try_from(self.attempt).unwrap_or(0),
+            microscope: self.microscope,
+            sites_done: u32::try_from(self.sites_done).unwrap_or(0),
+            sites_total: u32::try_from(self.sites_total).unwrap_or(0),
+            reason: self.reason,
+            created_ms: self.created_ms,
+            started_ms: self.started_ms,
+            finished_ms: self.finished_ms,
+        })
+    }
+}
+
+/// Appends to a job's event log inside the caller's transaction.
+pub(crate) async fn event(
+    tx: &mut Transaction<'static, Sqlite>,
+    job_id: &str,
+    at_ms: i64,
+    kind: &str,
+    attempt: Option<u32>,
+    detail: &str,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "INSERT INTO job_events (job_id, at_ms, kind, attempt, detail) VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(job_id)
+    .bind(at_ms)
+    .bind(kind)
+    .bind(attempt)
+    .bind(detail)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+/// The job state an attempt's request finds, once fencing has let it through.
+#[derive(Debug, Clone, Copy)]
+pub struct Fenced {
+    /// The job's state (running, or cancelled/timed out for the attempt that held it).
+    pub state: JobState,
+    /// Sites in the grid.
+    pub sites_total: u32,
+}
+
+/// Checks that `attempt` of `job_id` is `agent`'s and still current: 404 for no such job, 403
+/// for another microscope's attempt, 409 for a superseded attempt or a job no longer running.
+/// A cancelled or timed-out job passes with its state so the heartbeat can say "stop".
+pub async fn fence(
+    tx: &mut Transaction<'static, Sqlite>,
+    job_id: &str,
+    agent: &Agent,
+    attempt: u32,
+) -> Result<Fenced, ApiError> {
+    let job: Option<(String, i64, i64)> =
+        sqlx::query_as("SELECT state, attempt, sites_total FROM jobs WHERE id = ?")
+            .bind(job_id)
+            .fetch_optional(&mut **tx)
+            .await?;
+    let Some((state, current, sites_total)) = job else {
+        return Err(ApiError::NotFound(format!("no job {job_id}")));
+    };
+    let holder: Option<(i64, Option<String>)> = sqlx::query_as(
+        "SELECT microscope_id, outcome FROM attempts WHERE job_id = ? AND attempt = ?",
+    )
+    .bind(job_id)
+    .bind(attempt)
+    .fetch_optional(&mut **tx)
+    .await?;
+    let Some((holder, ended)) = holder else {
+        return Err(ApiError::stale(format!(
+            "job {job_id} never granted attempt {attempt}"
+        )));
+    };
+    if holder != agent.id {
+        return Err(ApiError::Forbidden(format!(
+            "attempt {attempt} of job {job_id} belongs to another microscope"
+        )));
+    }
+    if i64::from(attempt) != current {
+        return Err(ApiError::stale(format!(
+            "attempt {attempt} of job {job_id} was superseded by attempt {current}"
+        )));
+    }
+    let state = JobState::parse(&state)
+        .ok_or_else(|| ApiError::Internal(format!("job state `{state}`")))?;
+    let live = state == JobState::Running
+        || (matches!(state, JobState::Cancelled | JobState::TimedOut)
+            && ended.as_deref() == Some(state.as_str()));
+    if !live {
+        return Err(ApiError::stale(format!(
+            "job {job_id} is {}; attempt {attempt} no longer holds it",
+            state.as_str()
+        )));
+    }
+    Ok(Fenced {
+        state,
+        sites_total: u32::try_from(sites_total).unwrap_or(0),
+    })
+}
+
+/// Ends the current attempt's row.
+async fn end_attempt(
+    tx: &mut Transaction<'static, Sqlite>,
+    job_id: &str,
+    attempt: i64,
+    now_ms: i64,
+    outcome: &str,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "UPDATE attempts SET ended_ms = ?, outcome = ?
+          WHERE job_id = ? AND attempt = ? AND ended_ms IS NULL",
+    )
+    .bind(now_ms)
+    .bind(outcome)
+    .bind(job_id)
+    .bind(attempt)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+impl Queue {
+    /// A queue over `db` keeping time by `clock`.
+    pub fn new(db: Db, clock: Arc<dyn Clock>, config: QueueConfig) -> Self {
+        Self {
+            db,
+            clock,
+            config,
+            claimable: Arc::new(Notify::new()),
+        }
+    }
+
+    /// Wakes long-polling claimers: a job may have become claimable.
+    pub fn wake(&self) {
+        self.claimable.notify_waiters();
+    }
+
+    /// The policy in force.
+    pub fn config(&self) -> QueueConfig {
+        self.config
+    }
+
+    /// Queues a scan; a repeated idempotency key returns the first job (`false`: not new).
+    pub async fn submit(
+        &self,
+        user: &User,
+        submit: SubmitJob,
+    ) -> Result<(JobView, bool), ApiError> {
+        validate::submission(&submit)?;
+        let spec = submit.spec;
+        let spec_json =
+            serde_json::to_string(&spec).map_err(|e| ApiError::Internal(e.to_string()))?;
+        let now_ms = self.clock.now_ms();
+        let mut tx = self.db.write().await?;
+        if let Some(key) = &submit.idempotency_key {
+            let existing: Option<(String, String)> =
+                sqlx::query_as("SELECT id, spec_json FROM jobs WHERE idempotency_key = ?")
+                    .bind(key)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+            if let Some((id, stored)) = existing {
+                tx.rollback().await?;
+                if stored != spec_json {
+                    return Err(ApiError::Conflict {
+                        code: "idempotency_key_reused",
+                        message: format!("idempotency key `{key}` was used for a different scan"),
+                    });
+                }
+                return Ok((self.job(&id).await?, false));
+            }
+        }
+        let (target_microscope, target_objective) = match &spec.target {
+            Target::Microscope(name) => {
+                let known: Option<(i64,)> =
+                    sqlx::query_as("SELECT id FROM microscopes WHERE name = ?")
+                        .bind(name)
+                        .fetch_optional(&mut *tx)
+                        .await?;
+                if known.is_none() {
+                    return Err(ApiError::Invalid(format!(
+                        "spec.target.microscope: no microscope named `{name}`"
+                    )));
+                }
+                (Some(name.clone()), None)
+            }
+            Target::Objective(objective) => (None, Some(objective.clone())),
+        };
+        let id = uuid::Uuid::new_v4().to_string();
+        sqlx::query(
+            "INSERT INTO jobs (id, idempotency_key, submitted_by, sample_id, spec_json,
+                               target_microscope, target_objective, sites_total, priority,
+                               state, max_attempts, created_ms)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
+        )
+        .bind(&id)
+        .bind(&submit.idempotency_key)
+        .bind(user.id)
+        .bind(&spec.sample_id)
+        .bind(&spec_json)
+        .bind(target_microscope)
+        .bind(target_objective)
+        .bind(spec.grid.sites())
+        .bind(spec.priority)
+        .bind(self.config.max_attempts)
+        .bind(now_ms)
+        .execute(&mut *tx)
+        .await?;
+        event(
+            &mut tx,
+            &id,
+            now_ms,
+            "queued",
+            None,
+            &format!("by {}", user.username),
+        )
+        .await?;
+        tx.commit().await?;
+        self.claimable.notify_waiters();
+        Ok((self.job(&id).await?, true))
+    }
+
+    /// One job.
+    pub async fn job(&self, id: &str) -> Result<JobView, ApiError> {
+        let row: Option<JobRow> = sqlx::query_as(job_select!("WHERE j.id = ?"))
+            .bind(id)
+            .fetch_optional(self.db.reader())
+            .await?;
+        row.ok_or_else(|| ApiError::NotFound(format!("no job {id}")))?
+            .view()
+    }
+
+    /// Jobs, newest first, optionally in one state.
+    pub async fn jobs(
+        &self,
+        state: Option<JobState>,
+        limit: u32,
+    ) -> Result<Vec<JobView>, ApiError> {
+        let rows: Vec<JobRow> = sqlx::query_as(job_select!(
+            "WHERE (?1 IS NULL OR j.state = ?1) ORDER BY j.created_ms DESC, j.rowid DESC LIMIT ?2"
+        ))
+        .bind(state.map(JobState::as_str))
+        .bind(limit)
+        .fetch_all(self.db.reader())
+        .await?;
+        rows.into_iter().map(JobRow::view).collect()
+    }
+
+    /// A job's event log, oldest first.
+    pub async fn events(&self, id: &str) -> Result<Vec<JobEvent>, ApiError> {
+        self.job(id).await?;
+        let rows: Vec<(i64, String, Option<i64>, String)> = sqlx::query_as(
+            "SELECT at_ms, kind, attempt, detail FROM job_events WHERE job_id = ? ORDER BY id",
+        )
+        .bind(id)
+        .fetch_all(self.db.reader())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(at_ms, kind, attempt, detail)| JobEvent {
+                at_ms,
+                kind,
+                attempt: attempt.and_then(|a| u32::try_from(a).ok()),
+                detail,
+            })
+            .collect())
+    }
+
+    /// Whether any job is claimable by `agent` (a cheap read before taking the write lock).
+    async fn anything_for(&self, agent: &Agent) -> Result<bool, ApiError> {
+        let (n,): (i64,) = sqlx::query_as(
+            "SELECT EXISTS (SELECT 1 FROM jobs WHERE
+                 (state = 'queued' AND (target_microscope = ?1
+                    OR (target_microscope IS NULL AND target_objective = ?2)))
+              OR (state = 'running' AND microscope_id = ?3))",
+        )
+        .bind(&agent.name)
+        .bind(&agent.objective)
+        .bind(agent.id)
+        .fetch_one(self.db.reader())
+        .await?;
+        Ok(n != 0)
+    }
+
+    /// Leases the best job for `agent` now, if there is one.
+    ///
+    /// A job this microscope already holds comes first: an agent that restarted resumes it at
+    /// once under a new attempt, fencing out its own previous life.
+    pub async fn try_claim(&self, agent: &Agent) -> Result<Option<Lease>, ApiError> {
+        if !self.anything_for(agent).await? {
+            return Ok(None);
+        }
+        let now_ms = self.clock.now_ms();
+        let lease_expires_ms = now_ms + self.config.lease_ms;
+        let mut tx = self.db.write().await?;
+        let previous: Option<(String, i64)> = sqlx::query_as(
+            "SELECT id, attempt FROM jobs WHERE state = 'running' AND microscope_id = ?
+              ORDER BY started_ms LIMIT 1",
+        )
+        .bind(agent.id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let claimed: Option<(String, i64, String)> = if let Some((id, attempt)) = previous {
+            end_attempt(&mut tx, &id, attempt, now_ms, "superseded").await?;
+            sqlx::query_as(
+                "UPDATE jobs SET attempt = attempt + 1, lease_expires_ms = ?
+                  WHERE id = ? RETURNING id, attempt, spec_json",
+            )
+            .bind(lease_expires_ms)
+            .bind(&id)
+            .fetch_optional(&mut *tx)
+            .await?
+        } else {
+            // One statement picks and takes the job: no window for a second claimer.
+            sqlx::query_as(
+                "UPDATE jobs SET state = 'running', attempt = attempt + 1, microscope_id = ?1,
+                        lease_expires_ms = ?2, started_ms = COALESCE(started_ms, ?3)
+                  WHERE id = (SELECT id FROM jobs WHERE state = 'queued'
+                                AND (target_microscope = ?4
+                                     OR (target_microscope IS NULL AND target_objective = ?5))
+                              ORDER BY priority DESC, created_ms, rowid LIMIT 1)
+                  RETURNING id, attempt, spec_json",
+            )
+            .bind(agent.id)
+            .bind(lease_expires_ms)
+            .bind(now_ms)
+            .bind(&agent.name)
+            .bind(&agent.objective)
+            .fetch_optional(&mut *tx)
+            .await?
+        };
+        let Some((job_id, attempt, spec_json)) = claimed else {
+            tx.rollback().await?;
+            return Ok(None);
+        };
+        sqlx::query(
+            "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms) VALUES (?, ?, ?, ?)",
+        )
+        .bind(&job_id)
+        .bind(attempt)
+        .bind(agent.id)
+        .bind(now_ms)
+        .execute(&mut *tx)
+        .await?;
+        let attempt = u32::try_from(attempt).map_err(|e| ApiError::Internal(e.to_string()))?;
+        event(
+            &mut tx,
+            &job_id,
+            now_ms,
+            "claimed",
+            Some(attempt),
+            &format!("by {}", agent.name),
+        )
+        .await?;
+        let completed: Vec<(i64,)> =
+            sqlx::query_as("SELECT site_index FROM stacks WHERE job_id = ? ORDER BY site_index")
+                .bind(&job_id)
+                .fetch_all(&mut *tx)
+                .await?;
+        tx.commit().await?;
+        let spec: JobSpec =
+            serde_json::from_str(&spec_json).map_err(|e| ApiError::Internal(e.to_string()))?;
+        Ok(Some(Lease {
+            job_id,
+            attempt,
+            spec,
+            completed_sites: completed
+                .into_iter()
+                .filter_map(|(i,)| u32::try_from(i).ok())
+                .collect(),
+            lease_s: u32::try_from(self.config.lease_ms / 1000).unwrap_or(u32::MAX),
+            lease_expires_ms,
+        }))
+    }
+
+    /// Claims, waiting up to `wait` for a job to become claimable.
+    pub async fn claim(&self, agent: &Agent, wait: Duration) -> Result<Option<Lease>, ApiError> {
+        let deadline = tokio::time::Instant::now() + wait;
+        loop {
+            // Registered before looking, so a job queued in between still wakes us.
+            let notified = self.claimable.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            if let Some(lease) = self.try_claim(agent).await? {
+                return Ok(Some(lease));
+            }
+            tokio::select! {
+                () = notified => {}
+                () = tokio::time::sleep_until(deadline) => return Ok(None),
+            }
+        }
+    }
+
+    /// Renews the lease of the current attempt and records progress; the reply says whether a
+    /// coordinator cancelled the job (or it timed out).
+    pub async fn heartbeat(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        beat: &Heartbeat,
+    ) -> Result<HeartbeatReply, ApiError> {
+        let now_ms = self.clock.now_ms();
+        let mut tx = self.db.write().await?;
+        let fenced = fence(&mut tx, job_id, agent, beat.attempt).await?;
+        if fenced.state != JobState::Running {
+            tx.rollback().await?;
+            return Ok(HeartbeatReply {
+                lease_expires_ms: now_ms,
+                cancel: true,
+            });
+        }
+        let lease_expires_ms = now_ms + self.config.lease_ms;
+        let progress =
+            serde_json::to_string(&beat.progress).map_err(|e| ApiError::Internal(e.to_string()))?;
+        sqlx::query("UPDATE jobs SET lease_expires_ms = ?, progress_json = ? WHERE id = ?")
+            .bind(lease_expires_ms)
+            .bind(progress)
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(HeartbeatReply {
+            lease_expires_ms,
+            cancel: false,
+        })
+    }
+
+    /// Ends the current attempt. Success needs every site stored; a failure re-queues the job
+    /// (resuming where it stopped) until the retry limit.
+    pub async fn complete(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        complete: &Complete,
+    ) -> Result<JobView, ApiError> {
+        let now_ms = self.clock.now_ms();
+        let mut tx = self.db.write().await?;
+        let fenced = fence(&mut tx, job_id, agent, complete.attempt).await?;
+        if fenced.state != JobState::Running {
+            return Err(ApiError::Conflict {
+                code: "job_finished",
+                message: format!("job {job_id} is {}", fenced.state.as_str()),
+            });
+        }
+        let attempt = i64::from(complete.attempt);
+        let reason = complete.reason.as_deref().unwrap_or("no reason given");
+        if let Some(r) = &complete.reason {
+            validate::text("reason", r, 1000)?;
+        }
+        let mut requeued = false;
+        match complete.outcome {
+            AttemptOutcome::Succeeded => {
+                let (done,): (i64,) =
+                    sqlx::query_as("SELECT COUNT(*) FROM stacks WHERE job_id = ?")
+                        .bind(job_id)
+                        .fetch_one(&mut *tx)
+                        .await?;
+                if done < i64::from(fenced.sites_total) {
+                    return Err(ApiError::Conflict {
+                        code: "sites_missing",
+                        message: format!(
+                            "job {job_id} has {done} of {} sites stored; upload the rest first",
+                            fenced.sites_total
+                        ),
+                    });
+                }
+                sqlx::query(
+                    "UPDATE jobs SET state = 'succeeded', lease_expires_ms = NULL, finished_ms = ?
+                      WHERE id = ?",
+                )
+                .bind(now_ms)
+                .bind(job_id)
+                .execute(&mut *tx)
+                .await?;
+                end_attempt(&mut tx, job_id, attempt, now_ms, "succeeded").await?;
+                event(
+                    &mut tx,
+                    job_id,
+                    now_ms,
+                    "succeeded",
+                    Some(complete.attempt),
+                    "",
+                )
+                .await?;
+            }
+            AttemptOutcome::Failed => {
+                end_attempt(&mut tx, job_id, attempt, now_ms, "failed").await?;
+                let (max_attempts,): (i64,) =
+                    sqlx::query_as("SELECT max_attempts FROM jobs WHERE id = ?")
+                        .bind(job_id)
+                        .fetch_one(&mut *tx)
+                        .await?;
+                if attempt >= max_attempts {
+                    let why = format!("attempt {attempt} of {max_attempts} failed: {reason}");
+                    sqlx::query(
+                        "UPDATE jobs SET state = 'failed', lease_expires_ms = NULL,
+                                finished_ms = ?, reason = ? WHERE id = ?",
+                    )
+                    .bind(now_ms)
+                    .bind(&why)
+                    .bind(job_id)
+                    .execute(&mut *tx)
+                    .await?;
+                    event(
+                        &mut tx,
+                        job_id,
+                        now_ms,
+                        "failed",
+                        Some(complete.attempt),
+                        &why,
+                    )
+                    .await?;
+                } else {
+                    sqlx::query(
+                        "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = ?",
+                    )
+                    .bind(job_id)
+                    .execute(&mut *tx)
+                    .await?;
+                    event(
+                        &mut tx,
+                        job_id,
+                        now_ms,
+                        "attempt_failed",
+                        Some(complete.attempt),
+                        reason,
+                    )
+                    .await?;
+                    requeued = true;
+                }
+            }
+        }
+        tx.commit().await?;
+        if requeued {
+            self.claimable.notify_waiters();
+        }
+        self.job(job_id).await
+    }
+
+    /// Cancels a queued or running job; a running one learns it from its next heartbeat.
+    pub async fn cancel(
+        &self,
+        user: &User,
+        job_id: &str,
+        reason: Option<&str>,
+    ) -> Result<JobView, ApiError> {
+        if let Some(r) = reason {
+            validate::text("reason", r, 1000)?;
+        }
+        let now_ms = self.clock.now_ms();
+        let mut tx = self.db.write().await?;
+        let row: Option<(String, i64)> =
+            sqlx::query_as("SELECT state, attempt FROM jobs WHERE id = ?")
+                .bind(job_id)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some((state, attempt)) = row else {
+            return Err(ApiError::NotFound(format!("no job {job_id}")));
+        };
+        if state != "queued" && state != "running" {
+            return Err(ApiError::Conflict {
+                code: "job_finished",
+                message: format!("job {job_id} is already {state}"),
+            });
+        }
+        let why = format!(
+            "cancelled by {}: {}",
+            user.username,
+            reason.unwrap_or("no reason given")
+        );
+        sqlx::query(
+            "UPDATE jobs SET state = 'cancelled', lease_expires_ms = NULL, finished_ms = ?,
+                    reason = ? WHERE id = ?",
+        )
+        .bind(now_ms)
+        .bind(&why)
+        .bind(job_id)
+        .execute(&mut *tx)
+        .await?;
+        if state == "running" {
+            end_attempt(&mut tx, job_id, attempt, now_ms, "cancelled").await?;
+        }
+        event(&mut tx, job_id, now_ms, "cancelled", None, &why).await?;
+        tx.commit().await?;
+        self.job(job_id).await
+    }
+
+    /// Re-queues jobs whose lease expired (or fails them at the retry limit) and times out jobs
+    /// past the hard cap. The server runs it every second; tests call it after moving the clock.
+    pub async fn reap(&self) -> Result<Reaped, ApiError> {
+        let now_ms = self.clock.now_ms();
+        let mut reaped = Reaped::default();
+        let mut tx = self.db.write().await?;
+        let over: Vec<(String, String, i64)> = sqlx::query_as(
+            "SELECT id, state, attempt FROM jobs
+              WHERE state IN ('queued', 'running') AND started_ms IS NOT NULL AND started_ms + ? < ?",
+        )
+        .bind(self.config.max_run_ms)
+        .bind(now_ms)
+        .fetch_all(&mut *tx)
+        .await?;
+        for (id, state, attempt) in over {
+            let why = format!(
+                "ran past the {} min cap on a job's running time",
+                self.config.max_run_ms / 60_000
+            );
+            sqlx::query(
+                "UPDATE jobs SET state = 'timed_out', lease_expires_ms = NULL, finished_ms = ?,
+                        reason = ? WHERE id = ?",
+            )
+            .bind(now_ms)
+            .bind(&why)
+            .bind(&id)
+            .execute(&mut *tx)
+            .await?;
+            if state == "running" {
+                end_attempt(&mut tx, &id, attempt, now_ms, "timed_out").await?;
+            }
+            event(&mut tx, &id, now_ms, "timed_out", None, &why).await?;
+            reaped.timed_out += 1;
+        }
+        let expired: Vec<(String, i64, i64)> = sqlx::query_as(
+            "SELECT id, attempt, max_attempts FROM jobs
+              WHERE state = 'running' AND lease_expires_ms < ?",
+        )
+        .bind(now_ms)
+        .fetch_all(&mut *tx)
+        .await?;
+        for (id, attempt, max_attempts) in expired {
+            end_attempt(&mut tx, &id, attempt, now_ms, "lease_expired").await?;
+            let attempt_u32 = u32::try_from(attempt).ok();
+            if attempt >= max_attempts {
+                let why = format!(
+                    "lease expired on attempt {attempt}; retry limit {max_attempts} reached"
+                );
+                sqlx::query(
+                    "UPDATE jobs SET state = 'failed', lease_expires_ms = NULL, finished_ms = ?,
+                            reason = ? WHERE id = ?",
+                )
+                .bind(now_ms)
+                .bind(&why)
+                .bind(&id)
+                .execute(&mut *tx)
+                .await?;
+                event(&mut tx, &id, now_ms, "failed", attempt_u32, &why).await?;
+                reaped.failed += 1;
+            } else {
+                sqlx::query(
+                    "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = ?",
+                )
+                .bind(&id)
+                .execute(&mut *tx)
+                .await?;
+                event(
+                    &mut tx,
+                    &id,
+                    now_ms,
+                    "lease_expired",
+                    attempt_u32,
+                    "re-queued; completed sites kept",
+                )
+                .await?;
+                reaped.requeued += 1;
+            }
+        }
+        tx.commit().await?;
+        if reaped.requeued > 0 {
+            self.claimable.notify_waiters();
+        }
+        Ok(reaped)
+    }
+
+    /// Jobs by state and the number of live leases, for `/metrics`.
+    pub async fn depth(&self) -> Result<Vec<(JobState, i64)>, ApiError> {
+        let rows: Vec<(String, i64)> =
+            sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state")
+                .fetch_all(self.db.reader())
+                .await?;
+        Ok(JobState::ALL
+            .into_iter()
+            .map(|state| {
+                let n = rows
+                    .iter()
+                    .find(|(s, _)| s == state.as_str())
+                    .map_or(0, |(_, n)| *n);
+                (state, n)
+            })
+            .collect())
+    }
+}

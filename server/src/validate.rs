@@ -1,0 +1,115 @@
+//! Checks on what people and agents send, each failure naming the field.
+
+use bloodscan_protocol::MAX_SITES;
+use bloodscan_protocol::api::{JobSpec, SubmitJob, Target};
+
+use crate::error::ApiError;
+
+/// The focus methods an agent can run.
+pub const METHODS: [&str; 3] = ["smart", "smart-paper", "plain"];
+
+fn invalid(field: &str, why: impl std::fmt::Display) -> ApiError {
+    ApiError::Invalid(format!("{field}: {why}"))
+}
+
+/// A name safe in paths, URLs and logs: 1–64 of `A-Z a-z 0-9 . _ -`, not starting with a dot.
+pub fn name(field: &str, value: &str) -> Result<(), ApiError> {
+    let ok = (1..=64).contains(&value.len())
+        && !value.starts_with('.')
+        && value
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+    if ok {
+        Ok(())
+    } else {
+        Err(invalid(
+            field,
+            format!("`{value}` must be 1–64 of A-Z a-z 0-9 . _ - and not start with a dot"),
+        ))
+    }
+}
+
+/// Free text people type: 1..=`max` characters, no control characters.
+pub fn text(field: &str, value: &str, max: usize) -> Result<(), ApiError> {
+    let chars = value.chars().count();
+    if chars == 0 || chars > max {
+        return Err(invalid(
+            field,
+            format!("must be 1–{max} characters, got {chars}"),
+        ));
+    }
+    if value.chars().any(char::is_control) {
+        return Err(invalid(field, "must not contain control characters"));
+    }
+    Ok(())
+}
+
+/// A save policy: `all`, `focused` or `focused:K` with K ≤ 15.
+pub fn save_policy(value: &str) -> Result<(), ApiError> {
+    let ok = match value.split_once(':') {
+        None => value == "all" || value == "focused",
+        Some(("focused", k)) => k.parse::<u32>().is_ok_and(|k| k <= 15),
+        Some(_) => false,
+    };
+    if ok {
+        Ok(())
+    } else {
+        Err(invalid(
+            "spec.save_policy",
+            format!("`{value}`: use all, focused or focused:K (K ≤ 15)"),
+        ))
+    }
+}
+
+/// Everything about a submission that can be checked without the database.
+pub fn submission(submit: &SubmitJob) -> Result<(), ApiError> {
+    if let Some(key) = &submit.idempotency_key {
+        text("idempotency_key", key, 128)?;
+    }
+    spec(&submit.spec)
+}
+
+/// A job spec.
+pub fn spec(spec: &JobSpec) -> Result<(), ApiError> {
+    text("spec.sample_id", &spec.sample_id, 64)?;
+    match &spec.target {
+        Target::Microscope(m) => name("spec.target.microscope", m)?,
+        Target::Objective(o) => name("spec.target.objective", o)?,
+    }
+    let grid = spec.grid;
+    if grid.columns == 0 || grid.rows == 0 || grid.columns > 1000 || grid.rows > 1000 {
+        return Err(invalid("spec.grid", "columns and rows must be 1–1000"));
+    }
+    if grid.sites() > MAX_SITES {
+        return Err(invalid(
+            "spec.grid",
+            format!(
+                "{} × {} = {} sites; a scan may have at most {MAX_SITES}",
+                grid.columns,
+                grid.rows,
+                grid.sites()
+            ),
+        ));
+    }
+    if !(0.0..0.95).contains(&grid.overlap) {
+        return Err(invalid("spec.grid.overlap", "must lie in [0, 0.95)"));
+    }
+    let stack = spec.stack;
+    if !(3..=31).contains(&stack.images) || stack.images.is_multiple_of(2) {
+        return Err(invalid("spec.stack.images", "must be odd, 3–31"));
+    }
+    if !(1..=200).contains(&stack.dz_steps) {
+        return Err(invalid("spec.stack.dz_steps", "must be 1–200 steps"));
+    }
+    if !METHODS.contains(&spec.method.as_str()) {
+        return Err(invalid(
+            "spec.method",
+            format!("`{}`: use one of {}", spec.method, METHODS.join(", ")),
+        ));
+    }
+    save_policy(&spec.save_policy)?;
+    if !(-100..=100).contains(&spec.priority) {
+        return Err(invalid("spec.priority", "must be -100–100"));
+    }
+    Ok(())
+}
