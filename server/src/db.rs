@@ -30,24 +30,46 @@ pub struct Db {
     reader: SqlitePool,
 }
 
+/// How hard a commit waits for the disk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Durability {
+    /// `synchronous=FULL`: every commit is fsynced before it is acknowledged; survives power loss.
+    #[default]
+    Full,
+    /// `synchronous=NORMAL` (WAL): survives a process crash; a power cut may lose the last
+    /// commits. Blobs are fsynced either way.
+    Normal,
+}
+
 impl Db {
     /// Opens (creating if missing) `data_dir/bloodscan.sqlite3` and applies the migrations.
     pub async fn open(data_dir: &Path) -> Result<Db, DbError> {
+        Db::open_with(data_dir, Durability::Full).await
+    }
+
+    /// [`Db::open`] with a chosen durability.
+    pub async fn open_with(data_dir: &Path, durability: Durability) -> Result<Db, DbError> {
         let options = SqliteConnectOptions::from_str("sqlite:")?
             .filename(data_dir.join("bloodscan.sqlite3"))
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
-            // FULL: an acknowledged stack survives power loss, not only a process crash.
-            .synchronous(SqliteSynchronous::Full)
+            .synchronous(match durability {
+                Durability::Full => SqliteSynchronous::Full,
+                Durability::Normal => SqliteSynchronous::Normal,
+            })
             .busy_timeout(Duration::from_secs(10))
             .foreign_keys(true);
+        // No ping before each acquire: a local file does not drop connections, and the ping is
+        // a worker-thread round trip on every query.
         let writer = SqlitePoolOptions::new()
             .max_connections(1)
+            .test_before_acquire(false)
             .connect_with(options.clone())
             .await?;
         MIGRATOR.run(&writer).await?;
         let reader = SqlitePoolOptions::new()
             .max_connections(8)
+            .test_before_acquire(false)
             .connect_with(options.read_only(true))
             .await?;
         Ok(Db { writer, reader })

@@ -42,6 +42,8 @@ pub struct ServerConfig {
     pub blob_limit_bytes: u64,
     /// How often expired leases are reaped.
     pub reap_every: Duration,
+    /// SQLite commit durability.
+    pub durability: db::Durability,
 }
 
 impl ServerConfig {
@@ -54,6 +56,7 @@ impl ServerConfig {
             // A full 8 MP still at OpenFlexure's quality is 2–6 MB.
             blob_limit_bytes: 32 * 1024 * 1024,
             reap_every: Duration::from_secs(1),
+            durability: db::Durability::Full,
         }
     }
 }
@@ -102,7 +105,7 @@ impl AppState {
     pub async fn open(config: ServerConfig, clock: Arc<dyn Clock>) -> Result<AppState, StartError> {
         let dir = &config.data_dir;
         std::fs::create_dir_all(dir).map_err(io_context(format!("creating {}", dir.display())))?;
-        let db = Db::open(dir).await?;
+        let db = Db::open_with(dir, config.durability).await?;
         let store = LocalDiskStore::open(dir.join("blobs"))
             .map_err(io_context(format!("opening {}/blobs", dir.display())))?;
         let staging_dir = dir.join("staging");

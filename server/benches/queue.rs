@@ -1,0 +1,509 @@
+//! Server figures for the targets, printed with their ratio to target:
+//! claim-to-completion cycles/s (in-process and over HTTP), stack upload MB/s over loopback, and
+//! p99 claim latency with 1,000 agents long-polling, with the server process's resident memory.
+//!
+//! `cargo bench -p bloodscan-server --bench queue` (add `-- --quick` for a smaller run).
+#![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
+
+use std::io::{BufRead, BufReader, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use bloodscan_protocol::api::{Grid, JobSpec, Lease, StackSpec, Target};
+use bloodscan_protocol::{StackDiagnostics, StackImage, StackOutcome};
+use serde_json::{Value, json};
+use sha2::{Digest, Sha256};
+
+const BIN: &str = env!("CARGO_BIN_EXE_bloodscan-server");
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+fn fresh_dir(label: &str) -> PathBuf {
+    let dir =
+        std::env::temp_dir().join(format!("bloodscan-bench-{label}-{}", uuid::Uuid::new_v4()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+struct Server {
+    child: Child,
+    base: String,
+    data: PathBuf,
+}
+
+impl Server {
+    fn start(label: &str) -> Server {
+        let data = fresh_dir(label);
+        let mut user = Command::new(BIN)
+            .arg("--data-dir")
+            .arg(&data)
+            .args(["user", "add", "ada", "--role", "admin"])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap();
+        user.stdin
+            .take()
+            .unwrap()
+            .write_all(b"bench password\n")
+            .unwrap();
+        assert!(user.wait().unwrap().success());
+        let mut child = Command::new(BIN)
+            .arg("--data-dir")
+            .arg(&data)
+            .args(["serve", "--listen", "127.0.0.1:0"])
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        let base = line
+            .trim()
+            .strip_prefix("listening on ")
+            .unwrap()
+            .to_owned();
+        Server { child, base, data }
+    }
+
+    fn rss_mb(&self) -> f64 {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id()))
+            .unwrap_or_default();
+        status
+            .lines()
+            .find_map(|l| l.strip_prefix("VmRSS:"))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+            .map_or(f64::NAN, |kb| kb / 1024.0)
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        let _ = std::fs::remove_dir_all(&self.data);
+    }
+}
+
+struct Client {
+    http: reqwest::Client,
+    base: String,
+    admin: String,
+}
+
+impl Client {
+    async fn new(base: &str) -> Client {
+        let http = reqwest::Client::builder()
+            .pool_max_idle_per_host(2000)
+            .build()
+            .unwrap();
+        let r: Value = http
+            .post(format!("{base}/api/v1/sessions"))
+            .json(&json!({"username": "ada", "password": "bench password"}))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        Client {
+            http,
+            base: base.to_owned(),
+            admin: r["token"].as_str().unwrap().to_owned(),
+        }
+    }
+
+    async fn post(&self, token: &str, path: &str, body: &Value) -> reqwest::Response {
+        self.http
+            .post(format!("{}/api/v1{path}", self.base))
+            .bearer_auth(token)
+            .json(body)
+            .send()
+            .await
+            .unwrap()
+    }
+
+    async fn microscope(&self, name: &str) -> String {
+        let r: Value = self
+            .post(&self.admin, "/microscopes", &json!({"name": name}))
+            .await
+            .json()
+            .await
+            .unwrap();
+        let code = r["enrolment_code"].as_str().unwrap();
+        let r: Value = self
+            .post("", "/enrol", &json!({"code": code, "agent_version": "bench", "capabilities": {"objective": "100x-oil"}}))
+            .await
+            .json()
+            .await
+            .unwrap();
+        r["token"].as_str().unwrap().to_owned()
+    }
+
+    async fn submit(&self, sites: u32) {
+        let spec = JobSpec {
+            sample_id: "bench".into(),
+            target: Target::Objective("100x-oil".into()),
+            grid: Grid {
+                columns: sites,
+                rows: 1,
+                overlap: 0.4,
+            },
+            stack: StackSpec {
+                images: 9,
+                dz_steps: 10,
+            },
+            method: "smart".into(),
+            save_policy: "all".into(),
+            priority: 0,
+        };
+        let r = self
+            .post(
+                &self.admin,
+                "/jobs",
+                &json!({"spec": spec, "idempotency_key": null}),
+            )
+            .await;
+        assert_eq!(r.status(), 201);
+    }
+}
+
+fn diagnostics(images: usize) -> StackDiagnostics {
+    StackDiagnostics {
+        method: "smart".into(),
+        outcome: StackOutcome::Accepted,
+        focused_index: Some(4),
+        sharpest_index: Some(4),
+        fitted_peak_z_steps: Some(0.0),
+        initial_sweep: None,
+        second_curve: None,
+        lag_steps: None,
+        stack: (0..images)
+            .map(|i| StackImage {
+                z_steps: i as i64 * 10,
+                jpeg_size_bytes: 1,
+                t_s: 0.0,
+                in_final_stack: true,
+            })
+            .collect(),
+        fit: None,
+        moves: vec![],
+        decisions: vec![],
+        restarts: 0,
+        extensions: 0,
+        warnings: vec![],
+        modelled_s: 30.0,
+        wall_s: 0.0,
+        error: None,
+    }
+}
+
+/// Claim → stack → complete through the queue's own functions: the database's share.
+async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durability) {
+    use bloodscan_protocol::api::{AttemptOutcome, Complete, StackUpload, SubmitJob};
+    use bloodscan_server::auth::{Agent, Role, User};
+    let data = fresh_dir("inproc");
+    let mut config = bloodscan_server::ServerConfig::new(data.clone());
+    config.durability = durability;
+    let state =
+        bloodscan_server::AppState::open(config, Arc::new(bloodscan_server::clock::SystemClock))
+            .await
+            .unwrap();
+    let clock = bloodscan_server::clock::SystemClock;
+    bloodscan_server::admin::add_user(&state.db, &clock, "ada", Role::Admin, "bench password")
+        .await
+        .unwrap();
+    let user = User {
+        id: 1,
+        username: "ada".into(),
+        role: Role::Admin,
+    };
+    let enrolment = bloodscan_server::admin::add_microscope(&state.db, &clock, "m")
+        .await
+        .unwrap();
+    let request = bloodscan_protocol::api::EnrolRequest {
+        code: enrolment.enrolment_code,
+        agent_version: "bench".into(),
+        capabilities: bloodscan_protocol::api::Capabilities {
+            objective: "100x-oil".into(),
+        },
+    };
+    bloodscan_server::admin::enrol(&state.db, &clock, &request)
+        .await
+        .unwrap();
+    let agent = Agent {
+        id: 1,
+        name: "m".into(),
+        objective: "100x-oil".into(),
+    };
+    let jobs = if quick { 300 } else { 3000 };
+    for _ in 0..jobs {
+        let spec = JobSpec {
+            sample_id: "bench".into(),
+            target: Target::Objective("100x-oil".into()),
+            grid: Grid {
+                columns: 1,
+                rows: 1,
+                overlap: 0.4,
+            },
+            stack: StackSpec {
+                images: 9,
+                dz_steps: 10,
+            },
+            method: "smart".into(),
+            save_policy: "all".into(),
+            priority: 0,
+        };
+        state
+            .queue
+            .submit(
+                &user,
+                SubmitJob {
+                    spec,
+                    idempotency_key: None,
+                },
+            )
+            .await
+            .unwrap();
+    }
+    // Calibration: what one sqlx round trip and one committed write cost on this machine.
+    let a = Instant::now();
+    for _ in 0..1000 {
+        sqlx::query("SELECT 1")
+            .execute(state.db.reader())
+            .await
+            .unwrap();
+    }
+    let select_us = a.elapsed().as_secs_f64() * 1e3;
+    let a = Instant::now();
+    for _ in 0..300 {
+        let mut tx = state.db.write().await.unwrap();
+        sqlx::query("UPDATE users SET created_ms = created_ms + 1 WHERE id = 1")
+            .execute(&mut *tx)
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+    }
+    let update_us = a.elapsed().as_secs_f64() * 1e6 / 300.0;
+    println!(
+        "calibration, {durability:?}: `SELECT 1` round trip {select_us:.0} µs; one-row write transaction {update_us:.0} µs"
+    );
+    let started = Instant::now();
+    let mut done = 0u32;
+    while let Some(lease) = state.queue.try_claim(&agent).await.unwrap() {
+        let upload = StackUpload {
+            attempt: lease.attempt,
+            site_index: 0,
+            x_steps: 0,
+            y_steps: 0,
+            diagnostics: diagnostics(9),
+            images: vec![],
+        };
+        bloodscan_server::stacks::upload_stack(&state, &agent, &lease.job_id, &upload)
+            .await
+            .unwrap();
+        let complete = Complete {
+            attempt: lease.attempt,
+            outcome: AttemptOutcome::Succeeded,
+            reason: None,
+        };
+        state
+            .queue
+            .complete(&agent, &lease.job_id, &complete)
+            .await
+            .unwrap();
+        done += 1;
+    }
+    let per_s = f64::from(done) / started.elapsed().as_secs_f64();
+    println!(
+        "claim→stack→complete in process, one agent, {durability:?}: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×)",
+        per_s / 1000.0
+    );
+    state.db.close().await;
+    let _ = std::fs::remove_dir_all(&data);
+}
+
+/// Claim → stack → complete, over HTTP from `agents` concurrent agents.
+async fn cycles(quick: bool) {
+    let server = Server::start("cycles");
+    let client = Arc::new(Client::new(&server.base).await);
+    let jobs = if quick { 300 } else { 3000 };
+    let agents = 8;
+    for _ in 0..jobs {
+        client.submit(1).await;
+    }
+    let mut tokens = Vec::new();
+    for i in 0..agents {
+        tokens.push(client.microscope(&format!("c{i}")).await);
+    }
+    let started = Instant::now();
+    let mut tasks = Vec::new();
+    for token in tokens {
+        let client = client.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut done = 0u32;
+            loop {
+                let r = client.post(&token, "/claims", &json!({"wait_s": 0})).await;
+                if r.status() == 204 {
+                    return done;
+                }
+                let lease: Lease = r.json().await.unwrap();
+                let upload = json!({"attempt": lease.attempt, "site_index": 0, "x_steps": 0, "y_steps": 0,
+                    "diagnostics": diagnostics(9), "images": []});
+                let r = client.post(&token, &format!("/jobs/{}/stacks", lease.job_id), &upload).await;
+                assert_eq!(r.status(), 201);
+                let r = client
+                    .post(&token, &format!("/jobs/{}/complete", lease.job_id), &json!({"attempt": lease.attempt, "outcome": "succeeded"}))
+                    .await;
+                assert_eq!(r.status(), 200);
+                done += 1;
+            }
+        }));
+    }
+    let mut total = 0;
+    for t in tasks {
+        total += t.await.unwrap();
+    }
+    let per_s = f64::from(total) / started.elapsed().as_secs_f64();
+    assert_eq!(total, jobs);
+    println!(
+        "claim→stack→complete over HTTP, {agents} agents: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×)",
+        per_s / 1000.0
+    );
+}
+
+/// Streams stacks of nine 2 MB images from four agents and reports MB/s of image bytes stored.
+async fn uploads(quick: bool) {
+    let server = Server::start("uploads");
+    let client = Arc::new(Client::new(&server.base).await);
+    let agents = 4u32;
+    let sites_each = if quick { 3 } else { 12 };
+    for _ in 0..agents {
+        client.submit(sites_each).await;
+    }
+    let mut leases = Vec::new();
+    for i in 0..agents {
+        let token = client.microscope(&format!("u{i}")).await;
+        let r = client.post(&token, "/claims", &json!({})).await;
+        let lease: Lease = r.json().await.unwrap();
+        leases.push((token, lease));
+    }
+    let started = Instant::now();
+    let mut tasks = Vec::new();
+    for (a, (token, lease)) in leases.into_iter().enumerate() {
+        let client = client.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut bytes_sent = 0u64;
+            for site in 0..sites_each {
+                let mut refs = Vec::new();
+                for i in 0..9u32 {
+                    let seed = format!("{a}/{site}/{i}");
+                    let body: Vec<u8> = Sha256::digest(seed.as_bytes()).iter().copied().cycle().take(2_000_000).collect();
+                    let sha = sha256_hex(&body);
+                    bytes_sent += body.len() as u64;
+                    let url = format!("{}/api/v1/jobs/{}/blobs/{sha}?attempt={}", client.base, lease.job_id, lease.attempt);
+                    let r = client.http.put(url).bearer_auth(&token).body(body).send().await.unwrap();
+                    assert_eq!(r.status(), 201);
+                    refs.push(json!({"sha256": sha, "stack_index": i, "z_steps": i * 10}));
+                }
+                let upload = json!({"attempt": lease.attempt, "site_index": site, "x_steps": 0, "y_steps": 0,
+                    "diagnostics": diagnostics(9), "images": refs});
+                let r = client.post(&token, &format!("/jobs/{}/stacks", lease.job_id), &upload).await;
+                assert_eq!(r.status(), 201);
+            }
+            bytes_sent
+        }));
+    }
+    let mut bytes = 0;
+    for t in tasks {
+        bytes += t.await.unwrap();
+    }
+    let mb_s = bytes as f64 / 1e6 / started.elapsed().as_secs_f64();
+    println!(
+        "stack uploads (9 × 2 MB, SHA-256 verified, fsynced), {agents} agents: {mb_s:.0} MB/s (target ≥ 100: {:.2}×)",
+        mb_s / 100.0
+    );
+}
+
+/// 1,000 agents long-poll; jobs are queued one at a time and the time to the lease is measured.
+async fn long_poll(quick: bool) {
+    let server = Server::start("longpoll");
+    let client = Arc::new(Client::new(&server.base).await);
+    let agents = if quick { 200 } else { 1000 };
+    let jobs = if quick { 50 } else { 200 };
+    let mut tokens = Vec::new();
+    for i in 0..agents {
+        tokens.push(client.microscope(&format!("p{i}")).await);
+    }
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Instant>();
+    for token in tokens {
+        let client = client.clone();
+        let tx = tx.clone();
+        tokio::spawn(async move {
+            loop {
+                let Ok(r) = client
+                    .http
+                    .post(format!("{}/api/v1/claims", client.base))
+                    .bearer_auth(&token)
+                    .json(&json!({"wait_s": 30}))
+                    .send()
+                    .await
+                else {
+                    return; // the server has gone: the bench is over
+                };
+                if r.status() == 200 {
+                    let _ = tx.send(Instant::now());
+                    return; // holds its job; the others keep polling
+                }
+            }
+        });
+    }
+    // Let every agent reach its long-poll.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let rss_polling = server.rss_mb();
+    let mut latencies_ms = Vec::new();
+    for _ in 0..jobs {
+        client.submit(1).await;
+        let queued = Instant::now();
+        let claimed = rx.recv().await.unwrap();
+        latencies_ms.push(claimed.saturating_duration_since(queued).as_secs_f64() * 1000.0);
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let rss_after = server.rss_mb();
+    latencies_ms.sort_by(f64::total_cmp);
+    let p = |q: f64| latencies_ms[((latencies_ms.len() - 1) as f64 * q).round() as usize];
+    println!(
+        "{agents} agents long-polling, {jobs} jobs queued one by one: claim latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 < 100: {:.2}× headroom)",
+        p(0.5),
+        p(0.99),
+        p(1.0),
+        100.0 / p(0.99)
+    );
+    println!(
+        "server resident memory: {rss_polling:.0} MB while polling, {rss_after:.0} MB after (target < 200 MB)"
+    );
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    // `cargo test --benches` runs this with no `--bench`: keep that quick.
+    let quick = args.iter().any(|a| a == "--quick") || !args.iter().any(|a| a == "--bench");
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(async {
+        cycles_in_process(quick, bloodscan_server::db::Durability::Full).await;
+        cycles_in_process(quick, bloodscan_server::db::Durability::Normal).await;
+        cycles(quick).await;
+        uploads(quick).await;
+        long_poll(quick).await;
+    });
+    let _ = Path::new("");
+}
