@@ -352,6 +352,33 @@ impl MethodFocus {
     }
 }
 
+impl MethodFocus {
+    /// The method with a job's stack size and spacing.
+    pub fn configured(
+        method: Method,
+        resolution: Resolution,
+        images: usize,
+        dz_steps: i64,
+    ) -> Self {
+        let mut focus = MethodFocus::new(method, resolution);
+        focus.stack.images = images;
+        focus.stack.dz_steps = dz_steps;
+        focus.settings.stack.images = images;
+        focus.settings.stack.dz_steps = dz_steps;
+        focus
+    }
+
+    /// What the smart stack has learned so far.
+    pub fn memory(&self) -> &SiteMemory {
+        &self.memory
+    }
+
+    /// Restores what an earlier life of the scan learned.
+    pub fn set_memory(&mut self, memory: SiteMemory) {
+        self.memory = memory;
+    }
+}
+
 impl SiteFocus for MethodFocus {
     fn focus(&mut self, hw: &mut Hardware<'_>, centre_z: i64) -> (StackDiagnostics, Vec<Vec<u8>>) {
         match self.method {

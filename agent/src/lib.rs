@@ -7,6 +7,7 @@
 pub mod evaluate;
 pub mod hardware;
 pub mod image_file;
+pub mod link;
 pub mod metadata;
 pub mod plot;
 pub mod procedures;

@@ -53,6 +53,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Run as a fleet agent: enrol, claim scans from the server, scan, spool and upload.
+    Run {
+        /// Agent config (TOML): server, state_dir, enrolment_code, objective, backend, ...
+        #[arg(long)]
+        config: PathBuf,
+    },
     /// The simulated microscope.
     Sim {
         #[command(subcommand)]
@@ -134,6 +140,13 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
+        Command::Run { config } => match run_agent(&config) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("bloodscan-agent: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
         Command::Sim { command } => match sim(command) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
@@ -142,6 +155,42 @@ fn main() -> ExitCode {
             }
         },
     }
+}
+
+/// The run loop on a tokio runtime, stopping cleanly on SIGINT or SIGTERM.
+fn run_agent(config: &std::path::Path) -> anyhow::Result<()> {
+    use bloodscan_agent::link::run::{AgentConfig, run};
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let config = AgentConfig::load(config)?;
+    let runtime = tokio::runtime::Runtime::new()?;
+    runtime.block_on(async move {
+        let (stop, stopped) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            #[cfg(unix)]
+            {
+                use tokio::signal::unix::{SignalKind, signal};
+                if let Ok(mut term) = signal(SignalKind::terminate()) {
+                    tokio::select! {
+                        _ = term.recv() => {}
+                        _ = tokio::signal::ctrl_c() => {}
+                    }
+                }
+            }
+            #[cfg(not(unix))]
+            let _ = tokio::signal::ctrl_c().await;
+            tracing::info!("stopping after the current site");
+            let _ = stop.send(true);
+        });
+        let end = run(config, stopped).await?;
+        tracing::info!(?end, "agent stopped");
+        Ok(())
+    })
 }
 
 fn load_scenario(path: Option<&PathBuf>) -> anyhow::Result<Scenario> {

@@ -153,8 +153,9 @@ impl SmartStackSettings {
     }
 }
 
-/// What one site leaves for the next (the `smart` improvements' memory).
-#[derive(Debug, Clone, Default, PartialEq)]
+/// What one site leaves for the next (the `smart` improvements' memory); persisted by the agent
+/// so a resumed scan keeps what it learned.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SiteMemory {
     /// Learned (stack-fitted peak − sweep prediction), steps.
     pub offset_steps: Option<f64>,

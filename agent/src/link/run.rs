@@ -1,0 +1,650 @@
+//! `bloodscan-agent run`: enrol once, then claim a job, scan it with the procedures on a
+//! blocking thread, heartbeat and upload in the background, and complete it — resuming after
+//! crashes, restarts and outages from the spool.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::time::Duration;
+
+use bloodscan_protocol::api::{AttemptOutcome, Complete, Heartbeat, Lease, Progress};
+use serde::Deserialize;
+use tokio::sync::{Notify, watch};
+
+use super::client::{Client, LinkError};
+use super::spool::{JobState, Spool};
+use crate::evaluate::{Method, MethodFocus};
+use crate::hardware::{Resolution, Stage, Steps3};
+use crate::procedures::Hardware;
+use crate::procedures::scan::{SavePolicy, ScanPlan, kept_images, run_scan};
+use crate::sim::SimMicroscope;
+use crate::sim::scenario::Scenario;
+
+/// The agent's configuration file.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentConfig {
+    /// The server, e.g. `http://127.0.0.1:8080`.
+    pub server: String,
+    /// Holds the token (`token`, owner-only) and the spool (`spool/`).
+    pub state_dir: PathBuf,
+    /// The one-time code from `bloodscan-server microscope add`; needed on first start only.
+    #[serde(default)]
+    pub enrolment_code: Option<String>,
+    /// The objective fitted, for job targeting.
+    #[serde(default = "default_objective")]
+    pub objective: String,
+    /// The hardware.
+    #[serde(default)]
+    pub backend: Backend,
+    /// Seconds between heartbeats (the server's lease is 60 s by default).
+    #[serde(default = "default_heartbeat_s")]
+    pub heartbeat_s: f64,
+    /// Long-poll length, s.
+    #[serde(default = "default_poll_s")]
+    pub poll_s: u32,
+    /// A scan stops cleanly when the spool's disk has less than this free, MiB.
+    #[serde(default = "default_min_free_mb")]
+    pub min_free_mb: u64,
+    /// Exit instead of polling again when no job comes (demos and tests).
+    #[serde(default)]
+    pub exit_when_idle: bool,
+}
+
+fn default_objective() -> String {
+    "100x-oil".into()
+}
+fn default_heartbeat_s() -> f64 {
+    10.0
+}
+fn default_poll_s() -> u32 {
+    30
+}
+fn default_min_free_mb() -> u64 {
+    200
+}
+
+/// Which hardware the agent drives.
+#[derive(Debug, Clone, Deserialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Backend {
+    /// The simulated microscope.
+    #[default]
+    Sim,
+    /// The simulated microscope from a scenario file.
+    SimScenario {
+        /// The scenario (TOML).
+        scenario: PathBuf,
+    },
+}
+
+impl AgentConfig {
+    /// Reads a config file.
+    pub fn load(path: &Path) -> Result<AgentConfig, AgentError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| AgentError::Config(format!("reading {}: {e}", path.display())))?;
+        toml::from_str(&text).map_err(|e| AgentError::Config(format!("{}: {e}", path.display())))
+    }
+}
+
+/// Why the agent stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    /// The configuration is unusable.
+    #[error("config: {0}")]
+    Config(String),
+    /// The server refuses this microscope (revoked, or a bad token/code).
+    #[error("the server refuses this microscope: {0}")]
+    Refused(String),
+    /// The local disk failed.
+    #[error("state directory: {0}")]
+    Io(#[from] std::io::Error),
+    /// The hardware could not be set up.
+    #[error("hardware: {0}")]
+    Hardware(String),
+}
+
+/// How the run loop ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunEnd {
+    /// Asked to stop (SIGTERM or the caller).
+    Shutdown,
+    /// No work came and `exit_when_idle` was set.
+    Idle,
+}
+
+/// Flags shared by the scan thread and the background tasks of one job.
+#[derive(Debug, Default)]
+struct JobFlags {
+    cancelled: AtomicBool,
+    fenced: AtomicBool,
+    scan_done: AtomicBool,
+    sites_done: AtomicU32,
+}
+
+impl JobFlags {
+    fn should_stop(&self) -> bool {
+        self.cancelled.load(Ordering::SeqCst) || self.fenced.load(Ordering::SeqCst)
+    }
+}
+
+/// Loads the token, enrolling first if there is none.
+async fn token(config: &AgentConfig) -> Result<String, AgentError> {
+    let path = config.state_dir.join("token");
+    if let Ok(token) = std::fs::read_to_string(&path) {
+        return Ok(token.trim().to_owned());
+    }
+    let code = config.enrolment_code.as_deref().ok_or_else(|| {
+        AgentError::Config(format!(
+            "no token in {} and no enrolment_code in the config",
+            path.display()
+        ))
+    })?;
+    let client =
+        Client::new(&config.server, None).map_err(|e| AgentError::Refused(e.to_string()))?;
+    let mut delay = Backoff::new();
+    let enrolled = loop {
+        match client.enrol(code, &config.objective).await {
+            Ok(e) => break e,
+            Err(e) if e.is_retryable() => {
+                tracing::warn!(error = %e, "enrolling; retrying");
+                tokio::time::sleep(delay.next()).await;
+            }
+            Err(e) => return Err(AgentError::Refused(e.to_string())),
+        }
+    };
+    write_private(&path, &enrolled.token)?;
+    tracing::info!(microscope = %enrolled.microscope, "enrolled");
+    Ok(enrolled.token)
+}
+
+/// Writes the token readable by its owner only.
+fn write_private(path: &Path, text: &str) -> std::io::Result<()> {
+    use std::io::Write;
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        options.mode(0o600);
+    }
+    let mut file = options.open(path)?;
+    file.write_all(text.as_bytes())?;
+    file.sync_all()
+}
+
+/// Exponential backoff with jitter, 0.5 s doubling to 60 s.
+#[derive(Debug)]
+struct Backoff {
+    next_s: f64,
+}
+
+impl Backoff {
+    fn new() -> Self {
+        Self { next_s: 0.5 }
+    }
+
+    fn next(&mut self) -> Duration {
+        // Full jitter: agents that lost the server together do not return together.
+        let s = rand::random_range(0.0..=self.next_s);
+        self.next_s = (self.next_s * 2.0).min(60.0);
+        Duration::from_secs_f64(s)
+    }
+
+    fn reset(&mut self) {
+        self.next_s = 0.5;
+    }
+}
+
+/// Runs until `shutdown` turns true (or, with `exit_when_idle`, until no job comes).
+pub async fn run(
+    config: AgentConfig,
+    mut shutdown: watch::Receiver<bool>,
+) -> Result<RunEnd, AgentError> {
+    let scenario = match &config.backend {
+        Backend::Sim => Scenario::default_blood(),
+        Backend::SimScenario { scenario } => {
+            Scenario::load(scenario).map_err(|e| AgentError::Hardware(e.to_string()))?
+        }
+    };
+    let microscope = Arc::new(SimMicroscope::new(scenario.clone()));
+    let spool = Spool::open(config.state_dir.join("spool"))?;
+    let token = token(&config).await?;
+    let client =
+        Client::new(&config.server, Some(token)).map_err(|e| AgentError::Refused(e.to_string()))?;
+    let mut backoff = Backoff::new();
+    loop {
+        if *shutdown.borrow() {
+            return Ok(RunEnd::Shutdown);
+        }
+        let claimed = tokio::select! {
+            c = client.claim(config.poll_s) => c,
+            _ = shutdown.changed() => return Ok(RunEnd::Shutdown),
+        };
+        match claimed {
+            Ok(Some(lease)) => {
+                backoff.reset();
+                tracing::info!(job = %lease.job_id, attempt = lease.attempt, "claimed");
+                run_job(
+                    &config,
+                    &client,
+                    &spool,
+                    &microscope,
+                    &scenario,
+                    lease,
+                    &shutdown,
+                )
+                .await?;
+            }
+            Ok(None) if config.exit_when_idle => return Ok(RunEnd::Idle),
+            Ok(None) => {}
+            Err(LinkError::Unauthorized(m)) => return Err(AgentError::Refused(m)),
+            Err(e) => {
+                tracing::warn!(error = %e, "claiming; retrying");
+                tokio::select! {
+                    () = tokio::time::sleep(backoff.next()) => {}
+                    _ = shutdown.changed() => return Ok(RunEnd::Shutdown),
+                }
+            }
+        }
+    }
+}
+
+/// What the scan thread reports.
+#[derive(Debug)]
+enum ScanEnd {
+    /// Every site is spooled.
+    Finished,
+    /// Stopped early (cancelled, fenced, shutdown, disk full); the reason.
+    Stopped(String),
+    /// The hardware or the procedure failed; the reason.
+    Failed(String),
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn run_job(
+    config: &AgentConfig,
+    client: &Client,
+    spool: &Spool,
+    microscope: &Arc<SimMicroscope>,
+    scenario: &Scenario,
+    lease: Lease,
+    shutdown: &watch::Receiver<bool>,
+) -> Result<(), AgentError> {
+    let job_id = lease.job_id.clone();
+    let attempt = lease.attempt;
+    let mut state = match spool.load_state(&job_id)? {
+        Some(mut s) => {
+            tracing::info!(job = %job_id, spooled = s.spooled_sites.len(), "resuming from the spool");
+            s.lease = lease.clone();
+            s
+        }
+        None => JobState {
+            lease: lease.clone(),
+            spooled_sites: Vec::new(),
+            next_z_steps: 0,
+            memory: Default::default(),
+        },
+    };
+    spool.save_state(&state)?;
+    let done: BTreeSet<u32> = lease
+        .completed_sites
+        .iter()
+        .chain(&state.spooled_sites)
+        .copied()
+        .collect();
+    let flags = Arc::new(JobFlags::default());
+    flags
+        .sites_done
+        .store(u32::try_from(done.len()).unwrap_or(0), Ordering::SeqCst);
+    let spooled = Arc::new(Notify::new());
+
+    let heartbeat = tokio::spawn(heartbeat_loop(
+        client.clone(),
+        job_id.clone(),
+        attempt,
+        flags.clone(),
+        Duration::from_secs_f64(config.heartbeat_s.max(0.05)),
+    ));
+    let uploader = tokio::spawn(upload_loop(
+        client.clone(),
+        spool.clone(),
+        job_id.clone(),
+        attempt,
+        flags.clone(),
+        spooled.clone(),
+    ));
+
+    let scan = {
+        let (flags, spooled, spool) = (flags.clone(), spooled.clone(), spool.clone());
+        let (microscope, scenario, shutdown) =
+            (microscope.clone(), scenario.clone(), shutdown.clone());
+        let min_free_bytes = config.min_free_mb * 1024 * 1024;
+        let state = state.clone();
+        tokio::task::spawn_blocking(move || {
+            scan_job(
+                &microscope,
+                &scenario,
+                state,
+                &done,
+                &spool,
+                &flags,
+                &spooled,
+                &shutdown,
+                min_free_bytes,
+            )
+        })
+    };
+    let (end, final_state) = scan
+        .await
+        .unwrap_or_else(|e| (ScanEnd::Failed(format!("scan thread: {e}")), state.clone()));
+    state = final_state;
+    flags.scan_done.store(true, Ordering::SeqCst);
+    spooled.notify_one();
+    tracing::info!(job = %job_id, ?end, "scan ended");
+
+    let stopping = *shutdown.borrow();
+    if flags.cancelled.load(Ordering::SeqCst) {
+        uploader.abort();
+        heartbeat.abort();
+        spool.forget(&job_id)?;
+        tracing::info!(job = %job_id, "cancelled by a coordinator; spool cleared");
+        return Ok(());
+    }
+    if stopping || flags.fenced.load(Ordering::SeqCst) {
+        // Leave the spool for the next life or lease; the state is already saved.
+        uploader.abort();
+        heartbeat.abort();
+        spool.save_state(&state)?;
+        return Ok(());
+    }
+    // Everything spooled must reach the server before the job can end.
+    let _ = uploader.await;
+    if flags.should_stop() {
+        heartbeat.abort();
+        return Ok(());
+    }
+    let complete = match &end {
+        ScanEnd::Finished => Complete {
+            attempt,
+            outcome: AttemptOutcome::Succeeded,
+            reason: None,
+        },
+        ScanEnd::Stopped(reason) | ScanEnd::Failed(reason) => Complete {
+            attempt,
+            outcome: AttemptOutcome::Failed,
+            reason: Some(reason.chars().take(900).collect()),
+        },
+    };
+    let mut backoff = Backoff::new();
+    loop {
+        match client.complete(&job_id, &complete).await {
+            Ok(()) => break,
+            Err(e) if e.is_retryable() => tokio::time::sleep(backoff.next()).await,
+            Err(e) => {
+                tracing::warn!(job = %job_id, error = %e, "completion refused");
+                break;
+            }
+        }
+    }
+    heartbeat.abort();
+    spool.forget(&job_id)?;
+    tracing::info!(job = %job_id, outcome = ?complete.outcome, "job ended");
+    Ok(())
+}
+
+/// Renews the lease until aborted; notes cancellation and fencing.
+async fn heartbeat_loop(
+    client: Client,
+    job_id: String,
+    attempt: u32,
+    flags: Arc<JobFlags>,
+    every: Duration,
+) {
+    let mut tick = tokio::time::interval(every);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let beat = Heartbeat {
+            attempt,
+            progress: Progress {
+                sites_done: flags.sites_done.load(Ordering::SeqCst),
+                message: String::new(),
+            },
+        };
+        match client.heartbeat(&job_id, &beat).await {
+            Ok(reply) if reply.cancel => {
+                flags.cancelled.store(true, Ordering::SeqCst);
+                return;
+            }
+            Ok(_) => {}
+            Err(LinkError::Fenced(m) | LinkError::Unauthorized(m)) => {
+                tracing::warn!(job = %job_id, attempt, reason = %m, "lease lost");
+                flags.fenced.store(true, Ordering::SeqCst);
+                return;
+            }
+            // The network is down: keep scanning, the spool holds the work.
+            Err(e) => tracing::debug!(error = %e, "heartbeat failed"),
+        }
+    }
+}
+
+/// Uploads spooled sites until the scan is done and the spool is empty.
+async fn upload_loop(
+    client: Client,
+    spool: Spool,
+    job_id: String,
+    attempt: u32,
+    flags: Arc<JobFlags>,
+    spooled: Arc<Notify>,
+) {
+    let mut backoff = Backoff::new();
+    loop {
+        if flags.should_stop() {
+            return;
+        }
+        let pending = match spool.pending(&job_id) {
+            Ok(p) => p,
+            Err(e) => {
+                tracing::error!(error = %e, "reading the spool");
+                return;
+            }
+        };
+        if pending.is_empty() {
+            if flags.scan_done.load(Ordering::SeqCst) {
+                return;
+            }
+            tokio::select! {
+                () = spooled.notified() => {}
+                () = tokio::time::sleep(Duration::from_secs(1)) => {}
+            }
+            continue;
+        }
+        for entry in pending {
+            if flags.should_stop() {
+                return;
+            }
+            loop {
+                match upload_entry(&client, &spool, &job_id, attempt, &entry).await {
+                    Ok(()) => {
+                        backoff.reset();
+                        break;
+                    }
+                    Err(LinkError::Fenced(_) | LinkError::Unauthorized(_)) => {
+                        flags.fenced.store(true, Ordering::SeqCst);
+                        return;
+                    }
+                    Err(e) if e.is_retryable() => {
+                        tracing::debug!(error = %e, site = entry.site_index, "upload failed; retrying");
+                        tokio::time::sleep(backoff.next()).await;
+                        if flags.should_stop() {
+                            return;
+                        }
+                    }
+                    Err(e) => {
+                        // The server will never take it; keep it on disk for a person to look at.
+                        tracing::error!(error = %e, site = entry.site_index, "upload refused");
+                        break;
+                    }
+                }
+            }
+        }
+    }
+}
+
+async fn upload_entry(
+    client: &Client,
+    spool: &Spool,
+    job_id: &str,
+    attempt: u32,
+    entry: &super::spool::Entry,
+) -> Result<(), LinkError> {
+    let (manifest, images) = spool.load(entry).map_err(|e| LinkError::Refused {
+        status: 0,
+        message: e.to_string(),
+    })?;
+    for (image, bytes) in manifest.images.iter().zip(images) {
+        client
+            .put_blob(job_id, attempt, &image.sha256, bytes)
+            .await?;
+    }
+    client.post_stack(job_id, &manifest.upload(attempt)).await?;
+    // Only now, confirmed, may it go.
+    spool.remove(entry).map_err(|e| LinkError::Refused {
+        status: 0,
+        message: e.to_string(),
+    })
+}
+
+/// The scan itself, on a blocking thread: every unfinished site, each spooled before the next.
+#[allow(clippy::too_many_arguments)]
+fn scan_job(
+    microscope: &SimMicroscope,
+    scenario: &Scenario,
+    mut state: JobState,
+    done: &BTreeSet<u32>,
+    spool: &Spool,
+    flags: &JobFlags,
+    spooled: &Notify,
+    shutdown: &watch::Receiver<bool>,
+    min_free_bytes: u64,
+) -> (ScanEnd, JobState) {
+    let spec = state.lease.spec.clone();
+    let job_id = state.lease.job_id.clone();
+    let method: Method = match spec.method.parse() {
+        Ok(m) => m,
+        Err(e) => return (ScanEnd::Failed(format!("method: {e}")), state),
+    };
+    let policy: SavePolicy = match spec.save_policy.parse() {
+        Ok(p) => p,
+        Err(e) => return (ScanEnd::Failed(format!("save policy: {e}")), state),
+    };
+    let plan = ScanPlan {
+        nx: spec.grid.columns,
+        ny: spec.grid.rows,
+        overlap: spec.grid.overlap,
+        fov_um: scenario.optics.fov_um(),
+        xy_step_um: scenario.stage.xy_step_um,
+        centre: Steps3::default(),
+    };
+    let mut stage = microscope.stage();
+    let mut camera = microscope.camera();
+    let clock = microscope.clock();
+    let sites = match plan.sites(&stage.travel()) {
+        Ok(s) => s,
+        Err(e) => return (ScanEnd::Failed(e.to_string()), state),
+    };
+    // Sites finish in order, so the unfinished ones start at the first gap.
+    let start = (0..sites.len())
+        .find(|i| !done.contains(&u32::try_from(*i).unwrap_or(u32::MAX)))
+        .unwrap_or(sites.len());
+    if start == sites.len() {
+        return (ScanEnd::Finished, state);
+    }
+    let resolution = Resolution::DOWNSAMPLED;
+    let mut focus = MethodFocus::configured(
+        method,
+        resolution,
+        spec.stack.images as usize,
+        i64::from(spec.stack.dz_steps),
+    );
+    focus.set_memory(state.memory.clone());
+    let mut hw = Hardware {
+        stage: &mut stage,
+        camera: &mut camera,
+        clock: &clock,
+    };
+    let mut stopped: Option<String> = None;
+    let z = state.next_z_steps;
+    let result = run_scan::<ScanError>(&mut hw, &sites, start, z, &mut focus, |site| {
+        let d = &site.diagnostics;
+        let finals = d.final_indices();
+        let kept = kept_images(&site, policy, &plan, resolution.width, resolution.height)
+            .map_err(|e| ScanError::Spool(e.to_string()))?;
+        let images: Vec<(u32, i64, Vec<u8>)> = kept
+            .into_iter()
+            .filter_map(|k| {
+                let record = *finals.get(k.stack_index as usize)?;
+                Some((u32::try_from(record).ok()?, d.stack[record].z_steps, k.jpeg))
+            })
+            .collect();
+        let index = u32::try_from(site.index).map_err(|e| ScanError::Spool(e.to_string()))?;
+        spool
+            .put_site(
+                &job_id,
+                index,
+                (site.position.x_steps, site.position.y_steps),
+                d,
+                &images,
+            )
+            .map_err(|e| ScanError::Spool(format!("spooling site {index}: {e}")))?;
+        state.spooled_sites.push(index);
+        state.next_z_steps = site.next_z().unwrap_or(site.position.z_steps);
+        spool
+            .save_state(&state)
+            .map_err(|e| ScanError::Spool(format!("saving state: {e}")))?;
+        flags.sites_done.fetch_add(1, Ordering::SeqCst);
+        spooled.notify_one();
+        if flags.should_stop() {
+            stopped = Some("the lease ended (cancelled or taken over)".into());
+            return Ok(false);
+        }
+        if *shutdown.borrow() {
+            stopped = Some("the agent is shutting down".into());
+            return Ok(false);
+        }
+        match spool.available_bytes() {
+            Ok(free) if free < min_free_bytes => {
+                stopped = Some(format!(
+                    "disk nearly full: {} MiB free",
+                    free / (1024 * 1024)
+                ));
+                return Ok(false);
+            }
+            _ => {}
+        }
+        Ok(true)
+    });
+    state.memory = focus.memory().clone();
+    let end = match (result, stopped) {
+        (Err(e), _) => ScanEnd::Failed(e.to_string()),
+        (Ok(_), Some(reason)) => ScanEnd::Stopped(reason),
+        (Ok(_), None) => ScanEnd::Finished,
+    };
+    (end, state)
+}
+
+/// What can end a scan early on the scan thread.
+#[derive(Debug, thiserror::Error)]
+enum ScanError {
+    /// The hardware or a procedure.
+    #[error(transparent)]
+    Procedure(#[from] crate::procedures::ProcedureError),
+    /// Writing the spool.
+    #[error("{0}")]
+    Spool(String),
+}

@@ -1,0 +1,203 @@
+//! `bloodscan-demo`: starts the server on SQLite with embedded defaults, enrols simulated
+//! microscopes running the agent's real run loop over loopback HTTP, submits a scan for each, and
+//! shows their progress; then keeps serving so the results can be looked at.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use bloodscan_agent::link::run::{AgentConfig, Backend, run};
+use bloodscan_protocol::api::{Grid, JobSpec, JobState, StackSpec, SubmitJob, Target};
+use bloodscan_server::ServerConfig;
+use bloodscan_server::auth::{Role, User};
+use clap::Parser;
+
+/// The server with simulated microscopes and a demo scan each.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+struct Args {
+    /// Where the database, images and agent spools go (wiped first).
+    #[arg(long, default_value = "demo-data")]
+    dir: PathBuf,
+    /// Address to serve on.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    listen: SocketAddr,
+    /// Simulated microscopes.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=16))]
+    microscopes: u32,
+    /// Grid of each scan (N × N sites).
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=20))]
+    grid: u32,
+    /// Exit when the scans finish instead of serving until Ctrl-C.
+    #[arg(long)]
+    exit: bool,
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    tokio::runtime::Runtime::new()?.block_on(demo(args))
+}
+
+async fn demo(args: Args) -> anyhow::Result<()> {
+    if args.dir.exists() {
+        std::fs::remove_dir_all(&args.dir)
+            .with_context(|| format!("clearing {}", args.dir.display()))?;
+    }
+    let data_dir = args.dir.join("server");
+    let mut config = ServerConfig::new(data_dir.clone());
+    config.listen = args.listen;
+    let server = bloodscan_server::start(config)
+        .await
+        .with_context(|| format!("starting the server on {}", args.listen))?;
+    let base = format!("http://{}", server.addr);
+    let state = server.state.clone();
+    let clock = bloodscan_server::clock::SystemClock;
+    bloodscan_server::admin::add_user(&state.db, &clock, "demo", Role::Admin, "demo-password")
+        .await?;
+    let user = User {
+        id: 1,
+        username: "demo".into(),
+        role: Role::Admin,
+    };
+
+    let (stop, stopped) = tokio::sync::watch::channel(false);
+    let mut agents = Vec::new();
+    let mut jobs = Vec::new();
+    for i in 1..=args.microscopes {
+        let name = format!("sim-{i}");
+        let enrolment = bloodscan_server::admin::add_microscope(&state.db, &clock, &name).await?;
+        let agent = AgentConfig {
+            server: base.clone(),
+            state_dir: args.dir.join("agents").join(&name),
+            enrolment_code: Some(enrolment.enrolment_code),
+            objective: "100x-oil".into(),
+            backend: Backend::Sim,
+            heartbeat_s: 5.0,
+            poll_s: 5,
+            min_free_mb: 100,
+            exit_when_idle: false,
+        };
+        agents.push(tokio::spawn(run(agent, stopped.clone())));
+        let spec = JobSpec {
+            sample_id: format!("DEMO-{i:03}"),
+            target: Target::Microscope(name.clone()),
+            grid: Grid {
+                columns: args.grid,
+                rows: args.grid,
+                overlap: 0.4,
+            },
+            stack: StackSpec {
+                images: 9,
+                dz_steps: 10,
+            },
+            method: "smart".into(),
+            save_policy: "focused:1".into(),
+            priority: 0,
+        };
+        let (job, _) = state
+            .queue
+            .submit(
+                &user,
+                SubmitJob {
+                    spec,
+                    idempotency_key: None,
+                },
+            )
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        jobs.push(job.id);
+    }
+
+    println!(
+        "bloodscan demo: server on {base}, {} simulated microscopes",
+        args.microscopes
+    );
+    let bars = indicatif::MultiProgress::new();
+    let style =
+        indicatif::ProgressStyle::with_template("{prefix:>8} [{bar:30}] {pos}/{len} sites {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    let progress: Vec<_> = jobs
+        .iter()
+        .enumerate()
+        .map(|(i, _)| {
+            let bar = bars.add(indicatif::ProgressBar::new(u64::from(
+                args.grid * args.grid,
+            )));
+            bar.set_style(style.clone());
+            bar.set_prefix(format!("sim-{}", i + 1));
+            bar
+        })
+        .collect();
+    loop {
+        let mut all_final = true;
+        for (job_id, bar) in jobs.iter().zip(&progress) {
+            let job = state
+                .queue
+                .job(job_id)
+                .await
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            bar.set_position(u64::from(job.sites_done));
+            bar.set_message(job.state.as_str().to_owned());
+            all_final &= job.state.is_final();
+        }
+        if all_final {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(250)).await;
+    }
+    for bar in &progress {
+        bar.finish();
+    }
+    for job_id in &jobs {
+        let job = state
+            .queue
+            .job(job_id)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        let verdict = if job.state == JobState::Succeeded {
+            "ok"
+        } else {
+            "NOT ok"
+        };
+        println!(
+            "  job {} ({}) on {}: {} — {}/{} sites stored [{verdict}]",
+            job.id,
+            job.spec.sample_id,
+            job.microscope.as_deref().unwrap_or("?"),
+            job.state.as_str(),
+            job.sites_done,
+            job.sites_total
+        );
+    }
+    println!("\nWhere to look:");
+    println!("  API (log in as demo / demo-password): {base}/api/v1/openapi.json");
+    println!(
+        "  jobs:    curl -s -H \"Authorization: Bearer $(curl -s -X POST -H 'content-type: application/json' -d '{{\"username\":\"demo\",\"password\":\"demo-password\"}}' {base}/api/v1/sessions | sed 's/.*\"token\":\"\\([^\"]*\\)\".*/\\1/')\" {base}/api/v1/jobs"
+    );
+    println!("  metrics: {base}/metrics");
+    println!(
+        "  files:   {} (SQLite database and content-addressed images)",
+        data_dir.display()
+    );
+    if args.exit {
+        let _ = stop.send(true);
+        for agent in agents {
+            let _ = agent.await;
+        }
+        server.stop().await?;
+        return Ok(());
+    }
+    println!("\nServing until Ctrl-C.");
+    tokio::signal::ctrl_c().await?;
+    let _ = stop.send(true);
+    server.stop().await?;
+    Ok(())
+}
