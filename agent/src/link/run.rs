@@ -503,6 +503,7 @@ async fn upload_entry(
     attempt: u32,
     entry: &super::spool::Entry,
 ) -> Result<(), LinkError> {
+    let uploading = std::time::Instant::now();
     let (manifest, images) = spool.load(entry).map_err(|e| LinkError::Refused {
         status: 0,
         message: e.to_string(),
@@ -513,6 +514,11 @@ async fn upload_entry(
             .await?;
     }
     client.post_stack(job_id, &manifest.upload(attempt)).await?;
+    tracing::info!(
+        site = manifest.site_index,
+        upload_ms = uploading.elapsed().as_secs_f64() * 1e3,
+        "site uploaded"
+    );
     // Only now, confirmed, may it go.
     spool.remove(entry).map_err(|e| LinkError::Refused {
         status: 0,
@@ -593,6 +599,7 @@ fn scan_job(
             })
             .collect();
         let index = u32::try_from(site.index).map_err(|e| ScanError::Spool(e.to_string()))?;
+        let spooling = std::time::Instant::now();
         spool
             .put_site(
                 &job_id,
@@ -609,6 +616,12 @@ fn scan_job(
             .map_err(|e| ScanError::Spool(format!("saving state: {e}")))?;
         flags.sites_done.fetch_add(1, Ordering::SeqCst);
         spooled.notify_one();
+        tracing::info!(
+            site = index,
+            spool_ms = spooling.elapsed().as_secs_f64() * 1e3,
+            modelled_s = d.modelled_s,
+            "site spooled"
+        );
         if flags.should_stop() {
             stopped = Some("the lease ended (cancelled or taken over)".into());
             return Ok(false);

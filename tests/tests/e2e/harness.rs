@@ -1,0 +1,304 @@
+//! A real server in-process and real agent processes on the simulator, over loopback HTTP, and
+//! the checker that classifies every expected stack as stored once, missing or duplicated. Shared by the end-to-end tests and the agent bench.
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::time::{Duration, Instant};
+
+use bloodscan_protocol::api::{Grid, JobSpec, StackSpec, SubmitJob, Target};
+use bloodscan_server::auth::{Role, User};
+use bloodscan_server::clock::SystemClock;
+use bloodscan_server::{RunningServer, ServerConfig};
+use serde_json::{Value, json};
+
+pub fn fresh_dir(label: &str) -> PathBuf {
+    static NEXT: AtomicU32 = AtomicU32::new(0);
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))
+        .join("e2e")
+        .join(format!(
+            "{label}-{}-{}",
+            std::process::id(),
+            NEXT.fetch_add(1, Ordering::SeqCst)
+        ));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The agent binary cargo built beside this test (`cargo test --workspace` builds it).
+pub fn agent_bin() -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let bin = exe
+        .parent()
+        .unwrap()
+        .parent()
+        .unwrap()
+        .join("bloodscan-agent");
+    assert!(
+        bin.exists(),
+        "{} is missing: run the workspace's tests (cargo test --workspace) so cargo builds it",
+        bin.display()
+    );
+    bin
+}
+
+pub struct Fleet {
+    pub dir: PathBuf,
+    pub config: ServerConfig,
+    pub server: Option<RunningServer>,
+    pub base: String,
+    pub http: reqwest::Client,
+    pub token: String,
+}
+
+impl Fleet {
+    pub async fn start(label: &str, tweak: impl FnOnce(&mut ServerConfig)) -> Fleet {
+        let dir = fresh_dir(label);
+        let mut config = ServerConfig::new(dir.join("server"));
+        config.listen = "127.0.0.1:0".parse().unwrap();
+        config.reap_every = Duration::from_millis(200);
+        tweak(&mut config);
+        let server = bloodscan_server::start(config.clone()).await.unwrap();
+        // Later restarts reuse the port the first start got.
+        config.listen = server.addr;
+        let base = format!("http://{}", server.addr);
+        bloodscan_server::admin::add_user(
+            &server.state.db,
+            &SystemClock,
+            "ada",
+            Role::Admin,
+            "a long password",
+        )
+        .await
+        .unwrap();
+        let http = reqwest::Client::new();
+        let r: Value = http
+            .post(format!("{base}/api/v1/sessions"))
+            .json(&json!({"username": "ada", "password": "a long password"}))
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap();
+        let token = r["token"].as_str().unwrap().to_owned();
+        Fleet {
+            dir,
+            config,
+            server: Some(server),
+            base,
+            http,
+            token,
+        }
+    }
+
+    fn state(&self) -> &bloodscan_server::AppState {
+        &self.server.as_ref().unwrap().state
+    }
+
+    pub async fn stop_server(&mut self) {
+        self.server.take().unwrap().stop().await.unwrap();
+    }
+
+    pub async fn restart_server(&mut self) {
+        self.server = Some(bloodscan_server::start(self.config.clone()).await.unwrap());
+    }
+
+    /// Registers a microscope and writes its agent config; returns the config path.
+    pub async fn microscope(&self, name: &str) -> PathBuf {
+        let enrolment =
+            bloodscan_server::admin::add_microscope(&self.state().db, &SystemClock, name)
+                .await
+                .unwrap();
+        let state_dir = self.dir.join("agents").join(name);
+        std::fs::create_dir_all(&state_dir).unwrap();
+        let config = format!(
+            "server = \"{}\"\nstate_dir = \"{}\"\nenrolment_code = \"{}\"\nheartbeat_s = 0.5\npoll_s = 1\n",
+            self.base,
+            state_dir.display(),
+            enrolment.enrolment_code
+        );
+        let path = state_dir.join("agent.toml");
+        std::fs::write(&path, config).unwrap();
+        path
+    }
+
+    pub async fn submit(&self, columns: u32, rows: u32) -> String {
+        self.submit_with(columns, rows, "focused:1").await
+    }
+
+    pub async fn submit_with(&self, columns: u32, rows: u32, save_policy: &str) -> String {
+        let spec = JobSpec {
+            sample_id: "E2E".into(),
+            target: Target::Objective("100x-oil".into()),
+            grid: Grid {
+                columns,
+                rows,
+                overlap: 0.4,
+            },
+            stack: StackSpec {
+                images: 9,
+                dz_steps: 10,
+            },
+            method: "smart".into(),
+            save_policy: save_policy.into(),
+            priority: 0,
+        };
+        let user = User {
+            id: 1,
+            username: "ada".into(),
+            role: Role::Admin,
+        };
+        let (job, _) = self
+            .state()
+            .queue
+            .submit(
+                &user,
+                SubmitJob {
+                    spec,
+                    idempotency_key: None,
+                },
+            )
+            .await
+            .unwrap();
+        job.id
+    }
+
+    pub async fn api(&self, path: &str) -> Value {
+        self.http
+            .get(format!("{}/api/v1{path}", self.base))
+            .bearer_auth(&self.token)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    }
+
+    pub async fn post(&self, path: &str, body: Value) -> reqwest::StatusCode {
+        self.http
+            .post(format!("{}/api/v1{path}", self.base))
+            .bearer_auth(&self.token)
+            .json(&body)
+            .send()
+            .await
+            .unwrap()
+            .status()
+    }
+
+    /// Waits (real time: agents are real processes) until `done(job)` holds, up to `limit`.
+    pub async fn wait_for(
+        &self,
+        job: &str,
+        limit: Duration,
+        done: impl Fn(&Value) -> bool,
+    ) -> Value {
+        let started = Instant::now();
+        loop {
+            let view = self.api(&format!("/jobs/{job}")).await;
+            if done(&view) {
+                return view;
+            }
+            assert!(started.elapsed() < limit, "gave up waiting: {view}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// Every expected site of `job`: stored once, missing, or duplicated (by site and by image).
+    pub async fn check(&self, job: &str, sites: u32, images_per_site: usize) -> Verdict {
+        let stacks = self.api(&format!("/jobs/{job}/stacks")).await;
+        let mut counts: BTreeMap<u32, u32> = BTreeMap::new();
+        let mut images_ok = true;
+        for s in stacks.as_array().unwrap() {
+            *counts
+                .entry(s["site_index"].as_u64().unwrap() as u32)
+                .or_default() += 1;
+            images_ok &= s["images"].as_array().unwrap().len() == images_per_site;
+        }
+        let mut verdict = Verdict {
+            once: 0,
+            missing: vec![],
+            duplicated: vec![],
+            images_ok,
+        };
+        for site in 0..sites {
+            match counts.get(&site).copied().unwrap_or(0) {
+                0 => verdict.missing.push(site),
+                1 => verdict.once += 1,
+                _ => verdict.duplicated.push(site),
+            }
+        }
+        verdict
+    }
+}
+
+#[derive(Debug, PartialEq)]
+pub struct Verdict {
+    pub once: u32,
+    pub missing: Vec<u32>,
+    pub duplicated: Vec<u32>,
+    pub images_ok: bool,
+}
+
+impl Verdict {
+    pub fn all_once(sites: u32) -> Verdict {
+        Verdict {
+            once: sites,
+            missing: vec![],
+            duplicated: vec![],
+            images_ok: true,
+        }
+    }
+}
+
+/// A running agent process.
+pub struct AgentProcess {
+    pub child: Child,
+    pub config: PathBuf,
+}
+
+impl AgentProcess {
+    pub fn spawn(config: &PathBuf) -> AgentProcess {
+        let log = std::fs::File::create(config.with_extension("log")).unwrap();
+        let child = Command::new(agent_bin())
+            .args(["run", "--config"])
+            .arg(config)
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .unwrap();
+        AgentProcess {
+            child,
+            config: config.clone(),
+        }
+    }
+
+    pub fn signal(&self, signal: &str) {
+        let status = Command::new("kill")
+            .args([signal, &self.child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(status.success());
+    }
+
+    pub fn kill9(&mut self) {
+        self.child.kill().unwrap();
+        self.child.wait().unwrap();
+    }
+
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(self.config.with_extension("log")).unwrap_or_default()
+    }
+}
+
+impl Drop for AgentProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}

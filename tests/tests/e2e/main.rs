@@ -1,0 +1,166 @@
+//! End to end: the real server and real agent processes on the simulator over loopback HTTP.
+//! Every test ends with the checker, and the only passing result is "every stack stored once".
+#![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
+
+mod harness;
+
+use std::time::Duration;
+
+use harness::{AgentProcess, Fleet, Verdict};
+use serde_json::json;
+
+/// focused:1 keeps the focused image and one either side.
+const IMAGES: usize = 3;
+const LIMIT: Duration = Duration::from_secs(180);
+
+fn succeeded(v: &serde_json::Value) -> bool {
+    v["state"] == "succeeded"
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn several_agents_finish_several_jobs_with_every_stack_stored_once() {
+    let fleet = Fleet::start("several", |_| {}).await;
+    let jobs = [
+        fleet.submit(2, 2).await,
+        fleet.submit(2, 2).await,
+        fleet.submit(3, 1).await,
+    ];
+    let mut agents = Vec::new();
+    for name in ["a", "b"] {
+        agents.push(AgentProcess::spawn(&fleet.microscope(name).await));
+    }
+    for (job, sites) in jobs.iter().zip([4, 4, 3]) {
+        fleet.wait_for(job, LIMIT, succeeded).await;
+        assert_eq!(
+            fleet.check(job, sites, IMAGES).await,
+            Verdict::all_once(sites)
+        );
+    }
+    for job in &jobs {
+        let view = fleet.api(&format!("/jobs/{job}")).await;
+        assert!(
+            view["microscope"] == "a" || view["microscope"] == "b",
+            "{view}"
+        );
+    }
+    drop(agents);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_agent_killed_mid_scan_resumes_without_duplicates_or_gaps() {
+    let fleet = Fleet::start("kill9", |_| {}).await;
+    let job = fleet.submit(4, 3).await;
+    let config = fleet.microscope("m").await;
+    let mut agent = AgentProcess::spawn(&config);
+    fleet
+        .wait_for(&job, LIMIT, |v| v["sites_done"].as_u64().unwrap() >= 3)
+        .await;
+    agent.kill9();
+    let before = fleet.api(&format!("/jobs/{job}")).await["sites_done"]
+        .as_u64()
+        .unwrap();
+    assert!(before < 12, "killed too late to test a resume");
+    let agent = AgentProcess::spawn(&config);
+    let view = fleet.wait_for(&job, LIMIT, succeeded).await;
+    assert_eq!(fleet.check(&job, 12, IMAGES).await, Verdict::all_once(12));
+    assert!(view["attempt"].as_u64().unwrap() >= 2, "{view}");
+    assert!(
+        agent.log().contains("resuming from the spool"),
+        "{}",
+        agent.log()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_agent_spools_through_a_server_outage_and_catches_up() {
+    let mut fleet = Fleet::start("outage", |_| {}).await;
+    let job = fleet.submit(3, 3).await;
+    let agent = AgentProcess::spawn(&fleet.microscope("m").await);
+    fleet
+        .wait_for(&job, LIMIT, |v| v["sites_done"].as_u64().unwrap() >= 1)
+        .await;
+    fleet.stop_server().await;
+    // Real seconds: the agent is a real process with a real clock; the lease (60 s) outlives it.
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    fleet.restart_server().await;
+    fleet.wait_for(&job, LIMIT, succeeded).await;
+    assert_eq!(fleet.check(&job, 9, IMAGES).await, Verdict::all_once(9));
+    drop(agent);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancelled_job_stops_its_agent_which_takes_the_next() {
+    let fleet = Fleet::start("cancel", |_| {}).await;
+    let doomed = fleet.submit(5, 5).await;
+    let agent = AgentProcess::spawn(&fleet.microscope("m").await);
+    fleet
+        .wait_for(&doomed, LIMIT, |v| v["sites_done"].as_u64().unwrap() >= 1)
+        .await;
+    assert_eq!(
+        fleet
+            .post(&format!("/jobs/{doomed}/cancel"), json!({"reason": "test"}))
+            .await,
+        200
+    );
+    let next = fleet.submit(1, 2).await;
+    fleet.wait_for(&next, LIMIT, succeeded).await;
+    let view = fleet.api(&format!("/jobs/{doomed}")).await;
+    assert_eq!(view["state"], "cancelled");
+    assert!(
+        view["sites_done"].as_u64().unwrap() < 25,
+        "it kept scanning: {view}"
+    );
+    assert_eq!(fleet.check(&next, 2, IMAGES).await, Verdict::all_once(2));
+    assert!(
+        agent.log().contains("cancelled by a coordinator"),
+        "{}",
+        agent.log()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lease_taken_over_fences_the_first_agent() {
+    let fleet = Fleet::start("takeover", |c| c.queue.lease_ms = 2_000).await;
+    let job = fleet.submit(3, 2).await;
+    let first = AgentProcess::spawn(&fleet.microscope("first").await);
+    fleet
+        .wait_for(&job, LIMIT, |v| v["sites_done"].as_u64().unwrap() >= 1)
+        .await;
+    // Freeze the first agent past its lease; the second takes the job over.
+    first.signal("-STOP");
+    let second = AgentProcess::spawn(&fleet.microscope("second").await);
+    fleet
+        .wait_for(&job, LIMIT, |v| v["microscope"] == "second")
+        .await;
+    first.signal("-CONT");
+    fleet.wait_for(&job, LIMIT, succeeded).await;
+    assert_eq!(fleet.check(&job, 6, IMAGES).await, Verdict::all_once(6));
+    let events = fleet.api(&format!("/jobs/{job}/events")).await;
+    let kinds: Vec<&str> = events
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["kind"].as_str().unwrap())
+        .collect();
+    assert!(kinds.contains(&"lease_expired"), "{kinds:?}");
+    drop(second);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_revoked_microscope_stops_and_its_job_goes_elsewhere() {
+    let fleet = Fleet::start("revoke", |_| {}).await;
+    let job = fleet.submit(3, 2).await;
+    let mut revoked = AgentProcess::spawn(&fleet.microscope("bad").await);
+    fleet
+        .wait_for(&job, LIMIT, |v| v["sites_done"].as_u64().unwrap() >= 1)
+        .await;
+    assert_eq!(fleet.post("/microscopes/bad/revoke", json!({})).await, 204);
+    let status = tokio::task::spawn_blocking(move || revoked.child.wait().unwrap())
+        .await
+        .unwrap();
+    assert!(!status.success(), "a revoked agent exits with an error");
+    let _good = AgentProcess::spawn(&fleet.microscope("good").await);
+    let view = fleet.wait_for(&job, LIMIT, succeeded).await;
+    assert_eq!(view["microscope"], "good");
+    assert_eq!(fleet.check(&job, 6, IMAGES).await, Verdict::all_once(6));
+}
