@@ -164,3 +164,37 @@ async fn a_revoked_microscope_stops_and_its_job_goes_elsewhere() {
     assert_eq!(view["microscope"], "good");
     assert_eq!(fleet.check(&job, 6, IMAGES).await, Verdict::all_once(6));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_stops_after_the_current_site_and_a_restart_finishes_the_job() {
+    let fleet = Fleet::start("sigterm", |_| {}).await;
+    let job = fleet.submit(4, 2).await;
+    let config = fleet.microscope("m").await;
+    let mut agent = AgentProcess::spawn(&config);
+    fleet
+        .wait_for(&job, LIMIT, |v| v["sites_done"].as_u64().unwrap() >= 1)
+        .await;
+    agent.signal("-TERM");
+    let status = tokio::task::spawn_blocking(move || {
+        let status = agent.child.wait().unwrap();
+        (status, agent)
+    })
+    .await
+    .unwrap();
+    let (status, agent) = status;
+    assert!(status.success(), "SIGTERM is a clean stop: {}", agent.log());
+    assert!(agent.log().contains("stopping after the current site"));
+    // Nothing half written: the saved state is whole and no site is mid-write.
+    let spool = config.parent().unwrap().join("spool").join(&job);
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(spool.join("job.json")).unwrap()).unwrap();
+    assert!(!state["spooled_sites"].as_array().unwrap().is_empty());
+    for entry in std::fs::read_dir(&spool).unwrap() {
+        let name = entry.unwrap().file_name().into_string().unwrap();
+        assert!(!name.starts_with(".tmp-"), "{name} left half written");
+    }
+    assert_eq!(fleet.api(&format!("/jobs/{job}")).await["state"], "running");
+    let _again = AgentProcess::spawn(&config);
+    fleet.wait_for(&job, LIMIT, succeeded).await;
+    assert_eq!(fleet.check(&job, 8, IMAGES).await, Verdict::all_once(8));
+}
