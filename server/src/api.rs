@@ -460,9 +460,16 @@ async fn login(
                 .fetch_optional(state.db.reader())
                 .await?;
         // Verify against a fixed hash when the user is unknown, so timing does not tell.
-        let (id, phc, role) = row.unwrap_or((-1, crate::auth::DUMMY_PHC.clone(), String::new()));
+        let (id, phc, role) = match row {
+            Some((id, phc, role)) => (id, Some(phc), role),
+            None => (-1, None, String::new()),
+        };
         let password = login.password.clone();
-        let ok = tokio::task::spawn_blocking(move || verify_password(&password, &phc))
+        // Argon2 costs tens of ms: off the async threads, and the dummy hash is built there too.
+        let ok = tokio::task::spawn_blocking(move || {
+            let phc = phc.unwrap_or_else(|| crate::auth::DUMMY_PHC.clone());
+            verify_password(&password, &phc)
+        })
             .await
             .map_err(|e| ApiError::Internal(e.to_string()))?;
         if !ok || id < 0 {

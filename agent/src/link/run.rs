@@ -474,12 +474,13 @@ async fn upload_loop(
                         backoff.reset();
                         break;
                     }
-                    Err(LinkError::Fenced(_) | LinkError::Unauthorized(_)) => {
+                    Err(e @ (LinkError::Fenced(_) | LinkError::Unauthorized(_))) => {
+                        tracing::warn!(error = %e, site = entry.site_index, "upload fenced; stopping uploads");
                         flags.fenced.store(true, Ordering::SeqCst);
                         return;
                     }
                     Err(e) if e.is_retryable() => {
-                        tracing::debug!(error = %e, site = entry.site_index, "upload failed; retrying");
+                        tracing::warn!(error = %e, site = entry.site_index, "upload failed; retrying");
                         tokio::time::sleep(backoff.next()).await;
                         if flags.should_stop() {
                             return;

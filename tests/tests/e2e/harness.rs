@@ -56,6 +56,11 @@ pub struct Fleet {
 
 impl Fleet {
     pub async fn start(label: &str, tweak: impl FnOnce(&mut ServerConfig)) -> Fleet {
+        // The server's warnings and errors show in a failing test's output.
+        let _ = tracing_subscriber::fmt()
+            .with_env_filter("warn")
+            .with_test_writer()
+            .try_init();
         let dir = fresh_dir(label);
         let mut config = ServerConfig::new(dir.join("server"));
         config.listen = "127.0.0.1:0".parse().unwrap();
