@@ -239,7 +239,7 @@ struct AttemptQuery {
 /// Streams one image in, verified against its SHA-256 and durable before it is acknowledged.
 async fn put_blob(
     State(state): State<AppState>,
-    agent: Agent,
+    agent: Result<Agent, ApiError>,
     ApiPath((job_id, sha256)): ApiPath<(String, String)>,
     ApiQuery(query): ApiQuery<AttemptQuery>,
     headers: HeaderMap,
@@ -255,10 +255,22 @@ async fn put_blob(
             "blob exceeds the limit of {limit} bytes"
         )));
     }
-    if let Some(receipt) =
-        stacks::before_blob(&state, &agent, &job_id, query.attempt, &sha256).await?
-    {
-        return Ok((StatusCode::OK, Json(receipt)).into_response());
+    let early = match agent {
+        Ok(agent) => stacks::before_blob(&state, &agent, &job_id, query.attempt, &sha256).await,
+        Err(e) => Err(e),
+    };
+    match early {
+        Ok(None) => {}
+        // Replying before the body is read makes a client that is still sending see a broken
+        // connection instead of the reply (a duplicate looked like an outage): read it first.
+        Ok(Some(receipt)) => {
+            drain(body, limit).await;
+            return Ok((StatusCode::OK, Json(receipt)).into_response());
+        }
+        Err(e) => {
+            drain(body, limit).await;
+            return Err(e);
+        }
     }
     let staged = store::stage(&state.staging_dir, body.into_data_stream(), limit, &sha256).await?;
     let receipt = detached(async move { stacks::commit_blob(&state, staged).await }).await?;
@@ -268,6 +280,19 @@ async fn put_blob(
         StatusCode::CREATED
     };
     Ok((status, Json(receipt)).into_response())
+}
+
+/// Reads and discards a body, at most `limit` bytes.
+async fn drain(body: Body, limit: u64) {
+    use futures_util::StreamExt;
+    let mut stream = body.into_data_stream();
+    let mut seen = 0u64;
+    while let Some(Ok(chunk)) = stream.next().await {
+        seen += chunk.len() as u64;
+        if seen > limit {
+            break;
+        }
+    }
 }
 
 #[utoipa::path(post, path = "/api/v1/jobs/{job_id}/stacks", tag = "agent",

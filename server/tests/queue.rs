@@ -8,6 +8,7 @@ use std::collections::HashMap;
 
 use bloodscan_protocol::api::{JobState, Target};
 use common::*;
+use futures_util::StreamExt;
 use serde_json::json;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -450,4 +451,47 @@ async fn submission_is_idempotent() {
     t.post(Some(&t.coordinator), "/jobs", &other)
         .await
         .error(409, "idempotency_key_reused");
+}
+
+#[tokio::test]
+async fn a_duplicate_blob_is_acknowledged_and_the_connection_stays_usable() {
+    // Two microscopes imaging identical fields send identical bytes; the second upload must get
+    // its receipt even though its body is no longer needed.
+    let t = start("dup-large").await;
+    let job_a = t.submit(&spec(1, 1)).await;
+    let job_b = t.submit(&spec(1, 1)).await;
+    let a = t.microscope("a", "100x-oil").await;
+    let b = t.microscope("b", "100x-oil").await;
+    let lease_a = t.claim(&a).await.unwrap();
+    let lease_b = t.claim(&b).await.unwrap();
+    assert_eq!(
+        (lease_a.job_id.as_str(), lease_b.job_id.as_str()),
+        (job_a.as_str(), job_b.as_str())
+    );
+    let body: Vec<u8> = (0..60_000u32).map(|i| (i % 251) as u8).collect();
+    assert_eq!(t.put_blob(&a, &job_a, 1, body.clone()).await.status, 201);
+    // Streamed in small chunks, so the body is still arriving when the server knows its answer;
+    // many times over one keep-alive client, as an agent's uploader does.
+    let sha = sha256_hex(&body);
+    for _ in 0..20 {
+        let chunks: Vec<Result<Vec<u8>, std::io::Error>> =
+            body.chunks(500).map(|c| Ok(c.to_vec())).collect();
+        let stream = futures_util::stream::iter(chunks).then(|c| async move {
+            tokio::task::yield_now().await;
+            c
+        });
+        let r = t
+            .http
+            .put(t.url(&format!("/jobs/{job_b}/blobs/{sha}?attempt=1")))
+            .bearer_auth(&b)
+            .body(reqwest::Body::wrap_stream(stream))
+            .send()
+            .await
+            .expect("the reply to a duplicate arrives intact");
+        let r = reply(r).await;
+        assert_eq!(r.status, 200, "{}", r.body);
+        assert_eq!(r.body["duplicate"], true);
+        let beat = t.heartbeat(&b, &job_b, 1).await;
+        assert_eq!(beat.status, 200, "the connection is still usable");
+    }
 }

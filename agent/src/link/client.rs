@@ -40,6 +40,18 @@ pub enum LinkError {
     },
 }
 
+/// An error with its causes, so a log line says why a request failed, not only that it did.
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut source = e.source();
+    while let Some(cause) = source {
+        text.push_str(": ");
+        text.push_str(&cause.to_string());
+        source = cause.source();
+    }
+    text
+}
+
 impl LinkError {
     /// True when trying again later may succeed.
     pub fn is_retryable(&self) -> bool {
@@ -90,7 +102,7 @@ impl Client {
             .authed(request)
             .send()
             .await
-            .map_err(|e| LinkError::Unreachable(e.to_string()))?;
+            .map_err(|e| LinkError::Unreachable(chain(&e)))?;
         let status = response.status();
         if status == StatusCode::NO_CONTENT {
             return Ok(None);
