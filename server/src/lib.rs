@@ -150,6 +150,7 @@ pub struct RunningServer {
 impl RunningServer {
     /// Stops accepting, finishes requests in flight, closes the database.
     pub async fn stop(self) -> std::io::Result<()> {
+        self.state.queue.close();
         let _ = self.shutdown.send(true);
         let result = self.task.await.map_err(std::io::Error::other)?;
         self.state.db.close().await;

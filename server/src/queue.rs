@@ -49,6 +49,8 @@ pub struct Queue {
     config: QueueConfig,
     /// Woken whenever a job becomes claimable.
     claimable: Arc<Notify>,
+    /// Set when the server is stopping: long-polls end at once.
+    closing: Arc<std::sync::atomic::AtomicBool>,
 }
 
 /// What the reaper did.
@@ -228,7 +230,16 @@ impl Queue {
             clock,
             config,
             claimable: Arc::new(Notify::new()),
+            closing: Arc::default(),
         }
+    }
+
+    /// Ends every long-poll now and refuses to start new waits (graceful shutdown would otherwise
+    /// wait up to a poll's length).
+    pub fn close(&self) {
+        self.closing
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+        self.claimable.notify_waiters();
     }
 
     /// Wakes long-polling claimers: a job may have become claimable.
@@ -483,6 +494,9 @@ impl Queue {
             notified.as_mut().enable();
             if let Some(lease) = self.try_claim(agent).await? {
                 return Ok(Some(lease));
+            }
+            if self.closing.load(std::sync::atomic::Ordering::SeqCst) {
+                return Ok(None);
             }
             tokio::select! {
                 () = notified => {}

@@ -495,3 +495,28 @@ async fn a_duplicate_blob_is_acknowledged_and_the_connection_stays_usable() {
         assert_eq!(beat.status, 200, "the connection is still usable");
     }
 }
+
+#[tokio::test]
+async fn stopping_the_server_ends_long_polls_instead_of_waiting_them_out() {
+    let t = start("shutdown").await;
+    let m = t.microscope("m", "100x-oil").await;
+    let (http, url) = (t.http.clone(), t.url("/claims"));
+    let poll = tokio::spawn(async move {
+        http.post(url)
+            .bearer_auth(m)
+            .json(&json!({"wait_s": 30}))
+            .send()
+            .await
+    });
+    // Let the poll reach its wait (yield until the server has registered it).
+    for _ in 0..100 {
+        tokio::task::yield_now().await;
+    }
+    // A 30 s poll would hold graceful shutdown for 30 s; closing the queue ends it.
+    tokio::time::timeout(std::time::Duration::from_secs(20), t.server.stop())
+        .await
+        .expect("stop waits for no long-poll")
+        .unwrap();
+    let reply = poll.await.unwrap().unwrap();
+    assert_eq!(reply.status(), 204);
+}
