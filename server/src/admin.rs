@@ -11,7 +11,7 @@ use crate::auth::{
 use crate::clock::Clock;
 use crate::db::Db;
 use crate::error::ApiError;
-use crate::queue::event;
+use crate::queue::{end_attempt, event};
 use crate::validate;
 
 /// Adds a user; the password is hashed with Argon2id and never stored.
@@ -161,14 +161,7 @@ pub async fn revoke_microscope(db: &Db, clock: &dyn Clock, name: &str) -> Result
     .fetch_all(&mut *tx)
     .await?;
     for (job_id, attempt) in held {
-        sqlx::query(
-            "UPDATE attempts SET ended_ms = ?, outcome = 'revoked' WHERE job_id = ? AND attempt = ?",
-        )
-        .bind(now_ms)
-        .bind(&job_id)
-        .bind(attempt)
-        .execute(&mut *tx)
-        .await?;
+        end_attempt(&mut tx, &job_id, attempt, now_ms, "revoked").await?;
         let detail = format!("microscope {name} was revoked");
         event(
             &mut tx,

@@ -145,6 +145,21 @@ pub struct Fenced {
     pub sites_total: u32,
 }
 
+impl Fenced {
+    /// Refuses (409 `job_finished`) work for a job that was cancelled or timed out under the
+    /// attempt.
+    pub fn require_running(&self, job_id: &str) -> Result<(), ApiError> {
+        if self.state == JobState::Running {
+            Ok(())
+        } else {
+            Err(ApiError::Conflict {
+                code: "job_finished",
+                message: format!("job {job_id} is {}", self.state.as_str()),
+            })
+        }
+    }
+}
+
 /// Checks that `attempt` of `job_id` is `agent`'s and still current: 404 for no such job, 403
 /// for another microscope's attempt, 409 for a superseded attempt or a job no longer running.
 /// A cancelled or timed-out job passes with its state so the heartbeat can say "stop".
@@ -201,8 +216,30 @@ pub async fn fence(
     })
 }
 
+/// Puts a job in a final state with its reason (kept as it was when `reason` is None); the
+/// lease ends and the finishing time is recorded.
+async fn finish(
+    tx: &mut Transaction<'static, Sqlite>,
+    job_id: &str,
+    state: JobState,
+    now_ms: i64,
+    reason: Option<&str>,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "UPDATE jobs SET state = ?, lease_expires_ms = NULL, finished_ms = ?,
+                reason = COALESCE(?, reason) WHERE id = ?",
+    )
+    .bind(state.as_str())
+    .bind(now_ms)
+    .bind(reason)
+    .bind(job_id)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
 /// Ends the current attempt's row.
-async fn end_attempt(
+pub(crate) async fn end_attempt(
     tx: &mut Transaction<'static, Sqlite>,
     job_id: &str,
     attempt: i64,
@@ -550,12 +587,7 @@ impl Queue {
         let now_ms = self.clock.now_ms();
         let mut tx = self.db.write().await?;
         let fenced = fence(&mut tx, job_id, agent, complete.attempt).await?;
-        if fenced.state != JobState::Running {
-            return Err(ApiError::Conflict {
-                code: "job_finished",
-                message: format!("job {job_id} is {}", fenced.state.as_str()),
-            });
-        }
+        fenced.require_running(job_id)?;
         let attempt = i64::from(complete.attempt);
         let reason = complete.reason.as_deref().unwrap_or("no reason given");
         if let Some(r) = &complete.reason {
@@ -578,14 +610,7 @@ impl Queue {
                         ),
                     });
                 }
-                sqlx::query(
-                    "UPDATE jobs SET state = 'succeeded', lease_expires_ms = NULL, finished_ms = ?
-                      WHERE id = ?",
-                )
-                .bind(now_ms)
-                .bind(job_id)
-                .execute(&mut *tx)
-                .await?;
+                finish(&mut tx, job_id, JobState::Succeeded, now_ms, None).await?;
                 end_attempt(&mut tx, job_id, attempt, now_ms, "succeeded").await?;
                 event(
                     &mut tx,
@@ -606,15 +631,7 @@ impl Queue {
                         .await?;
                 if attempt >= max_attempts {
                     let why = format!("attempt {attempt} of {max_attempts} failed: {reason}");
-                    sqlx::query(
-                        "UPDATE jobs SET state = 'failed', lease_expires_ms = NULL,
-                                finished_ms = ?, reason = ? WHERE id = ?",
-                    )
-                    .bind(now_ms)
-                    .bind(&why)
-                    .bind(job_id)
-                    .execute(&mut *tx)
-                    .await?;
+                    finish(&mut tx, job_id, JobState::Failed, now_ms, Some(&why)).await?;
                     event(
                         &mut tx,
                         job_id,
@@ -682,15 +699,7 @@ impl Queue {
             user.username,
             reason.unwrap_or("no reason given")
         );
-        sqlx::query(
-            "UPDATE jobs SET state = 'cancelled', lease_expires_ms = NULL, finished_ms = ?,
-                    reason = ? WHERE id = ?",
-        )
-        .bind(now_ms)
-        .bind(&why)
-        .bind(job_id)
-        .execute(&mut *tx)
-        .await?;
+        finish(&mut tx, job_id, JobState::Cancelled, now_ms, Some(&why)).await?;
         if state == "running" {
             end_attempt(&mut tx, job_id, attempt, now_ms, "cancelled").await?;
         }
@@ -718,15 +727,7 @@ impl Queue {
                 "ran past the {} min cap on a job's running time",
                 self.config.max_run_ms / 60_000
             );
-            sqlx::query(
-                "UPDATE jobs SET state = 'timed_out', lease_expires_ms = NULL, finished_ms = ?,
-                        reason = ? WHERE id = ?",
-            )
-            .bind(now_ms)
-            .bind(&why)
-            .bind(&id)
-            .execute(&mut *tx)
-            .await?;
+            finish(&mut tx, &id, JobState::TimedOut, now_ms, Some(&why)).await?;
             if state == "running" {
                 end_attempt(&mut tx, &id, attempt, now_ms, "timed_out").await?;
             }
@@ -747,15 +748,7 @@ impl Queue {
                 let why = format!(
                     "lease expired on attempt {attempt}; retry limit {max_attempts} reached"
                 );
-                sqlx::query(
-                    "UPDATE jobs SET state = 'failed', lease_expires_ms = NULL, finished_ms = ?,
-                            reason = ? WHERE id = ?",
-                )
-                .bind(now_ms)
-                .bind(&why)
-                .bind(&id)
-                .execute(&mut *tx)
-                .await?;
+                finish(&mut tx, &id, JobState::Failed, now_ms, Some(&why)).await?;
                 event(&mut tx, &id, now_ms, "failed", attempt_u32, &why).await?;
                 reaped.failed += 1;
             } else {

@@ -24,12 +24,7 @@ async fn check_lease(
     let mut tx = state.db.reader().begin().await?;
     let fenced = fence(&mut tx, job_id, agent, attempt).await?;
     tx.rollback().await?;
-    if fenced.state != bloodscan_protocol::api::JobState::Running {
-        return Err(ApiError::Conflict {
-            code: "job_finished",
-            message: format!("job {job_id} is {}", fenced.state.as_str()),
-        });
-    }
+    fenced.require_running(job_id)?;
     Ok(fenced.sites_total)
 }
 
@@ -190,13 +185,9 @@ pub async fn upload_stack(
 
     let mut tx = state.db.write().await?;
     // Fenced again inside the writing transaction: the lease may have moved since the check.
-    let fenced = fence(&mut tx, job_id, agent, upload.attempt).await?;
-    if fenced.state != bloodscan_protocol::api::JobState::Running {
-        return Err(ApiError::Conflict {
-            code: "job_finished",
-            message: format!("job {job_id} is {}", fenced.state.as_str()),
-        });
-    }
+    fence(&mut tx, job_id, agent, upload.attempt)
+        .await?
+        .require_running(job_id)?;
     let existing: Option<(i64, String)> =
         sqlx::query_as("SELECT id, content_sha256 FROM stacks WHERE job_id = ? AND site_index = ?")
             .bind(job_id)
