@@ -117,6 +117,28 @@ impl ChebyshevFit {
         })
     }
 
+    /// A series from stored coefficients over `[z_min_um, z_max_um]` (as a diagnostics record
+    /// keeps it), for evaluating a fit made elsewhere.
+    pub fn from_coefficients(coefficients: Vec<f64>, z_min_um: f64, z_max_um: f64) -> Result<Self> {
+        let span_um = z_max_um - z_min_um;
+        if coefficients.is_empty() || !span_um.is_finite() || span_um <= 0.0 {
+            return Err(FocusError::DegenerateRange { span_um });
+        }
+        if let Some(index) = coefficients.iter().position(|c| !c.is_finite()) {
+            return Err(FocusError::NonFiniteSample {
+                index,
+                z_um: z_min_um,
+                value: coefficients[index],
+            });
+        }
+        Ok(Self {
+            coefficients,
+            z_min_um,
+            z_max_um,
+            residual_rms: f64::NAN,
+        })
+    }
+
     /// The series order.
     pub fn order(&self) -> usize {
         self.coefficients.len() - 1
@@ -281,6 +303,24 @@ fn bisect(f: &impl Fn(f64) -> f64, mut lo: f64, mut hi: f64, mut f_lo: f64) -> f
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn stored_coefficients_evaluate_like_the_fit() {
+        let z: Vec<f64> = (0..9).map(|k| 100.0 + 10.0 * k as f64).collect();
+        let v: Vec<f64> = z
+            .iter()
+            .map(|z| 5000.0 - (z - 141.0) * (z - 141.0))
+            .collect();
+        let fit = ChebyshevFit::fit(&z, &v, 4).unwrap();
+        let (lo, hi) = fit.domain_um();
+        let again = ChebyshevFit::from_coefficients(fit.coefficients().to_vec(), lo, hi).unwrap();
+        for z in [100.0, 133.3, 141.0, 180.0] {
+            assert!((again.eval(z) - fit.eval(z)).abs() < 1e-9);
+        }
+        assert!(ChebyshevFit::from_coefficients(vec![1.0], 5.0, 5.0).is_err());
+        assert!(ChebyshevFit::from_coefficients(vec![], 0.0, 1.0).is_err());
+        assert!(ChebyshevFit::from_coefficients(vec![f64::NAN], 0.0, 1.0).is_err());
+    }
 
     #[test]
     fn derivative_of_t3_is_3u2() {

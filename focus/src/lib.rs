@@ -29,6 +29,7 @@
 
 pub mod chebyshev;
 pub mod curve;
+pub mod drift;
 pub mod error;
 pub mod image;
 pub mod lag;
@@ -39,6 +40,7 @@ pub use curve::{
     CurveAnalysis, CurvePoint, FocusCurve, MIN_CURVE_SAMPLES, Misshapen, Peak, PeakCriteria,
     PeakVerdict, Side, SunCriteria,
 };
+pub use drift::{DriftSample, FocalDrift, MIN_DRIFT_SAMPLES};
 pub use error::{FocusError, Result};
 pub use image::GreyImage;
 pub use lag::{Lag, LagMethod, LagSearch, curve_lag};

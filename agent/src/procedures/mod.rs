@@ -16,7 +16,7 @@ use thiserror::Error;
 use crate::hardware::{Camera, Clock, HardwareError, Resolution, Stage, Steps3};
 
 /// Nominal z movement per step assumed by procedures, µm (the paper's 50 nm half-step).
-pub const NOMINAL_Z_STEP_UM: f64 = 0.05;
+pub use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 /// Longest any single move may take before it counts as a fault, s.
 pub const MOVE_TIMEOUT_S: f64 = 30.0;
 /// Most preview frames one sweep may read (a bound, not a target).
