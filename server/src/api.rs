@@ -24,9 +24,7 @@ use utoipa::OpenApi;
 
 use crate::AppState;
 use crate::admin;
-use crate::auth::{
-    Agent, Role, SESSION_MS, USER_TOKEN_PREFIX, User, new_token, sha256_hex, verify_password,
-};
+use crate::auth::{Agent, ClientAddr, Role, User, log_in};
 use crate::error::ApiError;
 use crate::metrics::RouteLabels;
 use crate::stacks;
@@ -97,6 +95,7 @@ pub fn router(state: AppState) -> Router {
         .route("/openapi.json", get(openapi));
     Router::new()
         .nest(API_PREFIX, api)
+        .merge(crate::web::routes())
         .route("/healthz", get(healthz))
         .route("/metrics", get(metrics))
         .fallback(not_found)
@@ -126,8 +125,14 @@ async fn track(State(state): State<AppState>, request: Request, next: Next) -> R
     response
 }
 
-async fn not_found() -> ApiError {
-    ApiError::NotFound("no such API route".into())
+/// JSON for API paths, a page for everything else.
+async fn not_found(uri: axum::http::Uri) -> Response {
+    // Any /api/ path, whatever its version: a client of the API wants JSON back.
+    if uri.path() == "/api" || uri.path().starts_with("/api/") {
+        ApiError::NotFound("no such API route".into()).into_response()
+    } else {
+        crate::web::not_found_page()
+    }
 }
 
 /// Liveness: the database answers.
@@ -472,53 +477,18 @@ async fn get_blob(
 
 #[utoipa::path(post, path = "/api/v1/sessions", tag = "coordinator",
     request_body = Login,
-    responses((status = 200, body = Session), (status = 401, body = ErrorBody)))]
+    responses((status = 200, body = Session), (status = 401, body = ErrorBody),
+              (status = 429, description = "Too many failed logins", body = ErrorBody)))]
 /// Logs in: a bearer session for the API.
 async fn login(
     State(state): State<AppState>,
+    ClientAddr(address): ClientAddr,
     ApiJson(login): ApiJson<Login>,
 ) -> Result<Json<Session>, ApiError> {
     detached(async move {
-        let row: Option<(i64, String, String)> =
-            sqlx::query_as("SELECT id, password_hash, role FROM users WHERE username = ?")
-                .bind(&login.username)
-                .fetch_optional(state.db.reader())
-                .await?;
-        // Verify against a fixed hash when the user is unknown, so timing does not tell.
-        let (id, phc, role) = match row {
-            Some((id, phc, role)) => (id, Some(phc), role),
-            None => (-1, None, String::new()),
-        };
-        let password = login.password.clone();
-        // Argon2 costs tens of ms: off the async threads, and the dummy hash is built there too.
-        let ok = tokio::task::spawn_blocking(move || {
-            let phc = phc.unwrap_or_else(|| crate::auth::DUMMY_PHC.clone());
-            verify_password(&password, &phc)
-        })
+        log_in(&state, &login.username, &login.password, address.as_deref())
             .await
-            .map_err(|e| ApiError::Internal(e.to_string()))?;
-        if !ok || id < 0 {
-            return Err(ApiError::Unauthorized("wrong user name or password".into()));
-        }
-        let token = new_token(USER_TOKEN_PREFIX);
-        let now_ms = state.clock.now_ms();
-        let expires_ms = now_ms + SESSION_MS;
-        let mut tx = state.db.write().await?;
-        sqlx::query(
-            "INSERT INTO user_sessions (token_sha256, user_id, created_ms, expires_ms) VALUES (?, ?, ?, ?)",
-        )
-        .bind(sha256_hex(token.as_bytes()))
-        .bind(id)
-        .bind(now_ms)
-        .bind(expires_ms)
-        .execute(&mut *tx)
-        .await?;
-        tx.commit().await?;
-        Ok(Json(Session {
-            token,
-            role,
-            expires_ms,
-        }))
+            .map(Json)
     })
     .await
 }

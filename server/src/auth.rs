@@ -7,6 +7,8 @@ use axum::http::header::AUTHORIZATION;
 use axum::http::request::Parts;
 use sha2::{Digest, Sha256};
 
+use bloodscan_protocol::api::Session;
+
 use crate::AppState;
 use crate::error::ApiError;
 
@@ -16,6 +18,8 @@ pub const AGENT_TOKEN_PREFIX: &str = "bsm_";
 pub const USER_TOKEN_PREFIX: &str = "bsu_";
 /// How long a user session lasts, ms.
 pub const SESSION_MS: i64 = 12 * 3600 * 1000;
+/// The cookie that carries a web session's token.
+pub const SESSION_COOKIE: &str = "bloodscan_session";
 /// Last-seen is written at most this often per microscope, ms (a write per poll would not scale).
 const LAST_SEEN_EVERY_MS: i64 = 10_000;
 
@@ -223,10 +227,26 @@ impl FromRequestParts<AppState> for Agent {
     }
 }
 
+/// The session cookie's token, if the request has one.
+pub fn session_cookie(parts: &Parts) -> Option<String> {
+    axum_extra::extract::CookieJar::from_headers(&parts.headers)
+        .get(SESSION_COOKIE)
+        .map(|c| c.value().to_owned())
+}
+
 impl FromRequestParts<AppState> for User {
     type Rejection = ApiError;
 
     async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, ApiError> {
+        // A browser's session cookie counts only for reads: a cross-site form cannot then make
+        // the API change anything on a logged-in reviewer's behalf (the web forms carry a CSRF
+        // token instead). Images and live progress on the pages load this way.
+        if !parts.headers.contains_key(AUTHORIZATION)
+            && parts.method.is_safe()
+            && let Some(token) = session_cookie(parts)
+        {
+            return user_for_token(state, &token).await;
+        }
         let token = bearer(parts)?;
         if !token.starts_with(USER_TOKEN_PREFIX) {
             return Err(ApiError::Unauthorized(
@@ -256,4 +276,85 @@ pub async fn user_for_token(state: &AppState, token: &str) -> Result<User, ApiEr
     }
     let role = Role::parse(&role).ok_or_else(|| ApiError::Internal(format!("role {role}")))?;
     Ok(User { id, username, role })
+}
+
+/// The client's address, when the server was started with connection info.
+#[derive(Debug, Clone)]
+pub struct ClientAddr(pub Option<String>);
+
+impl<S: Send + Sync> FromRequestParts<S> for ClientAddr {
+    type Rejection = std::convert::Infallible;
+
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        Ok(ClientAddr(
+            parts
+                .extensions
+                .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+                .map(|info| info.0.ip().to_string()),
+        ))
+    }
+}
+
+/// Checks a user name and password (rate-limited per name and address) and opens a session.
+pub async fn log_in(
+    state: &AppState,
+    username: &str,
+    password: &str,
+    address: Option<&str>,
+) -> Result<Session, ApiError> {
+    let now_ms = state.clock.now_ms();
+    state.logins.check(username, address, now_ms)?;
+    let row: Option<(i64, String, String)> =
+        sqlx::query_as("SELECT id, password_hash, role FROM users WHERE username = ?")
+            .bind(username)
+            .fetch_optional(state.db.reader())
+            .await?;
+    // Verify against a fixed hash when the user is unknown, so timing does not tell.
+    let (id, phc, role) = match row {
+        Some((id, phc, role)) => (Some(id), Some(phc), role),
+        None => (None, None, String::new()),
+    };
+    let password = password.to_owned();
+    // Argon2 costs tens of ms: off the async threads, and the dummy hash is built there too.
+    let ok = tokio::task::spawn_blocking(move || {
+        let phc = phc.unwrap_or_else(|| DUMMY_PHC.clone());
+        verify_password(&password, &phc)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(e.to_string()))?;
+    let Some(id) = id.filter(|_| ok) else {
+        state.logins.failed(username, address, now_ms);
+        tracing::warn!(username, address, "failed login");
+        return Err(ApiError::Unauthorized("wrong user name or password".into()));
+    };
+    state.logins.succeeded(username);
+    let token = new_token(USER_TOKEN_PREFIX);
+    let expires_ms = now_ms + SESSION_MS;
+    let mut tx = state.db.write().await?;
+    sqlx::query(
+        "INSERT INTO user_sessions (token_sha256, user_id, created_ms, expires_ms) VALUES (?, ?, ?, ?)",
+    )
+    .bind(sha256_hex(token.as_bytes()))
+    .bind(id)
+    .bind(now_ms)
+    .bind(expires_ms)
+    .execute(&mut *tx)
+    .await?;
+    tx.commit().await?;
+    Ok(Session {
+        token,
+        role,
+        expires_ms,
+    })
+}
+
+/// Ends a session (logging out); unknown tokens are ignored.
+pub async fn log_out(state: &AppState, token: &str) -> Result<(), ApiError> {
+    let mut tx = state.db.write().await?;
+    sqlx::query("DELETE FROM user_sessions WHERE token_sha256 = ?")
+        .bind(sha256_hex(token.as_bytes()))
+        .execute(&mut *tx)
+        .await?;
+    tx.commit().await?;
+    Ok(())
 }

@@ -12,9 +12,11 @@ pub mod db;
 pub mod error;
 pub mod metrics;
 pub mod queue;
+pub mod ratelimit;
 pub mod stacks;
 pub mod store;
 pub mod validate;
+pub mod web;
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -44,6 +46,8 @@ pub struct ServerConfig {
     pub reap_every: Duration,
     /// SQLite commit durability.
     pub durability: db::Durability,
+    /// Mark cookies `Secure` (behind a TLS-terminating proxy).
+    pub secure_cookies: bool,
 }
 
 impl ServerConfig {
@@ -57,6 +61,7 @@ impl ServerConfig {
             blob_limit_bytes: 32 * 1024 * 1024,
             reap_every: Duration::from_secs(1),
             durability: db::Durability::Full,
+            secure_cookies: false,
         }
     }
 }
@@ -78,6 +83,8 @@ pub struct AppState {
     pub metrics: Metrics,
     /// The configuration in force.
     pub config: Arc<ServerConfig>,
+    /// Failed-login counters.
+    pub logins: ratelimit::LoginLimiter,
 }
 
 /// Why the server could not start.
@@ -120,6 +127,7 @@ impl AppState {
             clock,
             metrics: Metrics::new(),
             config: Arc::new(config),
+            logins: ratelimit::LoginLimiter::new(),
         })
     }
 }
@@ -200,11 +208,15 @@ pub async fn start_with_clock(
     });
     let app = api::router(state.clone());
     let task = tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                let _ = stopped.wait_for(|s| *s).await;
-            })
-            .await
+        // Connection info gives the login rate limit a client address.
+        axum::serve(
+            listener,
+            app.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(async move {
+            let _ = stopped.wait_for(|s| *s).await;
+        })
+        .await
     });
     tracing::info!(%addr, "bloodscan-server listening");
     Ok(RunningServer {

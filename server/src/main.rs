@@ -39,7 +39,8 @@ enum Command {
 
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
-    /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb.
+    /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
+    /// secure_cookies.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
@@ -58,6 +59,9 @@ struct ServeArgs {
     /// Largest image accepted, MiB [default: 32].
     #[arg(long, env = "BLOODSCAN_BLOB_LIMIT_MB")]
     blob_limit_mb: Option<u32>,
+    /// Mark the web session cookies Secure: set it when a TLS proxy serves the pages.
+    #[arg(long, env = "BLOODSCAN_SECURE_COOKIES")]
+    secure_cookies: bool,
 }
 
 /// The config file: the same settings as the flags.
@@ -70,6 +74,7 @@ struct ConfigFile {
     max_attempts: Option<u32>,
     max_run_min: Option<u32>,
     blob_limit_mb: Option<u32>,
+    secure_cookies: Option<bool>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -218,6 +223,7 @@ async fn serve(cli_data_dir: Option<PathBuf>, args: ServeArgs) -> anyhow::Result
     if let Some(mb) = args.blob_limit_mb.or(file.blob_limit_mb) {
         config.blob_limit_bytes = u64::from(mb) * 1024 * 1024;
     }
+    config.secure_cookies = args.secure_cookies || file.secure_cookies.unwrap_or(false);
     let server = bloodscan_server::start_with_clock(config, Arc::new(SystemClock)).await?;
     println!("listening on http://{}", server.addr);
     shutdown_signal().await;

@@ -341,3 +341,81 @@ pub async fn diagnostics(
     })?;
     serde_json::from_str(&json).map_err(|e| ApiError::Internal(e.to_string()))
 }
+
+/// One stored site with everything a reviewer sees: position, the whole diagnostics record and
+/// its kept images (each tagged with its record index in `diagnostics.stack`).
+#[derive(Debug, Clone)]
+pub struct SiteRecord {
+    /// Site in scan order.
+    pub site_index: u32,
+    /// The attempt that stored it.
+    pub attempt: u32,
+    /// Stage x, steps.
+    pub x_steps: i64,
+    /// Stage y, steps.
+    pub y_steps: i64,
+    /// The focus procedure's record.
+    pub diagnostics: StackDiagnostics,
+    /// Kept images in stack order.
+    pub images: Vec<bloodscan_protocol::api::ImageRef>,
+}
+
+impl SiteRecord {
+    /// The focused image, if it was kept.
+    pub fn focused_image(&self) -> Option<&bloodscan_protocol::api::ImageRef> {
+        let record = u32::try_from(self.diagnostics.focused_record()?).ok()?;
+        self.images.iter().find(|i| i.stack_index == record)
+    }
+}
+
+/// A job's stored sites in site order, or only `site` when given.
+pub async fn site_records(
+    state: &AppState,
+    job_id: &str,
+    site: Option<u32>,
+) -> Result<Vec<SiteRecord>, ApiError> {
+    let rows: Vec<(i64, i64, i64, i64, i64, String)> = sqlx::query_as(
+        "SELECT id, site_index, attempt, x_steps, y_steps, diagnostics_json FROM stacks
+          WHERE job_id = ? AND (? IS NULL OR site_index = ?) ORDER BY site_index",
+    )
+    .bind(job_id)
+    .bind(site)
+    .bind(site)
+    .fetch_all(state.db.reader())
+    .await?;
+    let images: Vec<(i64, i64, i64, String)> = sqlx::query_as(
+        "SELECT i.stack_id, i.stack_index, i.z_steps, i.sha256 FROM stack_images i
+           JOIN stacks s ON s.id = i.stack_id
+          WHERE s.job_id = ? AND (? IS NULL OR s.site_index = ?)
+          ORDER BY i.stack_id, i.stack_index",
+    )
+    .bind(job_id)
+    .bind(site)
+    .bind(site)
+    .fetch_all(state.db.reader())
+    .await?;
+    let mut by_stack: HashMap<i64, Vec<bloodscan_protocol::api::ImageRef>> = HashMap::new();
+    for (stack_id, stack_index, z_steps, sha256) in images {
+        by_stack
+            .entry(stack_id)
+            .or_default()
+            .push(bloodscan_protocol::api::ImageRef {
+                sha256,
+                stack_index: u32::try_from(stack_index).unwrap_or(0),
+                z_steps,
+            });
+    }
+    rows.into_iter()
+        .map(|(id, site_index, attempt, x_steps, y_steps, json)| {
+            Ok(SiteRecord {
+                site_index: u32::try_from(site_index).unwrap_or(0),
+                attempt: u32::try_from(attempt).unwrap_or(0),
+                x_steps,
+                y_steps,
+                diagnostics: serde_json::from_str(&json)
+                    .map_err(|e| ApiError::Internal(format!("stack {id}: {e}")))?,
+                images: by_stack.remove(&id).unwrap_or_default(),
+            })
+        })
+        .collect()
+}

@@ -1,0 +1,83 @@
+// bloodscan pages: live progress from the API, local times, and one submission per form.
+"use strict";
+
+const FINAL = new Set(["succeeded", "failed", "cancelled", "timed_out"]);
+const LABEL = { timed_out: "timed out" };
+
+// Times arrive as UTC text; show them in the reader's own time zone.
+for (const t of document.querySelectorAll("time[data-ms]")) {
+  const d = new Date(Number(t.dataset.ms));
+  if (!Number.isNaN(d.getTime())) {
+    t.setAttribute("datetime", d.toISOString());
+    t.textContent = d.toLocaleString();
+  }
+}
+
+// A double click or a second tap sends a form once (the server also dedupes by key).
+for (const form of document.querySelectorAll("form[data-once]")) {
+  form.addEventListener("submit", () => {
+    for (const b of form.querySelectorAll("button[type=submit]")) {
+      // After this event, so the button's own value is still sent.
+      setTimeout(() => { b.disabled = true; b.setAttribute("aria-busy", "true"); }, 0);
+    }
+  });
+}
+
+function update(el, job) {
+  const state = el.querySelector("[data-role=state]");
+  if (state) {
+    state.textContent = LABEL[job.state] || job.state;
+    state.className = "badge state-" + job.state;
+  }
+  const bar = el.querySelector("[data-role=progress]");
+  if (bar) { bar.max = Math.max(job.sites_total, 1); bar.value = job.sites_done; }
+  const count = el.querySelector("[data-role=count]");
+  if (count) count.textContent = job.sites_done + " / " + job.sites_total;
+  const micro = el.querySelector("[data-role=microscope]");
+  if (micro) micro.textContent = job.microscope || "—";
+  if (FINAL.has(job.state)) {
+    for (const f of el.querySelectorAll("[data-role=cancel]")) f.remove();
+  }
+  el.dataset.state = job.state;
+}
+
+// Rows and panels marked with data-job-id follow their job every 2 s while any is unfinished.
+const live = document.querySelector("[data-live]");
+if (live) {
+  const url = live.dataset.live;
+  const loadedAt = Date.now();
+  const started = {};
+  for (const el of document.querySelectorAll("[data-job-id]")) {
+    started[el.dataset.jobId] = { state: el.dataset.state, done: el.dataset.done };
+  }
+  async function refresh() {
+    let again = true;
+    try {
+      const r = await fetch(url, { credentials: "same-origin", headers: { Accept: "application/json" } });
+      if (r.status === 401) {
+        location.href = "/login?next=" + encodeURIComponent(location.pathname);
+        return;
+      }
+      if (r.ok) {
+        const data = await r.json();
+        const jobs = Array.isArray(data) ? data : [data];
+        again = false;
+        for (const job of jobs) {
+          for (const el of document.querySelectorAll(`[data-job-id="${job.id}"]`)) update(el, job);
+          if (!FINAL.has(job.state)) again = true;
+          // A review page redraws its mosaic and table when the job ends or has new sites.
+          const was = started[job.id];
+          if (live.dataset.reload !== undefined && was &&
+              (was.state !== job.state || (String(job.sites_done) !== was.done && Date.now() - loadedAt > 10000))) {
+            location.reload();
+            return;
+          }
+        }
+      }
+    } catch (e) {
+      // Offline for a moment: try again on the next tick.
+    }
+    if (again) setTimeout(refresh, 2000);
+  }
+  setTimeout(refresh, 1000);
+}

@@ -1,0 +1,505 @@
+//! The queue page, the submission form and cancelling.
+
+use std::collections::BTreeMap;
+
+use axum::Form;
+use axum::extract::{Query, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Redirect, Response};
+use bloodscan_protocol::NOMINAL_Z_STEP_UM;
+use bloodscan_protocol::api::{Grid, JobSpec, JobState, JobView, StackSpec, SubmitJob, Target};
+use maud::{Markup, html};
+use serde::Deserialize;
+
+use super::layout::{page, progress, state_badge, time};
+use super::{WebError, WebUser};
+use crate::AppState;
+use crate::admin;
+use crate::api::ApiPath;
+use crate::auth::Role;
+use crate::error::ApiError;
+use crate::validate::METHODS;
+
+/// Filters of the queue page.
+#[derive(Debug, Default, Deserialize)]
+#[serde(default)]
+pub struct ListQuery {
+    state: String,
+}
+
+/// A cancel button for a job that can still be cancelled.
+pub fn cancel_form(user: &WebUser, job: &JobView) -> Markup {
+    html! {
+        @if user.can_submit() && !job.state.is_final() {
+            form method="post" action={ "/jobs/" (job.id) "/cancel" } data-role="cancel" data-once {
+                input type="hidden" name="csrf" value=(user.csrf());
+                button.danger type="submit" aria-label={ "Cancel scan " (job.spec.sample_id) } { "Cancel" }
+            }
+        }
+    }
+}
+
+/// `GET /jobs`: every recent job with its live state and progress.
+pub async fn list(
+    State(state): State<AppState>,
+    user: WebUser,
+    Query(query): Query<ListQuery>,
+) -> Result<Markup, WebError> {
+    let filter = match query.state.as_str() {
+        "" => None,
+        s => Some(
+            JobState::parse(s)
+                .ok_or_else(|| ApiError::Invalid(format!("state: `{s}` is not a job state")))?,
+        ),
+    };
+    let jobs = state.queue.jobs(filter, 200).await?;
+    let body = html! {
+        div.actions {
+            @if user.can_submit() { a href="/jobs/new" { button.primary type="button" tabindex="-1" { "New scan" } } }
+            form method="get" action="/jobs" {
+                label for="state-filter" { "Show " }
+                select #state-filter name="state" onchange="this.form.submit()" {
+                    option value="" selected[filter.is_none()] { "all states" }
+                    @for s in JobState::ALL {
+                        option value=(s.as_str()) selected[filter == Some(s)] { (super::layout::state_label(s)) }
+                    }
+                }
+                noscript { button type="submit" { "Filter" } }
+            }
+        }
+        @if jobs.is_empty() {
+            p.muted { "No scans yet." @if user.can_submit() { " " a href="/jobs/new" { "Submit one." } } }
+        } @else {
+            div.table-wrap {
+                table data-live="/api/v1/jobs?limit=200" {
+                    caption.muted { (jobs.len()) " most recent scans" }
+                    thead { tr {
+                        th scope="col" { "Sample" } th scope="col" { "State" } th scope="col" { "Progress" }
+                        th scope="col" { "Microscope" } th scope="col" { "Submitted" } th scope="col" { span.muted { "Actions" } }
+                    } }
+                    tbody {
+                        @for job in &jobs {
+                            tr data-job-id=(job.id) data-state=(job.state.as_str()) data-done=(job.sites_done) {
+                                td { a href={ "/jobs/" (job.id) } { (job.spec.sample_id) } }
+                                td { (state_badge(job.state)) }
+                                td { (progress(job.sites_done, job.sites_total, &format!("Sites done for {}", job.spec.sample_id))) }
+                                td data-role="microscope" { (job.microscope.as_deref().unwrap_or("—")) }
+                                td { (time(job.created_ms)) }
+                                td { (cancel_form(&user, job)) }
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    };
+    Ok(page("Scans", Some(&user), body))
+}
+
+/// What the submission form sends; every field is text, so a wrong value gets a message beside
+/// its field rather than a rejection of the whole request.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default)]
+pub struct SubmitForm {
+    csrf: String,
+    idempotency_key: String,
+    sample_id: String,
+    target: String,
+    columns: String,
+    rows: String,
+    overlap_pct: String,
+    images: String,
+    dz_um: String,
+    method: String,
+    save_policy: String,
+    priority: String,
+}
+
+impl Default for SubmitForm {
+    fn default() -> Self {
+        SubmitForm {
+            csrf: String::new(),
+            idempotency_key: uuid::Uuid::new_v4().to_string(),
+            sample_id: String::new(),
+            target: "objective:100x".into(),
+            columns: "10".into(),
+            rows: "10".into(),
+            overlap_pct: "10".into(),
+            images: "9".into(),
+            dz_um: "0.5".into(),
+            method: "smart".into(),
+            save_policy: "focused".into(),
+            priority: "0".into(),
+        }
+    }
+}
+
+type FieldErrors = BTreeMap<&'static str, String>;
+
+fn parse_number<T: std::str::FromStr>(
+    errors: &mut FieldErrors,
+    field: &'static str,
+    value: &str,
+    what: &str,
+) -> Option<T> {
+    match value.trim().parse::<T>() {
+        Ok(v) => Some(v),
+        Err(_) => {
+            errors.insert(
+                field,
+                if value.trim().is_empty() {
+                    format!("Enter {what}.")
+                } else {
+                    format!("`{}` is not {what}.", value.trim())
+                },
+            );
+            None
+        }
+    }
+}
+
+impl SubmitForm {
+    /// The submission, or a message per bad field.
+    fn parse(&self) -> Result<SubmitJob, FieldErrors> {
+        let mut errors = FieldErrors::new();
+        let target = match self.target.split_once(':') {
+            Some(("objective", o)) if !o.is_empty() => Some(Target::Objective(o.to_owned())),
+            Some(("microscope", m)) if !m.is_empty() => Some(Target::Microscope(m.to_owned())),
+            _ => {
+                errors.insert("target", "Choose a microscope.".into());
+                None
+            }
+        };
+        let columns = parse_number::<u32>(&mut errors, "columns", &self.columns, "a whole number");
+        let rows = parse_number::<u32>(&mut errors, "rows", &self.rows, "a whole number");
+        let overlap_pct = parse_number::<f64>(
+            &mut errors,
+            "overlap_pct",
+            &self.overlap_pct,
+            "a percentage",
+        );
+        if overlap_pct.is_some_and(|p| !(0.0..95.0).contains(&p)) {
+            errors.insert("overlap_pct", "Use 0 to 94 %.".into());
+        }
+        let images = parse_number::<u32>(&mut errors, "images", &self.images, "a whole number");
+        let dz_um = parse_number::<f64>(&mut errors, "dz_um", &self.dz_um, "a distance in µm");
+        let dz_steps = dz_um.and_then(|um| {
+            let steps = um / NOMINAL_Z_STEP_UM;
+            if um.is_finite() && um > 0.0 && (steps - steps.round()).abs() < 1e-6 {
+                u32::try_from(steps.round() as i64).ok()
+            } else {
+                errors.insert(
+                    "dz_um",
+                    format!("Use a positive multiple of the {NOMINAL_Z_STEP_UM} µm motor step."),
+                );
+                None
+            }
+        });
+        let priority =
+            parse_number::<i32>(&mut errors, "priority", &self.priority, "a whole number");
+        if self.idempotency_key.is_empty() {
+            errors.insert("form", "The form is incomplete; reload the page.".into());
+        }
+        match (
+            target,
+            columns,
+            rows,
+            overlap_pct,
+            images,
+            dz_steps,
+            priority,
+        ) {
+            (
+                Some(target),
+                Some(columns),
+                Some(rows),
+                Some(overlap_pct),
+                Some(images),
+                Some(dz_steps),
+                Some(priority),
+            ) if errors.is_empty() => Ok(SubmitJob {
+                spec: JobSpec {
+                    sample_id: self.sample_id.trim().to_owned(),
+                    target,
+                    grid: Grid {
+                        columns,
+                        rows,
+                        overlap: overlap_pct / 100.0,
+                    },
+                    stack: StackSpec { images, dz_steps },
+                    method: self.method.clone(),
+                    save_policy: self.save_policy.clone(),
+                    priority,
+                },
+                idempotency_key: Some(self.idempotency_key.clone()),
+            }),
+            _ => Err(errors),
+        }
+    }
+}
+
+/// Puts a validation message from the shared checks beside the field it names.
+fn field_of(message: &str) -> &'static str {
+    let path = message.split(':').next().unwrap_or_default();
+    match path {
+        "spec.sample_id" => "sample_id",
+        p if p.starts_with("spec.target") => "target",
+        "spec.grid.overlap" => "overlap_pct",
+        "spec.grid" => "columns",
+        "spec.stack.images" => "images",
+        "spec.stack.dz_steps" => "dz_um",
+        "spec.method" => "method",
+        "spec.save_policy" => "save_policy",
+        "spec.priority" => "priority",
+        _ => "form",
+    }
+}
+
+/// The field's message, if it has one.
+fn error_of<'a>(errors: &'a FieldErrors, field: &str) -> Option<&'a str> {
+    errors.get(field).map(String::as_str)
+}
+
+fn field(
+    label: &str,
+    name: &str,
+    hint: Option<&str>,
+    errors: &FieldErrors,
+    control: Markup,
+) -> Markup {
+    html! {
+        div.field {
+            label for=(name) { (label) }
+            (control)
+            @if let Some(h) = hint { small #{ (name) "-hint" } { (h) } }
+            @if let Some(e) = error_of(errors, name) { p.error #{ (name) "-error" } role="alert" { (e) } }
+        }
+    }
+}
+
+fn described_by(name: &str, hint: bool, errors: &FieldErrors) -> String {
+    let mut ids = Vec::new();
+    if hint {
+        ids.push(format!("{name}-hint"));
+    }
+    if errors.contains_key(name) {
+        ids.push(format!("{name}-error"));
+    }
+    ids.join(" ")
+}
+
+/// A text input; `numeric` brings up a number keypad on a tablet without a spinner's quirks.
+fn input(name: &str, value: &str, numeric: bool, hint: bool, errors: &FieldErrors) -> Markup {
+    let by = described_by(name, hint, errors);
+    html! {
+        input #(name) name=(name) type="text" value=(value) inputmode=[numeric.then_some("decimal")]
+            aria-invalid=[errors.contains_key(name).then_some("true")]
+            aria-describedby=[(!by.is_empty()).then_some(by.as_str())];
+    }
+}
+
+async fn submit_page(
+    state: &AppState,
+    user: &WebUser,
+    form: &SubmitForm,
+    errors: &FieldErrors,
+) -> Result<Markup, WebError> {
+    let fleet = admin::microscopes(&state.db).await?;
+    let mut objectives: Vec<String> = fleet
+        .iter()
+        .filter(|m| m.status == "active")
+        .filter_map(|m| m.capabilities.as_ref().map(|c| c.objective.clone()))
+        .collect();
+    objectives.push("100x".into());
+    objectives.sort();
+    objectives.dedup();
+    let option = |value: String, label: String| {
+        html! { option value=(value) selected[form.target == value] { (label) } }
+    };
+    let save_policies = [
+        ("focused", "the focused image only"),
+        ("focused:1", "the focused image ± 1"),
+        ("focused:2", "the focused image ± 2"),
+        ("all", "every image of the stack"),
+    ];
+    let body = html! {
+        form.card method="post" action="/jobs/new" data-once novalidate {
+            input type="hidden" name="csrf" value=(user.csrf());
+            input type="hidden" name="idempotency_key" value=(form.idempotency_key);
+            @if let Some(e) = error_of(errors, "form") { p.error-message role="alert" #form-error { (e) } }
+            (field("Sample id", "sample_id", Some("As written on the slide, up to 64 characters."), errors,
+                input("sample_id", &form.sample_id, false, true, errors)))
+            (field("Microscope", "target", None, errors, html! {
+                select #target name="target" aria-invalid=[errors.contains_key("target").then_some("true")] {
+                    optgroup label="Any suitable microscope" {
+                        @for o in &objectives { (option(format!("objective:{o}"), format!("any with a {o} objective"))) }
+                    }
+                    optgroup label="A named microscope" {
+                        @for m in fleet.iter().filter(|m| m.status == "active") {
+                            (option(format!("microscope:{}", m.name), m.name.clone()))
+                        }
+                    }
+                }
+            }))
+            div.row {
+                (field("Columns", "columns", None, errors, input("columns", &form.columns, true, false, errors)))
+                (field("Rows", "rows", None, errors, input("rows", &form.rows, true, false, errors)))
+                (field("Overlap (%)", "overlap_pct", Some("Between neighbouring fields of view."), errors,
+                    input("overlap_pct", &form.overlap_pct, true, true, errors)))
+            }
+            div.row {
+                (field("Images per stack", "images", Some("Odd, 3–31; the paper uses 9."), errors,
+                    input("images", &form.images, true, true, errors)))
+                (field("Step between images (µm)", "dz_um", Some("A multiple of 0.05 µm; the paper uses 0.5."), errors,
+                    input("dz_um", &form.dz_um, true, true, errors)))
+            }
+            div.row {
+                (field("Focus method", "method", None, errors, html! {
+                    select #method name="method" aria-invalid=[errors.contains_key("method").then_some("true")] {
+                        @for m in METHODS { option value=(m) selected[form.method == m] { (m) } }
+                    }
+                }))
+                (field("Images to keep", "save_policy", None, errors, html! {
+                    select #save_policy name="save_policy" aria-invalid=[errors.contains_key("save_policy").then_some("true")] {
+                        @for (value, label) in save_policies { option value=(value) selected[form.save_policy == value] { (label) } }
+                    }
+                }))
+                (field("Priority", "priority", Some("−100 to 100; higher runs first."), errors,
+                    input("priority", &form.priority, true, true, errors)))
+            }
+            button.primary type="submit" { "Queue the scan" }
+        }
+    };
+    Ok(page("New scan", Some(user), body))
+}
+
+/// `GET /jobs/new`: the submission form.
+pub async fn new_form(State(state): State<AppState>, user: WebUser) -> Result<Markup, WebError> {
+    user.require(Role::Coordinator)?;
+    submit_page(&state, &user, &SubmitForm::default(), &FieldErrors::new()).await
+}
+
+/// `POST /jobs/new`: validates, queues (once per form), and goes to the job's page.
+pub async fn submit(
+    State(state): State<AppState>,
+    user: WebUser,
+    Form(form): Form<SubmitForm>,
+) -> Result<Response, WebError> {
+    user.require(Role::Coordinator)?;
+    user.check_csrf(&form.csrf)?;
+    let errors = match form.parse() {
+        Ok(request) => {
+            let queued = {
+                let (state, account) = (state.clone(), user.user.clone());
+                tokio::spawn(async move { state.queue.submit(&account, request).await })
+                    .await
+                    .map_err(|e| ApiError::Internal(e.to_string()))?
+            };
+            match queued {
+                Ok((job, _created)) => {
+                    return Ok(Redirect::to(&format!("/jobs/{}", job.id)).into_response());
+                }
+                Err(ApiError::Invalid(message)) => {
+                    let field = field_of(&message);
+                    let text = message
+                        .split_once(": ")
+                        .map_or(message.as_str(), |(_, why)| why)
+                        .to_owned();
+                    FieldErrors::from([(field, text)])
+                }
+                Err(ApiError::Conflict { message, .. }) => FieldErrors::from([("form", message)]),
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Err(errors) => errors,
+    };
+    let markup = submit_page(&state, &user, &form, &errors).await?;
+    Ok((StatusCode::UNPROCESSABLE_ENTITY, markup).into_response())
+}
+
+/// What the cancel button sends.
+#[derive(Debug, Default, Deserialize)]
+#[serde(default)]
+pub struct CancelForm {
+    csrf: String,
+}
+
+/// `POST /jobs/{id}/cancel`.
+pub async fn cancel(
+    State(state): State<AppState>,
+    user: WebUser,
+    ApiPath(job_id): ApiPath<String>,
+    Form(form): Form<CancelForm>,
+) -> Result<Response, WebError> {
+    user.require(Role::Coordinator)?;
+    user.check_csrf(&form.csrf)?;
+    let reason = format!("cancelled by {} from the web page", user.user.username);
+    let id = job_id.clone();
+    let account = user.user.clone();
+    tokio::spawn(async move { state.queue.cancel(&account, &id, Some(&reason)).await })
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))??;
+    Ok(Redirect::to(&format!("/jobs/{job_id}")).into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_good_form_becomes_a_submission() {
+        let form = SubmitForm {
+            sample_id: " smear-1 ".into(),
+            dz_um: "0.5".into(),
+            ..SubmitForm::default()
+        };
+        let s = form.parse().unwrap();
+        assert_eq!(s.spec.sample_id, "smear-1");
+        assert_eq!(s.spec.stack.dz_steps, 10);
+        assert_eq!(s.spec.grid.overlap, 0.1);
+        assert_eq!(s.spec.target, Target::Objective("100x".into()));
+    }
+
+    #[test]
+    fn each_bad_field_gets_its_own_message() {
+        let form = SubmitForm {
+            columns: "ten".into(),
+            rows: "".into(),
+            overlap_pct: "120".into(),
+            dz_um: "0.33".into(),
+            target: "nonsense".into(),
+            priority: "1.5".into(),
+            ..SubmitForm::default()
+        };
+        let errors = form.parse().unwrap_err();
+        for f in [
+            "columns",
+            "rows",
+            "overlap_pct",
+            "dz_um",
+            "target",
+            "priority",
+        ] {
+            assert!(errors.contains_key(f), "{f}: {errors:?}");
+        }
+        assert!(errors["columns"].contains("`ten`"));
+    }
+
+    #[test]
+    fn shared_validation_messages_land_beside_their_fields() {
+        assert_eq!(
+            field_of("spec.grid.overlap: must lie in [0, 0.95)"),
+            "overlap_pct"
+        );
+        assert_eq!(field_of("spec.grid: 1000 × 1000 = …"), "columns");
+        assert_eq!(
+            field_of("spec.target.microscope: no microscope named `x`"),
+            "target"
+        );
+        assert_eq!(
+            field_of("spec.stack.dz_steps: must be 1–200 steps"),
+            "dz_um"
+        );
+        assert_eq!(field_of("idempotency_key: …"), "form");
+    }
+}

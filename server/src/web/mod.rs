@@ -1,0 +1,191 @@
+//! The web interface for clinic coordinators and reviewers: server-rendered HTML (maud escapes
+//! every value) over the same queue and storage as the API, cookie sessions, a CSRF token in
+//! every form, and a little JavaScript for live progress.
+//!
+//! Pages: `/login`, `/jobs` (the queue), `/jobs/new` (submit), `/jobs/{id}` (review: mosaic,
+//! histogram, per-site table), `/jobs/{id}/sites/{k}` (one stack's curves and images), `/fleet`.
+
+mod assets;
+mod fleet;
+mod jobs;
+mod layout;
+mod login;
+pub mod plot;
+mod review;
+mod thumbs;
+
+use axum::Router;
+use axum::extract::FromRequestParts;
+use axum::http::StatusCode;
+use axum::http::request::Parts;
+use axum::response::{IntoResponse, Redirect, Response};
+use axum::routing::{get, post};
+
+use crate::AppState;
+use crate::auth::{Role, User, session_cookie, sha256_hex, user_for_token};
+use crate::error::ApiError;
+
+/// The page routes, merged beside the API.
+pub fn routes() -> Router<AppState> {
+    Router::new()
+        .route("/", get(|| async { Redirect::to("/jobs") }))
+        .route("/login", get(login::form).post(login::submit))
+        .route("/logout", post(login::logout))
+        .route("/jobs", get(jobs::list))
+        .route("/jobs/new", get(jobs::new_form).post(jobs::submit))
+        .route("/jobs/{job_id}", get(review::job))
+        .route("/jobs/{job_id}/cancel", post(jobs::cancel))
+        .route("/jobs/{job_id}/sites/{site_index}", get(review::site))
+        .route("/fleet", get(fleet::show))
+        .route("/thumbs/{sha256}", get(thumbs::get))
+        .route("/static/{file}", get(assets::get))
+}
+
+/// A logged-in person on a page, with the session token their forms' CSRF token derives from.
+#[derive(Debug, Clone)]
+pub struct WebUser {
+    /// Who.
+    pub user: User,
+    token: String,
+}
+
+impl WebUser {
+    /// The CSRF token for this session's forms: derived from the session token, so it needs no
+    /// storage and dies with the session; a cross-site page can read neither.
+    pub fn csrf(&self) -> String {
+        csrf_for(&self.token)
+    }
+
+    /// Refuses a form whose CSRF token is not this session's.
+    pub fn check_csrf(&self, given: &str) -> Result<(), WebError> {
+        if given.is_empty() || given != self.csrf() {
+            return Err(WebError(ApiError::Forbidden(
+                "this form is out of date or came from another site; reload the page and try again"
+                    .into(),
+            )));
+        }
+        Ok(())
+    }
+
+    /// True when this person may submit and cancel scans.
+    pub fn can_submit(&self) -> bool {
+        self.user.role >= Role::Coordinator
+    }
+
+    /// Refuses (403) unless the person has at least `role`.
+    pub fn require(&self, role: Role) -> Result<(), WebError> {
+        self.user.require(role).map_err(WebError)
+    }
+}
+
+fn csrf_for(token: &str) -> String {
+    sha256_hex(format!("bloodscan-csrf:{token}").as_bytes())
+}
+
+impl FromRequestParts<AppState> for WebUser {
+    type Rejection = Response;
+
+    async fn from_request_parts(parts: &mut Parts, state: &AppState) -> Result<Self, Response> {
+        let Some(token) = session_cookie(parts) else {
+            return Err(to_login(parts));
+        };
+        match user_for_token(state, &token).await {
+            Ok(user) => Ok(WebUser { user, token }),
+            Err(ApiError::Unauthorized(_)) => Err(to_login(parts)),
+            Err(e) => Err(WebError(e).into_response()),
+        }
+    }
+}
+
+/// Sends someone without a session to the login page, coming back here afterwards.
+fn to_login(parts: &Parts) -> Response {
+    let next = if parts.method == axum::http::Method::GET {
+        parts
+            .uri
+            .path_and_query()
+            .map_or("/jobs", |p| p.as_str())
+            .to_owned()
+    } else {
+        "/jobs".to_owned()
+    };
+    let query = serde_urlencoded::to_string([("next", next.as_str())]).unwrap_or_default();
+    Redirect::to(&format!("/login?{query}")).into_response()
+}
+
+/// Only same-site paths may be a login's destination (no `//host` or `https://…`).
+fn safe_next(next: &str) -> &str {
+    let ok = next.starts_with('/')
+        && !next.starts_with("//")
+        && !next.starts_with("/\\")
+        && !next.chars().any(char::is_control);
+    if ok { next } else { "/jobs" }
+}
+
+/// A failure shown as a page with the API error's status.
+#[derive(Debug)]
+pub struct WebError(pub ApiError);
+
+impl From<ApiError> for WebError {
+    fn from(e: ApiError) -> Self {
+        WebError(e)
+    }
+}
+
+impl From<sqlx::Error> for WebError {
+    fn from(e: sqlx::Error) -> Self {
+        WebError(e.into())
+    }
+}
+
+impl IntoResponse for WebError {
+    fn into_response(self) -> Response {
+        let (status, _) = self.0.status_code();
+        let message = match &self.0 {
+            ApiError::Internal(detail) => {
+                tracing::error!(%detail, "internal error on a page");
+                "Something went wrong on the server; its log has the details.".to_owned()
+            }
+            other => other.to_string(),
+        };
+        let title = status.canonical_reason().unwrap_or("Error");
+        (status, layout::error_page(status, title, &message)).into_response()
+    }
+}
+
+/// The page for a path no route knows.
+pub fn not_found_page() -> Response {
+    (
+        StatusCode::NOT_FOUND,
+        layout::error_page(
+            StatusCode::NOT_FOUND,
+            "Not found",
+            "There is no page at this address.",
+        ),
+    )
+        .into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_same_site_paths_are_destinations() {
+        assert_eq!(safe_next("/jobs/abc?x=1"), "/jobs/abc?x=1");
+        for bad in [
+            "//evil.example/",
+            "https://evil.example/",
+            "/\\evil",
+            "jobs",
+            "",
+        ] {
+            assert_eq!(safe_next(bad), "/jobs", "{bad}");
+        }
+    }
+
+    #[test]
+    fn csrf_tokens_differ_per_session() {
+        assert_ne!(csrf_for("bsu_a"), csrf_for("bsu_b"));
+        assert_eq!(csrf_for("bsu_a"), csrf_for("bsu_a"));
+    }
+}

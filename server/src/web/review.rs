@@ -1,0 +1,507 @@
+//! Reviewing a scan: the job page (mosaic by stage position, the sharpest-image-position
+//! histogram, a per-site diagnostics table, the event log) and the site page (one stack's
+//! curves, fit, images and decisions).
+
+use axum::extract::State;
+use bloodscan_focus::ChebyshevFit;
+use bloodscan_protocol::api::JobView;
+use bloodscan_protocol::{CurveRecord, NOMINAL_Z_STEP_UM, StackDiagnostics, StackOutcome};
+use maud::{Markup, html};
+
+use super::jobs::cancel_form;
+use super::layout::{duration, page, percent, progress, state_badge, time};
+use super::plot::{self, Bar, Chart, Mark, Marker, Series};
+use super::{WebError, WebUser};
+use crate::AppState;
+use crate::api::ApiPath;
+use crate::error::ApiError;
+use crate::stacks::{SiteRecord, site_records};
+
+fn um(z_steps: f64) -> f64 {
+    z_steps * NOMINAL_Z_STEP_UM
+}
+
+fn outcome_label(o: StackOutcome) -> &'static str {
+    match o {
+        StackOutcome::Accepted => "accepted",
+        StackOutcome::Unverified => "unverified",
+        StackOutcome::FailsafeTripped => "failsafe tripped",
+        StackOutcome::Failed => "failed",
+    }
+}
+
+/// How a site reads at a glance: `bad` (failed), `warned` (any warning) or fine.
+fn site_class(d: &StackDiagnostics) -> &'static str {
+    if matches!(
+        d.outcome,
+        StackOutcome::Failed | StackOutcome::FailsafeTripped
+    ) {
+        "bad"
+    } else if !d.warnings.is_empty() || d.outcome == StackOutcome::Unverified {
+        "warned"
+    } else {
+        ""
+    }
+}
+
+/// True when the sharpest image is in the central three of an odd stack of `images`.
+pub fn centred(sharpest: Option<u32>, images: u32) -> bool {
+    sharpest.is_some_and(|s| s.abs_diff(images / 2) <= 1)
+}
+
+/// The focused images placed by stage position, each linking to its site.
+fn mosaic(job: &JobView, sites: &[SiteRecord]) -> Markup {
+    if sites.is_empty() {
+        return html! { p.muted { "No sites stored yet." } };
+    }
+    // A tile is one field of view: the grid pitch divided by (1 − overlap).
+    let pitch = |values: Vec<i64>| -> Option<f64> {
+        let mut v = values;
+        v.sort_unstable();
+        v.dedup();
+        v.windows(2)
+            .map(|w| (w[1] - w[0]) as f64)
+            .filter(|d| *d > 0.0)
+            .reduce(f64::min)
+    };
+    let keep = (1.0 - job.spec.grid.overlap).max(0.05);
+    let px = pitch(sites.iter().map(|s| s.x_steps).collect()).map(|p| p / keep);
+    let py = pitch(sites.iter().map(|s| s.y_steps).collect()).map(|p| p / keep);
+    // Pi camera stills are 4:3.
+    let (tile_w, tile_h) = match (px, py) {
+        (Some(w), Some(h)) => (w, h),
+        (Some(w), None) => (w, w * 0.75),
+        (None, Some(h)) => (h / 0.75, h),
+        (None, None) => (4.0, 3.0),
+    };
+    let x0 = sites.iter().map(|s| s.x_steps).min().unwrap_or(0) as f64;
+    let y0 = sites.iter().map(|s| s.y_steps).min().unwrap_or(0) as f64;
+    let width = sites.iter().map(|s| s.x_steps).max().unwrap_or(0) as f64 - x0 + tile_w;
+    let height = sites.iter().map(|s| s.y_steps).max().unwrap_or(0) as f64 - y0 + tile_h;
+    let style = |s: &SiteRecord| {
+        format!(
+            "left:{:.3}%;top:{:.3}%;width:{:.3}%;height:{:.3}%",
+            (s.x_steps as f64 - x0) / width * 100.0,
+            (s.y_steps as f64 - y0) / height * 100.0,
+            tile_w / width * 100.0,
+            tile_h / height * 100.0
+        )
+    };
+    html! {
+        div.mosaic role="group" aria-label="Focused images placed by stage position" data-tiles=(sites.len())
+            style={ "aspect-ratio:" (format!("{width:.0} / {height:.0}")) } {
+            @for s in sites {
+                @let href = format!("/jobs/{}/sites/{}", job.id, s.site_index);
+                @if let Some(img) = s.focused_image() {
+                    a class=(site_class(&s.diagnostics)) href=(href) style=(style(s))
+                        title={ "Site " (s.site_index) ": " (outcome_label(s.diagnostics.outcome)) } {
+                        img src={ "/thumbs/" (img.sha256) } loading="lazy"
+                            alt={ "Site " (s.site_index) ", focused image, " (outcome_label(s.diagnostics.outcome)) };
+                    }
+                } @else {
+                    a.missing href=(href) style=(style(s)) { "site " (s.site_index) }
+                }
+            }
+        }
+    }
+}
+
+/// The paper's comparison figure for one job: where in the stack the sharpest image fell.
+fn histogram(job: &JobView, sites: &[SiteRecord]) -> Markup {
+    let images = job.spec.stack.images;
+    let mut counts = vec![0u32; images as usize];
+    let mut counted = 0u32;
+    for s in sites {
+        if let Some(i) = s.diagnostics.sharpest_index.filter(|&i| i < images) {
+            counts[i as usize] += 1;
+            counted += 1;
+        }
+    }
+    let central = sites
+        .iter()
+        .filter(|s| centred(s.diagnostics.sharpest_index, images))
+        .count();
+    let bars: Vec<Bar> = counts
+        .iter()
+        .enumerate()
+        .map(|(k, &n)| Bar {
+            label: (k + 1).to_string(),
+            value: f64::from(n),
+            highlight: centred(Some(k as u32), images),
+        })
+        .collect();
+    let fraction = if counted > 0 {
+        central as f64 / f64::from(counted)
+    } else {
+        f64::NAN
+    };
+    html! {
+        p #centred-summary {
+            strong { (percent(fraction)) } " of " (counted) " stacks have their sharpest image in the central three (positions "
+            (images / 2) "–" (images / 2 + 2) " of " (images) "). The paper's smart stack: > 95 %."
+        }
+        (plot::bars(
+            "Sharpest image position",
+            &format!("Count of stacks by the position of their sharpest image, 1 to {images}; {central} of {counted} in the central three."),
+            "position in the stack (1 = lowest)",
+            "stacks",
+            &bars,
+        ))
+    }
+}
+
+fn site_table(job: &JobView, sites: &[SiteRecord]) -> Markup {
+    let images = job.spec.stack.images;
+    html! {
+        div.table-wrap {
+            table #sites {
+                thead { tr {
+                    th scope="col" { "Site" } th scope="col" class="num" { "x, y (steps)" } th scope="col" { "Outcome" }
+                    th scope="col" class="num" { "Sharpest" } th scope="col" class="num" { "Focused" }
+                    th scope="col" class="num" { "Fitted peak (µm)" } th scope="col" class="num" { "Restarts" }
+                    th scope="col" class="num" { "Extensions" } th scope="col" { "Warnings" }
+                    th scope="col" class="num" { "Modelled" } th scope="col" class="num" { "Wall" }
+                } }
+                tbody {
+                    @for s in sites {
+                        @let d = &s.diagnostics;
+                        tr class=(site_class(d)) {
+                            td { a href={ "/jobs/" (job.id) "/sites/" (s.site_index) } { (s.site_index) } }
+                            td.num { (s.x_steps) ", " (s.y_steps) }
+                            td { (outcome_label(d.outcome)) }
+                            td.num { @match d.sharpest_index { Some(i) => { (i + 1) " of " (images) @if !centred(Some(i), images) { " " span.warning { "off-centre" } } }, None => "—" } }
+                            td.num { @match d.focused_index { Some(i) => { (i + 1) }, None => "—" } }
+                            td.num { @match d.fitted_peak_z_steps { Some(z) => { (format!("{:.2}", um(z))) }, None => "—" } }
+                            td.num { (d.restarts) }
+                            td.num { (d.extensions) }
+                            td { @for w in &d.warnings { div.warning { (w) } } }
+                            td.num { (duration(d.modelled_s)) }
+                            td.num { (duration(d.wall_s)) }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn facts(items: Vec<(&str, Markup)>) -> Markup {
+    html! { dl.facts { @for (k, v) in items { div { dt { (k) } dd { (v) } } } } }
+}
+
+/// `GET /jobs/{id}`: a scan's review.
+pub async fn job(
+    State(state): State<AppState>,
+    user: WebUser,
+    ApiPath(job_id): ApiPath<String>,
+) -> Result<Markup, WebError> {
+    let job = state.queue.job(&job_id).await?;
+    let sites = site_records(&state, &job_id, None).await?;
+    let events = state.queue.events(&job_id).await?;
+    let spec = &job.spec;
+    let modelled_s: f64 = sites.iter().map(|s| s.diagnostics.modelled_s).sum();
+    let restarts: u32 = sites.iter().map(|s| s.diagnostics.restarts).sum();
+    let warned = sites
+        .iter()
+        .filter(|s| !s.diagnostics.warnings.is_empty())
+        .count();
+    let target = match &spec.target {
+        bloodscan_protocol::api::Target::Microscope(m) => format!("microscope {m}"),
+        bloodscan_protocol::api::Target::Objective(o) => format!("any with a {o} objective"),
+    };
+    let body = html! {
+        div data-live={ "/api/v1/jobs/" (job.id) } data-reload {
+            section data-job-id=(job.id) data-state=(job.state.as_str()) data-done=(job.sites_done) {
+                (facts(vec![
+                    ("State", state_badge(job.state)),
+                    ("Progress", progress(job.sites_done, job.sites_total, "Sites done")),
+                    ("Microscope", html! { span data-role="microscope" { (job.microscope.as_deref().unwrap_or("—")) } }),
+                    ("Runs on", html! { (target) }),
+                    ("Grid", html! { (spec.grid.columns) " × " (spec.grid.rows) ", " (percent(spec.grid.overlap)) " overlap" }),
+                    ("Stack", html! { (spec.stack.images) " × " (format!("{:.2}", f64::from(spec.stack.dz_steps) * NOMINAL_Z_STEP_UM)) " µm" }),
+                    ("Method · kept", html! { (spec.method) " · " (spec.save_policy) }),
+                    ("Submitted", time(job.created_ms)),
+                    ("Finished", html! { @match job.finished_ms { Some(t) => (time(t)), None => "—" } }),
+                    ("Attempts", html! { (job.attempt) }),
+                    ("Scan time (modelled)", html! { (duration(modelled_s)) }),
+                    ("Restarts · sites warned", html! { (restarts) " · " (warned) }),
+                ]))
+                @if let Some(reason) = &job.reason { p.muted { "Reason: " (reason) } }
+                div.actions { (cancel_form(&user, &job)) a href={ "/api/v1/jobs/" (job.id) "/stacks" } { "Diagnostics as JSON" } }
+            }
+        }
+        div.grid2 {
+            section { h2 { "Mosaic" } (mosaic(&job, &sites)) p.muted { "Outlined: orange, a warning; red, a failed stack. Select a field to see its stack." } }
+            section { h2 { "Where the sharpest image fell" } (histogram(&job, &sites)) }
+        }
+        h2 { "Sites" }
+        (site_table(&job, &sites))
+        h2 { "Events" }
+        ol.log {
+            @for e in &events {
+                li { (time(e.at_ms)) " " strong { (e.kind) } @if let Some(a) = e.attempt { " (attempt " (a) ")" } " " (e.detail) }
+            }
+        }
+    };
+    Ok(page(&format!("Scan {}", spec.sample_id), Some(&user), body))
+}
+
+fn curve_points(c: &CurveRecord) -> Vec<(f64, f64)> {
+    c.samples.iter().map(|s| (um(s.z_steps), s.value)).collect()
+}
+
+/// The initial sweep and second curve against z, with their peaks and the final stack's range.
+fn curves_chart(d: &StackDiagnostics) -> Markup {
+    let mut markers = Vec::new();
+    let mut series = Vec::new();
+    for (k, c) in [&d.initial_sweep, &d.second_curve].into_iter().enumerate() {
+        let label = if k == 0 {
+            "initial sweep"
+        } else {
+            "second curve"
+        };
+        let points = c.as_ref().map(curve_points).unwrap_or_default();
+        if let Some(p) = c.as_ref().and_then(|c| c.peak_z_steps) {
+            markers.push(Marker {
+                x: um(p),
+                label: format!("{label} peak"),
+            });
+        }
+        series.push(Series {
+            label: label.into(),
+            points,
+            mark: if k == 0 { Mark::Line } else { Mark::Dashed },
+            colour: k,
+        });
+    }
+    let finals: Vec<f64> = d
+        .final_indices()
+        .iter()
+        .map(|&k| um(d.stack[k].z_steps as f64))
+        .collect();
+    let band = match (finals.first(), finals.last()) {
+        (Some(&a), Some(&b)) => Some((a.min(b), a.max(b), "final stack".to_owned())),
+        _ => None,
+    };
+    let metric = d
+        .initial_sweep
+        .as_ref()
+        .or(d.second_curve.as_ref())
+        .map_or("sharpness", |c| c.metric.as_str());
+    plot::chart(&Chart {
+        title: "Initial sweep and second curve".into(),
+        description: format!(
+            "{metric} of preview frames against z during the initial sweep and the second curve, with their peaks and the final stack's range."
+        ),
+        x_label: "z (µm)".into(),
+        y_label: metric.to_owned(),
+        series,
+        markers,
+        band,
+    })
+}
+
+/// The stack's sizes against z with the Chebyshev fit drawn over them.
+fn stack_chart(d: &StackDiagnostics) -> Markup {
+    let finals: Vec<(f64, f64)> = d
+        .stack
+        .iter()
+        .filter(|s| s.in_final_stack)
+        .map(|s| (um(s.z_steps as f64), s.jpeg_size_bytes as f64))
+        .collect();
+    let earlier: Vec<(f64, f64)> = d
+        .stack
+        .iter()
+        .filter(|s| !s.in_final_stack)
+        .map(|s| (um(s.z_steps as f64), s.jpeg_size_bytes as f64))
+        .collect();
+    let mut series = vec![
+        Series {
+            label: "final stack".into(),
+            points: finals.clone(),
+            mark: Mark::Dots,
+            colour: 2,
+        },
+        Series {
+            label: "earlier stack images".into(),
+            points: earlier,
+            mark: Mark::Rings,
+            colour: 3,
+        },
+    ];
+    let mut markers = Vec::new();
+    if let Some(fit) = &d.fit
+        && let Ok(f) = ChebyshevFit::from_coefficients(
+            fit.coefficients.clone(),
+            fit.z_min_steps,
+            fit.z_max_steps,
+        )
+    {
+        let mut curve: Vec<(f64, f64)> = (0..=80)
+            .map(|k| {
+                let z = fit.z_min_steps + (fit.z_max_steps - fit.z_min_steps) * f64::from(k) / 80.0;
+                (um(z), f.eval(z))
+            })
+            .collect();
+        // The fit is of the judging metric; when that is not the JPEG size (the sparse-sample
+        // fallback judges by the Laplacian) it is scaled onto the sizes to share the axis.
+        let (lo, hi) = finals
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+                (a.min(p.1), b.max(p.1))
+            });
+        let (flo, fhi) = curve
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| {
+                (a.min(p.1), b.max(p.1))
+            });
+        let mut label = format!("Chebyshev fit (order {})", fit.order);
+        if hi > lo && fhi > flo && (flo > hi || fhi < lo || (fhi - flo) > 10.0 * (hi - lo)) {
+            for p in &mut curve {
+                p.1 = lo + (p.1 - flo) / (fhi - flo) * (hi - lo);
+            }
+            label.push_str(", scaled");
+        }
+        series.push(Series {
+            label,
+            points: curve,
+            mark: Mark::Line,
+            colour: 4,
+        });
+        markers.push(Marker {
+            x: um(fit.peak_z_steps),
+            label: "fitted peak".into(),
+        });
+    }
+    if let Some(z) = d.focused_z_steps() {
+        markers.push(Marker {
+            x: um(z as f64),
+            label: "focused image".into(),
+        });
+    }
+    plot::chart(&Chart {
+        title: "Stack and fit".into(),
+        description: format!(
+            "JPEG size of each stack image against z ({} in the final stack), with the Chebyshev fit and the focused image.",
+            finals.len()
+        ),
+        x_label: "z (µm)".into(),
+        y_label: "JPEG size (bytes)".into(),
+        series,
+        markers,
+        band: None,
+    })
+}
+
+/// `GET /jobs/{id}/sites/{k}`: one stack in full.
+pub async fn site(
+    State(state): State<AppState>,
+    user: WebUser,
+    ApiPath((job_id, site_index)): ApiPath<(String, u32)>,
+) -> Result<Markup, WebError> {
+    let job = state.queue.job(&job_id).await?;
+    let site = site_records(&state, &job_id, Some(site_index))
+        .await?
+        .pop()
+        .ok_or_else(|| {
+            ApiError::NotFound(format!(
+                "site {site_index} of this scan is not stored (yet)"
+            ))
+        })?;
+    let d = &site.diagnostics;
+    let images = job.spec.stack.images;
+    let focused = d.focused_record();
+    let mut log: Vec<(f64, String)> = d
+        .decisions
+        .iter()
+        .map(|x| (x.t_s, x.text.clone()))
+        .collect();
+    log.extend(d.moves.iter().map(|m| {
+        (
+            m.t_s,
+            format!(
+                "move {:.2} → {:.2} µm ({})",
+                um(m.from_z_steps as f64),
+                um(m.to_z_steps as f64),
+                m.purpose
+            ),
+        )
+    }));
+    log.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let body = html! {
+        nav.actions aria-label="Sites" {
+            a href={ "/jobs/" (job.id) } { "← Scan " (job.spec.sample_id) }
+            @if site_index > 0 { a href={ "/jobs/" (job.id) "/sites/" (site_index - 1) } { "Previous site" } }
+            @if site_index + 1 < job.sites_total { a href={ "/jobs/" (job.id) "/sites/" (site_index + 1) } { "Next site" } }
+        }
+        (facts(vec![
+            ("Outcome", html! { span class={ "badge " (site_class(d)) } { (outcome_label(d.outcome)) } }),
+            ("Position (steps)", html! { (site.x_steps) ", " (site.y_steps) }),
+            ("Sharpest", html! { @match d.sharpest_index { Some(i) => { (i + 1) " of " (images) @if !centred(Some(i), images) { " " span.warning { "off-centre" } } }, None => "—" } }),
+            ("Focused", html! { @match d.focused_index { Some(i) => { (i + 1) }, None => "—" } }),
+            ("Fitted peak", html! { @match d.fitted_peak_z_steps { Some(z) => { (format!("{:.2} µm", um(z))) }, None => "—" } }),
+            ("Measured lag", html! { @match d.lag_steps { Some(l) => { (format!("{:.2} µm", um(l))) }, None => "—" } }),
+            ("Restarts · extensions", html! { (d.restarts) " · " (d.extensions) }),
+            ("Time modelled · wall", html! { (duration(d.modelled_s)) " · " (duration(d.wall_s)) }),
+            ("Method", html! { (d.method) }),
+            ("Attempt", html! { (site.attempt) }),
+        ]))
+        @if let Some(e) = &d.error { p.error-message { "Error: " (e) } }
+        @if !d.warnings.is_empty() {
+            h2 { "Warnings" }
+            ul #warnings { @for w in &d.warnings { li.warning { (w) } } }
+        }
+        h2 { "Curves" }
+        div.grid2 { (curves_chart(d)) (stack_chart(d)) }
+        h2 { "Images" }
+        @if site.images.is_empty() {
+            p.muted { "No images of this stack were kept (save policy " (job.spec.save_policy) ")." }
+        } @else {
+            ul.thumbs {
+                @for img in &site.images {
+                    @let is_focused = focused == Some(img.stack_index as usize);
+                    li class=[is_focused.then_some("focused")] {
+                        a href={ "/api/v1/blobs/" (img.sha256) } {
+                            img src={ "/thumbs/" (img.sha256) } loading="lazy"
+                                alt={ "Stack image at z " (format!("{:.2}", um(img.z_steps as f64))) " µm" @if is_focused { ", the focused image" } };
+                        }
+                        (format!("{:.2} µm", um(img.z_steps as f64))) @if is_focused { " · focused" }
+                    }
+                }
+            }
+            p.muted { "Select an image for the full resolution." }
+        }
+        h2 { "Stack" }
+        div.table-wrap {
+            table #stack {
+                thead { tr { th scope="col" { "#" } th scope="col" class="num" { "z (µm)" } th scope="col" class="num" { "JPEG size (bytes)" } th scope="col" { "In final stack" } th scope="col" class="num" { "t (s)" } } }
+                tbody {
+                    @for (k, s) in d.stack.iter().enumerate() {
+                        tr class=[(focused == Some(k)).then_some("focused")] {
+                            td { (k) } td.num { (format!("{:.2}", um(s.z_steps as f64))) } td.num { (s.jpeg_size_bytes) }
+                            td { @if s.in_final_stack { "yes" } @else { span.muted { "no" } } } td.num { (format!("{:.1}", s.t_s)) }
+                        }
+                    }
+                }
+            }
+        }
+        h2 { "Moves and decisions" }
+        ol.log { @for (t, text) in &log { li { (format!("{t:8.2} s  ")) (text) } } }
+    };
+    Ok(page(
+        &format!("Site {site_index} of {}", job.spec.sample_id),
+        Some(&user),
+        body,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centred_means_the_central_three() {
+        assert!(centred(Some(3), 9) && centred(Some(4), 9) && centred(Some(5), 9));
+        assert!(!centred(Some(2), 9) && !centred(Some(6), 9) && !centred(None, 9));
+    }
+}

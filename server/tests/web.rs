@@ -1,0 +1,485 @@
+//! The web pages over real HTTP without a browser: sessions and redirects, CSRF, the login rate
+//! limit, validation beside the fields, idempotent submission, roles, escaping, and the review
+//! page's content and size. (The browser tests in `tests/` drive the same pages in Chromium.)
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::collections::HashMap;
+
+use common::{PASSWORD, TestServer, spec, start};
+use reqwest::StatusCode;
+use reqwest::header::{CONTENT_TYPE, COOKIE, LOCATION, SET_COOKIE};
+use serde_json::json;
+
+/// A cookie-keeping client that does not follow redirects, so each hop can be checked.
+struct Browser {
+    http: reqwest::Client,
+    base: String,
+    cookies: HashMap<String, String>,
+}
+
+struct Page {
+    status: StatusCode,
+    location: Option<String>,
+    body: String,
+}
+
+impl Page {
+    /// The value of the first hidden input called `name`.
+    fn hidden(&self, name: &str) -> String {
+        let needle = format!(r#"name="{name}" value=""#);
+        let start = self
+            .body
+            .find(&needle)
+            .unwrap_or_else(|| panic!("no {name} field in {}", self.body))
+            + needle.len();
+        self.body[start..].split('"').next().unwrap().to_owned()
+    }
+}
+
+impl Browser {
+    fn new(t: &TestServer) -> Browser {
+        Browser {
+            http: reqwest::Client::builder()
+                .redirect(reqwest::redirect::Policy::none())
+                .build()
+                .unwrap(),
+            base: t.base.clone(),
+            cookies: HashMap::new(),
+        }
+    }
+
+    fn cookie_header(&self) -> String {
+        self.cookies
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect::<Vec<_>>()
+            .join("; ")
+    }
+
+    async fn finish(&mut self, r: reqwest::RequestBuilder) -> Page {
+        let r = r.header(COOKIE, self.cookie_header()).send().await.unwrap();
+        for c in r.headers().get_all(SET_COOKIE) {
+            let c = c.to_str().unwrap();
+            let pair = c.split(';').next().unwrap();
+            let (k, v) = pair.split_once('=').unwrap();
+            if v.is_empty() || c.contains("Max-Age=0") {
+                self.cookies.remove(k);
+            } else {
+                assert!(
+                    c.contains("HttpOnly") && c.contains("SameSite=Strict"),
+                    "{c}"
+                );
+                self.cookies.insert(k.to_owned(), v.to_owned());
+            }
+        }
+        Page {
+            status: r.status(),
+            location: r
+                .headers()
+                .get(LOCATION)
+                .map(|l| l.to_str().unwrap().to_owned()),
+            body: r.text().await.unwrap(),
+        }
+    }
+
+    async fn get(&mut self, path: &str) -> Page {
+        let r = self.http.get(format!("{}{path}", self.base));
+        self.finish(r).await
+    }
+
+    async fn post(&mut self, path: &str, form: &[(&str, &str)]) -> Page {
+        let r = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .header(CONTENT_TYPE, "application/x-www-form-urlencoded")
+            .body(serde_urlencoded::to_string(form).unwrap());
+        self.finish(r).await
+    }
+
+    async fn log_in(&mut self, user: &str, password: &str) -> Page {
+        let form = self.get("/login?next=%2Fjobs").await;
+        let csrf = form.hidden("csrf");
+        self.post(
+            "/login",
+            &[
+                ("username", user),
+                ("password", password),
+                ("csrf", &csrf),
+                ("next", "/jobs"),
+            ],
+        )
+        .await
+    }
+
+    /// The session's CSRF token, read off a page's log-out form.
+    async fn csrf(&mut self) -> String {
+        self.get("/jobs").await.hidden("csrf")
+    }
+}
+
+fn submission<'a>(csrf: &'a str, key: &'a str, sample: &'a str) -> Vec<(&'a str, &'a str)> {
+    vec![
+        ("csrf", csrf),
+        ("idempotency_key", key),
+        ("sample_id", sample),
+        ("target", "objective:100x-oil"),
+        ("columns", "3"),
+        ("rows", "2"),
+        ("overlap_pct", "10"),
+        ("images", "9"),
+        ("dz_um", "0.5"),
+        ("method", "smart"),
+        ("save_policy", "focused"),
+        ("priority", "0"),
+    ]
+}
+
+#[tokio::test]
+async fn pages_send_strangers_to_the_login_and_back() {
+    let t = start("web-redirect").await;
+    let mut b = Browser::new(&t);
+    let p = b.get("/jobs/new?x=1").await;
+    assert_eq!(p.status, StatusCode::SEE_OTHER);
+    assert_eq!(
+        p.location.as_deref(),
+        Some("/login?next=%2Fjobs%2Fnew%3Fx%3D1")
+    );
+    for path in ["/jobs", "/fleet", "/jobs/abc", "/thumbs/00"] {
+        let p = b.get(path).await;
+        assert_eq!(p.status, StatusCode::SEE_OTHER, "{path}");
+        assert!(p.location.unwrap().starts_with("/login?next="), "{path}");
+    }
+    // Logging in goes on to `next`, and a hostile `next` is ignored.
+    let form = b.get("/login?next=%2Fjobs%2Fnew").await;
+    let csrf = form.hidden("csrf");
+    assert_eq!(form.hidden("next"), "/jobs/new");
+    let p = b
+        .post(
+            "/login",
+            &[
+                ("username", "cora"),
+                ("password", PASSWORD),
+                ("csrf", &csrf),
+                ("next", "//evil.example/"),
+            ],
+        )
+        .await;
+    assert_eq!(p.status, StatusCode::SEE_OTHER);
+    assert_eq!(p.location.as_deref(), Some("/jobs"));
+    let p = b.get("/jobs").await;
+    assert_eq!(p.status, StatusCode::OK);
+    assert!(p.body.contains("cora"), "{}", p.body);
+    // Logging out ends the session on the server, not only in this browser.
+    let token = b.cookies["bloodscan_session"].clone();
+    let csrf = b.csrf().await;
+    let p = b.post("/logout", &[("csrf", &csrf)]).await;
+    assert_eq!(p.status, StatusCode::SEE_OTHER);
+    assert!(!b.cookies.contains_key("bloodscan_session"));
+    b.cookies.insert("bloodscan_session".into(), token);
+    assert_eq!(b.get("/jobs").await.status, StatusCode::SEE_OTHER);
+    // Unknown pages are pages; unknown API routes stay JSON.
+    let p = b.get("/no/such/page").await;
+    assert_eq!(p.status, StatusCode::NOT_FOUND);
+    assert!(p.body.contains("<html"));
+    let p = b.get("/api/v1/no/such/route").await;
+    assert!(p.body.starts_with('{'), "{}", p.body);
+}
+
+#[tokio::test]
+async fn forms_without_this_sessions_csrf_token_are_refused() {
+    let t = start("web-csrf").await;
+    let mut b = Browser::new(&t);
+    assert_eq!(
+        b.log_in("cora", PASSWORD).await.status,
+        StatusCode::SEE_OTHER
+    );
+    for csrf in ["", "0000", &"a".repeat(64)] {
+        let p = b.post("/jobs/new", &submission(csrf, "k-1", "S-1")).await;
+        assert_eq!(p.status, StatusCode::FORBIDDEN, "{csrf}");
+        assert!(p.body.contains("reload the page"));
+        assert_eq!(
+            b.post("/logout", &[("csrf", csrf)]).await.status,
+            StatusCode::FORBIDDEN
+        );
+    }
+    // Another session's token does not work either.
+    let mut other = Browser::new(&t);
+    other.log_in("ada", PASSWORD).await;
+    let theirs = other.csrf().await;
+    let p = b
+        .post("/jobs/new", &submission(&theirs, "k-1", "S-1"))
+        .await;
+    assert_eq!(p.status, StatusCode::FORBIDDEN);
+    assert!(
+        t.server
+            .state
+            .queue
+            .jobs(None, 10)
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    // The login form needs its own cookie-bound token.
+    let mut fresh = Browser::new(&t);
+    let p = fresh
+        .post(
+            "/login",
+            &[
+                ("username", "cora"),
+                ("password", PASSWORD),
+                ("csrf", "x"),
+                ("next", "/jobs"),
+            ],
+        )
+        .await;
+    assert_eq!(p.status, StatusCode::FORBIDDEN);
+    assert!(!fresh.cookies.contains_key("bloodscan_session"));
+    // A browser session reads the API but cannot write through it (no CSRF token there).
+    let r = t
+        .http
+        .post(t.url("/jobs"))
+        .header(COOKIE, b.cookie_header())
+        .json(&json!({"spec": spec(1, 1), "idempotency_key": null}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::UNAUTHORIZED);
+    let r = t
+        .http
+        .get(t.url("/jobs"))
+        .header(COOKIE, b.cookie_header())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+}
+
+#[tokio::test]
+async fn repeated_failed_logins_are_rate_limited() {
+    let t = start("web-ratelimit").await;
+    let mut b = Browser::new(&t);
+    for _ in 0..bloodscan_server::ratelimit::PER_USER {
+        let p = b.log_in("cora", "wrong").await;
+        assert_eq!(p.status, StatusCode::UNAUTHORIZED);
+        assert!(p.body.contains("wrong user name or password"));
+    }
+    // Now even the right password is refused, on the page and through the API.
+    let p = b.log_in("cora", PASSWORD).await;
+    assert_eq!(p.status, StatusCode::TOO_MANY_REQUESTS);
+    assert!(p.body.contains("too many failed logins"), "{}", p.body);
+    let r = t
+        .post(
+            None,
+            "/sessions",
+            &json!({"username": "cora", "password": PASSWORD}),
+        )
+        .await;
+    assert!(r.error(429, "rate_limited").contains("try again"));
+    // Other people are unaffected; and after the window the user is let back in.
+    assert_eq!(
+        Browser::new(&t).log_in("ada", PASSWORD).await.status,
+        StatusCode::SEE_OTHER
+    );
+    t.clock.advance_ms(bloodscan_server::ratelimit::WINDOW_MS);
+    assert_eq!(
+        b.log_in("cora", PASSWORD).await.status,
+        StatusCode::SEE_OTHER
+    );
+}
+
+#[tokio::test]
+async fn submission_validates_beside_each_field_and_happens_once() {
+    let t = start("web-submit").await;
+    let mut b = Browser::new(&t);
+    b.log_in("cora", PASSWORD).await;
+    let form = b.get("/jobs/new").await;
+    assert_eq!(form.status, StatusCode::OK);
+    let csrf = form.hidden("csrf");
+    let key = form.hidden("idempotency_key");
+    // Every control has a label.
+    for id in [
+        "sample_id",
+        "target",
+        "columns",
+        "rows",
+        "overlap_pct",
+        "images",
+        "dz_um",
+        "method",
+        "save_policy",
+        "priority",
+    ] {
+        assert!(
+            form.body.contains(&format!(r#"<label for="{id}">"#)),
+            "{id}"
+        );
+    }
+    let mut bad = submission(&csrf, &key, "");
+    bad[4] = ("columns", "0");
+    bad[8] = ("dz_um", "0.33");
+    let p = b.post("/jobs/new", &bad).await;
+    assert_eq!(p.status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(p.body.contains(r#"id="dz_um-error""#), "{}", p.body);
+    assert!(p.body.contains("multiple of the 0.05 µm motor step"));
+    // What was typed is kept.
+    assert!(p.body.contains(r#"value="0.33""#));
+    let mut bad = submission(&csrf, &key, "");
+    bad[4] = ("columns", "0");
+    let p = b.post("/jobs/new", &bad).await;
+    assert!(p.body.contains(r#"id="sample_id-error""#), "{}", p.body);
+    let mut bad = submission(&csrf, &key, "S-1");
+    bad[4] = ("columns", "0");
+    let p = b.post("/jobs/new", &bad).await;
+    assert!(p.body.contains(r#"id="columns-error""#), "{}", p.body);
+    assert!(p.body.contains(r#"aria-invalid="true""#));
+    let mut bad = submission(&csrf, &key, "S-1");
+    bad[3] = ("target", "microscope:nobody");
+    let p = b.post("/jobs/new", &bad).await;
+    assert!(p.body.contains(r#"id="target-error""#), "{}", p.body);
+    assert!(
+        t.server
+            .state
+            .queue
+            .jobs(None, 10)
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    // A double submission makes one job.
+    let good = submission(&csrf, &key, "S-1");
+    let first = b.post("/jobs/new", &good).await;
+    let second = b.post("/jobs/new", &good).await;
+    assert_eq!(first.status, StatusCode::SEE_OTHER);
+    assert_eq!(first.location, second.location);
+    let jobs = t.server.state.queue.jobs(None, 10).await.unwrap();
+    assert_eq!(jobs.len(), 1);
+    assert_eq!(first.location.unwrap(), format!("/jobs/{}", jobs[0].id));
+    assert_eq!(jobs[0].spec.stack.dz_steps, 10);
+    assert_eq!(jobs[0].spec.grid.sites(), 6);
+}
+
+#[tokio::test]
+async fn reviewers_read_but_neither_submit_nor_cancel() {
+    let t = start("web-roles").await;
+    let job = t.submit(&spec(2, 2)).await;
+    let mut b = Browser::new(&t);
+    b.log_in("rene", PASSWORD).await;
+    let csrf = b.csrf().await;
+    let list = b.get("/jobs").await;
+    assert!(list.body.contains(&job));
+    assert!(
+        !list.body.contains("/cancel"),
+        "no cancel button for a reviewer"
+    );
+    assert!(!list.body.contains(r#"href="/jobs/new""#));
+    assert_eq!(b.get("/jobs/new").await.status, StatusCode::FORBIDDEN);
+    let p = b.post("/jobs/new", &submission(&csrf, "k", "S")).await;
+    assert_eq!(p.status, StatusCode::FORBIDDEN);
+    let p = b
+        .post(&format!("/jobs/{job}/cancel"), &[("csrf", &csrf)])
+        .await;
+    assert_eq!(p.status, StatusCode::FORBIDDEN);
+    assert_eq!(
+        t.server.state.queue.job(&job).await.unwrap().state.as_str(),
+        "queued"
+    );
+    // A coordinator cancels from the page.
+    let mut c = Browser::new(&t);
+    c.log_in("cora", PASSWORD).await;
+    let csrf = c.csrf().await;
+    let page = c.get(&format!("/jobs/{job}")).await;
+    assert!(
+        page.body
+            .contains(&format!(r#"action="/jobs/{job}/cancel""#))
+    );
+    let p = c
+        .post(&format!("/jobs/{job}/cancel"), &[("csrf", &csrf)])
+        .await;
+    assert_eq!(p.status, StatusCode::SEE_OTHER);
+    let view = t.server.state.queue.job(&job).await.unwrap();
+    assert_eq!(view.state.as_str(), "cancelled");
+    assert!(view.reason.unwrap().contains("cora"));
+    // Cancelling twice says why instead of failing silently.
+    let p = c
+        .post(&format!("/jobs/{job}/cancel"), &[("csrf", &csrf)])
+        .await;
+    assert_eq!(p.status, StatusCode::CONFLICT);
+}
+
+#[tokio::test]
+async fn markup_in_user_text_shows_as_text() {
+    let t = start("web-escape").await;
+    let mut s = spec(1, 1);
+    s.sample_id = r#"<script>alert("x")</script><b>S</b>"#.into();
+    let job = t.submit(&s).await;
+    let mut b = Browser::new(&t);
+    b.log_in("cora", PASSWORD).await;
+    for path in ["/jobs".to_owned(), format!("/jobs/{job}")] {
+        let p = b.get(&path).await;
+        assert!(
+            p.body
+                .contains("&lt;script&gt;alert(&quot;x&quot;)&lt;/script&gt;&lt;b&gt;S&lt;/b&gt;"),
+            "{path}"
+        );
+        assert!(!p.body.contains("<script>alert"), "{path}");
+        assert!(!p.body.contains("<b>S</b>"), "{path}");
+    }
+}
+
+#[tokio::test]
+async fn the_review_page_shows_every_site_and_stays_small() {
+    let t = start("web-review").await;
+    let scope = t.microscope("scope-1", "100x-oil").await;
+    let job = t.submit(&spec(10, 10)).await;
+    let lease = t.claim(&scope).await.unwrap();
+    for site in 0..100 {
+        let r = t.upload_site(&scope, &lease, site).await;
+        assert!(r.status.is_success(), "{}", r.body);
+    }
+    let mut b = Browser::new(&t);
+    b.log_in("rene", PASSWORD).await;
+    let p = b.get(&format!("/jobs/{job}")).await;
+    assert_eq!(p.status, StatusCode::OK);
+    assert!(p.body.len() < 1_000_000, "{} bytes", p.body.len());
+    // One mosaic tile per site, each showing the focused (second of three) image's thumbnail.
+    assert!(p.body.contains(r#"data-tiles="100""#));
+    assert_eq!(p.body.matches(r#"src="/thumbs/"#).count(), 100);
+    let focused = common::sha256_hex(&common::site_images(&job, 7)[1]);
+    assert!(p.body.contains(&format!("/thumbs/{focused}")));
+    // The histogram has a bar per stack position, all 100 at position 2 of 3.
+    assert_eq!(p.body.matches(r#"class="bar""#).count(), 3);
+    assert!(p.body.contains(r#"data-value="100""#));
+    assert!(
+        p.body
+            .contains("of 100 stacks have their sharpest image in the central three")
+    );
+    // The table has a row per site, linking to its page.
+    assert_eq!(
+        p.body
+            .matches(&format!(r#"href="/jobs/{job}/sites/"#))
+            .count(),
+        200
+    );
+    let site = b.get(&format!("/jobs/{job}/sites/7")).await;
+    assert_eq!(site.status, StatusCode::OK);
+    assert!(site.body.contains(r#"data-chart="stack-and-fit""#));
+    assert!(
+        site.body
+            .contains(r#"data-series="final-stack" data-points="3""#)
+    );
+    assert!(site.body.contains(&format!("/api/v1/blobs/{focused}")));
+    assert_eq!(
+        b.get(&format!("/jobs/{job}/sites/100")).await.status,
+        StatusCode::NOT_FOUND
+    );
+    // The fleet page credits the microscope with the scan.
+    let fleet = b.get("/fleet").await;
+    assert!(
+        fleet.body.contains("Focus quality of scope-1"),
+        "{}",
+        fleet.body
+    );
+    assert!(fleet.body.contains("100 %"));
+}
