@@ -177,8 +177,12 @@ async fn demo(args: Args) -> anyhow::Result<()> {
             job.sites_total
         );
     }
-    println!("\nWhere to look:");
-    println!("  API (log in as demo / demo-password): {base}/api/v1/openapi.json");
+    println!("\nWhere to look (log in as demo / demo-password):");
+    println!("  web:     {base}/jobs (review each scan: mosaic, histogram, curves; {base}/fleet)");
+    if let Some(first) = jobs.first() {
+        println!("  a scan:  {base}/jobs/{first}");
+    }
+    println!("  API:     {base}/api/v1/openapi.json");
     println!(
         "  jobs:    curl -s -H \"Authorization: Bearer $(curl -s -X POST -H 'content-type: application/json' -d '{{\"username\":\"demo\",\"password\":\"demo-password\"}}' {base}/api/v1/sessions | sed 's/.*\"token\":\"\\([^\"]*\\)\".*/\\1/')\" {base}/api/v1/jobs"
     );

@@ -158,6 +158,7 @@ fn trend(
     jobs: &[JobQuality],
     value: fn(&JobQuality) -> f64,
     colour: usize,
+    y_range: Option<(f64, f64)>,
 ) -> Markup {
     plot::chart(&Chart {
         title: title.into(),
@@ -175,11 +176,12 @@ fn trend(
                 .map(|(k, j)| (k as f64 + 1.0, value(j)))
                 .filter(|p| p.1.is_finite())
                 .collect(),
-            mark: Mark::Line,
+            mark: Mark::LineDots,
             colour,
         }],
-        markers: vec![],
-        band: None,
+        y_range,
+        whole_x: true,
+        ..Chart::default()
     })
 }
 
@@ -244,10 +246,10 @@ async fn render(state: &AppState, user: &WebUser) -> Result<Markup, WebError> {
                     p.muted { "No scans stored yet." }
                 } @else {
                     div.grid2 {
-                        (trend("Fraction centred", "fraction of stacks", jobs, |j| j.centred, 0))
-                        (trend("Restarts per site", "restarts", jobs, |j| j.restarts_per_site, 1))
-                        (trend("Measured lag", "µm (backlash + frame latency)", jobs, |j| j.lag_um, 2))
-                        (trend("Focal drift", "µm per minute", jobs, |j| j.drift_um_per_min, 4))
+                        (trend("Fraction centred", "fraction of stacks", jobs, |j| j.centred, 0, Some((0.0, 1.0))))
+                        (trend("Restarts per site", "restarts", jobs, |j| j.restarts_per_site, 1, Some((0.0, 1.0))))
+                        (trend("Measured lag", "µm (backlash + frame latency)", jobs, |j| j.lag_um, 2, None))
+                        (trend("Focal drift", "µm per minute", jobs, |j| j.drift_um_per_min, 4, None))
                     }
                     div.table-wrap {
                         table {

@@ -121,7 +121,7 @@ impl Default for SubmitForm {
             csrf: String::new(),
             idempotency_key: uuid::Uuid::new_v4().to_string(),
             sample_id: String::new(),
-            target: "objective:100x".into(),
+            target: format!("objective:{DEFAULT_OBJECTIVE}"),
             columns: "10".into(),
             rows: "10".into(),
             overlap_pct: "10".into(),
@@ -134,7 +134,27 @@ impl Default for SubmitForm {
     }
 }
 
+/// The agent's default objective, offered when no microscope has said what it has.
+const DEFAULT_OBJECTIVE: &str = "100x-oil";
+
 type FieldErrors = BTreeMap<&'static str, String>;
+
+/// The objectives active microscopes report, most common first.
+fn objectives(fleet: &[bloodscan_protocol::api::MicroscopeView]) -> Vec<String> {
+    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+    for m in fleet.iter().filter(|m| m.status == "active") {
+        if let Some(c) = &m.capabilities {
+            *counts.entry(c.objective.clone()).or_default() += 1;
+        }
+    }
+    let mut list: Vec<(String, usize)> = counts.into_iter().collect();
+    list.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    let mut out: Vec<String> = list.into_iter().map(|(o, _)| o).collect();
+    if out.is_empty() {
+        out.push(DEFAULT_OBJECTIVE.into());
+    }
+    out
+}
 
 fn parse_number<T: std::str::FromStr>(
     errors: &mut FieldErrors,
@@ -305,14 +325,7 @@ async fn submit_page(
     errors: &FieldErrors,
 ) -> Result<Markup, WebError> {
     let fleet = admin::microscopes(&state.db).await?;
-    let mut objectives: Vec<String> = fleet
-        .iter()
-        .filter(|m| m.status == "active")
-        .filter_map(|m| m.capabilities.as_ref().map(|c| c.objective.clone()))
-        .collect();
-    objectives.push("100x".into());
-    objectives.sort();
-    objectives.dedup();
+    let objectives = objectives(&fleet);
     let option = |value: String, label: String| {
         html! { option value=(value) selected[form.target == value] { (label) } }
     };
@@ -376,7 +389,12 @@ async fn submit_page(
 /// `GET /jobs/new`: the submission form.
 pub async fn new_form(State(state): State<AppState>, user: WebUser) -> Result<Markup, WebError> {
     user.require(Role::Coordinator)?;
-    submit_page(&state, &user, &SubmitForm::default(), &FieldErrors::new()).await
+    let fleet = admin::microscopes(&state.db).await?;
+    let form = SubmitForm {
+        target: format!("objective:{}", objectives(&fleet)[0]),
+        ..SubmitForm::default()
+    };
+    submit_page(&state, &user, &form, &FieldErrors::new()).await
 }
 
 /// `POST /jobs/new`: validates, queues (once per form), and goes to the job's page.
@@ -457,7 +475,7 @@ mod tests {
         assert_eq!(s.spec.sample_id, "smear-1");
         assert_eq!(s.spec.stack.dz_steps, 10);
         assert_eq!(s.spec.grid.overlap, 0.1);
-        assert_eq!(s.spec.target, Target::Objective("100x".into()));
+        assert_eq!(s.spec.target, Target::Objective("100x-oil".into()));
     }
 
     #[test]

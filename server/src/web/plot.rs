@@ -26,6 +26,8 @@ pub enum Mark {
     Line,
     /// A dashed line.
     Dashed,
+    /// A line with a dot at each point (few points, each one meaningful).
+    LineDots,
     /// A filled dot at each point.
     Dots,
     /// A hollow ring at each point.
@@ -71,6 +73,15 @@ pub struct Chart {
     pub markers: Vec<Marker>,
     /// A shaded x range and its label (the final stack).
     pub band: Option<(f64, f64, String)>,
+    /// A fixed y range (a fraction's 0–1) instead of one fitted to the data.
+    pub y_range: Option<(f64, f64)>,
+    /// Whole-number x ticks only (scan counts).
+    pub whole_x: bool,
+}
+
+/// Marker lines cycle through darker tones than the series so they read as annotations.
+fn marker_colour(k: usize) -> &'static str {
+    ["#d55e00", "#5b2a86", "#1b1f24", "#8c510a"][k % 4]
 }
 
 /// Round tick positions covering `[lo, hi]`, about `n` of them.
@@ -158,7 +169,10 @@ pub fn chart(c: &Chart) -> Markup {
         x_hi = x_hi.max(*b);
     }
     let (x_lo, x_hi) = padded(x_lo, x_hi);
-    let (y_lo, y_hi) = padded(y_lo, y_hi);
+    let (y_lo, y_hi) = match c.y_range {
+        Some((lo, hi)) if hi > lo => padded(lo.min(y_lo), hi.max(y_hi)),
+        _ => padded(y_lo, y_hi),
+    };
     let plot_w = WIDTH - LEFT - RIGHT;
     let plot_h = HEIGHT - TOP - BOTTOM;
     let sx = |x: f64| LEFT + (x - x_lo) / (x_hi - x_lo) * plot_w;
@@ -181,7 +195,10 @@ pub fn chart(c: &Chart) -> Markup {
         );
     }
     // Axes and grid.
-    let xt = ticks(x_lo, x_hi, 6);
+    let mut xt = ticks(x_lo, x_hi, 6);
+    if c.whole_x {
+        xt.retain(|t| t.fract() == 0.0);
+    }
     let yt = ticks(y_lo, y_hi, 5);
     let x_step = xt.get(1).map_or(1.0, |b| b - xt[0]);
     let y_step = yt.get(1).map_or(1.0, |b| b - yt[0]);
@@ -215,11 +232,12 @@ pub fn chart(c: &Chart) -> Markup {
         TOP + plot_h / 2.0,
         html! { (c.y_label) }.into_string(),
     );
-    for m in &c.markers {
+    for (k, m) in c.markers.iter().enumerate() {
         let x = sx(m.x);
         let _ = write!(
             svg,
-            r#"<line class="marker" x1="{x:.1}" y1="{TOP}" x2="{x:.1}" y2="{:.1}"><title>{}</title></line>"#,
+            r#"<line class="marker" stroke="{}" x1="{x:.1}" y1="{TOP}" x2="{x:.1}" y2="{:.1}"><title>{}</title></line>"#,
+            marker_colour(k),
             TOP + plot_h,
             html! { (m.label) }.into_string()
         );
@@ -240,7 +258,7 @@ pub fn chart(c: &Chart) -> Markup {
             pts.len()
         );
         match s.mark {
-            Mark::Line | Mark::Dashed => {
+            Mark::Line | Mark::Dashed | Mark::LineDots => {
                 let path: Vec<String> = pts
                     .iter()
                     .map(|&(x, y)| format!("{:.1},{:.1}", sx(x), sy(y)))
@@ -255,6 +273,16 @@ pub fn chart(c: &Chart) -> Markup {
                     r#"<polyline fill="none" stroke="{colour}" stroke-width="2"{dash} points="{}"><title>{label}</title></polyline>"#,
                     path.join(" ")
                 );
+                if s.mark == Mark::LineDots {
+                    for &(x, y) in &pts {
+                        let _ = write!(
+                            svg,
+                            r#"<circle cx="{:.1}" cy="{:.1}" r="3.5" fill="{colour}"/>"#,
+                            sx(x),
+                            sy(y)
+                        );
+                    }
+                }
             }
             Mark::Dots | Mark::Rings => {
                 let fill = if s.mark == Mark::Dots {
@@ -287,7 +315,9 @@ pub fn chart(c: &Chart) -> Markup {
                             @if s.points.is_empty() { " (no data)" }
                         }
                     }
-                    @for m in &c.markers { li { span.swatch.marker-swatch {} (m.label) } }
+                    @for (k, m) in c.markers.iter().enumerate() {
+                        li { span.swatch.marker-swatch style={ "color:" (marker_colour(k)) } {} (m.label) }
+                    }
                     @if let Some((_, _, label)) = &c.band { li { span.swatch.band-swatch {} (label) } }
                 }
             }
@@ -320,7 +350,11 @@ pub fn bars(title: &str, description: &str, x_label: &str, y_label: &str, bars: 
         html! { (title) }.into_string(),
         html! { (description) }.into_string(),
     );
-    let yt = ticks(0.0, top, 4);
+    // Counts: whole-number ticks only.
+    let yt: Vec<f64> = ticks(0.0, top, 4)
+        .into_iter()
+        .filter(|t| t.fract() == 0.0)
+        .collect();
     let y_step = yt.get(1).map_or(1.0, |b| b - yt[0]);
     for &t in &yt {
         let y = TOP + plot_h - t / top * plot_h;
@@ -389,8 +423,15 @@ pub fn sparkline(label: &str, values: &[f64], lo: f64, hi: f64) -> Markup {
             )
         })
         .collect();
+    // The newest value as a dot, so a single scan still shows.
+    let last = points
+        .last()
+        .and_then(|p| p.split_once(','))
+        .map_or(String::new(), |(x, y)| {
+            format!(r#"<circle cx="{x}" cy="{y}" r="3" fill="{}"/>"#, COLOURS[0])
+        });
     let svg = format!(
-        r#"<svg class="spark" viewBox="0 0 {w} {h}" width="{w}" height="{h}" role="img" aria-label="{}" data-points="{}"><polyline fill="none" stroke="{}" stroke-width="2" points="{}"/></svg>"#,
+        r#"<svg class="spark" viewBox="0 0 {w} {h}" width="{w}" height="{h}" role="img" aria-label="{}" data-points="{}"><polyline fill="none" stroke="{}" stroke-width="2" points="{}"/>{last}</svg>"#,
         html! { (label) }.into_string(),
         finite.len(),
         COLOURS[0],
@@ -443,6 +484,7 @@ mod tests {
                 label: "peak".into(),
             }],
             band: Some((0.5, 1.5, "final stack".into())),
+            ..Chart::default()
         };
         let html = chart(&c).into_string();
         assert!(html.contains(r#"data-series="initial-sweep" data-points="3""#));

@@ -298,6 +298,7 @@ fn curves_chart(d: &StackDiagnostics) -> Markup {
         series,
         markers,
         band,
+        ..Chart::default()
     })
 }
 
@@ -389,7 +390,7 @@ fn stack_chart(d: &StackDiagnostics) -> Markup {
         y_label: "JPEG size (bytes)".into(),
         series,
         markers,
-        band: None,
+        ..Chart::default()
     })
 }
 

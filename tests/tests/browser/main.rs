@@ -1,0 +1,441 @@
+//! The web interface in headless Chromium (Debian's chromium and chromium-driver, driven over
+//! WebDriver): log in, submit a scan, watch a simulated agent finish it, review its mosaic,
+//! histogram and a stack's curves, cancel a scan; and what a reviewer and bad input get.
+//! Screenshots land in `$CARGO_TARGET_TMPDIR/screenshots/` (or `$BLOODSCAN_SCREENSHOTS`).
+#![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
+
+#[path = "../e2e/harness.rs"]
+mod harness;
+
+use std::net::TcpListener;
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use bloodscan_server::auth::Role;
+use bloodscan_server::clock::SystemClock;
+use fantoccini::{Client, ClientBuilder, Locator};
+use harness::{AgentProcess, Fleet};
+use serde_json::{Value, json};
+
+const PASSWORD: &str = "a long password";
+const LIMIT: Duration = Duration::from_secs(180);
+
+fn program(env: &str, default: &str) -> PathBuf {
+    let path = std::env::var_os(env).map_or_else(|| PathBuf::from(default), PathBuf::from);
+    assert!(
+        path.exists(),
+        "{} is missing: install Debian's chromium and chromium-driver (.ci/run does), or set {env}",
+        path.display()
+    );
+    path
+}
+
+fn screenshot_dir() -> PathBuf {
+    let dir = std::env::var_os("BLOODSCAN_SCREENSHOTS").map_or_else(
+        || PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("screenshots"),
+        PathBuf::from,
+    );
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// A chromedriver process and a headless Chromium session through it.
+struct Browser {
+    client: Client,
+    driver: Child,
+    base: String,
+}
+
+impl Browser {
+    async fn start(base: &str, profile: PathBuf) -> Browser {
+        let chromium = program("BLOODSCAN_CHROMIUM", "/usr/bin/chromium");
+        let chromedriver = program("BLOODSCAN_CHROMEDRIVER", "/usr/bin/chromedriver");
+        let port = TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let driver = Command::new(chromedriver)
+            .arg(format!("--port={port}"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        // The flags keep Chromium off the (closed) network and out of any desktop session.
+        let caps = json!({
+            "goog:chromeOptions": {
+                "binary": chromium,
+                "args": [
+                    "--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                    "--no-first-run", "--disable-background-networking",
+                    "--disable-component-update", "--disable-sync", "--disable-dev-shm-usage",
+                    "--window-size=1280,1000",
+                    format!("--user-data-dir={}", profile.display()),
+                ]
+            }
+        });
+        let Value::Object(caps) = caps else {
+            unreachable!()
+        };
+        let started = Instant::now();
+        let client = loop {
+            let attempt =
+                ClientBuilder::new(hyper_util::client::legacy::connect::HttpConnector::new())
+                    .capabilities(caps.clone())
+                    .connect(&format!("http://127.0.0.1:{port}"))
+                    .await;
+            match attempt {
+                Ok(c) => break c,
+                Err(e) if started.elapsed() < Duration::from_secs(20) => {
+                    let _ = e;
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                }
+                Err(e) => panic!("starting Chromium through chromedriver: {e}"),
+            }
+        };
+        Browser {
+            client,
+            driver,
+            base: base.to_owned(),
+        }
+    }
+
+    async fn goto(&self, path: &str) {
+        self.client
+            .goto(&format!("{}{path}", self.base))
+            .await
+            .unwrap();
+    }
+
+    async fn path(&self) -> String {
+        self.client.current_url().await.unwrap().path().to_owned()
+    }
+
+    async fn text(&self, css: &str) -> String {
+        self.client
+            .find(Locator::Css(css))
+            .await
+            .unwrap_or_else(|e| panic!("{css}: {e}"))
+            .text()
+            .await
+            .unwrap()
+    }
+
+    async fn count(&self, css: &str) -> usize {
+        self.client.find_all(Locator::Css(css)).await.unwrap().len()
+    }
+
+    async fn fill(&self, css: &str, value: &str) {
+        let e = self.client.find(Locator::Css(css)).await.unwrap();
+        e.clear().await.unwrap();
+        e.send_keys(value).await.unwrap();
+    }
+
+    async fn click(&self, css: &str) {
+        self.client
+            .find(Locator::Css(css))
+            .await
+            .unwrap_or_else(|e| panic!("{css}: {e}"))
+            .click()
+            .await
+            .unwrap();
+    }
+
+    async fn js(&self, script: &str) -> Value {
+        self.client.execute(script, vec![]).await.unwrap()
+    }
+
+    /// Waits until `script` returns true.
+    async fn until(&self, what: &str, script: &str) {
+        let started = Instant::now();
+        loop {
+            if self.client.execute(script, vec![]).await.ok() == Some(Value::Bool(true)) {
+                return;
+            }
+            assert!(
+                started.elapsed() < LIMIT,
+                "gave up waiting for {what}; page: {}",
+                self.client.source().await.unwrap_or_default()
+            );
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
+    }
+
+    async fn screenshot(&self, name: &str) {
+        let png = self.client.screenshot().await.unwrap();
+        let path = screenshot_dir().join(name);
+        std::fs::write(&path, png).unwrap();
+        eprintln!("screenshot: {}", path.display());
+    }
+
+    async fn log_in(&self, user: &str) {
+        self.goto("/jobs").await;
+        assert_eq!(
+            self.path().await,
+            "/login",
+            "a stranger is sent to the login"
+        );
+        self.fill("#username", user).await;
+        self.fill("#password", PASSWORD).await;
+        self.click("form.login button[type=submit]").await;
+        self.until("the queue page", "return location.pathname === '/jobs'")
+            .await;
+    }
+
+    async fn close(mut self) {
+        let _ = self.client.close().await;
+        let _ = self.driver.kill();
+        let _ = self.driver.wait();
+    }
+}
+
+async fn add_user(fleet: &Fleet, name: &str, role: Role) {
+    let db = &fleet.server.as_ref().unwrap().state.db;
+    bloodscan_server::admin::add_user(db, &SystemClock, name, role, PASSWORD)
+        .await
+        .unwrap();
+}
+
+/// Sets a `<select>` by value (WebDriver's own select needs the option to be clicked).
+async fn select(b: &Browser, id: &str, value: &str) {
+    let ok = b
+        .js(&format!(
+            "const s = document.getElementById({id:?}); s.value = {value:?}; return s.value === {value:?};"
+        ))
+        .await;
+    assert_eq!(ok, Value::Bool(true), "{id} has no option {value}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_coordinator_submits_watches_reviews_and_cancels() {
+    let fleet = Fleet::start("browser-scan", |_| {}).await;
+    add_user(&fleet, "cora", Role::Coordinator).await;
+    let _agent = AgentProcess::spawn(&fleet.microscope("scope-1").await);
+    // The form offers the objectives the fleet has: wait for the agent to enrol with its own.
+    let started = Instant::now();
+    while fleet.api("/microscopes").await[0]["capabilities"].is_null() {
+        assert!(started.elapsed() < LIMIT, "the agent never enrolled");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let b = Browser::start(&fleet.base, fleet.dir.join("chromium-1")).await;
+
+    b.goto("/jobs").await;
+    b.screenshot("01-login.png").await;
+    b.log_in("cora").await;
+
+    // Submit a 2 × 2 scan whose sample id is markup; keep every image so the site page has them.
+    b.goto("/jobs/new").await;
+    b.fill("#sample_id", "<b>smear-7</b>").await;
+    select(&b, "target", "microscope:scope-1").await;
+    b.fill("#columns", "2").await;
+    b.fill("#rows", "2").await;
+    select(&b, "save_policy", "all").await;
+    b.screenshot("02-submit-form.png").await;
+    b.click("form[action='/jobs/new'] button[type=submit]")
+        .await;
+    b.until(
+        "the job page",
+        "return /^\\/jobs\\/[0-9a-f-]{36}$/.test(location.pathname)",
+    )
+    .await;
+    let job_id = b.path().await.trim_start_matches("/jobs/").to_owned();
+    // The markup shows as text: no <b> element was made from it.
+    assert_eq!(b.text("h1").await, "Scan <b>smear-7</b>");
+    assert_eq!(b.count("h1 b").await, 0);
+
+    // Progress arrives live; the page redraws itself when the scan ends.
+    b.until(
+        "the scan to succeed",
+        "const s = document.querySelector('section[data-job-id] [data-role=state]'); return !!s && s.textContent === 'succeeded' && document.querySelectorAll('.mosaic img').length === 4;",
+    )
+    .await;
+    assert_eq!(
+        b.text("section[data-job-id] [data-role=count]").await,
+        "4 / 4"
+    );
+    b.until(
+        "the mosaic's thumbnails to load",
+        "return [...document.querySelectorAll('.mosaic img')].every(i => i.complete && i.naturalWidth > 100);",
+    )
+    .await;
+    // The histogram: a bar per stack position, one count per site.
+    assert_eq!(
+        b.count("svg[data-chart='sharpest-image-position'] rect.bar")
+            .await,
+        9
+    );
+    let total = b
+        .js("return [...document.querySelectorAll('rect.bar')].reduce((a, r) => a + Number(r.dataset.value), 0);")
+        .await;
+    assert_eq!(total, json!(4));
+    assert_eq!(b.count("table#sites tbody tr").await, 4);
+    b.screenshot("03-review.png").await;
+
+    // One stack's page: the sweep, the second curve, the stack and its fit, and its images.
+    b.click(".mosaic a").await;
+    b.until(
+        "the site page",
+        "return !!document.querySelector('svg[data-chart=stack-and-fit]');",
+    )
+    .await;
+    let points = |series: &str| {
+        format!("return Number(document.querySelector('g[data-series={series}]').dataset.points);")
+    };
+    let sweep = b.js(&points("initial-sweep")).await.as_u64().unwrap();
+    assert!(sweep >= 10, "{sweep} sweep samples");
+    assert!(b.js(&points("second-curve")).await.as_u64().unwrap() >= 5);
+    assert_eq!(b.js(&points("final-stack")).await, json!(9));
+    assert_eq!(
+        b.js("return document.querySelector('g[data-series^=chebyshev-fit] polyline') !== null;")
+            .await,
+        json!(true)
+    );
+    b.until(
+        "the stack's thumbnails to load",
+        "const i = [...document.querySelectorAll('.thumbs img')]; return i.length >= 9 && i.every(x => x.complete && x.naturalWidth > 100);",
+    )
+    .await;
+    assert_eq!(b.count(".thumbs li.focused").await, 1);
+    b.screenshot("04-site.png").await;
+    // A thumbnail opens the full image.
+    let href = b
+        .js("return document.querySelector('.thumbs li.focused a').getAttribute('href');")
+        .await;
+    let href = href.as_str().unwrap().to_owned();
+    assert!(href.starts_with("/api/v1/blobs/"), "{href}");
+    b.goto(&href).await;
+    let width = b
+        .js("const i = document.querySelector('img'); return i ? i.naturalWidth : 0;")
+        .await;
+    assert!(width.as_u64().unwrap() >= 800, "full image width {width}");
+
+    // Cancel a second, larger scan from its page.
+    b.goto("/jobs/new").await;
+    b.fill("#sample_id", "to-cancel").await;
+    select(&b, "target", "microscope:scope-1").await;
+    b.fill("#columns", "8").await;
+    b.fill("#rows", "8").await;
+    b.click("form[action='/jobs/new'] button[type=submit]")
+        .await;
+    b.until(
+        "the second job page",
+        "return /^\\/jobs\\/[0-9a-f-]{36}$/.test(location.pathname)",
+    )
+    .await;
+    let second = b.path().await.trim_start_matches("/jobs/").to_owned();
+    assert_ne!(second, job_id);
+    b.click("form[data-role=cancel] button").await;
+    b.until(
+        "the cancellation",
+        "const s = document.querySelector('section[data-job-id] [data-role=state]'); return !!s && s.textContent === 'cancelled';",
+    )
+    .await;
+    assert_eq!(b.count("form[data-role=cancel]").await, 0);
+    b.screenshot("05-cancelled.png").await;
+    let view = fleet.api(&format!("/jobs/{second}")).await;
+    assert_eq!(view["state"], "cancelled");
+
+    // The fleet: the microscope online with its focus quality.
+    b.goto("/fleet").await;
+    assert_eq!(b.text("#fleet tbody tr .badge").await, "online");
+    assert_eq!(b.count("#m-scope-1 svg.chart").await, 4);
+    b.screenshot("06-fleet.png").await;
+
+    // The queue lists both scans.
+    b.goto("/jobs").await;
+    assert_eq!(b.count("tr[data-job-id]").await, 2);
+    b.screenshot("07-queue.png").await;
+    b.close().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_is_explained_double_clicks_submit_once_and_reviewers_only_read() {
+    let fleet = Fleet::start("browser-input", |_| {}).await;
+    add_user(&fleet, "cora", Role::Coordinator).await;
+    add_user(&fleet, "rene", Role::Reviewer).await;
+    let b = Browser::start(&fleet.base, fleet.dir.join("chromium-2")).await;
+
+    // A wrong password says so on the page.
+    b.goto("/login").await;
+    b.fill("#username", "cora").await;
+    b.fill("#password", "not the password").await;
+    b.click("form.login button[type=submit]").await;
+    b.until(
+        "the login error",
+        "return !!document.getElementById('login-error');",
+    )
+    .await;
+    assert!(
+        b.text("#login-error")
+            .await
+            .contains("wrong user name or password")
+    );
+
+    b.log_in("cora").await;
+    b.goto("/jobs/new").await;
+    b.fill("#sample_id", "S-9").await;
+    b.fill("#columns", "0").await;
+    b.fill("#dz_um", "0.33").await;
+    b.fill("#priority", "high").await;
+    b.click("form[action='/jobs/new'] button[type=submit]")
+        .await;
+    b.until(
+        "the messages",
+        "return !!document.getElementById('dz_um-error');",
+    )
+    .await;
+    assert!(b.text("#dz_um-error").await.contains("0.05 µm"));
+    assert!(b.text("#priority-error").await.contains("`high`"));
+    // The bad field is marked and its message is tied to it for screen readers.
+    let by = b
+        .js("return document.getElementById('dz_um').getAttribute('aria-describedby');")
+        .await;
+    assert!(by.as_str().unwrap().contains("dz_um-error"));
+    b.screenshot("08-validation.png").await;
+    // Fixing the first errors brings the shared check's message for the grid.
+    b.fill("#dz_um", "0.5").await;
+    b.fill("#priority", "0").await;
+    b.click("form[action='/jobs/new'] button[type=submit]")
+        .await;
+    b.until(
+        "the grid message",
+        "return !!document.getElementById('columns-error');",
+    )
+    .await;
+    assert!(b.text("#columns-error").await.contains("1–1000"));
+
+    // A double click queues one scan.
+    b.fill("#columns", "2").await;
+    b.js("const btn = document.querySelector(\"form[action='/jobs/new'] button[type=submit]\"); btn.click(); btn.click(); return true;")
+        .await;
+    b.until(
+        "the job page",
+        "return /^\\/jobs\\/[0-9a-f-]{36}$/.test(location.pathname)",
+    )
+    .await;
+    let jobs = fleet.api("/jobs").await;
+    let made: Vec<&Value> = jobs
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|j| j["spec"]["sample_id"] == "S-9")
+        .collect();
+    assert_eq!(made.len(), 1, "{jobs}");
+    let job = made[0]["id"].as_str().unwrap().to_owned();
+
+    // Log out; a reviewer sees the queue but cannot submit or cancel.
+    b.click("form.logout button").await;
+    b.until("the login page", "return location.pathname === '/login';")
+        .await;
+    b.log_in("rene").await;
+    assert_eq!(b.count("a[href='/jobs/new']").await, 0);
+    assert_eq!(b.count("form[data-role=cancel]").await, 0);
+    b.goto(&format!("/jobs/{job}")).await;
+    assert_eq!(b.count("form[data-role=cancel]").await, 0);
+    b.goto("/jobs/new").await;
+    assert!(b.text("main").await.contains("this needs a coordinator"));
+    b.screenshot("09-reviewer-forbidden.png").await;
+    assert_eq!(fleet.api(&format!("/jobs/{job}")).await["state"], "queued");
+    b.close().await;
+}
