@@ -264,3 +264,23 @@ fn the_40x_objective_peaks_at_focus_too_with_a_broader_curve() {
         a100.fwhm_um
     );
 }
+
+#[test]
+fn a_frame_is_the_same_whatever_number_of_threads_renders_it() {
+    let still = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let microscope = SimMicroscope::new(Scenario::default_blood());
+            let (mut stage, mut camera) = (microscope.stage(), microscope.camera());
+            let z = (microscope.truth().focus_motor_z_steps() + 40.0) as i64;
+            stage.move_to(Steps3::new(0, 0, z), 60.0).unwrap();
+            let preview = camera.next_preview_frame().unwrap().jpeg;
+            let still = camera.capture_still(Resolution::DOWNSAMPLED).unwrap().jpeg;
+            (preview, still)
+        })
+    };
+    assert_eq!(still(1), still(3));
+}

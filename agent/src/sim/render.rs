@@ -11,6 +11,7 @@
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
 
 use super::sample::Feature;
 use super::scenario::{CameraConfig, OpticsConfig, SampleConfig};
@@ -22,6 +23,17 @@ const GRID_PER_RESOLUTION: f64 = 0.4;
 const NOISE_TABLE: usize = 1 << 16;
 /// Output levels between black and the white-balanced clear slide.
 const LEVELS: usize = 4096;
+/// A frame's rows are rendered in this many bands, each with its own noise stream, so a frame
+/// is the same whatever number of threads renders it.
+const BANDS: usize = 8;
+
+/// SplitMix64: independent, well-mixed seeds for each band from one frame seed.
+fn split_mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
 
 /// exp(−a) for a ≥ 0 to ~2e-6, from float bits and a polynomial, so loops over it vectorise
 /// (a libm call per sample does not).
@@ -442,27 +454,34 @@ impl Sensor {
                 .map(|(c, fi)| (1.0 - f) * c + f * fi)
                 .collect()
         };
-        let (eosin, azure, neutral) = (mix(&maps.eosin), mix(&maps.azure), mix(&maps.neutral));
         // Weak-phase defocus contrast ∝ Δz·∇²φ (∇² in µm⁻² on the illumination-blurred phase).
         let phase_gain = (sample.phase_strength * dz) as f32 / (px * px) as f32;
-        let phase = (phase_gain != 0.0 && maps.phase.iter().any(|&v| v != 0.0)).then(|| {
-            let p = blur(&maps.phase, gw, gh, sigma_ill);
-            let mut lap = vec![0.0f32; p.len()];
-            for j in 0..gh {
-                for i in 0..gw {
-                    let at = |ii: usize, jj: usize| p[jj * gw + ii];
-                    let (l, r) = (at(i.saturating_sub(1), j), at((i + 1).min(gw - 1), j));
-                    let (u, d) = (at(i, j.saturating_sub(1)), at(i, (j + 1).min(gh - 1)));
-                    lap[j * gw + i] = (l + r + u + d - 4.0 * at(i, j)) * phase_gain;
+        let phase_of = || {
+            (phase_gain != 0.0 && maps.phase.iter().any(|&v| v != 0.0)).then(|| {
+                let p = blur(&maps.phase, gw, gh, sigma_ill);
+                let mut lap = vec![0.0f32; p.len()];
+                for j in 0..gh {
+                    for i in 0..gw {
+                        let at = |ii: usize, jj: usize| p[jj * gw + ii];
+                        let (l, r) = (at(i.saturating_sub(1), j), at((i + 1).min(gw - 1), j));
+                        let (u, d) = (at(i, j.saturating_sub(1)), at(i, (j + 1).min(gh - 1)));
+                        lap[j * gw + i] = (l + r + u + d - 4.0 * at(i, j)) * phase_gain;
+                    }
                 }
-            }
-            lap
-        });
+                lap
+            })
+        };
+        // The blurs are independent: run them side by side on rayon's pool (the results are the
+        // same whichever thread computes them).
+        let ((eosin, azure), (neutral, phase)) = rayon::join(
+            || rayon::join(|| mix(&maps.eosin), || mix(&maps.azure)),
+            || rayon::join(|| mix(&maps.neutral), phase_of),
+        );
 
         // Transmission per channel on the grid, as three planes.
         let n = gw * gh;
-        let mut planes = [vec![0.0f32; n], vec![0.0f32; n], vec![0.0f32; n]];
-        for (c, plane) in planes.iter_mut().enumerate() {
+        let plane_of = |c: usize| {
+            let mut plane = vec![0.0f32; n];
             let (ke, ka) = (EOSIN_RGB[c], AZURE_RGB[c]);
             for (((t, e), a), nt) in plane.iter_mut().zip(&eosin).zip(&azure).zip(&neutral) {
                 *t = 0.97 * exp_neg(e * ke + a * ka + nt);
@@ -472,7 +491,13 @@ impl Sensor {
                     *t *= (1.0 + ph).clamp(0.2, 2.0);
                 }
             }
-        }
+            plane
+        };
+        let (r, (g, b)) = rayon::join(
+            || plane_of(0),
+            || rayon::join(|| plane_of(1), || plane_of(2)),
+        );
+        let planes = [r, g, b];
         // Resample to the output grid (bilinear), then sensor noise, white balance and gamma,
         // all in "levels": 0..LEVELS spans black to the white-balanced clear slide.
         let (w, h) = (exp.width, exp.height);
@@ -507,38 +532,47 @@ impl Sensor {
         };
         let (xs, ys) = (taps(w, gw), taps(h, gh));
         let same_grid = gw == w && gh == h;
-        let mut row_t = [vec![0.0f32; w], vec![0.0f32; w], vec![0.0f32; w]];
-        let mut state = self.rng.random::<u64>() | 1;
-        for (j, &(y0, y1, fy)) in ys.iter().enumerate() {
-            for (c, plane) in planes.iter().enumerate() {
-                let (r0, r1) = (
-                    &plane[y0 * gw..(y0 + 1) * gw],
-                    &plane[y1 * gw..(y1 + 1) * gw],
-                );
-                if same_grid {
-                    row_t[c].copy_from_slice(r0);
-                } else {
-                    for (o, &(x0, x1, fx)) in row_t[c].iter_mut().zip(&xs) {
-                        let a = r0[x0] + (r0[x1] - r0[x0]) * fx;
-                        let b = r1[x0] + (r1[x1] - r1[x0]) * fx;
-                        *o = a + (b - a) * fy;
+        let frame_seed = self.rng.random::<u64>();
+        let noise = &self.noise;
+        let (gamma, noise_sd) = (&gamma, &noise_sd);
+        // One band of output rows, with its own xorshift64 noise stream.
+        let render_band = |band: usize, first_row: usize, rows: &mut [u8]| {
+            let mut row_t = [vec![0.0f32; w], vec![0.0f32; w], vec![0.0f32; w]];
+            let mut state = split_mix(frame_seed ^ band as u64) | 1;
+            for (k, row) in rows.chunks_exact_mut(w * 3).enumerate() {
+                let (y0, y1, fy) = ys[first_row + k];
+                for (c, plane) in planes.iter().enumerate() {
+                    let (r0, r1) = (
+                        &plane[y0 * gw..(y0 + 1) * gw],
+                        &plane[y1 * gw..(y1 + 1) * gw],
+                    );
+                    if same_grid {
+                        row_t[c].copy_from_slice(r0);
+                    } else {
+                        for (o, &(x0, x1, fx)) in row_t[c].iter_mut().zip(&xs) {
+                            let a = r0[x0] + (r0[x1] - r0[x0]) * fx;
+                            let b = r1[x0] + (r1[x1] - r1[x0]) * fx;
+                            *o = a + (b - a) * fy;
+                        }
+                    }
+                }
+                for (i, px) in row.chunks_exact_mut(3).enumerate() {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    for ch in 0..3 {
+                        let mean = (row_t[ch][i] * to_level).clamp(0.0, 2.0 * LEVELS as f32);
+                        let z = noise[((state >> (ch * 16)) as usize) & mask];
+                        let level = mean + z * noise_sd[(mean as usize).min(2 * LEVELS)];
+                        px[ch] = gamma[(level.clamp(0.0, LEVELS as f32) as usize).min(LEVELS)];
                     }
                 }
             }
-            let row = &mut out[j * w * 3..(j + 1) * w * 3];
-            for (i, px) in row.chunks_exact_mut(3).enumerate() {
-                // xorshift64 for noise-table indices, seeded per frame from the scenario's RNG.
-                state ^= state << 13;
-                state ^= state >> 7;
-                state ^= state << 17;
-                for ch in 0..3 {
-                    let mean = (row_t[ch][i] * to_level).clamp(0.0, 2.0 * LEVELS as f32);
-                    let z = self.noise[((state >> (ch * 16)) as usize) & mask];
-                    let level = mean + z * noise_sd[(mean as usize).min(2 * LEVELS)];
-                    px[ch] = gamma[(level.clamp(0.0, LEVELS as f32) as usize).min(LEVELS)];
-                }
-            }
-        }
+        };
+        let rows_per_band = h.div_ceil(BANDS).max(1);
+        out.par_chunks_mut(rows_per_band * w * 3)
+            .enumerate()
+            .for_each(|(band, rows)| render_band(band, band * rows_per_band, rows));
         if exp.capture_failure {
             self.capture_failure(&mut out, w, h);
         }
