@@ -58,6 +58,10 @@ enum Command {
         /// Agent config (TOML): server, state_dir, enrolment_code, objective, backend, ...
         #[arg(long)]
         config: PathBuf,
+        /// Stream each finished site live to the Rerun viewer at this URL
+        /// (`rerun+http://HOST:9876/proxy`; start one with `rerun`); off by default.
+        #[arg(long)]
+        rerun_connect: Option<String>,
     },
     /// The simulated microscope.
     Sim {
@@ -140,7 +144,10 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
-        Command::Run { config } => match run_agent(&config) {
+        Command::Run {
+            config,
+            rerun_connect,
+        } => match run_agent(&config, rerun_connect) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
                 eprintln!("bloodscan-agent: {e:#}");
@@ -158,7 +165,7 @@ fn main() -> ExitCode {
 }
 
 /// The run loop on a tokio runtime, stopping cleanly on SIGINT or SIGTERM.
-fn run_agent(config: &std::path::Path) -> anyhow::Result<()> {
+fn run_agent(config: &std::path::Path, rerun_connect: Option<String>) -> anyhow::Result<()> {
     use bloodscan_agent::link::run::{AgentConfig, run};
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -168,7 +175,10 @@ fn run_agent(config: &std::path::Path) -> anyhow::Result<()> {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    let config = AgentConfig::load(config)?;
+    let mut config = AgentConfig::load(config)?;
+    if rerun_connect.is_some() {
+        config.rerun_connect = rerun_connect;
+    }
     let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async move {
         let (stop, stopped) = tokio::sync::watch::channel(false);

@@ -84,6 +84,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
             poll_s: 5,
             min_free_mb: 100,
             exit_when_idle: false,
+            rerun_connect: None,
         };
         agents.push(tokio::spawn(run(agent, stopped.clone())));
         let spec = JobSpec {
@@ -183,6 +184,12 @@ async fn demo(args: Args) -> anyhow::Result<()> {
         println!("  a scan:  {base}/jobs/{first}");
     }
     println!("  API:     {base}/api/v1/openapi.json");
+    for job_id in &jobs {
+        match bloodscan_server::recordings::scan(&state, job_id).await {
+            Ok(path) => println!("  Rerun:   rerun {}", path.display()),
+            Err(e) => println!("  Rerun:   the recording of {job_id} failed: {e}"),
+        }
+    }
     println!(
         "  jobs:    curl -s -H \"Authorization: Bearer $(curl -s -X POST -H 'content-type: application/json' -d '{{\"username\":\"demo\",\"password\":\"demo-password\"}}' {base}/api/v1/sessions | sed 's/.*\"token\":\"\\([^\"]*\\)\".*/\\1/')\" {base}/api/v1/jobs"
     );

@@ -88,6 +88,8 @@ pub fn router(state: AppState) -> Router {
         .route("/jobs/{job_id}/blobs/{sha256}", put(put_blob))
         .route("/jobs/{job_id}/stacks", post(post_stack).get(list_stacks))
         .route("/jobs/{job_id}/stacks/{site_index}", get(get_stack))
+        .route("/jobs/{job_id}/recording.rrd", get(job_recording))
+        .route("/fleet/recording.rrd", get(fleet_recording))
         .route("/blobs/{sha256}", get(get_blob))
         .route("/sessions", post(login))
         .route("/microscopes", get(list_microscopes).post(add_microscope))
@@ -475,6 +477,46 @@ async fn get_blob(
         .into_response())
 }
 
+/// A `.rrd` file as a download.
+async fn rrd_download(path: std::path::PathBuf, name: &str) -> Result<Response, ApiError> {
+    let bytes = tokio::fs::read(&path)
+        .await
+        .map_err(|e| ApiError::Internal(format!("reading {}: {e}", path.display())))?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/vnd.rerun.rrd".to_owned()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{name}\""),
+            ),
+        ],
+        bytes,
+    )
+        .into_response())
+}
+
+#[utoipa::path(get, path = "/api/v1/jobs/{job_id}/recording.rrd", tag = "coordinator",
+    params(("job_id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "The scan as a Rerun recording (made on demand, cached)", content_type = "application/vnd.rerun.rrd", body = Vec<u8>),
+              (status = 404, body = ErrorBody)))]
+/// A scan's Rerun recording: mosaic, stack images, curves against z, moves and decisions.
+async fn job_recording(
+    State(state): State<AppState>,
+    _user: User,
+    ApiPath(job_id): ApiPath<String>,
+) -> Result<Response, ApiError> {
+    let path = crate::recordings::scan(&state, &job_id).await?;
+    rrd_download(path, &format!("bloodscan-{job_id}.rrd")).await
+}
+
+#[utoipa::path(get, path = "/api/v1/fleet/recording.rrd", tag = "coordinator",
+    responses((status = 200, description = "Focus quality per microscope over time as a Rerun recording", content_type = "application/vnd.rerun.rrd", body = Vec<u8>)))]
+/// The fleet's focus quality over time as a Rerun recording.
+async fn fleet_recording(State(state): State<AppState>, _user: User) -> Result<Response, ApiError> {
+    let path = crate::recordings::fleet(&state).await?;
+    rrd_download(path, "bloodscan-fleet.rrd").await
+}
+
 #[utoipa::path(post, path = "/api/v1/sessions", tag = "coordinator",
     request_body = Login,
     responses((status = 200, body = Session), (status = 401, body = ErrorBody),
@@ -561,6 +603,8 @@ async fn revoke_microscope(
         list_stacks,
         get_stack,
         get_blob,
+        job_recording,
+        fleet_recording,
         login,
         list_microscopes,
         add_microscope,

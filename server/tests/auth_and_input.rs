@@ -352,6 +352,8 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
         "/api/v1/jobs/{job_id}/stacks",
         "/api/v1/jobs/{job_id}/stacks/{site_index}",
         "/api/v1/blobs/{sha256}",
+        "/api/v1/jobs/{job_id}/recording.rrd",
+        "/api/v1/fleet/recording.rrd",
         "/api/v1/sessions",
         "/api/v1/microscopes",
         "/api/v1/microscopes/{name}/revoke",
@@ -363,7 +365,7 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
     }
     assert_eq!(
         paths.len(),
-        15,
+        17,
         "a route was added without documenting it, or vice versa"
     );
     let schemas = doc.body["components"]["schemas"].as_object().unwrap();

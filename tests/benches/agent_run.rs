@@ -1,5 +1,6 @@
 //! The agent's own cost during a scan: spool write and upload per stack against the modelled
-//! stack time (target ≤ 5 %), and the agent process's peak resident memory (target ≤ 100 MB).
+//! stack time (target ≤ 5 %), and the agent process's peak resident memory (target ≤ 100 MB);
+//! then the time to make that scan's Rerun recording (target ≤ 10 s for 10 × 10 × 9).
 //!
 //! `cargo bench -p bloodscan-tests --bench agent_run` (add `-- --quick` for a 3 × 3 scan).
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
@@ -62,5 +63,28 @@ fn main() {
             modelled_ms / 1000.0
         );
         println!("agent peak resident memory {rss:.0} MB (target ≤ 100 MB); wall {wall_s:.1} s for {} sites", n * n);
+
+        // The scan's Rerun recording through the API: cold (thumbnails made) and rebuilt with
+        // the thumbnails cached (the recording file itself removed between the two).
+        let url = format!("{}/api/v1/jobs/{job}/recording.rrd", fleet.base);
+        let mut times = Vec::new();
+        let mut size_bytes = 0;
+        for _ in 0..2 {
+            let t = std::time::Instant::now();
+            let r = fleet.http.get(&url).bearer_auth(&fleet.token).send().await.unwrap();
+            assert_eq!(r.status(), 200);
+            size_bytes = r.bytes().await.unwrap().len();
+            times.push(t.elapsed().as_secs_f64());
+            for entry in std::fs::read_dir(fleet.dir.join("server/recordings")).unwrap() {
+                std::fs::remove_file(entry.unwrap().path()).unwrap();
+            }
+        }
+        println!(
+            "{n}×{n}×9 scan's Rerun recording: {:.2} s cold, {:.2} s with thumbnails cached (target ≤ 10 s: {:.2}×), {:.1} MB",
+            times[0],
+            times[1],
+            times[0] / 10.0,
+            size_bytes as f64 / 1e6
+        );
     });
 }

@@ -132,3 +132,26 @@ fn server_and_agent_do_not_depend_on_each_other() {
     assert!(!transitive("bloodscan-server", &names, &deps).contains("bloodscan-agent"));
     assert!(!transitive("bloodscan-agent", &names, &deps).contains("bloodscan-server"));
 }
+
+#[test]
+fn rerun_is_used_by_one_workspace_crate_only() {
+    let meta = metadata();
+    let (names, deps) = graph(&meta);
+    // Ids of workspace members and the names of the packages each depends on directly.
+    let direct: Vec<&String> = meta["workspace_members"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|id| id.as_str().unwrap())
+        .filter(|id| {
+            deps.get(*id)
+                .is_some_and(|d| d.iter().any(|dep| names[dep] == "rerun"))
+        })
+        .map(|id| &names[id])
+        .collect();
+    assert_eq!(
+        direct,
+        vec!["bloodscan-recording"],
+        "rerun must stay in one crate"
+    );
+}

@@ -9,6 +9,7 @@ use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::time::Duration;
 
 use bloodscan_protocol::api::{AttemptOutcome, Complete, Heartbeat, Lease, Progress};
+use bloodscan_recording::{LiveStream, SiteInput, StackImageInput};
 use serde::Deserialize;
 use tokio::sync::{Notify, watch};
 
@@ -50,6 +51,10 @@ pub struct AgentConfig {
     /// Exit instead of polling again when no job comes (demos and tests).
     #[serde(default)]
     pub exit_when_idle: bool,
+    /// Stream each finished site to a Rerun viewer here (`rerun+http://HOST:9876/proxy`); off
+    /// when absent. A viewer that is slow or gone loses sites, never scan time.
+    #[serde(default)]
+    pub rerun_connect: Option<String>,
 }
 
 fn default_objective() -> String {
@@ -325,7 +330,13 @@ async fn run_job(
             (microscope.clone(), scenario.clone(), shutdown.clone());
         let min_free_bytes = config.min_free_mb * 1024 * 1024;
         let state = state.clone();
+        let rerun_connect = config.rerun_connect.clone();
         tokio::task::spawn_blocking(move || {
+            let live = rerun_connect.as_deref().and_then(|url| {
+                LiveStream::connect(url, &state.lease.job_id)
+                    .inspect_err(|e| tracing::warn!(url, error = %e, "no live Rerun stream"))
+                    .ok()
+            });
             scan_job(
                 &microscope,
                 &scenario,
@@ -336,6 +347,7 @@ async fn run_job(
                 &spooled,
                 &shutdown,
                 min_free_bytes,
+                live.as_ref(),
             )
         })
     };
@@ -539,6 +551,7 @@ fn scan_job(
     spooled: &Notify,
     shutdown: &watch::Receiver<bool>,
     min_free_bytes: u64,
+    live: Option<&LiveStream>,
 ) -> (ScanEnd, JobState) {
     let spec = state.lease.spec.clone();
     let job_id = state.lease.job_id.clone();
@@ -587,6 +600,8 @@ fn scan_job(
     };
     let mut stopped: Option<String> = None;
     let z = state.next_z_steps;
+    // Scan time for the live viewer's timeline (from this attempt's first site).
+    let mut live_t_s = 0.0;
     let result = run_scan::<ScanError>(&mut hw, &sites, start, z, &mut focus, |site| {
         let d = &site.diagnostics;
         let finals = d.final_indices();
@@ -617,6 +632,31 @@ fn scan_job(
             .map_err(|e| ScanError::Spool(format!("saving state: {e}")))?;
         flags.sites_done.fetch_add(1, Ordering::SeqCst);
         spooled.notify_one();
+        if let Some(live) = live {
+            let focused = d.focused_record().and_then(|r| u32::try_from(r).ok());
+            live.send(
+                SiteInput {
+                    site_index: index,
+                    x_steps: site.position.x_steps,
+                    y_steps: site.position.y_steps,
+                    diagnostics: d.clone(),
+                    focused_jpeg: images
+                        .iter()
+                        .find(|(record, _, _)| Some(*record) == focused)
+                        .map(|(_, _, jpeg)| jpeg.clone()),
+                    stack: images
+                        .iter()
+                        .map(|(record, z, jpeg)| StackImageInput {
+                            stack_index: *record,
+                            z_steps: *z,
+                            jpeg: jpeg.clone(),
+                        })
+                        .collect(),
+                },
+                live_t_s,
+            );
+        }
+        live_t_s += d.modelled_s;
         tracing::info!(
             site = index,
             spool_ms = spooling.elapsed().as_secs_f64() * 1e3,

@@ -2,148 +2,20 @@
 //! (fraction centred, restarts, measured lag, focal drift), so a technician sees a microscope
 //! degrading before its scans fail.
 
-use std::collections::BTreeMap;
-
 use axum::extract::State;
-use bloodscan_focus::{DriftSample, FocalDrift};
-use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 use bloodscan_protocol::api::JobState;
 use maud::{Markup, html};
 
 use super::layout::{ago, page, percent, progress, time};
 use super::plot::{self, Chart, Mark, Series};
-use super::review::centred;
 use super::{WebError, WebUser};
 use crate::AppState;
 use crate::admin;
+use crate::quality::{JobQuality, quality};
 
 /// A microscope counts as online when it was heard from this recently (agents long-poll for
 /// 30 s and heartbeat well inside a lease, and last-seen is written every 10 s at most).
 const ONLINE_MS: i64 = 90_000;
-/// Scans shown per microscope.
-const RECENT_JOBS: usize = 30;
-/// Nominal stage step in x and y, µm (88 nm half-steps).
-const XY_STEP_UM: f64 = 0.088;
-
-/// One scan's focus quality on one microscope.
-#[derive(Debug, Clone)]
-pub struct JobQuality {
-    /// The job.
-    pub job_id: String,
-    /// Its sample.
-    pub sample_id: String,
-    /// When it began.
-    pub at_ms: i64,
-    /// Sites this microscope stored.
-    pub sites: usize,
-    /// Fraction with the sharpest image in the central three.
-    pub centred: f64,
-    /// Restarts per site.
-    pub restarts_per_site: f64,
-    /// Mean measured lag between sweep and second curve, µm (backlash plus frame latency).
-    pub lag_um: f64,
-    /// Focal drift from a plane-plus-drift fit, µm/min (NaN when the grid cannot separate them).
-    pub drift_um_per_min: f64,
-}
-
-#[derive(sqlx::FromRow)]
-struct Row {
-    microscope: String,
-    job_id: String,
-    sample_id: String,
-    at_ms: i64,
-    x_steps: i64,
-    y_steps: i64,
-    sharpest_index: Option<i64>,
-    fitted_peak_z_steps: Option<f64>,
-    modelled_s: f64,
-    restarts: Option<i64>,
-    lag_steps: Option<f64>,
-    images: Option<i64>,
-}
-
-/// Focus quality per microscope, newest scan last, from the stacks of the last few hundred scans.
-pub async fn quality(state: &AppState) -> Result<BTreeMap<String, Vec<JobQuality>>, sqlx::Error> {
-    // Each stack counts for the microscope whose attempt stored it.
-    let rows: Vec<Row> = sqlx::query_as(
-        "SELECT m.name AS microscope, j.id AS job_id, j.sample_id,
-                COALESCE(j.started_ms, j.created_ms) AS at_ms,
-                s.x_steps, s.y_steps, s.sharpest_index, s.fitted_peak_z_steps, s.modelled_s,
-                json_extract(s.diagnostics_json, '$.restarts') AS restarts,
-                json_extract(s.diagnostics_json, '$.lag_steps') AS lag_steps,
-                json_extract(j.spec_json, '$.stack.images') AS images
-           FROM stacks s
-           JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
-           JOIN microscopes m ON m.id = a.microscope_id
-           JOIN jobs j ON j.id = s.job_id
-          WHERE s.job_id IN (SELECT id FROM jobs WHERE started_ms IS NOT NULL
-                             ORDER BY started_ms DESC LIMIT 500)
-          ORDER BY m.name, at_ms, j.id, s.site_index",
-    )
-    .fetch_all(state.db.reader())
-    .await?;
-    let mut out: BTreeMap<String, Vec<JobQuality>> = BTreeMap::new();
-    let mut k = 0;
-    while k < rows.len() {
-        let end = rows[k..]
-            .iter()
-            .position(|r| r.microscope != rows[k].microscope || r.job_id != rows[k].job_id)
-            .map_or(rows.len(), |n| k + n);
-        let group = &rows[k..end];
-        out.entry(rows[k].microscope.clone())
-            .or_default()
-            .push(job_quality(group));
-        k = end;
-    }
-    for jobs in out.values_mut() {
-        let skip = jobs.len().saturating_sub(RECENT_JOBS);
-        jobs.drain(..skip);
-    }
-    Ok(out)
-}
-
-fn mean(values: impl Iterator<Item = f64>) -> f64 {
-    let (sum, n) = values.fold((0.0, 0usize), |(s, n), v| (s + v, n + 1));
-    if n == 0 { f64::NAN } else { sum / n as f64 }
-}
-
-fn job_quality(rows: &[Row]) -> JobQuality {
-    let first = &rows[0];
-    let images = u32::try_from(first.images.unwrap_or(9)).unwrap_or(9);
-    let centred_n = rows
-        .iter()
-        .filter(|r| centred(r.sharpest_index.and_then(|i| u32::try_from(i).ok()), images))
-        .count();
-    // Time is the scan's own (modelled) clock: site k ends after the first k sites' durations.
-    let mut t_min = 0.0;
-    let mut samples = Vec::new();
-    for r in rows {
-        t_min += r.modelled_s / 60.0;
-        if let Some(z) = r.fitted_peak_z_steps {
-            samples.push(DriftSample {
-                x_um: r.x_steps as f64 * XY_STEP_UM,
-                y_um: r.y_steps as f64 * XY_STEP_UM,
-                t_min,
-                z_um: z * NOMINAL_Z_STEP_UM,
-            });
-        }
-    }
-    JobQuality {
-        job_id: first.job_id.clone(),
-        sample_id: first.sample_id.clone(),
-        at_ms: first.at_ms,
-        sites: rows.len(),
-        centred: centred_n as f64 / rows.len() as f64,
-        restarts_per_site: mean(rows.iter().map(|r| r.restarts.unwrap_or(0) as f64)),
-        lag_um: mean(
-            rows.iter()
-                .filter_map(|r| r.lag_steps)
-                .map(|l| l * NOMINAL_Z_STEP_UM),
-        ),
-        drift_um_per_min: FocalDrift::fit(&samples).map_or(f64::NAN, |f| f.drift_um_per_min),
-    }
-}
-
 fn num(v: f64, digits: usize) -> String {
     if v.is_finite() {
         format!("{v:.digits$}")
@@ -191,6 +63,7 @@ async fn render(state: &AppState, user: &WebUser) -> Result<Markup, WebError> {
     let quality = quality(state).await?;
     let now_ms = state.clock.now_ms();
     let body = html! {
+        div.actions { a href="/api/v1/fleet/recording.rrd" download { "Focus quality as a Rerun recording (.rrd)" } }
         div.table-wrap {
             table #fleet data-live="/api/v1/jobs?state=running&limit=200" {
                 thead { tr {

@@ -12,7 +12,7 @@ mod layout;
 mod login;
 pub mod plot;
 mod review;
-mod thumbs;
+pub mod thumbs;
 
 use axum::Router;
 use axum::extract::FromRequestParts;

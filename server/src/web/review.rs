@@ -15,6 +15,7 @@ use super::{WebError, WebUser};
 use crate::AppState;
 use crate::api::ApiPath;
 use crate::error::ApiError;
+use crate::quality::centred;
 use crate::stacks::{SiteRecord, site_records};
 
 fn um(z_steps: f64) -> f64 {
@@ -42,11 +43,6 @@ fn site_class(d: &StackDiagnostics) -> &'static str {
     } else {
         ""
     }
-}
-
-/// True when the sharpest image is in the central three of an odd stack of `images`.
-pub fn centred(sharpest: Option<u32>, images: u32) -> bool {
-    sharpest.is_some_and(|s| s.abs_diff(images / 2) <= 1)
 }
 
 /// The focused images placed by stage position, each linking to its site.
@@ -227,7 +223,7 @@ pub async fn job(
                     ("Restarts · sites warned", html! { (restarts) " · " (warned) }),
                 ]))
                 @if let Some(reason) = &job.reason { p.muted { "Reason: " (reason) } }
-                div.actions { (cancel_form(&user, &job)) a href={ "/api/v1/jobs/" (job.id) "/stacks" } { "Diagnostics as JSON" } }
+                div.actions { (cancel_form(&user, &job)) a href={ "/api/v1/jobs/" (job.id) "/recording.rrd" } download { "Rerun recording (.rrd)" } a href={ "/api/v1/jobs/" (job.id) "/stacks" } { "Diagnostics as JSON" } }
             }
         }
         div.grid2 {

@@ -90,6 +90,38 @@ fn cache_path(data_dir: &Path, sha256: &str) -> PathBuf {
         .join(format!("{sha256}.jpg"))
 }
 
+/// The thumbnail of a stored image, from the cache or made (and cached) now.
+pub async fn cached(state: &AppState, sha256: &str) -> Result<Vec<u8>, ApiError> {
+    let path = cache_path(&state.config.data_dir, sha256);
+    if let Ok(bytes) = tokio::fs::read(&path).await {
+        return Ok(bytes);
+    }
+    let jpeg = state
+        .store
+        .read(sha256)
+        .await
+        .map_err(|e| ApiError::Internal(format!("reading blob {sha256}: {e}")))?;
+    let sha256 = sha256.to_owned();
+    tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+        let thumb = thumbnail(&jpeg)
+            .map_err(|e| ApiError::Internal(format!("thumbnail of {sha256}: {e}")))?;
+        // Temp file then rename: two requests racing both write whole files.
+        if let Some(dir) = path.parent() {
+            let tmp = dir.join(format!(".{}.tmp", crate::auth::new_token("")));
+            let written = std::fs::create_dir_all(dir)
+                .and_then(|()| std::fs::write(&tmp, &thumb))
+                .and_then(|()| std::fs::rename(&tmp, &path));
+            if let Err(e) = written {
+                let _ = std::fs::remove_file(&tmp);
+                tracing::warn!(error = %e, path = %path.display(), "caching a thumbnail");
+            }
+        }
+        Ok(thumb)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(e.to_string()))?
+}
+
 /// `GET /thumbs/{sha256}`: a stored image's thumbnail.
 pub async fn get(
     State(state): State<AppState>,
@@ -99,35 +131,7 @@ pub async fn get(
     if !is_sha256_hex(&sha256) || stacks::blob_known(&state, &sha256).await?.is_none() {
         return Err(ApiError::NotFound(format!("no image {sha256}")).into());
     }
-    let path = cache_path(&state.config.data_dir, &sha256);
-    let bytes = match tokio::fs::read(&path).await {
-        Ok(bytes) => bytes,
-        Err(_) => {
-            let jpeg = state
-                .store
-                .read(&sha256)
-                .await
-                .map_err(|e| ApiError::Internal(format!("reading blob {sha256}: {e}")))?;
-            tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
-                let thumb = thumbnail(&jpeg)
-                    .map_err(|e| ApiError::Internal(format!("thumbnail of {sha256}: {e}")))?;
-                // Temp file then rename: two requests racing both write whole files.
-                if let Some(dir) = path.parent() {
-                    let tmp = dir.join(format!(".{}.tmp", crate::auth::new_token("")));
-                    let written = std::fs::create_dir_all(dir)
-                        .and_then(|()| std::fs::write(&tmp, &thumb))
-                        .and_then(|()| std::fs::rename(&tmp, &path));
-                    if let Err(e) = written {
-                        let _ = std::fs::remove_file(&tmp);
-                        tracing::warn!(error = %e, path = %path.display(), "caching a thumbnail");
-                    }
-                }
-                Ok(thumb)
-            })
-            .await
-            .map_err(|e| ApiError::Internal(e.to_string()))??
-        }
-    };
+    let bytes = cached(&state, &sha256).await?;
     Ok((
         [
             (header::CONTENT_TYPE, "image/jpeg"),

@@ -270,6 +270,11 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
         .await;
     assert_eq!(total, json!(4));
     assert_eq!(b.count("table#sites tbody tr").await, 4);
+    assert_eq!(
+        b.count(&format!("a[href='/api/v1/jobs/{job_id}/recording.rrd']"))
+            .await,
+        1
+    );
     b.screenshot("03-review.png").await;
 
     // One stack's page: the sweep, the second curve, the stack and its fit, and its images.

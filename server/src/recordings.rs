@@ -1,0 +1,153 @@
+//! Rerun recordings on demand: a scan's (from its stored sites, with thumbnails for images) and
+//! the fleet's focus quality, written by `bloodscan-recording` and cached under
+//! `data_dir/recordings/` keyed by what they were made from.
+
+use std::path::PathBuf;
+
+use bloodscan_protocol::api::JobState;
+use bloodscan_recording::{FleetPoint, ScanInput, SiteInput, StackImageInput};
+
+use crate::AppState;
+use crate::error::ApiError;
+use crate::quality::quality;
+use crate::stacks::site_records;
+use crate::web::thumbs;
+
+fn dir(state: &AppState) -> Result<PathBuf, ApiError> {
+    let dir = state.config.data_dir.join("recordings");
+    std::fs::create_dir_all(&dir)
+        .map_err(|e| ApiError::Internal(format!("creating {}: {e}", dir.display())))?;
+    Ok(dir)
+}
+
+/// The path of a scan's recording, made now unless one of the same sites is cached.
+pub async fn scan(state: &AppState, job_id: &str) -> Result<PathBuf, ApiError> {
+    let job = state.queue.job(job_id).await?;
+    let sites = site_records(state, job_id, None).await?;
+    // Stacks are immutable once stored, so the count of stored sites and the final state name
+    // a recording's content.
+    let key = format!(
+        "{job_id}-{}-{}.rrd",
+        sites.len(),
+        if job.state.is_final() {
+            job.state.as_str()
+        } else {
+            "live"
+        }
+    );
+    let dir = dir(state)?;
+    let path = dir.join(&key);
+    if path.exists() {
+        return Ok(path);
+    }
+    let mut input = ScanInput {
+        job_id: job.id.clone(),
+        sample_id: job.spec.sample_id.clone(),
+        overlap: job.spec.grid.overlap,
+        tile_px: (208, 156),
+        sites: Vec::with_capacity(sites.len()),
+    };
+    for s in &sites {
+        let focused = match s.focused_image() {
+            Some(img) => Some(thumbs::cached(state, &img.sha256).await?),
+            None => None,
+        };
+        let mut stack = Vec::with_capacity(s.images.len());
+        for img in &s.images {
+            stack.push(StackImageInput {
+                stack_index: img.stack_index,
+                z_steps: img.z_steps,
+                jpeg: thumbs::cached(state, &img.sha256).await?,
+            });
+        }
+        input.sites.push(SiteInput {
+            site_index: s.site_index,
+            x_steps: s.x_steps,
+            y_steps: s.y_steps,
+            diagnostics: s.diagnostics.clone(),
+            focused_jpeg: focused,
+            stack,
+        });
+    }
+    // Thumbnails are 4:3 like the stills; take the real size from the first one.
+    if let Some(size) = input
+        .sites
+        .iter()
+        .find_map(|s| s.focused_jpeg.as_deref())
+        .and_then(jpeg_size)
+    {
+        input.tile_px = size;
+    }
+    let target = path.clone();
+    tokio::task::spawn_blocking(move || bloodscan_recording::write_scan(&target, &input))
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .map_err(|e| ApiError::Internal(format!("writing the recording of {job_id}: {e}")))?;
+    // Older recordings of this job are superseded.
+    if let Ok(entries) = std::fs::read_dir(&dir) {
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with(job_id) && name != key {
+                let _ = std::fs::remove_file(entry.path());
+            }
+        }
+    }
+    Ok(path)
+}
+
+/// Width and height of a JPEG, from its header.
+fn jpeg_size(jpeg: &[u8]) -> Option<(u32, u32)> {
+    let mut decoder =
+        zune_jpeg::JpegDecoder::new(zune_jpeg::zune_core::bytestream::ZCursor::new(jpeg));
+    decoder.decode_headers().ok()?;
+    let (w, h) = decoder.dimensions()?;
+    Some((u32::try_from(w).ok()?, u32::try_from(h).ok()?))
+}
+
+/// The path of the fleet's focus-quality recording, made now.
+pub async fn fleet(state: &AppState) -> Result<PathBuf, ApiError> {
+    let series: Vec<(String, Vec<FleetPoint>)> = quality(state)
+        .await?
+        .into_iter()
+        .map(|(name, jobs)| {
+            let points = jobs
+                .iter()
+                .map(|j| FleetPoint {
+                    started_ms: j.at_ms,
+                    fraction_centred: j.centred,
+                    restarts_per_site: j.restarts_per_site,
+                    lag_um: j.lag_um,
+                    drift_um_per_min: j.drift_um_per_min,
+                })
+                .collect();
+            (name, points)
+        })
+        .collect();
+    let running = state.queue.jobs(Some(JobState::Running), 1).await?;
+    let path = dir(state)?.join(if running.is_empty() {
+        "fleet.rrd"
+    } else {
+        "fleet-live.rrd"
+    });
+    let target = path.clone();
+    tokio::task::spawn_blocking(move || bloodscan_recording::write_fleet(&target, &series))
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .map_err(|e| ApiError::Internal(format!("writing the fleet recording: {e}")))?;
+    Ok(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reads_a_jpegs_size_from_its_header() {
+        let mut out = Vec::new();
+        jpeg_encoder::Encoder::new(&mut out, 80)
+            .encode(&[128u8; 40 * 30 * 3], 40, 30, jpeg_encoder::ColorType::Rgb)
+            .unwrap();
+        assert_eq!(jpeg_size(&out), Some((40, 30)));
+        assert_eq!(jpeg_size(b"\xFF\xD8 not a jpeg"), None);
+    }
+}
