@@ -2,7 +2,10 @@
 //! the fleet's focus quality, written by `bloodscan-recording` and cached under
 //! `data_dir/recordings/` keyed by what they were made from.
 
+use std::collections::HashMap;
 use std::path::PathBuf;
+
+use futures_util::{StreamExt, TryStreamExt};
 
 use bloodscan_protocol::api::JobState;
 use bloodscan_recording::{FleetPoint, ScanInput, SiteInput, StackImageInput};
@@ -47,9 +50,30 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<PathBuf, ApiError> {
         tile_px: (208, 156),
         sites: Vec::with_capacity(sites.len()),
     };
+    // Thumbnails of every kept image, a few at a time so all cores decode (once; then cached).
+    let mut wanted: Vec<String> = sites
+        .iter()
+        .flat_map(|s| s.images.iter().map(|i| i.sha256.clone()))
+        .collect();
+    wanted.sort_unstable();
+    wanted.dedup();
+    let made: Vec<Vec<u8>> = futures_util::stream::iter(wanted.clone().into_iter().map(|sha| {
+        let state = state.clone();
+        async move { thumbs::cached(&state, &sha).await }
+    }))
+    .buffered(4)
+    .try_collect()
+    .await?;
+    let thumb: HashMap<String, Vec<u8>> = wanted.into_iter().zip(made).collect();
+    let get = |sha: &str| {
+        thumb
+            .get(sha)
+            .cloned()
+            .ok_or_else(|| ApiError::Internal(format!("no thumbnail of {sha}")))
+    };
     for s in &sites {
         let focused = match s.focused_image() {
-            Some(img) => Some(thumbs::cached(state, &img.sha256).await?),
+            Some(img) => Some(get(&img.sha256)?),
             None => None,
         };
         let mut stack = Vec::with_capacity(s.images.len());
@@ -57,7 +81,7 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<PathBuf, ApiError> {
             stack.push(StackImageInput {
                 stack_index: img.stack_index,
                 z_steps: img.z_steps,
-                jpeg: thumbs::cached(state, &img.sha256).await?,
+                jpeg: get(&img.sha256)?,
             });
         }
         input.sites.push(SiteInput {
