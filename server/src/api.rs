@@ -64,7 +64,7 @@ impl From<QueryRejection> for ApiError {
 
 /// Runs a writing handler body on its own task: a client that hangs up cannot drop it halfway
 /// through a transaction.
-async fn detached<T, F>(work: F) -> Result<T, ApiError>
+pub(crate) async fn detached<T, F>(work: F) -> Result<T, ApiError>
 where
     T: Send + 'static,
     F: Future<Output = Result<T, ApiError>> + Send + 'static,
@@ -463,10 +463,14 @@ async fn get_blob(
         .read(&sha256)
         .await
         .map_err(|e| ApiError::Internal(format!("reading blob {sha256}: {e}")))?;
-    Ok((
+    Ok(jpeg_response(bytes))
+}
+
+/// A content-addressed JPEG: the bytes behind a name never change, so browsers keep it.
+pub(crate) fn jpeg_response(bytes: Vec<u8>) -> Response {
+    (
         [
             (header::CONTENT_TYPE, "image/jpeg"),
-            // Content-addressed: the bytes behind a name never change.
             (
                 header::CACHE_CONTROL,
                 "private, max-age=31536000, immutable",
@@ -474,7 +478,7 @@ async fn get_blob(
         ],
         bytes,
     )
-        .into_response())
+        .into_response()
 }
 
 /// A `.rrd` file as a download.

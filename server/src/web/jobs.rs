@@ -15,7 +15,7 @@ use super::layout::{page, progress, state_badge, time};
 use super::{WebError, WebUser};
 use crate::AppState;
 use crate::admin;
-use crate::api::ApiPath;
+use crate::api::{ApiPath, detached};
 use crate::auth::Role;
 use crate::error::ApiError;
 use crate::validate::METHODS;
@@ -409,9 +409,7 @@ pub async fn submit(
         Ok(request) => {
             let queued = {
                 let (state, account) = (state.clone(), user.user.clone());
-                tokio::spawn(async move { state.queue.submit(&account, request).await })
-                    .await
-                    .map_err(|e| ApiError::Internal(e.to_string()))?
+                detached(async move { state.queue.submit(&account, request).await }).await
             };
             match queued {
                 Ok((job, _created)) => {
@@ -454,9 +452,7 @@ pub async fn cancel(
     let reason = format!("cancelled by {} from the web page", user.user.username);
     let id = job_id.clone();
     let account = user.user.clone();
-    tokio::spawn(async move { state.queue.cancel(&account, &id, Some(&reason)).await })
-        .await
-        .map_err(|e| ApiError::Internal(e.to_string()))??;
+    detached(async move { state.queue.cancel(&account, &id, Some(&reason)).await }).await?;
     Ok(Redirect::to(&format!("/jobs/{job_id}")).into_response())
 }
 

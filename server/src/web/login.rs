@@ -13,6 +13,7 @@ use serde::Deserialize;
 use super::layout::page;
 use super::{WebError, WebUser, safe_next};
 use crate::AppState;
+use crate::api::detached;
 use crate::auth::{ClientAddr, SESSION_COOKIE, log_in, log_out, new_token};
 use crate::error::ApiError;
 
@@ -116,10 +117,8 @@ pub async fn submit(
         let state = state.clone();
         let (username, password) = (form.username.clone(), form.password.clone());
         // On its own task: a client that hangs up cannot cut the session insert short.
-        tokio::spawn(async move { log_in(&state, &username, &password, address.as_deref()).await })
+        detached(async move { log_in(&state, &username, &password, address.as_deref()).await })
             .await
-            .map_err(|e| ApiError::Internal(e.to_string()))
-            .and_then(|r| r)
     };
     match result {
         Ok(session) => {

@@ -143,6 +143,16 @@ fn slug(s: &str) -> String {
         .collect()
 }
 
+/// An accessible chart's opening: the `<svg>` element named by its title and description.
+fn svg_open(title: &str, description: &str) -> String {
+    let id = slug(title);
+    format!(
+        r#"<svg class="chart" viewBox="0 0 {WIDTH} {HEIGHT}" role="img" aria-labelledby="{id}-t {id}-d" data-chart="{id}"><title id="{id}-t">{}</title><desc id="{id}-d">{}</desc>"#,
+        html! { (title) }.into_string(),
+        html! { (description) }.into_string(),
+    )
+}
+
 /// Draws a chart; series without points are listed in the legend as "no data".
 pub fn chart(c: &Chart) -> Markup {
     let all = c.series.iter().flat_map(|s| s.points.iter());
@@ -177,14 +187,7 @@ pub fn chart(c: &Chart) -> Markup {
     let plot_h = HEIGHT - TOP - BOTTOM;
     let sx = |x: f64| LEFT + (x - x_lo) / (x_hi - x_lo) * plot_w;
     let sy = |y: f64| TOP + plot_h - (y - y_lo) / (y_hi - y_lo) * plot_h;
-    let id = slug(&c.title);
-    let mut svg = String::new();
-    let _ = write!(
-        svg,
-        r#"<svg class="chart" viewBox="0 0 {WIDTH} {HEIGHT}" role="img" aria-labelledby="{id}-t {id}-d" data-chart="{id}"><title id="{id}-t">{}</title><desc id="{id}-d">{}</desc>"#,
-        maud::html! { (c.title) }.into_string(),
-        maud::html! { (c.description) }.into_string(),
-    );
+    let mut svg = svg_open(&c.title, &c.description);
     if let Some((a, b, label)) = &c.band {
         let _ = write!(
             svg,
@@ -338,18 +341,11 @@ pub struct Bar {
 
 /// A vertical bar chart with the value over each bar.
 pub fn bars(title: &str, description: &str, x_label: &str, y_label: &str, bars: &[Bar]) -> Markup {
-    let id = slug(title);
     let top = bars.iter().map(|b| b.value).fold(0.0, f64::max).max(1.0);
     let plot_w = WIDTH - LEFT - RIGHT;
     let plot_h = HEIGHT - TOP - BOTTOM;
     let slot = plot_w / bars.len().max(1) as f64;
-    let mut svg = String::new();
-    let _ = write!(
-        svg,
-        r#"<svg class="chart" viewBox="0 0 {WIDTH} {HEIGHT}" role="img" aria-labelledby="{id}-t {id}-d" data-chart="{id}"><title id="{id}-t">{}</title><desc id="{id}-d">{}</desc>"#,
-        html! { (title) }.into_string(),
-        html! { (description) }.into_string(),
-    );
+    let mut svg = svg_open(title, description);
     // Counts: whole-number ticks only.
     let yt: Vec<f64> = ticks(0.0, top, 4)
         .into_iter()

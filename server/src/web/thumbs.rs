@@ -5,12 +5,11 @@
 use std::path::{Path, PathBuf};
 
 use axum::extract::State;
-use axum::http::header;
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 
 use super::{WebError, WebUser};
 use crate::AppState;
-use crate::api::ApiPath;
+use crate::api::{ApiPath, jpeg_response};
 use crate::error::ApiError;
 use crate::stacks;
 use crate::store::is_sha256_hex;
@@ -131,18 +130,7 @@ pub async fn get(
     if !is_sha256_hex(&sha256) || stacks::blob_known(&state, &sha256).await?.is_none() {
         return Err(ApiError::NotFound(format!("no image {sha256}")).into());
     }
-    let bytes = cached(&state, &sha256).await?;
-    Ok((
-        [
-            (header::CONTENT_TYPE, "image/jpeg"),
-            (
-                header::CACHE_CONTROL,
-                "private, max-age=31536000, immutable",
-            ),
-        ],
-        bytes,
-    )
-        .into_response())
+    Ok(jpeg_response(cached(&state, &sha256).await?))
 }
 
 #[cfg(test)]
