@@ -9,16 +9,16 @@ use bloodscan_protocol::{StackDiagnostics, StackOutcome};
 use serde::Serialize;
 use thiserror::Error;
 
-use crate::hardware::{
-    Camera, Clock, HardwareError, PreviewFrame, Resolution, Stage, Steps3, Still,
-};
+use crate::backend::{Machine, Rig};
+use crate::hardware::{Camera, Clock, HardwareError, PreviewFrame, Resolution, Steps3, Still};
 use crate::procedures::Hardware;
 use crate::procedures::autofocus::FastAutofocus;
 use crate::procedures::scan::{MAX_SITES, ScanPlan, SiteFocus, run_scan};
 use crate::procedures::smart_stack::{SiteMemory, SmartStackSettings, smart_stack};
 use crate::procedures::stack::{StackSettings, plain_stack};
 use crate::sim::scenario::Scenario;
-use crate::sim::{SimCamera, SimMicroscope, SimTruth};
+pub use crate::sim::via::{self, Via};
+use crate::sim::{SimMicroscope, SimTruth};
 
 /// A focus method the evaluation can run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
@@ -111,9 +111,10 @@ pub enum EvaluateError {
 /// are rendered at 832×624 (same field, same defocus) and the difference in capture time is
 /// charged to the clock, so modelled durations are those of a full-resolution scan.
 struct TruthTap {
-    inner: SimCamera,
+    inner: Box<dyn Camera + Send>,
     truth: SimTruth,
-    clock: crate::sim::SimClock,
+    /// The virtual clock to charge `extra_still_s` to (none through a device double).
+    clock: Option<crate::sim::SimClock>,
     extra_still_s: f64,
     /// (capture time, true defocus) of every still, shared with the scan's callback.
     log: std::rc::Rc<std::cell::RefCell<Vec<(f64, f64)>>>,
@@ -123,7 +124,9 @@ impl Camera for TruthTap {
     fn capture_still(&mut self, resolution: Resolution) -> Result<Still, HardwareError> {
         let defocus = self.truth.defocus_um();
         let still = self.inner.capture_still(resolution)?;
-        self.clock.sleep(self.extra_still_s);
+        if let Some(clock) = &self.clock {
+            clock.sleep(self.extra_still_s);
+        }
         self.log.borrow_mut().push((still.t_s, defocus));
         Ok(still)
     }
@@ -220,6 +223,46 @@ pub struct Summary {
     pub wall_s: f64,
 }
 
+/// The simulated microscope as the procedures will drive it, and what keeps its doubles alive.
+struct UnderTest {
+    rig: Rig,
+    truth: SimTruth,
+    sim_clock: Option<crate::sim::SimClock>,
+    _doubles: Option<via::Served>,
+}
+
+fn under_test(microscope: SimMicroscope, via: Via) -> Result<UnderTest, EvaluateError> {
+    let truth = microscope.truth();
+    if via == Via::Direct {
+        let scenario = microscope.scenario();
+        let clock = microscope.clock();
+        let rig = Rig {
+            stage: Box::new(microscope.stage()),
+            camera: Box::new(microscope.camera()),
+            clock: Box::new(clock.clone()),
+            fov_um: scenario.optics.fov_um(),
+            xy_step_um: scenario.stage.xy_step_um,
+        };
+        return Ok(UnderTest {
+            rig,
+            truth,
+            sim_clock: Some(clock),
+            _doubles: None,
+        });
+    }
+    let opening = |e: HardwareError| EvaluateError::Invalid(format!("{via:?}: {e}"));
+    let served = via::serve(microscope, via).map_err(opening)?;
+    let rig = Machine::Device(served.backend.clone())
+        .open()
+        .map_err(opening)?;
+    Ok(UnderTest {
+        rig,
+        truth,
+        sim_clock: None,
+        _doubles: Some(served),
+    })
+}
+
 /// Runs `method` over `sites` sites of `scenario`, reproducibly from `seed`; `progress(done, total)`
 /// after each site.
 pub fn evaluate(
@@ -227,6 +270,20 @@ pub fn evaluate(
     method: Method,
     sites: usize,
     seed: u64,
+    progress: impl FnMut(usize, usize),
+) -> Result<(Vec<StackRow>, Vec<StackDiagnostics>, Summary), EvaluateError> {
+    evaluate_via(scenario, method, sites, seed, Via::Direct, progress)
+}
+
+/// [`evaluate`] with the procedures reaching the simulator `via` a backend and its double.
+/// Through a double, durations are real seconds at the double's speed and frames are
+/// rendered as the clock demands, so outcomes match the direct run within noise, not exactly.
+pub fn evaluate_via(
+    scenario: &Scenario,
+    method: Method,
+    sites: usize,
+    seed: u64,
+    via: Via,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<StackRow>, Vec<StackDiagnostics>, Summary), EvaluateError> {
     if sites == 0 || sites > MAX_SITES as usize {
@@ -238,13 +295,24 @@ pub fn evaluate(
     let mut scenario = scenario.clone();
     scenario.seed = seed;
     let dof = scenario.optics.depth_of_field_um();
-    let microscope = SimMicroscope::new(scenario.clone());
-    let (mut stage, clock, truth) = (microscope.stage(), microscope.clock(), microscope.truth());
+    let UnderTest {
+        rig,
+        truth,
+        sim_clock,
+        _doubles,
+    } = under_test(SimMicroscope::new(scenario.clone()), via)?;
+    let Rig {
+        mut stage,
+        camera,
+        clock,
+        fov_um,
+        xy_step_um,
+    } = rig;
     let log = std::rc::Rc::new(std::cell::RefCell::new(Vec::new()));
     let mut camera = TruthTap {
-        inner: microscope.camera(),
+        inner: camera,
         truth: truth.clone(),
-        clock: clock.clone(),
+        clock: sim_clock,
         // Stack stills are kept at full resolution; an autofocus scores 832×624 frames.
         extra_still_s: if method.is_autofocus_only() {
             0.0
@@ -258,8 +326,8 @@ pub fn evaluate(
         nx: side,
         ny: side,
         overlap: 0.4,
-        fov_um: scenario.optics.fov_um(),
-        xy_step_um: scenario.stage.xy_step_um,
+        fov_um,
+        xy_step_um,
         centre: Steps3::default(),
     };
     let grid = plan
@@ -270,9 +338,9 @@ pub fn evaluate(
     let (mut seen, mut t_prev) = (0usize, clock.now_s());
     let z0 = stage.position()?.z_steps;
     let mut hw = Hardware {
-        stage: &mut stage,
+        stage: stage.as_mut(),
         camera: &mut camera,
-        clock: &clock,
+        clock: clock.as_ref(),
     };
     run_scan::<EvaluateError>(&mut hw, &grid[..sites], 0, z0, &mut focus, |site| {
         let d = site.diagnostics;

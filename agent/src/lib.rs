@@ -4,6 +4,7 @@
 //! Today it holds the image-file input used by `bloodscan-agent sharpness`; the hardware traits,
 //! the simulator, the procedures and the server link arrive with their issues.
 
+pub mod backend;
 pub mod evaluate;
 pub mod hardware;
 pub mod image_file;

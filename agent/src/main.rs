@@ -3,7 +3,10 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use bloodscan_agent::hardware::openflexure::ApiVersion;
 use bloodscan_agent::image_file::ImageFile;
+use bloodscan_agent::sim::fault::Fault;
+use bloodscan_agent::sim::realtime::RealtimeSim;
 use bloodscan_agent::sim::{SimMicroscope, scenario::Scenario, zseries};
 use bloodscan_focus::Metric;
 use clap::{Parser, Subcommand};
@@ -52,6 +55,11 @@ enum Command {
         /// Output directory for stacks.csv and summary.json.
         #[arg(long)]
         out: PathBuf,
+        /// Reach the simulator through a backend and its device double, in real time:
+        /// direct, sangaboard, openflexure-v2 or openflexure-v3, optionally @SPEED
+        /// (virtual seconds per real second, e.g. sangaboard@3).
+        #[arg(long, default_value = "direct")]
+        via: String,
     },
     /// Run as a fleet agent: enrol, claim scans from the server, scan, spool and upload.
     Run {
@@ -100,6 +108,45 @@ enum SimCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Serve a simulated Sangaboard on a pseudo-terminal (its path is the first line printed)
+    /// until stopped; with --camera-listen, also the microscope's camera over HTTP.
+    ServeSangaboard {
+        /// Scenario TOML (default: the built-in blood smear at 100×).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Virtual seconds per real second (motor, frame rate and captures scale together).
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// Misbehave: none, silent, garbage, hang-up-mid-move or wrong-position.
+        #[arg(long, default_value = "none")]
+        fault: Fault,
+        /// Also serve the same microscope's OpenFlexure API (camera and stage) here, e.g.
+        /// 127.0.0.1:5000 (its URL is the second line printed).
+        #[arg(long)]
+        camera_listen: Option<std::net::SocketAddr>,
+        /// The API generation of that camera server: v2 or v3.
+        #[arg(long, default_value = "v3")]
+        camera_api: ApiVersion,
+    },
+    /// Serve an HTTP double of the OpenFlexure server (v2 or v3 paths) driven by the simulator
+    /// until stopped; its URL is the first line printed.
+    ServeOpenflexure {
+        /// API generation: v2 or v3.
+        #[arg(long)]
+        api: ApiVersion,
+        /// Address to listen on (port 0 picks a free one).
+        #[arg(long, default_value = "127.0.0.1:5000")]
+        listen: std::net::SocketAddr,
+        /// Scenario TOML (default: the built-in blood smear at 100×).
+        #[arg(long)]
+        scenario: Option<PathBuf>,
+        /// Virtual seconds per real second.
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// Misbehave: none, silent, garbage, hang-up-mid-move or wrong-position.
+        #[arg(long, default_value = "none")]
+        fault: Fault,
+    },
     /// Render frames at heights relative to true focus at the first site; write curve.csv and
     /// the stills to OUT.
     Zseries {
@@ -137,7 +184,8 @@ fn main() -> ExitCode {
             sites,
             seed,
             out,
-        } => match evaluate(scenario, method, compare, sites, seed, &out) {
+            via,
+        } => match evaluate(scenario, method, compare, sites, seed, &out, &via) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
                 eprintln!("bloodscan-agent: {e:#}");
@@ -164,9 +212,8 @@ fn main() -> ExitCode {
     }
 }
 
-/// The run loop on a tokio runtime, stopping cleanly on SIGINT or SIGTERM.
-fn run_agent(config: &std::path::Path, rerun_connect: Option<String>) -> anyhow::Result<()> {
-    use bloodscan_agent::link::run::{AgentConfig, run};
+/// Logs to stderr (RUST_LOG filters; info by default).
+fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -175,6 +222,33 @@ fn run_agent(config: &std::path::Path, rerun_connect: Option<String>) -> anyhow:
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
+}
+
+/// Blocks until SIGINT or SIGTERM.
+fn wait_for_signal() -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            let mut term = signal(SignalKind::terminate())?;
+            tokio::select! {
+                _ = term.recv() => {}
+                r = tokio::signal::ctrl_c() => r?,
+            }
+        }
+        #[cfg(not(unix))]
+        tokio::signal::ctrl_c().await?;
+        anyhow::Ok(())
+    })
+}
+
+/// The run loop on a tokio runtime, stopping cleanly on SIGINT or SIGTERM.
+fn run_agent(config: &std::path::Path, rerun_connect: Option<String>) -> anyhow::Result<()> {
+    use bloodscan_agent::link::run::{AgentConfig, run};
+    init_logging();
     let mut config = AgentConfig::load(config)?;
     if rerun_connect.is_some() {
         config.rerun_connect = rerun_connect;
@@ -211,6 +285,7 @@ fn load_scenario(path: Option<&PathBuf>) -> anyhow::Result<Scenario> {
     })
 }
 
+#[allow(clippy::too_many_arguments)]
 fn evaluate(
     scenario: Option<PathBuf>,
     method: Option<String>,
@@ -218,8 +293,10 @@ fn evaluate(
     sites: usize,
     seed: u64,
     out: &std::path::Path,
+    via: &str,
 ) -> anyhow::Result<()> {
-    use bloodscan_agent::evaluate::{self, Method};
+    use bloodscan_agent::evaluate::{self, Method, Via};
+    let via: Via = via.parse()?;
     let names = method.unwrap_or_else(|| {
         if compare {
             "plain,smart-paper,smart".into()
@@ -246,9 +323,10 @@ fn evaluate(
             .progress_chars("=> "),
         );
         bar.set_prefix(m.name());
-        let (rows, _, summary) = evaluate::evaluate(&scenario, m, sites, seed, |done, _| {
-            bar.set_position(done as u64)
-        })?;
+        let (rows, _, summary) =
+            evaluate::evaluate_via(&scenario, m, sites, seed, via, |done, _| {
+                bar.set_position(done as u64)
+            })?;
         bar.finish();
         let dir = if compare {
             out.join(m.name())
@@ -355,6 +433,54 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
                 "{total} sites, {kept} images and scan.json in {} ({modelled_min:.1} modelled minutes)",
                 out.display()
             );
+            Ok(())
+        }
+        SimCommand::ServeSangaboard {
+            scenario,
+            speed,
+            fault,
+            camera_listen,
+            camera_api,
+        } => {
+            init_logging();
+            let sim =
+                RealtimeSim::new(SimMicroscope::new(load_scenario(scenario.as_ref())?), speed)?;
+            let camera = camera_listen
+                .map(|addr| {
+                    bloodscan_agent::sim::openflexure_double::spawn(
+                        sim.clone(),
+                        camera_api,
+                        Fault::None,
+                        addr,
+                    )
+                })
+                .transpose()?;
+            let board = bloodscan_agent::sim::sangaboard_double::spawn(sim, fault)?;
+            println!("{}", board.path().display());
+            if let Some(c) = &camera {
+                println!("{}", c.url());
+            }
+            std::io::Write::flush(&mut std::io::stdout())?;
+            wait_for_signal()?;
+            drop(board);
+            drop(camera);
+            Ok(())
+        }
+        SimCommand::ServeOpenflexure {
+            api,
+            listen,
+            scenario,
+            speed,
+            fault,
+        } => {
+            init_logging();
+            let sim =
+                RealtimeSim::new(SimMicroscope::new(load_scenario(scenario.as_ref())?), speed)?;
+            let served = bloodscan_agent::sim::openflexure_double::spawn(sim, api, fault, listen)?;
+            println!("{}", served.url());
+            std::io::Write::flush(&mut std::io::stdout())?;
+            wait_for_signal()?;
+            drop(served);
             Ok(())
         }
         SimCommand::Zseries {

@@ -8,6 +8,9 @@ use std::time::Duration;
 
 use anyhow::Context;
 use bloodscan_agent::link::run::{AgentConfig, Backend, run};
+use bloodscan_agent::sim::SimMicroscope;
+use bloodscan_agent::sim::scenario::Scenario;
+use bloodscan_agent::sim::via::{self, Via};
 use bloodscan_protocol::api::{Grid, JobSpec, JobState, StackSpec, SubmitJob, Target};
 use bloodscan_server::ServerConfig;
 use bloodscan_server::auth::{Role, User};
@@ -32,13 +35,18 @@ struct Args {
     /// Exit when the scans finish instead of serving until Ctrl-C.
     #[arg(long)]
     exit: bool,
+    /// How the agents reach their simulated microscopes: direct (virtual time), or in real
+    /// time through a backend and its device double: sangaboard, openflexure-v2 or
+    /// openflexure-v3, optionally @SPEED (e.g. sangaboard@3).
+    #[arg(long, default_value = "direct")]
+    via: String,
 }
 
 fn main() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,re_chunk=error")),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -68,8 +76,11 @@ async fn demo(args: Args) -> anyhow::Result<()> {
         role: Role::Admin,
     };
 
+    let via: Via = args.via.parse()?;
     let (stop, stopped) = tokio::sync::watch::channel(false);
     let mut agents = Vec::new();
+    // Device doubles serve until the demo ends.
+    let mut doubles = Vec::new();
     let mut jobs = Vec::new();
     for i in 1..=args.microscopes {
         let name = format!("sim-{i}");
@@ -79,7 +90,17 @@ async fn demo(args: Args) -> anyhow::Result<()> {
             state_dir: args.dir.join("agents").join(&name),
             enrolment_code: Some(enrolment.enrolment_code),
             objective: "100x-oil".into(),
-            backend: Backend::Sim,
+            backend: match via {
+                Via::Direct => Backend::Sim,
+                via => {
+                    // The same slide as the direct simulator's, so outcomes compare.
+                    let microscope = SimMicroscope::new(Scenario::default_blood());
+                    let served = via::serve(microscope, via)?;
+                    let backend = served.backend.clone();
+                    doubles.push(served);
+                    backend
+                }
+            },
             heartbeat_s: 5.0,
             poll_s: 5,
             min_free_mb: 100,

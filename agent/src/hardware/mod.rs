@@ -4,6 +4,13 @@
 //! The traits are synchronous: procedures run on their own thread and block on the hardware, as
 //! the hardware itself does; timing comes from [`Clock`], which is virtual in simulation.
 
+pub mod mjpeg;
+pub mod openflexure;
+#[cfg(unix)]
+pub mod sangaboard;
+#[cfg(unix)]
+pub mod serial;
+
 use std::fmt;
 
 use thiserror::Error;

@@ -15,12 +15,12 @@ use tokio::sync::{Notify, watch};
 
 use super::client::{Client, LinkError};
 use super::spool::{JobState, Spool};
+pub use crate::backend::Backend;
+use crate::backend::Machine;
 use crate::evaluate::{Method, MethodFocus};
-use crate::hardware::{Resolution, Stage, Steps3};
+use crate::hardware::{Resolution, Steps3};
 use crate::procedures::Hardware;
 use crate::procedures::scan::{SavePolicy, ScanPlan, kept_images, run_scan};
-use crate::sim::SimMicroscope;
-use crate::sim::scenario::Scenario;
 
 /// The agent's configuration file.
 #[derive(Debug, Clone, Deserialize)]
@@ -68,20 +68,6 @@ fn default_poll_s() -> u32 {
 }
 fn default_min_free_mb() -> u64 {
     200
-}
-
-/// Which hardware the agent drives.
-#[derive(Debug, Clone, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum Backend {
-    /// The simulated microscope.
-    #[default]
-    Sim,
-    /// The simulated microscope from a scenario file.
-    SimScenario {
-        /// The scenario (TOML).
-        scenario: PathBuf,
-    },
 }
 
 impl AgentConfig {
@@ -210,13 +196,14 @@ pub async fn run(
     config: AgentConfig,
     mut shutdown: watch::Receiver<bool>,
 ) -> Result<RunEnd, AgentError> {
-    let scenario = match &config.backend {
-        Backend::Sim => Scenario::default_blood(),
-        Backend::SimScenario { scenario } => {
-            Scenario::load(scenario).map_err(|e| AgentError::Hardware(e.to_string()))?
-        }
-    };
-    let microscope = Arc::new(SimMicroscope::new(scenario.clone()));
+    let machine =
+        Arc::new(Machine::new(&config.backend).map_err(|e| AgentError::Hardware(e.to_string()))?);
+    // Refuse to claim work for hardware that does not answer (systemd restarts us).
+    let probe = machine.clone();
+    tokio::task::spawn_blocking(move || probe.open().map(drop))
+        .await
+        .map_err(|e| AgentError::Hardware(e.to_string()))?
+        .map_err(|e| AgentError::Hardware(e.to_string()))?;
     let spool = Spool::open(config.state_dir.join("spool"))?;
     let token = token(&config).await?;
     let client =
@@ -234,16 +221,7 @@ pub async fn run(
             Ok(Some(lease)) => {
                 backoff.reset();
                 tracing::info!(job = %lease.job_id, attempt = lease.attempt, "claimed");
-                run_job(
-                    &config,
-                    &client,
-                    &spool,
-                    &microscope,
-                    &scenario,
-                    lease,
-                    &shutdown,
-                )
-                .await?;
+                run_job(&config, &client, &spool, &machine, lease, &shutdown).await?;
             }
             Ok(None) if config.exit_when_idle => return Ok(RunEnd::Idle),
             Ok(None) => {}
@@ -275,8 +253,7 @@ async fn run_job(
     config: &AgentConfig,
     client: &Client,
     spool: &Spool,
-    microscope: &Arc<SimMicroscope>,
-    scenario: &Scenario,
+    machine: &Arc<Machine>,
     lease: Lease,
     shutdown: &watch::Receiver<bool>,
 ) -> Result<(), AgentError> {
@@ -326,8 +303,7 @@ async fn run_job(
 
     let scan = {
         let (flags, spooled, spool) = (flags.clone(), spooled.clone(), spool.clone());
-        let (microscope, scenario, shutdown) =
-            (microscope.clone(), scenario.clone(), shutdown.clone());
+        let (machine, shutdown) = (machine.clone(), shutdown.clone());
         let min_free_bytes = config.min_free_mb * 1024 * 1024;
         let state = state.clone();
         let rerun_connect = config.rerun_connect.clone();
@@ -338,8 +314,7 @@ async fn run_job(
                     .ok()
             });
             scan_job(
-                &microscope,
-                &scenario,
+                &machine,
                 state,
                 &done,
                 &spool,
@@ -542,8 +517,7 @@ async fn upload_entry(
 /// The scan itself, on a blocking thread: every unfinished site, each spooled before the next.
 #[allow(clippy::too_many_arguments)]
 fn scan_job(
-    microscope: &SimMicroscope,
-    scenario: &Scenario,
+    machine: &Machine,
     mut state: JobState,
     done: &BTreeSet<u32>,
     spool: &Spool,
@@ -563,18 +537,24 @@ fn scan_job(
         Ok(p) => p,
         Err(e) => return (ScanEnd::Failed(format!("save policy: {e}")), state),
     };
+    let mut rig = match machine.open() {
+        Ok(rig) => rig,
+        Err(e) => {
+            return (
+                ScanEnd::Failed(format!("opening the microscope: {e}")),
+                state,
+            );
+        }
+    };
     let plan = ScanPlan {
         nx: spec.grid.columns,
         ny: spec.grid.rows,
         overlap: spec.grid.overlap,
-        fov_um: scenario.optics.fov_um(),
-        xy_step_um: scenario.stage.xy_step_um,
+        fov_um: rig.fov_um,
+        xy_step_um: rig.xy_step_um,
         centre: Steps3::default(),
     };
-    let mut stage = microscope.stage();
-    let mut camera = microscope.camera();
-    let clock = microscope.clock();
-    let sites = match plan.sites(&stage.travel()) {
+    let sites = match plan.sites(&rig.stage.travel()) {
         Ok(s) => s,
         Err(e) => return (ScanEnd::Failed(e.to_string()), state),
     };
@@ -594,9 +574,9 @@ fn scan_job(
     );
     focus.set_memory(state.memory.clone());
     let mut hw = Hardware {
-        stage: &mut stage,
-        camera: &mut camera,
-        clock: &clock,
+        stage: rig.stage.as_mut(),
+        camera: rig.camera.as_mut(),
+        clock: rig.clock.as_ref(),
     };
     let mut stopped: Option<String> = None;
     let z = state.next_z_steps;

@@ -168,10 +168,15 @@ pub fn run_scan<E: From<ProcedureError>>(
     let mut done = 0;
     for (index, &site) in sites.iter().enumerate().skip(start) {
         let position = Steps3::new(site.x_steps, site.y_steps, z);
-        hw.stage
-            .move_to(position, MOVE_TIMEOUT_S)
-            .map_err(ProcedureError::from)?;
+        if let Err(e) = hw.stage.move_to(position, MOVE_TIMEOUT_S) {
+            halt(hw);
+            return Err(ProcedureError::from(e).into());
+        }
         let (diagnostics, stills) = focus.focus(hw, z);
+        if diagnostics.outcome == StackOutcome::Failed {
+            // Whatever failed, nothing may keep moving: a broken link can leave a move running.
+            halt(hw);
+        }
         let result = SiteResult {
             index,
             position,
@@ -195,6 +200,13 @@ pub fn run_scan<E: From<ProcedureError>>(
         }
     }
     Ok(done)
+}
+
+/// Stops the stage, best effort (the failure that led here is the one reported).
+fn halt(hw: &mut Hardware<'_>) {
+    if let Err(e) = hw.stage.stop() {
+        tracing::warn!(error = %e, "could not stop the stage after a failure");
+    }
 }
 
 /// One image to store: its OpenFlexure file name and JPEG bytes with metadata.

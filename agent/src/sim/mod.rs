@@ -5,10 +5,16 @@
 //! onto it that procedures use like real hardware, and [`SimTruth`] is the evaluation's view of
 //! the ground truth (true focus, true position), never handed to procedures.
 
+pub mod fault;
+pub mod openflexure_double;
+pub mod realtime;
 pub mod render;
 pub mod sample;
+#[cfg(unix)]
+pub mod sangaboard_double;
 pub mod scenario;
 pub mod stage;
+pub mod via;
 pub mod zseries;
 
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -156,6 +162,49 @@ impl World {
             &self.scenario.sample,
         );
         self.sensor.expose(&maps, o, c, s, exp)
+    }
+
+    /// A still exposed at `t_s` (a capture failure drawn at the scenario's rate), as JPEG.
+    fn still_jpeg(&mut self, t_s: f64, res: Resolution) -> Result<Vec<u8>, HardwareError> {
+        let rate = self.scenario.camera.capture_failure_rate;
+        let failure = rate > 0.0 && self.rng.random::<f64>() < rate;
+        let rgb = self.render_rgb(t_s, res, failure);
+        let quality = self.scenario.camera.still_quality;
+        render::encode_jpeg(
+            &rgb,
+            res.width as usize,
+            res.height as usize,
+            quality,
+            false,
+        )
+        .map_err(HardwareError::Capture)
+    }
+
+    /// How long a still at `res` takes to capture and save.
+    fn still_duration_s(&self, res: Resolution) -> f64 {
+        let timing = &self.scenario.timing;
+        if res.width > 1640 {
+            timing.still_full_s
+        } else {
+            timing.still_small_s
+        }
+    }
+
+    /// The preview frame exposed at `t_s`, as the stream encodes it.
+    fn preview_jpeg(&mut self, t_s: f64) -> Result<Vec<u8>, HardwareError> {
+        let (res, quality) = (
+            self.preview_resolution(),
+            self.scenario.camera.stream_quality,
+        );
+        let rgb = self.render_rgb(t_s, res, false);
+        render::encode_jpeg(&rgb, res.width as usize, res.height as usize, quality, true)
+            .map_err(HardwareError::Capture)
+    }
+
+    /// The preview stream's frame size.
+    fn preview_resolution(&self) -> Resolution {
+        let c = &self.scenario.camera;
+        Resolution::new(c.preview_width, c.preview_height)
     }
 
     /// Advances time, stopping a move early if the objective meets the slide.
@@ -352,24 +401,8 @@ impl Camera for SimCamera {
         }
         let mut w = World::lock(&self.world);
         let t = w.now_s;
-        let rate = w.scenario.camera.capture_failure_rate;
-        let failure = rate > 0.0 && w.rng.random::<f64>() < rate;
-        let rgb = w.render_rgb(t, resolution, failure);
-        let quality = w.scenario.camera.still_quality;
-        let jpeg = render::encode_jpeg(
-            &rgb,
-            resolution.width as usize,
-            resolution.height as usize,
-            quality,
-            false,
-        )
-        .map_err(HardwareError::Capture)?;
-        let timing = &w.scenario.timing;
-        let dt = if resolution.width > 1640 {
-            timing.still_full_s
-        } else {
-            timing.still_small_s
-        };
+        let jpeg = w.still_jpeg(t, resolution)?;
+        let dt = w.still_duration_s(resolution);
         w.advance_to(t + dt);
         Ok(Still {
             jpeg,
@@ -391,12 +424,7 @@ impl Camera for SimCamera {
             .map_or(first_fresh, |last| (last + 1).max(first_fresh));
         w.last_frame = Some(k);
         let exposure_t = k as f64 / fps;
-        let res = self.preview_resolution_of(&w);
-        let rgb = w.render_rgb(exposure_t, res, false);
-        let quality = w.scenario.camera.stream_quality;
-        let jpeg =
-            render::encode_jpeg(&rgb, res.width as usize, res.height as usize, quality, true)
-                .map_err(HardwareError::Capture)?;
+        let jpeg = w.preview_jpeg(exposure_t)?;
         let arrival = exposure_t + latency;
         w.advance_to(arrival);
         Ok(PreviewFrame { t_s: arrival, jpeg })
@@ -404,16 +432,7 @@ impl Camera for SimCamera {
 
     fn preview_resolution(&self) -> Resolution {
         let w = World::lock(&self.world);
-        self.preview_resolution_of(&w)
-    }
-}
-
-impl SimCamera {
-    fn preview_resolution_of(&self, w: &World) -> Resolution {
-        Resolution::new(
-            w.scenario.camera.preview_width,
-            w.scenario.camera.preview_height,
-        )
+        w.preview_resolution()
     }
 }
 
