@@ -448,6 +448,10 @@ impl MethodFocus {
 }
 
 impl SiteFocus for MethodFocus {
+    fn method(&self) -> &str {
+        self.method.name()
+    }
+
     fn focus(&mut self, hw: &mut Hardware<'_>, centre_z: i64) -> (StackDiagnostics, Vec<Vec<u8>>) {
         match self.method {
             Method::Plain => plain_stack(hw, &self.stack, &self.af),

@@ -582,8 +582,15 @@ fn scan_job(
     let z = state.next_z_steps;
     // Scan time for the live viewer's timeline (from this attempt's first site).
     let mut live_t_s = 0.0;
+    // Sites of this attempt that failed, and the last reason: a scan of nothing but failures
+    // (a dead device) is a failed job, not a succeeded one full of failed stacks.
+    let (mut failed_sites, mut last_failure) = (0usize, String::new());
     let result = run_scan::<ScanError>(&mut hw, &sites, start, z, &mut focus, |site| {
         let d = &site.diagnostics;
+        if d.outcome == bloodscan_protocol::StackOutcome::Failed {
+            failed_sites += 1;
+            last_failure = d.error.clone().unwrap_or_default();
+        }
         let finals = d.final_indices();
         let kept = kept_images(&site, policy, &plan, resolution.width, resolution.height)
             .map_err(|e| ScanError::Spool(e.to_string()))?;
@@ -667,6 +674,9 @@ fn scan_job(
     let end = match (result, stopped) {
         (Err(e), _) => ScanEnd::Failed(e.to_string()),
         (Ok(_), Some(reason)) => ScanEnd::Stopped(reason),
+        (Ok(n), None) if n > 0 && failed_sites == n => {
+            ScanEnd::Failed(format!("every site failed; the last: {last_failure}"))
+        }
         (Ok(_), None) => ScanEnd::Finished,
     };
     (end, state)

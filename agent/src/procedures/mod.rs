@@ -34,6 +34,9 @@ pub enum ProcedureError {
     /// Impossible settings, caught before any motion.
     #[error("invalid settings: {0}")]
     Invalid(String),
+    /// Too many sites failed in a row to go on.
+    #[error("scan stopped: {0}")]
+    GaveUp(String),
 }
 
 /// The hardware a procedure drives.

@@ -6,7 +6,7 @@ use std::str::FromStr;
 
 use bloodscan_protocol::{StackDiagnostics, StackOutcome};
 
-use super::{Hardware, MOVE_TIMEOUT_S, ProcedureError};
+use super::{Hardware, MOVE_TIMEOUT_S, ProcedureError, Recorder};
 use crate::hardware::{Steps3, Travel};
 use crate::metadata::{MetadataError, file_name, image_metadata, with_user_comment};
 
@@ -127,6 +127,9 @@ impl ScanPlan {
 
 /// A focus procedure run at each site: returns its record and the final stack's stills.
 pub trait SiteFocus {
+    /// The method's name, as diagnostics record it.
+    fn method(&self) -> &str;
+
     /// Focuses at the current x/y starting around `centre_z`.
     fn focus(&mut self, hw: &mut Hardware<'_>, centre_z: i64) -> (StackDiagnostics, Vec<Vec<u8>>);
 }
@@ -165,17 +168,26 @@ pub fn run_scan<E: From<ProcedureError>>(
     focus: &mut dyn SiteFocus,
     mut on_site: impl FnMut(SiteResult) -> Result<bool, E>,
 ) -> Result<usize, E> {
-    let mut done = 0;
+    let (mut done, mut failed_in_a_row) = (0, 0);
     for (index, &site) in sites.iter().enumerate().skip(start) {
         let position = Steps3::new(site.x_steps, site.y_steps, z);
-        if let Err(e) = hw.stage.move_to(position, MOVE_TIMEOUT_S) {
-            halt(hw);
-            return Err(ProcedureError::from(e).into());
-        }
-        let (diagnostics, stills) = focus.focus(hw, z);
-        if diagnostics.outcome == StackOutcome::Failed {
+        let (diagnostics, stills) = match hw.stage.move_to(position, MOVE_TIMEOUT_S) {
+            Ok(_) => focus.focus(hw, z),
+            // The site is recorded as failed like any other, with the reason.
+            Err(e) => {
+                let rec = Recorder::new(focus.method(), hw.clock);
+                let e = ProcedureError::from(e);
+                (rec.fail(hw.clock, &e), Vec::new())
+            }
+        };
+        let failed = diagnostics.outcome == StackOutcome::Failed;
+        let reason = diagnostics.error.clone().unwrap_or_default();
+        if failed {
             // Whatever failed, nothing may keep moving: a broken link can leave a move running.
             halt(hw);
+            failed_in_a_row += 1;
+        } else {
+            failed_in_a_row = 0;
         }
         let result = SiteResult {
             index,
@@ -198,9 +210,19 @@ pub fn run_scan<E: From<ProcedureError>>(
         if !on_site(result)? {
             break;
         }
+        if failed_in_a_row >= MAX_FAILED_SITES_IN_A_ROW {
+            return Err(ProcedureError::GaveUp(format!(
+                "{failed_in_a_row} sites in a row failed; the last: {reason}"
+            ))
+            .into());
+        }
     }
     Ok(done)
 }
+
+/// Failed sites in a row after which a scan stops: a glitch costs a site, a dead device the
+/// rest of the scan (each failed site is stored with its reason either way).
+pub const MAX_FAILED_SITES_IN_A_ROW: u32 = 3;
 
 /// Stops the stage, best effort (the failure that led here is the one reported).
 fn halt(hw: &mut Hardware<'_>) {
