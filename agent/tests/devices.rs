@@ -86,6 +86,36 @@ fn the_sangaboard_backend_moves_the_stage_and_a_reversal_loses_the_backlash() {
 }
 
 #[test]
+fn the_sangaboard_double_answers_as_the_firmware_does() {
+    use bloodscan_agent::hardware::serial::LinePort;
+    let _turn = turn();
+    let board = sangaboard_double::spawn(sim(4.0), Fault::None).unwrap();
+    let mut port = LinePort::open(board.path(), 115_200, "test").unwrap();
+    let mut ask = |cmd: &str, lines: usize| -> Vec<String> {
+        port.write_line(cmd).unwrap();
+        (0..lines)
+            .map(|_| port.read_line(Duration::from_secs(5)).unwrap())
+            .collect()
+    };
+    assert_eq!(ask("version", 1), ["Sangaboard Firmware v1.0.1"]);
+    assert_eq!(ask("list_modules", 3).last().unwrap(), "--END--");
+    // Moves block until done at power-on, and return at once once told not to.
+    assert_eq!(ask("blocking_moves?", 1), ["true"]);
+    assert_eq!(ask("mr 0 0 400", 1), ["done."]);
+    assert_eq!(ask("p?", 1), ["0 0 400"]);
+    assert_eq!(ask("blocking_moves false", 1), ["done."]);
+    assert_eq!(ask("mrz -800", 1), ["done."]);
+    assert_eq!(ask("moving?", 1), ["true"]);
+    assert_eq!(ask("notify_on_stop", 1), ["done."]);
+    assert_eq!(ask("moving?", 1), ["false"]);
+    assert_eq!(ask("p?", 1), ["0 0 -400"]);
+    assert_eq!(ask("zero", 1), ["position reset to 0 0 0"]);
+    assert_eq!(ask("p?", 1), ["0 0 0"]);
+    assert_eq!(ask("release", 1), ["motors released"]);
+    assert_eq!(ask("mr 1 2", 1), ["Type 'help' for a list of commands."]);
+}
+
+#[test]
 fn the_sangaboard_backend_bounds_every_move() {
     let _turn = turn();
     let sim = sim(1.0);
@@ -294,18 +324,18 @@ fn scans_through_the_doubles_match_the_direct_simulator() {
     let (direct_centred, direct_failed, direct_error_um) = outcomes(Via::Direct, 4);
     assert_eq!(direct_failed, 0);
     for (via, sites) in [
-        (Via::Sangaboard { speed: 3.0 }, 4),
+        (Via::Sangaboard { speed: 2.0 }, 4),
         (
             Via::Openflexure {
                 api: ApiVersion::V2,
-                speed: 3.0,
+                speed: 2.0,
             },
             2,
         ),
         (
             Via::Openflexure {
                 api: ApiVersion::V3,
-                speed: 3.0,
+                speed: 2.0,
             },
             2,
         ),

@@ -35,6 +35,10 @@ pub struct SangaboardStage {
     travel: Travel,
     /// Target of the move in flight, checked against the final position.
     target: Option<Steps3>,
+    /// The position when the board last stood still, as it reported it. Only we move the
+    /// board, so a move can be sent without first asking where it is: one round trip, not
+    /// three, between the procedure's clock reading and the motors starting.
+    at_rest: Option<Steps3>,
 }
 
 impl SangaboardStage {
@@ -47,6 +51,7 @@ impl SangaboardStage {
             firmware: Firmware::MotorBoard(String::new()),
             travel,
             target: None,
+            at_rest: None,
         };
         stage.handshake()?;
         Ok(stage)
@@ -105,15 +110,22 @@ impl SangaboardStage {
         }
     }
 
-    /// Tells the board to stop, best effort, and forgets the move.
-    fn halt(&mut self) {
+    /// Tells the board to stop, best effort, and forgets the move. Waits for the replies that
+    /// are owed (the stop's, and a pending `notify_on_stop`'s, in whichever order they come) so
+    /// that neither arrives later as the answer to another command.
+    fn halt(&mut self, notify_pending: bool) {
         self.target = None;
+        self.at_rest = None;
         if let Err(e) = self.port.write_line("stop") {
             tracing::warn!(error = %e, "could not stop the Sangaboard");
             return;
         }
-        // Its reply (and a late `done.`) are dropped with the next command's discard.
-        let _ = self.port.read_line(REPLY_TIMEOUT);
+        for _ in 0..1 + usize::from(notify_pending) {
+            if let Err(e) = self.port.read_line(REPLY_TIMEOUT) {
+                tracing::warn!(error = %e, "no answer to `stop`");
+                return;
+            }
+        }
     }
 }
 
@@ -147,18 +159,25 @@ impl Stage for SangaboardStage {
         if let Some(axis) = self.travel.violation(target) {
             return Err(HardwareError::OutOfTravel { target, axis });
         }
-        if self.is_moving()? {
-            return Err(HardwareError::Busy);
-        }
-        let here = self.position()?;
+        let here = match (self.target, self.at_rest) {
+            (None, Some(here)) => here,
+            _ => {
+                if self.is_moving()? {
+                    return Err(HardwareError::Busy);
+                }
+                self.position()?
+            }
+        };
         let d = target.minus(here);
         self.target = Some(target);
+        self.at_rest = None;
         if d == Steps3::default() {
+            self.at_rest = Some(here);
             return Ok(());
         }
         let reply = self.command(&format!("mr {} {} {}", d.x_steps, d.y_steps, d.z_steps))?;
         if reply != "done." {
-            self.halt();
+            self.halt(false);
             return Err(protocol(format!("`mr` answered {reply:?}")));
         }
         Ok(())
@@ -181,11 +200,11 @@ impl Stage for SangaboardStage {
         match self.port.read_line(Duration::from_secs_f64(timeout_s)) {
             Ok(reply) if reply == "done." => {}
             Ok(reply) => {
-                self.halt();
+                self.halt(false);
                 return Err(protocol(format!("`notify_on_stop` answered {reply:?}")));
             }
             Err(e) => {
-                self.halt();
+                self.halt(true);
                 return Err(e);
             }
         }
@@ -197,13 +216,17 @@ impl Stage for SangaboardStage {
                 "the move to {target} ended at {at}: position contradicts the move"
             )));
         }
+        self.at_rest = Some(at);
         Ok(at)
     }
 
     fn stop(&mut self) -> Result<Steps3, HardwareError> {
         self.target = None;
+        self.at_rest = None;
         self.command("stop")?;
-        self.position()
+        let at = self.position()?;
+        self.at_rest = Some(at);
+        Ok(at)
     }
 
     fn travel(&self) -> Travel {

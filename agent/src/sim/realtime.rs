@@ -87,6 +87,13 @@ impl RealtimeSim {
         w.stage.is_moving(w.now_s)
     }
 
+    /// Real seconds until the current move ends (0 when still).
+    pub fn move_left_s(&self) -> f64 {
+        let w = self.world();
+        let end_s = w.stage.motion.map_or(w.now_s, |m| m.end_t_s);
+        ((end_s - w.now_s) / self.speed).max(0.0)
+    }
+
     /// The travel limits of the model.
     pub fn travel(&self) -> Travel {
         World::lock(&self.microscope.world).stage.travel

@@ -90,6 +90,7 @@ impl SangaboardDouble {
             notify_pending: false,
             moves: 0,
             handshaken: false,
+            origin: Steps3::default(),
         };
         while !stop.load(Ordering::SeqCst) {
             if board.notify_pending && !board.sim.is_moving() {
@@ -102,7 +103,13 @@ impl SangaboardDouble {
                 self.slave = None;
                 return Ok(());
             }
-            let line = match self.port.read_line(Duration::from_millis(5)) {
+            // While a notification is due, wake when the move should end, not a tick later.
+            let wait = if board.notify_pending {
+                Duration::from_secs_f64(board.sim.move_left_s().clamp(0.0005, 0.005))
+            } else {
+                Duration::from_millis(5)
+            };
+            let line = match self.port.read_line(wait) {
                 Ok(line) => line,
                 Err(HardwareError::Timeout { .. }) => continue,
                 Err(HardwareError::Disconnected { .. }) => {
@@ -135,6 +142,8 @@ struct Board {
     notify_pending: bool,
     moves: u32,
     handshaken: bool,
+    /// Where `zero` was last sent: positions are reported from here.
+    origin: Steps3,
 }
 
 impl Board {
@@ -194,7 +203,10 @@ impl Board {
                 "stopped".into()
             }
             ("release", 0) => "motors released".into(),
-            ("zero", 0) => "position reset to 0 0 0".into(),
+            ("zero", 0) => {
+                self.origin = self.sim.position();
+                "position reset to 0 0 0".into()
+            }
             ("dt" | "ramp_time", 1) if ints().is_ok() => "done.".into(),
             _ => HELP.into(),
         };
@@ -202,7 +214,8 @@ impl Board {
     }
 
     fn reported(&self, p: Steps3) -> Steps3 {
-        p.plus(Steps3::z(self.fault.position_error_steps(self.moves)))
+        p.minus(self.origin)
+            .plus(Steps3::z(self.fault.position_error_steps(self.moves)))
     }
 
     fn move_by(&mut self, d: Steps3) -> String {
