@@ -1,8 +1,10 @@
 //! The bloodscan agent on each microscope: hardware backends, autofocus procedures, and the link
 //! to the server.
 //!
-//! Today it holds the image-file input used by `bloodscan-agent sharpness`; the hardware traits,
-//! the simulator, the procedures and the server link arrive with their issues.
+//! Data flows one way: `hardware` (the traits; the OpenFlexure and Sangaboard backends) and
+//! `sim` (the simulated microscope and its device doubles) → `procedures` (autofocus, smart
+//! stack, scan) → diagnostics → `link` (claim, heartbeat, spool, upload). `backend` opens what
+//! the config names; `evaluate` judges methods against the simulator's ground truth.
 
 pub mod backend;
 pub mod evaluate;

@@ -307,3 +307,49 @@ impl Drop for AgentProcess {
         let _ = self.child.wait();
     }
 }
+
+/// A device double started from the command line (`bloodscan-agent sim serve-…`), with the
+/// lines it printed first (the pty path, the URL).
+pub struct DoubleProcess {
+    pub child: Child,
+    pub lines: Vec<String>,
+}
+
+impl DoubleProcess {
+    /// Runs `bloodscan-agent sim ARGS…` and reads its first `lines` lines of stdout.
+    pub fn spawn(args: &[&str], lines: usize) -> DoubleProcess {
+        use std::io::BufRead;
+        let mut child = Command::new(agent_bin())
+            .arg("sim")
+            .args(args)
+            .env("RUST_LOG", "warn")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .unwrap();
+        let mut out = std::io::BufReader::new(child.stdout.take().unwrap());
+        let lines = (0..lines)
+            .map(|_| {
+                let mut line = String::new();
+                out.read_line(&mut line).unwrap();
+                line.trim().to_string()
+            })
+            .collect();
+        DoubleProcess { child, lines }
+    }
+}
+
+impl Drop for DoubleProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Appends a `[backend]` table to an agent config.
+pub fn set_backend(config: &PathBuf, backend: &str) {
+    let mut text = std::fs::read_to_string(config).unwrap();
+    text.push_str("\n[backend]\n");
+    text.push_str(backend);
+    std::fs::write(config, text).unwrap();
+}

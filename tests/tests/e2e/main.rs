@@ -6,7 +6,7 @@ mod harness;
 
 use std::time::Duration;
 
-use harness::{AgentProcess, Fleet, Verdict};
+use harness::{AgentProcess, DoubleProcess, Fleet, Verdict, set_backend};
 use serde_json::json;
 
 /// focused:1 keeps the focused image and one either side.
@@ -197,4 +197,133 @@ async fn sigterm_stops_after_the_current_site_and_a_restart_finishes_the_job() {
     let _again = AgentProcess::spawn(&config);
     fleet.wait_for(&job, LIMIT, succeeded).await;
     assert_eq!(fleet.check(&job, 8, IMAGES).await, Verdict::all_once(8));
+}
+
+/// Every site of `job` stored exactly once (a stack without a centred image keeps fewer images).
+async fn stored_once(fleet: &Fleet, job: &str, sites: u32) {
+    let v = fleet.check(job, sites, IMAGES).await;
+    assert_eq!(
+        (v.once, v.missing, v.duplicated),
+        (sites, vec![], vec![]),
+        "{job}"
+    );
+}
+
+/// Stacks of `job` whose sharpest image is in the central three of nine.
+async fn centred(fleet: &Fleet, job: &str) -> usize {
+    let stacks = fleet.api(&format!("/jobs/{job}/stacks")).await;
+    stacks
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| {
+            s["sharpest_index"]
+                .as_u64()
+                .is_some_and(|i| (3..=5).contains(&i))
+        })
+        .count()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_agent_on_a_sangaboard_double_scans_through_the_tty() {
+    let fleet = Fleet::start("sangaboard", |_| {}).await;
+    let double = DoubleProcess::spawn(
+        &[
+            "serve-sangaboard",
+            "--speed",
+            "2",
+            "--camera-listen",
+            "127.0.0.1:0",
+        ],
+        2,
+    );
+    assert!(double.lines[0].starts_with("/dev/"), "{:?}", double.lines);
+    let config = fleet.microscope("board").await;
+    set_backend(
+        &config,
+        &format!(
+            "kind = \"sangaboard\"\nport = \"{}\"\ncamera_url = \"{}\"\n",
+            double.lines[0], double.lines[1]
+        ),
+    );
+    let job = fleet.submit(2, 2).await;
+    let agent = AgentProcess::spawn(&config);
+    fleet.wait_for(&job, LIMIT, succeeded).await;
+    stored_once(&fleet, &job, 4).await;
+    // Outcomes are compared with the direct simulator in agent/tests/devices.rs, where the
+    // real-time tests take turns; here other tests share the CPU.
+    assert!(centred(&fleet, &job).await >= 2, "{}", agent.log());
+    assert!(
+        agent.log().contains("Sangaboard connected"),
+        "{}",
+        agent.log()
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_agent_on_an_openflexure_v2_double_scans_over_http() {
+    let fleet = Fleet::start("openflexure", |_| {}).await;
+    let double = DoubleProcess::spawn(
+        &[
+            "serve-openflexure",
+            "--api",
+            "v2",
+            "--listen",
+            "127.0.0.1:0",
+            "--speed",
+            "2",
+        ],
+        1,
+    );
+    let config = fleet.microscope("of").await;
+    set_backend(
+        &config,
+        &format!("kind = \"openflexure\"\nurl = \"{}\"\n", double.lines[0]),
+    );
+    let job = fleet.submit(2, 1).await;
+    let agent = AgentProcess::spawn(&config);
+    fleet.wait_for(&job, LIMIT, succeeded).await;
+    stored_once(&fleet, &job, 2).await;
+    assert!(centred(&fleet, &job).await >= 1, "{}", agent.log());
+    assert!(agent.log().contains("api=v2"), "{}", agent.log());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_board_that_hangs_up_mid_move_fails_the_job_with_the_reason() {
+    let fleet = Fleet::start("hangup", |_| {}).await;
+    let double = DoubleProcess::spawn(
+        &[
+            "serve-sangaboard",
+            "--speed",
+            "2",
+            "--fault",
+            "hang-up-mid-move",
+            "--camera-listen",
+            "127.0.0.1:0",
+        ],
+        2,
+    );
+    let config = fleet.microscope("flaky").await;
+    set_backend(
+        &config,
+        &format!(
+            "kind = \"sangaboard\"\nport = \"{}\"\ncamera_url = \"{}\"\n",
+            double.lines[0], double.lines[1]
+        ),
+    );
+    let job = fleet.submit(2, 1).await;
+    let agent = AgentProcess::spawn(&config);
+    let view = fleet
+        .wait_for(&job, LIMIT, |v| v["state"] == "failed")
+        .await;
+    let reason = view.to_string();
+    assert!(reason.contains("disconnected"), "{reason}\n{}", agent.log());
+    // The site that was under way is stored as failed, with the error.
+    let stacks = fleet.api(&format!("/jobs/{job}/stacks")).await;
+    let stacks = stacks.as_array().unwrap();
+    assert!(!stacks.is_empty(), "{view}");
+    assert!(
+        stacks.iter().all(|s| s["outcome"] == "failed"),
+        "{stacks:?}"
+    );
 }
