@@ -10,7 +10,10 @@ use common::{agent as run, assert_refused, single_value};
 use std::path::PathBuf;
 
 fn data(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    // At run time, not compile time: a test binary reused from a build of another checkout
+    // (a shared CARGO_TARGET_DIR) must read this checkout's files.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
         .join("../focus/tests/data")
         .join(name)
 }

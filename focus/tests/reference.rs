@@ -9,7 +9,10 @@ use bloodscan_focus::{GreyImage, Metric};
 use serde_json::Value;
 
 fn data(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+    // At run time, not compile time: a test binary reused from a build of another checkout
+    // (a shared CARGO_TARGET_DIR) must read this checkout's files.
+    std::env::var_os("CARGO_MANIFEST_DIR")
+        .map_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")), PathBuf::from)
         .join("tests/data")
         .join(name)
 }

@@ -36,7 +36,11 @@ fn metadata() -> Value {
             "--filter-platform",
         ])
         .arg(host_triple())
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        // This checkout's, even if the binary was built from another (shared target dir).
+        .current_dir(
+            std::env::var_os("CARGO_MANIFEST_DIR")
+                .unwrap_or_else(|| env!("CARGO_MANIFEST_DIR").into()),
+        )
         .output()
         .expect("cargo metadata runs");
     assert!(
