@@ -17,6 +17,7 @@ pub const NOMINAL_Z_STEP_UM: f64 = 0.05;
 
 pub mod api;
 pub mod diagnostics;
+pub mod mosaic;
 
 pub use diagnostics::{
     CurveRecord, CurveSample, Decision, FitRecord, MoveRecord, StackDiagnostics, StackImage,

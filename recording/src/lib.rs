@@ -109,33 +109,16 @@ fn outcome_colour(d: &StackDiagnostics) -> rerun::Color {
     }
 }
 
-/// Grid pitch in steps along one axis, if the sites span more than one position.
-fn pitch(mut values: Vec<i64>) -> Option<f64> {
-    values.sort_unstable();
-    values.dedup();
-    values
-        .windows(2)
-        .map(|w| (w[1] - w[0]) as f64)
-        .filter(|d| *d > 0.0)
-        .reduce(f64::min)
-}
-
 /// The mosaic: each focused image translated to its stage position, in tile pixels.
 fn log_mosaic(rec: &RecordingStream, scan: &ScanInput) -> Result<(), RecordingError> {
     if scan.sites.is_empty() {
         return Ok(());
     }
-    let keep = (1.0 - scan.overlap).max(0.05);
     let (tw, th) = (f64::from(scan.tile_px.0), f64::from(scan.tile_px.1));
-    let px = pitch(scan.sites.iter().map(|s| s.x_steps).collect()).map(|p| p / keep);
-    let py = pitch(scan.sites.iter().map(|s| s.y_steps).collect()).map(|p| p / keep);
-    // Steps per tile pixel along each axis; a single row or column borrows the other's scale.
-    let (sx, sy) = match (px, py) {
-        (Some(w), Some(h)) => (w / tw, h / th),
-        (Some(w), None) => (w / tw, w / tw),
-        (None, Some(h)) => (h / th, h / th),
-        (None, None) => (1.0, 1.0),
-    };
+    let positions: Vec<(i64, i64)> = scan.sites.iter().map(|s| (s.x_steps, s.y_steps)).collect();
+    let (tile_w, tile_h) = bloodscan_protocol::mosaic::tile_steps(&positions, scan.overlap);
+    // Steps per tile pixel along each axis.
+    let (sx, sy) = (tile_w / tw, tile_h / th);
     let x0 = scan.sites.iter().map(|s| s.x_steps).min().unwrap_or(0);
     let y0 = scan.sites.iter().map(|s| s.y_steps).min().unwrap_or(0);
     let mut mins = Vec::new();

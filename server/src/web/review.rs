@@ -50,26 +50,9 @@ fn mosaic(job: &JobView, sites: &[SiteRecord]) -> Markup {
     if sites.is_empty() {
         return html! { p.muted { "No sites stored yet." } };
     }
-    // A tile is one field of view: the grid pitch divided by (1 − overlap).
-    let pitch = |values: Vec<i64>| -> Option<f64> {
-        let mut v = values;
-        v.sort_unstable();
-        v.dedup();
-        v.windows(2)
-            .map(|w| (w[1] - w[0]) as f64)
-            .filter(|d| *d > 0.0)
-            .reduce(f64::min)
-    };
-    let keep = (1.0 - job.spec.grid.overlap).max(0.05);
-    let px = pitch(sites.iter().map(|s| s.x_steps).collect()).map(|p| p / keep);
-    let py = pitch(sites.iter().map(|s| s.y_steps).collect()).map(|p| p / keep);
-    // Pi camera stills are 4:3.
-    let (tile_w, tile_h) = match (px, py) {
-        (Some(w), Some(h)) => (w, h),
-        (Some(w), None) => (w, w * 0.75),
-        (None, Some(h)) => (h / 0.75, h),
-        (None, None) => (4.0, 3.0),
-    };
+    let positions: Vec<(i64, i64)> = sites.iter().map(|s| (s.x_steps, s.y_steps)).collect();
+    let (tile_w, tile_h) =
+        bloodscan_protocol::mosaic::tile_steps(&positions, job.spec.grid.overlap);
     let x0 = sites.iter().map(|s| s.x_steps).min().unwrap_or(0) as f64;
     let y0 = sites.iter().map(|s| s.y_steps).min().unwrap_or(0) as f64;
     let width = sites.iter().map(|s| s.x_steps).max().unwrap_or(0) as f64 - x0 + tile_w;
