@@ -234,15 +234,11 @@ struct UnderTest {
 fn under_test(microscope: SimMicroscope, via: Via) -> Result<UnderTest, EvaluateError> {
     let truth = microscope.truth();
     if via == Via::Direct {
-        let scenario = microscope.scenario();
         let clock = microscope.clock();
-        let rig = Rig {
-            stage: Box::new(microscope.stage()),
-            camera: Box::new(microscope.camera()),
-            clock: Box::new(clock.clone()),
-            fov_um: scenario.optics.fov_um(),
-            xy_step_um: scenario.stage.xy_step_um,
-        };
+        let scenario = Box::new(microscope.scenario());
+        let rig = Machine::Sim(microscope, scenario)
+            .open()
+            .map_err(|e| EvaluateError::Invalid(e.to_string()))?;
         return Ok(UnderTest {
             rig,
             truth,

@@ -111,15 +111,8 @@ enum SimCommand {
     /// Serve a simulated Sangaboard on a pseudo-terminal (its path is the first line printed)
     /// until stopped; with --camera-listen, also the microscope's camera over HTTP.
     ServeSangaboard {
-        /// Scenario TOML (default: the built-in blood smear at 100×).
-        #[arg(long)]
-        scenario: Option<PathBuf>,
-        /// Virtual seconds per real second (motor, frame rate and captures scale together).
-        #[arg(long, default_value_t = 1.0)]
-        speed: f64,
-        /// Misbehave: none, silent, garbage, hang-up-mid-move or wrong-position.
-        #[arg(long, default_value = "none")]
-        fault: Fault,
+        #[command(flatten)]
+        double: DoubleArgs,
         /// Also serve the same microscope's OpenFlexure API (camera and stage) here, e.g.
         /// 127.0.0.1:5000 (its URL is the second line printed).
         #[arg(long)]
@@ -137,15 +130,8 @@ enum SimCommand {
         /// Address to listen on (port 0 picks a free one).
         #[arg(long, default_value = "127.0.0.1:5000")]
         listen: std::net::SocketAddr,
-        /// Scenario TOML (default: the built-in blood smear at 100×).
-        #[arg(long)]
-        scenario: Option<PathBuf>,
-        /// Virtual seconds per real second.
-        #[arg(long, default_value_t = 1.0)]
-        speed: f64,
-        /// Misbehave: none, silent, garbage, hang-up-mid-move or wrong-position.
-        #[arg(long, default_value = "none")]
-        fault: Fault,
+        #[command(flatten)]
+        double: DoubleArgs,
     },
     /// Render frames at heights relative to true focus at the first site; write curve.csv and
     /// the stills to OUT.
@@ -166,6 +152,28 @@ enum SimCommand {
         #[arg(long)]
         out: PathBuf,
     },
+}
+
+/// What every device double is served from.
+#[derive(Debug, clap::Args)]
+struct DoubleArgs {
+    /// Scenario TOML (default: the built-in blood smear at 100×).
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// Virtual seconds per real second (motor, frame rate and captures scale together).
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Misbehave: none, silent, garbage, hang-up-mid-move or wrong-position.
+    #[arg(long, default_value = "none")]
+    fault: Fault,
+}
+
+impl DoubleArgs {
+    /// The simulated microscope in real time × speed.
+    fn sim(&self) -> anyhow::Result<RealtimeSim> {
+        let microscope = SimMicroscope::new(load_scenario(self.scenario.as_ref())?);
+        Ok(RealtimeSim::new(microscope, self.speed)?)
+    }
 }
 
 fn parse_metric(s: &str) -> Result<Metric, String> {
@@ -436,15 +444,12 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
             Ok(())
         }
         SimCommand::ServeSangaboard {
-            scenario,
-            speed,
-            fault,
+            double,
             camera_listen,
             camera_api,
         } => {
             init_logging();
-            let sim =
-                RealtimeSim::new(SimMicroscope::new(load_scenario(scenario.as_ref())?), speed)?;
+            let sim = double.sim()?;
             let camera = camera_listen
                 .map(|addr| {
                     bloodscan_agent::sim::openflexure_double::spawn(
@@ -455,7 +460,7 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
                     )
                 })
                 .transpose()?;
-            let board = bloodscan_agent::sim::sangaboard_double::spawn(sim, fault)?;
+            let board = bloodscan_agent::sim::sangaboard_double::spawn(sim, double.fault)?;
             println!("{}", board.path().display());
             if let Some(c) = &camera {
                 println!("{}", c.url());
@@ -469,14 +474,15 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
         SimCommand::ServeOpenflexure {
             api,
             listen,
-            scenario,
-            speed,
-            fault,
+            double,
         } => {
             init_logging();
-            let sim =
-                RealtimeSim::new(SimMicroscope::new(load_scenario(scenario.as_ref())?), speed)?;
-            let served = bloodscan_agent::sim::openflexure_double::spawn(sim, api, fault, listen)?;
+            let served = bloodscan_agent::sim::openflexure_double::spawn(
+                double.sim()?,
+                api,
+                double.fault,
+                listen,
+            )?;
             println!("{}", served.url());
             std::io::Write::flush(&mut std::io::stdout())?;
             wait_for_signal()?;

@@ -164,8 +164,29 @@ impl World {
         self.sensor.expose(&maps, o, c, s, exp)
     }
 
-    /// A still exposed at `t_s` (a capture failure drawn at the scenario's rate), as JPEG.
+    /// Starts a move to `target` now; refuses while moving or beyond the travel.
+    fn start_move(&mut self, target: Steps3) -> Result<(), HardwareError> {
+        let t = self.now_s;
+        if self.stage.is_moving(t) {
+            return Err(HardwareError::Busy);
+        }
+        if let Some(axis) = self.stage.travel.violation(target) {
+            return Err(HardwareError::OutOfTravel { target, axis });
+        }
+        self.stage.start(t, target, &mut self.rng);
+        Ok(())
+    }
+
+    /// A still exposed at `t_s` (a capture failure drawn at the scenario's rate), as JPEG;
+    /// a size the camera cannot deliver is refused.
     fn still_jpeg(&mut self, t_s: f64, res: Resolution) -> Result<Vec<u8>, HardwareError> {
+        if res.width < 16
+            || res.height < 16
+            || res.width > Resolution::FULL.width
+            || res.height > Resolution::FULL.height
+        {
+            return Err(HardwareError::Invalid(format!("still resolution {res}")));
+        }
         let rate = self.scenario.camera.capture_failure_rate;
         let failure = rate > 0.0 && self.rng.random::<f64>() < rate;
         let rgb = self.render_rgb(t_s, res, failure);
@@ -328,17 +349,7 @@ impl Stage for SimStage {
     }
 
     fn start_move_to(&mut self, target: Steps3) -> Result<(), HardwareError> {
-        let mut w = World::lock(&self.world);
-        let t = w.now_s;
-        if w.stage.is_moving(t) {
-            return Err(HardwareError::Busy);
-        }
-        if let Some(axis) = w.stage.travel.violation(target) {
-            return Err(HardwareError::OutOfTravel { target, axis });
-        }
-        let w = &mut *w;
-        w.stage.start(t, target, &mut w.rng);
-        Ok(())
+        World::lock(&self.world).start_move(target)
     }
 
     fn is_moving(&mut self) -> Result<bool, HardwareError> {
@@ -390,15 +401,6 @@ pub struct SimCamera {
 
 impl Camera for SimCamera {
     fn capture_still(&mut self, resolution: Resolution) -> Result<Still, HardwareError> {
-        if resolution.width < 16
-            || resolution.height < 16
-            || resolution.width > Resolution::FULL.width
-            || resolution.height > Resolution::FULL.height
-        {
-            return Err(HardwareError::Invalid(format!(
-                "still resolution {resolution}"
-            )));
-        }
         let mut w = World::lock(&self.world);
         let t = w.now_s;
         let jpeg = w.still_jpeg(t, resolution)?;

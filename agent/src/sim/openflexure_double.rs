@@ -231,15 +231,11 @@ async fn moving(State(d): State<Arc<Double>>) -> Response {
     }
 }
 
-/// v2 move arguments.
+/// v2 move arguments: v3's and whether they are absolute.
 #[derive(Debug, Deserialize)]
 struct MoveV2 {
-    #[serde(default)]
-    x: i64,
-    #[serde(default)]
-    y: i64,
-    #[serde(default)]
-    z: i64,
+    #[serde(flatten)]
+    to: MoveV3,
     #[serde(default)]
     absolute: bool,
 }
@@ -261,7 +257,7 @@ async fn move_v2(State(d): State<Arc<Double>>, body: Bytes) -> Response {
         Ok(m) => m,
         Err(e) => return bad_request(e.to_string()),
     };
-    let to = Steps3::new(m.x, m.y, m.z);
+    let to = Steps3::new(m.to.x, m.to.y, m.to.z);
     start_move(d, to, !m.absolute, "move").await
 }
 

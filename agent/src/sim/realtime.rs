@@ -101,17 +101,7 @@ impl RealtimeSim {
 
     /// Starts a move to `target`; refuses while moving or beyond the travel.
     pub fn start_move_to(&self, target: Steps3) -> Result<(), HardwareError> {
-        let mut w = self.world();
-        let t = w.now_s;
-        if w.stage.is_moving(t) {
-            return Err(HardwareError::Busy);
-        }
-        if let Some(axis) = w.stage.travel.violation(target) {
-            return Err(HardwareError::OutOfTravel { target, axis });
-        }
-        let w = &mut *w;
-        w.stage.start(t, target, &mut w.rng);
-        Ok(())
+        self.world().start_move(target)
     }
 
     /// Stops any move now; returns the motor position.
@@ -142,13 +132,6 @@ impl RealtimeSim {
 
     /// Captures a still now and returns when the modelled capture time has passed.
     pub fn capture_still(&self, res: Resolution) -> Result<Vec<u8>, HardwareError> {
-        if res.width < 16
-            || res.height < 16
-            || res.width > Resolution::FULL.width
-            || res.height > Resolution::FULL.height
-        {
-            return Err(HardwareError::Invalid(format!("still resolution {res}")));
-        }
         let (jpeg, done_s) = {
             let mut w = self.world();
             let t = w.now_s;

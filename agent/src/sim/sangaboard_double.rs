@@ -55,18 +55,14 @@ impl SangaboardDouble {
         )
         .map_err(|e| io("opening the slave", e))?;
         // Echo would hand a client its own commands back as replies.
-        make_raw(&slave, crate::hardware::sangaboard::BAUD).map_err(|e| {
-            HardwareError::Disconnected {
-                device: "pseudo-terminal",
-                message: format!("raw mode: {e}"),
-            }
-        })?;
-        make_raw(&master, crate::hardware::sangaboard::BAUD).map_err(|e| {
-            HardwareError::Disconnected {
-                device: "pseudo-terminal",
-                message: format!("raw mode: {e}"),
-            }
-        })?;
+        for fd in [&slave, &master] {
+            make_raw(fd, crate::hardware::sangaboard::BAUD).map_err(|e| {
+                HardwareError::Disconnected {
+                    device: "pseudo-terminal",
+                    message: format!("raw mode: {e}"),
+                }
+            })?;
+        }
         Ok(Self {
             port: LinePort::from_file(File::from(master), "pseudo-terminal"),
             slave: Some(slave),
