@@ -204,8 +204,9 @@ fn diagnostics(images: usize) -> StackDiagnostics {
     }
 }
 
-/// Claim → stack → complete through the queue's own functions: the database's share.
-async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durability) {
+/// Claim → stack → complete through the queue's own functions, from `agents` concurrent
+/// microscopes: the database's share.
+async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durability, agents: i64) {
     use bloodscan_protocol::api::{AttemptOutcome, Complete, StackUpload, SubmitJob};
     use bloodscan_server::auth::{Agent, Role, User};
     let data = fresh_dir("inproc");
@@ -224,24 +225,28 @@ async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durabi
         username: "ada".into(),
         role: Role::Admin,
     };
-    let enrolment = bloodscan_server::admin::add_microscope(&state.db, &clock, "m")
-        .await
-        .unwrap();
-    let request = bloodscan_protocol::api::EnrolRequest {
-        code: enrolment.enrolment_code,
-        agent_version: "bench".into(),
-        capabilities: bloodscan_protocol::api::Capabilities {
+    let mut microscopes = Vec::new();
+    for i in 0..agents {
+        let name = format!("m{i}");
+        let enrolment = bloodscan_server::admin::add_microscope(&state.db, &clock, &name)
+            .await
+            .unwrap();
+        let request = bloodscan_protocol::api::EnrolRequest {
+            code: enrolment.enrolment_code,
+            agent_version: "bench".into(),
+            capabilities: bloodscan_protocol::api::Capabilities {
+                objective: "100x-oil".into(),
+            },
+        };
+        bloodscan_server::admin::enrol(&state.db, &clock, &request)
+            .await
+            .unwrap();
+        microscopes.push(Agent {
+            id: i + 1,
+            name,
             objective: "100x-oil".into(),
-        },
-    };
-    bloodscan_server::admin::enrol(&state.db, &clock, &request)
-        .await
-        .unwrap();
-    let agent = Agent {
-        id: 1,
-        name: "m".into(),
-        objective: "100x-oil".into(),
-    };
+        });
+    }
     let jobs = if quick { 300 } else { 3000 };
     for _ in 0..jobs {
         let spec = JobSpec {
@@ -294,35 +299,51 @@ async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durabi
     println!(
         "calibration, {durability:?}: `SELECT 1` round trip {select_us:.0} µs; one-row write transaction {update_us:.0} µs"
     );
+    let counters = state.db.write_counters().clone();
+    let (transactions, commits) = (counters.transactions.get(), counters.commits.get());
     let started = Instant::now();
+    let mut tasks = Vec::new();
+    for agent in microscopes {
+        let state = state.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut done = 0u32;
+            while let Some(lease) = state.queue.try_claim(&agent).await.unwrap() {
+                let upload = StackUpload {
+                    attempt: lease.attempt,
+                    site_index: 0,
+                    x_steps: 0,
+                    y_steps: 0,
+                    diagnostics: diagnostics(9),
+                    images: vec![],
+                };
+                bloodscan_server::stacks::upload_stack(&state, &agent, &lease.job_id, &upload)
+                    .await
+                    .unwrap();
+                let complete = Complete {
+                    attempt: lease.attempt,
+                    outcome: AttemptOutcome::Succeeded,
+                    reason: None,
+                };
+                state
+                    .queue
+                    .complete(&agent, &lease.job_id, &complete)
+                    .await
+                    .unwrap();
+                done += 1;
+            }
+            done
+        }));
+    }
     let mut done = 0u32;
-    while let Some(lease) = state.queue.try_claim(&agent).await.unwrap() {
-        let upload = StackUpload {
-            attempt: lease.attempt,
-            site_index: 0,
-            x_steps: 0,
-            y_steps: 0,
-            diagnostics: diagnostics(9),
-            images: vec![],
-        };
-        bloodscan_server::stacks::upload_stack(&state, &agent, &lease.job_id, &upload)
-            .await
-            .unwrap();
-        let complete = Complete {
-            attempt: lease.attempt,
-            outcome: AttemptOutcome::Succeeded,
-            reason: None,
-        };
-        state
-            .queue
-            .complete(&agent, &lease.job_id, &complete)
-            .await
-            .unwrap();
-        done += 1;
+    for task in tasks {
+        done += task.await.unwrap();
     }
     let per_s = f64::from(done) / started.elapsed().as_secs_f64();
+    assert_eq!(done, jobs);
+    let group = (counters.transactions.get() - transactions) as f64
+        / (counters.commits.get() - commits).max(1) as f64;
     println!(
-        "claim→stack→complete in process, one agent, {durability:?}: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×)",
+        "claim→stack→complete in process, {agents} agent(s), {durability:?}: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×); {group:.1} transactions per commit",
         per_s / 1000.0
     );
     state.db.close().await;
@@ -498,12 +519,31 @@ fn main() {
         .enable_all()
         .build()
         .unwrap();
+    // Words after `--` pick sections: in_process, http, uploads, long_poll (all when none).
+    let picked: Vec<&str> = args[1..]
+        .iter()
+        .map(String::as_str)
+        .filter(|a| !a.starts_with("--"))
+        .collect();
+    let run = |name: &str| picked.is_empty() || picked.contains(&name);
     runtime.block_on(async {
-        cycles_in_process(quick, bloodscan_server::db::Durability::Full).await;
-        cycles_in_process(quick, bloodscan_server::db::Durability::Normal).await;
-        cycles(quick).await;
-        uploads(quick).await;
-        long_poll(quick).await;
+        use bloodscan_server::db::Durability::{Full, Normal};
+        if run("in_process") {
+            cycles_in_process(quick, Full, 1).await;
+            cycles_in_process(quick, Full, 8).await;
+            cycles_in_process(quick, Full, 32).await;
+            cycles_in_process(quick, Normal, 1).await;
+            cycles_in_process(quick, Normal, 8).await;
+        }
+        if run("http") {
+            cycles(quick).await;
+        }
+        if run("uploads") {
+            uploads(quick).await;
+        }
+        if run("long_poll") {
+            long_poll(quick).await;
+        }
     });
     let _ = Path::new("");
 }

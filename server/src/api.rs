@@ -147,7 +147,7 @@ async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
     let depth = state.queue.depth().await?;
     let text = state
         .metrics
-        .render(&depth)
+        .render(&depth, state.queue.waiting())
         .map_err(|e| ApiError::Internal(e.to_string()))?;
     Ok((
         [(

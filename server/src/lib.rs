@@ -121,13 +121,14 @@ impl AppState {
         clean_staging(&staging_dir)
             .map_err(io_context(format!("cleaning {}", staging_dir.display())))?;
         let queue = Queue::new(db.clone(), clock.clone(), config.queue);
+        let metrics = Metrics::new(db.write_counters());
         Ok(AppState {
             db,
             queue,
             store: Arc::new(store),
             staging_dir,
             clock,
-            metrics: Metrics::new(),
+            metrics,
             config: Arc::new(config),
             logins: ratelimit::LoginLimiter::new(),
         })

@@ -11,6 +11,8 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
+use crate::db::WriteCounters;
+
 /// A route and its method.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 pub struct RouteLabels {
@@ -34,6 +36,7 @@ pub struct Metrics {
     registry: Arc<Registry>,
     jobs: Family<StateLabels, Gauge>,
     leases: Gauge,
+    waiting: Gauge,
     blobs_stored: Counter,
     bytes_stored: Counter,
     stacks_stored: Counter,
@@ -42,14 +45,24 @@ pub struct Metrics {
 
 impl Default for Metrics {
     fn default() -> Self {
-        Self::new()
+        Self::new(&WriteCounters::default())
     }
 }
 
 impl Metrics {
-    /// All metrics registered, at zero.
-    pub fn new() -> Self {
+    /// All metrics registered, at zero, with the database's write counters.
+    pub fn new(db: &WriteCounters) -> Self {
         let mut registry = Registry::with_prefix("bloodscan");
+        registry.register(
+            "db_transactions",
+            "Writing transactions committed",
+            db.transactions.clone(),
+        );
+        registry.register(
+            "db_commits",
+            "SQLite commits (one fsync each); transactions per commit is the group-commit size",
+            db.commits.clone(),
+        );
         let jobs = Family::<StateLabels, Gauge>::default();
         registry.register("jobs", "Jobs by state", jobs.clone());
         let leases = Gauge::default();
@@ -57,6 +70,12 @@ impl Metrics {
             "active_leases",
             "Jobs leased to a microscope",
             leases.clone(),
+        );
+        let waiting = Gauge::default();
+        registry.register(
+            "claims_waiting",
+            "Microscopes long-polling for a job",
+            waiting.clone(),
         );
         let blobs_stored = Counter::default();
         registry.register(
@@ -89,6 +108,7 @@ impl Metrics {
             registry: Arc::new(registry),
             jobs,
             leases,
+            waiting,
             blobs_stored,
             bytes_stored,
             stacks_stored,
@@ -112,8 +132,13 @@ impl Metrics {
         self.requests.get_or_create(&labels).observe(seconds);
     }
 
-    /// The text exposition, with the queue gauges set from `depth`.
-    pub fn render(&self, depth: &[(JobState, i64)]) -> Result<String, std::fmt::Error> {
+    /// The text exposition, with the queue gauges set from `depth` and the claimers `waiting`.
+    pub fn render(
+        &self,
+        depth: &[(JobState, i64)],
+        waiting: usize,
+    ) -> Result<String, std::fmt::Error> {
+        self.waiting.set(i64::try_from(waiting).unwrap_or(i64::MAX));
         for (state, n) in depth {
             self.jobs
                 .get_or_create(&StateLabels {

@@ -1,8 +1,16 @@
 //! The job queue: submission, claim by long-poll, leases renewed by heartbeat with fencing
 //! attempt numbers, completion, cancellation, and the reaper that re-queues expired leases and
-//! times out jobs past their cap. Every state change is one `BEGIN IMMEDIATE` transaction that
-//! also writes its event.
+//! times out jobs past their cap. Every state change is one writing transaction (a member of the
+//! writer's group commit, see [`crate::db`]) that also writes its event; the common paths take
+//! few statements, since each is a round trip to the one writer connection.
+//!
+//! In a statement with a LEFT JOIN, bound values are written `+?N`: with a bare `?N` SQLite's
+//! planner marks the statement to be re-prepared whenever that value is rebound, and sqlx
+//! clears the bindings on every execution, so the statement was parsed and planned again each
+//! time (13 % of the server's CPU in the queue benchmark). The unary plus changes no value or
+//! affinity.
 
+use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -10,7 +18,7 @@ use bloodscan_protocol::api::{
     AttemptOutcome, Complete, Heartbeat, HeartbeatReply, JobEvent, JobSpec, JobState, JobView,
     Lease, SubmitJob, Target,
 };
-use sqlx::{Sqlite, Transaction};
+use sqlx::SqliteConnection;
 use tokio::sync::Notify;
 
 use crate::auth::{Agent, User};
@@ -47,11 +55,71 @@ pub struct Queue {
     db: Db,
     clock: Arc<dyn Clock>,
     config: QueueConfig,
-    /// Woken whenever a job becomes claimable.
-    claimable: Arc<Notify>,
+    /// Long-polling claimers, woken one per job that becomes claimable.
+    waiters: Arc<Waiters>,
     /// Set when the server is stopping: long-polls end at once.
     closing: Arc<std::sync::atomic::AtomicBool>,
 }
+
+/// Long-polling claimers, grouped by what they can take, so that a job that becomes claimable
+/// wakes one claimer able to take it rather than the whole fleet (1,000 claimers racing for the
+/// writer would delay the one that wins).
+#[derive(Debug, Default)]
+struct Waiters {
+    /// One per microscope name (`m:` keys) and per objective (`o:` keys).
+    by_key: std::sync::Mutex<HashMap<String, Arc<Notify>>>,
+    /// Every claimer: shutdown, and changes whose beneficiaries are unknown.
+    everyone: Notify,
+    /// Claimers waiting now.
+    waiting: std::sync::atomic::AtomicUsize,
+}
+
+/// Counts a claimer while it waits.
+struct Waiting<'a>(&'a std::sync::atomic::AtomicUsize);
+
+impl<'a> Waiting<'a> {
+    fn new(count: &'a std::sync::atomic::AtomicUsize) -> Self {
+        count.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        Self(count)
+    }
+}
+
+impl Drop for Waiting<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+impl Waiters {
+    fn get(&self, key: String) -> Arc<Notify> {
+        let mut map = self
+            .by_key
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        map.entry(key).or_default().clone()
+    }
+
+    /// The two queues `agent` waits on: jobs for it by name, and jobs for its objective.
+    fn of(&self, agent: &Agent) -> [Arc<Notify>; 2] {
+        [
+            self.get(format!("m:{}", agent.name)),
+            self.get(format!("o:{}", agent.objective)),
+        ]
+    }
+
+    /// Wakes one claimer that can take a job with this target (or lets the next one in go
+    /// straight to it, if none is waiting).
+    fn claimable(&self, microscope: Option<&str>, objective: Option<&str>) {
+        match (microscope, objective) {
+            (Some(name), _) => self.get(format!("m:{name}")).notify_one(),
+            (None, Some(objective)) => self.get(format!("o:{objective}")).notify_one(),
+            (None, None) => self.everyone.notify_waiters(),
+        }
+    }
+}
+
+/// A running job whose lease ran out: id, attempt, retry limit and target.
+type ExpiredLease = (String, i64, i64, Option<String>, Option<String>);
 
 /// What the reaper did.
 #[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
@@ -116,7 +184,7 @@ impl JobRow {
 
 /// Appends to a job's event log inside the caller's transaction.
 pub(crate) async fn event(
-    tx: &mut Transaction<'static, Sqlite>,
+    conn: &mut SqliteConnection,
     job_id: &str,
     at_ms: i64,
     kind: &str,
@@ -131,7 +199,7 @@ pub(crate) async fn event(
     .bind(kind)
     .bind(attempt)
     .bind(detail)
-    .execute(&mut **tx)
+    .execute(conn)
     .await?;
     Ok(())
 }
@@ -143,6 +211,8 @@ pub struct Fenced {
     pub state: JobState,
     /// Sites in the grid.
     pub sites_total: u32,
+    /// Sites stored so far, by any attempt.
+    pub sites_stored: u32,
 }
 
 impl Fenced {
@@ -160,31 +230,34 @@ impl Fenced {
     }
 }
 
+/// What fencing reads: job state, current attempt, sites, the attempt's holder and outcome,
+/// and sites stored.
+type FenceRow = (String, i64, i64, Option<i64>, Option<String>, i64);
+
 /// Checks that `attempt` of `job_id` is `agent`'s and still current: 404 for no such job, 403
 /// for another microscope's attempt, 409 for a superseded attempt or a job no longer running.
 /// A cancelled or timed-out job passes with its state so the heartbeat can say "stop".
 pub async fn fence(
-    tx: &mut Transaction<'static, Sqlite>,
+    conn: &mut SqliteConnection,
     job_id: &str,
     agent: &Agent,
     attempt: u32,
 ) -> Result<Fenced, ApiError> {
-    let job: Option<(String, i64, i64)> =
-        sqlx::query_as("SELECT state, attempt, sites_total FROM jobs WHERE id = ?")
-            .bind(job_id)
-            .fetch_optional(&mut **tx)
-            .await?;
-    let Some((state, current, sites_total)) = job else {
-        return Err(ApiError::NotFound(format!("no job {job_id}")));
-    };
-    let holder: Option<(i64, Option<String>)> = sqlx::query_as(
-        "SELECT microscope_id, outcome FROM attempts WHERE job_id = ? AND attempt = ?",
+    // One statement: the job, the attempt's holder and the sites stored so far.
+    let row: Option<FenceRow> = sqlx::query_as(
+        "SELECT j.state, j.attempt, j.sites_total, a.microscope_id, a.outcome,
+                (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id)
+           FROM jobs j LEFT JOIN attempts a ON a.job_id = j.id AND a.attempt = +?2
+          WHERE j.id = +?1",
     )
     .bind(job_id)
     .bind(attempt)
-    .fetch_optional(&mut **tx)
+    .fetch_optional(conn)
     .await?;
-    let Some((holder, ended)) = holder else {
+    let Some((state, current, sites_total, holder, ended, sites_stored)) = row else {
+        return Err(ApiError::NotFound(format!("no job {job_id}")));
+    };
+    let Some(holder) = holder else {
         return Err(ApiError::stale(format!(
             "job {job_id} never granted attempt {attempt}"
         )));
@@ -213,13 +286,14 @@ pub async fn fence(
     Ok(Fenced {
         state,
         sites_total: u32::try_from(sites_total).unwrap_or(0),
+        sites_stored: u32::try_from(sites_stored).unwrap_or(0),
     })
 }
 
 /// Puts a job in a final state with its reason (kept as it was when `reason` is None); the
 /// lease ends and the finishing time is recorded.
 async fn finish(
-    tx: &mut Transaction<'static, Sqlite>,
+    conn: &mut SqliteConnection,
     job_id: &str,
     state: JobState,
     now_ms: i64,
@@ -233,14 +307,14 @@ async fn finish(
     .bind(now_ms)
     .bind(reason)
     .bind(job_id)
-    .execute(&mut **tx)
+    .execute(conn)
     .await?;
     Ok(())
 }
 
 /// Ends the current attempt's row.
 pub(crate) async fn end_attempt(
-    tx: &mut Transaction<'static, Sqlite>,
+    conn: &mut SqliteConnection,
     job_id: &str,
     attempt: i64,
     now_ms: i64,
@@ -254,7 +328,7 @@ pub(crate) async fn end_attempt(
     .bind(outcome)
     .bind(job_id)
     .bind(attempt)
-    .execute(&mut **tx)
+    .execute(conn)
     .await?;
     Ok(())
 }
@@ -266,7 +340,7 @@ impl Queue {
             db,
             clock,
             config,
-            claimable: Arc::new(Notify::new()),
+            waiters: Arc::default(),
             closing: Arc::default(),
         }
     }
@@ -276,12 +350,19 @@ impl Queue {
     pub fn close(&self) {
         self.closing
             .store(true, std::sync::atomic::Ordering::SeqCst);
-        self.claimable.notify_waiters();
+        self.waiters.everyone.notify_waiters();
     }
 
-    /// Wakes long-polling claimers: a job may have become claimable.
+    /// Wakes every long-polling claimer: jobs may have become claimable for anyone.
     pub fn wake(&self) {
-        self.claimable.notify_waiters();
+        self.waiters.everyone.notify_waiters();
+    }
+
+    /// Claimers long-polling right now.
+    pub fn waiting(&self) -> usize {
+        self.waiters
+            .waiting
+            .load(std::sync::atomic::Ordering::Relaxed)
     }
 
     /// The policy in force.
@@ -364,13 +445,16 @@ impl Queue {
         )
         .await?;
         tx.commit().await?;
-        self.claimable.notify_waiters();
+        match &spec.target {
+            Target::Microscope(name) => self.waiters.claimable(Some(name), None),
+            Target::Objective(objective) => self.waiters.claimable(None, Some(objective)),
+        }
         Ok((self.job(&id).await?, true))
     }
 
     /// One job.
     pub async fn job(&self, id: &str) -> Result<JobView, ApiError> {
-        let row: Option<JobRow> = sqlx::query_as(job_select!("WHERE j.id = ?"))
+        let row: Option<JobRow> = sqlx::query_as(job_select!("WHERE j.id = +?"))
             .bind(id)
             .fetch_optional(self.db.reader())
             .await?;
@@ -441,71 +525,60 @@ impl Queue {
         let now_ms = self.clock.now_ms();
         let lease_expires_ms = now_ms + self.config.lease_ms;
         let mut tx = self.db.write().await?;
-        let previous: Option<(String, i64)> = sqlx::query_as(
-            "SELECT id, attempt FROM jobs WHERE state = 'running' AND microscope_id = ?
-              ORDER BY started_ms LIMIT 1",
+        // One statement picks and takes a queued job, unless this microscope holds one: no
+        // window for a second claimer, and one round trip in the common case.
+        let fresh: Option<(String, i64, String)> = sqlx::query_as(
+            "UPDATE jobs SET state = 'running', attempt = attempt + 1, microscope_id = ?1,
+                    lease_expires_ms = ?2, started_ms = COALESCE(started_ms, ?3)
+              WHERE id = (SELECT id FROM jobs WHERE state = 'queued'
+                            AND (target_microscope = ?4
+                                 OR (target_microscope IS NULL AND target_objective = ?5))
+                          ORDER BY priority DESC, created_ms, rowid LIMIT 1)
+                AND NOT EXISTS (SELECT 1 FROM jobs WHERE state = 'running' AND microscope_id = ?1)
+              RETURNING id, attempt, spec_json",
         )
         .bind(agent.id)
+        .bind(lease_expires_ms)
+        .bind(now_ms)
+        .bind(&agent.name)
+        .bind(&agent.objective)
         .fetch_optional(&mut *tx)
         .await?;
-        let claimed: Option<(String, i64, String)> = if let Some((id, attempt)) = previous {
-            end_attempt(&mut tx, &id, attempt, now_ms, "superseded").await?;
-            sqlx::query_as(
-                "UPDATE jobs SET attempt = attempt + 1, lease_expires_ms = ?
-                  WHERE id = ? RETURNING id, attempt, spec_json",
-            )
-            .bind(lease_expires_ms)
-            .bind(&id)
-            .fetch_optional(&mut *tx)
-            .await?
-        } else {
-            // One statement picks and takes the job: no window for a second claimer.
-            sqlx::query_as(
-                "UPDATE jobs SET state = 'running', attempt = attempt + 1, microscope_id = ?1,
-                        lease_expires_ms = ?2, started_ms = COALESCE(started_ms, ?3)
-                  WHERE id = (SELECT id FROM jobs WHERE state = 'queued'
-                                AND (target_microscope = ?4
-                                     OR (target_microscope IS NULL AND target_objective = ?5))
-                              ORDER BY priority DESC, created_ms, rowid LIMIT 1)
-                  RETURNING id, attempt, spec_json",
-            )
-            .bind(agent.id)
-            .bind(lease_expires_ms)
-            .bind(now_ms)
-            .bind(&agent.name)
-            .bind(&agent.objective)
-            .fetch_optional(&mut *tx)
-            .await?
+        let claimed = match fresh {
+            Some(claimed) => Some(claimed),
+            None => {
+                self.resume(&mut tx, agent, now_ms, lease_expires_ms)
+                    .await?
+            }
         };
         let Some((job_id, attempt, spec_json)) = claimed else {
             tx.rollback().await?;
             return Ok(None);
         };
+        let attempt = u32::try_from(attempt).map_err(|e| ApiError::Internal(e.to_string()))?;
         sqlx::query(
-            "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms) VALUES (?, ?, ?, ?)",
+            "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms) VALUES (?1, ?2, ?3, ?4);
+             INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+                  VALUES (?1, ?4, 'claimed', ?2, ?5)",
         )
         .bind(&job_id)
         .bind(attempt)
         .bind(agent.id)
         .bind(now_ms)
+        .bind(format!("by {}", agent.name))
         .execute(&mut *tx)
         .await?;
-        let attempt = u32::try_from(attempt).map_err(|e| ApiError::Internal(e.to_string()))?;
-        event(
-            &mut tx,
-            &job_id,
-            now_ms,
-            "claimed",
-            Some(attempt),
-            &format!("by {}", agent.name),
-        )
-        .await?;
-        let completed: Vec<(i64,)> =
+        tx.commit().await?;
+        // Read after the commit, off the writer: once this attempt holds the job, only it can
+        // store sites, so the set cannot have grown. A first attempt has none.
+        let completed: Vec<(i64,)> = if attempt > 1 {
             sqlx::query_as("SELECT site_index FROM stacks WHERE job_id = ? ORDER BY site_index")
                 .bind(&job_id)
-                .fetch_all(&mut *tx)
-                .await?;
-        tx.commit().await?;
+                .fetch_all(self.db.reader())
+                .await?
+        } else {
+            Vec::new()
+        };
         let spec: JobSpec =
             serde_json::from_str(&spec_json).map_err(|e| ApiError::Internal(e.to_string()))?;
         Ok(Some(Lease {
@@ -521,24 +594,70 @@ impl Queue {
         }))
     }
 
+    /// Takes over the job `agent` already holds under a new attempt, ending the old one.
+    async fn resume(
+        &self,
+        conn: &mut SqliteConnection,
+        agent: &Agent,
+        now_ms: i64,
+        lease_expires_ms: i64,
+    ) -> Result<Option<(String, i64, String)>, ApiError> {
+        let previous: Option<(String, i64)> = sqlx::query_as(
+            "SELECT id, attempt FROM jobs WHERE state = 'running' AND microscope_id = ?
+              ORDER BY started_ms LIMIT 1",
+        )
+        .bind(agent.id)
+        .fetch_optional(&mut *conn)
+        .await?;
+        let Some((id, attempt)) = previous else {
+            return Ok(None);
+        };
+        end_attempt(&mut *conn, &id, attempt, now_ms, "superseded").await?;
+        Ok(sqlx::query_as(
+            "UPDATE jobs SET attempt = attempt + 1, lease_expires_ms = ?
+              WHERE id = ? RETURNING id, attempt, spec_json",
+        )
+        .bind(lease_expires_ms)
+        .bind(&id)
+        .fetch_optional(conn)
+        .await?)
+    }
+
     /// Claims, waiting up to `wait` for a job to become claimable.
     pub async fn claim(&self, agent: &Agent, wait: Duration) -> Result<Option<Lease>, ApiError> {
         let deadline = tokio::time::Instant::now() + wait;
+        let [by_name, by_objective] = self.waiters.of(agent);
+        let mut woken_by: Option<&Notify> = None;
         loop {
             // Registered before looking, so a job queued in between still wakes us.
-            let notified = self.claimable.notified();
-            tokio::pin!(notified);
-            notified.as_mut().enable();
-            if let Some(lease) = self.try_claim(agent).await? {
-                return Ok(Some(lease));
+            let named = by_name.notified();
+            let kind = by_objective.notified();
+            let any = self.waiters.everyone.notified();
+            tokio::pin!(named, kind, any);
+            named.as_mut().enable();
+            kind.as_mut().enable();
+            any.as_mut().enable();
+            match self.try_claim(agent).await {
+                Ok(Some(lease)) => return Ok(Some(lease)),
+                Ok(None) => {}
+                Err(e) => {
+                    // The wake this claimer took stands for a job another claimer may take.
+                    if let Some(notify) = woken_by {
+                        notify.notify_one();
+                    }
+                    return Err(e);
+                }
             }
             if self.closing.load(std::sync::atomic::Ordering::SeqCst) {
                 return Ok(None);
             }
-            tokio::select! {
-                () = notified => {}
+            let _waiting = Waiting::new(&self.waiters.waiting);
+            woken_by = tokio::select! {
+                () = named => Some(&*by_name),
+                () = kind => Some(&*by_objective),
+                () = any => None,
                 () = tokio::time::sleep_until(deadline) => return Ok(None),
-            }
+            };
         }
     }
 
@@ -593,33 +712,31 @@ impl Queue {
         if let Some(r) = &complete.reason {
             validate::text("reason", r, 1000)?;
         }
-        let mut requeued = false;
+        let mut requeued: Option<(Option<String>, Option<String>)> = None;
         match complete.outcome {
             AttemptOutcome::Succeeded => {
-                let (done,): (i64,) =
-                    sqlx::query_as("SELECT COUNT(*) FROM stacks WHERE job_id = ?")
-                        .bind(job_id)
-                        .fetch_one(&mut *tx)
-                        .await?;
-                if done < i64::from(fenced.sites_total) {
+                if fenced.sites_stored < fenced.sites_total {
                     return Err(ApiError::Conflict {
                         code: "sites_missing",
                         message: format!(
-                            "job {job_id} has {done} of {} sites stored; upload the rest first",
-                            fenced.sites_total
+                            "job {job_id} has {} of {} sites stored; upload the rest first",
+                            fenced.sites_stored, fenced.sites_total
                         ),
                     });
                 }
-                finish(&mut tx, job_id, JobState::Succeeded, now_ms, None).await?;
-                end_attempt(&mut tx, job_id, attempt, now_ms, "succeeded").await?;
-                event(
-                    &mut tx,
-                    job_id,
-                    now_ms,
-                    "succeeded",
-                    Some(complete.attempt),
-                    "",
+                // The job, its attempt and its event in one round trip.
+                sqlx::query(
+                    "UPDATE jobs SET state = 'succeeded', lease_expires_ms = NULL, finished_ms = ?1
+                      WHERE id = ?2;
+                     UPDATE attempts SET ended_ms = ?1, outcome = 'succeeded'
+                      WHERE job_id = ?2 AND attempt = ?3 AND ended_ms IS NULL;
+                     INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+                          VALUES (?2, ?1, 'succeeded', ?3, '')",
                 )
+                .bind(now_ms)
+                .bind(job_id)
+                .bind(attempt)
+                .execute(&mut *tx)
                 .await?;
             }
             AttemptOutcome::Failed => {
@@ -642,11 +759,12 @@ impl Queue {
                     )
                     .await?;
                 } else {
-                    sqlx::query(
-                        "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = ?",
+                    requeued = sqlx::query_as(
+                        "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = ?
+                         RETURNING target_microscope, target_objective",
                     )
                     .bind(job_id)
-                    .execute(&mut *tx)
+                    .fetch_optional(&mut *tx)
                     .await?;
                     event(
                         &mut tx,
@@ -657,13 +775,13 @@ impl Queue {
                         reason,
                     )
                     .await?;
-                    requeued = true;
                 }
             }
         }
         tx.commit().await?;
-        if requeued {
-            self.claimable.notify_waiters();
+        if let Some((microscope, objective)) = requeued {
+            self.waiters
+                .claimable(microscope.as_deref(), objective.as_deref());
         }
         self.job(job_id).await
     }
@@ -734,14 +852,15 @@ impl Queue {
             event(&mut tx, &id, now_ms, "timed_out", None, &why).await?;
             reaped.timed_out += 1;
         }
-        let expired: Vec<(String, i64, i64)> = sqlx::query_as(
-            "SELECT id, attempt, max_attempts FROM jobs
+        let expired: Vec<ExpiredLease> = sqlx::query_as(
+            "SELECT id, attempt, max_attempts, target_microscope, target_objective FROM jobs
               WHERE state = 'running' AND lease_expires_ms < ?",
         )
         .bind(now_ms)
         .fetch_all(&mut *tx)
         .await?;
-        for (id, attempt, max_attempts) in expired {
+        let mut requeued = Vec::new();
+        for (id, attempt, max_attempts, microscope, objective) in expired {
             end_attempt(&mut tx, &id, attempt, now_ms, "lease_expired").await?;
             let attempt_u32 = u32::try_from(attempt).ok();
             if attempt >= max_attempts {
@@ -768,11 +887,13 @@ impl Queue {
                 )
                 .await?;
                 reaped.requeued += 1;
+                requeued.push((microscope, objective));
             }
         }
         tx.commit().await?;
-        if reaped.requeued > 0 {
-            self.claimable.notify_waiters();
+        for (microscope, objective) in requeued {
+            self.waiters
+                .claimable(microscope.as_deref(), objective.as_deref());
         }
         Ok(reaped)
     }

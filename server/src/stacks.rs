@@ -20,10 +20,9 @@ async fn check_lease(
     job_id: &str,
     attempt: u32,
 ) -> Result<u32, ApiError> {
-    // A read: the blob itself is streamed outside any transaction.
-    let mut tx = state.db.reader().begin().await?;
-    let fenced = fence(&mut tx, job_id, agent, attempt).await?;
-    tx.rollback().await?;
+    // A read (one statement, so no transaction): the blob itself is streamed outside any.
+    let mut conn = state.db.reader().acquire().await?;
+    let fenced = fence(&mut conn, job_id, agent, attempt).await?;
     fenced.require_running(job_id)?;
     Ok(fenced.sites_total)
 }
@@ -113,6 +112,25 @@ struct StackContent<'a> {
     images: &'a [bloodscan_protocol::api::ImageRef],
 }
 
+/// The first image whose blob is not stored, for the error message.
+async fn first_missing_blob(
+    conn: &mut sqlx::SqliteConnection,
+    images: &[bloodscan_protocol::api::ImageRef],
+) -> Result<(usize, String), ApiError> {
+    for (i, image) in images.iter().enumerate() {
+        let known: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM blobs WHERE sha256 = ?")
+            .bind(&image.sha256)
+            .fetch_optional(&mut *conn)
+            .await?;
+        if known.is_none() {
+            return Ok((i, image.sha256.clone()));
+        }
+    }
+    Err(ApiError::Internal(
+        "an image row was not stored though its blob exists".into(),
+    ))
+}
+
 fn outcome_name(outcome: StackOutcome) -> &'static str {
     match outcome {
         StackOutcome::Accepted => "accepted",
@@ -130,13 +148,6 @@ pub async fn upload_stack(
     job_id: &str,
     upload: &StackUpload,
 ) -> Result<StackReceipt, ApiError> {
-    let sites_total = check_lease(state, agent, job_id, upload.attempt).await?;
-    if upload.site_index >= sites_total {
-        return Err(ApiError::Invalid(format!(
-            "site_index: {} is outside the job's {sites_total} sites",
-            upload.site_index
-        )));
-    }
     let d = &upload.diagnostics;
     if upload.images.len() > d.stack.len() {
         return Err(ApiError::Invalid(format!(
@@ -184,49 +195,21 @@ pub async fn upload_stack(
     let now_ms = state.clock.now_ms();
 
     let mut tx = state.db.write().await?;
-    // Fenced again inside the writing transaction: the lease may have moved since the check.
-    fence(&mut tx, job_id, agent, upload.attempt)
-        .await?
-        .require_running(job_id)?;
-    let existing: Option<(i64, String)> =
-        sqlx::query_as("SELECT id, content_sha256 FROM stacks WHERE job_id = ? AND site_index = ?")
-            .bind(job_id)
-            .bind(upload.site_index)
-            .fetch_optional(&mut *tx)
-            .await?;
-    if let Some((stack_id, stored)) = existing {
-        tx.rollback().await?;
-        if stored == content_sha256 {
-            return Ok(StackReceipt {
-                stack_id,
-                duplicate: true,
-            });
-        }
-        return Err(ApiError::Conflict {
-            code: "stack_conflict",
-            message: format!(
-                "site {} of job {job_id} is already stored with different content",
-                upload.site_index
-            ),
-        });
+    // Fenced inside the writing transaction, so the lease cannot move before the stack is in.
+    let fenced = fence(&mut tx, job_id, agent, upload.attempt).await?;
+    fenced.require_running(job_id)?;
+    if upload.site_index >= fenced.sites_total {
+        return Err(ApiError::Invalid(format!(
+            "site_index: {} is outside the job's {} sites",
+            upload.site_index, fenced.sites_total
+        )));
     }
-    for (i, image) in upload.images.iter().enumerate() {
-        let known: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM blobs WHERE sha256 = ?")
-            .bind(&image.sha256)
-            .fetch_optional(&mut *tx)
-            .await?;
-        if known.is_none() {
-            return Err(ApiError::Invalid(format!(
-                "images[{i}]: blob {} has not been uploaded",
-                image.sha256
-            )));
-        }
-    }
-    let (stack_id,): (i64,) = sqlx::query_as(
+    let inserted: Option<(i64,)> = sqlx::query_as(
         "INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome,
                              sharpest_index, focused_index, fitted_peak_z_steps, warnings_json,
                              modelled_s, wall_s, diagnostics_json, content_sha256, created_ms)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+         ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id",
     )
     .bind(job_id)
     .bind(upload.site_index)
@@ -247,18 +230,55 @@ pub async fn upload_stack(
     .bind(diagnostics_json)
     .bind(&content_sha256)
     .bind(now_ms)
-    .fetch_one(&mut *tx)
+    .fetch_optional(&mut *tx)
     .await?;
-    for image in &upload.images {
-        sqlx::query(
-            "INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256) VALUES (?, ?, ?, ?)",
+    let Some((stack_id,)) = inserted else {
+        // The site is stored already: a retry of the same content, or a conflict.
+        let (stack_id, stored): (i64, String) = sqlx::query_as(
+            "SELECT id, content_sha256 FROM stacks WHERE job_id = ? AND site_index = ?",
+        )
+        .bind(job_id)
+        .bind(upload.site_index)
+        .fetch_one(&mut *tx)
+        .await?;
+        tx.rollback().await?;
+        if stored == content_sha256 {
+            return Ok(StackReceipt {
+                stack_id,
+                duplicate: true,
+            });
+        }
+        return Err(ApiError::Conflict {
+            code: "stack_conflict",
+            message: format!(
+                "site {} of job {job_id} is already stored with different content",
+                upload.site_index
+            ),
+        });
+    };
+    if !upload.images.is_empty() {
+        // Every image row in one statement, joined to the blobs that exist: a row short means
+        // a blob that was never uploaded, and dropping the transaction undoes the stack.
+        let images =
+            serde_json::to_string(&upload.images).map_err(|e| ApiError::Internal(e.to_string()))?;
+        let linked = sqlx::query(
+            "INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
+             SELECT ?1, json_extract(i.value, '$.stack_index'), json_extract(i.value, '$.z_steps'),
+                    b.sha256
+               FROM json_each(?2) i JOIN blobs b ON b.sha256 = json_extract(i.value, '$.sha256')",
         )
         .bind(stack_id)
-        .bind(image.stack_index)
-        .bind(image.z_steps)
-        .bind(&image.sha256)
+        .bind(images)
         .execute(&mut *tx)
-        .await?;
+        .await?
+        .rows_affected();
+        if linked < upload.images.len() as u64 {
+            let missing = first_missing_blob(&mut tx, &upload.images).await?;
+            return Err(ApiError::Invalid(format!(
+                "images[{}]: blob {} has not been uploaded",
+                missing.0, missing.1
+            )));
+        }
     }
     tx.commit().await?;
     state.metrics.stack_stored();

@@ -520,3 +520,74 @@ async fn stopping_the_server_ends_long_polls_instead_of_waiting_them_out() {
     let reply = poll.await.unwrap().unwrap();
     assert_eq!(reply.status(), 204);
 }
+
+/// Starts a long-poll for `token` in the background.
+fn long_poll(t: &TestServer, token: &str) -> tokio::task::JoinHandle<Reply> {
+    let (http, url, token) = (t.http.clone(), t.url("/claims"), token.to_owned());
+    tokio::spawn(async move {
+        // Long enough to tell a wake from a timeout, short enough that a missed wake fails soon.
+        let r = http
+            .post(url)
+            .bearer_auth(token)
+            .json(&json!({"wait_s": 10}))
+            .send()
+            .await
+            .unwrap();
+        reply(r).await
+    })
+}
+
+async fn until_waiting(t: &TestServer, n: usize) {
+    tokio::time::timeout(std::time::Duration::from_secs(10), async {
+        while t.server.state.queue.waiting() != n {
+            tokio::task::yield_now().await;
+        }
+    })
+    .await
+    .expect("claimers reach their wait");
+}
+
+fn leased_job(r: &Reply) -> String {
+    assert_eq!(r.status, 200, "{}", r.body);
+    r.body["job_id"].as_str().unwrap().to_owned()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_queued_job_wakes_a_waiting_claimer_that_can_take_it() {
+    let t = start("wakeups").await;
+    let oil = [
+        t.microscope("oil-1", "100x-oil").await,
+        t.microscope("oil-2", "100x-oil").await,
+    ];
+    let dry = t.microscope("dry", "40x").await;
+    let named = t.microscope("named", "100x-oil").await;
+    let mut oil_polls = vec![long_poll(&t, &oil[0]), long_poll(&t, &oil[1])];
+    let dry_poll = long_poll(&t, &dry);
+    let named_poll = long_poll(&t, &named);
+    until_waiting(&t, 4).await;
+
+    // A job for an objective wakes the claimer with that objective, not the others.
+    let mut for_dry = spec(1, 1);
+    for_dry.target = Target::Objective("40x".into());
+    let job = t.submit(&for_dry).await;
+    assert_eq!(leased_job(&dry_poll.await.unwrap()), job);
+    // A job for a named microscope wakes that microscope among others of its objective.
+    let mut for_named = spec(1, 1);
+    for_named.target = Target::Microscope("named".into());
+    let job = t.submit(&for_named).await;
+    assert_eq!(leased_job(&named_poll.await.unwrap()), job);
+    until_waiting(&t, 2).await;
+
+    // One job, two able claimers: one takes it, the other keeps waiting.
+    let job = t.submit(&spec(1, 1)).await;
+    let (first, _, rest) = futures_util::future::select_all(oil_polls.drain(..)).await;
+    assert_eq!(leased_job(&first.unwrap()), job);
+    until_waiting(&t, 1).await;
+    // Jobs coming back to the queue (their leases expired) wake the one still waiting, which
+    // takes the one it can: the others are for the dry and the named microscope.
+    t.clock.advance_ms(61_000);
+    assert_eq!(t.reap().await.requeued, 3);
+    let again = rest.into_iter().next().unwrap().await.unwrap();
+    assert_eq!(leased_job(&again), job);
+    assert_eq!(again.body["attempt"], 2);
+}
