@@ -39,11 +39,15 @@ fn split_mix(mut z: u64) -> u64 {
 /// (a libm call per sample does not).
 #[inline(always)]
 fn exp_neg(a: f32) -> f32 {
-    // 2^x with x = −a·log2(e) ≤ 0: split into integer i and fraction f ∈ (−1, 0].
+    // 2^x with x = −a·log2(e) ≤ 0: split into the nearest integer i and f ∈ [−½, ½]. Adding
+    // 1.5·2²³ rounds x into the low mantissa bits (a float→int cast would not vectorise as
+    // well: Rust's saturating cast adds range checks).
+    const ROUND: f32 = 12_582_912.0;
     let x = (-a * std::f32::consts::LOG2_E).max(-126.0);
-    let i = x as i32;
-    let f = x - i as f32;
-    // Taylor polynomial of 2^f on [−1, 0] (Horner), relative error ≲ 2e-6.
+    let r = x + ROUND;
+    let i = (r.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
+    let f = x - (r - ROUND);
+    // Taylor polynomial of 2^f about 0 (Horner), relative error ≲ 2e-6 on [−½, ½].
     let p = 1.0
         + f * (std::f32::consts::LN_2
             + f * (0.240_226_5
@@ -261,16 +265,19 @@ pub fn blur(src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32> {
 fn decimate(src: &[f32], w: usize, h: usize, f: usize) -> (Vec<f32>, usize, usize) {
     let (sw, sh) = (w.div_ceil(f), h.div_ceil(f));
     let mut sum = vec![0.0f32; sw * sh];
-    let mut count = vec![0.0f32; sw * sh];
-    for y in 0..h {
-        let (row, out_row) = (&src[y * w..(y + 1) * w], (y / f) * sw);
-        for (x, &v) in row.iter().enumerate() {
-            sum[out_row + x / f] += v;
-            count[out_row + x / f] += 1.0;
+    for (y, row) in src.chunks_exact(w).enumerate() {
+        let out = &mut sum[(y / f) * sw..][..sw];
+        for (o, block) in out.iter_mut().zip(row.chunks(f)) {
+            *o += block.iter().sum::<f32>();
         }
     }
-    for (s, c) in sum.iter_mut().zip(&count) {
-        *s /= c;
+    // Edge blocks hold fewer pixels.
+    let span = |i: usize, n: usize| (n - i * f).min(f) as f32;
+    for (by, out) in sum.chunks_exact_mut(sw).enumerate() {
+        let rows = span(by, h);
+        for (bx, o) in out.iter_mut().enumerate() {
+            *o /= rows * span(bx, w);
+        }
     }
     (sum, sw, sh)
 }
@@ -285,13 +292,16 @@ fn upsample(src: &[f32], sw: usize, sh: usize, w: usize, h: usize) -> Vec<f32> {
     };
     let xs: Vec<(usize, usize, f32)> = (0..w).map(|x| coord(x, fx, sw)).collect();
     let mut out = vec![0.0f32; w * h];
-    for y in 0..h {
+    let mut v = vec![0.0f32; sw];
+    for (y, out_row) in out.chunks_exact_mut(w).enumerate() {
         let (y0, y1, ty) = coord(y, fy, sh);
+        // Interpolating the small row first halves the gathers (bilinear is separable).
         let (r0, r1) = (&src[y0 * sw..(y0 + 1) * sw], &src[y1 * sw..(y1 + 1) * sw]);
-        for (o, &(x0, x1, tx)) in out[y * w..(y + 1) * w].iter_mut().zip(&xs) {
-            let a = r0[x0] + (r0[x1] - r0[x0]) * tx;
-            let b = r1[x0] + (r1[x1] - r1[x0]) * tx;
-            *o = a + (b - a) * ty;
+        for ((vi, a), b) in v.iter_mut().zip(r0).zip(r1) {
+            *vi = a + (b - a) * ty;
+        }
+        for (o, &(x0, x1, tx)) in out_row.iter_mut().zip(&xs) {
+            *o = v[x0] + (v[x1] - v[x0]) * tx;
         }
     }
     out
@@ -323,12 +333,11 @@ fn blur_rows(img: &mut [f32], w: usize, h: usize, sigma: f64) {
     let half = (width / 2) as isize;
     let inv = 1.0 / width as f32;
     let mut acc = vec![0.0f32; w];
-    let mut src = img.to_vec();
     for pass in 0..3 {
-        let (from, to) = if pass % 2 == 0 {
-            (&src, &mut result)
+        let (from, to): (&[f32], &mut [f32]) = if pass % 2 == 0 {
+            (&*img, &mut result[..])
         } else {
-            (&result, &mut src)
+            (&result[..], &mut *img)
         };
         acc.fill(0.0);
         for i in -half..=half {
@@ -342,8 +351,9 @@ fn blur_rows(img: &mut [f32], w: usize, h: usize, sigma: f64) {
                 *o = a * inv;
             }
             let (add, sub) = (clamp(y + half + 1) * w, clamp(y - half) * w);
-            for x in 0..w {
-                acc[x] += from[add + x] - from[sub + x];
+            // Zipped slices, not indices: no bounds checks, so the row update vectorises.
+            for ((a, p), m) in acc.iter_mut().zip(&from[add..][..w]).zip(&from[sub..][..w]) {
+                *a += p - m;
             }
         }
     }
@@ -384,9 +394,9 @@ fn blur_line(line: &mut [f32], tmp: &mut Vec<f32>, sigma: f64) {
         tmp.extend(std::iter::repeat_n(line[n - 1], half + 1));
         // tmp[j] = line[j − half − 1] clamped; the window of output i is tmp[i+1 ..= i+width].
         let mut acc: f32 = tmp[1..=width].iter().sum();
-        for i in 0..n {
-            line[i] = acc * inv;
-            acc += tmp[i + width + 1] - tmp[i + 1];
+        for (o, (p, m)) in line.iter_mut().zip(tmp[width + 1..].iter().zip(&tmp[1..])) {
+            *o = acc * inv;
+            acc += p - m;
         }
     }
 }
@@ -446,13 +456,12 @@ impl Sensor {
             if f == 0.0 {
                 return blur(map, gw, gh, sigma_ill);
             }
-            let coarse = blur(map, gw, gh, sigma_ill);
+            let mut coarse = blur(map, gw, gh, sigma_ill);
             let fine = blur(map, gw, gh, sigma_fine);
+            for (c, fi) in coarse.iter_mut().zip(&fine) {
+                *c = (1.0 - f) * *c + f * fi;
+            }
             coarse
-                .iter()
-                .zip(&fine)
-                .map(|(c, fi)| (1.0 - f) * c + f * fi)
-                .collect()
         };
         // Weak-phase defocus contrast ∝ Δz·∇²φ (∇² in µm⁻² on the illumination-blurred phase).
         let phase_gain = (sample.phase_strength * dz) as f32 / (px * px) as f32;
@@ -460,12 +469,13 @@ impl Sensor {
             (phase_gain != 0.0 && maps.phase.iter().any(|&v| v != 0.0)).then(|| {
                 let p = blur(&maps.phase, gw, gh, sigma_ill);
                 let mut lap = vec![0.0f32; p.len()];
-                for j in 0..gh {
+                // Row by row with clamped neighbours: the interior loop vectorises.
+                for (j, out) in lap.chunks_exact_mut(gw).enumerate() {
+                    let row = |jj: usize| &p[jj * gw..(jj + 1) * gw];
+                    let (c, u, d) = (row(j), row(j.saturating_sub(1)), row((j + 1).min(gh - 1)));
                     for i in 0..gw {
-                        let at = |ii: usize, jj: usize| p[jj * gw + ii];
-                        let (l, r) = (at(i.saturating_sub(1), j), at((i + 1).min(gw - 1), j));
-                        let (u, d) = (at(i, j.saturating_sub(1)), at(i, (j + 1).min(gh - 1)));
-                        lap[j * gw + i] = (l + r + u + d - 4.0 * at(i, j)) * phase_gain;
+                        let (l, r) = (c[i.saturating_sub(1)], c[(i + 1).min(gw - 1)]);
+                        out[i] = (l + r + u[i] + d[i] - 4.0 * c[i]) * phase_gain;
                     }
                 }
                 lap
@@ -478,29 +488,44 @@ impl Sensor {
             || rayon::join(|| mix(&maps.neutral), phase_of),
         );
 
-        // Transmission per channel on the grid, as three planes.
-        let n = gw * gh;
-        let plane_of = |c: usize| {
-            let mut plane = vec![0.0f32; n];
+        // Transmission of channel `c` over grid pixels `range`, into `out`.
+        let transmission = |c: usize, range: std::ops::Range<usize>, out: &mut [f32]| {
             let (ke, ka) = (EOSIN_RGB[c], AZURE_RGB[c]);
-            for (((t, e), a), nt) in plane.iter_mut().zip(&eosin).zip(&azure).zip(&neutral) {
+            let (e, a, nt) = (
+                &eosin[range.clone()],
+                &azure[range.clone()],
+                &neutral[range.clone()],
+            );
+            for (((t, e), a), nt) in out.iter_mut().zip(e).zip(a).zip(nt) {
                 *t = 0.97 * exp_neg(e * ke + a * ka + nt);
             }
             if let Some(p) = &phase {
-                for (t, ph) in plane.iter_mut().zip(p) {
+                for (t, ph) in out.iter_mut().zip(&p[range]) {
                     *t *= (1.0 + ph).clamp(0.2, 2.0);
                 }
             }
+        };
+        let (w, h) = (exp.width, exp.height);
+        let same_grid = gw == w && gh == h;
+        // On a coarser grid than the output, each grid row feeds several output rows: keep the
+        // transmission as three planes. On the output grid it is computed row by row where the
+        // row is rendered, spread over the bands.
+        let plane_of = |c: usize| {
+            let mut plane = vec![0.0f32; gw * gh];
+            transmission(c, 0..gw * gh, &mut plane);
             plane
         };
-        let (r, (g, b)) = rayon::join(
-            || plane_of(0),
-            || rayon::join(|| plane_of(1), || plane_of(2)),
-        );
-        let planes = [r, g, b];
+        let planes: [Vec<f32>; 3] = if same_grid {
+            Default::default()
+        } else {
+            let (r, (g, b)) = rayon::join(
+                || plane_of(0),
+                || rayon::join(|| plane_of(1), || plane_of(2)),
+            );
+            [r, g, b]
+        };
         // Resample to the output grid (bilinear), then sensor noise, white balance and gamma,
         // all in "levels": 0..LEVELS spans black to the white-balanced clear slide.
-        let (w, h) = (exp.width, exp.height);
         let mut out = vec![0u8; w * h * 3];
         let electrons =
             (camera.full_well_e * camera.exposure_fraction * exp.pixels_averaged.max(1.0)) as f32;
@@ -514,12 +539,8 @@ impl Sensor {
         for (i, g) in gamma.iter_mut().enumerate() {
             *g = (255.0 * (i as f64 / LEVELS as f64).powf(1.0 / 2.2)).round() as u8;
         }
-        // Shot + read noise σ in levels, by mean level (one lookup instead of a sqrt).
-        let mut noise_sd = [0.0f32; 2 * LEVELS + 1];
-        for (l, sd) in noise_sd.iter_mut().enumerate() {
-            let mean_e = l as f32 / to_level * electrons;
-            *sd = (mean_e + read2).sqrt() / electrons * to_level;
-        }
+        // Shot + read noise σ in levels at mean level l: √(l·e_per_level + read²) / e_per_level.
+        let e_per_level = electrons / to_level;
         let taps = |n_out: usize, n_grid: usize| -> Vec<(usize, usize, f32)> {
             let scale = n_grid as f64 / n_out as f64;
             (0..n_out)
@@ -531,24 +552,27 @@ impl Sensor {
                 .collect()
         };
         let (xs, ys) = (taps(w, gw), taps(h, gh));
-        let same_grid = gw == w && gh == h;
         let frame_seed = self.rng.random::<u64>();
         let noise = &self.noise;
-        let (gamma, noise_sd) = (&gamma, &noise_sd);
+        let gamma = &gamma;
         // One band of output rows, with its own xorshift64 noise stream.
         let render_band = |band: usize, first_row: usize, rows: &mut [u8]| {
             let mut row_t = [vec![0.0f32; w], vec![0.0f32; w], vec![0.0f32; w]];
+            let mut z = [vec![0.0f32; w], vec![0.0f32; w], vec![0.0f32; w]];
+            let mut levels = [vec![0u16; w], vec![0u16; w], vec![0u16; w]];
             let mut state = split_mix(frame_seed ^ band as u64) | 1;
             for (k, row) in rows.chunks_exact_mut(w * 3).enumerate() {
                 let (y0, y1, fy) = ys[first_row + k];
-                for (c, plane) in planes.iter().enumerate() {
-                    let (r0, r1) = (
-                        &plane[y0 * gw..(y0 + 1) * gw],
-                        &plane[y1 * gw..(y1 + 1) * gw],
-                    );
-                    if same_grid {
-                        row_t[c].copy_from_slice(r0);
-                    } else {
+                if same_grid {
+                    for (c, t) in row_t.iter_mut().enumerate() {
+                        transmission(c, y0 * gw..(y0 + 1) * gw, t);
+                    }
+                } else {
+                    for (c, plane) in planes.iter().enumerate() {
+                        let (r0, r1) = (
+                            &plane[y0 * gw..(y0 + 1) * gw],
+                            &plane[y1 * gw..(y1 + 1) * gw],
+                        );
                         for (o, &(x0, x1, fx)) in row_t[c].iter_mut().zip(&xs) {
                             let a = r0[x0] + (r0[x1] - r0[x0]) * fx;
                             let b = r1[x0] + (r1[x1] - r1[x0]) * fx;
@@ -556,15 +580,27 @@ impl Sensor {
                         }
                     }
                 }
-                for (i, px) in row.chunks_exact_mut(3).enumerate() {
+                let t = &row_t;
+                // The noise draws are a serial recurrence; the arithmetic on them is done a
+                // channel at a time over the row, where it vectorises; the gamma is a lookup.
+                for i in 0..w {
                     state ^= state << 13;
                     state ^= state >> 7;
                     state ^= state << 17;
-                    for ch in 0..3 {
-                        let mean = (row_t[ch][i] * to_level).clamp(0.0, 2.0 * LEVELS as f32);
-                        let z = noise[((state >> (ch * 16)) as usize) & mask];
-                        let level = mean + z * noise_sd[(mean as usize).min(2 * LEVELS)];
-                        px[ch] = gamma[(level.clamp(0.0, LEVELS as f32) as usize).min(LEVELS)];
+                    for (ch, zc) in z.iter_mut().enumerate() {
+                        zc[i] = noise[((state >> (ch * 16)) as usize) & mask];
+                    }
+                }
+                for ch in 0..3 {
+                    for ((l, &tv), &zv) in levels[ch].iter_mut().zip(&t[ch]).zip(&z[ch]) {
+                        let mean = (tv * to_level).clamp(0.0, 2.0 * LEVELS as f32);
+                        let sd = (mean * e_per_level + read2).sqrt() / e_per_level;
+                        *l = (mean + zv * sd).clamp(0.0, LEVELS as f32) as u16;
+                    }
+                }
+                for (i, px) in row.chunks_exact_mut(3).enumerate() {
+                    for (ch, v) in px.iter_mut().enumerate() {
+                        *v = gamma[usize::from(levels[ch][i]).min(LEVELS)];
                     }
                 }
             }
