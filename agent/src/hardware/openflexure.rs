@@ -259,11 +259,12 @@ impl OpenFlexure {
     }
 }
 
-fn transport(e: &reqwest::Error) -> HardwareError {
+/// A request that failed in transport; `timeout` is the limit the request ran under.
+fn transport_within(e: &reqwest::Error, timeout: Duration) -> HardwareError {
     if e.is_timeout() {
         HardwareError::Timeout {
             device: DEVICE,
-            timeout_s: REQUEST_TIMEOUT.as_secs_f64(),
+            timeout_s: timeout.as_secs_f64(),
         }
     } else {
         HardwareError::Disconnected {
@@ -271,6 +272,11 @@ fn transport(e: &reqwest::Error) -> HardwareError {
             message: e.to_string(),
         }
     }
+}
+
+/// A request under the default timeout that failed in transport.
+fn transport(e: &reqwest::Error) -> HardwareError {
+    transport_within(e, REQUEST_TIMEOUT)
 }
 
 fn protocol(message: String) -> HardwareError {
@@ -542,8 +548,8 @@ impl Camera for OpenFlexureCamera {
                     .timeout(CAPTURE_TIMEOUT)
                     .json(&body)
                     .send()
-                    .map_err(|e| transport(&e))?;
-                jpeg_body(r, &url)?
+                    .map_err(|e| transport_within(&e, CAPTURE_TIMEOUT))?;
+                jpeg_body(r, &url, CAPTURE_TIMEOUT)?
             }
             ApiVersion::V3 => {
                 let url = self.of.url("/camera/capture_jpeg");
@@ -566,8 +572,8 @@ impl Camera for OpenFlexureCamera {
                     .get(&blob)
                     .timeout(CAPTURE_TIMEOUT)
                     .send()
-                    .map_err(|e| transport(&e))?;
-                jpeg_body(r, &blob)?
+                    .map_err(|e| transport_within(&e, CAPTURE_TIMEOUT))?;
+                jpeg_body(r, &blob, CAPTURE_TIMEOUT)?
             }
         };
         Ok(Still {
@@ -620,9 +626,9 @@ impl Camera for OpenFlexureCamera {
     }
 }
 
-fn jpeg_body(r: Response, url: &str) -> Result<Vec<u8>, HardwareError> {
+fn jpeg_body(r: Response, url: &str, timeout: Duration) -> Result<Vec<u8>, HardwareError> {
     let status = r.status();
-    let bytes = r.bytes().map_err(|e| transport(&e))?;
+    let bytes = r.bytes().map_err(|e| transport_within(&e, timeout))?;
     if !status.is_success() {
         return Err(protocol(format!("{url}: HTTP {status}")));
     }
@@ -630,4 +636,35 @@ fn jpeg_body(r: Response, url: &str) -> Result<Vec<u8>, HardwareError> {
         return Err(HardwareError::Capture(format!("{url}: not a JPEG")));
     }
     Ok(bytes.to_vec())
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+
+    use super::*;
+
+    #[test]
+    fn a_timed_out_request_reports_the_limit_it_ran_under() {
+        // A server that accepts and never answers.
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let url = format!("http://{}/", listener.local_addr().unwrap());
+        let limit = Duration::from_millis(100);
+        let err = reqwest::blocking::Client::new()
+            .get(url)
+            .timeout(limit)
+            .send()
+            .expect_err("nothing answers");
+        match transport_within(&err, limit) {
+            HardwareError::Timeout { timeout_s, .. } => assert!((timeout_s - 0.1).abs() < 1e-9),
+            other => panic!("{other}"),
+        }
+        match transport(&err) {
+            HardwareError::Timeout { timeout_s, .. } => {
+                assert_eq!(timeout_s, REQUEST_TIMEOUT.as_secs_f64());
+            }
+            other => panic!("{other}"),
+        }
+        drop(listener);
+    }
 }
