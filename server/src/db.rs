@@ -107,20 +107,22 @@ async fn exec(conn: &mut SqliteConnection, sql: &'static str) -> Result<(), sqlx
 }
 
 impl Slot {
-    /// Rolls back the savepoint of a turn that ended without releasing it.
-    async fn settle(&mut self) {
+    /// Rolls back the savepoint of a turn that ended without committing.
+    async fn settle(&mut self) -> Result<(), sqlx::Error> {
         if !self.member_open {
-            return;
+            return Ok(());
         }
         self.member_open = false;
-        if let Err(e) = exec(&mut self.conn, "ROLLBACK TO member; RELEASE member").await {
+        let rolled_back = exec(&mut self.conn, "ROLLBACK TO member; RELEASE member").await;
+        if let Err(e) = &rolled_back {
             // SQLite rolls back the whole transaction after some errors (disk full, I/O): the
-            // group is gone and its members must hear so.
-            tracing::error!(error = %e, "rolling back an abandoned transaction");
+            // group is gone and its members must hear so, before anything starts a new one.
+            tracing::error!(error = %e, "rolling back a transaction");
             let _ = exec(&mut self.conn, "ROLLBACK").await;
             self.in_group = false;
             self.tell_followers(&Err(Arc::from(format!("group transaction lost: {e}"))));
         }
+        rolled_back
     }
 
     /// Starts the holder's savepoint, opening a group if none is open.
@@ -171,7 +173,7 @@ impl Slot {
 
     /// Settles and commits whatever is open: the turn of whoever finds a group left behind.
     async fn flush(&mut self) {
-        self.settle().await;
+        let _ = self.settle().await;
         if self.in_group {
             let _ = self.close_group(false).await;
         }
@@ -211,6 +213,10 @@ impl Writer {
 
 /// One writing transaction: a savepoint in the current group, holding the writer connection.
 /// Dropped without [`WriteTx::commit`], its changes are rolled back.
+///
+/// After a statement fails, drop it or roll it back rather than commit: after some errors
+/// (disk full, I/O) SQLite discards the whole group transaction, and the rollback is where
+/// that is noticed and told to the group's other members.
 pub struct WriteTx {
     turn: Turn,
 }
@@ -287,8 +293,7 @@ impl WriteTx {
     /// Discards the transaction's changes.
     pub async fn rollback(self) -> Result<(), sqlx::Error> {
         let WriteTx { mut turn } = self;
-        turn.slot.member_open = false;
-        exec(&mut turn.slot.conn, "ROLLBACK TO member; RELEASE member").await
+        turn.slot.settle().await
     }
 }
 
@@ -355,7 +360,8 @@ impl Db {
             writer: self.writer.clone(),
         };
         drop(queued);
-        turn.slot.settle().await;
+        // A failure here has been told to the group it ended; this transaction starts afresh.
+        let _ = turn.slot.settle().await;
         turn.slot.open_member().await?;
         Ok(WriteTx { turn })
     }
