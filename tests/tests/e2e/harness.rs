@@ -208,7 +208,11 @@ impl Fleet {
             if done(&view) {
                 return view;
             }
-            assert!(started.elapsed() < limit, "gave up waiting: {view}");
+            if started.elapsed() >= limit {
+                // The job's event log says which attempt ended how, for whoever reads the failure.
+                let events = self.api(&format!("/jobs/{job}/events")).await;
+                panic!("gave up waiting: {view}\nevents: {events}");
+            }
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
     }
