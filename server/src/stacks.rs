@@ -13,18 +13,17 @@ use crate::error::ApiError;
 use crate::queue::fence;
 use crate::store::{StageError, StagedBlob, is_sha256_hex};
 
-/// The fencing and state checks every upload passes first.
+/// The fencing and state checks a blob upload passes first.
 async fn check_lease(
     state: &AppState,
     agent: &Agent,
     job_id: &str,
     attempt: u32,
-) -> Result<u32, ApiError> {
+) -> Result<(), ApiError> {
     // A read (one statement, so no transaction): the blob itself is streamed outside any.
     let mut conn = state.db.reader().acquire().await?;
     let fenced = fence(&mut conn, job_id, agent, attempt).await?;
-    fenced.require_running(job_id)?;
-    Ok(fenced.sites_total)
+    fenced.require_running(job_id)
 }
 
 impl From<StageError> for ApiError {
@@ -114,15 +113,12 @@ struct StackContent<'a> {
 
 /// The first image whose blob is not stored, for the error message.
 async fn first_missing_blob(
-    conn: &mut sqlx::SqliteConnection,
+    state: &AppState,
     images: &[bloodscan_protocol::api::ImageRef],
 ) -> Result<(usize, String), ApiError> {
+    // Blob rows are committed before their upload is acknowledged, so the read pool sees them.
     for (i, image) in images.iter().enumerate() {
-        let known: Option<(i64,)> = sqlx::query_as("SELECT 1 FROM blobs WHERE sha256 = ?")
-            .bind(&image.sha256)
-            .fetch_optional(&mut *conn)
-            .await?;
-        if known.is_none() {
+        if blob_known(state, &image.sha256).await?.is_none() {
             return Ok((i, image.sha256.clone()));
         }
     }
@@ -273,7 +269,7 @@ pub async fn upload_stack(
         .await?
         .rows_affected();
         if linked < upload.images.len() as u64 {
-            let missing = first_missing_blob(&mut tx, &upload.images).await?;
+            let missing = first_missing_blob(state, &upload.images).await?;
             return Err(ApiError::Invalid(format!(
                 "images[{}]: blob {} has not been uploaded",
                 missing.0, missing.1
