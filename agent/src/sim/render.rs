@@ -580,7 +580,6 @@ impl Sensor {
                         }
                     }
                 }
-                let t = &row_t;
                 // The noise draws are a serial recurrence; the arithmetic on them is done a
                 // channel at a time over the row, where it vectorises; the gamma is a lookup.
                 for i in 0..w {
@@ -592,7 +591,7 @@ impl Sensor {
                     }
                 }
                 for ch in 0..3 {
-                    for ((l, &tv), &zv) in levels[ch].iter_mut().zip(&t[ch]).zip(&z[ch]) {
+                    for ((l, &tv), &zv) in levels[ch].iter_mut().zip(&row_t[ch]).zip(&z[ch]) {
                         let mean = (tv * to_level).clamp(0.0, 2.0 * LEVELS as f32);
                         let sd = (mean * e_per_level + read2).sqrt() / e_per_level;
                         *l = (mean + zv * sd).clamp(0.0, LEVELS as f32) as u16;
