@@ -341,6 +341,15 @@ impl DoubleProcess {
             .collect();
         DoubleProcess { child, lines }
     }
+
+    /// The `[backend]` table for a `serve-sangaboard --camera-listen` double: its pty and its
+    /// camera.
+    pub fn sangaboard_backend(&self) -> String {
+        format!(
+            "kind = \"sangaboard\"\nport = \"{}\"\ncamera_url = \"{}\"\n",
+            self.lines[0], self.lines[1]
+        )
+    }
 }
 
 impl Drop for DoubleProcess {

@@ -239,13 +239,7 @@ async fn an_agent_on_a_sangaboard_double_scans_through_the_tty() {
     );
     assert!(double.lines[0].starts_with("/dev/"), "{:?}", double.lines);
     let config = fleet.microscope("board").await;
-    set_backend(
-        &config,
-        &format!(
-            "kind = \"sangaboard\"\nport = \"{}\"\ncamera_url = \"{}\"\n",
-            double.lines[0], double.lines[1]
-        ),
-    );
+    set_backend(&config, &double.sangaboard_backend());
     let job = fleet.submit(2, 2).await;
     let agent = AgentProcess::spawn(&config);
     fleet.wait_for(&job, LIMIT, succeeded).await;
@@ -304,13 +298,7 @@ async fn a_board_that_hangs_up_mid_move_fails_the_job_with_the_reason() {
         2,
     );
     let config = fleet.microscope("flaky").await;
-    set_backend(
-        &config,
-        &format!(
-            "kind = \"sangaboard\"\nport = \"{}\"\ncamera_url = \"{}\"\n",
-            double.lines[0], double.lines[1]
-        ),
-    );
+    set_backend(&config, &double.sangaboard_backend());
     let job = fleet.submit(2, 1).await;
     let agent = AgentProcess::spawn(&config);
     let view = fleet
