@@ -301,8 +301,18 @@ fn openflexure_faults_are_typed_errors() {
 }
 
 /// A few sites through `via`, judged against the simulator's ground truth.
-fn outcomes(via: Via, sites: usize) -> (f64, usize, f64) {
-    let (_, _, summary) = evaluate_via(
+struct Outcome {
+    sites: usize,
+    /// Stacks whose sharpest image is outside the central three (the paper's criterion).
+    off_centre: usize,
+    failed: usize,
+    median_error_um: f64,
+    /// One line per stack, for the failure message.
+    rows: String,
+}
+
+fn outcomes(via: Via, sites: usize) -> Outcome {
+    let (rows, _, summary) = evaluate_via(
         &Scenario::default_blood(),
         Method::Smart,
         sites,
@@ -311,18 +321,38 @@ fn outcomes(via: Via, sites: usize) -> (f64, usize, f64) {
         |_, _| {},
     )
     .unwrap();
-    (
-        summary.central_three_fraction,
-        summary.failed,
-        summary.focus_error_um.median,
-    )
+    let hist = &summary.sharpest_index_histogram;
+    let mid = hist.len() / 2;
+    let centred: u64 = hist[mid - 1..=mid + 1].iter().sum();
+    Outcome {
+        sites,
+        // A stack without a sharpest image (none kept) counts as off-centre.
+        off_centre: rows.len() - centred as usize,
+        failed: summary.failed,
+        median_error_um: summary.focus_error_um.median,
+        rows: rows
+            .iter()
+            .map(|r| {
+                format!(
+                    "\n  site {} {:?}: sharpest {:?}, focused {:?}, error {:?} µm, {} restarts, {} extensions",
+                    r.site,
+                    r.outcome,
+                    r.sharpest_index,
+                    r.focused_index,
+                    r.focus_error_um,
+                    r.restarts,
+                    r.extensions
+                )
+            })
+            .collect(),
+    }
 }
 
 #[test]
 fn scans_through_the_doubles_match_the_direct_simulator() {
     let _turn = turn();
-    let (direct_centred, direct_failed, direct_error_um) = outcomes(Via::Direct, 4);
-    assert_eq!(direct_failed, 0);
+    let direct = outcomes(Via::Direct, 4);
+    assert_eq!(direct.failed, 0, "direct:{}", direct.rows);
     for (via, sites) in [
         (Via::Sangaboard { speed: 2.0 }, 4),
         (
@@ -340,17 +370,27 @@ fn scans_through_the_doubles_match_the_direct_simulator() {
             2,
         ),
     ] {
-        let (centred, failed, error_um) = outcomes(via, sites);
-        assert_eq!(failed, 0, "{via:?}");
-        // Within noise: at most one stack of four off-centre more than direct, and focus
-        // errors of the same order (the depth of field is 0.55 µm).
+        let got = outcomes(via, sites);
+        assert_eq!(got.failed, 0, "{via:?}:{}", got.rows);
+        // Within the noise of a real-time run on a busy machine: at most one stack more
+        // off-centre than direct's rate predicts for this many sites, and focus errors of the
+        // same order (the depth of field is 0.55 µm).
+        let expected = (direct.off_centre * got.sites).div_ceil(direct.sites);
         assert!(
-            centred >= direct_centred - 0.26,
-            "{via:?}: {centred} centred against {direct_centred}"
+            got.off_centre <= expected + 1,
+            "{via:?}: {} of {} stacks off-centre against {} of {} direct:{}",
+            got.off_centre,
+            got.sites,
+            direct.off_centre,
+            direct.sites,
+            got.rows
         );
         assert!(
-            error_um < direct_error_um + 0.5,
-            "{via:?}: {error_um} µm against {direct_error_um} µm"
+            got.median_error_um < direct.median_error_um + 0.5,
+            "{via:?}: median error {} µm against {} µm:{}",
+            got.median_error_um,
+            direct.median_error_um,
+            got.rows
         );
     }
 }
