@@ -525,49 +525,61 @@ impl Queue {
         let now_ms = self.clock.now_ms();
         let lease_expires_ms = now_ms + self.config.lease_ms;
         let mut tx = self.db.write().await?;
-        // One statement picks and takes a queued job, unless this microscope holds one: no
-        // window for a second claimer, and one round trip in the common case.
-        let fresh: Option<(String, i64, String)> = sqlx::query_as(
+        // One round trip picks and takes a queued job, unless this microscope holds one (no
+        // window for a second claimer), and opens its attempt and event: `changes()` is the row
+        // count of the statement before, so the inserts happen exactly when the claim did.
+        // (`+?N` keeps SQLite from re-planning the OR for every binding.)
+        let fresh: Vec<(String, i64, String)> = sqlx::query_as(
             "UPDATE jobs SET state = 'running', attempt = attempt + 1, microscope_id = ?1,
                     lease_expires_ms = ?2, started_ms = COALESCE(started_ms, ?3)
               WHERE id = (SELECT id FROM jobs WHERE state = 'queued'
-                            AND (target_microscope = ?4
-                                 OR (target_microscope IS NULL AND target_objective = ?5))
+                            AND (target_microscope = +?4
+                                 OR (target_microscope IS NULL AND target_objective = +?5))
                           ORDER BY priority DESC, created_ms, rowid LIMIT 1)
                 AND NOT EXISTS (SELECT 1 FROM jobs WHERE state = 'running' AND microscope_id = ?1)
-              RETURNING id, attempt, spec_json",
+              RETURNING id, attempt, spec_json;
+             INSERT INTO attempts (job_id, attempt, microscope_id, started_ms)
+                  SELECT id, attempt, ?1, ?3 FROM jobs
+                   WHERE changes() = 1 AND state = 'running' AND microscope_id = ?1;
+             INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+                  SELECT job_id, ?3, 'claimed', attempt, ?6 FROM attempts
+                   WHERE changes() = 1 AND rowid = last_insert_rowid()",
         )
         .bind(agent.id)
         .bind(lease_expires_ms)
         .bind(now_ms)
         .bind(&agent.name)
         .bind(&agent.objective)
-        .fetch_optional(&mut *tx)
+        .bind(format!("by {}", agent.name))
+        .fetch_all(&mut *tx)
         .await?;
-        let claimed = match fresh {
-            Some(claimed) => Some(claimed),
+        let (job_id, attempt, spec_json) = match fresh.into_iter().next() {
+            Some(claimed) => claimed,
             None => {
-                self.resume(&mut tx, agent, now_ms, lease_expires_ms)
+                let Some(resumed) = self
+                    .resume(&mut tx, agent, now_ms, lease_expires_ms)
                     .await?
+                else {
+                    tx.rollback().await?;
+                    return Ok(None);
+                };
+                sqlx::query(
+                    "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms)
+                          VALUES (?1, ?2, ?3, ?4);
+                     INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+                          VALUES (?1, ?4, 'claimed', ?2, ?5)",
+                )
+                .bind(&resumed.0)
+                .bind(resumed.1)
+                .bind(agent.id)
+                .bind(now_ms)
+                .bind(format!("by {}", agent.name))
+                .execute(&mut *tx)
+                .await?;
+                resumed
             }
         };
-        let Some((job_id, attempt, spec_json)) = claimed else {
-            tx.rollback().await?;
-            return Ok(None);
-        };
         let attempt = u32::try_from(attempt).map_err(|e| ApiError::Internal(e.to_string()))?;
-        sqlx::query(
-            "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms) VALUES (?1, ?2, ?3, ?4);
-             INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
-                  VALUES (?1, ?4, 'claimed', ?2, ?5)",
-        )
-        .bind(&job_id)
-        .bind(attempt)
-        .bind(agent.id)
-        .bind(now_ms)
-        .bind(format!("by {}", agent.name))
-        .execute(&mut *tx)
-        .await?;
         tx.commit().await?;
         // Read after the commit, off the writer: once this attempt holds the job, only it can
         // store sites, so the set cannot have grown. A first attempt has none.
@@ -705,9 +717,49 @@ impl Queue {
     ) -> Result<JobView, ApiError> {
         let now_ms = self.clock.now_ms();
         let mut tx = self.db.write().await?;
+        let attempt = i64::from(complete.attempt);
+        let valid_reason = complete
+            .reason
+            .as_deref()
+            .is_none_or(|r| validate::text("reason", r, 1000).is_ok());
+        if complete.outcome == AttemptOutcome::Succeeded && valid_reason {
+            // The common case in one round trip: the fence and the sites check are the first
+            // UPDATE's guard, and each later statement runs only if the one before changed its
+            // row. Anything else writes nothing and takes the path below, which says why.
+            let changed = sqlx::query(
+                "UPDATE jobs SET state = 'succeeded', lease_expires_ms = NULL, finished_ms = ?1
+                  WHERE id = ?2 AND state = 'running' AND attempt = ?3
+                    AND EXISTS (SELECT 1 FROM attempts a
+                                 WHERE a.job_id = ?2 AND a.attempt = ?3 AND a.microscope_id = ?4)
+                    AND (SELECT COUNT(*) FROM stacks s WHERE s.job_id = ?2) >= sites_total;
+                 UPDATE attempts SET ended_ms = ?1, outcome = 'succeeded'
+                  WHERE changes() = 1 AND job_id = ?2 AND attempt = ?3 AND ended_ms IS NULL;
+                 INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+                      SELECT ?2, ?1, 'succeeded', ?3, '' WHERE changes() = 1",
+            )
+            .bind(now_ms)
+            .bind(job_id)
+            .bind(attempt)
+            .bind(agent.id)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+            match changed {
+                3 => {
+                    tx.commit().await?;
+                    return self.job(job_id).await;
+                }
+                0 => {}
+                n => {
+                    // A running job whose current attempt is already ended: keep nothing.
+                    return Err(ApiError::Internal(format!(
+                        "completing job {job_id}: {n} of 3 rows changed"
+                    )));
+                }
+            }
+        }
         let fenced = fence(&mut tx, job_id, agent, complete.attempt).await?;
         fenced.require_running(job_id)?;
-        let attempt = i64::from(complete.attempt);
         let reason = complete.reason.as_deref().unwrap_or("no reason given");
         if let Some(r) = &complete.reason {
             validate::text("reason", r, 1000)?;
@@ -724,20 +776,11 @@ impl Queue {
                         ),
                     });
                 }
-                // The job, its attempt and its event in one round trip.
-                sqlx::query(
-                    "UPDATE jobs SET state = 'succeeded', lease_expires_ms = NULL, finished_ms = ?1
-                      WHERE id = ?2;
-                     UPDATE attempts SET ended_ms = ?1, outcome = 'succeeded'
-                      WHERE job_id = ?2 AND attempt = ?3 AND ended_ms IS NULL;
-                     INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
-                          VALUES (?2, ?1, 'succeeded', ?3, '')",
-                )
-                .bind(now_ms)
-                .bind(job_id)
-                .bind(attempt)
-                .execute(&mut *tx)
-                .await?;
+                // With the fence passed and every site stored, the guarded write above has
+                // completed the job; reaching here means the two disagree.
+                return Err(ApiError::Internal(format!(
+                    "job {job_id}: fenced in with every site stored, yet not completed"
+                )));
             }
             AttemptOutcome::Failed => {
                 end_attempt(&mut tx, job_id, attempt, now_ms, "failed").await?;

@@ -190,22 +190,32 @@ pub async fn upload_stack(
         serde_json::to_string(&d.warnings).map_err(|e| ApiError::Internal(e.to_string()))?;
     let now_ms = state.clock.now_ms();
 
+    let images =
+        serde_json::to_string(&upload.images).map_err(|e| ApiError::Internal(e.to_string()))?;
+
     let mut tx = state.db.write().await?;
-    // Fenced inside the writing transaction, so the lease cannot move before the stack is in.
-    let fenced = fence(&mut tx, job_id, agent, upload.attempt).await?;
-    fenced.require_running(job_id)?;
-    if upload.site_index >= fenced.sites_total {
-        return Err(ApiError::Invalid(format!(
-            "site_index: {} is outside the job's {} sites",
-            upload.site_index, fenced.sites_total
-        )));
-    }
-    let inserted: Option<(i64,)> = sqlx::query_as(
+    // The common case in one round trip. The stack goes in only if the fence passes, the site is
+    // in the job and every image's blob exists; its image rows follow only if it went in
+    // (`changes()` counts the statement before). Otherwise nothing is written and the checks
+    // below say why. (`+?N`: a bound value compared in a join marks the statement "re-prepare
+    // on rebind", and sqlx rebinds on every call.)
+    let inserted: Vec<(i64,)> = sqlx::query_as(
         "INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome,
                              sharpest_index, focused_index, fitted_peak_z_steps, warnings_json,
                              modelled_s, wall_s, diagnostics_json, content_sha256, created_ms)
-         VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
-         ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id",
+         SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15
+          WHERE EXISTS (SELECT 1 FROM jobs j JOIN attempts a ON a.job_id = j.id AND a.attempt = j.attempt
+                         WHERE j.id = +?1 AND j.state = 'running' AND j.attempt = +?3
+                           AND a.microscope_id = +?16 AND +?2 < j.sites_total)
+            AND NOT EXISTS (SELECT 1 FROM json_each(?17) i
+                              LEFT JOIN blobs b ON b.sha256 = json_extract(i.value, '$.sha256')
+                             WHERE b.sha256 IS NULL)
+         ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id;
+         INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
+         SELECT (SELECT id FROM stacks WHERE job_id = ?1 AND site_index = ?2),
+                json_extract(i.value, '$.stack_index'), json_extract(i.value, '$.z_steps'),
+                json_extract(i.value, '$.sha256')
+           FROM json_each(?17) i WHERE changes() = 1",
     )
     .bind(job_id)
     .bind(upload.site_index)
@@ -226,56 +236,50 @@ pub async fn upload_stack(
     .bind(diagnostics_json)
     .bind(&content_sha256)
     .bind(now_ms)
-    .fetch_optional(&mut *tx)
+    .bind(agent.id)
+    .bind(images)
+    .fetch_all(&mut *tx)
     .await?;
-    let Some((stack_id,)) = inserted else {
-        // The site is stored already: a retry of the same content, or a conflict.
-        let (stack_id, stored): (i64, String) = sqlx::query_as(
+    let Some(&(stack_id,)) = inserted.first() else {
+        // Nothing written: the fence, the site, a stored site (a retry or a conflict) or a
+        // missing blob, in that order.
+        let fenced = fence(&mut tx, job_id, agent, upload.attempt).await?;
+        fenced.require_running(job_id)?;
+        if upload.site_index >= fenced.sites_total {
+            return Err(ApiError::Invalid(format!(
+                "site_index: {} is outside the job's {} sites",
+                upload.site_index, fenced.sites_total
+            )));
+        }
+        let stored: Option<(i64, String)> = sqlx::query_as(
             "SELECT id, content_sha256 FROM stacks WHERE job_id = ? AND site_index = ?",
         )
         .bind(job_id)
         .bind(upload.site_index)
-        .fetch_one(&mut *tx)
+        .fetch_optional(&mut *tx)
         .await?;
         tx.rollback().await?;
-        if stored == content_sha256 {
-            return Ok(StackReceipt {
+        return match stored {
+            Some((stack_id, stored)) if stored == content_sha256 => Ok(StackReceipt {
                 stack_id,
                 duplicate: true,
-            });
-        }
-        return Err(ApiError::Conflict {
-            code: "stack_conflict",
-            message: format!(
-                "site {} of job {job_id} is already stored with different content",
-                upload.site_index
-            ),
-        });
+            }),
+            Some(_) => Err(ApiError::Conflict {
+                code: "stack_conflict",
+                message: format!(
+                    "site {} of job {job_id} is already stored with different content",
+                    upload.site_index
+                ),
+            }),
+            None => {
+                let missing = first_missing_blob(state, &upload.images).await?;
+                Err(ApiError::Invalid(format!(
+                    "images[{}]: blob {} has not been uploaded",
+                    missing.0, missing.1
+                )))
+            }
+        };
     };
-    if !upload.images.is_empty() {
-        // Every image row in one statement, joined to the blobs that exist: a row short means
-        // a blob that was never uploaded, and dropping the transaction undoes the stack.
-        let images =
-            serde_json::to_string(&upload.images).map_err(|e| ApiError::Internal(e.to_string()))?;
-        let linked = sqlx::query(
-            "INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
-             SELECT ?1, json_extract(i.value, '$.stack_index'), json_extract(i.value, '$.z_steps'),
-                    b.sha256
-               FROM json_each(?2) i JOIN blobs b ON b.sha256 = json_extract(i.value, '$.sha256')",
-        )
-        .bind(stack_id)
-        .bind(images)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        if linked < upload.images.len() as u64 {
-            let missing = first_missing_blob(state, &upload.images).await?;
-            return Err(ApiError::Invalid(format!(
-                "images[{}]: blob {} has not been uploaded",
-                missing.0, missing.1
-            )));
-        }
-    }
     tx.commit().await?;
     state.metrics.stack_stored();
     Ok(StackReceipt {
