@@ -4,10 +4,17 @@
 //! Every writing transaction is a savepoint inside a group transaction on the one writer
 //! connection. Savepoints nest and stay open until the group commits (COMMIT ends them all):
 //! releasing one would cost a round trip to the connection's thread, and rolling back the
-//! innermost one undoes exactly the current transaction. A transaction that finishes while others are queued for the writer leaves the
-//! group open for them and waits; the last of the group commits once and every member learns
+//! innermost one undoes exactly the current transaction. A transaction that finishes while
+//! others are queued for the writer leaves the group open for them and waits; the last of the group commits once and every member learns
 //! the outcome. One fsync then makes many transactions durable, and no caller is answered before
 //! the commit that holds its work.
+//!
+//! Each statement is a round trip to the connection's thread, and on a busy two-core machine
+//! that, not SQLite, is what a transaction costs. The hot paths therefore open their savepoint in
+//! the round trip of their first statement ([`Db::write_fused`]). When that statement does not
+//! report back (an error, a cancelled request) it is not known whether the savepoint was
+//! opened, and rolling back "the innermost savepoint" could undo an earlier member's work; so
+//! every fused opening also counts itself in a private in-memory marker row, which settles it.
 
 use std::ops::{Deref, DerefMut};
 use std::path::Path;
@@ -20,7 +27,7 @@ use prometheus_client::metrics::counter::Counter;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteConnection, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous,
 };
-use sqlx::{Connection, SqlitePool};
+use sqlx::{AssertSqlSafe, Connection, SqlitePool};
 use tokio::sync::{Mutex, OwnedMutexGuard, oneshot};
 
 /// The migrations in `migrations/`, embedded in the binary.
@@ -73,13 +80,33 @@ pub struct WriteCounters {
 /// The outcome of a group's commit, as its members receive it.
 type GroupOutcome = Result<(), Arc<str>>;
 
+/// Opens a fused transaction's savepoint and counts the opening in the marker row, ahead of its
+/// first statement in the same round trip.
+const FUSED_PREFIX: &str = "SAVEPOINT member; UPDATE temp.bloodscan_marks SET n = n + 1;\n";
+
+/// Where the holder's savepoint stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Member {
+    /// None open (between transactions, or a fused one before its first statement).
+    Closed,
+    /// Open; `fused` if it was opened by a fused statement (and counted in the marker row).
+    Open { fused: bool },
+    /// A fused first statement was sent and did not report success: the marker row tells
+    /// whether the savepoint was opened.
+    Unsure,
+}
+
 /// The writer connection and the group being built on it.
 struct Slot {
     conn: SqliteConnection,
     /// `BEGIN IMMEDIATE` was issued and the group is not yet committed.
     in_group: bool,
-    /// The holder's savepoint is open: if its turn ends without a release, it is rolled back.
-    member_open: bool,
+    /// The holder's savepoint: if its turn ends without a commit, it is rolled back.
+    member: Member,
+    /// The marker row's count of fused openings, as this side knows it…
+    marks: i64,
+    /// …and as of the last commit (a rolled-back group takes it back there).
+    marks_committed: i64,
     /// Members whose savepoints were released, waiting for the group's commit.
     followers: Vec<oneshot::Sender<GroupOutcome>>,
     /// `close` ran: no more transactions.
@@ -109,45 +136,102 @@ async fn exec(conn: &mut SqliteConnection, sql: &'static str) -> Result<(), sqlx
 impl Slot {
     /// Rolls back the savepoint of a turn that ended without committing.
     async fn settle(&mut self) -> Result<(), sqlx::Error> {
-        if !self.member_open {
+        self.resolve().await?;
+        let Member::Open { fused } = self.member else {
+            return Ok(());
+        };
+        self.member = Member::Closed;
+        match exec(&mut self.conn, "ROLLBACK TO member; RELEASE member").await {
+            Ok(()) => {
+                // The rollback took the marker row back with the rest.
+                self.marks -= i64::from(fused);
+                Ok(())
+            }
+            Err(e) => {
+                self.lose_group(&e).await;
+                Err(e)
+            }
+        }
+    }
+
+    /// Settles an `Unsure` savepoint from the marker row: opened (the count moved on by one) or
+    /// never reached. Anything else loses the group rather than guess.
+    async fn resolve(&mut self) -> Result<(), sqlx::Error> {
+        if self.member != Member::Unsure {
             return Ok(());
         }
-        self.member_open = false;
-        let rolled_back = exec(&mut self.conn, "ROLLBACK TO member; RELEASE member").await;
-        if let Err(e) = &rolled_back {
-            // SQLite rolls back the whole transaction after some errors (disk full, I/O): the
-            // group is gone and its members must hear so, before anything starts a new one.
-            tracing::error!(error = %e, "rolling back a transaction");
-            let _ = exec(&mut self.conn, "ROLLBACK").await;
-            self.in_group = false;
-            self.tell_followers(&Err(Arc::from(format!("group transaction lost: {e}"))));
+        let read: Result<(i64,), sqlx::Error> =
+            sqlx::query_as("SELECT n FROM temp.bloodscan_marks")
+                .fetch_one(&mut self.conn)
+                .await;
+        match read {
+            Ok((n,)) if n == self.marks + 1 => {
+                self.marks = n;
+                self.member = Member::Open { fused: true };
+                Ok(())
+            }
+            Ok((n,)) if n == self.marks => {
+                self.member = Member::Closed;
+                Ok(())
+            }
+            Ok((n,)) => {
+                let e = sqlx::Error::Protocol(format!(
+                    "marker row at {n}, expected {} or {}",
+                    self.marks,
+                    self.marks + 1
+                ));
+                self.lose_group(&e).await;
+                Err(e)
+            }
+            Err(e) => {
+                self.lose_group(&e).await;
+                Err(e)
+            }
         }
-        rolled_back
+    }
+
+    /// Rolls the whole group back and tells its members, before anything starts a new one. (SQLite
+    /// itself discards the transaction after some errors: disk full, I/O.)
+    async fn lose_group(&mut self, e: &sqlx::Error) {
+        tracing::error!(error = %e, "write group lost");
+        let _ = exec(&mut self.conn, "ROLLBACK").await;
+        self.in_group = false;
+        self.member = Member::Closed;
+        self.marks = self.marks_committed;
+        self.tell_followers(&Err(Arc::from(format!("group transaction lost: {e}"))));
+    }
+
+    /// Opens a group if none is open.
+    async fn open_group(&mut self) -> Result<(), sqlx::Error> {
+        if self.closed {
+            return Err(sqlx::Error::PoolClosed);
+        }
+        if !self.in_group {
+            if let Err(e) = exec(&mut self.conn, "BEGIN IMMEDIATE").await {
+                let _ = exec(&mut self.conn, "ROLLBACK").await;
+                return Err(e);
+            }
+            self.in_group = true;
+        }
+        Ok(())
     }
 
     /// Starts the holder's savepoint, opening a group if none is open.
     async fn open_member(&mut self) -> Result<(), sqlx::Error> {
-        if self.closed {
-            return Err(sqlx::Error::PoolClosed);
-        }
-        if self.in_group {
-            exec(&mut self.conn, "SAVEPOINT member").await?;
-        } else if let Err(e) = exec(&mut self.conn, "BEGIN IMMEDIATE; SAVEPOINT member").await {
-            let _ = exec(&mut self.conn, "ROLLBACK").await;
-            return Err(e);
-        }
-        self.in_group = true;
-        self.member_open = true;
+        self.open_group().await?;
+        exec(&mut self.conn, "SAVEPOINT member").await?;
+        self.member = Member::Open { fused: false };
         Ok(())
     }
 
     /// Commits the open group, with the holder's transaction when `holder`, and tells every
     /// follower.
     async fn close_group(&mut self, holder: bool) -> GroupOutcome {
-        self.member_open = false;
+        self.member = Member::Closed;
         let members = self.followers.len() + usize::from(holder);
         let outcome = match exec(&mut self.conn, "COMMIT").await {
             Ok(()) => {
+                self.marks_committed = self.marks;
                 if members > 0 {
                     self.counters.commits.inc();
                     self.counters.transactions.inc_by(members as u64);
@@ -157,6 +241,7 @@ impl Slot {
             Err(e) => {
                 tracing::error!(error = %e, "group commit failed");
                 let _ = exec(&mut self.conn, "ROLLBACK").await;
+                self.marks = self.marks_committed;
                 Err(Arc::from(e.to_string()))
             }
         };
@@ -231,7 +316,7 @@ impl Drop for Turn {
     fn drop(&mut self) {
         // An open group with nobody queued to continue it would hold SQLite's write lock (and
         // any followers) until the next write: close it now.
-        let open = self.slot.in_group || self.slot.member_open;
+        let open = self.slot.in_group || self.slot.member != Member::Closed;
         if open && self.writer.queued.load(Ordering::SeqCst) == 0 {
             self.writer.flush_later();
         }
@@ -263,12 +348,15 @@ impl WriteTx {
         let WriteTx { mut turn } = self;
         let writer = turn.writer.clone();
         let slot = &mut turn.slot;
+        // Whether an interrupted first statement opened the savepoint only matters for the
+        // marker count; a commit keeps whatever it did.
+        slot.resolve().await?;
         let others_queued = writer.queued.load(Ordering::SeqCst) > 0;
         if !others_queued || slot.followers.len() + 1 >= MAX_GROUP {
             return commit_error(slot.close_group(true).await);
         }
         // Its savepoint stays open inside the group: COMMIT will end it.
-        slot.member_open = false;
+        slot.member = Member::Closed;
         let (tell, mut outcome) = oneshot::channel();
         slot.followers.push(tell);
         drop(turn);
@@ -288,6 +376,33 @@ impl WriteTx {
                 .await
                 .unwrap_or_else(|_| Err(Arc::from("writer dropped"))),
         )
+    }
+
+    /// Runs the transaction's first statement `sql` through `run` (which binds and executes the
+    /// SQL it is handed on the connection), opening the savepoint in the same round trip when it
+    /// is not open yet. Whether an interrupted run opened it is settled later from the marker row.
+    /// The marker row's update then counts in the run's `rows_affected` and in `changes()` as
+    /// seen by `sql`'s first statement: read what was written from `RETURNING` instead.
+    pub async fn fused<T>(
+        &mut self,
+        sql: &'static str,
+        run: impl AsyncFnOnce(&mut SqliteConnection, AssertSqlSafe<String>) -> Result<T, sqlx::Error>,
+    ) -> Result<T, sqlx::Error> {
+        let slot = &mut self.turn.slot;
+        if slot.member != Member::Closed {
+            return run(&mut slot.conn, AssertSqlSafe(sql.to_owned())).await;
+        }
+        slot.member = Member::Unsure;
+        let ran = run(
+            &mut slot.conn,
+            AssertSqlSafe(format!("{FUSED_PREFIX}{sql}")),
+        )
+        .await;
+        if ran.is_ok() {
+            slot.marks += 1;
+            slot.member = Member::Open { fused: true };
+        }
+        ran
     }
 
     /// Discards the transaction's changes.
@@ -317,6 +432,14 @@ impl Db {
             .foreign_keys(true);
         let mut conn = SqliteConnection::connect_with(&options).await?;
         MIGRATOR.run(&mut conn).await?;
+        // The writer's private marker row (see `Member::Unsure`), in memory.
+        sqlx::raw_sql(
+            "PRAGMA temp_store = MEMORY;
+             CREATE TEMP TABLE bloodscan_marks (n INTEGER NOT NULL);
+             INSERT INTO temp.bloodscan_marks VALUES (0)",
+        )
+        .execute(&mut conn)
+        .await?;
         // No ping before each acquire: a local file does not drop connections, and the ping is
         // a worker-thread round trip on every query.
         let reader = SqlitePoolOptions::new()
@@ -327,7 +450,9 @@ impl Db {
         let slot = Slot {
             conn,
             in_group: false,
-            member_open: false,
+            member: Member::Closed,
+            marks: 0,
+            marks_committed: 0,
             followers: Vec::new(),
             closed: false,
             counters: WriteCounters::default(),
@@ -348,6 +473,25 @@ impl Db {
     /// A deferred transaction that reads then writes fails with SQLITE_BUSY_SNAPSHOT instead of
     /// waiting on the busy timeout; `BEGIN IMMEDIATE` waits.
     pub async fn write(&self) -> Result<WriteTx, sqlx::Error> {
+        let mut turn = self.turn().await;
+        // A failure here has been told to the group it ended; this transaction starts afresh.
+        let _ = turn.slot.settle().await;
+        turn.slot.open_member().await?;
+        Ok(WriteTx { turn })
+    }
+
+    /// [`Db::write`] for hot paths: the savepoint opens with the first statement, in its round
+    /// trip, so that statement must run through [`WriteTx::fused`] (one run straight on the
+    /// connection before it would not be rolled back).
+    pub async fn write_fused(&self) -> Result<WriteTx, sqlx::Error> {
+        let mut turn = self.turn().await;
+        let _ = turn.slot.settle().await;
+        turn.slot.open_group().await?;
+        Ok(WriteTx { turn })
+    }
+
+    /// Waits for the writer connection, counted as queued meanwhile.
+    async fn turn(&self) -> Turn {
         self.writer.queued.fetch_add(1, Ordering::SeqCst);
         let mut queued = Queued {
             writer: self.writer.clone(),
@@ -355,15 +499,10 @@ impl Db {
         };
         let slot = self.writer.slot.clone().lock_owned().await;
         queued.got_turn = true;
-        let mut turn = Turn {
+        Turn {
             slot,
             writer: self.writer.clone(),
-        };
-        drop(queued);
-        // A failure here has been told to the group it ended; this transaction starts afresh.
-        let _ = turn.slot.settle().await;
-        turn.slot.open_member().await?;
-        Ok(WriteTx { turn })
+        }
     }
 
     /// The read pool.
@@ -493,6 +632,81 @@ mod tests {
         let results: Vec<bool> = futures_results(tasks).await;
         assert_eq!(results, [true, false, true]);
         assert_eq!(ids(&db, "t").await, [1, 3]);
+    }
+
+    /// How a fused test transaction's first statement ends.
+    #[derive(Clone, Copy)]
+    enum Ends {
+        Committed,
+        /// Ran, then the handler failed: it must be rolled back.
+        FailedAfter,
+        /// Failed before reaching SQLite (as a cancelled request would): nothing to roll back.
+        FailedBefore,
+    }
+
+    fn insert_fused(
+        db: &Db,
+        id: i64,
+        ends: Ends,
+    ) -> tokio::task::JoinHandle<Result<(), sqlx::Error>> {
+        let db = db.clone();
+        tokio::spawn(async move {
+            let mut tx = db.write_fused().await?;
+            tx.fused("INSERT INTO t (id) VALUES (?1)", async |conn, sql| {
+                if let Ends::FailedBefore = ends {
+                    return Err(sqlx::Error::RowNotFound);
+                }
+                sqlx::query(sql).bind(id).execute(conn).await?;
+                match ends {
+                    Ends::Committed => Ok(()),
+                    _ => Err(sqlx::Error::RowNotFound),
+                }
+            })
+            .await?;
+            tx.commit().await
+        })
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_fused_transaction_rolls_back_exactly_what_it_ran() {
+        let dir = TempDir::new();
+        let db = open(&dir, "CREATE TABLE t (id INTEGER PRIMARY KEY)").await;
+        let mut first = hold_until_queued(&db, 0).await;
+        sqlx::query("INSERT INTO t (id) VALUES (0)")
+            .execute(&mut *first)
+            .await
+            .unwrap();
+        // Whatever order they get the writer in, an earlier member's savepoint is open behind
+        // each of them: rolling back one that never opened its own would take that one's row.
+        let tasks = [
+            insert_fused(&db, 1, Ends::Committed),
+            insert_fused(&db, 2, Ends::FailedAfter),
+            insert_fused(&db, 3, Ends::FailedBefore),
+            insert_fused(&db, 4, Ends::Committed),
+            insert(&db, 5, false),
+        ];
+        while db.writer.queued.load(Ordering::SeqCst) < 5 {
+            tokio::task::yield_now().await;
+        }
+        first.commit().await.unwrap();
+        let results: Vec<bool> = futures_results(tasks).await;
+        assert_eq!(results, [true, false, false, true, false]);
+        assert_eq!(ids(&db, "t").await, [0, 1, 4]);
+        // The marker count is still in step: a lone fused transaction that fails after running
+        // is rolled back, one that fails before is not mistaken for having run.
+        insert_fused(&db, 6, Ends::FailedAfter)
+            .await
+            .unwrap()
+            .unwrap_err();
+        insert_fused(&db, 7, Ends::FailedBefore)
+            .await
+            .unwrap()
+            .unwrap_err();
+        insert_fused(&db, 8, Ends::Committed)
+            .await
+            .unwrap()
+            .unwrap();
+        assert_eq!(ids(&db, "t").await, [0, 1, 4, 8]);
     }
 
     async fn futures_results<const N: usize>(

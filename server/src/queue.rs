@@ -524,13 +524,14 @@ impl Queue {
         }
         let now_ms = self.clock.now_ms();
         let lease_expires_ms = now_ms + self.config.lease_ms;
-        let mut tx = self.db.write().await?;
+        let mut tx = self.db.write_fused().await?;
         // One round trip picks and takes a queued job, unless this microscope holds one (no
         // window for a second claimer), and opens its attempt and event: `changes()` is the row
         // count of the statement before, so the inserts happen exactly when the claim did.
         // (`+?N` keeps SQLite from re-planning the OR for every binding.)
-        let fresh: Vec<(String, i64, String)> = sqlx::query_as(
-            "UPDATE jobs SET state = 'running', attempt = attempt + 1, microscope_id = ?1,
+        let fresh: Vec<(String, i64, String)> = tx
+            .fused(
+                "UPDATE jobs SET state = 'running', attempt = attempt + 1, microscope_id = ?1,
                     lease_expires_ms = ?2, started_ms = COALESCE(started_ms, ?3)
               WHERE id = (SELECT id FROM jobs WHERE state = 'queued'
                             AND (target_microscope = +?4
@@ -544,15 +545,19 @@ impl Queue {
              INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
                   SELECT job_id, ?3, 'claimed', attempt, ?6 FROM attempts
                    WHERE changes() = 1 AND rowid = last_insert_rowid()",
-        )
-        .bind(agent.id)
-        .bind(lease_expires_ms)
-        .bind(now_ms)
-        .bind(&agent.name)
-        .bind(&agent.objective)
-        .bind(format!("by {}", agent.name))
-        .fetch_all(&mut *tx)
-        .await?;
+                async |conn, sql| {
+                    sqlx::query_as(sql)
+                        .bind(agent.id)
+                        .bind(lease_expires_ms)
+                        .bind(now_ms)
+                        .bind(&agent.name)
+                        .bind(&agent.objective)
+                        .bind(format!("by {}", agent.name))
+                        .fetch_all(conn)
+                        .await
+                },
+            )
+            .await?;
         let (job_id, attempt, spec_json) = match fresh.into_iter().next() {
             Some(claimed) => claimed,
             None => {
@@ -716,7 +721,7 @@ impl Queue {
         complete: &Complete,
     ) -> Result<JobView, ApiError> {
         let now_ms = self.clock.now_ms();
-        let mut tx = self.db.write().await?;
+        let mut tx = self.db.write_fused().await?;
         let attempt = i64::from(complete.attempt);
         let valid_reason = complete
             .reason
@@ -725,9 +730,10 @@ impl Queue {
         if complete.outcome == AttemptOutcome::Succeeded && valid_reason {
             // The common case in one round trip: the fence and the sites check are the first
             // UPDATE's guard, and each later statement runs only if the one before changed its
-            // row. Anything else writes nothing and takes the path below, which says why.
-            let changed = sqlx::query(
-                "UPDATE jobs SET state = 'succeeded', lease_expires_ms = NULL, finished_ms = ?1
+            // row. Otherwise the path below says why, and its error rolls back anything written.
+            let event: Vec<(i64,)> = tx
+                .fused(
+                    "UPDATE jobs SET state = 'succeeded', lease_expires_ms = NULL, finished_ms = ?1
                   WHERE id = ?2 AND state = 'running' AND attempt = ?3
                     AND EXISTS (SELECT 1 FROM attempts a
                                  WHERE a.job_id = ?2 AND a.attempt = ?3 AND a.microscope_id = ?4)
@@ -735,27 +741,22 @@ impl Queue {
                  UPDATE attempts SET ended_ms = ?1, outcome = 'succeeded'
                   WHERE changes() = 1 AND job_id = ?2 AND attempt = ?3 AND ended_ms IS NULL;
                  INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
-                      SELECT ?2, ?1, 'succeeded', ?3, '' WHERE changes() = 1",
-            )
-            .bind(now_ms)
-            .bind(job_id)
-            .bind(attempt)
-            .bind(agent.id)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected();
-            match changed {
-                3 => {
-                    tx.commit().await?;
-                    return self.job(job_id).await;
-                }
-                0 => {}
-                n => {
-                    // A running job whose current attempt is already ended: keep nothing.
-                    return Err(ApiError::Internal(format!(
-                        "completing job {job_id}: {n} of 3 rows changed"
-                    )));
-                }
+                      SELECT ?2, ?1, 'succeeded', ?3, '' WHERE changes() = 1 RETURNING id",
+                    async |conn, sql| {
+                        sqlx::query_as(sql)
+                            .bind(now_ms)
+                            .bind(job_id)
+                            .bind(attempt)
+                            .bind(agent.id)
+                            .fetch_all(conn)
+                            .await
+                    },
+                )
+                .await?;
+            // The event is written last and only if everything before it was.
+            if !event.is_empty() {
+                tx.commit().await?;
+                return self.job(job_id).await;
             }
         }
         let fenced = fence(&mut tx, job_id, agent, complete.attempt).await?;

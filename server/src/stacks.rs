@@ -136,6 +136,28 @@ fn outcome_name(outcome: StackOutcome) -> &'static str {
     }
 }
 
+/// A stack and its image rows, written only if the fence passes, the site is in the job and
+/// every image's blob exists; the image rows follow only if the stack went in (`changes()` counts
+/// the statement before). (`+?N`: a bound value compared in a join marks the statement "re-prepare
+/// on rebind", and sqlx rebinds on every call.)
+const STORE_STACK: &str = "
+    INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome, sharpest_index,
+                        focused_index, fitted_peak_z_steps, warnings_json, modelled_s, wall_s,
+                        diagnostics_json, content_sha256, created_ms)
+    SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15
+     WHERE EXISTS (SELECT 1 FROM jobs j JOIN attempts a ON a.job_id = j.id AND a.attempt = j.attempt
+                    WHERE j.id = +?1 AND j.state = 'running' AND j.attempt = +?3
+                      AND a.microscope_id = +?16 AND +?2 < j.sites_total)
+       AND NOT EXISTS (SELECT 1 FROM json_each(?17) i
+                         LEFT JOIN blobs b ON b.sha256 = json_extract(i.value, '$.sha256')
+                        WHERE b.sha256 IS NULL)
+    ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id;
+    INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
+    SELECT (SELECT id FROM stacks WHERE job_id = ?1 AND site_index = ?2),
+           json_extract(i.value, '$.stack_index'), json_extract(i.value, '$.z_steps'),
+           json_extract(i.value, '$.sha256')
+      FROM json_each(?17) i WHERE changes() = 1";
+
 /// Stores a finished site once: a retry of the same content is a duplicate, different content
 /// for a stored site is a conflict.
 pub async fn upload_stack(
@@ -193,53 +215,36 @@ pub async fn upload_stack(
     let images =
         serde_json::to_string(&upload.images).map_err(|e| ApiError::Internal(e.to_string()))?;
 
-    let mut tx = state.db.write().await?;
-    // The common case in one round trip. The stack goes in only if the fence passes, the site is
-    // in the job and every image's blob exists; its image rows follow only if it went in
-    // (`changes()` counts the statement before). Otherwise nothing is written and the checks
-    // below say why. (`+?N`: a bound value compared in a join marks the statement "re-prepare
-    // on rebind", and sqlx rebinds on every call.)
-    let inserted: Vec<(i64,)> = sqlx::query_as(
-        "INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome,
-                             sharpest_index, focused_index, fitted_peak_z_steps, warnings_json,
-                             modelled_s, wall_s, diagnostics_json, content_sha256, created_ms)
-         SELECT ?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15
-          WHERE EXISTS (SELECT 1 FROM jobs j JOIN attempts a ON a.job_id = j.id AND a.attempt = j.attempt
-                         WHERE j.id = +?1 AND j.state = 'running' AND j.attempt = +?3
-                           AND a.microscope_id = +?16 AND +?2 < j.sites_total)
-            AND NOT EXISTS (SELECT 1 FROM json_each(?17) i
-                              LEFT JOIN blobs b ON b.sha256 = json_extract(i.value, '$.sha256')
-                             WHERE b.sha256 IS NULL)
-         ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id;
-         INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
-         SELECT (SELECT id FROM stacks WHERE job_id = ?1 AND site_index = ?2),
-                json_extract(i.value, '$.stack_index'), json_extract(i.value, '$.z_steps'),
-                json_extract(i.value, '$.sha256')
-           FROM json_each(?17) i WHERE changes() = 1",
-    )
-    .bind(job_id)
-    .bind(upload.site_index)
-    .bind(upload.attempt)
-    .bind(upload.x_steps)
-    .bind(upload.y_steps)
-    .bind(outcome_name(d.outcome))
-    .bind(d.sharpest_index)
-    .bind(d.focused_index)
-    .bind(d.fitted_peak_z_steps.filter(|z| z.is_finite()))
-    .bind(warnings_json)
-    .bind(if d.modelled_s.is_finite() {
-        d.modelled_s
-    } else {
-        0.0
-    })
-    .bind(if d.wall_s.is_finite() { d.wall_s } else { 0.0 })
-    .bind(diagnostics_json)
-    .bind(&content_sha256)
-    .bind(now_ms)
-    .bind(agent.id)
-    .bind(images)
-    .fetch_all(&mut *tx)
-    .await?;
+    let mut tx = state.db.write_fused().await?;
+    // The common case in one round trip; when it writes nothing, the checks below say why.
+    let inserted: Vec<(i64,)> = tx
+        .fused(STORE_STACK, async |conn, sql| {
+            sqlx::query_as(sql)
+                .bind(job_id)
+                .bind(upload.site_index)
+                .bind(upload.attempt)
+                .bind(upload.x_steps)
+                .bind(upload.y_steps)
+                .bind(outcome_name(d.outcome))
+                .bind(d.sharpest_index)
+                .bind(d.focused_index)
+                .bind(d.fitted_peak_z_steps.filter(|z| z.is_finite()))
+                .bind(warnings_json)
+                .bind(if d.modelled_s.is_finite() {
+                    d.modelled_s
+                } else {
+                    0.0
+                })
+                .bind(if d.wall_s.is_finite() { d.wall_s } else { 0.0 })
+                .bind(diagnostics_json)
+                .bind(&content_sha256)
+                .bind(now_ms)
+                .bind(agent.id)
+                .bind(images)
+                .fetch_all(conn)
+                .await
+        })
+        .await?;
     let Some(&(stack_id,)) = inserted.first() else {
         // Nothing written: the fence, the site, a stored site (a retry or a conflict) or a
         // missing blob, in that order.
