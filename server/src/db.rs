@@ -5,9 +5,9 @@
 //! connection. Savepoints nest and stay open until the group commits (COMMIT ends them all):
 //! releasing one would cost a round trip to the connection's thread, and rolling back the
 //! innermost one undoes exactly the current transaction. A transaction that finishes while
-//! others are queued for the writer leaves the group open for them and waits; the last of the group commits once and every member learns
-//! the outcome. One fsync then makes many transactions durable, and no caller is answered before
-//! the commit that holds its work.
+//! others are queued for the writer leaves the group open for them and waits; the last of the
+//! group commits once and every member learns the outcome. One fsync then makes many
+//! transactions durable, and no caller is answered before the commit that holds its work.
 //!
 //! Each statement is a round trip to the connection's thread, and on a busy two-core machine
 //! that, not SQLite, is what a transaction costs. The hot paths therefore open their savepoint in
