@@ -232,6 +232,55 @@ const KERNEL_SIGMAS: f64 = 2.5;
 /// Small σ uses a sampled kernel; large σ three box passes (running sums), O(1) per pixel. The
 /// vertical pass works on whole rows so memory is read contiguously and the loops vectorise.
 pub fn blur(src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32> {
+    blur_in(&Pool::default(), src, w, h, sigma_px)
+}
+
+/// Planes kept from frame to frame. A fresh multi-megabyte buffer costs page faults and kernel
+/// zeroing each time it is touched (about a seventh of an 832 × 624 still, measured with glibc
+/// told to keep freed memory).
+#[derive(Default)]
+struct Pool {
+    free: std::sync::Mutex<Vec<Vec<f32>>>,
+}
+
+impl std::fmt::Debug for Pool {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Pool").finish_non_exhaustive()
+    }
+}
+
+impl Pool {
+    /// A zeroed buffer of `len`, reusing a returned one when there is one.
+    fn take(&self, len: usize) -> Vec<f32> {
+        let reused = self
+            .free
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .pop();
+        let mut v = reused.unwrap_or_default();
+        v.clear();
+        v.resize(len, 0.0);
+        v
+    }
+
+    /// Returns a buffer for a later [`Pool::take`] (beyond what one frame holds at once, and
+    /// empty ones, are dropped).
+    fn give(&self, v: Vec<f32>) {
+        let mut free = self
+            .free
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if v.capacity() > 0 && free.len() < POOL_BUFFERS {
+            free.push(v);
+        }
+    }
+}
+
+/// Most buffers a pool keeps: more than a frame has in use at once (four blurs side by side).
+const POOL_BUFFERS: usize = 32;
+
+/// [`blur`], its buffers from `pool`.
+fn blur_in(pool: &Pool, src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32> {
     // A wide blur leaves nothing finer than σ: do it on a decimated grid and interpolate back.
     let factor = if sigma_px >= 16.0 {
         4
@@ -241,15 +290,19 @@ pub fn blur(src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32> {
         1
     };
     if factor > 1 && w >= 4 * factor && h >= 4 * factor {
-        let (small, sw, sh) = decimate(src, w, h, factor);
+        let (small, sw, sh) = decimate(pool, src, w, h, factor);
         // Box-averaging already blurred by σ² = (f² − 1)/12 grid pixels; blur the rest.
         let rest = (sigma_px * sigma_px - (factor * factor - 1) as f64 / 12.0)
             .max(0.0)
             .sqrt();
-        let blurred = blur(&small, sw, sh, rest / factor as f64);
-        return upsample(&blurred, sw, sh, w, h);
+        let blurred = blur_in(pool, &small, sw, sh, rest / factor as f64);
+        pool.give(small);
+        let out = upsample(pool, &blurred, sw, sh, w, h);
+        pool.give(blurred);
+        return out;
     }
-    let mut out = src.to_vec();
+    let mut out = pool.take(src.len());
+    out.copy_from_slice(src);
     if sigma_px < 0.2 {
         return out;
     }
@@ -257,14 +310,14 @@ pub fn blur(src: &[f32], w: usize, h: usize, sigma_px: f64) -> Vec<f32> {
     for row in out.chunks_exact_mut(w) {
         blur_line(row, &mut tmp, sigma_px);
     }
-    blur_rows(&mut out, w, h, sigma_px);
+    blur_rows(pool, &mut out, w, h, sigma_px);
     out
 }
 
 /// Means over `f × f` blocks (edge blocks partial).
-fn decimate(src: &[f32], w: usize, h: usize, f: usize) -> (Vec<f32>, usize, usize) {
+fn decimate(pool: &Pool, src: &[f32], w: usize, h: usize, f: usize) -> (Vec<f32>, usize, usize) {
     let (sw, sh) = (w.div_ceil(f), h.div_ceil(f));
-    let mut sum = vec![0.0f32; sw * sh];
+    let mut sum = pool.take(sw * sh);
     for (y, row) in src.chunks_exact(w).enumerate() {
         let out = &mut sum[(y / f) * sw..][..sw];
         for (o, block) in out.iter_mut().zip(row.chunks(f)) {
@@ -283,7 +336,7 @@ fn decimate(src: &[f32], w: usize, h: usize, f: usize) -> (Vec<f32>, usize, usiz
 }
 
 /// Bilinear interpolation of a `sw × sh` grid of block means back onto `w × h`.
-fn upsample(src: &[f32], sw: usize, sh: usize, w: usize, h: usize) -> Vec<f32> {
+fn upsample(pool: &Pool, src: &[f32], sw: usize, sh: usize, w: usize, h: usize) -> Vec<f32> {
     let (fx, fy) = (w as f64 / sw as f64, h as f64 / sh as f64);
     let coord = |i: usize, f: f64, n: usize| {
         let g = ((i as f64 + 0.5) / f - 0.5).clamp(0.0, (n - 1) as f64);
@@ -291,7 +344,7 @@ fn upsample(src: &[f32], sw: usize, sh: usize, w: usize, h: usize) -> Vec<f32> {
         (g0, (g0 + 1).min(n - 1), (g - g0 as f64) as f32)
     };
     let xs: Vec<(usize, usize, f32)> = (0..w).map(|x| coord(x, fx, sw)).collect();
-    let mut out = vec![0.0f32; w * h];
+    let mut out = pool.take(w * h);
     let mut v = vec![0.0f32; sw];
     for (y, out_row) in out.chunks_exact_mut(w).enumerate() {
         let (y0, y1, ty) = coord(y, fy, sh);
@@ -308,9 +361,9 @@ fn upsample(src: &[f32], sw: usize, sh: usize, w: usize, h: usize) -> Vec<f32> {
 }
 
 /// The vertical pass of [`blur`]: every operation combines whole rows.
-fn blur_rows(img: &mut [f32], w: usize, h: usize, sigma: f64) {
+fn blur_rows(pool: &Pool, img: &mut [f32], w: usize, h: usize, sigma: f64) {
     let clamp = |i: isize| i.clamp(0, h as isize - 1) as usize;
-    let mut result = vec![0.0f32; w * h];
+    let mut result = pool.take(w * h);
     if sigma < 1.5 {
         let r = (KERNEL_SIGMAS * sigma).ceil() as isize;
         let k: Vec<f32> = (-r..=r)
@@ -327,6 +380,7 @@ fn blur_rows(img: &mut [f32], w: usize, h: usize, sigma: f64) {
             }
         }
         img.copy_from_slice(&result);
+        pool.give(result);
         return;
     }
     let width = ((4.0 * sigma * sigma + 1.0).sqrt().round() as usize) | 1;
@@ -359,6 +413,7 @@ fn blur_rows(img: &mut [f32], w: usize, h: usize, sigma: f64) {
     }
     // Three passes end in `result`.
     img.copy_from_slice(&result);
+    pool.give(result);
 }
 
 fn blur_line(line: &mut [f32], tmp: &mut Vec<f32>, sigma: f64) {
@@ -406,6 +461,7 @@ fn blur_line(line: &mut [f32], tmp: &mut Vec<f32>, sigma: f64) {
 pub struct Sensor {
     noise: Box<[f32; NOISE_TABLE]>,
     rng: ChaCha8Rng,
+    pool: Pool,
 }
 
 /// Per-frame rendering inputs.
@@ -431,7 +487,11 @@ impl Sensor {
         for v in noise.iter_mut() {
             *v = StandardNormal.sample(&mut rng);
         }
-        Self { noise, rng }
+        Self {
+            noise,
+            rng,
+            pool: Pool::default(),
+        }
     }
 
     /// Renders RGB8 pixels of `maps` at `exp`.
@@ -449,26 +509,28 @@ impl Sensor {
         let sigma_ill = (s0 * s0 + (optics.illumination_na * dz).powi(2)).sqrt() / px;
         let sigma_fine = (s0 * s0 + (optics.sigma_per_um_full_na() * dz).powi(2)).sqrt() / px;
         let f = optics.fine_fraction as f32;
+        let pool = &self.pool;
         let mix = |map: &[f32]| -> Vec<f32> {
             if map.iter().all(|&v| v == 0.0) {
-                return vec![0.0; map.len()];
+                return pool.take(map.len());
             }
             if f == 0.0 {
-                return blur(map, gw, gh, sigma_ill);
+                return blur_in(pool, map, gw, gh, sigma_ill);
             }
-            let mut coarse = blur(map, gw, gh, sigma_ill);
-            let fine = blur(map, gw, gh, sigma_fine);
+            let mut coarse = blur_in(pool, map, gw, gh, sigma_ill);
+            let fine = blur_in(pool, map, gw, gh, sigma_fine);
             for (c, fi) in coarse.iter_mut().zip(&fine) {
                 *c = (1.0 - f) * *c + f * fi;
             }
+            pool.give(fine);
             coarse
         };
         // Weak-phase defocus contrast ∝ Δz·∇²φ (∇² in µm⁻² on the illumination-blurred phase).
         let phase_gain = (sample.phase_strength * dz) as f32 / (px * px) as f32;
         let phase_of = || {
             (phase_gain != 0.0 && maps.phase.iter().any(|&v| v != 0.0)).then(|| {
-                let p = blur(&maps.phase, gw, gh, sigma_ill);
-                let mut lap = vec![0.0f32; p.len()];
+                let p = blur_in(pool, &maps.phase, gw, gh, sigma_ill);
+                let mut lap = pool.take(p.len());
                 // Row by row with clamped neighbours: the interior loop vectorises.
                 for (j, out) in lap.chunks_exact_mut(gw).enumerate() {
                     let row = |jj: usize| &p[jj * gw..(jj + 1) * gw];
@@ -478,6 +540,7 @@ impl Sensor {
                         out[i] = (l + r + u[i] + d[i] - 4.0 * c[i]) * phase_gain;
                     }
                 }
+                pool.give(p);
                 lap
             })
         };
@@ -511,7 +574,7 @@ impl Sensor {
         // transmission as three planes. On the output grid it is computed row by row where the
         // row is rendered, spread over the bands.
         let plane_of = |c: usize| {
-            let mut plane = vec![0.0f32; gw * gh];
+            let mut plane = pool.take(gw * gh);
             transmission(c, 0..gw * gh, &mut plane);
             plane
         };
@@ -608,6 +671,13 @@ impl Sensor {
         out.par_chunks_mut(rows_per_band * w * 3)
             .enumerate()
             .for_each(|(band, rows)| render_band(band, band * rows_per_band, rows));
+        for plane in [eosin, azure, neutral]
+            .into_iter()
+            .chain(phase)
+            .chain(planes)
+        {
+            pool.give(plane);
+        }
         if exp.capture_failure {
             self.capture_failure(&mut out, w, h);
         }
@@ -671,6 +741,31 @@ mod tests {
             );
         }
         assert!(exp_neg(500.0) >= 0.0 && exp_neg(500.0) < 1e-30);
+    }
+
+    #[test]
+    fn a_pooled_buffer_comes_back_zeroed_and_blurs_match_unpooled_ones() {
+        let pool = Pool::default();
+        pool.give(vec![7.0; 64]);
+        let v = pool.take(100);
+        assert_eq!(v, vec![0.0; 100]);
+        assert!(v.capacity() >= 100);
+        pool.give(v);
+        // Dirty buffers in the pool change nothing: the same map blurs the same either way.
+        let (w, h) = (48, 40);
+        let map: Vec<f32> = (0..w * h)
+            .map(|i| ((i * 37) % 101) as f32 / 100.0)
+            .collect();
+        for _ in 0..8 {
+            pool.give(vec![f32::NAN; w * h]);
+        }
+        for sigma in [0.1, 1.0, 3.0, 8.0, 20.0] {
+            assert_eq!(
+                blur_in(&pool, &map, w, h, sigma),
+                blur(&map, w, h, sigma),
+                "σ {sigma}"
+            );
+        }
     }
 
     #[test]
