@@ -474,8 +474,6 @@ impl Db {
     /// waiting on the busy timeout; `BEGIN IMMEDIATE` waits.
     pub async fn write(&self) -> Result<WriteTx, sqlx::Error> {
         let mut turn = self.turn().await;
-        // A failure here has been told to the group it ended; this transaction starts afresh.
-        let _ = turn.slot.settle().await;
         turn.slot.open_member().await?;
         Ok(WriteTx { turn })
     }
@@ -485,12 +483,12 @@ impl Db {
     /// connection before it would not be rolled back).
     pub async fn write_fused(&self) -> Result<WriteTx, sqlx::Error> {
         let mut turn = self.turn().await;
-        let _ = turn.slot.settle().await;
         turn.slot.open_group().await?;
         Ok(WriteTx { turn })
     }
 
-    /// Waits for the writer connection, counted as queued meanwhile.
+    /// Waits for the writer connection, counted as queued meanwhile, and settles what the last
+    /// holder left open.
     async fn turn(&self) -> Turn {
         self.writer.queued.fetch_add(1, Ordering::SeqCst);
         let mut queued = Queued {
@@ -499,10 +497,14 @@ impl Db {
         };
         let slot = self.writer.slot.clone().lock_owned().await;
         queued.got_turn = true;
-        Turn {
+        let mut turn = Turn {
             slot,
             writer: self.writer.clone(),
-        }
+        };
+        drop(queued);
+        // A failure here has been told to the group it ended; this transaction starts afresh.
+        let _ = turn.slot.settle().await;
+        turn
     }
 
     /// The read pool.

@@ -723,11 +723,12 @@ impl Queue {
         let now_ms = self.clock.now_ms();
         let mut tx = self.db.write_fused().await?;
         let attempt = i64::from(complete.attempt);
-        let valid_reason = complete
+        // Checked once here; a bad reason is reported after the fence, which speaks first.
+        let reason_checked = complete
             .reason
             .as_deref()
-            .is_none_or(|r| validate::text("reason", r, 1000).is_ok());
-        if complete.outcome == AttemptOutcome::Succeeded && valid_reason {
+            .map_or(Ok(()), |r| validate::text("reason", r, 1000));
+        if complete.outcome == AttemptOutcome::Succeeded && reason_checked.is_ok() {
             // The common case in one round trip: the fence and the sites check are the first
             // UPDATE's guard, and each later statement runs only if the one before changed its
             // row. Otherwise the path below says why, and its error rolls back anything written.
@@ -761,10 +762,8 @@ impl Queue {
         }
         let fenced = fence(&mut tx, job_id, agent, complete.attempt).await?;
         fenced.require_running(job_id)?;
+        reason_checked?;
         let reason = complete.reason.as_deref().unwrap_or("no reason given");
-        if let Some(r) = &complete.reason {
-            validate::text("reason", r, 1000)?;
-        }
         let mut requeued: Option<(Option<String>, Option<String>)> = None;
         match complete.outcome {
             AttemptOutcome::Succeeded => {

@@ -123,7 +123,7 @@ async fn first_missing_blob(
         }
     }
     Err(ApiError::Internal(
-        "an image row was not stored though its blob exists".into(),
+        "the stack was not stored though its fence, site and blobs all check out".into(),
     ))
 }
 
