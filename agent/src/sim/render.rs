@@ -702,7 +702,17 @@ impl Sensor {
     }
 }
 
+/// JPEG encodes of a frame are split into this many horizontal parts, encoded side by side and
+/// joined at restart markers. A constant, not the thread count, so the bytes (and so the JPEG
+/// size metric) are the same on every machine.
+const JPEG_PARTS: usize = 4;
+
 /// JPEG-encodes RGB8 pixels (4:2:0 for the stream, 4:4:4 for stills, as the Pi's encoder).
+///
+/// A baseline JPEG whose restart interval is one part's MCUs decodes exactly like the unsplit
+/// encode (each part starts from zeroed DC predictors, as a decoder does after a restart), so
+/// the parts are encoded in parallel and spliced: the first part's header with the full height,
+/// then each part's entropy-coded data behind an `RSTn` marker.
 pub fn encode_jpeg(
     rgb: &[u8],
     width: usize,
@@ -714,21 +724,178 @@ pub fn encode_jpeg(
         u16::try_from(width).map_err(|_| "frame too wide".to_string())?,
         u16::try_from(height).map_err(|_| "frame too tall".to_string())?,
     );
-    let mut out = Vec::with_capacity(width * height / 4);
+    if rgb.len() != width * height * 3 {
+        return Err(format!(
+            "{} bytes are not {width} × {height} RGB pixels",
+            rgb.len()
+        ));
+    }
+    let Some((part_px, parts, interval)) = jpeg_parts(width, height, subsample) else {
+        return encode_part(rgb, w, h, quality, subsample, 0);
+    };
+    let encoded: Vec<Result<Vec<u8>, String>> = (0..parts)
+        .into_par_iter()
+        .map(|k| {
+            let (y0, y1) = (k * part_px, ((k + 1) * part_px).min(height));
+            let part_h = u16::try_from(y1 - y0).map_err(|_| "frame too tall".to_string())?;
+            // Only the first part's header is kept: it alone declares the interval.
+            let restart = if k == 0 { interval } else { 0 };
+            encode_part(
+                &rgb[y0 * width * 3..y1 * width * 3],
+                w,
+                part_h,
+                quality,
+                subsample,
+                restart,
+            )
+        })
+        .collect();
+    let mut out = Vec::with_capacity(width * height / 2);
+    for (k, part) in encoded.into_iter().enumerate() {
+        let part = part?;
+        let (header, entropy) = jpeg_scan(&part)?;
+        if k == 0 {
+            out.extend_from_slice(header);
+            set_jpeg_height(&mut out, h)?;
+        } else {
+            out.extend_from_slice(&[0xFF, 0xD0 + ((k - 1) % 8) as u8]);
+        }
+        out.extend_from_slice(entropy);
+    }
+    out.extend_from_slice(&[0xFF, 0xD9]);
+    Ok(out)
+}
+
+/// How a `width × height` frame is split for [`encode_jpeg`]: rows per part (a whole number of
+/// MCU rows), the number of parts and the restart interval in MCUs; `None` for one part.
+fn jpeg_parts(width: usize, height: usize, subsample: bool) -> Option<(usize, usize, u16)> {
+    let mcu_px = if subsample { 16 } else { 8 };
+    let (mcus_per_row, mcu_rows) = (width.div_ceil(mcu_px).max(1), height.div_ceil(mcu_px));
+    // A restart interval is a u16 count of MCUs (a u16 width has at most 8,192 per row).
+    let max_rows_per_part = usize::from(u16::MAX) / mcus_per_row;
+    let rows_per_part = mcu_rows.div_ceil(JPEG_PARTS).min(max_rows_per_part).max(1);
+    let parts = mcu_rows.div_ceil(rows_per_part);
+    let interval = u16::try_from(rows_per_part * mcus_per_row).ok()?;
+    (parts > 1).then_some((rows_per_part * mcu_px, parts, interval))
+}
+
+/// One JPEG of `rgb`, with a restart interval of `restart` MCUs (0: none).
+fn encode_part(
+    rgb: &[u8],
+    w: u16,
+    h: u16,
+    quality: u8,
+    subsample: bool,
+    restart: u16,
+) -> Result<Vec<u8>, String> {
+    let mut out = Vec::with_capacity(rgb.len() / 6);
     let mut enc = jpeg_encoder::Encoder::new(&mut out, quality);
     enc.set_sampling_factor(if subsample {
         jpeg_encoder::SamplingFactor::R_4_2_0
     } else {
         jpeg_encoder::SamplingFactor::R_4_4_4
     });
+    enc.set_restart_interval(restart);
     enc.encode(rgb, w, h, jpeg_encoder::ColorType::Rgb)
         .map_err(|e| e.to_string())?;
     Ok(out)
 }
 
+/// A one-scan JPEG's header (SOI through the scan header) and its entropy-coded data (up to,
+/// not including, the final EOI).
+fn jpeg_scan(jpeg: &[u8]) -> Result<(&[u8], &[u8]), String> {
+    let bad = |why: &str| Err(format!("encoder output is not a one-scan JPEG: {why}"));
+    if !jpeg.starts_with(&[0xFF, 0xD8]) || !jpeg.ends_with(&[0xFF, 0xD9]) {
+        return bad("no SOI or EOI");
+    }
+    let mut at = 2;
+    while let Some(&[0xFF, marker, hi, lo, ..]) = jpeg.get(at..) {
+        let end = at + 2 + usize::from(u16::from_be_bytes([hi, lo]));
+        if end > jpeg.len() - 2 {
+            return bad("a segment runs past the end");
+        }
+        if marker == 0xDA {
+            return Ok((&jpeg[..end], &jpeg[end..jpeg.len() - 2]));
+        }
+        at = end;
+    }
+    bad("no scan header")
+}
+
+/// Rewrites the frame height in a baseline JPEG header (its SOF0 segment).
+fn set_jpeg_height(header: &mut [u8], h: u16) -> Result<(), String> {
+    let mut at = 2;
+    while let Some(&[0xFF, marker, hi, lo, ..]) = header.get(at..) {
+        if marker == 0xC0 && header.len() >= at + 7 {
+            header[at + 5..at + 7].copy_from_slice(&h.to_be_bytes());
+            return Ok(());
+        }
+        at += 2 + usize::from(u16::from_be_bytes([hi, lo]));
+    }
+    Err("encoder output has no baseline frame header".into())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Decodes a JPEG to RGB8.
+    fn decode(jpeg: &[u8]) -> Vec<u8> {
+        use zune_jpeg::zune_core::{bytestream::ZCursor, colorspace::ColorSpace, options};
+        let options = options::DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+        zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(jpeg), options)
+            .decode()
+            .unwrap()
+    }
+
+    #[test]
+    fn a_jpeg_encoded_in_parts_decodes_exactly_like_one_encoded_whole() {
+        // Stills (4:4:4) and stream frames (4:2:0), with partial MCU rows and columns at the
+        // edges, one MCU row, and a frame too small to split.
+        for (w, h, subsample) in [
+            (832, 624, false),
+            (320, 240, true),
+            (203, 141, false),
+            (203, 141, true),
+            (64, 8, false),
+            (16, 16, true),
+        ] {
+            let mut state = 0x9E37_79B9_7F4A_7C15u64 ^ (w * h) as u64;
+            let rgb: Vec<u8> = (0..w * h * 3)
+                .map(|i| {
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    // Texture plus noise, so the entropy data holds stuffed 0xFF bytes.
+                    ((i / 3 % w * 7 + i / (3 * w) * 3) as u64 + (state & 63)) as u8
+                })
+                .collect();
+            let split = encode_jpeg(&rgb, w, h, 95, subsample).unwrap();
+            let whole = encode_part(&rgb, w as u16, h as u16, 95, subsample, 0).unwrap();
+            let parts = jpeg_parts(w, h, subsample).map_or(1, |(_, n, _)| n);
+            assert_eq!(parts > 1, split != whole, "{w}×{h}: split only when parted");
+            // Entropy data stuffs every 0xFF with 0x00, so these are markers: RST0, RST1, … in turn.
+            let restarts: Vec<u8> = split
+                .windows(2)
+                .filter(|m| m[0] == 0xFF && (0xD0..=0xD7).contains(&m[1]))
+                .map(|m| m[1])
+                .collect();
+            let expected: Vec<u8> = (0..parts - 1).map(|k| 0xD0 + (k % 8) as u8).collect();
+            assert_eq!(restarts, expected, "{w}×{h} 4:2:0 {subsample}");
+            assert_eq!(decode(&split), decode(&whole), "{w}×{h} 4:2:0 {subsample}");
+        }
+    }
+
+    #[test]
+    fn jpeg_parts_keep_the_restart_interval_within_a_u16() {
+        assert_eq!(jpeg_parts(832, 624, false), Some((160, 4, 2080)));
+        // The full still: 410 MCUs a row, 308 rows, 77 rows a part.
+        assert_eq!(jpeg_parts(3280, 2464, false), Some((616, 4, 31_570)));
+        // 8,192 MCUs a row: at most 7 rows a part.
+        let (rows_px, parts, interval) = jpeg_parts(65_535, 4_000, false).unwrap();
+        assert_eq!((rows_px, parts, interval), (56, 72, 57_344));
+        assert_eq!(jpeg_parts(832, 8, false), None);
+    }
 
     #[test]
     fn exp_neg_matches_exp() {
