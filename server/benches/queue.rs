@@ -300,11 +300,7 @@ async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durabi
         "calibration, {durability:?}: `SELECT 1` round trip {select_us:.0} µs; one-row write transaction {update_us:.0} µs"
     );
     let counters = state.db.write_counters().clone();
-    let (transactions, commits, syncs) = (
-        counters.transactions.get(),
-        counters.commits.get(),
-        counters.syncs.get(),
-    );
+    let (transactions, commits) = (counters.transactions.get(), counters.commits.get());
     let started = Instant::now();
     let mut tasks = Vec::new();
     for agent in microscopes {
@@ -344,14 +340,10 @@ async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durabi
     }
     let per_s = f64::from(done) / started.elapsed().as_secs_f64();
     assert_eq!(done, jobs);
-    let transactions = (counters.transactions.get() - transactions) as f64;
-    let group = transactions / (counters.commits.get() - commits).max(1) as f64;
-    let synced = match counters.syncs.get() - syncs {
-        0 => String::new(),
-        n => format!(", {:.1} per WAL fsync", transactions / n as f64),
-    };
+    let group = (counters.transactions.get() - transactions) as f64
+        / (counters.commits.get() - commits).max(1) as f64;
     println!(
-        "claim→stack→complete in process, {agents} agent(s), {durability:?}: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×); {group:.1} transactions per commit{synced}",
+        "claim→stack→complete in process, {agents} agent(s), {durability:?}: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×); {group:.1} transactions per commit",
         per_s / 1000.0
     );
     state.db.close().await;
@@ -540,7 +532,6 @@ fn main() {
             cycles_in_process(quick, Full, 1).await;
             cycles_in_process(quick, Full, 8).await;
             cycles_in_process(quick, Full, 32).await;
-            cycles_in_process(quick, Full, 64).await;
             cycles_in_process(quick, Normal, 1).await;
             cycles_in_process(quick, Normal, 8).await;
         }

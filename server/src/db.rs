@@ -9,13 +9,6 @@
 //! group commits once and every member learns the outcome. One fsync then makes many
 //! transactions durable, and no caller is answered before the commit that holds its work.
 //!
-//! Under [`Durability::Full`] that fsync is ours, not SQLite's: the writer runs
-//! `synchronous=NORMAL` (a WAL commit is a write, no sync) and the WAL file is fsynced after the
-//! COMMIT, once the writer has been handed on, so the next group runs its statements while the
-//! disk catches up instead of waiting for it. Members are answered only when the sync is done.
-//! A reader may see a group's rows in that millisecond before they are durable; anything that
-//! depends on them commits later in the same WAL, so it can never be durable without them.
-//!
 //! Each statement is a round trip to the connection's thread, and on a busy two-core machine
 //! that, not SQLite, is what a transaction costs. The hot paths therefore open their savepoint in
 //! the round trip of their first statement ([`Db::write_fused`]). When that statement does not
@@ -66,11 +59,11 @@ pub struct Db {
 /// How hard a commit waits for the disk.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Durability {
-    /// Every commit's WAL frames are fsynced before it is acknowledged; survives power loss.
+    /// `synchronous=FULL`: every commit is fsynced before it is acknowledged; survives power loss.
     #[default]
     Full,
-    /// No fsync per commit (SQLite's WAL `synchronous=NORMAL`): survives a process crash; a
-    /// power cut may lose the last commits. Blobs are fsynced either way.
+    /// `synchronous=NORMAL` (WAL): survives a process crash; a power cut may lose the last
+    /// commits. Blobs are fsynced either way.
     Normal,
 }
 
@@ -80,10 +73,8 @@ pub enum Durability {
 pub struct WriteCounters {
     /// Writing transactions committed.
     pub transactions: Counter,
-    /// SQLite commits that held at least one transaction.
+    /// SQLite commits that held at least one transaction (each one fsync under `Full`).
     pub commits: Counter,
-    /// WAL fsyncs that made commits durable (`Full` only), counted once each has returned.
-    pub syncs: Counter,
 }
 
 /// The outcome of a group's commit, as its members receive it.
@@ -120,59 +111,7 @@ struct Slot {
     followers: Vec<oneshot::Sender<GroupOutcome>>,
     /// `close` ran: no more transactions.
     closed: bool,
-    /// Makes commits durable after the fact (`Durability::Full`).
-    wal: Option<Arc<WalSync>>,
     counters: WriteCounters,
-}
-
-/// Fsyncs of the WAL file, coalesced: one runs at a time and covers every commit before it
-/// started, so commits that land while it runs share the next.
-struct WalSync {
-    path: std::path::PathBuf,
-    /// Commits made so far, numbered in order (bumped under the writer, after COMMIT returned).
-    committed: std::sync::atomic::AtomicU64,
-    /// Commits known durable, or why syncing failed: after a failed fsync the kernel may have
-    /// dropped the dirty pages, so a later success would prove nothing and every sync fails.
-    synced: Mutex<Result<u64, Arc<str>>>,
-    syncs: Counter,
-}
-
-impl WalSync {
-    /// Numbers a commit that has just returned.
-    fn committed(&self) -> u64 {
-        self.committed.fetch_add(1, Ordering::SeqCst) + 1
-    }
-
-    /// Returns once commit `seq` is on disk.
-    async fn through(&self, seq: u64) -> GroupOutcome {
-        let mut synced = self.synced.lock().await;
-        match &*synced {
-            Ok(n) if *n >= seq => return Ok(()),
-            Ok(_) => {}
-            Err(e) => return Err(e.clone()),
-        }
-        // Every commit numbered up to here has returned, so this sync covers it.
-        let upto = self.committed.load(Ordering::SeqCst);
-        let path = self.path.clone();
-        let done = tokio::task::spawn_blocking(move || {
-            // Opened afresh each time: a descriptor kept open could outlive the file.
-            std::fs::File::open(path)?.sync_data()
-        })
-        .await
-        .map_err(std::io::Error::other)
-        .and_then(|r| r);
-        *synced = match done {
-            Ok(()) => {
-                self.syncs.inc();
-                Ok(upto)
-            }
-            Err(e) => {
-                tracing::error!(error = %e, "WAL fsync failed: no further write can be made durable");
-                Err(Arc::from(format!("WAL fsync failed: {e}")))
-            }
-        };
-        synced.as_ref().map(drop).map_err(Arc::clone)
-    }
 }
 
 /// Shared by every handle on the database.
@@ -285,9 +224,9 @@ impl Slot {
         Ok(())
     }
 
-    /// Commits the open group, with the holder's transaction when `holder`. The members are
-    /// told by [`GroupCommit::durable`], which the caller runs once it has let go of the slot.
-    async fn close_group(&mut self, holder: bool) -> GroupCommit {
+    /// Commits the open group, with the holder's transaction when `holder`, and tells every
+    /// follower.
+    async fn close_group(&mut self, holder: bool) -> GroupOutcome {
         self.member = Member::Closed;
         let members = self.followers.len() + usize::from(holder);
         let outcome = match exec(&mut self.conn, "COMMIT").await {
@@ -307,16 +246,8 @@ impl Slot {
             }
         };
         self.in_group = false;
-        // Nothing to make durable after a failed commit, or with no member to tell.
-        let wal = match &self.wal {
-            Some(wal) if outcome.is_ok() && members > 0 => Some((wal.clone(), wal.committed())),
-            _ => None,
-        };
-        GroupCommit {
-            outcome,
-            followers: std::mem::take(&mut self.followers),
-            wal,
-        }
+        self.tell_followers(&outcome);
+        outcome
     }
 
     fn tell_followers(&mut self, outcome: &GroupOutcome) {
@@ -326,42 +257,11 @@ impl Slot {
     }
 
     /// Settles and commits whatever is open: the turn of whoever finds a group left behind.
-    /// Run the returned commit's [`GroupCommit::durable`] after letting go of the slot.
-    async fn flush(&mut self) -> Option<GroupCommit> {
+    async fn flush(&mut self) {
         let _ = self.settle().await;
         if self.in_group {
-            Some(self.close_group(false).await)
-        } else {
-            None
+            let _ = self.close_group(false).await;
         }
-    }
-}
-
-/// A group that has committed (or failed to), whose members are waiting to hear.
-struct GroupCommit {
-    outcome: GroupOutcome,
-    followers: Vec<oneshot::Sender<GroupOutcome>>,
-    /// The commit's number, to be synced before anyone is told it succeeded.
-    wal: Option<(Arc<WalSync>, u64)>,
-}
-
-impl GroupCommit {
-    /// Makes the commit durable (a WAL fsync, off the async threads), then tells every
-    /// follower the outcome and returns it.
-    async fn durable(self) -> GroupOutcome {
-        let GroupCommit {
-            outcome,
-            followers,
-            wal,
-        } = self;
-        let outcome = match wal {
-            Some((wal, seq)) => wal.through(seq).await,
-            None => outcome,
-        };
-        for follower in followers {
-            let _ = follower.send(outcome.clone());
-        }
-        outcome
     }
 }
 
@@ -392,13 +292,7 @@ impl Writer {
             return;
         };
         let slot = self.slot.clone();
-        runtime.spawn(async move {
-            let commit = slot.lock().await.flush().await;
-            if let Some(commit) = commit {
-                // The members hear the outcome; a failure was logged where it happened.
-                let _ = commit.durable().await;
-            }
-        });
+        runtime.spawn(async move { slot.lock().await.flush().await });
     }
 }
 
@@ -459,10 +353,7 @@ impl WriteTx {
         slot.resolve().await?;
         let others_queued = writer.queued.load(Ordering::SeqCst) > 0;
         if !others_queued || slot.followers.len() + 1 >= MAX_GROUP {
-            let commit = slot.close_group(true).await;
-            // The next transaction gets the writer while this group's sync runs.
-            drop(turn);
-            return commit_error(commit.durable().await);
+            return commit_error(slot.close_group(true).await);
         }
         // Its savepoint stays open inside the group: COMMIT will end it.
         slot.member = Member::Closed;
@@ -477,12 +368,7 @@ impl WriteTx {
                 return commit_error(told.unwrap_or_else(|_| Err(Arc::from("writer dropped"))));
             }
             mut slot = writer.slot.clone().lock_owned() => {
-                let commit = slot.flush().await;
-                drop(slot);
-                if let Some(commit) = commit {
-                    // This member is among those told: the outcome arrives below.
-                    let _ = commit.durable().await;
-                }
+                slot.flush().await;
             }
         }
         commit_error(
@@ -534,27 +420,16 @@ impl Db {
 
     /// [`Db::open`] with a chosen durability.
     pub async fn open_with(data_dir: &Path, durability: Durability) -> Result<Db, DbError> {
-        let file = data_dir.join("bloodscan.sqlite3");
-        // `Full` syncs the WAL itself after each group commit (see the module doc); SQLite's
-        // own `FULL` would sync inside the COMMIT, holding the writer meanwhile.
         let options = SqliteConnectOptions::from_str("sqlite:")?
-            .filename(&file)
+            .filename(data_dir.join("bloodscan.sqlite3"))
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
-            .synchronous(SqliteSynchronous::Normal)
+            .synchronous(match durability {
+                Durability::Full => SqliteSynchronous::Full,
+                Durability::Normal => SqliteSynchronous::Normal,
+            })
             .busy_timeout(Duration::from_secs(10))
             .foreign_keys(true);
-        let counters = WriteCounters::default();
-        let wal = (durability == Durability::Full).then(|| {
-            let mut name = file.into_os_string();
-            name.push("-wal");
-            Arc::new(WalSync {
-                path: name.into(),
-                committed: 0.into(),
-                synced: Mutex::new(Ok(0)),
-                syncs: counters.syncs.clone(),
-            })
-        });
         let mut conn = SqliteConnection::connect_with(&options).await?;
         MIGRATOR.run(&mut conn).await?;
         // The writer's private marker row (see `Member::Unsure`), in memory.
@@ -580,8 +455,7 @@ impl Db {
             marks_committed: 0,
             followers: Vec::new(),
             closed: false,
-            wal,
-            counters,
+            counters: WriteCounters::default(),
         };
         let counters = slot.counters.clone();
         Ok(Db {
@@ -647,9 +521,7 @@ impl Db {
     /// writes and closes the read pool.
     pub async fn close(&self) {
         let mut slot = self.writer.slot.lock().await;
-        if let Some(commit) = slot.flush().await {
-            let _ = commit.durable().await;
-        }
+        slot.flush().await;
         if !slot.closed {
             slot.closed = true;
             if let Err(e) = exec(&mut slot.conn, "PRAGMA wal_checkpoint(TRUNCATE)").await {
@@ -847,65 +719,6 @@ mod tests {
             out.push(task.await.unwrap().is_ok());
         }
         out
-    }
-
-    /// The writer's WAL syncer (the tests open with `Durability::Full`).
-    async fn wal_sync(db: &Db) -> Arc<WalSync> {
-        db.writer.slot.lock().await.wal.clone().unwrap()
-    }
-
-    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-    async fn commits_wait_for_the_wal_sync_and_those_made_during_one_share_the_next() {
-        let dir = TempDir::new();
-        let db = open(&dir, "CREATE TABLE t (id INTEGER PRIMARY KEY)").await;
-        let wal = wal_sync(&db).await;
-        let (commits, syncs) = (db.write_counters().commits.get(), wal.syncs.get());
-        // A sync in progress, as far as anyone else can tell.
-        let syncing = wal.synced.lock().await;
-        let mut tasks = Vec::new();
-        for id in 1..=5 {
-            let before = wal.committed.load(Ordering::SeqCst);
-            tasks.push(insert(&db, id, true));
-            // Each in a group of its own: the next starts once this one's COMMIT returned.
-            while wal.committed.load(Ordering::SeqCst) == before {
-                tokio::task::yield_now().await;
-            }
-        }
-        // Real threads and a real disk, no virtual clock: give an early answer time to show.
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        assert!(
-            tasks.iter().all(|t| !t.is_finished()),
-            "a commit was answered before its WAL sync"
-        );
-        drop(syncing);
-        for task in tasks {
-            task.await.unwrap().unwrap();
-        }
-        assert_eq!(db.write_counters().commits.get() - commits, 5);
-        assert_eq!(wal.syncs.get() - syncs, 1, "five commits, one sync");
-        assert_eq!(ids(&db, "t").await, [1, 2, 3, 4, 5]);
-    }
-
-    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-    async fn a_failed_wal_sync_fails_its_commit_and_every_later_one() {
-        let dir = TempDir::new();
-        let db = open(&dir, "CREATE TABLE t (id INTEGER PRIMARY KEY)").await;
-        // Point the syncer at a file that is not there: its fsync fails.
-        db.writer.slot.lock().await.wal = Some(Arc::new(WalSync {
-            path: dir.0.join("missing-wal"),
-            committed: 0.into(),
-            synced: Mutex::new(Ok(0)),
-            syncs: Counter::default(),
-        }));
-        let first = insert(&db, 1, true).await.unwrap();
-        assert!(
-            first
-                .as_ref()
-                .is_err_and(|e| e.to_string().contains("WAL fsync failed")),
-            "{first:?}"
-        );
-        // Once an fsync has failed, no later success could be trusted.
-        assert!(insert(&db, 2, true).await.unwrap().is_err());
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

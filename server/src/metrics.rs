@@ -60,13 +60,8 @@ impl Metrics {
         );
         registry.register(
             "db_commits",
-            "SQLite commits; transactions per commit is the group-commit size",
+            "SQLite commits (one fsync each); transactions per commit is the group-commit size",
             db.commits.clone(),
-        );
-        registry.register(
-            "db_wal_syncs",
-            "WAL fsyncs that made commits durable (each covers every commit before it started)",
-            db.syncs.clone(),
         );
         let jobs = Family::<StateLabels, Gauge>::default();
         registry.register("jobs", "Jobs by state", jobs.clone());
