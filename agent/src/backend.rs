@@ -1,123 +1,45 @@
-//! Which microscope the agent drives, as its config names it, and opening it as a [`Rig`]: the
-//! stage, camera and clock the procedures use, plus the optical facts a scan plan needs.
+//! Which microscope the agent drives, as its config's `[backend]` names it, and the [`Machine`]
+//! that opens it as a [`Rig`] for each job.
 
+#[cfg(feature = "sim")]
 use std::path::PathBuf;
 
+use bloodscan_microscope::device::{Device, OpenflexureDevice, Rig, SangaboardDevice};
+use bloodscan_microscope::hardware::HardwareError;
 use serde::Deserialize;
 
-use crate::hardware::openflexure::{ApiVersion, OpenFlexure};
-use crate::hardware::{Camera, Clock, HardwareError, RealClock, Stage, Steps3, Travel};
-use crate::sim::SimMicroscope;
-use crate::sim::scenario::{OpticsConfig, Scenario, StageConfig};
-
 /// Which hardware the agent drives (`[backend]` in the agent config).
-#[derive(Debug, Clone, Deserialize, Default)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Backend {
-    /// The simulated microscope.
-    #[default]
+    /// The simulated microscope (only in a build with the `sim` feature).
+    #[cfg(feature = "sim")]
     Sim,
-    /// The simulated microscope from a scenario file.
+    /// The simulated microscope from a scenario file (only with the `sim` feature).
+    #[cfg(feature = "sim")]
     SimScenario {
         /// The scenario (TOML).
         scenario: PathBuf,
     },
     /// Stage and camera through the OpenFlexure server on the Pi.
-    Openflexure {
-        /// The server, e.g. `http://127.0.0.1:5000`.
-        url: String,
-        /// `v2` or `v3`; probed when absent.
-        #[serde(default)]
-        api: Option<ApiVersion>,
-        /// The optics and travel (`[backend.optics]`).
-        #[serde(default)]
-        optics: RigOptics,
-    },
+    Openflexure(OpenflexureDevice),
     /// The stage on a Sangaboard's serial port, the camera through the OpenFlexure server.
-    Sangaboard {
-        /// The serial port, e.g. `/dev/ttyUSB0` (or the double's pseudo-terminal).
-        port: PathBuf,
-        /// The OpenFlexure server serving the camera.
-        camera_url: String,
-        /// Its API, probed when absent.
-        #[serde(default)]
-        camera_api: Option<ApiVersion>,
-        /// The optics and travel (`[backend.optics]`).
-        #[serde(default)]
-        optics: RigOptics,
-    },
+    Sangaboard(SangaboardDevice),
 }
 
-/// What the agent must be told about real optics and stage: they cannot be asked.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct RigOptics {
-    /// Field of view width at the sample (full sensor), µm; height is ¾ of it.
-    pub fov_width_um: f64,
-    /// x/y movement per half-step, µm.
-    pub xy_step_um: f64,
-    /// Lowest position the agent may command, steps [x, y, z].
-    pub travel_min_steps: [i64; 3],
-    /// Highest position the agent may command, steps [x, y, z].
-    pub travel_max_steps: [i64; 3],
+/// The `[backend]` of a config that names none: the simulator (a build with the `sim` feature;
+/// a device build requires the table).
+#[cfg(feature = "sim")]
+pub fn default_backend() -> Backend {
+    Backend::Sim
 }
 
-impl Default for RigOptics {
-    fn default() -> Self {
-        // The 100×/1.25 oil objective on the Pi camera v2, and the 12 × 12 × 4 mm travel
-        // centred on where the stage was zeroed.
-        let (optics, stage) = (OpticsConfig::oil_100x(), StageConfig::default());
-        let (xy, z) = (stage.xy_travel_steps, stage.z_travel_steps);
-        Self {
-            fov_width_um: optics.fov_width_um,
-            xy_step_um: stage.xy_step_um,
-            travel_min_steps: [-xy, -xy, -z],
-            travel_max_steps: [xy, xy, z],
+impl From<Device> for Backend {
+    fn from(device: Device) -> Self {
+        match device {
+            Device::Openflexure(d) => Backend::Openflexure(d),
+            Device::Sangaboard(d) => Backend::Sangaboard(d),
         }
-    }
-}
-
-impl RigOptics {
-    fn travel(&self) -> Result<Travel, HardwareError> {
-        let [a, b, c] = self.travel_min_steps;
-        let [d, e, f] = self.travel_max_steps;
-        if a >= d || b >= e || c >= f {
-            return Err(HardwareError::Invalid(
-                "travel_min_steps must lie below travel_max_steps on every axis".into(),
-            ));
-        }
-        if !(self.fov_width_um > 0.0 && self.xy_step_um > 0.0) {
-            return Err(HardwareError::Invalid(
-                "fov_width_um and xy_step_um must be positive".into(),
-            ));
-        }
-        Ok(Travel {
-            min: Steps3::new(a, b, c),
-            max: Steps3::new(d, e, f),
-        })
-    }
-}
-
-/// An opened microscope: what procedures drive and what a scan plan needs to know.
-pub struct Rig {
-    /// The stage.
-    pub stage: Box<dyn Stage + Send>,
-    /// The camera.
-    pub camera: Box<dyn Camera + Send>,
-    /// The clock (virtual in simulation).
-    pub clock: Box<dyn Clock + Send>,
-    /// Field of view at the sample, µm (width, height).
-    pub fov_um: (f64, f64),
-    /// x/y movement per step, µm.
-    pub xy_step_um: f64,
-}
-
-impl std::fmt::Debug for Rig {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Rig")
-            .field("fov_um", &self.fov_um)
-            .field("xy_step_um", &self.xy_step_um)
-            .finish_non_exhaustive()
     }
 }
 
@@ -125,76 +47,88 @@ impl std::fmt::Debug for Rig {
 /// from job to job; real hardware is reopened for each job, which also recovers a lost link.
 #[derive(Debug, Clone)]
 pub enum Machine {
-    /// A simulated microscope and its scenario.
-    Sim(SimMicroscope, Box<Scenario>),
+    /// A simulated microscope.
+    #[cfg(feature = "sim")]
+    Sim(bloodscan_sim::SimMicroscope),
     /// Real hardware (or a double of it), opened on demand.
-    Device(Backend),
+    Device(Device),
 }
 
 impl Machine {
     /// Builds the machine a config names (reads a scenario; touches no hardware yet).
     pub fn new(backend: &Backend) -> Result<Self, HardwareError> {
-        let scenario = match backend {
-            Backend::Sim => Scenario::default_blood(),
+        match backend {
+            #[cfg(feature = "sim")]
+            Backend::Sim => Ok(Machine::Sim(bloodscan_sim::SimMicroscope::new(
+                bloodscan_sim::scenario::Scenario::default_blood(),
+            ))),
+            #[cfg(feature = "sim")]
             Backend::SimScenario { scenario } => {
-                Scenario::load(scenario).map_err(|e| HardwareError::Invalid(e.to_string()))?
+                let scenario = bloodscan_sim::scenario::Scenario::load(scenario)
+                    .map_err(|e| HardwareError::Invalid(e.to_string()))?;
+                Ok(Machine::Sim(bloodscan_sim::SimMicroscope::new(scenario)))
             }
-            other => return Ok(Machine::Device(other.clone())),
-        };
-        Ok(Machine::Sim(
-            SimMicroscope::new(scenario.clone()),
-            Box::new(scenario),
-        ))
+            Backend::Openflexure(d) => Ok(Machine::Device(Device::Openflexure(d.clone()))),
+            Backend::Sangaboard(d) => Ok(Machine::Device(Device::Sangaboard(d.clone()))),
+        }
     }
 
     /// Opens the stage and camera (blocking I/O: call it from a blocking thread).
     pub fn open(&self) -> Result<Rig, HardwareError> {
         match self {
-            Machine::Sim(m, scenario) => Ok(Rig {
-                stage: Box::new(m.stage()),
-                camera: Box::new(m.camera()),
-                clock: Box::new(m.clock()),
-                fov_um: scenario.optics.fov_um(),
-                xy_step_um: scenario.stage.xy_step_um,
-            }),
-            Machine::Device(Backend::Openflexure { url, api, optics }) => {
-                let travel = optics.travel()?;
-                let of = OpenFlexure::connect(url, *api)?;
-                let clock = RealClock::default();
-                Ok(Rig {
-                    stage: Box::new(of.stage(travel)),
-                    camera: Box::new(of.camera(clock.clone())),
-                    clock: Box::new(clock),
-                    fov_um: fov(optics),
-                    xy_step_um: optics.xy_step_um,
-                })
-            }
-            #[cfg(unix)]
-            Machine::Device(Backend::Sangaboard {
-                port,
-                camera_url,
-                camera_api,
-                optics,
-            }) => {
-                let travel = optics.travel()?;
-                let stage = crate::hardware::sangaboard::SangaboardStage::open(port, travel)?;
-                let of = OpenFlexure::connect(camera_url, *camera_api)?;
-                let clock = RealClock::default();
-                Ok(Rig {
-                    stage: Box::new(stage),
-                    camera: Box::new(of.camera(clock.clone())),
-                    clock: Box::new(clock),
-                    fov_um: fov(optics),
-                    xy_step_um: optics.xy_step_um,
-                })
-            }
-            Machine::Device(other) => Err(HardwareError::Invalid(format!(
-                "backend {other:?} is not available on this platform"
-            ))),
+            #[cfg(feature = "sim")]
+            Machine::Sim(m) => Ok(m.rig()),
+            Machine::Device(d) => d.open(),
         }
     }
 }
 
-fn fov(optics: &RigOptics) -> (f64, f64) {
-    (optics.fov_width_um, optics.fov_width_um * 0.75)
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, Deserialize)]
+    struct Config {
+        backend: Backend,
+    }
+
+    fn parse(toml_text: &str) -> Result<Backend, String> {
+        toml::from_str::<Config>(toml_text)
+            .map(|c| c.backend)
+            .map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn device_backends_read_their_tables_and_refuse_unknown_keys() {
+        let of =
+            parse("[backend]\nkind = \"openflexure\"\nurl = \"http://pi:5000\"\napi = \"v3\"\n");
+        match of {
+            Ok(Backend::Openflexure(d)) => {
+                assert_eq!(d.url, "http://pi:5000");
+                assert_eq!(d.optics, Default::default());
+            }
+            other => panic!("{other:?}"),
+        }
+        let board = "[backend]\nkind = \"sangaboard\"\nport = \"/dev/ttyUSB0\"\ncamera_url = \"http://pi:5000\"\n[backend.optics]\nfov_width_um = 320.0\n";
+        match parse(board) {
+            Ok(Backend::Sangaboard(d)) => assert_eq!(d.optics.fov_width_um, 320.0),
+            other => panic!("{other:?}"),
+        }
+        let typo = parse(
+            "[backend]\nkind = \"openflexure\"\nurl = \"http://pi:5000\"\napi_version = \"v3\"\n",
+        );
+        assert!(typo.is_err_and(|e| e.contains("api_version")));
+    }
+
+    #[cfg(feature = "sim")]
+    #[test]
+    fn the_simulator_is_a_backend_in_a_sim_build() {
+        assert_eq!(parse("[backend]\nkind = \"sim\"\n"), Ok(Backend::Sim));
+    }
+
+    #[cfg(not(feature = "sim"))]
+    #[test]
+    fn a_device_build_refuses_the_simulator() {
+        assert!(parse("[backend]\nkind = \"sim\"\n").is_err_and(|e| e.contains("sim")));
+    }
 }

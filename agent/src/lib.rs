@@ -1,17 +1,12 @@
-//! The bloodscan agent on each microscope: hardware backends, autofocus procedures, and the link
-//! to the server.
+//! The bloodscan agent on each microscope: claims scans from the server, runs them with
+//! `bloodscan-microscope`'s procedures, spools and uploads every site.
 //!
-//! Data flows one way: `hardware` (the traits; the OpenFlexure and Sangaboard backends) and
-//! `sim` (the simulated microscope and its device doubles) → `procedures` (autofocus, smart
-//! stack, scan) → diagnostics → `link` (claim, heartbeat, spool, upload). `backend` opens what
-//! the config names; `evaluate` judges methods against the simulator's ground truth.
+//! Data flows one way: [`backend`] opens the microscope the config names → the procedures scan →
+//! each finished site goes through the [`link::sinks`] (save policy, spool, resume state, live
+//! stream) → [`link::run`] uploads from the spool and reports to the server through
+//! [`link::client`]. With the `sim` feature (on by default, off in the device build) the
+//! simulated microscope is a backend too.
 
 pub mod backend;
-pub mod evaluate;
-pub mod hardware;
 pub mod image_file;
 pub mod link;
-pub mod metadata;
-pub mod plot;
-pub mod procedures;
-pub mod sim;

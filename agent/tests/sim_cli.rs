@@ -1,4 +1,5 @@
-//! `bloodscan-agent sim zseries` as a person runs it.
+//! The simulator's commands as a person runs them: `sim zseries`, `sim scan` and `evaluate`
+//! (every file it writes, and refusals before any motion).
 
 // Helpers in an integration test may panic: a panic is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -102,4 +103,139 @@ fn zseries_bad_input_is_a_one_line_error() {
         assert_refused(&out, 1, needle);
     }
     std::fs::remove_file(&scenario).unwrap();
+}
+
+#[test]
+fn sim_scan_writes_openflexure_named_stills_with_their_positions() {
+    let dir = std::env::temp_dir().join(format!("bloodscan-scan-{}", std::process::id()));
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_bloodscan-agent"))
+        .args([
+            "sim",
+            "scan",
+            "--nx",
+            "2",
+            "--ny",
+            "1",
+            "--save",
+            "focused:1",
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let scan: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("scan.json")).unwrap()).unwrap();
+    assert_eq!(scan["sites"].as_array().unwrap().len(), 2);
+    let mut images: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "jpeg"))
+        .collect();
+    images.sort();
+    assert_eq!(images.len(), 6, "{images:?}");
+    let mut focused = 0;
+    for path in &images {
+        let name = path.file_stem().unwrap().to_str().unwrap();
+        let xyz: Vec<i64> = name.split('_').map(|v| v.parse().unwrap()).collect();
+        let bytes = std::fs::read(path).unwrap();
+        let exif = exif::Reader::new()
+            .read_from_container(&mut std::io::Cursor::new(&bytes))
+            .unwrap();
+        let field = exif
+            .get_field(exif::Tag::UserComment, exif::In::PRIMARY)
+            .unwrap();
+        let exif::Value::Undefined(raw, _) = &field.value else {
+            panic!()
+        };
+        let meta: serde_json::Value = serde_json::from_slice(&raw[8..]).unwrap();
+        let pos = &meta["instrument"]["state"]["stage"]["position"];
+        assert_eq!(
+            [
+                pos["x"].as_i64().unwrap(),
+                pos["y"].as_i64().unwrap(),
+                pos["z"].as_i64().unwrap()
+            ],
+            [xyz[0], xyz[1], xyz[2]]
+        );
+        focused += usize::from(meta["bloodscan"]["focused"].as_bool().unwrap());
+    }
+    assert_eq!(focused, 2, "one focused image per site");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn compare_writes_every_file_and_key() {
+    let dir = std::env::temp_dir().join(format!("bloodscan-eval-{}", std::process::id()));
+    let out = agent(&[
+        "evaluate",
+        "--compare",
+        "--sites",
+        "2",
+        "--seed",
+        "9",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let all: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("comparison.json")).unwrap())
+            .unwrap();
+    assert_eq!(all.as_array().unwrap().len(), 3);
+    for m in ["plain", "smart-paper", "smart"] {
+        let s: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join(m).join("summary.json")).unwrap(),
+        )
+        .unwrap();
+        for key in [
+            "method",
+            "stacks",
+            "sharpest_index_histogram",
+            "central_three_fraction",
+            "focus_error_um",
+            "within_half_dof_fraction",
+            "unflagged_misses",
+            "restarts",
+            "extensions",
+            "failsafe_trips",
+            "warnings",
+            "modelled_s_per_site",
+            "modelled_min_per_10x10x9_scan",
+        ] {
+            assert!(!s[key].is_null(), "{m}: {key} missing");
+        }
+        assert_eq!(s["method"], m);
+        assert_eq!(s["sharpest_index_histogram"].as_array().unwrap().len(), 9);
+        for k in ["median", "p95", "max"] {
+            assert!(s["focus_error_um"][k].is_number());
+        }
+        let csv = std::fs::read_to_string(dir.join(m).join("stacks.csv")).unwrap();
+        assert_eq!(csv.lines().count(), 3, "{csv}");
+    }
+    let png = std::fs::read(dir.join("histogram.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_evaluation_arguments_fail_before_any_motion() {
+    let dir = std::env::temp_dir().join(format!("bloodscan-eval-bad-{}", std::process::id()));
+    for (args, needle) in [
+        (vec!["--method", "fastest"], "unknown method `fastest`"),
+        (vec!["--sites", "0"], "--sites"),
+        (vec!["--method", "plain,smart"], "--compare"),
+        (vec!["--sites", "100000000"], "--sites"),
+    ] {
+        let out = agent(&[&["evaluate", "--out", dir.to_str().unwrap()][..], &args].concat());
+        assert_refused(&out, 1, needle);
+    }
+    assert!(!dir.join("summary.json").exists());
 }

@@ -8,12 +8,12 @@ use std::time::Duration;
 
 use anyhow::Context;
 use bloodscan_agent::link::run::{AgentConfig, Backend, run};
-use bloodscan_agent::sim::SimMicroscope;
-use bloodscan_agent::sim::scenario::Scenario;
-use bloodscan_agent::sim::via::{self, Via};
 use bloodscan_protocol::api::{Grid, JobSpec, JobState, StackSpec, SubmitJob, Target};
 use bloodscan_server::ServerConfig;
 use bloodscan_server::auth::{Role, User};
+use bloodscan_sim::SimMicroscope;
+use bloodscan_sim::scenario::Scenario;
+use bloodscan_sim::via::{self, Via};
 use clap::Parser;
 
 /// The server with simulated microscopes and a demo scan each.
@@ -43,13 +43,7 @@ struct Args {
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,re_chunk=error")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    bloodscan_logging::init("warn,re_chunk=error");
     let args = Args::parse();
     tokio::runtime::Runtime::new()?.block_on(demo(args))
 }
@@ -96,7 +90,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
                     // The same slide as the direct simulator's, so outcomes compare.
                     let microscope = SimMicroscope::new(Scenario::default_blood());
                     let served = via::serve(microscope, via)?;
-                    let backend = served.backend.clone();
+                    let backend = Backend::from(served.device.clone());
                     doubles.push(served);
                     backend
                 }
@@ -120,8 +114,8 @@ async fn demo(args: Args) -> anyhow::Result<()> {
                 images: 9,
                 dz_steps: 10,
             },
-            method: "smart".into(),
-            save_policy: "focused:1".into(),
+            method: bloodscan_protocol::Method::Smart,
+            save_policy: bloodscan_protocol::SavePolicy::Focused { plus_minus: 1 },
             priority: 0,
         };
         let (job, _) = state

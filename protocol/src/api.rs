@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::StackDiagnostics;
+use crate::{Method, SavePolicy, StackDiagnostics};
 
 /// The body of every error reply: a stable machine code and a sentence for people.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -104,10 +104,12 @@ pub struct JobSpec {
     pub grid: Grid,
     /// The stack at each site.
     pub stack: StackSpec,
-    /// Focus method: `smart`, `smart-paper` or `plain`.
-    pub method: String,
-    /// Images kept per site: `all`, `focused` or `focused:K`.
-    pub save_policy: String,
+    /// Focus method.
+    pub method: Method,
+    /// Images kept per site: `all`, `focused` or `focused:K` (K ≤ 15); the pattern is
+    /// [`SavePolicy`]'s parser, checked against it in this crate's tests.
+    #[cfg_attr(feature = "openapi", schema(value_type = String, pattern = "^(all|focused(:([0-9]|1[0-5]))?)$"))]
+    pub save_policy: SavePolicy,
     /// Higher runs first; -100..=100.
     #[serde(default)]
     pub priority: i32,
@@ -273,8 +275,10 @@ pub struct HeartbeatReply {
 pub struct ImageRef {
     /// Lower-case hex SHA-256 of the JPEG bytes.
     pub sha256: String,
-    /// Index in the stack's diagnostics record (`stack[i]`).
-    pub stack_index: u32,
+    /// Its record in the site's diagnostics (`diagnostics.stack[i]`, every capture, retakes
+    /// included), not its position in the final stack; `stack_index` on the wire.
+    #[serde(rename = "stack_index")]
+    pub record_index: u32,
     /// Stage z when taken, steps.
     pub z_steps: i64,
 }

@@ -168,6 +168,30 @@ pub struct StackDiagnostics {
 }
 
 impl StackDiagnostics {
+    /// A record of `method` with `outcome` and nothing measured yet (a procedure fills it in).
+    pub fn empty(method: &str, outcome: StackOutcome) -> Self {
+        StackDiagnostics {
+            method: method.to_string(),
+            outcome,
+            focused_index: None,
+            sharpest_index: None,
+            fitted_peak_z_steps: None,
+            initial_sweep: None,
+            second_curve: None,
+            lag_steps: None,
+            stack: Vec::new(),
+            fit: None,
+            moves: Vec::new(),
+            decisions: Vec::new(),
+            restarts: 0,
+            extensions: 0,
+            warnings: Vec::new(),
+            modelled_s: 0.0,
+            wall_s: 0.0,
+            error: None,
+        }
+    }
+
     /// Indices into `stack` of the images still in the final stack, in capture order.
     pub fn final_indices(&self) -> Vec<usize> {
         (0..self.stack.len())

@@ -17,9 +17,11 @@ pub const NOMINAL_Z_STEP_UM: f64 = 0.05;
 
 pub mod api;
 pub mod diagnostics;
+pub mod method;
 pub mod mosaic;
 
 pub use diagnostics::{
     CurveRecord, CurveSample, Decision, FitRecord, MoveRecord, StackDiagnostics, StackImage,
     StackOutcome,
 };
+pub use method::{Method, SavePolicy};

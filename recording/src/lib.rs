@@ -56,8 +56,8 @@ fn rerun_err(e: impl std::fmt::Display) -> RecordingError {
 /// One kept image of a stack.
 #[derive(Debug, Clone)]
 pub struct StackImageInput {
-    /// Its record index in `diagnostics.stack`.
-    pub stack_index: u32,
+    /// Its record in `diagnostics.stack` (not its position in the final stack).
+    pub record_index: u32,
     /// Its height, steps.
     pub z_steps: i64,
     /// JPEG bytes (down-sampled is fine).

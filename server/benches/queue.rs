@@ -5,11 +5,14 @@
 //! `cargo bench -p bloodscan-server --bench queue` (add `-- --quick` for a smaller run).
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+
+#[path = "../tests/support/serve.rs"]
+mod support;
 
 use bloodscan_protocol::api::{Grid, JobSpec, Lease, StackSpec, Target};
 use bloodscan_protocol::{StackDiagnostics, StackImage, StackOutcome};
@@ -52,23 +55,7 @@ impl Server {
             .write_all(b"bench password\n")
             .unwrap();
         assert!(user.wait().unwrap().success());
-        let mut child = Command::new(BIN)
-            .arg("--data-dir")
-            .arg(&data)
-            .args(["serve", "--listen", "127.0.0.1:0"])
-            .env("RUST_LOG", "warn")
-            .stdout(Stdio::piped())
-            .spawn()
-            .unwrap();
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().unwrap())
-            .read_line(&mut line)
-            .unwrap();
-        let base = line
-            .trim()
-            .strip_prefix("listening on ")
-            .unwrap()
-            .to_owned();
+        let (child, base) = support::serve(BIN, &data, Stdio::inherit());
         Server { child, base, data }
     }
 
@@ -159,8 +146,8 @@ impl Client {
                 images: 9,
                 dz_steps: 10,
             },
-            method: "smart".into(),
-            save_policy: "all".into(),
+            method: bloodscan_protocol::Method::Smart,
+            save_policy: bloodscan_protocol::SavePolicy::All,
             priority: 0,
         };
         let r = self
@@ -261,8 +248,8 @@ async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durabi
                 images: 9,
                 dz_steps: 10,
             },
-            method: "smart".into(),
-            save_policy: "all".into(),
+            method: bloodscan_protocol::Method::Smart,
+            save_policy: bloodscan_protocol::SavePolicy::All,
             priority: 0,
         };
         state

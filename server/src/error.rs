@@ -112,8 +112,15 @@ impl From<sqlx::Error> for ApiError {
 impl From<JsonRejection> for ApiError {
     fn from(rejection: JsonRejection) -> Self {
         match rejection {
-            // Valid JSON of the wrong shape: name the field (serde's message does).
-            JsonRejection::JsonDataError(e) => ApiError::Invalid(e.body_text()),
+            // Valid JSON of the wrong shape: serde's message leads with the field's path
+            // (`spec.method: unknown variant …`); axum's preamble in front of it says nothing.
+            JsonRejection::JsonDataError(e) => {
+                let text = e.body_text();
+                let path_first = text
+                    .strip_prefix("Failed to deserialize the JSON body into the target type: ")
+                    .map(str::to_owned);
+                ApiError::Invalid(path_first.unwrap_or(text))
+            }
             JsonRejection::JsonSyntaxError(e) => ApiError::BadRequest(e.body_text()),
             JsonRejection::MissingJsonContentType(e) => ApiError::BadRequest(e.body_text()),
             JsonRejection::BytesRejection(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {

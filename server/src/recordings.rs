@@ -79,7 +79,7 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<PathBuf, ApiError> {
         let mut stack = Vec::with_capacity(s.images.len());
         for img in &s.images {
             stack.push(StackImageInput {
-                stack_index: img.stack_index,
+                record_index: img.record_index,
                 z_steps: img.z_steps,
                 jpeg: get(&img.sha256)?,
             });

@@ -180,20 +180,20 @@ pub async fn upload_stack(
                 "images[{i}].sha256 is not a hex SHA-256"
             )));
         }
-        if image.stack_index as usize >= d.stack.len() {
+        if image.record_index as usize >= d.stack.len() {
             return Err(ApiError::Invalid(format!(
                 "images[{i}].stack_index {} is outside the stack of {}",
-                image.stack_index,
+                image.record_index,
                 d.stack.len()
             )));
         }
         if upload.images[..i]
             .iter()
-            .any(|other| other.stack_index == image.stack_index)
+            .any(|other| other.record_index == image.record_index)
         {
             return Err(ApiError::Invalid(format!(
                 "images[{i}].stack_index {} appears twice",
-                image.stack_index
+                image.record_index
             )));
         }
     }
@@ -389,7 +389,7 @@ impl SiteRecord {
     /// The focused image, if it was kept.
     pub fn focused_image(&self) -> Option<&bloodscan_protocol::api::ImageRef> {
         let record = u32::try_from(self.diagnostics.focused_record()?).ok()?;
-        self.images.iter().find(|i| i.stack_index == record)
+        self.images.iter().find(|i| i.record_index == record)
     }
 }
 
@@ -426,7 +426,7 @@ pub async fn site_records(
             .or_default()
             .push(bloodscan_protocol::api::ImageRef {
                 sha256,
-                stack_index: u32::try_from(stack_index).unwrap_or(0),
+                record_index: u32::try_from(stack_index).unwrap_or(0),
                 z_steps,
             });
     }

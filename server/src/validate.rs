@@ -5,9 +5,6 @@ use bloodscan_protocol::api::{JobSpec, SubmitJob, Target};
 
 use crate::error::ApiError;
 
-/// The focus methods an agent can run.
-pub const METHODS: [&str; 3] = ["smart", "smart-paper", "plain"];
-
 fn invalid(field: &str, why: impl std::fmt::Display) -> ApiError {
     ApiError::Invalid(format!("{field}: {why}"))
 }
@@ -42,23 +39,6 @@ pub fn text(field: &str, value: &str, max: usize) -> Result<(), ApiError> {
         return Err(invalid(field, "must not contain control characters"));
     }
     Ok(())
-}
-
-/// A save policy: `all`, `focused` or `focused:K` with K ≤ 15.
-pub fn save_policy(value: &str) -> Result<(), ApiError> {
-    let ok = match value.split_once(':') {
-        None => value == "all" || value == "focused",
-        Some(("focused", k)) => k.parse::<u32>().is_ok_and(|k| k <= 15),
-        Some(_) => false,
-    };
-    if ok {
-        Ok(())
-    } else {
-        Err(invalid(
-            "spec.save_policy",
-            format!("`{value}`: use all, focused or focused:K (K ≤ 15)"),
-        ))
-    }
 }
 
 /// Everything about a submission that can be checked without the database.
@@ -101,13 +81,6 @@ pub fn spec(spec: &JobSpec) -> Result<(), ApiError> {
     if !(1..=200).contains(&stack.dz_steps) {
         return Err(invalid("spec.stack.dz_steps", "must be 1–200 steps"));
     }
-    if !METHODS.contains(&spec.method.as_str()) {
-        return Err(invalid(
-            "spec.method",
-            format!("`{}`: use one of {}", spec.method, METHODS.join(", ")),
-        ));
-    }
-    save_policy(&spec.save_policy)?;
     if !(-100..=100).contains(&spec.priority) {
         return Err(invalid("spec.priority", "must be -100–100"));
     }

@@ -210,28 +210,26 @@ async fn malformed_and_invalid_bodies_get_json_errors_naming_the_problem() {
         (
             {
                 let mut s = spec(1, 1);
-                s.method = "guess".into();
-                s
-            },
-            "spec.method",
-        ),
-        (
-            {
-                let mut s = spec(1, 1);
-                s.save_policy = "some".into();
-                s
-            },
-            "spec.save_policy",
-        ),
-        (
-            {
-                let mut s = spec(1, 1);
                 s.grid.overlap = 2.0;
                 s
             },
             "spec.grid.overlap",
         ),
     ];
+    let mut cases: Vec<(serde_json::Value, &str)> = cases
+        .into_iter()
+        .map(|(bad, field)| (serde_json::to_value(bad).unwrap(), field))
+        .collect();
+    // Names no type can hold: refused while the body is read, the message led by the field.
+    for (key, value, field) in [
+        ("method", "guess", "spec.method"),
+        ("save_policy", "some", "spec.save_policy"),
+        ("save_policy", "focused:16", "spec.save_policy"),
+    ] {
+        let mut bad = serde_json::to_value(spec(1, 1)).unwrap();
+        bad[key] = json!(value);
+        cases.push((bad, field));
+    }
     for (bad, field) in cases {
         let msg = t
             .post(

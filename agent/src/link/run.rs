@@ -5,22 +5,24 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
+use bloodscan_microscope::hardware::{Resolution, Steps3};
+use bloodscan_microscope::procedures::Hardware;
+use bloodscan_microscope::procedures::method::MethodFocus;
+use bloodscan_microscope::procedures::scan::{Keep, ScanPlan, run_scan};
+use bloodscan_microscope::procedures::sink::SiteSink;
 use bloodscan_protocol::api::{AttemptOutcome, Complete, Heartbeat, Lease, Progress};
-use bloodscan_recording::{LiveStream, SiteInput, StackImageInput};
+use bloodscan_recording::LiveStream;
 use serde::Deserialize;
 use tokio::sync::{Notify, watch};
 
 use super::client::{Client, LinkError};
-use super::spool::{JobState, Spool};
+use super::sinks::{Announce, FailureTally, JobFlags, LiveSite, SaveResume, SpoolSite, StopWhen};
+use super::spool::{ResumeState, Spool};
 pub use crate::backend::Backend;
 use crate::backend::Machine;
-use crate::evaluate::{Method, MethodFocus};
-use crate::hardware::{Resolution, Steps3};
-use crate::procedures::Hardware;
-use crate::procedures::scan::{SavePolicy, ScanPlan, kept_images, run_scan};
 
 /// The agent's configuration file.
 #[derive(Debug, Clone, Deserialize)]
@@ -36,8 +38,8 @@ pub struct AgentConfig {
     /// The objective fitted, for job targeting.
     #[serde(default = "default_objective")]
     pub objective: String,
-    /// The hardware.
-    #[serde(default)]
+    /// The hardware (the simulator when absent, in a build that has it).
+    #[cfg_attr(feature = "sim", serde(default = "crate::backend::default_backend"))]
     pub backend: Backend,
     /// Seconds between heartbeats (the server's lease is 60 s by default).
     #[serde(default = "default_heartbeat_s")]
@@ -103,21 +105,6 @@ pub enum RunEnd {
     Shutdown,
     /// No work came and `exit_when_idle` was set.
     Idle,
-}
-
-/// Flags shared by the scan thread and the background tasks of one job.
-#[derive(Debug, Default)]
-struct JobFlags {
-    cancelled: AtomicBool,
-    fenced: AtomicBool,
-    scan_done: AtomicBool,
-    sites_done: AtomicU32,
-}
-
-impl JobFlags {
-    fn should_stop(&self) -> bool {
-        self.cancelled.load(Ordering::SeqCst) || self.fenced.load(Ordering::SeqCst)
-    }
 }
 
 /// Loads the token, enrolling first if there is none.
@@ -248,7 +235,6 @@ enum ScanEnd {
     Failed(String),
 }
 
-#[allow(clippy::too_many_arguments)]
 async fn run_job(
     config: &AgentConfig,
     client: &Client,
@@ -265,7 +251,7 @@ async fn run_job(
             s.lease = lease.clone();
             s
         }
-        None => JobState {
+        None => ResumeState {
             lease: lease.clone(),
             spooled_sites: Vec::new(),
             next_z_steps: 0,
@@ -313,17 +299,17 @@ async fn run_job(
                     .inspect_err(|e| tracing::warn!(url, error = %e, "no live Rerun stream"))
                     .ok()
             });
-            scan_job(
-                &machine,
-                state,
-                &done,
-                &spool,
-                &flags,
-                &spooled,
-                &shutdown,
+            let job = ScanJob {
+                machine: &machine,
+                done: &done,
+                spool: &spool,
+                flags: &flags,
+                spooled: &spooled,
+                shutdown: &shutdown,
                 min_free_bytes,
-                live.as_ref(),
-            )
+                live: live.as_ref(),
+            };
+            scan_job(job, state)
         })
     };
     let (end, final_state) = scan
@@ -461,21 +447,28 @@ async fn upload_loop(
                         backoff.reset();
                         break;
                     }
-                    Err(e @ (LinkError::Fenced(_) | LinkError::Unauthorized(_))) => {
+                    Err(UploadError::Link(
+                        e @ (LinkError::Fenced(_) | LinkError::Unauthorized(_)),
+                    )) => {
                         tracing::warn!(error = %e, site = entry.site_index, "upload fenced; stopping uploads");
                         flags.fenced.store(true, Ordering::SeqCst);
                         return;
                     }
-                    Err(e) if e.is_retryable() => {
+                    Err(UploadError::Link(e)) if e.is_retryable() => {
                         tracing::warn!(error = %e, site = entry.site_index, "upload failed; retrying");
                         tokio::time::sleep(backoff.next()).await;
                         if flags.should_stop() {
                             return;
                         }
                     }
-                    Err(e) => {
+                    Err(e @ UploadError::Link(_)) => {
                         // The server will never take it; keep it on disk for a person to look at.
                         tracing::error!(error = %e, site = entry.site_index, "upload refused");
+                        break;
+                    }
+                    Err(e @ UploadError::Spool(_)) => {
+                        // Unreadable here (a corrupt file, a failing disk): left for a person.
+                        tracing::error!(error = %e, site = entry.site_index, "spooled site unreadable");
                         break;
                     }
                 }
@@ -484,18 +477,26 @@ async fn upload_loop(
     }
 }
 
+/// Why one spooled site did not reach the server.
+#[derive(Debug, thiserror::Error)]
+enum UploadError {
+    /// The server or the network.
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    /// Reading the site from, or removing it from, the local spool.
+    #[error("spool: {0}")]
+    Spool(#[from] std::io::Error),
+}
+
 async fn upload_entry(
     client: &Client,
     spool: &Spool,
     job_id: &str,
     attempt: u32,
     entry: &super::spool::Entry,
-) -> Result<(), LinkError> {
+) -> Result<(), UploadError> {
     let uploading = std::time::Instant::now();
-    let (manifest, images) = spool.load(entry).map_err(|e| LinkError::Refused {
-        status: 0,
-        message: e.to_string(),
-    })?;
+    let (manifest, images) = spool.load(entry)?;
     for (image, bytes) in manifest.images.iter().zip(images) {
         client
             .put_blob(job_id, attempt, &image.sha256, bytes)
@@ -508,36 +509,28 @@ async fn upload_entry(
         "site uploaded"
     );
     // Only now, confirmed, may it go.
-    spool.remove(entry).map_err(|e| LinkError::Refused {
-        status: 0,
-        message: e.to_string(),
-    })
+    spool.remove(entry)?;
+    Ok(())
 }
 
-/// The scan itself, on a blocking thread: every unfinished site, each spooled before the next.
-#[allow(clippy::too_many_arguments)]
-fn scan_job(
-    machine: &Machine,
-    mut state: JobState,
-    done: &BTreeSet<u32>,
-    spool: &Spool,
-    flags: &JobFlags,
-    spooled: &Notify,
-    shutdown: &watch::Receiver<bool>,
+/// What one job's scan thread works with.
+struct ScanJob<'a> {
+    machine: &'a Machine,
+    done: &'a BTreeSet<u32>,
+    spool: &'a Spool,
+    flags: &'a JobFlags,
+    spooled: &'a Notify,
+    shutdown: &'a watch::Receiver<bool>,
     min_free_bytes: u64,
-    live: Option<&LiveStream>,
-) -> (ScanEnd, JobState) {
+    live: Option<&'a LiveStream>,
+}
+
+/// The scan itself, on a blocking thread: every unfinished site, each through the sinks (spooled
+/// before the next).
+fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanEnd, ResumeState) {
     let spec = state.lease.spec.clone();
     let job_id = state.lease.job_id.clone();
-    let method: Method = match spec.method.parse() {
-        Ok(m) => m,
-        Err(e) => return (ScanEnd::Failed(format!("method: {e}")), state),
-    };
-    let policy: SavePolicy = match spec.save_policy.parse() {
-        Ok(p) => p,
-        Err(e) => return (ScanEnd::Failed(format!("save policy: {e}")), state),
-    };
-    let mut rig = match machine.open() {
+    let mut rig = match job.machine.open() {
         Ok(rig) => rig,
         Err(e) => {
             return (
@@ -560,14 +553,14 @@ fn scan_job(
     };
     // Sites finish in order, so the unfinished ones start at the first gap.
     let start = (0..sites.len())
-        .find(|i| !done.contains(&u32::try_from(*i).unwrap_or(u32::MAX)))
+        .find(|i| !job.done.contains(&u32::try_from(*i).unwrap_or(u32::MAX)))
         .unwrap_or(sites.len());
     if start == sites.len() {
         return (ScanEnd::Finished, state);
     }
     let resolution = Resolution::DOWNSAMPLED;
     let mut focus = MethodFocus::configured(
-        method,
+        spec.method,
         resolution,
         spec.stack.images as usize,
         i64::from(spec.stack.dz_steps),
@@ -578,117 +571,46 @@ fn scan_job(
         camera: rig.camera.as_mut(),
         clock: rig.clock.as_ref(),
     };
-    let mut stopped: Option<String> = None;
     let z = state.next_z_steps;
-    // Scan time for the live viewer's timeline (from this attempt's first site).
-    let mut live_t_s = 0.0;
-    // Sites of this attempt that failed, and the last reason: a scan of nothing but failures
-    // (a dead device) is a failed job, not a succeeded one full of failed stacks.
-    let (mut failed_sites, mut last_failure) = (0usize, String::new());
-    let result = run_scan::<ScanError>(&mut hw, &sites, start, z, &mut focus, |site| {
-        let d = &site.diagnostics;
-        if d.outcome == bloodscan_protocol::StackOutcome::Failed {
-            failed_sites += 1;
-            last_failure = d.error.clone().unwrap_or_default();
+    let mut tally = FailureTally::default();
+    let result = {
+        let kept = SpoolSite {
+            spool: job.spool,
+            job_id: &job_id,
         }
-        let finals = d.final_indices();
-        let kept = kept_images(&site, policy, &plan, resolution.width, resolution.height)
-            .map_err(|e| ScanError::Spool(e.to_string()))?;
-        let images: Vec<(u32, i64, Vec<u8>)> = kept
-            .into_iter()
-            .filter_map(|k| {
-                let record = *finals.get(k.stack_index as usize)?;
-                Some((u32::try_from(record).ok()?, d.stack[record].z_steps, k.jpeg))
-            })
-            .collect();
-        let index = u32::try_from(site.index).map_err(|e| ScanError::Spool(e.to_string()))?;
-        let spooling = std::time::Instant::now();
-        spool
-            .put_site(
-                &job_id,
-                index,
-                (site.position.x_steps, site.position.y_steps),
-                d,
-                &images,
-            )
-            .map_err(|e| ScanError::Spool(format!("spooling site {index}: {e}")))?;
-        state.spooled_sites.push(index);
-        state.next_z_steps = site.next_z().unwrap_or(site.position.z_steps);
-        spool
-            .save_state(&state)
-            .map_err(|e| ScanError::Spool(format!("saving state: {e}")))?;
-        flags.sites_done.fetch_add(1, Ordering::SeqCst);
-        spooled.notify_one();
-        if let Some(live) = live {
-            let focused = d.focused_record().and_then(|r| u32::try_from(r).ok());
-            live.send(
-                SiteInput {
-                    site_index: index,
-                    x_steps: site.position.x_steps,
-                    y_steps: site.position.y_steps,
-                    diagnostics: d.clone(),
-                    focused_jpeg: images
-                        .iter()
-                        .find(|(record, _, _)| Some(*record) == focused)
-                        .map(|(_, _, jpeg)| jpeg.clone()),
-                    stack: images
-                        .iter()
-                        .map(|(record, z, jpeg)| StackImageInput {
-                            stack_index: *record,
-                            z_steps: *z,
-                            jpeg: jpeg.clone(),
-                        })
-                        .collect(),
-                },
-                live_t_s,
-            );
-        }
-        live_t_s += d.modelled_s;
-        tracing::info!(
-            site = index,
-            spool_ms = spooling.elapsed().as_secs_f64() * 1e3,
-            modelled_s = d.modelled_s,
-            "site spooled"
-        );
-        if flags.should_stop() {
-            stopped = Some("the lease ended (cancelled or taken over)".into());
-            return Ok(false);
-        }
-        if *shutdown.borrow() {
-            stopped = Some("the agent is shutting down".into());
-            return Ok(false);
-        }
-        match spool.available_bytes() {
-            Ok(free) if free < min_free_bytes => {
-                stopped = Some(format!(
-                    "disk nearly full: {} MiB free",
-                    free / (1024 * 1024)
-                ));
-                return Ok(false);
-            }
-            _ => {}
-        }
-        Ok(true)
-    });
+        .then(SaveResume {
+            spool: job.spool,
+            state: &mut state,
+        })
+        .then(Announce {
+            flags: job.flags,
+            spooled: job.spooled,
+        })
+        .then(
+            job.live
+                .map(|live| LiveSite::new(move |site, t_s| live.send(site, t_s))),
+        )
+        .then(StopWhen {
+            flags: job.flags,
+            shutting_down: || *job.shutdown.borrow(),
+            spool: job.spool,
+            min_free_bytes: job.min_free_bytes,
+        });
+        let size_px = (resolution.width, resolution.height);
+        let mut sink = (&mut tally).then(Keep::new(spec.save_policy, &plan, size_px, kept));
+        run_scan(&mut hw, &sites, start, z, &mut focus, &mut sink)
+    };
     state.memory = focus.memory().clone();
-    let end = match (result, stopped) {
-        (Err(e), _) => ScanEnd::Failed(e.to_string()),
-        (Ok(_), Some(reason)) => ScanEnd::Stopped(reason),
-        (Ok(n), None) if n > 0 && failed_sites == n => {
-            ScanEnd::Failed(format!("every site failed; the last: {last_failure}"))
-        }
-        (Ok(_), None) => ScanEnd::Finished,
+    let end = match result {
+        Err(e) => ScanEnd::Failed(e.to_string()),
+        Ok(end) => match end.stopped {
+            Some(reason) => ScanEnd::Stopped(reason),
+            None if tally.all_failed() => ScanEnd::Failed(format!(
+                "every site failed; the last: {}",
+                tally.last_reason
+            )),
+            None => ScanEnd::Finished,
+        },
     };
     (end, state)
-}
-
-/// What can end a scan early on the scan thread.
-#[derive(Debug, thiserror::Error)]
-enum ScanError {
-    /// The hardware or a procedure.
-    #[error(transparent)]
-    Procedure(#[from] crate::procedures::ProcedureError),
-    /// Writing the spool.
-    #[error("{0}")]
-    Spool(String),
 }

@@ -12,7 +12,8 @@ use bloodscan_protocol::api::{ImageRef, Lease, StackUpload};
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
-use crate::procedures::smart_stack::SiteMemory;
+use bloodscan_microscope::procedures::scan::KeptSite;
+use bloodscan_microscope::procedures::smart_stack::SiteMemory;
 
 /// A spooled site, as it will be uploaded (the attempt is added at upload time: a site spooled by
 /// one attempt is sent by whichever attempt holds the lease then).
@@ -48,7 +49,7 @@ impl Manifest {
 /// Where a scan stands, persisted after every site so a restarted agent resumes it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct JobState {
+pub struct ResumeState {
     /// The latest lease held.
     pub lease: Lease,
     /// Sites finished (spooled) in this agent's lives.
@@ -127,15 +128,10 @@ impl Spool {
     }
 
     /// Writes a finished site durably: files fsynced, then the directory renamed into place and
-    /// its parent fsynced. Returns the manifest written.
-    pub fn put_site(
-        &self,
-        job_id: &str,
-        site_index: u32,
-        (x_steps, y_steps): (i64, i64),
-        diagnostics: &StackDiagnostics,
-        images: &[(u32, i64, Vec<u8>)],
-    ) -> io::Result<Manifest> {
+    /// its parent fsynced. Kept images the diagnostics do not list are left out. Returns the
+    /// manifest written.
+    pub fn put_site(&self, job_id: &str, site: &KeptSite) -> io::Result<Manifest> {
+        let site_index = site.index;
         let job_dir = self.job_dir(job_id);
         fs::create_dir_all(&job_dir)?;
         let name = site_dir_name(site_index);
@@ -144,21 +140,24 @@ impl Spool {
             fs::remove_dir_all(&tmp)?;
         }
         fs::create_dir(&tmp)?;
-        let mut refs = Vec::with_capacity(images.len());
-        for (stack_index, z_steps, jpeg) in images {
-            let sha256 = hex::encode(Sha256::digest(jpeg));
-            write_synced(&tmp.join(format!("{sha256}.jpg")), jpeg)?;
+        let mut refs = Vec::with_capacity(site.images.len());
+        for image in &site.images {
+            let Some(record_index) = image.record_index else {
+                continue;
+            };
+            let sha256 = hex::encode(Sha256::digest(&image.jpeg));
+            write_synced(&tmp.join(format!("{sha256}.jpg")), &image.jpeg)?;
             refs.push(ImageRef {
                 sha256,
-                stack_index: *stack_index,
-                z_steps: *z_steps,
+                record_index,
+                z_steps: image.z_steps,
             });
         }
         let manifest = Manifest {
             site_index,
-            x_steps,
-            y_steps,
-            diagnostics: diagnostics.clone(),
+            x_steps: site.position.x_steps,
+            y_steps: site.position.y_steps,
+            diagnostics: site.diagnostics.clone(),
             images: refs,
         };
         let json = serde_json::to_vec(&manifest).map_err(io::Error::other)?;
@@ -225,7 +224,7 @@ impl Spool {
     }
 
     /// Saves a job's resume state atomically.
-    pub fn save_state(&self, state: &JobState) -> io::Result<()> {
+    pub fn save_state(&self, state: &ResumeState) -> io::Result<()> {
         let dir = self.job_dir(&state.lease.job_id);
         fs::create_dir_all(&dir)?;
         let json = serde_json::to_vec_pretty(state).map_err(io::Error::other)?;
@@ -233,7 +232,7 @@ impl Spool {
     }
 
     /// A job's resume state, if an earlier life saved one.
-    pub fn load_state(&self, job_id: &str) -> io::Result<Option<JobState>> {
+    pub fn load_state(&self, job_id: &str) -> io::Result<Option<ResumeState>> {
         let path = self.job_dir(job_id).join("job.json");
         match fs::read(&path) {
             Ok(bytes) => serde_json::from_slice(&bytes)

@@ -8,6 +8,7 @@ use axum::http::StatusCode;
 use axum::response::{IntoResponse, Redirect, Response};
 use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 use bloodscan_protocol::api::{Grid, JobSpec, JobState, JobView, StackSpec, SubmitJob, Target};
+use bloodscan_protocol::{Method, SavePolicy};
 use maud::{Markup, html};
 use serde::Deserialize;
 
@@ -18,7 +19,6 @@ use crate::admin;
 use crate::api::{ApiPath, detached};
 use crate::auth::Role;
 use crate::error::ApiError;
-use crate::validate::METHODS;
 
 /// Filters of the queue page.
 #[derive(Debug, Default, Deserialize)]
@@ -217,6 +217,16 @@ impl SubmitForm {
         });
         let priority =
             parse_number::<i32>(&mut errors, "priority", &self.priority, "a whole number");
+        let method = self
+            .method
+            .parse::<Method>()
+            .map_err(|e| errors.insert("method", format!("{e}.")))
+            .ok();
+        let save_policy = self
+            .save_policy
+            .parse::<SavePolicy>()
+            .map_err(|e| errors.insert("save_policy", format!("{e}.")))
+            .ok();
         if self.idempotency_key.is_empty() {
             errors.insert("form", "The form is incomplete; reload the page.".into());
         }
@@ -228,6 +238,8 @@ impl SubmitForm {
             images,
             dz_steps,
             priority,
+            method,
+            save_policy,
         ) {
             (
                 Some(target),
@@ -237,6 +249,8 @@ impl SubmitForm {
                 Some(images),
                 Some(dz_steps),
                 Some(priority),
+                Some(method),
+                Some(save_policy),
             ) if errors.is_empty() => Ok(SubmitJob {
                 spec: JobSpec {
                     sample_id: self.sample_id.trim().to_owned(),
@@ -247,8 +261,8 @@ impl SubmitForm {
                         overlap: overlap_pct / 100.0,
                     },
                     stack: StackSpec { images, dz_steps },
-                    method: self.method.clone(),
-                    save_policy: self.save_policy.clone(),
+                    method,
+                    save_policy,
                     priority,
                 },
                 idempotency_key: Some(self.idempotency_key.clone()),
@@ -369,7 +383,7 @@ async fn submit_page(
             div.row {
                 (field("Focus method", "method", None, errors, html! {
                     select #method name="method" aria-invalid=[errors.contains_key("method").then_some("true")] {
-                        @for m in METHODS { option value=(m) selected[form.method == m] { (m) } }
+                        @for m in Method::ALL { option value=(m.name()) selected[form.method == m.name()] { (m.name()) } }
                     }
                 }))
                 (field("Images to keep", "save_policy", None, errors, html! {

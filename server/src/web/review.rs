@@ -439,7 +439,7 @@ pub async fn site(
         } @else {
             ul.thumbs {
                 @for img in &site.images {
-                    @let is_focused = focused == Some(img.stack_index as usize);
+                    @let is_focused = focused == Some(img.record_index as usize);
                     li class=[is_focused.then_some("focused")] {
                         a href={ "/api/v1/blobs/" (img.sha256) } {
                             img src={ "/thumbs/" (img.sha256) } loading="lazy"

@@ -267,8 +267,8 @@ pub fn spec(columns: u32, rows: u32) -> JobSpec {
             images: 3,
             dz_steps: 10,
         },
-        method: "smart".into(),
-        save_policy: "all".into(),
+        method: bloodscan_protocol::Method::Smart,
+        save_policy: bloodscan_protocol::SavePolicy::All,
         priority: 0,
     }
 }
@@ -330,7 +330,7 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
             .enumerate()
             .map(|(i, b)| ImageRef {
                 sha256: sha256_hex(b),
-                stack_index: i as u32,
+                record_index: i as u32,
                 z_steps: 100 + 10 * i as i64,
             })
             .collect(),

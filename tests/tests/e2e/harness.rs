@@ -148,8 +148,8 @@ impl Fleet {
                 images: 9,
                 dz_steps: 10,
             },
-            method: "smart".into(),
-            save_policy: save_policy.into(),
+            method: bloodscan_protocol::Method::Smart,
+            save_policy: save_policy.parse().unwrap(),
             priority: 0,
         };
         let user = User {

@@ -244,7 +244,7 @@ async fn an_agent_on_a_sangaboard_double_scans_through_the_tty() {
     let agent = AgentProcess::spawn(&config);
     fleet.wait_for(&job, LIMIT, succeeded).await;
     stored_once(&fleet, &job, 4).await;
-    // Outcomes are compared with the direct simulator in agent/tests/devices.rs, where the
+    // Outcomes are compared with the direct simulator in sim/tests/devices.rs, where the
     // real-time tests take turns; here other tests share the CPU.
     assert!(centred(&fleet, &job).await >= 2, "{}", agent.log());
     assert!(

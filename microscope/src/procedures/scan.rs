@@ -1,0 +1,362 @@
+//! The scan: an nx × ny grid in snake order, a focus procedure at every site, and the stills
+//! kept per a save policy with OpenFlexure-compatible metadata.
+
+pub use bloodscan_protocol::SavePolicy;
+use bloodscan_protocol::{StackDiagnostics, StackOutcome};
+
+use super::sink::{Flow, SiteSink};
+use super::{Hardware, MOVE_TIMEOUT_S, ProcedureError, Recorder};
+use crate::hardware::{Steps3, Travel};
+use crate::metadata::{MetadataError, file_name, image_metadata, with_user_comment};
+
+/// The grid of a scan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanPlan {
+    /// Sites across.
+    pub nx: u32,
+    /// Sites down.
+    pub ny: u32,
+    /// Fraction of the field shared by neighbours (OpenFlexure uses 0.35–0.45).
+    pub overlap: f64,
+    /// Field of view at the sample, µm (width, height).
+    pub fov_um: (f64, f64),
+    /// x/y movement per step, µm.
+    pub xy_step_um: f64,
+    /// Grid centre, steps (z is the first site's starting height).
+    pub centre: Steps3,
+}
+
+pub use bloodscan_protocol::MAX_SITES;
+
+impl ScanPlan {
+    /// The sites in snake order (odd rows reversed), checked against the travel before any motion.
+    pub fn sites(&self, travel: &Travel) -> Result<Vec<Steps3>, ProcedureError> {
+        if self.nx == 0 || self.ny == 0 || self.nx.saturating_mul(self.ny) > MAX_SITES {
+            return Err(ProcedureError::Invalid(format!(
+                "a scan needs 1–{MAX_SITES} sites, got {} × {}",
+                self.nx, self.ny
+            )));
+        }
+        if !(0.0..0.95).contains(&self.overlap) {
+            return Err(ProcedureError::Invalid(format!(
+                "overlap must lie in [0, 0.95), got {}",
+                self.overlap
+            )));
+        }
+        if !(self.xy_step_um > 0.0 && self.fov_um.0 > 0.0 && self.fov_um.1 > 0.0) {
+            return Err(ProcedureError::Invalid(
+                "field of view and step size must be positive".into(),
+            ));
+        }
+        let step = |fov: f64| (fov * (1.0 - self.overlap) / self.xy_step_um).round() as i64;
+        let (sx, sy) = (step(self.fov_um.0), step(self.fov_um.1));
+        let (ox, oy) = (
+            self.centre.x_steps - sx * (self.nx as i64 - 1) / 2,
+            self.centre.y_steps - sy * (self.ny as i64 - 1) / 2,
+        );
+        let mut out = Vec::with_capacity((self.nx * self.ny) as usize);
+        for row in 0..self.ny as i64 {
+            for k in 0..self.nx as i64 {
+                let col = if row % 2 == 1 {
+                    self.nx as i64 - 1 - k
+                } else {
+                    k
+                };
+                let p = Steps3::new(ox + col * sx, oy + row * sy, self.centre.z_steps);
+                if let Some(axis) = travel.violation(p) {
+                    return Err(ProcedureError::Invalid(format!(
+                        "a {} × {} scan at {:.0} % overlap leaves the {axis} travel (site {p})",
+                        self.nx,
+                        self.ny,
+                        self.overlap * 100.0
+                    )));
+                }
+                out.push(p);
+            }
+        }
+        Ok(out)
+    }
+
+    /// OpenFlexure's camera-stage mapping for images `width` pixels wide, in matrix
+    /// coordinates: `[dy, dx] · M` is the stage displacement in steps.
+    pub fn image_to_stage(&self, width: u32) -> [[f64; 2]; 2] {
+        let s = self.fov_um.0 / f64::from(width.max(1)) / self.xy_step_um;
+        [[0.0, s], [s, 0.0]]
+    }
+}
+
+/// A focus procedure run at each site: returns its record and the final stack's stills.
+pub trait SiteFocus {
+    /// The method's name, as diagnostics record it.
+    fn method(&self) -> &str;
+
+    /// Focuses at the current x/y starting around `centre_z`.
+    fn focus(&mut self, hw: &mut Hardware<'_>, centre_z: i64) -> (StackDiagnostics, Vec<Vec<u8>>);
+}
+
+/// What one site produced.
+#[derive(Debug, Clone)]
+pub struct SiteResult {
+    /// Site number in scan order.
+    pub index: usize,
+    /// Where it is (z: the height the procedure started around).
+    pub position: Steps3,
+    /// The procedure's record.
+    pub diagnostics: StackDiagnostics,
+    /// The final stack's stills, lowest first.
+    pub stills: Vec<Vec<u8>>,
+}
+
+impl SiteResult {
+    /// Where the next site's focus search should centre: the fitted peak, else the focused image.
+    pub fn next_z(&self) -> Option<i64> {
+        let d = &self.diagnostics;
+        if let Some(peak) = d.fitted_peak_z_steps {
+            return Some(peak.round() as i64);
+        }
+        d.focused_z_steps()
+    }
+}
+
+/// How a scan's loop ended without an error.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ScanEnd {
+    /// Sites done in this run.
+    pub sites_done: usize,
+    /// Why a sink stopped the scan early, if one did.
+    pub stopped: Option<String>,
+}
+
+/// Runs `focus` at `sites[start..]` in order, handing each result to `sink`, which may stop the
+/// scan with [`Flow::Stop`]. Stops with [`ProcedureError::GaveUp`] after
+/// [`MAX_FAILED_SITES_IN_A_ROW`] failed sites in a row.
+pub fn run_scan<S>(
+    hw: &mut Hardware<'_>,
+    sites: &[Steps3],
+    start: usize,
+    mut z: i64,
+    focus: &mut dyn SiteFocus,
+    sink: &mut S,
+) -> Result<ScanEnd, S::Error>
+where
+    S: SiteSink<SiteResult> + ?Sized,
+    S::Error: From<ProcedureError>,
+{
+    let (mut done, mut failed_in_a_row) = (0, 0);
+    for (index, &site) in sites.iter().enumerate().skip(start) {
+        let position = Steps3::new(site.x_steps, site.y_steps, z);
+        let (diagnostics, stills) = match hw.stage.move_to(position, MOVE_TIMEOUT_S) {
+            Ok(_) => focus.focus(hw, z),
+            // The site is recorded as failed like any other, with the reason.
+            Err(e) => {
+                let rec = Recorder::new(focus.method(), hw.clock);
+                let e = ProcedureError::from(e);
+                (rec.fail(hw.clock, &e), Vec::new())
+            }
+        };
+        let failed = diagnostics.outcome == StackOutcome::Failed;
+        let reason = diagnostics.error.clone().unwrap_or_default();
+        if failed {
+            // Whatever failed, nothing may keep moving: a broken link can leave a move running.
+            halt(hw);
+            failed_in_a_row += 1;
+        } else {
+            failed_in_a_row = 0;
+        }
+        let result = SiteResult {
+            index,
+            position,
+            diagnostics,
+            stills,
+        };
+        // Carry focus forward: the stack's peak, else where a successful procedure left the
+        // stage (an autofocus), never the height a failed site or a failsafe stopped at.
+        let usable = !matches!(
+            result.diagnostics.outcome,
+            StackOutcome::Failed | StackOutcome::FailsafeTripped
+        );
+        if let Some(next) = result.next_z() {
+            z = next;
+        } else if usable {
+            z = hw.stage.position().map_err(ProcedureError::from)?.z_steps;
+        }
+        done += 1;
+        if let Flow::Stop(reason) = sink.site(&result)? {
+            return Ok(ScanEnd {
+                sites_done: done,
+                stopped: Some(reason),
+            });
+        }
+        if failed_in_a_row >= MAX_FAILED_SITES_IN_A_ROW {
+            return Err(ProcedureError::GaveUp(format!(
+                "{failed_in_a_row} sites in a row failed; the last: {reason}"
+            ))
+            .into());
+        }
+    }
+    Ok(ScanEnd {
+        sites_done: done,
+        stopped: None,
+    })
+}
+
+/// Failed sites in a row after which a scan stops: a glitch costs a site, a dead device the
+/// rest of the scan (each failed site is stored with its reason either way).
+pub const MAX_FAILED_SITES_IN_A_ROW: u32 = 3;
+
+/// Stops the stage, best effort (the failure that led here is the one reported).
+fn halt(hw: &mut Hardware<'_>) {
+    if let Err(e) = hw.stage.stop() {
+        tracing::warn!(error = %e, "could not stop the stage after a failure");
+    }
+}
+
+/// One image to store: its OpenFlexure file name and JPEG bytes with metadata.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeptImage {
+    /// `x_y_z.jpeg`.
+    pub name: String,
+    /// JPEG with the EXIF UserComment.
+    pub jpeg: Vec<u8>,
+    /// Its position in the final stack (0 = lowest).
+    pub final_index: u32,
+    /// Its record in `diagnostics.stack` (every capture of the site, retakes included); none
+    /// when the diagnostics do not list it (a procedure that returned more stills than records).
+    pub record_index: Option<u32>,
+    /// Its height, steps.
+    pub z_steps: i64,
+    /// Whether it is the focused image.
+    pub focused: bool,
+}
+
+/// The stills of `site` that `policy` keeps, each tagged with OpenFlexure metadata.
+pub fn kept_images(
+    site: &SiteResult,
+    policy: SavePolicy,
+    plan: &ScanPlan,
+    width: u32,
+    height: u32,
+) -> Result<Vec<KeptImage>, MetadataError> {
+    let d = &site.diagnostics;
+    let finals = d.final_indices();
+    let focused = d.focused_index.map(|f| f as usize);
+    let matrix = plan.image_to_stage(width);
+    site.stills
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| policy.keeps(*i, focused))
+        .map(|(i, jpeg)| {
+            let record = finals.get(i).copied();
+            let z = record.map_or(site.position.z_steps, |r| d.stack[r].z_steps);
+            let p = Steps3::new(site.position.x_steps, site.position.y_steps, z);
+            let extra = serde_json::json!({
+                "site": site.index,
+                "stack_index": i,
+                "focused": focused == Some(i),
+                "method": d.method,
+                "outcome": d.outcome,
+            });
+            let meta = image_metadata(p, matrix, (width, height), extra);
+            Ok(KeptImage {
+                name: file_name(p),
+                jpeg: with_user_comment(jpeg, &meta)?,
+                final_index: i as u32,
+                record_index: record.and_then(|r| u32::try_from(r).ok()),
+                z_steps: z,
+                focused: focused == Some(i),
+            })
+        })
+        .collect()
+}
+
+/// A finished site with the stills its save policy keeps: what is stored and streamed.
+#[derive(Debug, Clone)]
+pub struct KeptSite {
+    /// Site number in scan order.
+    pub index: u32,
+    /// Where it is (z: the height the procedure started around).
+    pub position: Steps3,
+    /// Where the next site's focus search centres, steps.
+    pub next_z_steps: i64,
+    /// The procedure's record.
+    pub diagnostics: StackDiagnostics,
+    /// The stills kept, lowest first.
+    pub images: Vec<KeptImage>,
+}
+
+impl KeptSite {
+    /// The kept focused image, if it was kept.
+    pub fn focused(&self) -> Option<&KeptImage> {
+        self.images.iter().find(|k| k.focused)
+    }
+}
+
+/// The save policy as a sink: keeps each site's stills per `policy` and hands the [`KeptSite`]
+/// to `next`.
+#[derive(Debug)]
+pub struct Keep<'p, N> {
+    policy: SavePolicy,
+    plan: &'p ScanPlan,
+    /// Still size, pixels (for the metadata's camera-to-stage mapping).
+    size_px: (u32, u32),
+    next: N,
+}
+
+impl<'p, N> Keep<'p, N> {
+    /// Keeps stills of `width_px × height_px` per `policy` on `plan`'s grid for `next`.
+    pub fn new(policy: SavePolicy, plan: &'p ScanPlan, size_px: (u32, u32), next: N) -> Self {
+        Self {
+            policy,
+            plan,
+            size_px,
+            next,
+        }
+    }
+
+    /// The downstream sink back.
+    pub fn into_inner(self) -> N {
+        self.next
+    }
+}
+
+/// Why a site's kept stills could not be made: the site index is out of range or the metadata
+/// could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum KeepError {
+    /// Writing the EXIF metadata into a still.
+    #[error("site {site}: {source}")]
+    Metadata {
+        /// The site.
+        site: usize,
+        /// What failed.
+        source: MetadataError,
+    },
+    /// A site number beyond `u32`.
+    #[error("site {0} is beyond the largest scan")]
+    Index(usize),
+}
+
+impl<N> SiteSink<SiteResult> for Keep<'_, N>
+where
+    N: SiteSink<KeptSite>,
+    N::Error: From<KeepError>,
+{
+    type Error = N::Error;
+    fn site(&mut self, site: &SiteResult) -> Result<Flow, N::Error> {
+        let (w, h) = self.size_px;
+        let images = kept_images(site, self.policy, self.plan, w, h).map_err(|source| {
+            KeepError::Metadata {
+                site: site.index,
+                source,
+            }
+        })?;
+        let kept = KeptSite {
+            index: u32::try_from(site.index).map_err(|_| KeepError::Index(site.index))?,
+            position: site.position,
+            next_z_steps: site.next_z().unwrap_or(site.position.z_steps),
+            diagnostics: site.diagnostics.clone(),
+            images,
+        };
+        self.next.site(&kept)
+    }
+}

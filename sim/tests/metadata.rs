@@ -1,0 +1,64 @@
+//! Our EXIF UserComment, read back by an independent EXIF parser (kamadak-exif).
+
+// Helpers in an integration test may panic: a panic is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use bloodscan_focus::GreyImage;
+use bloodscan_microscope::hardware::Steps3;
+use bloodscan_microscope::metadata::{MetadataError, file_name, image_metadata, with_user_comment};
+
+#[test]
+fn an_independent_exif_reader_finds_the_stage_position() {
+    let rgb = vec![128u8; 64 * 48 * 3];
+    let jpeg = bloodscan_sim::render::encode_jpeg(&rgb, 64, 48, 90, false).unwrap();
+    let p = Steps3::new(-1432, 716, 251);
+    let meta = image_metadata(
+        p,
+        [[0.0, 1.91], [1.91, 0.0]],
+        (64, 48),
+        serde_json::json!({ "site": 3 }),
+    );
+    let tagged = with_user_comment(&jpeg, &meta).unwrap();
+
+    let exif = exif::Reader::new()
+        .read_from_container(&mut std::io::Cursor::new(&tagged))
+        .unwrap();
+    let field = exif
+        .get_field(exif::Tag::UserComment, exif::In::PRIMARY)
+        .unwrap();
+    let exif::Value::Undefined(bytes, _) = &field.value else {
+        panic!("{:?}", field.value)
+    };
+    assert_eq!(&bytes[..8], b"ASCII\0\0\0");
+    let back: serde_json::Value = serde_json::from_slice(&bytes[8..]).unwrap();
+    assert_eq!(back["instrument"]["state"]["stage"]["position"]["x"], -1432);
+    assert_eq!(back["stage"]["position"]["z"], 251);
+    assert_eq!(
+        back["camera_stage_mapping"]["image_to_stage_displacement_matrix"][0][1],
+        1.91
+    );
+    assert_eq!(back["bloodscan"]["site"], 3);
+
+    // Still a valid JPEG with the same pixels.
+    let (a, b) = (
+        GreyImage::from_jpeg(&jpeg).unwrap(),
+        GreyImage::from_jpeg(&tagged).unwrap(),
+    );
+    assert_eq!(a, b);
+    assert_eq!(file_name(p), "-1432_716_251.jpeg");
+}
+
+#[test]
+fn bad_inputs_are_typed_errors() {
+    assert_eq!(
+        with_user_comment(b"not a jpeg", &serde_json::json!({})),
+        Err(MetadataError::NotJpeg)
+    );
+    let rgb = vec![0u8; 16 * 16 * 3];
+    let jpeg = bloodscan_sim::render::encode_jpeg(&rgb, 16, 16, 90, false).unwrap();
+    let huge = serde_json::json!({ "x": "a".repeat(70_000) });
+    assert!(matches!(
+        with_user_comment(&jpeg, &huge),
+        Err(MetadataError::TooLarge(_))
+    ));
+}
