@@ -122,8 +122,14 @@ fn pure_crates_reach_no_io_stack() {
             })
             .collect();
         assert!(bad.is_empty(), "{krate} depends on {bad:?}");
+        let outward = [
+            "bloodscan-microscope",
+            "bloodscan-sim",
+            "bloodscan-agent",
+            "bloodscan-server",
+        ];
         assert!(
-            !reach.contains("bloodscan-agent") && !reach.contains("bloodscan-server"),
+            outward.iter().all(|o| !reach.contains(*o)),
             "{krate} depends outward: {reach:?}"
         );
     }
@@ -158,4 +164,172 @@ fn rerun_is_used_by_one_workspace_crate_only() {
         vec!["bloodscan-recording"],
         "rerun must stay in one crate"
     );
+}
+
+/// The crates of one `cargo tree` of `package` with `args`, normal and build dependencies only.
+fn tree(package: &str, args: &[&str]) -> BTreeSet<String> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = Command::new(cargo)
+        .args([
+            "tree",
+            "--offline",
+            "--locked",
+            "-e",
+            "normal,build",
+            "--prefix",
+            "none",
+        ])
+        .args(["--format", "{p}", "--target"])
+        .arg(host_triple())
+        .args(["-p", package])
+        .args(args)
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .expect("cargo tree runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.split_whitespace().next())
+        .map(str::to_string)
+        .collect()
+}
+
+#[test]
+fn the_device_build_of_the_agent_links_no_simulator() {
+    let device = tree("bloodscan-agent", &["--no-default-features"]);
+    assert!(device.contains("bloodscan-microscope"), "{device:?}");
+    assert!(
+        !device.contains("bloodscan-sim"),
+        "the device build links the simulator"
+    );
+    // The development build does have it, so the check above is not vacuous.
+    assert!(tree("bloodscan-agent", &[]).contains("bloodscan-sim"));
+}
+
+#[test]
+fn the_microscope_crate_knows_neither_the_simulator_nor_the_agent() {
+    let meta = metadata();
+    let (names, deps) = graph(&meta);
+    let reach = transitive("bloodscan-microscope", &names, &deps);
+    for outward in [
+        "bloodscan-sim",
+        "bloodscan-agent",
+        "bloodscan-server",
+        "bloodscan-recording",
+    ] {
+        assert!(
+            !reach.contains(outward),
+            "bloodscan-microscope depends on {outward}"
+        );
+    }
+    assert!(!transitive("bloodscan-sim", &names, &deps).contains("bloodscan-agent"));
+}
+
+/// Every `.rs` file under `dir`, recursively, sorted.
+fn rust_files(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else if path.extension().is_some_and(|e| e == "rs") {
+                out.push(path);
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+fn workspace_root() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
+}
+
+#[test]
+fn the_procedures_and_the_link_never_name_the_simulator() {
+    let root = workspace_root();
+    let mut offenders = Vec::new();
+    for dir in ["microscope/src/procedures", "agent/src/link"] {
+        for file in rust_files(&root.join(dir)) {
+            let text = std::fs::read_to_string(&file).unwrap();
+            for (n, line) in text.lines().enumerate() {
+                let code = line.split("//").next().unwrap_or("");
+                if code.contains("bloodscan_sim") || code.contains("crate::sim") {
+                    offenders.push(format!("{}:{}: {}", file.display(), n + 1, line.trim()));
+                }
+            }
+        }
+    }
+    assert!(offenders.is_empty(), "{offenders:#?}");
+}
+
+/// The module paths of one crate's `src/`: `a`, `a::b` for `a/b.rs` or `a/b/mod.rs`
+/// (the crate root and binaries' `main.rs` count as `main`).
+fn modules(src: &std::path::Path) -> Vec<String> {
+    rust_files(src)
+        .iter()
+        .filter_map(|file| {
+            let rel = file.strip_prefix(src).ok()?.with_extension("");
+            let parts: Vec<String> = rel
+                .iter()
+                .map(|p| p.to_string_lossy().into_owned())
+                .filter(|p| p != "mod")
+                .collect();
+            match parts.as_slice() {
+                [only] if only == "lib" => None,
+                _ => Some(parts.join("::")),
+            }
+        })
+        .collect()
+}
+
+#[test]
+fn architecture_md_lists_every_module_of_every_crate() {
+    let root = workspace_root();
+    let doc = std::fs::read_to_string(root.join("ARCHITECTURE.md")).unwrap();
+    let meta = metadata();
+    let mut missing = Vec::new();
+    for id in meta["workspace_members"].as_array().unwrap() {
+        let package = meta["packages"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|p| p["id"] == *id)
+            .unwrap();
+        let name = package["name"].as_str().unwrap();
+        let manifest = std::path::Path::new(package["manifest_path"].as_str().unwrap());
+        let src = manifest.parent().unwrap().join("src");
+        // The crate's own section (`### `name``, to the next heading), then each of its
+        // modules in backticks within that section.
+        let heading = format!("### `{name}`");
+        let Some(start) = doc.find(&heading) else {
+            missing.push(format!("{name} (no `{heading}` section)"));
+            continue;
+        };
+        let body = &doc[start + heading.len()..];
+        let end = body
+            .match_indices("\n#")
+            .map(|(i, _)| i)
+            .next()
+            .unwrap_or(body.len());
+        let section = &body[..end];
+        if !src.is_dir() {
+            continue;
+        }
+        for module in modules(&src) {
+            if !section.contains(&format!("`{module}`")) {
+                missing.push(format!("{name}: {module}"));
+            }
+        }
+    }
+    assert!(missing.is_empty(), "not in ARCHITECTURE.md: {missing:#?}");
 }
