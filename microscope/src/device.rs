@@ -142,7 +142,7 @@ impl Device {
                 let of = OpenFlexure::connect(url, *api)?;
                 let clock = RealClock::default();
                 Ok(Rig {
-                    stage: Box::new(of.stage(travel)),
+                    stage: Box::new(of.stage(travel, clock.clone())),
                     camera: Box::new(of.camera(clock.clone())),
                     clock: Box::new(clock),
                     fov_um: fov_um(optics.fov_width_um),

@@ -199,6 +199,14 @@ pub trait Stage {
     /// The travel limits.
     fn travel(&self) -> Travel;
 
+    /// When the last finished move started and ended, on the procedures' clock, as the device
+    /// itself timed it; `None` when it does not say (the caller's own observation then stands).
+    /// A sweep maps frame times to z by this span, so a server that is polled between preview
+    /// frames does not stretch it.
+    fn last_move_span_s(&self) -> Option<(f64, f64)> {
+        None
+    }
+
     /// Moves to `target` and waits (bounded by `timeout_s`).
     fn move_to(&mut self, target: Steps3, timeout_s: f64) -> Result<Steps3, HardwareError> {
         self.start_move_to(target)?;
@@ -293,14 +301,31 @@ pub trait Clock {
 #[derive(Debug, Clone)]
 pub struct RealClock {
     start: std::time::Instant,
+    /// Unix time at `start`, s: to place a device's own timestamps on this clock.
+    start_unix_s: f64,
 }
 
 impl Default for RealClock {
     fn default() -> Self {
         Self {
             start: std::time::Instant::now(),
+            start_unix_s: unix_now_s(),
         }
     }
+}
+
+impl RealClock {
+    /// This clock's reading at Unix time `unix_s`.
+    pub fn at_unix_s(&self, unix_s: f64) -> f64 {
+        unix_s - self.start_unix_s
+    }
+}
+
+/// Unix time now, s.
+pub fn unix_now_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
 }
 
 impl Clock for RealClock {

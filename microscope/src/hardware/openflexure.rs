@@ -9,13 +9,18 @@
 //!   `GET /camera/lores_mjpeg_stream`.
 //!
 //! Which one a server speaks is found by probing. The preview stream is read on its own thread,
-//! reconnecting when it drops, and every frame is stamped with its arrival time, so the JPEG-size
-//! metric works live during moves. Every request has a timeout; a move is bounded by the travel
-//! and by the wait's deadline, after which it is cancelled.
+//! reconnecting when it drops; each frame is released the moment its JPEG ends and stamped with
+//! its arrival time less the stream's latency, measured at start-up against the server's own
+//! `grab_jpeg` timing (v3), so the JPEG-size metric works live during moves. A v3 move's span is
+//! the invocation's own `timeStarted`/`timeCompleted`, placed on the local clock through an
+//! offset estimated from every request's `timeRequested` (the server writes naive local time).
+//! Moves never overlap (the server would run both). Every request has a timeout; a move is
+//! bounded by the travel and by the wait's deadline, after which it is cancelled. Every refusal
+//! names the route and the server's own message (`log[]`, FastAPI's `detail`).
 
 use std::collections::VecDeque;
 use std::io::Read;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
@@ -35,8 +40,12 @@ const REQUEST_TIMEOUT: Duration = Duration::from_secs(5);
 const CAPTURE_TIMEOUT: Duration = Duration::from_secs(30);
 /// Between polls of a running action.
 const POLL: Duration = Duration::from_millis(10);
+/// Longest wait for a cancelled action to end.
+const CANCEL_TIMEOUT: Duration = Duration::from_secs(5);
 /// Longest wait for a preview frame before the stream counts as dead.
 const FRAME_TIMEOUT: Duration = Duration::from_secs(5);
+/// `grab_jpeg`s that time the preview stream at start-up.
+const LATENCY_GRABS: usize = 3;
 /// Preview frames kept for a slow reader; older ones are dropped.
 const FRAME_BUFFER: usize = 64;
 
@@ -79,12 +88,152 @@ struct Invocation {
     href: Option<String>,
     #[serde(default)]
     output: Option<Value>,
+    /// v3: `LogRecordModel`s (`{message, levelname, levelno, …}`); v2: whatever it logged.
+    #[serde(default)]
+    log: Vec<Value>,
+    /// v3 timestamps: naive local time of the server, ISO 8601.
+    #[serde(default, rename = "timeRequested")]
+    time_requested: Option<String>,
+    #[serde(default, rename = "timeStarted")]
+    time_started: Option<String>,
+    #[serde(default, rename = "timeCompleted")]
+    time_completed: Option<String>,
+    /// v2: `{"self": {"href": …}}`; v3: a list of `{rel, href}`.
+    #[serde(default)]
+    links: Option<Value>,
 }
 
 impl Invocation {
     fn finished(&self) -> bool {
         matches!(self.status.as_str(), "completed" | "cancelled" | "error")
     }
+
+    /// What went wrong, in the server's words: its error log lines, else its last log line, else
+    /// the output.
+    fn failure(&self) -> String {
+        let message = |v: &Value| {
+            v.get("message")
+                .and_then(Value::as_str)
+                .map(str::to_owned)
+                .or_else(|| v.as_str().map(str::to_owned))
+        };
+        let errors: Vec<String> = self
+            .log
+            .iter()
+            .filter(|v| v.get("levelno").and_then(Value::as_i64).unwrap_or(40) >= 40)
+            .filter_map(message)
+            .collect();
+        if !errors.is_empty() {
+            return errors.join("; ");
+        }
+        if let Some(last) = self.log.last().and_then(message) {
+            return last;
+        }
+        match &self.output {
+            Some(Value::String(s)) => s.clone(),
+            Some(Value::Null) | None => "the server gave no reason".into(),
+            Some(other) => other.to_string(),
+        }
+    }
+
+    /// Where the invocation says it lives: `href`, else `links.self.href` (v2) or the `self`
+    /// link (v3).
+    fn self_link(&self) -> Option<String> {
+        if let Some(h) = &self.href {
+            return Some(h.clone());
+        }
+        match self.links.as_ref()? {
+            Value::Object(m) => m.get("self")?.get("href")?.as_str().map(str::to_owned),
+            Value::Array(a) => a
+                .iter()
+                .find(|l| l.get("rel").and_then(Value::as_str) == Some("self"))?
+                .get("href")?
+                .as_str()
+                .map(str::to_owned),
+            _ => None,
+        }
+    }
+}
+
+/// The server's clock against ours: samples of (server time − our time) at each request's
+/// midpoint, from `timeRequested`; their median is the offset.
+#[derive(Debug, Default)]
+struct ServerClock {
+    samples: Mutex<VecDeque<f64>>,
+}
+
+/// Offset samples kept.
+const CLOCK_SAMPLES: usize = 32;
+
+impl ServerClock {
+    fn add(&self, server_s: f64, local_mid_unix_s: f64) {
+        let mut s = self.samples.lock().unwrap_or_else(|p| p.into_inner());
+        if s.len() >= CLOCK_SAMPLES {
+            s.pop_front();
+        }
+        s.push_back(server_s - local_mid_unix_s);
+    }
+
+    /// Server time − Unix time, s, once measured.
+    fn offset_s(&self) -> Option<f64> {
+        let s = self.samples.lock().unwrap_or_else(|p| p.into_inner());
+        let mut v: Vec<f64> = s.iter().copied().collect();
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        Some(v[v.len() / 2])
+    }
+
+    /// Our Unix time of the server's timestamp `iso`.
+    fn to_unix_s(&self, iso: &str) -> Option<f64> {
+        Some(parse_iso_s(iso)? - self.offset_s()?)
+    }
+}
+
+/// Seconds since 1970 of an ISO 8601 date-time (`YYYY-MM-DDTHH:MM:SS[.frac][Z|±HH:MM]`); a naive
+/// one is read as UTC (the server's zone is part of the measured offset).
+fn parse_iso_s(s: &str) -> Option<f64> {
+    let (date, time) = s.split_once(['T', ' '])?;
+    let mut d = date.splitn(3, '-');
+    let (y, m, day): (i64, i64, i64) = (
+        d.next()?.parse().ok()?,
+        d.next()?.parse().ok()?,
+        d.next()?.parse().ok()?,
+    );
+    let (clock, zone_s) = match time.find(['Z', 'z', '+', '-']) {
+        Some(i) => {
+            let (c, z) = time.split_at(i);
+            let zone = match z.as_bytes()[0] {
+                b'Z' | b'z' => 0.0,
+                sign => {
+                    let (h, mm) = z[1..].split_once(':').unwrap_or((&z[1..], "0"));
+                    let v = h.parse::<f64>().ok()? * 3600.0 + mm.parse::<f64>().ok()? * 60.0;
+                    if sign == b'-' { -v } else { v }
+                }
+            };
+            (c, zone)
+        }
+        None => (time, 0.0),
+    };
+    let mut t = clock.splitn(3, ':');
+    let (hh, mm, ss): (f64, f64, f64) = (
+        t.next()?.parse().ok()?,
+        t.next()?.parse().ok()?,
+        t.next()?.parse().ok()?,
+    );
+    if !(1..=12).contains(&m) || !(1..=31).contains(&day) {
+        return None;
+    }
+    // Days from the civil date (Howard Hinnant's algorithm).
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let mp = (m + 9) % 12;
+    let doy = (153 * mp + 2) / 5 + day - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    let days = era * 146_097 + doe - 719_468;
+    Some(days as f64 * 86_400.0 + hh * 3600.0 + mm * 60.0 + ss - zone_s)
 }
 
 /// A connection to one OpenFlexure server.
@@ -93,6 +242,7 @@ pub struct OpenFlexure {
     http: Client,
     base: String,
     api: ApiVersion,
+    server_clock: Arc<ServerClock>,
 }
 
 impl OpenFlexure {
@@ -113,6 +263,7 @@ impl OpenFlexure {
             http,
             base,
             api: ApiVersion::V3,
+            server_clock: Arc::default(),
         };
         of.api = match api {
             Some(api) => api,
@@ -151,6 +302,16 @@ impl OpenFlexure {
         format!("{}{path}", self.base)
     }
 
+    /// A link the server gave: absolute as it is (LabThings writes `http://host:port/…`),
+    /// relative against the base.
+    fn resolve(&self, href: &str) -> String {
+        if href.starts_with("http://") || href.starts_with("https://") {
+            href.to_owned()
+        } else {
+            self.url(href)
+        }
+    }
+
     fn path(&self, v2: &str, v3: &str) -> String {
         match self.api {
             ApiVersion::V2 => self.url(&format!("/api/v2{v2}")),
@@ -163,25 +324,27 @@ impl OpenFlexure {
         json_body(r, url)
     }
 
-    /// Starts an action with keyword arguments `body`.
+    /// Starts an action with keyword arguments `body`; notes the server's clock from its reply.
     fn invoke(&self, url: &str, body: &Value) -> Result<Invocation, HardwareError> {
+        let sent_unix_s = super::unix_now_s();
         let r = self
             .http
             .post(url)
             .json(body)
             .send()
             .map_err(|e| transport(&e))?;
-        json_body(r, url)
+        let inv: Invocation = json_body(r, url)?;
+        if let Some(requested) = inv.time_requested.as_deref().and_then(parse_iso_s) {
+            let mid = (sent_unix_s + super::unix_now_s()) / 2.0;
+            self.server_clock.add(requested, mid);
+        }
+        Ok(inv)
     }
 
     /// Where to poll `inv`.
     fn invocation_url(&self, inv: &Invocation) -> String {
-        if let Some(href) = &inv.href {
-            return if href.starts_with("http") {
-                href.clone()
-            } else {
-                self.url(href)
-            };
+        if let Some(href) = inv.self_link() {
+            return self.resolve(&href);
         }
         let id = match &inv.id {
             Value::String(s) => s.clone(),
@@ -214,17 +377,44 @@ impl OpenFlexure {
         }
         if inv.status == "error" {
             return Err(protocol(format!(
-                "action failed: {}",
-                inv.output.map(|o| o.to_string()).unwrap_or_default()
+                "{}: the action failed: {}",
+                self.invocation_url(&inv),
+                inv.failure()
             )));
         }
         Ok(inv)
     }
 
+    /// Asks the server to cancel `inv` and waits (bounded) until it has ended, so nothing runs
+    /// on after it: a cancelled move stops where it is, and only then is its position true.
     fn cancel(&self, inv: &Invocation) {
-        if let Err(e) = self.http.delete(self.invocation_url(inv)).send() {
-            tracing::warn!(error = %e, "could not cancel an OpenFlexure action");
+        let url = self.invocation_url(inv);
+        if let Err(e) = self.http.delete(&url).send() {
+            tracing::warn!(error = %e, url, "could not cancel an OpenFlexure action");
+            return;
         }
+        let deadline = std::time::Instant::now() + CANCEL_TIMEOUT;
+        while std::time::Instant::now() < deadline {
+            match self.poll(inv) {
+                Ok(now) if now.finished() => return,
+                Ok(_) => std::thread::sleep(POLL),
+                Err(e) => {
+                    tracing::warn!(error = %e, url, "a cancelled action could not be polled");
+                    return;
+                }
+            }
+        }
+        tracing::warn!(url, "a cancelled action is still running");
+    }
+
+    /// The span of a finished invocation on `clock`, from the server's own timestamps.
+    fn span_s(&self, inv: &Invocation, clock: &RealClock) -> Option<(f64, f64)> {
+        let at = |t: &Option<String>| {
+            self.server_clock
+                .to_unix_s(t.as_deref()?)
+                .map(|u| clock.at_unix_s(u))
+        };
+        Some((at(&inv.time_started)?, at(&inv.time_completed)?))
     }
 
     /// The stage position the server reports.
@@ -234,12 +424,15 @@ impl OpenFlexure {
         Ok(Steps3::new(p.x, p.y, p.z))
     }
 
-    /// The stage, with `travel` enforced here (the server enforces none).
-    pub fn stage(&self, travel: Travel) -> OpenFlexureStage {
+    /// The stage, with `travel` enforced here (the server enforces none); move spans are read on
+    /// `clock`.
+    pub fn stage(&self, travel: Travel, clock: RealClock) -> OpenFlexureStage {
         OpenFlexureStage {
             of: self.clone(),
             travel,
+            clock,
             moving: None,
+            last_span_s: None,
         }
     }
 
@@ -290,12 +483,38 @@ fn json_body<T: serde::de::DeserializeOwned>(r: Response, url: &str) -> Result<T
     let status = r.status();
     let bytes = r.bytes().map_err(|e| transport(&e))?;
     if !status.is_success() {
-        return Err(protocol(format!(
-            "{url}: HTTP {status}: {}",
-            String::from_utf8_lossy(&bytes[..bytes.len().min(200)])
-        )));
+        return Err(refusal(url, status, &bytes));
     }
     serde_json::from_slice(&bytes).map_err(|e| protocol(format!("{url}: {e}")))
+}
+
+/// A 4xx/5xx as the server explained it: FastAPI's `detail` (a string, or validation errors
+/// with their `loc` and `msg`), v2's `message`/`error`, else the start of the body.
+fn refusal(url: &str, status: reqwest::StatusCode, body: &[u8]) -> HardwareError {
+    let said = serde_json::from_slice::<Value>(body).ok().and_then(|v| {
+        match v
+            .get("detail")
+            .or_else(|| v.get("message"))
+            .or_else(|| v.get("error"))?
+        {
+            Value::String(s) => Some(s.clone()),
+            Value::Array(items) => Some(
+                items
+                    .iter()
+                    .map(|i| {
+                        let loc = i.get("loc").map(|l| l.to_string()).unwrap_or_default();
+                        let msg = i.get("msg").and_then(Value::as_str).unwrap_or("invalid");
+                        format!("{loc} {msg}")
+                    })
+                    .collect::<Vec<_>>()
+                    .join("; "),
+            ),
+            other => Some(other.to_string()),
+        }
+    });
+    let text =
+        said.unwrap_or_else(|| String::from_utf8_lossy(&body[..body.len().min(200)]).into_owned());
+    protocol(format!("{url}: HTTP {status}: {text}"))
 }
 
 /// A position as both APIs write it.
@@ -311,13 +530,17 @@ struct Position {
 pub struct OpenFlexureStage {
     of: OpenFlexure,
     travel: Travel,
+    clock: RealClock,
     /// The move in flight and its target.
     moving: Option<(Invocation, Steps3)>,
+    /// The last finished move's span by the server's timestamps, on `clock`.
+    last_span_s: Option<(f64, f64)>,
 }
 
 impl OpenFlexureStage {
-    /// Checks a finished move's end against its target.
+    /// Checks a finished move's end against its target, and notes its span.
     fn check_arrival(&mut self, target: Steps3, inv: &Invocation) -> Result<Steps3, HardwareError> {
+        self.last_span_s = self.of.span_s(inv, &self.clock);
         let at = self.position()?;
         if inv.status == "completed" && at != target {
             return Err(protocol(format!(
@@ -341,6 +564,7 @@ impl Stage for OpenFlexureStage {
             return Err(HardwareError::Busy);
         }
         let (x, y, z) = (target.x_steps, target.y_steps, target.z_steps);
+        self.last_span_s = None;
         let (url, body) = match self.of.api {
             ApiVersion::V2 => (
                 self.of.url("/api/v2/actions/stage/move"),
@@ -363,8 +587,9 @@ impl Stage for OpenFlexureStage {
         let now = self.of.poll(&inv)?;
         if now.status == "error" {
             return Err(protocol(format!(
-                "the move to {target} failed: {}",
-                now.output.map(|o| o.to_string()).unwrap_or_default()
+                "{}: the move to {target} failed: {}",
+                self.of.invocation_url(&now),
+                now.failure()
             )));
         }
         if now.finished() {
@@ -396,6 +621,10 @@ impl Stage for OpenFlexureStage {
     fn travel(&self) -> Travel {
         self.travel
     }
+
+    fn last_move_span_s(&self) -> Option<(f64, f64)> {
+        self.last_span_s
+    }
 }
 
 /// Frames read by the stream thread, newest last.
@@ -411,6 +640,15 @@ struct StreamShared {
     buffer: Mutex<FrameBuffer>,
     arrived: Condvar,
     stop: AtomicBool,
+    /// How long after the server takes a frame it arrives here, s (as f64 bits); frames are
+    /// stamped with their arrival less this.
+    latency_s: AtomicU64,
+}
+
+impl StreamShared {
+    fn latency_s(&self) -> f64 {
+        f64::from_bits(self.latency_s.load(Ordering::SeqCst))
+    }
 }
 
 /// The camera of an OpenFlexure server.
@@ -431,6 +669,7 @@ impl OpenFlexureCamera {
             buffer: Mutex::new(FrameBuffer::default()),
             arrived: Condvar::new(),
             stop: AtomicBool::new(false),
+            latency_s: AtomicU64::new(0.0f64.to_bits()),
         });
         let (of, clock, s) = (self.of.clone(), self.clock.clone(), shared.clone());
         std::thread::Builder::new()
@@ -438,7 +677,71 @@ impl OpenFlexureCamera {
             .spawn(move || read_stream(&of, &clock, &s))
             .ok();
         self.stream = Some(shared.clone());
+        if self.of.api == ApiVersion::V3 {
+            match self.measure_latency_s(&shared) {
+                Ok(latency_s) => {
+                    tracing::info!(latency_ms = latency_s * 1e3, "preview stream latency");
+                    shared
+                        .latency_s
+                        .store(latency_s.to_bits(), Ordering::SeqCst);
+                }
+                Err(e) => {
+                    tracing::warn!(error = %e, "preview stream latency not measured; taken as 0")
+                }
+            }
+        }
         shared
+    }
+
+    /// The stream's latency: the server's `grab_jpeg` hands back the next frame of the same
+    /// stream and times it (`timeCompleted`); the same bytes arriving here, later, give the
+    /// delay. The median of a few grabs, never negative.
+    fn measure_latency_s(&self, shared: &StreamShared) -> Result<f64, HardwareError> {
+        let url = self.of.url("/camera/grab_jpeg");
+        let mut delays = Vec::new();
+        for _ in 0..LATENCY_GRABS {
+            let inv = self.of.invoke(&url, &json!({"stream_name": "lores"}))?;
+            let done = self.of.wait(inv, REQUEST_TIMEOUT)?;
+            let Some((_, taken_s)) = self.of.span_s(&done, &self.clock) else {
+                return Err(protocol(format!(
+                    "{url}: no timestamps to time the stream by"
+                )));
+            };
+            let href = done
+                .output
+                .as_ref()
+                .and_then(|o| o.get("href"))
+                .and_then(Value::as_str)
+                .ok_or_else(|| protocol(format!("{url}: the grab gave no blob link")))?;
+            let blob = self.of.resolve(href);
+            let r = self.of.http.get(&blob).send().map_err(|e| transport(&e))?;
+            let jpeg = jpeg_body(r, &blob, REQUEST_TIMEOUT)?;
+            // The same frame, as the stream delivered it (it may still be on its way).
+            let deadline = std::time::Instant::now() + Duration::from_secs(1);
+            let mut b = shared.buffer.lock().unwrap_or_else(|p| p.into_inner());
+            loop {
+                if let Some(f) = b.frames.iter().find(|f| f.jpeg == jpeg) {
+                    delays.push((f.t_s - taken_s).max(0.0));
+                    break;
+                }
+                let left = deadline.saturating_duration_since(std::time::Instant::now());
+                if left.is_zero() {
+                    break;
+                }
+                b = shared
+                    .arrived
+                    .wait_timeout(b, left)
+                    .map(|(g, _)| g)
+                    .unwrap_or_else(|p| p.into_inner().0);
+            }
+        }
+        if delays.is_empty() {
+            return Err(protocol(format!(
+                "{url}: no grabbed frame was seen on the stream"
+            )));
+        }
+        delays.sort_by(f64::total_cmp);
+        Ok(delays[delays.len() / 2])
     }
 }
 
@@ -515,7 +818,7 @@ fn read_one_connection(
         parser.push(&chunk[..n]);
         while let Some(jpeg) = parser.next_frame().map_err(|e| e.to_string())? {
             let frame = PreviewFrame {
-                t_s: clock.now_s(),
+                t_s: clock.now_s() - shared.latency_s(),
                 jpeg,
             };
             let mut b = shared.buffer.lock().unwrap_or_else(|p| p.into_inner());
@@ -552,11 +855,10 @@ impl Camera for OpenFlexureCamera {
                 jpeg_body(r, &url, CAPTURE_TIMEOUT)?
             }
             ApiVersion::V3 => {
+                // The action takes `resolution` and `wait` only (unknown keys are 422); the
+                // server's own stream sizes stand in for ours.
                 let url = self.of.url("/camera/capture_jpeg");
-                let mut body = json!({});
-                if let Some(r) = resize {
-                    body["resize"] = r;
-                }
+                let body = json!({"resolution": v3_resolution(resolution)});
                 let inv = self.of.invoke(&url, &body)?;
                 let done = self.of.wait(inv, CAPTURE_TIMEOUT)?;
                 let href = done
@@ -564,8 +866,8 @@ impl Camera for OpenFlexureCamera {
                     .as_ref()
                     .and_then(|o| o.get("href"))
                     .and_then(Value::as_str)
-                    .ok_or_else(|| protocol("capture_jpeg gave no blob link".into()))?;
-                let blob = self.of.url(href);
+                    .ok_or_else(|| protocol(format!("{url}: the capture gave no blob link")))?;
+                let blob = self.of.resolve(href);
                 let r = self
                     .of
                     .http
@@ -585,9 +887,12 @@ impl Camera for OpenFlexureCamera {
 
     fn next_preview_frame(&mut self) -> Result<PreviewFrame, HardwareError> {
         let shared = self.stream();
-        // Only frames that arrive from now on (with a little slack for the reader thread):
-        // frames buffered while nobody asked are stale, as the simulator's are.
-        let since_s = self.last_frame_s.max(self.clock.now_s() - 0.02);
+        // Only frames that arrive from now on (with a little slack for the reader thread; their
+        // stamps are earlier by the stream's latency): frames buffered while nobody asked are
+        // stale, as the simulator's are.
+        let since_s = self
+            .last_frame_s
+            .max(self.clock.now_s() - shared.latency_s() - 0.02);
         let deadline = std::time::Instant::now() + FRAME_TIMEOUT;
         let mut b = shared.buffer.lock().unwrap_or_else(|p| p.into_inner());
         loop {
@@ -626,11 +931,23 @@ impl Camera for OpenFlexureCamera {
     }
 }
 
+/// The v3 camera's name for the stream nearest `resolution`: `full` (the sensor), `lores` (the
+/// 320 × 240 preview) or `main` (the down-sampled capture).
+fn v3_resolution(resolution: Resolution) -> &'static str {
+    if resolution == Resolution::FULL {
+        "full"
+    } else if resolution.width <= Resolution::LORES.width {
+        "lores"
+    } else {
+        "main"
+    }
+}
+
 fn jpeg_body(r: Response, url: &str, timeout: Duration) -> Result<Vec<u8>, HardwareError> {
     let status = r.status();
     let bytes = r.bytes().map_err(|e| transport_within(&e, timeout))?;
     if !status.is_success() {
-        return Err(protocol(format!("{url}: HTTP {status}")));
+        return Err(refusal(url, status, &bytes));
     }
     if !bytes.starts_with(&[0xff, 0xd8]) {
         return Err(HardwareError::Capture(format!("{url}: not a JPEG")));
@@ -643,6 +960,85 @@ mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)]
 
     use super::*;
+
+    #[test]
+    fn iso_times_read_as_seconds_since_1970() {
+        assert_eq!(parse_iso_s("1970-01-01T00:00:00"), Some(0.0));
+        assert_eq!(parse_iso_s("2000-03-01T00:00:00Z"), Some(951_868_800.0));
+        let naive = parse_iso_s("2026-12-15T19:22:23.250000").unwrap();
+        assert!((naive - 1_797_362_543.25).abs() < 1e-6, "{naive}");
+        assert_eq!(
+            parse_iso_s("2026-12-15T20:22:23.25+01:00"),
+            parse_iso_s("2026-12-15T19:22:23.25Z")
+        );
+        for bad in ["", "2026-13-01T00:00:00", "yesterday", "2026-12-15"] {
+            assert_eq!(parse_iso_s(bad), None, "{bad}");
+        }
+    }
+
+    #[test]
+    fn the_server_clock_offset_is_the_median_of_its_samples() {
+        let c = ServerClock::default();
+        assert_eq!(c.offset_s(), None);
+        for (server, local) in [(3600.5, 0.0), (3700.4, 100.0), (9999.0, 200.0)] {
+            c.add(server, local);
+        }
+        assert_eq!(c.offset_s(), Some(3600.5), "the outlier does not move it");
+        let unix = c.to_unix_s("1970-01-01T01:00:10.5").unwrap();
+        assert!((unix - 10.0).abs() < 1e-9, "{unix}");
+    }
+
+    #[test]
+    fn failures_and_refusals_carry_the_servers_own_words() {
+        let inv: Invocation = serde_json::from_value(json!({
+            "id": "x", "status": "error", "output": null,
+            "log": [
+                {"message": "starting", "levelname": "INFO", "levelno": 20},
+                {"message": "motor stalled", "levelname": "ERROR", "levelno": 40},
+            ],
+            "links": [{"rel": "self", "href": "http://pi:5000/action_invocations/x"}],
+        }))
+        .unwrap();
+        assert_eq!(inv.failure(), "motor stalled");
+        assert_eq!(
+            inv.self_link().as_deref(),
+            Some("http://pi:5000/action_invocations/x")
+        );
+        let v2: Invocation = serde_json::from_value(json!({
+            "id": 3, "status": "error", "output": "no camera",
+            "links": {"self": {"href": "/api/v2/actions/3"}},
+        }))
+        .unwrap();
+        assert_eq!(v2.failure(), "no camera");
+        assert_eq!(v2.self_link().as_deref(), Some("/api/v2/actions/3"));
+        let detail = br#"{"detail":[{"type":"extra_forbidden","loc":["body","resize"],"msg":"Extra inputs are not permitted"}]}"#;
+        let e = refusal(
+            "/camera/capture_jpeg",
+            reqwest::StatusCode::UNPROCESSABLE_ENTITY,
+            detail,
+        );
+        let text = e.to_string();
+        assert!(
+            text.contains("/camera/capture_jpeg")
+                && text.contains("422")
+                && text.contains("resize")
+                && text.contains("Extra inputs are not permitted"),
+            "{text}"
+        );
+        let e = refusal(
+            "/x",
+            reqwest::StatusCode::NOT_FOUND,
+            br#"{"detail":"No action invocation found"}"#,
+        );
+        assert!(e.to_string().ends_with("No action invocation found"), "{e}");
+    }
+
+    #[test]
+    fn stills_ask_for_the_v3_cameras_stream_names() {
+        assert_eq!(v3_resolution(Resolution::FULL), "full");
+        assert_eq!(v3_resolution(Resolution::DOWNSAMPLED), "main");
+        assert_eq!(v3_resolution(Resolution::LORES), "lores");
+    }
 
     #[test]
     fn a_timed_out_request_reports_the_limit_it_ran_under() {

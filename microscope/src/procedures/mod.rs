@@ -216,7 +216,13 @@ pub fn sweep(
         frames.push((f.t_s, f.size_bytes() as f64));
     }
     let end = hw.stage.wait_until_stopped(MOVE_TIMEOUT_S)?;
-    let t1 = hw.clock.now_s();
+    // The device's own timing of the move where it gives one: a move noticed only between
+    // polls would otherwise look longer than it was and squeeze the time→z mapping.
+    let (t0, t1) = hw
+        .stage
+        .last_move_span_s()
+        .filter(|(a, b)| a.is_finite() && b.is_finite() && b > a)
+        .unwrap_or((t0, hw.clock.now_s()));
     let span = (t1 - t0).max(1e-9);
     let samples = frames
         .into_iter()

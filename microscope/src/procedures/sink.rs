@@ -134,7 +134,8 @@ mod tests {
 
     #[test]
     fn an_absent_step_lets_every_site_through() {
-        let mut none: Option<FnSink<fn(&u32) -> Result<Flow, ()>>> = None;
+        type Step = FnSink<fn(&u32) -> Result<Flow, ()>>;
+        let mut none: Option<Step> = None;
         assert_eq!(none.site(&1), Ok(Flow::Continue));
         let mut some = Some(from_fn(|_: &u32| Ok::<_, ()>(Flow::Stop("x".into()))));
         assert_eq!(some.site(&1), Ok(Flow::Stop("x".into())));

@@ -1,0 +1,169 @@
+//! The `openflexure` backend against the real framework: `tests/openflexure/server.py`, an
+//! OpenFlexure-v3-shaped server on LabThings-FastAPI 0.0.10 (installed from PyPI by `.ci/run`),
+//! with a simulated camera whose blur grows with the distance from a focus height. The backend
+//! runs the smart stack over a 3 × 3 grid with focus at the start height and 600 steps away.
+//!
+//! The simulation's depth of field is ±25 steps (blur under half a pixel, `DOF_STEPS` in the
+//! server); every site must be accepted with its focused image within it.
+//!
+//! The interpreter is `BLOODSCAN_PYTHON` or `python3`; without labthings-fastapi it fails, with
+//! the command that installs it.
+
+#![cfg(unix)]
+// Helpers in an integration test may panic: a panic is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+
+use bloodscan_microscope::device::{Device, OpenflexureDevice, RigOptics};
+use bloodscan_microscope::hardware::Steps3;
+use bloodscan_microscope::procedures::Hardware;
+use bloodscan_microscope::procedures::method::MethodFocus;
+use bloodscan_microscope::procedures::scan::{ScanPlan, SiteResult, run_scan};
+use bloodscan_microscope::procedures::sink::{self, Flow};
+use bloodscan_protocol::{Method, StackOutcome};
+
+/// The simulation's depth of field, steps (the server's `DOF_STEPS`).
+const DOF_STEPS: i64 = 25;
+
+/// The framework server, stopped when dropped.
+struct Framework {
+    child: Child,
+    url: String,
+    _settings: std::path::PathBuf,
+}
+
+impl Drop for Framework {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        let _ = std::fs::remove_dir_all(&self._settings);
+    }
+}
+
+fn python() -> String {
+    std::env::var("BLOODSCAN_PYTHON").unwrap_or_else(|_| "python3".into())
+}
+
+fn framework(focus_z: i64) -> Framework {
+    let py = python();
+    let check = Command::new(&py)
+        .args([
+            "-c",
+            "import labthings_fastapi, PIL, numpy, uvicorn; print(labthings_fastapi.__name__)",
+        ])
+        .output()
+        .expect("a Python interpreter runs");
+    assert!(
+        check.status.success(),
+        "{py} lacks the framework; install it as .ci/run does: \
+         {py} -m pip install -r tests/openflexure/requirements.txt\n{}",
+        String::from_utf8_lossy(&check.stderr)
+    );
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let settings = std::env::temp_dir().join(format!("bloodscan-labthings-{port}"));
+    let mut child = Command::new(&py)
+        .arg(root.join("tests/openflexure/server.py"))
+        .args([
+            "--port",
+            &port.to_string(),
+            "--focus-z",
+            &focus_z.to_string(),
+        ])
+        .arg("--settings")
+        .arg(&settings)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let url = line
+        .trim()
+        .strip_prefix("listening on ")
+        .unwrap_or_else(|| panic!("the framework server said {line:?}"))
+        .to_string();
+    Framework {
+        child,
+        url,
+        _settings: settings,
+    }
+}
+
+/// A 3 × 3 smart-stack scan through the backend; every site's result.
+fn scan(focus_z: i64) -> Vec<SiteResult> {
+    let server = framework(focus_z);
+    let device = Device::Openflexure(OpenflexureDevice {
+        url: server.url.clone(),
+        api: None,
+        optics: RigOptics::default(),
+    });
+    let mut rig = device.open().unwrap();
+    let plan = ScanPlan {
+        nx: 3,
+        ny: 3,
+        overlap: 0.4,
+        fov_um: rig.fov_um,
+        xy_step_um: rig.xy_step_um,
+        centre: Steps3::default(),
+    };
+    let sites = plan.sites(&rig.stage.travel()).unwrap();
+    let mut focus = MethodFocus::new(
+        Method::Smart,
+        bloodscan_microscope::hardware::Resolution::DOWNSAMPLED,
+    );
+    let mut hw = Hardware {
+        stage: rig.stage.as_mut(),
+        camera: rig.camera.as_mut(),
+        clock: rig.clock.as_ref(),
+    };
+    let mut results = Vec::new();
+    let mut keep = sink::from_fn(|site: &SiteResult| {
+        results.push(site.clone());
+        Ok::<_, bloodscan_microscope::procedures::ProcedureError>(Flow::Continue)
+    });
+    run_scan(&mut hw, &sites, 0, 0, &mut focus, &mut keep).unwrap();
+    results
+}
+
+fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
+    let report: Vec<String> = results
+        .iter()
+        .map(|r| {
+            let d = &r.diagnostics;
+            format!(
+                "site {}: {:?}, focused z {:?}, {} restarts, error {:?}, warnings {:?}",
+                r.index,
+                d.outcome,
+                d.focused_z_steps(),
+                d.restarts,
+                d.error,
+                d.warnings
+            )
+        })
+        .collect();
+    assert_eq!(results.len(), 9, "{report:#?}");
+    for r in results {
+        let d = &r.diagnostics;
+        assert_eq!(d.outcome, StackOutcome::Accepted, "{report:#?}");
+        let z = d.focused_z_steps().unwrap();
+        assert!((z - focus_z).abs() <= DOF_STEPS, "{report:#?}");
+    }
+}
+
+#[test]
+fn a_scan_through_the_framework_focuses_every_site_with_focus_at_the_start() {
+    assert_every_site_focused(&scan(0), 0);
+}
+
+#[test]
+fn a_scan_through_the_framework_finds_focus_600_steps_away() {
+    assert_every_site_focused(&scan(600), 600);
+}
