@@ -4,9 +4,18 @@
 //!
 //! It keeps to the public API facts: v2 actions answer 201 with
 //! `{id, status, progress, output, log, href}` and are polled at `/api/v2/actions/{id}`
-//! (`DELETE` cancels); v3 invocations answer 201 with `{id, status, href, output, log, action}`,
-//! are polled at `/action_invocations/{id}`, and binary outputs are `{href: "/blob/{id}"}` links.
-//! Streams are `multipart/x-mixed-replace; boundary=frame`.
+//! (`DELETE` cancels). The v3 double is held to what LabThings-FastAPI 0.0.10 does, never
+//! kinder: invocations are UUIDs answering 201 with `{status, id, action (the full path), href,
+//! timeStarted, timeRequested, timeCompleted (naive local time), input, output, log, links}`,
+//! absolute links, `pending` first; a failure is `error` with `output: null` and the message in
+//! `log[]`; a non-UUID id is 422 and an unknown one 404 `{"detail": …}`; `DELETE` answers 200
+//! `null` while running (the stage stops where it is) and 503 once finished; two moves at once
+//! both run and end in the wrong place; a move names only the axes it moves; `/stage/position`
+//! changes only when a move ends; `capture_jpeg` takes `resolution` (`lores | main | full`) and
+//! `wait` only; `grab_jpeg` is an action returning the stream's next frame as a blob; stream
+//! parts carry no `Content-Length` and come slower the more blurred the field (the scenario's
+//! preview rate in focus, half of it 75 µm away and beyond; LabThings' own simulated camera was
+//! measured at 10 and 2 fps). One camera feeds every stream and grab, as on the real server.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -24,8 +33,9 @@ use serde_json::{Value, json};
 
 use crate::fault::Fault;
 use crate::realtime::RealtimeSim;
-use bloodscan_microscope::hardware::mjpeg::encode_part;
+use bloodscan_microscope::hardware::mjpeg::{encode_part, encode_part_without_length};
 use bloodscan_microscope::hardware::openflexure::ApiVersion;
+use bloodscan_microscope::hardware::unix_now_s;
 use bloodscan_microscope::hardware::{Resolution, Steps3};
 
 /// Blobs (v3 capture outputs) kept for clients to fetch.
@@ -37,67 +47,152 @@ struct Double {
     sim: RealtimeSim,
     api: ApiVersion,
     fault: Fault,
+    /// Where it listens, for the absolute links LabThings writes.
+    addr: std::net::SocketAddr,
     actions: Mutex<HashMap<String, Action>>,
     blobs: Mutex<Vec<(String, Bytes)>>,
     next_id: AtomicU64,
     /// Moves of more than 100 steps started so far.
     moves: AtomicU32,
+    /// v3 moves running now (more than one ends in the wrong place).
+    running_moves: AtomicU32,
+    /// v3: the position the server reports, which changes only when a move ends.
+    settled: Mutex<Option<Steps3>>,
     hung_up: AtomicBool,
     hang_up: tokio::sync::Notify,
+    /// The one camera's newest frame, for every stream and grab.
+    frames: tokio::sync::watch::Sender<Option<Frame>>,
+    camera_started: std::sync::Once,
+}
+
+/// One frame from the camera.
+#[derive(Debug, Clone)]
+struct Frame {
+    jpeg: Bytes,
+    /// When it was taken, Unix s.
+    taken_unix_s: f64,
 }
 
 /// One action or invocation.
 #[derive(Debug, Clone)]
 struct Action {
-    name: &'static str,
+    /// The action's path (`/stage/move_absolute`).
+    path: &'static str,
     status: &'static str,
     output: Value,
+    input: Value,
+    log: Vec<Value>,
+    requested_unix_s: f64,
+    started_unix_s: Option<f64>,
+    completed_unix_s: Option<f64>,
     cancel: Arc<AtomicBool>,
 }
 
+/// The zone the v3 double's naive timestamps are in, s east of UTC: not the agent's, as a Pi's
+/// need not be.
+const V3_ZONE_S: f64 = 3600.0;
+
 impl Double {
     fn id(&self) -> String {
-        format!("{:08x}", self.next_id.fetch_add(1, Ordering::SeqCst) + 1)
+        match self.api {
+            ApiVersion::V2 => format!("{:08x}", self.next_id.fetch_add(1, Ordering::SeqCst) + 1),
+            ApiVersion::V3 => uuid_v4(),
+        }
     }
 
     fn href(&self, id: &str) -> String {
         match self.api {
             ApiVersion::V2 => format!("/api/v2/actions/{id}"),
-            ApiVersion::V3 => format!("/action_invocations/{id}"),
+            ApiVersion::V3 => format!("http://{}/action_invocations/{id}", self.addr),
         }
     }
 
     fn describe(&self, id: &str, a: &Action) -> Value {
-        let mut v = json!({
-            "id": id,
-            "status": a.status,
-            "output": a.output,
-            "log": [],
-            "href": self.href(id),
-        });
         match self.api {
-            ApiVersion::V2 => v["progress"] = Value::Null,
-            ApiVersion::V3 => v["action"] = json!(a.name),
+            ApiVersion::V2 => json!({
+                "id": id,
+                "status": a.status,
+                "output": a.output,
+                "log": [],
+                "href": self.href(id),
+                "progress": Value::Null,
+            }),
+            ApiVersion::V3 => {
+                let href = self.href(id);
+                let time =
+                    |t: Option<f64>| t.map_or(Value::Null, |u| json!(naive_iso(u + V3_ZONE_S)));
+                json!({
+                    "status": a.status,
+                    "id": id,
+                    "action": a.path,
+                    "href": href,
+                    "timeStarted": time(a.started_unix_s),
+                    "timeRequested": time(Some(a.requested_unix_s)),
+                    "timeCompleted": time(a.completed_unix_s),
+                    "input": a.input,
+                    "output": a.output,
+                    "log": a.log,
+                    "links": [
+                        {"rel": "self", "href": href},
+                        {"rel": "output", "href": format!("{href}/output")},
+                    ],
+                })
+            }
         }
-        v
     }
 
+    /// Moves an action on: `running` notes its start, a final status its end.
     fn set(&self, id: &str, status: &'static str, output: Value) {
         let mut actions = self.actions.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(a) = actions.get_mut(id) {
+            let now = unix_now_s();
+            if status == "running" {
+                a.started_unix_s = Some(now);
+            } else {
+                a.started_unix_s.get_or_insert(now);
+                a.completed_unix_s = Some(now);
+            }
             a.status = status;
             a.output = output;
         }
     }
 
-    /// Registers a running action; returns its id and cancel flag.
-    fn start(&self, name: &'static str) -> (String, Arc<AtomicBool>) {
+    /// Ends an action in error the way each server reports it: v2 in the output, v3 with a null
+    /// output and the message in the log.
+    fn fail(&self, id: &str, message: String) {
+        if self.api == ApiVersion::V2 {
+            return self.set(id, "error", json!(message));
+        }
+        self.set(id, "error", Value::Null);
+        let mut actions = self.actions.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(a) = actions.get_mut(id) {
+            a.log.push(json!({
+                "message": message,
+                "levelname": "ERROR",
+                "levelno": 40,
+                "lineno": 0,
+                "filename": "double.py",
+                "created": naive_iso(unix_now_s() + V3_ZONE_S),
+            }));
+        }
+    }
+
+    /// Registers an action, `pending` as LabThings starts them; returns its id and cancel flag.
+    fn start(&self, path: &'static str, input: Value) -> (String, Arc<AtomicBool>) {
         let id = self.id();
         let cancel = Arc::new(AtomicBool::new(false));
         let a = Action {
-            name,
-            status: "running",
+            path,
+            status: match self.api {
+                ApiVersion::V2 => "running",
+                ApiVersion::V3 => "pending",
+            },
             output: Value::Null,
+            input,
+            log: Vec::new(),
+            requested_unix_s: unix_now_s(),
+            started_unix_s: None,
+            completed_unix_s: None,
             cancel: cancel.clone(),
         };
         self.actions
@@ -111,7 +206,7 @@ impl Double {
         let actions = self.actions.lock().unwrap_or_else(|p| p.into_inner());
         match actions.get(id) {
             Some(a) => (StatusCode::CREATED, axum::Json(self.describe(id, a))).into_response(),
-            None => not_found(),
+            None => not_found(self.api, id),
         }
     }
 
@@ -128,12 +223,123 @@ impl Double {
             std::future::pending::<()>().await;
         }
     }
+
+    /// Starts the one camera on first use: a thread exposing frames on the preview schedule
+    /// (v3: slower the more blurred, as the framework's stream runs) until the double hangs up
+    /// or nobody holds the frame channel.
+    fn camera(self: &Arc<Self>) -> tokio::sync::watch::Receiver<Option<Frame>> {
+        let rx = self.frames.subscribe();
+        let weak = Arc::downgrade(self);
+        self.camera_started.call_once(move || {
+            std::thread::spawn(move || {
+                let Some(mut frames) = weak.upgrade().map(|d| d.sim.preview()) else {
+                    return;
+                };
+                loop {
+                    let jpeg = frames.next_frame();
+                    let Some(d) = weak.upgrade() else { return };
+                    if d.hung_up.load(Ordering::SeqCst) {
+                        return;
+                    }
+                    let jpeg = match jpeg {
+                        Ok(j) => j,
+                        Err(e) => {
+                            tracing::warn!(error = %e, "preview frame failed");
+                            continue;
+                        }
+                    };
+                    let taken_unix_s = unix_now_s();
+                    d.frames.send_replace(Some(Frame {
+                        jpeg: Bytes::from(jpeg),
+                        taken_unix_s,
+                    }));
+                    if d.api == ApiVersion::V3 {
+                        let pause_s =
+                            v3_blur_pause_s(d.sim.truth().defocus_um(), d.sim.preview_fps());
+                        let speed = d.sim.speed();
+                        drop(d);
+                        std::thread::sleep(Duration::from_secs_f64(pause_s / speed));
+                    }
+                }
+            });
+        });
+        rx
+    }
 }
 
-fn not_found() -> Response {
+/// The v3 stream's extra pause after a frame, virtual s, by defocus: none in focus, up to one
+/// frame interval 75 µm away and beyond, so the rate falls to about half (the framework's
+/// stream is slower the more blurred the field).
+fn v3_blur_pause_s(defocus_um: f64, fps: f64) -> f64 {
+    (defocus_um.abs() / 75.0).min(1.0) / fps.max(1.0)
+}
+
+/// A random version-4 UUID, as LabThings names invocations.
+fn uuid_v4() -> String {
+    // Version 4 in the 13th hex digit, variant 10 in the top bits of the 17th.
+    let v: u128 = rand::random::<u128>() & !(0xf_u128 << 76) & !(0x3_u128 << 62);
+    let v = v | (0x4_u128 << 76) | (0x2_u128 << 62);
+    let h = format!("{v:032x}");
+    format!(
+        "{}-{}-{}-{}-{}",
+        &h[0..8],
+        &h[8..12],
+        &h[12..16],
+        &h[16..20],
+        &h[20..32]
+    )
+}
+
+/// Whether `s` is a UUID in its hyphenated form.
+fn is_uuid(s: &str) -> bool {
+    let parts: Vec<&str> = s.split('-').collect();
+    parts.iter().map(|p| p.len()).eq([8, 4, 4, 4, 12])
+        && parts
+            .iter()
+            .all(|p| p.bytes().all(|b| b.is_ascii_hexdigit()))
+}
+
+/// `YYYY-MM-DDTHH:MM:SS.ffffff` of Unix time `s` (no zone, as Python's naive `datetime.now()`).
+fn naive_iso(s: f64) -> String {
+    let secs = s.floor() as i64;
+    let micros = ((s - s.floor()) * 1e6).round().min(999_999.0) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{micros:06}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
+fn not_found(api: ApiVersion, id: &str) -> Response {
+    let body = match api {
+        ApiVersion::V2 => json!({"error": "not found"}),
+        ApiVersion::V3 => json!({"detail": format!("No action invocation found with ID {id}")}),
+    };
+    (StatusCode::NOT_FOUND, axum::Json(body)).into_response()
+}
+
+/// FastAPI's answer to a path id that is no UUID.
+fn not_a_uuid(id: &str) -> Response {
     (
-        StatusCode::NOT_FOUND,
-        axum::Json(json!({"error": "not found"})),
+        StatusCode::UNPROCESSABLE_ENTITY,
+        axum::Json(json!({"detail": [{
+            "type": "uuid_parsing",
+            "loc": ["path", "id"],
+            "msg": "Input should be a valid UUID",
+            "input": id,
+        }]})),
     )
         .into_response()
 }
@@ -142,6 +348,15 @@ fn bad_request(message: String) -> Response {
     (
         StatusCode::UNPROCESSABLE_ENTITY,
         axum::Json(json!({"error": message})),
+    )
+        .into_response()
+}
+
+/// FastAPI's validation failure: `detail` lists each problem with where it is.
+fn unprocessable(kind: &str, loc: &[&str], msg: &str) -> Response {
+    (
+        StatusCode::UNPROCESSABLE_ENTITY,
+        axum::Json(json!({"detail": [{"type": kind, "loc": loc, "msg": msg}]})),
     )
         .into_response()
 }
@@ -169,7 +384,7 @@ fn router(state: Arc<Double>) -> Router {
             .route("/stage/move_relative", post(move_relative))
             .route("/action_invocations/{id}", get(action).delete(cancel))
             .route("/camera/capture_jpeg", post(capture_jpeg))
-            .route("/camera/grab_jpeg", get(snapshot))
+            .route("/camera/grab_jpeg", post(grab_jpeg))
             .route("/camera/lores_mjpeg_stream", get(stream))
             .route("/camera/mjpeg_stream", get(stream)),
     };
@@ -188,12 +403,17 @@ pub async fn serve(
         sim,
         api,
         fault,
+        addr: listener.local_addr()?,
         actions: Mutex::new(HashMap::new()),
         blobs: Mutex::new(Vec::new()),
         next_id: AtomicU64::new(0),
         moves: AtomicU32::new(0),
+        running_moves: AtomicU32::new(0),
+        settled: Mutex::new(None),
         hung_up: AtomicBool::new(false),
         hang_up: tokio::sync::Notify::new(),
+        frames: tokio::sync::watch::Sender::new(None),
+        camera_started: std::sync::Once::new(),
     });
     let s = state.clone();
     let stop = async move {
@@ -202,9 +422,13 @@ pub async fn serve(
             () = s.hang_up.notified() => tracing::warn!("fault: hanging up mid-move"),
         }
     };
-    axum::serve(listener, router(state))
+    let done = state.clone();
+    let served = axum::serve(listener, router(state))
         .with_graceful_shutdown(stop)
-        .await
+        .await;
+    // The camera thread stops with the last frame it cannot deliver.
+    done.hung_up.store(true, Ordering::SeqCst);
+    served
 }
 
 async fn position(State(d): State<Arc<Double>>) -> Response {
@@ -213,13 +437,21 @@ async fn position(State(d): State<Arc<Double>>) -> Response {
         return (StatusCode::OK, "{\"x\": 1, \"y\": \u{1}").into_response();
     }
     let sim = d.sim.clone();
-    match blocking(move || sim.position()).await {
-        Some(p) => {
-            let p = d.reported(p);
-            axum::Json(json!({"x": p.x_steps, "y": p.y_steps, "z": p.z_steps})).into_response()
-        }
-        None => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
-    }
+    let live = match blocking(move || sim.position()).await {
+        Some(p) => p,
+        None => return StatusCode::INTERNAL_SERVER_ERROR.into_response(),
+    };
+    // v3 reports the position a move ended at, never one on the way.
+    let p = match d.api {
+        ApiVersion::V2 => live,
+        ApiVersion::V3 => *d
+            .settled
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get_or_insert(live),
+    };
+    let p = d.reported(p);
+    axum::Json(json!({"x": p.x_steps, "y": p.y_steps, "z": p.z_steps})).into_response()
 }
 
 async fn moving(State(d): State<Arc<Double>>) -> Response {
@@ -231,24 +463,28 @@ async fn moving(State(d): State<Arc<Double>>) -> Response {
     }
 }
 
-/// v2 move arguments: v3's and whether they are absolute.
+/// v2 move arguments: every axis (absent ones 0) and whether they are absolute.
 #[derive(Debug, Deserialize)]
 struct MoveV2 {
-    #[serde(flatten)]
-    to: MoveV3,
-    #[serde(default)]
-    absolute: bool,
-}
-
-/// v3 move arguments.
-#[derive(Debug, Deserialize)]
-struct MoveV3 {
     #[serde(default)]
     x: i64,
     #[serde(default)]
     y: i64,
     #[serde(default)]
     z: i64,
+    #[serde(default)]
+    absolute: bool,
+}
+
+/// v3 move arguments: the axes named (keyword arguments; others untouched).
+#[derive(Debug, Deserialize)]
+struct MoveV3 {
+    x: Option<i64>,
+    y: Option<i64>,
+    z: Option<i64>,
+    #[serde(default)]
+    #[allow(dead_code)] // Accepted as the server accepts it; the double never blocks a cancel.
+    block_cancellation: bool,
 }
 
 async fn move_v2(State(d): State<Arc<Double>>, body: Bytes) -> Response {
@@ -257,55 +493,96 @@ async fn move_v2(State(d): State<Arc<Double>>, body: Bytes) -> Response {
         Ok(m) => m,
         Err(e) => return bad_request(e.to_string()),
     };
-    let to = Steps3::new(m.to.x, m.to.y, m.to.z);
-    start_move(d, to, !m.absolute, "move").await
+    let axes = [Some(m.x), Some(m.y), Some(m.z)];
+    start_move(d, axes, !m.absolute, "move", Value::Null).await
 }
 
 async fn move_absolute(State(d): State<Arc<Double>>, body: Bytes) -> Response {
-    move_v3(d, body, false, "move_absolute").await
+    move_v3(d, body, false, "/stage/move_absolute").await
 }
 
 async fn move_relative(State(d): State<Arc<Double>>, body: Bytes) -> Response {
-    move_v3(d, body, true, "move_relative").await
+    move_v3(d, body, true, "/stage/move_relative").await
 }
 
-async fn move_v3(d: Arc<Double>, body: Bytes, relative: bool, name: &'static str) -> Response {
+async fn move_v3(d: Arc<Double>, body: Bytes, relative: bool, path: &'static str) -> Response {
     d.answering().await;
+    if body.is_empty() {
+        return unprocessable("missing", &["body"], "Field required");
+    }
     let m: MoveV3 = match serde_json::from_slice(&body) {
         Ok(m) => m,
-        Err(e) => return bad_request(e.to_string()),
+        Err(e) => return unprocessable("json_invalid", &["body"], &e.to_string()),
     };
-    start_move(d, Steps3::new(m.x, m.y, m.z), relative, name).await
+    let input = serde_json::from_slice(&body).unwrap_or(Value::Null);
+    start_move(d, [m.x, m.y, m.z], relative, path, input).await
 }
 
-/// Starts a move as an action and watches it on a thread until it ends or is cancelled.
-async fn start_move(d: Arc<Double>, to: Steps3, relative: bool, name: &'static str) -> Response {
-    let (id, cancel) = d.start(name);
+/// Starts a move as an action and watches it on a thread until it ends or is cancelled. Axes
+/// left out keep their place (absolute) or do not move (relative).
+async fn start_move(
+    d: Arc<Double>,
+    axes: [Option<i64>; 3],
+    relative: bool,
+    path: &'static str,
+    input: Value,
+) -> Response {
+    let (id, cancel) = d.start(path, input);
     let (sim, dd, action) = (d.sim.clone(), d.clone(), id.clone());
     let started = blocking(move || {
-        // Positions the client sent are in its (possibly faulty) frame: undo the fault's offset.
         let here = sim.position();
-        let target = if relative {
-            here.plus(to)
-        } else {
-            to.minus(dd.reported(here).minus(here))
+        // Positions the client sent are in its (possibly faulty) frame: undo the fault's offset.
+        let shown = dd.reported(here);
+        let pick = |axis: Option<i64>, here: i64, shown: i64| match (axis, relative) {
+            (Some(v), true) => here + v,
+            (Some(v), false) => here + (v - shown),
+            (None, _) => here,
         };
+        let target = Steps3::new(
+            pick(axes[0], here.x_steps, shown.x_steps),
+            pick(axes[1], here.y_steps, shown.y_steps),
+            pick(axes[2], here.z_steps, shown.z_steps),
+        );
         let long = target.minus(here);
         if long.x_steps.abs() + long.y_steps.abs() + long.z_steps.abs() > 100 {
             dd.moves.fetch_add(1, Ordering::SeqCst);
         }
-        sim.start_move_to(target)
+        let overlapping = dd.running_moves.fetch_add(1, Ordering::SeqCst) > 0;
+        // The framework runs a second move beside the first: both drive the motors, and each
+        // ends by writing its own start plus its own displacement. Here the stage goes on to the
+        // second target from wherever the first had got to, and the first's unfinished part is
+        // lost from the reported position.
+        dd.settled
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get_or_insert(here);
+        if overlapping {
+            sim.stop();
+        }
+        let lost = overlapping.then(|| target.minus(sim.position()));
+        (sim.start_move_to(target), lost)
     })
     .await;
     match started {
-        Some(Ok(())) => {
+        Some((Ok(()), overlap)) => {
             let (sim, dd) = (d.sim.clone(), d.clone());
             std::thread::spawn(move || {
-                sim.wait_until_stopped(&|| {
+                dd.set(&action, "running", Value::Null);
+                let end = sim.wait_until_stopped(&|| {
                     cancel.load(Ordering::SeqCst) || dd.hung_up.load(Ordering::SeqCst)
                 });
+                let end = if cancel.load(Ordering::SeqCst) {
+                    sim.stop()
+                } else {
+                    end
+                };
+                let shown = match overlap {
+                    Some(lost) => end.minus(lost),
+                    None => end,
+                };
+                *dd.settled.lock().unwrap_or_else(|p| p.into_inner()) = Some(shown);
+                dd.running_moves.fetch_sub(1, Ordering::SeqCst);
                 if cancel.load(Ordering::SeqCst) {
-                    sim.stop();
                     dd.set(&action, "cancelled", Value::Null);
                 } else {
                     dd.set(&action, "completed", Value::Null);
@@ -321,30 +598,51 @@ async fn start_move(d: Arc<Double>, to: Steps3, relative: bool, name: &'static s
                 });
             }
         }
-        Some(Err(e)) => d.set(&id, "error", json!(e.to_string())),
-        None => d.set(&id, "error", json!("the simulator failed")),
+        Some((Err(e), _)) => {
+            d.running_moves.fetch_sub(1, Ordering::SeqCst);
+            d.fail(&id, e.to_string());
+        }
+        None => d.fail(&id, "the simulator failed".into()),
     }
     d.created(&id)
 }
 
 async fn action(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Response {
     d.answering().await;
+    if d.api == ApiVersion::V3 && !is_uuid(&id) {
+        return not_a_uuid(&id);
+    }
     let actions = d.actions.lock().unwrap_or_else(|p| p.into_inner());
     match actions.get(&id) {
         Some(a) => axum::Json(d.describe(&id, a)).into_response(),
-        None => not_found(),
+        None => not_found(d.api, &id),
     }
 }
 
 async fn cancel(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Response {
     d.answering().await;
-    let flag = {
+    if d.api == ApiVersion::V3 && !is_uuid(&id) {
+        return not_a_uuid(&id);
+    }
+    let (flag, running) = {
         let actions = d.actions.lock().unwrap_or_else(|p| p.into_inner());
         match actions.get(&id) {
-            Some(a) => a.cancel.clone(),
-            None => return not_found(),
+            Some(a) => (a.cancel.clone(), matches!(a.status, "running" | "pending")),
+            None => return not_found(d.api, &id),
         }
     };
+    if d.api == ApiVersion::V3 {
+        // LabThings asks the action to stop and answers at once; a finished one cannot be.
+        if !running {
+            return (
+                StatusCode::SERVICE_UNAVAILABLE,
+                axum::Json(json!({"detail": format!("Invocation {id} is not running.")})),
+            )
+                .into_response();
+        }
+        flag.store(true, Ordering::SeqCst);
+        return axum::Json(Value::Null).into_response();
+    }
     flag.store(true, Ordering::SeqCst);
     // The watcher thread stops the stage and marks it cancelled within a few ms.
     for _ in 0..100 {
@@ -361,7 +659,7 @@ async fn cancel(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Respons
     StatusCode::ACCEPTED.into_response()
 }
 
-/// Capture arguments both generations take here: an optional `resize`.
+/// v2 capture arguments: an optional `resize`.
 #[derive(Debug, Default, Deserialize)]
 struct CaptureArgs {
     #[serde(default)]
@@ -374,6 +672,21 @@ struct Size {
     height: u32,
 }
 
+/// v3 `capture_jpeg` arguments: nothing else is allowed.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CaptureV3 {
+    #[serde(default = "main_stream")]
+    resolution: String,
+    #[serde(default)]
+    #[allow(dead_code)] // Accepted as the server accepts it.
+    wait: Option<Value>,
+}
+
+fn main_stream() -> String {
+    "main".into()
+}
+
 fn capture_resolution(body: &Bytes) -> Result<Resolution, Response> {
     let args: CaptureArgs = if body.is_empty() {
         CaptureArgs::default()
@@ -383,6 +696,37 @@ fn capture_resolution(body: &Bytes) -> Result<Resolution, Response> {
     Ok(args
         .resize
         .map_or(Resolution::FULL, |s| Resolution::new(s.width, s.height)))
+}
+
+/// The v3 capture's resolution by name, refused as pydantic refuses it.
+fn capture_resolution_v3(body: &Bytes) -> Result<Resolution, Response> {
+    if body.is_empty() {
+        return Err(unprocessable("missing", &["body"], "Field required"));
+    }
+    let value: Value = serde_json::from_slice(body)
+        .map_err(|e| unprocessable("json_invalid", &["body"], &e.to_string()))?;
+    if let Some(extra) = value.as_object().and_then(|o| {
+        o.keys()
+            .find(|k| !matches!(k.as_str(), "resolution" | "wait"))
+    }) {
+        return Err(unprocessable(
+            "extra_forbidden",
+            &["body", extra.as_str()],
+            "Extra inputs are not permitted",
+        ));
+    }
+    let args: CaptureV3 = serde_json::from_value(value)
+        .map_err(|e| unprocessable("model_attributes_type", &["body"], &e.to_string()))?;
+    match args.resolution.as_str() {
+        "lores" => Ok(Resolution::LORES),
+        "main" => Ok(Resolution::DOWNSAMPLED),
+        "full" => Ok(Resolution::FULL),
+        _ => Err(unprocessable(
+            "literal_error",
+            &["body", "resolution"],
+            "Input should be 'lores', 'main' or 'full'",
+        )),
+    }
 }
 
 fn jpeg(bytes: impl Into<Body>) -> Response {
@@ -403,30 +747,71 @@ async fn ram_capture(State(d): State<Arc<Double>>, body: Bytes) -> Response {
     }
 }
 
+/// Keeps `bytes` as a blob; its absolute link.
+fn keep_blob(d: &Double, bytes: Bytes) -> Value {
+    let blob = uuid_v4();
+    let mut blobs = d.blobs.lock().unwrap_or_else(|p| p.into_inner());
+    if blobs.len() >= BLOBS_KEPT {
+        blobs.remove(0);
+    }
+    blobs.push((blob.clone(), bytes));
+    json!({"href": format!("http://{}/blob/{blob}", d.addr), "media_type": "image/jpeg"})
+}
+
 async fn capture_jpeg(State(d): State<Arc<Double>>, body: Bytes) -> Response {
     d.answering().await;
-    let res = match capture_resolution(&body) {
+    let res = match capture_resolution_v3(&body) {
         Ok(r) => r,
         Err(e) => return e,
     };
-    let (id, _) = d.start("capture_jpeg");
+    let input = serde_json::from_slice(&body).unwrap_or(Value::Null);
+    let (id, _) = d.start("/camera/capture_jpeg", input);
     let (dd, action) = (d.clone(), id.clone());
-    std::thread::spawn(move || match dd.sim.capture_still(res) {
-        Ok(bytes) => {
-            let blob = dd.id();
-            let mut blobs = dd.blobs.lock().unwrap_or_else(|p| p.into_inner());
-            if blobs.len() >= BLOBS_KEPT {
-                blobs.remove(0);
+    std::thread::spawn(move || {
+        dd.set(&action, "running", Value::Null);
+        match dd.sim.capture_still(res) {
+            Ok(bytes) => {
+                let link = keep_blob(&dd, Bytes::from(bytes));
+                dd.set(&action, "completed", link);
             }
-            blobs.push((blob.clone(), Bytes::from(bytes)));
-            drop(blobs);
-            dd.set(
-                &action,
-                "completed",
-                json!({"href": format!("/blob/{blob}"), "media_type": "image/jpeg"}),
-            );
+            Err(e) => dd.fail(&action, e.to_string()),
         }
-        Err(e) => dd.set(&action, "error", json!(e.to_string())),
+    });
+    d.created(&id)
+}
+
+/// `grab_jpeg`: the camera's next frame of the stream, as a blob, timed when it was taken.
+async fn grab_jpeg(State(d): State<Arc<Double>>, body: Bytes) -> Response {
+    d.answering().await;
+    let input: Value = if body.is_empty() {
+        return unprocessable("missing", &["body"], "Field required");
+    } else {
+        match serde_json::from_slice(&body) {
+            Ok(v) => v,
+            Err(e) => return unprocessable("json_invalid", &["body"], &e.to_string()),
+        }
+    };
+    let (id, _) = d.start("/camera/grab_jpeg", input);
+    d.set(&id, "running", Value::Null);
+    let mut frames = d.camera();
+    let (dd, action) = (d.clone(), id.clone());
+    tokio::spawn(async move {
+        let frame = match frames.changed().await {
+            Ok(()) => frames.borrow_and_update().clone(),
+            Err(_) => None,
+        };
+        match frame {
+            Some(f) => {
+                let link = keep_blob(&dd, f.jpeg);
+                dd.set(&action, "completed", link);
+                // The framework stamps the end when the grab returns: the frame's own time.
+                let mut actions = dd.actions.lock().unwrap_or_else(|p| p.into_inner());
+                if let Some(a) = actions.get_mut(&action) {
+                    a.completed_unix_s = Some(f.taken_unix_s.max(a.requested_unix_s));
+                }
+            }
+            None => dd.fail(&action, "the stream stopped".into()),
+        }
     });
     d.created(&id)
 }
@@ -436,45 +821,36 @@ async fn blob(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Response 
     let blobs = d.blobs.lock().unwrap_or_else(|p| p.into_inner());
     match blobs.iter().find(|(b, _)| *b == id) {
         Some((_, bytes)) => jpeg(bytes.clone()),
-        None => not_found(),
+        None => not_found(d.api, &id),
     }
 }
 
 async fn snapshot(State(d): State<Arc<Double>>) -> Response {
     d.answering().await;
-    let sim = d.sim.clone();
-    match blocking(move || sim.preview().next_frame()).await {
-        Some(Ok(bytes)) => jpeg(bytes),
-        Some(Err(e)) => bad_request(e.to_string()),
-        None => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
+    let mut frames = d.camera();
+    match frames.changed().await {
+        Ok(()) => match frames.borrow_and_update().clone() {
+            Some(f) => jpeg(f.jpeg),
+            None => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
+        },
+        Err(_) => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
     }
 }
 
-/// The MJPEG stream: a thread renders frames on the preview schedule and hands them over until
-/// the client goes away.
+/// The MJPEG stream: every new frame of the one camera, until the client goes away (a slow
+/// client skips frames, as from the server's ring buffer).
 async fn stream(State(d): State<Arc<Double>>) -> Response {
     d.answering().await;
-    let (tx, rx) = tokio::sync::mpsc::channel::<Bytes>(2);
-    let dd = d.clone();
-    std::thread::spawn(move || {
-        let mut frames = dd.sim.preview();
-        while !dd.hung_up.load(Ordering::SeqCst) {
-            let part = match frames.next_frame() {
-                Ok(jpeg) => encode_part("frame", &jpeg),
-                Err(e) => {
-                    tracing::warn!(error = %e, "preview frame failed");
-                    continue;
-                }
-            };
-            if tx.blocking_send(Bytes::from(part)).is_err() {
-                return;
-            }
-        }
-    });
-    let body = futures_util::stream::unfold(rx, |mut rx| async move {
-        rx.recv()
-            .await
-            .map(|b| (Ok::<_, std::convert::Infallible>(b), rx))
+    let frames = d.camera();
+    let api = d.api;
+    let body = futures_util::stream::unfold(frames, move |mut rx| async move {
+        rx.changed().await.ok()?;
+        let frame = rx.borrow_and_update().clone()?;
+        let part = match api {
+            ApiVersion::V2 => encode_part("frame", &frame.jpeg),
+            ApiVersion::V3 => encode_part_without_length("frame", &frame.jpeg),
+        };
+        Some((Ok::<_, std::convert::Infallible>(Bytes::from(part)), rx))
     });
     (
         [(

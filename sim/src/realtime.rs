@@ -44,6 +44,19 @@ impl RealtimeSim {
         self.epoch.elapsed().as_secs_f64() * self.speed
     }
 
+    /// The preview stream's frame rate, frames per virtual second.
+    pub fn preview_fps(&self) -> f64 {
+        World::lock(&self.microscope.world)
+            .scenario
+            .timing
+            .preview_fps
+    }
+
+    /// Virtual seconds per real second.
+    pub fn speed(&self) -> f64 {
+        self.speed
+    }
+
     /// Ground truth, for tests of the doubles.
     pub fn truth(&self) -> SimTruth {
         self.microscope.truth()

@@ -208,7 +208,10 @@ fn openflexure_session(api: ApiVersion) {
     let of = OpenFlexure::connect(&served.url(), None).unwrap();
     assert_eq!(of.api(), api, "probed");
     let clock = RealClock::default();
-    let mut stage = of.stage(travel());
+    let mut stage = of.stage(
+        travel(),
+        bloodscan_microscope::hardware::RealClock::default(),
+    );
     let mut camera = of.camera(clock.clone());
 
     let still = camera.capture_still(Resolution::DOWNSAMPLED).unwrap();
@@ -259,7 +262,10 @@ fn openflexure_fault(api: ApiVersion, fault: Fault) -> HardwareError {
     let sim = sim(2.0);
     let served = openflexure_double::spawn(sim, api, fault, loopback()).unwrap();
     let of = OpenFlexure::connect(&served.url(), Some(api)).unwrap();
-    let mut stage = of.stage(travel());
+    let mut stage = of.stage(
+        travel(),
+        bloodscan_microscope::hardware::RealClock::default(),
+    );
     let started = Instant::now();
     let session = (|| {
         stage.move_to(Steps3::z(3000), 10.0)?;

@@ -1,0 +1,323 @@
+//! The v3 double is held to what LabThings-FastAPI 0.0.10 does (as the OpenFlexure v3 server
+//! runs it), one test per behaviour a kinder double once hid, over real HTTP.
+
+#![cfg(unix)]
+// Helpers in an integration test may panic: a panic is a failed test.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::time::{Duration, Instant};
+
+use bloodscan_microscope::hardware::mjpeg::{MjpegParser, boundary_of};
+use bloodscan_microscope::hardware::openflexure::ApiVersion;
+use bloodscan_microscope::hardware::{RealClock, Stage, Steps3, Travel};
+use bloodscan_sim::SimMicroscope;
+use bloodscan_sim::fault::Fault;
+use bloodscan_sim::openflexure_double::{self, Running};
+use bloodscan_sim::realtime::RealtimeSim;
+use bloodscan_sim::scenario::Scenario;
+use reqwest::blocking::Client;
+use serde_json::{Value, json};
+
+fn double() -> (Running, Client, RealtimeSim) {
+    let mut scenario = Scenario::default_blood();
+    scenario.seed = 11;
+    let sim = RealtimeSim::new(SimMicroscope::new(scenario), 4.0).unwrap();
+    let served = openflexure_double::spawn(
+        sim.clone(),
+        ApiVersion::V3,
+        Fault::None,
+        ([127, 0, 0, 1], 0).into(),
+    )
+    .unwrap();
+    let http = Client::builder()
+        .timeout(Duration::from_secs(10))
+        .build()
+        .unwrap();
+    (served, http, sim)
+}
+
+fn post(http: &Client, url: String, body: &Value) -> (u16, Value) {
+    let r = http.post(url).json(body).send().unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().unwrap_or(Value::Null))
+}
+
+/// Polls an invocation by its (absolute) href until it has finished.
+fn finish(http: &Client, href: &str) -> Value {
+    let deadline = Instant::now() + Duration::from_secs(20);
+    loop {
+        let inv: Value = http.get(href).send().unwrap().json().unwrap();
+        if matches!(
+            inv["status"].as_str(),
+            Some("completed" | "error" | "cancelled")
+        ) {
+            return inv;
+        }
+        assert!(Instant::now() < deadline, "{inv}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[test]
+fn capture_takes_resolution_and_wait_only() {
+    let (d, http, _) = double();
+    let url = format!("{}/camera/capture_jpeg", d.url());
+    let (status, body) = post(
+        &http,
+        url.clone(),
+        &json!({"resize": {"width": 832, "height": 624}}),
+    );
+    assert_eq!(status, 422, "{body}");
+    assert_eq!(body["detail"][0]["type"], "extra_forbidden", "{body}");
+    let r = http.post(&url).send().unwrap();
+    assert_eq!(r.status().as_u16(), 422, "an empty body");
+    let (status, body) = post(&http, url.clone(), &json!({"resolution": "medium"}));
+    assert_eq!(
+        (status, body["detail"][0]["type"].as_str()),
+        (422, Some("literal_error"))
+    );
+    let (status, inv) = post(&http, url, &json!({"resolution": "main", "wait": 0.1}));
+    assert_eq!(status, 201);
+    let done = finish(&http, inv["href"].as_str().unwrap());
+    let blob = done["output"]["href"].as_str().unwrap();
+    assert!(blob.starts_with("http://127.0.0.1:"), "absolute: {blob}");
+    let jpeg = http.get(blob).send().unwrap().bytes().unwrap();
+    assert!(jpeg.starts_with(&[0xff, 0xd8]));
+}
+
+#[test]
+fn invocations_are_described_as_labthings_describes_them() {
+    let (d, http, _) = double();
+    let (status, inv) = post(
+        &http,
+        format!("{}/stage/move_relative", d.url()),
+        &json!({"z": 200}),
+    );
+    assert_eq!(status, 201);
+    assert_eq!(
+        inv["status"], "pending",
+        "LabThings answers before the action starts"
+    );
+    assert_eq!(inv["action"], "/stage/move_relative");
+    assert_eq!(inv["input"], json!({"z": 200}));
+    let id = inv["id"].as_str().unwrap();
+    assert_eq!(id.len(), 36, "a UUID: {id}");
+    let href = inv["href"].as_str().unwrap();
+    assert_eq!(href, format!("{}/action_invocations/{id}", d.url()));
+    assert_eq!(inv["links"][0], json!({"rel": "self", "href": href}));
+    assert!(inv["timeRequested"].is_string() && inv["timeCompleted"].is_null());
+    let done = finish(&http, href);
+    assert_eq!(done["status"], "completed");
+    for key in ["timeRequested", "timeStarted", "timeCompleted"] {
+        let t = done[key].as_str().unwrap_or_default();
+        // Naive local time, as Python's datetime.now() writes it.
+        assert!(
+            t.len() == 26 && t.as_bytes()[10] == b'T' && !t.ends_with('Z'),
+            "{key}: {t}"
+        );
+    }
+}
+
+#[test]
+fn ids_that_are_no_uuid_or_unknown_are_refused_as_fastapi_does() {
+    let (d, http, _) = double();
+    let r = http
+        .get(format!("{}/action_invocations/00000001", d.url()))
+        .send()
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 422);
+    let r = http
+        .get(format!(
+            "{}/action_invocations/{}",
+            d.url(),
+            "0f0e0d0c-0b0a-4908-8706-050403020100"
+        ))
+        .send()
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 404);
+    let body: Value = r.json().unwrap();
+    assert!(
+        body["detail"]
+            .as_str()
+            .unwrap()
+            .contains("No action invocation")
+    );
+}
+
+#[test]
+fn a_failed_action_has_a_null_output_and_its_message_in_the_log() {
+    let (d, http, _) = double();
+    // Far beyond the simulated stage's travel: the action runs and fails.
+    let (_, inv) = post(
+        &http,
+        format!("{}/stage/move_absolute", d.url()),
+        &json!({"z": 900_000}),
+    );
+    let done = finish(&http, inv["href"].as_str().unwrap());
+    assert_eq!(done["status"], "error");
+    assert!(done["output"].is_null());
+    let log = &done["log"][0];
+    assert_eq!(log["levelname"], "ERROR");
+    assert!(
+        !log["message"].as_str().unwrap_or_default().is_empty(),
+        "{done}"
+    );
+}
+
+#[test]
+fn cancelling_answers_null_while_running_and_503_once_finished() {
+    let (d, http, sim) = double();
+    let (_, inv) = post(
+        &http,
+        format!("{}/stage/move_relative", d.url()),
+        &json!({"z": -30_000}),
+    );
+    let href = inv["href"].as_str().unwrap().to_string();
+    std::thread::sleep(Duration::from_millis(100));
+    let r = http.delete(&href).send().unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(r.json::<Value>().unwrap(), Value::Null);
+    let done = finish(&http, &href);
+    assert_eq!(done["status"], "cancelled");
+    assert!(!sim.is_moving(), "the stage stops where it is");
+    let r = http.delete(&href).send().unwrap();
+    assert_eq!(r.status().as_u16(), 503);
+}
+
+#[test]
+fn a_move_names_only_the_axes_it_moves_and_the_position_changes_at_its_end() {
+    let (d, http, _) = double();
+    let position = || -> Steps3 {
+        let p: Value = http
+            .get(format!("{}/stage/position", d.url()))
+            .send()
+            .unwrap()
+            .json()
+            .unwrap();
+        Steps3::new(
+            p["x"].as_i64().unwrap(),
+            p["y"].as_i64().unwrap(),
+            p["z"].as_i64().unwrap(),
+        )
+    };
+    let (_, inv) = post(
+        &http,
+        format!("{}/stage/move_absolute", d.url()),
+        &json!({"x": 300, "y": -200}),
+    );
+    finish(&http, inv["href"].as_str().unwrap());
+    assert_eq!(position(), Steps3::new(300, -200, 0));
+    let (_, inv) = post(
+        &http,
+        format!("{}/stage/move_absolute", d.url()),
+        &json!({"z": -4000}),
+    );
+    std::thread::sleep(Duration::from_millis(60));
+    assert_eq!(
+        position(),
+        Steps3::new(300, -200, 0),
+        "unchanged until the move ends"
+    );
+    finish(&http, inv["href"].as_str().unwrap());
+    assert_eq!(
+        position(),
+        Steps3::new(300, -200, -4000),
+        "x and y stay where they were"
+    );
+}
+
+#[test]
+fn two_moves_at_once_end_in_the_wrong_place() {
+    let (d, http, _) = double();
+    let url = format!("{}/stage/move_relative", d.url());
+    let (_, first) = post(&http, url.clone(), &json!({"z": -4000}));
+    std::thread::sleep(Duration::from_millis(50));
+    let (_, second) = post(&http, url, &json!({"z": -1000}));
+    finish(&http, first["href"].as_str().unwrap());
+    finish(&http, second["href"].as_str().unwrap());
+    let p: Value = http
+        .get(format!("{}/stage/position", d.url()))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_ne!(p["z"], -5000, "overlapping moves do not add up: {p}");
+}
+
+#[test]
+fn stream_parts_carry_no_length_and_grab_jpeg_hands_back_a_frame_of_the_stream() {
+    let (d, http, _) = double();
+    let mut r = Client::new()
+        .get(format!("{}/camera/lores_mjpeg_stream", d.url()))
+        .send()
+        .unwrap();
+    let boundary = boundary_of(r.headers()["content-type"].to_str().unwrap()).unwrap();
+    let (grab_http, url) = (http.clone(), format!("{}/camera/grab_jpeg", d.url()));
+    let grab = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(200));
+        let (status, inv) = post(&grab_http, url, &json!({"stream_name": "lores"}));
+        assert_eq!(status, 201);
+        let done = finish(&grab_http, inv["href"].as_str().unwrap());
+        let blob = done["output"]["href"].as_str().unwrap().to_string();
+        grab_http
+            .get(blob)
+            .send()
+            .unwrap()
+            .bytes()
+            .unwrap()
+            .to_vec()
+    });
+    let (mut raw, mut frames) = (Vec::new(), Vec::new());
+    let mut parser = MjpegParser::new(&boundary);
+    let mut chunk = [0u8; 16 * 1024];
+    let deadline = Instant::now() + Duration::from_secs(5);
+    // Read for a second: the grab lands in the middle of it.
+    let deadline = deadline.min(Instant::now() + Duration::from_secs(1));
+    while Instant::now() < deadline {
+        let n = std::io::Read::read(&mut r, &mut chunk).unwrap();
+        raw.extend_from_slice(&chunk[..n]);
+        parser.push(&chunk[..n]);
+        while let Some(f) = parser.next_frame().unwrap() {
+            frames.push(f);
+        }
+    }
+    let head = String::from_utf8_lossy(&raw[..raw.len().min(200)]).to_ascii_lowercase();
+    assert!(!head.contains("content-length"), "{head}");
+    let grabbed = grab.join().unwrap();
+    assert!(
+        frames.contains(&grabbed),
+        "the grabbed frame is one the stream sent"
+    );
+}
+
+#[test]
+fn the_backend_times_moves_by_the_servers_own_timestamps() {
+    let (d, _, _) = double();
+    let of =
+        bloodscan_microscope::hardware::openflexure::OpenFlexure::connect(&d.url(), None).unwrap();
+    let clock = RealClock::default();
+    let travel = Travel {
+        min: Steps3::new(-60_000, -60_000, -30_000),
+        max: Steps3::new(60_000, 60_000, 30_000),
+    };
+    let mut stage = of.stage(travel, clock.clone());
+    let before_s = bloodscan_microscope::hardware::Clock::now_s(&clock);
+    stage.start_move_to(Steps3::z(-3000)).unwrap();
+    // Polled slowly, as a sweep polls between preview frames.
+    while stage.is_moving().unwrap() {
+        std::thread::sleep(Duration::from_millis(150));
+    }
+    let after_s = bloodscan_microscope::hardware::Clock::now_s(&clock);
+    let (started_s, ended_s) = stage.last_move_span_s().expect("the server timed the move");
+    // The server's clock is an hour off ours and naive; the span still lands inside our own
+    // observation, and ends before the slow poll noticed it.
+    assert!(
+        before_s <= started_s + 0.05 && ended_s <= after_s + 0.05,
+        "{before_s} {started_s} {ended_s} {after_s}"
+    );
+    assert!(ended_s > started_s);
+    assert!(
+        after_s - ended_s > 0.0,
+        "a slow poll sees the end late; the server's stamp does not"
+    );
+}
