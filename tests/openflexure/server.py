@@ -1,0 +1,232 @@
+"""A small OpenFlexure-v3-shaped server on the real LabThings-FastAPI framework.
+
+bloodscan's own code, written against the framework the OpenFlexure Microscope server v3 runs on
+(labthings-fastapi 0.0.10): a stage Thing at /stage/ and a camera Thing at /camera/ with the
+OpenFlexure Things' names, signatures, properties and streams (`move_relative`, `move_absolute`,
+`set_zero_position`, `position` and `moving` updated when a move ends; `capture_jpeg(resolution)`,
+`grab_jpeg(stream_name)`, `grab_jpeg_size`, `mjpeg_stream` and `lores_mjpeg_stream`). What the
+framework does (invocations, their timestamps and logs, absolute links, blobs, 422s, MJPEG parts
+without a length) is the framework's own, not ours.
+
+The camera is simulated: a seeded field of dark cells, blurred by a Gaussian whose width grows
+with the distance of the stage's z from a focus height, so JPEG size peaks at focus. Its depth of
+field (the blur is invisible within about +-DOF_STEPS) is stated for the tests that use it.
+
+    python server.py --port 5123 --focus-z 600 [--step-time 0.001]
+
+prints `listening on http://127.0.0.1:PORT` once it serves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import math
+import threading
+import time
+from collections.abc import Mapping
+from typing import Literal
+
+import labthings_fastapi as lt
+import numpy as np
+import uvicorn
+from labthings_fastapi.dependencies.blocking_portal import BlockingPortal
+from labthings_fastapi.outputs.blob import Blob
+from labthings_fastapi.outputs.mjpeg_stream import MJPEGStreamDescriptor
+from PIL import Image, ImageFilter
+
+# Blur sigma in pixels per step of defocus (lores 320x240), and the defocus within which the blur
+# is under half a pixel: the simulation's depth of field, in steps.
+BLUR_PX_PER_STEP = 0.02
+DOF_STEPS = 25
+
+
+class JPEGBlob(Blob):
+    media_type: str = "image/jpeg"
+
+
+class Stage(lt.Thing):
+    """A stage that takes `step_time` per step of its longest axis, as OpenFlexure's dummy."""
+
+    _axis_names = ("x", "y", "z")
+
+    def __init__(self, step_time: float, **kwargs):
+        super().__init__(**kwargs)
+        self.step_time = step_time
+        self.instantaneous_position = {"x": 0, "y": 0, "z": 0}
+
+    @lt.thing_property
+    def axis_names(self) -> list[str]:
+        """The names of the stage's axes, in order."""
+        return list(self._axis_names)
+
+    position = lt.ThingProperty(
+        Mapping[str, int],
+        {"x": 0, "y": 0, "z": 0},
+        description="Current position of the stage",
+        readonly=True,
+        observable=True,
+    )
+
+    moving = lt.ThingProperty(
+        bool, False, description="Whether the stage is in motion", readonly=True, observable=True
+    )
+
+    @lt.thing_action
+    def move_relative(
+        self,
+        cancel: lt.deps.CancelHook,
+        block_cancellation: bool = False,
+        **kwargs: Mapping[str, int],
+    ):
+        """Make a relative move. Keyword arguments should be axis names."""
+        start = dict(self.position)
+        displacement = {k: int(kwargs.get(k, 0)) for k in self._axis_names}
+        longest = max(abs(v) for v in displacement.values())
+        duration = self.step_time * longest
+        self.moving = True
+        fraction = 0.0
+        try:
+            t0 = time.time()
+            while time.time() - t0 < duration:
+                if block_cancellation:
+                    time.sleep(0.005)
+                else:
+                    cancel.sleep(0.005)
+                fraction = min((time.time() - t0) / duration, 1.0)
+                self.instantaneous_position = {
+                    k: start[k] + int(fraction * v) for k, v in displacement.items()
+                }
+            fraction = 1.0
+        finally:
+            self.moving = False
+            self.position = {k: start[k] + int(fraction * v) for k, v in displacement.items()}
+            self.instantaneous_position = dict(self.position)
+
+    @lt.thing_action
+    def move_absolute(
+        self,
+        cancel: lt.deps.CancelHook,
+        block_cancellation: bool = False,
+        **kwargs: Mapping[str, int],
+    ):
+        """Make an absolute move. Keyword arguments should be axis names."""
+        displacement = {
+            axis: int(pos) - self.position[axis]
+            for axis, pos in kwargs.items()
+            if axis in self._axis_names
+        }
+        self.move_relative(cancel, block_cancellation=block_cancellation, **displacement)
+
+    @lt.thing_action
+    def set_zero_position(self):
+        """Make the current position zero in all axes (the stage does not move)."""
+        self.position = {"x": 0, "y": 0, "z": 0}
+        self.instantaneous_position = dict(self.position)
+
+
+class Camera(lt.Thing):
+    """A simulated camera whose field blurs with distance from `focus_z`."""
+
+    mjpeg_stream = MJPEGStreamDescriptor()
+    lores_mjpeg_stream = MJPEGStreamDescriptor()
+
+    def __init__(self, stage: Stage, focus_z: int, seed: int = 1, fps: float = 20.0, **kwargs):
+        super().__init__(**kwargs)
+        self.stage = stage
+        self.focus_z = focus_z
+        self.fps = fps
+        rng = np.random.default_rng(seed)
+        # Dark, cell-sized discs on a bright field, larger than the stage's x/y travel needs.
+        self.field = np.full((1200, 1600), 230, dtype=np.uint8)
+        for _ in range(900):
+            cx, cy, r = rng.uniform(12, 1588), rng.uniform(12, 1188), rng.uniform(4, 12)
+            x0, y0 = int(cx - r), int(cy - r)
+            yy, xx = np.mgrid[y0 : int(cy + r) + 1, x0 : int(cx + r) + 1]
+            disc = (xx - cx) ** 2 + (yy - cy) ** 2 < r * r
+            self.field[yy[disc], xx[disc]] = rng.integers(40, 120)
+        self._stop = threading.Event()
+
+    def __enter__(self):
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def __exit__(self, _exc_type, _exc_value, _traceback):
+        self._stop.set()
+
+    def _frame(self, size: tuple[int, int]) -> bytes:
+        pos = self.stage.instantaneous_position
+        # 1 step of x/y is a tenth of a field pixel here; wrap around the field.
+        x0 = int(pos["x"] / 10) % (1600 - 640)
+        y0 = int(pos["y"] / 10) % (1200 - 480)
+        crop = Image.fromarray(self.field[y0 : y0 + 480, x0 : x0 + 640]).resize(size)
+        # Beyond ~12 px (lores) the field is featureless anyway; the cap keeps frames cheap.
+        sigma = min(abs(pos["z"] - self.focus_z) * BLUR_PX_PER_STEP, 12.0) * size[0] / 320
+        if sigma > 0.3:
+            crop = crop.filter(ImageFilter.GaussianBlur(sigma))
+        out = io.BytesIO()
+        crop.convert("RGB").save(out, format="JPEG", quality=90)
+        return out.getvalue()
+
+    def _run(self):
+        k = 0
+        while not self._stop.is_set():
+            portal = self._labthings_blocking_portal
+            if portal is not None:
+                self.lores_mjpeg_stream.add_frame(self._frame((320, 240)), portal)
+                # The main stream is for people; a quarter of the rate spares the CPU.
+                if k % 4 == 0:
+                    self.mjpeg_stream.add_frame(self._frame((832, 624)), portal)
+            k += 1
+            time.sleep(1.0 / self.fps)
+
+    @lt.thing_action
+    def capture_jpeg(self, resolution: Literal["lores", "main", "full"] = "main") -> JPEGBlob:
+        """Acquire one image from the camera and return as a JPEG blob"""
+        size = {"lores": (320, 240), "main": (832, 624), "full": (3280, 2464)}[resolution]
+        time.sleep(0.05)
+        return JPEGBlob.from_bytes(self._frame(size))
+
+    @lt.thing_action
+    def grab_jpeg(
+        self, portal: BlockingPortal, stream_name: Literal["main", "lores"] = "main"
+    ) -> JPEGBlob:
+        """The next frame of the preview stream, as a blob (the stream is not paused)."""
+        stream = self.lores_mjpeg_stream if stream_name == "lores" else self.mjpeg_stream
+        return JPEGBlob.from_bytes(portal.call(stream.grab_frame))
+
+    @lt.thing_action
+    def grab_jpeg_size(
+        self, portal: BlockingPortal, stream_name: Literal["main", "lores"] = "main"
+    ) -> int:
+        """The size of the next frame of the preview stream."""
+        stream = self.lores_mjpeg_stream if stream_name == "lores" else self.mjpeg_stream
+        return portal.call(stream.next_frame_size)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--port", type=int, default=5000)
+    parser.add_argument("--focus-z", type=int, default=0)
+    parser.add_argument("--step-time", type=float, default=0.001)
+    parser.add_argument("--settings", default=None)
+    args = parser.parse_args()
+    server = lt.ThingServer(settings_folder=args.settings)
+    stage = Stage(step_time=args.step_time)
+    server.add_thing(stage, "/stage/")
+    server.add_thing(Camera(stage, focus_z=args.focus_z), "/camera/")
+    config = uvicorn.Config(server.app, host="127.0.0.1", port=args.port, log_level="warning")
+    srv = uvicorn.Server(config)
+
+    def announce():
+        while not srv.started:
+            time.sleep(0.05)
+        print(f"listening on http://127.0.0.1:{args.port}", flush=True)
+
+    threading.Thread(target=announce, daemon=True).start()
+    srv.run()
+
+
+if __name__ == "__main__":
+    assert math.isfinite(BLUR_PX_PER_STEP)
+    main()
