@@ -58,6 +58,8 @@ struct Double {
     running_moves: AtomicU32,
     /// v3: the position the server reports, which changes only when a move ends.
     settled: Mutex<Option<Steps3>>,
+    /// Where `set_zero_position` was last called, in the simulator's steps.
+    zero: Mutex<Steps3>,
     hung_up: AtomicBool,
     hang_up: tokio::sync::Notify,
     /// The one camera's newest frame, for every stream and grab.
@@ -210,8 +212,10 @@ impl Double {
         }
     }
 
+    /// A position as the server reports it: less where it was zeroed, plus the fault's error.
     fn reported(&self, p: Steps3) -> Steps3 {
-        p.plus(Steps3::z(
+        let zero = *self.zero.lock().unwrap_or_else(|p| p.into_inner());
+        p.minus(zero).plus(Steps3::z(
             self.fault
                 .position_error_steps(self.moves.load(Ordering::SeqCst)),
         ))
@@ -385,8 +389,17 @@ fn router(state: Arc<Double>) -> Router {
             .route("/action_invocations/{id}", get(action).delete(cancel))
             .route("/camera/capture_jpeg", post(capture_jpeg))
             .route("/camera/grab_jpeg", post(grab_jpeg))
+            .route("/camera/grab_jpeg_size", post(grab_jpeg_size))
             .route("/camera/lores_mjpeg_stream", get(stream))
-            .route("/camera/mjpeg_stream", get(stream)),
+            .route("/camera/mjpeg_stream", get(stream))
+            .route("/stage/set_zero_position", post(set_zero_position))
+            .route("/stage/axis_names", get(axis_names))
+            .route("/stage/", get(stage_td))
+            .route("/camera/", get(camera_td))
+            .route("/thing_descriptions/", get(thing_descriptions))
+            .route("/things/", get(things))
+            .route("/action_invocations", get(invocations))
+            .route("/action_invocations/{id}/output", get(invocation_output)),
     };
     common.merge(api).with_state(state)
 }
@@ -410,6 +423,7 @@ pub async fn serve(
         moves: AtomicU32::new(0),
         running_moves: AtomicU32::new(0),
         settled: Mutex::new(None),
+        zero: Mutex::new(Steps3::default()),
         hung_up: AtomicBool::new(false),
         hang_up: tokio::sync::Notify::new(),
         frames: tokio::sync::watch::Sender::new(None),
@@ -860,6 +874,219 @@ async fn stream(State(d): State<Arc<Double>>) -> Response {
         Body::from_stream(body),
     )
         .into_response()
+}
+
+/// `set_zero_position`: the current position becomes zero; the stage does not move.
+async fn set_zero_position(State(d): State<Arc<Double>>) -> Response {
+    d.answering().await;
+    let (id, _) = d.start("/stage/set_zero_position", json!({}));
+    let sim = d.sim.clone();
+    let here = blocking(move || sim.position()).await.unwrap_or_default();
+    *d.zero.lock().unwrap_or_else(|p| p.into_inner()) = here;
+    *d.settled.lock().unwrap_or_else(|p| p.into_inner()) = Some(here);
+    d.set(&id, "running", Value::Null);
+    d.set(&id, "completed", Value::Null);
+    d.created(&id)
+}
+
+async fn axis_names() -> Response {
+    axum::Json(json!(["x", "y", "z"])).into_response()
+}
+
+/// `grab_jpeg_size`: the size of the stream's next frame, bytes.
+async fn grab_jpeg_size(State(d): State<Arc<Double>>, body: Bytes) -> Response {
+    d.answering().await;
+    let input: Value = serde_json::from_slice(&body).unwrap_or(json!({}));
+    let (id, _) = d.start("/camera/grab_jpeg_size", input);
+    d.set(&id, "running", Value::Null);
+    let mut frames = d.camera();
+    let (dd, action) = (d.clone(), id.clone());
+    tokio::spawn(async move {
+        let frame = match frames.changed().await {
+            Ok(()) => frames.borrow_and_update().clone(),
+            Err(_) => None,
+        };
+        match frame {
+            Some(f) => dd.set(&action, "completed", json!(f.jpeg.len())),
+            None => dd.fail(&action, "the stream stopped".into()),
+        }
+    });
+    d.created(&id)
+}
+
+async fn invocations(State(d): State<Arc<Double>>) -> Response {
+    let actions = d.actions.lock().unwrap_or_else(|p| p.into_inner());
+    let mut all: Vec<(&String, &Action)> = actions.iter().collect();
+    all.sort_by(|a, b| a.1.requested_unix_s.total_cmp(&b.1.requested_unix_s));
+    let list: Vec<Value> = all.into_iter().map(|(id, a)| d.describe(id, a)).collect();
+    axum::Json(list).into_response()
+}
+
+/// An invocation's output: a blob's bytes, anything else as JSON; 503 before it has one.
+async fn invocation_output(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Response {
+    if !is_uuid(&id) {
+        return not_a_uuid(&id);
+    }
+    let output = {
+        let actions = d.actions.lock().unwrap_or_else(|p| p.into_inner());
+        match actions.get(&id) {
+            Some(a) if a.status == "completed" => a.output.clone(),
+            Some(_) => {
+                return (
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    axum::Json(json!({"detail": "Invocation has not yet completed."})),
+                )
+                    .into_response();
+            }
+            None => return not_found(d.api, &id),
+        }
+    };
+    let blob_id = output
+        .get("href")
+        .and_then(Value::as_str)
+        .and_then(|h| h.rsplit('/').next())
+        .map(str::to_owned);
+    match blob_id {
+        Some(b) => blob(State(d), Path(b)).await,
+        None => axum::Json(output).into_response(),
+    }
+}
+
+/// A Thing Description's affordance forms for `path`.
+fn forms(path: &str, op: &str) -> Value {
+    json!([{"href": path, "op": [op]}])
+}
+
+/// The stage Thing's description, in the shape LabThings-FastAPI writes it.
+fn stage_description() -> Value {
+    let axis_move = |name: &str, description: &str| {
+        json!({
+            "description": description,
+            "title": description,
+            "forms": forms(&format!("/stage/{name}"), "invokeaction"),
+            "input": {
+                "title": format!("{name}_input"),
+                "type": "object",
+                "properties": {
+                    "block_cancellation": {"title": "Block Cancellation", "default": false, "type": "boolean"}
+                }
+            },
+            "output": {"title": format!("{name}_output")}
+        })
+    };
+    json!({
+        "title": "Stage",
+        "properties": {
+            "axis_names": {
+                "description": "The names of the stage's axes, in order.",
+                "title": "The names of the stage's axes, in order.",
+                "type": "array",
+                "items": {"type": "string"},
+                "forms": forms("/stage/axis_names", "readproperty"),
+            },
+            "moving": {
+                "description": "Whether the stage is in motion",
+                "title": "moving",
+                "type": "boolean",
+                "forms": forms("/stage/moving", "readproperty"),
+            },
+            "position": {
+                "description": "Current position of the stage",
+                "title": "position",
+                "type": "object",
+                "forms": forms("/stage/position", "readproperty"),
+            },
+        },
+        "actions": {
+            "move_absolute": axis_move("move_absolute", "Make an absolute move. Keyword arguments should be axis names."),
+            "move_relative": axis_move("move_relative", "Make a relative move. Keyword arguments should be axis names."),
+            "set_zero_position": {
+                "description": "Make the current position zero in all axes",
+                "title": "Make the current position zero in all axes",
+                "forms": forms("/stage/set_zero_position", "invokeaction"),
+                "input": {"title": "set_zero_position_input", "type": "object", "properties": {}},
+                "output": {"title": "set_zero_position_output"}
+            }
+        }
+    })
+}
+
+/// The camera Thing's description, in the shape LabThings-FastAPI writes it.
+fn camera_description() -> Value {
+    let blob_output = |name: &str| {
+        json!({
+            "title": format!("{name}_output"),
+            "type": "object",
+            "properties": {
+                "href": {"title": "Href", "type": "string"},
+                "media_type": {"title": "Media Type", "default": "image/jpeg", "type": "string"}
+            },
+            "required": ["href"]
+        })
+    };
+    let stream_input = |name: &str| {
+        json!({
+            "title": format!("{name}_input"),
+            "type": "object",
+            "properties": {
+                "stream_name": {"title": "Stream Name", "enum": ["main", "lores"], "default": "main", "type": "string"}
+            }
+        })
+    };
+    json!({
+        "title": "Camera",
+        "properties": {},
+        "actions": {
+            "capture_jpeg": {
+                "description": "Acquire one image from the camera and return as a JPEG blob",
+                "title": "Acquire one image from the camera and return as a JPEG blob",
+                "forms": forms("/camera/capture_jpeg", "invokeaction"),
+                "input": {
+                    "title": "capture_jpeg_input",
+                    "type": "object",
+                    "properties": {
+                        "resolution": {"title": "Resolution", "enum": ["lores", "main", "full"], "default": "main", "type": "string"}
+                    }
+                },
+                "output": blob_output("capture_jpeg"),
+            },
+            "grab_jpeg": {
+                "description": "The next frame of the preview stream, as a blob.",
+                "title": "The next frame of the preview stream, as a blob.",
+                "forms": forms("/camera/grab_jpeg", "invokeaction"),
+                "input": stream_input("grab_jpeg"),
+                "output": blob_output("grab_jpeg"),
+            },
+            "grab_jpeg_size": {
+                "description": "The size of the next frame of the preview stream.",
+                "title": "The size of the next frame of the preview stream.",
+                "forms": forms("/camera/grab_jpeg_size", "invokeaction"),
+                "input": stream_input("grab_jpeg_size"),
+                "output": {"title": "grab_jpeg_size_output", "type": "integer"},
+            }
+        }
+    })
+}
+
+async fn stage_td() -> Response {
+    axum::Json(stage_description()).into_response()
+}
+
+async fn camera_td() -> Response {
+    axum::Json(camera_description()).into_response()
+}
+
+async fn thing_descriptions() -> Response {
+    axum::Json(json!({"/stage/": stage_description(), "/camera/": camera_description()}))
+        .into_response()
+}
+
+async fn things(State(d): State<Arc<Double>>) -> Response {
+    axum::Json(json!({
+        "/stage/": format!("http://{}/stage/", d.addr),
+        "/camera/": format!("http://{}/camera/", d.addr),
+    }))
+    .into_response()
 }
 
 /// A double served on its own thread and runtime; stopped when dropped.
