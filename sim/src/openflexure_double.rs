@@ -111,14 +111,20 @@ impl Double {
 
     fn describe(&self, id: &str, a: &Action) -> Value {
         match self.api {
-            ApiVersion::V2 => json!({
-                "id": id,
-                "status": a.status,
-                "output": a.output,
-                "log": [],
-                "href": self.href(id),
-                "progress": Value::Null,
-            }),
+            ApiVersion::V2 => {
+                // LabThings 1.x links every action to itself, absolutely (the official client
+                // polls `links.self.href` as it is).
+                let href = format!("http://{}{}", self.addr, self.href(id));
+                json!({
+                    "id": id,
+                    "status": a.status,
+                    "output": a.output,
+                    "log": [],
+                    "href": href,
+                    "progress": Value::Null,
+                    "links": {"self": {"href": href, "mimetype": "application/json"}},
+                })
+            }
             ApiVersion::V3 => {
                 let href = self.href(id);
                 let time =
@@ -375,6 +381,9 @@ fn router(state: Arc<Double>) -> Router {
     let common = Router::new().route("/blob/{id}", get(blob));
     let api = match state.api {
         ApiVersion::V2 => Router::new()
+            .route("/api/v2", get(root_v2))
+            .route("/api/v2/", get(root_v2))
+            .route("/api/v2/extensions/", get(extensions_v2))
             .route("/api/v2/instrument/state/stage/position", get(position))
             .route("/api/v2/actions/stage/move", post(move_v2))
             .route("/api/v2/actions/{id}", get(action).delete(cancel))
@@ -673,11 +682,14 @@ async fn cancel(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Respons
     StatusCode::ACCEPTED.into_response()
 }
 
-/// v2 capture arguments: an optional `resize`.
+/// v2 capture arguments: an optional `resize`, and whether to take the frame from the video
+/// port (the preview stream's size, at once) rather than the still port (full sensor, slow).
 #[derive(Debug, Default, Deserialize)]
 struct CaptureArgs {
     #[serde(default)]
     resize: Option<Size>,
+    #[serde(default)]
+    use_video_port: bool,
 }
 
 #[derive(Debug, Deserialize)]
@@ -707,9 +719,14 @@ fn capture_resolution(body: &Bytes) -> Result<Resolution, Response> {
     } else {
         serde_json::from_slice(body).map_err(|e| bad_request(e.to_string()))?
     };
+    let port = if args.use_video_port {
+        Resolution::DOWNSAMPLED
+    } else {
+        Resolution::FULL
+    };
     Ok(args
         .resize
-        .map_or(Resolution::FULL, |s| Resolution::new(s.width, s.height)))
+        .map_or(port, |s| Resolution::new(s.width, s.height)))
 }
 
 /// The v3 capture's resolution by name, refused as pydantic refuses it.
@@ -747,6 +764,9 @@ fn jpeg(bytes: impl Into<Body>) -> Response {
     ([(header::CONTENT_TYPE, "image/jpeg")], bytes.into()).into_response()
 }
 
+/// How long LabThings 1.x waits for an action before answering it as a background one, s.
+const V2_INLINE_WAIT_S: f64 = 1.0;
+
 async fn ram_capture(State(d): State<Arc<Double>>, body: Bytes) -> Response {
     d.answering().await;
     let res = match capture_resolution(&body) {
@@ -754,10 +774,18 @@ async fn ram_capture(State(d): State<Arc<Double>>, body: Bytes) -> Response {
         Err(e) => return e,
     };
     let sim = d.sim.clone();
-    match blocking(move || sim.capture_still(res)).await {
-        Some(Ok(bytes)) => jpeg(bytes),
-        Some(Err(e)) => bad_request(e.to_string()),
-        None => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
+    let capture = tokio::task::spawn_blocking(move || sim.capture_still(res));
+    let inline = Duration::from_secs_f64(V2_INLINE_WAIT_S / d.sim.speed());
+    match tokio::time::timeout(inline, capture).await {
+        Ok(Ok(Ok(bytes))) => jpeg(bytes),
+        Ok(Ok(Err(e))) => bad_request(e.to_string()),
+        Ok(Err(_)) => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
+        // Too slow to answer inline: a background action, its image out of reach of JSON.
+        Err(_) => {
+            let (id, _) = d.start("ram-capture", json!({}));
+            d.set(&id, "completed", Value::Null);
+            d.created(&id)
+        }
     }
 }
 
@@ -874,6 +902,25 @@ async fn stream(State(d): State<Arc<Double>>) -> Response {
         Body::from_stream(body),
     )
         .into_response()
+}
+
+/// The v2 API's root: what the official client reads to know it is connected.
+async fn root_v2(State(d): State<Arc<Double>>) -> Response {
+    let base = format!("http://{}/api/v2", d.addr);
+    axum::Json(json!({
+        "title": "OpenFlexure Microscope (bloodscan double)",
+        "links": {
+            "actions": {"href": format!("{base}/actions/")},
+            "extensions": {"href": format!("{base}/extensions/")},
+            "instrument": {"href": format!("{base}/instrument/")},
+        }
+    }))
+    .into_response()
+}
+
+/// The v2 extensions: none (the double serves the stage, camera and streams only).
+async fn extensions_v2() -> Response {
+    axum::Json(json!([])).into_response()
 }
 
 /// `set_zero_position`: the current position becomes zero; the stage does not move.

@@ -835,14 +835,17 @@ fn read_one_connection(
 impl Camera for OpenFlexureCamera {
     fn capture_still(&mut self, resolution: Resolution) -> Result<Still, HardwareError> {
         let t_s = self.clock.now_s();
-        let resize = (resolution != Resolution::FULL)
-            .then(|| json!({"width": resolution.width, "height": resolution.height}));
         let jpeg = match self.of.api {
             ApiVersion::V2 => {
+                // The video port gives the down-sampled still at once; the still port takes
+                // about 2 s, and LabThings 1.x answers a capture that outlasts 1 s as a
+                // background action (201) whose image it cannot hand back as JSON.
                 let url = self.of.url("/api/v2/actions/camera/ram-capture");
-                let mut body = json!({"use_video_port": false, "bayer": false});
-                if let Some(r) = resize {
-                    body["resize"] = r;
+                let video_port = resolution == Resolution::DOWNSAMPLED;
+                let mut body = json!({"use_video_port": video_port, "bayer": false});
+                if !video_port && resolution != Resolution::FULL {
+                    body["resize"] =
+                        json!({"width": resolution.width, "height": resolution.height});
                 }
                 let r = self
                     .of
@@ -852,6 +855,14 @@ impl Camera for OpenFlexureCamera {
                     .json(&body)
                     .send()
                     .map_err(|e| transport_within(&e, CAPTURE_TIMEOUT))?;
+                if r.status() == reqwest::StatusCode::CREATED {
+                    return Err(HardwareError::Capture(format!(
+                        "{url}: the server ran the {resolution} capture as a background action \
+                         (it took over 1 s) and returned no image; only the video port's \
+                         {} still comes back whole",
+                        Resolution::DOWNSAMPLED
+                    )));
+                }
                 jpeg_body(r, &url, CAPTURE_TIMEOUT)?
             }
             ApiVersion::V3 => {
