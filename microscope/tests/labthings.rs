@@ -13,9 +13,6 @@
 // Helpers in an integration test may panic: a panic is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
-
 use bloodscan_microscope::device::{Device, OpenflexureDevice, RigOptics};
 use bloodscan_microscope::hardware::Steps3;
 use bloodscan_microscope::procedures::Hardware;
@@ -27,79 +24,13 @@ use bloodscan_protocol::{Method, StackOutcome};
 /// The simulation's depth of field, steps (the server's `DOF_STEPS`).
 const DOF_STEPS: i64 = 25;
 
-/// The framework server, stopped when dropped.
-struct Framework {
-    child: Child,
-    url: String,
-    _settings: std::path::PathBuf,
-}
-
-impl Drop for Framework {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-        let _ = std::fs::remove_dir_all(&self._settings);
-    }
-}
-
-fn python() -> String {
-    std::env::var("BLOODSCAN_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
-fn framework(focus_z: i64) -> Framework {
-    let py = python();
-    let check = Command::new(&py)
-        .args([
-            "-c",
-            "import labthings_fastapi, PIL, numpy, uvicorn; print(labthings_fastapi.__name__)",
-        ])
-        .output()
-        .expect("a Python interpreter runs");
-    assert!(
-        check.status.success(),
-        "{py} lacks the framework; install it as .ci/run does: \
-         {py} -m pip install -r tests/openflexure/requirements.txt\n{}",
-        String::from_utf8_lossy(&check.stderr)
-    );
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let settings = std::env::temp_dir().join(format!("bloodscan-labthings-{port}"));
-    let mut child = Command::new(&py)
-        .arg(root.join("tests/openflexure/server.py"))
-        .args([
-            "--port",
-            &port.to_string(),
-            "--focus-z",
-            &focus_z.to_string(),
-        ])
-        .arg("--settings")
-        .arg(&settings)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let url = line
-        .trim()
-        .strip_prefix("listening on ")
-        .unwrap_or_else(|| panic!("the framework server said {line:?}"))
-        .to_string();
-    Framework {
-        child,
-        url,
-        _settings: settings,
-    }
-}
+#[path = "../../tests/openflexure/framework.rs"]
+mod framework;
 
 /// A 3 × 3 smart-stack scan through the backend; every site's result.
 fn scan(focus_z: i64) -> Vec<SiteResult> {
-    let server = framework(focus_z);
+    let focus = focus_z.to_string();
+    let server = framework::start(env!("CARGO_MANIFEST_DIR"), &["--focus-z", &focus]);
     let device = Device::Openflexure(OpenflexureDevice {
         url: server.url.clone(),
         api: None,

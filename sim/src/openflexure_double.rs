@@ -277,6 +277,12 @@ impl Double {
     }
 }
 
+/// The camera's next frame, once it comes (none if the camera has stopped).
+async fn next_frame(frames: &mut tokio::sync::watch::Receiver<Option<Frame>>) -> Option<Frame> {
+    frames.changed().await.ok()?;
+    frames.borrow_and_update().clone()
+}
+
 /// The v3 stream's extra pause after a frame, virtual s, by defocus: none in focus, up to one
 /// frame interval 75 µm away and beyond, so the rate falls to about half (the framework's
 /// stream is slower the more blurred the field).
@@ -838,11 +844,7 @@ async fn grab_jpeg(State(d): State<Arc<Double>>, body: Bytes) -> Response {
     let mut frames = d.camera();
     let (dd, action) = (d.clone(), id.clone());
     tokio::spawn(async move {
-        let frame = match frames.changed().await {
-            Ok(()) => frames.borrow_and_update().clone(),
-            Err(_) => None,
-        };
-        match frame {
+        match next_frame(&mut frames).await {
             Some(f) => {
                 let link = keep_blob(&dd, f.jpeg);
                 dd.set(&action, "completed", link);
@@ -869,13 +871,9 @@ async fn blob(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Response 
 
 async fn snapshot(State(d): State<Arc<Double>>) -> Response {
     d.answering().await;
-    let mut frames = d.camera();
-    match frames.changed().await {
-        Ok(()) => match frames.borrow_and_update().clone() {
-            Some(f) => jpeg(f.jpeg),
-            None => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
-        },
-        Err(_) => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
+    match next_frame(&mut d.camera()).await {
+        Some(f) => jpeg(f.jpeg),
+        None => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
     }
 }
 
@@ -886,8 +884,7 @@ async fn stream(State(d): State<Arc<Double>>) -> Response {
     let frames = d.camera();
     let api = d.api;
     let body = futures_util::stream::unfold(frames, move |mut rx| async move {
-        rx.changed().await.ok()?;
-        let frame = rx.borrow_and_update().clone()?;
+        let frame = next_frame(&mut rx).await?;
         let part = match api {
             ApiVersion::V2 => encode_part("frame", &frame.jpeg),
             ApiVersion::V3 => encode_part_without_length("frame", &frame.jpeg),
@@ -949,11 +946,7 @@ async fn grab_jpeg_size(State(d): State<Arc<Double>>, body: Bytes) -> Response {
     let mut frames = d.camera();
     let (dd, action) = (d.clone(), id.clone());
     tokio::spawn(async move {
-        let frame = match frames.changed().await {
-            Ok(()) => frames.borrow_and_update().clone(),
-            Err(_) => None,
-        };
-        match frame {
+        match next_frame(&mut frames).await {
             Some(f) => dd.set(&action, "completed", json!(f.jpeg.len())),
             None => dd.fail(&action, "the stream stopped".into()),
         }

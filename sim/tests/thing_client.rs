@@ -10,9 +10,7 @@
 // Helpers in an integration test may panic: a panic is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
-use std::process::{Command, Stdio};
+use std::process::Command;
 
 use bloodscan_microscope::hardware::openflexure::ApiVersion;
 use bloodscan_sim::SimMicroscope;
@@ -22,18 +20,13 @@ use bloodscan_sim::realtime::RealtimeSim;
 use bloodscan_sim::scenario::Scenario;
 use serde_json::Value;
 
-fn python() -> String {
-    std::env::var("BLOODSCAN_PYTHON").unwrap_or_else(|_| "python3".into())
-}
-
-fn scripts() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/openflexure")
-}
+#[path = "../../tests/openflexure/framework.rs"]
+mod framework;
 
 /// What the ThingClient script saw at `url`.
 fn drive(url: &str) -> Value {
-    let out = Command::new(python())
-        .arg(scripts().join("thing_client.py"))
+    let out = Command::new(framework::python())
+        .arg(framework::scripts(env!("CARGO_MANIFEST_DIR")).join("thing_client.py"))
         .arg(url)
         .output()
         .expect("a Python interpreter runs");
@@ -47,40 +40,15 @@ fn drive(url: &str) -> Value {
 
 #[test]
 fn thing_client_sees_the_double_as_it_sees_the_framework() {
-    // The framework server, on a free port.
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let settings = std::env::temp_dir().join(format!("bloodscan-thingclient-{port}"));
-    let mut framework = Command::new(python())
-        .arg(scripts().join("server.py"))
-        .args(["--port", &port.to_string(), "--settings"])
-        .arg(&settings)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(framework.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let framework_url = line
-        .trim()
-        .strip_prefix("listening on ")
-        .unwrap()
-        .to_string();
-
+    let framework = framework::start(env!("CARGO_MANIFEST_DIR"), &[]);
     let sim = RealtimeSim::new(SimMicroscope::new(Scenario::default_blood()), 4.0).unwrap();
     let double =
         openflexure_double::spawn(sim, ApiVersion::V3, Fault::None, ([127, 0, 0, 1], 0).into())
             .unwrap();
 
-    let real = drive(&framework_url);
+    let real = drive(&framework.url);
     let ours = drive(&double.url());
-    let _ = framework.kill();
-    let _ = framework.wait();
-    let _ = std::fs::remove_dir_all(&settings);
+    drop(framework);
 
     assert_eq!(ours, real, "the double and the framework differ");
     // And what they agree on is what the OpenFlexure server does.
