@@ -98,3 +98,31 @@ fn a_scan_through_the_framework_focuses_every_site_with_focus_at_the_start() {
 fn a_scan_through_the_framework_finds_focus_600_steps_away() {
     assert_every_site_focused(&scan(600), 600);
 }
+
+#[test]
+fn a_refusal_inside_a_framework_action_reaches_the_backend_in_the_servers_words() {
+    use bloodscan_microscope::hardware::{HardwareError, Stage};
+    let server = framework::start(env!("CARGO_MANIFEST_DIR"), &[]);
+    let device = Device::Openflexure(OpenflexureDevice {
+        url: server.url.clone(),
+        api: None,
+        optics: RigOptics::default(),
+    });
+    let mut rig = device.open().unwrap();
+    // Inside the agent's travel, beyond the stage's: the action raises, the framework logs it.
+    match rig.stage.move_to(Steps3::z(35_000), 10.0) {
+        Err(HardwareError::Protocol { message, .. }) => {
+            assert!(message.contains("beyond the stage's travel"), "{message}");
+            assert!(
+                message.contains("/action_invocations/"),
+                "names the route: {message}"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(
+        rig.stage.position().unwrap(),
+        Steps3::default(),
+        "it did not move"
+    );
+}

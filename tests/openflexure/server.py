@@ -39,6 +39,8 @@ from PIL import Image, ImageFilter
 # is under half a pixel: the simulation's depth of field, in steps.
 BLUR_PX_PER_STEP = 0.02
 DOF_STEPS = 25
+# The z travel this stage allows either side of zero, steps (less than the agent's default).
+Z_TRAVEL_STEPS = 30_000
 
 
 class JPEGBlob(Blob):
@@ -82,6 +84,11 @@ class Stage(lt.Thing):
         """Make a relative move. Keyword arguments should be axis names."""
         start = dict(self.position)
         displacement = {k: int(kwargs.get(k, 0)) for k in self._axis_names}
+        target_z = start["z"] + displacement["z"]
+        if abs(target_z) > Z_TRAVEL_STEPS:
+            # Raised inside the action: the framework ends the invocation in error and puts
+            # the message in its log, as a real stage driver's refusal would be.
+            raise ValueError(f"z {target_z} is beyond the stage's travel of +-{Z_TRAVEL_STEPS}")
         longest = max(abs(v) for v in displacement.values())
         duration = self.step_time * longest
         self.moving = True
