@@ -414,6 +414,7 @@ fn router(state: Arc<Double>) -> Router {
             .route("/thing_descriptions/", get(thing_descriptions))
             .route("/things/", get(things))
             .route("/action_invocations", get(invocations))
+            .route("/openapi.json", get(openapi_v3))
             .route("/action_invocations/{id}/output", get(invocation_output)),
     };
     common.merge(api).with_state(state)
@@ -1106,6 +1107,50 @@ fn camera_description() -> Value {
             }
         }
     })
+}
+
+/// A minimal OpenAPI document of the routes served (FastAPI serves one at `/openapi.json`).
+async fn openapi_v3() -> Response {
+    let post = json!({"post": {"responses": {"201": {"description": "Invocation started"}}}});
+    let get = json!({"get": {"responses": {"200": {"description": "OK"}}}});
+    let mut paths = serde_json::Map::new();
+    for p in [
+        "/stage/position",
+        "/stage/moving",
+        "/stage/axis_names",
+        "/stage/",
+        "/camera/",
+    ] {
+        paths.insert(p.into(), get.clone());
+    }
+    for p in [
+        "/stage/move_absolute",
+        "/stage/move_relative",
+        "/stage/set_zero_position",
+        "/camera/capture_jpeg",
+        "/camera/grab_jpeg",
+        "/camera/grab_jpeg_size",
+    ] {
+        paths.insert(p.into(), post.clone());
+    }
+    for p in [
+        "/camera/lores_mjpeg_stream",
+        "/camera/mjpeg_stream",
+        "/action_invocations",
+        "/action_invocations/{id}",
+        "/action_invocations/{id}/output",
+        "/blob/{id}",
+        "/things/",
+        "/thing_descriptions/",
+    ] {
+        paths.insert(p.into(), get.clone());
+    }
+    axum::Json(json!({
+        "openapi": "3.1.0",
+        "info": {"title": "OpenFlexure Microscope (bloodscan double)", "version": "0.0.10"},
+        "paths": paths,
+    }))
+    .into_response()
 }
 
 async fn stage_td() -> Response {

@@ -321,3 +321,27 @@ fn the_backend_times_moves_by_the_servers_own_timestamps() {
         "a slow poll sees the end late; the server's stamp does not"
     );
 }
+
+#[test]
+fn the_framework_routes_a_client_looks_for_are_served() {
+    let (d, http, _) = double();
+    for path in [
+        "/openapi.json",
+        "/things/",
+        "/thing_descriptions/",
+        "/stage/",
+        "/camera/",
+        "/action_invocations",
+    ] {
+        let r = http.get(format!("{}{path}", d.url())).send().unwrap();
+        assert_eq!(r.status().as_u16(), 200, "{path}");
+        assert!(r.json::<Value>().is_ok(), "{path}");
+    }
+    let doc: Value = http
+        .get(format!("{}/openapi.json", d.url()))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert!(doc["paths"]["/camera/capture_jpeg"]["post"].is_object());
+}
