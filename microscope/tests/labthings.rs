@@ -101,7 +101,7 @@ fn a_scan_through_the_framework_finds_focus_600_steps_away() {
 
 #[test]
 fn a_refusal_inside_a_framework_action_reaches_the_backend_in_the_servers_words() {
-    use bloodscan_microscope::hardware::{HardwareError, Stage};
+    use bloodscan_microscope::hardware::HardwareError;
     let server = framework::start(env!("CARGO_MANIFEST_DIR"), &[]);
     let device = Device::Openflexure(OpenflexureDevice {
         url: server.url.clone(),
