@@ -80,6 +80,16 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
             )
         })
         .collect();
+    // The figures the issue asks for, shown with --nocapture: error from focus and time per site.
+    let errors: Vec<i64> = results
+        .iter()
+        .filter_map(|r| r.diagnostics.focused_z_steps().map(|z| (z - focus_z).abs()))
+        .collect();
+    let seconds: Vec<f64> = results.iter().map(|r| r.diagnostics.modelled_s).collect();
+    println!(
+        "focus at {focus_z}: |focused z - focus| steps {errors:?}; procedure s per site {:.1} mean",
+        seconds.iter().sum::<f64>() / seconds.len().max(1) as f64
+    );
     assert_eq!(results.len(), 9, "{report:#?}");
     for r in results {
         let d = &r.diagnostics;
