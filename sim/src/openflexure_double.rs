@@ -292,50 +292,20 @@ fn v3_blur_pause_s(defocus_um: f64, fps: f64) -> f64 {
 
 /// A random version-4 UUID, as LabThings names invocations.
 fn uuid_v4() -> String {
-    // Version 4 in the 13th hex digit, variant 10 in the top bits of the 17th.
-    let v: u128 = rand::random::<u128>() & !(0xf_u128 << 76) & !(0x3_u128 << 62);
-    let v = v | (0x4_u128 << 76) | (0x2_u128 << 62);
-    let h = format!("{v:032x}");
-    format!(
-        "{}-{}-{}-{}-{}",
-        &h[0..8],
-        &h[8..12],
-        &h[12..16],
-        &h[16..20],
-        &h[20..32]
-    )
+    uuid::Uuid::new_v4().to_string()
 }
 
-/// Whether `s` is a UUID in its hyphenated form.
+/// Whether `s` is a UUID in its hyphenated form (the only 36-character one).
 fn is_uuid(s: &str) -> bool {
-    let parts: Vec<&str> = s.split('-').collect();
-    parts.iter().map(|p| p.len()).eq([8, 4, 4, 4, 12])
-        && parts
-            .iter()
-            .all(|p| p.bytes().all(|b| b.is_ascii_hexdigit()))
+    s.len() == 36 && uuid::Uuid::try_parse(s).is_ok()
 }
 
 /// `YYYY-MM-DDTHH:MM:SS.ffffff` of Unix time `s` (no zone, as Python's naive `datetime.now()`).
 fn naive_iso(s: f64) -> String {
-    let secs = s.floor() as i64;
-    let micros = ((s - s.floor()) * 1e6).round().min(999_999.0) as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    // Civil date from days (Howard Hinnant's algorithm).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!(
-        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}.{micros:06}",
-        rem / 3600,
-        rem % 3600 / 60,
-        rem % 60
-    )
+    let micros = (s * 1e6).round() as i64;
+    chrono::DateTime::from_timestamp_micros(micros)
+        .map(|t| t.naive_utc().format("%Y-%m-%dT%H:%M:%S%.6f").to_string())
+        .unwrap_or_default()
 }
 
 fn not_found(api: ApiVersion, id: &str) -> Response {

@@ -194,46 +194,14 @@ impl ServerClock {
 /// Seconds since 1970 of an ISO 8601 date-time (`YYYY-MM-DDTHH:MM:SS[.frac][Z|±HH:MM]`); a naive
 /// one is read as UTC (the server's zone is part of the measured offset).
 fn parse_iso_s(s: &str) -> Option<f64> {
-    let (date, time) = s.split_once(['T', ' '])?;
-    let mut d = date.splitn(3, '-');
-    let (y, m, day): (i64, i64, i64) = (
-        d.next()?.parse().ok()?,
-        d.next()?.parse().ok()?,
-        d.next()?.parse().ok()?,
-    );
-    let (clock, zone_s) = match time.find(['Z', 'z', '+', '-']) {
-        Some(i) => {
-            let (c, z) = time.split_at(i);
-            let zone = match z.as_bytes()[0] {
-                b'Z' | b'z' => 0.0,
-                sign => {
-                    let (h, mm) = z[1..].split_once(':').unwrap_or((&z[1..], "0"));
-                    let v = h.parse::<f64>().ok()? * 3600.0 + mm.parse::<f64>().ok()? * 60.0;
-                    if sign == b'-' { -v } else { v }
-                }
-            };
-            (c, zone)
-        }
-        None => (time, 0.0),
+    let utc = match chrono::DateTime::parse_from_rfc3339(s) {
+        Ok(t) => t.naive_utc(),
+        Err(_) => ["%Y-%m-%dT%H:%M:%S%.f", "%Y-%m-%d %H:%M:%S%.f"]
+            .iter()
+            .find_map(|f| chrono::NaiveDateTime::parse_from_str(s, f).ok())?,
     };
-    let mut t = clock.splitn(3, ':');
-    let (hh, mm, ss): (f64, f64, f64) = (
-        t.next()?.parse().ok()?,
-        t.next()?.parse().ok()?,
-        t.next()?.parse().ok()?,
-    );
-    if !(1..=12).contains(&m) || !(1..=31).contains(&day) {
-        return None;
-    }
-    // Days from the civil date (Howard Hinnant's algorithm).
-    let y = if m <= 2 { y - 1 } else { y };
-    let era = y.div_euclid(400);
-    let yoe = y - era * 400;
-    let mp = (m + 9) % 12;
-    let doy = (153 * mp + 2) / 5 + day - 1;
-    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
-    let days = era * 146_097 + doe - 719_468;
-    Some(days as f64 * 86_400.0 + hh * 3600.0 + mm * 60.0 + ss - zone_s)
+    let t = utc.and_utc();
+    Some(t.timestamp() as f64 + f64::from(t.timestamp_subsec_nanos()) * 1e-9)
 }
 
 /// A connection to one OpenFlexure server.
