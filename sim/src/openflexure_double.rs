@@ -3,8 +3,10 @@
 //! without a microscope.
 //!
 //! It keeps to the public API facts: v2 actions answer 201 with
-//! `{id, status, progress, output, log, href}` and are polled at `/api/v2/actions/{id}`
-//! (`DELETE` cancels). The v3 double is held to what LabThings-FastAPI 0.0.10 does, never
+//! `{id, status, progress, output, log, href, links}` and are polled at `/api/v2/actions/{id}`
+//! (`DELETE` cancels); `ram-capture` answers a JPEG only when it ends within 1 s (the video
+//! port), else 201 with no image; `capture` writes the still to the card as a capture object
+//! (`/api/v2/captures/{id}`, `…/download/{name}`, `DELETE`). The v3 double is held to what LabThings-FastAPI 0.0.10 does, never
 //! kinder: invocations are UUIDs answering 201 with `{status, id, action (the full path), href,
 //! timeStarted, timeRequested, timeCompleted (naive local time), input, output, log, links}`,
 //! absolute links, `pending` first; a failure is `error` with `output: null` and the message in
@@ -51,6 +53,8 @@ struct Double {
     addr: std::net::SocketAddr,
     actions: Mutex<HashMap<String, Action>>,
     blobs: Mutex<Vec<(String, Bytes)>>,
+    /// v2 captures on the "card", by id, until deleted.
+    captures: Mutex<Vec<(String, Bytes)>>,
     next_id: AtomicU64,
     /// Moves of more than 100 steps started so far.
     moves: AtomicU32,
@@ -364,6 +368,13 @@ fn router(state: Arc<Double>) -> Router {
             .route("/api/v2/actions/stage/move", post(move_v2))
             .route("/api/v2/actions/{id}", get(action).delete(cancel))
             .route("/api/v2/actions/camera/ram-capture", post(ram_capture))
+            .route("/api/v2/actions/camera/capture", post(capture_v2))
+            .route("/api/v2/captures", get(list_captures))
+            .route(
+                "/api/v2/captures/{id}",
+                get(capture_record).delete(delete_capture),
+            )
+            .route("/api/v2/captures/{id}/download/{name}", get(download_capture))
             .route("/api/v2/streams/mjpeg", get(stream))
             .route("/api/v2/streams/snapshot", get(snapshot)),
         ApiVersion::V3 => Router::new()
@@ -405,6 +416,7 @@ pub async fn serve(
         addr: listener.local_addr()?,
         actions: Mutex::new(HashMap::new()),
         blobs: Mutex::new(Vec::new()),
+        captures: Mutex::new(Vec::new()),
         next_id: AtomicU64::new(0),
         moves: AtomicU32::new(0),
         running_moves: AtomicU32::new(0),
@@ -763,6 +775,117 @@ async fn ram_capture(State(d): State<Arc<Double>>, body: Bytes) -> Response {
             d.set(&id, "completed", Value::Null);
             d.created(&id)
         }
+    }
+}
+
+/// Captures kept on the v2 double's "card" (the oldest forgotten beyond it).
+const CAPTURES_KEPT: usize = 64;
+
+/// v2 `capture` arguments beyond `CaptureArgs`'s.
+#[derive(Debug, Default, Deserialize)]
+struct CaptureToCardArgs {
+    #[serde(default)]
+    temporary: bool,
+}
+
+/// The v2 capture object: its id, name and links, as the official client reads them.
+fn capture_object(d: &Double, id: &str) -> Value {
+    let base = format!("http://{}/api/v2/captures/{id}", d.addr);
+    let name = format!("{id}.jpeg");
+    json!({
+        "id": id,
+        "name": name,
+        "format": "jpeg",
+        "tags": [],
+        "annotations": {},
+        "metadata": {"image": {"id": id, "name": name, "format": "jpeg"}},
+        "links": {
+            "self": {"href": base},
+            "download": {"href": format!("{base}/download/{name}")},
+        },
+    })
+}
+
+/// `capture` writes a still to the card; LabThings 1.x answers 201 with the action (completed
+/// if it ended within 1 s), its output the capture object.
+async fn capture_v2(State(d): State<Arc<Double>>, body: Bytes) -> Response {
+    d.answering().await;
+    let res = match capture_resolution(&body) {
+        Ok(r) => r,
+        Err(e) => return e,
+    };
+    let to_card: CaptureToCardArgs = serde_json::from_slice(&body).unwrap_or_default();
+    let input = serde_json::from_slice(&body).unwrap_or(Value::Null);
+    let (id, _) = d.start("camera/capture", input);
+    let (dd, action) = (d.clone(), id.clone());
+    let (done, finished) = tokio::sync::oneshot::channel();
+    std::thread::spawn(move || {
+        match dd.sim.capture_still(res) {
+            Ok(bytes) => {
+                let capture = uuid_v4();
+                {
+                    let mut cards = dd.captures.lock().unwrap_or_else(|p| p.into_inner());
+                    if cards.len() >= CAPTURES_KEPT {
+                        cards.remove(0);
+                    }
+                    cards.push((capture.clone(), Bytes::from(bytes)));
+                }
+                let mut object = capture_object(&dd, &capture);
+                object["temporary"] = json!(to_card.temporary);
+                dd.set(&action, "completed", object);
+            }
+            Err(e) => dd.fail(&action, e.to_string()),
+        }
+        let _ = done.send(());
+    });
+    let inline = Duration::from_secs_f64(V2_INLINE_WAIT_S / d.sim.speed());
+    let _ = tokio::time::timeout(inline, finished).await;
+    d.created(&id)
+}
+
+async fn list_captures(State(d): State<Arc<Double>>) -> Response {
+    d.answering().await;
+    let ids: Vec<String> = {
+        let cards = d.captures.lock().unwrap_or_else(|p| p.into_inner());
+        cards.iter().map(|(c, _)| c.clone()).collect()
+    };
+    let list: Vec<Value> = ids.iter().map(|id| capture_object(&d, id)).collect();
+    axum::Json(list).into_response()
+}
+
+fn card(d: &Double, id: &str) -> Option<Bytes> {
+    let cards = d.captures.lock().unwrap_or_else(|p| p.into_inner());
+    cards.iter().find(|(c, _)| c == id).map(|(_, b)| b.clone())
+}
+
+async fn capture_record(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Response {
+    d.answering().await;
+    match card(&d, &id) {
+        Some(_) => axum::Json(capture_object(&d, &id)).into_response(),
+        None => not_found(d.api, &id),
+    }
+}
+
+async fn download_capture(
+    State(d): State<Arc<Double>>,
+    Path((id, _name)): Path<(String, String)>,
+) -> Response {
+    d.answering().await;
+    match card(&d, &id) {
+        Some(bytes) => jpeg(bytes),
+        None => not_found(d.api, &id),
+    }
+}
+
+async fn delete_capture(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Response {
+    d.answering().await;
+    let mut cards = d.captures.lock().unwrap_or_else(|p| p.into_inner());
+    match cards.iter().position(|(c, _)| *c == id) {
+        Some(i) => {
+            cards.remove(i);
+            axum::Json(json!({"id": id})).into_response()
+        }
+        None => not_found(d.api, &id),
     }
 }
 

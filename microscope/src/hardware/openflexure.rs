@@ -800,21 +800,57 @@ fn read_one_connection(
     }
 }
 
+impl OpenFlexureCamera {
+    /// A v2 still from the still port: a temporary capture on the server, downloaded, then
+    /// deleted so the Pi's card does not fill up.
+    fn v2_still_port(&self, resolution: Resolution) -> Result<Vec<u8>, HardwareError> {
+        let url = self.of.url("/api/v2/actions/camera/capture");
+        let mut body = json!({"use_video_port": false, "bayer": false, "temporary": true});
+        if resolution != Resolution::FULL {
+            body["resize"] = json!({"width": resolution.width, "height": resolution.height});
+        }
+        let inv = self.of.invoke(&url, &body)?;
+        let done = self.of.wait(inv, CAPTURE_TIMEOUT)?;
+        let capture = done
+            .output
+            .as_ref()
+            .ok_or_else(|| protocol(format!("{url}: the capture gave no capture object")))?;
+        let id = match capture.get("id") {
+            Some(Value::String(s)) => s.clone(),
+            Some(Value::Number(n)) => n.to_string(),
+            _ => return Err(protocol(format!("{url}: the capture has no id: {capture}"))),
+        };
+        let download = capture
+            .pointer("/links/download/href")
+            .and_then(Value::as_str)
+            .map(|h| self.of.resolve(h))
+            .unwrap_or_else(|| self.of.url(&format!("/api/v2/captures/{id}/download/{id}.jpeg")));
+        let r = self
+            .of
+            .http
+            .get(&download)
+            .timeout(CAPTURE_TIMEOUT)
+            .send()
+            .map_err(|e| transport_within(&e, CAPTURE_TIMEOUT));
+        let jpeg = r.and_then(|r| jpeg_body(r, &download, CAPTURE_TIMEOUT));
+        let record = self.of.url(&format!("/api/v2/captures/{id}"));
+        match self.of.http.delete(&record).send() {
+            Ok(r) if r.status().is_success() => {}
+            Ok(r) => tracing::warn!(url = %record, status = %r.status(), "could not delete the temporary capture"),
+            Err(e) => tracing::warn!(url = %record, error = %e, "could not delete the temporary capture"),
+        }
+        jpeg
+    }
+}
+
 impl Camera for OpenFlexureCamera {
     fn capture_still(&mut self, resolution: Resolution) -> Result<Still, HardwareError> {
         let t_s = self.clock.now_s();
         let jpeg = match self.of.api {
-            ApiVersion::V2 => {
-                // The video port gives the down-sampled still at once; the still port takes
-                // about 2 s, and LabThings 1.x answers a capture that outlasts 1 s as a
-                // background action (201) whose image it cannot hand back as JSON.
+            ApiVersion::V2 if resolution == Resolution::DOWNSAMPLED => {
+                // The video port gives the down-sampled still at once, inline as a JPEG.
                 let url = self.of.url("/api/v2/actions/camera/ram-capture");
-                let video_port = resolution == Resolution::DOWNSAMPLED;
-                let mut body = json!({"use_video_port": video_port, "bayer": false});
-                if !video_port && resolution != Resolution::FULL {
-                    body["resize"] =
-                        json!({"width": resolution.width, "height": resolution.height});
-                }
+                let body = json!({"use_video_port": true, "bayer": false});
                 let r = self
                     .of
                     .http
@@ -826,13 +862,15 @@ impl Camera for OpenFlexureCamera {
                 if r.status() == reqwest::StatusCode::CREATED {
                     return Err(HardwareError::Capture(format!(
                         "{url}: the server ran the {resolution} capture as a background action \
-                         (it took over 1 s) and returned no image; only the video port's \
-                         {} still comes back whole",
-                        Resolution::DOWNSAMPLED
+                         (it took over 1 s) and returned no image"
                     )));
                 }
                 jpeg_body(r, &url, CAPTURE_TIMEOUT)?
             }
+            // The still port takes about 2 s, and LabThings 1.x answers anything that outlasts
+            // 1 s as a background action, so `ram-capture` cannot hand the image back: capture
+            // a temporary file instead, download it and delete it, as the official client does.
+            ApiVersion::V2 => self.v2_still_port(resolution)?,
             ApiVersion::V3 => {
                 // The action takes `resolution` and `wait` only (unknown keys are 422); the
                 // server's own stream sizes stand in for ours.
