@@ -43,11 +43,15 @@ pub fn image_metadata(
     })
 }
 
-/// Inserts an EXIF APP1 segment carrying `metadata` in the UserComment (after any JFIF APP0).
+/// Inserts an EXIF APP1 segment carrying `metadata` in the UserComment (after any JFIF APP0),
+/// replacing any EXIF the camera wrote (OpenFlexure servers write their own): a JPEG carries
+/// one EXIF segment, and readers take the first.
 pub fn with_user_comment(jpeg: &[u8], metadata: &Value) -> Result<Vec<u8>, MetadataError> {
     if !jpeg.starts_with(&[0xFF, 0xD8]) {
         return Err(MetadataError::NotJpeg);
     }
+    let stripped = without_exif(jpeg)?;
+    let jpeg = stripped.as_slice();
     let text = metadata.to_string();
     let comment_len = 8 + text.len();
     // TIFF header (8) + IFD0 (2 + 12 + 4) + Exif IFD (2 + 12 + 4) = 44 bytes before the comment.
@@ -96,7 +100,71 @@ pub fn with_user_comment(jpeg: &[u8], metadata: &Value) -> Result<Vec<u8>, Metad
     Ok(out)
 }
 
+/// `jpeg` without its EXIF APP1 segments (those before the image data).
+fn without_exif(jpeg: &[u8]) -> Result<Vec<u8>, MetadataError> {
+    let mut out = Vec::with_capacity(jpeg.len());
+    out.extend_from_slice(&jpeg[..2]);
+    let mut at = 2;
+    // Segments up to start-of-scan have a two-byte length after the marker.
+    while at + 4 <= jpeg.len() && jpeg[at] == 0xFF && jpeg[at + 1] != 0xDA {
+        let len = usize::from(u16::from_be_bytes([jpeg[at + 2], jpeg[at + 3]]));
+        let end = at + 2 + len;
+        if len < 2 || end > jpeg.len() {
+            return Err(MetadataError::NotJpeg);
+        }
+        let is_exif = jpeg[at + 1] == 0xE1 && jpeg[at + 4..end].starts_with(b"Exif\0\0");
+        if !is_exif {
+            out.extend_from_slice(&jpeg[at..end]);
+        }
+        at = end;
+    }
+    out.extend_from_slice(&jpeg[at..]);
+    Ok(out)
+}
+
 /// OpenFlexure's file name for an image at `p`: `x_y_z.jpeg`.
 pub fn file_name(p: Steps3) -> String {
     format!("{}_{}_{}.jpeg", p.x_steps, p.y_steps, p.z_steps)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// SOI, a JFIF APP0, then a stand-in for the image data.
+    fn jpeg() -> Vec<u8> {
+        let mut j = vec![0xFF, 0xD8, 0xFF, 0xE0, 0x00, 0x07];
+        j.extend_from_slice(b"JFIF\0");
+        j.extend_from_slice(&[0xFF, 0xDA, 0x00, 0x02, 1, 2, 3, 0xFF, 0xD9]);
+        j
+    }
+
+    fn exif_segments(j: &[u8]) -> usize {
+        j.windows(8)
+            .filter(|w| w[0] == 0xFF && w[1] == 0xE1 && &w[4..8] == b"Exif")
+            .count()
+    }
+
+    #[test]
+    fn a_camera_exif_segment_is_replaced_not_doubled() {
+        let from_camera = with_user_comment(&jpeg(), &json!({"camera": 1})).unwrap();
+        assert_eq!(exif_segments(&from_camera), 1);
+        let ours = with_user_comment(&from_camera, &json!({"bloodscan": 2})).unwrap();
+        assert_eq!(exif_segments(&ours), 1);
+        let text = String::from_utf8_lossy(&ours);
+        assert!(text.contains("bloodscan") && !text.contains("camera"), "{text}");
+        // The JFIF header stays first and the image data is untouched.
+        assert_eq!(&ours[2..4], &[0xFF, 0xE0]);
+        assert!(ours.ends_with(&[0xFF, 0xDA, 0x00, 0x02, 1, 2, 3, 0xFF, 0xD9]));
+    }
+
+    #[test]
+    fn a_truncated_segment_is_not_a_jpeg() {
+        let mut j = jpeg();
+        j.truncate(8);
+        assert_eq!(
+            with_user_comment(&j, &json!({})),
+            Err(MetadataError::NotJpeg)
+        );
+    }
 }

@@ -39,6 +39,7 @@ use bloodscan_microscope::hardware::mjpeg::{encode_part, encode_part_without_len
 use bloodscan_microscope::hardware::openflexure::ApiVersion;
 use bloodscan_microscope::hardware::unix_now_s;
 use bloodscan_microscope::hardware::{Resolution, Steps3};
+use bloodscan_microscope::metadata::with_user_comment;
 
 /// Blobs (v3 capture outputs) kept for clients to fetch.
 const BLOBS_KEPT: usize = 16;
@@ -820,7 +821,7 @@ async fn capture_v2(State(d): State<Arc<Double>>, body: Bytes) -> Response {
     let (dd, action) = (d.clone(), id.clone());
     let (done, finished) = tokio::sync::oneshot::channel();
     std::thread::spawn(move || {
-        match dd.sim.capture_still(res) {
+        match dd.sim.capture_still(res).map(|b| server_exif(&b, res)) {
             Ok(bytes) => {
                 let capture = uuid_v4();
                 {
@@ -889,6 +890,16 @@ async fn delete_capture(State(d): State<Arc<Double>>, Path(id): Path<String>) ->
     }
 }
 
+/// A still as the server stores it: with its own metadata in an EXIF UserComment, which the
+/// agent must replace, not add to.
+fn server_exif(jpeg: &[u8], res: Resolution) -> Vec<u8> {
+    let metadata = json!({
+        "instrument": {"name": "OpenFlexure Microscope (bloodscan double)"},
+        "image": {"format": "JPEG", "width": res.width, "height": res.height},
+    });
+    with_user_comment(jpeg, &metadata).unwrap_or_else(|_| jpeg.to_vec())
+}
+
 /// Keeps `bytes` as a blob; its absolute link.
 fn keep_blob(d: &Double, bytes: Bytes) -> Value {
     let blob = uuid_v4();
@@ -911,7 +922,7 @@ async fn capture_jpeg(State(d): State<Arc<Double>>, body: Bytes) -> Response {
     let (dd, action) = (d.clone(), id.clone());
     std::thread::spawn(move || {
         dd.set(&action, "running", Value::Null);
-        match dd.sim.capture_still(res) {
+        match dd.sim.capture_still(res).map(|b| server_exif(&b, res)) {
             Ok(bytes) => {
                 let link = keep_blob(&dd, Bytes::from(bytes));
                 dd.set(&action, "completed", link);

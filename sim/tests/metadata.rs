@@ -49,6 +49,29 @@ fn an_independent_exif_reader_finds_the_stage_position() {
 }
 
 #[test]
+fn a_still_that_already_carries_the_servers_exif_ends_with_ours_alone() {
+    let rgb = vec![100u8; 32 * 24 * 3];
+    let jpeg = bloodscan_sim::render::encode_jpeg(&rgb, 32, 24, 90, false).unwrap();
+    let from_server = with_user_comment(&jpeg, &serde_json::json!({"server": true})).unwrap();
+    let ours = with_user_comment(&from_server, &serde_json::json!({"bloodscan": 1})).unwrap();
+    let exif = exif::Reader::new()
+        .read_from_container(&mut std::io::Cursor::new(&ours))
+        .unwrap();
+    let field = exif
+        .get_field(exif::Tag::UserComment, exif::In::PRIMARY)
+        .unwrap();
+    let exif::Value::Undefined(bytes, _) = &field.value else {
+        panic!("{:?}", field.value)
+    };
+    let back: serde_json::Value = serde_json::from_slice(&bytes[8..]).unwrap();
+    assert_eq!(back, serde_json::json!({"bloodscan": 1}));
+    assert_eq!(
+        GreyImage::from_jpeg(&jpeg).unwrap(),
+        GreyImage::from_jpeg(&ours).unwrap()
+    );
+}
+
+#[test]
 fn bad_inputs_are_typed_errors() {
     assert_eq!(
         with_user_comment(b"not a jpeg", &serde_json::json!({})),

@@ -83,6 +83,11 @@ fn capture_takes_resolution_and_wait_only() {
     assert!(blob.starts_with("http://127.0.0.1:"), "absolute: {blob}");
     let jpeg = http.get(blob).send().unwrap().bytes().unwrap();
     assert!(jpeg.starts_with(&[0xff, 0xd8]));
+    // The server writes its own metadata into the still's EXIF, as OpenFlexure does.
+    assert!(
+        jpeg.windows(6).any(|w| w == b"Exif\0\0"),
+        "no EXIF segment in the server's still"
+    );
 }
 
 #[test]
