@@ -152,7 +152,10 @@ mod tests {
         let ours = with_user_comment(&from_camera, &json!({"bloodscan": 2})).unwrap();
         assert_eq!(exif_segments(&ours), 1);
         let text = String::from_utf8_lossy(&ours);
-        assert!(text.contains("bloodscan") && !text.contains("camera"), "{text}");
+        assert!(
+            text.contains("bloodscan") && !text.contains("camera"),
+            "{text}"
+        );
         // The JFIF header stays first and the image data is untouched.
         assert_eq!(&ours[2..4], &[0xFF, 0xE0]);
         assert!(ours.ends_with(&[0xFF, 0xDA, 0x00, 0x02, 1, 2, 3, 0xFF, 0xD9]));

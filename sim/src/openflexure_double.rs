@@ -18,6 +18,8 @@
 //! parts carry no `Content-Length` and come slower the more blurred the field (the scenario's
 //! preview rate in focus, half of it 75 µm away and beyond; LabThings' own simulated camera was
 //! measured at 10 and 2 fps). One camera feeds every stream and grab, as on the real server.
+//! The autofocus Thing serves `fast_autofocus` (down dz/2, sweep up dz on the stream's JPEG
+//! sizes, down again, up to the peak), returning the sizes and times as the server does.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -375,7 +377,10 @@ fn router(state: Arc<Double>) -> Router {
                 "/api/v2/captures/{id}",
                 get(capture_record).delete(delete_capture),
             )
-            .route("/api/v2/captures/{id}/download/{name}", get(download_capture))
+            .route(
+                "/api/v2/captures/{id}/download/{name}",
+                get(download_capture),
+            )
             .route("/api/v2/streams/mjpeg", get(stream))
             .route("/api/v2/streams/snapshot", get(snapshot)),
         ApiVersion::V3 => Router::new()
@@ -391,6 +396,8 @@ fn router(state: Arc<Double>) -> Router {
             .route("/camera/mjpeg_stream", get(stream))
             .route("/stage/set_zero_position", post(set_zero_position))
             .route("/stage/axis_names", get(axis_names))
+            .route("/autofocus/fast_autofocus", post(fast_autofocus))
+            .route("/autofocus/", get(autofocus_td))
             .route("/stage/", get(stage_td))
             .route("/camera/", get(camera_td))
             .route("/thing_descriptions/", get(thing_descriptions))
@@ -1224,6 +1231,7 @@ async fn openapi_v3() -> Response {
         "/stage/axis_names",
         "/stage/",
         "/camera/",
+        "/autofocus/",
     ] {
         paths.insert(p.into(), get.clone());
     }
@@ -1234,6 +1242,7 @@ async fn openapi_v3() -> Response {
         "/camera/capture_jpeg",
         "/camera/grab_jpeg",
         "/camera/grab_jpeg_size",
+        "/autofocus/fast_autofocus",
     ] {
         paths.insert(p.into(), post.clone());
     }
@@ -1266,16 +1275,160 @@ async fn camera_td() -> Response {
 }
 
 async fn thing_descriptions() -> Response {
-    axum::Json(json!({"/stage/": stage_description(), "/camera/": camera_description()}))
-        .into_response()
+    axum::Json(json!({
+        "/stage/": stage_description(),
+        "/camera/": camera_description(),
+        "/autofocus/": autofocus_description(),
+    }))
+    .into_response()
 }
 
 async fn things(State(d): State<Arc<Double>>) -> Response {
     axum::Json(json!({
         "/stage/": format!("http://{}/stage/", d.addr),
         "/camera/": format!("http://{}/camera/", d.addr),
+        "/autofocus/": format!("http://{}/autofocus/", d.addr),
     }))
     .into_response()
+}
+
+/// `fast_autofocus` arguments (the autofocus Thing's only required knob).
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FastAutofocusArgs {
+    #[serde(default = "default_autofocus_dz")]
+    dz: i64,
+}
+
+fn default_autofocus_dz() -> i64 {
+    2000
+}
+
+/// Drives z to `z_steps` and waits, noting the settled position (the server's only position
+/// update); the end, or none if cancelled.
+fn drive_z(d: &Double, z_steps: i64, cancel: &AtomicBool) -> Option<Steps3> {
+    let here = d.sim.position();
+    d.sim
+        .start_move_to(Steps3::new(here.x_steps, here.y_steps, z_steps))
+        .ok()?;
+    let end = d
+        .sim
+        .wait_until_stopped(&|| cancel.load(Ordering::SeqCst) || d.hung_up.load(Ordering::SeqCst));
+    let end = if cancel.load(Ordering::SeqCst) {
+        d.sim.stop()
+    } else {
+        end
+    };
+    *d.settled.lock().unwrap_or_else(|p| p.into_inner()) = Some(end);
+    (!cancel.load(Ordering::SeqCst)).then_some(end)
+}
+
+/// OpenFlexure's `fast_autofocus`: down dz/2, sweep up dz recording every stream frame's size
+/// and time, down dz again, then up to the biggest frame's z (interpolated in time over the
+/// sweep), so the last approach is from below. Returns what the server returns.
+async fn fast_autofocus(State(d): State<Arc<Double>>, body: Bytes) -> Response {
+    d.answering().await;
+    let args: FastAutofocusArgs = if body.is_empty() {
+        FastAutofocusArgs {
+            dz: default_autofocus_dz(),
+        }
+    } else {
+        match serde_json::from_slice(&body) {
+            Ok(a) => a,
+            Err(e) => return unprocessable("extra_forbidden", &["body"], &e.to_string()),
+        }
+    };
+    let input = serde_json::from_slice(&body).unwrap_or(json!({}));
+    let (id, cancel) = d.start("/autofocus/fast_autofocus", input);
+    let mut frames = d.camera();
+    let (dd, action) = (d.clone(), id.clone());
+    std::thread::spawn(move || {
+        dd.set(&action, "running", Value::Null);
+        let start = dd.sim.position().z_steps;
+        let bottom = start - args.dz / 2;
+        let Some(_) = drive_z(&dd, bottom, &cancel) else {
+            return dd.set(&action, "cancelled", Value::Null);
+        };
+        let (mut jpeg_times, mut jpeg_sizes) = (Vec::new(), Vec::new());
+        let t0 = unix_now_s();
+        let sweep = Steps3::new(0, 0, bottom + args.dz);
+        let here = dd.sim.position();
+        if dd
+            .sim
+            .start_move_to(Steps3::new(here.x_steps, here.y_steps, sweep.z_steps))
+            .is_err()
+        {
+            return dd.fail(&action, "the sweep could not start".into());
+        }
+        frames.mark_unchanged();
+        while dd.sim.is_moving() && !cancel.load(Ordering::SeqCst) {
+            if frames.has_changed().unwrap_or(false)
+                && let Some(f) = frames.borrow_and_update().clone()
+            {
+                jpeg_times.push(f.taken_unix_s);
+                jpeg_sizes.push(f.jpeg.len());
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let t1 = unix_now_s();
+        let top = dd.sim.position();
+        *dd.settled.lock().unwrap_or_else(|p| p.into_inner()) = Some(top);
+        if cancel.load(Ordering::SeqCst) {
+            dd.sim.stop();
+            return dd.set(&action, "cancelled", Value::Null);
+        }
+        let Some(best) = jpeg_sizes
+            .iter()
+            .enumerate()
+            .max_by_key(|&(_, size)| *size)
+            .map(|(i, _)| i)
+        else {
+            return dd.fail(&action, "no frames arrived during the sweep".into());
+        };
+        let fraction = ((jpeg_times[best] - t0) / (t1 - t0).max(1e-9)).clamp(0.0, 1.0);
+        let peak = bottom + (fraction * args.dz as f64).round() as i64;
+        if drive_z(&dd, top.z_steps - args.dz, &cancel).is_none()
+            || drive_z(&dd, peak, &cancel).is_none()
+        {
+            return dd.set(&action, "cancelled", Value::Null);
+        }
+        dd.set(
+            &action,
+            "completed",
+            json!({
+                "jpeg_times": jpeg_times,
+                "jpeg_sizes": jpeg_sizes,
+                "stage_times": [t0, t1],
+                "stage_positions": [bottom, top.z_steps],
+            }),
+        );
+    });
+    d.created(&id)
+}
+
+/// The autofocus Thing's description, in the shape LabThings-FastAPI writes it.
+fn autofocus_description() -> Value {
+    json!({
+        "title": "Autofocus",
+        "properties": {},
+        "actions": {
+            "fast_autofocus": {
+                "description": "Sweep z through dz while recording the stream's JPEG sizes, then move to the sharpest.",
+                "title": "Sweep z through dz while recording the stream's JPEG sizes, then move to the sharpest.",
+                "forms": forms("/autofocus/fast_autofocus", "invokeaction"),
+                "input": {
+                    "title": "fast_autofocus_input",
+                    "type": "object",
+                    "properties": {"dz": {"title": "Dz", "default": 2000, "type": "integer"}}
+                },
+                "output": {"title": "fast_autofocus_output", "type": "object"}
+            }
+        }
+    })
+}
+
+async fn autofocus_td() -> Response {
+    axum::Json(autofocus_description()).into_response()
 }
 
 /// A double served on its own thread and runtime; stopped when dropped.

@@ -336,6 +336,7 @@ fn the_framework_routes_a_client_looks_for_are_served() {
         "/thing_descriptions/",
         "/stage/",
         "/camera/",
+        "/autofocus/",
         "/action_invocations",
     ] {
         let r = http.get(format!("{}{path}", d.url())).send().unwrap();
@@ -349,4 +350,72 @@ fn the_framework_routes_a_client_looks_for_are_served() {
         .json()
         .unwrap();
     assert!(doc["paths"]["/camera/capture_jpeg"]["post"].is_object());
+}
+
+#[test]
+fn fast_autofocus_sweeps_the_stream_and_ends_near_focus_approached_from_below() {
+    let (d, http, sim) = double();
+    // Start 300 steps above focus, inside the 2,000-step sweep.
+    let here = sim.position();
+    sim.start_move_to(Steps3::new(here.x_steps, here.y_steps, here.z_steps + 300))
+        .unwrap();
+    sim.wait_until_stopped(&|| false);
+    let (status, inv) = post(
+        &http,
+        format!("{}/autofocus/fast_autofocus", d.url()),
+        &json!({"dz": 2000}),
+    );
+    assert_eq!(status, 201, "{inv}");
+    let done = finish(&http, inv["href"].as_str().unwrap());
+    assert_eq!(done["status"], "completed", "{done}");
+    let sizes = done["output"]["jpeg_sizes"].as_array().unwrap();
+    assert!(sizes.len() >= 5, "frames recorded during the sweep: {done}");
+    assert_eq!(
+        done["output"]["stage_positions"][1].as_i64().unwrap()
+            - done["output"]["stage_positions"][0].as_i64().unwrap(),
+        2000
+    );
+    // It ends at the z its own record puts the biggest frame at (time-interpolated over the
+    // sweep, as the server does), reached from below.
+    let out = &done["output"];
+    let times: Vec<f64> = out["jpeg_times"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_f64().unwrap())
+        .collect();
+    let best = (0..sizes.len())
+        .max_by_key(|&i| sizes[i].as_u64().unwrap())
+        .unwrap();
+    let (t0, t1) = (
+        out["stage_times"][0].as_f64().unwrap(),
+        out["stage_times"][1].as_f64().unwrap(),
+    );
+    let bottom = out["stage_positions"][0].as_i64().unwrap();
+    let peak = bottom + ((times[best] - t0) / (t1 - t0) * 2000.0).round() as i64;
+    let position: Value = http
+        .get(format!("{}/stage/position", d.url()))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert!(
+        (position["z"].as_i64().unwrap() - peak).abs() <= 1,
+        "{position} vs {peak}"
+    );
+    // Coarse (one frame is ~6 µm of z, and the stream's lag goes uncorrected, as the paper
+    // found), but nearer focus than it started.
+    let started_um = 300.0 * sim.truth().step_um()[2];
+    let off_um = sim.truth().defocus_um().abs();
+    eprintln!(
+        "fast_autofocus: {} frames, ended {off_um:.2} µm from focus (started {started_um:.1} µm)",
+        sizes.len()
+    );
+    assert!(off_um < started_um, "{off_um} µm from focus");
+    let (status, refused) = post(
+        &http,
+        format!("{}/autofocus/fast_autofocus", d.url()),
+        &json!({"dz": 2000, "backlash": 1}),
+    );
+    assert_eq!(status, 422, "{refused}");
 }

@@ -77,7 +77,10 @@ fn a_v2_still_port_capture_goes_through_the_card_and_is_deleted_after() {
     // ram-capture from the still port outlasts LabThings 1.x's 1 s and comes back without an
     // image: the double must be no kinder than that.
     let ram = reqwest::blocking::Client::new()
-        .post(format!("{}/api/v2/actions/camera/ram-capture", double.url()))
+        .post(format!(
+            "{}/api/v2/actions/camera/ram-capture",
+            double.url()
+        ))
         .json(&json!({"use_video_port": false}))
         .send()
         .unwrap();
@@ -92,7 +95,10 @@ fn a_v2_still_port_capture_goes_through_the_card_and_is_deleted_after() {
     let image = bloodscan_focus::image::GreyImage::from_jpeg(&full.jpeg).unwrap();
     assert_eq!(
         (image.width(), image.height()),
-        (Resolution::FULL.width as usize, Resolution::FULL.height as usize)
+        (
+            Resolution::FULL.width as usize,
+            Resolution::FULL.height as usize
+        )
     );
     let left: Value = reqwest::blocking::get(format!("{}/api/v2/captures", double.url()))
         .unwrap()

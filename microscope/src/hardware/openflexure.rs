@@ -824,7 +824,10 @@ impl OpenFlexureCamera {
             .pointer("/links/download/href")
             .and_then(Value::as_str)
             .map(|h| self.of.resolve(h))
-            .unwrap_or_else(|| self.of.url(&format!("/api/v2/captures/{id}/download/{id}.jpeg")));
+            .unwrap_or_else(|| {
+                self.of
+                    .url(&format!("/api/v2/captures/{id}/download/{id}.jpeg"))
+            });
         let r = self
             .of
             .http
@@ -836,8 +839,12 @@ impl OpenFlexureCamera {
         let record = self.of.url(&format!("/api/v2/captures/{id}"));
         match self.of.http.delete(&record).send() {
             Ok(r) if r.status().is_success() => {}
-            Ok(r) => tracing::warn!(url = %record, status = %r.status(), "could not delete the temporary capture"),
-            Err(e) => tracing::warn!(url = %record, error = %e, "could not delete the temporary capture"),
+            Ok(r) => {
+                tracing::warn!(url = %record, status = %r.status(), "could not delete the temporary capture")
+            }
+            Err(e) => {
+                tracing::warn!(url = %record, error = %e, "could not delete the temporary capture")
+            }
         }
         jpeg
     }
