@@ -61,7 +61,10 @@ fn main() -> ExitCode {
         } => match run_agent(&config, rerun_connect) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
-                eprintln!("bloodscan-agent: {e:#}");
+                eprintln!(
+                    "bloodscan-agent: {}",
+                    bloodscan_logging::error_line(e.chain())
+                );
                 ExitCode::FAILURE
             }
         },
@@ -69,7 +72,10 @@ fn main() -> ExitCode {
         Command::Simulator(command) => match bloodscan_sim::cli::run(command) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
-                eprintln!("bloodscan-agent: {e:#}");
+                eprintln!(
+                    "bloodscan-agent: {}",
+                    bloodscan_logging::error_line(e.chain())
+                );
                 ExitCode::FAILURE
             }
         },

@@ -117,6 +117,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
             method: bloodscan_protocol::Method::Smart,
             save_policy: bloodscan_protocol::SavePolicy::Focused { plus_minus: 1 },
             priority: 0,
+            max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
         };
         let (job, _) = state
             .queue

@@ -113,6 +113,17 @@ pub struct JobSpec {
     /// Higher runs first; -100..=100.
     #[serde(default)]
     pub priority: i32,
+    /// The scan stops, failed, after this many failed sites in a row (a dead device); 1–1000.
+    #[serde(default = "default_max_failed_sites_in_a_row")]
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 1000, default = 3))]
+    pub max_failed_sites_in_a_row: u32,
+}
+
+/// Failed sites in a row after which a scan stops when the job does not say.
+pub const DEFAULT_MAX_FAILED_SITES_IN_A_ROW: u32 = 3;
+
+fn default_max_failed_sites_in_a_row() -> u32 {
+    DEFAULT_MAX_FAILED_SITES_IN_A_ROW
 }
 
 /// A coordinator's submission; the key makes a double click one job.

@@ -122,6 +122,8 @@ pub enum StackOutcome {
     FailsafeTripped,
     /// A capture or stage error ended the site.
     Failed,
+    /// Nothing to focus on in this field (a finding about the slide, not a fault).
+    NoSample,
 }
 
 /// Everything one site's focus procedure measured and decided.

@@ -20,6 +20,7 @@ pub mod diagnostics;
 pub mod method;
 pub mod mosaic;
 
+pub use api::DEFAULT_MAX_FAILED_SITES_IN_A_ROW;
 pub use diagnostics::{
     CurveRecord, CurveSample, Decision, FitRecord, MoveRecord, StackDiagnostics, StackImage,
     StackOutcome,

@@ -149,6 +149,7 @@ impl Client {
             method: bloodscan_protocol::Method::Smart,
             save_policy: bloodscan_protocol::SavePolicy::All,
             priority: 0,
+            max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
         };
         let r = self
             .post(
@@ -251,6 +252,7 @@ async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durabi
             method: bloodscan_protocol::Method::Smart,
             save_policy: bloodscan_protocol::SavePolicy::All,
             priority: 0,
+            max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
         };
         state
             .queue

@@ -118,7 +118,10 @@ fn main() -> ExitCode {
     match runtime.block_on(run(cli)) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("bloodscan-server: {e:#}");
+            eprintln!(
+                "bloodscan-server: {}",
+                bloodscan_logging::error_line(e.chain())
+            );
             ExitCode::FAILURE
         }
     }

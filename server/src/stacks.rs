@@ -133,6 +133,7 @@ fn outcome_name(outcome: StackOutcome) -> &'static str {
         StackOutcome::Unverified => "unverified",
         StackOutcome::FailsafeTripped => "failsafe_tripped",
         StackOutcome::Failed => "failed",
+        StackOutcome::NoSample => "no_sample",
     }
 }
 

@@ -81,6 +81,9 @@ pub fn spec(spec: &JobSpec) -> Result<(), ApiError> {
     if !(1..=200).contains(&stack.dz_steps) {
         return Err(invalid("spec.stack.dz_steps", "must be 1–200 steps"));
     }
+    if !(1..=1000).contains(&spec.max_failed_sites_in_a_row) {
+        return Err(invalid("spec.max_failed_sites_in_a_row", "must be 1–1000"));
+    }
     if !(-100..=100).contains(&spec.priority) {
         return Err(invalid("spec.priority", "must be -100–100"));
     }

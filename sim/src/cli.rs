@@ -19,8 +19,12 @@ pub enum Command {
     /// Evaluate focus methods on the simulator against ground truth.
     Evaluate {
         /// Scenario TOML (default: the built-in blood smear at 100×).
-        #[arg(long)]
+        #[arg(long, conflicts_with = "suite")]
         scenario: Option<PathBuf>,
+        /// Evaluate every scenario TOML in this directory (e.g. sim/scenarios) and print one
+        /// table; each scenario's results go to OUT/NAME.
+        #[arg(long, conflicts_with = "compare")]
+        suite: Option<PathBuf>,
         /// Method: plain, smart-paper, smart, autofocus-laplacian or autofocus-fast; with
         /// --compare, a comma-separated list (default plain,smart-paper,smart).
         #[arg(long)]
@@ -54,7 +58,18 @@ pub enum Command {
 pub fn run(command: Command) -> anyhow::Result<()> {
     match command {
         Command::Evaluate {
+            scenario: _,
+            suite: Some(dir),
+            method,
+            sites,
+            seed,
+            out,
+            via,
+            ..
+        } => suite(&dir, method, sites, seed, &out, &via),
+        Command::Evaluate {
             scenario,
+            suite: None,
             method,
             compare,
             sites,
@@ -192,6 +207,43 @@ fn load_scenario(path: Option<&PathBuf>) -> anyhow::Result<Scenario> {
         Some(p) => Scenario::load(p)?,
         None => Scenario::default_blood(),
     })
+}
+
+/// `evaluate --suite DIR`: one method over every scenario, one table.
+fn suite(
+    dir: &std::path::Path,
+    method: Option<String>,
+    sites: usize,
+    seed: u64,
+    out: &std::path::Path,
+    via: &str,
+) -> anyhow::Result<()> {
+    use crate::evaluate::{EvalMethod, Via};
+    if via.parse::<Via>()? != Via::Direct {
+        anyhow::bail!("--suite runs on the simulator directly (no --via)");
+    }
+    let method: EvalMethod = method.as_deref().unwrap_or("smart").parse()?;
+    let bar = indicatif::ProgressBar::new(sites as u64).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{prefix:>20} [{bar:40}] {pos}/{len} sites {elapsed}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    let rows = crate::suite::run(dir, method, sites, seed, out, |name, done, _| {
+        bar.set_prefix(name.to_string());
+        bar.set_position(done as u64);
+    })?;
+    bar.finish_and_clear();
+    let table = crate::suite::table(&rows);
+    std::fs::create_dir_all(out)?;
+    std::fs::write(out.join("suite.md"), &table)?;
+    std::fs::write(
+        out.join("suite.json"),
+        serde_json::to_string_pretty(&rows)? + "\n",
+    )?;
+    println!("{method}, {sites} sites per scenario, seed {seed}\n\n{table}");
+    Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -194,12 +194,19 @@ pub struct Summary {
     pub sharpest_index_histogram: Vec<u64>,
     /// Fraction with the sharpest image in the central three.
     pub central_three_fraction: f64,
+    /// Fraction with the sharpest image exactly central.
+    pub exact_centre_fraction: f64,
     /// True error of the chosen image.
     pub focus_error_um: Spread,
     /// Fraction of chosen images within half the depth of field of true focus.
     pub within_half_dof_fraction: f64,
-    /// Stacks whose chosen image missed focus (beyond one depth of field) with no warning.
+    /// Stacks accepted without a warning whose chosen image missed focus (beyond one depth of
+    /// field): the failures nobody is told about.
     pub unflagged_misses: usize,
+    /// Stacks flagged for review: accepted with a warning, or not accepted.
+    pub flagged: usize,
+    /// Sites reported as holding no sample.
+    pub no_sample: usize,
     /// Restarts in all.
     pub restarts: u64,
     /// Extensions in all.
@@ -445,6 +452,11 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
+/// Whether a reviewer is told to look at this stack: any outcome but a clean acceptance.
+fn flagged(d: &StackDiagnostics) -> bool {
+    d.outcome != StackOutcome::Accepted || !d.warnings.is_empty()
+}
+
 fn summarise(
     method: EvalMethod,
     rows: &[StackRow],
@@ -463,6 +475,7 @@ fn summarise(
     let counted: u64 = hist.iter().sum();
     let mid = images / 2;
     let central: u64 = hist[mid - 1..=mid + 1].iter().sum();
+    let exact = hist[mid];
     let mut errors: Vec<f64> = rows.iter().filter_map(|r| r.focus_error_um).collect();
     errors.sort_by(f64::total_cmp);
     let n = rows.len().max(1) as f64;
@@ -483,6 +496,11 @@ fn summarise(
         } else {
             0.0
         },
+        exact_centre_fraction: if counted > 0 {
+            exact as f64 / counted as f64
+        } else {
+            0.0
+        },
         focus_error_um: Spread {
             median: percentile(&errors, 0.5),
             p95: percentile(&errors, 0.95),
@@ -492,7 +510,12 @@ fn summarise(
         unflagged_misses: rows
             .iter()
             .zip(diags)
-            .filter(|(r, d)| d.warnings.is_empty() && r.focus_error_um.is_none_or(|e| e > dof))
+            .filter(|(r, d)| !flagged(d) && r.focus_error_um.is_none_or(|e| e > dof))
+            .count(),
+        flagged: diags.iter().filter(|d| flagged(d)).count(),
+        no_sample: rows
+            .iter()
+            .filter(|r| r.outcome == StackOutcome::NoSample)
             .count(),
         restarts: rows.iter().map(|r| u64::from(r.restarts)).sum(),
         extensions: rows.iter().map(|r| u64::from(r.extensions)).sum(),

@@ -6,7 +6,8 @@
 //! stage mechanics ([`stage`]). [`realtime`] puts it on the wall clock for the OpenFlexure HTTP
 //! and Sangaboard serial doubles ([`openflexure_double`], [`sangaboard_double`], with the
 //! [`fault`]s they can show), which [`via`] serves to the real backends. [`evaluate`] judges
-//! methods against its [`SimTruth`] and [`plot`] draws the result; [`zseries`] and [`cli`] are
+//! methods against its [`SimTruth`], [`suite`] over every scenario of a directory, and [`plot`]
+//! draws the result; [`zseries`] and [`cli`] are
 //! the developer's commands (`bloodscan-agent sim …`, `bloodscan-agent evaluate`).
 
 pub mod cli;
@@ -22,6 +23,7 @@ pub mod sample;
 pub mod sangaboard_double;
 pub mod scenario;
 pub mod stage;
+pub mod suite;
 pub mod via;
 pub mod zseries;
 

@@ -572,7 +572,7 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanEnd, ResumeState) 
         clock: rig.clock.as_ref(),
     };
     let z = state.next_z_steps;
-    let mut tally = FailureTally::default();
+    let mut tally = FailureTally::new(spec.max_failed_sites_in_a_row);
     let result = {
         let kept = SpoolSite {
             spool: job.spool,
@@ -597,13 +597,15 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanEnd, ResumeState) 
             min_free_bytes: job.min_free_bytes,
         });
         let size_px = (resolution.width, resolution.height);
-        let mut sink = (&mut tally).then(Keep::new(spec.save_policy, &plan, size_px, kept));
+        // The tally comes last: a failed site is spooled before its count may stop the scan.
+        let mut sink = Keep::new(spec.save_policy, &plan, size_px, kept).then(&mut tally);
         run_scan(&mut hw, &sites, start, z, &mut focus, &mut sink)
     };
     state.memory = focus.memory().clone();
     let end = match result {
         Err(e) => ScanEnd::Failed(e.to_string()),
         Ok(end) => match end.stopped {
+            Some(reason) if tally.gave_up.is_some() => ScanEnd::Failed(reason),
             Some(reason) => ScanEnd::Stopped(reason),
             None if tally.all_failed() => ScanEnd::Failed(format!(
                 "every site failed; the last: {}",

@@ -55,8 +55,9 @@ pub enum SinkError {
 }
 
 /// Counts the sites of this attempt that failed and keeps the last reason: a scan of nothing but
-/// failures (a dead device) is a failed job, not a succeeded one full of failed stacks.
-#[derive(Debug, Default)]
+/// failures (a dead device) is a failed job, not a succeeded one full of failed stacks. Stops
+/// the scan after the job's number of failed sites in a row (`gave_up` then says why).
+#[derive(Debug)]
 pub struct FailureTally {
     /// Sites seen.
     pub sites: usize,
@@ -64,24 +65,58 @@ pub struct FailureTally {
     pub failed: usize,
     /// The last failure's reason.
     pub last_reason: String,
+    /// Failed sites in a row after which the scan stops.
+    pub max_in_a_row: u32,
+    in_a_row: u32,
+    /// Why the scan was stopped for failures, if it was.
+    pub gave_up: Option<String>,
+}
+
+impl FailureTally {
+    /// A tally that stops the scan after `max_in_a_row` failed sites in a row (at least 1).
+    pub fn new(max_in_a_row: u32) -> Self {
+        Self {
+            sites: 0,
+            failed: 0,
+            last_reason: String::new(),
+            max_in_a_row: max_in_a_row.max(1),
+            in_a_row: 0,
+            gave_up: None,
+        }
+    }
+
+    /// True when every site seen failed (and there was at least one).
+    pub fn all_failed(&self) -> bool {
+        self.sites > 0 && self.failed == self.sites
+    }
+}
+
+impl Default for FailureTally {
+    fn default() -> Self {
+        Self::new(bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW)
+    }
 }
 
 impl SiteSink<SiteResult> for FailureTally {
     type Error = SinkError;
     fn site(&mut self, site: &SiteResult) -> Result<Flow, SinkError> {
         self.sites += 1;
-        if site.diagnostics.outcome == StackOutcome::Failed {
-            self.failed += 1;
-            self.last_reason = site.diagnostics.error.clone().unwrap_or_default();
+        if site.diagnostics.outcome != StackOutcome::Failed {
+            self.in_a_row = 0;
+            return Ok(Flow::Continue);
         }
-        Ok(Flow::Continue)
-    }
-}
-
-impl FailureTally {
-    /// True when every site seen failed (and there was at least one).
-    pub fn all_failed(&self) -> bool {
-        self.sites > 0 && self.failed == self.sites
+        self.failed += 1;
+        self.in_a_row += 1;
+        self.last_reason = site.diagnostics.error.clone().unwrap_or_default();
+        if self.in_a_row < self.max_in_a_row {
+            return Ok(Flow::Continue);
+        }
+        let why = format!(
+            "{} sites in a row failed; the last: {}",
+            self.in_a_row, self.last_reason
+        );
+        self.gave_up = Some(why.clone());
+        Ok(Flow::Stop(why))
     }
 }
 
@@ -335,6 +370,37 @@ mod tests {
         assert_eq!(tally.last_reason, "second");
         assert!(!tally.all_failed());
         assert!(!FailureTally::default().all_failed());
+        assert_eq!(tally.gave_up, None);
+    }
+
+    #[test]
+    fn the_tally_stops_the_scan_after_the_jobs_failures_in_a_row() {
+        let mut tally = FailureTally::new(2);
+        let failed = || {
+            let mut d = diagnostics(StackOutcome::Failed, 1.0);
+            d.error = Some("hardware: gone".into());
+            SiteResult {
+                index: 0,
+                position: Steps3::default(),
+                diagnostics: d,
+                stills: Vec::new(),
+            }
+        };
+        let fine = SiteResult {
+            index: 1,
+            position: Steps3::default(),
+            diagnostics: diagnostics(StackOutcome::NoSample, 1.0),
+            stills: Vec::new(),
+        };
+        assert_eq!(tally.site(&failed()).unwrap(), Flow::Continue);
+        // A field with no sample is not a failure: the count starts again.
+        assert_eq!(tally.site(&fine).unwrap(), Flow::Continue);
+        assert_eq!(tally.site(&failed()).unwrap(), Flow::Continue);
+        let Flow::Stop(why) = tally.site(&failed()).unwrap() else {
+            panic!("two failures in a row must stop the scan");
+        };
+        assert_eq!(why, "2 sites in a row failed; the last: hardware: gone");
+        assert_eq!(tally.gave_up.as_deref(), Some(why.as_str()));
     }
 
     #[test]

@@ -24,21 +24,25 @@ pub const MOVE_TIMEOUT_S: f64 = 30.0;
 /// Most preview frames one sweep may read (a bound, not a target).
 pub const MAX_SWEEP_FRAMES: usize = 2_000;
 
-/// Why a procedure stopped early.
+/// Why a procedure stopped early, by kind: settings refused before any motion, a fault of the
+/// hardware, a measurement too poor to analyse, or a finding about the sample.
 #[derive(Debug, Error)]
 pub enum ProcedureError {
-    /// The hardware failed or refused.
-    #[error("hardware: {0}")]
-    Hardware(#[from] HardwareError),
-    /// A measurement could not be analysed.
-    #[error("analysis: {0}")]
-    Focus(#[from] FocusError),
     /// Impossible settings, caught before any motion.
     #[error("invalid settings: {0}")]
     Invalid(String),
-    /// Too many sites failed in a row to go on.
-    #[error("scan stopped: {0}")]
-    GaveUp(String),
+    /// The hardware failed or refused.
+    #[error("hardware: {0}")]
+    Hardware(#[from] HardwareError),
+    /// A measurement could not be analysed (too few frames, a degenerate fit).
+    #[error("measurement: {0}")]
+    Focus(#[from] FocusError),
+    /// A measurement the procedure could not use, said in its own words.
+    #[error("measurement: {0}")]
+    Measurement(String),
+    /// A finding about the sample, not a fault of the microscope (no focus found in range).
+    #[error("sample: {0}")]
+    Sample(String),
 }
 
 /// The hardware a procedure drives.
@@ -208,8 +212,8 @@ pub fn sweep(
     while hw.stage.is_moving()? {
         if frames.len() >= MAX_SWEEP_FRAMES {
             hw.stage.stop()?;
-            return Err(ProcedureError::Invalid(format!(
-                "sweep exceeded {MAX_SWEEP_FRAMES} frames"
+            return Err(ProcedureError::Measurement(format!(
+                "the sweep exceeded {MAX_SWEEP_FRAMES} frames"
             )));
         }
         let f = hw.camera.next_preview_frame()?;

@@ -128,8 +128,8 @@ pub struct ScanEnd {
 }
 
 /// Runs `focus` at `sites[start..]` in order, handing each result to `sink`, which may stop the
-/// scan with [`Flow::Stop`]. Stops with [`ProcedureError::GaveUp`] after
-/// [`MAX_FAILED_SITES_IN_A_ROW`] failed sites in a row.
+/// scan with [`Flow::Stop`] (a job's rule on failed sites in a row is a sink: an evaluation
+/// runs every site whatever their outcomes).
 pub fn run_scan<S>(
     hw: &mut Hardware<'_>,
     sites: &[Steps3],
@@ -142,7 +142,7 @@ where
     S: SiteSink<SiteResult> + ?Sized,
     S::Error: From<ProcedureError>,
 {
-    let (mut done, mut failed_in_a_row) = (0, 0);
+    let mut done = 0;
     for (index, &site) in sites.iter().enumerate().skip(start) {
         let position = Steps3::new(site.x_steps, site.y_steps, z);
         let (diagnostics, stills) = match hw.stage.move_to(position, MOVE_TIMEOUT_S) {
@@ -154,14 +154,9 @@ where
                 (rec.fail(hw.clock, &e), Vec::new())
             }
         };
-        let failed = diagnostics.outcome == StackOutcome::Failed;
-        let reason = diagnostics.error.clone().unwrap_or_default();
-        if failed {
+        if diagnostics.outcome == StackOutcome::Failed {
             // Whatever failed, nothing may keep moving: a broken link can leave a move running.
             halt(hw);
-            failed_in_a_row += 1;
-        } else {
-            failed_in_a_row = 0;
         }
         let result = SiteResult {
             index,
@@ -170,10 +165,11 @@ where
             stills,
         };
         // Carry focus forward: the stack's peak, else where a successful procedure left the
-        // stage (an autofocus), never the height a failed site or a failsafe stopped at.
+        // stage (an autofocus), never the height a failed site, a failsafe or an empty field's
+        // search stopped at.
         let usable = !matches!(
             result.diagnostics.outcome,
-            StackOutcome::Failed | StackOutcome::FailsafeTripped
+            StackOutcome::Failed | StackOutcome::FailsafeTripped | StackOutcome::NoSample
         );
         if let Some(next) = result.next_z() {
             z = next;
@@ -187,12 +183,6 @@ where
                 stopped: Some(reason),
             });
         }
-        if failed_in_a_row >= MAX_FAILED_SITES_IN_A_ROW {
-            return Err(ProcedureError::GaveUp(format!(
-                "{failed_in_a_row} sites in a row failed; the last: {reason}"
-            ))
-            .into());
-        }
     }
     Ok(ScanEnd {
         sites_done: done,
@@ -200,9 +190,9 @@ where
     })
 }
 
-/// Failed sites in a row after which a scan stops: a glitch costs a site, a dead device the
-/// rest of the scan (each failed site is stored with its reason either way).
-pub const MAX_FAILED_SITES_IN_A_ROW: u32 = 3;
+/// Failed sites in a row after which a job's scan stops by default: a glitch costs a site, a
+/// dead device the rest of the scan (each failed site is stored with its reason either way).
+pub use bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW;
 
 /// Stops the stage, best effort (the failure that led here is the one reported).
 fn halt(hw: &mut Hardware<'_>) {

@@ -85,6 +85,9 @@ pub struct SmartStackSettings {
     pub min_similarity: f64,
     /// Margin below a target when a reversal is needed before approaching it from below, steps.
     pub approach_margin_steps: i64,
+    /// A sweep whose preview JPEG sizes vary by less than this fraction of their median over
+    /// its whole range found nothing to focus on: the field holds no sample.
+    pub no_sample_max_spread: f64,
     /// The improvements switched on.
     pub improvements: Improvements,
 }
@@ -106,6 +109,7 @@ impl SmartStackSettings {
             fit_order: 4,
             min_similarity: 0.6,
             approach_margin_steps: 400,
+            no_sample_max_spread: NO_SAMPLE_MAX_SPREAD,
             improvements: Improvements::NONE,
         }
     }
@@ -151,6 +155,21 @@ impl SmartStackSettings {
         }
         Ok(())
     }
+}
+
+/// Preview JPEG sizes over a 150 µm sweep of an empty slide vary by under 1 %; sparse beads or a
+/// lone edge, the sparsest samples, by 10–15 %.
+const NO_SAMPLE_MAX_SPREAD: f64 = 0.03;
+
+/// (max − min) / median of the sweep's values, if it has enough of them to say.
+fn relative_spread(sweep: &super::Sweep) -> Option<f64> {
+    if sweep.samples.len() < 5 {
+        return None;
+    }
+    let mut v: Vec<f64> = sweep.samples.iter().map(|s| s.value).collect();
+    v.sort_by(f64::total_cmp);
+    let median = v[v.len() / 2];
+    (median > 0.0).then(|| (v[v.len() - 1] - v[0]) / median)
 }
 
 /// What one site leaves for the next (the `smart` improvements' memory); persisted by the agent
@@ -271,8 +290,17 @@ fn run(
     let sw1 = sweep(hw, rec, lo, hi, "initial sweep")?;
     let (record1, analysis1) = sw1.record("initial sweep", &s.criteria);
     rec.diag().initial_sweep = Some(record1);
+    if let Some(spread) = relative_spread(&sw1)
+        && spread < s.no_sample_max_spread
+    {
+        rec.warn(format!(
+            "no sample in this field: preview JPEG sizes vary by {:.1} % over the {range_um} µm sweep",
+            100.0 * spread
+        ));
+        return Ok((StackOutcome::NoSample, Vec::new()));
+    }
     let a1 = analysis1.ok_or_else(|| {
-        ProcedureError::Invalid("initial sweep gave too few frames to analyse".into())
+        ProcedureError::Measurement("the initial sweep gave too few frames to analyse".into())
     })?;
     if a1.verdict != PeakVerdict::Clear {
         rec.warn(format!("initial sweep: {}", a1.verdict));
@@ -282,7 +310,7 @@ fn run(
         PeakVerdict::Absent | PeakVerdict::Inverted { .. }
     );
     if sparse && !imp.sparse_fallback {
-        return Err(ProcedureError::Invalid(format!(
+        return Err(ProcedureError::Sample(format!(
             "no usable JPEG-size peak: {}",
             a1.verdict
         )));
@@ -499,14 +527,15 @@ fn laplacian_search(
     let (mut record, analysis) = search.record("laplacian search", &s.criteria);
     record.metric = "laplacian".into();
     rec.diag().second_curve = Some(record);
-    let a = analysis.ok_or_else(|| ProcedureError::Invalid("laplacian search too short".into()))?;
+    let a = analysis
+        .ok_or_else(|| ProcedureError::Measurement("the Laplacian search was too short".into()))?;
     if a.verdict != PeakVerdict::Clear {
         rec.warn(format!("laplacian search: {}", a.verdict));
         if matches!(
             a.verdict,
             PeakVerdict::Absent | PeakVerdict::Inverted { .. }
         ) {
-            return Err(ProcedureError::Invalid(format!(
+            return Err(ProcedureError::Sample(format!(
                 "no focus found by JPEG size or Laplacian: {}",
                 a.verdict
             )));

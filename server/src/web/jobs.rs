@@ -264,6 +264,8 @@ impl SubmitForm {
                     method,
                     save_policy,
                     priority,
+                    max_failed_sites_in_a_row:
+                        bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
                 },
                 idempotency_key: Some(self.idempotency_key.clone()),
             }),

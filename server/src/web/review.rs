@@ -28,6 +28,7 @@ fn outcome_label(o: StackOutcome) -> &'static str {
         StackOutcome::Unverified => "unverified",
         StackOutcome::FailsafeTripped => "failsafe tripped",
         StackOutcome::Failed => "failed",
+        StackOutcome::NoSample => "no sample",
     }
 }
 
@@ -38,7 +39,9 @@ fn site_class(d: &StackDiagnostics) -> &'static str {
         StackOutcome::Failed | StackOutcome::FailsafeTripped
     ) {
         "bad"
-    } else if !d.warnings.is_empty() || d.outcome == StackOutcome::Unverified {
+    } else if !d.warnings.is_empty()
+        || matches!(d.outcome, StackOutcome::Unverified | StackOutcome::NoSample)
+    {
         "warned"
     } else {
         ""

@@ -270,6 +270,7 @@ pub fn spec(columns: u32, rows: u32) -> JobSpec {
         method: bloodscan_protocol::Method::Smart,
         save_policy: bloodscan_protocol::SavePolicy::All,
         priority: 0,
+        max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
     }
 }
 

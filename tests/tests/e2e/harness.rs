@@ -151,6 +151,7 @@ impl Fleet {
             method: bloodscan_protocol::Method::Smart,
             save_policy: save_policy.parse().unwrap(),
             priority: 0,
+            max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
         };
         let user = User {
             id: 1,
