@@ -7,6 +7,7 @@
 //!   [`PeakVerdict`], and Sun et al.'s [`SunCriteria`].
 //! - [`curve_lag`]: the z offset between two curves of one sample (backlash).
 //! - [`ChebyshevFit`]: least-squares Chebyshev series with turning points and gradients.
+//! - [`readout_line`]: the Pi camera's capture failure (a dark line with specks), from the image.
 //!
 //! ```
 //! use bloodscan_focus::{ChebyshevFit, FocusCurve, GreyImage, Metric, PeakCriteria, PeakVerdict};
@@ -27,6 +28,7 @@
 //! # Ok::<(), bloodscan_focus::FocusError>(())
 //! ```
 
+pub mod artefact;
 pub mod chebyshev;
 pub mod curve;
 pub mod drift;
@@ -35,6 +37,7 @@ pub mod image;
 pub mod lag;
 pub mod metric;
 
+pub use artefact::{ReadoutLine, readout_line};
 pub use chebyshev::{ChebyshevFit, FitMaximum, TurningKind, TurningPoint};
 pub use curve::{
     CurveAnalysis, CurvePoint, FocusCurve, MIN_CURVE_SAMPLES, Misshapen, Peak, PeakCriteria,

@@ -54,6 +54,9 @@ pub struct StackImage {
     pub t_s: f64,
     /// Still in the final stack (false once dropped by an extension or a restart).
     pub in_final_stack: bool,
+    /// Why the still was set aside and taken again (a capture failure), if it was.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rejected: Option<String>,
 }
 
 /// The Chebyshev fit over the final stack.
@@ -159,6 +162,9 @@ pub struct StackDiagnostics {
     pub restarts: u32,
     /// Upward extensions of the stack.
     pub extensions: u32,
+    /// Stills taken again because the first carried a capture failure.
+    #[serde(default)]
+    pub retakes: u32,
     /// Warnings for reviewers (absent or misshapen peaks, switched metrics, unverified stacks).
     pub warnings: Vec<String>,
     /// Modelled (procedure-clock) duration, s.
@@ -187,6 +193,7 @@ impl StackDiagnostics {
             decisions: Vec::new(),
             restarts: 0,
             extensions: 0,
+            retakes: 0,
             warnings: Vec::new(),
             modelled_s: 0.0,
             wall_s: 0.0,

@@ -12,6 +12,7 @@ fn record() -> StackDiagnostics {
         jpeg_size_bytes: 1000 + z_steps as u64,
         t_s: 0.5,
         in_final_stack,
+        rejected: None,
     };
     StackDiagnostics {
         method: "smart".into(),
@@ -34,6 +35,7 @@ fn record() -> StackDiagnostics {
         decisions: Vec::new(),
         restarts: 0,
         extensions: 1,
+        retakes: 0,
         warnings: vec!["a warning".into()],
         modelled_s: 12.5,
         wall_s: 0.01,

@@ -178,6 +178,7 @@ fn diagnostics(images: usize) -> StackDiagnostics {
                 jpeg_size_bytes: 1,
                 t_s: 0.0,
                 in_final_stack: true,
+                rejected: None,
             })
             .collect(),
         fit: None,
@@ -185,6 +186,7 @@ fn diagnostics(images: usize) -> StackDiagnostics {
         decisions: vec![],
         restarts: 0,
         extensions: 0,
+        retakes: 0,
         warnings: vec![],
         modelled_s: 30.0,
         wall_s: 0.0,

@@ -258,6 +258,7 @@ pub fn capture(
         jpeg_size_bytes: size,
         t_s: still.t_s,
         in_final_stack: true,
+        rejected: None,
     });
     Ok((size, still.jpeg, z))
 }

@@ -85,6 +85,9 @@ pub struct SmartStackSettings {
     pub min_similarity: f64,
     /// Margin below a target when a reversal is needed before approaching it from below, steps.
     pub approach_margin_steps: i64,
+    /// Most retakes of one stack image whose still carries a capture failure; one more failure
+    /// is a camera fault.
+    pub max_retakes: u32,
     /// A sweep whose preview JPEG sizes vary by less than this fraction of their median over
     /// its whole range found nothing to focus on: the field holds no sample.
     pub no_sample_max_spread: f64,
@@ -109,6 +112,7 @@ impl SmartStackSettings {
             fit_order: 4,
             min_similarity: 0.6,
             approach_margin_steps: 400,
+            max_retakes: 3,
             no_sample_max_spread: NO_SAMPLE_MAX_SPREAD,
             improvements: Improvements::NONE,
         }
@@ -562,7 +566,7 @@ fn shoot(
         move_z(hw, rec, z, "stack: step up")?;
     }
     hw.clock.sleep(s.stack.settle_s);
-    let (still_size, jpeg, z_reported) = capture(hw, rec, s.stack.resolution)?;
+    let (still_size, jpeg, z_reported) = capture_clean(hw, rec, s)?;
     let preview_size = hw.camera.next_preview_frame()?.size_bytes() as f64;
     let score = match metric {
         StackMetric::JpegSize => still_size as f64,
@@ -576,6 +580,44 @@ fn shoot(
         jpeg,
         record: rec.diag().stack.len() - 1,
     })
+}
+
+/// Captures a still, taking it again (no move: the stage is where it was) while it carries a
+/// capture failure, each one recorded; more than `max_retakes` in a row is a camera fault.
+fn capture_clean(
+    hw: &mut Hardware<'_>,
+    rec: &mut Recorder,
+    s: &SmartStackSettings,
+) -> Result<(u64, Vec<u8>, i64), ProcedureError> {
+    let mut retakes = 0;
+    loop {
+        let (size, jpeg, z) = capture(hw, rec, s.stack.resolution)?;
+        let Some(line) = capture_failure(&jpeg)? else {
+            return Ok((size, jpeg, z));
+        };
+        let d = rec.diag();
+        if let Some(image) = d.stack.last_mut() {
+            image.in_final_stack = false;
+            image.rejected = Some(format!("capture failure: {line}"));
+        }
+        if retakes >= s.max_retakes {
+            return Err(ProcedureError::Hardware(
+                crate::hardware::HardwareError::Capture(format!(
+                    "{} stills in a row at z {z} carry capture failures; the last: {line}",
+                    retakes + 1
+                )),
+            ));
+        }
+        retakes += 1;
+        d.retakes += 1;
+        rec.decide(hw.clock, format!("retake at z {z}: {line}"));
+    }
+}
+
+/// The still's capture failure, if it has one (a readout line a twentieth of the width long).
+fn capture_failure(jpeg: &[u8]) -> Result<Option<bloodscan_focus::ReadoutLine>, ProcedureError> {
+    let grey = bloodscan_focus::GreyImage::from_jpeg(jpeg)?;
+    Ok(bloodscan_focus::readout_line(&grey, grey.width() / 20))
 }
 
 enum Action {
@@ -710,6 +752,40 @@ fn record_fit(rec: &mut Recorder, fit: &ChebyshevFit) {
     });
 }
 
+/// A stack image far off the fit where the rest lie close to it: a still whose score is not
+/// the sample's (a capture failure the image check missed), said as a warning.
+fn outlier(shots: &[Shot], fit: &ChebyshevFit) -> Option<String> {
+    let residuals: Vec<f64> = shots
+        .iter()
+        .map(|s| s.score - fit.eval(s.z as f64))
+        .collect();
+    let mut abs: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
+    abs.sort_by(f64::total_cmp);
+    // Robust spread: the median absolute residual, as a standard deviation.
+    let sigma = 1.4826 * abs[abs.len() / 2];
+    let (lo, hi) = shots.iter().fold((f64::MAX, f64::MIN), |(lo, hi), s| {
+        (lo.min(s.score), hi.max(s.score))
+    });
+    let (k, worst) = residuals
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.abs().total_cmp(&b.1.abs()))?;
+    (worst.abs() > OUTLIER_SIGMAS * sigma && worst.abs() > OUTLIER_OF_RANGE * (hi - lo)).then(
+        || {
+            format!(
+                "image {k} lies {:.1}σ off the stack's fit ({worst:+.0}): its still may not show \
+             the sample as the others do",
+                worst.abs() / sigma.max(f64::MIN_POSITIVE)
+            )
+        },
+    )
+}
+
+/// An image is an outlier beyond this many robust σ of the fit's residuals…
+const OUTLIER_SIGMAS: f64 = 8.0;
+/// …and beyond this fraction of the stack's range of scores.
+const OUTLIER_OF_RANGE: f64 = 0.15;
+
 /// Marks the focused image (closest to the fitted peak, or the Laplacian's choice).
 fn finish_accepted(
     hw: &mut Hardware<'_>,
@@ -747,6 +823,9 @@ fn finish_accepted(
             );
             focused = best;
         }
+    }
+    if let Some(why) = outlier(shots, &verdict.fit) {
+        rec.warn(why);
     }
     let d = rec.diag();
     d.fitted_peak_z_steps = Some(peak);

@@ -299,6 +299,7 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
             jpeg_size_bytes: images[i].len() as u64,
             t_s: i as f64,
             in_final_stack: true,
+            rejected: None,
         })
         .collect();
     StackUpload {
@@ -321,6 +322,7 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
             decisions: vec![],
             restarts: 0,
             extensions: 0,
+            retakes: 0,
             warnings: vec![],
             modelled_s: 12.5,
             wall_s: 0.1,
