@@ -140,7 +140,8 @@ pub struct StackDiagnostics {
     pub outcome: StackOutcome,
     /// Index in the final stack of the image marked as focused.
     pub focused_index: Option<u32>,
-    /// Index in the final stack of the largest JPEG size.
+    /// Index in the final stack of the sharpest image by the stack's metric (JPEG size, or the
+    /// binned Laplacian where a sparse sample inverts JPEG size).
     pub sharpest_index: Option<u32>,
     /// Peak of the fit, steps.
     pub fitted_peak_z_steps: Option<f64>,

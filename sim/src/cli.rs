@@ -284,7 +284,7 @@ fn evaluate(
             .progress_chars("=> "),
         );
         bar.set_prefix(m.name());
-        let (rows, _, summary) =
+        let (rows, diags, summary) =
             evaluate::evaluate_via(&scenario, m, sites, seed, via, |done, _| {
                 bar.set_position(done as u64)
             })?;
@@ -294,7 +294,7 @@ fn evaluate(
         } else {
             out.to_path_buf()
         };
-        evaluate::write(&dir, &rows, &summary)?;
+        evaluate::write(&dir, &rows, &diags, &summary)?;
         series.push((
             m.name().to_string(),
             summary.sharpest_index_histogram.clone(),

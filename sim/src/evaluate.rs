@@ -538,8 +538,14 @@ fn summarise(
     }
 }
 
-/// Writes `stacks.csv` and `summary.json` into `dir`.
-pub fn write(dir: &Path, rows: &[StackRow], summary: &Summary) -> Result<(), EvaluateError> {
+/// Writes `stacks.csv`, `summary.json` and `diagnostics.jsonl` (each site's whole record, one
+/// JSON object per line, for review) into `dir`.
+pub fn write(
+    dir: &Path,
+    rows: &[StackRow],
+    diags: &[StackDiagnostics],
+    summary: &Summary,
+) -> Result<(), EvaluateError> {
     let err = |p: &Path| {
         let path = p.display().to_string();
         move |e: std::io::Error| EvaluateError::Write {
@@ -581,5 +587,16 @@ pub fn write(dir: &Path, rows: &[StackRow], summary: &Summary) -> Result<(), Eva
         message: e.to_string(),
     })?;
     std::fs::write(&path, json + "\n").map_err(err(&path))?;
+    let path = dir.join("diagnostics.jsonl");
+    let mut lines = String::new();
+    for d in diags {
+        let line = serde_json::to_string(d).map_err(|e| EvaluateError::Write {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        lines.push_str(&line);
+        lines.push('\n');
+    }
+    std::fs::write(&path, lines).map_err(err(&path))?;
     Ok(())
 }

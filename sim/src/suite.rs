@@ -51,7 +51,7 @@ pub struct SuiteRow {
 }
 
 /// Evaluates `method` on every scenario of `dir` over `sites` sites from `seed`, writing each
-/// one's `stacks.csv` and `summary.json` under `out/NAME/`; `progress(scenario, done, total)`.
+/// one's `stacks.csv`, `summary.json` and `diagnostics.jsonl` under `out/NAME/`; `progress(scenario, done, total)`.
 pub fn run(
     dir: &Path,
     method: EvalMethod,
@@ -62,11 +62,11 @@ pub fn run(
 ) -> Result<Vec<SuiteRow>, EvaluateError> {
     let mut rows = Vec::new();
     for (name, scenario) in scenarios(dir)? {
-        let (stacks, _, summary) =
+        let (stacks, diags, summary) =
             evaluate::evaluate(&scenario, method, sites, seed, |done, total| {
                 progress(&name, done, total)
             })?;
-        evaluate::write(&out.join(&name), &stacks, &summary)?;
+        evaluate::write(&out.join(&name), &stacks, &diags, &summary)?;
         rows.push(SuiteRow {
             has_sample: scenario.sample.kind != SampleKind::Empty,
             scenario: name,

@@ -122,7 +122,7 @@ impl SmartStackSettings {
     pub fn improved() -> Self {
         Self {
             improvements: Improvements::ALL,
-            undershoot_um: 0.5,
+            undershoot_um: 0.15,
             min_sweep_range_um: 60.0,
             ..Self::paper()
         }
@@ -213,7 +213,50 @@ impl SiteMemory {
             .filter(|c| c.iter().all(|v| v.is_finite()))?;
         Some(c[0] + c[1] * (x_steps as f64 - mx) + c[2] * (y_steps as f64 - my))
     }
+
+    /// Focus at (x, y) from the most recent focused sites alone (the nearest in a snake, and
+    /// the nearest in time, so drift is in the trend): a least-squares plane through the last
+    /// [`RECENT_SITES`], reduced to a line when they lie in a row and to the last height when
+    /// there is one. A stack's fitted peak is good to a step or two, a sweep's prediction to
+    /// ten, so this is the better guess whenever the surface is smooth between neighbours.
+    pub fn predict_recent(&self, x_steps: i64, y_steps: i64) -> Option<f64> {
+        let recent = &self.focused[self.focused.len().saturating_sub(RECENT_SITES)..];
+        let n = recent.len();
+        if n == 0 {
+            return None;
+        }
+        let (mx, my, mz) = recent.iter().fold((0.0, 0.0, 0.0), |(a, b, c), p| {
+            (
+                a + p.0 as f64 / n as f64,
+                b + p.1 as f64 / n as f64,
+                c + p.2 / n as f64,
+            )
+        });
+        let design = nalgebra::DMatrix::from_fn(n, 2, |i, j| {
+            if j == 0 {
+                recent[i].0 as f64 - mx
+            } else {
+                recent[i].1 as f64 - my
+            }
+        });
+        let z = nalgebra::DVector::from_fn(n, |i, _| recent[i].2 - mz);
+        // The minimum-norm solution: a direction the sites do not span gets no slope.
+        let slope = design.svd(true, true).solve(&z, 1e-9).ok()?;
+        let guess = mz + slope[0] * (x_steps as f64 - mx) + slope[1] * (y_steps as f64 - my);
+        guess.is_finite().then_some(guess)
+    }
 }
+
+/// Weight of the local prediction against the sweep's when they agree: the inverse variances of
+/// their errors against the stacks' fitted peaks (σ ≈ 6 and ≈ 11 steps on the default slide).
+const LOCAL_WEIGHT: f64 = 0.75;
+
+/// Focused sites the local prediction draws on.
+pub const RECENT_SITES: usize = 4;
+
+/// The local prediction is trusted over the sweep's when the two agree within this, steps
+/// (2 µm): a larger difference means the slide is not where its neighbours say.
+const SURFACE_AGREES_STEPS: f64 = 40.0;
 
 /// One image of the current stack.
 #[derive(Debug, Clone)]
@@ -368,13 +411,37 @@ fn run(
         } else {
             0.0
         };
-        let predicted = p1 + lag + offset;
+        let mut predicted = p1 + lag + offset;
         rec.decide(
             hw.clock,
             format!(
                 "lag {lag:.0} steps, learned offset {offset:.0}: focus predicted at z {predicted:.0}"
             ),
         );
+        if imp.surface_prediction
+            && let Some(local) = memory.predict_recent(here.x_steps, here.y_steps)
+        {
+            if (local - predicted).abs() <= SURFACE_AGREES_STEPS {
+                let combined = LOCAL_WEIGHT * local + (1.0 - LOCAL_WEIGHT) * predicted;
+                rec.decide(
+                    hw.clock,
+                    format!(
+                        "the last sites' fitted peaks put focus at z {local:.0}; with the sweep's, \
+                         z {combined:.0}"
+                    ),
+                );
+                predicted = combined;
+            } else {
+                rec.decide(
+                    hw.clock,
+                    format!(
+                        "the last sites' fitted peaks say z {local:.0}, {:.0} steps from the sweep: \
+                         trusting the sweep",
+                        local - predicted
+                    ),
+                );
+            }
+        }
         let sweep_prediction = p1 + lag;
         (
             StackMetric::JpegSize,
@@ -669,11 +736,9 @@ fn judge(
         sweep.is_none_or(|sw| best_preview - sw.background >= s.min_similarity * sw.prominence);
     // Below the stack: aim the next stack at a clear peak, or a full stack lower.
     let below = bottom - half_span - dz;
-    let accept_above = if s.improvements.accept_central_three {
-        1.5
-    } else {
-        0.5
-    } * dz;
+    // Above the centre the stack extends (one image) until the peak is central, as the paper
+    // does; below it, the central three are accepted (a lower image would need a reversal).
+    let accept_above = 0.5 * dz;
     let action = if !max.interior && max.z_um <= bottom {
         Action::Restart(
             format!(
@@ -705,7 +770,7 @@ fn judge(
             "fitted peak z {:.0} above the centre image z {centre:.0}",
             max.z_um
         ))
-    } else if s.improvements.accept_central_three && max.z_um < centre - 1.5 * dz {
+    } else if s.improvements.accept_central_three && max.z_um < centre - 2.5 * dz {
         Action::Restart(
             format!("fitted peak z {:.0} low in the stack: re-centre", max.z_um),
             max.z_um,
@@ -829,7 +894,13 @@ fn finish_accepted(
     }
     let d = rec.diag();
     d.fitted_peak_z_steps = Some(peak);
-    d.sharpest_index = argmax(&sizes).map(|i| i as u32);
+    // Sharpest by the stack's own metric: on a sparse sample JPEG size inverts, so its largest
+    // still is the least sharp one.
+    let scores: Vec<f64> = match metric {
+        StackMetric::JpegSize => sizes,
+        StackMetric::Laplacian => shots.iter().map(|s| s.score).collect(),
+    };
+    d.sharpest_index = argmax(&scores).map(|i| i as u32);
     d.focused_index = Some(focused as u32);
     Ok(())
 }
