@@ -176,6 +176,10 @@ fn relative_spread(sweep: &super::Sweep) -> Option<f64> {
     (median > 0.0).then(|| (v[v.len() - 1] - v[0]) / median)
 }
 
+/// A sweep peak rising less than this fraction above its background is faint: a sparse sample
+/// (a blood smear rises 1–3×, beads and a lone edge 5–15 %).
+const FAINT_PEAK_OF_BACKGROUND: f64 = 0.3;
+
 /// What one site leaves for the next (the `smart` improvements' memory); persisted by the agent
 /// so a resumed scan keeps what it learned.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -443,9 +447,23 @@ fn run(
             }
         }
         let sweep_prediction = p1 + lag;
+        // A faint peak (a sparse sample) places the stack well enough, but within the stack's
+        // few µm still sizes barely change: the binned Laplacian judges it instead.
+        let faint = imp.sparse_fallback && a1.prominence < FAINT_PEAK_OF_BACKGROUND * a1.background;
+        if faint {
+            rec.warn(format!(
+                "faint JPEG-size peak ({:.0} % above background): a sparse sample; the stack is \
+                 judged by the binned Laplacian",
+                100.0 * a1.prominence / a1.background.max(f64::MIN_POSITIVE)
+            ));
+        }
         (
-            StackMetric::JpegSize,
-            Some(a1.clone()),
+            if faint {
+                StackMetric::Laplacian
+            } else {
+                StackMetric::JpegSize
+            },
+            (!faint).then(|| a1.clone()),
             predicted,
             sweep_prediction,
         )
