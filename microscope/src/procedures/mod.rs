@@ -127,7 +127,7 @@ pub fn move_z(
 }
 
 /// A JPEG-size sweep: preview frames during one continuous move, each tagged with z.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Sweep {
     /// Samples in the order taken (z in steps, by time interpolation).
     pub samples: Vec<CurveSample>,

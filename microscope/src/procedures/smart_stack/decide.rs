@@ -1,0 +1,1217 @@
+//! The smart stack's decisions as a pure state machine: [`SmartStack::decide`] takes what the
+//! hardware just measured ([`Observation`]) and says what to do next ([`Step`]). It moves
+//! nothing and reads no clock; the driver in the parent module executes each step and feeds the
+//! result back, so every branch can be tested from recorded observations.
+//!
+//! Heights carry their space in their names: `*_z_steps` are motor steps (what the stage and the
+//! stack speak), `*_um` are µm at the nominal step size (what the focus curves speak).
+
+use bloodscan_focus::{CurveAnalysis, LagMethod, LagSearch, PeakVerdict, ReadoutLine, curve_lag};
+use bloodscan_protocol::{CurveRecord, CurveSample, FitRecord, StackOutcome};
+
+use super::judge::{Next, Shot, StackMetric, Verdict, fit_record, judge, outlier};
+use super::{
+    FAINT_PEAK_OF_BACKGROUND, LOCAL_WEIGHT, SURFACE_AGREES_STEPS, SiteMemory, SmartStackSettings,
+    relative_spread,
+};
+use crate::hardware::{HardwareError, Steps3};
+use crate::procedures::stack::argmax;
+use crate::procedures::{NOMINAL_Z_STEP_UM, ProcedureError, Sweep};
+
+/// Step of the sparse-sample Laplacian search, µm (the binned Laplacian's peak is ~4 µm wide).
+const LAPLACIAN_SEARCH_STEP_UM: f64 = 2.0;
+
+/// What the hardware just did, as the machine needs to know it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Observation {
+    /// The site begins here.
+    Started {
+        /// Where the stage is.
+        at: Steps3,
+    },
+    /// A move ended at this reported height.
+    Moved {
+        /// Reported z, steps.
+        z_steps: i64,
+    },
+    /// A sweep's frames, tagged with z.
+    Swept(Sweep),
+    /// One Laplacian search height's preview frame, scored.
+    Sampled {
+        /// The sample (z requested, Laplacian of the frame, time).
+        sample: CurveSample,
+        /// Reported z after the move, steps.
+        z_steps: i64,
+    },
+    /// A still and the preview frame after it.
+    Captured(Capture),
+}
+
+/// One still as measured by the driver.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Capture {
+    /// Reported z at capture, steps.
+    pub z_steps: i64,
+    /// Its record in the site's diagnostics.
+    pub record: usize,
+    /// The still's JPEG size, bytes.
+    pub still_size_bytes: f64,
+    /// The preview frame's JPEG size right after it, bytes.
+    pub preview_size_bytes: f64,
+    /// The still's binned Laplacian, when the step asked for it.
+    pub laplacian: Option<f64>,
+    /// The capture failure found in the still, if any.
+    pub capture_failure: Option<ReadoutLine>,
+}
+
+/// What the driver does next.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Step {
+    /// Move z to a height (and report it).
+    MoveTo {
+        /// Target, steps.
+        z_steps: i64,
+        /// Why, for the record.
+        purpose: &'static str,
+    },
+    /// Sweep z in one move reading preview frames (the sweep approaches its start first).
+    Sweep {
+        /// Start, steps.
+        from_z_steps: i64,
+        /// End, steps.
+        to_z_steps: i64,
+        /// `initial sweep` or `second curve`.
+        purpose: &'static str,
+    },
+    /// Move to a height, settle, and score a preview frame by its Laplacian.
+    Sample {
+        /// Height, steps.
+        z_steps: i64,
+    },
+    /// Move (unless `moving` is false), settle, capture a still and read a preview frame.
+    Capture {
+        /// Height, steps.
+        z_steps: i64,
+        /// Whether to move there first (the first image of a stack is already there).
+        moving: bool,
+        /// Whether to measure the still's binned Laplacian.
+        laplacian: bool,
+    },
+    /// Capture again where the stage is: the last still carried a capture failure.
+    Retake {
+        /// Whether to measure the still's binned Laplacian.
+        laplacian: bool,
+    },
+    /// The site is decided.
+    Done(Ending),
+}
+
+/// How a site ended, and what it teaches the next.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ending {
+    /// The outcome.
+    pub outcome: StackOutcome,
+    /// The final stack's records, lowest first (empty when there is none).
+    pub final_records: Vec<usize>,
+    /// What the next sites learn from this one (accepted stacks only).
+    pub learned: Option<Learned>,
+}
+
+/// What an accepted stack teaches the next sites.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Learned {
+    /// Fitted peak minus the sweep's own prediction, steps (JPEG-judged stacks only).
+    pub offset_seen_steps: Option<f64>,
+    /// The site and its fitted peak: (x, y, z) steps.
+    pub focused: (i64, i64, f64),
+}
+
+/// A note for the site's record, in the order decided.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Note {
+    /// A decision.
+    Decide(String),
+    /// A warning for reviewers.
+    Warn(String),
+}
+
+/// Where the machine is.
+#[derive(Debug, Clone, PartialEq)]
+enum Phase {
+    Begin,
+    BelowInitialSweep,
+    InitialSweep,
+    BelowLaplacianSearch,
+    LaplacianSearch,
+    SecondCurve,
+    BelowStack,
+    ToStackStart,
+    Stacking,
+    Done,
+}
+
+/// What the machine has written for the site's diagnostics.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Findings {
+    /// The initial sweep.
+    pub initial_sweep: Option<CurveRecord>,
+    /// The second curve, or the Laplacian search.
+    pub second_curve: Option<CurveRecord>,
+    /// Lag of the second curve behind the first, steps.
+    pub lag_steps: Option<f64>,
+    /// The last fit.
+    pub fit: Option<FitRecord>,
+    /// The accepted fit's peak, steps.
+    pub fitted_peak_z_steps: Option<f64>,
+    /// Sharpest image of the final stack by its metric.
+    pub sharpest_index: Option<u32>,
+    /// The image marked focused.
+    pub focused_index: Option<u32>,
+    /// Restarts.
+    pub restarts: u32,
+    /// Extensions.
+    pub extensions: u32,
+    /// Retakes.
+    pub retakes: u32,
+    /// Stills set aside, by record, with why.
+    pub rejected: Vec<(usize, String)>,
+}
+
+/// The smart stack of one site.
+#[derive(Debug, Clone)]
+pub struct SmartStack {
+    s: SmartStackSettings,
+    memory: SiteMemory,
+    phase: Phase,
+    notes: Vec<Note>,
+    findings: Findings,
+    at: Steps3,
+    z_steps: i64,
+    centre_z_steps: f64,
+    range_um: f64,
+    sweep_range_z_steps: (i64, i64),
+    first_sweep: Option<Sweep>,
+    first_analysis: Option<CurveAnalysis>,
+    search: Vec<CurveSample>,
+    search_next_z_steps: i64,
+    search_step_z_steps: i64,
+    metric: StackMetric,
+    reference: Option<CurveAnalysis>,
+    predicted_z_steps: f64,
+    sweep_prediction_z_steps: f64,
+    attempt: u32,
+    start_z_steps: i64,
+    break_z_steps: i64,
+    shots: Vec<Shot>,
+    extensions: u32,
+    retakes_here: u32,
+}
+
+fn um_to_steps(um: f64) -> f64 {
+    um / NOMINAL_Z_STEP_UM
+}
+
+impl SmartStack {
+    /// A site's smart stack around `centre_z_steps`, with what earlier sites taught; refuses
+    /// impossible settings before anything moves.
+    pub fn new(
+        s: SmartStackSettings,
+        centre_z_steps: i64,
+        memory: SiteMemory,
+    ) -> Result<Self, ProcedureError> {
+        s.validate()?;
+        Ok(Self {
+            s,
+            memory,
+            phase: Phase::Begin,
+            notes: Vec::new(),
+            findings: Findings::default(),
+            at: Steps3::default(),
+            z_steps: centre_z_steps,
+            centre_z_steps: centre_z_steps as f64,
+            range_um: 0.0,
+            sweep_range_z_steps: (0, 0),
+            first_sweep: None,
+            first_analysis: None,
+            search: Vec::new(),
+            search_next_z_steps: 0,
+            search_step_z_steps: 1,
+            metric: StackMetric::JpegSize,
+            reference: None,
+            predicted_z_steps: 0.0,
+            sweep_prediction_z_steps: 0.0,
+            attempt: 0,
+            start_z_steps: 0,
+            break_z_steps: 0,
+            shots: Vec::new(),
+            extensions: 0,
+            retakes_here: 0,
+        })
+    }
+
+    /// The notes decided since the last call, in order.
+    pub fn take_notes(&mut self) -> Vec<Note> {
+        std::mem::take(&mut self.notes)
+    }
+
+    /// What the machine has found so far (for the diagnostics, whatever the ending).
+    pub fn findings(&self) -> &Findings {
+        &self.findings
+    }
+
+    /// The records of the stack as it stands (the final stack once done).
+    pub fn current_records(&self) -> Vec<usize> {
+        self.shots.iter().map(|s| s.record).collect()
+    }
+
+    fn decide_note(&mut self, text: String) {
+        self.notes.push(Note::Decide(text));
+    }
+
+    fn warn(&mut self, text: String) {
+        self.notes.push(Note::Warn(text));
+    }
+
+    /// What to do after `observation`.
+    pub fn decide(&mut self, observation: Observation) -> Result<Step, ProcedureError> {
+        match (&self.phase, observation) {
+            (Phase::Begin, Observation::Started { at }) => Ok(self.begin(at)),
+            (Phase::BelowInitialSweep, Observation::Moved { z_steps }) => {
+                self.z_steps = z_steps;
+                self.phase = Phase::InitialSweep;
+                let (lo, hi) = self.sweep_range_z_steps;
+                Ok(Step::Sweep {
+                    from_z_steps: lo,
+                    to_z_steps: hi,
+                    purpose: "initial sweep",
+                })
+            }
+            (Phase::InitialSweep, Observation::Swept(sweep)) => self.initial_sweep(sweep),
+            (Phase::BelowLaplacianSearch, Observation::Moved { z_steps }) => {
+                self.z_steps = z_steps;
+                self.phase = Phase::LaplacianSearch;
+                Ok(Step::Sample {
+                    z_steps: self.search_next_z_steps,
+                })
+            }
+            (Phase::LaplacianSearch, Observation::Sampled { sample, z_steps }) => {
+                self.z_steps = z_steps;
+                self.search.push(sample);
+                self.search_next_z_steps += self.search_step_z_steps;
+                if self.search_next_z_steps <= self.sweep_range_z_steps.1 {
+                    return Ok(Step::Sample {
+                        z_steps: self.search_next_z_steps,
+                    });
+                }
+                self.laplacian_searched()
+            }
+            (Phase::SecondCurve, Observation::Swept(sweep)) => self.second_curve(sweep),
+            (Phase::BelowStack, Observation::Moved { z_steps }) => {
+                self.z_steps = z_steps;
+                self.phase = Phase::ToStackStart;
+                Ok(Step::MoveTo {
+                    z_steps: self.start_z_steps,
+                    purpose: "undershooting move to the stack start",
+                })
+            }
+            (Phase::ToStackStart, Observation::Moved { z_steps }) => {
+                self.z_steps = z_steps;
+                self.phase = Phase::Stacking;
+                Ok(Step::Capture {
+                    z_steps: self.start_z_steps,
+                    moving: false,
+                    laplacian: self.wants_laplacian(),
+                })
+            }
+            (Phase::Stacking, Observation::Captured(capture)) => self.captured(capture),
+            (phase, observation) => Err(ProcedureError::Measurement(format!(
+                "smart stack: {observation:?} does not follow {phase:?}"
+            ))),
+        }
+    }
+
+    /// Step 1, the initial sweep: centred on the previous height (or the focal-plane
+    /// prediction), approached from below so the sweep itself never carries a reversal.
+    fn begin(&mut self, at: Steps3) -> Step {
+        self.at = at;
+        self.z_steps = at.z_steps;
+        self.range_um = self.s.sweep_range_um;
+        if self.s.improvements.surface_prediction
+            && let Some(z) = self.memory.predict_z(at.x_steps, at.y_steps)
+        {
+            self.centre_z_steps = z;
+            self.range_um = self.s.min_sweep_range_um;
+            let text = format!(
+                "focal plane through {} sites predicts z {z:.0}: sweep {} µm",
+                self.memory.focused.len(),
+                self.range_um
+            );
+            self.decide_note(text);
+        }
+        let half = um_to_steps(self.range_um / 2.0);
+        let lo = (self.centre_z_steps - half).round() as i64;
+        let hi = (self.centre_z_steps + half).round() as i64;
+        self.sweep_range_z_steps = (lo, hi);
+        self.phase = Phase::BelowInitialSweep;
+        Step::MoveTo {
+            z_steps: lo - self.s.approach_margin_steps,
+            purpose: "initial sweep: below the range",
+        }
+    }
+
+    fn initial_sweep(&mut self, sweep: Sweep) -> Result<Step, ProcedureError> {
+        self.z_steps = sweep.to_z_steps;
+        let (record, analysis) = sweep.record("initial sweep", &self.s.criteria);
+        self.findings.initial_sweep = Some(record);
+        if let Some(spread) = relative_spread(&sweep)
+            && spread < self.s.no_sample_max_spread
+        {
+            let text = format!(
+                "no sample in this field: preview JPEG sizes vary by {:.1} % over the {} µm sweep",
+                100.0 * spread,
+                self.range_um
+            );
+            self.warn(text);
+            return Ok(self.done(StackOutcome::NoSample, None));
+        }
+        let a1 = analysis.ok_or_else(|| {
+            ProcedureError::Measurement("the initial sweep gave too few frames to analyse".into())
+        })?;
+        if a1.verdict != PeakVerdict::Clear {
+            self.warn(format!("initial sweep: {}", a1.verdict));
+        }
+        let sparse = matches!(
+            a1.verdict,
+            PeakVerdict::Absent | PeakVerdict::Inverted { .. }
+        );
+        if sparse && !self.s.improvements.sparse_fallback {
+            return Err(ProcedureError::Sample(format!(
+                "no usable JPEG-size peak: {}",
+                a1.verdict
+            )));
+        }
+        if sparse {
+            // The sparse-sample search: steps upward through the range, scoring a preview frame
+            // at each height with the Laplacian (which, unlike JPEG size, peaks at focus on
+            // sparse samples).
+            self.warn(format!(
+                "JPEG size unusable here ({}): this site is focused with the binned Laplacian",
+                a1.verdict
+            ));
+            let step = um_to_steps(LAPLACIAN_SEARCH_STEP_UM).round().max(1.0) as i64;
+            let half = um_to_steps(self.range_um / 2.0).round() as i64;
+            let centre = self.centre_z_steps.round() as i64;
+            self.sweep_range_z_steps = (centre - half, centre + half);
+            self.search_step_z_steps = step;
+            self.search_next_z_steps = centre - half;
+            self.phase = Phase::BelowLaplacianSearch;
+            return Ok(Step::MoveTo {
+                z_steps: centre - half - self.s.approach_margin_steps,
+                purpose: "laplacian search: below the range",
+            });
+        }
+        // 2. Back below focus, then a second, shorter curve on the rising flank.
+        let p1 = um_to_steps(a1.peak.z_um);
+        self.decide_note(format!("initial sweep peak at z {p1:.0} ({})", a1.verdict));
+        let z2 = (p1 - um_to_steps(self.s.second_below_um)).round() as i64;
+        let z2_end = z2 + um_to_steps(self.s.second_range_um).round() as i64;
+        self.first_sweep = Some(sweep);
+        self.first_analysis = Some(a1);
+        self.phase = Phase::SecondCurve;
+        Ok(Step::Sweep {
+            from_z_steps: z2,
+            to_z_steps: z2_end,
+            purpose: "second curve",
+        })
+    }
+
+    fn laplacian_searched(&mut self) -> Result<Step, ProcedureError> {
+        let (lo, hi) = self.sweep_range_z_steps;
+        let search = Sweep {
+            samples: std::mem::take(&mut self.search),
+            from_z_steps: lo,
+            to_z_steps: hi,
+        };
+        let (mut record, analysis) = search.record("laplacian search", &self.s.criteria);
+        record.metric = "laplacian".into();
+        self.findings.second_curve = Some(record);
+        let a = analysis.ok_or_else(|| {
+            ProcedureError::Measurement("the Laplacian search was too short".into())
+        })?;
+        if a.verdict != PeakVerdict::Clear {
+            self.warn(format!("laplacian search: {}", a.verdict));
+            if matches!(
+                a.verdict,
+                PeakVerdict::Absent | PeakVerdict::Inverted { .. }
+            ) {
+                return Err(ProcedureError::Sample(format!(
+                    "no focus found by JPEG size or Laplacian: {}",
+                    a.verdict
+                )));
+            }
+        }
+        let p = um_to_steps(a.peak.z_um);
+        self.decide_note(format!("laplacian search peak at z {p:.0} ({})", a.verdict));
+        self.metric = StackMetric::Laplacian;
+        self.reference = None;
+        self.predicted_z_steps = p;
+        self.sweep_prediction_z_steps = p;
+        Ok(self.begin_attempt())
+    }
+
+    fn second_curve(&mut self, second: Sweep) -> Result<Step, ProcedureError> {
+        self.z_steps = second.to_z_steps;
+        let (record, _) = second.record("second curve", &self.s.criteria);
+        self.findings.second_curve = Some(record);
+        let (Some(first), Some(a1)) = (self.first_sweep.take(), self.first_analysis.take()) else {
+            return Err(ProcedureError::Measurement(
+                "smart stack: a second curve without a first".into(),
+            ));
+        };
+        let lag_um = match (first.curve(), second.curve()) {
+            (Ok(c1), Ok(c2)) => match curve_lag(
+                &c1,
+                &c2,
+                &LagSearch {
+                    max_lag_um: 15.0,
+                    min_overlap_um: self.s.second_range_um * 0.5,
+                    method: LagMethod::SquaredDifference,
+                },
+            ) {
+                Ok(l) => l.lag_um,
+                Err(e) => {
+                    self.warn(format!(
+                        "second curve: lag not measurable ({e}); assuming none"
+                    ));
+                    0.0
+                }
+            },
+            _ => {
+                self.warn("second curve: too few frames; assuming no lag".into());
+                0.0
+            }
+        };
+        let lag = um_to_steps(lag_um);
+        self.findings.lag_steps = Some(lag);
+        let p1 = um_to_steps(a1.peak.z_um);
+        let offset = if self.s.improvements.carry_offset {
+            self.memory.offset_steps.unwrap_or(0.0)
+        } else {
+            0.0
+        };
+        let mut predicted = p1 + lag + offset;
+        self.decide_note(format!(
+            "lag {lag:.0} steps, learned offset {offset:.0}: focus predicted at z {predicted:.0}"
+        ));
+        if self.s.improvements.surface_prediction
+            && let Some(local) = self.memory.predict_recent(self.at.x_steps, self.at.y_steps)
+        {
+            if (local - predicted).abs() <= SURFACE_AGREES_STEPS {
+                let combined = LOCAL_WEIGHT * local + (1.0 - LOCAL_WEIGHT) * predicted;
+                self.decide_note(format!(
+                    "the last sites' fitted peaks put focus at z {local:.0}; with the sweep's, \
+                     z {combined:.0}"
+                ));
+                predicted = combined;
+            } else {
+                self.decide_note(format!(
+                    "the last sites' fitted peaks say z {local:.0}, {:.0} steps from the sweep: \
+                     trusting the sweep",
+                    local - predicted
+                ));
+            }
+        }
+        // A faint peak (a sparse sample) places the stack well enough, but within the stack's
+        // few µm still sizes barely change: the binned Laplacian judges it instead.
+        let faint = self.s.improvements.sparse_fallback
+            && a1.prominence < FAINT_PEAK_OF_BACKGROUND * a1.background;
+        if faint {
+            self.warn(format!(
+                "faint JPEG-size peak ({:.0} % above background): a sparse sample; the stack is \
+                 judged by the binned Laplacian",
+                100.0 * a1.prominence / a1.background.max(f64::MIN_POSITIVE)
+            ));
+        }
+        self.metric = if faint {
+            StackMetric::Laplacian
+        } else {
+            StackMetric::JpegSize
+        };
+        self.reference = (!faint).then_some(a1);
+        self.predicted_z_steps = predicted;
+        self.sweep_prediction_z_steps = p1 + lag;
+        Ok(self.begin_attempt())
+    }
+
+    /// Step 3: a (possibly undershooting) move to the stack start, approached from below.
+    fn begin_attempt(&mut self) -> Step {
+        let n = self.s.stack.images as i64;
+        let dz = self.s.stack.dz_steps;
+        let half_stack = (n - 1) / 2;
+        self.start_z_steps =
+            (self.predicted_z_steps - (half_stack * dz) as f64 - um_to_steps(self.s.undershoot_um))
+                .round() as i64;
+        self.break_z_steps =
+            (self.predicted_z_steps + um_to_steps(self.s.break_above_um)).round() as i64;
+        self.shots.clear();
+        self.extensions = 0;
+        if self.z_steps > self.start_z_steps {
+            // A restart: go below and come back up, so the stack is approached from below.
+            self.phase = Phase::BelowStack;
+            return Step::MoveTo {
+                z_steps: self.start_z_steps - self.s.approach_margin_steps,
+                purpose: "restart: below the stack",
+            };
+        }
+        self.phase = Phase::ToStackStart;
+        Step::MoveTo {
+            z_steps: self.start_z_steps,
+            purpose: "undershooting move to the stack start",
+        }
+    }
+
+    fn wants_laplacian(&self) -> bool {
+        self.metric == StackMetric::Laplacian || self.s.improvements.second_opinion
+    }
+
+    fn captured(&mut self, c: Capture) -> Result<Step, ProcedureError> {
+        self.z_steps = c.z_steps;
+        if let Some(line) = c.capture_failure {
+            // Taken again where it is (no move); more than the bound in a row is a fault.
+            self.findings
+                .rejected
+                .push((c.record, format!("capture failure: {line}")));
+            if self.retakes_here >= self.s.max_retakes {
+                return Err(ProcedureError::Hardware(HardwareError::Capture(format!(
+                    "{} stills in a row at z {} carry capture failures; the last: {line}",
+                    self.retakes_here + 1,
+                    c.z_steps
+                ))));
+            }
+            self.retakes_here += 1;
+            self.findings.retakes += 1;
+            self.decide_note(format!("retake at z {}: {line}", c.z_steps));
+            return Ok(Step::Retake {
+                laplacian: self.wants_laplacian(),
+            });
+        }
+        self.retakes_here = 0;
+        let score = match self.metric {
+            StackMetric::JpegSize => c.still_size_bytes,
+            StackMetric::Laplacian => c.laplacian.ok_or_else(|| {
+                ProcedureError::Measurement("a Laplacian-judged still came without one".into())
+            })?,
+        };
+        self.shots.push(Shot {
+            z_steps: c.z_steps,
+            still_size_bytes: c.still_size_bytes,
+            preview_size_bytes: c.preview_size_bytes,
+            laplacian: c.laplacian,
+            score,
+            record: c.record,
+        });
+        let n = self.s.stack.images;
+        if self.shots.len() < n {
+            return Ok(Step::Capture {
+                z_steps: self.start_z_steps + self.shots.len() as i64 * self.s.stack.dz_steps,
+                moving: true,
+                laplacian: self.wants_laplacian(),
+            });
+        }
+        self.judged()
+    }
+
+    /// Step 4: judge the full stack; accept, restart lower, or extend upward, all bounded.
+    fn judged(&mut self) -> Result<Step, ProcedureError> {
+        let verdict = judge(&self.shots, &self.s, self.reference.as_ref())?;
+        self.findings.fit = Some(fit_record(&verdict.fit));
+        match verdict.next.clone() {
+            Next::Accept => {
+                self.accept(&verdict)?;
+                let peak = verdict.fit.maximum().z_um;
+                // The offset belongs to the JPEG sweep; a Laplacian site teaches nothing of it.
+                let learned = Learned {
+                    offset_seen_steps: (self.metric == StackMetric::JpegSize)
+                        .then_some(peak - self.sweep_prediction_z_steps),
+                    focused: (self.at.x_steps, self.at.y_steps, peak),
+                };
+                Ok(self.done(StackOutcome::Accepted, Some(learned)))
+            }
+            Next::Restart(why, target) => {
+                self.decide_note(format!("restart {}: {why}", self.attempt + 1));
+                self.findings.restarts += 1;
+                // The focus lies lower than this stack: aim at the target, and on the first
+                // restart distrust the learned offset (fall back to the sweep's own estimate).
+                let mut next = self.predicted_z_steps.min(target);
+                if self.attempt == 0 {
+                    next = next.min(self.sweep_prediction_z_steps);
+                }
+                self.predicted_z_steps = next;
+                self.shots.clear();
+                if self.attempt >= self.s.max_restarts {
+                    self.warn(format!(
+                        "no centred stack after {} restarts",
+                        self.s.max_restarts
+                    ));
+                    return Ok(self.done(StackOutcome::Unverified, None));
+                }
+                self.attempt += 1;
+                Ok(self.begin_attempt())
+            }
+            Next::Extend(why) => {
+                if self.extensions >= self.s.max_extensions {
+                    self.warn(format!(
+                        "gave up after {} extensions: {why}",
+                        self.extensions
+                    ));
+                    self.accept(&verdict)?;
+                    return Ok(self.done(StackOutcome::Unverified, None));
+                }
+                let top = self.shots.last().map_or(self.z_steps, |s| s.z_steps);
+                let next = top + self.s.stack.dz_steps;
+                if next > self.break_z_steps {
+                    self.warn(format!(
+                        "break height z {} reached while extending: {why}",
+                        self.break_z_steps
+                    ));
+                    self.accept(&verdict)?;
+                    return Ok(self.done(StackOutcome::FailsafeTripped, None));
+                }
+                self.decide_note(format!("extend upward to z {next}: {why}"));
+                self.shots.remove(0);
+                self.extensions += 1;
+                self.findings.extensions += 1;
+                Ok(Step::Capture {
+                    z_steps: next,
+                    moving: true,
+                    laplacian: self.wants_laplacian(),
+                })
+            }
+        }
+    }
+
+    /// Marks the focused image: closest to the fitted peak, or the Laplacian's choice.
+    fn accept(&mut self, verdict: &Verdict) -> Result<(), ProcedureError> {
+        let peak = verdict.fit.maximum().z_um;
+        let closest = (0..self.shots.len())
+            .min_by(|&a, &b| {
+                (self.shots[a].z_steps as f64 - peak)
+                    .abs()
+                    .total_cmp(&(self.shots[b].z_steps as f64 - peak).abs())
+            })
+            .unwrap_or(0);
+        let mut focused = closest;
+        if self.s.improvements.second_opinion {
+            let lap: Vec<f64> = self
+                .shots
+                .iter()
+                .map(|s| {
+                    s.laplacian.ok_or_else(|| {
+                        ProcedureError::Measurement("a still came without its Laplacian".into())
+                    })
+                })
+                .collect::<Result<_, _>>()?;
+            if let Some(best) = argmax(&lap)
+                && best != closest
+            {
+                self.decide_note(format!(
+                    "second opinion: binned Laplacian prefers image {best} over {closest}"
+                ));
+                focused = best;
+            }
+        }
+        if let Some(why) = outlier(&self.shots, &verdict.fit) {
+            self.warn(why);
+        }
+        // Sharpest by the stack's own metric: on a sparse sample JPEG size inverts, so its
+        // largest still is the least sharp one.
+        let scores: Vec<f64> = match self.metric {
+            StackMetric::JpegSize => self.shots.iter().map(|s| s.still_size_bytes).collect(),
+            StackMetric::Laplacian => self.shots.iter().map(|s| s.score).collect(),
+        };
+        self.findings.fitted_peak_z_steps = Some(peak);
+        self.findings.sharpest_index = argmax(&scores).map(|i| i as u32);
+        self.findings.focused_index = Some(focused as u32);
+        Ok(())
+    }
+
+    fn done(&mut self, outcome: StackOutcome, learned: Option<Learned>) -> Step {
+        self.phase = Phase::Done;
+        Step::Done(Ending {
+            outcome,
+            final_records: self.current_records(),
+            learned,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! Every branch of the machine from observations alone: no simulator, no hardware.
+
+    use super::*;
+
+    /// Focus, steps, in every test.
+    const FOCUS_Z_STEPS: f64 = 1_000.0;
+
+    /// A JPEG-size curve: background plus a Gaussian peak of `height` × background, σ in µm.
+    fn curve(z_steps: f64, peak_z_steps: f64, height: f64, sigma_um: f64) -> f64 {
+        let d_um = (z_steps - peak_z_steps) * NOMINAL_Z_STEP_UM;
+        5_000.0 * (1.0 + height * (-(d_um * d_um) / (2.0 * sigma_um * sigma_um)).exp())
+    }
+
+    fn sweep(from: i64, to: i64, value: impl Fn(f64) -> f64) -> Sweep {
+        let samples = (0..=((to - from) / 20))
+            .map(|i| {
+                let z = (from + 20 * i) as f64;
+                CurveSample {
+                    z_steps: z,
+                    value: value(z),
+                    t_s: i as f64 * 0.04,
+                }
+            })
+            .collect();
+        Sweep {
+            samples,
+            from_z_steps: from,
+            to_z_steps: to,
+        }
+    }
+
+    fn machine() -> SmartStack {
+        machine_with(SmartStackSettings::improved())
+    }
+
+    fn machine_with(s: SmartStackSettings) -> SmartStack {
+        SmartStack::new(s, 900, SiteMemory::default()).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    fn step(m: &mut SmartStack, o: Observation) -> Step {
+        m.decide(o).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// Drives a machine from the start to its first stack capture over a blood-smear-like
+    /// sweep peaked at focus; returns that step.
+    fn to_first_capture(m: &mut SmartStack) -> Step {
+        let Step::MoveTo { z_steps, purpose } =
+            step(m, Observation::Started { at: Steps3::z(900) })
+        else {
+            panic!("the site starts by going below the sweep");
+        };
+        assert_eq!(purpose, "initial sweep: below the range");
+        let Step::Sweep {
+            from_z_steps,
+            to_z_steps,
+            ..
+        } = step(m, Observation::Moved { z_steps })
+        else {
+            panic!("then sweeps");
+        };
+        // 150 µm centred on 900.
+        assert_eq!((from_z_steps, to_z_steps), (-600, 2400));
+        let first = sweep(from_z_steps, to_z_steps, |z| {
+            curve(z, FOCUS_Z_STEPS, 1.5, 10.0)
+        });
+        let Step::Sweep {
+            from_z_steps,
+            to_z_steps,
+            purpose,
+        } = step(m, Observation::Swept(first))
+        else {
+            panic!("then a second curve");
+        };
+        assert_eq!(purpose, "second curve");
+        let second = sweep(from_z_steps, to_z_steps, |z| {
+            curve(z, FOCUS_Z_STEPS, 1.5, 10.0)
+        });
+        let Step::MoveTo { z_steps, purpose } = step(m, Observation::Swept(second)) else {
+            panic!("then to the stack start");
+        };
+        assert_eq!(purpose, "undershooting move to the stack start");
+        // Nine images 10 steps apart centred on focus, 3 steps of undershoot.
+        assert!((z_steps - 957).abs() <= 2, "stack start {z_steps}");
+        step(m, Observation::Moved { z_steps })
+    }
+
+    fn captured(m: &mut SmartStack, z_steps: i64, still: f64) -> Step {
+        let record = m.shots.len() + m.findings.retakes as usize + 100;
+        step(
+            m,
+            Observation::Captured(Capture {
+                z_steps,
+                record,
+                still_size_bytes: still,
+                preview_size_bytes: curve(z_steps as f64, FOCUS_Z_STEPS, 1.5, 10.0),
+                laplacian: Some(still / 1000.0),
+                capture_failure: None,
+            }),
+        )
+    }
+
+    /// Feeds stills whose sizes peak at `peak_z_steps` until the machine asks for something
+    /// other than a capture; returns that step.
+    fn stack_until_decided(m: &mut SmartStack, first: Step, peak_z_steps: f64) -> Step {
+        let mut next = first;
+        for _ in 0..60 {
+            let Step::Capture { z_steps, .. } = next else {
+                return next;
+            };
+            next = captured(m, z_steps, curve(z_steps as f64, peak_z_steps, 0.8, 1.5));
+        }
+        panic!("the stack never ended");
+    }
+
+    #[test]
+    fn a_centred_stack_is_accepted_and_teaches_the_next_site() {
+        let mut m = machine();
+        let first = to_first_capture(&mut m);
+        assert!(matches!(
+            first,
+            Step::Capture {
+                moving: false,
+                laplacian: true,
+                ..
+            }
+        ));
+        let Step::Done(end) = stack_until_decided(&mut m, first, FOCUS_Z_STEPS) else {
+            panic!("accepted");
+        };
+        assert_eq!(end.outcome, StackOutcome::Accepted);
+        assert_eq!(end.final_records.len(), 9);
+        assert_eq!(m.findings().focused_index, Some(4));
+        let learned = end
+            .learned
+            .unwrap_or_else(|| panic!("an accepted stack teaches"));
+        assert!(
+            (learned.focused.2 - FOCUS_Z_STEPS).abs() < 3.0,
+            "{learned:?}"
+        );
+        assert!(learned.offset_seen_steps.is_some());
+    }
+
+    #[test]
+    fn a_peak_above_the_centre_extends_the_stack_upward_one_image_at_a_time() {
+        let mut m = machine();
+        let first = to_first_capture(&mut m);
+        let mut next = first;
+        for _ in 0..9 {
+            let Step::Capture { z_steps, .. } = next else {
+                panic!("{next:?}");
+            };
+            next = captured(
+                &mut m,
+                z_steps,
+                curve(z_steps as f64, FOCUS_Z_STEPS + 25.0, 0.8, 1.5),
+            );
+        }
+        let Step::Capture {
+            z_steps, moving, ..
+        } = next
+        else {
+            panic!("an extension: {next:?}");
+        };
+        assert!(moving);
+        assert_eq!(z_steps, m.shots[m.shots.len() - 1].z_steps + 10);
+        assert!(
+            m.take_notes()
+                .iter()
+                .any(|n| matches!(n, Note::Decide(t) if t.starts_with("extend upward")))
+        );
+        let Step::Done(end) = stack_until_decided(&mut m, next, FOCUS_Z_STEPS + 25.0) else {
+            panic!("then accepted");
+        };
+        assert_eq!(end.outcome, StackOutcome::Accepted);
+        assert!(m.findings().extensions >= 2);
+    }
+
+    #[test]
+    fn a_peak_below_the_stack_restarts_it_lower_from_below() {
+        let mut m = machine();
+        let first = to_first_capture(&mut m);
+        let next = stack_until_decided(&mut m, first, FOCUS_Z_STEPS - 200.0);
+        let Step::MoveTo { z_steps, purpose } = next else {
+            panic!("{next:?}");
+        };
+        assert_eq!(purpose, "restart: below the stack");
+        assert!(z_steps < 900, "{z_steps}");
+        assert_eq!(m.findings().restarts, 1);
+        assert!(
+            m.current_records().is_empty(),
+            "the old stack is not the final one"
+        );
+    }
+
+    #[test]
+    fn restarts_are_bounded_and_end_unverified_with_no_stack() {
+        let mut m = machine();
+        let mut next = to_first_capture(&mut m);
+        for _ in 0..20 {
+            next = stack_until_decided(&mut m, next, -50_000.0);
+            match next {
+                Step::MoveTo { z_steps, .. } => {
+                    next = step(&mut m, Observation::Moved { z_steps });
+                    if let Step::MoveTo { z_steps, .. } = next {
+                        next = step(&mut m, Observation::Moved { z_steps });
+                    }
+                }
+                Step::Done(ref end) => {
+                    assert_eq!(end.outcome, StackOutcome::Unverified);
+                    assert!(end.final_records.is_empty());
+                    assert_eq!(m.findings().restarts, m.s.max_restarts + 1);
+                    return;
+                }
+                _ => panic!("{next:?}"),
+            }
+        }
+        panic!("restarts never ended");
+    }
+
+    #[test]
+    fn sharpness_rising_past_the_break_height_trips_the_failsafe() {
+        for (break_above_um, outcome, warning) in [
+            (2.0, StackOutcome::FailsafeTripped, "break height"),
+            // 15 µm is 30 images above: the 20 extensions run out first.
+            (
+                15.0,
+                StackOutcome::Unverified,
+                "gave up after 20 extensions",
+            ),
+        ] {
+            let mut s = SmartStackSettings::improved();
+            s.break_above_um = break_above_um;
+            let mut m = machine_with(s);
+            let mut next = to_first_capture(&mut m);
+            let mut notes = Vec::new();
+            // Sizes that only ever rise: the peak is always above the top image.
+            while let Step::Capture { z_steps, .. } = next {
+                next = captured(&mut m, z_steps, 50_000.0 + 40.0 * z_steps as f64);
+                notes.extend(m.take_notes());
+            }
+            let Step::Done(end) = next else {
+                panic!("done: {next:?}");
+            };
+            assert_eq!(end.outcome, outcome);
+            assert_eq!(
+                end.final_records.len(),
+                9,
+                "the last stack is kept, flagged"
+            );
+            assert!(
+                notes
+                    .iter()
+                    .any(|n| matches!(n, Note::Warn(t) if t.starts_with(warning))),
+                "{notes:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_capture_failure_is_retaken_in_place_and_too_many_are_a_camera_fault() {
+        let mut m = machine();
+        let Step::Capture { z_steps, .. } = to_first_capture(&mut m) else {
+            panic!("a capture");
+        };
+        let line = ReadoutLine {
+            row: 3,
+            start: 10,
+            len: 40,
+        };
+        let failed = |record| {
+            Observation::Captured(Capture {
+                z_steps,
+                record,
+                still_size_bytes: 99_999.0,
+                preview_size_bytes: 0.0,
+                laplacian: None,
+                capture_failure: Some(line),
+            })
+        };
+        for k in 0..m.s.max_retakes as usize {
+            assert!(matches!(step(&mut m, failed(k)), Step::Retake { .. }));
+        }
+        assert_eq!(m.findings().retakes, m.s.max_retakes);
+        assert_eq!(m.findings().rejected.len(), m.s.max_retakes as usize);
+        let err = m
+            .decide(failed(9))
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(
+            err.starts_with("hardware:") && err.contains("capture failures"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn a_retaken_still_never_enters_the_stack() {
+        let mut m = machine();
+        let Step::Capture { z_steps, .. } = to_first_capture(&mut m) else {
+            panic!("a capture");
+        };
+        let retake = step(
+            &mut m,
+            Observation::Captured(Capture {
+                z_steps,
+                record: 7,
+                still_size_bytes: 1e9,
+                preview_size_bytes: 0.0,
+                laplacian: None,
+                capture_failure: Some(ReadoutLine {
+                    row: 1,
+                    start: 0,
+                    len: 50,
+                }),
+            }),
+        );
+        assert!(matches!(retake, Step::Retake { .. }));
+        assert!(m.current_records().is_empty());
+        let next = captured(
+            &mut m,
+            z_steps,
+            curve(z_steps as f64, FOCUS_Z_STEPS, 0.8, 1.5),
+        );
+        assert!(matches!(next, Step::Capture { moving: true, .. }));
+        assert_eq!(m.shots.len(), 1);
+        assert!(!m.current_records().contains(&7));
+    }
+
+    #[test]
+    fn a_flat_sweep_is_a_field_with_no_sample_decided_at_once() {
+        let mut m = machine();
+        let Step::MoveTo { z_steps, .. } =
+            step(&mut m, Observation::Started { at: Steps3::z(900) })
+        else {
+            panic!("below");
+        };
+        let Step::Sweep {
+            from_z_steps,
+            to_z_steps,
+            ..
+        } = step(&mut m, Observation::Moved { z_steps })
+        else {
+            panic!("sweep");
+        };
+        let flat = sweep(from_z_steps, to_z_steps, |z| 1845.0 + (z as i64 % 3) as f64);
+        let Step::Done(end) = step(&mut m, Observation::Swept(flat)) else {
+            panic!("done after one sweep");
+        };
+        assert_eq!(end.outcome, StackOutcome::NoSample);
+        assert!(end.final_records.is_empty());
+        assert!(
+            m.take_notes()
+                .iter()
+                .any(|n| matches!(n, Note::Warn(t) if t.starts_with("no sample in this field")))
+        );
+    }
+
+    #[test]
+    fn an_inverted_sweep_turns_to_the_laplacian_search_and_a_flat_search_is_a_sample_finding() {
+        let mut m = machine();
+        let Step::MoveTo { z_steps, .. } =
+            step(&mut m, Observation::Started { at: Steps3::z(900) })
+        else {
+            panic!("below");
+        };
+        let Step::Sweep {
+            from_z_steps,
+            to_z_steps,
+            ..
+        } = step(&mut m, Observation::Moved { z_steps })
+        else {
+            panic!("sweep");
+        };
+        // Sparse beads: a dip at focus.
+        let inverted = sweep(from_z_steps, to_z_steps, |z| {
+            10_000.0 - 4_000.0 * (-((z - FOCUS_Z_STEPS) * 0.05).powi(2) / 200.0).exp()
+        });
+        let Step::MoveTo { z_steps, purpose } = step(&mut m, Observation::Swept(inverted)) else {
+            panic!("to the search");
+        };
+        assert_eq!(purpose, "laplacian search: below the range");
+        let mut next = step(&mut m, Observation::Moved { z_steps });
+        let mut samples = 0;
+        while let Step::Sample { z_steps } = next {
+            samples += 1;
+            next = match m.decide(Observation::Sampled {
+                sample: CurveSample {
+                    z_steps: z_steps as f64,
+                    value: 7.0,
+                    t_s: samples as f64,
+                },
+                z_steps,
+            }) {
+                Ok(s) => s,
+                Err(e) => {
+                    let text = e.to_string();
+                    assert!(text.starts_with("sample: no focus found"), "{text}");
+                    // 150 µm in 2 µm steps.
+                    assert_eq!(samples, 76);
+                    return;
+                }
+            };
+        }
+        panic!("a flat search must end in a sample finding, not {next:?}");
+    }
+
+    #[test]
+    fn a_faint_peak_is_judged_by_the_laplacian_and_flagged_as_sparse() {
+        let mut m = machine();
+        let Step::MoveTo { z_steps, .. } =
+            step(&mut m, Observation::Started { at: Steps3::z(900) })
+        else {
+            panic!("below");
+        };
+        let Step::Sweep {
+            from_z_steps,
+            to_z_steps,
+            ..
+        } = step(&mut m, Observation::Moved { z_steps })
+        else {
+            panic!("sweep");
+        };
+        let faint = |z| curve(z, FOCUS_Z_STEPS, 0.12, 10.0);
+        let Step::Sweep {
+            from_z_steps: a,
+            to_z_steps: b,
+            ..
+        } = step(
+            &mut m,
+            Observation::Swept(sweep(from_z_steps, to_z_steps, faint)),
+        )
+        else {
+            panic!("second curve");
+        };
+        let Step::MoveTo { .. } = step(&mut m, Observation::Swept(sweep(a, b, faint))) else {
+            panic!("to the stack");
+        };
+        assert_eq!(m.metric, StackMetric::Laplacian);
+        assert!(m.reference.is_none());
+        assert!(
+            m.take_notes()
+                .iter()
+                .any(|n| matches!(n, Note::Warn(t) if t.starts_with("faint JPEG-size peak")))
+        );
+    }
+
+    #[test]
+    fn an_observation_out_of_turn_is_refused() {
+        let mut m = machine();
+        let err = m
+            .decide(Observation::Moved { z_steps: 0 })
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.contains("does not follow"), "{err}");
+    }
+
+    #[test]
+    fn impossible_settings_are_refused_before_any_step() {
+        let mut s = SmartStackSettings::improved();
+        s.stack.images = 4;
+        let err = SmartStack::new(s, 0, SiteMemory::default())
+            .err()
+            .map(|e| e.to_string())
+            .unwrap_or_default();
+        assert!(err.starts_with("invalid settings:"), "{err}");
+    }
+}
