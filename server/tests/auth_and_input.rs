@@ -215,6 +215,14 @@ async fn malformed_and_invalid_bodies_get_json_errors_naming_the_problem() {
             },
             "spec.grid.overlap",
         ),
+        (
+            {
+                let mut s = spec(1, 1);
+                s.max_failed_sites_in_a_row = 0;
+                s
+            },
+            "spec.max_failed_sites_in_a_row",
+        ),
     ];
     let mut cases: Vec<(serde_json::Value, &str)> = cases
         .into_iter()

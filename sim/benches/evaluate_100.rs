@@ -1,6 +1,6 @@
 //! Wall-clock time of a 100-site `smart` evaluation on this machine (budget: 3 minutes).
 //!
-//! `cargo bench -p bloodscan-agent --bench evaluate_100` prints the time, its ratio to the
+//! `cargo bench -p bloodscan-sim --bench evaluate_100` prints the time, its ratio to the
 //! budget, and the evaluation's own figures.
 
 // A benchmark may panic on its own fixed inputs: that is a broken benchmark, not bad input.

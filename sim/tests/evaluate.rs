@@ -63,3 +63,54 @@ fn autofocus_durations_reproduce_the_papers_within_15_percent() {
         );
     }
 }
+
+#[test]
+fn an_empty_slide_is_reported_site_by_site_as_no_sample_quickly() {
+    let mut sc = Scenario::default_blood();
+    sc.sample.kind = bloodscan_sim::scenario::SampleKind::Empty;
+    // More sites than a job's stop rule allows to fail in a row: an evaluation runs them all.
+    let (rows, diags, s) = evaluate(&sc, EvalMethod::Scan(Method::Smart), 5, 2, |_, _| {}).unwrap();
+    assert_eq!((s.stacks, s.no_sample, s.failed), (5, 5, 0), "{s:?}");
+    assert_eq!(s.unflagged_misses, 0);
+    for (r, d) in rows.iter().zip(&diags) {
+        assert!(
+            r.procedure_s <= 8.0,
+            "site {} took {} s",
+            r.site,
+            r.procedure_s
+        );
+        assert_eq!(d.error, None, "a finding about the slide is not an error");
+        assert!(
+            d.warnings
+                .iter()
+                .any(|w| w.starts_with("no sample in this field"))
+        );
+    }
+}
+
+#[test]
+fn capture_failures_are_retaken_and_never_pass_unflagged() {
+    let mut sc = Scenario::default_blood();
+    sc.camera.capture_failure_rate = 0.1;
+    let (_, diags, s) = evaluate(&sc, EvalMethod::Scan(Method::Smart), 9, 4, |_, _| {}).unwrap();
+    assert_eq!(s.unflagged_misses, 0, "{s:?}");
+    assert!(s.focus_error_um.max <= s.depth_of_field_um, "{s:?}");
+    let retakes: u32 = diags.iter().map(|d| d.retakes).sum();
+    let rejected = diags
+        .iter()
+        .flat_map(|d| &d.stack)
+        .filter(|i| i.rejected.is_some())
+        .count();
+    assert!(retakes > 0, "9 sites at 10 % must meet a capture failure");
+    assert_eq!(
+        rejected, retakes as usize,
+        "every retake names the still it replaced"
+    );
+    assert!(
+        diags
+            .iter()
+            .flat_map(|d| &d.stack)
+            .all(|i| !(i.rejected.is_some() && i.in_final_stack)),
+        "a rejected still stays out of the final stack"
+    );
+}

@@ -192,17 +192,21 @@ fn an_inverted_jpeg_peak_fails_the_paper_and_switches_smart_to_the_laplacian() {
 }
 
 #[test]
-fn an_empty_slide_has_no_peak_and_fails_flagged_without_looping() {
+fn an_empty_slide_is_no_sample_after_one_sweep_not_a_failure() {
     for s in [SmartStackSettings::paper(), SmartStackSettings::improved()] {
         let (d, truth) = site(scenario(SampleKind::Empty), &s, &mut SiteMemory::default());
-        assert_eq!(d.outcome, StackOutcome::Failed, "{:?}", d.decisions);
+        assert_eq!(d.outcome, StackOutcome::NoSample, "{:?}", d.decisions);
         assert!(
-            d.warnings.iter().any(|w| w.contains("no peak")),
+            d.warnings
+                .iter()
+                .any(|w| w.starts_with("no sample in this field")),
             "{:?}",
             d.warnings
         );
-        assert!(d.error.is_some());
+        assert_eq!(d.error, None, "a finding about the slide, not a fault");
         assert!(d.stack.is_empty());
+        assert!(d.second_curve.is_none(), "decided within the one sweep");
+        assert!(d.modelled_s <= 8.0, "{} s", d.modelled_s);
         assert_eq!(truth.collisions(), 0);
     }
 }

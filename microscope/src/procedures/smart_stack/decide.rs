@@ -628,7 +628,7 @@ impl SmartStack {
         match verdict.next.clone() {
             Next::Accept => {
                 self.accept(&verdict)?;
-                let peak = verdict.fit.maximum().z_um;
+                let peak = verdict.peak_z_steps;
                 // The offset belongs to the JPEG sweep; a Laplacian site teaches nothing of it.
                 let learned = Learned {
                     offset_seen_steps: (self.metric == StackMetric::JpegSize)
@@ -692,7 +692,7 @@ impl SmartStack {
 
     /// Marks the focused image: closest to the fitted peak, or the Laplacian's choice.
     fn accept(&mut self, verdict: &Verdict) -> Result<(), ProcedureError> {
-        let peak = verdict.fit.maximum().z_um;
+        let peak = verdict.peak_z_steps;
         let closest = (0..self.shots.len())
             .min_by(|&a, &b| {
                 (self.shots[a].z_steps as f64 - peak)

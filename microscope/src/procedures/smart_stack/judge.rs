@@ -5,7 +5,7 @@ use bloodscan_focus::{ChebyshevFit, CurveAnalysis, TurningKind};
 use bloodscan_protocol::FitRecord;
 
 use super::SmartStackSettings;
-use crate::procedures::ProcedureError;
+use crate::procedures::{NOMINAL_Z_STEP_UM, ProcedureError};
 
 /// What the stack is judged by.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -47,8 +47,10 @@ pub enum Next {
 /// The fit and what it calls for.
 #[derive(Debug, Clone)]
 pub struct Verdict {
-    /// The fit over the stack's scores.
+    /// The fit over the stack's scores, in µm (the focus crate's space).
     pub fit: ChebyshevFit,
+    /// Where the fit is highest, steps (the stage's space).
+    pub peak_z_steps: f64,
     /// The next action.
     pub next: Next,
 }
@@ -67,10 +69,14 @@ pub fn judge(
     s: &SmartStackSettings,
     sweep: Option<&CurveAnalysis>,
 ) -> Result<Verdict, ProcedureError> {
+    // The fit speaks µm; every height below is in steps.
     let z: Vec<f64> = shots.iter().map(|s| s.z_steps as f64).collect();
+    let z_um: Vec<f64> = z.iter().map(|z| z * NOMINAL_Z_STEP_UM).collect();
     let v: Vec<f64> = shots.iter().map(|s| s.score).collect();
-    let fit = ChebyshevFit::fit(&z, &v, s.fit_order)?;
+    let fit = ChebyshevFit::fit(&z_um, &v, s.fit_order)?;
     let max = fit.maximum();
+    let peak_z_steps = max.z_um / NOMINAL_Z_STEP_UM;
+    let at = |z_steps: f64| fit.eval(z_steps * NOMINAL_Z_STEP_UM);
     let dz = s.stack.dz_steps as f64;
     let (bottom, top) = (z[0], z[z.len() - 1]);
     let centre = z[z.len() / 2];
@@ -84,8 +90,8 @@ pub fn judge(
         (PEAK_RISE_RESIDUALS * fit.residual_rms()).max(PEAK_RISE_FRACTION * max.value.abs());
     let clear = maxima == 1
         && max.interior
-        && max.value - fit.eval(bottom) > threshold
-        && max.value - fit.eval(top) > threshold;
+        && max.value - at(bottom) > threshold
+        && max.value - at(top) > threshold;
     // Is the stack as sharp as the sweep said focus is? (Preview sizes: the sweep's metric.)
     // Without a JPEG reference (a Laplacian site) only the fit's shape is judged.
     let best_preview = shots
@@ -99,12 +105,9 @@ pub fn judge(
     // Above the centre the stack extends (one image) until the peak is central, as the paper
     // does; below it, the central three are accepted (a lower image would need a reversal).
     let accept_above = 0.5 * dz;
-    let next = if !max.interior && max.z_um <= bottom {
+    let next = if !max.interior && peak_z_steps <= bottom {
         Next::Restart(
-            format!(
-                "fitted peak at or below the stack bottom (z {:.0})",
-                max.z_um
-            ),
+            format!("fitted peak at or below the stack bottom (z {peak_z_steps:.0})"),
             below,
         )
     } else if !max.interior {
@@ -116,7 +119,7 @@ pub fn judge(
         )
     } else if !similar {
         Next::Extend("stack less sharp than the sweep's peak".into())
-    } else if !clear && max.z_um < centre {
+    } else if !clear && peak_z_steps < centre {
         Next::Restart(
             format!("no clear peak ({maxima} maxima, rise under the noise) and the fit leans low"),
             below,
@@ -125,37 +128,42 @@ pub fn judge(
         Next::Extend(format!(
             "no clear peak ({maxima} maxima, rise under the noise) and the fit leans high"
         ))
-    } else if max.z_um > centre + accept_above {
+    } else if peak_z_steps > centre + accept_above {
         Next::Extend(format!(
-            "fitted peak z {:.0} above the centre image z {centre:.0}",
-            max.z_um
+            "fitted peak z {peak_z_steps:.0} above the centre image z {centre:.0}"
         ))
-    } else if s.improvements.accept_central_three && max.z_um < centre - 2.5 * dz {
+    } else if s.improvements.accept_central_three && peak_z_steps < centre - 2.5 * dz {
         Next::Restart(
-            format!("fitted peak z {:.0} low in the stack: re-centre", max.z_um),
-            max.z_um,
+            format!("fitted peak z {peak_z_steps:.0} low in the stack: re-centre"),
+            peak_z_steps,
         )
     } else {
         Next::Accept
     };
-    Ok(Verdict { fit, next })
+    Ok(Verdict {
+        fit,
+        peak_z_steps,
+        next,
+    })
 }
 
-/// The fit as the diagnostics keep it.
+/// The fit as the diagnostics keep it: heights in steps, gradients in bytes per step.
 pub fn fit_record(fit: &ChebyshevFit) -> FitRecord {
+    let steps = |z_um: f64| z_um / NOMINAL_Z_STEP_UM;
+    let per_step = |g: f64| g * NOMINAL_Z_STEP_UM;
     let max = fit.maximum();
-    let (z_min, z_max) = fit.domain_um();
+    let (z_min_um, z_max_um) = fit.domain_um();
     FitRecord {
         order: fit.order() as u32,
         coefficients: fit.coefficients().to_vec(),
-        z_min_steps: z_min,
-        z_max_steps: z_max,
+        z_min_steps: steps(z_min_um),
+        z_max_steps: steps(z_max_um),
         turning_points: fit
             .turning_points()
             .iter()
             .map(|t| {
                 (
-                    t.z_um,
+                    steps(t.z_um),
                     if t.kind == TurningKind::Maximum {
                         "max"
                     } else {
@@ -165,10 +173,10 @@ pub fn fit_record(fit: &ChebyshevFit) -> FitRecord {
                 )
             })
             .collect(),
-        peak_z_steps: max.z_um,
+        peak_z_steps: steps(max.z_um),
         peak_interior: max.interior,
-        approach_gradient: fit.approach_gradient(),
-        regression_gradient: fit.regression_gradient(),
+        approach_gradient: fit.approach_gradient().map(per_step),
+        regression_gradient: fit.regression_gradient().map(per_step),
         residual_rms: fit.residual_rms(),
     }
 }
@@ -183,7 +191,7 @@ const OUTLIER_OF_RANGE: f64 = 0.15;
 pub fn outlier(shots: &[Shot], fit: &ChebyshevFit) -> Option<String> {
     let residuals: Vec<f64> = shots
         .iter()
-        .map(|s| s.score - fit.eval(s.z_steps as f64))
+        .map(|s| s.score - fit.eval(s.z_steps as f64 * NOMINAL_Z_STEP_UM))
         .collect();
     let mut abs: Vec<f64> = residuals.iter().map(|r| r.abs()).collect();
     abs.sort_by(f64::total_cmp);
