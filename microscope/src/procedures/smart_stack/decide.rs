@@ -10,9 +10,9 @@ use bloodscan_focus::{CurveAnalysis, LagMethod, LagSearch, PeakVerdict, ReadoutL
 use bloodscan_protocol::{CurveRecord, CurveSample, FitRecord, StackOutcome};
 
 use super::judge::{Next, Shot, StackMetric, Verdict, fit_record, judge, outlier};
-use super::{
-    FAINT_PEAK_OF_BACKGROUND, LOCAL_WEIGHT, SURFACE_AGREES_STEPS, SiteMemory, SmartStackSettings,
-    relative_spread,
+use super::memory::SiteMemory;
+use super::settings::{
+    FAINT_PEAK_OF_BACKGROUND, LOCAL_WEIGHT, SURFACE_AGREES_STEPS, SmartStackSettings,
 };
 use crate::hardware::{HardwareError, Steps3};
 use crate::procedures::stack::argmax;
@@ -20,6 +20,17 @@ use crate::procedures::{NOMINAL_Z_STEP_UM, ProcedureError, Sweep};
 
 /// Step of the sparse-sample Laplacian search, µm (the binned Laplacian's peak is ~4 µm wide).
 const LAPLACIAN_SEARCH_STEP_UM: f64 = 2.0;
+
+/// (max − min) / median of the sweep's values, if it has enough of them to say.
+fn relative_spread(sweep: &Sweep) -> Option<f64> {
+    if sweep.samples.len() < 5 {
+        return None;
+    }
+    let mut v: Vec<f64> = sweep.samples.iter().map(|s| s.value).collect();
+    v.sort_by(f64::total_cmp);
+    let median = v[v.len() / 2];
+    (median > 0.0).then(|| (v[v.len() - 1] - v[0]) / median)
+}
 
 /// What the hardware just did, as the machine needs to know it.
 #[derive(Debug, Clone, PartialEq)]

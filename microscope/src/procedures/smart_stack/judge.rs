@@ -4,7 +4,7 @@
 use bloodscan_focus::{ChebyshevFit, CurveAnalysis, TurningKind};
 use bloodscan_protocol::FitRecord;
 
-use super::SmartStackSettings;
+use super::settings::SmartStackSettings;
 use crate::procedures::{NOMINAL_Z_STEP_UM, ProcedureError};
 
 /// What the stack is judged by.

@@ -1,0 +1,125 @@
+//! What one site teaches the next: the learned offset of the sweep's prediction, the focal
+//! plane through the focused sites, and the last sites' fitted peaks.
+
+/// What one site leaves for the next (the `smart` improvements' memory); persisted by the agent
+/// so a resumed scan keeps what it learned.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SiteMemory {
+    /// Learned (stack-fitted peak − sweep prediction), steps.
+    pub offset_steps: Option<f64>,
+    /// Focused sites so far: (x, y, z) steps.
+    pub focused: Vec<(i64, i64, f64)>,
+}
+
+impl SiteMemory {
+    /// The focal plane z = a + b·x + c·y through the focused sites (least squares), if ≥ 3.
+    pub fn predict_z(&self, x_steps: i64, y_steps: i64) -> Option<f64> {
+        if self.focused.len() < 3 {
+            return None;
+        }
+        // Normal equations of a 3-parameter plane: well conditioned after centring.
+        let n = self.focused.len() as f64;
+        let (mx, my) = (
+            self.focused.iter().map(|p| p.0 as f64).sum::<f64>() / n,
+            self.focused.iter().map(|p| p.1 as f64).sum::<f64>() / n,
+        );
+        let mut m = nalgebra::Matrix3::<f64>::zeros();
+        let mut r = nalgebra::Vector3::<f64>::zeros();
+        for &(x, y, z) in &self.focused {
+            let b = nalgebra::Vector3::new(1.0, x as f64 - mx, y as f64 - my);
+            m += b * b.transpose();
+            r += z * b;
+        }
+        // Collinear sites (one row of the snake) leave the plane undetermined: no prediction,
+        // and the sweep stays centred on the previous height.
+        let c = m
+            .lu()
+            .solve(&r)
+            .filter(|c| c.iter().all(|v| v.is_finite()))?;
+        Some(c[0] + c[1] * (x_steps as f64 - mx) + c[2] * (y_steps as f64 - my))
+    }
+
+    /// Focus at (x, y) from the most recent focused sites alone (the nearest in a snake, and
+    /// the nearest in time, so drift is in the trend): a least-squares plane through the last
+    /// [`RECENT_SITES`], reduced to a line when they lie in a row and to the last height when
+    /// there is one. A stack's fitted peak is good to a step or two, a sweep's prediction to
+    /// ten, so this is the better guess whenever the surface is smooth between neighbours.
+    pub fn predict_recent(&self, x_steps: i64, y_steps: i64) -> Option<f64> {
+        let recent = &self.focused[self.focused.len().saturating_sub(RECENT_SITES)..];
+        let n = recent.len();
+        if n == 0 {
+            return None;
+        }
+        let (mx, my, mz) = recent.iter().fold((0.0, 0.0, 0.0), |(a, b, c), p| {
+            (
+                a + p.0 as f64 / n as f64,
+                b + p.1 as f64 / n as f64,
+                c + p.2 / n as f64,
+            )
+        });
+        let design = nalgebra::DMatrix::from_fn(n, 2, |i, j| {
+            if j == 0 {
+                recent[i].0 as f64 - mx
+            } else {
+                recent[i].1 as f64 - my
+            }
+        });
+        let z = nalgebra::DVector::from_fn(n, |i, _| recent[i].2 - mz);
+        // The minimum-norm solution: a direction the sites do not span gets no slope.
+        let slope = design.svd(true, true).solve(&z, 1e-9).ok()?;
+        let guess = mz + slope[0] * (x_steps as f64 - mx) + slope[1] * (y_steps as f64 - my);
+        guess.is_finite().then_some(guess)
+    }
+}
+
+/// Focused sites the local prediction draws on.
+pub const RECENT_SITES: usize = 4;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn memory(focused: &[(i64, i64, f64)]) -> SiteMemory {
+        SiteMemory {
+            offset_steps: None,
+            focused: focused.to_vec(),
+        }
+    }
+
+    #[test]
+    fn the_recent_prediction_follows_a_row_and_a_plane() {
+        assert_eq!(memory(&[]).predict_recent(0, 0), None);
+        assert_eq!(
+            memory(&[(5, 5, 300.0)]).predict_recent(100, -40),
+            Some(300.0)
+        );
+        // A row of a snake: a line in x, no slope invented along y.
+        let row = memory(&[(0, 0, 100.0), (10, 0, 110.0), (20, 0, 120.0)]);
+        let z = row.predict_recent(30, 50).unwrap_or(f64::NAN);
+        assert!((z - 130.0).abs() < 1e-9, "{z}");
+        // A tilted plane through the last four; older sites are forgotten.
+        let plane = memory(&[
+            (1000, 1000, -9999.0),
+            (0, 0, 0.0),
+            (10, 0, 20.0),
+            (0, 10, -10.0),
+            (10, 10, 10.0),
+        ]);
+        let z = plane.predict_recent(20, 20).unwrap_or(f64::NAN);
+        assert!((z - 20.0).abs() < 1e-9, "{z}");
+    }
+
+    #[test]
+    fn the_focal_plane_needs_three_sites_off_one_line() {
+        assert_eq!(memory(&[(0, 0, 1.0), (1, 0, 2.0)]).predict_z(2, 0), None);
+        let row = memory(&[(0, 0, 1.0), (1, 0, 2.0), (2, 0, 3.0)]);
+        assert_eq!(
+            row.predict_z(3, 5),
+            None,
+            "collinear sites leave y undetermined"
+        );
+        let plane = memory(&[(0, 0, 0.0), (10, 0, 10.0), (0, 10, 5.0)]);
+        let z = plane.predict_z(10, 10).unwrap_or(f64::NAN);
+        assert!((z - 15.0).abs() < 1e-9, "{z}");
+    }
+}

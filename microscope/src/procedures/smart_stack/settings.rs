@@ -1,0 +1,165 @@
+//! The smart stack's settings: the paper's procedure and bloodscan's, with each improvement
+//! behind a switch so the evaluation can measure it, and the thresholds its decisions use.
+
+use bloodscan_focus::PeakCriteria;
+
+use crate::procedures::ProcedureError;
+use crate::procedures::stack::StackSettings;
+
+/// The improvements over the paper, each switchable so the evaluation can measure it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Improvements {
+    /// Learn the offset between the sweep's prediction and the stack's fitted peak, site to site.
+    pub carry_offset: bool,
+    /// Predict the next site's focus from a plane fitted to the sites so far, and shrink the sweep.
+    pub surface_prediction: bool,
+    /// Let the stack's binned Laplacian (a sharper discriminator) choose the focused image.
+    pub second_opinion: bool,
+    /// Accept a stack whose fitted peak lies anywhere in the central three images (the paper
+    /// extends until the peak is at or below the centre).
+    pub accept_central_three: bool,
+    /// When the JPEG-size peak is inverted or absent (a sparse sample), search and judge the
+    /// stack with the binned Laplacian instead, and say so.
+    pub sparse_fallback: bool,
+}
+
+impl Improvements {
+    /// The paper's procedure: none of them.
+    pub const NONE: Improvements = Improvements {
+        carry_offset: false,
+        surface_prediction: false,
+        second_opinion: false,
+        accept_central_three: false,
+        sparse_fallback: false,
+    };
+    /// All of them.
+    pub const ALL: Improvements = Improvements {
+        carry_offset: true,
+        surface_prediction: true,
+        second_opinion: true,
+        accept_central_three: true,
+        sparse_fallback: true,
+    };
+}
+
+/// Settings of the smart stack.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SmartStackSettings {
+    /// The stack.
+    pub stack: StackSettings,
+    /// Initial sweep range, µm.
+    pub sweep_range_um: f64,
+    /// Narrowest sweep once the focal surface predicts well, µm (with `surface_prediction`).
+    pub min_sweep_range_um: f64,
+    /// The second curve starts this far below the sweep's peak, µm.
+    pub second_below_um: f64,
+    /// …and runs this far upward, µm.
+    pub second_range_um: f64,
+    /// How far below the predicted stack start the stack begins, µm.
+    pub undershoot_um: f64,
+    /// Break height above the predicted peak, µm.
+    pub break_above_um: f64,
+    /// Most upward extensions per attempt.
+    pub max_extensions: u32,
+    /// Most restarts.
+    pub max_restarts: u32,
+    /// The tall-narrow-peak test.
+    pub criteria: PeakCriteria,
+    /// Order of the Chebyshev fit.
+    pub fit_order: usize,
+    /// The stack's best preview size must rise this fraction of the sweep's peak above background.
+    pub min_similarity: f64,
+    /// Margin below a target when a reversal is needed before approaching it from below, steps.
+    pub approach_margin_steps: i64,
+    /// Most retakes of one stack image whose still carries a capture failure; one more failure
+    /// is a camera fault.
+    pub max_retakes: u32,
+    /// A sweep whose preview JPEG sizes vary by less than this fraction of their median over
+    /// its whole range found nothing to focus on: the field holds no sample.
+    pub no_sample_max_spread: f64,
+    /// The improvements switched on.
+    pub improvements: Improvements,
+}
+
+impl SmartStackSettings {
+    /// The paper's procedure.
+    pub fn paper() -> Self {
+        Self {
+            stack: StackSettings::default(),
+            sweep_range_um: 150.0,
+            min_sweep_range_um: 150.0,
+            second_below_um: 30.0,
+            second_range_um: 20.0,
+            undershoot_um: 2.0,
+            break_above_um: 15.0,
+            max_extensions: 20,
+            max_restarts: 3,
+            criteria: PeakCriteria::default(),
+            fit_order: 4,
+            min_similarity: 0.6,
+            approach_margin_steps: 400,
+            max_retakes: 3,
+            no_sample_max_spread: NO_SAMPLE_MAX_SPREAD,
+            improvements: Improvements::NONE,
+        }
+    }
+
+    /// bloodscan's procedure: the paper's plus every improvement, with a tighter undershoot.
+    pub fn improved() -> Self {
+        Self {
+            improvements: Improvements::ALL,
+            undershoot_um: 0.15,
+            min_sweep_range_um: 60.0,
+            ..Self::paper()
+        }
+    }
+
+    /// Refuses impossible settings before anything moves.
+    pub fn validate(&self) -> Result<(), ProcedureError> {
+        self.stack.validate()?;
+        let positive = [
+            ("sweep_range_um", self.sweep_range_um),
+            ("min_sweep_range_um", self.min_sweep_range_um),
+            ("second_range_um", self.second_range_um),
+            ("break_above_um", self.break_above_um),
+        ];
+        for (name, v) in positive {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ProcedureError::Invalid(format!(
+                    "{name} must be positive, got {v}"
+                )));
+            }
+        }
+        if !(self.undershoot_um.is_finite()
+            && self.undershoot_um >= 0.0
+            && self.second_below_um > self.second_range_um)
+        {
+            return Err(ProcedureError::Invalid(
+                "undershoot must be ≥ 0 and the second curve must end below the peak".into(),
+            ));
+        }
+        if self.stack.images < self.fit_order + 1 {
+            return Err(ProcedureError::Invalid(format!(
+                "{} images cannot carry an order-{} fit",
+                self.stack.images, self.fit_order
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Preview JPEG sizes over a 150 µm sweep of an empty slide vary by under 1 %; sparse beads or a
+/// lone edge, the sparsest samples, by 10–15 %.
+pub(super) const NO_SAMPLE_MAX_SPREAD: f64 = 0.03;
+
+/// A sweep peak rising less than this fraction above its background is faint: a sparse sample
+/// (a blood smear rises 1–3×, beads and a lone edge 5–15 %).
+pub(super) const FAINT_PEAK_OF_BACKGROUND: f64 = 0.3;
+
+/// Weight of the local prediction against the sweep's when they agree: the inverse variances of
+/// their errors against the stacks' fitted peaks (σ ≈ 6 and ≈ 11 steps on the default slide).
+pub(super) const LOCAL_WEIGHT: f64 = 0.75;
+
+/// The local prediction is trusted over the sweep's when the two agree within this, steps
+/// (2 µm): a larger difference means the slide is not where its neighbours say.
+pub(super) const SURFACE_AGREES_STEPS: f64 = 40.0;
