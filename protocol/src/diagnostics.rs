@@ -202,11 +202,15 @@ impl StackDiagnostics {
         }
     }
 
-    /// Indices into `stack` of the images still in the final stack, in capture order.
+    /// Indices into `stack` of the images still in the final stack, lowest first (by reported
+    /// z; capture order breaks ties): a stack extended downward holds images captured last at
+    /// its bottom.
     pub fn final_indices(&self) -> Vec<usize> {
-        (0..self.stack.len())
+        let mut finals: Vec<usize> = (0..self.stack.len())
             .filter(|&k| self.stack[k].in_final_stack)
-            .collect()
+            .collect();
+        finals.sort_by_key(|&k| self.stack[k].z_steps);
+        finals
     }
 
     /// Index into `stack` of the focused image (`focused_index` counts the final stack only).

@@ -76,3 +76,20 @@ fn the_focused_index_counts_the_final_stack_only() {
     };
     assert_eq!(none.focused_z_steps(), None);
 }
+
+#[test]
+fn a_stack_extended_downward_is_ordered_lowest_first() {
+    let mut d = record();
+    // Captured last, placed lowest.
+    d.stack.push(StackImage {
+        z_steps: 0,
+        jpeg_size_bytes: 1,
+        t_s: 9.0,
+        in_final_stack: true,
+        rejected: None,
+    });
+    let finals = d.final_indices();
+    assert_eq!(finals[0], d.stack.len() - 1);
+    let z: Vec<i64> = finals.iter().map(|&k| d.stack[k].z_steps).collect();
+    assert!(z.windows(2).all(|w| w[0] <= w[1]), "{z:?}");
+}

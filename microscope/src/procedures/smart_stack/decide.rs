@@ -158,6 +158,8 @@ enum Phase {
     BelowStack,
     ToStackStart,
     Stacking,
+    BelowExtension,
+    ToExtension,
     Done,
 }
 
@@ -216,6 +218,9 @@ pub struct SmartStack {
     shots: Vec<Shot>,
     extensions: u32,
     retakes_here: u32,
+    /// Images still to take below the stack, and those taken so far.
+    below_left: usize,
+    below: Vec<Shot>,
 }
 
 fn um_to_steps(um: f64) -> f64 {
@@ -257,6 +262,8 @@ impl SmartStack {
             shots: Vec::new(),
             extensions: 0,
             retakes_here: 0,
+            below_left: 0,
+            below: Vec::new(),
         })
     }
 
@@ -335,6 +342,23 @@ impl SmartStack {
                 })
             }
             (Phase::Stacking, Observation::Captured(capture)) => self.captured(capture),
+            (Phase::BelowExtension, Observation::Moved { z_steps }) => {
+                self.z_steps = z_steps;
+                self.phase = Phase::ToExtension;
+                Ok(Step::MoveTo {
+                    z_steps: self.start_z_steps,
+                    purpose: "extend downward: up to the new bottom",
+                })
+            }
+            (Phase::ToExtension, Observation::Moved { z_steps }) => {
+                self.z_steps = z_steps;
+                self.phase = Phase::Stacking;
+                Ok(Step::Capture {
+                    z_steps: self.start_z_steps,
+                    moving: false,
+                    laplacian: self.wants_laplacian(),
+                })
+            }
             (phase, observation) => Err(ProcedureError::Measurement(format!(
                 "smart stack: {observation:?} does not follow {phase:?}"
             ))),
@@ -613,14 +637,33 @@ impl SmartStack {
                 ProcedureError::Measurement("a Laplacian-judged still came without one".into())
             })?,
         };
-        self.shots.push(Shot {
+        let shot = Shot {
             z_steps: c.z_steps,
             still_size_bytes: c.still_size_bytes,
             preview_size_bytes: c.preview_size_bytes,
             laplacian: c.laplacian,
             score,
             record: c.record,
-        });
+        };
+        if self.below_left > 0 {
+            // Extending downward: the new images go under the stack, the top ones leave it.
+            self.below.push(shot);
+            self.below_left -= 1;
+            if self.below_left > 0 {
+                return Ok(Step::Capture {
+                    z_steps: self.start_z_steps + self.below.len() as i64 * self.s.stack.dz_steps,
+                    moving: true,
+                    laplacian: self.wants_laplacian(),
+                });
+            }
+            let k = self.below.len();
+            self.shots.truncate(self.shots.len() - k);
+            let mut stack = std::mem::take(&mut self.below);
+            stack.append(&mut self.shots);
+            self.shots = stack;
+            return self.judged();
+        }
+        self.shots.push(shot);
         let n = self.s.stack.images;
         if self.shots.len() < n {
             return Ok(Step::Capture {
@@ -668,6 +711,33 @@ impl SmartStack {
                 }
                 self.attempt += 1;
                 Ok(self.begin_attempt())
+            }
+            Next::ExtendDown(why, k) => {
+                if self.extensions >= self.s.max_extensions {
+                    self.warn(format!(
+                        "gave up after {} extensions: {why}",
+                        self.extensions
+                    ));
+                    self.accept(&verdict)?;
+                    return Ok(self.done(StackOutcome::Unverified, None));
+                }
+                let bottom = self.shots.first().map_or(self.z_steps, |s| s.z_steps);
+                self.start_z_steps = bottom - k as i64 * self.s.stack.dz_steps;
+                self.decide_note(format!(
+                    "extend downward by {k} to z {}: {why}",
+                    self.start_z_steps
+                ));
+                self.below_left = k;
+                self.below.clear();
+                self.extensions += 1;
+                self.findings.extensions += 1;
+                // A reversal: below the new bottom first, so every image is approached from
+                // below.
+                self.phase = Phase::BelowExtension;
+                Ok(Step::MoveTo {
+                    z_steps: self.start_z_steps - self.s.approach_margin_steps,
+                    purpose: "extend downward: below the new bottom",
+                })
             }
             Next::Extend(why) => {
                 if self.extensions >= self.s.max_extensions {
@@ -933,6 +1003,36 @@ mod tests {
         };
         assert_eq!(end.outcome, StackOutcome::Accepted);
         assert!(m.findings().extensions >= 2);
+    }
+
+    #[test]
+    fn a_peak_just_low_extends_the_stack_downward_from_below_instead_of_restarting() {
+        let mut m = machine();
+        let first = to_first_capture(&mut m);
+        // Two images below the centre: outside the central three.
+        let low = FOCUS_Z_STEPS - 20.0;
+        let next = stack_until_decided(&mut m, first, low);
+        let Step::MoveTo { z_steps, purpose } = next else {
+            panic!("{next:?}");
+        };
+        assert_eq!(purpose, "extend downward: below the new bottom");
+        let bottom = m.shots[0].z_steps;
+        let Step::MoveTo { z_steps, purpose } = step(&mut m, Observation::Moved { z_steps }) else {
+            panic!("then up to the new bottom");
+        };
+        assert_eq!(purpose, "extend downward: up to the new bottom");
+        assert_eq!(z_steps, bottom - 20, "two images below");
+        let first_below = step(&mut m, Observation::Moved { z_steps });
+        assert!(matches!(first_below, Step::Capture { moving: false, .. }));
+        let Step::Done(end) = stack_until_decided(&mut m, first_below, low) else {
+            panic!("accepted after the downward extension");
+        };
+        assert_eq!(end.outcome, StackOutcome::Accepted);
+        assert_eq!(m.findings().restarts, 0);
+        assert_eq!(m.findings().focused_index, Some(4));
+        let z: Vec<i64> = m.shots.iter().map(|s| s.z_steps).collect();
+        assert_eq!(z[0], bottom - 20);
+        assert!(z.windows(2).all(|w| w[1] - w[0] == 10), "{z:?}");
     }
 
     #[test]

@@ -42,6 +42,9 @@ pub enum Next {
     Restart(String, f64),
     /// Add one image above (dropping the lowest), for this reason.
     Extend(String),
+    /// Add this many images below (dropping as many at the top), approached from below again,
+    /// for this reason: far cheaper than a restart when the peak sits just low.
+    ExtendDown(String, usize),
 }
 
 /// The fit and what it calls for.
@@ -132,10 +135,12 @@ pub fn judge(
         Next::Extend(format!(
             "fitted peak z {peak_z_steps:.0} above the centre image z {centre:.0}"
         ))
-    } else if s.improvements.accept_central_three && peak_z_steps < centre - 2.5 * dz {
-        Next::Restart(
+    } else if s.improvements.accept_central_three && peak_z_steps < centre - 1.5 * dz {
+        // Outside the central three, low: re-centre by adding images below.
+        let k = ((centre - peak_z_steps) / dz).round().max(1.0) as usize;
+        Next::ExtendDown(
             format!("fitted peak z {peak_z_steps:.0} low in the stack: re-centre"),
-            peak_z_steps,
+            k.min(shots.len() - 1),
         )
     } else {
         Next::Accept
