@@ -10,6 +10,12 @@
 //!    peak is below the stack, extend upward (drop the lowest, add one above) when it is unclear
 //!    or above the centre, and stop at a break height far above the predicted peak.
 //!
+//! bloodscan adds: a field with no sample decided from the first sweep; the Laplacian where a
+//! sparse sample makes JPEG size faint or inverted; capture failures found in each still and
+//! retaken; the stack placed by the last sites' fitted peaks as well as the sweep; and a peak
+//! just low re-centred by extending downward (approached from below again) rather than by a
+//! restart.
+//!
 //! Every loop is bounded: restarts, extensions, retakes and frames all have maxima. The
 //! decisions are a pure state machine ([`decide`], judging each stack with [`judge`]); this
 //! module is the driver that executes the machine's steps on the hardware, with the
