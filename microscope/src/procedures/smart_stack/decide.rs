@@ -155,11 +155,11 @@ enum Phase {
     BelowLaplacianSearch,
     LaplacianSearch,
     SecondCurve,
-    BelowStack,
-    ToStackStart,
+    /// Below a stack start after a reversal; the move up to it is for this purpose.
+    BelowStart(&'static str),
+    /// Moving up to the stack start (or a downward extension's new bottom).
+    ToStart,
     Stacking,
-    BelowExtension,
-    ToExtension,
     Done,
 }
 
@@ -324,15 +324,16 @@ impl SmartStack {
                 self.laplacian_searched()
             }
             (Phase::SecondCurve, Observation::Swept(sweep)) => self.second_curve(sweep),
-            (Phase::BelowStack, Observation::Moved { z_steps }) => {
+            (Phase::BelowStart(purpose), Observation::Moved { z_steps }) => {
+                let purpose = *purpose;
                 self.z_steps = z_steps;
-                self.phase = Phase::ToStackStart;
+                self.phase = Phase::ToStart;
                 Ok(Step::MoveTo {
                     z_steps: self.start_z_steps,
-                    purpose: "undershooting move to the stack start",
+                    purpose,
                 })
             }
-            (Phase::ToStackStart, Observation::Moved { z_steps }) => {
+            (Phase::ToStart, Observation::Moved { z_steps }) => {
                 self.z_steps = z_steps;
                 self.phase = Phase::Stacking;
                 Ok(Step::Capture {
@@ -342,23 +343,6 @@ impl SmartStack {
                 })
             }
             (Phase::Stacking, Observation::Captured(capture)) => self.captured(capture),
-            (Phase::BelowExtension, Observation::Moved { z_steps }) => {
-                self.z_steps = z_steps;
-                self.phase = Phase::ToExtension;
-                Ok(Step::MoveTo {
-                    z_steps: self.start_z_steps,
-                    purpose: "extend downward: up to the new bottom",
-                })
-            }
-            (Phase::ToExtension, Observation::Moved { z_steps }) => {
-                self.z_steps = z_steps;
-                self.phase = Phase::Stacking;
-                Ok(Step::Capture {
-                    z_steps: self.start_z_steps,
-                    moving: false,
-                    laplacian: self.wants_laplacian(),
-                })
-            }
             (phase, observation) => Err(ProcedureError::Measurement(format!(
                 "smart stack: {observation:?} does not follow {phase:?}"
             ))),
@@ -592,13 +576,13 @@ impl SmartStack {
         self.extensions = 0;
         if self.z_steps > self.start_z_steps {
             // A restart: go below and come back up, so the stack is approached from below.
-            self.phase = Phase::BelowStack;
+            self.phase = Phase::BelowStart("undershooting move to the stack start");
             return Step::MoveTo {
                 z_steps: self.start_z_steps - self.s.approach_margin_steps,
                 purpose: "restart: below the stack",
             };
         }
-        self.phase = Phase::ToStackStart;
+        self.phase = Phase::ToStart;
         Step::MoveTo {
             z_steps: self.start_z_steps,
             purpose: "undershooting move to the stack start",
@@ -679,6 +663,16 @@ impl SmartStack {
     fn judged(&mut self) -> Result<Step, ProcedureError> {
         let verdict = judge(&self.shots, &self.s, self.reference.as_ref())?;
         self.findings.fit = Some(fit_record(&verdict.fit));
+        if let Next::Extend(why) | Next::ExtendDown(why, _) = &verdict.next
+            && self.extensions >= self.s.max_extensions
+        {
+            self.warn(format!(
+                "gave up after {} extensions: {why}",
+                self.extensions
+            ));
+            self.accept(&verdict)?;
+            return Ok(self.done(StackOutcome::Unverified, None));
+        }
         match verdict.next.clone() {
             Next::Accept => {
                 self.accept(&verdict)?;
@@ -713,14 +707,6 @@ impl SmartStack {
                 Ok(self.begin_attempt())
             }
             Next::ExtendDown(why, k) => {
-                if self.extensions >= self.s.max_extensions {
-                    self.warn(format!(
-                        "gave up after {} extensions: {why}",
-                        self.extensions
-                    ));
-                    self.accept(&verdict)?;
-                    return Ok(self.done(StackOutcome::Unverified, None));
-                }
                 let bottom = self.shots.first().map_or(self.z_steps, |s| s.z_steps);
                 self.start_z_steps = bottom - k as i64 * self.s.stack.dz_steps;
                 self.decide_note(format!(
@@ -733,21 +719,13 @@ impl SmartStack {
                 self.findings.extensions += 1;
                 // A reversal: below the new bottom first, so every image is approached from
                 // below.
-                self.phase = Phase::BelowExtension;
+                self.phase = Phase::BelowStart("extend downward: up to the new bottom");
                 Ok(Step::MoveTo {
                     z_steps: self.start_z_steps - self.s.approach_margin_steps,
                     purpose: "extend downward: below the new bottom",
                 })
             }
             Next::Extend(why) => {
-                if self.extensions >= self.s.max_extensions {
-                    self.warn(format!(
-                        "gave up after {} extensions: {why}",
-                        self.extensions
-                    ));
-                    self.accept(&verdict)?;
-                    return Ok(self.done(StackOutcome::Unverified, None));
-                }
                 let top = self.shots.last().map_or(self.z_steps, |s| s.z_steps);
                 let next = top + self.s.stack.dz_steps;
                 if next > self.break_z_steps {

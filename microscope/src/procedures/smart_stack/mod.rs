@@ -172,7 +172,8 @@ fn shoot(
     }
     let preview_size_bytes = hw.camera.next_preview_frame()?.size_bytes() as f64;
     let laplacian = if laplacian {
-        Some(Metric::Laplacian.score_jpeg(&jpeg, LAPLACIAN_BIN)?)
+        // The still is decoded once, for the failure check and the Laplacian alike.
+        Some(Metric::Laplacian.score(&grey.binned(LAPLACIAN_BIN)?)?)
     } else {
         None
     };
