@@ -414,6 +414,34 @@ impl OpenFlexure {
         }
     }
 
+    /// A JPEG from `url` within `timeout`.
+    fn get_jpeg(&self, url: &str, timeout: Duration) -> Result<Vec<u8>, HardwareError> {
+        let r = self
+            .http
+            .get(url)
+            .timeout(timeout)
+            .send()
+            .map_err(|e| transport_within(&e, timeout))?;
+        jpeg_body(r, url, timeout)
+    }
+
+    /// The JPEG blob a finished v3 action `done` (started at `url`, a `what`) links to.
+    fn output_jpeg(
+        &self,
+        done: &Invocation,
+        url: &str,
+        what: &str,
+        timeout: Duration,
+    ) -> Result<Vec<u8>, HardwareError> {
+        let href = done
+            .output
+            .as_ref()
+            .and_then(|o| o.get("href"))
+            .and_then(Value::as_str)
+            .ok_or_else(|| protocol(format!("{url}: the {what} gave no blob link")))?;
+        self.get_jpeg(&self.resolve(href), timeout)
+    }
+
     /// The preview stream's URL.
     fn stream_url(&self) -> String {
         self.path("/streams/mjpeg", "/camera/lores_mjpeg_stream")
@@ -675,15 +703,7 @@ impl OpenFlexureCamera {
                     "{url}: no timestamps to time the stream by"
                 )));
             };
-            let href = done
-                .output
-                .as_ref()
-                .and_then(|o| o.get("href"))
-                .and_then(Value::as_str)
-                .ok_or_else(|| protocol(format!("{url}: the grab gave no blob link")))?;
-            let blob = self.of.resolve(href);
-            let r = self.of.http.get(&blob).send().map_err(|e| transport(&e))?;
-            let jpeg = jpeg_body(r, &blob, REQUEST_TIMEOUT)?;
+            let jpeg = self.of.output_jpeg(&done, &url, "grab", REQUEST_TIMEOUT)?;
             // The same frame, as the stream delivered it (it may still be on its way).
             let deadline = std::time::Instant::now() + Duration::from_secs(1);
             let mut b = shared.buffer.lock().unwrap_or_else(|p| p.into_inner());
@@ -828,14 +848,8 @@ impl OpenFlexureCamera {
                 self.of
                     .url(&format!("/api/v2/captures/{id}/download/{id}.jpeg"))
             });
-        let r = self
-            .of
-            .http
-            .get(&download)
-            .timeout(CAPTURE_TIMEOUT)
-            .send()
-            .map_err(|e| transport_within(&e, CAPTURE_TIMEOUT));
-        let jpeg = r.and_then(|r| jpeg_body(r, &download, CAPTURE_TIMEOUT));
+        // Deleted below whether or not the download worked.
+        let jpeg = self.of.get_jpeg(&download, CAPTURE_TIMEOUT);
         let record = self.of.url(&format!("/api/v2/captures/{id}"));
         match self.of.http.delete(&record).send() {
             Ok(r) if r.status().is_success() => {}
@@ -885,21 +899,8 @@ impl Camera for OpenFlexureCamera {
                 let body = json!({"resolution": v3_resolution(resolution)});
                 let inv = self.of.invoke(&url, &body)?;
                 let done = self.of.wait(inv, CAPTURE_TIMEOUT)?;
-                let href = done
-                    .output
-                    .as_ref()
-                    .and_then(|o| o.get("href"))
-                    .and_then(Value::as_str)
-                    .ok_or_else(|| protocol(format!("{url}: the capture gave no blob link")))?;
-                let blob = self.of.resolve(href);
-                let r = self
-                    .of
-                    .http
-                    .get(&blob)
-                    .timeout(CAPTURE_TIMEOUT)
-                    .send()
-                    .map_err(|e| transport_within(&e, CAPTURE_TIMEOUT))?;
-                jpeg_body(r, &blob, CAPTURE_TIMEOUT)?
+                self.of
+                    .output_jpeg(&done, &url, "capture", CAPTURE_TIMEOUT)?
             }
         };
         Ok(Still {
