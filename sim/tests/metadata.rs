@@ -7,6 +7,20 @@ use bloodscan_focus::GreyImage;
 use bloodscan_microscope::hardware::Steps3;
 use bloodscan_microscope::metadata::{MetadataError, file_name, image_metadata, with_user_comment};
 
+/// The UserComment's raw bytes (charset prefix and text), as kamadak-exif reads them.
+fn user_comment(jpeg: &[u8]) -> Vec<u8> {
+    let exif = exif::Reader::new()
+        .read_from_container(&mut std::io::Cursor::new(jpeg))
+        .unwrap();
+    let field = exif
+        .get_field(exif::Tag::UserComment, exif::In::PRIMARY)
+        .unwrap();
+    let exif::Value::Undefined(bytes, _) = &field.value else {
+        panic!("{:?}", field.value)
+    };
+    bytes.clone()
+}
+
 #[test]
 fn an_independent_exif_reader_finds_the_stage_position() {
     let rgb = vec![128u8; 64 * 48 * 3];
@@ -20,15 +34,7 @@ fn an_independent_exif_reader_finds_the_stage_position() {
     );
     let tagged = with_user_comment(&jpeg, &meta).unwrap();
 
-    let exif = exif::Reader::new()
-        .read_from_container(&mut std::io::Cursor::new(&tagged))
-        .unwrap();
-    let field = exif
-        .get_field(exif::Tag::UserComment, exif::In::PRIMARY)
-        .unwrap();
-    let exif::Value::Undefined(bytes, _) = &field.value else {
-        panic!("{:?}", field.value)
-    };
+    let bytes = user_comment(&tagged);
     assert_eq!(&bytes[..8], b"ASCII\0\0\0");
     let back: serde_json::Value = serde_json::from_slice(&bytes[8..]).unwrap();
     assert_eq!(back["instrument"]["state"]["stage"]["position"]["x"], -1432);
@@ -54,15 +60,7 @@ fn a_still_that_already_carries_the_servers_exif_ends_with_ours_alone() {
     let jpeg = bloodscan_sim::render::encode_jpeg(&rgb, 32, 24, 90, false).unwrap();
     let from_server = with_user_comment(&jpeg, &serde_json::json!({"server": true})).unwrap();
     let ours = with_user_comment(&from_server, &serde_json::json!({"bloodscan": 1})).unwrap();
-    let exif = exif::Reader::new()
-        .read_from_container(&mut std::io::Cursor::new(&ours))
-        .unwrap();
-    let field = exif
-        .get_field(exif::Tag::UserComment, exif::In::PRIMARY)
-        .unwrap();
-    let exif::Value::Undefined(bytes, _) = &field.value else {
-        panic!("{:?}", field.value)
-    };
+    let bytes = user_comment(&ours);
     let back: serde_json::Value = serde_json::from_slice(&bytes[8..]).unwrap();
     assert_eq!(back, serde_json::json!({"bloodscan": 1}));
     assert_eq!(
