@@ -585,6 +585,8 @@ async fn start_move(
     .await;
     match started {
         Some((Ok(()), overlap)) => {
+            // The reply is written before the action's thread can mark it running.
+            let reply = d.created(&id);
             let (sim, dd) = (d.sim.clone(), d.clone());
             std::thread::spawn(move || {
                 dd.set(&action, "running", Value::Null);
@@ -617,14 +619,18 @@ async fn start_move(
                     dd.hang_up.notify_one();
                 });
             }
+            reply
         }
         Some((Err(e), _)) => {
             d.running_moves.fetch_sub(1, Ordering::SeqCst);
             d.fail(&id, e.to_string());
+            d.created(&id)
         }
-        None => d.fail(&id, "the simulator failed".into()),
+        None => {
+            d.fail(&id, "the simulator failed".into());
+            d.created(&id)
+        }
     }
-    d.created(&id)
 }
 
 async fn action(State(d): State<Arc<Double>>, Path(id): Path<String>) -> Response {
@@ -926,6 +932,7 @@ async fn capture_jpeg(State(d): State<Arc<Double>>, body: Bytes) -> Response {
     };
     let input = serde_json::from_slice(&body).unwrap_or(Value::Null);
     let (id, _) = d.start("/camera/capture_jpeg", input);
+    let reply = d.created(&id);
     let (dd, action) = (d.clone(), id.clone());
     std::thread::spawn(move || {
         dd.set(&action, "running", Value::Null);
@@ -937,7 +944,7 @@ async fn capture_jpeg(State(d): State<Arc<Double>>, body: Bytes) -> Response {
             Err(e) => dd.fail(&action, e.to_string()),
         }
     });
-    d.created(&id)
+    reply
 }
 
 /// `grab_jpeg`: the camera's next frame of the stream, as a blob, timed when it was taken.
@@ -1340,6 +1347,7 @@ async fn fast_autofocus(State(d): State<Arc<Double>>, body: Bytes) -> Response {
     };
     let input = serde_json::from_slice(&body).unwrap_or(json!({}));
     let (id, cancel) = d.start("/autofocus/fast_autofocus", input);
+    let reply = d.created(&id);
     let mut frames = d.camera();
     let (dd, action) = (d.clone(), id.clone());
     std::thread::spawn(move || {
@@ -1403,7 +1411,7 @@ async fn fast_autofocus(State(d): State<Arc<Double>>, body: Bytes) -> Response {
             }),
         );
     });
-    d.created(&id)
+    reply
 }
 
 /// The autofocus Thing's description, in the shape LabThings-FastAPI writes it.
