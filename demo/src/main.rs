@@ -122,7 +122,8 @@ async fn demo(args: Args) -> anyhow::Result<()> {
         let (job, _) = state
             .queue
             .submit(
-                &user,
+                user.id,
+                &user.username,
                 SubmitJob {
                     spec,
                     idempotency_key: None,

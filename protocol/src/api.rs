@@ -15,6 +15,9 @@ pub struct ErrorBody {
     pub error: String,
     /// What went wrong, naming the field or object.
     pub message: String,
+    /// The request field at fault (a path such as `spec.grid.overlap`), for a 422.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub field: Option<String>,
 }
 
 /// What a microscope can do, used to match jobs to it.
@@ -206,8 +209,19 @@ pub struct JobView {
     pub microscope: Option<String>,
     /// Sites with a stored stack.
     pub sites_done: u32,
+    /// Stored sites whose focus procedure failed (no usable image).
+    #[serde(default)]
+    pub sites_failed: u32,
+    /// Stored sites whose stack a reviewer should check (unverified, failsafe tripped, or
+    /// warned about).
+    #[serde(default)]
+    pub sites_flagged: u32,
     /// Sites in the grid.
     pub sites_total: u32,
+    /// Why a queued job waits with no microscope able to take it (none enrolled with its
+    /// objective, or its named microscope not active).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unschedulable: Option<String>,
     /// Why it failed, was cancelled or timed out.
     pub reason: Option<String>,
     /// Submitted, ms since the epoch.

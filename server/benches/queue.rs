@@ -196,7 +196,11 @@ fn diagnostics(images: usize) -> StackDiagnostics {
 
 /// Claim → stack → complete through the queue's own functions, from `agents` concurrent
 /// microscopes: the database's share.
-async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durability, agents: i64) {
+async fn cycles_in_process(
+    quick: bool,
+    durability: bloodscan_server::storage::sqlite::Durability,
+    agents: i64,
+) {
     use bloodscan_protocol::api::{AttemptOutcome, Complete, StackUpload, SubmitJob};
     use bloodscan_server::auth::{Agent, Role, User};
     let data = fresh_dir("inproc");
@@ -259,7 +263,8 @@ async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durabi
         state
             .queue
             .submit(
-                &user,
+                user.id,
+                &user.username,
                 SubmitJob {
                     spec,
                     idempotency_key: None,
@@ -307,7 +312,9 @@ async fn cycles_in_process(quick: bool, durability: bloodscan_server::db::Durabi
                     diagnostics: diagnostics(9),
                     images: vec![],
                 };
-                bloodscan_server::stacks::upload_stack(&state, &agent, &lease.job_id, &upload)
+                state
+                    .queue
+                    .store_stack(&agent, &lease.job_id, &upload)
                     .await
                     .unwrap();
                 let complete = Complete {
@@ -518,7 +525,7 @@ fn main() {
         .collect();
     let run = |name: &str| picked.is_empty() || picked.contains(&name);
     runtime.block_on(async {
-        use bloodscan_server::db::Durability::{Full, Normal};
+        use bloodscan_server::storage::sqlite::Durability::{Full, Normal};
         if run("in_process") {
             cycles_in_process(quick, Full, 1).await;
             cycles_in_process(quick, Full, 8).await;

@@ -9,10 +9,9 @@ use crate::auth::{
     sha256_hex,
 };
 use crate::clock::Clock;
-use crate::db::Db;
-use crate::error::ApiError;
-use crate::queue::{end_attempt, event};
-use crate::validate;
+use crate::http::ApiError;
+use crate::storage::sqlite::Db;
+use crate::validate::{self, Invalid};
 
 /// Adds a user; the password is hashed with Argon2id and never stored.
 pub async fn add_user(
@@ -24,9 +23,7 @@ pub async fn add_user(
 ) -> Result<(), ApiError> {
     validate::name("username", username)?;
     if password.chars().count() < 8 {
-        return Err(ApiError::Invalid(
-            "password: use at least 8 characters".into(),
-        ));
+        return Err(Invalid::new("password", "use at least 8 characters").into());
     }
     let password = password.to_owned();
     let phc = tokio::task::spawn_blocking(move || hash_password(&password))
@@ -139,40 +136,4 @@ struct MicroscopeRow {
     objective: Option<String>,
     agent_version: Option<String>,
     last_seen_ms: Option<i64>,
-}
-
-/// Revokes a microscope: its token stops working and any job it holds goes back in the queue.
-pub async fn revoke_microscope(db: &Db, clock: &dyn Clock, name: &str) -> Result<(), ApiError> {
-    let now_ms = clock.now_ms();
-    let mut tx = db.write().await?;
-    let row: Option<(i64,)> =
-        sqlx::query_as("UPDATE microscopes SET status = 'revoked' WHERE name = ? RETURNING id")
-            .bind(name)
-            .fetch_optional(&mut *tx)
-            .await?;
-    let Some((id,)) = row else {
-        return Err(ApiError::NotFound(format!("no microscope named {name}")));
-    };
-    let held: Vec<(String, i64)> = sqlx::query_as(
-        "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL
-          WHERE microscope_id = ? AND state = 'running' RETURNING id, attempt",
-    )
-    .bind(id)
-    .fetch_all(&mut *tx)
-    .await?;
-    for (job_id, attempt) in held {
-        end_attempt(&mut tx, &job_id, attempt, now_ms, "revoked").await?;
-        let detail = format!("microscope {name} was revoked");
-        event(
-            &mut tx,
-            &job_id,
-            now_ms,
-            "requeued",
-            u32::try_from(attempt).ok(),
-            &detail,
-        )
-        .await?;
-    }
-    tx.commit().await?;
-    Ok(())
 }

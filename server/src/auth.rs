@@ -5,12 +5,11 @@ use argon2::{Argon2, PasswordHasher, PasswordVerifier};
 use axum::extract::FromRequestParts;
 use axum::http::header::AUTHORIZATION;
 use axum::http::request::Parts;
-use sha2::{Digest, Sha256};
 
 use bloodscan_protocol::api::Session;
 
-use crate::AppState;
-use crate::error::ApiError;
+use crate::http::ApiError;
+use crate::state::AppState;
 
 /// Prefix of a microscope's token.
 pub const AGENT_TOKEN_PREFIX: &str = "bsm_";
@@ -28,10 +27,7 @@ const LAST_SEEN_EVERY_MS: i64 = 10_000;
 pub static DUMMY_PHC: std::sync::LazyLock<String> =
     std::sync::LazyLock::new(|| hash_password("no such user").unwrap_or_default());
 
-/// Lower-case hex SHA-256.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    hex::encode(Sha256::digest(bytes))
-}
+pub use crate::hash::sha256_hex;
 
 /// A new 256-bit bearer token with a recognisable prefix.
 pub fn new_token(prefix: &str) -> String {
@@ -141,16 +137,7 @@ impl User {
     }
 }
 
-/// An authenticated, enrolled, unrevoked microscope.
-#[derive(Debug, Clone)]
-pub struct Agent {
-    /// Row id.
-    pub id: i64,
-    /// Its name.
-    pub name: String,
-    /// Its objective, for targeting.
-    pub objective: String,
-}
+pub use crate::jobs::Agent;
 
 #[derive(sqlx::FromRow)]
 struct AgentRow {

@@ -9,7 +9,8 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 use bloodscan_server::auth::Role;
 use bloodscan_server::clock::SystemClock;
-use bloodscan_server::db::Db;
+use bloodscan_server::jobs::{Queue, QueueConfig};
+use bloodscan_server::storage::sqlite::{Db, SqliteJobStore};
 use bloodscan_server::{ServerConfig, admin};
 use clap::{Parser, Subcommand};
 use serde::Deserialize;
@@ -50,7 +51,7 @@ struct ServeArgs {
     /// A lease lasts this long without a heartbeat, s [default: 60].
     #[arg(long, env = "BLOODSCAN_LEASE_S")]
     lease_s: Option<u32>,
-    /// Attempts before a job is failed [default: 5].
+    /// Failed attempts before a job fails (restarts do not count) [default: 5].
     #[arg(long, env = "BLOODSCAN_MAX_ATTEMPTS")]
     max_attempts: Option<u32>,
     /// Hard cap on a job's running time, minutes [default: 240].
@@ -181,7 +182,11 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Microscope(MicroscopeCommand::Revoke { name }) => {
             let db = open_db(&data_dir(cli.data_dir, None)).await?;
-            admin::revoke_microscope(&db, &clock, &name).await?;
+            // The same rule as the API's revocation; a running server's claimers notice on
+            // their next poll.
+            let store = Arc::new(SqliteJobStore::new(db));
+            let queue = Queue::new(store, Arc::new(clock), QueueConfig::default());
+            queue.revoke(&name).await?;
             println!("revoked {name}");
             Ok(())
         }

@@ -11,7 +11,7 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
-use crate::db::WriteCounters;
+use crate::storage::sqlite::WriteCounters;
 
 /// A route and its method.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]

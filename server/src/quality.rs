@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use bloodscan_focus::{DriftSample, FocalDrift};
 use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 
-use crate::AppState;
+use crate::state::AppState;
 
 /// True when the sharpest image is in the central three of an odd stack of `images`.
 pub fn centred(sharpest: Option<u32>, images: u32) -> bool {

@@ -5,7 +5,7 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 
-use crate::error::ApiError;
+use crate::http::ApiError;
 
 /// The window failures are counted over, ms.
 pub const WINDOW_MS: i64 = 15 * 60 * 1000;

@@ -10,11 +10,10 @@ use futures_util::{StreamExt, TryStreamExt};
 use bloodscan_protocol::api::JobState;
 use bloodscan_recording::{FleetPoint, ScanInput, SiteInput, StackImageInput};
 
-use crate::AppState;
-use crate::error::ApiError;
+use crate::http::ApiError;
 use crate::quality::quality;
-use crate::stacks::site_records;
-use crate::web::thumbs;
+use crate::state::AppState;
+use crate::thumbnails;
 
 fn dir(state: &AppState) -> Result<PathBuf, ApiError> {
     let dir = state.config.data_dir.join("recordings");
@@ -26,7 +25,7 @@ fn dir(state: &AppState) -> Result<PathBuf, ApiError> {
 /// The path of a scan's recording, made now unless one of the same sites is cached.
 pub async fn scan(state: &AppState, job_id: &str) -> Result<PathBuf, ApiError> {
     let job = state.queue.job(job_id).await?;
-    let sites = site_records(state, job_id, None).await?;
+    let sites = state.queue.site_records(job_id, None).await?;
     // Stacks are immutable once stored, so the count of stored sites and the final state name
     // a recording's content.
     let key = format!(
@@ -59,7 +58,11 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<PathBuf, ApiError> {
     wanted.dedup();
     let made: Vec<Vec<u8>> = futures_util::stream::iter(wanted.clone().into_iter().map(|sha| {
         let state = state.clone();
-        async move { thumbs::cached(&state, &sha).await }
+        async move {
+            thumbnails::cached(&state, &sha)
+                .await
+                .map_err(|e| ApiError::Internal(format!("thumbnail of {sha}: {e}")))
+        }
     }))
     .buffered(4)
     .try_collect()

@@ -3,14 +3,32 @@
 use bloodscan_protocol::MAX_SITES;
 use bloodscan_protocol::api::{JobSpec, SubmitJob, Target};
 
-use crate::error::ApiError;
+/// A value that fails its check: the field (a JSON path such as `spec.grid.overlap`) and why.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct Invalid {
+    /// The field at fault, as a path into the request body.
+    pub field: String,
+    /// What is wrong with it, for people.
+    pub message: String,
+}
 
-fn invalid(field: &str, why: impl std::fmt::Display) -> ApiError {
-    ApiError::Invalid(format!("{field}: {why}"))
+impl Invalid {
+    /// A failure of `field`.
+    pub fn new(field: &str, why: impl std::fmt::Display) -> Invalid {
+        Invalid {
+            field: field.to_owned(),
+            message: why.to_string(),
+        }
+    }
+}
+
+fn invalid(field: &str, why: impl std::fmt::Display) -> Invalid {
+    Invalid::new(field, why)
 }
 
 /// A name safe in paths, URLs and logs: 1–64 of `A-Z a-z 0-9 . _ -`, not starting with a dot.
-pub fn name(field: &str, value: &str) -> Result<(), ApiError> {
+pub fn name(field: &str, value: &str) -> Result<(), Invalid> {
     let ok = (1..=64).contains(&value.len())
         && !value.starts_with('.')
         && value
@@ -27,7 +45,7 @@ pub fn name(field: &str, value: &str) -> Result<(), ApiError> {
 }
 
 /// Free text people type: 1..=`max` characters, no control characters.
-pub fn text(field: &str, value: &str, max: usize) -> Result<(), ApiError> {
+pub fn text(field: &str, value: &str, max: usize) -> Result<(), Invalid> {
     let chars = value.chars().count();
     if chars == 0 || chars > max {
         return Err(invalid(
@@ -42,7 +60,7 @@ pub fn text(field: &str, value: &str, max: usize) -> Result<(), ApiError> {
 }
 
 /// Everything about a submission that can be checked without the database.
-pub fn submission(submit: &SubmitJob) -> Result<(), ApiError> {
+pub fn submission(submit: &SubmitJob) -> Result<(), Invalid> {
     if let Some(key) = &submit.idempotency_key {
         text("idempotency_key", key, 128)?;
     }
@@ -50,7 +68,7 @@ pub fn submission(submit: &SubmitJob) -> Result<(), ApiError> {
 }
 
 /// A job spec.
-pub fn spec(spec: &JobSpec) -> Result<(), ApiError> {
+pub fn spec(spec: &JobSpec) -> Result<(), Invalid> {
     text("spec.sample_id", &spec.sample_id, 64)?;
     match &spec.target {
         Target::Microscope(m) => name("spec.target.microscope", m)?,

@@ -216,7 +216,9 @@ async fn acknowledged_stacks_survive_kill_9() {
     assert!(files >= stacks.len() * 3);
     assert_eq!(std::fs::read_dir(data.join("staging")).unwrap().count(), 0);
     // And every blob row has its file.
-    let db = bloodscan_server::db::Db::open(&data).await.unwrap();
+    let db = bloodscan_server::storage::sqlite::Db::open(&data)
+        .await
+        .unwrap();
     let rows: Vec<(String,)> = sqlx::query_as("SELECT sha256 FROM blobs")
         .fetch_all(db.reader())
         .await

@@ -333,3 +333,157 @@ fn architecture_md_lists_every_module_of_every_crate() {
     }
     assert!(missing.is_empty(), "not in ARCHITECTURE.md: {missing:#?}");
 }
+
+/// Code lines of a Rust file: comments and doc comments dropped, `#[cfg(test)]` modules kept
+/// (a test that imports upward is as much a tie as code that does).
+fn code_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
+    text.lines()
+        .enumerate()
+        .map(|(n, line)| (n + 1, line.split("//").next().unwrap_or("")))
+}
+
+/// The server's top-level module a file belongs to (`jobs` for `jobs/fence.rs`), or `None` for
+/// the crate root and the binary.
+fn server_module(src: &std::path::Path, file: &std::path::Path) -> Option<String> {
+    let rel = file.strip_prefix(src).ok()?;
+    let first = rel.iter().next()?.to_string_lossy().into_owned();
+    let name = first.strip_suffix(".rs").unwrap_or(&first).to_owned();
+    (name != "lib" && name != "main").then_some(name)
+}
+
+/// The top-level server modules a line names through `crate::` (`crate::jobs::…`,
+/// `crate::{api, web}`); names re-exported at the root map to the module that defines them.
+fn crate_references(line: &str, modules: &BTreeSet<String>) -> BTreeSet<String> {
+    let root_items = [
+        ("AppState", "state"),
+        ("ServerConfig", "state"),
+        ("StartError", "state"),
+    ];
+    let mut out = BTreeSet::new();
+    let mut rest = line;
+    while let Some(at) = rest.find("crate::") {
+        rest = &rest[at + "crate::".len()..];
+        let names: Vec<&str> = if let Some(group) = rest.strip_prefix('{') {
+            let end = group.find('}').unwrap_or(group.len());
+            group[..end]
+                .split(',')
+                .map(|n| n.trim().split("::").next().unwrap_or("").trim())
+                .collect()
+        } else {
+            let end = rest
+                .find(|c: char| !(c.is_alphanumeric() || c == '_'))
+                .unwrap_or(rest.len());
+            vec![&rest[..end]]
+        };
+        for name in names {
+            if modules.contains(name) {
+                out.insert(name.to_owned());
+            } else if let Some((_, m)) = root_items.iter().find(|(item, _)| *item == name) {
+                out.insert((*m).to_owned());
+            }
+        }
+    }
+    out
+}
+
+/// The server's module graph: top-level module → the top-level modules it names.
+fn server_graph() -> BTreeMap<String, BTreeSet<String>> {
+    let src = workspace_root().join("server/src");
+    let files = rust_files(&src);
+    let modules: BTreeSet<String> = files
+        .iter()
+        .filter_map(|f| server_module(&src, f))
+        .collect();
+    let mut graph: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    for file in &files {
+        let Some(module) = server_module(&src, file) else {
+            continue;
+        };
+        let text = std::fs::read_to_string(file).unwrap();
+        let entry = graph.entry(module.clone()).or_default();
+        for (_, line) in code_lines(&text) {
+            for target in crate_references(line, &modules) {
+                if target != module {
+                    entry.insert(target);
+                }
+            }
+        }
+    }
+    graph
+}
+
+#[test]
+fn the_server_domain_speaks_neither_http_nor_sql() {
+    let root = workspace_root();
+    let mut offenders = Vec::new();
+    for file in rust_files(&root.join("server/src/jobs")) {
+        let text = std::fs::read_to_string(&file).unwrap();
+        for (n, line) in code_lines(&text) {
+            for word in [
+                "axum",
+                "sqlx",
+                "crate::http",
+                "crate::storage",
+                "crate::api",
+            ] {
+                if line.contains(word) {
+                    offenders.push(format!("{}:{n}: {}", file.display(), line.trim()));
+                }
+            }
+        }
+    }
+    assert!(offenders.is_empty(), "{offenders:#?}");
+}
+
+#[test]
+fn the_pages_never_import_the_api() {
+    let graph = server_graph();
+    assert!(
+        graph.contains_key("web") && graph.contains_key("api"),
+        "{graph:?}"
+    );
+    assert!(!graph["web"].contains("api"), "web imports api");
+    // The check can fail: the API does name the layers below it.
+    assert!(graph["api"].contains("http") && graph["api"].contains("auth"));
+}
+
+#[test]
+fn server_modules_import_in_one_direction() {
+    let graph = server_graph();
+    // Depth-first search for a cycle, reporting its path.
+    fn visit(
+        node: &str,
+        graph: &BTreeMap<String, BTreeSet<String>>,
+        path: &mut Vec<String>,
+        done: &mut BTreeSet<String>,
+    ) -> Option<Vec<String>> {
+        if let Some(at) = path.iter().position(|p| p == node) {
+            let mut cycle = path[at..].to_vec();
+            cycle.push(node.to_owned());
+            return Some(cycle);
+        }
+        if done.contains(node) {
+            return None;
+        }
+        path.push(node.to_owned());
+        for next in graph.get(node).into_iter().flatten() {
+            if let Some(cycle) = visit(next, graph, path, done) {
+                return Some(cycle);
+            }
+        }
+        path.pop();
+        done.insert(node.to_owned());
+        None
+    }
+    let mut done = BTreeSet::new();
+    for node in graph.keys() {
+        let cycle = visit(node, &graph, &mut Vec::new(), &mut done);
+        assert!(
+            cycle.is_none(),
+            "server modules import in a circle: {cycle:?}"
+        );
+    }
+    // Storage sits below the domain, the domain below HTTP.
+    assert!(graph["storage"].contains("jobs"), "{:?}", graph["storage"]);
+    assert!(!graph["jobs"].contains("storage"));
+}

@@ -14,11 +14,12 @@ use serde::Deserialize;
 
 use super::layout::{page, progress, state_badge, time};
 use super::{WebError, WebUser};
-use crate::AppState;
 use crate::admin;
-use crate::api::{ApiPath, detached};
 use crate::auth::Role;
-use crate::error::ApiError;
+use crate::http::{ApiError, ApiPath, detached, run_detached};
+use crate::jobs::JobError;
+use crate::state::AppState;
+use crate::validate::Invalid;
 
 /// Filters of the queue page.
 #[derive(Debug, Default, Deserialize)]
@@ -47,10 +48,9 @@ pub async fn list(
 ) -> Result<Markup, WebError> {
     let filter = match query.state.as_str() {
         "" => None,
-        s => Some(
-            JobState::parse(s)
-                .ok_or_else(|| ApiError::Invalid(format!("state: `{s}` is not a job state")))?,
-        ),
+        s => Some(JobState::parse(s).ok_or_else(|| {
+            ApiError::from(Invalid::new("state", format!("`{s}` is not a job state")))
+        })?),
     };
     let jobs = state.queue.jobs(filter, 200).await?;
     let body = html! {
@@ -82,7 +82,13 @@ pub async fn list(
                             tr data-job-id=(job.id) data-state=(job.state.as_str()) data-done=(job.sites_done) {
                                 td { a href={ "/jobs/" (job.id) } { (job.spec.sample_id) } }
                                 td { (state_badge(job.state)) }
-                                td { (progress(job.sites_done, job.sites_total, &format!("Sites done for {}", job.spec.sample_id))) }
+                                td {
+                                    (progress(job.sites_done, job.sites_total, &format!("Sites done for {}", job.spec.sample_id)))
+                                    @if job.sites_failed > 0 || job.sites_flagged > 0 {
+                                        br; span.muted data-role="site-outcomes" { (job.sites_failed) " failed · " (job.sites_flagged) " flagged" }
+                                    }
+                                    @if let Some(why) = &job.unschedulable { br; span.warning data-role="unschedulable" { "Waiting: " (why) } }
+                                }
                                 td data-role="microscope" { (job.microscope.as_deref().unwrap_or("—")) }
                                 td { (time(job.created_ms)) }
                                 td { (cancel_form(&user, job)) }
@@ -274,10 +280,10 @@ impl SubmitForm {
     }
 }
 
-/// Puts a validation message from the shared checks beside the field it names.
-fn field_of(message: &str) -> &'static str {
-    let path = message.split(':').next().unwrap_or_default();
-    match path {
+/// The form field beside which a failure of the shared checks on `field` (a path into the
+/// submission) is shown.
+fn form_field(field: &str) -> &'static str {
+    match field {
         "spec.sample_id" => "sample_id",
         p if p.starts_with("spec.target") => "target",
         "spec.grid.overlap" => "overlap_pct",
@@ -425,22 +431,23 @@ pub async fn submit(
         Ok(request) => {
             let queued = {
                 let (state, account) = (state.clone(), user.user.clone());
-                detached(async move { state.queue.submit(&account, request).await }).await
+                run_detached(async move {
+                    state
+                        .queue
+                        .submit(account.id, &account.username, request)
+                        .await
+                })
+                .await?
             };
             match queued {
                 Ok((job, _created)) => {
                     return Ok(Redirect::to(&format!("/jobs/{}", job.id)).into_response());
                 }
-                Err(ApiError::Invalid(message)) => {
-                    let field = field_of(&message);
-                    let text = message
-                        .split_once(": ")
-                        .map_or(message.as_str(), |(_, why)| why)
-                        .to_owned();
-                    FieldErrors::from([(field, text)])
+                Err(JobError::Invalid(invalid)) => {
+                    FieldErrors::from([(form_field(&invalid.field), invalid.message)])
                 }
-                Err(ApiError::Conflict { message, .. }) => FieldErrors::from([("form", message)]),
-                Err(e) => return Err(e.into()),
+                Err(JobError::Conflict { message, .. }) => FieldErrors::from([("form", message)]),
+                Err(e) => return Err(ApiError::from(e).into()),
             }
         }
         Err(errors) => errors,
@@ -468,7 +475,13 @@ pub async fn cancel(
     let reason = format!("cancelled by {} from the web page", user.user.username);
     let id = job_id.clone();
     let account = user.user.clone();
-    detached(async move { state.queue.cancel(&account, &id, Some(&reason)).await }).await?;
+    detached(async move {
+        state
+            .queue
+            .cancel(&account.username, &id, Some(&reason))
+            .await
+    })
+    .await?;
     Ok(Redirect::to(&format!("/jobs/{job_id}")).into_response())
 }
 
@@ -516,20 +529,33 @@ mod tests {
     }
 
     #[test]
-    fn shared_validation_messages_land_beside_their_fields() {
-        assert_eq!(
-            field_of("spec.grid.overlap: must lie in [0, 0.95)"),
-            "overlap_pct"
-        );
-        assert_eq!(field_of("spec.grid: 1000 × 1000 = …"), "columns");
-        assert_eq!(
-            field_of("spec.target.microscope: no microscope named `x`"),
-            "target"
-        );
-        assert_eq!(
-            field_of("spec.stack.dz_steps: must be 1–200 steps"),
-            "dz_um"
-        );
-        assert_eq!(field_of("idempotency_key: …"), "form");
+    fn shared_validation_failures_land_beside_their_fields() {
+        let spec = |grid: bloodscan_protocol::api::Grid| SubmitJob {
+            idempotency_key: None,
+            spec: JobSpec {
+                grid,
+                sample_id: "S-1".into(),
+                ..SubmitForm::default().parse().unwrap().spec
+            },
+        };
+        let field_of = |submit: SubmitJob| {
+            form_field(&crate::validate::submission(&submit).unwrap_err().field)
+        };
+        let mut grid = spec(Grid {
+            columns: 2,
+            rows: 2,
+            overlap: 0.4,
+        })
+        .spec
+        .grid;
+        grid.overlap = 0.99;
+        assert_eq!(field_of(spec(grid)), "overlap_pct");
+        grid.overlap = 0.1;
+        grid.columns = 1000;
+        grid.rows = 1000;
+        assert_eq!(field_of(spec(grid)), "columns");
+        assert_eq!(form_field("spec.target.microscope"), "target");
+        assert_eq!(form_field("spec.stack.dz_steps"), "dz_um");
+        assert_eq!(form_field("idempotency_key"), "form");
     }
 }

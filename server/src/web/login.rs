@@ -12,10 +12,10 @@ use serde::Deserialize;
 
 use super::layout::page;
 use super::{WebError, WebUser, safe_next};
-use crate::AppState;
-use crate::api::detached;
 use crate::auth::{ClientAddr, SESSION_COOKIE, log_in, log_out, new_token};
-use crate::error::ApiError;
+use crate::http::ApiError;
+use crate::http::detached;
+use crate::state::AppState;
 
 const LOGIN_CSRF_COOKIE: &str = "bloodscan_login";
 

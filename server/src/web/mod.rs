@@ -12,7 +12,7 @@ mod layout;
 mod login;
 pub mod plot;
 mod review;
-pub mod thumbs;
+mod thumbs;
 
 use axum::Router;
 use axum::extract::FromRequestParts;
@@ -21,12 +21,12 @@ use axum::http::request::Parts;
 use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
 
-use crate::AppState;
 use crate::auth::{Role, User, session_cookie, sha256_hex, user_for_token};
-use crate::error::ApiError;
+use crate::http::ApiError;
+use crate::state::AppState;
 
 /// The page routes, merged beside the API.
-pub fn routes() -> Router<AppState> {
+pub fn router() -> Router<AppState> {
     Router::new()
         .route("/", get(|| async { Redirect::to("/jobs") }))
         .route("/login", get(login::form).post(login::submit))
@@ -128,6 +128,12 @@ pub struct WebError(pub ApiError);
 impl From<ApiError> for WebError {
     fn from(e: ApiError) -> Self {
         WebError(e)
+    }
+}
+
+impl From<crate::jobs::JobError> for WebError {
+    fn from(e: crate::jobs::JobError) -> Self {
+        WebError(e.into())
     }
 }
 

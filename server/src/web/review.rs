@@ -12,11 +12,11 @@ use super::jobs::cancel_form;
 use super::layout::{duration, page, percent, progress, state_badge, time};
 use super::plot::{self, Bar, Chart, Mark, Marker, Series};
 use super::{WebError, WebUser};
-use crate::AppState;
-use crate::api::ApiPath;
-use crate::error::ApiError;
+use crate::http::ApiError;
+use crate::http::ApiPath;
+use crate::jobs::SiteRecord;
 use crate::quality::centred;
-use crate::stacks::{SiteRecord, site_records};
+use crate::state::AppState;
 
 fn um(z_steps: f64) -> f64 {
     z_steps * NOMINAL_Z_STEP_UM
@@ -178,7 +178,7 @@ pub async fn job(
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Markup, WebError> {
     let job = state.queue.job(&job_id).await?;
-    let sites = site_records(&state, &job_id, None).await?;
+    let sites = state.queue.site_records(&job_id, None).await?;
     let events = state.queue.events(&job_id).await?;
     let spec = &job.spec;
     let modelled_s: f64 = sites.iter().map(|s| s.diagnostics.modelled_s).sum();
@@ -207,7 +207,9 @@ pub async fn job(
                     ("Attempts", html! { (job.attempt) }),
                     ("Scan time (modelled)", html! { (duration(modelled_s)) }),
                     ("Restarts · sites warned", html! { (restarts) " · " (warned) }),
+                    ("Sites failed · flagged", html! { span data-role="failed" { (job.sites_failed) } " · " (job.sites_flagged) }),
                 ]))
+                @if let Some(why) = &job.unschedulable { p.warning role="status" { "Waiting: " (why) "." } }
                 @if let Some(reason) = &job.reason { p.muted { "Reason: " (reason) } }
                 div.actions { (cancel_form(&user, &job)) a href={ "/api/v1/jobs/" (job.id) "/recording.rrd" } download { "Rerun recording (.rrd)" } a href={ "/api/v1/jobs/" (job.id) "/stacks" } { "Diagnostics as JSON" } }
             }
@@ -383,7 +385,9 @@ pub async fn site(
     ApiPath((job_id, site_index)): ApiPath<(String, u32)>,
 ) -> Result<Markup, WebError> {
     let job = state.queue.job(&job_id).await?;
-    let site = site_records(&state, &job_id, Some(site_index))
+    let site = state
+        .queue
+        .site_records(&job_id, Some(site_index))
         .await?
         .pop()
         .ok_or_else(|| {

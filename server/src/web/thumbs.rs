@@ -1,176 +1,25 @@
-//! Thumbnails of stored images for the mosaic and stack views: decoded, box-filtered to at most
-//! [`THUMB_WIDTH`] pixels wide, re-encoded, and cached on disk beside the blobs (a thumbnail
-//! is a pure function of its image, so the cache never goes stale).
-
-use std::path::{Path, PathBuf};
+//! `GET /thumbs/{sha256}`: a stored image's thumbnail for the mosaic and stack views.
 
 use axum::extract::State;
 use axum::response::Response;
 
 use super::{WebError, WebUser};
-use crate::AppState;
-use crate::api::{ApiPath, jpeg_response};
-use crate::error::ApiError;
-use crate::stacks;
-use crate::store::is_sha256_hex;
+use crate::hash::is_sha256_hex;
+use crate::http::{ApiError, ApiPath, respond};
+use crate::state::AppState;
+use crate::thumbnails;
 
-/// Widest thumbnail, pixels.
-pub const THUMB_WIDTH: usize = 256;
-const QUALITY: u8 = 80;
-
-/// Why a thumbnail could not be made.
-#[derive(Debug, thiserror::Error)]
-pub enum ThumbError {
-    /// The stored bytes are not a JPEG we can read.
-    #[error("decoding: {0}")]
-    Decode(String),
-    /// Encoding the thumbnail.
-    #[error("encoding: {0}")]
-    Encode(String),
-}
-
-/// A JPEG thumbnail of `jpeg`, at most [`THUMB_WIDTH`] wide (smaller images are only re-encoded).
-pub fn thumbnail(jpeg: &[u8]) -> Result<Vec<u8>, ThumbError> {
-    use zune_jpeg::zune_core::{
-        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
-    };
-    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
-    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(jpeg), options);
-    let rgb = decoder
-        .decode()
-        .map_err(|e| ThumbError::Decode(e.to_string()))?;
-    let (w, h) = decoder
-        .dimensions()
-        .ok_or_else(|| ThumbError::Decode("no frame header".into()))?;
-    if w == 0 || h == 0 || rgb.len() < w * h * 3 {
-        return Err(ThumbError::Decode(format!(
-            "{w}x{h} with {} bytes",
-            rgb.len()
-        )));
-    }
-    // An integer box filter: every output pixel averages k × k inputs, so no aliasing.
-    let k = w.div_ceil(THUMB_WIDTH).max(1);
-    let (tw, th) = ((w / k).max(1), (h / k).max(1));
-    let mut out = vec![0u8; tw * th * 3];
-    let norm = (k * k) as u32;
-    for ty in 0..th {
-        for tx in 0..tw {
-            let mut acc = [0u32; 3];
-            for y in ty * k..(ty * k + k).min(h) {
-                let row = &rgb[(y * w + tx * k) * 3..(y * w + (tx * k + k).min(w)) * 3];
-                for px in row.chunks_exact(3) {
-                    acc[0] += u32::from(px[0]);
-                    acc[1] += u32::from(px[1]);
-                    acc[2] += u32::from(px[2]);
-                }
-            }
-            let o = (ty * tw + tx) * 3;
-            for c in 0..3 {
-                out[o + c] = ((acc[c] + norm / 2) / norm).min(255) as u8;
-            }
-        }
-    }
-    let mut encoded = Vec::new();
-    let encoder = jpeg_encoder::Encoder::new(&mut encoded, QUALITY);
-    let (tw16, th16) = (
-        u16::try_from(tw).map_err(|e| ThumbError::Encode(e.to_string()))?,
-        u16::try_from(th).map_err(|e| ThumbError::Encode(e.to_string()))?,
-    );
-    encoder
-        .encode(&out, tw16, th16, jpeg_encoder::ColorType::Rgb)
-        .map_err(|e| ThumbError::Encode(e.to_string()))?;
-    Ok(encoded)
-}
-
-fn cache_path(data_dir: &Path, sha256: &str) -> PathBuf {
-    data_dir
-        .join("thumbs")
-        .join(&sha256[..2])
-        .join(format!("{sha256}.jpg"))
-}
-
-/// The thumbnail of a stored image, from the cache or made (and cached) now.
-pub async fn cached(state: &AppState, sha256: &str) -> Result<Vec<u8>, ApiError> {
-    let path = cache_path(&state.config.data_dir, sha256);
-    if let Ok(bytes) = tokio::fs::read(&path).await {
-        return Ok(bytes);
-    }
-    let jpeg = state
-        .store
-        .read(sha256)
-        .await
-        .map_err(|e| ApiError::Internal(format!("reading blob {sha256}: {e}")))?;
-    let sha256 = sha256.to_owned();
-    tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
-        let thumb = thumbnail(&jpeg)
-            .map_err(|e| ApiError::Internal(format!("thumbnail of {sha256}: {e}")))?;
-        // Temp file then rename: two requests racing both write whole files.
-        if let Some(dir) = path.parent() {
-            let tmp = dir.join(format!(".{}.tmp", crate::auth::new_token("")));
-            let written = std::fs::create_dir_all(dir)
-                .and_then(|()| std::fs::write(&tmp, &thumb))
-                .and_then(|()| std::fs::rename(&tmp, &path));
-            if let Err(e) = written {
-                let _ = std::fs::remove_file(&tmp);
-                tracing::warn!(error = %e, path = %path.display(), "caching a thumbnail");
-            }
-        }
-        Ok(thumb)
-    })
-    .await
-    .map_err(|e| ApiError::Internal(e.to_string()))?
-}
-
-/// `GET /thumbs/{sha256}`: a stored image's thumbnail.
+/// A stored image's thumbnail, made on first request and cached.
 pub async fn get(
     State(state): State<AppState>,
     _user: WebUser,
     ApiPath(sha256): ApiPath<String>,
 ) -> Result<Response, WebError> {
-    if !is_sha256_hex(&sha256) || stacks::blob_known(&state, &sha256).await?.is_none() {
+    if !is_sha256_hex(&sha256) || state.queue.blob_size(&sha256).await?.is_none() {
         return Err(ApiError::NotFound(format!("no image {sha256}")).into());
     }
-    Ok(jpeg_response(cached(&state, &sha256).await?))
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn jpeg(w: u16, h: u16) -> Vec<u8> {
-        let mut rgb = Vec::new();
-        for y in 0..h {
-            for x in 0..w {
-                rgb.extend_from_slice(&[(x % 256) as u8, (y % 256) as u8, 128]);
-            }
-        }
-        let mut out = Vec::new();
-        jpeg_encoder::Encoder::new(&mut out, 90)
-            .encode(&rgb, w, h, jpeg_encoder::ColorType::Rgb)
-            .unwrap();
-        out
-    }
-
-    fn size_of(jpeg: &[u8]) -> (usize, usize) {
-        use zune_jpeg::zune_core::bytestream::ZCursor;
-        let mut d = zune_jpeg::JpegDecoder::new(ZCursor::new(jpeg));
-        d.decode_headers().unwrap();
-        d.dimensions().unwrap()
-    }
-
-    #[test]
-    fn thumbnails_are_at_most_256_wide_and_keep_the_aspect() {
-        let t = thumbnail(&jpeg(832, 624)).unwrap();
-        assert_eq!(size_of(&t), (208, 156));
-        let small = thumbnail(&jpeg(100, 60)).unwrap();
-        assert_eq!(size_of(&small), (100, 60));
-    }
-
-    #[test]
-    fn garbage_is_a_typed_error() {
-        assert!(matches!(
-            thumbnail(b"not a jpeg"),
-            Err(ThumbError::Decode(_))
-        ));
-    }
+    let thumb = thumbnails::cached(&state, &sha256)
+        .await
+        .map_err(|e| ApiError::Internal(format!("thumbnail of {sha256}: {e}")))?;
+    Ok(respond::jpeg(thumb))
 }

@@ -244,7 +244,7 @@ impl TestServer {
         .await
     }
 
-    pub async fn reap(&self) -> bloodscan_server::queue::Reaped {
+    pub async fn reap(&self) -> bloodscan_server::jobs::Reaped {
         self.server.state.queue.reap().await.unwrap()
     }
 }

@@ -162,7 +162,8 @@ impl Fleet {
             .state()
             .queue
             .submit(
-                &user,
+                user.id,
+                &user.username,
                 SubmitJob {
                     spec,
                     idempotency_key: None,

@@ -1,11 +1,15 @@
 //! The one error type of the API: every failure becomes a status and a JSON
-//! `{"error": CODE, "message": TEXT}` body.
+//! `{"error": CODE, "message": TEXT}` body (with `field` when one value is at fault); the
+//! domain's refusals map here, one status each.
 
 use axum::Json;
 use axum::extract::rejection::JsonRejection;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use bloodscan_protocol::api::ErrorBody;
+
+use crate::jobs::JobError;
+use crate::validate::Invalid;
 
 /// A failed request, with the status it deserves.
 #[derive(Debug, thiserror::Error)]
@@ -35,7 +39,7 @@ pub enum ApiError {
     TooLarge(String),
     /// 422: well-formed but invalid, naming the field.
     #[error("{0}")]
-    Invalid(String),
+    Invalid(Invalid),
     /// 429: too many attempts; try again after `retry_after_s`.
     #[error("{message}")]
     TooManyRequests {
@@ -68,14 +72,6 @@ impl ApiError {
             ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
         }
     }
-
-    /// A 409 for an attempt that no longer holds the lease.
-    pub fn stale(message: String) -> ApiError {
-        ApiError::Conflict {
-            code: "stale_attempt",
-            message,
-        }
-    }
 }
 
 impl IntoResponse for ApiError {
@@ -88,9 +84,14 @@ impl IntoResponse for ApiError {
             }
             other => other.to_string(),
         };
+        let field = match &self {
+            ApiError::Invalid(invalid) => Some(invalid.field.clone()),
+            _ => None,
+        };
         let body = ErrorBody {
             error: code.to_owned(),
             message,
+            field,
         };
         let mut response = (status, Json(body)).into_response();
         if let ApiError::TooManyRequests { retry_after_s, .. } = self {
@@ -109,6 +110,27 @@ impl From<sqlx::Error> for ApiError {
     }
 }
 
+impl From<Invalid> for ApiError {
+    fn from(e: Invalid) -> Self {
+        ApiError::Invalid(e)
+    }
+}
+
+impl From<JobError> for ApiError {
+    fn from(e: JobError) -> Self {
+        match e {
+            JobError::NotFound(m) => ApiError::NotFound(m),
+            JobError::Invalid(invalid) => ApiError::Invalid(invalid),
+            JobError::Forbidden(m) => ApiError::Forbidden(m),
+            JobError::Conflict { kind, message } => ApiError::Conflict {
+                code: kind.code(),
+                message,
+            },
+            JobError::Store(m) => ApiError::Internal(m),
+        }
+    }
+}
+
 impl From<JsonRejection> for ApiError {
     fn from(rejection: JsonRejection) -> Self {
         match rejection {
@@ -118,8 +140,13 @@ impl From<JsonRejection> for ApiError {
                 let text = e.body_text();
                 let path_first = text
                     .strip_prefix("Failed to deserialize the JSON body into the target type: ")
-                    .map(str::to_owned);
-                ApiError::Invalid(path_first.unwrap_or(text))
+                    .unwrap_or(&text);
+                // serde's path is the field, when the fault lies below the top level.
+                let invalid = match path_first.split_once(": ") {
+                    Some((path, why)) if !path.contains(' ') => Invalid::new(path, why),
+                    _ => Invalid::new("body", path_first),
+                };
+                ApiError::Invalid(invalid)
             }
             JsonRejection::JsonSyntaxError(e) => ApiError::BadRequest(e.body_text()),
             JsonRejection::MissingJsonContentType(e) => ApiError::BadRequest(e.body_text()),

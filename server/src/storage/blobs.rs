@@ -75,12 +75,7 @@ impl Drop for StagedBlob {
     }
 }
 
-/// True for a lower-case hex SHA-256.
-pub fn is_sha256_hex(s: &str) -> bool {
-    s.len() == 64
-        && s.bytes()
-            .all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
-}
+pub use crate::hash::is_sha256_hex;
 
 /// Streams `body` into a new file in `dir`, hashing as it goes, refusing it as soon as it passes
 /// `limit_bytes`, and verifying it against `expected_sha256`. The file is fsynced before this

@@ -1,0 +1,441 @@
+//! The jobs domain: a scan's lifecycle from submission to its final state. Claims by
+//! long-poll (a job wakes one waiting claimer that can take it), leases renewed by heartbeat
+//! and fenced by attempt number ([`fence`]), completion and the retry rule ([`lifecycle`]),
+//! cancellation, revocation, the reaper in bounded batches, and the fenced storage of each
+//! site's stack. State lives behind [`JobStore`]; this module speaks neither HTTP nor SQL.
+
+pub mod error;
+pub mod fence;
+pub mod lifecycle;
+pub mod store;
+pub mod uploads;
+mod wakeups;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use bloodscan_protocol::StackDiagnostics;
+use bloodscan_protocol::api::{
+    Complete, Heartbeat, HeartbeatReply, JobEvent, JobView, Lease, StackReceipt, StackSummary,
+    StackUpload, SubmitJob, Target,
+};
+use tokio::sync::Notify;
+
+pub use self::error::{Conflict, JobError};
+pub use self::fence::Fenced;
+pub use self::lifecycle::{AttemptEnd, EventKind, JobState};
+pub use self::store::{Agent, JobStore, JobTarget, SiteRecord};
+use self::store::{Beat, NewJob, NewStack, Submitted};
+use self::wakeups::{Waiters, Waiting};
+use crate::clock::Clock;
+use crate::validate;
+
+/// Lease and retry policy.
+#[derive(Debug, Clone, Copy)]
+pub struct QueueConfig {
+    /// A lease lasts this long unless renewed, ms.
+    pub lease_ms: i64,
+    /// Failed attempts (the agent gave up, the lease expired, the microscope was revoked) before
+    /// the job fails; an agent resuming its own job after a restart is no failure.
+    pub max_attempts: u32,
+    /// Hard cap from first claim to completion, ms.
+    pub max_run_ms: i64,
+    /// Most jobs of each kind one reaper transaction handles.
+    pub reap_batch: u32,
+}
+
+impl Default for QueueConfig {
+    fn default() -> Self {
+        Self {
+            lease_ms: 60_000,
+            max_attempts: 5,
+            // Scans take 1–2 hours; four is a hung job.
+            max_run_ms: 4 * 3600 * 1000,
+            // Short transactions: the writer is shared with every agent's uploads.
+            reap_batch: 100,
+        }
+    }
+}
+
+/// What one run of the reaper did.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Reaped {
+    /// Jobs put back in the queue after a lease expired.
+    pub requeued: u32,
+    /// Jobs failed at the retry limit.
+    pub failed: u32,
+    /// Jobs past the hard cap.
+    pub timed_out: u32,
+    /// Transactions it took.
+    pub batches: u32,
+}
+
+impl Reaped {
+    /// True when it changed nothing.
+    pub fn is_empty(&self) -> bool {
+        self.requeued == 0 && self.failed == 0 && self.timed_out == 0
+    }
+}
+
+/// The queue: the domain's operations over a [`JobStore`].
+#[derive(Debug, Clone)]
+pub struct Queue {
+    store: Arc<dyn JobStore>,
+    clock: Arc<dyn Clock>,
+    config: QueueConfig,
+    /// Long-polling claimers, woken one per job that becomes claimable.
+    waiters: Arc<Waiters>,
+    /// Set when the server is stopping: long-polls end at once.
+    closing: Arc<AtomicBool>,
+}
+
+impl Queue {
+    /// A queue over `store` keeping time by `clock`.
+    pub fn new(store: Arc<dyn JobStore>, clock: Arc<dyn Clock>, config: QueueConfig) -> Self {
+        Self {
+            store,
+            clock,
+            config,
+            waiters: Arc::default(),
+            closing: Arc::default(),
+        }
+    }
+
+    /// Ends every long-poll now and refuses to start new waits (graceful shutdown would otherwise
+    /// wait up to a poll's length).
+    pub fn close(&self) {
+        self.closing.store(true, Ordering::SeqCst);
+        self.waiters.everyone.notify_waiters();
+    }
+
+    /// Wakes every long-polling claimer: jobs may have become claimable for anyone.
+    pub fn wake(&self) {
+        self.waiters.everyone.notify_waiters();
+    }
+
+    /// Claimers long-polling right now.
+    pub fn waiting(&self) -> usize {
+        self.waiters.waiting.load(Ordering::Relaxed)
+    }
+
+    /// The policy in force.
+    pub fn config(&self) -> QueueConfig {
+        self.config
+    }
+
+    /// Queues a scan for user `user_id` (`username` for the log); a repeated idempotency key
+    /// returns the first job (`false`: not new).
+    pub async fn submit(
+        &self,
+        user_id: i64,
+        username: &str,
+        submit: SubmitJob,
+    ) -> Result<(JobView, bool), JobError> {
+        validate::submission(&submit)?;
+        let id = uuid::Uuid::new_v4().to_string();
+        let submitted = self
+            .store
+            .submit(NewJob {
+                id: &id,
+                submitted_by: user_id,
+                username,
+                idempotency_key: submit.idempotency_key.as_deref(),
+                spec: &submit.spec,
+                max_attempts: self.config.max_attempts,
+                now_ms: self.clock.now_ms(),
+            })
+            .await?;
+        match submitted {
+            Submitted::New(id) => {
+                self.waiters.claimable(&match &submit.spec.target {
+                    Target::Microscope(name) => JobTarget::Microscope(name.clone()),
+                    Target::Objective(objective) => JobTarget::Objective(objective.clone()),
+                });
+                Ok((self.job(&id).await?, true))
+            }
+            Submitted::Existing(id) => Ok((self.job(&id).await?, false)),
+        }
+    }
+
+    /// One job.
+    pub async fn job(&self, id: &str) -> Result<JobView, JobError> {
+        self.store
+            .job(id)
+            .await?
+            .ok_or_else(|| JobError::NotFound(format!("no job {id}")))
+    }
+
+    /// Jobs, newest first, optionally in one state.
+    pub async fn jobs(
+        &self,
+        state: Option<JobState>,
+        limit: u32,
+    ) -> Result<Vec<JobView>, JobError> {
+        self.store.jobs(state, limit).await
+    }
+
+    /// A job's event log, oldest first.
+    pub async fn events(&self, id: &str) -> Result<Vec<JobEvent>, JobError> {
+        self.job(id).await?;
+        self.store.events(id).await
+    }
+
+    /// Leases the best job for `agent` now, if there is one.
+    ///
+    /// A job this microscope already holds comes first: an agent that restarted resumes it at
+    /// once under a new attempt, fencing out its own previous life.
+    pub async fn try_claim(&self, agent: &Agent) -> Result<Option<Lease>, JobError> {
+        let now_ms = self.clock.now_ms();
+        let lease_expires_ms = now_ms + self.config.lease_ms;
+        let Some(claimed) = self.store.claim(agent, now_ms, lease_expires_ms).await? else {
+            return Ok(None);
+        };
+        Ok(Some(Lease {
+            job_id: claimed.job_id,
+            attempt: claimed.attempt,
+            spec: claimed.spec,
+            completed_sites: claimed.completed_sites,
+            lease_s: u32::try_from(self.config.lease_ms / 1000).unwrap_or(u32::MAX),
+            lease_expires_ms,
+        }))
+    }
+
+    /// Claims, waiting up to `wait` for a job to become claimable.
+    pub async fn claim(&self, agent: &Agent, wait: Duration) -> Result<Option<Lease>, JobError> {
+        let deadline = tokio::time::Instant::now() + wait;
+        let [by_name, by_objective] = self.waiters.of(&agent.name, &agent.objective);
+        let mut woken_by: Option<&Notify> = None;
+        loop {
+            // Registered before looking, so a job queued in between still wakes us.
+            let named = by_name.notified();
+            let kind = by_objective.notified();
+            let any = self.waiters.everyone.notified();
+            tokio::pin!(named, kind, any);
+            named.as_mut().enable();
+            kind.as_mut().enable();
+            any.as_mut().enable();
+            match self.try_claim(agent).await {
+                Ok(Some(lease)) => return Ok(Some(lease)),
+                Ok(None) => {}
+                Err(e) => {
+                    // The wake this claimer took stands for a job another claimer may take.
+                    if let Some(notify) = woken_by {
+                        notify.notify_one();
+                    }
+                    return Err(e);
+                }
+            }
+            if self.closing.load(Ordering::SeqCst) {
+                return Ok(None);
+            }
+            let _waiting = Waiting::new(&self.waiters.waiting);
+            woken_by = tokio::select! {
+                () = named => Some(&*by_name),
+                () = kind => Some(&*by_objective),
+                () = any => None,
+                () = tokio::time::sleep_until(deadline) => return Ok(None),
+            };
+        }
+    }
+
+    /// Renews the lease of the current attempt and records progress; the reply says whether a
+    /// coordinator cancelled the job (or it timed out).
+    pub async fn heartbeat(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        beat: &Heartbeat,
+    ) -> Result<HeartbeatReply, JobError> {
+        let now_ms = self.clock.now_ms();
+        let lease_expires_ms = now_ms + self.config.lease_ms;
+        let progress = serde_json::to_string(&beat.progress)
+            .map_err(|e| JobError::Store(format!("progress: {e}")))?;
+        let renewed = self
+            .store
+            .heartbeat(agent, job_id, beat.attempt, &progress, lease_expires_ms)
+            .await?;
+        Ok(match renewed {
+            Beat::Renewed => HeartbeatReply {
+                lease_expires_ms,
+                cancel: false,
+            },
+            Beat::Stop => HeartbeatReply {
+                lease_expires_ms: now_ms,
+                cancel: true,
+            },
+        })
+    }
+
+    /// Ends the current attempt. Success needs every site stored; a failure re-queues the job
+    /// (resuming where it stopped) until the retry limit.
+    pub async fn complete(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        complete: &Complete,
+    ) -> Result<JobView, JobError> {
+        if let Some(reason) = &complete.reason {
+            // The fence speaks first: a stale attempt with a bad reason is stale.
+            if let Err(e) = validate::text("reason", reason, 1000) {
+                self.require_lease(agent, job_id, complete.attempt).await?;
+                return Err(e.into());
+            }
+        }
+        let reason = complete.reason.as_deref().unwrap_or("no reason given");
+        let requeued = self
+            .store
+            .complete(
+                agent,
+                job_id,
+                complete.attempt,
+                complete.outcome,
+                reason,
+                self.clock.now_ms(),
+            )
+            .await?;
+        if let Some(target) = requeued {
+            self.waiters.claimable(&target);
+        }
+        self.job(job_id).await
+    }
+
+    /// Cancels a queued or running job; a running one learns it from its next heartbeat.
+    pub async fn cancel(
+        &self,
+        username: &str,
+        job_id: &str,
+        reason: Option<&str>,
+    ) -> Result<JobView, JobError> {
+        if let Some(r) = reason {
+            validate::text("reason", r, 1000)?;
+        }
+        let why = format!(
+            "cancelled by {username}: {}",
+            reason.unwrap_or("no reason given")
+        );
+        self.store.cancel(job_id, &why, self.clock.now_ms()).await?;
+        self.job(job_id).await
+    }
+
+    /// Revokes a microscope: its token stops working, and the jobs it held end their attempt
+    /// under the retry rule (back in the queue, or failed at the limit).
+    pub async fn revoke(&self, name: &str) -> Result<store::Ended, JobError> {
+        let revoked = self.store.revoke(name, self.clock.now_ms()).await?;
+        for target in &revoked.requeued {
+            self.waiters.claimable(target);
+        }
+        Ok(revoked)
+    }
+
+    /// Times out jobs past the hard cap and re-queues jobs whose lease expired (or fails them
+    /// at the retry limit), in batches of at most `reap_batch` jobs of each kind, one short
+    /// transaction each, until nothing is left. The server runs it every second; tests call it
+    /// after moving the clock.
+    pub async fn reap(&self) -> Result<Reaped, JobError> {
+        let now_ms = self.clock.now_ms();
+        let mut reaped = Reaped::default();
+        loop {
+            let batch = self
+                .store
+                .reap(
+                    now_ms,
+                    self.config.max_run_ms,
+                    self.config.reap_batch.max(1),
+                )
+                .await?;
+            reaped.batches += 1;
+            reaped.failed += batch.expired.failed;
+            reaped.timed_out += batch.timed_out;
+            reaped.requeued += u32::try_from(batch.expired.requeued.len()).unwrap_or(u32::MAX);
+            for target in &batch.expired.requeued {
+                self.waiters.claimable(target);
+            }
+            if !batch.more {
+                return Ok(reaped);
+            }
+        }
+    }
+
+    /// Jobs by state, for `/metrics`.
+    pub async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
+        self.store.depth().await
+    }
+
+    /// Checks `attempt` may write for the job now (blob uploads, before their body is read).
+    pub async fn require_lease(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        attempt: u32,
+    ) -> Result<(), JobError> {
+        self.store
+            .fence(agent, job_id, attempt)
+            .await?
+            .require_running(job_id)
+    }
+
+    /// Stores a finished site once: a retry of the same content is a duplicate, different
+    /// content for a stored site is a conflict.
+    pub async fn store_stack(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        upload: &StackUpload,
+    ) -> Result<StackReceipt, JobError> {
+        uploads::check(upload)?;
+        let content_sha256 = uploads::content_sha256(upload)?;
+        self.store
+            .store_stack(
+                agent,
+                job_id,
+                NewStack {
+                    upload,
+                    content_sha256: &content_sha256,
+                    now_ms: self.clock.now_ms(),
+                },
+            )
+            .await
+    }
+
+    /// A job's stored stacks in site order.
+    pub async fn stacks(&self, job_id: &str) -> Result<Vec<StackSummary>, JobError> {
+        self.job(job_id).await?;
+        self.store.stacks(job_id).await
+    }
+
+    /// One stack's full diagnostics record.
+    pub async fn diagnostics(
+        &self,
+        job_id: &str,
+        site_index: u32,
+    ) -> Result<StackDiagnostics, JobError> {
+        self.store
+            .diagnostics(job_id, site_index)
+            .await?
+            .ok_or_else(|| {
+                JobError::NotFound(format!("no stack for site {site_index} of job {job_id}"))
+            })
+    }
+
+    /// A job's stored sites in site order, or only `site` when given.
+    pub async fn site_records(
+        &self,
+        job_id: &str,
+        site: Option<u32>,
+    ) -> Result<Vec<SiteRecord>, JobError> {
+        self.store.site_records(job_id, site).await
+    }
+
+    /// The size of a stored blob, if it is stored.
+    pub async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError> {
+        self.store.blob_size(sha256).await
+    }
+
+    /// Records a blob committed to the blob store; false if it was already recorded.
+    pub async fn record_blob(&self, sha256: &str, size_bytes: u64) -> Result<bool, JobError> {
+        self.store
+            .record_blob(sha256, size_bytes, self.clock.now_ms())
+            .await
+    }
+}

@@ -1,0 +1,265 @@
+//! The interface the jobs domain calls to keep its state: every operation one atomic step of
+//! the lifecycle, judged by the domain's own rules ([`super::fence::check`],
+//! [`super::lifecycle::after_attempt`]). One implementation per engine; one conformance suite
+//! (`server/tests/job_store.rs`) holds them all to the same behaviour.
+
+use async_trait::async_trait;
+use bloodscan_protocol::StackDiagnostics;
+use bloodscan_protocol::api::{
+    AttemptOutcome, ImageRef, JobEvent, JobSpec, JobView, StackReceipt, StackSummary, StackUpload,
+};
+
+use super::error::JobError;
+use super::fence::Fenced;
+use super::lifecycle::JobState;
+
+/// An authenticated, enrolled, unrevoked microscope, as the queue knows it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Agent {
+    /// Row id.
+    pub id: i64,
+    /// Its name.
+    pub name: String,
+    /// Its objective, for targeting.
+    pub objective: String,
+}
+
+/// Which claimers a job that became claimable can wake.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum JobTarget {
+    /// The one microscope of this name.
+    Microscope(String),
+    /// Any microscope with this objective.
+    Objective(String),
+    /// Not known to the caller: wake everyone.
+    Unknown,
+}
+
+impl JobTarget {
+    /// From a job row's two target columns.
+    pub fn of(microscope: Option<String>, objective: Option<String>) -> JobTarget {
+        match (microscope, objective) {
+            (Some(m), _) => JobTarget::Microscope(m),
+            (None, Some(o)) => JobTarget::Objective(o),
+            (None, None) => JobTarget::Unknown,
+        }
+    }
+}
+
+/// A job to queue, checked.
+#[derive(Debug, Clone)]
+pub struct NewJob<'a> {
+    /// The job's id (a fresh UUID).
+    pub id: &'a str,
+    /// The submitting user's row id.
+    pub submitted_by: i64,
+    /// The submitting user's name, for the event log.
+    pub username: &'a str,
+    /// A repeated key returns the first job.
+    pub idempotency_key: Option<&'a str>,
+    /// The scan.
+    pub spec: &'a JobSpec,
+    /// Attempts before the job fails.
+    pub max_attempts: u32,
+    /// When.
+    pub now_ms: i64,
+}
+
+/// What a submission did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Submitted {
+    /// A new job with this id.
+    New(String),
+    /// The idempotency key's earlier job, same scan.
+    Existing(String),
+}
+
+/// A lease granted by a claim.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Claimed {
+    /// The job.
+    pub job_id: String,
+    /// The attempt now holding it.
+    pub attempt: u32,
+    /// What to scan.
+    pub spec: JobSpec,
+    /// Sites already stored by earlier attempts, ascending.
+    pub completed_sites: Vec<u32>,
+}
+
+/// What a heartbeat found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Beat {
+    /// The lease runs on.
+    Renewed,
+    /// The job was cancelled or timed out: stop.
+    Stop,
+}
+
+/// Running jobs whose attempt ended without success, by where the retry rule sent them.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Ended {
+    /// Jobs back in the queue, by target.
+    pub requeued: Vec<JobTarget>,
+    /// Jobs failed at the retry limit.
+    pub failed: u32,
+}
+
+impl Ended {
+    /// Counts one job: re-queued for `Some(target)`, failed for `None`.
+    pub fn count(&mut self, requeued: Option<JobTarget>) {
+        match requeued {
+            Some(target) => self.requeued.push(target),
+            None => self.failed += 1,
+        }
+    }
+}
+
+/// One batch of the reaper's work.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ReapBatch {
+    /// Jobs whose lease expired.
+    pub expired: Ended,
+    /// Jobs past the hard cap.
+    pub timed_out: u32,
+    /// The batch was full: more may be waiting.
+    pub more: bool,
+}
+
+/// A stack to store, checked, with the hash of its content.
+#[derive(Debug, Clone, Copy)]
+pub struct NewStack<'a> {
+    /// What the agent sent.
+    pub upload: &'a StackUpload,
+    /// SHA-256 of the content that identifies the site's result, whichever attempt sends it.
+    pub content_sha256: &'a str,
+    /// When.
+    pub now_ms: i64,
+}
+
+/// One stored site with everything a reviewer sees: position, the whole diagnostics record and
+/// its kept images (each tagged with its record index in `diagnostics.stack`).
+#[derive(Debug, Clone)]
+pub struct SiteRecord {
+    /// Site in scan order.
+    pub site_index: u32,
+    /// The attempt that stored it.
+    pub attempt: u32,
+    /// Stage x, steps.
+    pub x_steps: i64,
+    /// Stage y, steps.
+    pub y_steps: i64,
+    /// The focus procedure's record.
+    pub diagnostics: StackDiagnostics,
+    /// Kept images in stack order.
+    pub images: Vec<ImageRef>,
+}
+
+impl SiteRecord {
+    /// The focused image, if it was kept.
+    pub fn focused_image(&self) -> Option<&ImageRef> {
+        let record = u32::try_from(self.diagnostics.focused_record()?).ok()?;
+        self.images.iter().find(|i| i.record_index == record)
+    }
+}
+
+/// The jobs domain's storage: queue state, attempts, events, stacks and blob records.
+#[async_trait]
+pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
+    /// Queues a job, or finds the idempotency key's earlier one; an unknown target microscope
+    /// is invalid and a reused key with another scan a conflict.
+    async fn submit(&self, job: NewJob<'_>) -> Result<Submitted, JobError>;
+
+    /// One job, if it exists.
+    async fn job(&self, id: &str) -> Result<Option<JobView>, JobError>;
+
+    /// Jobs, newest first, optionally in one state.
+    async fn jobs(&self, state: Option<JobState>, limit: u32) -> Result<Vec<JobView>, JobError>;
+
+    /// A job's event log, oldest first.
+    async fn events(&self, id: &str) -> Result<Vec<JobEvent>, JobError>;
+
+    /// Leases the best job for `agent` now: the job it already holds (resumed under a new
+    /// attempt), else the queued job it may take of highest priority, then oldest.
+    async fn claim(
+        &self,
+        agent: &Agent,
+        now_ms: i64,
+        lease_expires_ms: i64,
+    ) -> Result<Option<Claimed>, JobError>;
+
+    /// Fences a request of `attempt` (a read; writes fence themselves).
+    async fn fence(&self, agent: &Agent, job_id: &str, attempt: u32) -> Result<Fenced, JobError>;
+
+    /// Renews the current attempt's lease and records its progress.
+    async fn heartbeat(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        attempt: u32,
+        progress_json: &str,
+        lease_expires_ms: i64,
+    ) -> Result<Beat, JobError>;
+
+    /// Ends the current attempt: success needs every site stored; a failure re-queues the job
+    /// under the retry rule. Returns the target to wake when the job went back in the queue.
+    async fn complete(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        attempt: u32,
+        outcome: AttemptOutcome,
+        reason: &str,
+        now_ms: i64,
+    ) -> Result<Option<JobTarget>, JobError>;
+
+    /// Cancels a queued or running job with the reason given.
+    async fn cancel(&self, job_id: &str, why: &str, now_ms: i64) -> Result<(), JobError>;
+
+    /// At most `limit` jobs of each kind: past the cap on running time (timed out), and with an
+    /// expired lease (re-queued, or failed at the retry limit).
+    async fn reap(&self, now_ms: i64, max_run_ms: i64, limit: u32) -> Result<ReapBatch, JobError>;
+
+    /// Revokes the microscope `name`: its token stops working and the jobs it holds end their
+    /// attempt under the retry rule.
+    async fn revoke(&self, name: &str, now_ms: i64) -> Result<Ended, JobError>;
+
+    /// Jobs by state, every state listed.
+    async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError>;
+
+    /// Stores a finished site once, fenced; the same content again is a duplicate.
+    async fn store_stack(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        stack: NewStack<'_>,
+    ) -> Result<StackReceipt, JobError>;
+
+    /// A job's stored stacks in site order.
+    async fn stacks(&self, job_id: &str) -> Result<Vec<StackSummary>, JobError>;
+
+    /// One stack's diagnostics record, if stored.
+    async fn diagnostics(
+        &self,
+        job_id: &str,
+        site_index: u32,
+    ) -> Result<Option<StackDiagnostics>, JobError>;
+
+    /// A job's stored sites in site order, or only `site` when given.
+    async fn site_records(
+        &self,
+        job_id: &str,
+        site: Option<u32>,
+    ) -> Result<Vec<SiteRecord>, JobError>;
+
+    /// The size of a recorded blob (its bytes are then durable in the blob store).
+    async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError>;
+
+    /// Records a blob committed to the blob store; false if it was recorded already.
+    async fn record_blob(
+        &self,
+        sha256: &str,
+        size_bytes: u64,
+        now_ms: i64,
+    ) -> Result<bool, JobError>;
+}

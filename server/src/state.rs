@@ -1,0 +1,129 @@
+//! What every handler shares: the configuration, the domain's queue, the database, the blob
+//! store, the clock and the counters, opened from the data directory.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use crate::clock::Clock;
+use crate::jobs::{Queue, QueueConfig};
+use crate::metrics::Metrics;
+use crate::ratelimit;
+use crate::storage::blobs::{BlobStore, LocalDiskStore};
+use crate::storage::sqlite::{self as db, Db, SqliteJobStore};
+
+/// Everything `serve` needs.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// Holds `bloodscan.sqlite3`, `blobs/` and `staging/`.
+    pub data_dir: PathBuf,
+    /// Address to listen on.
+    pub listen: SocketAddr,
+    /// Lease and retry policy.
+    pub queue: QueueConfig,
+    /// Largest image accepted, bytes.
+    pub blob_limit_bytes: u64,
+    /// How often expired leases are reaped.
+    pub reap_every: Duration,
+    /// SQLite commit durability.
+    pub durability: db::Durability,
+    /// Mark cookies `Secure` (behind a TLS-terminating proxy).
+    pub secure_cookies: bool,
+}
+
+impl ServerConfig {
+    /// Defaults for a data directory.
+    pub fn new(data_dir: PathBuf) -> Self {
+        Self {
+            data_dir,
+            listen: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            queue: QueueConfig::default(),
+            // A full 8 MP still at OpenFlexure's quality is 2–6 MB.
+            blob_limit_bytes: 32 * 1024 * 1024,
+            reap_every: Duration::from_secs(1),
+            durability: db::Durability::Full,
+            secure_cookies: false,
+        }
+    }
+}
+
+/// Why the server could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum StartError {
+    /// The database.
+    #[error(transparent)]
+    Db(#[from] db::DbError),
+    /// The data directory or the listener.
+    #[error("{context}: {source}")]
+    Io {
+        /// What was being done.
+        context: String,
+        /// The error.
+        source: std::io::Error,
+    },
+}
+
+pub(crate) fn io_context(context: String) -> impl FnOnce(std::io::Error) -> StartError {
+    move |source| StartError::Io { context, source }
+}
+
+/// Shared by every handler.
+#[derive(Debug, Clone)]
+pub struct AppState {
+    /// The database (users, sessions, microscopes; the queue's store sits on it too).
+    pub db: Db,
+    /// The jobs domain.
+    pub queue: Queue,
+    /// Where images live.
+    pub blobs: Arc<dyn BlobStore>,
+    /// Where uploads are staged before commit (same filesystem as a local store).
+    pub staging_dir: PathBuf,
+    /// Time for leases and events.
+    pub clock: Arc<dyn Clock>,
+    /// Counters and histograms.
+    pub metrics: Metrics,
+    /// The configuration in force.
+    pub config: Arc<ServerConfig>,
+    /// Failed-login counters.
+    pub logins: ratelimit::LoginLimiter,
+}
+
+impl AppState {
+    /// Opens the data directory: database (migrated), blob store, a clean staging directory.
+    pub async fn open(config: ServerConfig, clock: Arc<dyn Clock>) -> Result<AppState, StartError> {
+        let dir = &config.data_dir;
+        std::fs::create_dir_all(dir).map_err(io_context(format!("creating {}", dir.display())))?;
+        let db = Db::open_with(dir, config.durability).await?;
+        let blobs = LocalDiskStore::open(dir.join("blobs"))
+            .map_err(io_context(format!("opening {}/blobs", dir.display())))?;
+        let staging_dir = dir.join("staging");
+        clean_staging(&staging_dir)
+            .map_err(io_context(format!("cleaning {}", staging_dir.display())))?;
+        let jobs = Arc::new(SqliteJobStore::new(db.clone()));
+        let queue = Queue::new(jobs, clock.clone(), config.queue);
+        let metrics = Metrics::new(db.write_counters());
+        Ok(AppState {
+            db,
+            queue,
+            blobs: Arc::new(blobs),
+            staging_dir,
+            clock,
+            metrics,
+            config: Arc::new(config),
+            logins: ratelimit::LoginLimiter::new(),
+        })
+    }
+}
+
+/// Uploads cut off by a crash leave `.part` files: no row points at them, so they go.
+fn clean_staging(dir: &Path) -> std::io::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    for entry in std::fs::read_dir(dir)? {
+        let path = entry?.path();
+        if path.extension().is_some_and(|e| e == "part") {
+            std::fs::remove_file(&path)?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,5 @@
+//! Where the server keeps its state: the SQLite database (the engine and the jobs domain's store
+//! on it) and the blob store for images.
+
+pub mod blobs;
+pub mod sqlite;

@@ -1,0 +1,1217 @@
+//! [`JobStore`] on SQLite: each operation one writing transaction on the group-commit writer
+//! (see the parent module), the common paths in as few round trips as the statements allow.
+//!
+//! In a statement with a join, bound values are written `+?N`: with a bare `?N` SQLite's
+//! planner marks the statement to be re-prepared whenever that value is rebound, and sqlx
+//! clears the bindings on every execution, so the statement was parsed and planned again each
+//! time (13 % of the server's CPU in the queue benchmark). The unary plus changes no value or
+//! affinity.
+
+use std::collections::HashMap;
+
+use async_trait::async_trait;
+use bloodscan_protocol::api::{
+    AttemptOutcome, ImageRef, JobEvent, JobSpec, JobView, StackReceipt, StackSummary, Target,
+};
+use bloodscan_protocol::{StackDiagnostics, StackOutcome};
+use sqlx::SqliteConnection;
+
+use super::Db;
+use crate::jobs::fence::{self, FenceFacts, Fenced};
+use crate::jobs::lifecycle::{
+    AfterAttempt, AttemptEnd, EventKind, FAILURES, JobState, after_attempt,
+    when_every_site_is_stored,
+};
+use crate::jobs::store::{
+    Agent, Beat, Claimed, Ended, JobStore, JobTarget, NewJob, NewStack, ReapBatch, SiteRecord,
+    Submitted,
+};
+use crate::jobs::uploads::outcome_name;
+use crate::jobs::{Conflict, JobError};
+use crate::validate::Invalid;
+
+impl From<sqlx::Error> for JobError {
+    fn from(e: sqlx::Error) -> Self {
+        JobError::Store(e.to_string())
+    }
+}
+
+/// The jobs domain's state in the SQLite database.
+#[derive(Debug, Clone)]
+pub struct SqliteJobStore {
+    db: Db,
+}
+
+impl SqliteJobStore {
+    /// The store over an open database.
+    pub fn new(db: Db) -> Self {
+        Self { db }
+    }
+}
+
+/// The fencing rule ([`fence::check`]) as a write's guard: attempt `?2` of job `?1` is the
+/// current one, held by microscope `?3`, and the job runs. When a guarded write changes
+/// nothing, the store reads the facts and the rule says why.
+macro_rules! holds_lease {
+    () => {
+        "EXISTS (SELECT 1 FROM jobs j JOIN attempts a ON a.job_id = j.id AND a.attempt = j.attempt
+                  WHERE j.id = +?1 AND j.state = 'running' AND j.attempt = +?2
+                    AND a.microscope_id = +?3)"
+    };
+}
+
+#[derive(Debug, sqlx::FromRow)]
+struct JobRow {
+    id: String,
+    state: String,
+    spec_json: String,
+    attempt: i64,
+    microscope: Option<String>,
+    sites_done: i64,
+    sites_failed: i64,
+    sites_flagged: i64,
+    sites_total: i64,
+    target_microscope: Option<String>,
+    target_objective: Option<String>,
+    unschedulable: bool,
+    reason: Option<String>,
+    created_ms: i64,
+    started_ms: Option<i64>,
+    finished_ms: Option<i64>,
+}
+
+/// The job view's query, completed by a static tail (sqlx accepts only static SQL).
+macro_rules! job_select {
+    ($tail:literal) => {
+        concat!(
+            "SELECT j.id, j.state, j.spec_json, j.attempt, m.name AS microscope,
+                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id) AS sites_done,
+                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id AND s.outcome = 'failed')
+                        AS sites_failed,
+                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id
+                        AND s.outcome NOT IN ('failed', 'no_sample')
+                        AND (s.outcome <> 'accepted' OR s.warnings_json <> '[]')) AS sites_flagged,
+                    j.sites_total, j.target_microscope, j.target_objective,
+                    (j.state = 'queued' AND NOT EXISTS (SELECT 1 FROM microscopes t
+                        WHERE t.status = 'active' AND (t.name = j.target_microscope
+                           OR (j.target_microscope IS NULL AND t.objective = j.target_objective))))
+                        AS unschedulable,
+                    j.reason, j.created_ms, j.started_ms, j.finished_ms
+               FROM jobs j LEFT JOIN microscopes m ON m.id = j.microscope_id ",
+            $tail
+        )
+    };
+}
+
+fn state_of(stored: &str) -> Result<JobState, JobError> {
+    JobState::parse(stored).ok_or_else(|| JobError::Store(format!("job state `{stored}`")))
+}
+
+fn spec_of(job_id: &str, spec_json: &str) -> Result<JobSpec, JobError> {
+    serde_json::from_str(spec_json)
+        .map_err(|e| JobError::Store(format!("stored spec of {job_id}: {e}")))
+}
+
+fn json<T: serde::Serialize + ?Sized>(value: &T) -> Result<String, JobError> {
+    serde_json::to_string(value).map_err(|e| JobError::Store(e.to_string()))
+}
+
+impl JobRow {
+    fn view(self) -> Result<JobView, JobError> {
+        let unschedulable = match (&self.target_microscope, &self.target_objective) {
+            _ if !self.unschedulable => None,
+            (Some(name), _) => Some(format!("microscope `{name}` is not enrolled and active")),
+            (None, Some(objective)) => Some(format!(
+                "no enrolled microscope has the objective `{objective}`"
+            )),
+            (None, None) => Some("the job names no target".to_owned()),
+        };
+        Ok(JobView {
+            unschedulable,
+            sites_failed: u32::try_from(self.sites_failed).unwrap_or(0),
+            sites_flagged: u32::try_from(self.sites_flagged).unwrap_or(0),
+            state: state_of(&self.state)?,
+            spec: spec_of(&self.id, &self.spec_json)?,
+            id: self.id,
+            attempt: u32::try_from(self.attempt).unwrap_or(0),
+            microscope: self.microscope,
+            sites_done: u32::try_from(self.sites_done).unwrap_or(0),
+            sites_total: u32::try_from(self.sites_total).unwrap_or(0),
+            reason: self.reason,
+            created_ms: self.created_ms,
+            started_ms: self.started_ms,
+            finished_ms: self.finished_ms,
+        })
+    }
+}
+
+/// Appends to a job's event log inside the caller's transaction.
+async fn event(
+    conn: &mut SqliteConnection,
+    job_id: &str,
+    at_ms: i64,
+    kind: EventKind,
+    attempt: Option<i64>,
+    detail: &str,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "INSERT INTO job_events (job_id, at_ms, kind, attempt, detail) VALUES (?, ?, ?, ?, ?)",
+    )
+    .bind(job_id)
+    .bind(at_ms)
+    .bind(kind.as_str())
+    .bind(attempt)
+    .bind(detail)
+    .execute(conn)
+    .await?;
+    Ok(())
+}
+
+/// Puts a job in a final state with its reason; the lease ends and the finishing time is
+/// recorded.
+async fn finish(
+    conn: &mut SqliteConnection,
+    job_id: &str,
+    state: JobState,
+    now_ms: i64,
+    reason: Option<&str>,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "UPDATE jobs SET state = ?, lease_expires_ms = NULL, finished_ms = ?,
+                reason = COALESCE(?, reason) WHERE id = ?",
+    )
+    .bind(state.as_str())
+    .bind(now_ms)
+    .bind(reason)
+    .bind(job_id)
+    .execute(conn)
+    .await?;
+    Ok(())
+}
+
+/// Ends an attempt's row, if it has not ended.
+async fn end_attempt(
+    conn: &mut SqliteConnection,
+    job_id: &str,
+    attempt: i64,
+    now_ms: i64,
+    end: AttemptEnd,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "UPDATE attempts SET ended_ms = ?, outcome = ?
+          WHERE job_id = ? AND attempt = ? AND ended_ms IS NULL",
+    )
+    .bind(now_ms)
+    .bind(end.as_str())
+    .bind(job_id)
+    .bind(attempt)
+    .execute(conn)
+    .await?;
+    Ok(())
+}
+
+/// Back to the queue, stored sites kept; returns whom to wake.
+async fn requeue(conn: &mut SqliteConnection, job_id: &str) -> Result<JobTarget, sqlx::Error> {
+    let row: Option<(Option<String>, Option<String>)> = sqlx::query_as(
+        "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = ?
+         RETURNING target_microscope, target_objective",
+    )
+    .bind(job_id)
+    .fetch_optional(conn)
+    .await?;
+    Ok(row.map_or(JobTarget::Unknown, |(m, o)| JobTarget::of(m, o)))
+}
+
+/// An attempt of a running job that ends without success.
+struct Unsuccessful<'a> {
+    job_id: &'a str,
+    attempt: i64,
+    max_attempts: i64,
+    end: AttemptEnd,
+    /// Why, for the reason of a job failed at the limit.
+    why: &'a str,
+    /// The event's detail when the job goes back in the queue.
+    requeue_detail: &'a str,
+}
+
+/// Ends the attempt and applies the retry rule: back in the queue, or failed at the limit.
+/// Returns whom to wake.
+async fn end_unsuccessful(
+    conn: &mut SqliteConnection,
+    u: Unsuccessful<'_>,
+    now_ms: i64,
+) -> Result<Option<JobTarget>, sqlx::Error> {
+    end_attempt(&mut *conn, u.job_id, u.attempt, now_ms, u.end).await?;
+    let [a, b, c] = FAILURES.map(AttemptEnd::as_str);
+    let (failures,): (i64,) =
+        sqlx::query_as("SELECT COUNT(*) FROM attempts WHERE job_id = ? AND outcome IN (?, ?, ?)")
+            .bind(u.job_id)
+            .bind(a)
+            .bind(b)
+            .bind(c)
+            .fetch_one(&mut *conn)
+            .await?;
+    match after_attempt(u.end, u.attempt, failures, u.max_attempts, u.why) {
+        AfterAttempt::Requeue(kind) => {
+            let target = requeue(&mut *conn, u.job_id).await?;
+            event(
+                conn,
+                u.job_id,
+                now_ms,
+                kind,
+                Some(u.attempt),
+                u.requeue_detail,
+            )
+            .await?;
+            Ok(Some(target))
+        }
+        AfterAttempt::Fail(why) => {
+            finish(&mut *conn, u.job_id, JobState::Failed, now_ms, Some(&why)).await?;
+            event(
+                conn,
+                u.job_id,
+                now_ms,
+                EventKind::Failed,
+                Some(u.attempt),
+                &why,
+            )
+            .await?;
+            Ok(None)
+        }
+    }
+}
+
+/// Ends the attempt of each running job `(id, attempt, max_attempts)` the same way.
+async fn end_each(
+    conn: &mut SqliteConnection,
+    jobs: Vec<(String, i64, i64)>,
+    end: AttemptEnd,
+    why: &str,
+    requeue_detail: &str,
+    now_ms: i64,
+) -> Result<Ended, sqlx::Error> {
+    let mut ended = Ended::default();
+    for (job_id, attempt, max_attempts) in jobs {
+        let u = Unsuccessful {
+            job_id: &job_id,
+            attempt,
+            max_attempts,
+            end,
+            why,
+            requeue_detail,
+        };
+        ended.count(end_unsuccessful(&mut *conn, u, now_ms).await?);
+    }
+    Ok(ended)
+}
+
+/// What fencing reads: job state, current attempt, sites, the attempt's holder and outcome,
+/// and sites stored.
+type FenceRow = (String, i64, i64, Option<i64>, Option<String>, i64);
+
+/// Reads the facts [`fence::check`] judges, in one statement.
+async fn fence_facts(
+    conn: &mut SqliteConnection,
+    job_id: &str,
+    attempt: u32,
+) -> Result<Option<FenceFacts>, JobError> {
+    let row: Option<FenceRow> = sqlx::query_as(
+        "SELECT j.state, j.attempt, j.sites_total, a.microscope_id, a.outcome,
+                (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id)
+           FROM jobs j LEFT JOIN attempts a ON a.job_id = j.id AND a.attempt = +?2
+          WHERE j.id = +?1",
+    )
+    .bind(job_id)
+    .bind(attempt)
+    .fetch_optional(conn)
+    .await?;
+    let Some((state, current_attempt, sites_total, holder, ended, sites_stored)) = row else {
+        return Ok(None);
+    };
+    let ended = match ended {
+        None => None,
+        Some(e) => Some(
+            AttemptEnd::parse(&e)
+                .ok_or_else(|| JobError::Store(format!("attempt outcome `{e}`")))?,
+        ),
+    };
+    Ok(Some(FenceFacts {
+        state: state_of(&state)?,
+        current_attempt,
+        sites_total,
+        holder,
+        ended,
+        sites_stored,
+    }))
+}
+
+async fn fenced(
+    conn: &mut SqliteConnection,
+    agent: &Agent,
+    job_id: &str,
+    attempt: u32,
+) -> Result<Fenced, JobError> {
+    let facts = fence_facts(conn, job_id, attempt).await?;
+    fence::check(facts, job_id, agent.id, attempt)
+}
+
+/// Completes a job whose current attempt holds it with every site stored and one usable, in
+/// one round trip:
+/// the fence and the sites check guard the first UPDATE, and each later statement runs only if
+/// the one before changed its row (`changes()`).
+const COMPLETE_SUCCEEDED: &str = concat!(
+    "UPDATE jobs SET state = 'succeeded', lease_expires_ms = NULL, finished_ms = ?4
+      WHERE id = ?1 AND ",
+    holds_lease!(),
+    " AND (SELECT COUNT(*) FROM stacks s WHERE s.job_id = ?1) >= sites_total
+       AND EXISTS (SELECT 1 FROM stacks s WHERE s.job_id = ?1
+                    AND s.outcome NOT IN ('failed', 'no_sample'));
+     UPDATE attempts SET ended_ms = ?4, outcome = 'succeeded'
+      WHERE changes() = 1 AND job_id = ?1 AND attempt = ?2 AND ended_ms IS NULL;
+     INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+          SELECT ?1, ?4, 'succeeded', ?2, '' WHERE changes() = 1 RETURNING id"
+);
+
+/// A stack and its image rows, written only if the fence passes, the site is in the job and
+/// every image's blob exists; the image rows follow only if the stack went in.
+const STORE_STACK: &str = concat!(
+    "INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome, sharpest_index,
+                        focused_index, fitted_peak_z_steps, warnings_json, modelled_s, wall_s,
+                        diagnostics_json, content_sha256, created_ms)
+    SELECT ?1, ?4, ?2, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16
+     WHERE ",
+    holds_lease!(),
+    " AND +?4 < (SELECT sites_total FROM jobs WHERE id = +?1)
+       AND NOT EXISTS (SELECT 1 FROM json_each(?17) i
+                         LEFT JOIN blobs b ON b.sha256 = json_extract(i.value, '$.sha256')
+                        WHERE b.sha256 IS NULL)
+    ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id;
+    INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
+    SELECT (SELECT id FROM stacks WHERE job_id = ?1 AND site_index = ?4),
+           json_extract(i.value, '$.stack_index'), json_extract(i.value, '$.z_steps'),
+           json_extract(i.value, '$.sha256')
+      FROM json_each(?17) i WHERE changes() = 1"
+);
+
+/// One microscope's claim in one round trip: pick and take a queued job, unless this
+/// microscope holds one (no window for a second claimer), and open its attempt and event.
+const CLAIM_QUEUED: &str = "
+    UPDATE jobs SET state = 'running', attempt = attempt + 1, microscope_id = ?1,
+        lease_expires_ms = ?2, started_ms = COALESCE(started_ms, ?3)
+     WHERE id = (SELECT id FROM jobs WHERE state = 'queued'
+                   AND (target_microscope = +?4
+                        OR (target_microscope IS NULL AND target_objective = +?5))
+                 ORDER BY priority DESC, created_ms, rowid LIMIT 1)
+       AND NOT EXISTS (SELECT 1 FROM jobs WHERE state = 'running' AND microscope_id = ?1)
+     RETURNING id, attempt, spec_json;
+    INSERT INTO attempts (job_id, attempt, microscope_id, started_ms)
+         SELECT id, attempt, ?1, ?3 FROM jobs
+          WHERE changes() = 1 AND state = 'running' AND microscope_id = ?1;
+    INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+         SELECT job_id, ?3, 'claimed', attempt, ?6 FROM attempts
+          WHERE changes() = 1 AND rowid = last_insert_rowid()";
+
+impl SqliteJobStore {
+    /// Whether any job is claimable by `agent` (a cheap read before taking the write lock).
+    async fn anything_for(&self, agent: &Agent) -> Result<bool, JobError> {
+        let (n,): (i64,) = sqlx::query_as(
+            "SELECT EXISTS (SELECT 1 FROM jobs WHERE
+                 (state = 'queued' AND (target_microscope = ?1
+                    OR (target_microscope IS NULL AND target_objective = ?2)))
+              OR (state = 'running' AND microscope_id = ?3))",
+        )
+        .bind(&agent.name)
+        .bind(&agent.objective)
+        .bind(agent.id)
+        .fetch_one(self.db.reader())
+        .await?;
+        Ok(n != 0)
+    }
+
+    /// Takes over the job `agent` already holds under a new attempt, ending the old one.
+    async fn resume(
+        conn: &mut SqliteConnection,
+        agent: &Agent,
+        now_ms: i64,
+        lease_expires_ms: i64,
+    ) -> Result<Option<(String, i64, String)>, JobError> {
+        let previous: Option<(String, i64)> = sqlx::query_as(
+            "SELECT id, attempt FROM jobs WHERE state = 'running' AND microscope_id = ?
+              ORDER BY started_ms LIMIT 1",
+        )
+        .bind(agent.id)
+        .fetch_optional(&mut *conn)
+        .await?;
+        let Some((id, attempt)) = previous else {
+            return Ok(None);
+        };
+        end_attempt(&mut *conn, &id, attempt, now_ms, AttemptEnd::Superseded).await?;
+        let resumed: Option<(String, i64, String)> = sqlx::query_as(
+            "UPDATE jobs SET attempt = attempt + 1, lease_expires_ms = ?
+              WHERE id = ? RETURNING id, attempt, spec_json",
+        )
+        .bind(lease_expires_ms)
+        .bind(&id)
+        .fetch_optional(&mut *conn)
+        .await?;
+        let Some(resumed) = resumed else {
+            return Ok(None);
+        };
+        sqlx::query(
+            "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms)
+                  VALUES (?1, ?2, ?3, ?4);
+             INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+                  VALUES (?1, ?4, 'claimed', ?2, ?5)",
+        )
+        .bind(&resumed.0)
+        .bind(resumed.1)
+        .bind(agent.id)
+        .bind(now_ms)
+        .bind(format!("by {}", agent.name))
+        .execute(conn)
+        .await?;
+        Ok(Some(resumed))
+    }
+
+    /// The first image whose blob is not recorded.
+    async fn first_missing_blob(
+        &self,
+        images: &[ImageRef],
+    ) -> Result<Option<(usize, String)>, JobError> {
+        // Blob rows are committed before their upload is acknowledged, so the read pool sees them.
+        for (i, image) in images.iter().enumerate() {
+            if self.blob_size(&image.sha256).await?.is_none() {
+                return Ok(Some((i, image.sha256.clone())));
+            }
+        }
+        Ok(None)
+    }
+}
+
+#[async_trait]
+impl JobStore for SqliteJobStore {
+    async fn submit(&self, job: NewJob<'_>) -> Result<Submitted, JobError> {
+        let spec_json = json(job.spec)?;
+        let mut tx = self.db.write().await?;
+        if let Some(key) = job.idempotency_key {
+            let existing: Option<(String, String)> =
+                sqlx::query_as("SELECT id, spec_json FROM jobs WHERE idempotency_key = ?")
+                    .bind(key)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+            if let Some((id, stored)) = existing {
+                tx.rollback().await?;
+                if stored != spec_json {
+                    return Err(JobError::conflict(
+                        Conflict::IdempotencyKeyReused,
+                        format!("idempotency key `{key}` was used for a different scan"),
+                    ));
+                }
+                return Ok(Submitted::Existing(id));
+            }
+        }
+        let (target_microscope, target_objective) = match &job.spec.target {
+            Target::Microscope(name) => {
+                let known: Option<(i64,)> =
+                    sqlx::query_as("SELECT id FROM microscopes WHERE name = ?")
+                        .bind(name)
+                        .fetch_optional(&mut *tx)
+                        .await?;
+                if known.is_none() {
+                    return Err(Invalid::new(
+                        "spec.target.microscope",
+                        format!("no microscope named `{name}`"),
+                    )
+                    .into());
+                }
+                (Some(name.as_str()), None)
+            }
+            Target::Objective(objective) => (None, Some(objective.as_str())),
+        };
+        sqlx::query(
+            "INSERT INTO jobs (id, idempotency_key, submitted_by, sample_id, spec_json,
+                               target_microscope, target_objective, sites_total, priority,
+                               state, max_attempts, created_ms)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
+        )
+        .bind(job.id)
+        .bind(job.idempotency_key)
+        .bind(job.submitted_by)
+        .bind(&job.spec.sample_id)
+        .bind(&spec_json)
+        .bind(target_microscope)
+        .bind(target_objective)
+        .bind(job.spec.grid.sites())
+        .bind(job.spec.priority)
+        .bind(job.max_attempts)
+        .bind(job.now_ms)
+        .execute(&mut *tx)
+        .await?;
+        let detail = format!("by {}", job.username);
+        event(
+            &mut tx,
+            job.id,
+            job.now_ms,
+            EventKind::Queued,
+            None,
+            &detail,
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(Submitted::New(job.id.to_owned()))
+    }
+
+    async fn job(&self, id: &str) -> Result<Option<JobView>, JobError> {
+        let row: Option<JobRow> = sqlx::query_as(job_select!("WHERE j.id = +?"))
+            .bind(id)
+            .fetch_optional(self.db.reader())
+            .await?;
+        row.map(JobRow::view).transpose()
+    }
+
+    async fn jobs(&self, state: Option<JobState>, limit: u32) -> Result<Vec<JobView>, JobError> {
+        let rows: Vec<JobRow> = sqlx::query_as(job_select!(
+            "WHERE (?1 IS NULL OR j.state = ?1) ORDER BY j.created_ms DESC, j.rowid DESC LIMIT ?2"
+        ))
+        .bind(state.map(JobState::as_str))
+        .bind(limit)
+        .fetch_all(self.db.reader())
+        .await?;
+        rows.into_iter().map(JobRow::view).collect()
+    }
+
+    async fn events(&self, id: &str) -> Result<Vec<JobEvent>, JobError> {
+        let rows: Vec<(i64, String, Option<i64>, String)> = sqlx::query_as(
+            "SELECT at_ms, kind, attempt, detail FROM job_events WHERE job_id = ? ORDER BY id",
+        )
+        .bind(id)
+        .fetch_all(self.db.reader())
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(at_ms, kind, attempt, detail)| JobEvent {
+                at_ms,
+                kind,
+                attempt: attempt.and_then(|a| u32::try_from(a).ok()),
+                detail,
+            })
+            .collect())
+    }
+
+    async fn claim(
+        &self,
+        agent: &Agent,
+        now_ms: i64,
+        lease_expires_ms: i64,
+    ) -> Result<Option<Claimed>, JobError> {
+        if !self.anything_for(agent).await? {
+            return Ok(None);
+        }
+        let mut tx = self.db.write_fused().await?;
+        let fresh: Vec<(String, i64, String)> = tx
+            .fused(CLAIM_QUEUED, async |conn, sql| {
+                sqlx::query_as(sql)
+                    .bind(agent.id)
+                    .bind(lease_expires_ms)
+                    .bind(now_ms)
+                    .bind(&agent.name)
+                    .bind(&agent.objective)
+                    .bind(format!("by {}", agent.name))
+                    .fetch_all(conn)
+                    .await
+            })
+            .await?;
+        let (job_id, attempt, spec_json) = match fresh.into_iter().next() {
+            Some(claimed) => claimed,
+            None => match Self::resume(&mut tx, agent, now_ms, lease_expires_ms).await? {
+                Some(resumed) => resumed,
+                None => {
+                    tx.rollback().await?;
+                    return Ok(None);
+                }
+            },
+        };
+        let attempt = u32::try_from(attempt).map_err(|e| JobError::Store(e.to_string()))?;
+        tx.commit().await?;
+        // Read after the commit, off the writer: once this attempt holds the job, only it can
+        // store sites, so the set cannot have grown. A first attempt has none.
+        let completed: Vec<(i64,)> = if attempt > 1 {
+            // A failed site is not done: this attempt redoes it.
+            sqlx::query_as(
+                "SELECT site_index FROM stacks WHERE job_id = ? AND outcome <> 'failed'
+                  ORDER BY site_index",
+            )
+            .bind(&job_id)
+            .fetch_all(self.db.reader())
+            .await?
+        } else {
+            Vec::new()
+        };
+        Ok(Some(Claimed {
+            spec: spec_of(&job_id, &spec_json)?,
+            job_id,
+            attempt,
+            completed_sites: completed
+                .into_iter()
+                .filter_map(|(i,)| u32::try_from(i).ok())
+                .collect(),
+        }))
+    }
+
+    async fn fence(&self, agent: &Agent, job_id: &str, attempt: u32) -> Result<Fenced, JobError> {
+        // A read (one statement, so no transaction).
+        let mut conn = self.db.reader().acquire().await?;
+        fenced(&mut conn, agent, job_id, attempt).await
+    }
+
+    async fn heartbeat(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        attempt: u32,
+        progress_json: &str,
+        lease_expires_ms: i64,
+    ) -> Result<Beat, JobError> {
+        let mut tx = self.db.write().await?;
+        let fence = fenced(&mut tx, agent, job_id, attempt).await?;
+        if fence.state != JobState::Running {
+            tx.rollback().await?;
+            return Ok(Beat::Stop);
+        }
+        sqlx::query("UPDATE jobs SET lease_expires_ms = ?, progress_json = ? WHERE id = ?")
+            .bind(lease_expires_ms)
+            .bind(progress_json)
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(Beat::Renewed)
+    }
+
+    async fn complete(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        attempt: u32,
+        outcome: AttemptOutcome,
+        reason: &str,
+        now_ms: i64,
+    ) -> Result<Option<JobTarget>, JobError> {
+        // A failure opens its savepoint at once; success tries the guarded write first, and
+        // its round trip opens the savepoint for whatever follows.
+        let mut tx = match outcome {
+            AttemptOutcome::Succeeded => self.db.write_fused().await?,
+            AttemptOutcome::Failed => self.db.write().await?,
+        };
+        if outcome == AttemptOutcome::Succeeded {
+            let event: Vec<(i64,)> = tx
+                .fused(COMPLETE_SUCCEEDED, async |conn, sql| {
+                    sqlx::query_as(sql)
+                        .bind(job_id)
+                        .bind(attempt)
+                        .bind(agent.id)
+                        .bind(now_ms)
+                        .fetch_all(conn)
+                        .await
+                })
+                .await?;
+            // The event is written last and only if everything before it was.
+            if !event.is_empty() {
+                tx.commit().await?;
+                return Ok(None);
+            }
+        }
+        // The guarded write changed nothing, or this is a failure: the rule says why.
+        let fence = fenced(&mut tx, agent, job_id, attempt).await?;
+        fence.require_running(job_id)?;
+        let attempt = i64::from(attempt);
+        let requeued = match outcome {
+            AttemptOutcome::Succeeded => {
+                if fence.sites_stored < fence.sites_total {
+                    return Err(JobError::conflict(
+                        Conflict::SitesMissing,
+                        format!(
+                            "job {job_id} has {} of {} sites stored; upload the rest first",
+                            fence.sites_stored, fence.sites_total
+                        ),
+                    ));
+                }
+                // The attempt did its work; what its sites found decides the job.
+                let (failed, no_sample): (i64, i64) = sqlx::query_as(
+                    "SELECT COALESCE(SUM(outcome = 'failed'), 0),
+                            COALESCE(SUM(outcome = 'no_sample'), 0)
+                       FROM stacks WHERE job_id = ?",
+                )
+                .bind(job_id)
+                .fetch_one(&mut *tx)
+                .await?;
+                let count = |n: i64| u32::try_from(n).unwrap_or(u32::MAX);
+                let usable = fence
+                    .sites_stored
+                    .saturating_sub(count(failed))
+                    .saturating_sub(count(no_sample));
+                end_attempt(&mut tx, job_id, attempt, now_ms, AttemptEnd::Succeeded).await?;
+                match when_every_site_is_stored(usable, count(failed), count(no_sample)) {
+                    None => {
+                        finish(&mut tx, job_id, JobState::Succeeded, now_ms, None).await?;
+                        event(
+                            &mut tx,
+                            job_id,
+                            now_ms,
+                            EventKind::Succeeded,
+                            Some(attempt),
+                            "",
+                        )
+                        .await?;
+                    }
+                    Some(why) => {
+                        finish(&mut tx, job_id, JobState::Failed, now_ms, Some(&why)).await?;
+                        event(
+                            &mut tx,
+                            job_id,
+                            now_ms,
+                            EventKind::Failed,
+                            Some(attempt),
+                            &why,
+                        )
+                        .await?;
+                    }
+                }
+                None
+            }
+            AttemptOutcome::Failed => {
+                let (max_attempts,): (i64,) =
+                    sqlx::query_as("SELECT max_attempts FROM jobs WHERE id = ?")
+                        .bind(job_id)
+                        .fetch_one(&mut *tx)
+                        .await?;
+                end_unsuccessful(
+                    &mut tx,
+                    Unsuccessful {
+                        job_id,
+                        attempt,
+                        max_attempts,
+                        end: AttemptEnd::Failed,
+                        why: reason,
+                        requeue_detail: reason,
+                    },
+                    now_ms,
+                )
+                .await?
+            }
+        };
+        tx.commit().await?;
+        Ok(requeued)
+    }
+
+    async fn cancel(&self, job_id: &str, why: &str, now_ms: i64) -> Result<(), JobError> {
+        let mut tx = self.db.write().await?;
+        let row: Option<(String, i64)> =
+            sqlx::query_as("SELECT state, attempt FROM jobs WHERE id = ?")
+                .bind(job_id)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some((state, attempt)) = row else {
+            return Err(JobError::NotFound(format!("no job {job_id}")));
+        };
+        let state = state_of(&state)?;
+        if state.is_final() {
+            return Err(JobError::conflict(
+                Conflict::JobFinished,
+                format!("job {job_id} is already {}", state.as_str()),
+            ));
+        }
+        finish(&mut tx, job_id, JobState::Cancelled, now_ms, Some(why)).await?;
+        if state == JobState::Running {
+            end_attempt(&mut tx, job_id, attempt, now_ms, AttemptEnd::Cancelled).await?;
+        }
+        event(&mut tx, job_id, now_ms, EventKind::Cancelled, None, why).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn reap(&self, now_ms: i64, max_run_ms: i64, limit: u32) -> Result<ReapBatch, JobError> {
+        let mut batch = ReapBatch::default();
+        let mut tx = self.db.write().await?;
+        let over: Vec<(String, String, i64)> = sqlx::query_as(
+            "SELECT id, state, attempt FROM jobs
+              WHERE state IN ('queued', 'running') AND started_ms IS NOT NULL
+                AND started_ms + ? < ?
+              ORDER BY started_ms LIMIT ?",
+        )
+        .bind(max_run_ms)
+        .bind(now_ms)
+        .bind(limit)
+        .fetch_all(&mut *tx)
+        .await?;
+        batch.more |= over.len() >= limit as usize;
+        let why = format!(
+            "ran past the {} min cap on a job's running time",
+            max_run_ms / 60_000
+        );
+        for (id, state, attempt) in over {
+            finish(&mut tx, &id, JobState::TimedOut, now_ms, Some(&why)).await?;
+            if state == JobState::Running.as_str() {
+                end_attempt(&mut tx, &id, attempt, now_ms, AttemptEnd::TimedOut).await?;
+            }
+            event(&mut tx, &id, now_ms, EventKind::TimedOut, None, &why).await?;
+            batch.timed_out += 1;
+        }
+        let expired: Vec<(String, i64, i64)> = sqlx::query_as(
+            "SELECT id, attempt, max_attempts FROM jobs
+              WHERE state = 'running' AND lease_expires_ms < ?
+              ORDER BY lease_expires_ms LIMIT ?",
+        )
+        .bind(now_ms)
+        .bind(limit)
+        .fetch_all(&mut *tx)
+        .await?;
+        batch.more |= expired.len() >= limit as usize;
+        batch.expired = end_each(
+            &mut tx,
+            expired,
+            AttemptEnd::LeaseExpired,
+            "lease expired",
+            "re-queued; completed sites kept",
+            now_ms,
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(batch)
+    }
+
+    async fn revoke(&self, name: &str, now_ms: i64) -> Result<Ended, JobError> {
+        let mut tx = self.db.write().await?;
+        let row: Option<(i64,)> =
+            sqlx::query_as("UPDATE microscopes SET status = 'revoked' WHERE name = ? RETURNING id")
+                .bind(name)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some((id,)) = row else {
+            return Err(JobError::NotFound(format!("no microscope named {name}")));
+        };
+        let held: Vec<(String, i64, i64)> = sqlx::query_as(
+            "SELECT id, attempt, max_attempts FROM jobs WHERE microscope_id = ? AND state = 'running'",
+        )
+        .bind(id)
+        .fetch_all(&mut *tx)
+        .await?;
+        let why = format!("microscope {name} was revoked");
+        let ended = end_each(&mut tx, held, AttemptEnd::Revoked, &why, &why, now_ms).await?;
+        tx.commit().await?;
+        Ok(ended)
+    }
+
+    async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
+        let rows: Vec<(String, i64)> =
+            sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state")
+                .fetch_all(self.db.reader())
+                .await?;
+        Ok(JobState::ALL
+            .into_iter()
+            .map(|state| {
+                let n = rows
+                    .iter()
+                    .find(|(s, _)| s == state.as_str())
+                    .map_or(0, |(_, n)| *n);
+                (state, n)
+            })
+            .collect())
+    }
+
+    async fn store_stack(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        stack: NewStack<'_>,
+    ) -> Result<StackReceipt, JobError> {
+        let upload = stack.upload;
+        let d = &upload.diagnostics;
+        let diagnostics_json = json(d)?;
+        let warnings_json = json(&d.warnings)?;
+        let images = json(&upload.images)?;
+        let finite_or_zero = |v: f64| if v.is_finite() { v } else { 0.0 };
+        let mut tx = self.db.write_fused().await?;
+        let inserted: Vec<(i64,)> = tx
+            .fused(STORE_STACK, async |conn, sql| {
+                sqlx::query_as(sql)
+                    .bind(job_id)
+                    .bind(upload.attempt)
+                    .bind(agent.id)
+                    .bind(upload.site_index)
+                    .bind(upload.x_steps)
+                    .bind(upload.y_steps)
+                    .bind(outcome_name(d.outcome))
+                    .bind(d.sharpest_index)
+                    .bind(d.focused_index)
+                    .bind(d.fitted_peak_z_steps.filter(|z| z.is_finite()))
+                    .bind(warnings_json)
+                    .bind(finite_or_zero(d.modelled_s))
+                    .bind(finite_or_zero(d.wall_s))
+                    .bind(diagnostics_json)
+                    .bind(stack.content_sha256)
+                    .bind(stack.now_ms)
+                    .bind(images)
+                    .fetch_all(conn)
+                    .await
+            })
+            .await?;
+        if let Some(&(stack_id,)) = inserted.first() {
+            tx.commit().await?;
+            return Ok(StackReceipt {
+                stack_id,
+                duplicate: false,
+            });
+        }
+        // Nothing written: the fence, the site, a stored site (a retry or a conflict) or a
+        // missing blob, in that order.
+        let fence = fenced(&mut tx, agent, job_id, upload.attempt).await?;
+        fence.require_running(job_id)?;
+        if upload.site_index >= fence.sites_total {
+            return Err(Invalid::new(
+                "site_index",
+                format!(
+                    "{} is outside the job's {} sites",
+                    upload.site_index, fence.sites_total
+                ),
+            )
+            .into());
+        }
+        let stored: Option<(i64, String, String, i64)> = sqlx::query_as(
+            "SELECT id, content_sha256, outcome, attempt FROM stacks
+              WHERE job_id = ? AND site_index = ?",
+        )
+        .bind(job_id)
+        .bind(upload.site_index)
+        .fetch_optional(&mut *tx)
+        .await?;
+        // A site an earlier attempt stored as failed is redone by this one: its stack replaces
+        // the failure.
+        if let Some((stack_id, stored, outcome, stored_attempt)) = &stored
+            && *stored != stack.content_sha256
+            && outcome == outcome_name(StackOutcome::Failed)
+            && *stored_attempt < i64::from(upload.attempt)
+            && self.first_missing_blob(&upload.images).await?.is_none()
+        {
+            replace_stack(&mut tx, *stack_id, &stack).await?;
+            tx.commit().await?;
+            return Ok(StackReceipt {
+                stack_id: *stack_id,
+                duplicate: false,
+            });
+        }
+        tx.rollback().await?;
+        match stored.map(|(id, sha, _, _)| (id, sha)) {
+            Some((stack_id, stored)) if stored == stack.content_sha256 => Ok(StackReceipt {
+                stack_id,
+                duplicate: true,
+            }),
+            Some(_) => Err(JobError::conflict(
+                Conflict::StackConflict,
+                format!(
+                    "site {} of job {job_id} is already stored with different content",
+                    upload.site_index
+                ),
+            )),
+            None => match self.first_missing_blob(&upload.images).await? {
+                Some((i, sha256)) => Err(Invalid::new(
+                    &format!("images[{i}]"),
+                    format!("blob {sha256} has not been uploaded"),
+                )
+                .into()),
+                None => Err(JobError::Store(
+                    "the stack was not stored though its fence, site and blobs all check out"
+                        .into(),
+                )),
+            },
+        }
+    }
+
+    async fn stacks(&self, job_id: &str) -> Result<Vec<StackSummary>, JobError> {
+        let rows: Vec<StackRow> = sqlx::query_as(
+            "SELECT id, site_index, attempt, x_steps, y_steps, outcome, sharpest_index,
+                    fitted_peak_z_steps, warnings_json, modelled_s
+               FROM stacks WHERE job_id = ? ORDER BY site_index",
+        )
+        .bind(job_id)
+        .fetch_all(self.db.reader())
+        .await?;
+        let images: Vec<(i64, String)> = sqlx::query_as(
+            "SELECT i.stack_id, i.sha256 FROM stack_images i JOIN stacks s ON s.id = i.stack_id
+              WHERE s.job_id = ? ORDER BY i.stack_id, i.stack_index",
+        )
+        .bind(job_id)
+        .fetch_all(self.db.reader())
+        .await?;
+        let mut images_by_stack: HashMap<i64, Vec<String>> = HashMap::new();
+        for (stack_id, sha256) in images {
+            images_by_stack.entry(stack_id).or_default().push(sha256);
+        }
+        rows.into_iter()
+            .map(|row| {
+                Ok(StackSummary {
+                    id: row.id,
+                    site_index: u32::try_from(row.site_index).unwrap_or(0),
+                    attempt: u32::try_from(row.attempt).unwrap_or(0),
+                    x_steps: row.x_steps,
+                    y_steps: row.y_steps,
+                    outcome: row.outcome,
+                    sharpest_index: row.sharpest_index.and_then(|s| u32::try_from(s).ok()),
+                    fitted_peak_z_steps: row.fitted_peak_z_steps,
+                    warnings: serde_json::from_str(&row.warnings_json)
+                        .map_err(|e| JobError::Store(e.to_string()))?,
+                    modelled_s: row.modelled_s,
+                    images: images_by_stack.remove(&row.id).unwrap_or_default(),
+                })
+            })
+            .collect()
+    }
+
+    async fn diagnostics(
+        &self,
+        job_id: &str,
+        site_index: u32,
+    ) -> Result<Option<StackDiagnostics>, JobError> {
+        let row: Option<(String,)> = sqlx::query_as(
+            "SELECT diagnostics_json FROM stacks WHERE job_id = ? AND site_index = ?",
+        )
+        .bind(job_id)
+        .bind(site_index)
+        .fetch_optional(self.db.reader())
+        .await?;
+        row.map(|(json,)| serde_json::from_str(&json).map_err(|e| JobError::Store(e.to_string())))
+            .transpose()
+    }
+
+    async fn site_records(
+        &self,
+        job_id: &str,
+        site: Option<u32>,
+    ) -> Result<Vec<SiteRecord>, JobError> {
+        let rows: Vec<(i64, i64, i64, i64, i64, String)> = sqlx::query_as(
+            "SELECT id, site_index, attempt, x_steps, y_steps, diagnostics_json FROM stacks
+              WHERE job_id = ? AND (? IS NULL OR site_index = ?) ORDER BY site_index",
+        )
+        .bind(job_id)
+        .bind(site)
+        .bind(site)
+        .fetch_all(self.db.reader())
+        .await?;
+        let images: Vec<(i64, i64, i64, String)> = sqlx::query_as(
+            "SELECT i.stack_id, i.stack_index, i.z_steps, i.sha256 FROM stack_images i
+               JOIN stacks s ON s.id = i.stack_id
+              WHERE s.job_id = ? AND (? IS NULL OR s.site_index = ?)
+              ORDER BY i.stack_id, i.stack_index",
+        )
+        .bind(job_id)
+        .bind(site)
+        .bind(site)
+        .fetch_all(self.db.reader())
+        .await?;
+        let mut by_stack: HashMap<i64, Vec<ImageRef>> = HashMap::new();
+        for (stack_id, stack_index, z_steps, sha256) in images {
+            by_stack.entry(stack_id).or_default().push(ImageRef {
+                sha256,
+                record_index: u32::try_from(stack_index).unwrap_or(0),
+                z_steps,
+            });
+        }
+        rows.into_iter()
+            .map(|(id, site_index, attempt, x_steps, y_steps, json)| {
+                Ok(SiteRecord {
+                    site_index: u32::try_from(site_index).unwrap_or(0),
+                    attempt: u32::try_from(attempt).unwrap_or(0),
+                    x_steps,
+                    y_steps,
+                    diagnostics: serde_json::from_str(&json)
+                        .map_err(|e| JobError::Store(format!("stack {id}: {e}")))?,
+                    images: by_stack.remove(&id).unwrap_or_default(),
+                })
+            })
+            .collect()
+    }
+
+    async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError> {
+        let row: Option<(i64,)> = sqlx::query_as("SELECT size_bytes FROM blobs WHERE sha256 = ?")
+            .bind(sha256)
+            .fetch_optional(self.db.reader())
+            .await?;
+        Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
+    }
+
+    async fn record_blob(
+        &self,
+        sha256: &str,
+        size_bytes: u64,
+        now_ms: i64,
+    ) -> Result<bool, JobError> {
+        let mut tx = self.db.write().await?;
+        let inserted = sqlx::query(
+            "INSERT INTO blobs (sha256, size_bytes, created_ms) VALUES (?, ?, ?)
+             ON CONFLICT (sha256) DO NOTHING",
+        )
+        .bind(sha256)
+        .bind(i64::try_from(size_bytes).unwrap_or(i64::MAX))
+        .bind(now_ms)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok(inserted > 0)
+    }
+}
+
+/// Overwrites stack `stack_id` (a failed site of an earlier attempt) with a new attempt's.
+async fn replace_stack(
+    conn: &mut SqliteConnection,
+    stack_id: i64,
+    stack: &NewStack<'_>,
+) -> Result<(), JobError> {
+    let upload = stack.upload;
+    let d = &upload.diagnostics;
+    let finite_or_zero = |v: f64| if v.is_finite() { v } else { 0.0 };
+    sqlx::query(
+        "DELETE FROM stack_images WHERE stack_id = ?1;
+         UPDATE stacks SET attempt = ?2, x_steps = ?3, y_steps = ?4, outcome = ?5,
+                sharpest_index = ?6, focused_index = ?7, fitted_peak_z_steps = ?8,
+                warnings_json = ?9, modelled_s = ?10, wall_s = ?11, diagnostics_json = ?12,
+                content_sha256 = ?13, created_ms = ?14
+          WHERE id = ?1;
+         INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
+         SELECT ?1, json_extract(i.value, '$.stack_index'), json_extract(i.value, '$.z_steps'),
+                json_extract(i.value, '$.sha256')
+           FROM json_each(?15) i",
+    )
+    .bind(stack_id)
+    .bind(upload.attempt)
+    .bind(upload.x_steps)
+    .bind(upload.y_steps)
+    .bind(outcome_name(d.outcome))
+    .bind(d.sharpest_index)
+    .bind(d.focused_index)
+    .bind(d.fitted_peak_z_steps.filter(|z| z.is_finite()))
+    .bind(json(&d.warnings)?)
+    .bind(finite_or_zero(d.modelled_s))
+    .bind(finite_or_zero(d.wall_s))
+    .bind(json(d)?)
+    .bind(stack.content_sha256)
+    .bind(stack.now_ms)
+    .bind(json(&upload.images)?)
+    .execute(conn)
+    .await?;
+    Ok(())
+}
+
+#[derive(sqlx::FromRow)]
+struct StackRow {
+    id: i64,
+    site_index: i64,
+    attempt: i64,
+    x_steps: i64,
+    y_steps: i64,
+    outcome: String,
+    sharpest_index: Option<i64>,
+    fitted_peak_z_steps: Option<f64>,
+    warnings_json: String,
+    modelled_s: f64,
+}

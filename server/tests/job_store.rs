@@ -1,0 +1,745 @@
+//! The `JobStore` conformance suite, written once and run against every implementation (River's
+//! `riverdrivertest` is the model): each case is a function over a [`Fixture`], and
+//! `conformance!` instantiates every case for one store. A new engine adds a fixture and one
+//! `conformance!` line.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use bloodscan_protocol::StackOutcome;
+use bloodscan_protocol::api::{
+    AttemptOutcome, Capabilities, Complete, EnrolRequest, Heartbeat, JobSpec, JobState, Lease,
+    Progress, SubmitJob, Target,
+};
+use bloodscan_server::admin;
+use bloodscan_server::auth::Role;
+use bloodscan_server::clock::{Clock, ManualClock};
+use bloodscan_server::hash::sha256_hex;
+use bloodscan_server::jobs::{Agent, Conflict, JobError, JobStore, Queue, QueueConfig};
+use bloodscan_server::storage::sqlite::{Db, SqliteJobStore};
+use common::{PASSWORD, fresh_dir, site_images, stack_upload};
+
+/// A store under test, with the people and microscopes its cases need.
+trait Fixture: Sized {
+    /// A fresh, empty store and the clock its queue keeps.
+    async fn open(name: &str) -> Self;
+    /// The store.
+    fn store(&self) -> Arc<dyn JobStore>;
+    /// The clock.
+    fn clock(&self) -> Arc<ManualClock>;
+    /// Registers and enrols a microscope.
+    async fn microscope(&self, name: &str, objective: &str) -> Agent;
+    /// A coordinator's user id.
+    async fn coordinator(&self) -> i64;
+}
+
+/// SQLite in a fresh directory.
+struct Sqlite {
+    db: Db,
+    clock: Arc<ManualClock>,
+}
+
+impl Fixture for Sqlite {
+    async fn open(name: &str) -> Self {
+        let db = Db::open(&fresh_dir(&format!("jobstore-{name}")))
+            .await
+            .unwrap();
+        Sqlite {
+            db,
+            clock: Arc::new(ManualClock::new(1_000_000)),
+        }
+    }
+
+    fn store(&self) -> Arc<dyn JobStore> {
+        Arc::new(SqliteJobStore::new(self.db.clone()))
+    }
+
+    fn clock(&self) -> Arc<ManualClock> {
+        self.clock.clone()
+    }
+
+    async fn microscope(&self, name: &str, objective: &str) -> Agent {
+        let clock = self.clock.as_ref();
+        let enrolment = admin::add_microscope(&self.db, clock, name).await.unwrap();
+        admin::enrol(
+            &self.db,
+            clock,
+            &EnrolRequest {
+                code: enrolment.enrolment_code,
+                agent_version: "test".into(),
+                capabilities: Capabilities {
+                    objective: objective.into(),
+                },
+            },
+        )
+        .await
+        .unwrap();
+        let (id,): (i64,) = sqlx::query_as("SELECT id FROM microscopes WHERE name = ?")
+            .bind(name)
+            .fetch_one(self.db.reader())
+            .await
+            .unwrap();
+        Agent {
+            id,
+            name: name.into(),
+            objective: objective.into(),
+        }
+    }
+
+    async fn coordinator(&self) -> i64 {
+        let clock = self.clock.as_ref();
+        admin::add_user(&self.db, clock, "coord", Role::Coordinator, PASSWORD)
+            .await
+            .unwrap();
+        let (id,): (i64,) = sqlx::query_as("SELECT id FROM users WHERE username = 'coord'")
+            .fetch_one(self.db.reader())
+            .await
+            .unwrap();
+        id
+    }
+}
+
+/// A queue over the fixture's store, with a small lease and reaper batch.
+struct Case<F> {
+    fixture: F,
+    queue: Queue,
+    user: i64,
+}
+
+const LEASE_MS: i64 = 10_000;
+
+impl<F: Fixture> Case<F> {
+    async fn new(name: &str) -> Self {
+        Self::with(name, 3, 2).await
+    }
+
+    async fn with(name: &str, max_attempts: u32, reap_batch: u32) -> Self {
+        let fixture = F::open(name).await;
+        let clock: Arc<dyn Clock> = fixture.clock();
+        let queue = Queue::new(
+            fixture.store(),
+            clock,
+            QueueConfig {
+                lease_ms: LEASE_MS,
+                max_attempts,
+                max_run_ms: 3_600_000,
+                reap_batch,
+            },
+        );
+        let user = fixture.coordinator().await;
+        Case {
+            fixture,
+            queue,
+            user,
+        }
+    }
+
+    async fn submit(&self, spec: JobSpec) -> String {
+        let (job, created) = self
+            .queue
+            .submit(
+                self.user,
+                "coord",
+                SubmitJob {
+                    spec,
+                    idempotency_key: None,
+                },
+            )
+            .await
+            .unwrap();
+        assert!(created);
+        job.id
+    }
+
+    async fn claim(&self, agent: &Agent) -> Option<Lease> {
+        self.queue.try_claim(agent).await.unwrap()
+    }
+
+    async fn store_site(&self, agent: &Agent, lease: &Lease, site: u32) -> Result<bool, JobError> {
+        self.store_outcome(agent, lease, site, StackOutcome::Accepted)
+            .await
+    }
+
+    async fn store_outcome(
+        &self,
+        agent: &Agent,
+        lease: &Lease,
+        site: u32,
+        outcome: StackOutcome,
+    ) -> Result<bool, JobError> {
+        let images = site_images(&lease.job_id, site);
+        for bytes in &images {
+            let size_bytes = bytes.len() as u64;
+            self.queue
+                .record_blob(&sha256_hex(bytes), size_bytes)
+                .await?;
+        }
+        let mut stack = stack_upload(lease.attempt, site, &images);
+        stack.diagnostics.outcome = outcome;
+        if outcome == StackOutcome::Failed {
+            stack.images.clear();
+        }
+        self.queue
+            .store_stack(agent, &lease.job_id, &stack)
+            .await
+            .map(|r| r.duplicate)
+    }
+
+    async fn complete(&self, agent: &Agent, lease: &Lease, outcome: AttemptOutcome) -> JobState {
+        let done = Complete {
+            attempt: lease.attempt,
+            outcome,
+            reason: Some("test".into()),
+        };
+        self.queue
+            .complete(agent, &lease.job_id, &done)
+            .await
+            .unwrap()
+            .state
+    }
+
+    async fn state(&self, job: &str) -> JobState {
+        self.queue.job(job).await.unwrap().state
+    }
+
+    fn advance(&self, ms: i64) {
+        self.fixture.clock().advance_ms(ms);
+    }
+}
+
+/// `sites` sites in a row, three images a stack, for any 100× oil microscope.
+fn spec(sites: u32) -> JobSpec {
+    common::spec(sites, 1)
+}
+
+fn conflict(e: &JobError) -> Option<Conflict> {
+    match e {
+        JobError::Conflict { kind, .. } => Some(*kind),
+        _ => None,
+    }
+}
+
+async fn concurrent_claimers_each_get_a_different_job<F: Fixture + Send + Sync + 'static>() {
+    let case = Arc::new(Case::<F>::new("claimers").await);
+    for _ in 0..8 {
+        case.submit(spec(1)).await;
+    }
+    let mut agents = Vec::new();
+    for i in 0..12 {
+        agents.push(case.fixture.microscope(&format!("m{i}"), "100x-oil").await);
+    }
+    let mut tasks = Vec::new();
+    for agent in agents {
+        let case = case.clone();
+        tasks.push(tokio::spawn(async move { case.claim(&agent).await }));
+    }
+    let mut jobs = Vec::new();
+    for task in tasks {
+        if let Some(lease) = task.await.unwrap() {
+            jobs.push(lease.job_id);
+        }
+    }
+    assert_eq!(jobs.len(), 8, "every job claimed, by one microscope each");
+    jobs.sort();
+    jobs.dedup();
+    assert_eq!(jobs.len(), 8, "no job claimed twice");
+}
+
+async fn claims_take_priority_then_age_and_respect_targets<F: Fixture>() {
+    let case = Case::<F>::new("order").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let b = case.fixture.microscope("b", "40x").await;
+    let old = case.submit(spec(1)).await;
+    case.advance(10);
+    let urgent = case
+        .submit(JobSpec {
+            priority: 5,
+            ..spec(1)
+        })
+        .await;
+    case.advance(10);
+    let for_b = case
+        .submit(JobSpec {
+            target: Target::Microscope("b".into()),
+            ..spec(1)
+        })
+        .await;
+    assert_eq!(case.claim(&a).await.unwrap().job_id, urgent);
+    // A microscope holds one job at a time: the same claim resumes it.
+    let again = case.claim(&a).await.unwrap();
+    assert_eq!((again.job_id.as_str(), again.attempt), (urgent.as_str(), 2));
+    assert_eq!(case.claim(&b).await.unwrap().job_id, for_b);
+    case.store_site(&a, &again, 0).await.unwrap();
+    assert_eq!(
+        case.complete(&a, &again, AttemptOutcome::Succeeded).await,
+        JobState::Succeeded
+    );
+    assert_eq!(case.claim(&a).await.unwrap().job_id, old);
+    // A submission naming a microscope that does not exist names its field.
+    let unknown = case
+        .queue
+        .submit(
+            case.user,
+            "coord",
+            SubmitJob {
+                spec: JobSpec {
+                    target: Target::Microscope("nobody".into()),
+                    ..spec(1)
+                },
+                idempotency_key: None,
+            },
+        )
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&unknown, JobError::Invalid(i) if i.field == "spec.target.microscope"),
+        "{unknown:?}"
+    );
+}
+
+async fn every_write_is_fenced_to_the_current_attempt<F: Fixture>() {
+    let case = Case::<F>::new("fencing").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let other = case.fixture.microscope("other", "100x-oil").await;
+    let job = case.submit(spec(2)).await;
+    let first = case.claim(&a).await.unwrap();
+    let second = case.claim(&a).await.unwrap();
+    assert_eq!(second.attempt, first.attempt + 1);
+    let beat = |attempt| Heartbeat {
+        attempt,
+        progress: Progress::default(),
+    };
+    // The superseded attempt can neither renew, store nor complete.
+    let stale = case.queue.heartbeat(&a, &job, &beat(first.attempt)).await;
+    assert_eq!(conflict(&stale.unwrap_err()), Some(Conflict::StaleAttempt));
+    let stored = case.store_site(&a, &first, 0).await.unwrap_err();
+    assert_eq!(conflict(&stored), Some(Conflict::StaleAttempt));
+    let done = Complete {
+        attempt: first.attempt,
+        outcome: AttemptOutcome::Failed,
+        reason: None,
+    };
+    let completed = case.queue.complete(&a, &job, &done).await.unwrap_err();
+    assert_eq!(conflict(&completed), Some(Conflict::StaleAttempt));
+    // Another microscope's writes are forbidden; an unknown job is not found.
+    let theirs = case
+        .queue
+        .heartbeat(&other, &job, &beat(second.attempt))
+        .await;
+    assert!(matches!(theirs, Err(JobError::Forbidden(_))), "{theirs:?}");
+    let none = case.queue.heartbeat(&a, "no-such-job", &beat(1)).await;
+    assert!(matches!(none, Err(JobError::NotFound(_))), "{none:?}");
+    // The current attempt may; success needs every site.
+    let reply = case
+        .queue
+        .heartbeat(&a, &job, &beat(second.attempt))
+        .await
+        .unwrap();
+    assert!(!reply.cancel);
+    assert!(!case.store_site(&a, &second, 0).await.unwrap());
+    let early = Complete {
+        attempt: second.attempt,
+        outcome: AttemptOutcome::Succeeded,
+        reason: None,
+    };
+    let early = case.queue.complete(&a, &job, &early).await.unwrap_err();
+    assert_eq!(conflict(&early), Some(Conflict::SitesMissing));
+    assert!(!case.store_site(&a, &second, 1).await.unwrap());
+    assert_eq!(
+        case.complete(&a, &second, AttemptOutcome::Succeeded).await,
+        JobState::Succeeded
+    );
+    // After the job ended, nothing more is accepted.
+    let late = case.store_site(&a, &second, 1).await.unwrap_err();
+    assert_eq!(conflict(&late), Some(Conflict::StaleAttempt));
+}
+
+async fn stacks_are_stored_once<F: Fixture>() {
+    let case = Case::<F>::new("stacks").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let job = case.submit(spec(2)).await;
+    let lease = case.claim(&a).await.unwrap();
+    assert!(!case.store_site(&a, &lease, 0).await.unwrap(), "new");
+    assert!(
+        case.store_site(&a, &lease, 0).await.unwrap(),
+        "a retry is a duplicate"
+    );
+    // Other content for a stored site is a conflict.
+    let images = site_images(&job, 0);
+    let mut changed = stack_upload(lease.attempt, 0, &images);
+    changed.x_steps += 1;
+    let e = case
+        .queue
+        .store_stack(&a, &job, &changed)
+        .await
+        .unwrap_err();
+    assert_eq!(conflict(&e), Some(Conflict::StackConflict));
+    // A site outside the grid, or an image whose blob was never stored, names its field.
+    let outside = case
+        .queue
+        .store_stack(&a, &job, &stack_upload(lease.attempt, 7, &images))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&outside, JobError::Invalid(i) if i.field == "site_index"),
+        "{outside:?}"
+    );
+    let never_stored = [b"never stored".to_vec()];
+    let e = case
+        .queue
+        .store_stack(&a, &job, &stack_upload(lease.attempt, 1, &never_stored))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&e, JobError::Invalid(i) if i.field == "images[0]"),
+        "{e:?}"
+    );
+    let stacks = case.queue.stacks(&job).await.unwrap();
+    assert_eq!(stacks.len(), 1);
+    let names: Vec<String> = images.iter().map(|b| sha256_hex(b)).collect();
+    assert_eq!(stacks[0].images, names);
+    let records = case.queue.site_records(&job, Some(0)).await.unwrap();
+    assert_eq!(records[0].focused_image().map(|i| i.z_steps), Some(110));
+    assert!(case.queue.diagnostics(&job, 1).await.is_err());
+}
+
+async fn an_expired_lease_requeues_until_the_retry_limit<F: Fixture>() {
+    let case = Case::<F>::with("expiry", 2, 10).await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let b = case.fixture.microscope("b", "100x-oil").await;
+    let job = case.submit(spec(2)).await;
+    let first = case.claim(&a).await.unwrap();
+    case.store_site(&a, &first, 0).await.unwrap();
+    case.advance(LEASE_MS + 1);
+    let reaped = case.queue.reap().await.unwrap();
+    assert_eq!((reaped.requeued, reaped.failed), (1, 0));
+    assert_eq!(case.state(&job).await, JobState::Queued);
+    // Another microscope resumes it, the stored site kept.
+    let second = case.claim(&b).await.unwrap();
+    assert_eq!(second.completed_sites, vec![0]);
+    case.advance(LEASE_MS + 1);
+    let reaped = case.queue.reap().await.unwrap();
+    assert_eq!((reaped.requeued, reaped.failed), (0, 1));
+    let view = case.queue.job(&job).await.unwrap();
+    assert_eq!(view.state, JobState::Failed);
+    assert!(view.reason.unwrap_or_default().contains("retry limit 2"));
+    let kinds: Vec<String> = case
+        .queue
+        .events(&job)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|e| e.kind)
+        .collect();
+    assert_eq!(
+        kinds,
+        ["queued", "claimed", "lease_expired", "claimed", "failed"]
+    );
+}
+
+async fn a_failed_attempt_requeues_and_the_last_fails_the_job<F: Fixture>() {
+    let case = Case::<F>::with("failure", 2, 10).await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let job = case.submit(spec(1)).await;
+    let first = case.claim(&a).await.unwrap();
+    assert_eq!(
+        case.complete(&a, &first, AttemptOutcome::Failed).await,
+        JobState::Queued
+    );
+    let second = case.claim(&a).await.unwrap();
+    assert_eq!(second.attempt, 2);
+    assert_eq!(
+        case.complete(&a, &second, AttemptOutcome::Failed).await,
+        JobState::Failed
+    );
+    let reason = case
+        .queue
+        .job(&job)
+        .await
+        .unwrap()
+        .reason
+        .unwrap_or_default();
+    assert_eq!(reason, "attempt 2 failed: test; retry limit 2 reached");
+}
+
+async fn a_failed_site_is_redone_by_the_next_attempt<F: Fixture>() {
+    let case = Case::<F>::new("redo").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let job = case.submit(spec(2)).await;
+    let first = case.claim(&a).await.unwrap();
+    case.store_outcome(&a, &first, 0, StackOutcome::Failed)
+        .await
+        .unwrap();
+    case.store_site(&a, &first, 1).await.unwrap();
+    assert_eq!(case.queue.job(&job).await.unwrap().sites_failed, 1);
+    assert_eq!(
+        case.complete(&a, &first, AttemptOutcome::Failed).await,
+        JobState::Queued
+    );
+    // The failed site is not done: the next attempt is given only the good one, and its stack
+    // replaces the failure.
+    let second = case.claim(&a).await.unwrap();
+    assert_eq!(second.completed_sites, vec![1]);
+    assert!(!case.store_site(&a, &second, 0).await.unwrap());
+    let records = case.queue.site_records(&job, Some(0)).await.unwrap();
+    assert_eq!(records[0].attempt, second.attempt);
+    assert_eq!(records[0].images.len(), 3);
+    assert_eq!(
+        case.complete(&a, &second, AttemptOutcome::Succeeded).await,
+        JobState::Succeeded
+    );
+    let view = case.queue.job(&job).await.unwrap();
+    assert_eq!((view.sites_done, view.sites_failed), (2, 0));
+    // Within one attempt a stored failure stays as it is: the same attempt cannot rewrite it.
+    let other = case.submit(spec(1)).await;
+    let lease = case.claim(&a).await.unwrap();
+    assert_eq!(lease.job_id, other);
+    case.store_outcome(&a, &lease, 0, StackOutcome::Failed)
+        .await
+        .unwrap();
+    let e = case.store_site(&a, &lease, 0).await.unwrap_err();
+    assert_eq!(conflict(&e), Some(Conflict::StackConflict));
+}
+
+async fn a_job_ends_by_what_its_sites_found<F: Fixture>() {
+    let case = Case::<F>::new("outcomes").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    // Every site failed: the job has failed, though the attempt did its work.
+    let job = case.submit(spec(2)).await;
+    let lease = case.claim(&a).await.unwrap();
+    for site in 0..2 {
+        case.store_outcome(&a, &lease, site, StackOutcome::Failed)
+            .await
+            .unwrap();
+    }
+    assert_eq!(
+        case.complete(&a, &lease, AttemptOutcome::Succeeded).await,
+        JobState::Failed
+    );
+    let view = case.queue.job(&job).await.unwrap();
+    assert_eq!(view.reason.as_deref(), Some("no usable site: all 2 failed"));
+    // Some sites failed or flagged: succeeded, with the counts shown.
+    let job = case.submit(spec(3)).await;
+    let lease = case.claim(&a).await.unwrap();
+    case.store_outcome(&a, &lease, 0, StackOutcome::Failed)
+        .await
+        .unwrap();
+    case.store_outcome(&a, &lease, 1, StackOutcome::Unverified)
+        .await
+        .unwrap();
+    case.store_site(&a, &lease, 2).await.unwrap();
+    assert_eq!(
+        case.complete(&a, &lease, AttemptOutcome::Succeeded).await,
+        JobState::Succeeded
+    );
+    let view = case.queue.job(&job).await.unwrap();
+    assert_eq!(
+        (view.sites_done, view.sites_failed, view.sites_flagged),
+        (3, 1, 1)
+    );
+}
+
+async fn restarts_of_the_holder_are_no_failed_attempts<F: Fixture>() {
+    let case = Case::<F>::with("restarts", 2, 10).await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let job = case.submit(spec(1)).await;
+    let mut lease = case.claim(&a).await.unwrap();
+    for _ in 0..5 {
+        lease = case.claim(&a).await.unwrap();
+    }
+    assert_eq!(lease.attempt, 6);
+    case.advance(LEASE_MS + 1);
+    case.queue.reap().await.unwrap();
+    assert_eq!(
+        case.state(&job).await,
+        JobState::Queued,
+        "one failure of two"
+    );
+    case.claim(&a).await.unwrap();
+    case.advance(LEASE_MS + 1);
+    case.queue.reap().await.unwrap();
+    assert_eq!(
+        case.state(&job).await,
+        JobState::Failed,
+        "the second failure"
+    );
+}
+
+async fn a_job_no_microscope_can_take_says_so<F: Fixture>() {
+    let case = Case::<F>::new("unschedulable").await;
+    case.fixture.microscope("a", "100x-oil").await;
+    let job = case
+        .submit(JobSpec {
+            target: Target::Objective("40x".into()),
+            ..spec(1)
+        })
+        .await;
+    let view = case.queue.job(&job).await.unwrap();
+    assert_eq!(
+        view.unschedulable.as_deref(),
+        Some("no enrolled microscope has the objective `40x`")
+    );
+    let fine = case.submit(spec(1)).await;
+    assert_eq!(case.queue.job(&fine).await.unwrap().unschedulable, None);
+    case.fixture.microscope("b", "40x").await;
+    assert_eq!(case.queue.job(&job).await.unwrap().unschedulable, None);
+}
+
+async fn cancellation_stops_the_holder_and_is_final<F: Fixture>() {
+    let case = Case::<F>::new("cancel").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let job = case.submit(spec(2)).await;
+    let lease = case.claim(&a).await.unwrap();
+    let view = case
+        .queue
+        .cancel("coord", &job, Some("wrong slide"))
+        .await
+        .unwrap();
+    assert_eq!(view.state, JobState::Cancelled);
+    assert!(view.reason.unwrap_or_default().contains("wrong slide"));
+    // The holder hears "stop" from its heartbeat, and may store nothing more.
+    let beat = Heartbeat {
+        attempt: lease.attempt,
+        progress: Progress::default(),
+    };
+    assert!(case.queue.heartbeat(&a, &job, &beat).await.unwrap().cancel);
+    let e = case.store_site(&a, &lease, 0).await.unwrap_err();
+    assert_eq!(conflict(&e), Some(Conflict::JobFinished));
+    let again = case.queue.cancel("coord", &job, None).await.unwrap_err();
+    assert_eq!(conflict(&again), Some(Conflict::JobFinished));
+    assert!(case.claim(&a).await.is_none());
+}
+
+async fn revocation_requeues_under_the_retry_rule<F: Fixture>() {
+    let case = Case::<F>::with("revoke", 2, 10).await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let b = case.fixture.microscope("b", "100x-oil").await;
+    let job = case.submit(spec(1)).await;
+    case.claim(&a).await.unwrap();
+    let revoked = case.queue.revoke("a").await.unwrap();
+    assert_eq!((revoked.requeued.len(), revoked.failed), (1, 0));
+    assert_eq!(case.state(&job).await, JobState::Queued);
+    case.claim(&b).await.unwrap();
+    // b's attempt is the second of two: revoking b fails the job rather than retry forever.
+    let revoked = case.queue.revoke("b").await.unwrap();
+    assert_eq!((revoked.requeued.len(), revoked.failed), (0, 1));
+    assert_eq!(case.state(&job).await, JobState::Failed);
+    assert!(matches!(
+        case.queue.revoke("nobody").await,
+        Err(JobError::NotFound(_))
+    ));
+}
+
+async fn the_reaper_works_in_bounded_batches_and_reports_them<F: Fixture>() {
+    let case = Case::<F>::with("reaper", 5, 2).await;
+    let mut jobs = Vec::new();
+    for i in 0..5 {
+        let agent = case.fixture.microscope(&format!("m{i}"), "100x-oil").await;
+        jobs.push(case.submit(spec(1)).await);
+        case.claim(&agent).await.unwrap();
+    }
+    case.advance(LEASE_MS + 1);
+    let reaped = case.queue.reap().await.unwrap();
+    assert_eq!(reaped.requeued, 5);
+    // Five expired leases at two a batch: three transactions (the last not full).
+    assert_eq!(reaped.batches, 3);
+    for job in &jobs {
+        assert_eq!(case.state(job).await, JobState::Queued);
+    }
+    let idle = case.queue.reap().await.unwrap();
+    assert!(idle.is_empty());
+    assert_eq!(idle.batches, 1);
+    let depth = case.queue.depth().await.unwrap();
+    assert!(depth.contains(&(JobState::Queued, 5)), "{depth:?}");
+}
+
+async fn a_long_poll_is_woken_by_a_submission<F: Fixture + Send + Sync + 'static>() {
+    let case = Arc::new(Case::<F>::new("wake").await);
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let waiting = {
+        let case = case.clone();
+        tokio::spawn(async move { case.queue.claim(&a, Duration::from_secs(20)).await })
+    };
+    while case.queue.waiting() == 0 {
+        tokio::task::yield_now().await;
+    }
+    let job = case.submit(spec(1)).await;
+    let lease = tokio::time::timeout(Duration::from_secs(10), waiting)
+        .await
+        .expect("woken before its deadline")
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert_eq!(lease.job_id, job);
+}
+
+/// Instantiates every case of the suite for one fixture.
+macro_rules! conformance {
+    ($module:ident, $fixture:ty) => {
+        mod $module {
+            use super::*;
+
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn concurrent_claimers_each_get_a_different_job() {
+                super::concurrent_claimers_each_get_a_different_job::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn claims_take_priority_then_age_and_respect_targets() {
+                super::claims_take_priority_then_age_and_respect_targets::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn every_write_is_fenced_to_the_current_attempt() {
+                super::every_write_is_fenced_to_the_current_attempt::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn stacks_are_stored_once() {
+                super::stacks_are_stored_once::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn an_expired_lease_requeues_until_the_retry_limit() {
+                super::an_expired_lease_requeues_until_the_retry_limit::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn a_failed_attempt_requeues_and_the_last_fails_the_job() {
+                super::a_failed_attempt_requeues_and_the_last_fails_the_job::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn a_failed_site_is_redone_by_the_next_attempt() {
+                super::a_failed_site_is_redone_by_the_next_attempt::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn a_job_ends_by_what_its_sites_found() {
+                super::a_job_ends_by_what_its_sites_found::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn restarts_of_the_holder_are_no_failed_attempts() {
+                super::restarts_of_the_holder_are_no_failed_attempts::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn a_job_no_microscope_can_take_says_so() {
+                super::a_job_no_microscope_can_take_says_so::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn cancellation_stops_the_holder_and_is_final() {
+                super::cancellation_stops_the_holder_and_is_final::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn revocation_requeues_under_the_retry_rule() {
+                super::revocation_requeues_under_the_retry_rule::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn the_reaper_works_in_bounded_batches_and_reports_them() {
+                super::the_reaper_works_in_bounded_batches_and_reports_them::<$fixture>().await;
+            }
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn a_long_poll_is_woken_by_a_submission() {
+                super::a_long_poll_is_woken_by_a_submission::<$fixture>().await;
+            }
+        }
+    };
+}
+
+conformance!(sqlite, Sqlite);
