@@ -239,15 +239,17 @@ async fn malformed_and_invalid_bodies_get_json_errors_naming_the_problem() {
         cases.push((bad, field));
     }
     for (bad, field) in cases {
-        let msg = t
+        let r = t
             .post(
                 Some(&t.coordinator),
                 "/jobs",
                 &json!({"spec": bad, "idempotency_key": null}),
             )
-            .await
-            .error(422, "invalid");
+            .await;
+        let msg = r.error(422, "invalid");
         assert!(msg.starts_with(field), "{field}: {msg}");
+        // The body names the field on its own, for clients that place the message.
+        assert_eq!(r.body["field"], field, "{}", r.body);
     }
     // A sample id with markup is just text.
     let mut markup = spec(1, 1);

@@ -483,3 +483,22 @@ async fn the_review_page_shows_every_site_and_stays_small() {
     );
     assert!(fleet.body.contains("100 %"));
 }
+
+#[tokio::test]
+async fn the_queue_says_why_a_job_waits_and_counts_failed_sites() {
+    let t = start("web-waiting").await;
+    let mut lens = spec(1, 1);
+    lens.target = bloodscan_protocol::api::Target::Objective("40x".into());
+    let waiting = t.submit(&lens).await;
+    let mut b = Browser::new(&t);
+    b.log_in("cora", PASSWORD).await;
+    let why = "no enrolled microscope has the objective `40x`";
+    let queue = b.get("/jobs").await;
+    assert!(queue.body.contains(why), "{}", queue.body);
+    let review = b.get(&format!("/jobs/{waiting}")).await;
+    assert!(review.body.contains(why), "{}", review.body);
+    // The API says the same.
+    let view = t.get(Some(&t.reviewer), &format!("/jobs/{waiting}")).await;
+    assert_eq!(view.body["unschedulable"], why);
+    assert_eq!(view.body["sites_failed"], 0);
+}
