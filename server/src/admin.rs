@@ -6,9 +6,9 @@ use bloodscan_protocol::api::{
 
 use crate::auth::{
     AGENT_TOKEN_PREFIX, Role, enrolment_code_sha256, hash_password, new_enrolment_code, new_token,
-    sha256_hex,
 };
 use crate::clock::Clock;
+use crate::hash::sha256_hex;
 use crate::http::ApiError;
 use crate::storage::sqlite::Db;
 use crate::validate::{self, Invalid};

@@ -27,7 +27,7 @@ const LAST_SEEN_EVERY_MS: i64 = 10_000;
 pub static DUMMY_PHC: std::sync::LazyLock<String> =
     std::sync::LazyLock::new(|| hash_password("no such user").unwrap_or_default());
 
-pub use crate::hash::sha256_hex;
+use crate::hash::sha256_hex;
 
 /// A new 256-bit bearer token with a recognisable prefix.
 pub fn new_token(prefix: &str) -> String {

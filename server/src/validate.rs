@@ -23,10 +23,6 @@ impl Invalid {
     }
 }
 
-fn invalid(field: &str, why: impl std::fmt::Display) -> Invalid {
-    Invalid::new(field, why)
-}
-
 /// A name safe in paths, URLs and logs: 1–64 of `A-Z a-z 0-9 . _ -`, not starting with a dot.
 pub fn name(field: &str, value: &str) -> Result<(), Invalid> {
     let ok = (1..=64).contains(&value.len())
@@ -37,7 +33,7 @@ pub fn name(field: &str, value: &str) -> Result<(), Invalid> {
     if ok {
         Ok(())
     } else {
-        Err(invalid(
+        Err(Invalid::new(
             field,
             format!("`{value}` must be 1–64 of A-Z a-z 0-9 . _ - and not start with a dot"),
         ))
@@ -48,13 +44,13 @@ pub fn name(field: &str, value: &str) -> Result<(), Invalid> {
 pub fn text(field: &str, value: &str, max: usize) -> Result<(), Invalid> {
     let chars = value.chars().count();
     if chars == 0 || chars > max {
-        return Err(invalid(
+        return Err(Invalid::new(
             field,
             format!("must be 1–{max} characters, got {chars}"),
         ));
     }
     if value.chars().any(char::is_control) {
-        return Err(invalid(field, "must not contain control characters"));
+        return Err(Invalid::new(field, "must not contain control characters"));
     }
     Ok(())
 }
@@ -76,10 +72,10 @@ pub fn spec(spec: &JobSpec) -> Result<(), Invalid> {
     }
     let grid = spec.grid;
     if grid.columns == 0 || grid.rows == 0 || grid.columns > 1000 || grid.rows > 1000 {
-        return Err(invalid("spec.grid", "columns and rows must be 1–1000"));
+        return Err(Invalid::new("spec.grid", "columns and rows must be 1–1000"));
     }
     if grid.sites() > MAX_SITES {
-        return Err(invalid(
+        return Err(Invalid::new(
             "spec.grid",
             format!(
                 "{} × {} = {} sites; a scan may have at most {MAX_SITES}",
@@ -90,20 +86,23 @@ pub fn spec(spec: &JobSpec) -> Result<(), Invalid> {
         ));
     }
     if !(0.0..0.95).contains(&grid.overlap) {
-        return Err(invalid("spec.grid.overlap", "must lie in [0, 0.95)"));
+        return Err(Invalid::new("spec.grid.overlap", "must lie in [0, 0.95)"));
     }
     let stack = spec.stack;
     if !(3..=31).contains(&stack.images) || stack.images.is_multiple_of(2) {
-        return Err(invalid("spec.stack.images", "must be odd, 3–31"));
+        return Err(Invalid::new("spec.stack.images", "must be odd, 3–31"));
     }
     if !(1..=200).contains(&stack.dz_steps) {
-        return Err(invalid("spec.stack.dz_steps", "must be 1–200 steps"));
+        return Err(Invalid::new("spec.stack.dz_steps", "must be 1–200 steps"));
     }
     if !(1..=1000).contains(&spec.max_failed_sites_in_a_row) {
-        return Err(invalid("spec.max_failed_sites_in_a_row", "must be 1–1000"));
+        return Err(Invalid::new(
+            "spec.max_failed_sites_in_a_row",
+            "must be 1–1000",
+        ));
     }
     if !(-100..=100).contains(&spec.priority) {
-        return Err(invalid("spec.priority", "must be -100–100"));
+        return Err(Invalid::new("spec.priority", "must be -100–100"));
     }
     Ok(())
 }

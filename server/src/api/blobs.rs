@@ -107,7 +107,7 @@ pub(super) async fn get_blob(
     _user: User,
     ApiPath(sha256): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    if !is_sha256_hex(&sha256) || state.queue.blob_size(&sha256).await?.is_none() {
+    if !state.queue.has_blob(&sha256).await? {
         return Err(ApiError::NotFound(format!("no blob {sha256}")));
     }
     let bytes = state

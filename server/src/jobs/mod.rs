@@ -432,6 +432,11 @@ impl Queue {
         self.store.blob_size(sha256).await
     }
 
+    /// True when `sha256` names a stored blob (a malformed name never does).
+    pub async fn has_blob(&self, sha256: &str) -> Result<bool, JobError> {
+        Ok(crate::hash::is_sha256_hex(sha256) && self.blob_size(sha256).await?.is_some())
+    }
+
     /// Records a blob committed to the blob store; false if it was already recorded.
     pub async fn record_blob(&self, sha256: &str, size_bytes: u64) -> Result<bool, JobError> {
         self.store

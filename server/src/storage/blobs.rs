@@ -75,8 +75,6 @@ impl Drop for StagedBlob {
     }
 }
 
-pub use crate::hash::is_sha256_hex;
-
 /// Streams `body` into a new file in `dir`, hashing as it goes, refusing it as soon as it passes
 /// `limit_bytes`, and verifying it against `expected_sha256`. The file is fsynced before this
 /// returns.

@@ -21,7 +21,8 @@ use axum::http::request::Parts;
 use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
 
-use crate::auth::{Role, User, session_cookie, sha256_hex, user_for_token};
+use crate::auth::{Role, User, session_cookie, user_for_token};
+use crate::hash::sha256_hex;
 use crate::http::ApiError;
 use crate::state::AppState;
 

@@ -4,7 +4,6 @@ use axum::extract::State;
 use axum::response::Response;
 
 use super::{WebError, WebUser};
-use crate::hash::is_sha256_hex;
 use crate::http::{ApiError, ApiPath, respond};
 use crate::state::AppState;
 use crate::thumbnails;
@@ -15,7 +14,7 @@ pub async fn get(
     _user: WebUser,
     ApiPath(sha256): ApiPath<String>,
 ) -> Result<Response, WebError> {
-    if !is_sha256_hex(&sha256) || state.queue.blob_size(&sha256).await?.is_none() {
+    if !state.queue.has_blob(&sha256).await? {
         return Err(ApiError::NotFound(format!("no image {sha256}")).into());
     }
     let thumb = thumbnails::cached(&state, &sha256)

@@ -926,11 +926,7 @@ impl JobStore for SqliteJobStore {
         stack: NewStack<'_>,
     ) -> Result<StackReceipt, JobError> {
         let upload = stack.upload;
-        let d = &upload.diagnostics;
-        let diagnostics_json = json(d)?;
-        let warnings_json = json(&d.warnings)?;
-        let images = json(&upload.images)?;
-        let finite_or_zero = |v: f64| if v.is_finite() { v } else { 0.0 };
+        let columns = StackColumns::of(&stack)?;
         let mut tx = self.db.write_fused().await?;
         let inserted: Vec<(i64,)> = tx
             .fused(STORE_STACK, async |conn, sql| {
@@ -941,17 +937,17 @@ impl JobStore for SqliteJobStore {
                     .bind(upload.site_index)
                     .bind(upload.x_steps)
                     .bind(upload.y_steps)
-                    .bind(outcome_name(d.outcome))
-                    .bind(d.sharpest_index)
-                    .bind(d.focused_index)
-                    .bind(d.fitted_peak_z_steps.filter(|z| z.is_finite()))
-                    .bind(warnings_json)
-                    .bind(finite_or_zero(d.modelled_s))
-                    .bind(finite_or_zero(d.wall_s))
-                    .bind(diagnostics_json)
+                    .bind(columns.outcome)
+                    .bind(columns.sharpest_index)
+                    .bind(columns.focused_index)
+                    .bind(columns.fitted_peak_z_steps)
+                    .bind(&columns.warnings_json)
+                    .bind(columns.modelled_s)
+                    .bind(columns.wall_s)
+                    .bind(&columns.diagnostics_json)
                     .bind(stack.content_sha256)
                     .bind(stack.now_ms)
-                    .bind(images)
+                    .bind(&columns.images_json)
                     .fetch_all(conn)
                     .await
             })
@@ -993,7 +989,7 @@ impl JobStore for SqliteJobStore {
             && *stored_attempt < i64::from(upload.attempt)
             && self.first_missing_blob(&upload.images).await?.is_none()
         {
-            replace_stack(&mut tx, *stack_id, &stack).await?;
+            replace_stack(&mut tx, *stack_id, &stack, &columns).await?;
             tx.commit().await?;
             return Ok(StackReceipt {
                 stack_id: *stack_id,
@@ -1161,15 +1157,46 @@ impl JobStore for SqliteJobStore {
     }
 }
 
+/// A stack's stored columns beyond its position, encoded once for the insert or the
+/// replacement that writes them.
+struct StackColumns {
+    outcome: &'static str,
+    sharpest_index: Option<u32>,
+    focused_index: Option<u32>,
+    fitted_peak_z_steps: Option<f64>,
+    warnings_json: String,
+    modelled_s: f64,
+    wall_s: f64,
+    diagnostics_json: String,
+    images_json: String,
+}
+
+impl StackColumns {
+    fn of(stack: &NewStack<'_>) -> Result<StackColumns, JobError> {
+        let d = &stack.upload.diagnostics;
+        let finite_or_zero = |v: f64| if v.is_finite() { v } else { 0.0 };
+        Ok(StackColumns {
+            outcome: outcome_name(d.outcome),
+            sharpest_index: d.sharpest_index,
+            focused_index: d.focused_index,
+            fitted_peak_z_steps: d.fitted_peak_z_steps.filter(|z| z.is_finite()),
+            warnings_json: json(&d.warnings)?,
+            modelled_s: finite_or_zero(d.modelled_s),
+            wall_s: finite_or_zero(d.wall_s),
+            diagnostics_json: json(d)?,
+            images_json: json(&stack.upload.images)?,
+        })
+    }
+}
+
 /// Overwrites stack `stack_id` (a failed site of an earlier attempt) with a new attempt's.
 async fn replace_stack(
     conn: &mut SqliteConnection,
     stack_id: i64,
     stack: &NewStack<'_>,
+    columns: &StackColumns,
 ) -> Result<(), JobError> {
     let upload = stack.upload;
-    let d = &upload.diagnostics;
-    let finite_or_zero = |v: f64| if v.is_finite() { v } else { 0.0 };
     sqlx::query(
         "DELETE FROM stack_images WHERE stack_id = ?1;
          UPDATE stacks SET attempt = ?2, x_steps = ?3, y_steps = ?4, outcome = ?5,
@@ -1186,17 +1213,17 @@ async fn replace_stack(
     .bind(upload.attempt)
     .bind(upload.x_steps)
     .bind(upload.y_steps)
-    .bind(outcome_name(d.outcome))
-    .bind(d.sharpest_index)
-    .bind(d.focused_index)
-    .bind(d.fitted_peak_z_steps.filter(|z| z.is_finite()))
-    .bind(json(&d.warnings)?)
-    .bind(finite_or_zero(d.modelled_s))
-    .bind(finite_or_zero(d.wall_s))
-    .bind(json(d)?)
+    .bind(columns.outcome)
+    .bind(columns.sharpest_index)
+    .bind(columns.focused_index)
+    .bind(columns.fitted_peak_z_steps)
+    .bind(&columns.warnings_json)
+    .bind(columns.modelled_s)
+    .bind(columns.wall_s)
+    .bind(&columns.diagnostics_json)
     .bind(stack.content_sha256)
     .bind(stack.now_ms)
-    .bind(json(&upload.images)?)
+    .bind(&columns.images_json)
     .execute(conn)
     .await?;
     Ok(())
