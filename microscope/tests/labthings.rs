@@ -6,6 +6,10 @@
 //! The simulation's depth of field is ±25 steps (blur under half a pixel, `DOF_STEPS` in the
 //! server); every site must be accepted with its focused image within it.
 //!
+//! The same server with `--fault` misbehaves as broken hardware does (a move that never ends,
+//! one that loses steps, a still that is not a JPEG, a process that dies mid-move): the site fails
+//! with that reason, the stage is left stopped and nothing is kept as if focused.
+//!
 //! The interpreter is `BLOODSCAN_PYTHON` or `python3`; without labthings-fastapi it fails, with
 //! the command that installs it.
 
@@ -15,10 +19,10 @@
 
 use bloodscan_microscope::device::{Device, OpenflexureDevice, RigOptics};
 use bloodscan_microscope::hardware::Steps3;
-use bloodscan_microscope::procedures::Hardware;
 use bloodscan_microscope::procedures::method::MethodFocus;
 use bloodscan_microscope::procedures::scan::{ScanPlan, SiteResult, run_scan};
 use bloodscan_microscope::procedures::sink::{self, Flow};
+use bloodscan_microscope::procedures::{Hardware, NOMINAL_Z_STEP_UM};
 use bloodscan_protocol::{Method, StackOutcome};
 
 /// The simulation's depth of field, steps (the server's `DOF_STEPS`).
@@ -31,6 +35,11 @@ mod framework;
 fn scan(focus_z: i64) -> Vec<SiteResult> {
     let focus = focus_z.to_string();
     let server = framework::start(env!("CARGO_MANIFEST_DIR"), &["--focus-z", &focus]);
+    scan_through(&server, 3)
+}
+
+/// An `n` × `n` smart-stack scan through the backend on `server`; every site's result.
+fn scan_through(server: &framework::Framework, n: u32) -> Vec<SiteResult> {
     let device = Device::Openflexure(OpenflexureDevice {
         url: server.url.clone(),
         api: None,
@@ -38,8 +47,8 @@ fn scan(focus_z: i64) -> Vec<SiteResult> {
     });
     let mut rig = device.open().unwrap();
     let plan = ScanPlan {
-        nx: 3,
-        ny: 3,
+        nx: n,
+        ny: n,
         overlap: 0.4,
         fov_um: rig.fov_um,
         xy_step_um: rig.xy_step_um,
@@ -80,14 +89,25 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
             )
         })
         .collect();
-    // The figures the issue asks for, shown with --nocapture: error from focus and time per site.
-    let errors: Vec<i64> = results
+    // The figures, shown with --nocapture: error from focus (µm at the nominal step) and the
+    // procedure's time per site on this server's clock.
+    let mut errors: Vec<i64> = results
         .iter()
         .filter_map(|r| r.diagnostics.focused_z_steps().map(|z| (z - focus_z).abs()))
         .collect();
+    errors.sort_unstable();
+    let um = |steps: i64| steps as f64 * NOMINAL_Z_STEP_UM;
+    // Nearest rank.
+    let p95 = errors
+        .get((errors.len() * 95).div_ceil(100).saturating_sub(1))
+        .copied()
+        .unwrap_or(0);
     let seconds: Vec<f64> = results.iter().map(|r| r.diagnostics.modelled_s).collect();
     println!(
-        "focus at {focus_z}: |focused z - focus| steps {errors:?}; procedure s per site {:.1} mean",
+        "focus at {focus_z}: |focused z - focus| steps {errors:?}; p95 {:.2} µm, max {:.2} µm; \
+         {:.1} s per site (procedure, mean)",
+        um(p95),
+        um(errors.last().copied().unwrap_or(0)),
         seconds.iter().sum::<f64>() / seconds.len().max(1) as f64
     );
     assert_eq!(results.len(), 9, "{report:#?}");
@@ -135,4 +155,63 @@ fn a_refusal_inside_a_framework_action_reaches_the_backend_in_the_servers_words(
         Steps3::default(),
         "it did not move"
     );
+}
+
+/// One site through a server that misbehaves as `fault` (see `server.py`) after `after` good
+/// moves or stills; the site's result and the server, still running unless it died.
+fn faulty_site(fault: &str, after: u32) -> (SiteResult, framework::Framework) {
+    let after = after.to_string();
+    let server = framework::start(
+        env!("CARGO_MANIFEST_DIR"),
+        &["--fault", fault, "--fault-after", &after],
+    );
+    let mut results = scan_through(&server, 1);
+    assert_eq!(results.len(), 1);
+    (results.remove(0), server)
+}
+
+/// A failed site: its reason recorded once, no still kept as if it were focused.
+fn assert_failed_with(site: &SiteResult, reason: &str) {
+    let d = &site.diagnostics;
+    assert_eq!(d.outcome, StackOutcome::Failed, "{d:#?}");
+    let error = d.error.as_deref().unwrap_or_default();
+    assert!(error.contains(reason), "{reason:?} in {error:?}");
+    assert!(site.stills.is_empty(), "no still of a failed site is kept");
+    assert_eq!(d.focused_z_steps(), None, "{d:#?}");
+}
+
+/// The framework stage's own `moving` property.
+fn moving(server: &framework::Framework) -> bool {
+    let url = format!("{}/stage/moving", server.url);
+    let body = reqwest::blocking::get(&url).and_then(|r| r.text()).unwrap();
+    serde_json::from_str(&body).unwrap()
+}
+
+#[test]
+fn a_move_that_never_ends_fails_the_site_within_the_move_limit_and_is_stopped() {
+    let (site, server) = faulty_site("hang", 3);
+    assert_failed_with(&site, "did not answer within 30 s");
+    assert!(
+        !moving(&server),
+        "the stalled move was cancelled on the server"
+    );
+}
+
+#[test]
+fn a_move_that_loses_steps_fails_the_site_as_a_position_that_contradicts_it() {
+    let (site, server) = faulty_site("short", 3);
+    assert_failed_with(&site, "position contradicts the move");
+    assert!(!moving(&server));
+}
+
+#[test]
+fn a_still_that_is_not_a_jpeg_fails_the_site() {
+    let (site, _server) = faulty_site("garbage", 2);
+    assert_failed_with(&site, "not a JPEG");
+}
+
+#[test]
+fn a_server_that_dies_mid_move_fails_the_site_as_disconnected() {
+    let (site, _server) = faulty_site("exit", 3);
+    assert_failed_with(&site, "disconnected");
 }

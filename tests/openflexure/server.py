@@ -12,7 +12,12 @@ The camera is simulated: a seeded field of dark cells, blurred by a Gaussian who
 with the distance of the stage's z from a focus height, so JPEG size peaks at focus. Its depth of
 field (the blur is invisible within about +-DOF_STEPS) is stated for the tests that use it.
 
-    python server.py --port 5123 --focus-z 600 [--step-time 0.001]
+    python server.py --port 5123 --focus-z 600 [--step-time 0.001] [--fault KIND --fault-after N]
+
+`--fault` makes the server misbehave as broken hardware does, after N good moves (or stills):
+`hang` (a move stops halfway and never ends until cancelled), `short` (a move completes
+LOST_STEPS short of its z target and says so in `position`), `garbage` (a still is not a JPEG),
+`exit` (the process dies halfway through a move, as a server that loses power).
 
 prints `listening on http://127.0.0.1:PORT` once it serves.
 """
@@ -22,6 +27,7 @@ from __future__ import annotations
 import argparse
 import io
 import math
+import os
 import threading
 import time
 from collections.abc import Mapping
@@ -41,6 +47,9 @@ BLUR_PX_PER_STEP = 0.02
 DOF_STEPS = 25
 # The z travel this stage allows either side of zero, steps (less than the agent's default).
 Z_TRAVEL_STEPS = 30_000
+# Steps a `short` move loses in z.
+LOST_STEPS = 40
+FAULTS = ("none", "hang", "short", "garbage", "exit")
 
 
 class JPEGBlob(Blob):
@@ -52,10 +61,18 @@ class Stage(lt.Thing):
 
     _axis_names = ("x", "y", "z")
 
-    def __init__(self, step_time: float, **kwargs):
+    def __init__(self, step_time: float, fault: str = "none", fault_after: int = 0, **kwargs):
         super().__init__(**kwargs)
         self.step_time = step_time
         self.instantaneous_position = {"x": 0, "y": 0, "z": 0}
+        self.fault = fault
+        self.fault_after = fault_after
+        self.moves = 0
+
+    def _faulty(self) -> str:
+        """The fault this move suffers ("none" for the first `fault_after`)."""
+        self.moves += 1
+        return self.fault if self.moves > self.fault_after else "none"
 
     @lt.thing_property
     def axis_names(self) -> list[str]:
@@ -90,12 +107,22 @@ class Stage(lt.Thing):
             # the message in its log, as a real stage driver's refusal would be.
             raise ValueError(f"z {target_z} is beyond the stage's travel of +-{Z_TRAVEL_STEPS}")
         longest = max(abs(v) for v in displacement.values())
+        fault = self._faulty() if longest > 0 else "none"
+        if fault == "short" and abs(displacement["z"]) > LOST_STEPS:
+            displacement["z"] -= int(math.copysign(LOST_STEPS, displacement["z"]))
         duration = self.step_time * longest
         self.moving = True
         fraction = 0.0
         try:
             t0 = time.time()
-            while time.time() - t0 < duration:
+            stalls = fault in ("hang", "exit")
+            while stalls or time.time() - t0 < duration:
+                if stalls and fraction >= 0.5:
+                    if fault == "exit":
+                        os._exit(3)
+                    # Stalled: only a cancellation ends it (the framework raises from sleep).
+                    cancel.sleep(0.05)
+                    continue
                 if block_cancellation:
                     time.sleep(0.005)
                 else:
@@ -138,9 +165,19 @@ class Camera(lt.Thing):
     mjpeg_stream = MJPEGStreamDescriptor()
     lores_mjpeg_stream = MJPEGStreamDescriptor()
 
-    def __init__(self, stage: Stage, focus_z: int, seed: int = 1, fps: float = 20.0, **kwargs):
+    def __init__(
+        self,
+        stage: Stage,
+        focus_z: int,
+        seed: int = 1,
+        fps: float = 20.0,
+        garbage_after: int | None = None,
+        **kwargs,
+    ):
         super().__init__(**kwargs)
         self.stage = stage
+        self.garbage_after = garbage_after
+        self.stills = 0
         self.focus_z = focus_z
         self.fps = fps
         rng = np.random.default_rng(seed)
@@ -192,6 +229,9 @@ class Camera(lt.Thing):
         """Acquire one image from the camera and return as a JPEG blob"""
         size = {"lores": (320, 240), "main": (832, 624), "full": (3280, 2464)}[resolution]
         time.sleep(0.05)
+        self.stills += 1
+        if self.garbage_after is not None and self.stills > self.garbage_after:
+            return JPEGBlob.from_bytes(b"<html>camera fault</html>")
         return JPEGBlob.from_bytes(self._frame(size))
 
     @lt.thing_action
@@ -217,11 +257,16 @@ def main() -> None:
     parser.add_argument("--focus-z", type=int, default=0)
     parser.add_argument("--step-time", type=float, default=0.001)
     parser.add_argument("--settings", default=None)
+    parser.add_argument("--fault", choices=FAULTS, default="none")
+    parser.add_argument("--fault-after", type=int, default=0)
     args = parser.parse_args()
     server = lt.ThingServer(settings_folder=args.settings)
-    stage = Stage(step_time=args.step_time)
+    stage_fault = args.fault if args.fault != "garbage" else "none"
+    stage = Stage(step_time=args.step_time, fault=stage_fault, fault_after=args.fault_after)
     server.add_thing(stage, "/stage/")
-    server.add_thing(Camera(stage, focus_z=args.focus_z), "/camera/")
+    garbage_after = args.fault_after if args.fault == "garbage" else None
+    camera = Camera(stage, focus_z=args.focus_z, garbage_after=garbage_after)
+    server.add_thing(camera, "/camera/")
     config = uvicorn.Config(server.app, host="127.0.0.1", port=args.port, log_level="warning")
     srv = uvicorn.Server(config)
 
