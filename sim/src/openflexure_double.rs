@@ -404,7 +404,12 @@ fn router(state: Arc<Double>) -> Router {
             .route("/things/", get(things))
             .route("/action_invocations", get(invocations))
             .route("/openapi.json", get(openapi_v3))
-            .route("/action_invocations/{id}/output", get(invocation_output)),
+            .route("/action_invocations/{id}/output", get(invocation_output))
+            // The v3 server's stubs that let OpenFlexure Connect take it for a v2 microscope:
+            // a prober that asks /api/v2 first is fooled by them.
+            .route("/routes", get(legacy_routes))
+            .route("/api/v2/streams/snapshot", get(snapshot))
+            .route("/api/v2/instrument/settings/name", get(legacy_name)),
     };
     common.merge(api).with_state(state)
 }
@@ -1227,6 +1232,24 @@ fn camera_description() -> Value {
     })
 }
 
+/// The v3 server's stub route list for OpenFlexure Connect: three v2 routes, GET only.
+async fn legacy_routes() -> Response {
+    let mut routes = serde_json::Map::new();
+    for url in [
+        "/api/v2/",
+        "/api/v2/streams/snapshot",
+        "/api/v2/instrument/settings/name",
+    ] {
+        routes.insert(url.into(), json!({"url": url, "methods": ["GET"]}));
+    }
+    axum::Json(Value::Object(routes)).into_response()
+}
+
+/// The v3 server's stub microscope name (its host name there).
+async fn legacy_name() -> Response {
+    axum::Json(json!("bloodscan-double")).into_response()
+}
+
 /// A minimal OpenAPI document of the routes served (FastAPI serves one at `/openapi.json`).
 async fn openapi_v3() -> Response {
     let post = json!({"post": {"responses": {"201": {"description": "Invocation started"}}}});
@@ -1262,6 +1285,9 @@ async fn openapi_v3() -> Response {
         "/blob/{id}",
         "/things/",
         "/thing_descriptions/",
+        "/routes",
+        "/api/v2/streams/snapshot",
+        "/api/v2/instrument/settings/name",
     ] {
         paths.insert(p.into(), get.clone());
     }

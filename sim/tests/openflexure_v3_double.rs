@@ -353,6 +353,46 @@ fn the_framework_routes_a_client_looks_for_are_served() {
 }
 
 #[test]
+fn the_v2_stubs_for_openflexure_connect_are_served_and_the_backend_still_speaks_v3() {
+    use bloodscan_microscope::hardware::openflexure::OpenFlexure;
+    let (d, http, _) = double();
+    let routes: Value = http
+        .get(format!("{}/routes", d.url()))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(
+        routes["/api/v2/streams/snapshot"]["methods"],
+        json!(["GET"])
+    );
+    let snapshot = http
+        .get(format!("{}/api/v2/streams/snapshot", d.url()))
+        .send()
+        .unwrap();
+    assert_eq!(snapshot.status().as_u16(), 200);
+    assert!(snapshot.bytes().unwrap().starts_with(&[0xff, 0xd8]));
+    let name: Value = http
+        .get(format!("{}/api/v2/instrument/settings/name", d.url()))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert!(name.is_string(), "{name}");
+    // Only the stubs: the v2 stage is not there, and the backend is not fooled.
+    let v2 = http
+        .get(format!(
+            "{}/api/v2/instrument/state/stage/position",
+            d.url()
+        ))
+        .send()
+        .unwrap();
+    assert_eq!(v2.status().as_u16(), 404);
+    let of = OpenFlexure::connect(&d.url(), None).unwrap();
+    assert_eq!(of.api(), ApiVersion::V3);
+}
+
+#[test]
 fn fast_autofocus_sweeps_the_stream_and_ends_near_focus_approached_from_below() {
     let (d, http, sim) = double();
     // Start 300 steps above focus, inside the 2,000-step sweep.

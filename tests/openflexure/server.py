@@ -251,6 +251,26 @@ class Camera(lt.Thing):
         return portal.call(stream.next_frame_size)
 
 
+def add_connect_stubs(app, camera: Camera) -> None:
+    """The v3 server's GET stubs that make OpenFlexure Connect take it for a v2 microscope
+    (a route list, a snapshot, a name): a client that probes /api/v2 first is fooled by them."""
+    from fastapi import Response
+
+    stubs = ["/api/v2/", "/api/v2/streams/snapshot", "/api/v2/instrument/settings/name"]
+
+    @app.get("/routes")
+    def routes() -> dict[str, dict]:
+        return {url: {"url": url, "methods": ["GET"]} for url in stubs}
+
+    @app.get("/api/v2/streams/snapshot")
+    def snapshot() -> Response:
+        return Response(camera._frame((320, 240)), media_type="image/jpeg")
+
+    @app.get("/api/v2/instrument/settings/name")
+    def name() -> str:
+        return "bloodscan-framework"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--port", type=int, default=5000)
@@ -267,6 +287,7 @@ def main() -> None:
     garbage_after = args.fault_after if args.fault == "garbage" else None
     camera = Camera(stage, focus_z=args.focus_z, garbage_after=garbage_after)
     server.add_thing(camera, "/camera/")
+    add_connect_stubs(server.app, camera)
     config = uvicorn.Config(server.app, host="127.0.0.1", port=args.port, log_level="warning")
     srv = uvicorn.Server(config)
 

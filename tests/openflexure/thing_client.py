@@ -84,6 +84,13 @@ def main() -> None:
     r = httpx.post(f"{base}/camera/capture_jpeg", json={"resize": {"width": 1, "height": 1}})
     seen["extra_argument"] = [r.status_code, r.json()["detail"][0]["type"]]
     seen["stream"] = stream_frames(base, 5)
+    # The stubs that make OpenFlexure Connect take a v3 server for a v2 one.
+    seen["connect_routes"] = httpx.get(f"{base}/routes").json()
+    snapshot = httpx.get(f"{base}/api/v2/streams/snapshot")
+    seen["connect_snapshot"] = [snapshot.status_code, jpeg_size(snapshot.content)]
+    seen["connect_name_is_text"] = isinstance(
+        httpx.get(f"{base}/api/v2/instrument/settings/name").json(), str
+    )
     print(json.dumps(seen, sort_keys=True))
 
 
