@@ -18,8 +18,8 @@ use crate::storage::sqlite::WriteCounters;
 pub struct RouteLabels {
     /// The matched path pattern (not the raw path: bounded cardinality).
     pub route: String,
-    /// HTTP method.
-    pub method: String,
+    /// HTTP method, from a closed set (`other` for the rest).
+    pub method: &'static str,
     /// Status class, e.g. `2xx`.
     pub status: String,
 }
