@@ -8,7 +8,7 @@ use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 
-use crate::http::ApiError;
+use crate::http::{ApiError, TrustedProxies};
 use crate::metrics::RouteLabels;
 use crate::state::AppState;
 use crate::{api, web};
@@ -21,6 +21,9 @@ pub fn router(state: AppState) -> Router {
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(api::JSON_LIMIT_BYTES))
         .layer(middleware::from_fn_with_state(state.clone(), track))
+        .layer(axum::Extension(TrustedProxies(
+            state.config.trusted_proxies.clone().into(),
+        )))
         .with_state(state)
 }
 

@@ -265,22 +265,9 @@ pub async fn user_for_token(state: &AppState, token: &str) -> Result<User, ApiEr
     Ok(User { id, username, role })
 }
 
-/// The client's address, when the server was started with connection info.
-#[derive(Debug, Clone)]
-pub struct ClientAddr(pub Option<String>);
-
-impl<S: Send + Sync> FromRequestParts<S> for ClientAddr {
-    type Rejection = std::convert::Infallible;
-
-    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
-        Ok(ClientAddr(
-            parts
-                .extensions
-                .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
-                .map(|info| info.0.ip().to_string()),
-        ))
-    }
-}
+/// Longest password checked, bytes: NIST SP 800-63B asks for at least 64 characters to be
+/// allowed; past this a login is refused without hashing what was sent.
+pub const MAX_PASSWORD_BYTES: usize = 1024;
 
 /// Checks a user name and password (rate-limited per name and address) and opens a session.
 pub async fn log_in(
@@ -289,8 +276,21 @@ pub async fn log_in(
     password: &str,
     address: Option<&str>,
 ) -> Result<Session, ApiError> {
+    let wrong = || ApiError::Unauthorized("wrong user name or password".into());
+    // No user can have such a name or password: refused before any counting or hashing, so a
+    // huge or strange name costs nothing and reaches neither the limiter nor the log.
+    if crate::validate::name("username", username).is_err() || password.len() > MAX_PASSWORD_BYTES {
+        return Err(wrong());
+    }
     let now_ms = state.clock.now_ms();
-    state.logins.check(username, address, now_ms)?;
+    let attempt = state.logins.reserve(username, address, now_ms)?;
+    let permit = match state.logins.verifier().await {
+        Ok(permit) => permit,
+        Err(busy) => {
+            attempt.withdrawn();
+            return Err(busy);
+        }
+    };
     let row: Option<(i64, String, String)> =
         sqlx::query_as("SELECT id, password_hash, role FROM users WHERE username = ?")
             .bind(username)
@@ -302,19 +302,21 @@ pub async fn log_in(
         None => (None, None, String::new()),
     };
     let password = password.to_owned();
-    // Argon2 costs tens of ms: off the async threads, and the dummy hash is built there too.
+    // Argon2 costs tens of ms and 19 MiB: off the async threads, one per permit.
     let ok = tokio::task::spawn_blocking(move || {
+        let _permit = permit;
         let phc = phc.unwrap_or_else(|| DUMMY_PHC.clone());
         verify_password(&password, &phc)
     })
     .await
     .map_err(|e| ApiError::Internal(e.to_string()))?;
     let Some(id) = id.filter(|_| ok) else {
-        state.logins.failed(username, address, now_ms);
+        // The attempt stays counted (it was reserved as a failure).
+        drop(attempt);
         tracing::warn!(username, address, "failed login");
-        return Err(ApiError::Unauthorized("wrong user name or password".into()));
+        return Err(wrong());
     };
-    state.logins.succeeded(username);
+    attempt.succeeded();
     let token = new_token(USER_TOKEN_PREFIX);
     let expires_ms = now_ms + SESSION_MS;
     let mut tx = state.db.write().await?;

@@ -41,7 +41,7 @@ enum Command {
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
-    /// secure_cookies.
+    /// secure_cookies, trusted_proxies.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
@@ -63,6 +63,14 @@ struct ServeArgs {
     /// Mark the web session cookies Secure: set it when a TLS proxy serves the pages.
     #[arg(long, env = "BLOODSCAN_SECURE_COOKIES")]
     secure_cookies: bool,
+    /// A reverse proxy's address whose X-Forwarded-For names the client (repeatable; set it
+    /// to the TLS proxy's, or every client counts as the proxy for the login limit).
+    #[arg(
+        long = "trusted-proxy",
+        env = "BLOODSCAN_TRUSTED_PROXIES",
+        value_delimiter = ','
+    )]
+    trusted_proxies: Vec<std::net::IpAddr>,
 }
 
 /// The config file: the same settings as the flags.
@@ -76,6 +84,7 @@ struct ConfigFile {
     max_run_min: Option<u32>,
     blob_limit_mb: Option<u32>,
     secure_cookies: Option<bool>,
+    trusted_proxies: Option<Vec<std::net::IpAddr>>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -225,6 +234,11 @@ async fn serve(cli_data_dir: Option<PathBuf>, args: ServeArgs) -> anyhow::Result
         config.blob_limit_bytes = u64::from(mb) * 1024 * 1024;
     }
     config.secure_cookies = args.secure_cookies || file.secure_cookies.unwrap_or(false);
+    config.trusted_proxies = if args.trusted_proxies.is_empty() {
+        file.trusted_proxies.unwrap_or_default()
+    } else {
+        args.trusted_proxies
+    };
     let server = bloodscan_server::start_with_clock(config, Arc::new(SystemClock)).await?;
     println!("listening on http://{}", server.addr);
     shutdown_signal().await;

@@ -30,6 +30,8 @@ pub struct ServerConfig {
     pub durability: db::Durability,
     /// Mark cookies `Secure` (behind a TLS-terminating proxy).
     pub secure_cookies: bool,
+    /// Proxies whose `X-Forwarded-For` names the client (the login limit counts by address).
+    pub trusted_proxies: Vec<std::net::IpAddr>,
 }
 
 impl ServerConfig {
@@ -44,6 +46,7 @@ impl ServerConfig {
             reap_every: Duration::from_secs(1),
             durability: db::Durability::Full,
             secure_cookies: false,
+            trusted_proxies: Vec::new(),
         }
     }
 }

@@ -42,3 +42,72 @@ async fn invented_http_methods_do_not_grow_the_metrics() {
         text.len()
     );
 }
+
+async fn try_login(t: &TestServer, user: &str, password: &str, forwarded: Option<&str>) -> u16 {
+    let mut request = t.http.post(t.url("/sessions")).json(&serde_json::json!({
+        "username": user,
+        "password": password,
+    }));
+    if let Some(f) = forwarded {
+        request = request.header("x-forwarded-for", f);
+    }
+    request.send().await.unwrap().status().as_u16()
+}
+
+#[tokio::test]
+async fn parallel_wrong_logins_get_no_more_password_checks_than_the_limit() {
+    let t = start("login-parallel").await;
+    let replies = futures_util::future::join_all(
+        (0..60).map(|_| try_login(&t, "ada", "a wrong password", None)),
+    )
+    .await;
+    let checked = replies.iter().filter(|&&s| s == 401).count();
+    let refused = replies.iter().filter(|&&s| s == 429).count();
+    assert_eq!(
+        checked,
+        bloodscan_server::ratelimit::PER_USER,
+        "{replies:?}"
+    );
+    assert_eq!(checked + refused, 60, "{replies:?}");
+}
+
+#[tokio::test]
+async fn a_huge_user_name_costs_no_counter_and_no_check() {
+    let t = start("login-huge-name").await;
+    let name = "x".repeat(1 << 20);
+    assert_eq!(try_login(&t, &name, "whatever", None).await, 401);
+    let password = "p".repeat(64 * 1024);
+    assert_eq!(try_login(&t, "ada", &password, None).await, 401);
+    assert_eq!(t.server.state.logins.keys_tracked(), 0);
+}
+
+#[tokio::test]
+async fn nobody_can_lock_a_user_out_from_their_own_address() {
+    let t = start_with("login-lockout", |c| {
+        c.trusted_proxies = vec!["127.0.0.1".parse().unwrap()];
+    })
+    .await;
+    let attacker = Some("198.51.100.66");
+    for _ in 0..bloodscan_server::ratelimit::PER_USER {
+        assert_eq!(try_login(&t, "ada", "guess", attacker).await, 401);
+    }
+    assert_eq!(try_login(&t, "ada", PASSWORD, attacker).await, 429);
+    // Ada, elsewhere behind the same proxy, still logs in.
+    assert_eq!(
+        try_login(&t, "ada", PASSWORD, Some("203.0.113.5")).await,
+        200
+    );
+}
+
+#[tokio::test]
+async fn a_forged_forwarded_for_from_an_untrusted_peer_changes_nothing() {
+    let t = start("login-forged-xff").await;
+    for k in 0..bloodscan_server::ratelimit::PER_USER {
+        let forged = format!("198.51.100.{k}");
+        assert_eq!(try_login(&t, "ada", "guess", Some(&forged)).await, 401);
+    }
+    assert_eq!(
+        try_login(&t, "ada", PASSWORD, Some("203.0.113.77")).await,
+        429
+    );
+}

@@ -5,7 +5,8 @@ use axum::routing::post;
 use axum::{Json, Router};
 use bloodscan_protocol::api::{ErrorBody, Login, Session};
 
-use crate::auth::{ClientAddr, log_in};
+use crate::auth::log_in;
+use crate::http::ClientAddr;
 use crate::http::{ApiError, ApiJson, detached};
 use crate::state::AppState;
 

@@ -6,4 +6,4 @@ pub mod extract;
 pub mod respond;
 
 pub use error::ApiError;
-pub use extract::{ApiJson, ApiPath, ApiQuery, detached, run_detached};
+pub use extract::{ApiJson, ApiPath, ApiQuery, ClientAddr, TrustedProxies, detached, run_detached};

@@ -12,8 +12,9 @@ use serde::Deserialize;
 
 use super::layout::page;
 use super::{WebError, WebUser, safe_next};
-use crate::auth::{ClientAddr, SESSION_COOKIE, log_in, log_out, new_token};
+use crate::auth::{SESSION_COOKIE, log_in, log_out, new_token};
 use crate::http::ApiError;
+use crate::http::ClientAddr;
 use crate::http::detached;
 use crate::state::AppState;
 
