@@ -18,6 +18,7 @@ pub mod metrics;
 pub mod quality;
 pub mod ratelimit;
 pub mod recordings;
+pub mod serve;
 pub mod state;
 pub mod storage;
 pub mod thumbnails;
@@ -96,16 +97,19 @@ pub async fn start_with_clock(
         }
     });
     let app = app::router(state.clone());
+    let mut limits = state.config.connections;
+    limits.max_connections = serve::fit_to_descriptors(limits.max_connections);
+    tracing::info!(
+        max_connections = limits.max_connections,
+        header_read_timeout_s = limits.header_read_timeout.as_secs_f64(),
+        "connection limits"
+    );
     let task = tokio::spawn(async move {
-        // Connection info gives the login rate limit a client address.
-        axum::serve(
-            listener,
-            app.into_make_service_with_connect_info::<SocketAddr>(),
-        )
-        .with_graceful_shutdown(async move {
+        serve::serve(listener, app, limits, async move {
             let _ = stopped.wait_for(|s| *s).await;
         })
-        .await
+        .await;
+        Ok(())
     });
     tracing::info!(%addr, "bloodscan-server listening");
     Ok(RunningServer {

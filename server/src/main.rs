@@ -41,7 +41,7 @@ enum Command {
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
-    /// secure_cookies, trusted_proxies.
+    /// secure_cookies, trusted_proxies, max_connections.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
@@ -71,6 +71,9 @@ struct ServeArgs {
         value_delimiter = ','
     )]
     trusted_proxies: Vec<std::net::IpAddr>,
+    /// Open connections at most (also kept under the descriptor limit) [default: 4096].
+    #[arg(long, env = "BLOODSCAN_MAX_CONNECTIONS")]
+    max_connections: Option<usize>,
 }
 
 /// The config file: the same settings as the flags.
@@ -85,6 +88,7 @@ struct ConfigFile {
     blob_limit_mb: Option<u32>,
     secure_cookies: Option<bool>,
     trusted_proxies: Option<Vec<std::net::IpAddr>>,
+    max_connections: Option<usize>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -234,6 +238,12 @@ async fn serve(cli_data_dir: Option<PathBuf>, args: ServeArgs) -> anyhow::Result
         config.blob_limit_bytes = u64::from(mb) * 1024 * 1024;
     }
     config.secure_cookies = args.secure_cookies || file.secure_cookies.unwrap_or(false);
+    if let Some(n) = args.max_connections.or(file.max_connections) {
+        if n == 0 {
+            bail!("max_connections must be at least 1");
+        }
+        config.connections.max_connections = n;
+    }
     config.trusted_proxies = if args.trusted_proxies.is_empty() {
         file.trusted_proxies.unwrap_or_default()
     } else {

@@ -32,6 +32,8 @@ pub struct ServerConfig {
     pub secure_cookies: bool,
     /// Proxies whose `X-Forwarded-For` names the client (the login limit counts by address).
     pub trusted_proxies: Vec<std::net::IpAddr>,
+    /// Open connections and header-read (idle) timeout.
+    pub connections: crate::serve::ConnectionLimits,
 }
 
 impl ServerConfig {
@@ -47,6 +49,7 @@ impl ServerConfig {
             durability: db::Durability::Full,
             secure_cookies: false,
             trusted_proxies: Vec::new(),
+            connections: crate::serve::ConnectionLimits::default(),
         }
     }
 }

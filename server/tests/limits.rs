@@ -111,3 +111,77 @@ async fn a_forged_forwarded_for_from_an_untrusted_peer_changes_nothing() {
         429
     );
 }
+
+/// Reads until the server closes the connection (or `bound` passes: then `None`).
+async fn closed_within(stream: &mut tokio::net::TcpStream, bound_s: u64) -> Option<Vec<u8>> {
+    use tokio::io::AsyncReadExt;
+    let mut got = Vec::new();
+    let read = tokio::time::timeout(
+        std::time::Duration::from_secs(bound_s),
+        stream.read_to_end(&mut got),
+    )
+    .await;
+    match read {
+        Ok(_) => Some(got),
+        Err(_) => None,
+    }
+}
+
+async fn with_header_timeout(label: &str, ms: u64, max_connections: usize) -> TestServer {
+    start_with(label, |c| {
+        c.connections.header_read_timeout = std::time::Duration::from_millis(ms);
+        c.connections.max_connections = max_connections;
+    })
+    .await
+}
+
+#[tokio::test]
+async fn a_client_that_never_finishes_its_headers_is_cut_off() {
+    use tokio::io::AsyncWriteExt;
+    let t = with_header_timeout("slow-headers", 300, 64).await;
+    let mut s = tokio::net::TcpStream::connect(t.server.addr).await.unwrap();
+    s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        .await
+        .unwrap();
+    assert!(
+        closed_within(&mut s, 20).await.is_some(),
+        "the half-sent request still holds its connection"
+    );
+}
+
+#[tokio::test]
+async fn an_idle_keep_alive_connection_is_closed() {
+    use tokio::io::AsyncWriteExt;
+    let t = with_header_timeout("idle", 300, 64).await;
+    let mut s = tokio::net::TcpStream::connect(t.server.addr).await.unwrap();
+    s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .await
+        .unwrap();
+    let got = closed_within(&mut s, 20).await.expect("closed when idle");
+    assert!(
+        got.starts_with(b"HTTP/1.1 200"),
+        "{}",
+        String::from_utf8_lossy(&got)
+    );
+}
+
+#[tokio::test]
+async fn connections_past_the_cap_wait_until_one_closes() {
+    let t = with_header_timeout("cap", 60_000, 3).await;
+    let idle: Vec<_> = futures_util::future::join_all(
+        (0..3).map(|_| tokio::net::TcpStream::connect(t.server.addr)),
+    )
+    .await
+    .into_iter()
+    .map(Result::unwrap)
+    .collect();
+    let http = reqwest::Client::builder()
+        .timeout(std::time::Duration::from_millis(500))
+        .build()
+        .unwrap();
+    let url = format!("{}/healthz", t.base);
+    assert!(http.get(&url).send().await.is_err(), "a fourth was served");
+    drop(idle);
+    let served = http.get(&url).send().await.unwrap();
+    assert_eq!(served.status().as_u16(), 200);
+}
