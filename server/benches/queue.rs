@@ -11,6 +11,8 @@ use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+#[path = "../tests/common/mod.rs"]
+mod common;
 #[path = "../tests/support/serve.rs"]
 mod support;
 
@@ -423,7 +425,7 @@ async fn uploads(quick: bool) {
                 let mut refs = Vec::new();
                 for i in 0..9u32 {
                     let seed = format!("{a}/{site}/{i}");
-                    let body: Vec<u8> = Sha256::digest(seed.as_bytes()).iter().copied().cycle().take(2_000_000).collect();
+                    let body = common::jpeg_like(&seed, 2_000_000);
                     let sha = sha256_hex(&body);
                     bytes_sent += body.len() as u64;
                     let url = format!("{}/api/v1/jobs/{}/blobs/{sha}?attempt={}", client.base, lease.job_id, lease.attempt);

@@ -14,6 +14,7 @@ pub mod clock;
 pub mod hash;
 pub mod http;
 pub mod jobs;
+pub mod jpeg;
 pub mod metrics;
 pub mod quality;
 pub mod ratelimit;

@@ -34,6 +34,8 @@ pub struct ServerConfig {
     pub trusted_proxies: Vec<std::net::IpAddr>,
     /// Open connections and header-read (idle) timeout.
     pub connections: crate::serve::ConnectionLimits,
+    /// The largest image frame accepted (the camera's full resolution).
+    pub image_limits: crate::jpeg::ImageLimits,
 }
 
 impl ServerConfig {
@@ -50,6 +52,7 @@ impl ServerConfig {
             secure_cookies: false,
             trusted_proxies: Vec::new(),
             connections: crate::serve::ConnectionLimits::default(),
+            image_limits: crate::jpeg::ImageLimits::default(),
         }
     }
 }

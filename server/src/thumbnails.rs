@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::jpeg::ImageLimits;
 use crate::state::AppState;
 
 /// Widest thumbnail, pixels.
@@ -27,12 +28,14 @@ pub enum ThumbError {
     Worker(String),
 }
 
-/// A JPEG thumbnail of `jpeg`, at most [`THUMB_WIDTH`] wide (smaller images are only re-encoded).
-pub fn thumbnail(jpeg: &[u8]) -> Result<Vec<u8>, ThumbError> {
-    use zune_jpeg::zune_core::{
-        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
-    };
-    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+/// A JPEG thumbnail of `jpeg`, at most [`THUMB_WIDTH`] wide (smaller images are only re-encoded);
+/// a frame beyond `limits` is refused before any pixel is decoded.
+pub fn thumbnail(jpeg: &[u8], limits: ImageLimits) -> Result<Vec<u8>, ThumbError> {
+    use zune_jpeg::zune_core::{bytestream::ZCursor, colorspace::ColorSpace};
+    crate::jpeg::check(jpeg, limits).map_err(|e| ThumbError::Decode(e.to_string()))?;
+    let options = limits
+        .decoder_options()
+        .jpeg_set_out_colorspace(ColorSpace::RGB);
     let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(jpeg), options);
     let rgb = decoder
         .decode()
@@ -98,8 +101,9 @@ pub async fn cached(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbErro
         .read(sha256)
         .await
         .map_err(|e| ThumbError::Read(format!("blob {sha256}: {e}")))?;
+    let limits = state.config.image_limits;
     tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ThumbError> {
-        let thumb = thumbnail(&jpeg)?;
+        let thumb = thumbnail(&jpeg, limits)?;
         // Temp file then rename: two requests racing both write whole files.
         if let Some(dir) = path.parent() {
             let tmp = dir.join(format!(".{}.tmp", crate::auth::new_token("")));
@@ -144,16 +148,16 @@ mod tests {
 
     #[test]
     fn thumbnails_are_at_most_256_wide_and_keep_the_aspect() {
-        let t = thumbnail(&jpeg(832, 624)).unwrap();
+        let t = thumbnail(&jpeg(832, 624), ImageLimits::default()).unwrap();
         assert_eq!(size_of(&t), (208, 156));
-        let small = thumbnail(&jpeg(100, 60)).unwrap();
+        let small = thumbnail(&jpeg(100, 60), ImageLimits::default()).unwrap();
         assert_eq!(size_of(&small), (100, 60));
     }
 
     #[test]
     fn garbage_is_a_typed_error() {
         assert!(matches!(
-            thumbnail(b"not a jpeg"),
+            thumbnail(b"not a jpeg", ImageLimits::default()),
             Err(ThumbError::Decode(_))
         ));
     }

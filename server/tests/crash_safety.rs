@@ -44,11 +44,7 @@ fn serve(data: &Path) -> (Child, String) {
 
 /// Large enough that a kill lands mid-stream; distinct per site and image.
 fn image(site: u32, i: u32) -> Vec<u8> {
-    let seed = sha256_hex(format!("{site}/{i}").as_bytes());
-    seed.bytes()
-        .cycle()
-        .take(300_000 + 1000 * i as usize)
-        .collect()
+    common::jpeg_like(&format!("{site}/{i}"), 300_000 + 1000 * i as usize)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

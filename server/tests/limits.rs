@@ -185,3 +185,39 @@ async fn connections_past_the_cap_wait_until_one_closes() {
     let served = http.get(&url).send().await.unwrap();
     assert_eq!(served.status().as_u16(), 200);
 }
+
+/// A real JPEG whose frame header is rewritten to claim `w` × `h` (a few hundred bytes).
+fn claiming(w: u16, h: u16) -> Vec<u8> {
+    let mut bytes = jpeg_like("bomb", 0);
+    let sof = bytes.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
+    bytes[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+    bytes[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+    bytes
+}
+
+#[tokio::test]
+async fn only_jpegs_within_the_cameras_frame_are_stored() {
+    let t = start("image-check").await;
+    let job = t.submit(&spec(1, 1)).await;
+    let m = t.microscope("m", "100x-oil").await;
+    t.claim(&m).await.unwrap();
+    let bomb = claiming(16384, 16384);
+    assert!(bomb.len() < 1000);
+    let message = t.put_blob(&m, &job, 1, bomb).await.error(422, "invalid");
+    assert!(message.contains("16384 × 16384"), "{message}");
+    let message = t
+        .put_blob(&m, &job, 1, b"<html>not an image</html>".to_vec())
+        .await
+        .error(422, "invalid");
+    assert!(message.contains("not a JPEG"), "{message}");
+    // The camera's own full frame is fine.
+    assert_eq!(
+        t.put_blob(&m, &job, 1, claiming(3280, 2464)).await.status,
+        201
+    );
+    // Nothing refused was kept.
+    let staged = std::fs::read_dir(t.server.state.staging_dir.clone())
+        .unwrap()
+        .count();
+    assert_eq!(staged, 0);
+}

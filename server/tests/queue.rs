@@ -468,7 +468,7 @@ async fn a_duplicate_blob_is_acknowledged_and_the_connection_stays_usable() {
         (lease_a.job_id.as_str(), lease_b.job_id.as_str()),
         (job_a.as_str(), job_b.as_str())
     );
-    let body: Vec<u8> = (0..60_000u32).map(|i| (i % 251) as u8).collect();
+    let body = jpeg_like("dup-large", 60_000);
     assert_eq!(t.put_blob(&a, &job_a, 1, body.clone()).await.status, 201);
     // Streamed in small chunks, so the body is still arriving when the server knows its answer;
     // many times over one keep-alive client, as an agent's uploader does.

@@ -274,20 +274,24 @@ pub fn spec(columns: u32, rows: u32) -> JobSpec {
     }
 }
 
-/// Deterministic stand-ins for a site's three JPEGs (the server stores bytes, it does not decode).
+/// A small real JPEG (16 × 16, its pixels from `seed`), padded after its end marker to `size`
+/// bytes: the server checks an image's headers, so stand-ins must be JPEGs.
+pub fn jpeg_like(seed: &str, size: usize) -> Vec<u8> {
+    let digest = Sha256::digest(seed.as_bytes());
+    let pixels: Vec<u8> = digest.iter().copied().cycle().take(16 * 16).collect();
+    let mut out = Vec::new();
+    jpeg_encoder::Encoder::new(&mut out, 90)
+        .encode(&pixels, 16, 16, jpeg_encoder::ColorType::Luma)
+        .unwrap();
+    let pad = size.saturating_sub(out.len());
+    out.extend(digest.iter().copied().cycle().take(pad));
+    out
+}
+
+/// Deterministic stand-ins for a site's three JPEGs.
 pub fn site_images(job: &str, site: u32) -> Vec<Vec<u8>> {
     (0..3)
-        .map(|i| {
-            let mut bytes = vec![0xFF, 0xD8];
-            bytes.extend(
-                format!("{job}/{site}/{i}")
-                    .bytes()
-                    .cycle()
-                    .take(2000 + 100 * i),
-            );
-            bytes.extend([0xFF, 0xD9]);
-            bytes
-        })
+        .map(|i| jpeg_like(&format!("{job}/{site}/{i}"), 2000 + 100 * i))
         .collect()
 }
 

@@ -1,0 +1,142 @@
+//! What a stored image must be: a JPEG whose frame fits the largest camera, judged from its
+//! headers alone. A 633-byte file can claim 16384 × 16384 pixels; decoding it would take 800 MB,
+//! so nothing is decoded before its dimensions are known to fit.
+
+use zune_jpeg::JpegDecoder;
+use zune_jpeg::zune_core::bytestream::ZCursor;
+use zune_jpeg::zune_core::options::DecoderOptions;
+
+/// How much of a file its headers (EXIF included, at most 64 KiB a segment) may take.
+pub const HEADER_BYTES: usize = 256 * 1024;
+
+/// The largest frame accepted, pixels: the Raspberry Pi camera v2's full resolution by default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ImageLimits {
+    /// Widest, pixels.
+    pub max_width: usize,
+    /// Tallest, pixels.
+    pub max_height: usize,
+}
+
+impl Default for ImageLimits {
+    fn default() -> Self {
+        Self {
+            max_width: 3280,
+            max_height: 2464,
+        }
+    }
+}
+
+impl ImageLimits {
+    /// Decoder options that refuse any frame beyond these limits (and its transpose: a camera
+    /// may be mounted either way round).
+    pub fn decoder_options(&self) -> DecoderOptions {
+        let side = self.max_width.max(self.max_height);
+        DecoderOptions::default()
+            .set_max_width(side)
+            .set_max_height(side)
+    }
+
+    fn fits(&self, (w, h): (usize, usize)) -> bool {
+        (w <= self.max_width && h <= self.max_height)
+            || (h <= self.max_width && w <= self.max_height)
+    }
+}
+
+/// Why an image was refused.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum JpegError {
+    /// Not a JPEG we can read the frame header of.
+    #[error("not a JPEG: {0}")]
+    NotJpeg(String),
+    /// A frame larger than any camera's.
+    #[error("a {width} × {height} frame; at most {max_width} × {max_height} is accepted")]
+    TooLarge {
+        /// Claimed width.
+        width: usize,
+        /// Claimed height.
+        height: usize,
+        /// The limit's width.
+        max_width: usize,
+        /// The limit's height.
+        max_height: usize,
+    },
+}
+
+/// The frame's width and height from the first [`HEADER_BYTES`] of a file, if it fits `limits`.
+pub fn check(head: &[u8], limits: ImageLimits) -> Result<(usize, usize), JpegError> {
+    let head = &head[..head.len().min(HEADER_BYTES)];
+    if !head.starts_with(&[0xFF, 0xD8]) {
+        return Err(JpegError::NotJpeg("no start-of-image marker".into()));
+    }
+    // Read without the limit, so a frame too large is named as such.
+    let mut decoder = JpegDecoder::new(ZCursor::new(head));
+    decoder
+        .decode_headers()
+        .map_err(|e| JpegError::NotJpeg(e.to_string()))?;
+    let (width, height) = decoder
+        .dimensions()
+        .ok_or_else(|| JpegError::NotJpeg("no frame header".into()))?;
+    if width == 0 || height == 0 {
+        return Err(JpegError::NotJpeg(format!("a {width} × {height} frame")));
+    }
+    if !limits.fits((width, height)) {
+        return Err(JpegError::TooLarge {
+            width,
+            height,
+            max_width: limits.max_width,
+            max_height: limits.max_height,
+        });
+    }
+    Ok((width, height))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn jpeg(w: u16, h: u16) -> Vec<u8> {
+        let mut out = Vec::new();
+        let pixels = vec![128u8; usize::from(w) * usize::from(h)];
+        jpeg_encoder::Encoder::new(&mut out, 80)
+            .encode(&pixels, w, h, jpeg_encoder::ColorType::Luma)
+            .unwrap();
+        out
+    }
+
+    /// A valid JPEG whose frame header is rewritten to claim `w` × `h`.
+    fn claiming(w: u16, h: u16) -> Vec<u8> {
+        let mut bytes = jpeg(8, 8);
+        let sof = bytes.windows(2).position(|m| m == [0xFF, 0xC0]).unwrap();
+        bytes[sof + 5..sof + 7].copy_from_slice(&h.to_be_bytes());
+        bytes[sof + 7..sof + 9].copy_from_slice(&w.to_be_bytes());
+        bytes
+    }
+
+    #[test]
+    fn a_camera_frame_passes_and_a_claimed_bomb_does_not() {
+        let limits = ImageLimits::default();
+        assert_eq!(check(&jpeg(64, 48), limits), Ok((64, 48)));
+        assert_eq!(check(&claiming(3280, 2464), limits), Ok((3280, 2464)));
+        assert_eq!(check(&claiming(2464, 3280), limits), Ok((2464, 3280)));
+        let bomb = claiming(16384, 16384);
+        assert!(bomb.len() < 1000);
+        assert!(matches!(
+            check(&bomb, limits),
+            Err(JpegError::TooLarge { width: 16384, .. })
+        ));
+    }
+
+    #[test]
+    fn what_is_no_jpeg_is_named_so() {
+        let limits = ImageLimits::default();
+        assert!(matches!(
+            check(b"GIF89a", limits),
+            Err(JpegError::NotJpeg(_))
+        ));
+        assert!(matches!(
+            check(&[0xFF, 0xD8, 0xFF, 0xD9], limits),
+            Err(JpegError::NotJpeg(_))
+        ));
+    }
+}
