@@ -1,10 +1,10 @@
 //! What a stored image must be: a JPEG whose frame fits the largest camera, judged from its
 //! headers alone. A 633-byte file can claim 16384 × 16384 pixels; decoding it would take 800 MB,
-//! so nothing is decoded before its dimensions are known to fit.
+//! so nothing is decoded before its dimensions are known to fit (on arrival and again before a
+//! thumbnail is made).
 
 use zune_jpeg::JpegDecoder;
 use zune_jpeg::zune_core::bytestream::ZCursor;
-use zune_jpeg::zune_core::options::DecoderOptions;
 
 /// How much of a file its headers (EXIF included, at most 64 KiB a segment) may take.
 pub const HEADER_BYTES: usize = 256 * 1024;
@@ -28,15 +28,6 @@ impl Default for ImageLimits {
 }
 
 impl ImageLimits {
-    /// Decoder options that refuse any frame beyond these limits (and its transpose: a camera
-    /// may be mounted either way round).
-    pub fn decoder_options(&self) -> DecoderOptions {
-        let side = self.max_width.max(self.max_height);
-        DecoderOptions::default()
-            .set_max_width(side)
-            .set_max_height(side)
-    }
-
     fn fits(&self, (w, h): (usize, usize)) -> bool {
         (w <= self.max_width && h <= self.max_height)
             || (h <= self.max_width && w <= self.max_height)

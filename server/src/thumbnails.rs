@@ -31,11 +31,12 @@ pub enum ThumbError {
 /// A JPEG thumbnail of `jpeg`, at most [`THUMB_WIDTH`] wide (smaller images are only re-encoded);
 /// a frame beyond `limits` is refused before any pixel is decoded.
 pub fn thumbnail(jpeg: &[u8], limits: ImageLimits) -> Result<Vec<u8>, ThumbError> {
-    use zune_jpeg::zune_core::{bytestream::ZCursor, colorspace::ColorSpace};
+    use zune_jpeg::zune_core::{
+        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
+    };
+    // Images stored before arrival checks existed meet the same limit here, before decoding.
     crate::jpeg::check(jpeg, limits).map_err(|e| ThumbError::Decode(e.to_string()))?;
-    let options = limits
-        .decoder_options()
-        .jpeg_set_out_colorspace(ColorSpace::RGB);
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
     let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(jpeg), options);
     let rgb = decoder
         .decode()

@@ -75,11 +75,17 @@ pub(super) async fn put_blob(
             return Err(e);
         }
     }
-    let staged = blobs::stage(&state.staging_dir, body.into_data_stream(), limit, &sha256).await?;
+    let staged = blobs::stage(
+        &state.staging_dir,
+        body.into_data_stream(),
+        limit,
+        &sha256,
+        crate::jpeg::HEADER_BYTES,
+    )
+    .await?;
     // Only a JPEG that fits the camera is stored: what is not one would break every page and
     // recording that shows it, and a claimed giant would cost its decoder gigabytes.
-    let head = read_head(staged.path()).await?;
-    crate::jpeg::check(&head, state.config.image_limits)
+    crate::jpeg::check(staged.head(), state.config.image_limits)
         .map_err(|e| ApiError::Invalid(crate::validate::Invalid::new("body", e)))?;
     let receipt = detached(async move { commit_blob(&state, staged).await }).await?;
     let status = if receipt.duplicate {
@@ -88,20 +94,6 @@ pub(super) async fn put_blob(
         StatusCode::CREATED
     };
     Ok((status, Json(receipt)).into_response())
-}
-
-/// The first [`crate::jpeg::HEADER_BYTES`] of a staged file.
-async fn read_head(path: &std::path::Path) -> Result<Vec<u8>, ApiError> {
-    use tokio::io::AsyncReadExt;
-    let file = tokio::fs::File::open(path)
-        .await
-        .map_err(|e| ApiError::Internal(format!("reading the staged upload: {e}")))?;
-    let mut head = Vec::new();
-    file.take(crate::jpeg::HEADER_BYTES as u64)
-        .read_to_end(&mut head)
-        .await
-        .map_err(|e| ApiError::Internal(format!("reading the staged upload: {e}")))?;
-    Ok(head)
 }
 
 /// Reads and discards a body, at most `limit` bytes.

@@ -42,6 +42,7 @@ pub struct StagedBlob {
     path: PathBuf,
     sha256: String,
     size_bytes: u64,
+    head: Vec<u8>,
     committed: bool,
 }
 
@@ -54,6 +55,11 @@ impl StagedBlob {
     /// Its size.
     pub fn size_bytes(&self) -> u64 {
         self.size_bytes
+    }
+
+    /// Its first bytes, as many as [`stage`] was asked to keep (for checking its headers).
+    pub fn head(&self) -> &[u8] {
+        &self.head
     }
 
     /// The temporary file.
@@ -76,13 +82,14 @@ impl Drop for StagedBlob {
 }
 
 /// Streams `body` into a new file in `dir`, hashing as it goes, refusing it as soon as it passes
-/// `limit_bytes`, and verifying it against `expected_sha256`. The file is fsynced before this
-/// returns.
+/// `limit_bytes`, and verifying it against `expected_sha256`; its first `head_bytes` are kept in
+/// memory. The file is fsynced before this returns.
 pub async fn stage<S, E>(
     dir: &Path,
     mut body: S,
     limit_bytes: u64,
     expected_sha256: &str,
+    head_bytes: usize,
 ) -> Result<StagedBlob, StageError>
 where
     S: Stream<Item = Result<bytes::Bytes, E>> + Unpin,
@@ -93,6 +100,7 @@ where
         path,
         sha256: String::new(),
         size_bytes: 0,
+        head: Vec::new(),
         committed: false,
     };
     let mut file = tokio::fs::File::create(&staged.path).await?;
@@ -104,6 +112,10 @@ where
             return Err(StageError::TooLarge { limit_bytes });
         }
         hasher.update(&chunk);
+        let room = head_bytes.saturating_sub(staged.head.len());
+        staged
+            .head
+            .extend_from_slice(&chunk[..room.min(chunk.len())]);
         file.write_all(&chunk).await?;
     }
     file.sync_all().await?;
