@@ -43,7 +43,7 @@ pub struct RunningServer {
     /// Its state (for tests and admin work in-process).
     pub state: AppState,
     shutdown: tokio::sync::watch::Sender<bool>,
-    task: tokio::task::JoinHandle<std::io::Result<()>>,
+    task: tokio::task::JoinHandle<()>,
 }
 
 impl RunningServer {
@@ -51,9 +51,9 @@ impl RunningServer {
     pub async fn stop(self) -> std::io::Result<()> {
         self.state.queue.close();
         let _ = self.shutdown.send(true);
-        let result = self.task.await.map_err(std::io::Error::other)?;
+        let served = self.task.await.map_err(std::io::Error::other);
         self.state.db.close().await;
-        result
+        served
     }
 }
 
@@ -110,7 +110,6 @@ pub async fn start_with_clock(
             let _ = stopped.wait_for(|s| *s).await;
         })
         .await;
-        Ok(())
     });
     tracing::info!(%addr, "bloodscan-server listening");
     Ok(RunningServer {

@@ -50,12 +50,17 @@ impl Key {
 }
 
 /// Failures of one key in the window, oldest first (at most its limit).
-#[derive(Debug, Default)]
+#[derive(Debug)]
 struct Window {
+    limit: usize,
     times_ms: VecDeque<i64>,
 }
 
 impl Window {
+    fn locked(&self) -> bool {
+        self.times_ms.len() >= self.limit
+    }
+
     fn expire(&mut self, now_ms: i64) {
         while self
             .times_ms
@@ -69,7 +74,7 @@ impl Window {
 
 #[derive(Debug, Default)]
 struct Windows {
-    by_key: HashMap<Key, (usize, Window)>,
+    by_key: HashMap<Key, Window>,
 }
 
 impl Windows {
@@ -79,7 +84,7 @@ impl Windows {
         if self.by_key.len() + n <= MAX_KEYS {
             return true;
         }
-        self.by_key.retain(|_, (_, w)| {
+        self.by_key.retain(|_, w| {
             w.expire(now_ms);
             !w.times_ms.is_empty()
         });
@@ -89,8 +94,8 @@ impl Windows {
             let mut unlocked: Vec<(i64, Key)> = self
                 .by_key
                 .iter()
-                .filter(|(_, (limit, w))| w.times_ms.len() < *limit)
-                .map(|(k, (_, w))| (w.times_ms.back().copied().unwrap_or(i64::MIN), *k))
+                .filter(|(_, w)| !w.locked())
+                .map(|(k, w)| (w.times_ms.back().copied().unwrap_or(i64::MIN), *k))
                 .collect();
             unlocked.sort_unstable();
             let excess = self.by_key.len() - target;
@@ -163,9 +168,9 @@ impl LoginLimiter {
         let mut new_keys = 0;
         for (key, limit) in &keys {
             match windows.by_key.get_mut(key) {
-                Some((_, w)) => {
+                Some(w) => {
                     w.expire(now_ms);
-                    if w.times_ms.len() >= *limit {
+                    if w.locked() {
                         // Free again when the oldest failure that keeps it at the limit ages out.
                         let oldest = w.times_ms[w.times_ms.len() - limit];
                         wait_ms = wait_ms.max(oldest + WINDOW_MS - now_ms);
@@ -190,10 +195,10 @@ impl LoginLimiter {
             ));
         }
         for (key, limit) in &keys {
-            let (_, w) = windows
-                .by_key
-                .entry(*key)
-                .or_insert_with(|| (*limit, Window::default()));
+            let w = windows.by_key.entry(*key).or_insert_with(|| Window {
+                limit: *limit,
+                times_ms: VecDeque::new(),
+            });
             w.times_ms.push_back(now_ms);
             while w.times_ms.len() > *limit {
                 w.times_ms.pop_front();
@@ -224,7 +229,7 @@ impl LoginLimiter {
     /// Takes back the failure `attempt` reserved under `key`.
     fn unreserve(&self, key: &Key, at_ms: i64, clear: bool) {
         let mut windows = self.windows.lock().unwrap_or_else(|p| p.into_inner());
-        let Some((_, w)) = windows.by_key.get_mut(key) else {
+        let Some(w) = windows.by_key.get_mut(key) else {
             return;
         };
         if clear {
