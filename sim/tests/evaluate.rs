@@ -47,6 +47,44 @@ fn plain_skews_low_and_the_smart_stacks_centre() {
 }
 
 #[test]
+fn the_smart_stack_puts_the_sharpest_image_exactly_central_on_hard_seeds() {
+    // Seeds 2 and 5 are where predicting a site from a plane through the last four (the
+    // earlier local guess) left 79 % and 76 % of 100 stacks exactly central; carrying the last
+    // site's peak along the focal plane gives 85 % and 84 %. Over their first 40 sites the old
+    // guess gave 79 % pooled, the new one 86 %.
+    let sc = Scenario::default_blood();
+    let runs: Vec<_> = std::thread::scope(|scope| {
+        let handles: Vec<_> = [2, 5]
+            .map(|seed| {
+                let sc = &sc;
+                scope.spawn(move || {
+                    evaluate(sc, EvalMethod::Scan(Method::Smart), 40, seed, |_, _| {})
+                        .unwrap()
+                        .2
+                })
+            })
+            .into_iter()
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let (mut exact, mut counted) = (0, 0);
+    for s in &runs {
+        let h = &s.sharpest_index_histogram;
+        exact += h[h.len() / 2];
+        counted += h.iter().sum::<u64>();
+        assert_eq!(s.unflagged_misses, 0, "{h:?}");
+    }
+    let fraction = exact as f64 / counted as f64;
+    assert!(
+        fraction >= 0.83,
+        "{exact} of {counted} exactly central: {:?}",
+        runs.iter()
+            .map(|s| &s.sharpest_index_histogram)
+            .collect::<Vec<_>>()
+    );
+}
+
+#[test]
 fn autofocus_durations_reproduce_the_papers_within_15_percent() {
     // Modelled (virtual-clock) durations: deterministic, not a timing of this machine.
     let sc = Scenario::default_blood();

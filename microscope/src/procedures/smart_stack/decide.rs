@@ -523,18 +523,19 @@ impl SmartStack {
             "lag {lag:.0} steps, learned offset {offset:.0}: focus predicted at z {predicted:.0}"
         ));
         if self.s.improvements.surface_prediction
-            && let Some(local) = self.memory.predict_recent(self.at.x_steps, self.at.y_steps)
+            && let Some(local) = self.memory.predict_next(self.at.x_steps, self.at.y_steps)
         {
             if (local - predicted).abs() <= SURFACE_AGREES_STEPS {
                 let combined = LOCAL_WEIGHT * local + (1.0 - LOCAL_WEIGHT) * predicted;
                 self.decide_note(format!(
-                    "the last sites' fitted peaks put focus at z {local:.0}; with the sweep's, \
+                    "the last site's fitted peak, carried along the focal plane, puts focus at z \
+                     {local:.0}; with the sweep's, \
                      z {combined:.0}"
                 ));
                 predicted = combined;
             } else {
                 self.decide_note(format!(
-                    "the last sites' fitted peaks say z {local:.0}, {:.0} steps from the sweep: \
+                    "the last site's fitted peak says z {local:.0}, {:.0} steps from the sweep: \
                      trusting the sweep",
                     local - predicted
                 ));

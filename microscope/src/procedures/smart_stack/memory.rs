@@ -14,6 +14,26 @@ pub struct SiteMemory {
 impl SiteMemory {
     /// The focal plane z = a + b·x + c·y through the focused sites (least squares), if ≥ 3.
     pub fn predict_z(&self, x_steps: i64, y_steps: i64) -> Option<f64> {
+        let plane = self.plane()?;
+        Some(plane(x_steps, y_steps))
+    }
+
+    /// Focus at (x, y) from the neighbour in time: the last focused site's fitted peak, carried
+    /// to (x, y) along the focal plane's slope; before the plane is known, the trend of the last
+    /// sites ([`Self::predict_recent`]). The slide's unevenness between neighbours is what is
+    /// left, and a stack's fitted peak is good to a step or two, so this beats both a plane
+    /// through the last few sites (whose extrapolation multiplies their noise) and the whole
+    /// plane (which misses the unevenness).
+    pub fn predict_next(&self, x_steps: i64, y_steps: i64) -> Option<f64> {
+        let &(x0, y0, z0) = self.focused.last()?;
+        match self.plane() {
+            Some(plane) => Some(z0 + plane(x_steps, y_steps) - plane(x0, y0)),
+            None => self.predict_recent(x_steps, y_steps),
+        }
+    }
+
+    /// The least-squares focal plane through the focused sites, as a function of (x, y).
+    fn plane(&self) -> Option<impl Fn(i64, i64) -> f64 + use<>> {
         if self.focused.len() < 3 {
             return None;
         }
@@ -36,7 +56,7 @@ impl SiteMemory {
             .lu()
             .solve(&r)
             .filter(|c| c.iter().all(|v| v.is_finite()))?;
-        Some(c[0] + c[1] * (x_steps as f64 - mx) + c[2] * (y_steps as f64 - my))
+        Some(move |x: i64, y: i64| c[0] + c[1] * (x as f64 - mx) + c[2] * (y as f64 - my))
     }
 
     /// Focus at (x, y) from the most recent focused sites alone (the nearest in a snake, and
@@ -107,6 +127,23 @@ mod tests {
         ]);
         let z = plane.predict_recent(20, 20).unwrap_or(f64::NAN);
         assert!((z - 20.0).abs() < 1e-9, "{z}");
+    }
+
+    #[test]
+    fn the_next_prediction_carries_the_last_peak_along_the_plane() {
+        assert_eq!(memory(&[]).predict_next(0, 0), None);
+        // In the first row the plane is undetermined: the row's trend.
+        let row = memory(&[(0, 0, 100.0), (10, 0, 110.0), (20, 0, 120.0)]);
+        let z = row.predict_next(30, 0).unwrap_or(f64::NAN);
+        assert!((z - 130.0).abs() < 1e-9, "{z}");
+        // A plane of slope 1 in x with one site 6 steps above it: the next site keeps the
+        // last site's unevenness and follows the slope.
+        let plane = memory(&[(0, 0, 0.0), (10, 0, 10.0), (0, 10, 0.0), (10, 10, 16.0)]);
+        let slope_x =
+            plane.predict_z(1, 0).unwrap_or(f64::NAN) - plane.predict_z(0, 0).unwrap_or(0.0);
+        let z = plane.predict_next(20, 10).unwrap_or(f64::NAN);
+        assert!((z - (16.0 + 10.0 * slope_x)).abs() < 1e-9, "{z}");
+        assert!(slope_x > 1.0, "the plane's slope is {slope_x}");
     }
 
     #[test]

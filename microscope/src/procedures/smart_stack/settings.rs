@@ -157,7 +157,7 @@ pub(super) const NO_SAMPLE_MAX_SPREAD: f64 = 0.03;
 pub(super) const FAINT_PEAK_OF_BACKGROUND: f64 = 0.3;
 
 /// Weight of the local prediction against the sweep's when they agree: the inverse variances of
-/// their errors against the stacks' fitted peaks (σ ≈ 6 and ≈ 11 steps on the default slide).
+/// their errors against the true focus (σ ≈ 6 and ≈ 10 steps on the default slide, seeds 1–3).
 pub(super) const LOCAL_WEIGHT: f64 = 0.75;
 
 /// The local prediction is trusted over the sweep's when the two agree within this, steps
