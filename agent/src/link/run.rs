@@ -107,11 +107,14 @@ pub enum RunEnd {
     Idle,
 }
 
-/// Loads the token, enrolling first if there is none.
-async fn token(config: &AgentConfig) -> Result<String, AgentError> {
+/// Loads the token, enrolling first if there is none; `None` when asked to stop meanwhile.
+async fn token(
+    config: &AgentConfig,
+    shutdown: &mut watch::Receiver<bool>,
+) -> Result<Option<String>, AgentError> {
     let path = config.state_dir.join("token");
     if let Ok(token) = std::fs::read_to_string(&path) {
-        return Ok(token.trim().to_owned());
+        return Ok(Some(token.trim().to_owned()));
     }
     let code = config.enrolment_code.as_deref().ok_or_else(|| {
         AgentError::Config(format!(
@@ -123,18 +126,25 @@ async fn token(config: &AgentConfig) -> Result<String, AgentError> {
         Client::new(&config.server, None).map_err(|e| AgentError::Refused(e.to_string()))?;
     let mut delay = Backoff::new();
     let enrolled = loop {
-        match client.enrol(code, &config.objective).await {
+        let tried = tokio::select! {
+            tried = client.enrol(code, &config.objective) => tried,
+            _ = shutdown.changed() => return Ok(None),
+        };
+        match tried {
             Ok(e) => break e,
             Err(e) if e.is_retryable() => {
                 tracing::warn!(error = %e, "enrolling; retrying");
-                tokio::time::sleep(delay.next()).await;
+                tokio::select! {
+                    () = tokio::time::sleep(delay.next()) => {}
+                    _ = shutdown.changed() => return Ok(None),
+                }
             }
             Err(e) => return Err(AgentError::Refused(e.to_string())),
         }
     };
     write_private(&path, &enrolled.token)?;
     tracing::info!(microscope = %enrolled.microscope, "enrolled");
-    Ok(enrolled.token)
+    Ok(Some(enrolled.token))
 }
 
 /// Writes the token readable by its owner only.
@@ -192,7 +202,9 @@ pub async fn run(
         .map_err(|e| AgentError::Hardware(e.to_string()))?
         .map_err(|e| AgentError::Hardware(e.to_string()))?;
     let spool = Spool::open(config.state_dir.join("spool"))?;
-    let token = token(&config).await?;
+    let Some(token) = token(&config, &mut shutdown).await? else {
+        return Ok(RunEnd::Shutdown);
+    };
     let client =
         Client::new(&config.server, Some(token)).map_err(|e| AgentError::Refused(e.to_string()))?;
     let mut backoff = Backoff::new();
@@ -320,6 +332,7 @@ async fn run_job(
     spooled.notify_one();
     tracing::info!(job = %job_id, ?end, "scan ended");
 
+    let mut shutdown = shutdown.clone();
     let stopping = *shutdown.borrow();
     if flags.cancelled.load(Ordering::SeqCst) {
         uploader.abort();
@@ -335,29 +348,60 @@ async fn run_job(
         spool.save_state(&state)?;
         return Ok(());
     }
-    // Everything spooled must reach the server before the job can end.
-    let _ = uploader.await;
+    // Everything spooled must reach the server before the job can end; a stop request ends
+    // the wait (the spool keeps what is left for the next life).
+    let mut uploader = uploader;
+    tokio::select! {
+        _ = &mut uploader => {}
+        Ok(_) = shutdown.wait_for(|stop| *stop) => {
+            uploader.abort();
+            heartbeat.abort();
+            spool.save_state(&state)?;
+            tracing::info!(job = %job_id, "stopping with uploads pending; the spool keeps them");
+            return Ok(());
+        }
+    }
     if flags.should_stop() {
         heartbeat.abort();
         return Ok(());
     }
-    let complete = match &end {
-        ScanEnd::Finished => Complete {
+    let failed = |reason: &str| Complete {
+        attempt,
+        outcome: AttemptOutcome::Failed,
+        reason: Some(reason.chars().take(900).collect()),
+    };
+    let complete = match (&end, flags.refusal()) {
+        (_, Some(refusal)) => failed(refusal),
+        (ScanEnd::Finished, None) => Complete {
             attempt,
             outcome: AttemptOutcome::Succeeded,
             reason: None,
         },
-        ScanEnd::Stopped(reason) | ScanEnd::Failed(reason) => Complete {
-            attempt,
-            outcome: AttemptOutcome::Failed,
-            reason: Some(reason.chars().take(900).collect()),
-        },
+        (ScanEnd::Stopped(reason) | ScanEnd::Failed(reason), None) => failed(reason),
     };
     let mut backoff = Backoff::new();
     loop {
-        match client.complete(&job_id, &complete).await {
+        let tried = tokio::select! {
+            tried = client.complete(&job_id, &complete) => tried,
+            Ok(_) = shutdown.wait_for(|stop| *stop) => {
+                // Not completed: the lease lapses and the job is resumed or retried.
+                heartbeat.abort();
+                spool.save_state(&state)?;
+                return Ok(());
+            }
+        };
+        match tried {
             Ok(()) => break,
-            Err(e) if e.is_retryable() => tokio::time::sleep(backoff.next()).await,
+            Err(e) if e.is_retryable() => {
+                tokio::select! {
+                    () = tokio::time::sleep(backoff.next()) => {}
+                    Ok(_) = shutdown.wait_for(|stop| *stop) => {
+                        heartbeat.abort();
+                        spool.save_state(&state)?;
+                        return Ok(());
+                    }
+                }
+            }
             Err(e) => {
                 tracing::warn!(job = %job_id, error = %e, "completion refused");
                 break;
@@ -461,15 +505,35 @@ async fn upload_loop(
                             return;
                         }
                     }
-                    Err(e @ UploadError::Link(_)) => {
-                        // The server will never take it; keep it on disk for a person to look at.
-                        tracing::error!(error = %e, site = entry.site_index, "upload refused");
-                        break;
-                    }
-                    Err(e @ UploadError::Spool(_)) => {
-                        // Unreadable here (a corrupt file, a failing disk): left for a person.
-                        tracing::error!(error = %e, site = entry.site_index, "spooled site unreadable");
-                        break;
+                    Err(e) => {
+                        // The server will never take it (a 4xx no retry changes), or it is
+                        // unreadable here (a corrupt file, a failing disk): set aside for a
+                        // person, and the attempt ends failed with the reason (a retry redoes
+                        // the site) instead of sending it again and again.
+                        let why = match &e {
+                            UploadError::Link(_) => {
+                                format!("the server refused site {}: {e}", entry.site_index)
+                            }
+                            UploadError::Spool(_) => {
+                                format!("site {} unreadable in the spool: {e}", entry.site_index)
+                            }
+                        };
+                        match spool.set_aside(&job_id, &entry, &why) {
+                            Ok(kept) => tracing::error!(
+                                site = entry.site_index,
+                                kept = %kept.display(),
+                                reason = %why,
+                                "site set aside; the attempt ends failed"
+                            ),
+                            Err(io) => tracing::error!(
+                                site = entry.site_index,
+                                reason = %why,
+                                error = %io,
+                                "site could not be set aside; the attempt ends failed"
+                            ),
+                        }
+                        let _ = flags.refused.set(why);
+                        return;
                     }
                 }
             }

@@ -26,12 +26,20 @@ pub struct JobFlags {
     pub scan_done: AtomicBool,
     /// Sites finished (server-confirmed before this life, and spooled since).
     pub sites_done: AtomicU32,
+    /// Why the server refused a site for good (a 4xx no retry can change): the attempt ends
+    /// failed with this reason.
+    pub refused: std::sync::OnceLock<String>,
 }
 
 impl JobFlags {
     /// True once the job must stop: cancelled or fenced.
     pub fn should_stop(&self) -> bool {
         self.cancelled.load(Ordering::SeqCst) || self.fenced.load(Ordering::SeqCst)
+    }
+
+    /// Why the server refused this attempt's work, if it did.
+    pub fn refusal(&self) -> Option<&str> {
+        self.refused.get().map(String::as_str)
     }
 }
 
@@ -262,6 +270,9 @@ impl<S: Fn() -> bool> SiteSink<KeptSite> for StopWhen<'_, S> {
             return Ok(Flow::Stop(
                 "the lease ended (cancelled or taken over)".into(),
             ));
+        }
+        if let Some(why) = self.flags.refusal() {
+            return Ok(Flow::Stop(why.to_owned()));
         }
         if (self.shutting_down)() {
             return Ok(Flow::Stop("the agent is shutting down".into()));
@@ -522,6 +533,13 @@ mod tests {
         );
         assert!(
             matches!(check(false, u64::MAX), Flow::Stop(r) if r.starts_with("disk nearly full"))
+        );
+        let _ = flags
+            .refused
+            .set("the server refused site 0: too large".into());
+        assert_eq!(
+            check(false, 0),
+            Flow::Stop("the server refused site 0: too large".into())
         );
         flags.fenced.store(true, Ordering::SeqCst);
         assert!(matches!(check(false, 0), Flow::Stop(r) if r.contains("lease ended")));

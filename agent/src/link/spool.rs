@@ -94,6 +94,9 @@ fn replace_synced(path: &Path, bytes: &[u8]) -> io::Result<()> {
     sync_dir(path.parent().unwrap_or(Path::new(".")))
 }
 
+/// Where sites the server refused for good are kept, under the spool's root.
+const REFUSED: &str = ".refused";
+
 fn site_dir_name(site_index: u32) -> String {
     format!("site-{site_index:06}")
 }
@@ -104,7 +107,7 @@ impl Spool {
         fs::create_dir_all(&root)?;
         for job in fs::read_dir(&root)? {
             let job = job?.path();
-            if !job.is_dir() {
+            if !job.is_dir() || job.ends_with(REFUSED) {
                 continue;
             }
             for entry in fs::read_dir(&job)? {
@@ -223,6 +226,22 @@ impl Spool {
         sync_dir(entry.dir.parent().unwrap_or(&self.root))
     }
 
+    /// Moves a site the server refused for good out of the upload queue into
+    /// `.refused/<job>/`, kept for a person to look at (it is never sent again by itself).
+    pub fn set_aside(&self, job_id: &str, entry: &Entry, reason: &str) -> io::Result<PathBuf> {
+        let dir = self.root.join(REFUSED).join(job_id);
+        fs::create_dir_all(&dir)?;
+        let target = dir.join(site_dir_name(entry.site_index));
+        if target.exists() {
+            fs::remove_dir_all(&target)?;
+        }
+        fs::rename(&entry.dir, &target)?;
+        write_synced(&target.join("refused.txt"), reason.as_bytes())?;
+        sync_dir(&dir)?;
+        sync_dir(entry.dir.parent().unwrap_or(&self.root))?;
+        Ok(target)
+    }
+
     /// Saves a job's resume state atomically.
     pub fn save_state(&self, state: &ResumeState) -> io::Result<()> {
         let dir = self.job_dir(&state.lease.job_id);
@@ -250,6 +269,7 @@ impl Spool {
             let path = entry?.path();
             if path.is_dir()
                 && let Some(name) = path.file_name().and_then(|n| n.to_str())
+                && name != REFUSED
             {
                 jobs.push(name.to_owned());
             }
@@ -271,5 +291,42 @@ impl Spool {
     /// Free space where the spool lives, bytes.
     pub fn available_bytes(&self) -> io::Result<u64> {
         fs4::available_space(&self.root)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    #[test]
+    fn a_site_set_aside_leaves_the_queue_and_the_job_list_but_not_the_disk() {
+        let root = std::env::temp_dir().join(format!(
+            "bloodscan-spool-aside-{}-{}",
+            std::process::id(),
+            rand::random::<u64>()
+        ));
+        let spool = Spool::open(root.clone()).unwrap();
+        let site = root.join("job-1").join(site_dir_name(4));
+        fs::create_dir_all(&site).unwrap();
+        fs::write(site.join("manifest.json"), b"{}").unwrap();
+        let pending = spool.pending("job-1").unwrap();
+        assert_eq!(pending.len(), 1);
+        let kept = spool
+            .set_aside("job-1", &pending[0], "refused (422): too large")
+            .unwrap();
+        assert!(spool.pending("job-1").unwrap().is_empty());
+        assert_eq!(spool.jobs().unwrap(), vec!["job-1".to_string()]);
+        assert_eq!(
+            fs::read_to_string(kept.join("refused.txt")).unwrap(),
+            "refused (422): too large"
+        );
+        assert!(kept.join("manifest.json").exists());
+        // A restart's clean-up leaves what was set aside alone.
+        Spool::open(root.clone()).unwrap();
+        spool.forget("job-1").unwrap();
+        assert!(kept.join("manifest.json").exists());
+        fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -315,3 +315,132 @@ async fn a_board_that_hangs_up_mid_move_fails_the_job_with_the_reason() {
         "{stacks:?}"
     );
 }
+
+/// Blob uploads the server answered with a 4xx, from its own `/metrics`.
+async fn refused_blob_puts(fleet: &Fleet) -> u64 {
+    let text = fleet
+        .http
+        .get(format!("{}/metrics", fleet.base))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    text.lines()
+        .filter(|l| {
+            l.starts_with("bloodscan_http_request_duration_seconds_count")
+                && l.contains("blobs")
+                && l.contains("status=\"4xx\"")
+        })
+        .filter_map(|l| l.rsplit(' ').next()?.parse::<u64>().ok())
+        .sum()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_upload_the_server_refuses_fails_the_attempt_instead_of_spinning() {
+    // A camera larger than the server allows: every image is refused (422), for good.
+    let fleet = Fleet::start("refused", |c| {
+        c.image_limits = bloodscan_server::jpeg::ImageLimits {
+            max_width: 64,
+            max_height: 64,
+        };
+        c.queue.max_attempts = 2;
+    })
+    .await;
+    let config = fleet.microscope("big-camera").await;
+    let started = std::time::Instant::now();
+    let job = fleet.submit(1, 1).await;
+    let agent = AgentProcess::spawn(&config);
+    let view = fleet
+        .wait_for(&job, LIMIT, |v| v["state"] == "failed")
+        .await;
+    let elapsed_s = started.elapsed().as_secs_f64();
+    let refused = refused_blob_puts(&fleet).await;
+    eprintln!(
+        "refused blob uploads: {refused} in {elapsed_s:.1} s ({:.2}/s)",
+        refused as f64 / elapsed_s
+    );
+    let events = fleet.api(&format!("/jobs/{job}/events")).await.to_string();
+    assert!(
+        events.contains("the server refused site 0") && events.contains("422"),
+        "{view}\n{events}\n{}",
+        agent.log()
+    );
+    // One refusal per attempt, not one per retry: the site is set aside, not sent again.
+    assert_eq!(refused, 2, "{}", agent.log());
+    let kept = config
+        .parent()
+        .unwrap()
+        .join("spool")
+        .join(".refused")
+        .join(&job)
+        .join("site-000000");
+    let why = std::fs::read_to_string(kept.join("refused.txt")).unwrap();
+    assert!(why.contains("too large") || why.contains("422"), "{why}");
+}
+
+/// Waits up to `limit` for a process to exit; its status, or `None` if it is still running.
+fn exited_within(agent: &mut AgentProcess, limit: Duration) -> Option<std::process::ExitStatus> {
+    let started = std::time::Instant::now();
+    while started.elapsed() < limit {
+        if let Some(status) = agent.child.try_wait().unwrap() {
+            return Some(status);
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    None
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_ends_every_wait_within_five_seconds() {
+    // Enrolment against a server that is not there.
+    let fleet = Fleet::start("sigterm-waits", |_| {}).await;
+    let config = fleet.microscope("m").await;
+    let nowhere = fleet.dir.join("nowhere.toml");
+    std::fs::write(
+        &nowhere,
+        format!(
+            "server = \"http://127.0.0.1:9\"\nstate_dir = \"{}\"\nenrolment_code = \"bse_x\"\n",
+            fleet.dir.join("nowhere").display()
+        ),
+    )
+    .unwrap();
+    let mut enrolling = AgentProcess::spawn(&nowhere);
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    enrolling.signal("-TERM");
+    let status =
+        tokio::task::block_in_place(|| exited_within(&mut enrolling, Duration::from_secs(5)));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "still enrolling 5 s after SIGTERM: {}",
+        enrolling.log()
+    );
+
+    // Uploads pending while the server is down: the scan is over, the uploader waits.
+    let mut fleet = fleet;
+    let job = fleet.submit(2, 1).await;
+    let mut agent = AgentProcess::spawn(&config);
+    fleet
+        .wait_for(&job, LIMIT, |v| v["sites_done"].as_u64().unwrap() >= 1)
+        .await;
+    fleet.stop_server().await;
+    let started = std::time::Instant::now();
+    while !agent.log().contains("scan ended") {
+        assert!(started.elapsed() < LIMIT, "{}", agent.log());
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    agent.signal("-TERM");
+    let status = tokio::task::block_in_place(|| exited_within(&mut agent, Duration::from_secs(5)));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "still waiting on uploads 5 s after SIGTERM: {}",
+        agent.log()
+    );
+    // What was not uploaded is still spooled, and a restart delivers it.
+    fleet.restart_server().await;
+    let _again = AgentProcess::spawn(&config);
+    fleet.wait_for(&job, LIMIT, succeeded).await;
+    assert_eq!(fleet.check(&job, 2, IMAGES).await, Verdict::all_once(2));
+}
