@@ -1,9 +1,12 @@
 //! Rerun recordings on demand: a scan's (from its stored sites, with thumbnails for images) and
 //! the fleet's focus quality, written by `bloodscan-recording` and cached under
-//! `data_dir/recordings/` keyed by what they were made from.
+//! `data_dir/recordings/` keyed by what they were made from. Each version is built once (a
+//! second request waits for the first), and a recording is handed out as a file already open,
+//! so a newer version replacing it cannot pull it from under a download.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Weak};
 
 use futures_util::{StreamExt, TryStreamExt};
 
@@ -22,8 +25,42 @@ fn dir(state: &AppState) -> Result<PathBuf, ApiError> {
     Ok(dir)
 }
 
-/// The path of a scan's recording, made now unless one of the same sites is cached.
-pub async fn scan(state: &AppState, job_id: &str) -> Result<PathBuf, ApiError> {
+/// One build at a time per recording: a gate per name, held while it is made.
+#[derive(Debug, Default, Clone)]
+pub struct Builds(Arc<std::sync::Mutex<HashMap<String, Weak<tokio::sync::Mutex<()>>>>>);
+
+impl Builds {
+    /// The gate of one recording's name (shared by everyone asking for it now).
+    fn gate(&self, name: &str) -> Arc<tokio::sync::Mutex<()>> {
+        let mut gates = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        // Gates nobody holds any more go, so the map stays as small as the builds under way.
+        gates.retain(|_, g| g.strong_count() > 0);
+        if let Some(gate) = gates.get(name).and_then(Weak::upgrade) {
+            return gate;
+        }
+        let gate = Arc::new(tokio::sync::Mutex::new(()));
+        gates.insert(name.to_owned(), Arc::downgrade(&gate));
+        gate
+    }
+}
+
+/// The recording at `path`, open, if it has been made.
+async fn open_made(path: &Path) -> Result<Option<tokio::fs::File>, ApiError> {
+    match tokio::fs::File::open(path).await {
+        Ok(file) => Ok(Some(file)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(ApiError::Internal(format!(
+            "opening {}: {e}",
+            path.display()
+        ))),
+    }
+}
+
+/// A scan's recording, open: made now unless one of the same sites is cached.
+pub async fn scan(state: &AppState, job_id: &str) -> Result<tokio::fs::File, ApiError> {
     let job = state.queue.job(job_id).await?;
     let sites = state.queue.site_records(job_id, None).await?;
     // Stacks are immutable once stored, so the count of stored sites and the final state name
@@ -39,8 +76,14 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<PathBuf, ApiError> {
     );
     let dir = dir(state)?;
     let path = dir.join(&key);
-    if path.exists() {
-        return Ok(path);
+    if let Some(file) = open_made(&path).await? {
+        return Ok(file);
+    }
+    let gate = state.recording_builds.gate(&key);
+    let _building = gate.lock().await;
+    // Whoever held the gate before may have made it.
+    if let Some(file) = open_made(&path).await? {
+        return Ok(file);
     }
     let mut input = ScanInput {
         job_id: job.id.clone(),
@@ -110,16 +153,21 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<PathBuf, ApiError> {
         .await
         .map_err(|e| ApiError::Internal(e.to_string()))?
         .map_err(|e| ApiError::Internal(format!("writing the recording of {job_id}: {e}")))?;
-    // Older recordings of this job are superseded.
+    let file = open_made(&path)
+        .await?
+        .ok_or_else(|| ApiError::Internal(format!("the recording {} vanished", path.display())))?;
+    // Older finished recordings of this job are superseded (downloads of them hold them open);
+    // other builds' temporary files are theirs to rename.
     if let Ok(entries) = std::fs::read_dir(&dir) {
         for entry in entries.flatten() {
             let name = entry.file_name().to_string_lossy().into_owned();
-            if name.starts_with(job_id) && name != key {
+            let stem = name.strip_suffix(".rrd");
+            if stem.is_some_and(|stem| stem.starts_with(&format!("{job_id}-"))) && name != key {
                 let _ = std::fs::remove_file(entry.path());
             }
         }
     }
-    Ok(path)
+    Ok(file)
 }
 
 /// Width and height of a JPEG, from its header.
@@ -131,8 +179,8 @@ fn jpeg_size(jpeg: &[u8]) -> Option<(u32, u32)> {
     Some((u32::try_from(w).ok()?, u32::try_from(h).ok()?))
 }
 
-/// The path of the fleet's focus-quality recording, made now.
-pub async fn fleet(state: &AppState) -> Result<PathBuf, ApiError> {
+/// The fleet's focus-quality recording, made now, open.
+pub async fn fleet(state: &AppState) -> Result<tokio::fs::File, ApiError> {
     let series: Vec<(String, Vec<FleetPoint>)> = quality(state)
         .await?
         .into_iter()
@@ -156,12 +204,16 @@ pub async fn fleet(state: &AppState) -> Result<PathBuf, ApiError> {
     } else {
         "fleet-live.rrd"
     });
+    let gate = state.recording_builds.gate(&path.to_string_lossy());
+    let _building = gate.lock().await;
     let target = path.clone();
     tokio::task::spawn_blocking(move || bloodscan_recording::write_fleet(&target, &series))
         .await
         .map_err(|e| ApiError::Internal(e.to_string()))?
         .map_err(|e| ApiError::Internal(format!("writing the fleet recording: {e}")))?;
-    Ok(path)
+    open_made(&path)
+        .await?
+        .ok_or_else(|| ApiError::Internal(format!("the recording {} vanished", path.display())))
 }
 
 #[cfg(test)]

@@ -96,6 +96,8 @@ pub struct AppState {
     pub config: Arc<ServerConfig>,
     /// Failed-login counters.
     pub logins: ratelimit::LoginLimiter,
+    /// Recordings being built, one build per version.
+    pub recording_builds: crate::recordings::Builds,
 }
 
 impl AppState {
@@ -121,6 +123,7 @@ impl AppState {
             metrics,
             config: Arc::new(config),
             logins: ratelimit::LoginLimiter::new(),
+            recording_builds: Default::default(),
         })
     }
 }

@@ -221,3 +221,47 @@ async fn only_jpegs_within_the_cameras_frame_are_stored() {
         .count();
     assert_eq!(staged, 0);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn recordings_downloaded_during_a_live_scan_never_fail() {
+    let t = start("recordings-live").await;
+    let agent = t.microscope("m", "100x-oil").await;
+    let job = t.submit(&spec(4, 2)).await;
+    let lease = t.claim(&agent).await.unwrap();
+    let download = || async {
+        t.http
+            .get(t.url(&format!("/jobs/{job}/recording.rrd")))
+            .bearer_auth(&t.reviewer)
+            .send()
+            .await
+            .unwrap()
+            .status()
+            .as_u16()
+    };
+    let mut statuses = Vec::new();
+    for site in 0..8 {
+        // Downloads in flight while the site that makes them stale arrives.
+        let (stored, replies) = tokio::join!(
+            t.upload_site(&agent, &lease, site),
+            futures_util::future::join_all((0..6).map(|_| download()))
+        );
+        assert!(stored.status.is_success(), "{}", stored.body);
+        statuses.extend(replies);
+    }
+    let failed: Vec<_> = statuses.iter().filter(|&&s| s != 200).collect();
+    assert!(
+        failed.is_empty(),
+        "{} of {}: {failed:?}",
+        failed.len(),
+        statuses.len()
+    );
+    // Each version was built once: what is cached is the newest only.
+    let cached: Vec<_> = std::fs::read_dir(t.server.state.config.data_dir.join("recordings"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert!(
+        cached.iter().all(|n| n.ends_with(".rrd")),
+        "temporary files left: {cached:?}"
+    );
+}

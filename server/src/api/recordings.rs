@@ -28,8 +28,8 @@ pub(super) async fn job_recording(
     _user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let path = crate::recordings::scan(&state, &job_id).await?;
-    rrd_download(path, &format!("bloodscan-{job_id}.rrd")).await
+    let file = crate::recordings::scan(&state, &job_id).await?;
+    rrd_download(file, &format!("bloodscan-{job_id}.rrd")).await
 }
 
 #[utoipa::path(get, path = "/api/v1/fleet/recording.rrd", tag = "coordinator",
@@ -39,6 +39,6 @@ pub(super) async fn fleet_recording(
     State(state): State<AppState>,
     _user: User,
 ) -> Result<Response, ApiError> {
-    let path = crate::recordings::fleet(&state).await?;
-    rrd_download(path, "bloodscan-fleet.rrd").await
+    let file = crate::recordings::fleet(&state).await?;
+    rrd_download(file, "bloodscan-fleet.rrd").await
 }

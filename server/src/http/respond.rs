@@ -21,10 +21,12 @@ pub fn jpeg(bytes: Vec<u8>) -> Response {
 }
 
 /// A Rerun recording file as a download named `name`.
-pub async fn rrd_download(path: std::path::PathBuf, name: &str) -> Result<Response, ApiError> {
-    let bytes = tokio::fs::read(&path)
+pub async fn rrd_download(mut file: tokio::fs::File, name: &str) -> Result<Response, ApiError> {
+    use tokio::io::AsyncReadExt;
+    let mut bytes = Vec::new();
+    file.read_to_end(&mut bytes)
         .await
-        .map_err(|e| ApiError::Internal(format!("reading {}: {e}", path.display())))?;
+        .map_err(|e| ApiError::Internal(format!("reading {name}: {e}")))?;
     Ok((
         [
             (header::CONTENT_TYPE, "application/vnd.rerun.rrd".to_owned()),
