@@ -62,8 +62,14 @@ async fn demo(args: Args) -> anyhow::Result<()> {
     let base = format!("http://{}", server.addr);
     let state = server.state.clone();
     let clock = bloodscan_server::clock::SystemClock;
-    bloodscan_server::admin::add_user(&state.db, &clock, "demo", Role::Admin, "demo-password")
-        .await?;
+    bloodscan_server::admin::add_user(
+        &state.db,
+        &clock,
+        "demo",
+        Role::Admin,
+        "giemsa stained smear",
+    )
+    .await?;
     let user = User {
         id: 1,
         username: "demo".into(),
@@ -195,7 +201,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
             job.sites_total
         );
     }
-    println!("\nWhere to look (log in as demo / demo-password):");
+    println!("\nWhere to look (log in as demo / giemsa stained smear):");
     println!("  web:     {base}/jobs (review each scan: mosaic, histogram, curves; {base}/fleet)");
     if let Some(first) = jobs.first() {
         println!("  a scan:  {base}/jobs/{first}");
@@ -208,7 +214,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
         }
     }
     println!(
-        "  jobs:    curl -s -H \"Authorization: Bearer $(curl -s -X POST -H 'content-type: application/json' -d '{{\"username\":\"demo\",\"password\":\"demo-password\"}}' {base}/api/v1/sessions | sed 's/.*\"token\":\"\\([^\"]*\\)\".*/\\1/')\" {base}/api/v1/jobs"
+        "  jobs:    curl -s -H \"Authorization: Bearer $(curl -s -X POST -H 'content-type: application/json' -d '{{\"username\":\"demo\",\"password\":\"giemsa stained smear\"}}' {base}/api/v1/sessions | sed 's/.*\"token\":\"\\([^\"]*\\)\".*/\\1/')\" {base}/api/v1/jobs"
     );
     println!("  metrics: {base}/metrics");
     println!(

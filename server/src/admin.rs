@@ -22,9 +22,7 @@ pub async fn add_user(
     password: &str,
 ) -> Result<(), ApiError> {
     validate::name("username", username)?;
-    if password.chars().count() < 8 {
-        return Err(Invalid::new("password", "use at least 8 characters").into());
-    }
+    password_policy(username, password)?;
     let password = password.to_owned();
     let phc = tokio::task::spawn_blocking(move || hash_password(&password))
         .await
@@ -47,6 +45,49 @@ pub async fn add_user(
             code: "exists",
             message: format!("a user named {username} exists"),
         });
+    }
+    Ok(())
+}
+
+/// Shortest password accepted, characters (NIST SP 800-63B asks for at least 8; a clinic's
+/// server faces the internet behind a proxy, so 12).
+pub const MIN_PASSWORD_CHARS: usize = 12;
+
+/// A password as NIST SP 800-63B asks to check it: long enough, not too long to hash, and not
+/// one an attacker guesses early: zxcvbn's blocklist of common passwords, names and words, its
+/// repeats, sequences and keyboard walks, and the user's own name (under 10⁸ guesses is
+/// refused). No composition rules.
+pub fn password_policy(username: &str, password: &str) -> Result<(), Invalid> {
+    let chars = password.chars().count();
+    if chars < MIN_PASSWORD_CHARS {
+        return Err(Invalid::new(
+            "password",
+            format!("use at least {MIN_PASSWORD_CHARS} characters (a few words will do)"),
+        ));
+    }
+    if password.len() > crate::auth::MAX_PASSWORD_BYTES {
+        return Err(Invalid::new(
+            "password",
+            format!("use at most {} bytes", crate::auth::MAX_PASSWORD_BYTES),
+        ));
+    }
+    if username.chars().count() >= 3 && password.to_lowercase().contains(&username.to_lowercase()) {
+        return Err(Invalid::new(
+            "password",
+            "do not build it on your user name",
+        ));
+    }
+    let estimate = zxcvbn::zxcvbn(password, &[username, "bloodscan", "openflexure"]);
+    if estimate.score() < zxcvbn::Score::Three {
+        let hint = estimate
+            .feedback()
+            .and_then(|f| f.warning())
+            .map(|w| format!(": {w}"))
+            .unwrap_or_default();
+        return Err(Invalid::new(
+            "password",
+            format!("too easy to guess{hint}; add another uncommon word"),
+        ));
     }
     Ok(())
 }
@@ -136,4 +177,46 @@ struct MicroscopeRow {
     objective: Option<String>,
     agent_version: Option<String>,
     last_seen_ms: Option<i64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_password_policy_refuses_short_common_and_patterned_passwords() {
+        for weak in [
+            "12345678",
+            "        ",
+            "            ",
+            "passwordpassword",
+            "123456789012",
+            "qwertyuiopasdf",
+            "aaaaaaaaaaaaaaaa",
+            "alice-password",
+            "Alice 2026 rocks",
+            "bloodscan2026",
+            "iloveyou1234",
+        ] {
+            assert!(
+                password_policy("alice", weak).is_err(),
+                "{weak:?} was accepted"
+            );
+        }
+        for fine in [
+            "a long password",
+            "giemsa stained smear",
+            "bench password",
+            "correct horse battery staple",
+            "correct horse battery",
+            "a long password for measuring",
+            "Ubuntu giraffe 47 lanterns",
+        ] {
+            assert!(
+                password_policy("alice", fine).is_ok(),
+                "{fine:?}: {:?}",
+                password_policy("alice", fine)
+            );
+        }
+    }
 }

@@ -150,8 +150,12 @@ struct AgentRow {
 
 /// The bearer token of a request, if it has one.
 fn bearer(parts: &Parts) -> Result<&str, ApiError> {
-    let header = parts
-        .headers
+    bearer_token(&parts.headers)
+}
+
+/// The bearer token in these headers, if they carry one.
+pub fn bearer_token(headers: &axum::http::HeaderMap) -> Result<&str, ApiError> {
+    let header = headers
         .get(AUTHORIZATION)
         .ok_or_else(|| ApiError::Unauthorized("no Authorization header".into()))?;
     header
@@ -335,6 +339,27 @@ pub async fn log_in(
         role,
         expires_ms,
     })
+}
+
+/// Ends every session of a user (an admin's revocation: a leaked token stops working now);
+/// how many there were.
+pub async fn revoke_sessions(state: &AppState, username: &str) -> Result<u64, ApiError> {
+    let mut tx = state.db.write().await?;
+    let user: Option<(i64,)> = sqlx::query_as("SELECT id FROM users WHERE username = ?")
+        .bind(username)
+        .fetch_optional(&mut *tx)
+        .await?;
+    let Some((id,)) = user else {
+        return Err(ApiError::NotFound(format!("no user named {username}")));
+    };
+    let revoked = sqlx::query("DELETE FROM user_sessions WHERE user_id = ?")
+        .bind(id)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+    tx.commit().await?;
+    tracing::info!(username, revoked, "sessions revoked");
+    Ok(revoked)
 }
 
 /// Ends a session (logging out); unknown tokens are ignored.

@@ -428,3 +428,87 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
         .unwrap();
     assert_eq!(health.status(), 200);
 }
+
+async fn delete(t: &TestServer, token: Option<&str>, path: &str) -> Reply {
+    let mut request = t.http.delete(t.url(path));
+    if let Some(token) = token {
+        request = request.bearer_auth(token);
+    }
+    reply(request.send().await.unwrap()).await
+}
+
+#[tokio::test]
+async fn a_session_ends_by_logout_or_by_an_admins_revocation() {
+    let t = start("sessions").await;
+    // Logging out ends this session only.
+    let second = t.login("cora").await;
+    assert_eq!(
+        delete(&t, Some(&second), "/sessions/current").await.status,
+        204
+    );
+    t.get(Some(&second), "/jobs")
+        .await
+        .error(401, "unauthorized");
+    assert_eq!(t.get(Some(&t.coordinator), "/jobs").await.status, 200);
+    delete(&t, None, "/sessions/current")
+        .await
+        .error(401, "unauthorized");
+
+    // Only an admin revokes, and every session of the user ends.
+    let other = t.login("cora").await;
+    delete(&t, Some(&t.reviewer), "/users/cora/sessions")
+        .await
+        .error(403, "forbidden");
+    let r = delete(&t, Some(&t.admin), "/users/cora/sessions").await;
+    assert_eq!(
+        (r.status.as_u16(), &r.body["revoked"]),
+        (200, &json!(2)),
+        "{}",
+        r.body
+    );
+    for token in [&t.coordinator, &other] {
+        t.get(Some(token), "/jobs").await.error(401, "unauthorized");
+    }
+    assert_eq!(t.get(Some(&t.reviewer), "/jobs").await.status, 200);
+    delete(&t, Some(&t.admin), "/users/nobody/sessions")
+        .await
+        .error(404, "not_found");
+    // Logging in again works.
+    assert_eq!(
+        t.get(Some(&t.login("cora").await), "/jobs").await.status,
+        200
+    );
+}
+
+#[tokio::test]
+async fn weak_passwords_are_refused_when_a_user_is_added() {
+    let t = start("password-policy").await;
+    let state = &t.server.state;
+    for weak in [
+        "12345678",
+        "        ",
+        "123456789012",
+        "passwordpassword",
+        "eve-is-my-name-eve",
+    ] {
+        let e = bloodscan_server::admin::add_user(
+            &state.db,
+            t.clock.as_ref(),
+            "eve",
+            bloodscan_server::auth::Role::Reviewer,
+            weak,
+        )
+        .await
+        .unwrap_err();
+        assert!(e.to_string().contains("password"), "{weak:?}: {e}");
+    }
+    bloodscan_server::admin::add_user(
+        &state.db,
+        t.clock.as_ref(),
+        "eve",
+        bloodscan_server::auth::Role::Reviewer,
+        "lanterns over the river delta",
+    )
+    .await
+    .unwrap();
+}

@@ -90,6 +90,8 @@ async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
         recordings::job_recording,
         recordings::fleet_recording,
         sessions::login,
+        sessions::logout,
+        sessions::revoke,
         microscopes::list_microscopes,
         microscopes::add_microscope,
         microscopes::revoke_microscope
