@@ -47,10 +47,22 @@ impl Builds {
     }
 }
 
+/// A recording made, open for reading (a newer version may replace the name meanwhile).
+#[derive(Debug)]
+pub struct Recording {
+    /// The file, open.
+    pub file: tokio::fs::File,
+    /// Where it was when opened.
+    pub path: PathBuf,
+}
+
 /// The recording at `path`, open, if it has been made.
-async fn open_made(path: &Path) -> Result<Option<tokio::fs::File>, ApiError> {
+async fn open_made(path: &Path) -> Result<Option<Recording>, ApiError> {
     match tokio::fs::File::open(path).await {
-        Ok(file) => Ok(Some(file)),
+        Ok(file) => Ok(Some(Recording {
+            file,
+            path: path.to_owned(),
+        })),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(ApiError::Internal(format!(
             "opening {}: {e}",
@@ -60,7 +72,7 @@ async fn open_made(path: &Path) -> Result<Option<tokio::fs::File>, ApiError> {
 }
 
 /// A scan's recording, open: made now unless one of the same sites is cached.
-pub async fn scan(state: &AppState, job_id: &str) -> Result<tokio::fs::File, ApiError> {
+pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError> {
     let job = state.queue.job(job_id).await?;
     let sites = state.queue.site_records(job_id, None).await?;
     // Stacks are immutable once stored, so the count of stored sites and the final state name
@@ -180,7 +192,7 @@ fn jpeg_size(jpeg: &[u8]) -> Option<(u32, u32)> {
 }
 
 /// The fleet's focus-quality recording, made now, open.
-pub async fn fleet(state: &AppState) -> Result<tokio::fs::File, ApiError> {
+pub async fn fleet(state: &AppState) -> Result<Recording, ApiError> {
     let series: Vec<(String, Vec<FleetPoint>)> = quality(state)
         .await?
         .into_iter()

@@ -29,7 +29,7 @@ pub(super) async fn job_recording(
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
     let file = crate::recordings::scan(&state, &job_id).await?;
-    rrd_download(file, &format!("bloodscan-{job_id}.rrd")).await
+    rrd_download(file.file, &format!("bloodscan-{job_id}.rrd")).await
 }
 
 #[utoipa::path(get, path = "/api/v1/fleet/recording.rrd", tag = "coordinator",
@@ -40,5 +40,5 @@ pub(super) async fn fleet_recording(
     _user: User,
 ) -> Result<Response, ApiError> {
     let file = crate::recordings::fleet(&state).await?;
-    rrd_download(file, "bloodscan-fleet.rrd").await
+    rrd_download(file.file, "bloodscan-fleet.rrd").await
 }
