@@ -23,6 +23,12 @@ for (const form of document.querySelectorAll("form[data-once]")) {
   });
 }
 
+// A select that filters a list submits its form when it changes (no inline handler: the
+// Content-Security-Policy allows this script only).
+for (const select of document.querySelectorAll("select[data-autosubmit]")) {
+  select.addEventListener("change", () => select.form && select.form.submit());
+}
+
 function update(el, job) {
   const state = el.querySelector("[data-role=state]");
   if (state) {

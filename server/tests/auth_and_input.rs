@@ -363,6 +363,8 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
         "/api/v1/jobs/{job_id}/recording.rrd",
         "/api/v1/fleet/recording.rrd",
         "/api/v1/sessions",
+        "/api/v1/sessions/current",
+        "/api/v1/users/{username}/sessions",
         "/api/v1/microscopes",
         "/api/v1/microscopes/{name}/revoke",
     ] {
@@ -373,7 +375,7 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
     }
     assert_eq!(
         paths.len(),
-        17,
+        19,
         "a route was added without documenting it, or vice versa"
     );
     let schemas = doc.body["components"]["schemas"].as_object().unwrap();

@@ -265,3 +265,65 @@ async fn recordings_downloaded_during_a_live_scan_never_fail() {
         "temporary files left: {cached:?}"
     );
 }
+
+#[tokio::test]
+async fn a_refusal_before_the_body_is_read_says_connection_close() {
+    let t = start("connection-close").await;
+    let connection = |r: &reqwest::Response| {
+        r.headers()
+            .get("connection")
+            .map(|v| v.to_str().unwrap().to_owned())
+    };
+    // An upload without a token: refused before a byte of its body is read.
+    let r = t
+        .http
+        .put(t.url(&format!("/jobs/j/blobs/{}?attempt=1", "0".repeat(64))))
+        .body(vec![0u8; 1 << 20])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 401);
+    assert_eq!(connection(&r).as_deref(), Some("close"));
+    // A JSON body over the limit.
+    let r = t
+        .http
+        .post(t.url("/sessions"))
+        .header("content-type", "application/json")
+        .body(vec![b' '; 8 << 20])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 413);
+    assert_eq!(connection(&r).as_deref(), Some("close"));
+    // A refusal of a request without a body keeps the connection.
+    let r = t.http.get(t.url("/jobs")).send().await.unwrap();
+    assert_eq!(r.status(), 401);
+    assert_eq!(connection(&r), None);
+}
+
+#[tokio::test]
+async fn pages_and_api_replies_carry_the_security_headers() {
+    let t = start("security-headers").await;
+    for path in ["/login", "/api/v1/jobs", "/healthz"] {
+        let r = t
+            .http
+            .get(format!("{}{path}", t.base))
+            .send()
+            .await
+            .unwrap();
+        let h = r.headers();
+        assert_eq!(
+            h.get("content-security-policy")
+                .map(|v| v.to_str().unwrap()),
+            Some(bloodscan_server::app::CONTENT_SECURITY_POLICY),
+            "{path}"
+        );
+        assert_eq!(h.get("x-frame-options").unwrap(), "DENY", "{path}");
+        assert_eq!(
+            h.get("x-content-type-options").unwrap(),
+            "nosniff",
+            "{path}"
+        );
+        assert_eq!(h.get("referrer-policy").unwrap(), "same-origin", "{path}");
+    }
+}

@@ -58,7 +58,7 @@ pub async fn list(
             @if user.can_submit() { a href="/jobs/new" { button.primary type="button" tabindex="-1" { "New scan" } } }
             form method="get" action="/jobs" {
                 label for="state-filter" { "Show " }
-                select #state-filter name="state" onchange="this.form.submit()" {
+                select #state-filter name="state" data-autosubmit {
                     option value="" selected[filter.is_none()] { "all states" }
                     @for s in JobState::ALL {
                         option value=(s.as_str()) selected[filter == Some(s)] { (super::layout::state_label(s)) }
