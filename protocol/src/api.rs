@@ -267,10 +267,14 @@ pub struct Lease {
 pub struct Progress {
     /// Sites finished by the agent (stored or spooled).
     pub sites_done: u32,
-    /// Free text for people, e.g. "site 14: second curve".
+    /// Free text for people, e.g. "site 14: second curve"; the server keeps the first
+    /// [`MAX_PROGRESS_MESSAGE_CHARS`].
     #[serde(default)]
     pub message: String,
 }
+
+/// How much of a progress message the server keeps, in characters.
+pub const MAX_PROGRESS_MESSAGE_CHARS: usize = 200;
 
 /// A lease renewal.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

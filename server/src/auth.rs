@@ -10,6 +10,7 @@ use bloodscan_protocol::api::Session;
 
 use crate::http::ApiError;
 use crate::state::AppState;
+use crate::storage::sqlite::Db;
 
 /// Prefix of a microscope's token.
 pub const AGENT_TOKEN_PREFIX: &str = "bsm_";
@@ -343,8 +344,8 @@ pub async fn log_in(
 
 /// Ends every session of a user (an admin's revocation: a leaked token stops working now);
 /// how many there were.
-pub async fn revoke_sessions(state: &AppState, username: &str) -> Result<u64, ApiError> {
-    let mut tx = state.db.write().await?;
+pub async fn revoke_sessions(db: &Db, username: &str) -> Result<u64, ApiError> {
+    let mut tx = db.write().await?;
     let user: Option<(i64,)> = sqlx::query_as("SELECT id FROM users WHERE username = ?")
         .bind(username)
         .fetch_optional(&mut *tx)

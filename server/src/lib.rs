@@ -22,6 +22,7 @@ pub mod recordings;
 pub mod serve;
 pub mod state;
 pub mod storage;
+pub mod sweep;
 pub mod thumbnails;
 pub mod validate;
 pub mod web;
@@ -57,7 +58,8 @@ impl RunningServer {
     }
 }
 
-/// Binds and serves in the background, reaping expired leases every `reap_every`.
+/// Binds and serves in the background, reaping expired leases every `reap_every` and sweeping
+/// orphan files (at once, then every `sweep.every`).
 pub async fn start(config: ServerConfig) -> Result<RunningServer, StartError> {
     start_with_clock(config, Arc::new(SystemClock)).await
 }
@@ -97,6 +99,11 @@ pub async fn start_with_clock(
             }
         }
     });
+    tokio::spawn(sweep::periodically(
+        state.clone(),
+        state.config.sweep,
+        shutdown.subscribe(),
+    ));
     let app = app::router(state.clone());
     let mut limits = state.config.connections;
     limits.max_connections = serve::fit_to_descriptors(limits.max_connections);

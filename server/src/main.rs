@@ -101,6 +101,11 @@ enum UserCommand {
         #[arg(long)]
         role: String,
     },
+    /// End every session of a user now (a leaked token, a person leaving).
+    Revoke {
+        /// Login name.
+        name: String,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -169,6 +174,12 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             let db = open_db(&data_dir(cli.data_dir, None)).await?;
             admin::add_user(&db, &clock, &name, role, password).await?;
             println!("added {} {name}", role.as_str());
+            Ok(())
+        }
+        Command::User(UserCommand::Revoke { name }) => {
+            let db = open_db(&data_dir(cli.data_dir, None)).await?;
+            let revoked = bloodscan_server::auth::revoke_sessions(&db, &name).await?;
+            println!("revoked {revoked} session(s) of {name}");
             Ok(())
         }
         Command::Microscope(MicroscopeCommand::Add { name }) => {

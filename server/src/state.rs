@@ -36,6 +36,8 @@ pub struct ServerConfig {
     pub connections: crate::serve::ConnectionLimits,
     /// The largest image frame accepted (the camera's full resolution).
     pub image_limits: crate::jpeg::ImageLimits,
+    /// How often orphan and temporary files are swept, and how old they must be.
+    pub sweep: crate::sweep::SweepConfig,
 }
 
 impl ServerConfig {
@@ -53,6 +55,7 @@ impl ServerConfig {
             trusted_proxies: Vec::new(),
             connections: crate::serve::ConnectionLimits::default(),
             image_limits: crate::jpeg::ImageLimits::default(),
+            sweep: crate::sweep::SweepConfig::default(),
         }
     }
 }
@@ -98,6 +101,8 @@ pub struct AppState {
     pub logins: ratelimit::LoginLimiter,
     /// Recordings being built, one build per version.
     pub recording_builds: crate::recordings::Builds,
+    /// Blob commits against the orphan sweep.
+    pub sweep_gate: crate::sweep::Gate,
 }
 
 impl AppState {
@@ -124,6 +129,7 @@ impl AppState {
             config: Arc::new(config),
             logins: ratelimit::LoginLimiter::new(),
             recording_builds: Default::default(),
+            sweep_gate: Default::default(),
         })
     }
 }

@@ -40,7 +40,19 @@ pub fn name(field: &str, value: &str) -> Result<(), Invalid> {
     }
 }
 
-/// Free text people type: 1..=`max` characters, no control characters.
+/// Characters that change how the text around them is shown without showing themselves: bidi
+/// marks, embeddings, overrides and isolates (the "Trojan Source" trick), and line and paragraph
+/// separators that split one log line or table cell into two.
+fn is_deceptive(c: char) -> bool {
+    matches!(
+        c,
+        '\u{061C}' | '\u{200E}' | '\u{200F}' | '\u{202A}'..='\u{202E}' | '\u{2066}'..='\u{2069}'
+            | '\u{2028}' | '\u{2029}'
+    )
+}
+
+/// Free text people type: 1..=`max` characters, no control, bidi-control or separator
+/// characters, no space at either end (see [`normalised`]).
 pub fn text(field: &str, value: &str, max: usize) -> Result<(), Invalid> {
     let chars = value.chars().count();
     if chars == 0 || chars > max {
@@ -52,7 +64,44 @@ pub fn text(field: &str, value: &str, max: usize) -> Result<(), Invalid> {
     if value.chars().any(char::is_control) {
         return Err(Invalid::new(field, "must not contain control characters"));
     }
+    if let Some(c) = value.chars().find(|&c| is_deceptive(c)) {
+        return Err(Invalid::new(
+            field,
+            format!(
+                "must not contain U+{:04X}, which reorders or splits the text around it",
+                u32::from(c)
+            ),
+        ));
+    }
+    if value.trim() != value {
+        return Err(Invalid::new(field, "must not start or end with spaces"));
+    }
     Ok(())
+}
+
+/// What people typed, in one canonical form: Unicode NFC (so one name has one spelling,
+/// whichever keyboard typed it), surrounding whitespace trimmed.
+pub fn normalised(value: &str) -> String {
+    use unicode_normalization::UnicodeNormalization;
+    value.trim().nfc().collect()
+}
+
+/// Free text a machine sends for people (a progress message): kept, but NFC, at most
+/// `max_chars` characters, each control, bidi-control or separator character replaced by
+/// U+FFFD, so a heartbeat never fails over its message and a page never shows it reordered.
+pub fn cleaned(value: &str, max_chars: usize) -> String {
+    use unicode_normalization::UnicodeNormalization;
+    value
+        .nfc()
+        .take(max_chars)
+        .map(|c| {
+            if c.is_control() || is_deceptive(c) {
+                char::REPLACEMENT_CHARACTER
+            } else {
+                c
+            }
+        })
+        .collect()
 }
 
 /// Everything about a submission that can be checked without the database.

@@ -514,3 +514,88 @@ async fn weak_passwords_are_refused_when_a_user_is_added() {
     .await
     .unwrap();
 }
+
+#[tokio::test]
+async fn text_is_normalised_and_bounded() {
+    let t = start("text").await;
+    // A sample id that reorders or splits what is shown after it is refused, naming why.
+    for (bad, why) in [
+        ("S-1\u{202E}cod.exe", "U+202E"),
+        ("S-1\u{2066}x\u{2069}", "U+2066"),
+        ("S-1\u{2028}forged line", "U+2028"),
+    ] {
+        let mut s = spec(1, 1);
+        s.sample_id = bad.into();
+        let r = t
+            .post(Some(&t.coordinator), "/jobs", &json!({"spec": s}))
+            .await;
+        assert_eq!(r.status, 422, "{bad:?}: {}", r.body);
+        assert_eq!(r.body["field"], "spec.sample_id", "{bad:?}");
+        assert!(
+            r.body["message"].as_str().unwrap().contains(why),
+            "{bad:?}: {}",
+            r.body
+        );
+    }
+    // One name, one spelling: a decomposed "é" is stored composed, and surrounding space
+    // a form added is trimmed.
+    let mut s = spec(1, 1);
+    s.sample_id = "Ade\u{301}-7 ".into();
+    let r = t
+        .post(Some(&t.coordinator), "/jobs", &json!({"spec": s}))
+        .await;
+    assert_eq!(r.status, 201, "{}", r.body);
+    assert_eq!(r.body["spec"]["sample_id"], "Ad\u{e9}-7");
+    // A heartbeat's message is kept, cleaned and bounded; the heartbeat never fails over it.
+    let m = t.microscope("m", "100x-oil").await;
+    let lease = t.claim(&m).await.unwrap();
+    let message = format!("site 1\u{202E}\n{}", "x".repeat(1 << 20));
+    let r = t
+        .post(
+            Some(&m),
+            &format!("/jobs/{}/heartbeat", lease.job_id),
+            &json!({"attempt": lease.attempt, "progress": {"sites_done": 1, "message": message}}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    let (stored,): (String,) = sqlx::query_as("SELECT progress_json FROM jobs WHERE id = ?")
+        .bind(&lease.job_id)
+        .fetch_one(t.server.state.db.reader())
+        .await
+        .unwrap();
+    let stored: serde_json::Value = serde_json::from_str(&stored).unwrap();
+    let kept = stored["message"].as_str().unwrap();
+    assert_eq!(
+        kept.chars().count(),
+        bloodscan_protocol::api::MAX_PROGRESS_MESSAGE_CHARS
+    );
+    assert!(kept.starts_with("site 1\u{FFFD}\u{FFFD}x"), "{kept:?}");
+}
+
+#[tokio::test]
+async fn idempotency_keys_are_each_users_own() {
+    let t = start("idempotency-per-user").await;
+    bloodscan_server::admin::add_user(
+        &t.server.state.db,
+        t.clock.as_ref(),
+        "cleo",
+        bloodscan_server::auth::Role::Coordinator,
+        PASSWORD,
+    )
+    .await
+    .unwrap();
+    let cleo = t.login("cleo").await;
+    let body = json!({"spec": spec(2, 2), "idempotency_key": "form-1"});
+    let first = t.post(Some(&t.coordinator), "/jobs", &body).await;
+    assert_eq!(first.status, 201, "{}", first.body);
+    // Another user's identical key is another submission, not a replay of cora's.
+    let theirs = t.post(Some(&cleo), "/jobs", &body).await;
+    assert_eq!(theirs.status, 201, "{}", theirs.body);
+    assert_ne!(theirs.body["id"], first.body["id"]);
+    let other = json!({"spec": spec(3, 3), "idempotency_key": "form-1"});
+    let r = t.post(Some(&cleo), "/jobs", &other).await;
+    r.error(409, "idempotency_key_reused");
+    let again = t.post(Some(&t.coordinator), "/jobs", &body).await;
+    assert_eq!(again.status, 200);
+    assert_eq!(again.body["id"], first.body["id"]);
+}

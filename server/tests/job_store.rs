@@ -174,7 +174,13 @@ impl<F: Fixture> Case<F> {
         for bytes in &images {
             let size_bytes = bytes.len() as u64;
             self.queue
-                .record_blob(&sha256_hex(bytes), size_bytes)
+                .record_blob(
+                    agent,
+                    &lease.job_id,
+                    lease.attempt,
+                    &sha256_hex(bytes),
+                    size_bytes,
+                )
                 .await?;
         }
         let mut stack = stack_upload(lease.attempt, site, &images);
@@ -404,6 +410,91 @@ async fn stacks_are_stored_once<F: Fixture>() {
     let records = case.queue.site_records(&job, Some(0)).await.unwrap();
     assert_eq!(records[0].focused_image().map(|i| i.z_steps), Some(110));
     assert!(case.queue.diagnostics(&job, 1).await.is_err());
+}
+
+async fn blobs_belong_to_the_job_that_uploaded_them<F: Fixture>() {
+    let case = Case::<F>::new("blob-owners").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let b = case.fixture.microscope("b", "100x-oil").await;
+    let job_a = case.submit(spec(1)).await;
+    let job_b = case.submit(spec(1)).await;
+    let lease_a = case.claim(&a).await.unwrap();
+    let lease_b = case.claim(&b).await.unwrap();
+    assert_eq!(
+        (lease_a.job_id.as_str(), lease_b.job_id.as_str()),
+        (job_a.as_str(), job_b.as_str())
+    );
+    let image = b"a's image".to_vec();
+    let sha256 = sha256_hex(&image);
+    let size_bytes = image.len() as u64;
+    let first = case
+        .queue
+        .record_blob(&a, &job_a, lease_a.attempt, &sha256, size_bytes)
+        .await
+        .unwrap();
+    assert!(first.new_blob && first.new_for_job, "{first:?}");
+    let again = case
+        .queue
+        .record_blob(&a, &job_a, lease_a.attempt, &sha256, size_bytes)
+        .await
+        .unwrap();
+    assert!(!again.new_blob && !again.new_for_job, "a retry: {again:?}");
+    // B's job does not hold A's image: it may not name it in a stack, nor learn it exists.
+    assert_eq!(
+        case.queue.held_blob_size(&job_a, &sha256).await.unwrap(),
+        Some(size_bytes)
+    );
+    assert_eq!(
+        case.queue.held_blob_size(&job_b, &sha256).await.unwrap(),
+        None
+    );
+    let borrowed = stack_upload(lease_b.attempt, 0, std::slice::from_ref(&image));
+    let e = case
+        .queue
+        .store_stack(&b, &job_b, &borrowed)
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&e, JobError::Invalid(i) if i.field == "images[0]"),
+        "{e:?}"
+    );
+    // Once B has sent the bytes itself, they are its job's too (stored once).
+    let own = case
+        .queue
+        .record_blob(&b, &job_b, lease_b.attempt, &sha256, size_bytes)
+        .await
+        .unwrap();
+    assert!(!own.new_blob && own.new_for_job, "{own:?}");
+    assert!(
+        !case
+            .queue
+            .store_stack(&b, &job_b, &borrowed)
+            .await
+            .unwrap()
+            .duplicate
+    );
+    // The fence holds at the commit: a blob for another microscope's job, or from an attempt
+    // superseded while its body streamed in, is refused.
+    let theirs = case
+        .queue
+        .record_blob(&b, &job_a, lease_a.attempt, &sha256, size_bytes)
+        .await;
+    assert!(matches!(theirs, Err(JobError::Forbidden(_))), "{theirs:?}");
+    let newer = case.claim(&a).await.unwrap();
+    assert_eq!(newer.attempt, lease_a.attempt + 1);
+    let stale = case
+        .queue
+        .record_blob(&a, &job_a, lease_a.attempt, &sha256_hex(b"late"), 4)
+        .await
+        .unwrap_err();
+    assert_eq!(conflict(&stale), Some(Conflict::StaleAttempt));
+    assert_eq!(
+        case.queue
+            .held_blob_size(&job_a, &sha256_hex(b"late"))
+            .await
+            .unwrap(),
+        None
+    );
 }
 
 async fn an_expired_lease_requeues_until_the_retry_limit<F: Fixture>() {
@@ -697,6 +788,10 @@ macro_rules! conformance {
             #[tokio::test]
             async fn stacks_are_stored_once() {
                 super::stacks_are_stored_once::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn blobs_belong_to_the_job_that_uploaded_them() {
+                super::blobs_belong_to_the_job_that_uploaded_them::<$fixture>().await;
             }
             #[tokio::test]
             async fn an_expired_lease_requeues_until_the_retry_limit() {

@@ -455,8 +455,8 @@ async fn submission_is_idempotent() {
 
 #[tokio::test]
 async fn a_duplicate_blob_is_acknowledged_and_the_connection_stays_usable() {
-    // Two microscopes imaging identical fields send identical bytes; the second upload must get
-    // its receipt even though its body is no longer needed.
+    // An agent resends an image its job already holds (its receipt was lost); the upload must
+    // get its receipt even though its body is no longer needed.
     let t = start("dup-large").await;
     let job_a = t.submit(&spec(1, 1)).await;
     let job_b = t.submit(&spec(1, 1)).await;
@@ -470,6 +470,8 @@ async fn a_duplicate_blob_is_acknowledged_and_the_connection_stays_usable() {
     );
     let body = jpeg_like("dup-large", 60_000);
     assert_eq!(t.put_blob(&a, &job_a, 1, body.clone()).await.status, 201);
+    // Identical bytes from another job are that job's to send once: only then is it a duplicate.
+    assert_eq!(t.put_blob(&b, &job_b, 1, body.clone()).await.status, 201);
     // Streamed in small chunks, so the body is still arriving when the server knows its answer;
     // many times over one keep-alive client, as an agent's uploader does.
     let sha = sha256_hex(&body);
@@ -494,6 +496,47 @@ async fn a_duplicate_blob_is_acknowledged_and_the_connection_stays_usable() {
         let beat = t.heartbeat(&b, &job_b, 1).await;
         assert_eq!(beat.status, 200, "the connection is still usable");
     }
+}
+
+#[tokio::test]
+async fn another_jobs_image_is_neither_confirmed_nor_attachable() {
+    let t = start("blob-owners").await;
+    let job_a = t.submit(&spec(1, 1)).await;
+    let job_b = t.submit(&spec(1, 1)).await;
+    let a = t.microscope("a", "100x-oil").await;
+    let b = t.microscope("b", "100x-oil").await;
+    let lease_a = t.claim(&a).await.unwrap();
+    let lease_b = t.claim(&b).await.unwrap();
+    assert_eq!(
+        (lease_a.job_id.as_str(), lease_b.job_id.as_str()),
+        (job_a.as_str(), job_b.as_str())
+    );
+    let images = site_images(&job_a, 0);
+    assert_eq!(
+        t.put_blob(&a, &job_a, 1, images[0].clone()).await.status,
+        201
+    );
+    // Garbage under A's image's name is read and checked like any upload (it was "duplicate").
+    let sha = sha256_hex(&images[0]);
+    let r = t
+        .http
+        .put(t.url(&format!("/jobs/{job_b}/blobs/{sha}?attempt=1")))
+        .bearer_auth(&b)
+        .body(b"not the image".to_vec())
+        .send()
+        .await
+        .unwrap();
+    reply(r).await.error(422, "invalid");
+    // Nor can B name A's image in its own stack without sending it.
+    let borrowed = stack_upload(1, 0, &images[..1]);
+    let r = t
+        .post(
+            Some(&b),
+            &format!("/jobs/{job_b}/stacks"),
+            &serde_json::to_value(&borrowed).unwrap(),
+        )
+        .await;
+    assert!(r.error(422, "invalid").contains("has not been uploaded"));
 }
 
 #[tokio::test]

@@ -25,15 +25,17 @@ pub fn router() -> Router<AppState> {
 
 /// The attempt a blob upload belongs to.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub(super) struct AttemptQuery {
     /// The attempt that holds the lease.
+    #[param(minimum = 1)]
     pub(super) attempt: u32,
 }
 
 #[utoipa::path(put, path = "/api/v1/jobs/{job_id}/blobs/{sha256}", tag = "agent",
     params(("job_id" = String, Path, description = "Job id"),
-           ("sha256" = String, Path, description = "Hex SHA-256 of the body"),
+           ("sha256" = String, Path, description = "Hex SHA-256 of the body", pattern = "^[0-9a-f]{64}$"),
            AttemptQuery),
     request_body(content = Vec<u8>, content_type = "image/jpeg"),
     responses((status = 201, body = BlobReceipt), (status = 200, description = "Already stored", body = BlobReceipt),
@@ -59,14 +61,16 @@ pub(super) async fn put_blob(
         )));
     }
     let early = match agent {
-        Ok(agent) => before_blob(&state, &agent, &job_id, query.attempt, &sha256).await,
+        Ok(agent) => before_blob(&state, &agent, &job_id, query.attempt, &sha256)
+            .await
+            .map(|held| (agent, held)),
         Err(e) => Err(e),
     };
-    match early {
-        Ok(None) => {}
+    let agent = match early {
+        Ok((agent, None)) => agent,
         // Replying before the body is read makes a client that is still sending see a broken
         // connection instead of the reply (a duplicate looked like an outage): read it first.
-        Ok(Some(receipt)) => {
+        Ok((_, Some(receipt))) => {
             drain(body, limit).await;
             return Ok((StatusCode::OK, Json(receipt)).into_response());
         }
@@ -74,7 +78,7 @@ pub(super) async fn put_blob(
             drain(body, limit).await;
             return Err(e);
         }
-    }
+    };
     let staged = blobs::stage(
         &state.staging_dir,
         body.into_data_stream(),
@@ -87,7 +91,12 @@ pub(super) async fn put_blob(
     // recording that shows it, and a claimed giant would cost its decoder gigabytes.
     crate::jpeg::check(staged.head(), state.config.image_limits)
         .map_err(|e| ApiError::Invalid(crate::validate::Invalid::new("body", e)))?;
-    let receipt = detached(async move { commit_blob(&state, staged).await }).await?;
+    let upload = Upload {
+        agent,
+        job_id,
+        attempt: query.attempt,
+    };
+    let receipt = detached(async move { commit_blob(&state, &upload, staged).await }).await?;
     let status = if receipt.duplicate {
         StatusCode::OK
     } else {
@@ -110,7 +119,7 @@ async fn drain(body: Body, limit: u64) {
 }
 
 #[utoipa::path(get, path = "/api/v1/blobs/{sha256}", tag = "coordinator",
-    params(("sha256" = String, Path, description = "Hex SHA-256")),
+    params(("sha256" = String, Path, description = "Hex SHA-256", pattern = "^[0-9a-f]{64}$")),
     responses((status = 200, content_type = "image/jpeg", body = Vec<u8>), (status = 404, body = ErrorBody)))]
 /// An image.
 pub(super) async fn get_blob(
@@ -143,8 +152,9 @@ impl From<blobs::StageError> for ApiError {
     }
 }
 
-/// Checks a blob upload may proceed: a valid name and a live lease; a blob already stored is
-/// acknowledged at once.
+/// Checks a blob upload may proceed: a valid name and a live lease; a blob this job already
+/// holds is acknowledged at once (one only another job holds must be sent in full: its
+/// existence is not this microscope's to learn).
 async fn before_blob(
     state: &AppState,
     agent: &Agent,
@@ -160,7 +170,7 @@ async fn before_blob(
     state.queue.require_lease(agent, job_id, attempt).await?;
     Ok(state
         .queue
-        .blob_size(sha256)
+        .held_blob_size(job_id, sha256)
         .await?
         .map(|size_bytes| BlobReceipt {
             sha256: sha256.to_owned(),
@@ -169,23 +179,42 @@ async fn before_blob(
         }))
 }
 
-/// Commits a staged blob to the blob store, then records it.
-async fn commit_blob(state: &AppState, mut staged: StagedBlob) -> Result<BlobReceipt, ApiError> {
+/// Who uploads a blob, and for which job and attempt.
+struct Upload {
+    agent: Agent,
+    job_id: String,
+    attempt: u32,
+}
+
+/// Commits a staged blob to the blob store, then records it as the job's, fenced again.
+async fn commit_blob(
+    state: &AppState,
+    upload: &Upload,
+    mut staged: StagedBlob,
+) -> Result<BlobReceipt, ApiError> {
+    // Until its row exists, a committed blob is what the orphan sweep looks for.
+    let _committing = state.sweep_gate.commit().await;
     state
         .blobs
         .commit(&mut staged)
         .await
         .map_err(|e| ApiError::Internal(format!("storing blob: {e}")))?;
-    let inserted = state
+    let recorded = state
         .queue
-        .record_blob(staged.sha256(), staged.size_bytes())
+        .record_blob(
+            &upload.agent,
+            &upload.job_id,
+            upload.attempt,
+            staged.sha256(),
+            staged.size_bytes(),
+        )
         .await?;
-    if inserted {
+    if recorded.new_blob {
         state.metrics.blob_stored(staged.size_bytes());
     }
     Ok(BlobReceipt {
         sha256: staged.sha256().to_owned(),
         size_bytes: staged.size_bytes(),
-        duplicate: !inserted,
+        duplicate: !recorded.new_for_job,
     })
 }

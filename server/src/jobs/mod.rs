@@ -17,15 +17,15 @@ use std::time::Duration;
 
 use bloodscan_protocol::StackDiagnostics;
 use bloodscan_protocol::api::{
-    Complete, Heartbeat, HeartbeatReply, JobEvent, JobView, Lease, StackReceipt, StackSummary,
-    StackUpload, SubmitJob, Target,
+    Complete, Heartbeat, HeartbeatReply, JobEvent, JobView, Lease, MAX_PROGRESS_MESSAGE_CHARS,
+    Progress, StackReceipt, StackSummary, StackUpload, SubmitJob, Target,
 };
 use tokio::sync::Notify;
 
 pub use self::error::{Conflict, JobError};
 pub use self::fence::Fenced;
 pub use self::lifecycle::{AttemptEnd, EventKind, JobState};
-pub use self::store::{Agent, JobStore, JobTarget, SiteRecord};
+pub use self::store::{Agent, BlobRecorded, JobStore, JobTarget, SiteRecord};
 use self::store::{Beat, NewJob, NewStack, Submitted};
 use self::wakeups::{Waiters, Waiting};
 use crate::clock::Clock;
@@ -130,8 +130,9 @@ impl Queue {
         &self,
         user_id: i64,
         username: &str,
-        submit: SubmitJob,
+        mut submit: SubmitJob,
     ) -> Result<(JobView, bool), JobError> {
+        submit.spec.sample_id = validate::normalised(&submit.spec.sample_id);
         validate::submission(&submit)?;
         let id = uuid::Uuid::new_v4().to_string();
         let submitted = self
@@ -249,7 +250,11 @@ impl Queue {
     ) -> Result<HeartbeatReply, JobError> {
         let now_ms = self.clock.now_ms();
         let lease_expires_ms = now_ms + self.config.lease_ms;
-        let progress = serde_json::to_string(&beat.progress)
+        let progress = Progress {
+            sites_done: beat.progress.sites_done,
+            message: validate::cleaned(&beat.progress.message, MAX_PROGRESS_MESSAGE_CHARS),
+        };
+        let progress = serde_json::to_string(&progress)
             .map_err(|e| JobError::Store(format!("progress: {e}")))?;
         let renewed = self
             .store
@@ -427,20 +432,46 @@ impl Queue {
         self.store.site_records(job_id, site).await
     }
 
-    /// The size of a stored blob, if it is stored.
-    pub async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError> {
-        self.store.blob_size(sha256).await
+    /// The size of a blob the job holds (one of its attempts uploaded it), if it does.
+    pub async fn held_blob_size(
+        &self,
+        job_id: &str,
+        sha256: &str,
+    ) -> Result<Option<u64>, JobError> {
+        self.store.held_blob_size(job_id, sha256).await
+    }
+
+    /// Those of `candidates` no blob row names.
+    pub async fn unrecorded_blobs(&self, candidates: &[String]) -> Result<Vec<String>, JobError> {
+        self.store.unrecorded_blobs(candidates).await
     }
 
     /// True when `sha256` names a stored blob (a malformed name never does).
     pub async fn has_blob(&self, sha256: &str) -> Result<bool, JobError> {
-        Ok(crate::hash::is_sha256_hex(sha256) && self.blob_size(sha256).await?.is_some())
+        Ok(crate::hash::is_sha256_hex(sha256) && self.store.blob_size(sha256).await?.is_some())
     }
 
-    /// Records a blob committed to the blob store; false if it was already recorded.
-    pub async fn record_blob(&self, sha256: &str, size_bytes: u64) -> Result<bool, JobError> {
+    /// Records a blob committed to the blob store as the job's, if `attempt` still holds the
+    /// lease now that the body is in.
+    pub async fn record_blob(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        attempt: u32,
+        sha256: &str,
+        size_bytes: u64,
+    ) -> Result<BlobRecorded, JobError> {
         self.store
-            .record_blob(sha256, size_bytes, self.clock.now_ms())
+            .record_blob(
+                agent,
+                store::NewBlob {
+                    job_id,
+                    attempt,
+                    sha256,
+                    size_bytes,
+                    now_ms: self.clock.now_ms(),
+                },
+            )
             .await
     }
 }

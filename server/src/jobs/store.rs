@@ -55,7 +55,7 @@ pub struct NewJob<'a> {
     pub submitted_by: i64,
     /// The submitting user's name, for the event log.
     pub username: &'a str,
-    /// A repeated key returns the first job.
+    /// A repeated key of the same user returns the first job (keys are each user's own).
     pub idempotency_key: Option<&'a str>,
     /// The scan.
     pub spec: &'a JobSpec,
@@ -255,11 +255,38 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
     /// The size of a recorded blob (its bytes are then durable in the blob store).
     async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError>;
 
-    /// Records a blob committed to the blob store; false if it was recorded already.
-    async fn record_blob(
-        &self,
-        sha256: &str,
-        size_bytes: u64,
-        now_ms: i64,
-    ) -> Result<bool, JobError>;
+    /// Those of `candidates` no blob row names (files the blob store holds for nobody).
+    async fn unrecorded_blobs(&self, candidates: &[String]) -> Result<Vec<String>, JobError>;
+
+    /// The size of a blob one of the job's attempts uploaded, if one did.
+    async fn held_blob_size(&self, job_id: &str, sha256: &str) -> Result<Option<u64>, JobError>;
+
+    /// Records a blob committed to the blob store as the job's, in one step with the fence: a
+    /// lease lost while the body streamed in refuses it.
+    async fn record_blob(&self, agent: &Agent, blob: NewBlob<'_>)
+    -> Result<BlobRecorded, JobError>;
+}
+
+/// A blob an attempt uploaded, committed to the blob store.
+#[derive(Debug, Clone, Copy)]
+pub struct NewBlob<'a> {
+    /// The job it was uploaded for.
+    pub job_id: &'a str,
+    /// The attempt that uploaded it.
+    pub attempt: u32,
+    /// Its hex SHA-256.
+    pub sha256: &'a str,
+    /// Its length.
+    pub size_bytes: u64,
+    /// Now.
+    pub now_ms: i64,
+}
+
+/// What recording a blob changed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BlobRecorded {
+    /// No job held these bytes before.
+    pub new_blob: bool,
+    /// This job did not hold them before (false: a retried upload).
+    pub new_for_job: bool,
 }

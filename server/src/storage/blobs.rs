@@ -138,6 +138,21 @@ pub trait BlobStore: Send + Sync + std::fmt::Debug + 'static {
     fn read<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<Vec<u8>>>;
     /// True when the blob is present.
     fn contains<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<bool>>;
+    /// The blobs whose names start with `prefix` (two hex digits: one 256th of the store).
+    fn list<'a>(&'a self, prefix: &'a str) -> BoxFuture<'a, io::Result<Vec<BlobEntry>>>;
+    /// Removes a blob; one already gone is no error.
+    fn remove<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>>;
+}
+
+/// A blob as the store lists it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BlobEntry {
+    /// Its name.
+    pub sha256: String,
+    /// Its length.
+    pub size_bytes: u64,
+    /// When it was last written.
+    pub modified: std::time::SystemTime,
 }
 
 /// Blobs as files `root/ab/cd/abcd…` on a local disk.
@@ -207,4 +222,55 @@ impl BlobStore for LocalDiskStore {
     fn contains<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<bool>> {
         Box::pin(async move { tokio::fs::try_exists(self.path_of(sha256)).await })
     }
+
+    fn list<'a>(&'a self, prefix: &'a str) -> BoxFuture<'a, io::Result<Vec<BlobEntry>>> {
+        let top = self.root.join(prefix);
+        Box::pin(async move {
+            tokio::task::spawn_blocking(move || list_shards(&top))
+                .await
+                .map_err(io::Error::other)?
+        })
+    }
+
+    fn remove<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
+        Box::pin(async move {
+            match tokio::fs::remove_file(self.path_of(sha256)).await {
+                Err(e) if e.kind() != io::ErrorKind::NotFound => Err(e),
+                _ => Ok(()),
+            }
+        })
+    }
+}
+
+/// Every blob file under one top-level shard directory (`root/ab/*/`); a missing one is empty.
+fn list_shards(top: &Path) -> io::Result<Vec<BlobEntry>> {
+    let mut found = Vec::new();
+    let shards = match std::fs::read_dir(top) {
+        Ok(shards) => shards,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(found),
+        Err(e) => return Err(e),
+    };
+    for shard in shards {
+        let shard = shard?;
+        if !shard.file_type()?.is_dir() {
+            continue;
+        }
+        for file in std::fs::read_dir(shard.path())? {
+            let file = file?;
+            let name = file.file_name().to_string_lossy().into_owned();
+            // Only blob names: anything else in the tree is not the store's to judge.
+            if !crate::hash::is_sha256_hex(&name) {
+                continue;
+            }
+            let meta = file.metadata()?;
+            if meta.is_file() {
+                found.push(BlobEntry {
+                    sha256: name,
+                    size_bytes: meta.len(),
+                    modified: meta.modified()?,
+                });
+            }
+        }
+    }
+    Ok(found)
 }

@@ -23,8 +23,8 @@ use crate::jobs::lifecycle::{
     when_every_site_is_stored,
 };
 use crate::jobs::store::{
-    Agent, Beat, Claimed, Ended, JobStore, JobTarget, NewJob, NewStack, ReapBatch, SiteRecord,
-    Submitted,
+    Agent, Beat, BlobRecorded, Claimed, Ended, JobStore, JobTarget, NewBlob, NewJob, NewStack,
+    ReapBatch, SiteRecord, Submitted,
 };
 use crate::jobs::uploads::outcome_name;
 use crate::jobs::{Conflict, JobError};
@@ -373,7 +373,7 @@ const COMPLETE_SUCCEEDED: &str = concat!(
 );
 
 /// A stack and its image rows, written only if the fence passes, the site is in the job and
-/// every image's blob exists; the image rows follow only if the stack went in.
+/// the job holds every image's blob; the image rows follow only if the stack went in.
 const STORE_STACK: &str = concat!(
     "INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome, sharpest_index,
                         focused_index, fitted_peak_z_steps, warnings_json, modelled_s, wall_s,
@@ -383,7 +383,8 @@ const STORE_STACK: &str = concat!(
     holds_lease!(),
     " AND +?4 < (SELECT sites_total FROM jobs WHERE id = +?1)
        AND NOT EXISTS (SELECT 1 FROM json_each(?17) i
-                         LEFT JOIN blobs b ON b.sha256 = json_extract(i.value, '$.sha256')
+                         LEFT JOIN job_blobs b
+                                ON b.job_id = ?1 AND b.sha256 = json_extract(i.value, '$.sha256')
                         WHERE b.sha256 IS NULL)
     ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id;
     INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
@@ -473,14 +474,15 @@ impl SqliteJobStore {
         Ok(Some(resumed))
     }
 
-    /// The first image whose blob is not recorded.
+    /// The first image whose blob the job does not hold.
     async fn first_missing_blob(
         &self,
+        job_id: &str,
         images: &[ImageRef],
     ) -> Result<Option<(usize, String)>, JobError> {
         // Blob rows are committed before their upload is acknowledged, so the read pool sees them.
         for (i, image) in images.iter().enumerate() {
-            if self.blob_size(&image.sha256).await?.is_none() {
+            if self.held_blob_size(job_id, &image.sha256).await?.is_none() {
                 return Ok(Some((i, image.sha256.clone())));
             }
         }
@@ -492,11 +494,15 @@ impl SqliteJobStore {
 impl JobStore for SqliteJobStore {
     async fn submit(&self, job: NewJob<'_>) -> Result<Submitted, JobError> {
         let spec_json = json(job.spec)?;
+        // Keys are scoped to their user (see the migration that made them so).
+        let scoped_key = job
+            .idempotency_key
+            .map(|key| format!("{}:{key}", job.submitted_by));
         let mut tx = self.db.write().await?;
-        if let Some(key) = job.idempotency_key {
+        if let (Some(key), Some(scoped)) = (job.idempotency_key, &scoped_key) {
             let existing: Option<(String, String)> =
                 sqlx::query_as("SELECT id, spec_json FROM jobs WHERE idempotency_key = ?")
-                    .bind(key)
+                    .bind(scoped)
                     .fetch_optional(&mut *tx)
                     .await?;
             if let Some((id, stored)) = existing {
@@ -535,7 +541,7 @@ impl JobStore for SqliteJobStore {
              VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
         )
         .bind(job.id)
-        .bind(job.idempotency_key)
+        .bind(&scoped_key)
         .bind(job.submitted_by)
         .bind(&job.spec.sample_id)
         .bind(&spec_json)
@@ -987,7 +993,10 @@ impl JobStore for SqliteJobStore {
             && *stored != stack.content_sha256
             && outcome == outcome_name(StackOutcome::Failed)
             && *stored_attempt < i64::from(upload.attempt)
-            && self.first_missing_blob(&upload.images).await?.is_none()
+            && self
+                .first_missing_blob(job_id, &upload.images)
+                .await?
+                .is_none()
         {
             replace_stack(&mut tx, *stack_id, &stack, &columns).await?;
             tx.commit().await?;
@@ -1009,7 +1018,7 @@ impl JobStore for SqliteJobStore {
                     upload.site_index
                 ),
             )),
-            None => match self.first_missing_blob(&upload.images).await? {
+            None => match self.first_missing_blob(job_id, &upload.images).await? {
                 Some((i, sha256)) => Err(Invalid::new(
                     &format!("images[{i}]"),
                     format!("blob {sha256} has not been uploaded"),
@@ -1135,25 +1144,66 @@ impl JobStore for SqliteJobStore {
         Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
     }
 
+    async fn unrecorded_blobs(&self, candidates: &[String]) -> Result<Vec<String>, JobError> {
+        let names = json(&candidates)?;
+        let rows: Vec<(String,)> = sqlx::query_as(
+            "SELECT c.value FROM json_each(?) c
+              WHERE NOT EXISTS (SELECT 1 FROM blobs b WHERE b.sha256 = c.value)",
+        )
+        .bind(names)
+        .fetch_all(self.db.reader())
+        .await?;
+        Ok(rows.into_iter().map(|(sha256,)| sha256).collect())
+    }
+
+    async fn held_blob_size(&self, job_id: &str, sha256: &str) -> Result<Option<u64>, JobError> {
+        let row: Option<(i64,)> = sqlx::query_as(
+            "SELECT b.size_bytes FROM job_blobs h JOIN blobs b ON b.sha256 = h.sha256
+              WHERE h.job_id = ? AND h.sha256 = ?",
+        )
+        .bind(job_id)
+        .bind(sha256)
+        .fetch_optional(self.db.reader())
+        .await?;
+        Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
+    }
+
     async fn record_blob(
         &self,
-        sha256: &str,
-        size_bytes: u64,
-        now_ms: i64,
-    ) -> Result<bool, JobError> {
+        agent: &Agent,
+        blob: NewBlob<'_>,
+    ) -> Result<BlobRecorded, JobError> {
         let mut tx = self.db.write().await?;
-        let inserted = sqlx::query(
+        // The fence again, now that the body is in: the lease may have moved on meanwhile.
+        fenced(&mut tx, agent, blob.job_id, blob.attempt)
+            .await?
+            .require_running(blob.job_id)?;
+        let new_blob = sqlx::query(
             "INSERT INTO blobs (sha256, size_bytes, created_ms) VALUES (?, ?, ?)
              ON CONFLICT (sha256) DO NOTHING",
         )
-        .bind(sha256)
-        .bind(i64::try_from(size_bytes).unwrap_or(i64::MAX))
-        .bind(now_ms)
+        .bind(blob.sha256)
+        .bind(i64::try_from(blob.size_bytes).unwrap_or(i64::MAX))
+        .bind(blob.now_ms)
         .execute(&mut *tx)
         .await?
-        .rows_affected();
+        .rows_affected()
+            > 0;
+        let new_for_job = sqlx::query(
+            "INSERT INTO job_blobs (job_id, sha256) VALUES (?, ?)
+             ON CONFLICT (job_id, sha256) DO NOTHING",
+        )
+        .bind(blob.job_id)
+        .bind(blob.sha256)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected()
+            > 0;
         tx.commit().await?;
-        Ok(inserted > 0)
+        Ok(BlobRecorded {
+            new_blob,
+            new_for_job,
+        })
     }
 }
 
