@@ -59,6 +59,61 @@ impl LinkError {
     }
 }
 
+/// Which certificates the agent accepts for an `https://` server.
+#[derive(Debug, Clone, Default)]
+pub enum Trust {
+    /// The system's roots, through the platform verifier.
+    #[default]
+    SystemRoots,
+    /// Only these CAs: a clinic's own CA, pinned (a certificate from any other CA is refused,
+    /// whoever signed it).
+    Pinned(Vec<reqwest::Certificate>),
+}
+
+/// Why a CA file cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum TrustError {
+    /// It could not be read.
+    #[error("reading the CA file {path}: {source}")]
+    Read {
+        /// The file.
+        path: String,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// It holds no usable PEM certificate.
+    #[error("the CA file {path} holds no PEM certificate{detail}")]
+    NoCertificate {
+        /// The file.
+        path: String,
+        /// The parser's complaint, if any.
+        detail: String,
+    },
+}
+
+impl Trust {
+    /// Pins the PEM certificates in `path` (one CA or a bundle).
+    pub fn pinned_from(path: &std::path::Path) -> Result<Trust, TrustError> {
+        let shown = path.display().to_string();
+        let pem = std::fs::read(path).map_err(|source| TrustError::Read {
+            path: shown.clone(),
+            source,
+        })?;
+        let certs =
+            reqwest::Certificate::from_pem_bundle(&pem).map_err(|e| TrustError::NoCertificate {
+                path: shown.clone(),
+                detail: format!(": {}", chain(&e)),
+            })?;
+        if certs.is_empty() {
+            return Err(TrustError::NoCertificate {
+                path: shown,
+                detail: String::new(),
+            });
+        }
+        Ok(Trust::Pinned(certs))
+    }
+}
+
 /// A connection to one server.
 #[derive(Debug, Clone)]
 pub struct Client {
@@ -68,14 +123,29 @@ pub struct Client {
 }
 
 impl Client {
-    /// A client for `base` (e.g. `http://127.0.0.1:8080`), with per-request timeouts so a dead
-    /// link never hangs the agent.
+    /// A client for `base` (e.g. `https://bloodscan.clinic.lan`), with per-request timeouts so
+    /// a dead link never hangs the agent; `https://` servers are verified against the system's
+    /// roots.
     pub fn new(base: &str, token: Option<String>) -> Result<Client, LinkError> {
-        let http = reqwest::Client::builder()
+        Client::with_trust(base, token, &Trust::SystemRoots)
+    }
+
+    /// [`Client::new`], verifying an `https://` server's certificate as `trust` says.
+    pub fn with_trust(
+        base: &str,
+        token: Option<String>,
+        trust: &Trust,
+    ) -> Result<Client, LinkError> {
+        let mut builder = reqwest::Client::builder()
             .connect_timeout(Duration::from_secs(10))
             .timeout(Duration::from_secs(120))
+            .https_only(base.starts_with("https://"));
+        if let Trust::Pinned(certs) = trust {
+            builder = builder.tls_certs_only(certs.iter().cloned());
+        }
+        let http = builder
             .build()
-            .map_err(|e| LinkError::Unreachable(e.to_string()))?;
+            .map_err(|e| LinkError::Unreachable(chain(&e)))?;
         Ok(Client {
             http,
             base: base.trim_end_matches('/').to_owned(),

@@ -18,7 +18,7 @@ use bloodscan_recording::LiveStream;
 use serde::Deserialize;
 use tokio::sync::{Notify, watch};
 
-use super::client::{Client, LinkError};
+use super::client::{Client, LinkError, Trust};
 use super::sinks::{Announce, FailureTally, JobFlags, LiveSite, SaveResume, SpoolSite, StopWhen};
 use super::spool::{ResumeState, Spool};
 pub use crate::backend::Backend;
@@ -28,8 +28,13 @@ use crate::backend::Machine;
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AgentConfig {
-    /// The server, e.g. `http://127.0.0.1:8080`.
+    /// The server, e.g. `https://bloodscan.clinic.lan` (behind its TLS proxy) or
+    /// `http://127.0.0.1:8080` on one machine.
     pub server: String,
+    /// PEM file of the CA that signed the server's certificate: only it is trusted (pinned).
+    /// Without it an `https://` server is verified against the system's roots.
+    #[serde(default)]
+    pub ca_file: Option<PathBuf>,
     /// Holds the token (`token`, owner-only) and the spool (`spool/`).
     pub state_dir: PathBuf,
     /// The one-time code from `bloodscan-server microscope add`; needed on first start only.
@@ -107,6 +112,39 @@ pub enum RunEnd {
     Idle,
 }
 
+/// How the server's certificate is checked, from the config.
+fn trust(config: &AgentConfig) -> Result<Trust, AgentError> {
+    let https = config.server.starts_with("https://");
+    match &config.ca_file {
+        Some(_) if !https => Err(AgentError::Config(format!(
+            "ca_file is set but the server `{}` is not https://",
+            config.server
+        ))),
+        Some(path) => Trust::pinned_from(path).map_err(|e| AgentError::Config(e.to_string())),
+        None => {
+            if !https && !is_loopback(&config.server) {
+                // Tokens and images would cross a network nobody controls in the clear.
+                tracing::warn!(server = %config.server, "the server is plain http:// on another machine; put it behind TLS (deploy/nginx/)");
+            }
+            Ok(Trust::SystemRoots)
+        }
+    }
+}
+
+/// True when an `http://` URL names this machine.
+fn is_loopback(url: &str) -> bool {
+    let rest = url.split_once("://").map_or(url, |(_, rest)| rest);
+    let host = rest.split(['/', '?']).next().unwrap_or("");
+    let host = match host.strip_prefix('[') {
+        Some(v6) => v6.split(']').next().unwrap_or(""),
+        None => host.rsplit_once(':').map_or(host, |(h, _)| h),
+    };
+    host == "localhost"
+        || host
+            .parse::<std::net::IpAddr>()
+            .is_ok_and(|ip| ip.is_loopback())
+}
+
 /// Loads the token, enrolling first if there is none; `None` when asked to stop meanwhile.
 async fn token(
     config: &AgentConfig,
@@ -122,8 +160,8 @@ async fn token(
             path.display()
         ))
     })?;
-    let client =
-        Client::new(&config.server, None).map_err(|e| AgentError::Refused(e.to_string()))?;
+    let client = Client::with_trust(&config.server, None, &trust(config)?)
+        .map_err(|e| AgentError::Refused(e.to_string()))?;
     let mut delay = Backoff::new();
     let enrolled = loop {
         let tried = tokio::select! {
@@ -205,8 +243,8 @@ pub async fn run(
     let Some(token) = token(&config, &mut shutdown).await? else {
         return Ok(RunEnd::Shutdown);
     };
-    let client =
-        Client::new(&config.server, Some(token)).map_err(|e| AgentError::Refused(e.to_string()))?;
+    let client = Client::with_trust(&config.server, Some(token), &trust(&config)?)
+        .map_err(|e| AgentError::Refused(e.to_string()))?;
     let mut backoff = Backoff::new();
     loop {
         if *shutdown.borrow() {
@@ -679,4 +717,29 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanEnd, ResumeState) 
         },
     };
     (end, state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::is_loopback;
+
+    #[test]
+    fn loopback_servers_are_told_from_remote_ones() {
+        for local in [
+            "http://127.0.0.1:8080",
+            "http://localhost:8080/",
+            "http://[::1]:8080",
+            "http://127.0.0.2",
+        ] {
+            assert!(is_loopback(local), "{local}");
+        }
+        for remote in [
+            "http://bloodscan.clinic.lan:8080",
+            "http://192.168.1.20",
+            "http://[2001:db8::1]:80",
+            "http://localhost.evil.example",
+        ] {
+            assert!(!is_loopback(remote), "{remote}");
+        }
+    }
 }
