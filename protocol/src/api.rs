@@ -26,6 +26,7 @@ pub struct ErrorBody {
 #[serde(deny_unknown_fields)]
 pub struct Capabilities {
     /// The objective fitted, e.g. `100x-oil` or `40x`.
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::name))]
     pub objective: String,
 }
 
@@ -37,6 +38,7 @@ pub struct EnrolRequest {
     /// The one-time code printed by `bloodscan-server microscope add`.
     pub code: String,
     /// The agent's version string.
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::text_64))]
     pub agent_version: String,
     /// What the microscope can do.
     pub capabilities: Capabilities,
@@ -54,7 +56,6 @@ pub struct EnrolResponse {
 
 /// Which microscope may run a job.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case", deny_unknown_fields)]
 pub enum Target {
     /// This microscope only, by name.
@@ -63,16 +64,43 @@ pub enum Target {
     Objective(String),
 }
 
+// By hand: the derived schema lets each variant's object carry other keys, which serde refuses.
+#[cfg(feature = "openapi")]
+impl utoipa::PartialSchema for Target {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{AdditionalProperties, ObjectBuilder, OneOfBuilder};
+        let variant = |key: &str, what: &str| {
+            ObjectBuilder::new()
+                .property(key, schemas::name())
+                .required(key)
+                .additional_properties(Some(AdditionalProperties::FreeForm(false)))
+                .description(Some(what))
+                .build()
+        };
+        OneOfBuilder::new()
+            .item(variant("microscope", "This microscope only, by name."))
+            .item(variant("objective", "Any microscope with this objective."))
+            .description(Some("Which microscope may run a job."))
+            .into()
+    }
+}
+
+#[cfg(feature = "openapi")]
+impl utoipa::ToSchema for Target {}
+
 /// The scan grid.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Grid {
-    /// Sites across.
+    /// Sites across, 1–100.
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 100))]
     pub columns: u32,
-    /// Sites down.
+    /// Sites down, 1–100.
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 100))]
     pub rows: u32,
     /// Fraction of the field shared by neighbours, in [0, 0.95).
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.0, exclusive_maximum = 0.95))]
     pub overlap: f64,
 }
 
@@ -89,8 +117,10 @@ impl Grid {
 #[serde(deny_unknown_fields)]
 pub struct StackSpec {
     /// Images per stack: odd, 3–31.
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::odd_images))]
     pub images: u32,
-    /// Spacing, steps (10 = the paper's 0.5 µm).
+    /// Spacing, steps (10 = the paper's 0.5 µm), 1–200.
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 200))]
     pub dz_steps: u32,
 }
 
@@ -99,7 +129,9 @@ pub struct StackSpec {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct JobSpec {
-    /// The clinic's sample identifier (1–64 printable characters).
+    /// The clinic's sample identifier: 1–64 characters, none of them a control, bidi-control or
+    /// line-separator character, no space at either end; stored in Unicode NFC.
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::text_64))]
     pub sample_id: String,
     /// Where it may run.
     pub target: Target,
@@ -115,6 +147,7 @@ pub struct JobSpec {
     pub save_policy: SavePolicy,
     /// Higher runs first; -100..=100.
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(minimum = -100, maximum = 100, default = 0))]
     pub priority: i32,
     /// The scan stops, failed, after this many failed sites in a row (a dead device); 1–1000.
     #[serde(default = "default_max_failed_sites_in_a_row")]
@@ -136,7 +169,9 @@ fn default_max_failed_sites_in_a_row() -> u32 {
 pub struct SubmitJob {
     /// The scan.
     pub spec: JobSpec,
-    /// Resubmitting with the same key returns the first job (1–128 characters).
+    /// Resubmitting with the same key returns the first job (1–128 characters; each user's
+    /// keys are their own).
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::optional_text_128))]
     pub idempotency_key: Option<String>,
 }
 
@@ -239,6 +274,7 @@ pub struct JobView {
 pub struct ClaimRequest {
     /// Long-poll for at most this long, s (0–30).
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0, maximum = 30, default = 0))]
     pub wait_s: u32,
 }
 
@@ -373,8 +409,9 @@ pub struct Complete {
     pub attempt: u32,
     /// How it ended.
     pub outcome: AttemptOutcome,
-    /// Why, when it failed.
+    /// Why, when it failed (1–1000 characters).
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::optional_text_1000))]
     pub reason: Option<String>,
 }
 
@@ -406,8 +443,9 @@ pub struct Session {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Cancel {
-    /// Why.
+    /// Why (1–1000 characters).
     #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::optional_text_1000))]
     pub reason: Option<String>,
 }
 
@@ -474,7 +512,8 @@ pub struct MicroscopeView {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct NewMicroscope {
-    /// Its name: 1–64 of `A-Z a-z 0-9 . _ -`.
+    /// Its name: 1–64 of `A-Z a-z 0-9 . _ -`, not starting with a dot.
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::name))]
     pub name: String,
 }
 
@@ -486,4 +525,86 @@ pub struct Enrolment {
     pub name: String,
     /// Type this into the agent's config; it works once.
     pub enrolment_code: String,
+}
+
+/// The API document's string and number constraints that `utoipa`'s attributes cannot spell
+/// once: the server's own checks (`bloodscan-server`'s `validate`) say the same, and schemathesis
+/// holds the two together in both directions.
+#[cfg(feature = "openapi")]
+pub(crate) mod schemas {
+    use utoipa::openapi::schema::{Object, ObjectBuilder, SchemaType, Type};
+
+    /// A name: what the server's `validate::name` accepts.
+    pub const NAME_PATTERN: &str = "^[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}$";
+
+    /// Text people type: no control (C0, DEL, C1), bidi-control or line/paragraph-separator
+    /// character anywhere, and no white space at either end.
+    pub const TEXT_PATTERN: &str = concat!(
+        "^[^\\s\\x00-\\x1f\\x7f-\\x9f\\u061c\\u200e\\u200f\\u2028\\u2029\\u202a-\\u202e\\u2066-\\u2069]",
+        "(?:[^\\x00-\\x1f\\x7f-\\x9f\\u061c\\u200e\\u200f\\u2028\\u2029\\u202a-\\u202e\\u2066-\\u2069]*",
+        "[^\\s\\x00-\\x1f\\x7f-\\x9f\\u061c\\u200e\\u200f\\u2028\\u2029\\u202a-\\u202e\\u2066-\\u2069])?$"
+    );
+
+    fn text(max_chars: usize, nullable: bool) -> Object {
+        let kind = if nullable {
+            SchemaType::from_iter([Type::String, Type::Null])
+        } else {
+            SchemaType::Type(Type::String)
+        };
+        ObjectBuilder::new()
+            .schema_type(kind)
+            .min_length(Some(1))
+            .max_length(Some(max_chars))
+            .pattern(Some(TEXT_PATTERN))
+            .build()
+    }
+
+    /// A name.
+    pub fn name() -> Object {
+        ObjectBuilder::new()
+            .schema_type(Type::String)
+            .pattern(Some(NAME_PATTERN))
+            .build()
+    }
+
+    /// Text of 1–64 characters.
+    pub fn text_64() -> Object {
+        text(64, false)
+    }
+
+    /// Optional text of 1–128 characters.
+    pub fn optional_text_128() -> Object {
+        text(128, true)
+    }
+
+    /// Optional text of 1–1000 characters.
+    pub fn optional_text_1000() -> Object {
+        text(1000, true)
+    }
+
+    /// A list of `[z, "max" | "min"]` pairs (serde's tuples, which the derive leaves unbounded).
+    pub fn turning_points() -> utoipa::openapi::schema::Array {
+        use utoipa::openapi::schema::{ArrayBuilder, ArrayItems};
+        let pair = ArrayBuilder::new()
+            .prefix_items([
+                ObjectBuilder::new().schema_type(Type::Number).build(),
+                ObjectBuilder::new().schema_type(Type::String).build(),
+            ])
+            .items(ArrayItems::False)
+            .min_items(Some(2))
+            .max_items(Some(2))
+            .build();
+        let pair = utoipa::openapi::RefOr::T(utoipa::openapi::schema::Schema::Array(pair));
+        ArrayBuilder::new()
+            .items(ArrayItems::RefOrSchema(Box::new(pair)))
+            .build()
+    }
+
+    /// An odd image count, 3–31.
+    pub fn odd_images() -> Object {
+        ObjectBuilder::new()
+            .schema_type(Type::Integer)
+            .enum_values(Some((3..=31u32).step_by(2)))
+            .build()
+    }
 }

@@ -73,6 +73,7 @@ pub struct FitRecord {
     /// Fitted z range, steps.
     pub z_max_steps: f64,
     /// Turning points inside the range, steps, with "max"/"min".
+    #[cfg_attr(feature = "openapi", schema(schema_with = crate::api::schemas::turning_points))]
     pub turning_points: Vec<(f64, String)>,
     /// Where the fit is highest, steps.
     pub peak_z_steps: f64,

@@ -79,11 +79,11 @@ pub fn text(field: &str, value: &str, max: usize) -> Result<(), Invalid> {
     Ok(())
 }
 
-/// What people typed, in one canonical form: Unicode NFC (so one name has one spelling,
-/// whichever keyboard typed it), surrounding whitespace trimmed.
+/// What people typed, in one canonical form: Unicode NFC, so one name has one spelling
+/// whichever keyboard typed it.
 pub fn normalised(value: &str) -> String {
     use unicode_normalization::UnicodeNormalization;
-    value.trim().nfc().collect()
+    value.nfc().collect()
 }
 
 /// Free text a machine sends for people (a progress message): kept, but NFC, at most
@@ -120,8 +120,9 @@ pub fn spec(spec: &JobSpec) -> Result<(), Invalid> {
         Target::Objective(o) => name("spec.target.objective", o)?,
     }
     let grid = spec.grid;
-    if grid.columns == 0 || grid.rows == 0 || grid.columns > 1000 || grid.rows > 1000 {
-        return Err(Invalid::new("spec.grid", "columns and rows must be 1–1000"));
+    // 100 × 100 is the largest scan (MAX_SITES): per-axis bounds the API document can state.
+    if grid.columns == 0 || grid.rows == 0 || grid.columns > 100 || grid.rows > 100 {
+        return Err(Invalid::new("spec.grid", "columns and rows must be 1–100"));
     }
     if grid.sites() > MAX_SITES {
         return Err(Invalid::new(

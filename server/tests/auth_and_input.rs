@@ -523,6 +523,7 @@ async fn text_is_normalised_and_bounded() {
         ("S-1\u{202E}cod.exe", "U+202E"),
         ("S-1\u{2066}x\u{2069}", "U+2066"),
         ("S-1\u{2028}forged line", "U+2028"),
+        (" S-1", "spaces"),
     ] {
         let mut s = spec(1, 1);
         s.sample_id = bad.into();
@@ -537,10 +538,9 @@ async fn text_is_normalised_and_bounded() {
             r.body
         );
     }
-    // One name, one spelling: a decomposed "é" is stored composed, and surrounding space
-    // a form added is trimmed.
+    // One name, one spelling: a decomposed "é" is stored composed.
     let mut s = spec(1, 1);
-    s.sample_id = "Ade\u{301}-7 ".into();
+    s.sample_id = "Ade\u{301}-7".into();
     let r = t
         .post(Some(&t.coordinator), "/jobs", &json!({"spec": s}))
         .await;

@@ -284,8 +284,8 @@ async fn claims_take_priority_then_age_and_respect_targets<F: Fixture>() {
         JobState::Succeeded
     );
     assert_eq!(case.claim(&a).await.unwrap().job_id, old);
-    // A submission naming a microscope that does not exist names its field.
-    let unknown = case
+    // A submission naming a microscope that does not exist waits, saying why.
+    let (unknown, _) = case
         .queue
         .submit(
             case.user,
@@ -299,10 +299,10 @@ async fn claims_take_priority_then_age_and_respect_targets<F: Fixture>() {
             },
         )
         .await
-        .unwrap_err();
-    assert!(
-        matches!(&unknown, JobError::Invalid(i) if i.field == "spec.target.microscope"),
-        "{unknown:?}"
+        .unwrap();
+    assert_eq!(
+        unknown.unschedulable.as_deref(),
+        Some("microscope `nobody` is not enrolled and active")
     );
 }
 

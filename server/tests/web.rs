@@ -335,7 +335,7 @@ async fn submission_validates_beside_each_field_and_happens_once() {
     assert!(p.body.contains(r#"id="columns-error""#), "{}", p.body);
     assert!(p.body.contains(r#"aria-invalid="true""#));
     let mut bad = submission(&csrf, &key, "S-1");
-    bad[3] = ("target", "microscope:nobody");
+    bad[3] = ("target", "microscope:");
     let p = b.post("/jobs/new", &bad).await;
     assert!(p.body.contains(r#"id="target-error""#), "{}", p.body);
     assert!(

@@ -50,11 +50,14 @@ pub(super) async fn submit(
 
 /// Filters for the job list.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub(super) struct JobsQuery {
     /// Only jobs in this state.
+    #[param(value_type = Option<bloodscan_protocol::api::JobState>)]
     pub(super) state: Option<String>,
-    /// At most this many (default 100, at most 1000).
+    /// At most this many (default 100).
+    #[param(minimum = 1, maximum = 1000)]
     pub(super) limit: Option<u32>,
 }
 
@@ -73,7 +76,10 @@ pub(super) async fn list_jobs(
                 .ok_or_else(|| Invalid::new("state", format!("`{s}` is not a job state")))?,
         ),
     };
-    let limit = query.limit.unwrap_or(100).min(1000);
+    let limit = query.limit.unwrap_or(100);
+    if !(1..=1000).contains(&limit) {
+        return Err(Invalid::new("limit", format!("must be 1–1000, got {limit}")).into());
+    }
     Ok(Json(state.queue.jobs(filter, limit).await?))
 }
 

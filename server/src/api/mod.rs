@@ -15,6 +15,7 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::{Json, Router};
 use bloodscan_protocol::API_PREFIX;
+use bloodscan_protocol::api::ErrorBody;
 use utoipa::OpenApi;
 
 use crate::http::ApiError;
@@ -95,9 +96,102 @@ async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
         microscopes::list_microscopes,
         microscopes::add_microscope,
         microscopes::revoke_microscope
-    )
+    ),
+    components(schemas(ErrorBody)),
+    modifiers(&Conventions)
 )]
 pub struct ApiDoc;
+
+/// What holds for every operation, written once: the bearer scheme on every route but the two
+/// that hand out tokens, and the error replies the shared layers can give (a malformed request,
+/// a missing or wrong token, a body too large or of the wrong type, an overloaded server).
+struct Conventions;
+
+/// Operations anyone may call: they hand out the tokens the others need.
+const OPEN: [&str; 2] = ["/api/v1/enrol", "/api/v1/sessions"];
+
+impl utoipa::Modify for Conventions {
+    fn modify(&self, doc: &mut utoipa::openapi::OpenApi) {
+        use utoipa::openapi::security::{
+            HttpAuthScheme, HttpBuilder, SecurityRequirement, SecurityScheme,
+        };
+        use utoipa::openapi::{ContentBuilder, Ref, ResponseBuilder};
+        let components = doc.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(
+                HttpBuilder::new()
+                    .scheme(HttpAuthScheme::Bearer)
+                    .description(Some(
+                        "`bsm_…` for a microscope (from /enrol), `bsu_…` for a person (from /sessions)",
+                    ))
+                    .build(),
+            ),
+        );
+        let error = |why: &str| {
+            ResponseBuilder::new()
+                .description(why)
+                .content(
+                    "application/json",
+                    ContentBuilder::new()
+                        .schema(Some(Ref::from_schema_name("ErrorBody")))
+                        .build(),
+                )
+                .build()
+        };
+        for (path, item) in doc.paths.paths.iter_mut() {
+            let open = OPEN.contains(&path.as_str());
+            let methods = [
+                (&mut item.get, false),
+                (&mut item.put, true),
+                (&mut item.post, true),
+                (&mut item.delete, false),
+            ];
+            for (operation, has_body) in methods {
+                let Some(op) = operation.as_mut() else {
+                    continue;
+                };
+                let params = op.parameters.as_deref().unwrap_or_default();
+                let has_params = !params.is_empty();
+                let names_a_resource = params
+                    .iter()
+                    .any(|p| p.parameter_in == utoipa::openapi::path::ParameterIn::Path);
+                let mut add = |status: &str, why: &str| {
+                    op.responses
+                        .responses
+                        .entry(status.to_owned())
+                        .or_insert_with(|| error(why).into());
+                };
+                if !open {
+                    add("401", "No token, or one that is wrong, expired or revoked");
+                    add("403", "The token's role may not do this");
+                }
+                if names_a_resource {
+                    add("404", "No such job, site, blob, microscope or user");
+                }
+                if has_body || has_params {
+                    add("400", "A malformed path, query or body");
+                    add("422", "A value that fails its check; `field` names it");
+                }
+                if has_body {
+                    add("413", "The body is larger than the route accepts");
+                    add("415", "The body is not of the type the route accepts");
+                }
+                add("500", "The server failed; nothing was half-stored");
+                add(
+                    "503",
+                    "The server is shutting down or overloaded; try again",
+                );
+                if !open {
+                    op.security = Some(vec![SecurityRequirement::new(
+                        "bearer",
+                        Vec::<String>::new(),
+                    )]);
+                }
+            }
+        }
+    }
+}
 
 async fn openapi() -> Json<utoipa::openapi::OpenApi> {
     Json(ApiDoc::openapi())

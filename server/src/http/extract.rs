@@ -11,10 +11,74 @@ use axum::http::request::Parts;
 
 use super::error::ApiError;
 
-/// A JSON body whose rejections are JSON errors.
-#[derive(Debug, FromRequest)]
-#[from_request(via(axum::Json), rejection(ApiError))]
+/// A JSON body whose rejections are JSON errors. A number with no fractional part is an
+/// integer, as JSON Schema (and so the API document) counts it: `3.0` fills a `u32`.
+#[derive(Debug)]
 pub struct ApiJson<T>(pub T);
+
+impl<T, S> FromRequest<S> for ApiJson<T>
+where
+    T: serde::de::DeserializeOwned,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request(request: axum::extract::Request, state: &S) -> Result<Self, ApiError> {
+        let axum::Json(mut value) =
+            axum::Json::<serde_json::Value>::from_request(request, state).await?;
+        integral_floats_as_integers(&mut value);
+        serde_path_to_error::deserialize(value)
+            .map(ApiJson)
+            .map_err(|e| {
+                let path = e.path().to_string();
+                let why = e.into_inner().to_string();
+                // serde's path is the field, when the fault lies below the top level.
+                ApiError::Invalid(if path == "." {
+                    crate::validate::Invalid::new("body", why)
+                } else {
+                    crate::validate::Invalid::new(&path, why)
+                })
+            })
+    }
+}
+
+/// Rewrites every float with no fractional part that fits an `i64` or `u64` as that integer.
+fn integral_floats_as_integers(value: &mut serde_json::Value) {
+    match value {
+        serde_json::Value::Number(n) if n.is_f64() => {
+            if let Some(f) = n.as_f64()
+                && f.fract() == 0.0
+            {
+                // The casts saturate, so a float beyond either range is left as it is.
+                if f >= 0.0 && f <= u64::MAX as f64 && (f as u64) as f64 == f {
+                    *value = serde_json::Value::from(f as u64);
+                } else if f < 0.0 && f >= i64::MIN as f64 && (f as i64) as f64 == f {
+                    *value = serde_json::Value::from(f as i64);
+                }
+            }
+        }
+        serde_json::Value::Array(items) => items.iter_mut().for_each(integral_floats_as_integers),
+        serde_json::Value::Object(fields) => {
+            fields.values_mut().for_each(integral_floats_as_integers);
+        }
+        _ => {}
+    }
+}
+
+#[cfg(test)]
+mod integral_tests {
+    use super::integral_floats_as_integers;
+
+    #[test]
+    fn whole_floats_become_integers_and_others_stay() {
+        let mut v = serde_json::json!({"a": 4955.0, "b": [1.5, -3.0, 0.0], "c": 1e300, "d": "7.0"});
+        integral_floats_as_integers(&mut v);
+        assert_eq!(
+            v,
+            serde_json::json!({"a": 4955, "b": [1.5, -3, 0], "c": 1e300, "d": "7.0"})
+        );
+    }
+}
 
 /// A path whose rejections are JSON errors.
 #[derive(Debug, FromRequestParts)]

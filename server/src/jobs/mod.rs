@@ -132,8 +132,8 @@ impl Queue {
         username: &str,
         mut submit: SubmitJob,
     ) -> Result<(JobView, bool), JobError> {
-        submit.spec.sample_id = validate::normalised(&submit.spec.sample_id);
         validate::submission(&submit)?;
+        submit.spec.sample_id = validate::normalised(&submit.spec.sample_id);
         let id = uuid::Uuid::new_v4().to_string();
         let submitted = self
             .store
@@ -388,7 +388,11 @@ impl Queue {
         job_id: &str,
         upload: &StackUpload,
     ) -> Result<StackReceipt, JobError> {
-        uploads::check(upload)?;
+        if let Err(e) = uploads::check(upload) {
+            // The fence speaks first: a stale attempt, or another's job, with a bad stack is that.
+            self.require_lease(agent, job_id, upload.attempt).await?;
+            return Err(e.into());
+        }
         let content_sha256 = uploads::content_sha256(upload)?;
         self.store
             .store_stack(

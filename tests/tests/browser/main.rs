@@ -408,7 +408,7 @@ async fn bad_input_is_explained_double_clicks_submit_once_and_reviewers_only_rea
         "return !!document.getElementById('columns-error');",
     )
     .await;
-    assert!(b.text("#columns-error").await.contains("1–1000"));
+    assert!(b.text("#columns-error").await.contains("1–100"));
 
     // A double click queues one scan.
     b.fill("#columns", "2").await;

@@ -516,22 +516,10 @@ impl JobStore for SqliteJobStore {
                 return Ok(Submitted::Existing(id));
             }
         }
+        // A job for a microscope not (yet) registered waits, marked unschedulable with the
+        // reason, like one for an objective no microscope has.
         let (target_microscope, target_objective) = match &job.spec.target {
-            Target::Microscope(name) => {
-                let known: Option<(i64,)> =
-                    sqlx::query_as("SELECT id FROM microscopes WHERE name = ?")
-                        .bind(name)
-                        .fetch_optional(&mut *tx)
-                        .await?;
-                if known.is_none() {
-                    return Err(Invalid::new(
-                        "spec.target.microscope",
-                        format!("no microscope named `{name}`"),
-                    )
-                    .into());
-                }
-                (Some(name.as_str()), None)
-            }
+            Target::Microscope(name) => (Some(name.as_str()), None),
             Target::Objective(objective) => (None, Some(objective.as_str())),
         };
         sqlx::query(
