@@ -5,9 +5,8 @@ mod common;
 #[path = "support/serve.rs"]
 mod support;
 
-use std::io::Write;
 use std::path::Path;
-use std::process::{Command, Output, Stdio};
+use std::process::{Output, Stdio};
 
 use common::fresh_dir;
 use serde_json::json;
@@ -15,23 +14,7 @@ use serde_json::json;
 const BIN: &str = env!("CARGO_BIN_EXE_bloodscan-server");
 
 fn run(data: &Path, args: &[&str], stdin: &str) -> Output {
-    let mut child = Command::new(BIN)
-        .arg("--data-dir")
-        .arg(data)
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(stdin.as_bytes())
-        .unwrap();
-    child.wait_with_output().unwrap()
+    support::run(BIN, data, args, stdin)
 }
 
 #[tokio::test]

@@ -6,9 +6,8 @@ mod common;
 #[path = "support/serve.rs"]
 mod support;
 
-use std::io::Write;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::sync::{Arc, Mutex};
 
 use bloodscan_protocol::api::Lease;
@@ -18,22 +17,7 @@ use serde_json::json;
 const BIN: &str = env!("CARGO_BIN_EXE_bloodscan-server");
 
 fn admin(data: &Path, args: &[&str], stdin: &str) -> String {
-    let mut child = Command::new(BIN)
-        .arg("--data-dir")
-        .arg(data)
-        .args(args)
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(stdin.as_bytes())
-        .unwrap();
-    let out = child.wait_with_output().unwrap();
+    let out = support::run(BIN, data, args, stdin);
     assert!(out.status.success(), "{args:?}");
     String::from_utf8(out.stdout).unwrap()
 }

@@ -457,21 +457,24 @@ async fn submission_is_idempotent() {
         .error(409, "idempotency_key_reused");
 }
 
+/// Microscopes `a` and `b`, each holding a one-site job (attempt 1): their tokens and job ids.
+async fn two_microscopes_with_a_job_each(t: &TestServer) -> [(String, String); 2] {
+    let jobs = [t.submit(&spec(1, 1)).await, t.submit(&spec(1, 1)).await];
+    let mut held = Vec::new();
+    for (name, job) in ["a", "b"].into_iter().zip(jobs) {
+        let token = t.microscope(name, "100x-oil").await;
+        assert_eq!(t.claim(&token).await.unwrap().job_id, job);
+        held.push((token, job));
+    }
+    held.try_into().unwrap()
+}
+
 #[tokio::test]
 async fn a_duplicate_blob_is_acknowledged_and_the_connection_stays_usable() {
     // An agent resends an image its job already holds (its receipt was lost); the upload must
     // get its receipt even though its body is no longer needed.
     let t = start("dup-large").await;
-    let job_a = t.submit(&spec(1, 1)).await;
-    let job_b = t.submit(&spec(1, 1)).await;
-    let a = t.microscope("a", "100x-oil").await;
-    let b = t.microscope("b", "100x-oil").await;
-    let lease_a = t.claim(&a).await.unwrap();
-    let lease_b = t.claim(&b).await.unwrap();
-    assert_eq!(
-        (lease_a.job_id.as_str(), lease_b.job_id.as_str()),
-        (job_a.as_str(), job_b.as_str())
-    );
+    let [(a, job_a), (b, job_b)] = two_microscopes_with_a_job_each(&t).await;
     let body = jpeg_like("dup-large", 60_000);
     assert_eq!(t.put_blob(&a, &job_a, 1, body.clone()).await.status, 201);
     // Identical bytes from another job are that job's to send once: only then is it a duplicate.
@@ -505,16 +508,7 @@ async fn a_duplicate_blob_is_acknowledged_and_the_connection_stays_usable() {
 #[tokio::test]
 async fn another_jobs_image_is_neither_confirmed_nor_attachable() {
     let t = start("blob-owners").await;
-    let job_a = t.submit(&spec(1, 1)).await;
-    let job_b = t.submit(&spec(1, 1)).await;
-    let a = t.microscope("a", "100x-oil").await;
-    let b = t.microscope("b", "100x-oil").await;
-    let lease_a = t.claim(&a).await.unwrap();
-    let lease_b = t.claim(&b).await.unwrap();
-    assert_eq!(
-        (lease_a.job_id.as_str(), lease_b.job_id.as_str()),
-        (job_a.as_str(), job_b.as_str())
-    );
+    let [(a, job_a), (b, job_b)] = two_microscopes_with_a_job_each(&t).await;
     let images = site_images(&job_a, 0);
     assert_eq!(
         t.put_blob(&a, &job_a, 1, images[0].clone()).await.status,

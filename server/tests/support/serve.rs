@@ -1,9 +1,11 @@
 //! Starting the `bloodscan-server` binary for tests and benches: `serve` on a free loopback port,
-//! waiting for the one line it prints when it listens.
+//! waiting for the one line it prints when it listens, and its admin commands.
+// Each test or bench that includes this file uses part of it.
+#![allow(dead_code)]
 
-use std::io::{BufRead, BufReader};
+use std::io::{BufRead, BufReader, Write};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Command, Output, Stdio};
 
 /// Runs `bin --data-dir data serve --listen 127.0.0.1:0` (warnings only) with `stderr` as given,
 /// and returns the process once it listens, with its base URL (`http://127.0.0.1:PORT`).
@@ -28,4 +30,25 @@ pub fn serve(bin: &str, data: &Path, stderr: Stdio) -> (Child, String) {
         .unwrap_or_else(|| panic!("the server's first line was {line:?}"))
         .to_owned();
     (child, base)
+}
+
+/// Runs `bin --data-dir data ARGS…` with `stdin` as its input; its output and status.
+pub fn run(bin: &str, data: &Path, args: &[&str], stdin: &str) -> Output {
+    let mut child = Command::new(bin)
+        .arg("--data-dir")
+        .arg(data)
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("the server binary starts");
+    child
+        .stdin
+        .take()
+        .expect("stdin is piped")
+        .write_all(stdin.as_bytes())
+        .expect("the command reads its input");
+    child.wait_with_output().expect("the command ends")
 }
