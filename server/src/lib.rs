@@ -11,6 +11,7 @@ pub mod api;
 pub mod app;
 pub mod auth;
 pub mod clock;
+pub mod gates;
 pub mod hash;
 pub mod http;
 pub mod jobs;

@@ -6,7 +6,6 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::sync::{Arc, Weak};
 
 use futures_util::{StreamExt, TryStreamExt};
 
@@ -23,28 +22,6 @@ fn dir(state: &AppState) -> Result<PathBuf, ApiError> {
     std::fs::create_dir_all(&dir)
         .map_err(|e| ApiError::Internal(format!("creating {}: {e}", dir.display())))?;
     Ok(dir)
-}
-
-/// One build at a time per recording: a gate per name, held while it is made.
-#[derive(Debug, Default, Clone)]
-pub struct Builds(Arc<std::sync::Mutex<HashMap<String, Weak<tokio::sync::Mutex<()>>>>>);
-
-impl Builds {
-    /// The gate of one recording's name (shared by everyone asking for it now).
-    fn gate(&self, name: &str) -> Arc<tokio::sync::Mutex<()>> {
-        let mut gates = self
-            .0
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        // Gates nobody holds any more go, so the map stays as small as the builds under way.
-        gates.retain(|_, g| g.strong_count() > 0);
-        if let Some(gate) = gates.get(name).and_then(Weak::upgrade) {
-            return gate;
-        }
-        let gate = Arc::new(tokio::sync::Mutex::new(()));
-        gates.insert(name.to_owned(), Arc::downgrade(&gate));
-        gate
-    }
 }
 
 /// A recording made, open for reading (a newer version may replace the name meanwhile).

@@ -37,7 +37,7 @@ pub struct ServerConfig {
     /// The largest image frame accepted (the camera's full resolution).
     pub image_limits: crate::jpeg::ImageLimits,
     /// How often orphan and temporary files are swept, and how old they must be.
-    pub sweep: crate::sweep::SweepConfig,
+    pub sweep: SweepConfig,
 }
 
 impl ServerConfig {
@@ -55,7 +55,26 @@ impl ServerConfig {
             trusted_proxies: Vec::new(),
             connections: crate::serve::ConnectionLimits::default(),
             image_limits: crate::jpeg::ImageLimits::default(),
-            sweep: crate::sweep::SweepConfig::default(),
+            sweep: SweepConfig::default(),
+        }
+    }
+}
+
+/// When the orphan and temporary files are swept (`crate::sweep`), and how old they must be.
+#[derive(Debug, Clone, Copy)]
+pub struct SweepConfig {
+    /// Time between sweeps (the first runs at start-up).
+    pub every: Duration,
+    /// Files younger than this are left alone.
+    pub grace: Duration,
+}
+
+impl Default for SweepConfig {
+    fn default() -> Self {
+        // An upload, thumbnail or recording being written is touched far more often than hourly.
+        Self {
+            every: Duration::from_secs(3600),
+            grace: Duration::from_secs(3600),
         }
     }
 }
@@ -100,9 +119,9 @@ pub struct AppState {
     /// Failed-login counters.
     pub logins: ratelimit::LoginLimiter,
     /// Recordings being built, one build per version.
-    pub recording_builds: crate::recordings::Builds,
+    pub recording_builds: crate::gates::NamedGates,
     /// Blob commits against the orphan sweep.
-    pub sweep_gate: crate::sweep::Gate,
+    pub sweep_gate: crate::gates::CommitGate,
 }
 
 impl AppState {

@@ -4,41 +4,9 @@
 //! than the grace period is left, since a write may still be on its way to it.
 
 use std::path::Path;
-use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
-use crate::state::AppState;
-
-/// When and what to sweep.
-#[derive(Debug, Clone, Copy)]
-pub struct SweepConfig {
-    /// Time between sweeps (the first runs at start-up).
-    pub every: Duration,
-    /// Files younger than this are left alone.
-    pub grace: Duration,
-}
-
-impl Default for SweepConfig {
-    fn default() -> Self {
-        // An upload, thumbnail or recording being written is touched far more often than hourly.
-        Self {
-            every: Duration::from_secs(3600),
-            grace: Duration::from_secs(3600),
-        }
-    }
-}
-
-/// Blob commits hold this shared; the sweep holds it exclusively while it decides and removes,
-/// so a blob is never judged orphaned between its commit and its row.
-#[derive(Debug, Clone, Default)]
-pub struct Gate(Arc<tokio::sync::RwLock<()>>);
-
-impl Gate {
-    /// Held across a blob's commit and its row.
-    pub async fn commit(&self) -> tokio::sync::RwLockReadGuard<'_, ()> {
-        self.0.read().await
-    }
-}
+use crate::state::{AppState, SweepConfig};
 
 /// What one sweep removed.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -120,7 +88,7 @@ pub async fn run(state: &AppState, grace: Duration) -> Result<SweepReport, Sweep
         if old.is_empty() {
             continue;
         }
-        let _exclusive = state.sweep_gate.0.write().await;
+        let _exclusive = state.sweep_gate.exclusive().await;
         let names: Vec<String> = old.iter().map(|b| b.sha256.clone()).collect();
         let orphans: std::collections::HashSet<String> = state
             .queue
