@@ -23,6 +23,9 @@ use crate::state::AppState;
 
 pub use claims::MAX_WAIT_S;
 
+/// The content type of `/metrics`: OpenMetrics text, which Prometheus negotiates and parses.
+pub const METRICS_CONTENT_TYPE: &str = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+
 /// Largest JSON body (a stack's diagnostics are tens of kB).
 pub const JSON_LIMIT_BYTES: usize = 4 * 1024 * 1024;
 
@@ -58,7 +61,10 @@ async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
     Ok((
         [(
             header::CONTENT_TYPE,
-            "text/plain; version=0.0.4; charset=utf-8",
+            // What the encoder writes is OpenMetrics 1.0 (`# EOF`, `x_total` under `# TYPE x
+            // counter`); labelled as the older text format, Prometheus read the counters as
+            // untyped.
+            METRICS_CONTENT_TYPE,
         )],
         text,
     )

@@ -1,0 +1,101 @@
+//! `/metrics` as Prometheus reads it: the content type says OpenMetrics, and the OpenMetrics
+//! parser of Prometheus's own Python client (PyPI, installed by `.ci/run`) reads every family
+//! with the type the server declares.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::io::Write;
+use std::process::{Command, Stdio};
+
+use common::*;
+
+/// The Python of the API tools' virtual environment (`tests/schemathesis/requirements.txt`).
+fn api_tools_python() -> std::path::PathBuf {
+    let venv = std::env::var_os("BLOODSCAN_SCHEMATHESIS_VENV")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| {
+            std::path::PathBuf::from(std::env::var_os("HOME").expect("HOME is set"))
+                .join(".cache/bloodscan-venv-schemathesis")
+        });
+    let python = venv.join("bin/python");
+    assert!(
+        python.exists(),
+        "{} is missing: run .ci/run, or make that virtual environment from tests/schemathesis/requirements.txt",
+        python.display()
+    );
+    python
+}
+
+/// Families and their types as `prometheus_client`'s OpenMetrics parser reads `text`.
+fn parse_openmetrics(text: &str) -> serde_json::Value {
+    let mut child = Command::new(api_tools_python())
+        .args([
+            "-c",
+            "import json, sys\n\
+             from prometheus_client.openmetrics.parser import text_string_to_metric_families\n\
+             families = {f.name: {'type': f.type, 'samples': len(f.samples)}\n\
+                         for f in text_string_to_metric_families(sys.stdin.read())}\n\
+             print(json.dumps(families))",
+        ])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(text.as_bytes())
+        .unwrap();
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "Prometheus's OpenMetrics parser refused /metrics: {}\n{text}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[tokio::test]
+async fn prometheus_reads_every_family_with_its_declared_type() {
+    let t = start("metrics-openmetrics").await;
+    // Traffic, so the histogram and the counters have samples.
+    let m = t.microscope("m", "100x-oil").await;
+    t.submit(&spec(1, 1)).await;
+    let lease = t.claim(&m).await.unwrap();
+    t.upload_site(&m, &lease, 0).await;
+    t.get(Some(&t.reviewer), "/jobs").await;
+    let r = t
+        .http
+        .get(format!("{}/metrics", t.base))
+        .send()
+        .await
+        .unwrap();
+    let content_type = r.headers()["content-type"].to_str().unwrap().to_owned();
+    assert!(
+        content_type.starts_with("application/openmetrics-text; version=1.0.0"),
+        "{content_type}"
+    );
+    let text = r.text().await.unwrap();
+    let families = parse_openmetrics(&text);
+    let families = families.as_object().unwrap();
+    for (name, kind) in [
+        ("bloodscan_stacks_stored", "counter"),
+        ("bloodscan_blobs_stored", "counter"),
+        ("bloodscan_stored_bytes", "counter"),
+        ("bloodscan_db_transactions", "counter"),
+        ("bloodscan_db_commits", "counter"),
+        ("bloodscan_jobs", "gauge"),
+        ("bloodscan_active_leases", "gauge"),
+        ("bloodscan_http_request_duration_seconds", "histogram"),
+    ] {
+        assert_eq!(families[name]["type"], kind, "{name} in {families:?}");
+        assert!(families[name]["samples"].as_u64().unwrap() > 0, "{name}");
+    }
+    // Nothing the server declares is left for Prometheus to guess.
+    for (name, family) in families {
+        assert_ne!(family["type"], "unknown", "{name}");
+    }
+}
