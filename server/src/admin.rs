@@ -53,6 +53,10 @@ pub async fn add_user(
 /// server faces the internet behind a proxy, so 12).
 pub const MIN_PASSWORD_CHARS: usize = 12;
 
+/// A microscope counts as online when it was heard from this recently, ms (agents long-poll for
+/// 30 s and heartbeat every 10 s while scanning).
+pub const ONLINE_MS: i64 = 90_000;
+
 /// A password as NIST SP 800-63B asks to check it: long enough, not too long to hash, and not
 /// one an attacker guesses early: zxcvbn's blocklist of common passwords, names and words, its
 /// repeats, sequences and keyboard walks, and the user's own name (under 10⁸ guesses is

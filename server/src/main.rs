@@ -41,7 +41,7 @@ enum Command {
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
-    /// secure_cookies, trusted_proxies, max_connections.
+    /// secure_cookies, trusted_proxies, max_connections, metrics_token.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
@@ -74,6 +74,10 @@ struct ServeArgs {
     /// Open connections at most (also kept under the descriptor limit) [default: 4096].
     #[arg(long, env = "BLOODSCAN_MAX_CONNECTIONS")]
     max_connections: Option<usize>,
+    /// `/metrics` answers only `Authorization: Bearer TOKEN` (Prometheus's `authorization`
+    /// setting); open when unset.
+    #[arg(long, env = "BLOODSCAN_METRICS_TOKEN", hide_env_values = true)]
+    metrics_token: Option<String>,
 }
 
 /// The config file: the same settings as the flags.
@@ -89,6 +93,7 @@ struct ConfigFile {
     secure_cookies: Option<bool>,
     trusted_proxies: Option<Vec<std::net::IpAddr>>,
     max_connections: Option<usize>,
+    metrics_token: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -254,6 +259,14 @@ async fn serve(cli_data_dir: Option<PathBuf>, args: ServeArgs) -> anyhow::Result
             bail!("max_connections must be at least 1");
         }
         config.connections.max_connections = n;
+    }
+    config.metrics_token = args.metrics_token.or(file.metrics_token);
+    if config
+        .metrics_token
+        .as_deref()
+        .is_some_and(|t| t.len() < 16)
+    {
+        bail!("metrics_token must be at least 16 characters");
     }
     config.trusted_proxies = if args.trusted_proxies.is_empty() {
         file.trusted_proxies.unwrap_or_default()

@@ -1,5 +1,6 @@
-//! `/metrics` in Prometheus text format: queue depth by state, active leases, uploads, bytes
-//! stored and request latencies by route.
+//! `/metrics` in OpenMetrics text: queue depth by state and the oldest queued job's age, active
+//! leases, microscopes online and offline, uploads, bytes stored, stacks by outcome, and request
+//! latencies by route.
 
 use std::sync::Arc;
 
@@ -30,6 +31,42 @@ struct StateLabels {
     state: String,
 }
 
+/// A microscope status: `online`, `offline` (active but silent) or `revoked`.
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct StatusLabels {
+    status: &'static str,
+}
+
+/// A stack's outcome, by its stored name (a closed set).
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct OutcomeLabels {
+    outcome: &'static str,
+}
+
+/// What `/metrics` reads from the store each time it is scraped.
+#[derive(Debug, Clone, Default)]
+pub struct Snapshot {
+    /// Jobs by state.
+    pub depth: Vec<(JobState, i64)>,
+    /// Claimers long-polling now.
+    pub waiting: usize,
+    /// Age of the oldest queued job, s (0 when none waits).
+    pub oldest_queued_s: f64,
+    /// Microscopes by status.
+    pub microscopes: MicroscopeCounts,
+}
+
+/// Microscopes by what the fleet page would show.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MicroscopeCounts {
+    /// Active and heard from within the online window.
+    pub online: i64,
+    /// Active but silent (or never heard from).
+    pub offline: i64,
+    /// Revoked.
+    pub revoked: i64,
+}
+
 /// The server's metrics.
 #[derive(Debug, Clone)]
 pub struct Metrics {
@@ -39,7 +76,9 @@ pub struct Metrics {
     waiting: Gauge,
     blobs_stored: Counter,
     bytes_stored: Counter,
-    stacks_stored: Counter,
+    stacks_stored: Family<OutcomeLabels, Counter>,
+    oldest_queued: Gauge<f64, std::sync::atomic::AtomicU64>,
+    microscopes: Family<StatusLabels, Gauge>,
     requests: Family<RouteLabels, Histogram>,
 }
 
@@ -89,11 +128,23 @@ impl Metrics {
             "Bytes of image blobs newly stored",
             bytes_stored.clone(),
         );
-        let stacks_stored = Counter::default();
+        let stacks_stored = Family::<OutcomeLabels, Counter>::default();
         registry.register(
             "stacks_stored",
-            "Stacks newly stored",
+            "Stacks newly stored, by outcome (accepted, unverified, failsafe_tripped, failed, no_sample)",
             stacks_stored.clone(),
+        );
+        let oldest_queued = Gauge::<f64, std::sync::atomic::AtomicU64>::default();
+        registry.register(
+            "oldest_queued_job_age_seconds",
+            "How long the oldest queued job has waited (0 when none waits)",
+            oldest_queued.clone(),
+        );
+        let microscopes = Family::<StatusLabels, Gauge>::default();
+        registry.register(
+            "microscopes",
+            "Microscopes by status: online (heard from in the last 90 s), offline, revoked",
+            microscopes.clone(),
         );
         let requests = Family::<RouteLabels, Histogram>::new_with_constructor(|| {
             // 0.5 ms to ~30 s: a long-poll claim lands in the top buckets.
@@ -112,6 +163,8 @@ impl Metrics {
             blobs_stored,
             bytes_stored,
             stacks_stored,
+            oldest_queued,
+            microscopes,
             requests,
         }
     }
@@ -122,9 +175,11 @@ impl Metrics {
         self.bytes_stored.inc_by(size_bytes);
     }
 
-    /// Counts a newly stored stack.
-    pub fn stack_stored(&self) {
-        self.stacks_stored.inc();
+    /// Counts a newly stored stack by its outcome's stored name.
+    pub fn stack_stored(&self, outcome: &'static str) {
+        self.stacks_stored
+            .get_or_create(&OutcomeLabels { outcome })
+            .inc();
     }
 
     /// Records one request's latency.
@@ -132,14 +187,26 @@ impl Metrics {
         self.requests.get_or_create(&labels).observe(seconds);
     }
 
-    /// The text exposition, with the queue gauges set from `depth` and the claimers `waiting`.
-    pub fn render(
-        &self,
-        depth: &[(JobState, i64)],
-        waiting: usize,
-    ) -> Result<String, std::fmt::Error> {
-        self.waiting.set(i64::try_from(waiting).unwrap_or(i64::MAX));
-        for (state, n) in depth {
+    /// The text exposition, with the gauges set from `now`.
+    pub fn render(&self, now: &Snapshot) -> Result<String, std::fmt::Error> {
+        self.waiting
+            .set(i64::try_from(now.waiting).unwrap_or(i64::MAX));
+        self.oldest_queued.set(now.oldest_queued_s);
+        let MicroscopeCounts {
+            online,
+            offline,
+            revoked,
+        } = now.microscopes;
+        for (status, n) in [
+            ("online", online),
+            ("offline", offline),
+            ("revoked", revoked),
+        ] {
+            self.microscopes
+                .get_or_create(&StatusLabels { status })
+                .set(n);
+        }
+        for (state, n) in &now.depth {
             self.jobs
                 .get_or_create(&StateLabels {
                     state: state.as_str().to_owned(),

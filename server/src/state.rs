@@ -38,6 +38,8 @@ pub struct ServerConfig {
     pub image_limits: crate::jpeg::ImageLimits,
     /// How often orphan and temporary files are swept, and how old they must be.
     pub sweep: SweepConfig,
+    /// When set, `/metrics` answers only `Authorization: Bearer` with this token.
+    pub metrics_token: Option<String>,
 }
 
 impl ServerConfig {
@@ -56,6 +58,7 @@ impl ServerConfig {
             connections: crate::serve::ConnectionLimits::default(),
             image_limits: crate::jpeg::ImageLimits::default(),
             sweep: SweepConfig::default(),
+            metrics_token: None,
         }
     }
 }

@@ -407,7 +407,7 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
         "bloodscan_jobs{state=\"queued\"} 1",
         "bloodscan_jobs{state=\"running\"} 1",
         "bloodscan_active_leases 1",
-        "bloodscan_stacks_stored_total 1",
+        "bloodscan_stacks_stored_total{outcome=\"accepted\"} 1",
         "bloodscan_blobs_stored_total 3",
     ] {
         assert!(text.contains(line), "{line} not in\n{text}");

@@ -99,3 +99,81 @@ async fn prometheus_reads_every_family_with_its_declared_type() {
         assert_ne!(family["type"], "unknown", "{name}");
     }
 }
+
+#[tokio::test]
+async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
+    let t = start("metrics-fleet").await;
+    let metrics = || async {
+        t.http
+            .get(format!("{}/metrics", t.base))
+            .send()
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap()
+    };
+    let m = t.microscope("m", "100x-oil").await;
+    t.microscope("silent", "100x-oil").await;
+    let job = t.submit(&spec(1, 1)).await;
+    t.submit(&spec(1, 1)).await;
+    // Both were heard from at enrolment; then only `m`, 60 s later, and 40 s pass.
+    let lease = t.claim(&m).await.unwrap();
+    assert_eq!(lease.job_id, job);
+    t.clock.advance_ms(60_000);
+    assert_eq!(t.heartbeat(&m, &job, lease.attempt).await.status, 200);
+    t.clock.advance_ms(40_000);
+    let text = metrics().await;
+    for line in [
+        "bloodscan_microscopes{status=\"online\"} 1",
+        "bloodscan_microscopes{status=\"offline\"} 1",
+        "bloodscan_microscopes{status=\"revoked\"} 0",
+        // The second job has waited the 100 s the clock moved.
+        "bloodscan_oldest_queued_job_age_seconds 100.0",
+    ] {
+        assert!(text.contains(line), "{line} not in\n{text}");
+    }
+    // Stacks are counted by outcome, which the focus-quality alert divides.
+    let images = site_images(&job, 0);
+    for bytes in &images {
+        t.put_blob(&m, &job, lease.attempt, bytes.clone()).await;
+    }
+    let mut upload = stack_upload(lease.attempt, 0, &images);
+    upload.diagnostics.outcome = bloodscan_protocol::StackOutcome::Unverified;
+    let r = t
+        .post(
+            Some(&m),
+            &format!("/jobs/{job}/stacks"),
+            &serde_json::to_value(&upload).unwrap(),
+        )
+        .await;
+    assert_eq!(r.status, 201, "{}", r.body);
+    let text = metrics().await;
+    assert!(
+        text.contains("bloodscan_stacks_stored_total{outcome=\"unverified\"} 1"),
+        "{text}"
+    );
+}
+
+#[tokio::test]
+async fn a_metrics_token_closes_the_endpoint_to_everyone_else() {
+    let token = "a scrape token of some length";
+    let t = start_with("metrics-token", |c| c.metrics_token = Some(token.into())).await;
+    let url = format!("{}/metrics", t.base);
+    let open = t.http.get(&url).send().await.unwrap();
+    assert_eq!(open.status(), 401);
+    let wrong = t.http.get(&url).bearer_auth("guess").send().await.unwrap();
+    assert_eq!(wrong.status(), 401);
+    // A user's session is not the scrape token either.
+    let user = t
+        .http
+        .get(&url)
+        .bearer_auth(&t.reviewer)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(user.status(), 401);
+    let scrape = t.http.get(&url).bearer_auth(token).send().await.unwrap();
+    assert_eq!(scrape.status(), 200);
+    assert!(scrape.text().await.unwrap().ends_with("# EOF\n"));
+}

@@ -52,11 +52,44 @@ async fn healthz(State(state): State<AppState>) -> Result<&'static str, ApiError
     Ok("ok\n")
 }
 
-async fn metrics(State(state): State<AppState>) -> Result<Response, ApiError> {
-    let depth = state.queue.depth().await?;
+async fn metrics(
+    State(state): State<AppState>,
+    headers: axum::http::HeaderMap,
+) -> Result<Response, ApiError> {
+    if let Some(expected) = &state.config.metrics_token {
+        // Compared as digests, so the time taken says nothing about the token.
+        let sent = crate::auth::bearer_token(&headers).unwrap_or("");
+        if crate::hash::sha256_hex(sent.as_bytes()) != crate::hash::sha256_hex(expected.as_bytes())
+        {
+            return Err(ApiError::Unauthorized(
+                "/metrics needs `Authorization: Bearer` with the configured metrics token".into(),
+            ));
+        }
+    }
+    let now_ms = state.clock.now_ms();
+    let microscopes = crate::admin::microscopes(&state.db).await?;
+    let mut counts = crate::metrics::MicroscopeCounts::default();
+    for m in &microscopes {
+        if m.status != "active" {
+            counts.revoked += 1;
+        } else if m
+            .last_seen_ms
+            .is_some_and(|t| now_ms - t < crate::admin::ONLINE_MS)
+        {
+            counts.online += 1;
+        } else {
+            counts.offline += 1;
+        }
+    }
+    let snapshot = crate::metrics::Snapshot {
+        depth: state.queue.depth().await?,
+        waiting: state.queue.waiting(),
+        oldest_queued_s: state.queue.oldest_queued_age_s().await?,
+        microscopes: counts,
+    };
     let text = state
         .metrics
-        .render(&depth, state.queue.waiting())
+        .render(&snapshot)
         .map_err(|e| ApiError::Internal(e.to_string()))?;
     Ok((
         [(

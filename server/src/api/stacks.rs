@@ -32,10 +32,12 @@ pub(super) async fn post_stack(
     ApiPath(job_id): ApiPath<String>,
     ApiJson(upload): ApiJson<StackUpload>,
 ) -> Result<Response, ApiError> {
+    let outcome = crate::jobs::uploads::outcome_name(upload.diagnostics.outcome);
+    let metrics = state.metrics.clone();
     let receipt =
         detached(async move { state.queue.store_stack(&agent, &job_id, &upload).await }).await?;
     if !receipt.duplicate {
-        state.metrics.stack_stored();
+        metrics.stack_stored(outcome);
     }
     let status = if receipt.duplicate {
         StatusCode::OK

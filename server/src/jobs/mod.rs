@@ -367,6 +367,17 @@ impl Queue {
         self.store.depth().await
     }
 
+    /// How long the oldest queued job has waited, s (0 when none waits), for `/metrics`.
+    pub async fn oldest_queued_age_s(&self) -> Result<f64, JobError> {
+        Ok(self
+            .store
+            .oldest_queued_ms()
+            .await?
+            .map_or(0.0, |created_ms| {
+                (self.clock.now_ms() - created_ms).max(0) as f64 / 1000.0
+            }))
+    }
+
     /// Checks `attempt` may write for the job now (blob uploads, before their body is read).
     pub async fn require_lease(
         &self,

@@ -227,6 +227,9 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
     /// Jobs by state, every state listed.
     async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError>;
 
+    /// When the oldest queued job was submitted, if one waits.
+    async fn oldest_queued_ms(&self) -> Result<Option<i64>, JobError>;
+
     /// Stores a finished site once, fenced; the same content again is a duplicate.
     async fn store_stack(
         &self,

@@ -9,13 +9,10 @@ use maud::{Markup, html};
 use super::layout::{ago, page, percent, progress, time};
 use super::plot::{self, Chart, Mark, Series};
 use super::{WebError, WebUser};
-use crate::admin;
+use crate::admin::{self, ONLINE_MS};
 use crate::quality::{JobQuality, quality};
 use crate::state::AppState;
 
-/// A microscope counts as online when it was heard from this recently (agents long-poll for
-/// 30 s and heartbeat well inside a lease, and last-seen is written every 10 s at most).
-const ONLINE_MS: i64 = 90_000;
 fn num(v: f64, digits: usize) -> String {
     if v.is_finite() {
         format!("{v:.digits$}")

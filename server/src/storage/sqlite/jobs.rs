@@ -896,6 +896,14 @@ impl JobStore for SqliteJobStore {
         Ok(ended)
     }
 
+    async fn oldest_queued_ms(&self) -> Result<Option<i64>, JobError> {
+        let (oldest,): (Option<i64>,) =
+            sqlx::query_as("SELECT MIN(created_ms) FROM jobs WHERE state = 'queued'")
+                .fetch_one(self.db.reader())
+                .await?;
+        Ok(oldest)
+    }
+
     async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
         let rows: Vec<(String, i64)> =
             sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state")
