@@ -57,6 +57,12 @@ pub const MIN_PASSWORD_CHARS: usize = 12;
 /// 30 s and heartbeat every 10 s while scanning).
 pub const ONLINE_MS: i64 = 90_000;
 
+/// True when `m` is active and was heard from within [`ONLINE_MS`] of `now_ms` (the fleet page's
+/// badge and the `/metrics` count).
+pub fn is_online(m: &MicroscopeView, now_ms: i64) -> bool {
+    m.status == "active" && m.last_seen_ms.is_some_and(|t| now_ms - t < ONLINE_MS)
+}
+
 /// A password as NIST SP 800-63B asks to check it: long enough, not too long to hash, and not
 /// one an attacker guesses early: zxcvbn's blocklist of common passwords, names and words, its
 /// repeats, sequences and keyboard walks, and the user's own name (under 10⁸ guesses is

@@ -131,23 +131,22 @@ fn trust(config: &AgentConfig) -> Result<Trust, AgentError> {
     }
 }
 
-/// True when an `http://` URL names this machine.
+/// True when a URL names this machine.
 fn is_loopback(url: &str) -> bool {
-    let rest = url.split_once("://").map_or(url, |(_, rest)| rest);
-    let host = rest.split(['/', '?']).next().unwrap_or("");
-    let host = match host.strip_prefix('[') {
-        Some(v6) => v6.split(']').next().unwrap_or(""),
-        None => host.rsplit_once(':').map_or(host, |(h, _)| h),
-    };
-    host == "localhost"
-        || host
-            .parse::<std::net::IpAddr>()
-            .is_ok_and(|ip| ip.is_loopback())
+    use reqwest::Url;
+    use url::Host;
+    match Url::parse(url).ok().as_ref().and_then(Url::host) {
+        Some(Host::Domain(name)) => name == "localhost",
+        Some(Host::Ipv4(ip)) => ip.is_loopback(),
+        Some(Host::Ipv6(ip)) => ip.is_loopback(),
+        None => false,
+    }
 }
 
 /// Loads the token, enrolling first if there is none; `None` when asked to stop meanwhile.
 async fn token(
     config: &AgentConfig,
+    trust: &Trust,
     shutdown: &mut watch::Receiver<bool>,
 ) -> Result<Option<String>, AgentError> {
     let path = config.state_dir.join("token");
@@ -160,7 +159,7 @@ async fn token(
             path.display()
         ))
     })?;
-    let client = Client::with_trust(&config.server, None, &trust(config)?)
+    let client = Client::with_trust(&config.server, None, trust)
         .map_err(|e| AgentError::Refused(e.to_string()))?;
     let mut delay = Backoff::new();
     let enrolled = loop {
@@ -240,10 +239,12 @@ pub async fn run(
         .map_err(|e| AgentError::Hardware(e.to_string()))?
         .map_err(|e| AgentError::Hardware(e.to_string()))?;
     let spool = Spool::open(config.state_dir.join("spool"))?;
-    let Some(token) = token(&config, &mut shutdown).await? else {
+    // Read once: the CA file, and the warning about plain http.
+    let trust = trust(&config)?;
+    let Some(token) = token(&config, &trust, &mut shutdown).await? else {
         return Ok(RunEnd::Shutdown);
     };
-    let client = Client::with_trust(&config.server, Some(token), &trust(&config)?)
+    let client = Client::with_trust(&config.server, Some(token), &trust)
         .map_err(|e| AgentError::Refused(e.to_string()))?;
     let mut backoff = Backoff::new();
     loop {

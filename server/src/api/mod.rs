@@ -70,13 +70,10 @@ async fn metrics(
     let microscopes = crate::admin::microscopes(&state.db).await?;
     let mut counts = crate::metrics::MicroscopeCounts::default();
     for m in &microscopes {
-        if m.status != "active" {
-            counts.revoked += 1;
-        } else if m
-            .last_seen_ms
-            .is_some_and(|t| now_ms - t < crate::admin::ONLINE_MS)
-        {
+        if crate::admin::is_online(m, now_ms) {
             counts.online += 1;
+        } else if m.status != "active" {
+            counts.revoked += 1;
         } else {
             counts.offline += 1;
         }

@@ -134,20 +134,8 @@ impl From<JobError> for ApiError {
 impl From<JsonRejection> for ApiError {
     fn from(rejection: JsonRejection) -> Self {
         match rejection {
-            // Valid JSON of the wrong shape: serde's message leads with the field's path
-            // (`spec.method: unknown variant …`); axum's preamble in front of it says nothing.
-            JsonRejection::JsonDataError(e) => {
-                let text = e.body_text();
-                let path_first = text
-                    .strip_prefix("Failed to deserialize the JSON body into the target type: ")
-                    .unwrap_or(&text);
-                // serde's path is the field, when the fault lies below the top level.
-                let invalid = match path_first.split_once(": ") {
-                    Some((path, why)) if !path.contains(' ') => Invalid::new(path, why),
-                    _ => Invalid::new("body", path_first),
-                };
-                ApiError::Invalid(invalid)
-            }
+            // Valid JSON of the wrong shape never arrives here: `ApiJson` reads any JSON value
+            // and names the field at fault itself.
             JsonRejection::JsonSyntaxError(e) => ApiError::BadRequest(e.body_text()),
             JsonRejection::MissingJsonContentType(e) => ApiError::BadRequest(e.body_text()),
             JsonRejection::BytesRejection(e) if e.status() == StatusCode::PAYLOAD_TOO_LARGE => {

@@ -9,7 +9,7 @@ use maud::{Markup, html};
 use super::layout::{ago, page, percent, progress, time};
 use super::plot::{self, Chart, Mark, Series};
 use super::{WebError, WebUser};
-use crate::admin::{self, ONLINE_MS};
+use crate::admin;
 use crate::quality::{JobQuality, quality};
 use crate::state::AppState;
 
@@ -70,7 +70,7 @@ async fn render(state: &AppState, user: &WebUser) -> Result<Markup, WebError> {
                 } }
                 tbody {
                     @for m in &microscopes {
-                        @let online = m.status == "active" && m.last_seen_ms.is_some_and(|t| now_ms - t < ONLINE_MS);
+                        @let online = admin::is_online(m, now_ms);
                         @let jobs = quality.get(&m.name).map(Vec::as_slice).unwrap_or(&[]);
                         @let recent = &jobs[jobs.len().saturating_sub(5)..];
                         @let recent_centred = {
