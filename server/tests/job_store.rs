@@ -19,6 +19,7 @@ use bloodscan_server::auth::Role;
 use bloodscan_server::clock::{Clock, ManualClock};
 use bloodscan_server::hash::sha256_hex;
 use bloodscan_server::jobs::{Agent, Conflict, JobError, JobStore, Queue, QueueConfig};
+use bloodscan_server::storage::postgres::{PgConfig, PostgresJobStore, open as open_postgres};
 use bloodscan_server::storage::sqlite::{Db, SqliteJobStore};
 use common::{PASSWORD, fresh_dir, site_images, stack_upload};
 
@@ -34,6 +35,10 @@ trait Fixture: Sized {
     async fn microscope(&self, name: &str, objective: &str) -> Agent;
     /// A coordinator's user id.
     async fn coordinator(&self) -> i64;
+    /// Whether the engine is there to test (a skip is said on stderr; CI never skips).
+    fn available() -> bool {
+        true
+    }
 }
 
 /// SQLite in a fresh directory.
@@ -99,6 +104,80 @@ impl Fixture for Sqlite {
             .await
             .unwrap();
         id
+    }
+}
+
+/// The URL of the PostgreSQL server the suite runs on (`scripts/postgres` starts a throw-away
+/// one; `scripts/test` does so when `initdb` is installed).
+const POSTGRES_URL: &str = "BLOODSCAN_TEST_POSTGRES_URL";
+
+/// PostgreSQL, a fresh schema per case on the server [`POSTGRES_URL`] names.
+struct Postgres {
+    pool: sqlx::PgPool,
+    clock: Arc<ManualClock>,
+}
+
+impl Fixture for Postgres {
+    async fn open(name: &str) -> Self {
+        let url = std::env::var(POSTGRES_URL).unwrap();
+        let mut config = PgConfig::new(&url);
+        config.schema = Some(format!("t_{name}_{}", uuid::Uuid::new_v4().simple()));
+        let pool = open_postgres(&config).await.unwrap();
+        Postgres {
+            pool,
+            clock: Arc::new(ManualClock::new(1_000_000)),
+        }
+    }
+
+    fn store(&self) -> Arc<dyn JobStore> {
+        Arc::new(PostgresJobStore::new(self.pool.clone()))
+    }
+
+    fn clock(&self) -> Arc<ManualClock> {
+        self.clock.clone()
+    }
+
+    async fn microscope(&self, name: &str, objective: &str) -> Agent {
+        // Registration and enrolment are not the job store's; their rows are.
+        let (id,): (i64,) = sqlx::query_as(
+            "INSERT INTO microscopes (name, status, objective, agent_version, created_ms)
+             VALUES ($1, 'active', $2, 'test', $3) RETURNING id",
+        )
+        .bind(name)
+        .bind(objective)
+        .bind(self.clock.now_ms())
+        .fetch_one(&self.pool)
+        .await
+        .unwrap();
+        Agent {
+            id,
+            name: name.into(),
+            objective: objective.into(),
+        }
+    }
+
+    async fn coordinator(&self) -> i64 {
+        let (id,): (i64,) = sqlx::query_as(
+            "INSERT INTO users (username, password_hash, role, created_ms)
+             VALUES ('coord', 'not a hash', 'coordinator', $1) RETURNING id",
+        )
+        .bind(self.clock.now_ms())
+        .fetch_one(&self.pool)
+        .await
+        .unwrap();
+        id
+    }
+
+    fn available() -> bool {
+        if std::env::var_os(POSTGRES_URL).is_some() {
+            return true;
+        }
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI runs the PostgreSQL cases: set {POSTGRES_URL} (scripts/postgres starts a server)"
+        );
+        eprintln!("skipped: {POSTGRES_URL} is not set");
+        false
     }
 }
 
@@ -410,6 +489,34 @@ async fn stacks_are_stored_once<F: Fixture>() {
     let records = case.queue.site_records(&job, Some(0)).await.unwrap();
     assert_eq!(records[0].focused_image().map(|i| i.z_steps), Some(110));
     assert!(case.queue.diagnostics(&job, 1).await.is_err());
+}
+
+async fn concurrent_uploads_store_each_site_once<F: Fixture + Send + Sync + 'static>() {
+    let case = Arc::new(Case::<F>::new("racing-uploads").await);
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let job = case.submit(spec(4)).await;
+    let lease = Arc::new(case.claim(&a).await.unwrap());
+    // Every site three times at once: the retries of a flaky link, on any replica.
+    let mut tasks = Vec::new();
+    for site in [0, 1, 2, 3].repeat(3) {
+        let (case, a, lease) = (case.clone(), a.clone(), lease.clone());
+        tasks.push(tokio::spawn(async move {
+            (site, case.store_site(&a, &lease, site).await.unwrap())
+        }));
+    }
+    let mut new_per_site = [0; 4];
+    for task in tasks {
+        let (site, duplicate) = task.await.unwrap();
+        if !duplicate {
+            new_per_site[site as usize] += 1;
+        }
+    }
+    assert_eq!(new_per_site, [1; 4], "each site stored once, the rest duplicates");
+    assert_eq!(case.queue.stacks(&job).await.unwrap().len(), 4);
+    assert_eq!(
+        case.complete(&a, &lease, AttemptOutcome::Succeeded).await,
+        JobState::Succeeded
+    );
 }
 
 async fn blobs_belong_to_the_job_that_uploaded_them<F: Fixture>() {
@@ -775,62 +882,114 @@ macro_rules! conformance {
 
             #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
             async fn concurrent_claimers_each_get_a_different_job() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::concurrent_claimers_each_get_a_different_job::<$fixture>().await;
             }
             #[tokio::test]
             async fn claims_take_priority_then_age_and_respect_targets() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::claims_take_priority_then_age_and_respect_targets::<$fixture>().await;
             }
             #[tokio::test]
             async fn every_write_is_fenced_to_the_current_attempt() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::every_write_is_fenced_to_the_current_attempt::<$fixture>().await;
             }
             #[tokio::test]
             async fn stacks_are_stored_once() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::stacks_are_stored_once::<$fixture>().await;
+            }
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn concurrent_uploads_store_each_site_once() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
+                super::concurrent_uploads_store_each_site_once::<$fixture>().await;
             }
             #[tokio::test]
             async fn blobs_belong_to_the_job_that_uploaded_them() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::blobs_belong_to_the_job_that_uploaded_them::<$fixture>().await;
             }
             #[tokio::test]
             async fn an_expired_lease_requeues_until_the_retry_limit() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::an_expired_lease_requeues_until_the_retry_limit::<$fixture>().await;
             }
             #[tokio::test]
             async fn a_failed_attempt_requeues_and_the_last_fails_the_job() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::a_failed_attempt_requeues_and_the_last_fails_the_job::<$fixture>().await;
             }
             #[tokio::test]
             async fn a_failed_site_is_redone_by_the_next_attempt() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::a_failed_site_is_redone_by_the_next_attempt::<$fixture>().await;
             }
             #[tokio::test]
             async fn a_job_ends_by_what_its_sites_found() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::a_job_ends_by_what_its_sites_found::<$fixture>().await;
             }
             #[tokio::test]
             async fn restarts_of_the_holder_are_no_failed_attempts() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::restarts_of_the_holder_are_no_failed_attempts::<$fixture>().await;
             }
             #[tokio::test]
             async fn a_job_no_microscope_can_take_says_so() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::a_job_no_microscope_can_take_says_so::<$fixture>().await;
             }
             #[tokio::test]
             async fn cancellation_stops_the_holder_and_is_final() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::cancellation_stops_the_holder_and_is_final::<$fixture>().await;
             }
             #[tokio::test]
             async fn revocation_requeues_under_the_retry_rule() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::revocation_requeues_under_the_retry_rule::<$fixture>().await;
             }
             #[tokio::test]
             async fn the_reaper_works_in_bounded_batches_and_reports_them() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::the_reaper_works_in_bounded_batches_and_reports_them::<$fixture>().await;
             }
             #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
             async fn a_long_poll_is_woken_by_a_submission() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
                 super::a_long_poll_is_woken_by_a_submission::<$fixture>().await;
             }
         }
@@ -838,3 +997,4 @@ macro_rules! conformance {
 }
 
 conformance!(sqlite, Sqlite);
+conformance!(postgres, Postgres);

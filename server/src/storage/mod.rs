@@ -2,4 +2,6 @@
 //! on it) and the blob store for images.
 
 pub mod blobs;
+pub mod postgres;
+pub mod rows;
 pub mod sqlite;

@@ -7,11 +7,9 @@
 //! time (13 % of the server's CPU in the queue benchmark). The unary plus changes no value or
 //! affinity.
 
-use std::collections::HashMap;
-
 use async_trait::async_trait;
 use bloodscan_protocol::api::{
-    AttemptOutcome, ImageRef, JobEvent, JobSpec, JobView, StackReceipt, StackSummary, Target,
+    AttemptOutcome, ImageRef, JobEvent, JobView, StackReceipt, StackSummary, Target,
 };
 use bloodscan_protocol::{StackDiagnostics, StackOutcome};
 use sqlx::SqliteConnection;
@@ -28,13 +26,11 @@ use crate::jobs::store::{
 };
 use crate::jobs::uploads::outcome_name;
 use crate::jobs::{Conflict, JobError};
+use crate::storage::rows::{
+    JobRow, SiteRow, StackColumns, StackRow, depth_of, diagnostics_of, job_select, json,
+    site_records, spec_of, stack_summaries, state_of,
+};
 use crate::validate::Invalid;
-
-impl From<sqlx::Error> for JobError {
-    fn from(e: sqlx::Error) -> Self {
-        JobError::Store(e.to_string())
-    }
-}
 
 /// The jobs domain's state in the SQLite database.
 #[derive(Debug, Clone)]
@@ -58,91 +54,6 @@ macro_rules! holds_lease {
                   WHERE j.id = +?1 AND j.state = 'running' AND j.attempt = +?2
                     AND a.microscope_id = +?3)"
     };
-}
-
-#[derive(Debug, sqlx::FromRow)]
-struct JobRow {
-    id: String,
-    state: String,
-    spec_json: String,
-    attempt: i64,
-    microscope: Option<String>,
-    sites_done: i64,
-    sites_failed: i64,
-    sites_flagged: i64,
-    sites_total: i64,
-    target_microscope: Option<String>,
-    target_objective: Option<String>,
-    unschedulable: bool,
-    reason: Option<String>,
-    created_ms: i64,
-    started_ms: Option<i64>,
-    finished_ms: Option<i64>,
-}
-
-/// The job view's query, completed by a static tail (sqlx accepts only static SQL).
-macro_rules! job_select {
-    ($tail:literal) => {
-        concat!(
-            "SELECT j.id, j.state, j.spec_json, j.attempt, m.name AS microscope,
-                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id) AS sites_done,
-                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id AND s.outcome = 'failed')
-                        AS sites_failed,
-                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id
-                        AND s.outcome NOT IN ('failed', 'no_sample')
-                        AND (s.outcome <> 'accepted' OR s.warnings_json <> '[]')) AS sites_flagged,
-                    j.sites_total, j.target_microscope, j.target_objective,
-                    (j.state = 'queued' AND NOT EXISTS (SELECT 1 FROM microscopes t
-                        WHERE t.status = 'active' AND (t.name = j.target_microscope
-                           OR (j.target_microscope IS NULL AND t.objective = j.target_objective))))
-                        AS unschedulable,
-                    j.reason, j.created_ms, j.started_ms, j.finished_ms
-               FROM jobs j LEFT JOIN microscopes m ON m.id = j.microscope_id ",
-            $tail
-        )
-    };
-}
-
-fn state_of(stored: &str) -> Result<JobState, JobError> {
-    JobState::parse(stored).ok_or_else(|| JobError::Store(format!("job state `{stored}`")))
-}
-
-fn spec_of(job_id: &str, spec_json: &str) -> Result<JobSpec, JobError> {
-    serde_json::from_str(spec_json)
-        .map_err(|e| JobError::Store(format!("stored spec of {job_id}: {e}")))
-}
-
-fn json<T: serde::Serialize + ?Sized>(value: &T) -> Result<String, JobError> {
-    serde_json::to_string(value).map_err(|e| JobError::Store(e.to_string()))
-}
-
-impl JobRow {
-    fn view(self) -> Result<JobView, JobError> {
-        let unschedulable = match (&self.target_microscope, &self.target_objective) {
-            _ if !self.unschedulable => None,
-            (Some(name), _) => Some(format!("microscope `{name}` is not enrolled and active")),
-            (None, Some(objective)) => Some(format!(
-                "no enrolled microscope has the objective `{objective}`"
-            )),
-            (None, None) => Some("the job names no target".to_owned()),
-        };
-        Ok(JobView {
-            unschedulable,
-            sites_failed: u32::try_from(self.sites_failed).unwrap_or(0),
-            sites_flagged: u32::try_from(self.sites_flagged).unwrap_or(0),
-            state: state_of(&self.state)?,
-            spec: spec_of(&self.id, &self.spec_json)?,
-            id: self.id,
-            attempt: u32::try_from(self.attempt).unwrap_or(0),
-            microscope: self.microscope,
-            sites_done: u32::try_from(self.sites_done).unwrap_or(0),
-            sites_total: u32::try_from(self.sites_total).unwrap_or(0),
-            reason: self.reason,
-            created_ms: self.created_ms,
-            started_ms: self.started_ms,
-            finished_ms: self.finished_ms,
-        })
-    }
 }
 
 /// Appends to a job's event log inside the caller's transaction.
@@ -909,16 +820,7 @@ impl JobStore for SqliteJobStore {
             sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state")
                 .fetch_all(self.db.reader())
                 .await?;
-        Ok(JobState::ALL
-            .into_iter()
-            .map(|state| {
-                let n = rows
-                    .iter()
-                    .find(|(s, _)| s == state.as_str())
-                    .map_or(0, |(_, n)| *n);
-                (state, n)
-            })
-            .collect())
+        Ok(depth_of(&rows))
     }
 
     async fn store_stack(
@@ -1044,28 +946,7 @@ impl JobStore for SqliteJobStore {
         .bind(job_id)
         .fetch_all(self.db.reader())
         .await?;
-        let mut images_by_stack: HashMap<i64, Vec<String>> = HashMap::new();
-        for (stack_id, sha256) in images {
-            images_by_stack.entry(stack_id).or_default().push(sha256);
-        }
-        rows.into_iter()
-            .map(|row| {
-                Ok(StackSummary {
-                    id: row.id,
-                    site_index: u32::try_from(row.site_index).unwrap_or(0),
-                    attempt: u32::try_from(row.attempt).unwrap_or(0),
-                    x_steps: row.x_steps,
-                    y_steps: row.y_steps,
-                    outcome: row.outcome,
-                    sharpest_index: row.sharpest_index.and_then(|s| u32::try_from(s).ok()),
-                    fitted_peak_z_steps: row.fitted_peak_z_steps,
-                    warnings: serde_json::from_str(&row.warnings_json)
-                        .map_err(|e| JobError::Store(e.to_string()))?,
-                    modelled_s: row.modelled_s,
-                    images: images_by_stack.remove(&row.id).unwrap_or_default(),
-                })
-            })
-            .collect()
+        stack_summaries(rows, images)
     }
 
     async fn diagnostics(
@@ -1080,8 +961,7 @@ impl JobStore for SqliteJobStore {
         .bind(site_index)
         .fetch_optional(self.db.reader())
         .await?;
-        row.map(|(json,)| serde_json::from_str(&json).map_err(|e| JobError::Store(e.to_string())))
-            .transpose()
+        row.map(|(json,)| diagnostics_of(&json)).transpose()
     }
 
     async fn site_records(
@@ -1089,7 +969,7 @@ impl JobStore for SqliteJobStore {
         job_id: &str,
         site: Option<u32>,
     ) -> Result<Vec<SiteRecord>, JobError> {
-        let rows: Vec<(i64, i64, i64, i64, i64, String)> = sqlx::query_as(
+        let rows: Vec<SiteRow> = sqlx::query_as(
             "SELECT id, site_index, attempt, x_steps, y_steps, diagnostics_json FROM stacks
               WHERE job_id = ? AND (? IS NULL OR site_index = ?) ORDER BY site_index",
         )
@@ -1109,27 +989,7 @@ impl JobStore for SqliteJobStore {
         .bind(site)
         .fetch_all(self.db.reader())
         .await?;
-        let mut by_stack: HashMap<i64, Vec<ImageRef>> = HashMap::new();
-        for (stack_id, stack_index, z_steps, sha256) in images {
-            by_stack.entry(stack_id).or_default().push(ImageRef {
-                sha256,
-                record_index: u32::try_from(stack_index).unwrap_or(0),
-                z_steps,
-            });
-        }
-        rows.into_iter()
-            .map(|(id, site_index, attempt, x_steps, y_steps, json)| {
-                Ok(SiteRecord {
-                    site_index: u32::try_from(site_index).unwrap_or(0),
-                    attempt: u32::try_from(attempt).unwrap_or(0),
-                    x_steps,
-                    y_steps,
-                    diagnostics: serde_json::from_str(&json)
-                        .map_err(|e| JobError::Store(format!("stack {id}: {e}")))?,
-                    images: by_stack.remove(&id).unwrap_or_default(),
-                })
-            })
-            .collect()
+        site_records(rows, images)
     }
 
     async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError> {
@@ -1203,38 +1063,6 @@ impl JobStore for SqliteJobStore {
     }
 }
 
-/// A stack's stored columns beyond its position, encoded once for the insert or the
-/// replacement that writes them.
-struct StackColumns {
-    outcome: &'static str,
-    sharpest_index: Option<u32>,
-    focused_index: Option<u32>,
-    fitted_peak_z_steps: Option<f64>,
-    warnings_json: String,
-    modelled_s: f64,
-    wall_s: f64,
-    diagnostics_json: String,
-    images_json: String,
-}
-
-impl StackColumns {
-    fn of(stack: &NewStack<'_>) -> Result<StackColumns, JobError> {
-        let d = &stack.upload.diagnostics;
-        let finite_or_zero = |v: f64| if v.is_finite() { v } else { 0.0 };
-        Ok(StackColumns {
-            outcome: outcome_name(d.outcome),
-            sharpest_index: d.sharpest_index,
-            focused_index: d.focused_index,
-            fitted_peak_z_steps: d.fitted_peak_z_steps.filter(|z| z.is_finite()),
-            warnings_json: json(&d.warnings)?,
-            modelled_s: finite_or_zero(d.modelled_s),
-            wall_s: finite_or_zero(d.wall_s),
-            diagnostics_json: json(d)?,
-            images_json: json(&stack.upload.images)?,
-        })
-    }
-}
-
 /// Overwrites stack `stack_id` (a failed site of an earlier attempt) with a new attempt's.
 async fn replace_stack(
     conn: &mut SqliteConnection,
@@ -1273,18 +1101,4 @@ async fn replace_stack(
     .execute(conn)
     .await?;
     Ok(())
-}
-
-#[derive(sqlx::FromRow)]
-struct StackRow {
-    id: i64,
-    site_index: i64,
-    attempt: i64,
-    x_steps: i64,
-    y_steps: i64,
-    outcome: String,
-    sharpest_index: Option<i64>,
-    fitted_peak_z_steps: Option<f64>,
-    warnings_json: String,
-    modelled_s: f64,
 }

@@ -1,0 +1,1060 @@
+//! [`JobStore`] on PostgreSQL. Every replica writes, so each lifecycle step locks what it
+//! judges before it judges it: a write for an attempt share-locks the job's row (uploads of one
+//! job run side by side; a claim, a heartbeat, a completion, the reaper or a cancellation waits
+//! for them), a state change locks it for update, and a claim locks the claiming microscope's
+//! row first so that one microscope never holds two jobs. The claim and the reaper skip rows
+//! another transaction holds (`SKIP LOCKED`), so replicas never queue behind each other for the
+//! same job. A lock is taken in a statement of its own: under READ COMMITTED the next statement
+//! then reads everything committed before the lock was granted.
+
+use async_trait::async_trait;
+use bloodscan_protocol::StackDiagnostics;
+use bloodscan_protocol::StackOutcome;
+use bloodscan_protocol::api::{
+    AttemptOutcome, JobEvent, JobView, StackReceipt, StackSummary, Target,
+};
+use sqlx::{PgConnection, PgPool};
+
+use crate::jobs::fence::{self, FenceFacts, Fenced};
+use crate::jobs::lifecycle::{
+    AfterAttempt, AttemptEnd, EventKind, FAILURES, JobState, after_attempt,
+    when_every_site_is_stored,
+};
+use crate::jobs::store::{
+    Agent, Beat, BlobRecorded, Claimed, Ended, JobStore, JobTarget, NewBlob, NewJob, NewStack,
+    ReapBatch, SiteRecord, Submitted,
+};
+use crate::jobs::uploads::outcome_name;
+use crate::jobs::{Conflict, JobError};
+use crate::storage::rows::{
+    JobRow, SiteRow, StackColumns, StackRow, count, depth_of, diagnostics_of, job_select, json,
+    site_records, spec_of, stack_summaries, state_of,
+};
+use crate::validate::Invalid;
+
+/// The jobs domain's state in a PostgreSQL database.
+#[derive(Debug, Clone)]
+pub struct PostgresJobStore {
+    pool: PgPool,
+}
+
+impl PostgresJobStore {
+    /// The store over a migrated pool ([`super::open`]).
+    pub fn new(pool: PgPool) -> Self {
+        Self { pool }
+    }
+}
+
+/// How a transaction holds a job's row while it judges and writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Hold {
+    /// Writes beside the job (stacks, blobs): many at once, no state change meanwhile.
+    Share,
+    /// Changes the job itself.
+    Update,
+}
+
+/// Locks job `job_id`'s row; false when there is no such job.
+async fn hold(conn: &mut PgConnection, job_id: &str, how: Hold) -> Result<bool, sqlx::Error> {
+    let sql = match how {
+        Hold::Share => "SELECT 1 FROM jobs WHERE id = $1 FOR SHARE",
+        Hold::Update => "SELECT 1 FROM jobs WHERE id = $1 FOR UPDATE",
+    };
+    let row: Option<(i32,)> = sqlx::query_as(sql)
+        .bind(job_id)
+        .fetch_optional(conn)
+        .await?;
+    Ok(row.is_some())
+}
+
+/// What fencing reads: job state, current attempt, sites, the attempt's holder and outcome,
+/// and sites stored.
+type FenceRow = (String, i64, i64, Option<i64>, Option<String>, i64);
+
+/// Reads the facts [`fence::check`] judges, in one statement.
+async fn fence_facts(
+    conn: &mut PgConnection,
+    job_id: &str,
+    attempt: u32,
+) -> Result<Option<FenceFacts>, JobError> {
+    let row: Option<FenceRow> = sqlx::query_as(
+        "SELECT j.state, j.attempt, j.sites_total, a.microscope_id, a.outcome,
+                (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id)
+           FROM jobs j LEFT JOIN attempts a ON a.job_id = j.id AND a.attempt = $2
+          WHERE j.id = $1",
+    )
+    .bind(job_id)
+    .bind(i64::from(attempt))
+    .fetch_optional(conn)
+    .await?;
+    let Some((state, current_attempt, sites_total, holder, ended, sites_stored)) = row else {
+        return Ok(None);
+    };
+    let ended = match ended {
+        None => None,
+        Some(e) => Some(
+            AttemptEnd::parse(&e)
+                .ok_or_else(|| JobError::Store(format!("attempt outcome `{e}`")))?,
+        ),
+    };
+    Ok(Some(FenceFacts {
+        state: state_of(&state)?,
+        current_attempt,
+        sites_total,
+        holder,
+        ended,
+        sites_stored,
+    }))
+}
+
+/// Locks the job as `how` says, then fences `attempt` by the one rule.
+async fn fenced(
+    conn: &mut PgConnection,
+    agent: &Agent,
+    job_id: &str,
+    attempt: u32,
+    how: Hold,
+) -> Result<Fenced, JobError> {
+    hold(&mut *conn, job_id, how).await?;
+    let facts = fence_facts(conn, job_id, attempt).await?;
+    fence::check(facts, job_id, agent.id, attempt)
+}
+
+/// Appends to a job's event log inside the caller's transaction.
+async fn event(
+    conn: &mut PgConnection,
+    job_id: &str,
+    at_ms: i64,
+    kind: EventKind,
+    attempt: Option<i64>,
+    detail: &str,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+         VALUES ($1, $2, $3, $4, $5)",
+    )
+    .bind(job_id)
+    .bind(at_ms)
+    .bind(kind.as_str())
+    .bind(attempt)
+    .bind(detail)
+    .execute(conn)
+    .await?;
+    Ok(())
+}
+
+/// Puts a job in a final state with its reason; the lease ends and the finishing time is
+/// recorded.
+async fn finish(
+    conn: &mut PgConnection,
+    job_id: &str,
+    state: JobState,
+    now_ms: i64,
+    reason: Option<&str>,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "UPDATE jobs SET state = $1, lease_expires_ms = NULL, finished_ms = $2,
+                reason = COALESCE($3, reason) WHERE id = $4",
+    )
+    .bind(state.as_str())
+    .bind(now_ms)
+    .bind(reason)
+    .bind(job_id)
+    .execute(conn)
+    .await?;
+    Ok(())
+}
+
+/// Ends an attempt's row, if it has not ended.
+async fn end_attempt(
+    conn: &mut PgConnection,
+    job_id: &str,
+    attempt: i64,
+    now_ms: i64,
+    end: AttemptEnd,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "UPDATE attempts SET ended_ms = $1, outcome = $2
+          WHERE job_id = $3 AND attempt = $4 AND ended_ms IS NULL",
+    )
+    .bind(now_ms)
+    .bind(end.as_str())
+    .bind(job_id)
+    .bind(attempt)
+    .execute(conn)
+    .await?;
+    Ok(())
+}
+
+/// Opens attempt `attempt` of a job for `agent` with its `claimed` event.
+async fn open_attempt(
+    conn: &mut PgConnection,
+    job_id: &str,
+    attempt: i64,
+    agent: &Agent,
+    now_ms: i64,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms) VALUES ($1, $2, $3, $4)",
+    )
+    .bind(job_id)
+    .bind(attempt)
+    .bind(agent.id)
+    .bind(now_ms)
+    .execute(&mut *conn)
+    .await?;
+    let by = format!("by {}", agent.name);
+    event(conn, job_id, now_ms, EventKind::Claimed, Some(attempt), &by).await
+}
+
+/// Back to the queue, stored sites kept; returns whom to wake.
+async fn requeue(conn: &mut PgConnection, job_id: &str) -> Result<JobTarget, sqlx::Error> {
+    let row: Option<(Option<String>, Option<String>)> = sqlx::query_as(
+        "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = $1
+         RETURNING target_microscope, target_objective",
+    )
+    .bind(job_id)
+    .fetch_optional(conn)
+    .await?;
+    Ok(row.map_or(JobTarget::Unknown, |(m, o)| JobTarget::of(m, o)))
+}
+
+/// Ends the attempt of a running job without success and applies the retry rule: back in the
+/// queue, or failed at the limit. Returns whom to wake.
+async fn end_unsuccessful(
+    conn: &mut PgConnection,
+    (job_id, attempt, max_attempts): (&str, i64, i64),
+    end: AttemptEnd,
+    why: &str,
+    requeue_detail: &str,
+    now_ms: i64,
+) -> Result<Option<JobTarget>, sqlx::Error> {
+    end_attempt(&mut *conn, job_id, attempt, now_ms, end).await?;
+    let failures: Vec<&str> = FAILURES.map(AttemptEnd::as_str).to_vec();
+    let (failed,): (i64,) =
+        sqlx::query_as("SELECT COUNT(*) FROM attempts WHERE job_id = $1 AND outcome = ANY($2)")
+            .bind(job_id)
+            .bind(failures)
+            .fetch_one(&mut *conn)
+            .await?;
+    match after_attempt(end, attempt, failed, max_attempts, why) {
+        AfterAttempt::Requeue(kind) => {
+            let target = requeue(&mut *conn, job_id).await?;
+            event(conn, job_id, now_ms, kind, Some(attempt), requeue_detail).await?;
+            Ok(Some(target))
+        }
+        AfterAttempt::Fail(why) => {
+            finish(&mut *conn, job_id, JobState::Failed, now_ms, Some(&why)).await?;
+            event(conn, job_id, now_ms, EventKind::Failed, Some(attempt), &why).await?;
+            Ok(None)
+        }
+    }
+}
+
+/// Ends the attempt of each running job `(id, attempt, max_attempts)` the same way.
+async fn end_each(
+    conn: &mut PgConnection,
+    jobs: Vec<(String, i64, i64)>,
+    end: AttemptEnd,
+    why: &str,
+    requeue_detail: &str,
+    now_ms: i64,
+) -> Result<Ended, sqlx::Error> {
+    let mut ended = Ended::default();
+    for (job_id, attempt, max_attempts) in jobs {
+        let job = (job_id.as_str(), attempt, max_attempts);
+        ended.count(end_unsuccessful(&mut *conn, job, end, why, requeue_detail, now_ms).await?);
+    }
+    Ok(ended)
+}
+
+/// The first of `images` (JSON, as [`StackColumns::images_json`]) whose blob job `job_id`
+/// does not hold, by position.
+async fn first_missing_blob(
+    conn: &mut PgConnection,
+    job_id: &str,
+    images_json: &str,
+) -> Result<Option<(i64, String)>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT i.n - 1, i.image->>'sha256'
+           FROM jsonb_array_elements($2::jsonb) WITH ORDINALITY AS i(image, n)
+           LEFT JOIN job_blobs b ON b.job_id = $1 AND b.sha256 = i.image->>'sha256'
+          WHERE b.sha256 IS NULL ORDER BY i.n LIMIT 1",
+    )
+    .bind(job_id)
+    .bind(images_json)
+    .fetch_optional(conn)
+    .await
+}
+
+/// Writes a stack's image rows.
+async fn insert_images(
+    conn: &mut PgConnection,
+    stack_id: i64,
+    images_json: &str,
+) -> Result<(), sqlx::Error> {
+    sqlx::query(
+        "INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
+         SELECT $1, i.stack_index, i.z_steps, i.sha256
+           FROM jsonb_to_recordset($2::jsonb) AS i(stack_index bigint, z_steps bigint, sha256 text)",
+    )
+    .bind(stack_id)
+    .bind(images_json)
+    .execute(conn)
+    .await?;
+    Ok(())
+}
+
+/// The stored stack of a site: `(id, content_sha256, outcome, attempt)`.
+type StoredStack = (i64, String, String, i64);
+
+async fn stored_stack(
+    conn: &mut PgConnection,
+    job_id: &str,
+    site_index: u32,
+) -> Result<Option<StoredStack>, sqlx::Error> {
+    sqlx::query_as(
+        "SELECT id, content_sha256, outcome, attempt FROM stacks
+          WHERE job_id = $1 AND site_index = $2",
+    )
+    .bind(job_id)
+    .bind(i64::from(site_index))
+    .fetch_optional(conn)
+    .await
+}
+
+/// Inserts a new site's stack, or nothing when a concurrent upload stored the site first.
+async fn insert_stack(
+    conn: &mut PgConnection,
+    job_id: &str,
+    stack: &NewStack<'_>,
+    columns: &StackColumns,
+) -> Result<Option<i64>, sqlx::Error> {
+    let upload = stack.upload;
+    let row: Option<(i64,)> = sqlx::query_as(
+        "INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome,
+                             sharpest_index, focused_index, fitted_peak_z_steps, warnings_json,
+                             modelled_s, wall_s, diagnostics_json, content_sha256, created_ms)
+         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15)
+         ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id",
+    )
+    .bind(job_id)
+    .bind(i64::from(upload.site_index))
+    .bind(i64::from(upload.attempt))
+    .bind(upload.x_steps)
+    .bind(upload.y_steps)
+    .bind(columns.outcome)
+    .bind(columns.sharpest_index.map(i64::from))
+    .bind(columns.focused_index.map(i64::from))
+    .bind(columns.fitted_peak_z_steps)
+    .bind(&columns.warnings_json)
+    .bind(columns.modelled_s)
+    .bind(columns.wall_s)
+    .bind(&columns.diagnostics_json)
+    .bind(stack.content_sha256)
+    .bind(stack.now_ms)
+    .fetch_optional(&mut *conn)
+    .await?;
+    let Some((stack_id,)) = row else {
+        return Ok(None);
+    };
+    insert_images(conn, stack_id, &columns.images_json).await?;
+    Ok(Some(stack_id))
+}
+
+/// Overwrites stack `stack_id` (a failed site of an earlier attempt) with a new attempt's.
+async fn replace_stack(
+    conn: &mut PgConnection,
+    stack_id: i64,
+    stack: &NewStack<'_>,
+    columns: &StackColumns,
+) -> Result<(), sqlx::Error> {
+    let upload = stack.upload;
+    sqlx::query("DELETE FROM stack_images WHERE stack_id = $1")
+        .bind(stack_id)
+        .execute(&mut *conn)
+        .await?;
+    sqlx::query(
+        "UPDATE stacks SET attempt = $2, x_steps = $3, y_steps = $4, outcome = $5,
+                sharpest_index = $6, focused_index = $7, fitted_peak_z_steps = $8,
+                warnings_json = $9, modelled_s = $10, wall_s = $11, diagnostics_json = $12,
+                content_sha256 = $13, created_ms = $14
+          WHERE id = $1",
+    )
+    .bind(stack_id)
+    .bind(i64::from(upload.attempt))
+    .bind(upload.x_steps)
+    .bind(upload.y_steps)
+    .bind(columns.outcome)
+    .bind(columns.sharpest_index.map(i64::from))
+    .bind(columns.focused_index.map(i64::from))
+    .bind(columns.fitted_peak_z_steps)
+    .bind(&columns.warnings_json)
+    .bind(columns.modelled_s)
+    .bind(columns.wall_s)
+    .bind(&columns.diagnostics_json)
+    .bind(stack.content_sha256)
+    .bind(stack.now_ms)
+    .execute(&mut *conn)
+    .await?;
+    insert_images(conn, stack_id, &columns.images_json).await
+}
+
+impl PostgresJobStore {
+    /// Whether any job is claimable by `agent` (a cheap read before any lock).
+    async fn anything_for(&self, agent: &Agent) -> Result<bool, JobError> {
+        let (any,): (bool,) = sqlx::query_as(
+            "SELECT EXISTS (SELECT 1 FROM jobs WHERE
+                 (state = 'queued' AND (target_microscope = $1
+                    OR (target_microscope IS NULL AND target_objective = $2)))
+              OR (state = 'running' AND microscope_id = $3))",
+        )
+        .bind(&agent.name)
+        .bind(&agent.objective)
+        .bind(agent.id)
+        .fetch_one(&self.pool)
+        .await?;
+        Ok(any)
+    }
+}
+
+#[async_trait]
+impl JobStore for PostgresJobStore {
+    async fn submit(&self, job: NewJob<'_>) -> Result<Submitted, JobError> {
+        let spec_json = json(job.spec)?;
+        // Keys are each user's own, stored as `<user id>:<key>` as on SQLite.
+        let scoped_key = job
+            .idempotency_key
+            .map(|key| format!("{}:{key}", job.submitted_by));
+        let (target_microscope, target_objective) = match &job.spec.target {
+            Target::Microscope(name) => (Some(name.as_str()), None),
+            Target::Objective(objective) => (None, Some(objective.as_str())),
+        };
+        let mut tx = self.pool.begin().await?;
+        // Two submissions of one key race to the unique index; the loser finds the winner's job.
+        let inserted: Option<(String,)> = sqlx::query_as(
+            "INSERT INTO jobs (id, idempotency_key, submitted_by, sample_id, spec_json,
+                               target_microscope, target_objective, sites_total, priority,
+                               state, max_attempts, created_ms)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, 'queued', $10, $11)
+             ON CONFLICT (idempotency_key) DO NOTHING RETURNING id",
+        )
+        .bind(job.id)
+        .bind(&scoped_key)
+        .bind(job.submitted_by)
+        .bind(&job.spec.sample_id)
+        .bind(&spec_json)
+        .bind(target_microscope)
+        .bind(target_objective)
+        .bind(i64::from(job.spec.grid.sites()))
+        .bind(i64::from(job.spec.priority))
+        .bind(i64::from(job.max_attempts))
+        .bind(job.now_ms)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if inserted.is_none() {
+            tx.rollback().await?;
+            let existing: Option<(String, String)> =
+                sqlx::query_as("SELECT id, spec_json FROM jobs WHERE idempotency_key = $1")
+                    .bind(&scoped_key)
+                    .fetch_optional(&self.pool)
+                    .await?;
+            let (Some(key), Some((id, stored))) = (job.idempotency_key, existing) else {
+                return Err(JobError::Store(
+                    "a job without a conflicting key was not inserted".into(),
+                ));
+            };
+            if stored != spec_json {
+                return Err(JobError::conflict(
+                    Conflict::IdempotencyKeyReused,
+                    format!("idempotency key `{key}` was used for a different scan"),
+                ));
+            }
+            return Ok(Submitted::Existing(id));
+        }
+        let detail = format!("by {}", job.username);
+        event(
+            &mut tx,
+            job.id,
+            job.now_ms,
+            EventKind::Queued,
+            None,
+            &detail,
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(Submitted::New(job.id.to_owned()))
+    }
+
+    async fn job(&self, id: &str) -> Result<Option<JobView>, JobError> {
+        let row: Option<JobRow> = sqlx::query_as(job_select!("WHERE j.id = $1"))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?;
+        row.map(JobRow::view).transpose()
+    }
+
+    async fn jobs(&self, state: Option<JobState>, limit: u32) -> Result<Vec<JobView>, JobError> {
+        let rows: Vec<JobRow> = sqlx::query_as(job_select!(
+            "WHERE ($1::text IS NULL OR j.state = $1) ORDER BY j.created_ms DESC, j.seq DESC
+             LIMIT $2"
+        ))
+        .bind(state.map(JobState::as_str))
+        .bind(i64::from(limit))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.into_iter().map(JobRow::view).collect()
+    }
+
+    async fn events(&self, id: &str) -> Result<Vec<JobEvent>, JobError> {
+        let rows: Vec<(i64, String, Option<i64>, String)> = sqlx::query_as(
+            "SELECT at_ms, kind, attempt, detail FROM job_events WHERE job_id = $1 ORDER BY id",
+        )
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows
+            .into_iter()
+            .map(|(at_ms, kind, attempt, detail)| JobEvent {
+                at_ms,
+                kind,
+                attempt: attempt.and_then(|a| u32::try_from(a).ok()),
+                detail,
+            })
+            .collect())
+    }
+
+    async fn claim(
+        &self,
+        agent: &Agent,
+        now_ms: i64,
+        lease_expires_ms: i64,
+    ) -> Result<Option<Claimed>, JobError> {
+        if !self.anything_for(agent).await? {
+            return Ok(None);
+        }
+        let mut tx = self.pool.begin().await?;
+        // One claim at a time per microscope, on whichever replica: it never holds two jobs.
+        let active: Option<(i32,)> = sqlx::query_as(
+            "SELECT 1 FROM microscopes WHERE id = $1 AND status = 'active' FOR UPDATE",
+        )
+        .bind(agent.id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        if active.is_none() {
+            tx.rollback().await?;
+            return Ok(None);
+        }
+        let held: Option<(String, i64)> = sqlx::query_as(
+            "SELECT id, attempt FROM jobs WHERE state = 'running' AND microscope_id = $1
+              ORDER BY started_ms LIMIT 1 FOR UPDATE",
+        )
+        .bind(agent.id)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let taken: Option<(String, i64, String)> = match held {
+            // The job it already holds, resumed under a new attempt.
+            Some((id, attempt)) => {
+                end_attempt(&mut tx, &id, attempt, now_ms, AttemptEnd::Superseded).await?;
+                sqlx::query_as(
+                    "UPDATE jobs SET attempt = attempt + 1, lease_expires_ms = $1
+                      WHERE id = $2 RETURNING id, attempt, spec_json",
+                )
+                .bind(lease_expires_ms)
+                .bind(&id)
+                .fetch_optional(&mut *tx)
+                .await?
+            }
+            None => {
+                sqlx::query_as(
+                    "WITH pick AS (
+                        SELECT id FROM jobs WHERE state = 'queued'
+                           AND (target_microscope = $4
+                                OR (target_microscope IS NULL AND target_objective = $5))
+                         ORDER BY priority DESC, created_ms, seq LIMIT 1
+                           FOR UPDATE SKIP LOCKED)
+                     UPDATE jobs j SET state = 'running', attempt = j.attempt + 1,
+                            microscope_id = $1, lease_expires_ms = $2,
+                            started_ms = COALESCE(j.started_ms, $3)
+                       FROM pick WHERE j.id = pick.id
+                     RETURNING j.id, j.attempt, j.spec_json",
+                )
+                .bind(agent.id)
+                .bind(lease_expires_ms)
+                .bind(now_ms)
+                .bind(&agent.name)
+                .bind(&agent.objective)
+                .fetch_optional(&mut *tx)
+                .await?
+            }
+        };
+        let Some((job_id, attempt, spec_json)) = taken else {
+            tx.rollback().await?;
+            return Ok(None);
+        };
+        open_attempt(&mut tx, &job_id, attempt, agent, now_ms).await?;
+        tx.commit().await?;
+        let attempt = u32::try_from(attempt).map_err(|e| JobError::Store(e.to_string()))?;
+        // Read after the commit: once this attempt holds the job, only it can store sites.
+        // A failed site is not done: this attempt redoes it.
+        let completed: Vec<(i64,)> = if attempt > 1 {
+            sqlx::query_as(
+                "SELECT site_index FROM stacks WHERE job_id = $1 AND outcome <> 'failed'
+                  ORDER BY site_index",
+            )
+            .bind(&job_id)
+            .fetch_all(&self.pool)
+            .await?
+        } else {
+            Vec::new()
+        };
+        Ok(Some(Claimed {
+            spec: spec_of(&job_id, &spec_json)?,
+            job_id,
+            attempt,
+            completed_sites: completed.into_iter().map(|(i,)| count(i)).collect(),
+        }))
+    }
+
+    async fn fence(&self, agent: &Agent, job_id: &str, attempt: u32) -> Result<Fenced, JobError> {
+        // A read: one statement, no lock.
+        let mut conn = self.pool.acquire().await?;
+        let facts = fence_facts(&mut conn, job_id, attempt).await?;
+        fence::check(facts, job_id, agent.id, attempt)
+    }
+
+    async fn heartbeat(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        attempt: u32,
+        progress_json: &str,
+        lease_expires_ms: i64,
+    ) -> Result<Beat, JobError> {
+        let mut tx = self.pool.begin().await?;
+        let fence = fenced(&mut tx, agent, job_id, attempt, Hold::Update).await?;
+        if fence.state != JobState::Running {
+            tx.rollback().await?;
+            return Ok(Beat::Stop);
+        }
+        sqlx::query("UPDATE jobs SET lease_expires_ms = $1, progress_json = $2 WHERE id = $3")
+            .bind(lease_expires_ms)
+            .bind(progress_json)
+            .bind(job_id)
+            .execute(&mut *tx)
+            .await?;
+        tx.commit().await?;
+        Ok(Beat::Renewed)
+    }
+
+    async fn complete(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        attempt: u32,
+        outcome: AttemptOutcome,
+        reason: &str,
+        now_ms: i64,
+    ) -> Result<Option<JobTarget>, JobError> {
+        let mut tx = self.pool.begin().await?;
+        let fence = fenced(&mut tx, agent, job_id, attempt, Hold::Update).await?;
+        fence.require_running(job_id)?;
+        let attempt = i64::from(attempt);
+        let requeued = match outcome {
+            AttemptOutcome::Succeeded => {
+                if fence.sites_stored < fence.sites_total {
+                    return Err(JobError::conflict(
+                        Conflict::SitesMissing,
+                        format!(
+                            "job {job_id} has {} of {} sites stored; upload the rest first",
+                            fence.sites_stored, fence.sites_total
+                        ),
+                    ));
+                }
+                // The attempt did its work; what its sites found decides the job.
+                let (failed, no_sample): (i64, i64) = sqlx::query_as(
+                    "SELECT COUNT(*) FILTER (WHERE outcome = 'failed'),
+                            COUNT(*) FILTER (WHERE outcome = 'no_sample')
+                       FROM stacks WHERE job_id = $1",
+                )
+                .bind(job_id)
+                .fetch_one(&mut *tx)
+                .await?;
+                let usable = fence
+                    .sites_stored
+                    .saturating_sub(count(failed))
+                    .saturating_sub(count(no_sample));
+                end_attempt(&mut tx, job_id, attempt, now_ms, AttemptEnd::Succeeded).await?;
+                let (state, kind, why) =
+                    match when_every_site_is_stored(usable, count(failed), count(no_sample)) {
+                        None => (JobState::Succeeded, EventKind::Succeeded, None),
+                        Some(why) => (JobState::Failed, EventKind::Failed, Some(why)),
+                    };
+                finish(&mut tx, job_id, state, now_ms, why.as_deref()).await?;
+                let detail = why.as_deref().unwrap_or("");
+                event(&mut tx, job_id, now_ms, kind, Some(attempt), detail).await?;
+                None
+            }
+            AttemptOutcome::Failed => {
+                let (max_attempts,): (i64,) =
+                    sqlx::query_as("SELECT max_attempts FROM jobs WHERE id = $1")
+                        .bind(job_id)
+                        .fetch_one(&mut *tx)
+                        .await?;
+                let job = (job_id, attempt, max_attempts);
+                end_unsuccessful(&mut tx, job, AttemptEnd::Failed, reason, reason, now_ms).await?
+            }
+        };
+        tx.commit().await?;
+        Ok(requeued)
+    }
+
+    async fn cancel(&self, job_id: &str, why: &str, now_ms: i64) -> Result<(), JobError> {
+        let mut tx = self.pool.begin().await?;
+        let row: Option<(String, i64)> =
+            sqlx::query_as("SELECT state, attempt FROM jobs WHERE id = $1 FOR UPDATE")
+                .bind(job_id)
+                .fetch_optional(&mut *tx)
+                .await?;
+        let Some((state, attempt)) = row else {
+            return Err(JobError::NotFound(format!("no job {job_id}")));
+        };
+        let state = state_of(&state)?;
+        if state.is_final() {
+            return Err(JobError::conflict(
+                Conflict::JobFinished,
+                format!("job {job_id} is already {}", state.as_str()),
+            ));
+        }
+        finish(&mut tx, job_id, JobState::Cancelled, now_ms, Some(why)).await?;
+        if state == JobState::Running {
+            end_attempt(&mut tx, job_id, attempt, now_ms, AttemptEnd::Cancelled).await?;
+        }
+        event(&mut tx, job_id, now_ms, EventKind::Cancelled, None, why).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn reap(&self, now_ms: i64, max_run_ms: i64, limit: u32) -> Result<ReapBatch, JobError> {
+        let mut batch = ReapBatch::default();
+        let limit_rows = i64::from(limit);
+        let mut tx = self.pool.begin().await?;
+        // Rows another replica's reaper (or a live request) holds are skipped, not waited for.
+        let over: Vec<(String, String, i64)> = sqlx::query_as(
+            "SELECT id, state, attempt FROM jobs
+              WHERE state IN ('queued', 'running') AND started_ms IS NOT NULL
+                AND started_ms + $1 < $2
+              ORDER BY started_ms LIMIT $3 FOR UPDATE SKIP LOCKED",
+        )
+        .bind(max_run_ms)
+        .bind(now_ms)
+        .bind(limit_rows)
+        .fetch_all(&mut *tx)
+        .await?;
+        batch.more |= over.len() >= limit as usize;
+        let why = format!(
+            "ran past the {} min cap on a job's running time",
+            max_run_ms / 60_000
+        );
+        for (id, state, attempt) in over {
+            finish(&mut tx, &id, JobState::TimedOut, now_ms, Some(&why)).await?;
+            if state == JobState::Running.as_str() {
+                end_attempt(&mut tx, &id, attempt, now_ms, AttemptEnd::TimedOut).await?;
+            }
+            event(&mut tx, &id, now_ms, EventKind::TimedOut, None, &why).await?;
+            batch.timed_out += 1;
+        }
+        let expired: Vec<(String, i64, i64)> = sqlx::query_as(
+            "SELECT id, attempt, max_attempts FROM jobs
+              WHERE state = 'running' AND lease_expires_ms < $1
+              ORDER BY lease_expires_ms LIMIT $2 FOR UPDATE SKIP LOCKED",
+        )
+        .bind(now_ms)
+        .bind(limit_rows)
+        .fetch_all(&mut *tx)
+        .await?;
+        batch.more |= expired.len() >= limit as usize;
+        batch.expired = end_each(
+            &mut tx,
+            expired,
+            AttemptEnd::LeaseExpired,
+            "lease expired",
+            "re-queued; completed sites kept",
+            now_ms,
+        )
+        .await?;
+        tx.commit().await?;
+        Ok(batch)
+    }
+
+    async fn revoke(&self, name: &str, now_ms: i64) -> Result<Ended, JobError> {
+        let mut tx = self.pool.begin().await?;
+        let row: Option<(i64,)> = sqlx::query_as(
+            "UPDATE microscopes SET status = 'revoked' WHERE name = $1 RETURNING id",
+        )
+        .bind(name)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some((id,)) = row else {
+            return Err(JobError::NotFound(format!("no microscope named {name}")));
+        };
+        let held: Vec<(String, i64, i64)> = sqlx::query_as(
+            "SELECT id, attempt, max_attempts FROM jobs
+              WHERE microscope_id = $1 AND state = 'running' FOR UPDATE",
+        )
+        .bind(id)
+        .fetch_all(&mut *tx)
+        .await?;
+        let why = format!("microscope {name} was revoked");
+        let ended = end_each(&mut tx, held, AttemptEnd::Revoked, &why, &why, now_ms).await?;
+        tx.commit().await?;
+        Ok(ended)
+    }
+
+    async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
+        let rows: Vec<(String, i64)> =
+            sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state")
+                .fetch_all(&self.pool)
+                .await?;
+        Ok(depth_of(&rows))
+    }
+
+    async fn oldest_queued_ms(&self) -> Result<Option<i64>, JobError> {
+        let (oldest,): (Option<i64>,) =
+            sqlx::query_as("SELECT MIN(created_ms) FROM jobs WHERE state = 'queued'")
+                .fetch_one(&self.pool)
+                .await?;
+        Ok(oldest)
+    }
+
+    async fn store_stack(
+        &self,
+        agent: &Agent,
+        job_id: &str,
+        stack: NewStack<'_>,
+    ) -> Result<StackReceipt, JobError> {
+        let upload = stack.upload;
+        let columns = StackColumns::of(&stack)?;
+        let mut tx = self.pool.begin().await?;
+        // The fence, the site, a stored site (a retry or a conflict) and a missing blob are
+        // judged in that order, as on every engine.
+        let fence = fenced(&mut tx, agent, job_id, upload.attempt, Hold::Share).await?;
+        fence.require_running(job_id)?;
+        if upload.site_index >= fence.sites_total {
+            return Err(Invalid::new(
+                "site_index",
+                format!(
+                    "{} is outside the job's {} sites",
+                    upload.site_index, fence.sites_total
+                ),
+            )
+            .into());
+        }
+        let mut stored = stored_stack(&mut tx, job_id, upload.site_index).await?;
+        if stored.is_none() {
+            if let Some((i, sha256)) =
+                first_missing_blob(&mut tx, job_id, &columns.images_json).await?
+            {
+                return Err(Invalid::new(
+                    &format!("images[{i}]"),
+                    format!("blob {sha256} has not been uploaded"),
+                )
+                .into());
+            }
+            if let Some(stack_id) = insert_stack(&mut tx, job_id, &stack, &columns).await? {
+                tx.commit().await?;
+                return Ok(StackReceipt {
+                    stack_id,
+                    duplicate: false,
+                });
+            }
+            // A concurrent upload of the same site committed first: judge against it.
+            stored = stored_stack(&mut tx, job_id, upload.site_index).await?;
+        }
+        let Some((stack_id, stored_sha, outcome, stored_attempt)) = stored else {
+            return Err(JobError::Store(
+                "the site's stack was neither inserted nor found".into(),
+            ));
+        };
+        if stored_sha == stack.content_sha256 {
+            tx.rollback().await?;
+            return Ok(StackReceipt {
+                stack_id,
+                duplicate: true,
+            });
+        }
+        // A site an earlier attempt stored as failed is redone by this one: its stack replaces
+        // the failure.
+        if outcome == outcome_name(StackOutcome::Failed)
+            && stored_attempt < i64::from(upload.attempt)
+            && first_missing_blob(&mut tx, job_id, &columns.images_json)
+                .await?
+                .is_none()
+        {
+            replace_stack(&mut tx, stack_id, &stack, &columns).await?;
+            tx.commit().await?;
+            return Ok(StackReceipt {
+                stack_id,
+                duplicate: false,
+            });
+        }
+        tx.rollback().await?;
+        Err(JobError::conflict(
+            Conflict::StackConflict,
+            format!(
+                "site {} of job {job_id} is already stored with different content",
+                upload.site_index
+            ),
+        ))
+    }
+
+    async fn stacks(&self, job_id: &str) -> Result<Vec<StackSummary>, JobError> {
+        let rows: Vec<StackRow> = sqlx::query_as(
+            "SELECT id, site_index, attempt, x_steps, y_steps, outcome, sharpest_index,
+                    fitted_peak_z_steps, warnings_json, modelled_s
+               FROM stacks WHERE job_id = $1 ORDER BY site_index",
+        )
+        .bind(job_id)
+        .fetch_all(&self.pool)
+        .await?;
+        let images: Vec<(i64, String)> = sqlx::query_as(
+            "SELECT i.stack_id, i.sha256 FROM stack_images i JOIN stacks s ON s.id = i.stack_id
+              WHERE s.job_id = $1 ORDER BY i.stack_id, i.stack_index",
+        )
+        .bind(job_id)
+        .fetch_all(&self.pool)
+        .await?;
+        stack_summaries(rows, images)
+    }
+
+    async fn diagnostics(
+        &self,
+        job_id: &str,
+        site_index: u32,
+    ) -> Result<Option<StackDiagnostics>, JobError> {
+        let row: Option<(String,)> = sqlx::query_as(
+            "SELECT diagnostics_json FROM stacks WHERE job_id = $1 AND site_index = $2",
+        )
+        .bind(job_id)
+        .bind(i64::from(site_index))
+        .fetch_optional(&self.pool)
+        .await?;
+        row.map(|(json,)| diagnostics_of(&json)).transpose()
+    }
+
+    async fn site_records(
+        &self,
+        job_id: &str,
+        site: Option<u32>,
+    ) -> Result<Vec<SiteRecord>, JobError> {
+        let site = site.map(i64::from);
+        let rows: Vec<SiteRow> = sqlx::query_as(
+            "SELECT id, site_index, attempt, x_steps, y_steps, diagnostics_json FROM stacks
+              WHERE job_id = $1 AND ($2::bigint IS NULL OR site_index = $2) ORDER BY site_index",
+        )
+        .bind(job_id)
+        .bind(site)
+        .fetch_all(&self.pool)
+        .await?;
+        let images: Vec<(i64, i64, i64, String)> = sqlx::query_as(
+            "SELECT i.stack_id, i.stack_index, i.z_steps, i.sha256 FROM stack_images i
+               JOIN stacks s ON s.id = i.stack_id
+              WHERE s.job_id = $1 AND ($2::bigint IS NULL OR s.site_index = $2)
+              ORDER BY i.stack_id, i.stack_index",
+        )
+        .bind(job_id)
+        .bind(site)
+        .fetch_all(&self.pool)
+        .await?;
+        site_records(rows, images)
+    }
+
+    async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError> {
+        let row: Option<(i64,)> = sqlx::query_as("SELECT size_bytes FROM blobs WHERE sha256 = $1")
+            .bind(sha256)
+            .fetch_optional(&self.pool)
+            .await?;
+        Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
+    }
+
+    async fn unrecorded_blobs(&self, candidates: &[String]) -> Result<Vec<String>, JobError> {
+        let rows: Vec<(String,)> = sqlx::query_as(
+            "SELECT c FROM unnest($1::text[]) AS c
+              WHERE NOT EXISTS (SELECT 1 FROM blobs b WHERE b.sha256 = c)",
+        )
+        .bind(candidates)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows.into_iter().map(|(sha256,)| sha256).collect())
+    }
+
+    async fn held_blob_size(&self, job_id: &str, sha256: &str) -> Result<Option<u64>, JobError> {
+        let row: Option<(i64,)> = sqlx::query_as(
+            "SELECT b.size_bytes FROM job_blobs h JOIN blobs b ON b.sha256 = h.sha256
+              WHERE h.job_id = $1 AND h.sha256 = $2",
+        )
+        .bind(job_id)
+        .bind(sha256)
+        .fetch_optional(&self.pool)
+        .await?;
+        Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
+    }
+
+    async fn record_blob(
+        &self,
+        agent: &Agent,
+        blob: NewBlob<'_>,
+    ) -> Result<BlobRecorded, JobError> {
+        let mut tx = self.pool.begin().await?;
+        // The fence again, now that the body is in: the lease may have moved on meanwhile.
+        fenced(&mut tx, agent, blob.job_id, blob.attempt, Hold::Share)
+            .await?
+            .require_running(blob.job_id)?;
+        let new_blob = sqlx::query(
+            "INSERT INTO blobs (sha256, size_bytes, created_ms) VALUES ($1, $2, $3)
+             ON CONFLICT (sha256) DO NOTHING",
+        )
+        .bind(blob.sha256)
+        .bind(i64::try_from(blob.size_bytes).unwrap_or(i64::MAX))
+        .bind(blob.now_ms)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected()
+            > 0;
+        let new_for_job = sqlx::query(
+            "INSERT INTO job_blobs (job_id, sha256) VALUES ($1, $2)
+             ON CONFLICT (job_id, sha256) DO NOTHING",
+        )
+        .bind(blob.job_id)
+        .bind(blob.sha256)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected()
+            > 0;
+        tx.commit().await?;
+        Ok(BlobRecorded {
+            new_blob,
+            new_for_job,
+        })
+    }
+}
+
+/// Keeps [`ImageRef`]'s wire names and the image JSON the statements above read in step.
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use bloodscan_protocol::api::ImageRef;
+
+    #[test]
+    fn image_json_carries_the_names_the_statements_read() {
+        let image = ImageRef {
+            sha256: "ab".into(),
+            record_index: 3,
+            z_steps: -7,
+        };
+        let text = json(&[image]).unwrap_or_default();
+        for name in ["\"sha256\"", "\"stack_index\"", "\"z_steps\""] {
+            assert!(text.contains(name), "{text} lacks {name}");
+        }
+    }
+}

@@ -1,0 +1,252 @@
+//! What a job store's rows mean, whatever engine holds them: decoding job, stack and site rows
+//! into the domain's views, and encoding a stack's columns. The SQL lives with each engine.
+
+use std::collections::HashMap;
+
+use bloodscan_protocol::StackDiagnostics;
+use bloodscan_protocol::api::{ImageRef, JobSpec, JobView, StackSummary};
+
+use crate::jobs::JobError;
+use crate::jobs::lifecycle::JobState;
+use crate::jobs::store::{NewStack, SiteRecord};
+use crate::jobs::uploads::outcome_name;
+
+impl From<sqlx::Error> for JobError {
+    fn from(e: sqlx::Error) -> Self {
+        JobError::Store(e.to_string())
+    }
+}
+
+/// A job as the job view's query selects it (the same columns on every engine).
+#[derive(Debug, sqlx::FromRow)]
+pub struct JobRow {
+    id: String,
+    state: String,
+    spec_json: String,
+    attempt: i64,
+    microscope: Option<String>,
+    sites_done: i64,
+    sites_failed: i64,
+    sites_flagged: i64,
+    sites_total: i64,
+    target_microscope: Option<String>,
+    target_objective: Option<String>,
+    unschedulable: bool,
+    reason: Option<String>,
+    created_ms: i64,
+    started_ms: Option<i64>,
+    finished_ms: Option<i64>,
+}
+
+/// The job view's query, in SQL both engines speak, completed by a static tail (sqlx accepts
+/// only static SQL).
+macro_rules! job_select {
+    ($tail:literal) => {
+        concat!(
+            "SELECT j.id, j.state, j.spec_json, j.attempt, m.name AS microscope,
+                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id) AS sites_done,
+                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id AND s.outcome = 'failed')
+                        AS sites_failed,
+                    (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id
+                        AND s.outcome NOT IN ('failed', 'no_sample')
+                        AND (s.outcome <> 'accepted' OR s.warnings_json <> '[]')) AS sites_flagged,
+                    j.sites_total, j.target_microscope, j.target_objective,
+                    (j.state = 'queued' AND NOT EXISTS (SELECT 1 FROM microscopes t
+                        WHERE t.status = 'active' AND (t.name = j.target_microscope
+                           OR (j.target_microscope IS NULL AND t.objective = j.target_objective))))
+                        AS unschedulable,
+                    j.reason, j.created_ms, j.started_ms, j.finished_ms
+               FROM jobs j LEFT JOIN microscopes m ON m.id = j.microscope_id ",
+            $tail
+        )
+    };
+}
+pub(crate) use job_select;
+
+/// A stored job state.
+pub fn state_of(stored: &str) -> Result<JobState, JobError> {
+    JobState::parse(stored).ok_or_else(|| JobError::Store(format!("job state `{stored}`")))
+}
+
+/// A stored scan spec.
+pub fn spec_of(job_id: &str, spec_json: &str) -> Result<JobSpec, JobError> {
+    serde_json::from_str(spec_json)
+        .map_err(|e| JobError::Store(format!("stored spec of {job_id}: {e}")))
+}
+
+/// A value as the JSON text a column stores.
+pub fn json<T: serde::Serialize + ?Sized>(value: &T) -> Result<String, JobError> {
+    serde_json::to_string(value).map_err(|e| JobError::Store(e.to_string()))
+}
+
+/// A stored count or index that the wire carries as `u32` (0 for the impossible negative).
+pub fn count(n: i64) -> u32 {
+    u32::try_from(n).unwrap_or(0)
+}
+
+impl JobRow {
+    /// The job's view, with the reason it cannot be scheduled when none can take it.
+    pub fn view(self) -> Result<JobView, JobError> {
+        let unschedulable = match (&self.target_microscope, &self.target_objective) {
+            _ if !self.unschedulable => None,
+            (Some(name), _) => Some(format!("microscope `{name}` is not enrolled and active")),
+            (None, Some(objective)) => Some(format!(
+                "no enrolled microscope has the objective `{objective}`"
+            )),
+            (None, None) => Some("the job names no target".to_owned()),
+        };
+        Ok(JobView {
+            unschedulable,
+            sites_failed: count(self.sites_failed),
+            sites_flagged: count(self.sites_flagged),
+            state: state_of(&self.state)?,
+            spec: spec_of(&self.id, &self.spec_json)?,
+            id: self.id,
+            attempt: count(self.attempt),
+            microscope: self.microscope,
+            sites_done: count(self.sites_done),
+            sites_total: count(self.sites_total),
+            reason: self.reason,
+            created_ms: self.created_ms,
+            started_ms: self.started_ms,
+            finished_ms: self.finished_ms,
+        })
+    }
+}
+
+/// A stack's stored columns beyond its position, encoded once for the insert or the
+/// replacement that writes them.
+pub struct StackColumns {
+    /// The outcome's stored name.
+    pub outcome: &'static str,
+    /// The sharpest image's record.
+    pub sharpest_index: Option<u32>,
+    /// The focused image's record.
+    pub focused_index: Option<u32>,
+    /// The fitted peak, when finite.
+    pub fitted_peak_z_steps: Option<f64>,
+    /// The warnings as JSON.
+    pub warnings_json: String,
+    /// Modelled time, 0 when not finite.
+    pub modelled_s: f64,
+    /// Wall time, 0 when not finite.
+    pub wall_s: f64,
+    /// The whole diagnostics record as JSON.
+    pub diagnostics_json: String,
+    /// The kept images as JSON (`[{sha256, stack_index, z_steps}]`).
+    pub images_json: String,
+}
+
+impl StackColumns {
+    /// Encodes a checked stack.
+    pub fn of(stack: &NewStack<'_>) -> Result<StackColumns, JobError> {
+        let d = &stack.upload.diagnostics;
+        let finite_or_zero = |v: f64| if v.is_finite() { v } else { 0.0 };
+        Ok(StackColumns {
+            outcome: outcome_name(d.outcome),
+            sharpest_index: d.sharpest_index,
+            focused_index: d.focused_index,
+            fitted_peak_z_steps: d.fitted_peak_z_steps.filter(|z| z.is_finite()),
+            warnings_json: json(&d.warnings)?,
+            modelled_s: finite_or_zero(d.modelled_s),
+            wall_s: finite_or_zero(d.wall_s),
+            diagnostics_json: json(d)?,
+            images_json: json(&stack.upload.images)?,
+        })
+    }
+}
+
+/// A stack row as the stack list selects it.
+#[derive(sqlx::FromRow)]
+pub struct StackRow {
+    id: i64,
+    site_index: i64,
+    attempt: i64,
+    x_steps: i64,
+    y_steps: i64,
+    outcome: String,
+    sharpest_index: Option<i64>,
+    fitted_peak_z_steps: Option<f64>,
+    warnings_json: String,
+    modelled_s: f64,
+}
+
+/// Stack summaries from their rows and their images' `(stack_id, sha256)` in stack order.
+pub fn stack_summaries(
+    rows: Vec<StackRow>,
+    images: Vec<(i64, String)>,
+) -> Result<Vec<StackSummary>, JobError> {
+    let mut images_by_stack: HashMap<i64, Vec<String>> = HashMap::new();
+    for (stack_id, sha256) in images {
+        images_by_stack.entry(stack_id).or_default().push(sha256);
+    }
+    rows.into_iter()
+        .map(|row| {
+            Ok(StackSummary {
+                id: row.id,
+                site_index: count(row.site_index),
+                attempt: count(row.attempt),
+                x_steps: row.x_steps,
+                y_steps: row.y_steps,
+                outcome: row.outcome,
+                sharpest_index: row.sharpest_index.and_then(|s| u32::try_from(s).ok()),
+                fitted_peak_z_steps: row.fitted_peak_z_steps,
+                warnings: serde_json::from_str(&row.warnings_json)
+                    .map_err(|e| JobError::Store(e.to_string()))?,
+                modelled_s: row.modelled_s,
+                images: images_by_stack.remove(&row.id).unwrap_or_default(),
+            })
+        })
+        .collect()
+}
+
+/// `(id, site_index, attempt, x_steps, y_steps, diagnostics_json)` of a stored site.
+pub type SiteRow = (i64, i64, i64, i64, i64, String);
+
+/// Site records from their rows and their images' `(stack_id, stack_index, z_steps, sha256)`.
+pub fn site_records(
+    rows: Vec<SiteRow>,
+    images: Vec<(i64, i64, i64, String)>,
+) -> Result<Vec<SiteRecord>, JobError> {
+    let mut by_stack: HashMap<i64, Vec<ImageRef>> = HashMap::new();
+    for (stack_id, stack_index, z_steps, sha256) in images {
+        by_stack.entry(stack_id).or_default().push(ImageRef {
+            sha256,
+            record_index: count(stack_index),
+            z_steps,
+        });
+    }
+    rows.into_iter()
+        .map(|(id, site_index, attempt, x_steps, y_steps, json)| {
+            let diagnostics: StackDiagnostics = serde_json::from_str(&json)
+                .map_err(|e| JobError::Store(format!("stack {id}: {e}")))?;
+            Ok(SiteRecord {
+                site_index: count(site_index),
+                attempt: count(attempt),
+                x_steps,
+                y_steps,
+                diagnostics,
+                images: by_stack.remove(&id).unwrap_or_default(),
+            })
+        })
+        .collect()
+}
+
+/// A stored diagnostics record.
+pub fn diagnostics_of(json: &str) -> Result<StackDiagnostics, JobError> {
+    serde_json::from_str(json).map_err(|e| JobError::Store(e.to_string()))
+}
+
+/// Per-state counts with every state listed (0 for a state no row has).
+pub fn depth_of(rows: &[(String, i64)]) -> Vec<(JobState, i64)> {
+    JobState::ALL
+        .into_iter()
+        .map(|state| {
+            let n = rows
+                .iter()
+                .find(|(s, _)| s == state.as_str())
+                .map_or(0, |(_, n)| *n);
+            (state, n)
+        })
+        .collect()
+}
