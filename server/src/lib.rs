@@ -35,7 +35,7 @@ pub use bloodscan_protocol::API_PREFIX;
 
 use crate::clock::{Clock, SystemClock};
 use crate::state::io_context;
-pub use crate::state::{AppState, ServerConfig, StartError};
+pub use crate::state::{AppState, BlobsConfig, ServerConfig, StartError};
 
 /// A running server.
 #[derive(Debug)]

@@ -10,8 +10,9 @@ use anyhow::{Context, bail};
 use bloodscan_server::auth::Role;
 use bloodscan_server::clock::SystemClock;
 use bloodscan_server::jobs::{Queue, QueueConfig};
+use bloodscan_server::storage::objects::S3Config;
 use bloodscan_server::storage::sqlite::{Db, SqliteJobStore};
-use bloodscan_server::{ServerConfig, admin};
+use bloodscan_server::{BlobsConfig, ServerConfig, admin};
 use clap::{Parser, Subcommand};
 use serde::Deserialize;
 
@@ -41,7 +42,8 @@ enum Command {
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
-    /// secure_cookies, trusted_proxies, max_connections, metrics_token.
+    /// secure_cookies, trusted_proxies, max_connections, metrics_token, blobs, s3_endpoint,
+    /// s3_region.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
@@ -78,6 +80,16 @@ struct ServeArgs {
     /// setting); open when unset.
     #[arg(long, env = "BLOODSCAN_METRICS_TOKEN", hide_env_values = true)]
     metrics_token: Option<String>,
+    /// Keep images in an S3-compatible bucket, `s3://BUCKET/PREFIX`, instead of the data
+    /// directory; credentials come from AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY.
+    #[arg(long, env = "BLOODSCAN_BLOBS")]
+    blobs: Option<String>,
+    /// The S3 service's URL when it is not AWS (MinIO, Ceph, Garage…).
+    #[arg(long, env = "BLOODSCAN_S3_ENDPOINT")]
+    s3_endpoint: Option<String>,
+    /// The bucket's region [default: AWS_REGION, else us-east-1].
+    #[arg(long, env = "BLOODSCAN_S3_REGION")]
+    s3_region: Option<String>,
 }
 
 /// The config file: the same settings as the flags.
@@ -94,6 +106,9 @@ struct ConfigFile {
     trusted_proxies: Option<Vec<std::net::IpAddr>>,
     max_connections: Option<usize>,
     metrics_token: Option<String>,
+    blobs: Option<String>,
+    s3_endpoint: Option<String>,
+    s3_region: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -273,6 +288,12 @@ async fn serve(cli_data_dir: Option<PathBuf>, args: ServeArgs) -> anyhow::Result
     } else {
         args.trusted_proxies
     };
+    if let Some(url) = args.blobs.or(file.blobs) {
+        let mut s3 = S3Config::from_url(&url).map_err(|e| anyhow::anyhow!("blobs: {e}"))?;
+        s3.endpoint = args.s3_endpoint.or(file.s3_endpoint);
+        s3.region = args.s3_region.or(file.s3_region);
+        config.blobs = BlobsConfig::S3(s3);
+    }
     let server = bloodscan_server::start_with_clock(config, Arc::new(SystemClock)).await?;
     println!("listening on http://{}", server.addr);
     shutdown_signal().await;

@@ -11,6 +11,7 @@ use crate::jobs::{Queue, QueueConfig};
 use crate::metrics::Metrics;
 use crate::ratelimit;
 use crate::storage::blobs::{BlobStore, LocalDiskStore};
+use crate::storage::objects::ObjectBlobStore;
 use crate::storage::sqlite::{self as db, Db, SqliteJobStore};
 
 /// Everything `serve` needs.
@@ -40,6 +41,18 @@ pub struct ServerConfig {
     pub sweep: SweepConfig,
     /// When set, `/metrics` answers only `Authorization: Bearer` with this token.
     pub metrics_token: Option<String>,
+    /// Where images are kept.
+    pub blobs: BlobsConfig,
+}
+
+/// Where the server keeps images.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub enum BlobsConfig {
+    /// Files under the data directory's `blobs/`.
+    #[default]
+    DataDir,
+    /// An S3-compatible bucket.
+    S3(crate::storage::objects::S3Config),
 }
 
 impl ServerConfig {
@@ -59,6 +72,7 @@ impl ServerConfig {
             image_limits: crate::jpeg::ImageLimits::default(),
             sweep: SweepConfig::default(),
             metrics_token: None,
+            blobs: BlobsConfig::DataDir,
         }
     }
 }
@@ -133,8 +147,7 @@ impl AppState {
         let dir = &config.data_dir;
         std::fs::create_dir_all(dir).map_err(io_context(format!("creating {}", dir.display())))?;
         let db = Db::open_with(dir, config.durability).await?;
-        let blobs = LocalDiskStore::open(dir.join("blobs"))
-            .map_err(io_context(format!("opening {}/blobs", dir.display())))?;
+        let blobs = open_blobs(dir, &config.blobs).await?;
         let staging_dir = dir.join("staging");
         clean_staging(&staging_dir)
             .map_err(io_context(format!("cleaning {}", staging_dir.display())))?;
@@ -144,7 +157,7 @@ impl AppState {
         Ok(AppState {
             db,
             queue,
-            blobs: Arc::new(blobs),
+            blobs,
             staging_dir,
             clock,
             metrics,
@@ -153,6 +166,32 @@ impl AppState {
             recording_builds: Default::default(),
             sweep_gate: Default::default(),
         })
+    }
+}
+
+/// The blob store `config` names, checked to answer before the server takes requests.
+async fn open_blobs(dir: &Path, config: &BlobsConfig) -> Result<Arc<dyn BlobStore>, StartError> {
+    match config {
+        BlobsConfig::DataDir => {
+            let store = LocalDiskStore::open(dir.join("blobs"))
+                .map_err(io_context(format!("opening {}/blobs", dir.display())))?;
+            Ok(Arc::new(store))
+        }
+        BlobsConfig::S3(s3) => {
+            let at = format!(
+                "s3://{}/{} at {}",
+                s3.bucket,
+                s3.prefix,
+                s3.endpoint.as_deref().unwrap_or("AWS")
+            );
+            let store = ObjectBlobStore::s3(s3)
+                .map_err(|e| io_context(format!("configuring {at}"))(std::io::Error::other(e)))?;
+            store
+                .check()
+                .await
+                .map_err(io_context(format!("reaching {at}")))?;
+            Ok(Arc::new(store))
+        }
     }
 }
 

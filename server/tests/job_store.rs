@@ -511,7 +511,10 @@ async fn concurrent_uploads_store_each_site_once<F: Fixture + Send + Sync + 'sta
             new_per_site[site as usize] += 1;
         }
     }
-    assert_eq!(new_per_site, [1; 4], "each site stored once, the rest duplicates");
+    assert_eq!(
+        new_per_site, [1; 4],
+        "each site stored once, the rest duplicates"
+    );
     assert_eq!(case.queue.stacks(&job).await.unwrap().len(), 4);
     assert_eq!(
         case.complete(&a, &lease, AttemptOutcome::Succeeded).await,

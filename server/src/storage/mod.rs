@@ -2,6 +2,7 @@
 //! on it) and the blob store for images.
 
 pub mod blobs;
+pub mod objects;
 pub mod postgres;
 pub mod rows;
 pub mod sqlite;

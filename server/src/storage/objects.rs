@@ -1,0 +1,209 @@
+//! Blobs in an S3-compatible object store, through the `object_store` crate: the same names and
+//! layout as on disk (`<root>/ab/cd/abcd…`) under a key prefix. A PUT is atomic (an object is
+//! whole or absent), and the store acknowledges it only once it is durable, so a commit needs
+//! no rename.
+
+use std::io;
+use std::sync::Arc;
+
+use futures_util::future::BoxFuture;
+use futures_util::{StreamExt, TryStreamExt};
+use object_store::aws::AmazonS3Builder;
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
+
+use super::blobs::{BlobEntry, BlobStore, StagedBlob};
+
+/// Where to keep blobs in S3.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct S3Config {
+    /// The bucket.
+    pub bucket: String,
+    /// Key prefix every blob lives under (`blobs` by default).
+    pub prefix: String,
+    /// The service's URL, for a store that is not AWS (MinIO, Ceph, Garage, moto).
+    pub endpoint: Option<String>,
+    /// The region (`us-east-1` when not given).
+    pub region: Option<String>,
+    /// Access key id and secret, when not from the environment.
+    pub credentials: Option<(String, String)>,
+}
+
+impl S3Config {
+    /// The bucket and prefix of `s3://bucket/prefix`; credentials, endpoint and region come
+    /// from the usual `AWS_*` variables unless set here.
+    pub fn from_url(url: &str) -> Result<S3Config, String> {
+        let rest = url
+            .strip_prefix("s3://")
+            .ok_or_else(|| format!("`{url}` is not an s3://bucket/prefix URL"))?;
+        let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+        if bucket.is_empty() {
+            return Err(format!("`{url}` names no bucket"));
+        }
+        let prefix = prefix.trim_matches('/');
+        Ok(S3Config {
+            bucket: bucket.to_owned(),
+            prefix: if prefix.is_empty() { "blobs" } else { prefix }.to_owned(),
+            endpoint: None,
+            region: None,
+            credentials: None,
+        })
+    }
+}
+
+/// Blobs in an object store.
+#[derive(Debug, Clone)]
+pub struct ObjectBlobStore {
+    store: Arc<dyn ObjectStore>,
+    root: String,
+    label: String,
+}
+
+/// An object store failure as the I/O error the [`BlobStore`] interface speaks: a missing
+/// object is `NotFound`.
+fn io_error(e: object_store::Error) -> io::Error {
+    match e {
+        object_store::Error::NotFound { .. } => io::Error::new(io::ErrorKind::NotFound, e),
+        other => io::Error::other(other),
+    }
+}
+
+impl ObjectBlobStore {
+    /// Blobs under `root` (a key prefix) in `store`.
+    pub fn new(store: Arc<dyn ObjectStore>, root: &str) -> Self {
+        Self {
+            label: store.to_string(),
+            store,
+            root: root.trim_matches('/').to_owned(),
+        }
+    }
+
+    /// An S3 bucket, configured from `config` and the `AWS_*` environment (credentials).
+    pub fn s3(config: &S3Config) -> Result<Self, object_store::Error> {
+        let mut builder = AmazonS3Builder::from_env().with_bucket_name(&config.bucket);
+        if let Some(endpoint) = &config.endpoint {
+            builder = builder
+                .with_allow_http(endpoint.starts_with("http://"))
+                .with_endpoint(endpoint);
+        }
+        if let Some(region) = &config.region {
+            builder = builder.with_region(region);
+        }
+        if let Some((id, secret)) = &config.credentials {
+            builder = builder
+                .with_access_key_id(id)
+                .with_secret_access_key(secret);
+        }
+        Ok(Self::new(Arc::new(builder.build()?), &config.prefix))
+    }
+
+    /// What the store is, for logs and errors (`AmazonS3(bucket)`).
+    pub fn label(&self) -> &str {
+        &self.label
+    }
+
+    /// The key a blob lives at.
+    fn key(&self, sha256: &str) -> ObjectPath {
+        let (a, rest) = sha256.split_at(2.min(sha256.len()));
+        let (b, _) = rest.split_at(2.min(rest.len()));
+        ObjectPath::from(format!("{}/{a}/{b}/{sha256}", self.root))
+    }
+
+    /// Fails unless the store answers: a listing of one key.
+    pub async fn check(&self) -> io::Result<()> {
+        let prefix = ObjectPath::from(self.root.as_str());
+        let mut listing = self.store.list(Some(&prefix));
+        match listing.next().await {
+            Some(Err(e)) => Err(io_error(e)),
+            _ => Ok(()),
+        }
+    }
+}
+
+impl BlobStore for ObjectBlobStore {
+    fn commit<'a>(&'a self, staged: &'a mut StagedBlob) -> BoxFuture<'a, io::Result<()>> {
+        Box::pin(async move {
+            let key = self.key(staged.sha256());
+            // Content-addressed: a blob already there is these bytes (the staged file goes).
+            match self.store.head(&key).await {
+                Ok(_) => return Ok(()),
+                Err(object_store::Error::NotFound { .. }) => {}
+                Err(e) => return Err(io_error(e)),
+            }
+            let bytes = tokio::fs::read(staged.path()).await?;
+            self.store
+                .put(&key, PutPayload::from(bytes))
+                .await
+                .map_err(io_error)?;
+            Ok(())
+        })
+    }
+
+    fn read<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<Vec<u8>>> {
+        Box::pin(async move {
+            let got = self.store.get(&self.key(sha256)).await.map_err(io_error)?;
+            Ok(got.bytes().await.map_err(io_error)?.to_vec())
+        })
+    }
+
+    fn contains<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<bool>> {
+        Box::pin(async move {
+            match self.store.head(&self.key(sha256)).await {
+                Ok(_) => Ok(true),
+                Err(object_store::Error::NotFound { .. }) => Ok(false),
+                Err(e) => Err(io_error(e)),
+            }
+        })
+    }
+
+    fn list<'a>(&'a self, prefix: &'a str) -> BoxFuture<'a, io::Result<Vec<BlobEntry>>> {
+        Box::pin(async move {
+            let under = ObjectPath::from(format!("{}/{prefix}", self.root));
+            let objects: Vec<_> = self
+                .store
+                .list(Some(&under))
+                .try_collect()
+                .await
+                .map_err(io_error)?;
+            Ok(objects
+                .into_iter()
+                .filter_map(|meta| {
+                    let name = meta.location.filename()?.to_owned();
+                    // Only blob names: anything else under the prefix is not the store's.
+                    crate::hash::is_sha256_hex(&name).then(|| BlobEntry {
+                        sha256: name,
+                        size_bytes: meta.size,
+                        modified: meta.last_modified.into(),
+                    })
+                })
+                .collect())
+        })
+    }
+
+    fn remove<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
+        Box::pin(async move {
+            match self.store.delete(&self.key(sha256)).await {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+                Err(e) => Err(io_error(e)),
+            }
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_s3_url_names_bucket_and_prefix() {
+        let c = S3Config::from_url("s3://scans/clinic-a/").ok();
+        assert_eq!(
+            c.map(|c| (c.bucket, c.prefix)),
+            Some(("scans".into(), "clinic-a".into()))
+        );
+        let c = S3Config::from_url("s3://scans").ok();
+        assert_eq!(c.map(|c| c.prefix), Some("blobs".into()));
+        assert!(S3Config::from_url("https://scans").is_err());
+        assert!(S3Config::from_url("s3:///x").is_err());
+    }
+}
