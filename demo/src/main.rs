@@ -63,7 +63,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
     let state = server.state.clone();
     let clock = bloodscan_server::clock::SystemClock;
     bloodscan_server::admin::add_user(
-        &state.db,
+        state.accounts.as_ref(),
         &clock,
         "demo",
         Role::Admin,
@@ -84,7 +84,8 @@ async fn demo(args: Args) -> anyhow::Result<()> {
     let mut jobs = Vec::new();
     for i in 1..=args.microscopes {
         let name = format!("sim-{i}");
-        let enrolment = bloodscan_server::admin::add_microscope(&state.db, &clock, &name).await?;
+        let enrolment =
+            bloodscan_server::admin::add_microscope(state.accounts.as_ref(), &clock, &name).await?;
         let agent = AgentConfig {
             server: base.clone(),
             ca_file: None,

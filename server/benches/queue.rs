@@ -212,10 +212,21 @@ async fn cycles_in_process(
         bloodscan_server::AppState::open(config, Arc::new(bloodscan_server::clock::SystemClock))
             .await
             .unwrap();
+    // This section measures SQLite's group commit itself.
+    let db = state
+        .db
+        .clone()
+        .expect("the default configuration runs on SQLite");
     let clock = bloodscan_server::clock::SystemClock;
-    bloodscan_server::admin::add_user(&state.db, &clock, "ada", Role::Admin, "bench password")
-        .await
-        .unwrap();
+    bloodscan_server::admin::add_user(
+        state.accounts.as_ref(),
+        &clock,
+        "ada",
+        Role::Admin,
+        "bench password",
+    )
+    .await
+    .unwrap();
     let user = User {
         id: 1,
         username: "ada".into(),
@@ -224,9 +235,10 @@ async fn cycles_in_process(
     let mut microscopes = Vec::new();
     for i in 0..agents {
         let name = format!("m{i}");
-        let enrolment = bloodscan_server::admin::add_microscope(&state.db, &clock, &name)
-            .await
-            .unwrap();
+        let enrolment =
+            bloodscan_server::admin::add_microscope(state.accounts.as_ref(), &clock, &name)
+                .await
+                .unwrap();
         let request = bloodscan_protocol::api::EnrolRequest {
             code: enrolment.enrolment_code,
             agent_version: "bench".into(),
@@ -234,7 +246,7 @@ async fn cycles_in_process(
                 objective: "100x-oil".into(),
             },
         };
-        bloodscan_server::admin::enrol(&state.db, &clock, &request)
+        bloodscan_server::admin::enrol(state.accounts.as_ref(), &clock, &request)
             .await
             .unwrap();
         microscopes.push(Agent {
@@ -278,15 +290,12 @@ async fn cycles_in_process(
     // Calibration: what one sqlx round trip and one committed write cost on this machine.
     let a = Instant::now();
     for _ in 0..1000 {
-        sqlx::query("SELECT 1")
-            .execute(state.db.reader())
-            .await
-            .unwrap();
+        sqlx::query("SELECT 1").execute(db.reader()).await.unwrap();
     }
     let select_us = a.elapsed().as_secs_f64() * 1e3;
     let a = Instant::now();
     for _ in 0..300 {
-        let mut tx = state.db.write().await.unwrap();
+        let mut tx = db.write().await.unwrap();
         sqlx::query("UPDATE users SET created_ms = created_ms + 1 WHERE id = 1")
             .execute(&mut *tx)
             .await
@@ -297,7 +306,7 @@ async fn cycles_in_process(
     println!(
         "calibration, {durability:?}: `SELECT 1` round trip {select_us:.0} µs; one-row write transaction {update_us:.0} µs"
     );
-    let counters = state.db.write_counters().clone();
+    let counters = db.write_counters().clone();
     let (transactions, commits) = (counters.transactions.get(), counters.commits.get());
     let started = Instant::now();
     let mut tasks = Vec::new();
@@ -346,7 +355,7 @@ async fn cycles_in_process(
         "claim→stack→complete in process, {agents} agent(s), {durability:?}: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×); {group:.1} transactions per commit",
         per_s / 1000.0
     );
-    state.db.close().await;
+    db.close().await;
     let _ = std::fs::remove_dir_all(&data);
 }
 

@@ -8,9 +8,9 @@ use axum::http::request::Parts;
 
 use bloodscan_protocol::api::Session;
 
+use crate::accounts::{AccountStore, MicroscopeRecord, SessionRecord};
 use crate::http::ApiError;
 use crate::state::AppState;
-use crate::storage::sqlite::Db;
 
 /// Prefix of a microscope's token.
 pub const AGENT_TOKEN_PREFIX: &str = "bsm_";
@@ -140,15 +140,6 @@ impl User {
 
 pub use crate::jobs::Agent;
 
-#[derive(sqlx::FromRow)]
-struct AgentRow {
-    id: i64,
-    name: String,
-    status: String,
-    objective: Option<String>,
-    last_seen_ms: Option<i64>,
-}
-
 /// The bearer token of a request, if it has one.
 fn bearer(parts: &Parts) -> Result<&str, ApiError> {
     bearer_token(&parts.headers)
@@ -179,20 +170,17 @@ impl FromRequestParts<AppState> for Agent {
         }
         // Looked up by hash: the token itself is never stored, and equality of two hashes
         // leaks nothing useful about the token.
-        let row: Option<AgentRow> = sqlx::query_as(
-            "SELECT id, name, status, objective, last_seen_ms FROM microscopes
-             WHERE token_sha256 = ?",
-        )
-        .bind(sha256_hex(token.as_bytes()))
-        .fetch_optional(state.db.reader())
-        .await?;
-        let Some(AgentRow {
+        let record = state
+            .accounts
+            .microscope_by_token(&sha256_hex(token.as_bytes()))
+            .await?;
+        let Some(MicroscopeRecord {
             id,
             name,
             status,
             objective,
             last_seen_ms,
-        }) = row
+        }) = record
         else {
             return Err(ApiError::Unauthorized("unknown microscope token".into()));
         };
@@ -203,13 +191,7 @@ impl FromRequestParts<AppState> for Agent {
         }
         let now_ms = state.clock.now_ms();
         if last_seen_ms.is_none_or(|seen| now_ms - seen >= LAST_SEEN_EVERY_MS) {
-            let mut tx = state.db.write().await?;
-            sqlx::query("UPDATE microscopes SET last_seen_ms = ? WHERE id = ?")
-                .bind(now_ms)
-                .bind(id)
-                .execute(&mut *tx)
-                .await?;
-            tx.commit().await?;
+            state.accounts.seen(id, now_ms).await?;
         }
         Ok(Agent {
             id,
@@ -251,14 +233,17 @@ impl FromRequestParts<AppState> for User {
 
 /// The user a session token belongs to, if the session is live.
 pub async fn user_for_token(state: &AppState, token: &str) -> Result<User, ApiError> {
-    let row: Option<(i64, String, String, i64)> = sqlx::query_as(
-        "SELECT u.id, u.username, u.role, s.expires_ms FROM user_sessions s
-         JOIN users u ON u.id = s.user_id WHERE s.token_sha256 = ?",
-    )
-    .bind(sha256_hex(token.as_bytes()))
-    .fetch_optional(state.db.reader())
-    .await?;
-    let Some((id, username, role, expires_ms)) = row else {
+    let session = state
+        .accounts
+        .session(&sha256_hex(token.as_bytes()))
+        .await?;
+    let Some(SessionRecord {
+        user_id: id,
+        username,
+        role,
+        expires_ms,
+    }) = session
+    else {
         return Err(ApiError::Unauthorized("unknown session".into()));
     };
     if expires_ms <= state.clock.now_ms() {
@@ -296,14 +281,10 @@ pub async fn log_in(
             return Err(busy);
         }
     };
-    let row: Option<(i64, String, String)> =
-        sqlx::query_as("SELECT id, password_hash, role FROM users WHERE username = ?")
-            .bind(username)
-            .fetch_optional(state.db.reader())
-            .await?;
+    let row = state.accounts.credentials(username).await?;
     // Verify against a fixed hash when the user is unknown, so timing does not tell.
     let (id, phc, role) = match row {
-        Some((id, phc, role)) => (Some(id), Some(phc), role),
+        Some(c) => (Some(c.id), Some(c.password_hash), c.role),
         None => (None, None, String::new()),
     };
     let password = password.to_owned();
@@ -324,17 +305,10 @@ pub async fn log_in(
     attempt.succeeded();
     let token = new_token(USER_TOKEN_PREFIX);
     let expires_ms = now_ms + SESSION_MS;
-    let mut tx = state.db.write().await?;
-    sqlx::query(
-        "INSERT INTO user_sessions (token_sha256, user_id, created_ms, expires_ms) VALUES (?, ?, ?, ?)",
-    )
-    .bind(sha256_hex(token.as_bytes()))
-    .bind(id)
-    .bind(now_ms)
-    .bind(expires_ms)
-    .execute(&mut *tx)
-    .await?;
-    tx.commit().await?;
+    state
+        .accounts
+        .open_session(&sha256_hex(token.as_bytes()), id, now_ms, expires_ms)
+        .await?;
     Ok(Session {
         token,
         role,
@@ -344,32 +318,18 @@ pub async fn log_in(
 
 /// Ends every session of a user (an admin's revocation: a leaked token stops working now);
 /// how many there were.
-pub async fn revoke_sessions(db: &Db, username: &str) -> Result<u64, ApiError> {
-    let mut tx = db.write().await?;
-    let user: Option<(i64,)> = sqlx::query_as("SELECT id FROM users WHERE username = ?")
-        .bind(username)
-        .fetch_optional(&mut *tx)
-        .await?;
-    let Some((id,)) = user else {
+pub async fn revoke_sessions(accounts: &dyn AccountStore, username: &str) -> Result<u64, ApiError> {
+    let Some(revoked) = accounts.end_sessions_of(username).await? else {
         return Err(ApiError::NotFound(format!("no user named {username}")));
     };
-    let revoked = sqlx::query("DELETE FROM user_sessions WHERE user_id = ?")
-        .bind(id)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-    tx.commit().await?;
     tracing::info!(username, revoked, "sessions revoked");
     Ok(revoked)
 }
 
 /// Ends a session (logging out); unknown tokens are ignored.
 pub async fn log_out(state: &AppState, token: &str) -> Result<(), ApiError> {
-    let mut tx = state.db.write().await?;
-    sqlx::query("DELETE FROM user_sessions WHERE token_sha256 = ?")
-        .bind(sha256_hex(token.as_bytes()))
-        .execute(&mut *tx)
-        .await?;
-    tx.commit().await?;
-    Ok(())
+    Ok(state
+        .accounts
+        .end_session(&sha256_hex(token.as_bytes()))
+        .await?)
 }

@@ -6,6 +6,7 @@
 //! and call the domain (`jobs`, `auth`, `admin`, `quality`, `recordings`) through the shared
 //! `state`; the domain keeps its state in `storage`. Nothing imports a layer above its own.
 
+pub mod accounts;
 pub mod admin;
 pub mod api;
 pub mod app;
@@ -35,7 +36,7 @@ pub use bloodscan_protocol::API_PREFIX;
 
 use crate::clock::{Clock, SystemClock};
 use crate::state::io_context;
-pub use crate::state::{AppState, BlobsConfig, ServerConfig, StartError};
+pub use crate::state::{AppState, BlobsConfig, DatabaseConfig, ServerConfig, StartError};
 
 /// A running server.
 #[derive(Debug)]
@@ -54,7 +55,9 @@ impl RunningServer {
         self.state.queue.close();
         let _ = self.shutdown.send(true);
         let served = self.task.await.map_err(std::io::Error::other);
-        self.state.db.close().await;
+        if let Some(db) = &self.state.db {
+            db.close().await;
+        }
         served
     }
 }

@@ -7,12 +7,15 @@ use std::process::ExitCode;
 use std::sync::Arc;
 
 use anyhow::{Context, bail};
+use bloodscan_server::accounts::AccountStore;
 use bloodscan_server::auth::Role;
 use bloodscan_server::clock::SystemClock;
+use bloodscan_server::jobs::JobStore;
 use bloodscan_server::jobs::{Queue, QueueConfig};
 use bloodscan_server::storage::objects::S3Config;
-use bloodscan_server::storage::sqlite::{Db, SqliteJobStore};
-use bloodscan_server::{BlobsConfig, ServerConfig, admin};
+use bloodscan_server::storage::postgres::{self, PgConfig, PostgresAccountStore, PostgresJobStore};
+use bloodscan_server::storage::sqlite::{Db, SqliteAccountStore, SqliteJobStore};
+use bloodscan_server::{BlobsConfig, DatabaseConfig, ServerConfig, admin};
 use clap::{Parser, Subcommand};
 use serde::Deserialize;
 
@@ -23,6 +26,15 @@ struct Cli {
     /// Directory holding the SQLite database (bloodscan.sqlite3) and the images (blobs/).
     #[arg(long, global = true, env = "BLOODSCAN_DATA_DIR")]
     data_dir: Option<PathBuf>,
+    /// Keep the queue, users and microscopes in PostgreSQL (`postgres://user:pass@host/db`),
+    /// which several servers may share, instead of SQLite in the data directory.
+    #[arg(
+        long,
+        global = true,
+        env = "BLOODSCAN_DATABASE_URL",
+        hide_env_values = true
+    )]
+    database_url: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -170,17 +182,34 @@ fn data_dir(cli: Option<PathBuf>, file: Option<PathBuf>) -> PathBuf {
     cli.or(file).unwrap_or_else(|| PathBuf::from("./data"))
 }
 
-async fn open_db(dir: &Path) -> anyhow::Result<Db> {
+/// The stores the admin subcommands work on: PostgreSQL when a URL is given, else the data
+/// directory's SQLite.
+async fn open_stores(
+    dir: &Path,
+    database_url: Option<&str>,
+) -> anyhow::Result<(Arc<dyn AccountStore>, Arc<dyn JobStore>)> {
+    if let Some(url) = database_url {
+        let pool = postgres::open(&PgConfig::new(url)).await?;
+        return Ok((
+            Arc::new(PostgresAccountStore::new(pool.clone())),
+            Arc::new(PostgresJobStore::new(pool)),
+        ));
+    }
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    Db::open(dir)
+    let db = Db::open(dir)
         .await
-        .with_context(|| format!("opening the database in {}", dir.display()))
+        .with_context(|| format!("opening the database in {}", dir.display()))?;
+    Ok((
+        Arc::new(SqliteAccountStore::new(db.clone())),
+        Arc::new(SqliteJobStore::new(db)),
+    ))
 }
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
     let clock = SystemClock;
+    let stores = || open_stores_for(&cli.data_dir, cli.database_url.as_deref());
     match cli.command {
-        Command::Serve(args) => serve(cli.data_dir, args).await,
+        Command::Serve(args) => serve(cli.data_dir, cli.database_url, args).await,
         Command::User(UserCommand::Add { name, role }) => {
             let Some(role) = Role::parse(&role) else {
                 bail!("--role `{role}`: use coordinator, reviewer or admin");
@@ -191,28 +220,28 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 .read_line(&mut password)
                 .context("reading the password from standard input")?;
             let password = password.trim_end_matches(['\r', '\n']);
-            let db = open_db(&data_dir(cli.data_dir, None)).await?;
-            admin::add_user(&db, &clock, &name, role, password).await?;
+            let (accounts, _) = stores().await?;
+            admin::add_user(accounts.as_ref(), &clock, &name, role, password).await?;
             println!("added {} {name}", role.as_str());
             Ok(())
         }
         Command::User(UserCommand::Revoke { name }) => {
-            let db = open_db(&data_dir(cli.data_dir, None)).await?;
-            let revoked = bloodscan_server::auth::revoke_sessions(&db, &name).await?;
+            let (accounts, _) = stores().await?;
+            let revoked = bloodscan_server::auth::revoke_sessions(accounts.as_ref(), &name).await?;
             println!("revoked {revoked} session(s) of {name}");
             Ok(())
         }
         Command::Microscope(MicroscopeCommand::Add { name }) => {
-            let db = open_db(&data_dir(cli.data_dir, None)).await?;
-            let enrolment = admin::add_microscope(&db, &clock, &name).await?;
+            let (accounts, _) = stores().await?;
+            let enrolment = admin::add_microscope(accounts.as_ref(), &clock, &name).await?;
             println!("{}", enrolment.enrolment_code);
             eprintln!("enrolment code for {name}: it works once; put it in the agent's config");
             Ok(())
         }
         Command::Microscope(MicroscopeCommand::List) => {
-            let db = open_db(&data_dir(cli.data_dir, None)).await?;
+            let (accounts, _) = stores().await?;
             println!("name\tstatus\tobjective\tagent_version\tlast_seen_ms");
-            for m in admin::microscopes(&db).await? {
+            for m in admin::microscopes(accounts.as_ref()).await? {
                 println!(
                     "{}\t{}\t{}\t{}\t{}",
                     m.name,
@@ -225,10 +254,9 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Microscope(MicroscopeCommand::Revoke { name }) => {
-            let db = open_db(&data_dir(cli.data_dir, None)).await?;
+            let (_, store) = stores().await?;
             // The same rule as the API's revocation; a running server's claimers notice on
             // their next poll.
-            let store = Arc::new(SqliteJobStore::new(db));
             let queue = Queue::new(store, Arc::new(clock), QueueConfig::default());
             queue.revoke(&name).await?;
             println!("revoked {name}");
@@ -237,7 +265,19 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-async fn serve(cli_data_dir: Option<PathBuf>, args: ServeArgs) -> anyhow::Result<()> {
+/// [`open_stores`] for the command line's data directory and URL.
+async fn open_stores_for(
+    data_dir_flag: &Option<PathBuf>,
+    database_url: Option<&str>,
+) -> anyhow::Result<(Arc<dyn AccountStore>, Arc<dyn JobStore>)> {
+    open_stores(&data_dir(data_dir_flag.clone(), None), database_url).await
+}
+
+async fn serve(
+    cli_data_dir: Option<PathBuf>,
+    database_url: Option<String>,
+    args: ServeArgs,
+) -> anyhow::Result<()> {
     let file: ConfigFile = match &args.config {
         Some(path) => {
             let text = std::fs::read_to_string(path)
@@ -293,6 +333,9 @@ async fn serve(cli_data_dir: Option<PathBuf>, args: ServeArgs) -> anyhow::Result
         s3.endpoint = args.s3_endpoint.or(file.s3_endpoint);
         s3.region = args.s3_region.or(file.s3_region);
         config.blobs = BlobsConfig::S3(s3);
+    }
+    if let Some(url) = database_url {
+        config.database = DatabaseConfig::Postgres(PgConfig::new(&url));
     }
     let server = bloodscan_server::start_with_clock(config, Arc::new(SystemClock)).await?;
     println!("listening on http://{}", server.addr);

@@ -6,6 +6,7 @@ use std::collections::BTreeMap;
 use bloodscan_focus::{DriftSample, FocalDrift};
 use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 
+use crate::jobs::{JobError, StackFacts};
 use crate::state::AppState;
 
 /// True when the sharpest image is in the central three of an odd stack of `images`.
@@ -15,6 +16,8 @@ pub fn centred(sharpest: Option<u32>, images: u32) -> bool {
 
 /// Scans kept per microscope.
 pub const RECENT_JOBS: usize = 30;
+/// Scans read across the fleet, newest started first.
+const RECENT_SCANS: u32 = 500;
 /// Nominal stage step in x and y, µm (88 nm half-steps).
 const XY_STEP_UM: f64 = 0.088;
 
@@ -39,42 +42,9 @@ pub struct JobQuality {
     pub drift_um_per_min: f64,
 }
 
-#[derive(sqlx::FromRow)]
-struct Row {
-    microscope: String,
-    job_id: String,
-    sample_id: String,
-    at_ms: i64,
-    x_steps: i64,
-    y_steps: i64,
-    sharpest_index: Option<i64>,
-    fitted_peak_z_steps: Option<f64>,
-    modelled_s: f64,
-    restarts: Option<i64>,
-    lag_steps: Option<f64>,
-    images: Option<i64>,
-}
-
 /// Focus quality per microscope, newest scan last, from the stacks of the last few hundred scans.
-pub async fn quality(state: &AppState) -> Result<BTreeMap<String, Vec<JobQuality>>, sqlx::Error> {
-    // Each stack counts for the microscope whose attempt stored it.
-    let rows: Vec<Row> = sqlx::query_as(
-        "SELECT m.name AS microscope, j.id AS job_id, j.sample_id,
-                COALESCE(j.started_ms, j.created_ms) AS at_ms,
-                s.x_steps, s.y_steps, s.sharpest_index, s.fitted_peak_z_steps, s.modelled_s,
-                json_extract(s.diagnostics_json, '$.restarts') AS restarts,
-                json_extract(s.diagnostics_json, '$.lag_steps') AS lag_steps,
-                json_extract(j.spec_json, '$.stack.images') AS images
-           FROM stacks s
-           JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
-           JOIN microscopes m ON m.id = a.microscope_id
-           JOIN jobs j ON j.id = s.job_id
-          WHERE s.job_id IN (SELECT id FROM jobs WHERE started_ms IS NOT NULL
-                             ORDER BY started_ms DESC LIMIT 500)
-          ORDER BY m.name, at_ms, j.id, s.site_index",
-    )
-    .fetch_all(state.db.reader())
-    .await?;
+pub async fn quality(state: &AppState) -> Result<BTreeMap<String, Vec<JobQuality>>, JobError> {
+    let rows = state.queue.recent_stacks(RECENT_SCANS).await?;
     let mut out: BTreeMap<String, Vec<JobQuality>> = BTreeMap::new();
     let mut k = 0;
     while k < rows.len() {
@@ -100,7 +70,7 @@ fn mean(values: impl Iterator<Item = f64>) -> f64 {
     if n == 0 { f64::NAN } else { sum / n as f64 }
 }
 
-fn job_quality(rows: &[Row]) -> JobQuality {
+fn job_quality(rows: &[StackFacts]) -> JobQuality {
     let first = &rows[0];
     let images = u32::try_from(first.images.unwrap_or(9)).unwrap_or(9);
     let centred_n = rows

@@ -6,13 +6,16 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
+use crate::accounts::AccountStore;
 use crate::clock::Clock;
+use crate::jobs::JobStore;
 use crate::jobs::{Queue, QueueConfig};
 use crate::metrics::Metrics;
 use crate::ratelimit;
 use crate::storage::blobs::{BlobStore, LocalDiskStore};
 use crate::storage::objects::ObjectBlobStore;
-use crate::storage::sqlite::{self as db, Db, SqliteJobStore};
+use crate::storage::postgres::{PostgresAccountStore, PostgresJobStore};
+use crate::storage::sqlite::{self as db, Db, SqliteAccountStore, SqliteJobStore};
 
 /// Everything `serve` needs.
 #[derive(Debug, Clone)]
@@ -43,6 +46,18 @@ pub struct ServerConfig {
     pub metrics_token: Option<String>,
     /// Where images are kept.
     pub blobs: BlobsConfig,
+    /// Where the queue, users, sessions and microscopes are kept.
+    pub database: DatabaseConfig,
+}
+
+/// Where the server keeps its state.
+#[derive(Debug, Clone, Default)]
+pub enum DatabaseConfig {
+    /// `bloodscan.sqlite3` in the data directory.
+    #[default]
+    DataDir,
+    /// A PostgreSQL database, which several replicas may share.
+    Postgres(crate::storage::postgres::PgConfig),
 }
 
 /// Where the server keeps images.
@@ -73,6 +88,7 @@ impl ServerConfig {
             sweep: SweepConfig::default(),
             metrics_token: None,
             blobs: BlobsConfig::DataDir,
+            database: DatabaseConfig::DataDir,
         }
     }
 }
@@ -102,6 +118,9 @@ pub enum StartError {
     /// The database.
     #[error(transparent)]
     Db(#[from] db::DbError),
+    /// PostgreSQL.
+    #[error(transparent)]
+    Postgres(#[from] crate::storage::postgres::PgError),
     /// The data directory or the listener.
     #[error("{context}: {source}")]
     Io {
@@ -119,8 +138,10 @@ pub(crate) fn io_context(context: String) -> impl FnOnce(std::io::Error) -> Star
 /// Shared by every handler.
 #[derive(Debug, Clone)]
 pub struct AppState {
-    /// The database (users, sessions, microscopes; the queue's store sits on it too).
-    pub db: Db,
+    /// The SQLite database, when the server runs on one (closed at shutdown).
+    pub db: Option<Db>,
+    /// Users, sessions and microscopes.
+    pub accounts: Arc<dyn AccountStore>,
     /// The jobs domain.
     pub queue: Queue,
     /// Where images live.
@@ -146,16 +167,40 @@ impl AppState {
     pub async fn open(config: ServerConfig, clock: Arc<dyn Clock>) -> Result<AppState, StartError> {
         let dir = &config.data_dir;
         std::fs::create_dir_all(dir).map_err(io_context(format!("creating {}", dir.display())))?;
-        let db = Db::open_with(dir, config.durability).await?;
+        let (db, jobs, accounts, metrics): (
+            Option<Db>,
+            Arc<dyn JobStore>,
+            Arc<dyn AccountStore>,
+            _,
+        ) = match &config.database {
+            DatabaseConfig::DataDir => {
+                let db = Db::open_with(dir, config.durability).await?;
+                let metrics = Metrics::new(db.write_counters());
+                (
+                    Some(db.clone()),
+                    Arc::new(SqliteJobStore::new(db.clone())),
+                    Arc::new(SqliteAccountStore::new(db)),
+                    metrics,
+                )
+            }
+            DatabaseConfig::Postgres(pg) => {
+                let pool = crate::storage::postgres::open(pg).await?;
+                (
+                    None,
+                    Arc::new(PostgresJobStore::new(pool.clone())),
+                    Arc::new(PostgresAccountStore::new(pool)),
+                    Metrics::new(&db::WriteCounters::default()),
+                )
+            }
+        };
         let blobs = open_blobs(dir, &config.blobs).await?;
         let staging_dir = dir.join("staging");
         clean_staging(&staging_dir)
             .map_err(io_context(format!("cleaning {}", staging_dir.display())))?;
-        let jobs = Arc::new(SqliteJobStore::new(db.clone()));
         let queue = Queue::new(jobs, clock.clone(), config.queue);
-        let metrics = Metrics::new(db.write_counters());
         Ok(AppState {
             db,
+            accounts,
             queue,
             blobs,
             staging_dir,

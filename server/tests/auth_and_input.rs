@@ -494,7 +494,7 @@ async fn weak_passwords_are_refused_when_a_user_is_added() {
         "eve-is-my-name-eve",
     ] {
         let e = bloodscan_server::admin::add_user(
-            &state.db,
+            state.accounts.as_ref(),
             t.clock.as_ref(),
             "eve",
             bloodscan_server::auth::Role::Reviewer,
@@ -505,7 +505,7 @@ async fn weak_passwords_are_refused_when_a_user_is_added() {
         assert!(e.to_string().contains("password"), "{weak:?}: {e}");
     }
     bloodscan_server::admin::add_user(
-        &state.db,
+        state.accounts.as_ref(),
         t.clock.as_ref(),
         "eve",
         bloodscan_server::auth::Role::Reviewer,
@@ -560,7 +560,7 @@ async fn text_is_normalised_and_bounded() {
     assert_eq!(r.status, 200, "{}", r.body);
     let (stored,): (String,) = sqlx::query_as("SELECT progress_json FROM jobs WHERE id = ?")
         .bind(&lease.job_id)
-        .fetch_one(t.server.state.db.reader())
+        .fetch_one(t.server.state.db.as_ref().unwrap().reader())
         .await
         .unwrap();
     let stored: serde_json::Value = serde_json::from_str(&stored).unwrap();
@@ -576,7 +576,7 @@ async fn text_is_normalised_and_bounded() {
 async fn idempotency_keys_are_each_users_own() {
     let t = start("idempotency-per-user").await;
     bloodscan_server::admin::add_user(
-        &t.server.state.db,
+        t.server.state.accounts.as_ref(),
         t.clock.as_ref(),
         "cleo",
         bloodscan_server::auth::Role::Coordinator,

@@ -20,7 +20,7 @@ use bloodscan_server::clock::{Clock, ManualClock};
 use bloodscan_server::hash::sha256_hex;
 use bloodscan_server::jobs::{Agent, Conflict, JobError, JobStore, Queue, QueueConfig};
 use bloodscan_server::storage::postgres::{PgConfig, PostgresJobStore, open as open_postgres};
-use bloodscan_server::storage::sqlite::{Db, SqliteJobStore};
+use bloodscan_server::storage::sqlite::{Db, SqliteAccountStore, SqliteJobStore};
 use common::{PASSWORD, fresh_dir, site_images, stack_upload};
 
 /// A store under test, with the people and microscopes its cases need.
@@ -68,9 +68,11 @@ impl Fixture for Sqlite {
 
     async fn microscope(&self, name: &str, objective: &str) -> Agent {
         let clock = self.clock.as_ref();
-        let enrolment = admin::add_microscope(&self.db, clock, name).await.unwrap();
+        let enrolment = admin::add_microscope(&self.accounts(), clock, name)
+            .await
+            .unwrap();
         admin::enrol(
-            &self.db,
+            &self.accounts(),
             clock,
             &EnrolRequest {
                 code: enrolment.enrolment_code,
@@ -96,9 +98,15 @@ impl Fixture for Sqlite {
 
     async fn coordinator(&self) -> i64 {
         let clock = self.clock.as_ref();
-        admin::add_user(&self.db, clock, "coord", Role::Coordinator, PASSWORD)
-            .await
-            .unwrap();
+        admin::add_user(
+            &self.accounts(),
+            clock,
+            "coord",
+            Role::Coordinator,
+            PASSWORD,
+        )
+        .await
+        .unwrap();
         let (id,): (i64,) = sqlx::query_as("SELECT id FROM users WHERE username = 'coord'")
             .fetch_one(self.db.reader())
             .await
@@ -178,6 +186,12 @@ impl Fixture for Postgres {
         );
         eprintln!("skipped: {POSTGRES_URL} is not set");
         false
+    }
+}
+
+impl Sqlite {
+    fn accounts(&self) -> SqliteAccountStore {
+        SqliteAccountStore::new(self.db.clone())
     }
 }
 

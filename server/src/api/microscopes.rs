@@ -32,9 +32,11 @@ pub(super) async fn enrol(
     State(state): State<AppState>,
     ApiJson(request): ApiJson<EnrolRequest>,
 ) -> Result<Json<EnrolResponse>, ApiError> {
-    detached(async move { admin::enrol(&state.db, state.clock.as_ref(), &request).await })
-        .await
-        .map(Json)
+    detached(
+        async move { admin::enrol(state.accounts.as_ref(), state.clock.as_ref(), &request).await },
+    )
+    .await
+    .map(Json)
 }
 
 #[utoipa::path(get, path = "/api/v1/microscopes", tag = "coordinator",
@@ -44,7 +46,7 @@ pub(super) async fn list_microscopes(
     State(state): State<AppState>,
     _user: User,
 ) -> Result<Json<Vec<MicroscopeView>>, ApiError> {
-    Ok(Json(admin::microscopes(&state.db).await?))
+    Ok(Json(admin::microscopes(state.accounts.as_ref()).await?))
 }
 
 #[utoipa::path(post, path = "/api/v1/microscopes", tag = "admin",
@@ -58,7 +60,7 @@ pub(super) async fn add_microscope(
 ) -> Result<Response, ApiError> {
     user.require(Role::Admin)?;
     let enrolment = detached(async move {
-        admin::add_microscope(&state.db, state.clock.as_ref(), &request.name).await
+        admin::add_microscope(state.accounts.as_ref(), state.clock.as_ref(), &request.name).await
     })
     .await?;
     Ok((StatusCode::CREATED, Json(enrolment)).into_response())

@@ -48,7 +48,7 @@ pub fn router() -> Router<AppState> {
 
 /// Liveness: the database answers.
 async fn healthz(State(state): State<AppState>) -> Result<&'static str, ApiError> {
-    sqlx::query("SELECT 1").execute(state.db.reader()).await?;
+    state.accounts.ping().await?;
     Ok("ok\n")
 }
 
@@ -67,7 +67,7 @@ async fn metrics(
         }
     }
     let now_ms = state.clock.now_ms();
-    let microscopes = crate::admin::microscopes(&state.db).await?;
+    let microscopes = crate::admin::microscopes(state.accounts.as_ref()).await?;
     let mut counts = crate::metrics::MicroscopeCounts::default();
     for m in &microscopes {
         if crate::admin::is_online(m, now_ms) {

@@ -51,7 +51,7 @@ pub(super) async fn revoke(
     ApiPath(username): ApiPath<String>,
 ) -> Result<Json<Revoked>, ApiError> {
     user.require(Role::Admin)?;
-    detached(async move { revoke_sessions(&state.db, &username).await })
+    detached(async move { revoke_sessions(state.accounts.as_ref(), &username).await })
         .await
         .map(|revoked| Json(Revoked { revoked }))
 }

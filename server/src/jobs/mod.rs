@@ -25,7 +25,7 @@ use tokio::sync::Notify;
 pub use self::error::{Conflict, JobError};
 pub use self::fence::Fenced;
 pub use self::lifecycle::{AttemptEnd, EventKind, JobState};
-pub use self::store::{Agent, BlobRecorded, JobStore, JobTarget, SiteRecord};
+pub use self::store::{Agent, BlobRecorded, JobStore, JobTarget, SiteRecord, StackFacts};
 use self::store::{Beat, NewJob, NewStack, Submitted};
 use self::wakeups::{Waiters, Waiting};
 use crate::clock::Clock;
@@ -445,6 +445,11 @@ impl Queue {
         site: Option<u32>,
     ) -> Result<Vec<SiteRecord>, JobError> {
         self.store.site_records(job_id, site).await
+    }
+
+    /// The stacks of the `jobs` most recently started scans (the fleet's focus quality).
+    pub async fn recent_stacks(&self, jobs: u32) -> Result<Vec<StackFacts>, JobError> {
+        self.store.recent_stacks(jobs).await
     }
 
     /// The size of a blob the job holds (one of its attempts uploaded it), if it does.

@@ -268,6 +268,39 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
     /// lease lost while the body streamed in refuses it.
     async fn record_blob(&self, agent: &Agent, blob: NewBlob<'_>)
     -> Result<BlobRecorded, JobError>;
+
+    /// The stacks of the `jobs` most recently started scans, each with the microscope whose
+    /// attempt stored it, by microscope, scan start, job and site (the fleet's focus quality).
+    async fn recent_stacks(&self, jobs: u32) -> Result<Vec<StackFacts>, JobError>;
+}
+
+/// One stored stack, as the fleet's focus-quality review reads it.
+#[derive(Debug, Clone)]
+pub struct StackFacts {
+    /// The microscope whose attempt stored it.
+    pub microscope: String,
+    /// Its job.
+    pub job_id: String,
+    /// The job's sample.
+    pub sample_id: String,
+    /// When the scan started (or was submitted).
+    pub at_ms: i64,
+    /// Stage x, steps.
+    pub x_steps: i64,
+    /// Stage y, steps.
+    pub y_steps: i64,
+    /// The sharpest image's record.
+    pub sharpest_index: Option<i64>,
+    /// The fitted peak, steps.
+    pub fitted_peak_z_steps: Option<f64>,
+    /// Modelled time of the site, s.
+    pub modelled_s: f64,
+    /// Restarts of the focus procedure.
+    pub restarts: Option<i64>,
+    /// Measured lag between sweep and second curve, steps.
+    pub lag_steps: Option<f64>,
+    /// Images per stack in the job's spec.
+    pub images: Option<i64>,
 }
 
 /// A blob an attempt uploaded, committed to the blob store.

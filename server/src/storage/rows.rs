@@ -8,7 +8,7 @@ use bloodscan_protocol::api::{ImageRef, JobSpec, JobView, StackSummary};
 
 use crate::jobs::JobError;
 use crate::jobs::lifecycle::JobState;
-use crate::jobs::store::{NewStack, SiteRecord};
+use crate::jobs::store::{NewStack, SiteRecord, StackFacts};
 use crate::jobs::uploads::outcome_name;
 
 impl From<sqlx::Error> for JobError {
@@ -249,4 +249,65 @@ pub fn depth_of(rows: &[(String, i64)]) -> Vec<(JobState, i64)> {
             (state, n)
         })
         .collect()
+}
+
+/// A microscope as the fleet list selects it.
+#[derive(sqlx::FromRow)]
+pub struct MicroscopeRow {
+    name: String,
+    status: String,
+    objective: Option<String>,
+    agent_version: Option<String>,
+    last_seen_ms: Option<i64>,
+}
+
+/// The fleet's views from their rows.
+pub fn microscope_views(rows: Vec<MicroscopeRow>) -> Vec<bloodscan_protocol::api::MicroscopeView> {
+    rows.into_iter()
+        .map(|m| bloodscan_protocol::api::MicroscopeView {
+            name: m.name,
+            status: m.status,
+            capabilities: m
+                .objective
+                .map(|objective| bloodscan_protocol::api::Capabilities { objective }),
+            agent_version: m.agent_version,
+            last_seen_ms: m.last_seen_ms,
+        })
+        .collect()
+}
+
+/// A stack as the focus-quality query selects it (the columns of [`StackFacts`]).
+#[derive(sqlx::FromRow)]
+pub struct StackFactsRow {
+    microscope: String,
+    job_id: String,
+    sample_id: String,
+    at_ms: i64,
+    x_steps: i64,
+    y_steps: i64,
+    sharpest_index: Option<i64>,
+    fitted_peak_z_steps: Option<f64>,
+    modelled_s: f64,
+    restarts: Option<i64>,
+    lag_steps: Option<f64>,
+    images: Option<i64>,
+}
+
+impl From<StackFactsRow> for StackFacts {
+    fn from(r: StackFactsRow) -> Self {
+        StackFacts {
+            microscope: r.microscope,
+            job_id: r.job_id,
+            sample_id: r.sample_id,
+            at_ms: r.at_ms,
+            x_steps: r.x_steps,
+            y_steps: r.y_steps,
+            sharpest_index: r.sharpest_index,
+            fitted_peak_z_steps: r.fitted_peak_z_steps,
+            modelled_s: r.modelled_s,
+            restarts: r.restarts,
+            lag_steps: r.lag_steps,
+            images: r.images,
+        }
+    }
 }

@@ -55,7 +55,7 @@ fn trend(
 }
 
 async fn render(state: &AppState, user: &WebUser) -> Result<Markup, WebError> {
-    let microscopes = admin::microscopes(&state.db).await?;
+    let microscopes = admin::microscopes(state.accounts.as_ref()).await?;
     let running = state.queue.jobs(Some(JobState::Running), 1000).await?;
     let quality = quality(state).await?;
     let now_ms = state.clock.now_ms();

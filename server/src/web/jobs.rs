@@ -346,7 +346,7 @@ async fn submit_page(
     form: &SubmitForm,
     errors: &FieldErrors,
 ) -> Result<Markup, WebError> {
-    let fleet = admin::microscopes(&state.db).await?;
+    let fleet = admin::microscopes(state.accounts.as_ref()).await?;
     let objectives = objectives(&fleet);
     let option = |value: String, label: String| {
         html! { option value=(value) selected[form.target == value] { (label) } }
@@ -411,7 +411,7 @@ async fn submit_page(
 /// `GET /jobs/new`: the submission form.
 pub async fn new_form(State(state): State<AppState>, user: WebUser) -> Result<Markup, WebError> {
     user.require(Role::Coordinator)?;
-    let fleet = admin::microscopes(&state.db).await?;
+    let fleet = admin::microscopes(state.accounts.as_ref()).await?;
     let form = SubmitForm {
         target: format!("objective:{}", objectives(&fleet)[0]),
         ..SubmitForm::default()

@@ -65,9 +65,15 @@ pub async fn start_with(label: &str, tweak: impl FnOnce(&mut ServerConfig)) -> T
         ("cora", Role::Coordinator),
         ("rene", Role::Reviewer),
     ] {
-        admin::add_user(&t.server.state.db, t.clock.as_ref(), name, role, PASSWORD)
-            .await
-            .unwrap();
+        admin::add_user(
+            t.server.state.accounts.as_ref(),
+            t.clock.as_ref(),
+            name,
+            role,
+            PASSWORD,
+        )
+        .await
+        .unwrap();
     }
     t.admin = t.login("ada").await;
     t.coordinator = t.login("cora").await;

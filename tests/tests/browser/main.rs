@@ -191,8 +191,8 @@ impl Browser {
 }
 
 async fn add_user(fleet: &Fleet, name: &str, role: Role) {
-    let db = &fleet.server.as_ref().unwrap().state.db;
-    bloodscan_server::admin::add_user(db, &SystemClock, name, role, PASSWORD)
+    let accounts = fleet.server.as_ref().unwrap().state.accounts.clone();
+    bloodscan_server::admin::add_user(accounts.as_ref(), &SystemClock, name, role, PASSWORD)
         .await
         .unwrap();
 }

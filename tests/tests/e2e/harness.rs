@@ -71,7 +71,7 @@ impl Fleet {
         config.listen = server.addr;
         let base = format!("http://{}", server.addr);
         bloodscan_server::admin::add_user(
-            &server.state.db,
+            server.state.accounts.as_ref(),
             &SystemClock,
             "ada",
             Role::Admin,
@@ -114,10 +114,13 @@ impl Fleet {
 
     /// Registers a microscope and writes its agent config; returns the config path.
     pub async fn microscope(&self, name: &str) -> PathBuf {
-        let enrolment =
-            bloodscan_server::admin::add_microscope(&self.state().db, &SystemClock, name)
-                .await
-                .unwrap();
+        let enrolment = bloodscan_server::admin::add_microscope(
+            self.state().accounts.as_ref(),
+            &SystemClock,
+            name,
+        )
+        .await
+        .unwrap();
         let state_dir = self.dir.join("agents").join(name);
         std::fs::create_dir_all(&state_dir).unwrap();
         let config = format!(

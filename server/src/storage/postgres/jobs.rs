@@ -22,13 +22,13 @@ use crate::jobs::lifecycle::{
 };
 use crate::jobs::store::{
     Agent, Beat, BlobRecorded, Claimed, Ended, JobStore, JobTarget, NewBlob, NewJob, NewStack,
-    ReapBatch, SiteRecord, Submitted,
+    ReapBatch, SiteRecord, StackFacts, Submitted,
 };
 use crate::jobs::uploads::outcome_name;
 use crate::jobs::{Conflict, JobError};
 use crate::storage::rows::{
-    JobRow, SiteRow, StackColumns, StackRow, count, depth_of, diagnostics_of, job_select, json,
-    site_records, spec_of, stack_summaries, state_of,
+    JobRow, SiteRow, StackColumns, StackFactsRow, StackRow, count, depth_of, diagnostics_of,
+    job_select, json, site_records, spec_of, stack_summaries, state_of,
 };
 use crate::validate::Invalid;
 
@@ -1036,6 +1036,29 @@ impl JobStore for PostgresJobStore {
             new_blob,
             new_for_job,
         })
+    }
+
+    async fn recent_stacks(&self, jobs: u32) -> Result<Vec<StackFacts>, JobError> {
+        // Each stack counts for the microscope whose attempt stored it.
+        let rows: Vec<StackFactsRow> = sqlx::query_as(
+            "SELECT m.name AS microscope, j.id AS job_id, j.sample_id,
+                    COALESCE(j.started_ms, j.created_ms) AS at_ms,
+                    s.x_steps, s.y_steps, s.sharpest_index, s.fitted_peak_z_steps, s.modelled_s,
+                    (s.diagnostics_json::jsonb ->> 'restarts')::bigint AS restarts,
+                    (s.diagnostics_json::jsonb ->> 'lag_steps')::float8 AS lag_steps,
+                    (j.spec_json::jsonb -> 'stack' ->> 'images')::bigint AS images
+               FROM stacks s
+               JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
+               JOIN microscopes m ON m.id = a.microscope_id
+               JOIN jobs j ON j.id = s.job_id
+              WHERE s.job_id IN (SELECT id FROM jobs WHERE started_ms IS NOT NULL
+                                 ORDER BY started_ms DESC LIMIT $1)
+              ORDER BY m.name, at_ms, j.id, s.site_index",
+        )
+        .bind(i64::from(jobs))
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(rows.into_iter().map(StackFacts::from).collect())
     }
 }
 

@@ -3,8 +3,10 @@
 //! writes; row locks (`FOR UPDATE`, `SKIP LOCKED` for the claim and the reaper) keep the
 //! lifecycle's steps atomic between them.
 
+mod accounts;
 mod jobs;
 
+pub use accounts::PostgresAccountStore;
 pub use jobs::PostgresJobStore;
 
 use std::str::FromStr;

@@ -22,13 +22,13 @@ use crate::jobs::lifecycle::{
 };
 use crate::jobs::store::{
     Agent, Beat, BlobRecorded, Claimed, Ended, JobStore, JobTarget, NewBlob, NewJob, NewStack,
-    ReapBatch, SiteRecord, Submitted,
+    ReapBatch, SiteRecord, StackFacts, Submitted,
 };
 use crate::jobs::uploads::outcome_name;
 use crate::jobs::{Conflict, JobError};
 use crate::storage::rows::{
-    JobRow, SiteRow, StackColumns, StackRow, depth_of, diagnostics_of, job_select, json,
-    site_records, spec_of, stack_summaries, state_of,
+    JobRow, SiteRow, StackColumns, StackFactsRow, StackRow, depth_of, diagnostics_of, job_select,
+    json, site_records, spec_of, stack_summaries, state_of,
 };
 use crate::validate::Invalid;
 
@@ -1060,6 +1060,29 @@ impl JobStore for SqliteJobStore {
             new_blob,
             new_for_job,
         })
+    }
+
+    async fn recent_stacks(&self, jobs: u32) -> Result<Vec<StackFacts>, JobError> {
+        // Each stack counts for the microscope whose attempt stored it.
+        let rows: Vec<StackFactsRow> = sqlx::query_as(
+            "SELECT m.name AS microscope, j.id AS job_id, j.sample_id,
+                    COALESCE(j.started_ms, j.created_ms) AS at_ms,
+                    s.x_steps, s.y_steps, s.sharpest_index, s.fitted_peak_z_steps, s.modelled_s,
+                    json_extract(s.diagnostics_json, '$.restarts') AS restarts,
+                    json_extract(s.diagnostics_json, '$.lag_steps') AS lag_steps,
+                    json_extract(j.spec_json, '$.stack.images') AS images
+               FROM stacks s
+               JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
+               JOIN microscopes m ON m.id = a.microscope_id
+               JOIN jobs j ON j.id = s.job_id
+              WHERE s.job_id IN (SELECT id FROM jobs WHERE started_ms IS NOT NULL
+                                 ORDER BY started_ms DESC LIMIT ?)
+              ORDER BY m.name, at_ms, j.id, s.site_index",
+        )
+        .bind(jobs)
+        .fetch_all(self.db.reader())
+        .await?;
+        Ok(rows.into_iter().map(StackFacts::from).collect())
     }
 }
 

@@ -16,8 +16,10 @@
 //! opened, and rolling back "the innermost savepoint" could undo an earlier member's work; so
 //! every fused opening also counts itself in a private in-memory marker row, which settles it.
 
+mod accounts;
 mod jobs;
 
+pub use accounts::SqliteAccountStore;
 pub use jobs::SqliteJobStore;
 
 use std::ops::{Deref, DerefMut};

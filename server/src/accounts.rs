@@ -1,0 +1,133 @@
+//! The interface auth and admin call to keep people, sessions and microscopes: one
+//! implementation per engine (`storage::sqlite::accounts`, `storage::postgres::accounts`), so
+//! that sessions live in the database every replica shares. Tokens and codes arrive already
+//! hashed; no secret reaches a store.
+
+use async_trait::async_trait;
+use bloodscan_protocol::api::MicroscopeView;
+
+/// The store failed.
+#[derive(Debug, thiserror::Error)]
+#[error("account store: {0}")]
+pub struct AccountError(pub String);
+
+impl From<sqlx::Error> for AccountError {
+    fn from(e: sqlx::Error) -> Self {
+        AccountError(e.to_string())
+    }
+}
+
+/// A user's stored credentials.
+#[derive(Debug, Clone)]
+pub struct Credentials {
+    /// Row id.
+    pub id: i64,
+    /// Argon2id PHC string.
+    pub password_hash: String,
+    /// The stored role name.
+    pub role: String,
+}
+
+/// A live or expired session and whose it is.
+#[derive(Debug, Clone)]
+pub struct SessionRecord {
+    /// The user's row id.
+    pub user_id: i64,
+    /// Their name.
+    pub username: String,
+    /// The stored role name.
+    pub role: String,
+    /// When the session ends.
+    pub expires_ms: i64,
+}
+
+/// A microscope as its token finds it.
+#[derive(Debug, Clone)]
+pub struct MicroscopeRecord {
+    /// Row id.
+    pub id: i64,
+    /// Its name.
+    pub name: String,
+    /// `pending`, `active` or `revoked`.
+    pub status: String,
+    /// Its objective, once enrolled.
+    pub objective: Option<String>,
+    /// When it was last heard from.
+    pub last_seen_ms: Option<i64>,
+}
+
+/// An enrolment to record: the code's hash it answers, the token's hash it grants.
+#[derive(Debug, Clone, Copy)]
+pub struct NewEnrolment<'a> {
+    /// SHA-256 of the normalised one-time code.
+    pub code_sha256: &'a str,
+    /// SHA-256 of the new token.
+    pub token_sha256: &'a str,
+    /// The microscope's objective.
+    pub objective: &'a str,
+    /// The agent's version.
+    pub agent_version: &'a str,
+    /// Now.
+    pub now_ms: i64,
+}
+
+/// People, sessions and microscopes.
+#[async_trait]
+pub trait AccountStore: Send + Sync + std::fmt::Debug + 'static {
+    /// Adds a user with a role's stored name; false when the name is taken.
+    async fn add_user(
+        &self,
+        username: &str,
+        password_hash: &str,
+        role: &str,
+        now_ms: i64,
+    ) -> Result<bool, AccountError>;
+
+    /// A user's credentials, by name.
+    async fn credentials(&self, username: &str) -> Result<Option<Credentials>, AccountError>;
+
+    /// Opens a session.
+    async fn open_session(
+        &self,
+        token_sha256: &str,
+        user_id: i64,
+        now_ms: i64,
+        expires_ms: i64,
+    ) -> Result<(), AccountError>;
+
+    /// The session a token's hash names.
+    async fn session(&self, token_sha256: &str) -> Result<Option<SessionRecord>, AccountError>;
+
+    /// Ends one session; an unknown one is no error.
+    async fn end_session(&self, token_sha256: &str) -> Result<(), AccountError>;
+
+    /// Ends every session of a user: how many, or None when there is no such user.
+    async fn end_sessions_of(&self, username: &str) -> Result<Option<u64>, AccountError>;
+
+    /// Registers a microscope awaiting enrolment; false when the name is taken.
+    async fn add_microscope(
+        &self,
+        name: &str,
+        code_sha256: &str,
+        now_ms: i64,
+    ) -> Result<bool, AccountError>;
+
+    /// Trades a pending microscope's code for its token: the microscope's name, or None for
+    /// an unknown or used code.
+    async fn enrol(&self, enrolment: NewEnrolment<'_>) -> Result<Option<String>, AccountError>;
+
+    /// The microscope a token's hash names.
+    async fn microscope_by_token(
+        &self,
+        token_sha256: &str,
+    ) -> Result<Option<MicroscopeRecord>, AccountError>;
+
+    /// Records that a microscope was heard from.
+    async fn seen(&self, microscope_id: i64, now_ms: i64) -> Result<(), AccountError>;
+
+    /// Every microscope, by name.
+    async fn microscopes(&self) -> Result<Vec<MicroscopeView>, AccountError>;
+
+    /// Fails unless the database answers (the readiness check).
+    async fn ping(&self) -> Result<(), AccountError>;
+}

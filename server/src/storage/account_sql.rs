@@ -1,0 +1,224 @@
+//! The SQL of the [`AccountStore`](crate::accounts::AccountStore), written once for every
+//! engine: the statements are plain SQL both SQLite and PostgreSQL speak (`$N` parameters,
+//! `ON CONFLICT … DO NOTHING`, `RETURNING`), and each engine supplies only how it reads (a
+//! pool) and how it opens a writing transaction (SQLite's group-commit writer, PostgreSQL's
+//! pool), as `account_store!(Type, |this| read, |this| write)`.
+
+/// Implements `AccountStore` for `$store` with the engine's read executor and transaction.
+macro_rules! account_store {
+    ($store:ty, |$this:ident| read: $read:expr, write: $write:expr) => {
+        #[async_trait]
+        impl AccountStore for $store {
+            async fn add_user(
+                &self,
+                username: &str,
+                password_hash: &str,
+                role: &str,
+                now_ms: i64,
+            ) -> Result<bool, AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                let done = sqlx::query(
+                    "INSERT INTO users (username, password_hash, role, created_ms) VALUES ($1, $2, $3, $4)
+                     ON CONFLICT (username) DO NOTHING",
+                )
+                .bind(username)
+                .bind(password_hash)
+                .bind(role)
+                .bind(now_ms)
+                .execute(&mut *tx)
+                .await?
+                .rows_affected();
+                tx.commit().await?;
+                Ok(done > 0)
+            }
+
+            async fn credentials(&self, username: &str) -> Result<Option<Credentials>, AccountError> {
+                let row: Option<(i64, String, String)> =
+                    sqlx::query_as("SELECT id, password_hash, role FROM users WHERE username = $1")
+                        .bind(username)
+                        .fetch_optional($crate::storage::account_sql::read!(self, $this, $read))
+                        .await?;
+                Ok(row.map(|(id, password_hash, role)| Credentials {
+                    id,
+                    password_hash,
+                    role,
+                }))
+            }
+
+            async fn open_session(
+                &self,
+                token_sha256: &str,
+                user_id: i64,
+                now_ms: i64,
+                expires_ms: i64,
+            ) -> Result<(), AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                sqlx::query(
+                    "INSERT INTO user_sessions (token_sha256, user_id, created_ms, expires_ms)
+                     VALUES ($1, $2, $3, $4)",
+                )
+                .bind(token_sha256)
+                .bind(user_id)
+                .bind(now_ms)
+                .bind(expires_ms)
+                .execute(&mut *tx)
+                .await?;
+                tx.commit().await?;
+                Ok(())
+            }
+
+            async fn session(&self, token_sha256: &str) -> Result<Option<SessionRecord>, AccountError> {
+                let row: Option<(i64, String, String, i64)> = sqlx::query_as(
+                    "SELECT u.id, u.username, u.role, s.expires_ms FROM user_sessions s
+                       JOIN users u ON u.id = s.user_id WHERE s.token_sha256 = $1",
+                )
+                .bind(token_sha256)
+                .fetch_optional($crate::storage::account_sql::read!(self, $this, $read))
+                .await?;
+                Ok(
+                    row.map(|(user_id, username, role, expires_ms)| SessionRecord {
+                        user_id,
+                        username,
+                        role,
+                        expires_ms,
+                    }),
+                )
+            }
+
+            async fn end_session(&self, token_sha256: &str) -> Result<(), AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                sqlx::query("DELETE FROM user_sessions WHERE token_sha256 = $1")
+                    .bind(token_sha256)
+                    .execute(&mut *tx)
+                    .await?;
+                tx.commit().await?;
+                Ok(())
+            }
+
+            async fn end_sessions_of(&self, username: &str) -> Result<Option<u64>, AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                let user: Option<(i64,)> = sqlx::query_as("SELECT id FROM users WHERE username = $1")
+                    .bind(username)
+                    .fetch_optional(&mut *tx)
+                    .await?;
+                let Some((id,)) = user else {
+                    tx.rollback().await?;
+                    return Ok(None);
+                };
+                let ended = sqlx::query("DELETE FROM user_sessions WHERE user_id = $1")
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?
+                    .rows_affected();
+                tx.commit().await?;
+                Ok(Some(ended))
+            }
+
+            async fn add_microscope(
+                &self,
+                name: &str,
+                code_sha256: &str,
+                now_ms: i64,
+            ) -> Result<bool, AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                let done = sqlx::query(
+                    "INSERT INTO microscopes (name, status, enrol_sha256, created_ms)
+                     VALUES ($1, 'pending', $2, $3) ON CONFLICT (name) DO NOTHING",
+                )
+                .bind(name)
+                .bind(code_sha256)
+                .bind(now_ms)
+                .execute(&mut *tx)
+                .await?
+                .rows_affected();
+                tx.commit().await?;
+                Ok(done > 0)
+            }
+
+            async fn enrol(&self, e: NewEnrolment<'_>) -> Result<Option<String>, AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                let row: Option<(String,)> = sqlx::query_as(
+                    "UPDATE microscopes SET status = 'active', enrol_sha256 = NULL, token_sha256 = $1,
+                            objective = $2, agent_version = $3, last_seen_ms = $4
+                      WHERE enrol_sha256 = $5 AND status = 'pending' RETURNING name",
+                )
+                .bind(e.token_sha256)
+                .bind(e.objective)
+                .bind(e.agent_version)
+                .bind(e.now_ms)
+                .bind(e.code_sha256)
+                .fetch_optional(&mut *tx)
+                .await?;
+                tx.commit().await?;
+                Ok(row.map(|(name,)| name))
+            }
+
+            async fn microscope_by_token(
+                &self,
+                token_sha256: &str,
+            ) -> Result<Option<MicroscopeRecord>, AccountError> {
+                let row: Option<(i64, String, String, Option<String>, Option<i64>)> = sqlx::query_as(
+                    "SELECT id, name, status, objective, last_seen_ms FROM microscopes
+                      WHERE token_sha256 = $1",
+                )
+                .bind(token_sha256)
+                .fetch_optional($crate::storage::account_sql::read!(self, $this, $read))
+                .await?;
+                Ok(row.map(
+                    |(id, name, status, objective, last_seen_ms)| MicroscopeRecord {
+                        id,
+                        name,
+                        status,
+                        objective,
+                        last_seen_ms,
+                    },
+                ))
+            }
+
+            async fn seen(&self, microscope_id: i64, now_ms: i64) -> Result<(), AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                sqlx::query("UPDATE microscopes SET last_seen_ms = $1 WHERE id = $2")
+                    .bind(now_ms)
+                    .bind(microscope_id)
+                    .execute(&mut *tx)
+                    .await?;
+                tx.commit().await?;
+                Ok(())
+            }
+
+            async fn microscopes(&self) -> Result<Vec<MicroscopeView>, AccountError> {
+                let rows: Vec<MicroscopeRow> = sqlx::query_as(
+                    "SELECT name, status, objective, agent_version, last_seen_ms FROM microscopes
+                      ORDER BY name",
+                )
+                .fetch_all($crate::storage::account_sql::read!(self, $this, $read))
+                .await?;
+                Ok(microscope_views(rows))
+            }
+
+            async fn ping(&self) -> Result<(), AccountError> {
+                sqlx::query("SELECT 1").execute($crate::storage::account_sql::read!(self, $this, $read)).await?;
+                Ok(())
+            }
+        }
+    };
+}
+pub(crate) use account_store;
+
+/// The engine's read executor, from `self`.
+macro_rules! read {
+    ($self:ident, $this:ident, $read:expr) => {{
+        let $this = $self;
+        $read
+    }};
+}
+pub(crate) use read;
+
+/// A new writing transaction of the engine, from `self`.
+macro_rules! write {
+    ($self:ident, $this:ident, $write:expr) => {{
+        let $this = $self;
+        $write.await?
+    }};
+}
+pub(crate) use write;
