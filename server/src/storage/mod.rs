@@ -3,7 +3,9 @@
 
 pub(crate) mod account_sql;
 pub mod blobs;
+pub(crate) mod lifecycle_sql;
 pub mod objects;
 pub mod postgres;
+pub(crate) mod read_sql;
 pub mod rows;
 pub mod sqlite;

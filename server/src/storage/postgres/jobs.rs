@@ -120,153 +120,8 @@ async fn fenced(
     fence::check(facts, job_id, agent.id, attempt)
 }
 
-/// Appends to a job's event log inside the caller's transaction.
-async fn event(
-    conn: &mut PgConnection,
-    job_id: &str,
-    at_ms: i64,
-    kind: EventKind,
-    attempt: Option<i64>,
-    detail: &str,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
-        "INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
-         VALUES ($1, $2, $3, $4, $5)",
-    )
-    .bind(job_id)
-    .bind(at_ms)
-    .bind(kind.as_str())
-    .bind(attempt)
-    .bind(detail)
-    .execute(conn)
-    .await?;
-    Ok(())
-}
-
-/// Puts a job in a final state with its reason; the lease ends and the finishing time is
-/// recorded.
-async fn finish(
-    conn: &mut PgConnection,
-    job_id: &str,
-    state: JobState,
-    now_ms: i64,
-    reason: Option<&str>,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
-        "UPDATE jobs SET state = $1, lease_expires_ms = NULL, finished_ms = $2,
-                reason = COALESCE($3, reason) WHERE id = $4",
-    )
-    .bind(state.as_str())
-    .bind(now_ms)
-    .bind(reason)
-    .bind(job_id)
-    .execute(conn)
-    .await?;
-    Ok(())
-}
-
-/// Ends an attempt's row, if it has not ended.
-async fn end_attempt(
-    conn: &mut PgConnection,
-    job_id: &str,
-    attempt: i64,
-    now_ms: i64,
-    end: AttemptEnd,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
-        "UPDATE attempts SET ended_ms = $1, outcome = $2
-          WHERE job_id = $3 AND attempt = $4 AND ended_ms IS NULL",
-    )
-    .bind(now_ms)
-    .bind(end.as_str())
-    .bind(job_id)
-    .bind(attempt)
-    .execute(conn)
-    .await?;
-    Ok(())
-}
-
-/// Opens attempt `attempt` of a job for `agent` with its `claimed` event.
-async fn open_attempt(
-    conn: &mut PgConnection,
-    job_id: &str,
-    attempt: i64,
-    agent: &Agent,
-    now_ms: i64,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
-        "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms) VALUES ($1, $2, $3, $4)",
-    )
-    .bind(job_id)
-    .bind(attempt)
-    .bind(agent.id)
-    .bind(now_ms)
-    .execute(&mut *conn)
-    .await?;
-    let by = format!("by {}", agent.name);
-    event(conn, job_id, now_ms, EventKind::Claimed, Some(attempt), &by).await
-}
-
-/// Back to the queue, stored sites kept; returns whom to wake.
-async fn requeue(conn: &mut PgConnection, job_id: &str) -> Result<JobTarget, sqlx::Error> {
-    let row: Option<(Option<String>, Option<String>)> = sqlx::query_as(
-        "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = $1
-         RETURNING target_microscope, target_objective",
-    )
-    .bind(job_id)
-    .fetch_optional(conn)
-    .await?;
-    Ok(row.map_or(JobTarget::Unknown, |(m, o)| JobTarget::of(m, o)))
-}
-
-/// Ends the attempt of a running job without success and applies the retry rule: back in the
-/// queue, or failed at the limit. Returns whom to wake.
-async fn end_unsuccessful(
-    conn: &mut PgConnection,
-    (job_id, attempt, max_attempts): (&str, i64, i64),
-    end: AttemptEnd,
-    why: &str,
-    requeue_detail: &str,
-    now_ms: i64,
-) -> Result<Option<JobTarget>, sqlx::Error> {
-    end_attempt(&mut *conn, job_id, attempt, now_ms, end).await?;
-    let failures: Vec<&str> = FAILURES.map(AttemptEnd::as_str).to_vec();
-    let (failed,): (i64,) =
-        sqlx::query_as("SELECT COUNT(*) FROM attempts WHERE job_id = $1 AND outcome = ANY($2)")
-            .bind(job_id)
-            .bind(failures)
-            .fetch_one(&mut *conn)
-            .await?;
-    match after_attempt(end, attempt, failed, max_attempts, why) {
-        AfterAttempt::Requeue(kind) => {
-            let target = requeue(&mut *conn, job_id).await?;
-            event(conn, job_id, now_ms, kind, Some(attempt), requeue_detail).await?;
-            Ok(Some(target))
-        }
-        AfterAttempt::Fail(why) => {
-            finish(&mut *conn, job_id, JobState::Failed, now_ms, Some(&why)).await?;
-            event(conn, job_id, now_ms, EventKind::Failed, Some(attempt), &why).await?;
-            Ok(None)
-        }
-    }
-}
-
-/// Ends the attempt of each running job `(id, attempt, max_attempts)` the same way.
-async fn end_each(
-    conn: &mut PgConnection,
-    jobs: Vec<(String, i64, i64)>,
-    end: AttemptEnd,
-    why: &str,
-    requeue_detail: &str,
-    now_ms: i64,
-) -> Result<Ended, sqlx::Error> {
-    let mut ended = Ended::default();
-    for (job_id, attempt, max_attempts) in jobs {
-        let job = (job_id.as_str(), attempt, max_attempts);
-        ended.count(end_unsuccessful(&mut *conn, job, end, why, requeue_detail, now_ms).await?);
-    }
-    Ok(ended)
-}
+crate::storage::lifecycle_sql::lifecycle_steps!(PgConnection);
+crate::storage::read_sql::job_reads!(&PgPool);
 
 /// The first of `images` (JSON, as [`StackColumns::images_json`]) whose blob job `job_id`
 /// does not hold, by position.
@@ -507,21 +362,7 @@ impl JobStore for PostgresJobStore {
     }
 
     async fn events(&self, id: &str) -> Result<Vec<JobEvent>, JobError> {
-        let rows: Vec<(i64, String, Option<i64>, String)> = sqlx::query_as(
-            "SELECT at_ms, kind, attempt, detail FROM job_events WHERE job_id = $1 ORDER BY id",
-        )
-        .bind(id)
-        .fetch_all(&self.pool)
-        .await?;
-        Ok(rows
-            .into_iter()
-            .map(|(at_ms, kind, attempt, detail)| JobEvent {
-                at_ms,
-                kind,
-                attempt: attempt.and_then(|a| u32::try_from(a).ok()),
-                detail,
-            })
-            .collect())
+        read_events(&self.pool, id).await
     }
 
     async fn claim(
@@ -812,19 +653,11 @@ impl JobStore for PostgresJobStore {
     }
 
     async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
-        let rows: Vec<(String, i64)> =
-            sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state")
-                .fetch_all(&self.pool)
-                .await?;
-        Ok(depth_of(&rows))
+        read_depth(&self.pool).await
     }
 
     async fn oldest_queued_ms(&self) -> Result<Option<i64>, JobError> {
-        let (oldest,): (Option<i64>,) =
-            sqlx::query_as("SELECT MIN(created_ms) FROM jobs WHERE state = 'queued'")
-                .fetch_one(&self.pool)
-                .await?;
-        Ok(oldest)
+        read_oldest_queued_ms(&self.pool).await
     }
 
     async fn store_stack(
@@ -909,22 +742,7 @@ impl JobStore for PostgresJobStore {
     }
 
     async fn stacks(&self, job_id: &str) -> Result<Vec<StackSummary>, JobError> {
-        let rows: Vec<StackRow> = sqlx::query_as(
-            "SELECT id, site_index, attempt, x_steps, y_steps, outcome, sharpest_index,
-                    fitted_peak_z_steps, warnings_json, modelled_s
-               FROM stacks WHERE job_id = $1 ORDER BY site_index",
-        )
-        .bind(job_id)
-        .fetch_all(&self.pool)
-        .await?;
-        let images: Vec<(i64, String)> = sqlx::query_as(
-            "SELECT i.stack_id, i.sha256 FROM stack_images i JOIN stacks s ON s.id = i.stack_id
-              WHERE s.job_id = $1 ORDER BY i.stack_id, i.stack_index",
-        )
-        .bind(job_id)
-        .fetch_all(&self.pool)
-        .await?;
-        stack_summaries(rows, images)
+        read_stacks(&self.pool, job_id).await
     }
 
     async fn diagnostics(
@@ -932,14 +750,7 @@ impl JobStore for PostgresJobStore {
         job_id: &str,
         site_index: u32,
     ) -> Result<Option<StackDiagnostics>, JobError> {
-        let row: Option<(String,)> = sqlx::query_as(
-            "SELECT diagnostics_json FROM stacks WHERE job_id = $1 AND site_index = $2",
-        )
-        .bind(job_id)
-        .bind(i64::from(site_index))
-        .fetch_optional(&self.pool)
-        .await?;
-        row.map(|(json,)| diagnostics_of(&json)).transpose()
+        read_diagnostics(&self.pool, job_id, site_index).await
     }
 
     async fn site_records(
@@ -947,34 +758,11 @@ impl JobStore for PostgresJobStore {
         job_id: &str,
         site: Option<u32>,
     ) -> Result<Vec<SiteRecord>, JobError> {
-        let site = site.map(i64::from);
-        let rows: Vec<SiteRow> = sqlx::query_as(
-            "SELECT id, site_index, attempt, x_steps, y_steps, diagnostics_json FROM stacks
-              WHERE job_id = $1 AND ($2::bigint IS NULL OR site_index = $2) ORDER BY site_index",
-        )
-        .bind(job_id)
-        .bind(site)
-        .fetch_all(&self.pool)
-        .await?;
-        let images: Vec<(i64, i64, i64, String)> = sqlx::query_as(
-            "SELECT i.stack_id, i.stack_index, i.z_steps, i.sha256 FROM stack_images i
-               JOIN stacks s ON s.id = i.stack_id
-              WHERE s.job_id = $1 AND ($2::bigint IS NULL OR s.site_index = $2)
-              ORDER BY i.stack_id, i.stack_index",
-        )
-        .bind(job_id)
-        .bind(site)
-        .fetch_all(&self.pool)
-        .await?;
-        site_records(rows, images)
+        read_site_records(&self.pool, job_id, site).await
     }
 
     async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError> {
-        let row: Option<(i64,)> = sqlx::query_as("SELECT size_bytes FROM blobs WHERE sha256 = $1")
-            .bind(sha256)
-            .fetch_optional(&self.pool)
-            .await?;
-        Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
+        read_blob_size(&self.pool, sha256).await
     }
 
     async fn unrecorded_blobs(&self, candidates: &[String]) -> Result<Vec<String>, JobError> {
@@ -989,15 +777,7 @@ impl JobStore for PostgresJobStore {
     }
 
     async fn held_blob_size(&self, job_id: &str, sha256: &str) -> Result<Option<u64>, JobError> {
-        let row: Option<(i64,)> = sqlx::query_as(
-            "SELECT b.size_bytes FROM job_blobs h JOIN blobs b ON b.sha256 = h.sha256
-              WHERE h.job_id = $1 AND h.sha256 = $2",
-        )
-        .bind(job_id)
-        .bind(sha256)
-        .fetch_optional(&self.pool)
-        .await?;
-        Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
+        read_held_blob_size(&self.pool, job_id, sha256).await
     }
 
     async fn record_blob(

@@ -56,165 +56,8 @@ macro_rules! holds_lease {
     };
 }
 
-/// Appends to a job's event log inside the caller's transaction.
-async fn event(
-    conn: &mut SqliteConnection,
-    job_id: &str,
-    at_ms: i64,
-    kind: EventKind,
-    attempt: Option<i64>,
-    detail: &str,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
-        "INSERT INTO job_events (job_id, at_ms, kind, attempt, detail) VALUES (?, ?, ?, ?, ?)",
-    )
-    .bind(job_id)
-    .bind(at_ms)
-    .bind(kind.as_str())
-    .bind(attempt)
-    .bind(detail)
-    .execute(conn)
-    .await?;
-    Ok(())
-}
-
-/// Puts a job in a final state with its reason; the lease ends and the finishing time is
-/// recorded.
-async fn finish(
-    conn: &mut SqliteConnection,
-    job_id: &str,
-    state: JobState,
-    now_ms: i64,
-    reason: Option<&str>,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
-        "UPDATE jobs SET state = ?, lease_expires_ms = NULL, finished_ms = ?,
-                reason = COALESCE(?, reason) WHERE id = ?",
-    )
-    .bind(state.as_str())
-    .bind(now_ms)
-    .bind(reason)
-    .bind(job_id)
-    .execute(conn)
-    .await?;
-    Ok(())
-}
-
-/// Ends an attempt's row, if it has not ended.
-async fn end_attempt(
-    conn: &mut SqliteConnection,
-    job_id: &str,
-    attempt: i64,
-    now_ms: i64,
-    end: AttemptEnd,
-) -> Result<(), sqlx::Error> {
-    sqlx::query(
-        "UPDATE attempts SET ended_ms = ?, outcome = ?
-          WHERE job_id = ? AND attempt = ? AND ended_ms IS NULL",
-    )
-    .bind(now_ms)
-    .bind(end.as_str())
-    .bind(job_id)
-    .bind(attempt)
-    .execute(conn)
-    .await?;
-    Ok(())
-}
-
-/// Back to the queue, stored sites kept; returns whom to wake.
-async fn requeue(conn: &mut SqliteConnection, job_id: &str) -> Result<JobTarget, sqlx::Error> {
-    let row: Option<(Option<String>, Option<String>)> = sqlx::query_as(
-        "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = ?
-         RETURNING target_microscope, target_objective",
-    )
-    .bind(job_id)
-    .fetch_optional(conn)
-    .await?;
-    Ok(row.map_or(JobTarget::Unknown, |(m, o)| JobTarget::of(m, o)))
-}
-
-/// An attempt of a running job that ends without success.
-struct Unsuccessful<'a> {
-    job_id: &'a str,
-    attempt: i64,
-    max_attempts: i64,
-    end: AttemptEnd,
-    /// Why, for the reason of a job failed at the limit.
-    why: &'a str,
-    /// The event's detail when the job goes back in the queue.
-    requeue_detail: &'a str,
-}
-
-/// Ends the attempt and applies the retry rule: back in the queue, or failed at the limit.
-/// Returns whom to wake.
-async fn end_unsuccessful(
-    conn: &mut SqliteConnection,
-    u: Unsuccessful<'_>,
-    now_ms: i64,
-) -> Result<Option<JobTarget>, sqlx::Error> {
-    end_attempt(&mut *conn, u.job_id, u.attempt, now_ms, u.end).await?;
-    let [a, b, c] = FAILURES.map(AttemptEnd::as_str);
-    let (failures,): (i64,) =
-        sqlx::query_as("SELECT COUNT(*) FROM attempts WHERE job_id = ? AND outcome IN (?, ?, ?)")
-            .bind(u.job_id)
-            .bind(a)
-            .bind(b)
-            .bind(c)
-            .fetch_one(&mut *conn)
-            .await?;
-    match after_attempt(u.end, u.attempt, failures, u.max_attempts, u.why) {
-        AfterAttempt::Requeue(kind) => {
-            let target = requeue(&mut *conn, u.job_id).await?;
-            event(
-                conn,
-                u.job_id,
-                now_ms,
-                kind,
-                Some(u.attempt),
-                u.requeue_detail,
-            )
-            .await?;
-            Ok(Some(target))
-        }
-        AfterAttempt::Fail(why) => {
-            finish(&mut *conn, u.job_id, JobState::Failed, now_ms, Some(&why)).await?;
-            event(
-                conn,
-                u.job_id,
-                now_ms,
-                EventKind::Failed,
-                Some(u.attempt),
-                &why,
-            )
-            .await?;
-            Ok(None)
-        }
-    }
-}
-
-/// Ends the attempt of each running job `(id, attempt, max_attempts)` the same way.
-async fn end_each(
-    conn: &mut SqliteConnection,
-    jobs: Vec<(String, i64, i64)>,
-    end: AttemptEnd,
-    why: &str,
-    requeue_detail: &str,
-    now_ms: i64,
-) -> Result<Ended, sqlx::Error> {
-    let mut ended = Ended::default();
-    for (job_id, attempt, max_attempts) in jobs {
-        let u = Unsuccessful {
-            job_id: &job_id,
-            attempt,
-            max_attempts,
-            end,
-            why,
-            requeue_detail,
-        };
-        ended.count(end_unsuccessful(&mut *conn, u, now_ms).await?);
-    }
-    Ok(ended)
-}
+crate::storage::lifecycle_sql::lifecycle_steps!(SqliteConnection);
+crate::storage::read_sql::job_reads!(&sqlx::SqlitePool);
 
 /// What fencing reads: job state, current attempt, sites, the attempt's holder and outcome,
 /// and sites stored.
@@ -369,19 +212,7 @@ impl SqliteJobStore {
         let Some(resumed) = resumed else {
             return Ok(None);
         };
-        sqlx::query(
-            "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms)
-                  VALUES (?1, ?2, ?3, ?4);
-             INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
-                  VALUES (?1, ?4, 'claimed', ?2, ?5)",
-        )
-        .bind(&resumed.0)
-        .bind(resumed.1)
-        .bind(agent.id)
-        .bind(now_ms)
-        .bind(format!("by {}", agent.name))
-        .execute(conn)
-        .await?;
+        open_attempt(conn, &resumed.0, resumed.1, agent, now_ms).await?;
         Ok(Some(resumed))
     }
 
@@ -486,21 +317,7 @@ impl JobStore for SqliteJobStore {
     }
 
     async fn events(&self, id: &str) -> Result<Vec<JobEvent>, JobError> {
-        let rows: Vec<(i64, String, Option<i64>, String)> = sqlx::query_as(
-            "SELECT at_ms, kind, attempt, detail FROM job_events WHERE job_id = ? ORDER BY id",
-        )
-        .bind(id)
-        .fetch_all(self.db.reader())
-        .await?;
-        Ok(rows
-            .into_iter()
-            .map(|(at_ms, kind, attempt, detail)| JobEvent {
-                at_ms,
-                kind,
-                attempt: attempt.and_then(|a| u32::try_from(a).ok()),
-                detail,
-            })
-            .collect())
+        read_events(self.db.reader(), id).await
     }
 
     async fn claim(
@@ -690,19 +507,8 @@ impl JobStore for SqliteJobStore {
                         .bind(job_id)
                         .fetch_one(&mut *tx)
                         .await?;
-                end_unsuccessful(
-                    &mut tx,
-                    Unsuccessful {
-                        job_id,
-                        attempt,
-                        max_attempts,
-                        end: AttemptEnd::Failed,
-                        why: reason,
-                        requeue_detail: reason,
-                    },
-                    now_ms,
-                )
-                .await?
+                let job = (job_id, attempt, max_attempts);
+                end_unsuccessful(&mut tx, job, AttemptEnd::Failed, reason, reason, now_ms).await?
             }
         };
         tx.commit().await?;
@@ -808,19 +614,11 @@ impl JobStore for SqliteJobStore {
     }
 
     async fn oldest_queued_ms(&self) -> Result<Option<i64>, JobError> {
-        let (oldest,): (Option<i64>,) =
-            sqlx::query_as("SELECT MIN(created_ms) FROM jobs WHERE state = 'queued'")
-                .fetch_one(self.db.reader())
-                .await?;
-        Ok(oldest)
+        read_oldest_queued_ms(self.db.reader()).await
     }
 
     async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
-        let rows: Vec<(String, i64)> =
-            sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state")
-                .fetch_all(self.db.reader())
-                .await?;
-        Ok(depth_of(&rows))
+        read_depth(self.db.reader()).await
     }
 
     async fn store_stack(
@@ -931,22 +729,7 @@ impl JobStore for SqliteJobStore {
     }
 
     async fn stacks(&self, job_id: &str) -> Result<Vec<StackSummary>, JobError> {
-        let rows: Vec<StackRow> = sqlx::query_as(
-            "SELECT id, site_index, attempt, x_steps, y_steps, outcome, sharpest_index,
-                    fitted_peak_z_steps, warnings_json, modelled_s
-               FROM stacks WHERE job_id = ? ORDER BY site_index",
-        )
-        .bind(job_id)
-        .fetch_all(self.db.reader())
-        .await?;
-        let images: Vec<(i64, String)> = sqlx::query_as(
-            "SELECT i.stack_id, i.sha256 FROM stack_images i JOIN stacks s ON s.id = i.stack_id
-              WHERE s.job_id = ? ORDER BY i.stack_id, i.stack_index",
-        )
-        .bind(job_id)
-        .fetch_all(self.db.reader())
-        .await?;
-        stack_summaries(rows, images)
+        read_stacks(self.db.reader(), job_id).await
     }
 
     async fn diagnostics(
@@ -954,14 +737,7 @@ impl JobStore for SqliteJobStore {
         job_id: &str,
         site_index: u32,
     ) -> Result<Option<StackDiagnostics>, JobError> {
-        let row: Option<(String,)> = sqlx::query_as(
-            "SELECT diagnostics_json FROM stacks WHERE job_id = ? AND site_index = ?",
-        )
-        .bind(job_id)
-        .bind(site_index)
-        .fetch_optional(self.db.reader())
-        .await?;
-        row.map(|(json,)| diagnostics_of(&json)).transpose()
+        read_diagnostics(self.db.reader(), job_id, site_index).await
     }
 
     async fn site_records(
@@ -969,35 +745,11 @@ impl JobStore for SqliteJobStore {
         job_id: &str,
         site: Option<u32>,
     ) -> Result<Vec<SiteRecord>, JobError> {
-        let rows: Vec<SiteRow> = sqlx::query_as(
-            "SELECT id, site_index, attempt, x_steps, y_steps, diagnostics_json FROM stacks
-              WHERE job_id = ? AND (? IS NULL OR site_index = ?) ORDER BY site_index",
-        )
-        .bind(job_id)
-        .bind(site)
-        .bind(site)
-        .fetch_all(self.db.reader())
-        .await?;
-        let images: Vec<(i64, i64, i64, String)> = sqlx::query_as(
-            "SELECT i.stack_id, i.stack_index, i.z_steps, i.sha256 FROM stack_images i
-               JOIN stacks s ON s.id = i.stack_id
-              WHERE s.job_id = ? AND (? IS NULL OR s.site_index = ?)
-              ORDER BY i.stack_id, i.stack_index",
-        )
-        .bind(job_id)
-        .bind(site)
-        .bind(site)
-        .fetch_all(self.db.reader())
-        .await?;
-        site_records(rows, images)
+        read_site_records(self.db.reader(), job_id, site).await
     }
 
     async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError> {
-        let row: Option<(i64,)> = sqlx::query_as("SELECT size_bytes FROM blobs WHERE sha256 = ?")
-            .bind(sha256)
-            .fetch_optional(self.db.reader())
-            .await?;
-        Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
+        read_blob_size(self.db.reader(), sha256).await
     }
 
     async fn unrecorded_blobs(&self, candidates: &[String]) -> Result<Vec<String>, JobError> {
@@ -1013,15 +765,7 @@ impl JobStore for SqliteJobStore {
     }
 
     async fn held_blob_size(&self, job_id: &str, sha256: &str) -> Result<Option<u64>, JobError> {
-        let row: Option<(i64,)> = sqlx::query_as(
-            "SELECT b.size_bytes FROM job_blobs h JOIN blobs b ON b.sha256 = h.sha256
-              WHERE h.job_id = ? AND h.sha256 = ?",
-        )
-        .bind(job_id)
-        .bind(sha256)
-        .fetch_optional(self.db.reader())
-        .await?;
-        Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
+        read_held_blob_size(self.db.reader(), job_id, sha256).await
     }
 
     async fn record_blob(

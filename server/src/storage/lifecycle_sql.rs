@@ -1,0 +1,162 @@
+//! The lifecycle's writing steps that read the same in every engine's SQL (an event, a final
+//! state, an attempt's end, a re-queue, the retry rule), written once: `lifecycle_steps!(Conn)`
+//! defines them as free functions over the engine's connection type in the calling module.
+//! The statements use only what SQLite and PostgreSQL share (`$N` parameters, `RETURNING`).
+
+/// Defines `event`, `finish`, `end_attempt`, `open_attempt`, `requeue`, `end_unsuccessful` and
+/// `end_each` over `&mut $conn`.
+macro_rules! lifecycle_steps {
+    ($conn:ty) => {
+        /// Appends to a job's event log inside the caller's transaction.
+        async fn event(
+            conn: &mut $conn,
+            job_id: &str,
+            at_ms: i64,
+            kind: EventKind,
+            attempt: Option<i64>,
+            detail: &str,
+        ) -> Result<(), sqlx::Error> {
+            sqlx::query(
+                "INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+                 VALUES ($1, $2, $3, $4, $5)",
+            )
+            .bind(job_id)
+            .bind(at_ms)
+            .bind(kind.as_str())
+            .bind(attempt)
+            .bind(detail)
+            .execute(conn)
+            .await?;
+            Ok(())
+        }
+
+        /// Puts a job in a final state with its reason; the lease ends and the finishing time is
+        /// recorded.
+        async fn finish(
+            conn: &mut $conn,
+            job_id: &str,
+            state: JobState,
+            now_ms: i64,
+            reason: Option<&str>,
+        ) -> Result<(), sqlx::Error> {
+            sqlx::query(
+                "UPDATE jobs SET state = $1, lease_expires_ms = NULL, finished_ms = $2,
+                        reason = COALESCE($3, reason) WHERE id = $4",
+            )
+            .bind(state.as_str())
+            .bind(now_ms)
+            .bind(reason)
+            .bind(job_id)
+            .execute(conn)
+            .await?;
+            Ok(())
+        }
+
+        /// Ends an attempt's row, if it has not ended.
+        async fn end_attempt(
+            conn: &mut $conn,
+            job_id: &str,
+            attempt: i64,
+            now_ms: i64,
+            end: AttemptEnd,
+        ) -> Result<(), sqlx::Error> {
+            sqlx::query(
+                "UPDATE attempts SET ended_ms = $1, outcome = $2
+                  WHERE job_id = $3 AND attempt = $4 AND ended_ms IS NULL",
+            )
+            .bind(now_ms)
+            .bind(end.as_str())
+            .bind(job_id)
+            .bind(attempt)
+            .execute(conn)
+            .await?;
+            Ok(())
+        }
+
+        /// Opens attempt `attempt` of a job for `agent` with its `claimed` event.
+        async fn open_attempt(
+            conn: &mut $conn,
+            job_id: &str,
+            attempt: i64,
+            agent: &Agent,
+            now_ms: i64,
+        ) -> Result<(), sqlx::Error> {
+            sqlx::query(
+                "INSERT INTO attempts (job_id, attempt, microscope_id, started_ms) VALUES ($1, $2, $3, $4)",
+            )
+            .bind(job_id)
+            .bind(attempt)
+            .bind(agent.id)
+            .bind(now_ms)
+            .execute(&mut *conn)
+            .await?;
+            let by = format!("by {}", agent.name);
+            event(conn, job_id, now_ms, EventKind::Claimed, Some(attempt), &by).await
+        }
+
+        /// Back to the queue, stored sites kept; returns whom to wake.
+        async fn requeue(conn: &mut $conn, job_id: &str) -> Result<JobTarget, sqlx::Error> {
+            let row: Option<(Option<String>, Option<String>)> = sqlx::query_as(
+                "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = $1
+                 RETURNING target_microscope, target_objective",
+            )
+            .bind(job_id)
+            .fetch_optional(conn)
+            .await?;
+            Ok(row.map_or(JobTarget::Unknown, |(m, o)| JobTarget::of(m, o)))
+        }
+
+        /// Ends the attempt of a running job without success and applies the retry rule: back in the
+        /// queue, or failed at the limit. Returns whom to wake.
+        async fn end_unsuccessful(
+            conn: &mut $conn,
+            (job_id, attempt, max_attempts): (&str, i64, i64),
+            end: AttemptEnd,
+            why: &str,
+            requeue_detail: &str,
+            now_ms: i64,
+        ) -> Result<Option<JobTarget>, sqlx::Error> {
+            end_attempt(&mut *conn, job_id, attempt, now_ms, end).await?;
+            let [a, b, c] = FAILURES.map(AttemptEnd::as_str);
+            let (failed,): (i64,) = sqlx::query_as(
+                "SELECT COUNT(*) FROM attempts WHERE job_id = $1 AND outcome IN ($2, $3, $4)",
+            )
+            .bind(job_id)
+            .bind(a)
+            .bind(b)
+            .bind(c)
+            .fetch_one(&mut *conn)
+            .await?;
+            match after_attempt(end, attempt, failed, max_attempts, why) {
+                AfterAttempt::Requeue(kind) => {
+                    let target = requeue(&mut *conn, job_id).await?;
+                    event(conn, job_id, now_ms, kind, Some(attempt), requeue_detail).await?;
+                    Ok(Some(target))
+                }
+                AfterAttempt::Fail(why) => {
+                    finish(&mut *conn, job_id, JobState::Failed, now_ms, Some(&why)).await?;
+                    event(conn, job_id, now_ms, EventKind::Failed, Some(attempt), &why).await?;
+                    Ok(None)
+                }
+            }
+        }
+
+        /// Ends the attempt of each running job `(id, attempt, max_attempts)` the same way.
+        async fn end_each(
+            conn: &mut $conn,
+            jobs: Vec<(String, i64, i64)>,
+            end: AttemptEnd,
+            why: &str,
+            requeue_detail: &str,
+            now_ms: i64,
+        ) -> Result<Ended, sqlx::Error> {
+            let mut ended = Ended::default();
+            for (job_id, attempt, max_attempts) in jobs {
+                let job = (job_id.as_str(), attempt, max_attempts);
+                ended.count(end_unsuccessful(&mut *conn, job, end, why, requeue_detail, now_ms).await?);
+            }
+            Ok(ended)
+        }
+    };
+}
+pub(crate) use lifecycle_steps;
