@@ -103,6 +103,10 @@ pub async fn start_with_clock(
             }
         }
     });
+    // Jobs other servers on the same database make claimable wake this one's claimers.
+    let follower_queue = state.queue.clone();
+    let follower_stopped = shutdown.subscribe();
+    tokio::spawn(async move { follower_queue.follow_other_servers(follower_stopped).await });
     tokio::spawn(sweep::periodically(
         state.clone(),
         state.config.sweep,

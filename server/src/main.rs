@@ -55,7 +55,7 @@ enum Command {
 struct ServeArgs {
     /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
     /// secure_cookies, trusted_proxies, max_connections, metrics_token, blobs, s3_endpoint,
-    /// s3_region.
+    /// s3_region, database_url.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
@@ -121,6 +121,7 @@ struct ConfigFile {
     blobs: Option<String>,
     s3_endpoint: Option<String>,
     s3_region: Option<String>,
+    database_url: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -334,7 +335,7 @@ async fn serve(
         s3.region = args.s3_region.or(file.s3_region);
         config.blobs = BlobsConfig::S3(s3);
     }
-    if let Some(url) = database_url {
+    if let Some(url) = database_url.or(file.database_url) {
         config.database = DatabaseConfig::Postgres(PgConfig::new(&url));
     }
     let server = bloodscan_server::start_with_clock(config, Arc::new(SystemClock)).await?;

@@ -114,3 +114,54 @@ async fn two_servers_on_one_database_share_sessions_and_the_queue() {
     assert_eq!(r.status, 401, "{}", r.body);
     b.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_long_poll_on_one_server_is_woken_by_a_submission_on_another() {
+    let Some(database) = database("wakeups") else {
+        return;
+    };
+    let a = start_with("pg-wake-a", |c| c.database = database.clone()).await;
+    let mut config = bloodscan_server::ServerConfig::new(fresh_dir("pg-wake-b"));
+    config.listen = "127.0.0.1:0".parse().unwrap();
+    config.database = database;
+    let b = bloodscan_server::start(config).await.unwrap();
+    let token = a.microscope("m1", "100x-oil").await;
+    // The microscope long-polls server B for as long as the API allows (30 s).
+    let poll = {
+        let (http, url, token) = (
+            a.http.clone(),
+            format!("http://{}/api/v1/claims", b.addr),
+            token.clone(),
+        );
+        tokio::spawn(async move {
+            let r = http
+                .post(url)
+                .bearer_auth(token)
+                .json(&serde_json::json!({"wait_s": bloodscan_server::api::MAX_WAIT_S}))
+                .send()
+                .await
+                .unwrap();
+            (
+                r.status(),
+                r.json::<serde_json::Value>().await.unwrap_or_default(),
+            )
+        })
+    };
+    // Once it waits there, a coordinator submits on server A.
+    for _ in 0..2000 {
+        if b.state.queue.waiting() > 0 || poll.is_finished() {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+    }
+    assert_eq!(b.state.queue.waiting(), 1, "the claimer waits on B");
+    let job = a.submit(&spec(1, 1)).await;
+    // Without a word from A, B would answer 204 when the 30 s are up.
+    let (status, body) = tokio::time::timeout(std::time::Duration::from_secs(20), poll)
+        .await
+        .expect("B's claimer was woken, not left to its poll's end")
+        .unwrap();
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(body["job_id"], job.as_str(), "{body}");
+    b.stop().await.unwrap();
+}

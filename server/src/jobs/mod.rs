@@ -114,6 +114,55 @@ impl Queue {
         self.waiters.everyone.notify_waiters();
     }
 
+    /// Jobs for these targets became claimable here: wake one claimer each on this server and
+    /// tell the other servers on the store (a failure to tell only delays them to their next
+    /// poll, so it is logged, not returned).
+    async fn claimable(&self, targets: &[JobTarget]) {
+        if targets.is_empty() {
+            return;
+        }
+        for target in targets {
+            self.waiters.claimable(target);
+        }
+        if let Err(e) = self.store.announce(targets).await {
+            tracing::warn!(error = %e, "telling other servers of claimable jobs");
+        }
+    }
+
+    /// Follows the jobs other servers on the same store make claimable, waking this server's
+    /// claimers for them, until `stop` turns true (nothing to follow on a store no other server
+    /// shares).
+    pub async fn follow_other_servers(&self, mut stop: tokio::sync::watch::Receiver<bool>) {
+        let mut backoff = std::time::Duration::from_millis(100);
+        loop {
+            let mut elsewhere = match self.store.claimable_elsewhere().await {
+                Ok(Some(stream)) => stream,
+                Ok(None) => return,
+                Err(e) => {
+                    tracing::warn!(error = %e, "following other servers' jobs; retrying");
+                    tokio::select! {
+                        () = tokio::time::sleep(backoff) => {}
+                        _ = stop.wait_for(|s| *s) => return,
+                    }
+                    backoff = (backoff * 2).min(std::time::Duration::from_secs(10));
+                    continue;
+                }
+            };
+            backoff = std::time::Duration::from_millis(100);
+            loop {
+                tokio::select! {
+                    next = futures_util::StreamExt::next(&mut elsewhere) => match next {
+                        Some(target) => self.waiters.claimable(&target),
+                        // The connection broke: listen again (a job announced meanwhile is
+                        // found by its claimers' next poll).
+                        None => break,
+                    },
+                    _ = stop.wait_for(|s| *s) => return,
+                }
+            }
+        }
+    }
+
     /// Claimers long-polling right now.
     pub fn waiting(&self) -> usize {
         self.waiters.waiting.load(Ordering::Relaxed)
@@ -149,10 +198,11 @@ impl Queue {
             .await?;
         match submitted {
             Submitted::New(id) => {
-                self.waiters.claimable(&match &submit.spec.target {
+                self.claimable(&[match &submit.spec.target {
                     Target::Microscope(name) => JobTarget::Microscope(name.clone()),
                     Target::Objective(objective) => JobTarget::Objective(objective.clone()),
-                });
+                }])
+                .await;
                 Ok((self.job(&id).await?, true))
             }
             Submitted::Existing(id) => Ok((self.job(&id).await?, false)),
@@ -300,7 +350,7 @@ impl Queue {
             )
             .await?;
         if let Some(target) = requeued {
-            self.waiters.claimable(&target);
+            self.claimable(&[target]).await;
         }
         self.job(job_id).await
     }
@@ -327,9 +377,7 @@ impl Queue {
     /// under the retry rule (back in the queue, or failed at the limit).
     pub async fn revoke(&self, name: &str) -> Result<store::Ended, JobError> {
         let revoked = self.store.revoke(name, self.clock.now_ms()).await?;
-        for target in &revoked.requeued {
-            self.waiters.claimable(target);
-        }
+        self.claimable(&revoked.requeued).await;
         Ok(revoked)
     }
 
@@ -353,9 +401,7 @@ impl Queue {
             reaped.failed += batch.expired.failed;
             reaped.timed_out += batch.timed_out;
             reaped.requeued += u32::try_from(batch.expired.requeued.len()).unwrap_or(u32::MAX);
-            for target in &batch.expired.requeued {
-                self.waiters.claimable(target);
-            }
+            self.claimable(&batch.expired.requeued).await;
             if !batch.more {
                 return Ok(reaped);
             }

@@ -36,6 +36,26 @@ pub enum JobTarget {
 }
 
 impl JobTarget {
+    /// The target as a short text (`m:NAME`, `o:OBJECTIVE`, `*`), for a message to other servers.
+    pub fn key(&self) -> String {
+        match self {
+            JobTarget::Microscope(name) => format!("m:{name}"),
+            JobTarget::Objective(objective) => format!("o:{objective}"),
+            JobTarget::Unknown => "*".to_owned(),
+        }
+    }
+
+    /// The target a [`JobTarget::key`] names.
+    pub fn from_key(key: &str) -> JobTarget {
+        if let Some(name) = key.strip_prefix("m:") {
+            JobTarget::Microscope(name.to_owned())
+        } else if let Some(objective) = key.strip_prefix("o:") {
+            JobTarget::Objective(objective.to_owned())
+        } else {
+            JobTarget::Unknown
+        }
+    }
+
     /// From a job row's two target columns.
     pub fn of(microscope: Option<String>, objective: Option<String>) -> JobTarget {
         match (microscope, objective) {
@@ -268,6 +288,20 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
     /// lease lost while the body streamed in refuses it.
     async fn record_blob(&self, agent: &Agent, blob: NewBlob<'_>)
     -> Result<BlobRecorded, JobError>;
+
+    /// Tells the other servers on this store that jobs for `targets` became claimable (a store
+    /// only one server uses has no one to tell).
+    async fn announce(&self, _targets: &[JobTarget]) -> Result<(), JobError> {
+        Ok(())
+    }
+
+    /// The targets other servers announce, as they do; None for a store no other server
+    /// shares. The stream ends when the connection behind it breaks.
+    async fn claimable_elsewhere(
+        &self,
+    ) -> Result<Option<futures_util::stream::BoxStream<'static, JobTarget>>, JobError> {
+        Ok(None)
+    }
 
     /// The stacks of the `jobs` most recently started scans, each with the microscope whose
     /// attempt stored it, by microscope, scan start, job and site (the fleet's focus quality).

@@ -13,6 +13,8 @@ use bloodscan_protocol::StackOutcome;
 use bloodscan_protocol::api::{
     AttemptOutcome, JobEvent, JobView, StackReceipt, StackSummary, Target,
 };
+use futures_util::StreamExt;
+use sqlx::postgres::PgListener;
 use sqlx::{PgConnection, PgPool};
 
 use crate::jobs::fence::{self, FenceFacts, Fenced};
@@ -36,12 +38,20 @@ use crate::validate::Invalid;
 #[derive(Debug, Clone)]
 pub struct PostgresJobStore {
     pool: PgPool,
+    /// This server among those sharing the database: its own announcements are not news.
+    server_id: String,
 }
+
+/// The channel servers announce claimable jobs on (`<server id> <target key>`).
+const CLAIMABLE_CHANNEL: &str = "bloodscan_claimable";
 
 impl PostgresJobStore {
     /// The store over a migrated pool ([`super::open`]).
     pub fn new(pool: PgPool) -> Self {
-        Self { pool }
+        Self {
+            pool,
+            server_id: uuid::Uuid::new_v4().simple().to_string(),
+        }
     }
 }
 
@@ -816,6 +826,48 @@ impl JobStore for PostgresJobStore {
             new_blob,
             new_for_job,
         })
+    }
+
+    async fn announce(&self, targets: &[JobTarget]) -> Result<(), JobError> {
+        let payloads: Vec<String> = targets
+            .iter()
+            .map(|t| format!("{} {}", self.server_id, t.key()))
+            .collect();
+        sqlx::query("SELECT pg_notify($1, p) FROM unnest($2::text[]) AS p")
+            .bind(CLAIMABLE_CHANNEL)
+            .bind(payloads)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+
+    async fn claimable_elsewhere(
+        &self,
+    ) -> Result<Option<futures_util::stream::BoxStream<'static, JobTarget>>, JobError> {
+        let mut listener = PgListener::connect_with(&self.pool).await?;
+        listener.listen(CLAIMABLE_CHANNEL).await?;
+        let own = format!("{} ", self.server_id);
+        let stream = futures_util::stream::unfold(listener, |mut listener| async move {
+            // `try_recv` gives None when the connection drops: the stream ends, and the queue
+            // listens again.
+            match listener.try_recv().await {
+                Ok(Some(n)) => Some((n.payload().to_owned(), listener)),
+                Ok(None) | Err(_) => None,
+            }
+        })
+        .filter_map(move |payload| {
+            let target = payload
+                .strip_prefix(&own)
+                .is_none()
+                .then(|| {
+                    payload
+                        .split_once(' ')
+                        .map(|(_, key)| JobTarget::from_key(key))
+                })
+                .flatten();
+            std::future::ready(target)
+        });
+        Ok(Some(Box::pin(stream)))
     }
 
     async fn recent_stacks(&self, jobs: u32) -> Result<Vec<StackFacts>, JobError> {
