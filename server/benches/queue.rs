@@ -203,8 +203,6 @@ async fn cycles_in_process(
     durability: bloodscan_server::storage::sqlite::Durability,
     agents: i64,
 ) {
-    use bloodscan_protocol::api::{AttemptOutcome, Complete, StackUpload, SubmitJob};
-    use bloodscan_server::auth::{Agent, Role, User};
     let data = fresh_dir("inproc");
     let mut config = bloodscan_server::ServerConfig::new(data.clone());
     config.durability = durability;
@@ -217,6 +215,51 @@ async fn cycles_in_process(
         .db
         .clone()
         .expect("the default configuration runs on SQLite");
+    let jobs = if quick { 300 } else { 3000 };
+    let microscopes = seed(&state, agents, jobs).await;
+    // Calibration: what one sqlx round trip and one committed write cost on this machine.
+    let a = Instant::now();
+    for _ in 0..1000 {
+        sqlx::query("SELECT 1").execute(db.reader()).await.unwrap();
+    }
+    let select_us = a.elapsed().as_secs_f64() * 1e3;
+    let a = Instant::now();
+    for _ in 0..300 {
+        let mut tx = db.write().await.unwrap();
+        sqlx::query("UPDATE users SET created_ms = created_ms + 1 WHERE id = 1")
+            .execute(&mut *tx)
+            .await
+            .unwrap();
+        tx.commit().await.unwrap();
+    }
+    let update_us = a.elapsed().as_secs_f64() * 1e6 / 300.0;
+    println!(
+        "calibration, {durability:?}: `SELECT 1` round trip {select_us:.0} µs; one-row write transaction {update_us:.0} µs"
+    );
+    let counters = db.write_counters().clone();
+    let (transactions, commits) = (counters.transactions.get(), counters.commits.get());
+    let started = Instant::now();
+    let done = drive(std::slice::from_ref(&state), microscopes).await;
+    let per_s = f64::from(done) / started.elapsed().as_secs_f64();
+    assert_eq!(done, jobs);
+    let group = (counters.transactions.get() - transactions) as f64
+        / (counters.commits.get() - commits).max(1) as f64;
+    println!(
+        "claim→stack→complete in process, {agents} agent(s), {durability:?}: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×); {group:.1} transactions per commit",
+        per_s / 1000.0
+    );
+    db.close().await;
+    let _ = std::fs::remove_dir_all(&data);
+}
+
+/// A coordinator, `agents` enrolled microscopes and `jobs` one-site jobs on `state`'s stores.
+async fn seed(
+    state: &bloodscan_server::AppState,
+    agents: i64,
+    jobs: u32,
+) -> Vec<bloodscan_server::auth::Agent> {
+    use bloodscan_protocol::api::SubmitJob;
+    use bloodscan_server::auth::{Agent, Role, User};
     let clock = bloodscan_server::clock::SystemClock;
     bloodscan_server::admin::add_user(
         state.accounts.as_ref(),
@@ -255,7 +298,6 @@ async fn cycles_in_process(
             objective: "100x-oil".into(),
         });
     }
-    let jobs = if quick { 300 } else { 3000 };
     for _ in 0..jobs {
         let spec = JobSpec {
             sample_id: "bench".into(),
@@ -287,31 +329,20 @@ async fn cycles_in_process(
             .await
             .unwrap();
     }
-    // Calibration: what one sqlx round trip and one committed write cost on this machine.
-    let a = Instant::now();
-    for _ in 0..1000 {
-        sqlx::query("SELECT 1").execute(db.reader()).await.unwrap();
-    }
-    let select_us = a.elapsed().as_secs_f64() * 1e3;
-    let a = Instant::now();
-    for _ in 0..300 {
-        let mut tx = db.write().await.unwrap();
-        sqlx::query("UPDATE users SET created_ms = created_ms + 1 WHERE id = 1")
-            .execute(&mut *tx)
-            .await
-            .unwrap();
-        tx.commit().await.unwrap();
-    }
-    let update_us = a.elapsed().as_secs_f64() * 1e6 / 300.0;
-    println!(
-        "calibration, {durability:?}: `SELECT 1` round trip {select_us:.0} µs; one-row write transaction {update_us:.0} µs"
-    );
-    let counters = db.write_counters().clone();
-    let (transactions, commits) = (counters.transactions.get(), counters.commits.get());
-    let started = Instant::now();
+    microscopes
+}
+
+/// Every microscope claims, stores and completes until the queue is empty, through the
+/// replicas in turn; the cycles done.
+async fn drive(
+    replicas: &[bloodscan_server::AppState],
+    microscopes: Vec<bloodscan_server::auth::Agent>,
+) -> u32 {
+    use bloodscan_protocol::api::{AttemptOutcome, Complete, StackUpload};
     let mut tasks = Vec::new();
-    for agent in microscopes {
-        let state = state.clone();
+    for (i, agent) in microscopes.into_iter().enumerate() {
+        // Agents spread over the replicas as a proxy would spread them.
+        let state = replicas[i % replicas.len()].clone();
         tasks.push(tokio::spawn(async move {
             let mut done = 0u32;
             while let Some(lease) = state.queue.try_claim(&agent).await.unwrap() {
@@ -347,16 +378,37 @@ async fn cycles_in_process(
     for task in tasks {
         done += task.await.unwrap();
     }
+    done
+}
+
+/// Claim → stack → complete in process on PostgreSQL, from `agents` microscopes spread over
+/// `replicas` servers on one database.
+async fn cycles_on_postgres(quick: bool, url: &str, agents: i64, replicas: usize) {
+    use bloodscan_server::storage::postgres::PgConfig;
+    let mut pg = PgConfig::new(url);
+    pg.schema = Some(format!("bench_{}", uuid::Uuid::new_v4().simple()));
+    pg.max_connections = 32;
+    let mut states = Vec::new();
+    for _ in 0..replicas {
+        let mut config = bloodscan_server::ServerConfig::new(fresh_dir("inproc-pg"));
+        config.database = bloodscan_server::DatabaseConfig::Postgres(pg.clone());
+        let clock = Arc::new(bloodscan_server::clock::SystemClock);
+        states.push(
+            bloodscan_server::AppState::open(config, clock)
+                .await
+                .unwrap(),
+        );
+    }
+    let jobs = if quick { 300 } else { 3000 };
+    let microscopes = seed(&states[0], agents, jobs).await;
+    let started = Instant::now();
+    let done = drive(&states, microscopes).await;
     let per_s = f64::from(done) / started.elapsed().as_secs_f64();
     assert_eq!(done, jobs);
-    let group = (counters.transactions.get() - transactions) as f64
-        / (counters.commits.get() - commits).max(1) as f64;
     println!(
-        "claim→stack→complete in process, {agents} agent(s), {durability:?}: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×); {group:.1} transactions per commit",
+        "claim→stack→complete in process, {agents} agent(s), PostgreSQL, {replicas} replica(s): {per_s:.0} cycles/s (target ≥ 1000: {:.2}×)",
         per_s / 1000.0
     );
-    db.close().await;
-    let _ = std::fs::remove_dir_all(&data);
 }
 
 /// Claim → stack → complete, over HTTP from `agents` concurrent agents.
@@ -532,17 +584,37 @@ fn main() {
     let picked: Vec<&str> = args[1..]
         .iter()
         .map(String::as_str)
-        .filter(|a| !a.starts_with("--"))
+        .filter(|a| !a.starts_with("--") && !matches!(*a, "sqlite" | "postgres"))
         .collect();
     let run = |name: &str| picked.is_empty() || picked.contains(&name);
     runtime.block_on(async {
         use bloodscan_server::storage::sqlite::Durability::{Full, Normal};
-        if run("in_process") {
+        // `--store sqlite` or `--store postgres` (the latter on BLOODSCAN_TEST_POSTGRES_URL)
+        // picks one store; both run when it is not given and the URL is set.
+        let store = args
+            .iter()
+            .position(|a| a == "--store")
+            .and_then(|i| args.get(i + 1))
+            .map(String::as_str);
+        let postgres = std::env::var("BLOODSCAN_TEST_POSTGRES_URL").ok();
+        if run("in_process") && store != Some("postgres") {
             cycles_in_process(quick, Full, 1).await;
             cycles_in_process(quick, Full, 8).await;
             cycles_in_process(quick, Full, 32).await;
             cycles_in_process(quick, Normal, 1).await;
             cycles_in_process(quick, Normal, 8).await;
+        }
+        if run("in_process") && store != Some("sqlite") {
+            match &postgres {
+                Some(url) => {
+                    cycles_on_postgres(quick, url, 32, 1).await;
+                    cycles_on_postgres(quick, url, 32, 2).await;
+                }
+                None if store == Some("postgres") => {
+                    panic!("--store postgres needs BLOODSCAN_TEST_POSTGRES_URL (scripts/postgres)")
+                }
+                None => println!("PostgreSQL: skipped (BLOODSCAN_TEST_POSTGRES_URL is not set)"),
+            }
         }
         if run("http") {
             cycles(quick).await;
