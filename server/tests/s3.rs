@@ -88,3 +88,71 @@ async fn an_unreachable_store_stops_the_start_and_says_where() {
         "{e}"
     );
 }
+
+/// A loopback TCP relay to `upstream` that can be cut: while down it drops every connection.
+struct Relay {
+    addr: std::net::SocketAddr,
+    up: std::sync::Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Relay {
+    async fn to(upstream: &str) -> Relay {
+        use std::sync::atomic::Ordering;
+        let upstream = upstream
+            .trim_start_matches("http://")
+            .trim_end_matches('/')
+            .to_owned();
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let up = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let flag = up.clone();
+        tokio::spawn(async move {
+            while let Ok((mut client, _)) = listener.accept().await {
+                if !flag.load(Ordering::SeqCst) {
+                    drop(client);
+                    continue;
+                }
+                let upstream = upstream.clone();
+                tokio::spawn(async move {
+                    if let Ok(mut server) = tokio::net::TcpStream::connect(&upstream).await {
+                        let _ = tokio::io::copy_bidirectional(&mut client, &mut server).await;
+                    }
+                });
+            }
+        });
+        Relay { addr, up }
+    }
+
+    fn set_up(&self, up: bool) {
+        self.up.store(up, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_store_that_stops_answering_gets_503_and_service_resumes_when_it_returns() {
+    let Some(mut s3) = s3_config("outage") else {
+        return;
+    };
+    let relay = Relay::to(s3.endpoint.as_deref().unwrap()).await;
+    s3.endpoint = Some(format!("http://{}", relay.addr));
+    let t = start_with("s3-outage", |c| c.blobs = BlobsConfig::S3(s3.clone())).await;
+    let token = t.microscope("m1", "100x-oil").await;
+    let job = t.submit(&spec(2, 1)).await;
+    let lease = t.claim(&token).await.unwrap();
+    let r = t.upload_site(&token, &lease, 0).await;
+    assert!(r.status.is_success(), "{}", r.body);
+    // The store goes away: an upload is refused as unavailable, to be retried, not lost.
+    relay.set_up(false);
+    let images = site_images(&job, 1);
+    let r = t
+        .put_blob(&token, &job, lease.attempt, images[0].clone())
+        .await;
+    let message = r.error(503, "unavailable");
+    assert!(message.contains("try again"), "{message}");
+    // It returns: the same upload goes through, and the site is stored.
+    relay.set_up(true);
+    let r = t.upload_site(&token, &lease, 1).await;
+    assert!(r.status.is_success(), "{}", r.body);
+    let r = t.complete(&token, &job, lease.attempt, "succeeded").await;
+    assert!(r.status.is_success(), "{}", r.body);
+}

@@ -134,7 +134,7 @@ pub(super) async fn get_blob(
         .blobs
         .read(&sha256)
         .await
-        .map_err(|e| ApiError::Internal(format!("reading blob {sha256}: {e}")))?;
+        .map_err(|e| ApiError::Unavailable(format!("reading blob {sha256}: {e}")))?;
     Ok(respond::jpeg(bytes))
 }
 
@@ -198,7 +198,7 @@ async fn commit_blob(
         .blobs
         .commit(&mut staged)
         .await
-        .map_err(|e| ApiError::Internal(format!("storing blob: {e}")))?;
+        .map_err(|e| ApiError::Unavailable(format!("storing blob: {e}; try again")))?;
     let recorded = state
         .queue
         .record_blob(

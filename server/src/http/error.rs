@@ -48,7 +48,7 @@ pub enum ApiError {
         /// Seconds until an attempt may succeed.
         retry_after_s: u64,
     },
-    /// 503: the server is shutting down or overloaded.
+    /// 503: the server is shutting down or overloaded, or its image store does not answer.
     #[error("{0}")]
     Unavailable(String),
     /// 500: our fault; details go to the log, not the client.

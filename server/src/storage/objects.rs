@@ -5,12 +5,15 @@
 
 use std::io;
 use std::sync::Arc;
+use std::time::Duration;
 
 use futures_util::future::BoxFuture;
 use futures_util::{StreamExt, TryStreamExt};
 use object_store::aws::AmazonS3Builder;
 use object_store::path::Path as ObjectPath;
-use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
+use object_store::{
+    BackoffConfig, ClientOptions, ObjectStore, ObjectStoreExt, PutPayload, RetryConfig,
+};
 
 use super::blobs::{BlobEntry, BlobStore, StagedBlob};
 
@@ -80,7 +83,25 @@ impl ObjectBlobStore {
 
     /// An S3 bucket, configured from `config` and the `AWS_*` environment (credentials).
     pub fn s3(config: &S3Config) -> Result<Self, object_store::Error> {
-        let mut builder = AmazonS3Builder::from_env().with_bucket_name(&config.bucket);
+        // A store that does not answer fails a request within seconds (the agent retries its
+        // upload later; nothing acknowledged depends on it) rather than object_store's default
+        // of retrying for three minutes while the request and its staged file wait.
+        let retry = RetryConfig {
+            backoff: BackoffConfig {
+                init_backoff: Duration::from_millis(100),
+                max_backoff: Duration::from_secs(2),
+                base: 2.0,
+            },
+            max_retries: 3,
+            retry_timeout: Duration::from_secs(10),
+        };
+        let client = ClientOptions::new()
+            .with_connect_timeout(Duration::from_secs(5))
+            .with_timeout(Duration::from_secs(60));
+        let mut builder = AmazonS3Builder::from_env()
+            .with_bucket_name(&config.bucket)
+            .with_retry(retry)
+            .with_client_options(client);
         if let Some(endpoint) = &config.endpoint {
             builder = builder
                 .with_allow_http(endpoint.starts_with("http://"))
