@@ -165,3 +165,27 @@ async fn a_long_poll_on_one_server_is_woken_by_a_submission_on_another() {
     assert_eq!(body["job_id"], job.as_str(), "{body}");
     b.stop().await.unwrap();
 }
+
+#[tokio::test]
+async fn an_unreachable_database_stops_the_start_and_says_where_without_the_password() {
+    // A loopback port nothing listens on.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let url = format!("postgres://bloodscan:hunter2-secret@127.0.0.1:{port}/bloodscan");
+    let mut config = bloodscan_server::ServerConfig::new(fresh_dir("pg-unreachable"));
+    config.listen = "127.0.0.1:0".parse().unwrap();
+    config.database = DatabaseConfig::Postgres(PgConfig::new(&url));
+    let e = bloodscan_server::start(config)
+        .await
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains(&format!("127.0.0.1:{port}")), "{e}");
+    assert!(
+        !e.contains("hunter2"),
+        "the password stays out of messages: {e}"
+    );
+}
