@@ -1,12 +1,15 @@
 //! The lifecycle's writing steps that read the same in every engine's SQL (an event, a final
-//! state, an attempt's end, a re-queue, the retry rule), written once: `lifecycle_steps!(Conn)`
+//! state, an attempt's end, a re-queue, the retry rule, cancellation, the reaper's batch,
+//! revocation), written once: `lifecycle_steps!(Conn)`
 //! defines them as free functions over the engine's connection type in the calling module.
 //! The statements use only what SQLite and PostgreSQL share (`$N` parameters, `RETURNING`).
 
-/// Defines `event`, `finish`, `end_attempt`, `open_attempt`, `requeue`, `end_unsuccessful` and
-/// `end_each` over `&mut $conn`.
+/// Defines `event`, `finish`, `end_attempt`, `open_attempt`, `requeue`, `end_unsuccessful`,
+/// `end_each`, `cancel_in`, `reap_in` and `revoke_in` over `&mut $conn`; `$lock` and
+/// `$skip_locked` end the statements that pick rows to change (PostgreSQL's row locks, empty
+/// on SQLite, whose one writer already serialises them).
 macro_rules! lifecycle_steps {
-    ($conn:ty) => {
+    ($conn:ty, lock: $lock:literal, skip_locked: $skip_locked:literal) => {
         /// Appends to a job's event log inside the caller's transaction.
         async fn event(
             conn: &mut $conn,
@@ -156,6 +159,120 @@ macro_rules! lifecycle_steps {
                 ended.count(end_unsuccessful(&mut *conn, job, end, why, requeue_detail, now_ms).await?);
             }
             Ok(ended)
+        }
+        /// Cancels a queued or running job with the reason given, inside the caller's
+        /// transaction.
+        async fn cancel_in(
+            conn: &mut $conn,
+            job_id: &str,
+            why: &str,
+            now_ms: i64,
+        ) -> Result<(), JobError> {
+            let row: Option<(String, i64)> = sqlx::query_as(concat!(
+                "SELECT state, attempt FROM jobs WHERE id = $1",
+                $lock
+            ))
+            .bind(job_id)
+            .fetch_optional(&mut *conn)
+            .await?;
+            let Some((state, attempt)) = row else {
+                return Err(JobError::NotFound(format!("no job {job_id}")));
+            };
+            let state = state_of(&state)?;
+            if state.is_final() {
+                return Err(JobError::conflict(
+                    Conflict::JobFinished,
+                    format!("job {job_id} is already {}", state.as_str()),
+                ));
+            }
+            finish(&mut *conn, job_id, JobState::Cancelled, now_ms, Some(why)).await?;
+            if state == JobState::Running {
+                end_attempt(&mut *conn, job_id, attempt, now_ms, AttemptEnd::Cancelled).await?;
+            }
+            event(conn, job_id, now_ms, EventKind::Cancelled, None, why).await?;
+            Ok(())
+        }
+
+        /// One batch of the reaper's work inside the caller's transaction (rows another
+        /// transaction holds are skipped where the engine can lock rows).
+        async fn reap_in(
+            conn: &mut $conn,
+            now_ms: i64,
+            max_run_ms: i64,
+            limit: u32,
+        ) -> Result<ReapBatch, JobError> {
+            let mut batch = ReapBatch::default();
+            let limit_rows = i64::from(limit);
+            let over: Vec<(String, String, i64)> = sqlx::query_as(concat!(
+                "SELECT id, state, attempt FROM jobs
+                  WHERE state IN ('queued', 'running') AND started_ms IS NOT NULL
+                    AND started_ms + $1 < $2
+                  ORDER BY started_ms LIMIT $3",
+                $skip_locked
+            ))
+            .bind(max_run_ms)
+            .bind(now_ms)
+            .bind(limit_rows)
+            .fetch_all(&mut *conn)
+            .await?;
+            batch.more |= over.len() >= limit as usize;
+            let why = format!(
+                "ran past the {} min cap on a job's running time",
+                max_run_ms / 60_000
+            );
+            for (id, state, attempt) in over {
+                finish(&mut *conn, &id, JobState::TimedOut, now_ms, Some(&why)).await?;
+                if state == JobState::Running.as_str() {
+                    end_attempt(&mut *conn, &id, attempt, now_ms, AttemptEnd::TimedOut).await?;
+                }
+                event(&mut *conn, &id, now_ms, EventKind::TimedOut, None, &why).await?;
+                batch.timed_out += 1;
+            }
+            let expired: Vec<(String, i64, i64)> = sqlx::query_as(concat!(
+                "SELECT id, attempt, max_attempts FROM jobs
+                  WHERE state = 'running' AND lease_expires_ms < $1
+                  ORDER BY lease_expires_ms LIMIT $2",
+                $skip_locked
+            ))
+            .bind(now_ms)
+            .bind(limit_rows)
+            .fetch_all(&mut *conn)
+            .await?;
+            batch.more |= expired.len() >= limit as usize;
+            batch.expired = end_each(
+                conn,
+                expired,
+                AttemptEnd::LeaseExpired,
+                "lease expired",
+                "re-queued; completed sites kept",
+                now_ms,
+            )
+            .await?;
+            Ok(batch)
+        }
+
+        /// Revokes microscope `name` and ends its jobs' attempts under the retry rule, inside
+        /// the caller's transaction.
+        async fn revoke_in(conn: &mut $conn, name: &str, now_ms: i64) -> Result<Ended, JobError> {
+            let row: Option<(i64,)> = sqlx::query_as(
+                "UPDATE microscopes SET status = 'revoked' WHERE name = $1 RETURNING id",
+            )
+            .bind(name)
+            .fetch_optional(&mut *conn)
+            .await?;
+            let Some((id,)) = row else {
+                return Err(JobError::NotFound(format!("no microscope named {name}")));
+            };
+            let held: Vec<(String, i64, i64)> = sqlx::query_as(concat!(
+                "SELECT id, attempt, max_attempts FROM jobs
+                  WHERE microscope_id = $1 AND state = 'running'",
+                $lock
+            ))
+            .bind(id)
+            .fetch_all(&mut *conn)
+            .await?;
+            let why = format!("microscope {name} was revoked");
+            Ok(end_each(conn, held, AttemptEnd::Revoked, &why, &why, now_ms).await?)
         }
     };
 }

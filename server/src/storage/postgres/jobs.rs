@@ -130,7 +130,11 @@ async fn fenced(
     fence::check(facts, job_id, agent.id, attempt)
 }
 
-crate::storage::lifecycle_sql::lifecycle_steps!(PgConnection);
+crate::storage::lifecycle_sql::lifecycle_steps!(
+    PgConnection,
+    lock: " FOR UPDATE",
+    skip_locked: " FOR UPDATE SKIP LOCKED"
+);
 crate::storage::read_sql::job_reads!(&PgPool);
 
 /// The first of `images` (JSON, as [`StackColumns::images_json`]) whose blob job `job_id`
@@ -562,104 +566,23 @@ impl JobStore for PostgresJobStore {
 
     async fn cancel(&self, job_id: &str, why: &str, now_ms: i64) -> Result<(), JobError> {
         let mut tx = self.pool.begin().await?;
-        let row: Option<(String, i64)> =
-            sqlx::query_as("SELECT state, attempt FROM jobs WHERE id = $1 FOR UPDATE")
-                .bind(job_id)
-                .fetch_optional(&mut *tx)
-                .await?;
-        let Some((state, attempt)) = row else {
-            return Err(JobError::NotFound(format!("no job {job_id}")));
-        };
-        let state = state_of(&state)?;
-        if state.is_final() {
-            return Err(JobError::conflict(
-                Conflict::JobFinished,
-                format!("job {job_id} is already {}", state.as_str()),
-            ));
-        }
-        finish(&mut tx, job_id, JobState::Cancelled, now_ms, Some(why)).await?;
-        if state == JobState::Running {
-            end_attempt(&mut tx, job_id, attempt, now_ms, AttemptEnd::Cancelled).await?;
-        }
-        event(&mut tx, job_id, now_ms, EventKind::Cancelled, None, why).await?;
+        let done = cancel_in(&mut tx, job_id, why, now_ms).await?;
         tx.commit().await?;
-        Ok(())
+        Ok(done)
     }
 
     async fn reap(&self, now_ms: i64, max_run_ms: i64, limit: u32) -> Result<ReapBatch, JobError> {
-        let mut batch = ReapBatch::default();
-        let limit_rows = i64::from(limit);
         let mut tx = self.pool.begin().await?;
-        // Rows another replica's reaper (or a live request) holds are skipped, not waited for.
-        let over: Vec<(String, String, i64)> = sqlx::query_as(
-            "SELECT id, state, attempt FROM jobs
-              WHERE state IN ('queued', 'running') AND started_ms IS NOT NULL
-                AND started_ms + $1 < $2
-              ORDER BY started_ms LIMIT $3 FOR UPDATE SKIP LOCKED",
-        )
-        .bind(max_run_ms)
-        .bind(now_ms)
-        .bind(limit_rows)
-        .fetch_all(&mut *tx)
-        .await?;
-        batch.more |= over.len() >= limit as usize;
-        let why = format!(
-            "ran past the {} min cap on a job's running time",
-            max_run_ms / 60_000
-        );
-        for (id, state, attempt) in over {
-            finish(&mut tx, &id, JobState::TimedOut, now_ms, Some(&why)).await?;
-            if state == JobState::Running.as_str() {
-                end_attempt(&mut tx, &id, attempt, now_ms, AttemptEnd::TimedOut).await?;
-            }
-            event(&mut tx, &id, now_ms, EventKind::TimedOut, None, &why).await?;
-            batch.timed_out += 1;
-        }
-        let expired: Vec<(String, i64, i64)> = sqlx::query_as(
-            "SELECT id, attempt, max_attempts FROM jobs
-              WHERE state = 'running' AND lease_expires_ms < $1
-              ORDER BY lease_expires_ms LIMIT $2 FOR UPDATE SKIP LOCKED",
-        )
-        .bind(now_ms)
-        .bind(limit_rows)
-        .fetch_all(&mut *tx)
-        .await?;
-        batch.more |= expired.len() >= limit as usize;
-        batch.expired = end_each(
-            &mut tx,
-            expired,
-            AttemptEnd::LeaseExpired,
-            "lease expired",
-            "re-queued; completed sites kept",
-            now_ms,
-        )
-        .await?;
+        let done = reap_in(&mut tx, now_ms, max_run_ms, limit).await?;
         tx.commit().await?;
-        Ok(batch)
+        Ok(done)
     }
 
     async fn revoke(&self, name: &str, now_ms: i64) -> Result<Ended, JobError> {
         let mut tx = self.pool.begin().await?;
-        let row: Option<(i64,)> = sqlx::query_as(
-            "UPDATE microscopes SET status = 'revoked' WHERE name = $1 RETURNING id",
-        )
-        .bind(name)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let Some((id,)) = row else {
-            return Err(JobError::NotFound(format!("no microscope named {name}")));
-        };
-        let held: Vec<(String, i64, i64)> = sqlx::query_as(
-            "SELECT id, attempt, max_attempts FROM jobs
-              WHERE microscope_id = $1 AND state = 'running' FOR UPDATE",
-        )
-        .bind(id)
-        .fetch_all(&mut *tx)
-        .await?;
-        let why = format!("microscope {name} was revoked");
-        let ended = end_each(&mut tx, held, AttemptEnd::Revoked, &why, &why, now_ms).await?;
+        let done = revoke_in(&mut tx, name, now_ms).await?;
         tx.commit().await?;
-        Ok(ended)
+        Ok(done)
     }
 
     async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
