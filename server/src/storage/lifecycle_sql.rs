@@ -1,11 +1,11 @@
 //! The lifecycle's writing steps that read the same in every engine's SQL (an event, a final
-//! state, an attempt's end, a re-queue, the retry rule, cancellation, the reaper's batch,
+//! state, an attempt's end, a re-queue, the retry rule, a reported attempt's end, cancellation, the reaper's batch,
 //! revocation), written once: `lifecycle_steps!(Conn)`
 //! defines them as free functions over the engine's connection type in the calling module.
 //! The statements use only what SQLite and PostgreSQL share (`$N` parameters, `RETURNING`).
 
 /// Defines `event`, `finish`, `end_attempt`, `open_attempt`, `requeue`, `end_unsuccessful`,
-/// `end_each`, `cancel_in`, `reap_in` and `revoke_in` over `&mut $conn`; `$lock` and
+/// `end_each`, `end_reported`, `cancel_in`, `reap_in` and `revoke_in` over `&mut $conn`; `$lock` and
 /// `$skip_locked` end the statements that pick rows to change (PostgreSQL's row locks, empty
 /// on SQLite, whose one writer already serialises them).
 macro_rules! lifecycle_steps {
@@ -273,6 +273,66 @@ macro_rules! lifecycle_steps {
             .await?;
             let why = format!("microscope {name} was revoked");
             Ok(end_each(conn, held, AttemptEnd::Revoked, &why, &why, now_ms).await?)
+        }
+        /// Ends attempt `attempt` of a running job that `fence` let through, as its holder
+        /// reports: success needs every site stored, and what the sites found decides the job;
+        /// a failure goes under the retry rule. Returns whom to wake when the job went back in
+        /// the queue.
+        async fn end_reported(
+            conn: &mut $conn,
+            job_id: &str,
+            attempt: u32,
+            outcome: AttemptOutcome,
+            reason: &str,
+            fence: &Fenced,
+            now_ms: i64,
+        ) -> Result<Option<JobTarget>, JobError> {
+            let attempt = i64::from(attempt);
+            Ok(match outcome {
+                AttemptOutcome::Succeeded => {
+                    if fence.sites_stored < fence.sites_total {
+                        return Err(JobError::conflict(
+                            Conflict::SitesMissing,
+                            format!(
+                                "job {job_id} has {} of {} sites stored; upload the rest first",
+                                fence.sites_stored, fence.sites_total
+                            ),
+                        ));
+                    }
+                    // The attempt did its work; what its sites found decides the job.
+                    let (failed, no_sample): (i64, i64) = sqlx::query_as(
+                        "SELECT COUNT(*) FILTER (WHERE outcome = 'failed'),
+                                COUNT(*) FILTER (WHERE outcome = 'no_sample')
+                           FROM stacks WHERE job_id = $1",
+                    )
+                    .bind(job_id)
+                    .fetch_one(&mut *conn)
+                    .await?;
+                    let usable = fence
+                        .sites_stored
+                        .saturating_sub($crate::storage::rows::count(failed))
+                        .saturating_sub($crate::storage::rows::count(no_sample));
+                    end_attempt(&mut *conn, job_id, attempt, now_ms, AttemptEnd::Succeeded).await?;
+                    let (state, kind, why) =
+                        match when_every_site_is_stored(usable, $crate::storage::rows::count(failed), $crate::storage::rows::count(no_sample)) {
+                            None => (JobState::Succeeded, EventKind::Succeeded, None),
+                            Some(why) => (JobState::Failed, EventKind::Failed, Some(why)),
+                        };
+                    finish(&mut *conn, job_id, state, now_ms, why.as_deref()).await?;
+                    let detail = why.as_deref().unwrap_or("");
+                    event(&mut *conn, job_id, now_ms, kind, Some(attempt), detail).await?;
+                    None
+                }
+                AttemptOutcome::Failed => {
+                    let (max_attempts,): (i64,) =
+                        sqlx::query_as("SELECT max_attempts FROM jobs WHERE id = $1")
+                            .bind(job_id)
+                            .fetch_one(&mut *conn)
+                            .await?;
+                    let job = (job_id, attempt, max_attempts);
+                    end_unsuccessful(&mut *conn, job, AttemptEnd::Failed, reason, reason, now_ms).await?
+                }
+            })
         }
     };
 }

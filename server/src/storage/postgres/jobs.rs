@@ -514,52 +514,8 @@ impl JobStore for PostgresJobStore {
         let mut tx = self.pool.begin().await?;
         let fence = fenced(&mut tx, agent, job_id, attempt, Hold::Update).await?;
         fence.require_running(job_id)?;
-        let attempt = i64::from(attempt);
-        let requeued = match outcome {
-            AttemptOutcome::Succeeded => {
-                if fence.sites_stored < fence.sites_total {
-                    return Err(JobError::conflict(
-                        Conflict::SitesMissing,
-                        format!(
-                            "job {job_id} has {} of {} sites stored; upload the rest first",
-                            fence.sites_stored, fence.sites_total
-                        ),
-                    ));
-                }
-                // The attempt did its work; what its sites found decides the job.
-                let (failed, no_sample): (i64, i64) = sqlx::query_as(
-                    "SELECT COUNT(*) FILTER (WHERE outcome = 'failed'),
-                            COUNT(*) FILTER (WHERE outcome = 'no_sample')
-                       FROM stacks WHERE job_id = $1",
-                )
-                .bind(job_id)
-                .fetch_one(&mut *tx)
-                .await?;
-                let usable = fence
-                    .sites_stored
-                    .saturating_sub(count(failed))
-                    .saturating_sub(count(no_sample));
-                end_attempt(&mut tx, job_id, attempt, now_ms, AttemptEnd::Succeeded).await?;
-                let (state, kind, why) =
-                    match when_every_site_is_stored(usable, count(failed), count(no_sample)) {
-                        None => (JobState::Succeeded, EventKind::Succeeded, None),
-                        Some(why) => (JobState::Failed, EventKind::Failed, Some(why)),
-                    };
-                finish(&mut tx, job_id, state, now_ms, why.as_deref()).await?;
-                let detail = why.as_deref().unwrap_or("");
-                event(&mut tx, job_id, now_ms, kind, Some(attempt), detail).await?;
-                None
-            }
-            AttemptOutcome::Failed => {
-                let (max_attempts,): (i64,) =
-                    sqlx::query_as("SELECT max_attempts FROM jobs WHERE id = $1")
-                        .bind(job_id)
-                        .fetch_one(&mut *tx)
-                        .await?;
-                let job = (job_id, attempt, max_attempts);
-                end_unsuccessful(&mut tx, job, AttemptEnd::Failed, reason, reason, now_ms).await?
-            }
-        };
+        let requeued =
+            end_reported(&mut tx, job_id, attempt, outcome, reason, &fence, now_ms).await?;
         tx.commit().await?;
         Ok(requeued)
     }

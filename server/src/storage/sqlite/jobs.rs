@@ -446,71 +446,8 @@ impl JobStore for SqliteJobStore {
         // The guarded write changed nothing, or this is a failure: the rule says why.
         let fence = fenced(&mut tx, agent, job_id, attempt).await?;
         fence.require_running(job_id)?;
-        let attempt = i64::from(attempt);
-        let requeued = match outcome {
-            AttemptOutcome::Succeeded => {
-                if fence.sites_stored < fence.sites_total {
-                    return Err(JobError::conflict(
-                        Conflict::SitesMissing,
-                        format!(
-                            "job {job_id} has {} of {} sites stored; upload the rest first",
-                            fence.sites_stored, fence.sites_total
-                        ),
-                    ));
-                }
-                // The attempt did its work; what its sites found decides the job.
-                let (failed, no_sample): (i64, i64) = sqlx::query_as(
-                    "SELECT COALESCE(SUM(outcome = 'failed'), 0),
-                            COALESCE(SUM(outcome = 'no_sample'), 0)
-                       FROM stacks WHERE job_id = ?",
-                )
-                .bind(job_id)
-                .fetch_one(&mut *tx)
-                .await?;
-                let count = |n: i64| u32::try_from(n).unwrap_or(u32::MAX);
-                let usable = fence
-                    .sites_stored
-                    .saturating_sub(count(failed))
-                    .saturating_sub(count(no_sample));
-                end_attempt(&mut tx, job_id, attempt, now_ms, AttemptEnd::Succeeded).await?;
-                match when_every_site_is_stored(usable, count(failed), count(no_sample)) {
-                    None => {
-                        finish(&mut tx, job_id, JobState::Succeeded, now_ms, None).await?;
-                        event(
-                            &mut tx,
-                            job_id,
-                            now_ms,
-                            EventKind::Succeeded,
-                            Some(attempt),
-                            "",
-                        )
-                        .await?;
-                    }
-                    Some(why) => {
-                        finish(&mut tx, job_id, JobState::Failed, now_ms, Some(&why)).await?;
-                        event(
-                            &mut tx,
-                            job_id,
-                            now_ms,
-                            EventKind::Failed,
-                            Some(attempt),
-                            &why,
-                        )
-                        .await?;
-                    }
-                }
-                None
-            }
-            AttemptOutcome::Failed => {
-                let (max_attempts,): (i64,) =
-                    sqlx::query_as("SELECT max_attempts FROM jobs WHERE id = ?")
-                        .bind(job_id)
-                        .fetch_one(&mut *tx)
-                        .await?;
-                let job = (job_id, attempt, max_attempts);
-                end_unsuccessful(&mut tx, job, AttemptEnd::Failed, reason, reason, now_ms).await?
-            }
-        };
+        let requeued =
+            end_reported(&mut tx, job_id, attempt, outcome, reason, &fence, now_ms).await?;
         tx.commit().await?;
         Ok(requeued)
     }
