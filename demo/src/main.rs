@@ -87,7 +87,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
         let enrolment =
             bloodscan_server::admin::add_microscope(state.accounts.as_ref(), &clock, &name).await?;
         let agent = AgentConfig {
-            server: base.clone(),
+            server: bloodscan_agent::link::run::Servers(vec![base.clone()]),
             ca_file: None,
             state_dir: args.dir.join("agents").join(&name),
             enrolment_code: Some(enrolment.enrolment_code),

@@ -1,5 +1,7 @@
 //! The agent's side of API v1 over HTTP, with errors sorted by what the agent should do next.
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use bloodscan_protocol::api::{
@@ -50,6 +52,20 @@ fn chain(e: &dyn std::error::Error) -> String {
         source = cause.source();
     }
     text
+}
+
+/// True when another replica may answer where this one did not: it could not be reached, or a
+/// proxy in front of it says its upstream is gone (502, 504). A 503 is the shared store's
+/// answer, which every replica would give.
+fn fails_over(e: &LinkError) -> bool {
+    matches!(
+        e,
+        LinkError::Unreachable(_)
+            | LinkError::Server {
+                status: 502 | 504,
+                ..
+            }
+    )
 }
 
 impl LinkError {
@@ -114,11 +130,14 @@ impl Trust {
     }
 }
 
-/// A connection to one server.
+/// A connection to a server, or to the first that answers of several replicas serving one
+/// fleet.
 #[derive(Debug, Clone)]
 pub struct Client {
     http: reqwest::Client,
-    base: String,
+    bases: Arc<[String]>,
+    /// The replica that answered last; requests go there first.
+    current: Arc<AtomicUsize>,
     token: Option<String>,
 }
 
@@ -127,19 +146,24 @@ impl Client {
     /// a dead link never hangs the agent; `https://` servers are verified against the system's
     /// roots.
     pub fn new(base: &str, token: Option<String>) -> Result<Client, LinkError> {
-        Client::with_trust(base, token, &Trust::SystemRoots)
+        Client::with_trust(&[base.to_owned()], token, &Trust::SystemRoots)
     }
 
-    /// [`Client::new`], verifying an `https://` server's certificate as `trust` says.
+    /// A client for the replicas `bases` (at least one), verifying an `https://` server's
+    /// certificate as `trust` says. A request that cannot reach one replica goes to the next.
     pub fn with_trust(
-        base: &str,
+        bases: &[String],
         token: Option<String>,
         trust: &Trust,
     ) -> Result<Client, LinkError> {
+        if bases.is_empty() {
+            return Err(LinkError::Unreachable("no server configured".into()));
+        }
+        let https = bases.iter().all(|b| b.starts_with("https://"));
         let mut builder = reqwest::Client::builder()
             .connect_timeout(Duration::from_secs(10))
             .timeout(Duration::from_secs(120))
-            .https_only(base.starts_with("https://"));
+            .https_only(https);
         if let Trust::Pinned(certs) = trust {
             builder = builder.tls_certs_only(certs.iter().cloned());
         }
@@ -148,13 +172,22 @@ impl Client {
             .map_err(|e| LinkError::Unreachable(chain(&e)))?;
         Ok(Client {
             http,
-            base: base.trim_end_matches('/').to_owned(),
+            bases: bases
+                .iter()
+                .map(|b| b.trim_end_matches('/').to_owned())
+                .collect(),
+            current: Arc::new(AtomicUsize::new(0)),
             token,
         })
     }
 
-    fn url(&self, path: &str) -> String {
-        format!("{}{}{path}", self.base, bloodscan_protocol::API_PREFIX)
+    fn url(base: &str, path: &str) -> String {
+        format!("{base}{}{path}", bloodscan_protocol::API_PREFIX)
+    }
+
+    /// The replica requests go to first.
+    pub fn server(&self) -> &str {
+        &self.bases[self.current.load(Ordering::Relaxed) % self.bases.len()]
     }
 
     fn authed(&self, request: reqwest::RequestBuilder) -> reqwest::RequestBuilder {
@@ -164,7 +197,35 @@ impl Client {
         }
     }
 
+    /// Sends the request `build` makes for a replica's base URL, to the replica that answered
+    /// last and then, while none answers, to each of the others once.
     async fn send<T: DeserializeOwned>(
+        &self,
+        build: impl Fn(&str) -> reqwest::RequestBuilder,
+    ) -> Result<Option<T>, LinkError> {
+        let first = self.current.load(Ordering::Relaxed);
+        let mut last = None;
+        for i in 0..self.bases.len() {
+            let index = (first + i) % self.bases.len();
+            let base = &self.bases[index];
+            match self.send_to(build(base)).await {
+                Err(e) if fails_over(&e) && self.bases.len() > 1 => {
+                    tracing::warn!(server = %base, error = %e, "server not answering; trying the next");
+                    last = Some(e);
+                }
+                answered => {
+                    if index != first {
+                        tracing::info!(server = %base, "now talking to this server");
+                        self.current.store(index, Ordering::Relaxed);
+                    }
+                    return answered;
+                }
+            }
+        }
+        Err(last.unwrap_or_else(|| LinkError::Unreachable("no server configured".into())))
+    }
+
+    async fn send_to<T: DeserializeOwned>(
         &self,
         request: reqwest::RequestBuilder,
     ) -> Result<Option<T>, LinkError> {
@@ -205,7 +266,8 @@ impl Client {
         path: &str,
         body: &B,
     ) -> Result<Option<T>, LinkError> {
-        self.send(self.http.post(self.url(path)).json(body)).await
+        self.send(|base| self.http.post(Self::url(base, path)).json(body))
+            .await
     }
 
     fn required<T>(reply: Option<T>, what: &str) -> Result<T, LinkError> {
@@ -254,13 +316,18 @@ impl Client {
         sha256: &str,
         bytes: Vec<u8>,
     ) -> Result<BlobReceipt, LinkError> {
-        let url = self.url(&format!("/jobs/{job_id}/blobs/{sha256}?attempt={attempt}"));
-        let request = self
-            .http
-            .put(url)
-            .header(reqwest::header::CONTENT_TYPE, "image/jpeg")
-            .body(bytes);
-        Self::required(self.send(request).await?, "blob upload")
+        let path = format!("/jobs/{job_id}/blobs/{sha256}?attempt={attempt}");
+        // Shared, so a retry on another replica does not copy the image.
+        let bytes = bytes::Bytes::from(bytes);
+        let reply = self
+            .send(|base| {
+                self.http
+                    .put(Self::url(base, &path))
+                    .header(reqwest::header::CONTENT_TYPE, "image/jpeg")
+                    .body(bytes.clone())
+            })
+            .await?;
+        Self::required(reply, "blob upload")
     }
 
     /// Sends a stack whose blobs are all uploaded.
@@ -281,5 +348,92 @@ impl Client {
             .post(&format!("/jobs/{job_id}/complete"), complete)
             .await?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+    /// A loopback port nothing listens on.
+    async fn dead_port() -> String {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        drop(listener);
+        format!("http://{addr}")
+    }
+
+    /// A server answering every request with `reply`, counting the requests.
+    async fn answering(reply: &'static str) -> (String, Arc<AtomicUsize>) {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let count = Arc::new(AtomicUsize::new(0));
+        let seen = count.clone();
+        tokio::spawn(async move {
+            while let Ok((mut socket, _)) = listener.accept().await {
+                seen.fetch_add(1, Ordering::SeqCst);
+                let mut buf = vec![0u8; 4096];
+                let _ = socket.read(&mut buf).await;
+                let _ = socket.write_all(reply.as_bytes()).await;
+                let _ = socket.shutdown().await;
+            }
+        });
+        (format!("http://{addr}"), count)
+    }
+
+    const NO_JOB: &str = "HTTP/1.1 204 No Content\r\nconnection: close\r\n\r\n";
+    const BAD_GATEWAY: &str =
+        "HTTP/1.1 502 Bad Gateway\r\ncontent-length: 0\r\nconnection: close\r\n\r\n";
+    const UNAVAILABLE: &str = "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\ncontent-length: 44\r\nconnection: close\r\n\r\n{\"error\":\"unavailable\",\"message\":\"try again\"}";
+
+    #[tokio::test]
+    async fn a_replica_that_does_not_answer_is_passed_over_and_the_next_kept() {
+        let dead = dead_port().await;
+        let (live, hits) = answering(NO_JOB).await;
+        let client = Client::with_trust(&[dead, live.clone()], None, &Trust::SystemRoots).unwrap();
+        assert!(client.claim(0).await.unwrap().is_none());
+        assert_eq!(client.server(), live);
+        // The next request goes straight to the replica that answered.
+        assert!(client.claim(0).await.unwrap().is_none());
+        assert_eq!(hits.load(Ordering::SeqCst), 2);
+    }
+
+    #[tokio::test]
+    async fn a_proxy_whose_upstream_is_gone_fails_over_but_a_busy_store_does_not() {
+        let (gateway, _) = answering(BAD_GATEWAY).await;
+        let (live, _) = answering(NO_JOB).await;
+        let client =
+            Client::with_trust(&[gateway, live.clone()], None, &Trust::SystemRoots).unwrap();
+        assert!(client.claim(0).await.unwrap().is_none());
+        assert_eq!(client.server(), live);
+
+        // 503 is the shared store's answer: every replica would give it, so it is returned.
+        let (busy, _) = answering(UNAVAILABLE).await;
+        let (other, other_hits) = answering(NO_JOB).await;
+        let client = Client::with_trust(&[busy.clone(), other], None, &Trust::SystemRoots).unwrap();
+        let err = client.claim(0).await.unwrap_err();
+        assert!(
+            matches!(err, LinkError::Server { status: 503, .. }),
+            "{err}"
+        );
+        assert!(err.is_retryable());
+        assert_eq!(
+            (client.server(), other_hits.load(Ordering::SeqCst)),
+            (busy.as_str(), 0)
+        );
+    }
+
+    #[tokio::test]
+    async fn when_no_replica_answers_the_error_is_retryable() {
+        let client = Client::with_trust(
+            &[dead_port().await, dead_port().await],
+            None,
+            &Trust::SystemRoots,
+        )
+        .unwrap();
+        let err = client.claim(0).await.unwrap_err();
+        assert!(matches!(err, LinkError::Unreachable(_)), "{err}");
+        assert!(Client::with_trust(&[], None, &Trust::SystemRoots).is_err());
     }
 }

@@ -29,8 +29,9 @@ use crate::backend::Machine;
 #[serde(deny_unknown_fields)]
 pub struct AgentConfig {
     /// The server, e.g. `https://bloodscan.clinic.lan` (behind its TLS proxy) or
-    /// `http://127.0.0.1:8080` on one machine.
-    pub server: String,
+    /// `http://127.0.0.1:8080` on one machine; or a list of replicas serving one fleet, tried
+    /// in turn when one does not answer.
+    pub server: Servers,
     /// PEM file of the CA that signed the server's certificate: only it is trusted (pinned).
     /// Without it an `https://` server is verified against the system's roots.
     #[serde(default)]
@@ -62,6 +63,29 @@ pub struct AgentConfig {
     /// when absent. A viewer that is slow or gone loses sites, never scan time.
     #[serde(default)]
     pub rerun_connect: Option<String>,
+}
+
+/// One server URL or several replicas' (`server = "…"` or `server = ["…", "…"]`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Servers(pub Vec<String>);
+
+impl<'de> Deserialize<'de> for Servers {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Servers, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum OneOrMany {
+            One(String),
+            Many(Vec<String>),
+        }
+        let urls = match OneOrMany::deserialize(d)? {
+            OneOrMany::One(url) => vec![url],
+            OneOrMany::Many(urls) => urls,
+        };
+        if urls.is_empty() {
+            return Err(serde::de::Error::custom("server: name at least one URL"));
+        }
+        Ok(Servers(urls))
+    }
 }
 
 fn default_objective() -> String {
@@ -114,17 +138,24 @@ pub enum RunEnd {
 
 /// How the server's certificate is checked, from the config.
 fn trust(config: &AgentConfig) -> Result<Trust, AgentError> {
-    let https = config.server.starts_with("https://");
-    match &config.ca_file {
-        Some(_) if !https => Err(AgentError::Config(format!(
-            "ca_file is set but the server `{}` is not https://",
-            config.server
+    let plain = config
+        .server
+        .0
+        .iter()
+        .find(|url| !url.starts_with("https://"));
+    match (&config.ca_file, plain) {
+        (Some(_), Some(url)) => Err(AgentError::Config(format!(
+            "ca_file is set but the server `{url}` is not https://"
         ))),
-        Some(path) => Trust::pinned_from(path).map_err(|e| AgentError::Config(e.to_string())),
-        None => {
-            if !https && !is_loopback(&config.server) {
-                // Tokens and images would cross a network nobody controls in the clear.
-                tracing::warn!(server = %config.server, "the server is plain http:// on another machine; put it behind TLS (deploy/nginx/)");
+        (Some(path), None) => {
+            Trust::pinned_from(path).map_err(|e| AgentError::Config(e.to_string()))
+        }
+        (None, _) => {
+            for url in config.server.0.iter() {
+                if !url.starts_with("https://") && !is_loopback(url) {
+                    // Tokens and images would cross a network nobody controls in the clear.
+                    tracing::warn!(server = %url, "the server is plain http:// on another machine; put it behind TLS (deploy/nginx/)");
+                }
             }
             Ok(Trust::SystemRoots)
         }
@@ -159,7 +190,7 @@ async fn token(
             path.display()
         ))
     })?;
-    let client = Client::with_trust(&config.server, None, trust)
+    let client = Client::with_trust(&config.server.0, None, trust)
         .map_err(|e| AgentError::Refused(e.to_string()))?;
     let mut delay = Backoff::new();
     let enrolled = loop {
@@ -244,7 +275,7 @@ pub async fn run(
     let Some(token) = token(&config, &trust, &mut shutdown).await? else {
         return Ok(RunEnd::Shutdown);
     };
-    let client = Client::with_trust(&config.server, Some(token), &trust)
+    let client = Client::with_trust(&config.server.0, Some(token), &trust)
         .map_err(|e| AgentError::Refused(e.to_string()))?;
     let mut backoff = Backoff::new();
     loop {
@@ -722,7 +753,21 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanEnd, ResumeState) 
 
 #[cfg(test)]
 mod tests {
-    use super::is_loopback;
+    use super::{Servers, is_loopback};
+
+    #[test]
+    fn the_server_is_one_url_or_a_list_of_replicas() {
+        #[derive(serde::Deserialize)]
+        struct Only {
+            server: Servers,
+        }
+        let one: Only = toml::from_str("server = \"http://a:8080\"").unwrap();
+        assert_eq!(one.server.0, ["http://a:8080"]);
+        let many: Only = toml::from_str("server = [\"http://a\", \"http://b\"]").unwrap();
+        assert_eq!(many.server.0, ["http://a", "http://b"]);
+        let none = toml::from_str::<Only>("server = []").err().unwrap();
+        assert!(none.to_string().contains("at least one URL"), "{none}");
+    }
 
     #[test]
     fn loopback_servers_are_told_from_remote_ones() {
