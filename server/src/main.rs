@@ -35,6 +35,10 @@ struct Cli {
         hide_env_values = true
     )]
     database_url: Option<String>,
+    /// The PostgreSQL schema to keep bloodscan's tables in (created if missing), when not the
+    /// database's default; lets one database hold several deployments.
+    #[arg(long, global = true, env = "BLOODSCAN_DATABASE_SCHEMA")]
+    database_schema: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -55,7 +59,7 @@ enum Command {
 struct ServeArgs {
     /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
     /// secure_cookies, trusted_proxies, max_connections, metrics_token, blobs, s3_endpoint,
-    /// s3_region, database_url.
+    /// s3_region, database_url, database_schema.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
@@ -122,6 +126,7 @@ struct ConfigFile {
     s3_endpoint: Option<String>,
     s3_region: Option<String>,
     database_url: Option<String>,
+    database_schema: Option<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -187,10 +192,10 @@ fn data_dir(cli: Option<PathBuf>, file: Option<PathBuf>) -> PathBuf {
 /// directory's SQLite.
 async fn open_stores(
     dir: &Path,
-    database_url: Option<&str>,
+    database: Option<PgConfig>,
 ) -> anyhow::Result<(Arc<dyn AccountStore>, Arc<dyn JobStore>)> {
-    if let Some(url) = database_url {
-        let pool = postgres::open(&PgConfig::new(url)).await?;
+    if let Some(database) = database {
+        let pool = postgres::open(&database).await?;
         return Ok((
             Arc::new(PostgresAccountStore::new(pool.clone())),
             Arc::new(PostgresJobStore::new(pool)),
@@ -208,9 +213,10 @@ async fn open_stores(
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
     let clock = SystemClock;
-    let stores = || open_stores_for(&cli.data_dir, cli.database_url.as_deref());
+    let database = pg_config(cli.database_url, cli.database_schema);
+    let stores = || open_stores_for(&cli.data_dir, database.clone());
     match cli.command {
-        Command::Serve(args) => serve(cli.data_dir, cli.database_url, args).await,
+        Command::Serve(args) => serve(cli.data_dir, database, args).await,
         Command::User(UserCommand::Add { name, role }) => {
             let Some(role) = Role::parse(&role) else {
                 bail!("--role `{role}`: use coordinator, reviewer or admin");
@@ -269,14 +275,22 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
 /// [`open_stores`] for the command line's data directory and URL.
 async fn open_stores_for(
     data_dir_flag: &Option<PathBuf>,
-    database_url: Option<&str>,
+    database: Option<PgConfig>,
 ) -> anyhow::Result<(Arc<dyn AccountStore>, Arc<dyn JobStore>)> {
-    open_stores(&data_dir(data_dir_flag.clone(), None), database_url).await
+    open_stores(&data_dir(data_dir_flag.clone(), None), database).await
+}
+
+/// The PostgreSQL database a URL (and a schema) names, if any.
+fn pg_config(url: Option<String>, schema: Option<String>) -> Option<PgConfig> {
+    url.map(|url| PgConfig {
+        schema,
+        ..PgConfig::new(&url)
+    })
 }
 
 async fn serve(
     cli_data_dir: Option<PathBuf>,
-    database_url: Option<String>,
+    database: Option<PgConfig>,
     args: ServeArgs,
 ) -> anyhow::Result<()> {
     let file: ConfigFile = match &args.config {
@@ -335,8 +349,10 @@ async fn serve(
         s3.region = args.s3_region.or(file.s3_region);
         config.blobs = BlobsConfig::S3(s3);
     }
-    if let Some(url) = database_url.or(file.database_url) {
-        config.database = DatabaseConfig::Postgres(PgConfig::new(&url));
+    let from_file = || pg_config(file.database_url.clone(), None);
+    if let Some(mut database) = database.or_else(from_file) {
+        database.schema = database.schema.or(file.database_schema);
+        config.database = DatabaseConfig::Postgres(database);
     }
     let server = bloodscan_server::start_with_clock(config, Arc::new(SystemClock)).await?;
     println!("listening on http://{}", server.addr);

@@ -30,13 +30,13 @@ pub fn fresh_dir(label: &str) -> PathBuf {
 
 /// The agent binary cargo built beside this test (`cargo test --workspace` builds it).
 pub fn agent_bin() -> PathBuf {
+    workspace_bin("bloodscan-agent")
+}
+
+/// A workspace binary cargo built beside this test (`cargo test --workspace` builds them all).
+pub fn workspace_bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().unwrap();
-    let bin = exe
-        .parent()
-        .unwrap()
-        .parent()
-        .unwrap()
-        .join("bloodscan-agent");
+    let bin = exe.parent().unwrap().parent().unwrap().join(name);
     assert!(
         bin.exists(),
         "{} is missing: run the workspace's tests (cargo test --workspace) so cargo builds it",
@@ -139,23 +139,7 @@ impl Fleet {
     }
 
     pub async fn submit_with(&self, columns: u32, rows: u32, save_policy: &str) -> String {
-        let spec = JobSpec {
-            sample_id: "E2E".into(),
-            target: Target::Objective("100x-oil".into()),
-            grid: Grid {
-                columns,
-                rows,
-                overlap: 0.4,
-            },
-            stack: StackSpec {
-                images: 9,
-                dz_steps: 10,
-            },
-            method: bloodscan_protocol::Method::Smart,
-            save_policy: save_policy.parse().unwrap(),
-            priority: 0,
-            max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
-        };
+        let spec = spec(columns, rows, save_policy);
         let user = User {
             id: 1,
             username: "ada".into(),
@@ -225,6 +209,34 @@ impl Fleet {
     /// Every expected site of `job`: stored once, missing, or duplicated (by site and by image).
     pub async fn check(&self, job: &str, sites: u32, images_per_site: usize) -> Verdict {
         let stacks = self.api(&format!("/jobs/{job}/stacks")).await;
+        Verdict::of(&stacks, sites, images_per_site)
+    }
+}
+
+/// The end-to-end tests' scan: smart stacks of nine images 10 steps apart, 40 % overlap.
+pub fn spec(columns: u32, rows: u32, save_policy: &str) -> JobSpec {
+    JobSpec {
+        sample_id: "E2E".into(),
+        target: Target::Objective("100x-oil".into()),
+        grid: Grid {
+            columns,
+            rows,
+            overlap: 0.4,
+        },
+        stack: StackSpec {
+            images: 9,
+            dz_steps: 10,
+        },
+        method: bloodscan_protocol::Method::Smart,
+        save_policy: save_policy.parse().unwrap(),
+        priority: 0,
+        max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
+    }
+}
+
+impl Verdict {
+    /// Classifies every expected site in a job's stack list (`GET /jobs/{id}/stacks`).
+    pub fn of(stacks: &Value, sites: u32, images_per_site: usize) -> Verdict {
         let mut counts: BTreeMap<u32, u32> = BTreeMap::new();
         let mut images_ok = true;
         for s in stacks.as_array().unwrap() {
