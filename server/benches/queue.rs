@@ -13,6 +13,8 @@ use std::time::{Duration, Instant};
 
 #[path = "../tests/common/mod.rs"]
 mod common;
+#[path = "../tests/support/load.rs"]
+mod load;
 #[path = "../tests/support/serve.rs"]
 mod support;
 
@@ -572,6 +574,123 @@ async fn long_poll(quick: bool) {
     );
 }
 
+/// The load section's lease: long enough for an upload queued behind 1,000 agents at the loopback
+/// S3 server, short enough that agents killed for good hand their jobs on within the run.
+const LOAD_LEASE_MS: i64 = 30_000;
+
+/// 1,000 agents over two replicas on PostgreSQL and S3, some killed mid-job: what was lost,
+/// stored twice or written through the fence, and each request's latency.
+async fn fleet_under_load(quick: bool) {
+    let Some((servers, fleet)) = load::two_replicas("bench_load", LOAD_LEASE_MS).await else {
+        println!(
+            "load: skipped (needs BLOODSCAN_TEST_POSTGRES_URL and BLOODSCAN_TEST_S3_ENDPOINT)"
+        );
+        return;
+    };
+    let plan = load::LoadPlan {
+        agents: if quick { 100 } else { 1000 },
+        jobs: if quick { 200 } else { 2000 },
+        sites: 2,
+        kill_chance: 0.05,
+        restart_share: 0.5,
+        seed: 1,
+        limit: Duration::from_secs(900),
+    };
+    let report = load::run(fleet, plan.clone()).await;
+    println!(
+        "fleet under load, {} agents over 2 replicas (PostgreSQL + S3), {} jobs × {} sites, {:.0} % killed per job, lease {} s: {:.1} s; {} succeeded, {} unfinished; lost {}, duplicated {}, fenced through {} (targets 0); {} kills, {} stale writes refused (409), {} answered otherwise, {} server errors",
+        plan.agents,
+        plan.jobs,
+        plan.sites,
+        plan.kill_chance * 100.0,
+        LOAD_LEASE_MS / 1000,
+        report.elapsed_s,
+        report.succeeded,
+        report.unfinished.len(),
+        report.lost,
+        report.duplicated,
+        report.fenced_through,
+        report.kills,
+        report.fenced_refused,
+        report.fenced_other,
+        report.errors,
+    );
+    print!("{}", report.latency_table());
+    for server in servers {
+        server.stop().await.unwrap();
+    }
+}
+
+/// The long-poll section on PostgreSQL: agents spread over two replicas, jobs submitted on one,
+/// each woken through LISTEN/NOTIFY when it waits on the other.
+async fn long_poll_on_postgres(quick: bool) {
+    let Some((servers, fleet)) = load::two_replicas("bench_poll", 60_000).await else {
+        println!(
+            "long_poll on PostgreSQL: skipped (needs BLOODSCAN_TEST_POSTGRES_URL and BLOODSCAN_TEST_S3_ENDPOINT)"
+        );
+        return;
+    };
+    let agents = if quick { 200 } else { 1000 };
+    let jobs = if quick { 50 } else { 200 };
+    let http = reqwest::Client::builder()
+        .pool_max_idle_per_host(2 * agents)
+        .build()
+        .unwrap();
+    let tokens = load::enrol(&http, &fleet, agents).await;
+    let (tx, mut rx) = tokio::sync::mpsc::unbounded_channel::<Instant>();
+    for (i, token) in tokens.into_iter().enumerate() {
+        let http = http.clone();
+        let base = fleet.replicas[i % 2].clone();
+        let tx = tx.clone();
+        tokio::spawn(async move {
+            loop {
+                let Ok(r) = http
+                    .post(format!("{base}/api/v1/claims"))
+                    .bearer_auth(&token)
+                    .json(&json!({"wait_s": 30}))
+                    .send()
+                    .await
+                else {
+                    return;
+                };
+                if r.status() == 200 {
+                    let _ = tx.send(Instant::now());
+                    return;
+                }
+            }
+        });
+    }
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let mut latencies_ms = Vec::new();
+    for _ in 0..jobs {
+        let body = json!({"spec": load::load_spec(1), "idempotency_key": null});
+        let r = http
+            .post(format!("{}/api/v1/jobs", fleet.replicas[0]))
+            .bearer_auth(&fleet.admin)
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 201);
+        let queued = Instant::now();
+        let claimed = rx.recv().await.unwrap();
+        latencies_ms.push(claimed.saturating_duration_since(queued).as_secs_f64() * 1000.0);
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    latencies_ms.sort_by(f64::total_cmp);
+    let p = |q: f64| latencies_ms[((latencies_ms.len() - 1) as f64 * q).round() as usize];
+    println!(
+        "{agents} agents long-polling over 2 replicas (PostgreSQL), {jobs} jobs queued one by one on one: claim latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 < 100: {:.2}× headroom)",
+        p(0.5),
+        p(0.99),
+        p(1.0),
+        100.0 / p(0.99)
+    );
+    for server in servers {
+        server.stop().await.unwrap();
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     // `cargo test --benches` runs this with no `--bench`: keep that quick.
@@ -580,7 +699,7 @@ fn main() {
         .enable_all()
         .build()
         .unwrap();
-    // Words after `--` pick sections: in_process, http, uploads, long_poll (all when none).
+    // Words after `--` pick sections: in_process, http, uploads, long_poll, load (all when none).
     let picked: Vec<&str> = args[1..]
         .iter()
         .map(String::as_str)
@@ -622,8 +741,14 @@ fn main() {
         if run("uploads") {
             uploads(quick).await;
         }
-        if run("long_poll") {
+        if run("long_poll") && store != Some("postgres") {
             long_poll(quick).await;
+        }
+        if run("long_poll") && store != Some("sqlite") {
+            long_poll_on_postgres(quick).await;
+        }
+        if run("load") && store != Some("sqlite") {
+            fleet_under_load(quick).await;
         }
     });
 }

@@ -8,13 +8,13 @@ use bloodscan_protocol::api::MicroscopeView;
 
 /// The store failed.
 #[derive(Debug, thiserror::Error)]
-#[error("account store: {0}")]
-pub struct AccountError(pub String);
-
-impl From<sqlx::Error> for AccountError {
-    fn from(e: sqlx::Error) -> Self {
-        AccountError(e.to_string())
-    }
+pub enum AccountError {
+    /// The store cannot be reached now (a lost database); trying again later may succeed.
+    #[error("account store unavailable: {0}")]
+    Unavailable(String),
+    /// Anything else; details for the log.
+    #[error("account store: {0}")]
+    Failed(String),
 }
 
 /// A user's stored credentials.

@@ -4,31 +4,16 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
+#[path = "support/load.rs"]
+mod load;
 
 use bloodscan_server::DatabaseConfig;
 use bloodscan_server::storage::postgres::PgConfig;
 use common::*;
 
-const POSTGRES_URL: &str = "BLOODSCAN_TEST_POSTGRES_URL";
-
-/// A fresh schema on the test server, or None (with the skip said) where none runs.
-fn database(label: &str) -> Option<DatabaseConfig> {
-    let Ok(url) = std::env::var(POSTGRES_URL) else {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI runs the PostgreSQL tests: set {POSTGRES_URL} (scripts/postgres starts a server)"
-        );
-        eprintln!("skipped: {POSTGRES_URL} is not set");
-        return None;
-    };
-    let mut config = PgConfig::new(&url);
-    config.schema = Some(format!("{label}_{}", uuid::Uuid::new_v4().simple()));
-    Some(DatabaseConfig::Postgres(config))
-}
-
 #[tokio::test]
 async fn a_scan_runs_from_submission_to_success_on_postgres() {
-    let Some(database) = database("server") else {
+    let Some(database) = test_database("server") else {
         return;
     };
     let t = start_with("pg-server", |c| c.database = database).await;
@@ -67,7 +52,7 @@ async fn a_scan_runs_from_submission_to_success_on_postgres() {
 
 #[tokio::test]
 async fn two_servers_on_one_database_share_sessions_and_the_queue() {
-    let Some(database) = database("replicas") else {
+    let Some(database) = test_database("replicas") else {
         return;
     };
     let a = start_with("pg-replica-a", |c| c.database = database.clone()).await;
@@ -117,7 +102,7 @@ async fn two_servers_on_one_database_share_sessions_and_the_queue() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_long_poll_on_one_server_is_woken_by_a_submission_on_another() {
-    let Some(database) = database("wakeups") else {
+    let Some(database) = test_database("wakeups") else {
         return;
     };
     let a = start_with("pg-wake-a", |c| c.database = database.clone()).await;
@@ -188,4 +173,144 @@ async fn an_unreachable_database_stops_the_start_and_says_where_without_the_pass
         !e.contains("hunter2"),
         "the password stays out of messages: {e}"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn agents_killed_at_random_under_load_lose_duplicate_and_fence_through_nothing() {
+    let Some((servers, fleet)) = load::two_replicas("load", 3_000).await else {
+        return;
+    };
+    let plan = load::LoadPlan {
+        agents: 40,
+        jobs: 120,
+        sites: 2,
+        kill_chance: 0.15,
+        restart_share: 0.5,
+        seed: 7,
+        limit: std::time::Duration::from_secs(120),
+    };
+    let report = load::run(fleet, plan).await;
+    eprintln!("{report:?}");
+    assert!(report.unfinished.is_empty(), "{:?}", report.unfinished);
+    assert_eq!(
+        (
+            report.succeeded,
+            report.lost,
+            report.duplicated,
+            report.fenced_through
+        ),
+        (120, 0, 0, 0),
+        "{report:?}"
+    );
+    // The faults happened and the fence held: without them this test would prove nothing.
+    assert!(report.kills >= 5, "{report:?}");
+    assert!(report.fenced_refused >= 5, "{report:?}");
+    assert_eq!(report.fenced_other, 0, "{report:?}");
+    for server in servers {
+        server.stop().await.unwrap();
+    }
+}
+
+/// A cluster of the test's own (the shared one must not stop under the other tests), stopped
+/// and removed when dropped.
+struct OwnCluster {
+    url: String,
+    dir: String,
+}
+
+impl OwnCluster {
+    const SCRIPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../scripts/postgres");
+
+    fn script(args: &[&str]) -> String {
+        let out = std::process::Command::new(Self::SCRIPT)
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "scripts/postgres {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    }
+
+    fn start() -> OwnCluster {
+        let line = Self::script(&["start"]);
+        let (url, dir) = line.trim().split_once(' ').unwrap();
+        OwnCluster {
+            url: url.to_owned(),
+            dir: dir.to_owned(),
+        }
+    }
+
+    fn pause(&self) {
+        Self::script(&["pause", &self.dir]);
+    }
+
+    fn resume(&self) {
+        Self::script(&["resume", &self.dir]);
+    }
+}
+
+impl Drop for OwnCluster {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new(Self::SCRIPT)
+            .args(["stop", &self.dir])
+            .status();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_lost_mid_scan_answers_503_and_the_scan_resumes_when_it_returns() {
+    // Where the shared test server runs, PostgreSQL is installed and the test makes its own.
+    if test_database("outage").is_none() {
+        return;
+    }
+    let cluster = OwnCluster::start();
+    let t = start_with("pg-outage", |c| {
+        c.database = DatabaseConfig::Postgres(PgConfig::new(&cluster.url));
+    })
+    .await;
+    let token = t.microscope("m1", "100x-oil").await;
+    let job = t.submit(&spec(2, 1)).await;
+    let lease = t.claim(&token).await.unwrap();
+    let r = t.upload_site(&token, &lease, 0).await;
+    assert!(r.status.is_success(), "{}", r.body);
+
+    cluster.pause();
+    // The agent's writes are refused as retryable (it keeps its spool); so are people's reads.
+    let r = t.upload_site(&token, &lease, 1).await;
+    assert_eq!(r.status, 503, "{}", r.body);
+    assert_eq!(r.body["error"], "unavailable", "{}", r.body);
+    assert!(
+        r.body["message"].as_str().unwrap().contains("try again"),
+        "{}",
+        r.body
+    );
+    let r = t.heartbeat(&token, &job, lease.attempt).await;
+    assert_eq!(r.status, 503, "{}", r.body);
+    let r = t.get(Some(&t.reviewer), &format!("/jobs/{job}")).await;
+    assert_eq!(r.status, 503, "{}", r.body);
+
+    cluster.resume();
+    // The same attempt goes on: the pool reconnects, nothing acknowledged was lost.
+    let r = t.heartbeat(&token, &job, lease.attempt).await;
+    assert!(r.status.is_success(), "{}", r.body);
+    let r = t.upload_site(&token, &lease, 1).await;
+    assert!(r.status.is_success(), "{}", r.body);
+    let r = t.complete(&token, &job, lease.attempt, "succeeded").await;
+    assert!(r.status.is_success(), "{}", r.body);
+    let r = t
+        .get(Some(&t.reviewer), &format!("/jobs/{job}/stacks"))
+        .await;
+    let sites: Vec<u64> = r
+        .body
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["site_index"].as_u64().unwrap())
+        .collect();
+    assert_eq!(sites, [0, 1], "{}", r.body);
+    let r = t.get(Some(&t.reviewer), &format!("/jobs/{job}")).await;
+    assert_eq!(r.body["state"], "succeeded", "{}", r.body);
 }

@@ -10,29 +10,9 @@ use bloodscan_server::storage::objects::{ObjectBlobStore, S3Config};
 use bloodscan_server::{BlobsConfig, ServerConfig};
 use common::*;
 
-const S3_ENDPOINT: &str = "BLOODSCAN_TEST_S3_ENDPOINT";
-
-/// A fresh prefix in the test bucket, or None (with the skip said) where no server runs.
-fn s3_config(label: &str) -> Option<S3Config> {
-    let Ok(endpoint) = std::env::var(S3_ENDPOINT) else {
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI runs the S3 tests: set {S3_ENDPOINT} (scripts/s3 starts a server)"
-        );
-        eprintln!("skipped: {S3_ENDPOINT} is not set");
-        return None;
-    };
-    let prefix = format!("{label}-{}", uuid::Uuid::new_v4().simple());
-    let mut config = S3Config::from_url(&format!("s3://bloodscan-test/{prefix}")).unwrap();
-    config.endpoint = Some(endpoint);
-    config.region = Some("us-east-1".into());
-    config.credentials = Some(("bloodscan-test".into(), "bloodscan-test-secret".into()));
-    Some(config)
-}
-
 #[tokio::test]
 async fn uploads_go_to_the_bucket_and_come_back_from_it() {
-    let Some(s3) = s3_config("server") else {
+    let Some(s3) = test_s3("server") else {
         return;
     };
     let t = start_with("s3-server", |c| c.blobs = BlobsConfig::S3(s3.clone())).await;
@@ -130,7 +110,7 @@ impl Relay {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_store_that_stops_answering_gets_503_and_service_resumes_when_it_returns() {
-    let Some(mut s3) = s3_config("outage") else {
+    let Some(mut s3) = test_s3("outage") else {
         return;
     };
     let relay = Relay::to(s3.endpoint.as_deref().unwrap()).await;

@@ -106,14 +106,27 @@ impl IntoResponse for ApiError {
 
 impl From<sqlx::Error> for ApiError {
     fn from(e: sqlx::Error) -> Self {
-        ApiError::Internal(e.to_string())
+        if crate::storage::rows::unreachable(&e) {
+            store_unavailable(&e.to_string())
+        } else {
+            ApiError::Internal(e.to_string())
+        }
     }
 }
 
 impl From<crate::accounts::AccountError> for ApiError {
     fn from(e: crate::accounts::AccountError) -> Self {
-        ApiError::Internal(e.to_string())
+        match e {
+            crate::accounts::AccountError::Unavailable(detail) => store_unavailable(&detail),
+            crate::accounts::AccountError::Failed(detail) => ApiError::Internal(detail),
+        }
     }
+}
+
+/// 503 for a database that does not answer: retryable, its details in the log only.
+fn store_unavailable(detail: &str) -> ApiError {
+    tracing::warn!(%detail, "the database is not answering");
+    ApiError::Unavailable("the database is not answering; try again".into())
 }
 
 impl From<Invalid> for ApiError {
@@ -132,6 +145,7 @@ impl From<JobError> for ApiError {
                 code: kind.code(),
                 message,
             },
+            JobError::Unavailable(detail) => store_unavailable(&detail),
             JobError::Store(m) => ApiError::Internal(m),
         }
     }

@@ -51,6 +51,9 @@ pub enum JobError {
         /// What conflicts, for people.
         message: String,
     },
+    /// The store cannot be reached now (a lost database); trying again later may succeed.
+    #[error("job store unavailable: {0}")]
+    Unavailable(String),
     /// The store failed; details for the log.
     #[error("job store: {0}")]
     Store(String),

@@ -13,7 +13,39 @@ use crate::jobs::uploads::outcome_name;
 
 impl From<sqlx::Error> for JobError {
     fn from(e: sqlx::Error) -> Self {
-        JobError::Store(e.to_string())
+        if unreachable(&e) {
+            JobError::Unavailable(e.to_string())
+        } else {
+            JobError::Store(e.to_string())
+        }
+    }
+}
+
+impl From<sqlx::Error> for crate::accounts::AccountError {
+    fn from(e: sqlx::Error) -> Self {
+        if unreachable(&e) {
+            crate::accounts::AccountError::Unavailable(e.to_string())
+        } else {
+            crate::accounts::AccountError::Failed(e.to_string())
+        }
+    }
+}
+
+/// True when `e` says the database could not be reached or dropped the connection (a lost
+/// server, a restart, a full pool that could not reconnect), not that a statement was wrong:
+/// a retry may succeed once it is back.
+pub fn unreachable(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Io(_)
+        | sqlx::Error::Tls(_)
+        | sqlx::Error::PoolTimedOut
+        | sqlx::Error::PoolClosed
+        | sqlx::Error::WorkerCrashed => true,
+        // SQLSTATE class 08 (connection exception), 57P01-57P03 (shut down, cannot connect now).
+        sqlx::Error::Database(db) => db
+            .code()
+            .is_some_and(|c| c.starts_with("08") || matches!(&*c, "57P01" | "57P02" | "57P03")),
+        _ => false,
     }
 }
 

@@ -19,6 +19,49 @@ use sha2::{Digest, Sha256};
 
 pub const PASSWORD: &str = "correct horse battery";
 
+/// Names the test PostgreSQL server (`scripts/postgres` starts one).
+pub const POSTGRES_URL: &str = "BLOODSCAN_TEST_POSTGRES_URL";
+/// Names the test S3 server (`scripts/s3` starts one).
+pub const S3_ENDPOINT: &str = "BLOODSCAN_TEST_S3_ENDPOINT";
+
+/// A fresh schema on the test PostgreSQL server, or None (with the skip said) where none runs;
+/// CI must run it.
+pub fn test_database(label: &str) -> Option<bloodscan_server::DatabaseConfig> {
+    let Ok(url) = std::env::var(POSTGRES_URL) else {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI runs the PostgreSQL tests: set {POSTGRES_URL} (scripts/postgres starts a server)"
+        );
+        eprintln!("skipped: {POSTGRES_URL} is not set");
+        return None;
+    };
+    let mut config = bloodscan_server::storage::postgres::PgConfig::new(&url);
+    config.schema = Some(format!("{label}_{}", uuid::Uuid::new_v4().simple()));
+    Some(bloodscan_server::DatabaseConfig::Postgres(config))
+}
+
+/// A fresh prefix in the test S3 server's bucket, or None (with the skip said) where none runs;
+/// CI must run it.
+pub fn test_s3(label: &str) -> Option<bloodscan_server::storage::objects::S3Config> {
+    let Ok(endpoint) = std::env::var(S3_ENDPOINT) else {
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI runs the S3 tests: set {S3_ENDPOINT} (scripts/s3 starts a server)"
+        );
+        eprintln!("skipped: {S3_ENDPOINT} is not set");
+        return None;
+    };
+    let prefix = format!("{label}-{}", uuid::Uuid::new_v4().simple());
+    let mut config = bloodscan_server::storage::objects::S3Config::from_url(&format!(
+        "s3://bloodscan-test/{prefix}"
+    ))
+    .unwrap();
+    config.endpoint = Some(endpoint);
+    config.region = Some("us-east-1".into());
+    config.credentials = Some(("bloodscan-test".into(), "bloodscan-test-secret".into()));
+    Some(config)
+}
+
 /// A fresh, empty directory under cargo's per-target temporary directory.
 pub fn fresh_dir(label: &str) -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR"))

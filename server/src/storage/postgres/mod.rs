@@ -115,7 +115,7 @@ pub async fn open(config: &PgConfig) -> Result<PgPool, PgError> {
     }
     let pool = PgPoolOptions::new()
         .max_connections(config.max_connections)
-        .acquire_timeout(Duration::from_secs(10))
+        .acquire_timeout(Duration::from_secs(5))
         .connect_with(options)
         .await
         .map_err(|source| PgError::Connect {
