@@ -131,3 +131,36 @@ pub trait AccountStore: Send + Sync + std::fmt::Debug + 'static {
     /// Fails unless the database answers (the readiness check).
     async fn ping(&self) -> Result<(), AccountError>;
 }
+
+/// A login failure's key: a fixed-size digest of what it counts (user name and address, or
+/// address), never the names themselves.
+pub type LoginKey = [u8; 16];
+
+/// What [`LoginFailures::reserve`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Reserved {
+    /// A failure was counted under each key; these rows, to take back on success.
+    Placed(Vec<i64>),
+    /// A key has used up its failures; free again at this time, ms.
+    Locked {
+        /// When the oldest failure that keeps it at its limit ages out.
+        until_ms: i64,
+    },
+}
+
+/// Failed logins counted in the database every replica shares, so guesses spread over
+/// replicas meet one limit; each place is taken before the password is checked.
+#[async_trait]
+pub trait LoginFailures: Send + Sync + std::fmt::Debug {
+    /// Unless a key already has its limit of failures after `since_ms`, counts one now under
+    /// each key.
+    async fn reserve(
+        &self,
+        keys: &[(LoginKey, usize)],
+        now_ms: i64,
+        since_ms: i64,
+    ) -> Result<Reserved, AccountError>;
+
+    /// Takes back the rows `ids`, and every failure of `clear` when given (a success).
+    async fn release(&self, ids: &[i64], clear: Option<LoginKey>) -> Result<(), AccountError>;
+}

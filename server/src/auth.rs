@@ -273,11 +273,14 @@ pub async fn log_in(
         return Err(wrong());
     }
     let now_ms = state.clock.now_ms();
-    let attempt = state.logins.reserve(username, address, now_ms)?;
+    let attempt = state
+        .logins
+        .reserve_everywhere(username, address, now_ms)
+        .await?;
     let permit = match state.logins.verifier().await {
         Ok(permit) => permit,
         Err(busy) => {
-            attempt.withdrawn();
+            attempt.withdrawn().await;
             return Err(busy);
         }
     };
@@ -302,7 +305,7 @@ pub async fn log_in(
         tracing::warn!(username, address, "failed login");
         return Err(wrong());
     };
-    attempt.succeeded();
+    attempt.succeeded().await;
     let token = new_token(USER_TOKEN_PREFIX);
     let expires_ms = now_ms + SESSION_MS;
     state

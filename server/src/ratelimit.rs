@@ -7,7 +7,9 @@
 //! fixed-size digests, never the names sent, and their number is bounded without forgetting a
 //! lockout. Password checks run under a semaphore of as many permits as the machine has cores,
 //! so a flood of logins costs a bounded amount of CPU and Argon2 memory. In memory: a restart
-//! forgets, which only helps someone who can restart us.
+//! forgets, which only helps someone who can restart us. Replicas on one PostgreSQL database
+//! also count each failure there ([`LoginFailures`]), so guesses spread over replicas meet one
+//! limit; the memory count stays in front of it, keeping a flood off the database.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -16,6 +18,7 @@ use std::time::Duration;
 use sha2::{Digest, Sha256};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
+use crate::accounts::{LoginFailures, Reserved};
 use crate::http::ApiError;
 
 /// The window failures are counted over, ms.
@@ -113,6 +116,7 @@ impl Windows {
 pub struct LoginLimiter {
     windows: Arc<Mutex<Windows>>,
     verifying: Arc<Semaphore>,
+    shared: Option<Arc<dyn LoginFailures>>,
 }
 
 impl Default for LoginLimiter {
@@ -129,6 +133,8 @@ pub struct Attempt {
     limiter: LoginLimiter,
     keys: Vec<Key>,
     at_ms: i64,
+    /// The rows counted in the shared log, if there is one.
+    shared_ids: Vec<i64>,
 }
 
 impl LoginLimiter {
@@ -142,6 +148,45 @@ impl LoginLimiter {
         Self {
             windows: Arc::new(Mutex::new(Windows::default())),
             verifying: Arc::new(Semaphore::new(verifiers.max(1))),
+            shared: None,
+        }
+    }
+
+    /// This limiter, also counting every failure in `log`, which other replicas share.
+    pub fn with_shared(mut self, log: Arc<dyn LoginFailures>) -> Self {
+        self.shared = Some(log);
+        self
+    }
+
+    /// [`LoginLimiter::reserve`], then the same in the shared log when there is one: refused
+    /// (429) when either has used up its failures.
+    pub async fn reserve_everywhere(
+        &self,
+        username: &str,
+        address: Option<&str>,
+        now_ms: i64,
+    ) -> Result<Attempt, ApiError> {
+        let mut attempt = self.reserve(username, address, now_ms)?;
+        let Some(log) = &self.shared else {
+            return Ok(attempt);
+        };
+        let keys: Vec<_> = Self::keys(username, address)
+            .into_iter()
+            .map(|(k, limit)| (k.0, limit))
+            .collect();
+        match log.reserve(&keys, now_ms, now_ms - WINDOW_MS).await {
+            Ok(Reserved::Placed(ids)) => {
+                attempt.shared_ids = ids;
+                Ok(attempt)
+            }
+            Ok(Reserved::Locked { until_ms }) => {
+                attempt.withdrawn().await;
+                Err(too_many(until_ms - now_ms))
+            }
+            Err(e) => {
+                attempt.withdrawn().await;
+                Err(e.into())
+            }
         }
     }
 
@@ -180,14 +225,7 @@ impl LoginLimiter {
             }
         }
         if wait_ms > 0 {
-            let retry_after_s = u64::try_from(wait_ms).unwrap_or(1000).div_ceil(1000).max(1);
-            return Err(ApiError::TooManyRequests {
-                message: format!(
-                    "too many failed logins; try again in {} min",
-                    retry_after_s.div_ceil(60)
-                ),
-                retry_after_s,
-            });
+            return Err(too_many(wait_ms));
         }
         if !windows.make_room(new_keys, now_ms) {
             return Err(ApiError::Unavailable(
@@ -208,6 +246,7 @@ impl LoginLimiter {
             limiter: self.clone(),
             keys: keys.into_iter().map(|(k, _)| k).collect(),
             at_ms: now_ms,
+            shared_ids: Vec::new(),
         })
     }
 
@@ -243,21 +282,48 @@ impl LoginLimiter {
     }
 }
 
+/// 429 for a place free again in `wait_ms`.
+fn too_many(wait_ms: i64) -> ApiError {
+    let retry_after_s = u64::try_from(wait_ms).unwrap_or(1000).div_ceil(1000).max(1);
+    ApiError::TooManyRequests {
+        message: format!(
+            "too many failed logins; try again in {} min",
+            retry_after_s.div_ceil(60)
+        ),
+        retry_after_s,
+    }
+}
+
 impl Attempt {
     /// The password was right: the user's failures from this address are forgotten, and the
     /// address's count loses this attempt.
-    pub fn succeeded(self) {
+    pub async fn succeeded(self) {
         let (user, rest) = self.keys.split_at(1);
         self.limiter.unreserve(&user[0], self.at_ms, true);
         for k in rest {
             self.limiter.unreserve(k, self.at_ms, false);
         }
+        self.release_shared(Some(user[0])).await;
     }
 
     /// The password was never checked (the server was busy): the attempt does not count.
-    pub fn withdrawn(self) {
+    pub async fn withdrawn(self) {
         for k in &self.keys {
             self.limiter.unreserve(k, self.at_ms, false);
+        }
+        self.release_shared(None).await;
+    }
+
+    async fn release_shared(&self, clear: Option<Key>) {
+        let Some(log) = &self.limiter.shared else {
+            return;
+        };
+        if self.shared_ids.is_empty() && clear.is_none() {
+            return;
+        }
+        // Not fatal: a failure left counted only delays that user a little.
+        if let Err(e) = log.release(&self.shared_ids, clear.map(|k| k.0)).await {
+            tracing::warn!(error = %e, "taking back a login's shared failure count");
         }
     }
 }
@@ -270,8 +336,8 @@ mod tests {
         drop(limiter.reserve(user, Some(address), at_ms).unwrap());
     }
 
-    #[test]
-    fn locks_a_user_from_one_address_after_five_failures_for_the_window() {
+    #[tokio::test]
+    async fn locks_a_user_from_one_address_after_five_failures_for_the_window() {
         let limiter = LoginLimiter::new();
         for k in 0..PER_USER as i64 {
             fail(&limiter, "Ada", "10.0.0.1", k);
@@ -286,12 +352,14 @@ mod tests {
         limiter
             .reserve("ada", Some("10.0.0.9"), 10)
             .unwrap()
-            .succeeded();
+            .succeeded()
+            .await;
         // Another user from the same address is still let in.
         limiter
             .reserve("cora", Some("10.0.0.1"), 10)
             .unwrap()
-            .succeeded();
+            .succeeded()
+            .await;
         // Once the first failure ages out, one more try is allowed.
         limiter.reserve("ada", Some("10.0.0.1"), WINDOW_MS).unwrap();
     }
@@ -317,18 +385,26 @@ mod tests {
         assert!(limiter.reserve("someone", Some("10.0.0.3"), 1).is_ok());
     }
 
-    #[test]
-    fn success_clears_the_user_count_and_a_withdrawn_attempt_does_not_count() {
+    #[tokio::test]
+    async fn success_clears_the_user_count_and_a_withdrawn_attempt_does_not_count() {
         let limiter = LoginLimiter::new();
         for _ in 0..PER_USER - 1 {
             fail(&limiter, "ada", "a", 0);
         }
-        limiter.reserve("ada", Some("a"), 1).unwrap().succeeded();
+        limiter
+            .reserve("ada", Some("a"), 1)
+            .unwrap()
+            .succeeded()
+            .await;
         for _ in 0..PER_USER - 1 {
             fail(&limiter, "ada", "a", 2);
         }
         for _ in 0..10 {
-            limiter.reserve("ada", Some("a"), 3).unwrap().withdrawn();
+            limiter
+                .reserve("ada", Some("a"), 3)
+                .unwrap()
+                .withdrawn()
+                .await;
         }
         assert!(limiter.reserve("ada", Some("a"), 4).is_ok());
     }

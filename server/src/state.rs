@@ -14,7 +14,7 @@ use crate::metrics::Metrics;
 use crate::ratelimit;
 use crate::storage::blobs::{BlobStore, LocalDiskStore};
 use crate::storage::objects::ObjectBlobStore;
-use crate::storage::postgres::{PostgresAccountStore, PostgresJobStore};
+use crate::storage::postgres::{PostgresAccountStore, PostgresJobStore, PostgresLoginFailures};
 use crate::storage::sqlite::{self as db, Db, SqliteAccountStore, SqliteJobStore};
 
 /// Everything `serve` needs.
@@ -167,11 +167,12 @@ impl AppState {
     pub async fn open(config: ServerConfig, clock: Arc<dyn Clock>) -> Result<AppState, StartError> {
         let dir = &config.data_dir;
         std::fs::create_dir_all(dir).map_err(io_context(format!("creating {}", dir.display())))?;
-        let (db, jobs, accounts, metrics): (
+        let (db, jobs, accounts, metrics, logins): (
             Option<Db>,
             Arc<dyn JobStore>,
             Arc<dyn AccountStore>,
             _,
+            ratelimit::LoginLimiter,
         ) = match &config.database {
             DatabaseConfig::DataDir => {
                 let db = Db::open_with(dir, config.durability).await?;
@@ -181,6 +182,8 @@ impl AppState {
                     Arc::new(SqliteJobStore::new(db.clone())),
                     Arc::new(SqliteAccountStore::new(db)),
                     metrics,
+                    // One server: the memory count is the whole count.
+                    ratelimit::LoginLimiter::new(),
                 )
             }
             DatabaseConfig::Postgres(pg) => {
@@ -188,8 +191,10 @@ impl AppState {
                 (
                     None,
                     Arc::new(PostgresJobStore::new(pool.clone())),
-                    Arc::new(PostgresAccountStore::new(pool)),
+                    Arc::new(PostgresAccountStore::new(pool.clone())),
                     Metrics::new(&db::WriteCounters::default()),
+                    ratelimit::LoginLimiter::new()
+                        .with_shared(Arc::new(PostgresLoginFailures::new(pool))),
                 )
             }
         };
@@ -207,7 +212,7 @@ impl AppState {
             clock,
             metrics,
             config: Arc::new(config),
-            logins: ratelimit::LoginLimiter::new(),
+            logins,
             recording_builds: Default::default(),
             sweep_gate: Default::default(),
         })

@@ -314,3 +314,44 @@ async fn a_database_lost_mid_scan_answers_503_and_the_scan_resumes_when_it_retur
     let r = t.get(Some(&t.reviewer), &format!("/jobs/{job}")).await;
     assert_eq!(r.body["state"], "succeeded", "{}", r.body);
 }
+
+#[tokio::test]
+async fn failed_logins_spread_over_two_servers_meet_one_limit() {
+    let Some(database) = test_database("logins") else {
+        return;
+    };
+    let a = start_with("pg-logins-a", |c| c.database = database.clone()).await;
+    let mut config = bloodscan_server::ServerConfig::new(fresh_dir("pg-logins-b"));
+    config.listen = "127.0.0.1:0".parse().unwrap();
+    config.database = database;
+    // One clock for both, as NTP gives real replicas.
+    let b = bloodscan_server::start_with_clock(config, a.clock.clone())
+        .await
+        .unwrap();
+    let b_base = format!("http://{}", b.addr);
+    let login = |base: &str, user: &str, password: &str| {
+        let request = a
+            .http
+            .post(format!("{base}/api/v1/sessions"))
+            .json(&serde_json::json!({"username": user, "password": password}));
+        async move { request.send().await.unwrap().status().as_u16() }
+    };
+    // Five wrong guesses, three on A and two on B: neither server alone has seen five.
+    for base in [&a.base, &b_base, &a.base, &b_base, &a.base] {
+        assert_eq!(login(base, "ada", "wrong guess").await, 401);
+    }
+    // The sixth is refused on either, before its password is checked.
+    assert_eq!(login(&b_base, "ada", PASSWORD).await, 429);
+    assert_eq!(login(&a.base, "ada", PASSWORD).await, 429);
+
+    // A success on one server clears the user's count on both.
+    for _ in 0..4 {
+        assert_eq!(login(&a.base, "cora", "wrong guess").await, 401);
+    }
+    assert_eq!(login(&b_base, "cora", PASSWORD).await, 200);
+    for _ in 0..4 {
+        assert_eq!(login(&b_base, "cora", "wrong guess").await, 401);
+    }
+    assert_eq!(login(&a.base, "cora", PASSWORD).await, 200);
+    b.stop().await.unwrap();
+}

@@ -5,9 +5,11 @@
 
 mod accounts;
 mod jobs;
+mod logins;
 
 pub use accounts::PostgresAccountStore;
 pub use jobs::PostgresJobStore;
+pub use logins::PostgresLoginFailures;
 
 use std::str::FromStr;
 use std::time::Duration;
