@@ -44,6 +44,33 @@ struct Server {
 
 impl Server {
     fn start(label: &str) -> Server {
+        Self::start_with(label, &[], &[])
+    }
+
+    /// A server with its images in the test S3 server's bucket (a fresh prefix).
+    fn start_on_s3(label: &str, endpoint: &str) -> Server {
+        let blobs = format!(
+            "s3://bloodscan-test/bench-{}",
+            uuid::Uuid::new_v4().simple()
+        );
+        Self::start_with(
+            label,
+            &[
+                "--blobs",
+                &blobs,
+                "--s3-endpoint",
+                endpoint,
+                "--s3-region",
+                "us-east-1",
+            ],
+            &[
+                ("AWS_ACCESS_KEY_ID", "bloodscan-test"),
+                ("AWS_SECRET_ACCESS_KEY", "bloodscan-test-secret"),
+            ],
+        )
+    }
+
+    fn start_with(label: &str, args: &[&str], envs: &[(&str, &str)]) -> Server {
         let data = fresh_dir(label);
         let mut user = Command::new(BIN)
             .arg("--data-dir")
@@ -59,7 +86,7 @@ impl Server {
             .write_all(b"bench password\n")
             .unwrap();
         assert!(user.wait().unwrap().success());
-        let (child, base) = support::serve(BIN, &data, Stdio::inherit());
+        let (child, base) = support::serve_with(BIN, &data, args, envs, Stdio::inherit());
         Server { child, base, data }
     }
 
@@ -462,9 +489,13 @@ async fn cycles(quick: bool) {
     );
 }
 
-/// Streams stacks of nine 2 MB images from four agents and reports MB/s of image bytes stored.
-async fn uploads(quick: bool) {
-    let server = Server::start("uploads");
+/// Streams stacks of nine 2 MB images from four agents and reports MB/s of image bytes stored,
+/// on local disk or, given an endpoint, in the S3 server's bucket.
+async fn uploads(quick: bool, s3: Option<&str>) {
+    let server = match s3 {
+        Some(endpoint) => Server::start_on_s3("uploads-s3", endpoint),
+        None => Server::start("uploads"),
+    };
     let client = Arc::new(Client::new(&server.base).await);
     let agents = 4u32;
     let sites_each = if quick { 3 } else { 12 };
@@ -509,8 +540,13 @@ async fn uploads(quick: bool) {
         bytes += t.await.unwrap();
     }
     let mb_s = bytes as f64 / 1e6 / started.elapsed().as_secs_f64();
+    let store = if s3.is_some() {
+        "to the loopback S3 server (moto)"
+    } else {
+        "to local disk, fsynced"
+    };
     println!(
-        "stack uploads (9 × 2 MB, SHA-256 verified, fsynced), {agents} agents: {mb_s:.0} MB/s (target ≥ 100: {:.2}×)",
+        "stack uploads (9 × 2 MB, SHA-256 verified) {store}, {agents} agents: {mb_s:.0} MB/s (target ≥ 100: {:.2}×)",
         mb_s / 100.0
     );
 }
@@ -571,6 +607,46 @@ async fn long_poll(quick: bool) {
     );
     println!(
         "server resident memory: {rss_polling:.0} MB while polling, {rss_after:.0} MB after (target < 200 MB)"
+    );
+}
+
+/// The loopback S3 server's own ceiling: the same 2 MB objects put straight into its bucket
+/// through `object_store`, four at a time, with no bloodscan server in the way.
+async fn s3_ceiling(quick: bool, endpoint: &str) {
+    use bloodscan_server::storage::objects::S3Config;
+    use object_store::ObjectStoreExt;
+    let mut config = S3Config::from_url(&format!(
+        "s3://bloodscan-test/ceiling-{}",
+        uuid::Uuid::new_v4().simple()
+    ))
+    .unwrap();
+    config.endpoint = Some(endpoint.to_owned());
+    config.region = Some("us-east-1".into());
+    config.credentials = Some(("bloodscan-test".into(), "bloodscan-test-secret".into()));
+    let store = Arc::new(bloodscan_server::storage::objects::s3_client(&config).unwrap());
+    let objects = if quick { 27 } else { 108 };
+    let started = Instant::now();
+    let mut tasks = Vec::new();
+    for worker in 0..4 {
+        let store = store.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut bytes = 0u64;
+            for i in (worker..objects).step_by(4) {
+                let body = common::jpeg_like(&format!("ceiling/{i}"), 2_000_000);
+                bytes += body.len() as u64;
+                let path = object_store::path::Path::from(format!("ceiling/{i}"));
+                store.put(&path, body.into()).await.unwrap();
+            }
+            bytes
+        }));
+    }
+    let mut bytes = 0;
+    for t in tasks {
+        bytes += t.await.unwrap();
+    }
+    let mb_s = bytes as f64 / 1e6 / started.elapsed().as_secs_f64();
+    println!(
+        "the loopback S3 server's own ceiling (2 MB puts straight through object_store, 4 at a time): {mb_s:.0} MB/s"
     );
 }
 
@@ -738,8 +814,19 @@ fn main() {
         if run("http") {
             cycles(quick).await;
         }
-        if run("uploads") {
-            uploads(quick).await;
+        if run("uploads") && store != Some("postgres") {
+            uploads(quick, None).await;
+        }
+        if run("uploads") && store != Some("sqlite") {
+            match std::env::var("BLOODSCAN_TEST_S3_ENDPOINT") {
+                Ok(endpoint) => {
+                    uploads(quick, Some(&endpoint)).await;
+                    s3_ceiling(quick, &endpoint).await;
+                }
+                Err(_) => {
+                    println!("uploads to S3: skipped (BLOODSCAN_TEST_S3_ENDPOINT is not set)")
+                }
+            }
         }
         if run("long_poll") && store != Some("postgres") {
             long_poll(quick).await;

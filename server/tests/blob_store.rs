@@ -69,16 +69,23 @@ impl Fixture for S3 {
     }
 }
 
-/// `bytes` streamed into `staging` in small chunks, as an upload arrives.
-async fn staged(staging: &std::path::Path, bytes: &[u8]) -> StagedBlob {
+/// `bytes` streamed into `staging` in small chunks, as an upload arrives for `store`.
+async fn staged(store: &dyn BlobStore, staging: &std::path::Path, bytes: &[u8]) -> StagedBlob {
     let chunks: Vec<Result<bytes::Bytes, io::Error>> = bytes
         .chunks(1000)
         .map(|c| Ok(bytes::Bytes::copy_from_slice(c)))
         .collect();
     let body = futures_util::stream::iter(chunks);
-    stage(staging, body, 1 << 24, &sha256_hex(bytes), 16)
-        .await
-        .unwrap()
+    stage(
+        staging,
+        body,
+        1 << 24,
+        &sha256_hex(bytes),
+        16,
+        store.keeps_staged_file(),
+    )
+    .await
+    .unwrap()
 }
 
 fn files_in(dir: &std::path::Path) -> usize {
@@ -90,7 +97,7 @@ async fn a_committed_blob_reads_back_whole<F: Fixture>() {
     let bytes = jpeg_like("whole", 300_000);
     let sha = sha256_hex(&bytes);
     assert!(!store.contains(&sha).await.unwrap());
-    let mut blob = staged(&staging, &bytes).await;
+    let mut blob = staged(store.as_ref(), &staging, &bytes).await;
     assert_eq!(blob.head(), &bytes[..16]);
     store.commit(&mut blob).await.unwrap();
     drop(blob);
@@ -108,7 +115,7 @@ async fn committing_a_present_blob_keeps_it<F: Fixture>() {
     let bytes = jpeg_like("again", 50_000);
     let sha = sha256_hex(&bytes);
     for _ in 0..2 {
-        let mut blob = staged(&staging, &bytes).await;
+        let mut blob = staged(store.as_ref(), &staging, &bytes).await;
         store.commit(&mut blob).await.unwrap();
     }
     assert_eq!(files_in(&staging), 0);
@@ -121,7 +128,7 @@ async fn an_uncommitted_blob_is_absent<F: Fixture>() {
     let bytes = jpeg_like("absent", 20_000);
     let sha = sha256_hex(&bytes);
     // A crash between staging and commit: the staged file goes, the store never saw it.
-    drop(staged(&staging, &bytes).await);
+    drop(staged(store.as_ref(), &staging, &bytes).await);
     assert_eq!(files_in(&staging), 0);
     assert!(!store.contains(&sha).await.unwrap());
     let e = store.read(&sha).await.unwrap_err();
@@ -135,11 +142,11 @@ async fn staging_refuses_a_wrong_hash_and_an_oversized_body<F: Fixture>() {
     let body =
         || futures_util::stream::iter([Ok::<_, io::Error>(bytes::Bytes::from(bytes.clone()))]);
     let wrong = sha256_hex(b"other bytes");
-    let e = stage(&staging, body(), 1 << 20, &wrong, 0)
+    let e = stage(&staging, body(), 1 << 20, &wrong, 0, true)
         .await
         .unwrap_err();
     assert!(matches!(e, StageError::HashMismatch { .. }), "{e}");
-    let e = stage(&staging, body(), 9_999, &sha256_hex(&bytes), 0)
+    let e = stage(&staging, body(), 9_999, &sha256_hex(&bytes), 0, true)
         .await
         .unwrap_err();
     assert!(
@@ -155,7 +162,7 @@ async fn listing_is_by_prefix_and_removal_is_idempotent<F: Fixture>() {
     let mut names = Vec::new();
     for i in 0..12 {
         let bytes = jpeg_like(&format!("prefix-{i}"), 2_000);
-        let mut blob = staged(&staging, &bytes).await;
+        let mut blob = staged(store.as_ref(), &staging, &bytes).await;
         store.commit(&mut blob).await.unwrap();
         names.push(sha256_hex(&bytes));
     }
@@ -184,7 +191,7 @@ async fn concurrent_commits_of_one_blob_leave_it_whole<F: Fixture>() {
     for _ in 0..4 {
         let (store, staging, bytes) = (store.clone(), staging.clone(), bytes.clone());
         tasks.push(tokio::spawn(async move {
-            let mut blob = staged(&staging, &bytes).await;
+            let mut blob = staged(store.as_ref(), &staging, &bytes).await;
             store.commit(&mut blob).await.unwrap();
         }));
     }

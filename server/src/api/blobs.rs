@@ -85,6 +85,7 @@ pub(super) async fn put_blob(
         limit,
         &sha256,
         crate::jpeg::HEADER_BYTES,
+        state.blobs.keeps_staged_file(),
     )
     .await?;
     // Only a JPEG that fits the camera is stored: what is not one would break every page and

@@ -83,13 +83,15 @@ impl Drop for StagedBlob {
 
 /// Streams `body` into a new file in `dir`, hashing as it goes, refusing it as soon as it passes
 /// `limit_bytes`, and verifying it against `expected_sha256`; its first `head_bytes` are kept in
-/// memory. The file is fsynced before this returns.
+/// memory. With `durable`, the file is fsynced before this returns (a store that renames it
+/// into place needs that; one that copies it elsewhere does not).
 pub async fn stage<S, E>(
     dir: &Path,
     mut body: S,
     limit_bytes: u64,
     expected_sha256: &str,
     head_bytes: usize,
+    durable: bool,
 ) -> Result<StagedBlob, StageError>
 where
     S: Stream<Item = Result<bytes::Bytes, E>> + Unpin,
@@ -118,7 +120,12 @@ where
             .extend_from_slice(&chunk[..room.min(chunk.len())]);
         file.write_all(&chunk).await?;
     }
-    file.sync_all().await?;
+    if durable {
+        file.sync_all().await?;
+    } else {
+        // tokio's file may still hold the last write: done before anyone reads it back.
+        file.flush().await?;
+    }
     let actual = hex::encode(hasher.finalize());
     if actual != expected_sha256 {
         return Err(StageError::HashMismatch {
@@ -142,6 +149,11 @@ pub trait BlobStore: Send + Sync + std::fmt::Debug + 'static {
     fn list<'a>(&'a self, prefix: &'a str) -> BoxFuture<'a, io::Result<Vec<BlobEntry>>>;
     /// Removes a blob; one already gone is no error.
     fn remove<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>>;
+    /// True when a commit keeps the staged file itself (renamed into place), so staging must
+    /// make it durable first; a store that copies it elsewhere and is durable there says false.
+    fn keeps_staged_file(&self) -> bool {
+        true
+    }
 }
 
 /// A blob as the store lists it.

@@ -9,13 +9,50 @@ use std::time::Duration;
 
 use futures_util::future::BoxFuture;
 use futures_util::{StreamExt, TryStreamExt};
-use object_store::aws::AmazonS3Builder;
+use object_store::aws::{AmazonS3, AmazonS3Builder};
 use object_store::path::Path as ObjectPath;
 use object_store::{
     BackoffConfig, ClientOptions, ObjectStore, ObjectStoreExt, PutPayload, RetryConfig,
 };
 
 use super::blobs::{BlobEntry, BlobStore, StagedBlob};
+
+/// The S3 client `config` names, with the `AWS_*` environment for what it leaves out.
+pub fn s3_client(config: &S3Config) -> Result<AmazonS3, object_store::Error> {
+    // A store that does not answer fails a request within seconds (the agent retries its
+    // upload later; nothing acknowledged depends on it) rather than object_store's default
+    // of retrying for three minutes while the request and its staged file wait.
+    let retry = RetryConfig {
+        backoff: BackoffConfig {
+            init_backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_secs(2),
+            base: 2.0,
+        },
+        max_retries: 3,
+        retry_timeout: Duration::from_secs(10),
+    };
+    let client = ClientOptions::new()
+        .with_connect_timeout(Duration::from_secs(5))
+        .with_timeout(Duration::from_secs(60));
+    let mut builder = AmazonS3Builder::from_env()
+        .with_bucket_name(&config.bucket)
+        .with_retry(retry)
+        .with_client_options(client);
+    if let Some(endpoint) = &config.endpoint {
+        builder = builder
+            .with_allow_http(endpoint.starts_with("http://"))
+            .with_endpoint(endpoint);
+    }
+    if let Some(region) = &config.region {
+        builder = builder.with_region(region);
+    }
+    if let Some((id, secret)) = &config.credentials {
+        builder = builder
+            .with_access_key_id(id)
+            .with_secret_access_key(secret);
+    }
+    builder.build()
+}
 
 /// Where to keep blobs in S3.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -83,39 +120,7 @@ impl ObjectBlobStore {
 
     /// An S3 bucket, configured from `config` and the `AWS_*` environment (credentials).
     pub fn s3(config: &S3Config) -> Result<Self, object_store::Error> {
-        // A store that does not answer fails a request within seconds (the agent retries its
-        // upload later; nothing acknowledged depends on it) rather than object_store's default
-        // of retrying for three minutes while the request and its staged file wait.
-        let retry = RetryConfig {
-            backoff: BackoffConfig {
-                init_backoff: Duration::from_millis(100),
-                max_backoff: Duration::from_secs(2),
-                base: 2.0,
-            },
-            max_retries: 3,
-            retry_timeout: Duration::from_secs(10),
-        };
-        let client = ClientOptions::new()
-            .with_connect_timeout(Duration::from_secs(5))
-            .with_timeout(Duration::from_secs(60));
-        let mut builder = AmazonS3Builder::from_env()
-            .with_bucket_name(&config.bucket)
-            .with_retry(retry)
-            .with_client_options(client);
-        if let Some(endpoint) = &config.endpoint {
-            builder = builder
-                .with_allow_http(endpoint.starts_with("http://"))
-                .with_endpoint(endpoint);
-        }
-        if let Some(region) = &config.region {
-            builder = builder.with_region(region);
-        }
-        if let Some((id, secret)) = &config.credentials {
-            builder = builder
-                .with_access_key_id(id)
-                .with_secret_access_key(secret);
-        }
-        Ok(Self::new(Arc::new(builder.build()?), &config.prefix))
+        Ok(Self::new(Arc::new(s3_client(config)?), &config.prefix))
     }
 
     /// What the store is, for logs and errors (`AmazonS3(bucket)`).
@@ -158,6 +163,11 @@ impl BlobStore for ObjectBlobStore {
                 .map_err(io_error)?;
             Ok(())
         })
+    }
+
+    fn keeps_staged_file(&self) -> bool {
+        // The bytes are put into the bucket, which acknowledges only what is durable there.
+        false
     }
 
     fn read<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<Vec<u8>>> {

@@ -10,10 +10,23 @@ use std::process::{Child, Command, Output, Stdio};
 /// Runs `bin --data-dir data serve --listen 127.0.0.1:0` (warnings only) with `stderr` as given,
 /// and returns the process once it listens, with its base URL (`http://127.0.0.1:PORT`).
 pub fn serve(bin: &str, data: &Path, stderr: Stdio) -> (Child, String) {
+    serve_with(bin, data, &[], &[], stderr)
+}
+
+/// [`serve`] with more `serve` arguments and environment variables.
+pub fn serve_with(
+    bin: &str,
+    data: &Path,
+    args: &[&str],
+    envs: &[(&str, &str)],
+    stderr: Stdio,
+) -> (Child, String) {
     let mut child = Command::new(bin)
         .arg("--data-dir")
         .arg(data)
         .args(["serve", "--listen", "127.0.0.1:0"])
+        .args(args)
+        .envs(envs.iter().copied())
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .stderr(stderr)
