@@ -70,8 +70,11 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
     }
     let gate = state.recording_builds.gate(&key);
     let _building = gate.lock().await;
-    // Whoever held the gate before may have made it.
+    // Whoever held the gate before may have made it, here or on another replica.
     if let Some(file) = open_made(&path).await? {
+        return Ok(file);
+    }
+    if let Some(file) = fetch_shared(state, &key, &path).await? {
         return Ok(file);
     }
     let mut input = ScanInput {
@@ -145,6 +148,7 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
     let file = open_made(&path)
         .await?
         .ok_or_else(|| ApiError::Internal(format!("the recording {} vanished", path.display())))?;
+    share(state, &key, &path).await;
     // Older finished recordings of this job are superseded (downloads of them hold them open);
     // other builds' temporary files are theirs to rename.
     if let Ok(entries) = std::fs::read_dir(&dir) {
@@ -157,6 +161,55 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
         }
     }
     Ok(file)
+}
+
+/// The recording `key` from the replicas' shared cache, copied into this one's and open; None
+/// when no replica has made it (or there is no shared cache).
+async fn fetch_shared(
+    state: &AppState,
+    key: &str,
+    path: &Path,
+) -> Result<Option<Recording>, ApiError> {
+    let Some(cache) = &state.shared_cache else {
+        return Ok(None);
+    };
+    let bytes = match cache.get(&format!("recordings/{key}")).await {
+        Ok(Some(bytes)) => bytes,
+        Ok(None) => return Ok(None),
+        Err(e) => {
+            tracing::warn!(error = %e, key, "reading a shared recording; making it here");
+            return Ok(None);
+        }
+    };
+    // Temporary file then rename: a reader opens the whole file or none.
+    let tmp = path.with_extension(format!("{}.tmp", crate::auth::new_token("")));
+    let written = match tokio::fs::write(&tmp, &bytes).await {
+        Ok(()) => tokio::fs::rename(&tmp, path).await,
+        Err(e) => Err(e),
+    };
+    if let Err(e) = written {
+        let _ = tokio::fs::remove_file(&tmp).await;
+        return Err(ApiError::Internal(format!(
+            "writing {}: {e}",
+            path.display()
+        )));
+    }
+    open_made(path).await
+}
+
+/// Puts the recording just made at `path` in the replicas' shared cache, if there is one.
+async fn share(state: &AppState, key: &str, path: &Path) {
+    let Some(cache) = &state.shared_cache else {
+        return;
+    };
+    let shared = match tokio::fs::read(path).await {
+        Ok(bytes) => cache.put(&format!("recordings/{key}"), bytes).await,
+        Err(e) => Err(e),
+    };
+    // Not fatal: another replica asked for it makes its own.
+    if let Err(e) = shared {
+        tracing::warn!(error = %e, key, "sharing a recording");
+    }
 }
 
 /// Width and height of a JPEG, from its header.

@@ -13,7 +13,7 @@ use crate::jobs::{Queue, QueueConfig};
 use crate::metrics::Metrics;
 use crate::ratelimit;
 use crate::storage::blobs::{BlobStore, LocalDiskStore};
-use crate::storage::objects::ObjectBlobStore;
+use crate::storage::objects::{ObjectBlobStore, ObjectCache};
 use crate::storage::postgres::{PostgresAccountStore, PostgresJobStore, PostgresLoginFailures};
 use crate::storage::sqlite::{self as db, Db, SqliteAccountStore, SqliteJobStore};
 
@@ -146,6 +146,9 @@ pub struct AppState {
     pub queue: Queue,
     /// Where images live.
     pub blobs: Arc<dyn BlobStore>,
+    /// Thumbnails and recordings every replica shares, beside the images in their bucket; with
+    /// images on local disk they are cached in the data directory instead.
+    pub shared_cache: Option<ObjectCache>,
     /// Where uploads are staged before commit (same filesystem as a local store).
     pub staging_dir: PathBuf,
     /// Time for leases and events.
@@ -198,7 +201,7 @@ impl AppState {
                 )
             }
         };
-        let blobs = open_blobs(dir, &config.blobs).await?;
+        let (blobs, shared_cache) = open_blobs(dir, &config.blobs).await?;
         let staging_dir = dir.join("staging");
         clean_staging(&staging_dir)
             .map_err(io_context(format!("cleaning {}", staging_dir.display())))?;
@@ -208,6 +211,7 @@ impl AppState {
             accounts,
             queue,
             blobs,
+            shared_cache,
             staging_dir,
             clock,
             metrics,
@@ -220,12 +224,16 @@ impl AppState {
 }
 
 /// The blob store `config` names, checked to answer before the server takes requests.
-async fn open_blobs(dir: &Path, config: &BlobsConfig) -> Result<Arc<dyn BlobStore>, StartError> {
+/// The blob store, and the cache of derived files beside it when that is shared (a bucket).
+async fn open_blobs(
+    dir: &Path,
+    config: &BlobsConfig,
+) -> Result<(Arc<dyn BlobStore>, Option<ObjectCache>), StartError> {
     match config {
         BlobsConfig::DataDir => {
             let store = LocalDiskStore::open(dir.join("blobs"))
                 .map_err(io_context(format!("opening {}/blobs", dir.display())))?;
-            Ok(Arc::new(store))
+            Ok((Arc::new(store), None))
         }
         BlobsConfig::S3(s3) => {
             let at = format!(
@@ -240,7 +248,8 @@ async fn open_blobs(dir: &Path, config: &BlobsConfig) -> Result<Arc<dyn BlobStor
                 .check()
                 .await
                 .map_err(io_context(format!("reaching {at}")))?;
-            Ok(Arc::new(store))
+            let cache = ObjectCache::beside(&store);
+            Ok((Arc::new(store), Some(cache)))
         }
     }
 }

@@ -91,8 +91,36 @@ fn cache_path(data_dir: &Path, sha256: &str) -> PathBuf {
         .join(format!("{sha256}.jpg"))
 }
 
-/// The thumbnail of a stored image, from the cache or made (and cached) now.
+/// A stored image's thumbnail, made now.
+async fn make(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbError> {
+    let jpeg = state
+        .blobs
+        .read(sha256)
+        .await
+        .map_err(|e| ThumbError::Read(format!("blob {sha256}: {e}")))?;
+    let limits = state.config.image_limits;
+    tokio::task::spawn_blocking(move || thumbnail(&jpeg, limits))
+        .await
+        .map_err(|e| ThumbError::Worker(e.to_string()))?
+}
+
+/// The thumbnail of a stored image, from the cache or made (and cached) now: the bucket's shared
+/// cache when the images are in one, else the data directory.
 pub async fn cached(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbError> {
+    if let Some(cache) = &state.shared_cache {
+        let name = format!("thumbs/{}/{sha256}.jpg", &sha256[..2]);
+        match cache.get(&name).await {
+            Ok(Some(bytes)) => return Ok(bytes),
+            Ok(None) => {}
+            // The cache is an optimisation: a failing one costs a decode, not the page.
+            Err(e) => tracing::warn!(error = %e, sha256, "reading a cached thumbnail"),
+        }
+        let thumb = make(state, sha256).await?;
+        if let Err(e) = cache.put(&name, thumb.clone()).await {
+            tracing::warn!(error = %e, sha256, "caching a thumbnail");
+        }
+        return Ok(thumb);
+    }
     let path = cache_path(&state.config.data_dir, sha256);
     if let Ok(bytes) = tokio::fs::read(&path).await {
         return Ok(bytes);

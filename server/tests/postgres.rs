@@ -355,3 +355,70 @@ async fn failed_logins_spread_over_two_servers_meet_one_limit() {
     assert_eq!(login(&a.base, "cora", PASSWORD).await, 200);
     b.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn replicas_on_one_bucket_share_thumbnails_and_recordings() {
+    let (Some(database), Some(s3)) = (test_database("derived"), test_s3("derived")) else {
+        return;
+    };
+    let tweak = |c: &mut bloodscan_server::ServerConfig| {
+        c.database = database.clone();
+        c.blobs = bloodscan_server::BlobsConfig::S3(s3.clone());
+    };
+    let a = start_with("pg-derived-a", tweak).await;
+    let mut config = bloodscan_server::ServerConfig::new(fresh_dir("pg-derived-b"));
+    config.listen = "127.0.0.1:0".parse().unwrap();
+    tweak(&mut config);
+    let b = bloodscan_server::start_with_clock(config, a.clock.clone())
+        .await
+        .unwrap();
+    let token = a.microscope("m1", "100x-oil").await;
+    let job = a.submit(&spec(2, 1)).await;
+    let lease = a.claim(&token).await.unwrap();
+    for site in 0..2 {
+        let r = a.upload_site(&token, &lease, site).await;
+        assert!(r.status.is_success(), "{}", r.body);
+    }
+    let r = a.complete(&token, &job, lease.attempt, "succeeded").await;
+    assert!(r.status.is_success(), "{}", r.body);
+
+    let download = |base: String| {
+        let request = a
+            .http
+            .get(format!("{base}/api/v1/jobs/{job}/recording.rrd"))
+            .bearer_auth(&a.reviewer);
+        async move {
+            let r = request.send().await.unwrap();
+            assert!(r.status().is_success(), "{}", r.status());
+            r.bytes().await.unwrap().to_vec()
+        }
+    };
+    let made_on_a = download(a.base.clone()).await;
+    // B hands out A's recording byte for byte (one made anew has its own recording id).
+    let from_b = download(format!("http://{}", b.addr)).await;
+    assert!(
+        from_b == made_on_a,
+        "B made its own recording ({} bytes; A's {})",
+        from_b.len(),
+        made_on_a.len()
+    );
+    // The thumbnails A made for it are in the bucket, and B serves them from there.
+    let cache = bloodscan_server::storage::objects::ObjectCache::beside(
+        &bloodscan_server::storage::objects::ObjectBlobStore::s3(&s3).unwrap(),
+    );
+    let sha = sha256_hex(&site_images(&job, 0)[0]);
+    let cached = cache
+        .get(&format!("thumbs/{}/{sha}.jpg", &sha[..2]))
+        .await
+        .unwrap()
+        .expect("A cached the thumbnail in the bucket");
+    let on_b = bloodscan_server::thumbnails::cached(&b.state, &sha)
+        .await
+        .unwrap();
+    assert!(on_b == cached, "B made its own thumbnail");
+    for server in [&a.server.state, &b.state] {
+        let thumbs = server.config.data_dir.join("thumbs");
+        assert!(!thumbs.exists(), "no thumbnail under {}", thumbs.display());
+    }
+    b.stop().await.unwrap();
+}

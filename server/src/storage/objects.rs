@@ -54,6 +54,46 @@ pub fn s3_client(config: &S3Config) -> Result<AmazonS3, object_store::Error> {
     builder.build()
 }
 
+/// Files made from stored data (thumbnails, recordings) kept beside the blobs in the same
+/// bucket, under `<prefix>/derived/`, so every replica finds what any one made.
+#[derive(Debug, Clone)]
+pub struct ObjectCache {
+    store: Arc<dyn ObjectStore>,
+    root: String,
+}
+
+impl ObjectCache {
+    /// The cache of the blob store `blobs`: its bucket, under its root's `derived/`.
+    pub fn beside(blobs: &ObjectBlobStore) -> ObjectCache {
+        ObjectCache {
+            store: blobs.store.clone(),
+            root: format!("{}/derived", blobs.root),
+        }
+    }
+
+    fn key(&self, name: &str) -> ObjectPath {
+        ObjectPath::from(format!("{}/{name}", self.root))
+    }
+
+    /// The bytes cached under `name` (`thumbs/ab/abcd….jpg`), if any.
+    pub async fn get(&self, name: &str) -> io::Result<Option<Vec<u8>>> {
+        match self.store.get(&self.key(name)).await {
+            Ok(got) => Ok(Some(got.bytes().await.map_err(io_error)?.to_vec())),
+            Err(object_store::Error::NotFound { .. }) => Ok(None),
+            Err(e) => Err(io_error(e)),
+        }
+    }
+
+    /// Caches `bytes` under `name` (a PUT is atomic: readers see all or nothing).
+    pub async fn put(&self, name: &str, bytes: Vec<u8>) -> io::Result<()> {
+        self.store
+            .put(&self.key(name), PutPayload::from(bytes))
+            .await
+            .map(drop)
+            .map_err(io_error)
+    }
+}
+
 /// Where to keep blobs in S3.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct S3Config {
