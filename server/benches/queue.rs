@@ -802,6 +802,8 @@ fn main() {
         if run("in_process") && store != Some("sqlite") {
             match &postgres {
                 Some(url) => {
+                    cycles_on_postgres(quick, url, 1, 1).await;
+                    cycles_on_postgres(quick, url, 8, 1).await;
                     cycles_on_postgres(quick, url, 32, 1).await;
                     cycles_on_postgres(quick, url, 32, 2).await;
                 }

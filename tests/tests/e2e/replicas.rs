@@ -1,6 +1,7 @@
 //! Two `bloodscan-server` processes on one PostgreSQL and one S3 server serve one fleet; one is
-//! killed mid-scan and its agents fail over to the other through their list of server URLs.
-//! The checker still finds every site stored once.
+//! killed mid-scan and its agents go on through the other, either by their own list of server
+//! URLs or through nginx running `deploy/nginx/bloodscan-replicas.conf` in front of both. The
+//! checker still finds every site stored once.
 
 use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
@@ -11,6 +12,7 @@ use bloodscan_protocol::api::SubmitJob;
 use serde_json::{Value, json};
 
 use crate::harness::{AgentProcess, Verdict, fresh_dir, spec, workspace_bin};
+use crate::tls::{Nginx, make_ca, make_server_cert};
 
 const POSTGRES_URL: &str = "BLOODSCAN_TEST_POSTGRES_URL";
 const S3_ENDPOINT: &str = "BLOODSCAN_TEST_S3_ENDPOINT";
@@ -246,8 +248,14 @@ impl Api {
     }
 }
 
-/// An agent config naming `servers` in that order.
-fn agent_config(dir: &Path, name: &str, code: &str, servers: &[&str]) -> PathBuf {
+/// An agent config naming `servers` in that order, pinning `ca_file` if given.
+fn agent_config(
+    dir: &Path,
+    name: &str,
+    code: &str,
+    servers: &[&str],
+    ca_file: Option<&Path>,
+) -> PathBuf {
     let state_dir = dir.join("agents").join(name);
     std::fs::create_dir_all(&state_dir).unwrap();
     let list = servers
@@ -255,21 +263,47 @@ fn agent_config(dir: &Path, name: &str, code: &str, servers: &[&str]) -> PathBuf
         .map(|s| format!("\"{s}\""))
         .collect::<Vec<_>>()
         .join(", ");
-    let config = format!(
+    let mut config = format!(
         "server = [{list}]\nstate_dir = \"{}\"\nenrolment_code = \"{code}\"\nheartbeat_s = 0.5\npoll_s = 1\n",
         state_dir.display()
     );
+    if let Some(ca) = ca_file {
+        config.push_str(&format!("ca_file = \"{}\"\n", ca.display()));
+    }
     let path = state_dir.join("agent.toml");
     std::fs::write(&path, config).unwrap();
     path
 }
 
+/// How the agents reach the replicas.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Reach {
+    /// Each agent lists both replicas' URLs, some A first, some B first.
+    Lists,
+    /// One HTTPS URL: nginx, with both replicas upstream.
+    Proxy,
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_replica_killed_mid_scan_loses_no_site_as_its_agents_fail_over() {
-    let Some(stores) = Stores::from_env("replicas") else {
+    killed_replica(Reach::Lists).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_replica_killed_behind_the_deploy_proxy_loses_no_site() {
+    killed_replica(Reach::Proxy).await;
+}
+
+/// Three scans on three agents over two replicas; A dies once they are under way.
+async fn killed_replica(reach: Reach) {
+    let label = match reach {
+        Reach::Lists => "replicas",
+        Reach::Proxy => "replicas_proxy",
+    };
+    let Some(stores) = Stores::from_env(label) else {
         return;
     };
-    let dir = fresh_dir("replicas");
+    let dir = fresh_dir(label);
     // Users and microscopes go straight into the shared database, as an operator would add them.
     stores.admin(
         &dir.join("admin"),
@@ -287,7 +321,27 @@ async fn a_replica_killed_mid_scan_loses_no_site_as_its_agents_fail_over() {
         on_b.submit(4, 3).await,
         on_a.submit(4, 3).await,
     ];
-    // Agents split between the replicas: two talk to A first, one to B.
+    // With a proxy, nginx spreads the agents' requests over both replicas.
+    let tls = dir.join("tls");
+    let proxy = (reach == Reach::Proxy).then(|| {
+        std::fs::create_dir_all(&tls).unwrap();
+        make_ca(&tls, "ca");
+        make_server_cert(&tls, "ca");
+        let upstream = |base: &str| format!("server {}", base.trim_start_matches("http://"));
+        Nginx::start_conf(
+            &dir.join("nginx"),
+            &tls,
+            "bloodscan-replicas.conf",
+            &[
+                ("server 10.0.0.11:8080", upstream(&a.base)),
+                ("server 10.0.0.12:8080", upstream(&b.base)),
+            ],
+        )
+    });
+    let via_proxy = proxy
+        .as_ref()
+        .map(|nginx| format!("https://localhost:{}", nginx.port));
+    // Without one, agents split between the replicas: two talk to A first, one to B.
     let mut agents = Vec::new();
     for (name, servers) in [
         ("m1", [a.base.as_str(), b.base.as_str()]),
@@ -295,7 +349,16 @@ async fn a_replica_killed_mid_scan_loses_no_site_as_its_agents_fail_over() {
         ("m3", [b.base.as_str(), a.base.as_str()]),
     ] {
         let code = stores.admin(&dir.join("admin"), &["microscope", "add", name], "");
-        let config = agent_config(&dir, name, code.trim(), &servers);
+        let config = match &via_proxy {
+            Some(url) => agent_config(
+                &dir,
+                name,
+                code.trim(),
+                &[url.as_str()],
+                Some(&tls.join("ca.crt")),
+            ),
+            None => agent_config(&dir, name, code.trim(), &servers, None),
+        };
         agents.push(AgentProcess::spawn(&config));
     }
 
@@ -342,14 +405,28 @@ async fn a_replica_killed_mid_scan_loses_no_site_as_its_agents_fail_over() {
             .unwrap();
         assert!(image.status().is_success(), "{job}: {}", image.status());
     }
-    // The agents that talked to A went on through B.
-    for agent in &agents[..2] {
-        assert!(
-            agent.log().contains("now talking to this server"),
-            "{}",
-            agent.log()
-        );
+    match reach {
+        // The agents that talked to A went on through B.
+        Reach::Lists => {
+            for agent in &agents[..2] {
+                assert!(
+                    agent.log().contains("now talking to this server"),
+                    "{}",
+                    agent.log()
+                );
+            }
+        }
+        // nginx found A gone and sent its share to B.
+        Reach::Proxy => {
+            let errors =
+                std::fs::read_to_string(dir.join("nginx/logs/error.log")).unwrap_or_default();
+            assert!(
+                errors.contains("Connection refused") || errors.contains("upstream"),
+                "nginx never noticed A was gone:\n{errors}"
+            );
+        }
     }
+    drop(proxy);
     assert!(
         !dir.join("b").join("blobs").exists(),
         "images went to the bucket, not B's data directory"

@@ -23,7 +23,7 @@ fn openssl(dir: &Path, args: &[&str]) {
 }
 
 /// A CA (`NAME.crt`, `NAME.key`) in `dir`.
-fn make_ca(dir: &Path, name: &str) {
+pub(crate) fn make_ca(dir: &Path, name: &str) {
     openssl(
         dir,
         &[
@@ -51,7 +51,7 @@ fn make_ca(dir: &Path, name: &str) {
 }
 
 /// `server.crt`/`server.key` for localhost, signed by CA `ca`.
-fn make_server_cert(dir: &Path, ca: &str) {
+pub(crate) fn make_server_cert(dir: &Path, ca: &str) {
     std::fs::write(
         dir.join("server.ext"),
         "basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\n\
@@ -105,15 +105,34 @@ fn free_port() -> u16 {
         .port()
 }
 
-/// nginx running the deploy config, its addresses and certificates swapped for the test's.
-struct Nginx {
+/// nginx running a deploy config, its addresses and certificates swapped for the test's.
+pub(crate) struct Nginx {
     child: Child,
-    port: u16,
+    pub(crate) port: u16,
 }
 
 impl Nginx {
+    /// `deploy/nginx/bloodscan.conf` in front of the server at `upstream`.
     fn start(dir: &Path, tls: &Path, upstream: &str) -> Nginx {
-        let deploy = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/nginx/bloodscan.conf");
+        Self::start_conf(
+            dir,
+            tls,
+            "bloodscan.conf",
+            &[("http://127.0.0.1:8080", format!("http://{upstream}"))],
+        )
+    }
+
+    /// `deploy/nginx/CONF` with its listening addresses and certificates made the test's, and
+    /// the `upstreams` swaps (text in the file, its replacement) applied.
+    pub(crate) fn start_conf(
+        dir: &Path,
+        tls: &Path,
+        conf: &str,
+        upstreams: &[(&str, String)],
+    ) -> Nginx {
+        let deploy = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../deploy/nginx")
+            .join(conf);
         let site = std::fs::read_to_string(&deploy).unwrap();
         let port = free_port();
         let redirect_port = free_port();
@@ -133,10 +152,10 @@ impl Nginx {
                 "/etc/bloodscan/tls/server.key",
                 tls.join("server.key").display().to_string(),
             ),
-            ("http://127.0.0.1:8080", format!("http://{upstream}")),
         ];
         let mut site = site;
-        for (from, to) in swaps {
+        let upstreams = upstreams.iter().map(|(from, to)| (*from, to.clone()));
+        for (from, to) in swaps.into_iter().chain(upstreams) {
             assert!(
                 site.contains(from),
                 "the deploy config no longer says `{from}`"
@@ -192,7 +211,7 @@ impl Drop for Nginx {
 }
 
 /// Points an agent config at `server`, pinning `ca_file` if given.
-fn retarget(config: &Path, server: &str, ca_file: Option<PathBuf>) {
+pub(crate) fn retarget(config: &Path, server: &str, ca_file: Option<PathBuf>) {
     let text = std::fs::read_to_string(config).unwrap();
     let mut lines: Vec<String> = text
         .lines()
