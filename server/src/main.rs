@@ -227,6 +227,12 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 .read_line(&mut password)
                 .context("reading the password from standard input")?;
             let password = password.trim_end_matches(['\r', '\n']);
+            if password.is_empty() {
+                bail!(
+                    "no password on standard input: pipe one in, e.g. `echo 'a long password' | bloodscan-server user add {name} --role {}`",
+                    role.as_str()
+                );
+            }
             let (accounts, _) = stores().await?;
             admin::add_user(accounts.as_ref(), &clock, &name, role, password).await?;
             println!("added {} {name}", role.as_str());
@@ -247,7 +253,8 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Microscope(MicroscopeCommand::List) => {
             let (accounts, _) = stores().await?;
-            println!("name\tstatus\tobjective\tagent_version\tlast_seen_ms");
+            let now_ms = bloodscan_server::clock::Clock::now_ms(&clock);
+            println!("name\tstatus\tobjective\tagent_version\tlast_seen");
             for m in admin::microscopes(accounts.as_ref()).await? {
                 println!(
                     "{}\t{}\t{}\t{}\t{}",
@@ -255,7 +262,9 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                     m.status,
                     m.capabilities.map(|c| c.objective).unwrap_or_default(),
                     m.agent_version.unwrap_or_default(),
-                    m.last_seen_ms.map(|t| t.to_string()).unwrap_or_default()
+                    m.last_seen_ms
+                        .map(|t| last_seen(now_ms, t))
+                        .unwrap_or_else(|| "never".into())
                 );
             }
             Ok(())
@@ -270,6 +279,16 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// When a microscope was last heard from, for people: UTC time and how long ago.
+fn last_seen(now_ms: i64, then_ms: i64) -> String {
+    let at = u64::try_from(then_ms)
+        .ok()
+        .map(|ms| std::time::UNIX_EPOCH + std::time::Duration::from_millis(ms))
+        .map(httpdate::fmt_http_date)
+        .unwrap_or_default();
+    format!("{at} ({})", bloodscan_server::clock::ago(now_ms, then_ms))
 }
 
 /// [`open_stores`] for the command line's data directory and URL.

@@ -69,3 +69,51 @@ async fn user_revoke_ends_a_users_sessions_on_a_running_server() {
     server.kill().unwrap();
     server.wait().unwrap();
 }
+
+#[test]
+fn an_empty_password_is_named_as_missing_and_last_contact_is_shown_for_people() {
+    let data = fresh_dir("cli-people");
+    let added = run(&data, &["user", "add", "ada", "--role", "admin"], "");
+    assert!(!added.status.success());
+    let stderr = String::from_utf8_lossy(&added.stderr);
+    assert!(stderr.contains("no password on standard input"), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+
+    let listed = run(&data, &["microscope", "add", "clinic-3"], "");
+    assert!(listed.status.success());
+    let listed = run(&data, &["microscope", "list"], "");
+    let stdout = String::from_utf8_lossy(&listed.stdout);
+    let mut lines = stdout.lines();
+    assert_eq!(
+        lines.next(),
+        Some("name\tstatus\tobjective\tagent_version\tlast_seen")
+    );
+    let row: Vec<&str> = lines.next().unwrap().split('\t').collect();
+    assert_eq!((row[0], row[4]), ("clinic-3", "never"), "{stdout}");
+}
+
+#[tokio::test]
+async fn a_microscope_heard_from_is_listed_with_the_time_and_how_long_ago() {
+    let data = fresh_dir("cli-seen");
+    let added = run(&data, &["microscope", "add", "clinic-4"], "");
+    assert!(added.status.success());
+    let code = String::from_utf8_lossy(&added.stdout).trim().to_owned();
+    let (mut server, base) = support::serve(BIN, &data, Stdio::null());
+    let enrolled = reqwest::Client::new()
+        .post(format!("{base}/api/v1/enrol"))
+        .json(&json!({"code": code, "agent_version": "test", "capabilities": {"objective": "100x-oil"}}))
+        .send()
+        .await
+        .unwrap();
+    assert!(enrolled.status().is_success(), "{}", enrolled.status());
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let listed = run(&data, &["microscope", "list"], "");
+    let stdout = String::from_utf8_lossy(&listed.stdout);
+    let row: Vec<&str> = stdout.lines().nth(1).unwrap().split('\t').collect();
+    // e.g. "Fri, 18 Dec 2026 19:40:00 GMT (0 s ago)"
+    assert!(
+        row[4].contains(" GMT (") && row[4].ends_with(" s ago)"),
+        "{stdout}"
+    );
+}

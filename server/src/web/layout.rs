@@ -95,16 +95,7 @@ pub fn time(ms: i64) -> Markup {
     html! { time data-ms=(ms) { (text) } }
 }
 
-/// How long ago, in the largest sensible unit.
-pub fn ago(now_ms: i64, then_ms: i64) -> String {
-    let s = (now_ms - then_ms).max(0) / 1000;
-    match s {
-        0..60 => format!("{s} s ago"),
-        60..3600 => format!("{} min ago", s / 60),
-        3600..86_400 => format!("{} h ago", s / 3600),
-        _ => format!("{} days ago", s / 86_400),
-    }
-}
+pub use crate::clock::ago;
 
 /// Seconds as `1 h 20 min`, `4 min 10 s` or `12.3 s`.
 pub fn duration(s: f64) -> String {
