@@ -489,15 +489,15 @@ async fn cycles(quick: bool) {
     );
 }
 
-/// Streams stacks of nine 2 MB images from four agents and reports MB/s of image bytes stored,
-/// on local disk or, given an endpoint, in the S3 server's bucket.
-async fn uploads(quick: bool, s3: Option<&str>) {
+/// Streams stacks of nine 2 MB images from `agents` agents and reports MB/s of image bytes
+/// stored, on local disk or, given an endpoint, in the S3 server's bucket.
+async fn uploads(quick: bool, s3: Option<&str>, agents: u32) {
     let server = match s3 {
         Some(endpoint) => Server::start_on_s3("uploads-s3", endpoint),
         None => Server::start("uploads"),
     };
     let client = Arc::new(Client::new(&server.base).await);
-    let agents = 4u32;
+
     let sites_each = if quick { 3 } else { 12 };
     for _ in 0..agents {
         client.submit(sites_each).await;
@@ -817,12 +817,15 @@ fn main() {
             cycles(quick).await;
         }
         if run("uploads") && store != Some("postgres") {
-            uploads(quick, None).await;
+            uploads(quick, None, 4).await;
         }
         if run("uploads") && store != Some("sqlite") {
             match std::env::var("BLOODSCAN_TEST_S3_ENDPOINT") {
                 Ok(endpoint) => {
-                    uploads(quick, Some(&endpoint)).await;
+                    // A store across the network is latency as much as bandwidth: more agents
+                    // at once hide it, as a fleet does.
+                    uploads(quick, Some(&endpoint), 4).await;
+                    uploads(quick, Some(&endpoint), 16).await;
                     s3_ceiling(quick, &endpoint).await;
                 }
                 Err(_) => {

@@ -43,6 +43,14 @@ pub fn s3_client(config: &S3Config) -> Result<AmazonS3, object_store::Error> {
             .with_allow_http(endpoint.starts_with("http://"))
             .with_endpoint(endpoint);
     }
+    // Over TLS the body's own SHA-256 in the signature is a second hash of every image (the
+    // staging already verified it against its name) for nothing TLS does not already give;
+    // over plain HTTP the signed hash is what keeps a body damaged on the way out of the store.
+    let tls = config
+        .endpoint
+        .as_deref()
+        .is_none_or(|e| e.starts_with("https://"));
+    builder = builder.with_unsigned_payload(tls);
     if let Some(region) = &config.region {
         builder = builder.with_region(region);
     }
