@@ -108,6 +108,7 @@ fn zseries_bad_input_is_a_one_line_error() {
 #[test]
 fn sim_scan_writes_openflexure_named_stills_with_their_positions() {
     let dir = std::env::temp_dir().join(format!("bloodscan-scan-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
     let out = std::process::Command::new(env!("CARGO_BIN_EXE_bloodscan-agent"))
         .args([
             "sim",
@@ -165,6 +166,56 @@ fn sim_scan_writes_openflexure_named_stills_with_their_positions() {
         focused += usize::from(meta["bloodscan"]["focused"].as_bool().unwrap());
     }
     assert_eq!(focused, 2, "one focused image per site");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// `sim scan --nx NX --ny 1 --out DIR` plus `extra`.
+fn sim_scan(dir: &std::path::Path, nx: &str, extra: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_bloodscan-agent"))
+        .args(["sim", "scan", "--nx", nx, "--ny", "1", "--out"])
+        .arg(dir)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+fn stills_in(dir: &std::path::Path) -> usize {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .path()
+                .extension()
+                .is_some_and(|x| x == "jpeg")
+        })
+        .count()
+}
+
+#[test]
+fn sim_scan_refuses_a_folder_that_is_not_empty_unless_forced_and_then_replaces_only_the_scan() {
+    let dir = std::env::temp_dir().join(format!("bloodscan-rescan-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    assert!(sim_scan(&dir, "2", &[]).status.success());
+    assert_eq!(stills_in(&dir), 6);
+    std::fs::write(dir.join("notes.txt"), "the user's own file").unwrap();
+
+    let refused = sim_scan(&dir, "1", &[]);
+    assert!(!refused.status.success());
+    let stderr = String::from_utf8_lossy(&refused.stderr);
+    assert!(stderr.contains("is not empty"), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    assert_eq!(stills_in(&dir), 6, "nothing touched");
+
+    let forced = sim_scan(&dir, "1", &["--force"]);
+    assert!(
+        forced.status.success(),
+        "{}",
+        String::from_utf8_lossy(&forced.stderr)
+    );
+    // Only the new scan's three stills, and the user's file kept.
+    assert_eq!(stills_in(&dir), 3);
+    assert!(dir.join("notes.txt").exists());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

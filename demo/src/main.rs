@@ -20,7 +20,8 @@ use clap::Parser;
 #[derive(Debug, Parser)]
 #[command(version, about)]
 struct Args {
-    /// Where the database, images and agent spools go (wiped first).
+    /// Where the database, images and agent spools go: wiped first if an earlier demo made it,
+    /// refused if it holds anything else.
     #[arg(long, default_value = "demo-data")]
     dir: PathBuf,
     /// Address to serve on.
@@ -42,6 +43,34 @@ struct Args {
     via: String,
 }
 
+/// Marks a folder as the demo's own, so a later run may wipe it.
+const MARKER: &str = ".bloodscan-demo";
+
+/// Empties `dir` for a new demo when an earlier demo made it (its marker is there); refuses a
+/// folder that holds anything else rather than delete someone's files.
+fn clear_demo_dir(dir: &std::path::Path) -> anyhow::Result<()> {
+    let holds_anything = match std::fs::read_dir(dir) {
+        Ok(mut entries) => entries.next().is_some(),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => false,
+        Err(e) => return Err(anyhow::anyhow!("--dir {}: {e}", dir.display())),
+    };
+    if holds_anything {
+        if !dir.join(MARKER).exists() {
+            anyhow::bail!(
+                "--dir {} is not empty and no earlier demo made it (no {MARKER} in it): name a new or empty folder",
+                dir.display()
+            );
+        }
+        std::fs::remove_dir_all(dir).with_context(|| format!("clearing {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::write(
+        dir.join(MARKER),
+        "made by bloodscan-demo; the next run wipes this folder\n",
+    )
+    .with_context(|| format!("marking {}", dir.display()))
+}
+
 fn main() -> anyhow::Result<()> {
     bloodscan_logging::init("warn,re_chunk=error");
     let args = Args::parse();
@@ -49,10 +78,7 @@ fn main() -> anyhow::Result<()> {
 }
 
 async fn demo(args: Args) -> anyhow::Result<()> {
-    if args.dir.exists() {
-        std::fs::remove_dir_all(&args.dir)
-            .with_context(|| format!("clearing {}", args.dir.display()))?;
-    }
+    clear_demo_dir(&args.dir)?;
     let data_dir = args.dir.join("server");
     let mut config = ServerConfig::new(data_dir.clone());
     config.listen = args.listen;
@@ -236,4 +262,21 @@ async fn demo(args: Args) -> anyhow::Result<()> {
     let _ = stop.send(true);
     server.stop().await?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_folder_an_earlier_demo_made_is_wiped_and_marked_again() {
+        let dir = std::env::temp_dir().join(format!("bloodscan-demo-own-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        clear_demo_dir(&dir).unwrap();
+        std::fs::write(dir.join("old.sqlite3"), "an earlier demo").unwrap();
+        clear_demo_dir(&dir).unwrap();
+        assert!(!dir.join("old.sqlite3").exists());
+        assert!(dir.join(MARKER).exists());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

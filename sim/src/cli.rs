@@ -109,9 +109,13 @@ pub enum SimCommand {
         /// Still resolution, WIDTHxHEIGHT.
         #[arg(long, default_value = "832x624")]
         resolution: String,
-        /// Output directory.
+        /// Output directory: new or empty, unless --force.
         #[arg(long)]
         out: PathBuf,
+        /// Replace an earlier scan in --out (its `.jpeg` stills and scan.json; nothing else)
+        /// instead of refusing a folder that is not empty.
+        #[arg(long)]
+        force: bool,
     },
     /// Serve a simulated Sangaboard on a pseudo-terminal (its path is the first line printed)
     /// until stopped; with --camera-listen, also the microscope's camera over HTTP.
@@ -321,6 +325,35 @@ fn evaluate(
     Ok(())
 }
 
+/// Makes sure a scan into `out` cannot mix with what is there: a folder that is not empty is
+/// refused, or with `force` loses what an earlier scan wrote (stills, scan.json) and only that.
+fn clear_for_scan(out: &std::path::Path, force: bool) -> anyhow::Result<()> {
+    let entries = match std::fs::read_dir(out) {
+        Ok(entries) => entries.collect::<Result<Vec<_>, _>>()?,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(anyhow::anyhow!("--out {}: {e}", out.display())),
+    };
+    if entries.is_empty() {
+        return Ok(());
+    }
+    if !force {
+        anyhow::bail!(
+            "--out {} is not empty ({} entries): a scan there would mix with them; name a new folder, or --force to replace an earlier scan",
+            out.display(),
+            entries.len()
+        );
+    }
+    for entry in entries {
+        let path = entry.path();
+        let scan_file = path.extension().is_some_and(|x| x == "jpeg")
+            || path.file_name().is_some_and(|n| n == "scan.json");
+        if scan_file && entry.file_type()?.is_file() {
+            std::fs::remove_file(&path)?;
+        }
+    }
+    Ok(())
+}
+
 fn sim(command: SimCommand) -> anyhow::Result<()> {
     match command {
         SimCommand::Scan {
@@ -332,6 +365,7 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
             save,
             resolution,
             out,
+            force,
         } => {
             use bloodscan_microscope::hardware::{Clock, Resolution, Stage, Steps3};
             use bloodscan_microscope::procedures::scan::{
@@ -361,6 +395,7 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
             let (mut stage, mut camera, clock) =
                 (microscope.stage(), microscope.camera(), microscope.clock());
             let sites = plan.sites(&stage.travel())?;
+            clear_for_scan(&out, force)?;
             std::fs::create_dir_all(&out)?;
             let mut focus = bloodscan_microscope::procedures::method::MethodFocus::new(
                 method,
