@@ -192,7 +192,9 @@ async fn stored_stack(
     .await
 }
 
-/// Inserts a new site's stack, or nothing when a concurrent upload stored the site first.
+/// Inserts a new site's stack with its image rows in one statement, or nothing: when the site
+/// is stored already (a retry, a conflict, a concurrent upload first) or one of its images'
+/// blobs is not the job's. The caller then judges which.
 async fn insert_stack(
     conn: &mut PgConnection,
     job_id: &str,
@@ -201,11 +203,22 @@ async fn insert_stack(
 ) -> Result<Option<i64>, sqlx::Error> {
     let upload = stack.upload;
     let row: Option<(i64,)> = sqlx::query_as(
-        "INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome,
-                             sharpest_index, focused_index, fitted_peak_z_steps, warnings_json,
-                             modelled_s, wall_s, diagnostics_json, content_sha256, created_ms)
-         VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15)
-         ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id",
+        "WITH ins AS (
+            INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome,
+                                sharpest_index, focused_index, fitted_peak_z_steps, warnings_json,
+                                modelled_s, wall_s, diagnostics_json, content_sha256, created_ms)
+            SELECT $1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15
+             WHERE NOT EXISTS (
+                SELECT 1 FROM jsonb_array_elements($16::jsonb) AS i(image)
+                  LEFT JOIN job_blobs b ON b.job_id = $1 AND b.sha256 = i.image->>'sha256'
+                 WHERE b.sha256 IS NULL)
+            ON CONFLICT (job_id, site_index) DO NOTHING RETURNING id),
+         images AS (
+            INSERT INTO stack_images (stack_id, stack_index, z_steps, sha256)
+            SELECT ins.id, i.stack_index, i.z_steps, i.sha256
+              FROM ins, jsonb_to_recordset($16::jsonb)
+                   AS i(stack_index bigint, z_steps bigint, sha256 text))
+         SELECT id FROM ins",
     )
     .bind(job_id)
     .bind(i64::from(upload.site_index))
@@ -222,13 +235,10 @@ async fn insert_stack(
     .bind(&columns.diagnostics_json)
     .bind(stack.content_sha256)
     .bind(stack.now_ms)
+    .bind(&columns.images_json)
     .fetch_optional(&mut *conn)
     .await?;
-    let Some((stack_id,)) = row else {
-        return Ok(None);
-    };
-    insert_images(conn, stack_id, &columns.images_json).await?;
-    Ok(Some(stack_id))
+    Ok(row.map(|(id,)| id))
 }
 
 /// Overwrites stack `stack_id` (a failed site of an earlier attempt) with a new attempt's.
@@ -411,15 +421,21 @@ impl JobStore for PostgresJobStore {
             // The job it already holds, resumed under a new attempt.
             Some((id, attempt)) => {
                 end_attempt(&mut tx, &id, attempt, now_ms, AttemptEnd::Superseded).await?;
-                sqlx::query_as(
+                let taken: Option<(String, i64, String)> = sqlx::query_as(
                     "UPDATE jobs SET attempt = attempt + 1, lease_expires_ms = $1
                       WHERE id = $2 RETURNING id, attempt, spec_json",
                 )
                 .bind(lease_expires_ms)
                 .bind(&id)
                 .fetch_optional(&mut *tx)
-                .await?
+                .await?;
+                if let Some((job_id, attempt, _)) = &taken {
+                    open_attempt(&mut tx, job_id, *attempt, agent, now_ms).await?;
+                }
+                taken
             }
+            // The best queued job, its attempt opened and the claim logged in the same
+            // statement: one round trip where three were (this is the queue's hot path).
             None => {
                 sqlx::query_as(
                     "WITH pick AS (
@@ -427,18 +443,28 @@ impl JobStore for PostgresJobStore {
                            AND (target_microscope = $4
                                 OR (target_microscope IS NULL AND target_objective = $5))
                          ORDER BY priority DESC, created_ms, seq LIMIT 1
-                           FOR UPDATE SKIP LOCKED)
-                     UPDATE jobs j SET state = 'running', attempt = j.attempt + 1,
-                            microscope_id = $1, lease_expires_ms = $2,
-                            started_ms = COALESCE(j.started_ms, $3)
-                       FROM pick WHERE j.id = pick.id
-                     RETURNING j.id, j.attempt, j.spec_json",
+                           FOR UPDATE SKIP LOCKED),
+                     taken AS (
+                        UPDATE jobs j SET state = 'running', attempt = j.attempt + 1,
+                               microscope_id = $1, lease_expires_ms = $2,
+                               started_ms = COALESCE(j.started_ms, $3)
+                          FROM pick WHERE j.id = pick.id
+                        RETURNING j.id, j.attempt, j.spec_json),
+                     opened AS (
+                        INSERT INTO attempts (job_id, attempt, microscope_id, started_ms)
+                        SELECT id, attempt, $1, $3 FROM taken),
+                     logged AS (
+                        INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+                        SELECT id, $3, $6, attempt, $7 FROM taken)
+                     SELECT id, attempt, spec_json FROM taken",
                 )
                 .bind(agent.id)
                 .bind(lease_expires_ms)
                 .bind(now_ms)
                 .bind(&agent.name)
                 .bind(&agent.objective)
+                .bind(EventKind::Claimed.as_str())
+                .bind(format!("by {}", agent.name))
                 .fetch_optional(&mut *tx)
                 .await?
             }
@@ -447,7 +473,6 @@ impl JobStore for PostgresJobStore {
             tx.rollback().await?;
             return Ok(None);
         };
-        open_attempt(&mut tx, &job_id, attempt, agent, now_ms).await?;
         tx.commit().await?;
         let attempt = u32::try_from(attempt).map_err(|e| JobError::Store(e.to_string()))?;
         // Read after the commit: once this attempt holds the job, only it can store sites.
@@ -572,8 +597,18 @@ impl JobStore for PostgresJobStore {
             )
             .into());
         }
-        let mut stored = stored_stack(&mut tx, job_id, upload.site_index).await?;
-        if stored.is_none() {
+        // The common case in one statement: a new site, every blob the job's.
+        if let Some(stack_id) = insert_stack(&mut tx, job_id, &stack, &columns).await? {
+            tx.commit().await?;
+            return Ok(StackReceipt {
+                stack_id,
+                duplicate: false,
+            });
+        }
+        // Not inserted: the site is stored (by this upload before, another, or a concurrent
+        // one), or an image's blob is missing; judged in that order.
+        let stored = stored_stack(&mut tx, job_id, upload.site_index).await?;
+        let Some((stack_id, stored_sha, outcome, stored_attempt)) = stored else {
             if let Some((i, sha256)) =
                 first_missing_blob(&mut tx, job_id, &columns.images_json).await?
             {
@@ -583,17 +618,6 @@ impl JobStore for PostgresJobStore {
                 )
                 .into());
             }
-            if let Some(stack_id) = insert_stack(&mut tx, job_id, &stack, &columns).await? {
-                tx.commit().await?;
-                return Ok(StackReceipt {
-                    stack_id,
-                    duplicate: false,
-                });
-            }
-            // A concurrent upload of the same site committed first: judge against it.
-            stored = stored_stack(&mut tx, job_id, upload.site_index).await?;
-        }
-        let Some((stack_id, stored_sha, outcome, stored_attempt)) = stored else {
             return Err(JobError::Store(
                 "the site's stack was neither inserted nor found".into(),
             ));
