@@ -144,19 +144,42 @@ impl Shared {
             .json(body)
     }
 
-    async fn job_attempt(&self, job: &str) -> u64 {
+    /// `GET /api/v1{path}` on the first replica as the admin; Null when it did not answer.
+    async fn admin_get(&self, path: &str) -> Value {
         let base = &self.fleet.replicas[0];
-        let Ok(r) = self
+        match self
             .http
-            .get(format!("{base}/api/v1/jobs/{job}"))
+            .get(format!("{base}/api/v1{path}"))
             .bearer_auth(&self.fleet.admin)
             .send()
             .await
-        else {
-            return 0;
-        };
-        let view: Value = r.json().await.unwrap_or(Value::Null);
+        {
+            Ok(r) => r.json().await.unwrap_or(Value::Null),
+            Err(_) => Value::Null,
+        }
+    }
+
+    async fn job_attempt(&self, job: &str) -> u64 {
+        let view = self.admin_get(&format!("/jobs/{job}")).await;
         view["attempt"].as_u64().unwrap_or(0)
+    }
+
+    /// `PUT` of `image` as a blob of `lease`'s job, under its attempt.
+    fn put_blob(
+        &self,
+        base: &str,
+        token: &str,
+        lease: &Lease,
+        image: &[u8],
+    ) -> reqwest::RequestBuilder {
+        let sha = sha256_hex(image);
+        self.http
+            .put(format!(
+                "{base}/api/v1/jobs/{}/blobs/{sha}?attempt={}",
+                lease.job_id, lease.attempt
+            ))
+            .bearer_auth(token)
+            .body(image.to_vec())
     }
 }
 
@@ -298,17 +321,7 @@ pub async fn run(fleet: Fleet, plan: LoadPlan) -> LoadReport {
         tokio::time::sleep(Duration::from_millis(250)).await;
         let mut still = Vec::new();
         for job in unfinished {
-            let base = &shared.fleet.replicas[0];
-            let view: Value = match shared
-                .http
-                .get(format!("{base}/api/v1/jobs/{job}"))
-                .bearer_auth(&shared.fleet.admin)
-                .send()
-                .await
-            {
-                Ok(r) => r.json().await.unwrap_or(Value::Null),
-                Err(_) => Value::Null,
-            };
+            let view = shared.admin_get(&format!("/jobs/{job}")).await;
             if !matches!(
                 view["state"].as_str(),
                 Some("succeeded" | "failed" | "cancelled")
@@ -338,33 +351,14 @@ pub async fn run(fleet: Fleet, plan: LoadPlan) -> LoadReport {
     };
     // The checker: every site of every job stored exactly once.
     for job in &jobs {
-        let base = &shared.fleet.replicas[0];
-        let view: Value = shared
-            .http
-            .get(format!("{base}/api/v1/jobs/{job}"))
-            .bearer_auth(&shared.fleet.admin)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let view = shared.admin_get(&format!("/jobs/{job}")).await;
         let succeeded = view["state"] == "succeeded";
         if succeeded {
             report.succeeded += 1;
         } else {
             report.unfinished.push(format!("{job}: {}", view["state"]));
         }
-        let stacks: Value = shared
-            .http
-            .get(format!("{base}/api/v1/jobs/{job}/stacks"))
-            .bearer_auth(&shared.fleet.admin)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
+        let stacks = shared.admin_get(&format!("/jobs/{job}/stacks")).await;
         let mut counts: BTreeMap<u64, usize> = BTreeMap::new();
         for s in stacks.as_array().map(Vec::as_slice).unwrap_or_default() {
             *counts.entry(s["site_index"].as_u64().unwrap()).or_default() += 1;
@@ -459,7 +453,6 @@ async fn agent(
 /// Uploads `site`'s image and stack, retrying server errors; false when fenced.
 async fn upload_site(shared: &Shared, base: &str, token: &str, lease: &Lease, site: u32) -> bool {
     let image = jpeg_like(&format!("{}/{site}", lease.job_id), 2000);
-    let sha = sha256_hex(&image);
     let upload = serde_json::to_value(stack_upload(
         lease.attempt,
         site,
@@ -467,14 +460,7 @@ async fn upload_site(shared: &Shared, base: &str, token: &str, lease: &Lease, si
     ))
     .unwrap();
     for _ in 0..20 {
-        let put = shared
-            .http
-            .put(format!(
-                "{base}/api/v1/jobs/{}/blobs/{sha}?attempt={}",
-                lease.job_id, lease.attempt
-            ))
-            .bearer_auth(token)
-            .body(image.clone());
+        let put = shared.put_blob(base, token, lease, &image);
         match shared.timed("blob", put).await {
             Some((409, _)) => return false,
             Some((s, _)) if s < 300 => {}
@@ -509,15 +495,7 @@ async fn zombie(shared: Arc<Shared>, base: String, token: String, lease: Lease, 
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
     let image = jpeg_like(&format!("{}/{site}/zombie", lease.job_id), 2000);
-    let sha = sha256_hex(&image);
-    let blob = shared
-        .http
-        .put(format!(
-            "{base}/api/v1/jobs/{}/blobs/{sha}?attempt={}",
-            lease.job_id, lease.attempt
-        ))
-        .bearer_auth(&token)
-        .body(image.clone());
+    let blob = shared.put_blob(&base, &token, &lease, &image);
     let upload = serde_json::to_value(stack_upload(
         lease.attempt,
         site,
