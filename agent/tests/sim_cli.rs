@@ -237,6 +237,14 @@ fn compare_writes_every_file_and_key() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // A short table for people, the methods side by side; the rest is in the files.
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.starts_with("| | plain | smart-paper | smart |"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("| unflagged misses |"), "{stdout}");
+    assert!(stdout.lines().count() <= 12, "{stdout}");
     let all: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("comparison.json")).unwrap())
             .unwrap();

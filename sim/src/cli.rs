@@ -46,6 +46,9 @@ pub enum Command {
         /// (virtual seconds per real second, e.g. sangaboard@3).
         #[arg(long, default_value = "direct")]
         via: String,
+        /// Print the full summaries as JSON instead of the short table.
+        #[arg(long)]
+        json: bool,
     },
     /// The simulated microscope.
     Sim {
@@ -76,7 +79,8 @@ pub fn run(command: Command) -> anyhow::Result<()> {
             seed,
             out,
             via,
-        } => evaluate(scenario, method, compare, sites, seed, &out, &via),
+            json,
+        } => evaluate(scenario, method, compare, sites, seed, &out, &via, json),
         Command::Sim { command } => sim(command),
     }
 }
@@ -259,6 +263,7 @@ fn evaluate(
     seed: u64,
     out: &std::path::Path,
     via: &str,
+    json: bool,
 ) -> anyhow::Result<()> {
     use crate::evaluate::{self, EvalMethod, Via};
     let via: Via = via.parse()?;
@@ -321,7 +326,15 @@ fn evaluate(
             serde_json::to_string_pretty(&summaries)? + "\n",
         )?;
     }
-    println!("{}", serde_json::to_string_pretty(&summaries)?);
+    if json {
+        println!("{}", serde_json::to_string_pretty(&summaries)?);
+    } else {
+        print!("{}", evaluate::summary_table(&summaries));
+        println!(
+            "Everything else: summary.json and stacks.csv in {} (or --json).",
+            out.display()
+        );
+    }
     Ok(())
 }
 

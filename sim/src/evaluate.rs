@@ -600,3 +600,54 @@ pub fn write(
     std::fs::write(&path, lines).map_err(err(&path))?;
     Ok(())
 }
+
+/// The methods side by side, one row per figure, as the README's table: what a person reads at
+/// the end of `evaluate` (the files and `--json` hold the rest).
+pub fn summary_table(summaries: &[Summary]) -> String {
+    fn pct(f: f64) -> String {
+        if f.is_finite() {
+            format!("{:.0} %", f * 100.0)
+        } else {
+            "—".into()
+        }
+    }
+    type Row = (&'static str, fn(&Summary) -> String);
+    let rows: [Row; 8] = [
+        ("stacks", |s| s.stacks.to_string()),
+        ("sharpest image in the central three", |s| {
+            pct(s.central_three_fraction)
+        }),
+        ("chosen image within ½ depth of field", |s| {
+            pct(s.within_half_dof_fraction)
+        }),
+        ("true error of the chosen image, median / p95", |s| {
+            format!(
+                "{:.2} / {:.2} µm",
+                s.focus_error_um.median, s.focus_error_um.p95
+            )
+        }),
+        ("unflagged misses", |s| s.unflagged_misses.to_string()),
+        ("flagged for review", |s| s.flagged.to_string()),
+        ("restarts / extensions", |s| {
+            format!("{} / {}", s.restarts, s.extensions)
+        }),
+        ("10 × 10 × 9 scan, modelled", |s| {
+            format!("{:.0} min", s.modelled_min_per_10x10x9_scan)
+        }),
+    ];
+    let mut table = String::from("|");
+    for s in summaries {
+        table.push_str(&format!(" | {}", s.method.name()));
+    }
+    table.push_str(" |\n|---|");
+    table.push_str(&"---|".repeat(summaries.len()));
+    table.push('\n');
+    for (label, value) in &rows {
+        table.push_str(&format!("| {label}"));
+        for s in summaries {
+            table.push_str(&format!(" | {}", value(s)));
+        }
+        table.push_str(" |\n");
+    }
+    table
+}
