@@ -331,8 +331,9 @@ fn evaluate(
     } else {
         print!("{}", evaluate::summary_table(&summaries));
         println!(
-            "Everything else: summary.json and stacks.csv in {} (or --json).",
-            out.display()
+            "The rest is in {}: summary.json and stacks.csv{}, histogram.png; --json prints the summaries.",
+            out.display(),
+            if compare { " per method" } else { "" }
         );
     }
     Ok(())
