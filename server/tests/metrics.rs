@@ -177,3 +177,99 @@ async fn a_metrics_token_closes_the_endpoint_to_everyone_else() {
     assert_eq!(scrape.status(), 200);
     assert!(scrape.text().await.unwrap().ends_with("# EOF\n"));
 }
+
+/// Every `expr` of a Grafana dashboard's panels.
+fn dashboard_exprs(dashboard: &serde_json::Value) -> Vec<String> {
+    dashboard["panels"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|p| p["targets"].as_array().cloned().unwrap_or_default())
+        .map(|t| t["expr"].as_str().unwrap().to_owned())
+        .collect()
+}
+
+#[tokio::test]
+async fn the_grafana_dashboard_asks_prometheus_only_for_what_the_server_exports() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../deploy/grafana/bloodscan.json"
+    );
+    let dashboard: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let exprs = dashboard_exprs(&dashboard);
+    assert!(exprs.len() >= 8, "{exprs:?}");
+
+    // Each series a panel names is one /metrics serves (a histogram's as `_bucket`), after a
+    // little traffic: a stack stored, requests timed.
+    let t = start("metrics-dashboard").await;
+    let m = t.microscope("m", "100x-oil").await;
+    t.submit(&spec(1, 1)).await;
+    let lease = t.claim(&m).await.unwrap();
+    t.upload_site(&m, &lease, 0).await;
+    let text = t
+        .http
+        .get(format!("{}/metrics", t.base))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let served: std::collections::BTreeSet<&str> = text
+        .lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter_map(|l| l.split(['{', ' ']).next())
+        .collect();
+    for expr in &exprs {
+        let names = expr
+            .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+            .filter(|w| w.starts_with("bloodscan_"));
+        for name in names {
+            // A family is declared by its base name; its samples carry the type's suffix.
+            let family = ["_total", "_bucket", "_count", "_sum"]
+                .iter()
+                .find_map(|suffix| name.strip_suffix(suffix))
+                .unwrap_or(name);
+            let declared = text.contains(&format!("# TYPE {family} "));
+            assert!(
+                served.contains(name) || declared,
+                "the dashboard asks for {name}, which /metrics does not serve ({expr}):\n{text}"
+            );
+        }
+    }
+
+    // Each expression is PromQL Prometheus's own parser accepts: promtool checks them as the
+    // expressions of recording rules.
+    let rules = fresh_dir("dashboard-rules").join("dashboard.rules.yml");
+    let mut yaml = String::from("groups:\n  - name: dashboard\n    rules:\n");
+    for (i, expr) in exprs.iter().enumerate() {
+        let quoted = serde_json::to_string(expr).unwrap();
+        yaml.push_str(&format!(
+            "      - record: dashboard:panel_{i}\n        expr: {quoted}\n"
+        ));
+    }
+    std::fs::write(&rules, yaml).unwrap();
+    let checked = match Command::new("promtool")
+        .arg("check")
+        .arg("rules")
+        .arg(&rules)
+        .output()
+    {
+        Ok(out) => out,
+        Err(e) => {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI checks the dashboard with promtool (.ci/run installs it): {e}"
+            );
+            eprintln!("skipped the PromQL check: no promtool ({e})");
+            return;
+        }
+    };
+    assert!(
+        checked.status.success(),
+        "promtool refused a panel's expression:\n{}{}",
+        String::from_utf8_lossy(&checked.stdout),
+        String::from_utf8_lossy(&checked.stderr)
+    );
+}
