@@ -10,44 +10,24 @@ const HEIGHT: usize = 420;
 const MARGIN_L: usize = 60;
 const MARGIN_B: usize = 50;
 const MARGIN_T: usize = 30;
-const SCALE: usize = 2;
+const SCALE: usize = 1;
 
-/// 3×5 glyphs for the characters the figure needs; rows top to bottom, bits left to right.
-fn glyph(c: char) -> [u8; 5] {
-    match c {
-        '0' => [7, 5, 5, 5, 7],
-        '1' => [2, 6, 2, 2, 7],
-        '2' => [7, 1, 7, 4, 7],
-        '3' => [7, 1, 3, 1, 7],
-        '4' => [5, 5, 7, 1, 1],
-        '5' => [7, 4, 7, 1, 7],
-        '6' => [7, 4, 7, 5, 7],
-        '7' => [7, 1, 1, 2, 2],
-        '8' => [7, 5, 7, 5, 7],
-        '9' => [7, 5, 7, 1, 7],
-        '%' => [5, 1, 2, 4, 5],
-        '-' => [0, 0, 7, 0, 0],
-        'a' => [0, 7, 1, 7, 7],
-        'e' => [7, 5, 7, 4, 7],
-        'f' => [3, 4, 7, 4, 4],
-        'i' => [2, 0, 2, 2, 2],
-        'l' => [4, 4, 4, 4, 6],
-        'm' => [0, 7, 7, 5, 5],
-        'n' => [0, 6, 5, 5, 5],
-        'o' => [0, 7, 5, 5, 7],
-        'p' => [7, 5, 7, 4, 4],
-        'r' => [0, 7, 4, 4, 4],
-        's' => [7, 4, 7, 1, 7],
-        't' => [4, 7, 4, 4, 3],
-        'u' => [0, 5, 5, 5, 7],
-        'c' => [0, 7, 4, 4, 7],
-        'g' => [7, 5, 7, 1, 7],
-        'h' => [4, 4, 7, 5, 5],
-        'k' => [4, 5, 6, 5, 5],
-        'x' => [0, 5, 2, 2, 5],
-        ' ' => [0; 5],
-        _ => [7, 7, 7, 7, 7],
+/// Pixels a glyph of the font takes, before [`SCALE`].
+const GLYPH_PX: usize = 8;
+
+/// The 8 × 8 bitmap of `c` from the public-domain font8x8 set (every printable ASCII
+/// character, upper and lower case); a box for anything else. Rows top to bottom, the lowest bit
+/// leftmost.
+fn glyph(c: char) -> [u8; 8] {
+    match u32::from(c) {
+        code @ 0x20..=0x7e => font8x8::legacy::BASIC_LEGACY[code as usize],
+        _ => [0xff, 0x81, 0x81, 0x81, 0x81, 0x81, 0x81, 0xff],
     }
+}
+
+/// Width of `s` as drawn, px.
+fn text_width(s: &str) -> usize {
+    s.chars().count() * GLYPH_PX * SCALE
 }
 
 struct Canvas {
@@ -69,12 +49,11 @@ impl Canvas {
     }
     fn text(&mut self, x: usize, y: usize, s: &str) {
         for (k, ch) in s.chars().enumerate() {
-            let g = glyph(ch);
-            for (row, bits) in g.iter().enumerate() {
-                for col in 0..3 {
-                    if bits & (4 >> col) != 0 {
+            for (row, bits) in glyph(ch).iter().enumerate() {
+                for col in 0..GLYPH_PX {
+                    if bits & (1 << col) != 0 {
                         self.rect(
-                            x + (k * 4 + col) * SCALE,
+                            x + (k * GLYPH_PX + col) * SCALE,
                             y + row * SCALE,
                             SCALE,
                             SCALE,
@@ -103,7 +82,8 @@ pub fn histogram_png(series: &[(String, Vec<u64>)], path: &Path) -> Result<(), S
     for q in 0..=4 {
         let y = base - plot_h * q / 4;
         c.rect(MARGIN_L, y, plot_w, 1, [210, 210, 210]);
-        c.text(MARGIN_L - 36, y - 4, &format!("{}%", q * 25));
+        let label = format!("{} %", q * 25);
+        c.text(MARGIN_L - 6 - text_width(&label), y - 4, &label);
     }
     c.rect(MARGIN_L, MARGIN_T, 2, plot_h, [0, 0, 0]);
     c.rect(MARGIN_L, base, plot_w, 2, [0, 0, 0]);
@@ -121,23 +101,25 @@ pub fn histogram_png(series: &[(String, Vec<u64>)], path: &Path) -> Result<(), S
             let x = MARGIN_L + p * slot + slot / 10 + k * bar;
             c.rect(x, base - h, bar.max(1), h, COLOURS[k]);
         }
+        let label = (p + 1).to_string();
         c.text(
-            MARGIN_L + p * slot + slot / 2 - 3,
+            MARGIN_L + p * slot + slot / 2 - text_width(&label) / 2,
             base + 10,
-            &(p + 1).to_string(),
+            &label,
         );
     }
+    let title = "Sharpest image position in the stack";
     c.text(
-        MARGIN_L + plot_w / 2 - 80,
-        base + 30,
-        "sharpest image position",
+        MARGIN_L + plot_w / 2 - text_width(title) / 2,
+        base + 28,
+        title,
     );
     // Legend, top right.
     for (k, (name, _)) in series.iter().enumerate() {
         let y = MARGIN_T + 4 + k * 16;
         let x = WIDTH - 220;
         c.rect(x, y, 12, 10, COLOURS[k]);
-        c.text(x + 18, y, &name.to_lowercase());
+        c.text(x + 18, y + 1, name);
     }
     let file = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut enc = png::Encoder::new(std::io::BufWriter::new(file), WIDTH as u32, HEIGHT as u32);
@@ -146,4 +128,19 @@ pub fn histogram_png(series: &[(String, Vec<u64>)], path: &Path) -> Result<(), S
     let mut w = enc.write_header().map_err(|e| e.to_string())?;
     w.write_image_data(&c.px).map_err(|e| e.to_string())?;
     w.finish().map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_character_of_the_labels_has_its_own_glyph_in_both_cases() {
+        let fallback = glyph('\u{2603}');
+        for c in "Sharpest image position in the stack 0123456789 % smart-paper plain".chars() {
+            assert_ne!(glyph(c), fallback, "{c:?}");
+        }
+        assert_ne!(glyph('S'), glyph('s'));
+        assert_eq!(glyph(' '), [0; 8]);
+    }
 }
