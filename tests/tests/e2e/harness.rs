@@ -45,6 +45,20 @@ pub fn workspace_bin(name: &str) -> PathBuf {
     bin
 }
 
+/// A session token for the tests' admin, `ada`, from the server at `base`.
+pub async fn log_in(http: &reqwest::Client, base: &str) -> String {
+    let r: Value = http
+        .post(format!("{base}/api/v1/sessions"))
+        .json(&json!({"username": "ada", "password": "a long password"}))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    r["token"].as_str().unwrap().to_owned()
+}
+
 pub struct Fleet {
     pub dir: PathBuf,
     pub config: ServerConfig,
@@ -80,16 +94,7 @@ impl Fleet {
         .await
         .unwrap();
         let http = reqwest::Client::new();
-        let r: Value = http
-            .post(format!("{base}/api/v1/sessions"))
-            .json(&json!({"username": "ada", "password": "a long password"}))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let token = r["token"].as_str().unwrap().to_owned();
+        let token = log_in(&http, &base).await;
         Fleet {
             dir,
             config,

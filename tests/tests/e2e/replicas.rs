@@ -9,9 +9,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use bloodscan_protocol::api::SubmitJob;
-use serde_json::{Value, json};
+use serde_json::Value;
 
-use crate::harness::{AgentProcess, Verdict, fresh_dir, spec, workspace_bin};
+use crate::harness::{AgentProcess, Verdict, fresh_dir, log_in, spec, workspace_bin};
 use crate::tls::{Nginx, make_ca, make_server_cert};
 
 const POSTGRES_URL: &str = "BLOODSCAN_TEST_POSTGRES_URL";
@@ -162,16 +162,7 @@ struct Api {
 impl Api {
     async fn login(base: &str) -> Api {
         let http = reqwest::Client::new();
-        let r: Value = http
-            .post(format!("{base}/api/v1/sessions"))
-            .json(&json!({"username": "ada", "password": "a long password"}))
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap();
-        let token = r["token"].as_str().unwrap().to_owned();
+        let token = log_in(&http, base).await;
         Api {
             http,
             base: base.to_owned(),
