@@ -109,21 +109,7 @@ fn zseries_bad_input_is_a_one_line_error() {
 fn sim_scan_writes_openflexure_named_stills_with_their_positions() {
     let dir = std::env::temp_dir().join(format!("bloodscan-scan-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_bloodscan-agent"))
-        .args([
-            "sim",
-            "scan",
-            "--nx",
-            "2",
-            "--ny",
-            "1",
-            "--save",
-            "focused:1",
-            "--out",
-            dir.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
+    let out = sim_scan(&dir, "2", &["--save", "focused:1"]);
     assert!(
         out.status.success(),
         "{}",

@@ -613,16 +613,10 @@ async fn long_poll(quick: bool) {
 /// The loopback S3 server's own ceiling: the same 2 MB objects put straight into its bucket
 /// through `object_store`, four at a time, with no bloodscan server in the way.
 async fn s3_ceiling(quick: bool, endpoint: &str) {
-    use bloodscan_server::storage::objects::S3Config;
     use object_store::ObjectStoreExt;
-    let mut config = S3Config::from_url(&format!(
-        "s3://bloodscan-test/ceiling-{}",
-        uuid::Uuid::new_v4().simple()
-    ))
-    .unwrap();
-    config.endpoint = Some(endpoint.to_owned());
-    config.region = Some("us-east-1".into());
-    config.credentials = Some(("bloodscan-test".into(), "bloodscan-test-secret".into()));
+    // The tests' own bucket settings, on the same endpoint the server above used.
+    let config = common::test_s3("ceiling").expect("the S3 endpoint is set");
+    assert_eq!(config.endpoint.as_deref(), Some(endpoint));
     let store = Arc::new(bloodscan_server::storage::objects::s3_client(&config).unwrap());
     let objects = if quick { 27 } else { 108 };
     let started = Instant::now();

@@ -125,29 +125,24 @@ pub async fn cached(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbErro
     if let Ok(bytes) = tokio::fs::read(&path).await {
         return Ok(bytes);
     }
-    let jpeg = state
-        .blobs
-        .read(sha256)
-        .await
-        .map_err(|e| ThumbError::Read(format!("blob {sha256}: {e}")))?;
-    let limits = state.config.image_limits;
-    tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ThumbError> {
-        let thumb = thumbnail(&jpeg, limits)?;
+    let thumb = make(state, sha256).await?;
+    let written = thumb.clone();
+    tokio::task::spawn_blocking(move || {
         // Temp file then rename: two requests racing both write whole files.
         if let Some(dir) = path.parent() {
             let tmp = dir.join(format!(".{}.tmp", crate::auth::new_token("")));
-            let written = std::fs::create_dir_all(dir)
-                .and_then(|()| std::fs::write(&tmp, &thumb))
+            let done = std::fs::create_dir_all(dir)
+                .and_then(|()| std::fs::write(&tmp, &written))
                 .and_then(|()| std::fs::rename(&tmp, &path));
-            if let Err(e) = written {
+            if let Err(e) = done {
                 let _ = std::fs::remove_file(&tmp);
                 tracing::warn!(error = %e, path = %path.display(), "caching a thumbnail");
             }
         }
-        Ok(thumb)
     })
     .await
-    .map_err(|e| ThumbError::Worker(e.to_string()))?
+    .map_err(|e| ThumbError::Worker(e.to_string()))?;
+    Ok(thumb)
 }
 
 #[cfg(test)]

@@ -58,6 +58,18 @@ fn parse_openmetrics(text: &str) -> serde_json::Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// `/metrics` as an anonymous scraper reads it.
+async fn metrics_text(t: &TestServer) -> String {
+    t.http
+        .get(format!("{}/metrics", t.base))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap()
+}
+
 #[tokio::test]
 async fn prometheus_reads_every_family_with_its_declared_type() {
     let t = start("metrics-openmetrics").await;
@@ -103,16 +115,6 @@ async fn prometheus_reads_every_family_with_its_declared_type() {
 #[tokio::test]
 async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     let t = start("metrics-fleet").await;
-    let metrics = || async {
-        t.http
-            .get(format!("{}/metrics", t.base))
-            .send()
-            .await
-            .unwrap()
-            .text()
-            .await
-            .unwrap()
-    };
     let m = t.microscope("m", "100x-oil").await;
     t.microscope("silent", "100x-oil").await;
     let job = t.submit(&spec(1, 1)).await;
@@ -123,7 +125,7 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     t.clock.advance_ms(60_000);
     assert_eq!(t.heartbeat(&m, &job, lease.attempt).await.status, 200);
     t.clock.advance_ms(40_000);
-    let text = metrics().await;
+    let text = metrics_text(&t).await;
     for line in [
         "bloodscan_microscopes{status=\"online\"} 1",
         "bloodscan_microscopes{status=\"offline\"} 1",
@@ -148,7 +150,7 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
         )
         .await;
     assert_eq!(r.status, 201, "{}", r.body);
-    let text = metrics().await;
+    let text = metrics_text(&t).await;
     assert!(
         text.contains("bloodscan_stacks_stored_total{outcome=\"unverified\"} 1"),
         "{text}"
@@ -207,15 +209,7 @@ async fn the_grafana_dashboard_asks_prometheus_only_for_what_the_server_exports(
     t.submit(&spec(1, 1)).await;
     let lease = t.claim(&m).await.unwrap();
     t.upload_site(&m, &lease, 0).await;
-    let text = t
-        .http
-        .get(format!("{}/metrics", t.base))
-        .send()
-        .await
-        .unwrap()
-        .text()
-        .await
-        .unwrap();
+    let text = metrics_text(&t).await;
     let served: std::collections::BTreeSet<&str> = text
         .lines()
         .filter(|l| !l.starts_with('#'))
