@@ -139,7 +139,7 @@ fn sim_scan_writes_openflexure_named_stills_with_their_positions() {
         let exif::Value::Undefined(raw, _) = &field.value else {
             panic!()
         };
-        let meta: serde_json::Value = serde_json::from_slice(&raw[8..]).unwrap();
+        let meta: serde_json::Value = serde_json::from_slice(raw).unwrap();
         let pos = &meta["instrument"]["state"]["stage"]["position"];
         assert_eq!(
             [

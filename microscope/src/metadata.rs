@@ -2,7 +2,9 @@
 //! the existing `openflexure-stitch` tool can place and stitch bloodscan's images.
 //!
 //! The EXIF written is minimal: one APP1 segment holding IFD0 with a pointer to an Exif IFD,
-//! which holds one UserComment (charset prefix "ASCII\0\0\0" and the JSON).
+//! which holds one UserComment. The comment is the JSON's bytes alone, as the OpenFlexure server
+//! writes it through piexif and as `openflexure_metadata` reads it (`json.loads` of the whole
+//! field): EXIF's 8-byte character-code prefix would make it unreadable there.
 
 use serde_json::{Value, json};
 use thiserror::Error;
@@ -23,7 +25,8 @@ pub enum MetadataError {
     TooLarge(usize),
 }
 
-/// The metadata of one image as OpenFlexure writes it, plus bloodscan's own block.
+/// The metadata of one image as OpenFlexure writes it, plus bloodscan's own block;
+/// `resolution` is (width, height) in pixels.
 pub fn image_metadata(
     position: Steps3,
     image_to_stage: [[f64; 2]; 2],
@@ -37,7 +40,8 @@ pub fn image_metadata(
         "instrument": { "state": { "stage": { "position": pos } } },
         "camera_stage_mapping": {
             "image_to_stage_displacement_matrix": image_to_stage,
-            "image_resolution": [resolution.0, resolution.1],
+            // OpenFlexure's order is an array shape's: [height, width].
+            "image_resolution": [resolution.1, resolution.0],
         },
         "bloodscan": extra,
     })
@@ -53,7 +57,7 @@ pub fn with_user_comment(jpeg: &[u8], metadata: &Value) -> Result<Vec<u8>, Metad
     let stripped = without_exif(jpeg)?;
     let jpeg = stripped.as_slice();
     let text = metadata.to_string();
-    let comment_len = 8 + text.len();
+    let comment_len = text.len();
     // TIFF header (8) + IFD0 (2 + 12 + 4) + Exif IFD (2 + 12 + 4) = 44 bytes before the comment.
     let exif_ifd = 8 + 18;
     let comment_at = exif_ifd + 18;
@@ -82,7 +86,6 @@ pub fn with_user_comment(jpeg: &[u8], metadata: &Value) -> Result<Vec<u8>, Metad
     app1.extend_from_slice(&1u16.to_le_bytes());
     entry(&mut app1, 0x9286, 7, comment_len as u32, comment_at as u32);
     app1.extend_from_slice(&0u32.to_le_bytes());
-    app1.extend_from_slice(b"ASCII\0\0\0");
     app1.extend_from_slice(text.as_bytes());
 
     // Keep a JFIF APP0 first, as decoders expect.

@@ -405,9 +405,13 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
                 xy_step_um: scenario.stage.xy_step_um,
                 centre: Steps3::default(),
             };
+            let um_per_px = scenario.optics.fov_um().0 / f64::from(w);
             let microscope = SimMicroscope::new(scenario);
             let (mut stage, mut camera, clock) =
                 (microscope.stage(), microscope.camera(), microscope.clock());
+            // Where the stage really was (backlash and step error included): ground truth for
+            // judging a stitcher's registration, never read by the procedures.
+            let truth = microscope.truth();
             let sites = plan.sites(&stage.travel())?;
             clear_for_scan(&out, force)?;
             std::fs::create_dir_all(&out)?;
@@ -428,7 +432,16 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
                     std::fs::write(out.join(&img.name), &img.jpeg)?;
                     kept += 1;
                 }
-                records.push(serde_json::json!({ "site": site.index, "position": site.position, "diagnostics": site.diagnostics }));
+                // x and y stay put while a site focuses, so the stage's position now is where
+                // every still of the site was taken.
+                let [x_um, y_um, _] = truth.physical_um();
+                records.push(serde_json::json!({
+                    "site": site.index,
+                    "position": site.position,
+                    "true_stage_um": [x_um, y_um],
+                    "images": site.images.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(),
+                    "diagnostics": site.diagnostics,
+                }));
                 bar.inc(1);
                 Ok::<_, anyhow::Error>(Flow::Continue)
             });
@@ -439,7 +452,7 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
             std::fs::write(
                 out.join("scan.json"),
                 serde_json::to_string_pretty(&serde_json::json!({
-                    "plan": { "nx": nx, "ny": ny, "overlap": overlap, "method": method.name(), "save": save.to_string(), "resolution": [w, h] },
+                    "plan": { "nx": nx, "ny": ny, "overlap": overlap, "method": method.name(), "save": save.to_string(), "resolution": [w, h], "um_per_px": um_per_px },
                     "modelled_min": modelled_min,
                     "sites": records,
                 }))? + "\n",

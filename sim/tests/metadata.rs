@@ -7,7 +7,7 @@ use bloodscan_focus::GreyImage;
 use bloodscan_microscope::hardware::Steps3;
 use bloodscan_microscope::metadata::{MetadataError, file_name, image_metadata, with_user_comment};
 
-/// The UserComment's raw bytes (charset prefix and text), as kamadak-exif reads them.
+/// The UserComment's raw bytes, as kamadak-exif reads them.
 fn user_comment(jpeg: &[u8]) -> Vec<u8> {
     let exif = exif::Reader::new()
         .read_from_container(&mut std::io::Cursor::new(jpeg))
@@ -35,13 +35,19 @@ fn an_independent_exif_reader_finds_the_stage_position() {
     let tagged = with_user_comment(&jpeg, &meta).unwrap();
 
     let bytes = user_comment(&tagged);
-    assert_eq!(&bytes[..8], b"ASCII\0\0\0");
-    let back: serde_json::Value = serde_json::from_slice(&bytes[8..]).unwrap();
+    // Raw JSON, no EXIF character-code prefix: what openflexure_metadata parses.
+    assert_eq!(bytes.first(), Some(&b'{'));
+    let back: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
     assert_eq!(back["instrument"]["state"]["stage"]["position"]["x"], -1432);
     assert_eq!(back["stage"]["position"]["z"], 251);
     assert_eq!(
         back["camera_stage_mapping"]["image_to_stage_displacement_matrix"][0][1],
         1.91
+    );
+    // [height, width], as OpenFlexure writes it: the stitcher takes index 1 as the width.
+    assert_eq!(
+        back["camera_stage_mapping"]["image_resolution"],
+        serde_json::json!([48, 64])
     );
     assert_eq!(back["bloodscan"]["site"], 3);
 
@@ -61,7 +67,7 @@ fn a_still_that_already_carries_the_servers_exif_ends_with_ours_alone() {
     let from_server = with_user_comment(&jpeg, &serde_json::json!({"server": true})).unwrap();
     let ours = with_user_comment(&from_server, &serde_json::json!({"bloodscan": 1})).unwrap();
     let bytes = user_comment(&ours);
-    let back: serde_json::Value = serde_json::from_slice(&bytes[8..]).unwrap();
+    let back: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
     assert_eq!(back, serde_json::json!({"bloodscan": 1}));
     assert_eq!(
         GreyImage::from_jpeg(&jpeg).unwrap(),
