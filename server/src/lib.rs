@@ -10,6 +10,7 @@ pub mod accounts;
 pub mod admin;
 pub mod api;
 pub mod app;
+pub mod archive;
 pub mod auth;
 pub mod clock;
 pub mod gates;

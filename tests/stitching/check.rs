@@ -92,6 +92,8 @@ pub fn judge(report: &serde_json::Value, images: usize, tolerance_px: f64) -> f6
     worst
 }
 
+// Not every includer knows the true positions (a scan from the server does not).
+#[allow(dead_code)]
 /// How far the stitcher placed each image from where `truth` (image name → pixels) says it was,
 /// relative to the first image, pixels, in name order.
 pub fn errors_against(

@@ -73,6 +73,12 @@ def main() -> None:
         yx = np.array(pos, dtype=float) @ np.linalg.inv(m) * scale
         expected[name] = [float(yx[1]), float(yx[0])]
 
+    scan_json = os.path.join(folder, "scan.json")
+    sites = None
+    if os.path.exists(scan_json):
+        with open(scan_json, encoding="utf-8") as fp:
+            sites = len(json.load(fp)["sites"])
+
     out = os.path.join(work, "stitched")
     run = subprocess.run(
         [
@@ -104,6 +110,7 @@ def main() -> None:
         json.dumps(
             {
                 "images": images,
+                "scan_json_sites": sites,
                 "metadata": metadata,
                 "expected_px": expected,
                 "placed_px": placed,

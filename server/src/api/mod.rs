@@ -6,6 +6,7 @@ pub mod claims;
 pub mod jobs;
 pub mod microscopes;
 pub mod recordings;
+pub mod scans;
 pub mod sessions;
 pub mod stacks;
 
@@ -38,6 +39,7 @@ pub fn router() -> Router<AppState> {
         .merge(blobs::router())
         .merge(stacks::router())
         .merge(recordings::router())
+        .merge(scans::router())
         .merge(sessions::router())
         .route("/openapi.json", get(openapi));
     Router::new()
@@ -126,6 +128,7 @@ async fn metrics(
         blobs::get_blob,
         recordings::job_recording,
         recordings::fleet_recording,
+        scans::scan_zip,
         sessions::login,
         sessions::logout,
         sessions::revoke,

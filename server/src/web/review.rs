@@ -211,7 +211,7 @@ pub async fn job(
                 ]))
                 @if let Some(why) = &job.unschedulable { p.warning role="status" { "Waiting: " (why) "." } }
                 @if let Some(reason) = &job.reason { p.muted { "Reason: " (reason) } }
-                div.actions { (cancel_form(&user, &job)) a href={ "/api/v1/jobs/" (job.id) "/recording.rrd" } download { "Rerun recording (.rrd)" } a href={ "/api/v1/jobs/" (job.id) "/stacks" } { "Diagnostics as JSON" } }
+                div.actions { (cancel_form(&user, &job)) a href={ "/api/v1/jobs/" (job.id) "/recording.rrd" } download { "Rerun recording (.rrd)" } a href={ "/api/v1/jobs/" (job.id) "/scan.zip" } download { "Images for openflexure-stitch (.zip)" } a href={ "/api/v1/jobs/" (job.id) "/stacks" } { "Diagnostics as JSON" } }
             }
         }
         div.grid2 {

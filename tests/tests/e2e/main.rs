@@ -4,6 +4,7 @@
 
 mod harness;
 mod replicas;
+mod stitch;
 mod tls;
 
 use std::time::Duration;
