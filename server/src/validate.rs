@@ -112,47 +112,70 @@ pub fn submission(submit: &SubmitJob) -> Result<(), Invalid> {
     spec(&submit.spec)
 }
 
-/// A job spec.
+/// A job spec: its first failure.
 pub fn spec(spec: &JobSpec) -> Result<(), Invalid> {
-    text("spec.sample_id", &spec.sample_id, 64)?;
-    match &spec.target {
-        Target::Microscope(m) => name("spec.target.microscope", m)?,
-        Target::Objective(o) => name("spec.target.objective", o)?,
+    match spec_problems(spec).into_iter().next() {
+        Some(first) => Err(first),
+        None => Ok(()),
     }
+}
+
+/// Every check a job spec fails, in field order (a form shows them all at once).
+pub fn spec_problems(spec: &JobSpec) -> Vec<Invalid> {
+    let mut problems = Vec::new();
+    let mut check = |result: Result<(), Invalid>| {
+        if let Err(e) = result {
+            problems.push(e);
+        }
+    };
+    check(text("spec.sample_id", &spec.sample_id, 64));
+    check(match &spec.target {
+        Target::Microscope(m) => name("spec.target.microscope", m),
+        Target::Objective(o) => name("spec.target.objective", o),
+    });
     let grid = spec.grid;
     // 100 × 100 is the largest scan (MAX_SITES): per-axis bounds the API document can state.
-    if grid.columns == 0 || grid.rows == 0 || grid.columns > 100 || grid.rows > 100 {
-        return Err(Invalid::new("spec.grid", "columns and rows must be 1–100"));
-    }
-    if grid.sites() > MAX_SITES {
-        return Err(Invalid::new(
-            "spec.grid",
-            format!(
-                "{} × {} = {} sites; a scan may have at most {MAX_SITES}",
-                grid.columns,
-                grid.rows,
-                grid.sites()
-            ),
-        ));
-    }
+    check(
+        if grid.columns == 0 || grid.rows == 0 || grid.columns > 100 || grid.rows > 100 {
+            Err(Invalid::new("spec.grid", "columns and rows must be 1–100"))
+        } else if grid.sites() > MAX_SITES {
+            Err(Invalid::new(
+                "spec.grid",
+                format!(
+                    "{} × {} = {} sites; a scan may have at most {MAX_SITES}",
+                    grid.columns,
+                    grid.rows,
+                    grid.sites()
+                ),
+            ))
+        } else {
+            Ok(())
+        },
+    );
     if !(0.0..0.95).contains(&grid.overlap) {
-        return Err(Invalid::new("spec.grid.overlap", "must lie in [0, 0.95)"));
+        check(Err(Invalid::new(
+            "spec.grid.overlap",
+            "must lie in [0, 0.95)",
+        )));
     }
     let stack = spec.stack;
     if !(3..=31).contains(&stack.images) || stack.images.is_multiple_of(2) {
-        return Err(Invalid::new("spec.stack.images", "must be odd, 3–31"));
+        check(Err(Invalid::new("spec.stack.images", "must be odd, 3–31")));
     }
     if !(1..=200).contains(&stack.dz_steps) {
-        return Err(Invalid::new("spec.stack.dz_steps", "must be 1–200 steps"));
+        check(Err(Invalid::new(
+            "spec.stack.dz_steps",
+            "must be 1–200 steps",
+        )));
     }
     if !(1..=1000).contains(&spec.max_failed_sites_in_a_row) {
-        return Err(Invalid::new(
+        check(Err(Invalid::new(
             "spec.max_failed_sites_in_a_row",
             "must be 1–1000",
-        ));
+        )));
     }
     if !(-100..=100).contains(&spec.priority) {
-        return Err(Invalid::new("spec.priority", "must be -100–100"));
+        check(Err(Invalid::new("spec.priority", "must be -100–100")));
     }
-    Ok(())
+    problems
 }

@@ -321,7 +321,15 @@ async fn submission_validates_beside_each_field_and_happens_once() {
     bad[8] = ("dz_um", "0.33");
     let p = b.post("/jobs/new", &bad).await;
     assert_eq!(p.status, StatusCode::UNPROCESSABLE_ENTITY);
-    assert!(p.body.contains(r#"id="dz_um-error""#), "{}", p.body);
+    // Every field's problem in one answer: one that does not parse and two that fail the
+    // shared checks.
+    for id in ["dz_um-error", "sample_id-error", "columns-error"] {
+        assert!(
+            p.body.contains(&format!(r#"id="{id}""#)),
+            "{id}: {}",
+            p.body
+        );
+    }
     assert!(p.body.contains("multiple of the 0.05 µm motor step"));
     // What was typed is kept.
     assert!(p.body.contains(r#"value="0.33""#));

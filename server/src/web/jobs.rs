@@ -130,7 +130,7 @@ impl Default for SubmitForm {
             target: format!("objective:{DEFAULT_OBJECTIVE}"),
             columns: "10".into(),
             rows: "10".into(),
-            overlap_pct: "10".into(),
+            overlap_pct: "40".into(),
             images: "9".into(),
             dz_um: "0.5".into(),
             method: "smart".into(),
@@ -236,46 +236,37 @@ impl SubmitForm {
         if self.idempotency_key.is_empty() {
             errors.insert("form", "The form is incomplete; reload the page.".into());
         }
-        match (
-            target,
-            columns,
-            rows,
-            overlap_pct,
-            images,
-            dz_steps,
-            priority,
-            method,
-            save_policy,
-        ) {
-            (
-                Some(target),
-                Some(columns),
-                Some(rows),
-                Some(overlap_pct),
-                Some(images),
-                Some(dz_steps),
-                Some(priority),
-                Some(method),
-                Some(save_policy),
-            ) if errors.is_empty() => Ok(SubmitJob {
-                spec: JobSpec {
-                    sample_id: self.sample_id.trim().to_owned(),
-                    target,
-                    grid: Grid {
-                        columns,
-                        rows,
-                        overlap: overlap_pct / 100.0,
-                    },
-                    stack: StackSpec { images, dz_steps },
-                    method,
-                    save_policy,
-                    priority,
-                    max_failed_sites_in_a_row:
-                        bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
-                },
+        // The shared checks run on what parsed, a valid stand-in where a field did not, so the
+        // form shows every field's problem at once; a stand-in's field already has its message.
+        let spec = JobSpec {
+            sample_id: self.sample_id.trim().to_owned(),
+            target: target.unwrap_or_else(|| Target::Objective(DEFAULT_OBJECTIVE.into())),
+            grid: Grid {
+                columns: columns.unwrap_or(1),
+                rows: rows.unwrap_or(1),
+                overlap: overlap_pct.unwrap_or(40.0) / 100.0,
+            },
+            stack: StackSpec {
+                images: images.unwrap_or(9),
+                dz_steps: dz_steps.unwrap_or(10),
+            },
+            method: method.unwrap_or(Method::Smart),
+            save_policy: save_policy.unwrap_or(SavePolicy::Focused { plus_minus: 0 }),
+            priority: priority.unwrap_or(0),
+            max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
+        };
+        for invalid in crate::validate::spec_problems(&spec) {
+            errors
+                .entry(form_field(&invalid.field))
+                .or_insert(invalid.message);
+        }
+        if errors.is_empty() {
+            Ok(SubmitJob {
+                spec,
                 idempotency_key: Some(self.idempotency_key.clone()),
-            }),
-            _ => Err(errors),
+            })
+        } else {
+            Err(errors)
         }
     }
 }
@@ -499,7 +490,8 @@ mod tests {
         let s = form.parse().unwrap();
         assert_eq!(s.spec.sample_id, "smear-1");
         assert_eq!(s.spec.stack.dz_steps, 10);
-        assert_eq!(s.spec.grid.overlap, 0.1);
+        // Overlap the stitcher uses (it ignores pairs under 20 %), as the demo and CLI do.
+        assert_eq!(s.spec.grid.overlap, 0.4);
         assert_eq!(s.spec.target, Target::Objective("100x-oil".into()));
     }
 
@@ -512,10 +504,14 @@ mod tests {
             dz_um: "0.33".into(),
             target: "nonsense".into(),
             priority: "1.5".into(),
+            images: "8".into(),
             ..SubmitForm::default()
         };
         let errors = form.parse().unwrap_err();
+        // Fields that parse but fail the shared checks are named too, in the same answer.
         for f in [
+            "sample_id",
+            "images",
             "columns",
             "rows",
             "overlap_pct",
@@ -535,7 +531,13 @@ mod tests {
             spec: JobSpec {
                 grid,
                 sample_id: "S-1".into(),
-                ..SubmitForm::default().parse().unwrap().spec
+                ..SubmitForm {
+                    sample_id: "S-1".into(),
+                    ..SubmitForm::default()
+                }
+                .parse()
+                .unwrap()
+                .spec
             },
         };
         let field_of = |submit: SubmitJob| {
