@@ -1,21 +1,17 @@
-//! Rerun recordings on demand: a scan's (from its stored sites, with thumbnails for images) and
+//! Rerun recordings on demand: a scan's (from its stored sites, with the stills as uploaded) and
 //! the fleet's focus quality, written by `bloodscan-recording` and cached under
 //! `data_dir/recordings/` keyed by what they were made from. Each version is built once (a
 //! second request waits for the first), and a recording is handed out as a file already open,
 //! so a newer version replacing it cannot pull it from under a download.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use futures_util::{StreamExt, TryStreamExt};
-
 use bloodscan_protocol::api::JobState;
-use bloodscan_recording::{FleetPoint, ScanInput, SiteInput, StackImageInput};
+use bloodscan_recording::{FleetPoint, ScanHeader, ScanWriter, SiteInput, StackImageInput};
 
 use crate::http::ApiError;
 use crate::quality::quality;
 use crate::state::AppState;
-use crate::thumbnails;
 
 fn dir(state: &AppState) -> Result<PathBuf, ApiError> {
     let dir = state.config.data_dir.join("recordings");
@@ -54,8 +50,9 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
     let sites = state.queue.site_records(job_id, None).await?;
     // Stacks are immutable once stored, so the count of stored sites and the final state name
     // a recording's content.
+    // `v2`: full-resolution stills (older files held thumbnails).
     let key = format!(
-        "{job_id}-{}-{}.rrd",
+        "{job_id}-v2-{}-{}.rrd",
         sites.len(),
         if job.state.is_final() {
             job.state.as_str()
@@ -77,74 +74,52 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
     if let Some(file) = fetch_shared(state, &key, &path).await? {
         return Ok(file);
     }
-    let mut input = ScanInput {
+    // The stills themselves, as uploaded: read site by site, so memory holds one site's.
+    let first_still = match sites.iter().flat_map(|s| s.images.first()).next() {
+        Some(img) => Some(read_blob(state, &img.sha256).await?),
+        None => None,
+    };
+    let header = ScanHeader {
         job_id: job.id.clone(),
         sample_id: job.spec.sample_id.clone(),
         overlap: job.spec.grid.overlap,
-        tile_px: (208, 156),
-        sites: Vec::with_capacity(sites.len()),
+        image_px: first_still
+            .as_deref()
+            .and_then(jpeg_size)
+            .unwrap_or((832, 624)),
+        sites: sites
+            .iter()
+            .map(|s| (s.site_index, s.x_steps, s.y_steps))
+            .collect(),
     };
-    // Thumbnails of every kept image, a few at a time so all cores decode (once; then cached).
-    let mut wanted: Vec<String> = sites
-        .iter()
-        .flat_map(|s| s.images.iter().map(|i| i.sha256.clone()))
-        .collect();
-    wanted.sort_unstable();
-    wanted.dedup();
-    let made: Vec<Vec<u8>> = futures_util::stream::iter(wanted.clone().into_iter().map(|sha| {
-        let state = state.clone();
-        async move {
-            thumbnails::cached(&state, &sha)
-                .await
-                .map_err(|e| ApiError::Internal(format!("thumbnail of {sha}: {e}")))
-        }
-    }))
-    .buffered(4)
-    .try_collect()
-    .await?;
-    let thumb: HashMap<String, Vec<u8>> = wanted.into_iter().zip(made).collect();
-    let get = |sha: &str| {
-        thumb
-            .get(sha)
-            .cloned()
-            .ok_or_else(|| ApiError::Internal(format!("no thumbnail of {sha}")))
-    };
+    let target = path.clone();
+    let mut writer = blocking(move || ScanWriter::create(&target, &header)).await?;
     for s in &sites {
-        let focused = match s.focused_image() {
-            Some(img) => Some(get(&img.sha256)?),
-            None => None,
-        };
         let mut stack = Vec::with_capacity(s.images.len());
         for img in &s.images {
             stack.push(StackImageInput {
                 record_index: img.record_index,
                 z_steps: img.z_steps,
-                jpeg: get(&img.sha256)?,
+                jpeg: read_blob(state, &img.sha256).await?,
             });
         }
-        input.sites.push(SiteInput {
+        let focused_jpeg = s.focused_image().and_then(|f| {
+            stack
+                .iter()
+                .find(|i| i.record_index == f.record_index)
+                .map(|i| i.jpeg.clone())
+        });
+        let site = SiteInput {
             site_index: s.site_index,
             x_steps: s.x_steps,
             y_steps: s.y_steps,
             diagnostics: s.diagnostics.clone(),
-            focused_jpeg: focused,
+            focused_jpeg,
             stack,
-        });
+        };
+        writer = blocking(move || writer.site(&site).map(|()| writer)).await?;
     }
-    // Thumbnails are 4:3 like the stills; take the real size from the first one.
-    if let Some(size) = input
-        .sites
-        .iter()
-        .find_map(|s| s.focused_jpeg.as_deref())
-        .and_then(jpeg_size)
-    {
-        input.tile_px = size;
-    }
-    let target = path.clone();
-    tokio::task::spawn_blocking(move || bloodscan_recording::write_scan(&target, &input))
-        .await
-        .map_err(|e| ApiError::Internal(e.to_string()))?
-        .map_err(|e| ApiError::Internal(format!("writing the recording of {job_id}: {e}")))?;
+    blocking(move || writer.finish()).await?;
     let file = open_made(&path)
         .await?
         .ok_or_else(|| ApiError::Internal(format!("the recording {} vanished", path.display())))?;
@@ -210,6 +185,25 @@ async fn share(state: &AppState, key: &str, path: &Path) {
     if let Err(e) = shared {
         tracing::warn!(error = %e, key, "sharing a recording");
     }
+}
+
+/// A stored still's bytes; a blob a stack names but the store lacks is a server fault.
+async fn read_blob(state: &AppState, sha256: &str) -> Result<Vec<u8>, ApiError> {
+    state
+        .blobs
+        .read(sha256)
+        .await
+        .map_err(|e| ApiError::Internal(format!("reading image {sha256}: {e}")))
+}
+
+/// Runs recording work off the async threads.
+async fn blocking<T: Send + 'static>(
+    work: impl FnOnce() -> Result<T, bloodscan_recording::RecordingError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(work)
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .map_err(|e| ApiError::Internal(format!("writing a recording: {e}")))
 }
 
 /// Width and height of a JPEG, from its header.

@@ -1,6 +1,7 @@
-//! Rerun recordings checked by Rerun's own command line (the `rerun-sdk` 0.36.3 wheel's
-//! `rerun`): a scan a real agent made, downloaded through the API, verifies and holds the
-//! mosaic, every site's stack, curves and log; the fleet recording holds each metric per
+//! Rerun recordings checked by Rerun's own command line and reader (the `rerun-sdk` 0.36.3
+//! wheel's `rerun` and `rerun.experimental.RrdReader`): a scan a real agent made, downloaded
+//! through the API, verifies and holds the mosaic, the stage's path and position, every site's
+//! stack (the uploaded JPEGs themselves), curves and log (on the curves' z timeline); the fleet recording holds each metric per
 //! microscope; and an agent streaming live to a viewer that is not there still finishes.
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
@@ -68,6 +69,7 @@ fn entities(file: &Path) -> BTreeMap<String, usize> {
         let word =
             word.trim_matches(|c: char| !(c.is_ascii_alphanumeric() || c == '/' || c == '_'));
         if word.starts_with("/mosaic")
+            || word.starts_with("/stage/")
             || word.starts_with("/sites/")
             || word.starts_with("/fleet/")
             || word == "/scan"
@@ -77,6 +79,25 @@ fn entities(file: &Path) -> BTreeMap<String, usize> {
     }
     assert!(!found.is_empty(), "no entity paths in:\n{text}");
     found
+}
+
+/// What the Rerun SDK's reader finds in `file` (`tests/rerun/read_back.py`, run by the Python
+/// that has the rerun-sdk wheel: `BLOODSCAN_RERUN_PYTHON` or `python3`).
+fn read_back(file: &Path) -> serde_json::Value {
+    let python = std::env::var("BLOODSCAN_RERUN_PYTHON").unwrap_or_else(|_| "python3".into());
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("rerun/read_back.py");
+    let out = Command::new(&python)
+        .arg(&script)
+        .arg(file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{python} {}: {}",
+        script.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
 }
 
 async fn download(fleet: &Fleet, path: &str, to: &Path) {
@@ -111,16 +132,25 @@ async fn a_scans_recording_verifies_and_holds_every_site() {
         for path in [
             format!("/mosaic/site_{k:04}"),
             format!("/sites/site_{k:04}/stack"),
-            format!("/sites/site_{k:04}/curves/initial_sweep"),
-            format!("/sites/site_{k:04}/curves/second_curve"),
-            format!("/sites/site_{k:04}/curves/stack_jpeg_size"),
-            format!("/sites/site_{k:04}/curves/chebyshev_fit"),
+            format!("/sites/site_{k:04}/sweeps/initial_sweep"),
+            format!("/sites/site_{k:04}/sweeps/second_curve"),
+            format!("/sites/site_{k:04}/stack_curve/stack_jpeg_size"),
+            format!("/sites/site_{k:04}/stack_curve/chebyshev_fit"),
             format!("/sites/site_{k:04}/log"),
         ] {
             assert!(found.contains_key(&path), "{path} missing from {found:?}");
         }
     }
-    assert!(found.contains_key("/mosaic/outlines"), "{found:?}");
+    for path in [
+        "/mosaic/outlines",
+        "/mosaic/stage_path",
+        "/mosaic/stage",
+        "/stage/x_steps",
+        "/stage/y_steps",
+        "/stage/z_steps",
+    ] {
+        assert!(found.contains_key(path), "{path} missing from {found:?}");
+    }
     let tiles = found
         .keys()
         .filter(|p| p.starts_with("/mosaic/site_"))
@@ -131,6 +161,53 @@ async fn a_scans_recording_verifies_and_holds_every_site() {
         !found.keys().any(|p| p.starts_with("/sites/site_0004")),
         "{found:?}"
     );
+    // Read back with the Rerun SDK's own reader: every kept still is in the recording as the very
+    // JPEG the agent uploaded (same SHA-256), and every log row sits on the curves' z timeline.
+    let back = read_back(&file);
+    assert_eq!(
+        back["media_types"],
+        serde_json::json!(["image/jpeg"]),
+        "{back}"
+    );
+    let stacks = fleet.api(&format!("/jobs/{job}/stacks")).await;
+    for s in stacks.as_array().unwrap() {
+        let k = s["site_index"].as_u64().unwrap();
+        let mut uploaded: Vec<&str> = s["images"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|sha| sha.as_str().unwrap())
+            .collect();
+        uploaded.sort_unstable();
+        let mut logged: Vec<&str> = back["images"][format!("/sites/site_{k:04}/stack")]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_str().unwrap())
+            .collect();
+        logged.sort_unstable();
+        assert_eq!(logged, uploaded, "site {k}");
+        let tile = back["images"][format!("/mosaic/site_{k:04}")][0]
+            .as_str()
+            .unwrap();
+        assert!(
+            uploaded.contains(&tile),
+            "site {k}'s mosaic tile is one of its stills"
+        );
+        let log = &back["entities"][format!("/sites/site_{k:04}/log")];
+        assert!(log["rows"].as_u64().unwrap() > 0, "{log}");
+        assert_eq!(log["rows_with_z"], log["rows"], "site {k}: {log}");
+    }
+    let stage = &back["entities"]["/mosaic/stage"];
+    assert_eq!(stage["rows"], 4, "{stage}");
+    assert!(
+        stage["timelines"]
+            .as_array()
+            .unwrap()
+            .contains(&serde_json::json!("scan_time")),
+        "{stage}"
+    );
+
     // A second download is the cached file, byte for byte.
     let again = fleet.dir.join("scan-again.rrd");
     download(&fleet, &format!("/jobs/{job}/recording.rrd"), &again).await;
