@@ -87,3 +87,50 @@ if (live) {
   }
   setTimeout(refresh, 1000);
 }
+
+// The whole-slide view: the Deep Zoom pyramid in OpenSeadragon (loaded after this script, so
+// started once the page has loaded), with each field outlined by focus outcome and linked to
+// its stack.
+window.addEventListener("load", async () => {
+  const el = document.getElementById("slide");
+  if (!el || typeof OpenSeadragon === "undefined") return;
+  const status = el.querySelector("[data-role=slide-status]");
+  let info;
+  try {
+    const r = await fetch(el.dataset.fields, { credentials: "same-origin" });
+    if (!r.ok) throw new Error((await r.json()).message || r.statusText);
+    info = await r.json();
+  } catch (e) {
+    if (status) status.textContent = "The slide could not be made: " + e.message;
+    return;
+  }
+  if (status) status.remove();
+  const viewer = OpenSeadragon({
+    element: el,
+    tileSources: el.dataset.dzi,
+    showNavigationControl: false,
+    showNavigator: true,
+    maxZoomPixelRatio: 4,
+    // Tiles as plain same-origin images (the session cookie goes with them): fetched by XHR,
+    // OpenSeadragon would show them through blob: URLs, which the Content-Security-Policy refuses.
+  });
+  viewer.addHandler("open", () => {
+    for (const f of info.fields) {
+      const a = document.createElement("a");
+      a.className = "field " + f.class;
+      a.href = el.dataset.sites + f.site_index;
+      a.title = "Site " + f.site_index + ": " + f.outcome;
+      a.dataset.site = f.site_index;
+      viewer.addOverlay({
+        element: a,
+        location: viewer.viewport.imageToViewportRectangle(f.x_px, f.y_px, f.width_px, f.height_px),
+      });
+      // OpenSeadragon takes the pointer over its canvas; a click still opens the stack.
+      new OpenSeadragon.MouseTracker({
+        element: a,
+        clickHandler: (e) => { if (e.quick) window.location.href = a.href; },
+      });
+    }
+    el.dataset.ready = "true";
+  });
+});

@@ -23,6 +23,7 @@ pub mod quality;
 pub mod ratelimit;
 pub mod recordings;
 pub mod serve;
+pub mod slide;
 pub mod state;
 pub mod storage;
 pub mod sweep;

@@ -106,3 +106,21 @@ fn job_quality(rows: &[StackFacts]) -> JobQuality {
         drift_um_per_min: FocalDrift::fit(&samples).map_or(f64::NAN, |f| f.drift_um_per_min),
     }
 }
+
+/// How a site reads at a glance: `bad` (failed or failsafe tripped), `warned` (any warning,
+/// unverified, no sample) or `ok`; the page's colours and the slide's outlines both use it.
+pub fn site_class(d: &bloodscan_protocol::StackDiagnostics) -> &'static str {
+    use bloodscan_protocol::StackOutcome;
+    if matches!(
+        d.outcome,
+        StackOutcome::Failed | StackOutcome::FailsafeTripped
+    ) {
+        "bad"
+    } else if !d.warnings.is_empty()
+        || matches!(d.outcome, StackOutcome::Unverified | StackOutcome::NoSample)
+    {
+        "warned"
+    } else {
+        "ok"
+    }
+}

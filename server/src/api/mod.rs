@@ -8,6 +8,7 @@ pub mod microscopes;
 pub mod recordings;
 pub mod scans;
 pub mod sessions;
+pub mod slides;
 pub mod stacks;
 
 use axum::extract::State;
@@ -40,6 +41,7 @@ pub fn router() -> Router<AppState> {
         .merge(stacks::router())
         .merge(recordings::router())
         .merge(scans::router())
+        .merge(slides::router())
         .merge(sessions::router())
         .route("/openapi.json", get(openapi));
     Router::new()
@@ -129,6 +131,9 @@ async fn metrics(
         recordings::job_recording,
         recordings::fleet_recording,
         scans::scan_zip,
+        slides::slide_dzi,
+        slides::slide_json,
+        slides::slide_tile,
         sessions::login,
         sessions::logout,
         sessions::revoke,

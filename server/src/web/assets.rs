@@ -7,12 +7,15 @@ use crate::http::ApiPath;
 
 const CSS: &str = include_str!("../../assets/app.css");
 const JS: &str = include_str!("../../assets/app.js");
+/// OpenSeadragon as npm ships it (`assets/vendor/README.md`): the whole-slide viewer.
+const OPENSEADRAGON: &str = include_str!("../../assets/vendor/openseadragon-6.1.1.min.js");
 
 /// `GET /static/{file}`.
 pub async fn get(ApiPath(file): ApiPath<String>) -> Response {
     let (body, kind) = match file.as_str() {
         "app.css" => (CSS, "text/css; charset=utf-8"),
         "app.js" => (JS, "text/javascript; charset=utf-8"),
+        "openseadragon.min.js" => (OPENSEADRAGON, "text/javascript; charset=utf-8"),
         _ => return (StatusCode::NOT_FOUND, "no such file\n").into_response(),
     };
     (

@@ -37,6 +37,7 @@ pub fn router() -> Router<AppState> {
         .route("/jobs/{job_id}", get(review::job))
         .route("/jobs/{job_id}/cancel", post(jobs::cancel))
         .route("/jobs/{job_id}/sites/{site_index}", get(review::site))
+        .route("/jobs/{job_id}/slide", get(review::slide))
         .route("/fleet", get(fleet::show))
         .route("/thumbs/{sha256}", get(thumbs::get))
         .route("/static/{file}", get(assets::get))

@@ -32,19 +32,11 @@ fn outcome_label(o: StackOutcome) -> &'static str {
     }
 }
 
-/// How a site reads at a glance: `bad` (failed), `warned` (any warning) or fine.
+/// A site's CSS class: `bad`, `warned`, or none when fine.
 fn site_class(d: &StackDiagnostics) -> &'static str {
-    if matches!(
-        d.outcome,
-        StackOutcome::Failed | StackOutcome::FailsafeTripped
-    ) {
-        "bad"
-    } else if !d.warnings.is_empty()
-        || matches!(d.outcome, StackOutcome::Unverified | StackOutcome::NoSample)
-    {
-        "warned"
-    } else {
-        ""
+    match crate::quality::site_class(d) {
+        "ok" => "",
+        class => class,
     }
 }
 
@@ -211,7 +203,7 @@ pub async fn job(
                 ]))
                 @if let Some(why) = &job.unschedulable { p.warning role="status" { "Waiting: " (why) "." } }
                 @if let Some(reason) = &job.reason { p.muted { "Reason: " (reason) } }
-                div.actions { (cancel_form(&user, &job)) a href={ "/api/v1/jobs/" (job.id) "/recording.rrd" } download { "Rerun recording (.rrd)" } a href={ "/api/v1/jobs/" (job.id) "/scan.zip" } download { "Images for openflexure-stitch (.zip)" } a href={ "/api/v1/jobs/" (job.id) "/stacks" } { "Diagnostics as JSON" } }
+                div.actions { (cancel_form(&user, &job)) a href={ "/api/v1/jobs/" (job.id) "/recording.rrd" } download { "Rerun recording (.rrd)" } a href={ "/jobs/" (job.id) "/slide" } { "Whole slide (pan and zoom)" } a href={ "/api/v1/jobs/" (job.id) "/scan.zip" } download { "Images for openflexure-stitch (.zip)" } a href={ "/api/v1/jobs/" (job.id) "/stacks" } { "Diagnostics as JSON" } }
             }
         }
         div.grid2 {
@@ -376,6 +368,38 @@ fn stack_chart(d: &StackDiagnostics) -> Markup {
         markers,
         ..Chart::default()
     })
+}
+
+/// `GET /jobs/{id}/slide`: the scan stitched into one image, panned and zoomed to full
+/// resolution in OpenSeadragon, each field outlined in its focus outcome's colour and opening
+/// its stack when clicked.
+pub async fn slide(
+    State(state): State<AppState>,
+    user: WebUser,
+    ApiPath(job_id): ApiPath<String>,
+) -> Result<Markup, WebError> {
+    let job = state.queue.job(&job_id).await?;
+    let body = html! {
+        p { a href={ "/jobs/" (job.id) } { "← Scan " (job.spec.sample_id) } }
+        p.muted {
+            "The focused still of every site, registered to its neighbours and blended. "
+            "Scroll or pinch to zoom to full resolution, drag to pan; click a field to open its stack. "
+            "Outlines: " span.legend-ok { "accepted" } ", " span.legend-warned { "warned or unverified" } ", "
+            span.legend-bad { "failed" } "."
+        }
+        div #slide .slide role="img" aria-label={ "Whole-slide image of scan " (job.spec.sample_id) }
+            data-dzi={ "/api/v1/jobs/" (job.id) "/slide.dzi" }
+            data-fields={ "/api/v1/jobs/" (job.id) "/slide.json" }
+            data-sites={ "/jobs/" (job.id) "/sites/" } {
+            p.muted data-role="slide-status" { "Stitching the scan…" }
+        }
+        script src="/static/openseadragon.min.js" defer {}
+    };
+    Ok(page(
+        &format!("Whole slide: {}", job.spec.sample_id),
+        Some(&user),
+        body,
+    ))
 }
 
 /// `GET /jobs/{id}/sites/{k}`: one stack in full.

@@ -277,6 +277,29 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
     );
     b.screenshot("03-review.png").await;
 
+    // The whole slide: stitched on request, read by OpenSeadragon from the Deep Zoom pyramid,
+    // each field outlined and linked to its stack.
+    b.click(&format!("a[href='/jobs/{job_id}/slide']")).await;
+    b.until(
+        "the slide's fields",
+        "const s = document.getElementById('slide'); return !!s && s.dataset.ready === 'true' && document.querySelectorAll('#slide a.field').length === 4;",
+    )
+    .await;
+    b.until(
+        "the slide's tiles",
+        "return performance.getEntriesByType('resource').filter(e => e.name.includes('/slide_files/') && e.responseStatus === 200).length >= 2;",
+    )
+    .await;
+    assert_eq!(
+        b.js("return [...document.querySelectorAll('#slide a.field')].map(a => a.getAttribute('href')).sort()[0];")
+            .await,
+        json!(format!("/jobs/{job_id}/sites/0"))
+    );
+    // Let the viewer's zoom animation settle before the picture.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    b.screenshot("03b-slide.png").await;
+    b.goto(&format!("/jobs/{job_id}")).await;
+
     // One stack's page: the sweep, the second curve, the stack and its fit, and its images.
     b.click(".mosaic a").await;
     b.until(

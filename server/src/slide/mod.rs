@@ -1,0 +1,240 @@
+//! A scan's whole-slide image: its focused stills registered, placed and blended
+//! ([`stitch`]), cut into a Deep Zoom pyramid ([`pyramid`]), built on first request and kept under
+//! `data_dir/slides/` keyed, like recordings, by the sites stored and the job's state.
+
+pub mod pyramid;
+pub mod stitch;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::http::ApiError;
+use crate::state::AppState;
+use stitch::Field;
+
+/// Where a field went in the slide and how its focus went, for the viewer's outlines.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PlacedField {
+    /// Site in scan order.
+    pub site_index: u32,
+    /// Left edge, slide pixels.
+    pub x_px: f64,
+    /// Top edge, slide pixels.
+    pub y_px: f64,
+    /// Width, pixels.
+    pub width_px: usize,
+    /// Height, pixels.
+    pub height_px: usize,
+    /// `ok`, `warned` or `bad`, as the review page colours sites.
+    pub class: String,
+    /// The focus outcome in words.
+    pub outcome: String,
+    /// How many registered pairs this field is in (0: placed by the stage alone).
+    pub pairs: usize,
+}
+
+/// What a built slide is: its size and fields, as `slide.json`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct SlideInfo {
+    /// Width, pixels.
+    pub width_px: usize,
+    /// Height, pixels.
+    pub height_px: usize,
+    /// Every field placed.
+    pub fields: Vec<PlacedField>,
+    /// Neighbouring pairs registered.
+    pub pairs_registered: usize,
+    /// Tiles written, every level.
+    pub tiles: usize,
+    /// Time to stitch and tile, s.
+    pub build_s: f64,
+}
+
+/// A built slide's directory: `slide.dzi`, `slide.json`, `slide_files/{level}/{col}_{row}.jpg`.
+#[derive(Debug, Clone)]
+pub struct Built {
+    /// The directory.
+    pub dir: PathBuf,
+}
+
+/// Decodes a still to RGB.
+fn decode(jpeg: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
+    use zune_jpeg::zune_core::{
+        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
+    };
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(jpeg), options);
+    let rgb = decoder.decode().map_err(|e| e.to_string())?;
+    let (w, h) = decoder.dimensions().ok_or("no frame header")?;
+    if w == 0 || h == 0 || rgb.len() < w * h * 3 {
+        return Err(format!("{w}x{h} with {} bytes", rgb.len()));
+    }
+    Ok((w, h, rgb))
+}
+
+/// Stitches `fields` and writes the pyramid into `dir` (which must exist): the whole job a
+/// scan's slide is, without the server around it (the benchmark calls it too).
+pub fn build_into(
+    dir: &Path,
+    fields: &[Field],
+    sites: &[(u32, &bloodscan_protocol::StackDiagnostics)],
+) -> Result<SlideInfo, String> {
+    let started = std::time::Instant::now();
+    let registered = stitch::register_all(fields);
+    let (corners, pairs) = stitch::place_robust(fields, &registered);
+    let (image, at) = pyramid::compose(fields, &corners);
+    let (width, height) = (image.width, image.height);
+    let tiles_dir = dir.join("slide_files");
+    let tiles = pyramid::write_tiles(image, &|level, col, row, jpeg| {
+        let level_dir = tiles_dir.join(level.to_string());
+        std::fs::create_dir_all(&level_dir)?;
+        std::fs::write(level_dir.join(format!("{col}_{row}.jpg")), jpeg)
+    })
+    .map_err(|e| e.to_string())?;
+    let placed = fields
+        .iter()
+        .zip(&at)
+        .zip(sites)
+        .enumerate()
+        .map(|(i, ((f, c), (site_index, d)))| PlacedField {
+            site_index: *site_index,
+            x_px: c[0],
+            y_px: c[1],
+            width_px: f.width,
+            height_px: f.height,
+            class: crate::quality::site_class(d).into(),
+            outcome: format!("{:?}", d.outcome).to_lowercase(),
+            pairs: pairs.iter().filter(|p| p.a == i || p.b == i).count(),
+        })
+        .collect();
+    let info = SlideInfo {
+        width_px: width,
+        height_px: height,
+        fields: placed,
+        pairs_registered: pairs.len(),
+        tiles,
+        build_s: started.elapsed().as_secs_f64(),
+    };
+    std::fs::write(dir.join("slide.dzi"), pyramid::dzi_xml(width, height))
+        .map_err(|e| e.to_string())?;
+    let json = serde_json::to_vec(&info).map_err(|e| e.to_string())?;
+    std::fs::write(dir.join("slide.json"), json).map_err(|e| e.to_string())?;
+    Ok(info)
+}
+
+/// The directory of `job_id`'s slide, if one has been built (a newer build removes older ones).
+pub fn built_dir(state: &AppState, job_id: &str) -> Option<PathBuf> {
+    let root = state.config.data_dir.join("slides");
+    let prefix = format!("{job_id}-v1-");
+    std::fs::read_dir(&root)
+        .ok()?
+        .flatten()
+        .filter(|e| {
+            let name = e.file_name().to_string_lossy().into_owned();
+            name.starts_with(&prefix) && !name.ends_with(".part")
+        })
+        .map(|e| e.path())
+        .find(|p| p.join("slide.json").exists())
+}
+
+/// A scan's slide, built now unless one of the same sites is kept.
+pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
+    let job = state.queue.job(job_id).await?;
+    let sites = state.queue.site_records(job_id, None).await?;
+    let key = format!(
+        "{job_id}-v1-{}-{}",
+        sites.len(),
+        if job.state.is_final() {
+            job.state.as_str()
+        } else {
+            "live"
+        }
+    );
+    let root = state.config.data_dir.join("slides");
+    let dir = root.join(&key);
+    if dir.join("slide.json").exists() {
+        return Ok(Built { dir });
+    }
+    let gate = state.recording_builds.gate(&format!("slide-{key}"));
+    let _building = gate.lock().await;
+    if dir.join("slide.json").exists() {
+        return Ok(Built { dir });
+    }
+    // The focused still of each site that kept one; its stage position in still pixels.
+    let with_image: Vec<_> = sites
+        .iter()
+        .filter_map(|s| s.focused_image().map(|img| (s, img.sha256.clone())))
+        .collect();
+    if with_image.is_empty() {
+        return Err(ApiError::NotFound(format!(
+            "job {job_id} has no focused stills to stitch yet"
+        )));
+    }
+    let mut fields = Vec::with_capacity(with_image.len());
+    let positions: Vec<(i64, i64)> = sites.iter().map(|s| (s.x_steps, s.y_steps)).collect();
+    let (tile_w_steps, tile_h_steps) =
+        bloodscan_protocol::mosaic::tile_steps(&positions, job.spec.grid.overlap);
+    for (s, sha) in &with_image {
+        let jpeg = state
+            .blobs
+            .read(sha)
+            .await
+            .map_err(|e| ApiError::Internal(format!("reading image {sha}: {e}")))?;
+        let (w, h, rgb) = tokio::task::spawn_blocking(move || decode(&jpeg))
+            .await
+            .map_err(|e| ApiError::Internal(e.to_string()))?
+            .map_err(|e| ApiError::Internal(format!("decoding image {sha}: {e}")))?;
+        let (spx, spy) = (tile_w_steps / w as f64, tile_h_steps / h as f64);
+        fields.push(Field {
+            width: w,
+            height: h,
+            rgb: Arc::new(rgb),
+            predicted_px: [s.x_steps as f64 / spx, s.y_steps as f64 / spy],
+        });
+    }
+    let meta: Vec<(u32, bloodscan_protocol::StackDiagnostics)> = with_image
+        .iter()
+        .map(|(s, _)| (s.site_index, s.diagnostics.clone()))
+        .collect();
+    let tmp = root.join(format!("{key}.{}.part", crate::auth::new_token("")));
+    let (work_dir, final_dir) = (tmp.clone(), dir.clone());
+    let built = tokio::task::spawn_blocking(move || {
+        std::fs::create_dir_all(&work_dir).map_err(|e| e.to_string())?;
+        let sites: Vec<(u32, &bloodscan_protocol::StackDiagnostics)> =
+            meta.iter().map(|(k, d)| (*k, d)).collect();
+        let info = build_into(&work_dir, &fields, &sites)?;
+        // Whole or not at all: readers look for the finished directory only.
+        std::fs::rename(&work_dir, &final_dir).map_err(|e| e.to_string())?;
+        Ok::<_, String>(info)
+    })
+    .await
+    .map_err(|e| ApiError::Internal(e.to_string()))?;
+    match built {
+        Ok(info) => {
+            tracing::info!(
+                job_id,
+                fields = info.fields.len(),
+                pairs = info.pairs_registered,
+                tiles = info.tiles,
+                build_s = info.build_s,
+                "whole-slide image built"
+            );
+        }
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(ApiError::Internal(format!("stitching job {job_id}: {e}")));
+        }
+    }
+    // Older versions of this job's slide are superseded.
+    if let Ok(entries) = std::fs::read_dir(&root) {
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with(&format!("{job_id}-")) && name != key && !name.ends_with(".part") {
+                let _ = std::fs::remove_dir_all(entry.path());
+            }
+        }
+    }
+    Ok(Built { dir })
+}
