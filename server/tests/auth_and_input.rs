@@ -362,6 +362,10 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
         "/api/v1/blobs/{sha256}",
         "/api/v1/jobs/{job_id}/recording.rrd",
         "/api/v1/fleet/recording.rrd",
+        "/api/v1/jobs/{job_id}/scan.zip",
+        "/api/v1/jobs/{job_id}/slide.dzi",
+        "/api/v1/jobs/{job_id}/slide.json",
+        "/api/v1/jobs/{job_id}/slide_files/{level}/{tile}",
         "/api/v1/sessions",
         "/api/v1/sessions/current",
         "/api/v1/users/{username}/sessions",
@@ -375,7 +379,7 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
     }
     assert_eq!(
         paths.len(),
-        19,
+        23,
         "a route was added without documenting it, or vice versa"
     );
     let schemas = doc.body["components"]["schemas"].as_object().unwrap();
