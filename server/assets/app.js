@@ -29,6 +29,14 @@ for (const select of document.querySelectorAll("select[data-autosubmit]")) {
   select.addEventListener("change", () => select.form && select.form.submit());
 }
 
+// Seconds as the server writes them (layout::duration): `1 h 20 min`, `4 min 10 s`, `12.3 s`.
+function duration(s) {
+  const whole = Math.round(s);
+  if (whole >= 3600) return Math.floor(whole / 3600) + " h " + Math.floor((whole % 3600) / 60) + " min";
+  if (whole >= 60) return Math.floor(whole / 60) + " min " + (whole % 60) + " s";
+  return s.toFixed(1) + " s";
+}
+
 function update(el, job) {
   const state = el.querySelector("[data-role=state]");
   if (state) {
@@ -39,6 +47,12 @@ function update(el, job) {
   if (bar) { bar.max = Math.max(job.sites_total, 1); bar.value = job.sites_done; }
   const count = el.querySelector("[data-role=count]");
   if (count) count.textContent = job.sites_done + " / " + job.sites_total;
+  // Time left at the pace of the sites stored so far (the page knows their modelled time each).
+  const eta = el.querySelector("[data-role=eta][data-s-per-site]");
+  if (eta) {
+    const left_s = Math.max(job.sites_total - job.sites_done, 0) * Number(eta.dataset.sPerSite);
+    eta.textContent = FINAL.has(job.state) ? "—" : "about " + duration(left_s);
+  }
   const micro = el.querySelector("[data-role=microscope]");
   if (micro) micro.textContent = job.microscope || "—";
   if (FINAL.has(job.state)) {

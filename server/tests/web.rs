@@ -137,6 +137,33 @@ fn submission<'a>(csrf: &'a str, key: &'a str, sample: &'a str) -> Vec<(&'a str,
 }
 
 #[tokio::test]
+async fn every_page_names_its_icon_and_strangers_get_it() {
+    let t = start("web-icon").await;
+    let mut b = Browser::new(&t);
+    let login = b.get("/login").await;
+    assert!(
+        login
+            .body
+            .contains(r#"<link rel="icon" href="/static/favicon.svg" type="image/svg+xml">"#),
+        "{}",
+        login.body
+    );
+    let r = b
+        .http
+        .get(format!("{}/static/favicon.svg", t.base))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::OK);
+    assert_eq!(r.headers()[CONTENT_TYPE], "image/svg+xml");
+    assert!(r.text().await.unwrap().starts_with("<svg"));
+    // The address browsers try whatever the page says leads to it too.
+    let ico = b.get("/favicon.ico").await;
+    assert_eq!(ico.status, StatusCode::PERMANENT_REDIRECT);
+    assert_eq!(ico.location.as_deref(), Some("/static/favicon.svg"));
+}
+
+#[tokio::test]
 async fn pages_send_strangers_to_the_login_and_back() {
     let t = start("web-redirect").await;
     let mut b = Browser::new(&t);
@@ -442,13 +469,36 @@ async fn the_review_page_shows_every_site_and_stays_small() {
     let scope = t.microscope("scope-1", "100x-oil").await;
     let job = t.submit(&spec(10, 10)).await;
     let lease = t.claim(&scope).await.unwrap();
-    for site in 0..100 {
+    let mut b = Browser::new(&t);
+    b.log_in("rene", PASSWORD).await;
+    // Before any site the time left is unknown; after 40, it is 60 sites at their pace.
+    let p = b.get(&format!("/jobs/{job}")).await;
+    assert!(p.body.contains("known after the first site"), "{}", p.body);
+    for site in 0..40 {
         let r = t.upload_site(&scope, &lease, site).await;
         assert!(r.status.is_success(), "{}", r.body);
     }
-    let mut b = Browser::new(&t);
-    b.log_in("rene", PASSWORD).await;
+    let eta = |body: &str| -> (f64, String) {
+        let at = body
+            .find(r#"data-role="eta" data-s-per-site=""#)
+            .expect("an ETA");
+        let rest = &body[at + r#"data-role="eta" data-s-per-site=""#.len()..];
+        let (per_site, rest) = rest.split_once('"').unwrap();
+        let text = rest[1..].split('<').next().unwrap().to_owned();
+        (per_site.parse().unwrap(), text)
+    };
+    let (per_site_s, text) = eta(&b.get(&format!("/jobs/{job}")).await.body);
+    assert!(per_site_s > 0.0, "{per_site_s}");
+    assert!(
+        text.starts_with("about ") && text != "about 0.0 s",
+        "{text}"
+    );
+    for site in 40..100 {
+        let r = t.upload_site(&scope, &lease, site).await;
+        assert!(r.status.is_success(), "{}", r.body);
+    }
     let p = b.get(&format!("/jobs/{job}")).await;
+    assert_eq!(eta(&p.body).1, "about 0.0 s");
     assert_eq!(p.status, StatusCode::OK);
     assert!(p.body.len() < 1_000_000, "{} bytes", p.body.len());
     // One mosaic tile per site, each showing the focused (second of three) image's thumbnail.

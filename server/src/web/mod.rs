@@ -41,6 +41,11 @@ pub fn router() -> Router<AppState> {
         .route("/fleet", get(fleet::show))
         .route("/thumbs/{sha256}", get(thumbs::get))
         .route("/static/{file}", get(assets::get))
+        // Browsers ask for /favicon.ico whatever the page says; send them to the icon.
+        .route(
+            "/favicon.ico",
+            get(|| async { Redirect::permanent("/static/favicon.svg") }),
+        )
 }
 
 /// A logged-in person on a page, with the session token their forms' CSRF token derives from.

@@ -198,6 +198,7 @@ pub async fn job(
                     ("Finished", html! { @match job.finished_ms { Some(t) => (time(t)), None => "—" } }),
                     ("Attempts", html! { (job.attempt) }),
                     ("Scan time (modelled)", html! { (duration(modelled_s)) }),
+                    ("Time left", eta(&job, modelled_s, sites.len())),
                     ("Restarts · sites warned", html! { (restarts) " · " (warned) }),
                     ("Sites failed · flagged", html! { span data-role="failed" { (job.sites_failed) } " · " (job.sites_flagged) }),
                 ]))
@@ -368,6 +369,24 @@ fn stack_chart(d: &StackDiagnostics) -> Markup {
         markers,
         ..Chart::default()
     })
+}
+
+/// The time a scan still needs at the pace of its stored sites (their modelled time each), kept
+/// current by the page's script as sites arrive.
+fn eta(job: &JobView, modelled_s: f64, stored: usize) -> Markup {
+    if job.state.is_final() {
+        return html! { "—" };
+    }
+    if stored == 0 {
+        return html! { span data-role="eta" { "known after the first site" } };
+    }
+    let per_site_s = modelled_s / stored as f64;
+    let left = job.sites_total.saturating_sub(job.sites_done);
+    html! {
+        span data-role="eta" data-s-per-site=(format!("{per_site_s:.1}")) {
+            "about " (duration(per_site_s * f64::from(left)))
+        }
+    }
 }
 
 /// `GET /jobs/{id}/slide`: the scan stitched into one image, panned and zoomed to full
