@@ -402,11 +402,15 @@ async fn replicas_on_one_bucket_share_thumbnails_and_recordings() {
         from_b.len(),
         made_on_a.len()
     );
-    // The thumbnails A made for it are in the bucket, and B serves them from there.
+    // A thumbnail A makes (the review page's mosaic asks for them) goes into the bucket, and B
+    // serves it from there.
     let cache = bloodscan_server::storage::objects::ObjectCache::beside(
         &bloodscan_server::storage::objects::ObjectBlobStore::s3(&s3).unwrap(),
     );
     let sha = sha256_hex(&site_images(&job, 0)[0]);
+    let made = bloodscan_server::thumbnails::cached(&a.server.state, &sha)
+        .await
+        .unwrap();
     let cached = cache
         .get(&format!("thumbs/{}/{sha}.jpg", &sha[..2]))
         .await
@@ -415,7 +419,7 @@ async fn replicas_on_one_bucket_share_thumbnails_and_recordings() {
     let on_b = bloodscan_server::thumbnails::cached(&b.state, &sha)
         .await
         .unwrap();
-    assert!(on_b == cached, "B made its own thumbnail");
+    assert!(on_b == cached && cached == made, "B made its own thumbnail");
     for server in [&a.server.state, &b.state] {
         let thumbs = server.config.data_dir.join("thumbs");
         assert!(!thumbs.exists(), "no thumbnail under {}", thumbs.display());
