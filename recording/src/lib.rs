@@ -552,19 +552,6 @@ fn write_rrd(
     close_rrd(rec, &tmp, path, filled)
 }
 
-/// Writes a scan's recording to `path` from sites already in memory.
-pub fn write_scan(
-    path: &Path,
-    header: &ScanHeader,
-    sites: &[SiteInput],
-) -> Result<(), RecordingError> {
-    let mut writer = ScanWriter::create(path, header)?;
-    for site in sites {
-        writer.site(site)?;
-    }
-    writer.finish()
-}
-
 /// One scan's focus quality on one microscope.
 #[derive(Debug, Clone)]
 pub struct FleetPoint {

@@ -82,6 +82,21 @@ pub fn check(head: &[u8], limits: ImageLimits) -> Result<(usize, usize), JpegErr
     Ok((width, height))
 }
 
+/// Decodes a stored JPEG to RGB (3 bytes a pixel, row-major) as (width, height, pixels), once
+/// its frame is known to fit `limits`; a frame beyond them is refused before any pixel is decoded.
+pub fn decode_rgb(jpeg: &[u8], limits: ImageLimits) -> Result<(usize, usize, Vec<u8>), String> {
+    use zune_jpeg::zune_core::{colorspace::ColorSpace, options::DecoderOptions};
+    check(jpeg, limits).map_err(|e| e.to_string())?;
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder = JpegDecoder::new_with_options(ZCursor::new(jpeg), options);
+    let rgb = decoder.decode().map_err(|e| e.to_string())?;
+    let (w, h) = decoder.dimensions().ok_or("no frame header")?;
+    if w == 0 || h == 0 || rgb.len() < w * h * 3 {
+        return Err(format!("{w}x{h} with {} bytes", rgb.len()));
+    }
+    Ok((w, h, rgb))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

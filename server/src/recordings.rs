@@ -6,12 +6,27 @@
 
 use std::path::{Path, PathBuf};
 
-use bloodscan_protocol::api::JobState;
+use bloodscan_protocol::api::{JobState, JobView};
 use bloodscan_recording::{FleetPoint, ScanHeader, ScanWriter, SiteInput, StackImageInput};
 
 use crate::http::ApiError;
 use crate::quality::quality;
 use crate::state::AppState;
+
+/// What a scan's derived file (recording, slide) is made from, as a name:
+/// `{job}-{version}-{sites stored}-{final state or live}`. Stacks are immutable once stored, so
+/// the count of stored sites and the final state name the content.
+pub fn content_key(job: &JobView, version: &str, sites: usize) -> String {
+    format!(
+        "{}-{version}-{sites}-{}",
+        job.id,
+        if job.state.is_final() {
+            job.state.as_str()
+        } else {
+            "live"
+        }
+    )
+}
 
 fn dir(state: &AppState) -> Result<PathBuf, ApiError> {
     let dir = state.config.data_dir.join("recordings");
@@ -48,18 +63,8 @@ async fn open_made(path: &Path) -> Result<Option<Recording>, ApiError> {
 pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError> {
     let job = state.queue.job(job_id).await?;
     let sites = state.queue.site_records(job_id, None).await?;
-    // Stacks are immutable once stored, so the count of stored sites and the final state name
-    // a recording's content.
     // `v2`: full-resolution stills (older files held thumbnails).
-    let key = format!(
-        "{job_id}-v2-{}-{}.rrd",
-        sites.len(),
-        if job.state.is_final() {
-            job.state.as_str()
-        } else {
-            "live"
-        }
-    );
+    let key = format!("{}.rrd", content_key(&job, "v2", sites.len()));
     let dir = dir(state)?;
     let path = dir.join(&key);
     if let Some(file) = open_made(&path).await? {
@@ -75,8 +80,9 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
         return Ok(file);
     }
     // The stills themselves, as uploaded: read site by site, so memory holds one site's.
-    let first_still = match sites.iter().flat_map(|s| s.images.first()).next() {
-        Some(img) => Some(read_blob(state, &img.sha256).await?),
+    // The first still sizes the mosaic before any site is written, and is then written itself.
+    let mut first_still = match sites.iter().flat_map(|s| s.images.first()).next() {
+        Some(img) => Some((img.sha256.clone(), read_blob(state, &img.sha256).await?)),
         None => None,
     };
     let header = ScanHeader {
@@ -84,8 +90,8 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
         sample_id: job.spec.sample_id.clone(),
         overlap: job.spec.grid.overlap,
         image_px: first_still
-            .as_deref()
-            .and_then(jpeg_size)
+            .as_ref()
+            .and_then(|(_, jpeg)| jpeg_size(jpeg))
             .unwrap_or((832, 624)),
         sites: sites
             .iter()
@@ -97,10 +103,14 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
     for s in &sites {
         let mut stack = Vec::with_capacity(s.images.len());
         for img in &s.images {
+            let jpeg = match first_still.take_if(|(sha, _)| *sha == img.sha256) {
+                Some((_, jpeg)) => jpeg,
+                None => read_blob(state, &img.sha256).await?,
+            };
             stack.push(StackImageInput {
                 record_index: img.record_index,
                 z_steps: img.z_steps,
-                jpeg: read_blob(state, &img.sha256).await?,
+                jpeg,
             });
         }
         let focused_jpeg = s.focused_image().and_then(|f| {

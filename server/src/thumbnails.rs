@@ -31,25 +31,8 @@ pub enum ThumbError {
 /// A JPEG thumbnail of `jpeg`, at most [`THUMB_WIDTH`] wide (smaller images are only re-encoded);
 /// a frame beyond `limits` is refused before any pixel is decoded.
 pub fn thumbnail(jpeg: &[u8], limits: ImageLimits) -> Result<Vec<u8>, ThumbError> {
-    use zune_jpeg::zune_core::{
-        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
-    };
     // Images stored before arrival checks existed meet the same limit here, before decoding.
-    crate::jpeg::check(jpeg, limits).map_err(|e| ThumbError::Decode(e.to_string()))?;
-    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
-    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(jpeg), options);
-    let rgb = decoder
-        .decode()
-        .map_err(|e| ThumbError::Decode(e.to_string()))?;
-    let (w, h) = decoder
-        .dimensions()
-        .ok_or_else(|| ThumbError::Decode("no frame header".into()))?;
-    if w == 0 || h == 0 || rgb.len() < w * h * 3 {
-        return Err(ThumbError::Decode(format!(
-            "{w}x{h} with {} bytes",
-            rgb.len()
-        )));
-    }
+    let (w, h, rgb) = crate::jpeg::decode_rgb(jpeg, limits).map_err(ThumbError::Decode)?;
     // An integer box filter: every output pixel averages k × k inputs, so no aliasing.
     let k = w.div_ceil(THUMB_WIDTH).max(1);
     let (tw, th) = ((w / k).max(1), (h / k).max(1));

@@ -59,21 +59,6 @@ pub struct Built {
     pub dir: PathBuf,
 }
 
-/// Decodes a still to RGB.
-fn decode(jpeg: &[u8]) -> Result<(usize, usize, Vec<u8>), String> {
-    use zune_jpeg::zune_core::{
-        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
-    };
-    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
-    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(jpeg), options);
-    let rgb = decoder.decode().map_err(|e| e.to_string())?;
-    let (w, h) = decoder.dimensions().ok_or("no frame header")?;
-    if w == 0 || h == 0 || rgb.len() < w * h * 3 {
-        return Err(format!("{w}x{h} with {} bytes", rgb.len()));
-    }
-    Ok((w, h, rgb))
-}
-
 /// Stitches `fields` and writes the pyramid into `dir` (which must exist): the whole job a
 /// scan's slide is, without the server around it (the benchmark calls it too).
 pub fn build_into(
@@ -143,15 +128,7 @@ pub fn built_dir(state: &AppState, job_id: &str) -> Option<PathBuf> {
 pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
     let job = state.queue.job(job_id).await?;
     let sites = state.queue.site_records(job_id, None).await?;
-    let key = format!(
-        "{job_id}-v1-{}-{}",
-        sites.len(),
-        if job.state.is_final() {
-            job.state.as_str()
-        } else {
-            "live"
-        }
-    );
+    let key = crate::recordings::content_key(&job, "v1", sites.len());
     let root = state.config.data_dir.join("slides");
     let dir = root.join(&key);
     if dir.join("slide.json").exists() {
@@ -182,10 +159,12 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
             .read(sha)
             .await
             .map_err(|e| ApiError::Internal(format!("reading image {sha}: {e}")))?;
-        let (w, h, rgb) = tokio::task::spawn_blocking(move || decode(&jpeg))
-            .await
-            .map_err(|e| ApiError::Internal(e.to_string()))?
-            .map_err(|e| ApiError::Internal(format!("decoding image {sha}: {e}")))?;
+        let limits = state.config.image_limits;
+        let (w, h, rgb) =
+            tokio::task::spawn_blocking(move || crate::jpeg::decode_rgb(&jpeg, limits))
+                .await
+                .map_err(|e| ApiError::Internal(e.to_string()))?
+                .map_err(|e| ApiError::Internal(format!("decoding image {sha}: {e}")))?;
         let (spx, spy) = (tile_w_steps / w as f64, tile_h_steps / h as f64);
         fields.push(Field {
             width: w,
