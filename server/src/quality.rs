@@ -44,7 +44,20 @@ pub struct JobQuality {
 
 /// Focus quality per microscope, newest scan last, from the stacks of the last few hundred scans.
 pub async fn quality(state: &AppState) -> Result<BTreeMap<String, Vec<JobQuality>>, JobError> {
-    let rows = state.queue.recent_stacks(RECENT_SCANS).await?;
+    let rows = state.queue.recent_stacks(RECENT_SCANS, None).await?;
+    Ok(by_microscope(&rows))
+}
+
+/// One microscope's focus quality over the last [`RECENT_JOBS`] scans it worked on, oldest first.
+pub async fn microscope_quality(state: &AppState, name: &str) -> Result<Vec<JobQuality>, JobError> {
+    let rows = state
+        .queue
+        .recent_stacks(RECENT_JOBS as u32, Some(name))
+        .await?;
+    Ok(by_microscope(&rows).remove(name).unwrap_or_default())
+}
+
+fn by_microscope(rows: &[StackFacts]) -> BTreeMap<String, Vec<JobQuality>> {
     let mut out: BTreeMap<String, Vec<JobQuality>> = BTreeMap::new();
     let mut k = 0;
     while k < rows.len() {
@@ -62,7 +75,7 @@ pub async fn quality(state: &AppState) -> Result<BTreeMap<String, Vec<JobQuality
         let skip = jobs.len().saturating_sub(RECENT_JOBS);
         jobs.drain(..skip);
     }
-    Ok(out)
+    out
 }
 
 fn mean(values: impl Iterator<Item = f64>) -> f64 {
@@ -122,5 +135,268 @@ pub fn site_class(d: &bloodscan_protocol::StackDiagnostics) -> &'static str {
         "warned"
     } else {
         "ok"
+    }
+}
+
+/// Scans the fleet's headline figures and concerns are taken over.
+pub const RECENT_FOR_CONCERN: usize = 5;
+/// The paper's reliability: at least this fraction of stacks centred.
+pub const CENTRED_MIN: f64 = 0.95;
+/// More restarts per site than this: the autofocus keeps losing the peak (oil, slide, stage).
+pub const RESTARTS_MAX_PER_SITE: f64 = 0.5;
+/// A newest lag this far from the microscope's usual one, µm: the z backlash has changed (a
+/// loosening or slipping stage), and the smart stack's overshoot is tuned to the old one.
+pub const LAG_CHANGE_MAX_UM: f64 = 1.0;
+/// Focal drift faster than this, µm/min, moves focus by a stack step within one site's time.
+pub const DRIFT_MAX_UM_PER_MIN: f64 = 0.5;
+
+/// The figures over a microscope's last few scans, weighted by sites.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Recent {
+    /// Fraction of stacks centred.
+    pub centred: f64,
+    /// Restarts per site.
+    pub restarts_per_site: f64,
+    /// The newest scan's measured lag, µm.
+    pub lag_um: f64,
+    /// The newest scan's focal drift, µm/min.
+    pub drift_um_per_min: f64,
+}
+
+impl Recent {
+    /// The figures over the last [`RECENT_FOR_CONCERN`] of `jobs` (oldest first).
+    pub fn of(jobs: &[JobQuality]) -> Recent {
+        let recent = &jobs[jobs.len().saturating_sub(RECENT_FOR_CONCERN)..];
+        let weighted = |f: fn(&JobQuality) -> f64| {
+            let (sum, n) = recent
+                .iter()
+                .filter(|j| f(j).is_finite())
+                .fold((0.0, 0usize), |(s, n), j| {
+                    (s + f(j) * j.sites as f64, n + j.sites)
+                });
+            if n > 0 { sum / n as f64 } else { f64::NAN }
+        };
+        let newest = |f: fn(&JobQuality) -> f64| {
+            recent
+                .iter()
+                .rev()
+                .map(f)
+                .find(|v| v.is_finite())
+                .unwrap_or(f64::NAN)
+        };
+        Recent {
+            centred: weighted(|j| j.centred),
+            restarts_per_site: weighted(|j| j.restarts_per_site),
+            lag_um: newest(|j| j.lag_um),
+            drift_um_per_min: newest(|j| j.drift_um_per_min),
+        }
+    }
+}
+
+/// Why a microscope needs someone's attention, most urgent first.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Concern {
+    /// Silent while it holds a running scan: the lease will run out and the scan move on.
+    OfflineMidScan {
+        /// Since when it has been silent, ms since the epoch.
+        since_ms: i64,
+    },
+    /// Enrolled, not heard from for longer than the online window.
+    Offline {
+        /// Last heard from, ms since the epoch.
+        since_ms: i64,
+    },
+    /// Too few stacks centred over its last scans.
+    CentredLow {
+        /// The fraction.
+        centred: f64,
+    },
+    /// The autofocus restarts too often.
+    RestartsHigh {
+        /// Restarts per site.
+        per_site: f64,
+    },
+    /// The measured lag moved away from its usual value.
+    LagChanged {
+        /// The newest scan's, µm.
+        lag_um: f64,
+        /// The median over its earlier scans, µm.
+        usual_um: f64,
+    },
+    /// Focus drifts fast.
+    DriftFast {
+        /// µm per minute.
+        um_per_min: f64,
+    },
+    /// Registered, but the agent has never enrolled.
+    NotEnrolled,
+}
+
+impl Concern {
+    /// Its place in the order of urgency (0 first).
+    pub fn rank(&self) -> u8 {
+        match self {
+            Concern::OfflineMidScan { .. } => 0,
+            Concern::Offline { .. } => 1,
+            Concern::CentredLow { .. } => 2,
+            Concern::RestartsHigh { .. } => 3,
+            Concern::LagChanged { .. } => 4,
+            Concern::DriftFast { .. } => 5,
+            Concern::NotEnrolled => 6,
+        }
+    }
+
+    /// A short sentence for the fleet table.
+    pub fn reason(&self, now_ms: i64) -> String {
+        let silent = |since_ms: i64| {
+            crate::clock::ago(now_ms, since_ms)
+                .trim_end_matches(" ago")
+                .to_owned()
+        };
+        match self {
+            Concern::OfflineMidScan { since_ms } => {
+                format!("silent for {} during a scan", silent(*since_ms))
+            }
+            Concern::Offline { since_ms } => format!("offline for {}", silent(*since_ms)),
+            Concern::CentredLow { centred } => format!(
+                "{:.0} % of stacks centred (want ≥ {:.0} %)",
+                centred * 100.0,
+                CENTRED_MIN * 100.0
+            ),
+            Concern::RestartsHigh { per_site } => format!(
+                "{per_site:.2} autofocus restarts per site (want ≤ {RESTARTS_MAX_PER_SITE})"
+            ),
+            Concern::LagChanged { lag_um, usual_um } => {
+                format!("lag {lag_um:.1} µm, usually {usual_um:.1} µm: backlash changed")
+            }
+            Concern::DriftFast { um_per_min } => format!(
+                "focus drifts {um_per_min:+.2} µm/min (want within ±{DRIFT_MAX_UM_PER_MIN})"
+            ),
+            Concern::NotEnrolled => "registered, agent never enrolled".into(),
+        }
+    }
+}
+
+/// What is wrong with a microscope, most urgent first: from its status (`pending`, `active`,
+/// `revoked`), when it was last heard from, whether it holds a running scan, and its scans'
+/// focus quality (oldest first). A revoked microscope raises nothing: it is retired.
+pub fn concerns(
+    status: &str,
+    last_seen_ms: Option<i64>,
+    online: bool,
+    scanning: bool,
+    jobs: &[JobQuality],
+) -> Vec<Concern> {
+    let mut out = Vec::new();
+    match status {
+        "revoked" => return out,
+        "pending" => out.push(Concern::NotEnrolled),
+        _ => {}
+    }
+    if status == "active" && !online {
+        let since_ms = last_seen_ms.unwrap_or(0);
+        out.push(if scanning {
+            Concern::OfflineMidScan { since_ms }
+        } else {
+            Concern::Offline { since_ms }
+        });
+    }
+    let recent = Recent::of(jobs);
+    if recent.centred < CENTRED_MIN {
+        out.push(Concern::CentredLow {
+            centred: recent.centred,
+        });
+    }
+    if recent.restarts_per_site > RESTARTS_MAX_PER_SITE {
+        out.push(Concern::RestartsHigh {
+            per_site: recent.restarts_per_site,
+        });
+    }
+    let mut earlier: Vec<f64> = jobs
+        .iter()
+        .rev()
+        .skip(1)
+        .map(|j| j.lag_um)
+        .filter(|v| v.is_finite())
+        .collect();
+    if earlier.len() >= 3 && recent.lag_um.is_finite() {
+        earlier.sort_by(f64::total_cmp);
+        let usual_um = earlier[earlier.len() / 2];
+        if (recent.lag_um - usual_um).abs() > LAG_CHANGE_MAX_UM {
+            out.push(Concern::LagChanged {
+                lag_um: recent.lag_um,
+                usual_um,
+            });
+        }
+    }
+    if recent.drift_um_per_min.abs() > DRIFT_MAX_UM_PER_MIN {
+        out.push(Concern::DriftFast {
+            um_per_min: recent.drift_um_per_min,
+        });
+    }
+    out.sort_by_key(Concern::rank);
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn scan(centred: f64, restarts: f64, lag_um: f64, drift: f64) -> JobQuality {
+        JobQuality {
+            job_id: "j".into(),
+            sample_id: "s".into(),
+            at_ms: 0,
+            sites: 20,
+            centred,
+            restarts_per_site: restarts,
+            lag_um,
+            drift_um_per_min: drift,
+        }
+    }
+
+    #[test]
+    fn a_healthy_microscope_raises_nothing() {
+        let jobs = vec![scan(1.0, 0.1, 6.9, 0.05); 6];
+        assert_eq!(concerns("active", Some(0), true, false, &jobs), vec![]);
+        // With no scans yet there is nothing to judge either.
+        assert_eq!(concerns("active", Some(0), true, false, &[]), vec![]);
+    }
+
+    #[test]
+    fn concerns_come_most_urgent_first() {
+        let mut jobs = vec![scan(1.0, 0.1, 6.9, 0.05); 5];
+        jobs.push(scan(0.6, 2.9, 8.4, 0.8));
+        let c = concerns("active", Some(1_000), false, true, &jobs);
+        let ranks: Vec<u8> = c.iter().map(Concern::rank).collect();
+        assert_eq!(ranks, vec![0, 2, 3, 4, 5], "{c:?}");
+        // The last five scans, weighted by sites: four at 100 % and one at 60 %.
+        assert_eq!(c[1], Concern::CentredLow { centred: 0.92 });
+        assert!(
+            c[3].reason(0).contains("usually 6.9 µm"),
+            "{}",
+            c[3].reason(0)
+        );
+        assert!(
+            c[0].reason(3_601_000).starts_with("silent for 1 h"),
+            "{}",
+            c[0].reason(3_601_000)
+        );
+    }
+
+    #[test]
+    fn a_retired_microscope_is_left_alone_and_a_new_one_waits_for_its_agent() {
+        let bad = vec![scan(0.1, 3.0, 1.0, 4.0); 5];
+        assert!(concerns("revoked", None, false, false, &bad).is_empty());
+        assert_eq!(
+            concerns("pending", None, false, false, &[]),
+            vec![Concern::NotEnrolled]
+        );
+    }
+
+    #[test]
+    fn a_lag_change_needs_a_history_to_compare_with() {
+        let jobs = vec![scan(1.0, 0.1, 6.9, 0.0), scan(1.0, 0.1, 9.0, 0.0)];
+        assert!(concerns("active", Some(0), true, false, &jobs).is_empty());
     }
 }

@@ -891,6 +891,58 @@ async fn a_long_poll_is_woken_by_a_submission<F: Fixture + Send + Sync + 'static
     assert_eq!(lease.job_id, job);
 }
 
+async fn recent_stacks_credit_the_microscope_that_stored_them<F: Fixture>() {
+    let case = Case::<F>::new("recent").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let b = case.fixture.microscope("b", "100x-oil").await;
+    let first = case.submit(spec(2)).await;
+    case.advance(10);
+    let second = case.submit(spec(2)).await;
+    let lease_a = case.claim(&a).await.unwrap();
+    case.advance(1_000);
+    let lease_b = case.claim(&b).await.unwrap();
+    assert_eq!(
+        (lease_a.job_id.as_str(), lease_b.job_id.as_str()),
+        (first.as_str(), second.as_str())
+    );
+    for site in 0..2 {
+        case.store_site(&a, &lease_a, site).await.unwrap();
+        case.store_site(&b, &lease_b, site).await.unwrap();
+    }
+    let all = case.queue.recent_stacks(10, None).await.unwrap();
+    let seen: Vec<(&str, &str)> = all
+        .iter()
+        .map(|r| (r.microscope.as_str(), r.job_id.as_str()))
+        .collect();
+    assert_eq!(
+        seen,
+        vec![
+            ("a", first.as_str()),
+            ("a", first.as_str()),
+            ("b", second.as_str()),
+            ("b", second.as_str())
+        ]
+    );
+    // The newest started scan only.
+    let newest = case.queue.recent_stacks(1, None).await.unwrap();
+    assert!(newest.iter().all(|r| r.job_id == second) && newest.len() == 2);
+    // One microscope's: its own scans, even when others started later.
+    let of_a = case.queue.recent_stacks(1, Some("a")).await.unwrap();
+    assert!(
+        of_a.iter()
+            .all(|r| r.microscope == "a" && r.job_id == first),
+        "{of_a:?}"
+    );
+    assert_eq!(of_a.len(), 2);
+    assert!(
+        case.queue
+            .recent_stacks(10, Some("nobody"))
+            .await
+            .unwrap()
+            .is_empty()
+    );
+}
+
 /// Instantiates every case of the suite for one fixture.
 macro_rules! conformance {
     ($module:ident, $fixture:ty) => {
@@ -1001,6 +1053,13 @@ macro_rules! conformance {
                     return;
                 }
                 super::the_reaper_works_in_bounded_batches_and_reports_them::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn recent_stacks_credit_the_microscope_that_stored_them() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
+                super::recent_stacks_credit_the_microscope_that_stored_them::<$fixture>().await;
             }
             #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
             async fn a_long_poll_is_woken_by_a_submission() {

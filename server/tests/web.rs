@@ -532,14 +532,123 @@ async fn the_review_page_shows_every_site_and_stays_small() {
         b.get(&format!("/jobs/{job}/sites/100")).await.status,
         StatusCode::NOT_FOUND
     );
-    // The fleet page credits the microscope with the scan.
+    // The fleet table credits the microscope with the scan, and its page holds the charts.
     let fleet = b.get("/fleet").await;
     assert!(
-        fleet.body.contains("Focus quality of scope-1"),
+        fleet.body.contains(r#"href="/fleet/scope-1""#),
         "{}",
         fleet.body
     );
     assert!(fleet.body.contains("100 %"));
+    let own = b.get("/fleet/scope-1").await;
+    assert_eq!(own.status, StatusCode::OK);
+    assert!(own.body.contains("Microscope scope-1"), "{}", own.body);
+    assert_eq!(own.body.matches(r#"<svg class="chart""#).count(), 4);
+    assert!(own.body.contains("Nothing: its last scans are centred"));
+    assert_eq!(b.get("/fleet/nobody").await.status, StatusCode::NOT_FOUND);
+}
+
+/// The `data-microscope` names of a fleet page's rows, in order.
+fn fleet_rows(body: &str) -> Vec<String> {
+    body.split(r#"<tr data-microscope=""#)
+        .skip(1)
+        .map(|r| r.split('"').next().unwrap().to_owned())
+        .collect()
+}
+
+#[tokio::test]
+async fn the_fleet_table_pages_hundreds_of_microscopes_attention_first() {
+    let t = start("web-fleet").await;
+    // One enrolled microscope that scanned well, one that scanned badly, and 130 registered
+    // whose agents never enrolled.
+    let good = t.microscope("scope-good", "100x-oil").await;
+    let blurry = t.microscope("scope-blurry", "100x-oil").await;
+    for k in 0..130 {
+        let r = t
+            .post(
+                Some(&t.admin),
+                "/microscopes",
+                &json!({"name": format!("new-{k:03}")}),
+            )
+            .await;
+        assert_eq!(r.status, 201, "{}", r.body);
+    }
+    t.submit(&spec(4, 1)).await;
+    let lease = t.claim(&good).await.unwrap();
+    for site in 0..4 {
+        assert!(t.upload_site(&good, &lease, site).await.status.is_success());
+    }
+    let bad = t.submit(&spec(4, 1)).await;
+    let lease = t.claim(&blurry).await.unwrap();
+    for site in 0..4 {
+        let images = common::site_images(&bad, site);
+        for bytes in &images {
+            let r = t
+                .put_blob(&blurry, &bad, lease.attempt, bytes.clone())
+                .await;
+            assert!(r.status.is_success(), "{}", r.body);
+        }
+        let mut upload = common::stack_upload(lease.attempt, site, &images);
+        // No sharpest image found: the stack is not centred.
+        upload.diagnostics.sharpest_index = None;
+        let r = t
+            .post(
+                Some(&blurry),
+                &format!("/jobs/{bad}/stacks"),
+                &serde_json::to_value(&upload).unwrap(),
+            )
+            .await;
+        assert!(r.status.is_success(), "{}", r.body);
+    }
+    let mut b = Browser::new(&t);
+    b.log_in("rene", PASSWORD).await;
+    let p = b.get("/fleet").await;
+    assert_eq!(p.status, StatusCode::OK);
+    assert!(
+        p.body
+            .contains("132 microscopes · 2 online · 2 scanning · 131 need attention"),
+        "{}",
+        p.body
+    );
+    let rows = fleet_rows(&p.body);
+    assert_eq!(rows.len(), 50, "one page");
+    // The microscope whose stacks miss focus first, with the reason; then the never enrolled.
+    assert_eq!(rows[0], "scope-blurry");
+    assert!(
+        p.body.contains("0 % of stacks centred (want ≥ 95 %)"),
+        "{}",
+        p.body
+    );
+    assert_eq!(rows[1], "new-000");
+    assert!(p.body.contains("Microscopes 1–50 of 132"));
+    assert!(
+        p.body
+            .contains(r#"href="/fleet?sort=attention&amp;order=asc&amp;page=2" rel="next""#),
+        "{}",
+        p.body
+    );
+    // The healthy one is last, on the third page.
+    let last = b.get("/fleet?page=3").await;
+    assert_eq!(
+        fleet_rows(&last.body).last().map(String::as_str),
+        Some("scope-good")
+    );
+    assert!(last.body.contains("Microscopes 101–132 of 132"));
+    // Ordered by name, or found by part of it.
+    let by_name = fleet_rows(&b.get("/fleet?sort=name&order=desc").await.body);
+    assert_eq!(&by_name[..2], ["scope-good", "scope-blurry"]);
+    assert_eq!(
+        fleet_rows(&b.get("/fleet?q=GOOD").await.body),
+        ["scope-good"]
+    );
+    // A column that does not exist is named as the problem.
+    let wrong = b.get("/fleet?sort=colour").await;
+    assert_eq!(wrong.status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(
+        wrong.body.contains("`colour` is not a column"),
+        "{}",
+        wrong.body
+    );
 }
 
 #[tokio::test]

@@ -493,9 +493,14 @@ impl Queue {
         self.store.site_records(job_id, site).await
     }
 
-    /// The stacks of the `jobs` most recently started scans (the fleet's focus quality).
-    pub async fn recent_stacks(&self, jobs: u32) -> Result<Vec<StackFacts>, JobError> {
-        self.store.recent_stacks(jobs).await
+    /// The stacks of the `jobs` most recently started scans, or of one microscope's (the fleet's
+    /// focus quality).
+    pub async fn recent_stacks(
+        &self,
+        jobs: u32,
+        microscope: Option<&str>,
+    ) -> Result<Vec<StackFacts>, JobError> {
+        self.store.recent_stacks(jobs, microscope).await
     }
 
     /// The size of a blob the job holds (one of its attempts uploaded it), if it does.

@@ -304,8 +304,13 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
     }
 
     /// The stacks of the `jobs` most recently started scans, each with the microscope whose
-    /// attempt stored it, by microscope, scan start, job and site (the fleet's focus quality).
-    async fn recent_stacks(&self, jobs: u32) -> Result<Vec<StackFacts>, JobError>;
+    /// attempt stored it, by microscope, scan start, job and site (the fleet's focus quality);
+    /// with `microscope`, that microscope's stacks of the `jobs` scans it most recently worked on.
+    async fn recent_stacks(
+        &self,
+        jobs: u32,
+        microscope: Option<&str>,
+    ) -> Result<Vec<StackFacts>, JobError>;
 }
 
 /// One stored stack, as the fleet's focus-quality review reads it.

@@ -71,7 +71,7 @@ pub async fn list(
             p.muted { "No scans yet." @if user.can_submit() { " " a href="/jobs/new" { "Submit one." } } }
         } @else {
             div.table-wrap {
-                table data-live="/api/v1/jobs?limit=200" {
+                table.cards data-live="/api/v1/jobs?limit=200" {
                     caption.muted { (jobs.len()) " most recent scans" }
                     thead { tr {
                         th scope="col" { "Sample" } th scope="col" { "State" } th scope="col" { "Progress" }
@@ -80,18 +80,18 @@ pub async fn list(
                     tbody {
                         @for job in &jobs {
                             tr data-job-id=(job.id) data-state=(job.state.as_str()) data-done=(job.sites_done) {
-                                td { a href={ "/jobs/" (job.id) } { (job.spec.sample_id) } }
-                                td { (state_badge(job.state)) }
-                                td {
+                                th scope="row" data-label="Sample" { a href={ "/jobs/" (job.id) } { (job.spec.sample_id) } }
+                                td data-label="State" { (state_badge(job.state)) }
+                                td data-label="Progress" {
                                     (progress(job.sites_done, job.sites_total, &format!("Sites done for {}", job.spec.sample_id)))
                                     @if job.sites_failed > 0 || job.sites_flagged > 0 {
                                         br; span.muted data-role="site-outcomes" { (job.sites_failed) " failed · " (job.sites_flagged) " flagged" }
                                     }
                                     @if let Some(why) = &job.unschedulable { br; span.warning data-role="unschedulable" { "Waiting: " (why) } }
                                 }
-                                td data-role="microscope" { (job.microscope.as_deref().unwrap_or("—")) }
-                                td { (time(job.created_ms)) }
-                                td { (cancel_form(&user, job)) }
+                                td data-role="microscope" data-label="Microscope" { (job.microscope.as_deref().unwrap_or("—")) }
+                                td data-label="Submitted" { (time(job.created_ms)) }
+                                td data-label="" { (cancel_form(&user, job)) }
                             }
                         }
                     }

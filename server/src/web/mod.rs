@@ -3,7 +3,9 @@
 //! every form, and a little JavaScript for live progress.
 //!
 //! Pages: `/login`, `/jobs` (the queue), `/jobs/new` (submit), `/jobs/{id}` (review: mosaic,
-//! histogram, per-site table), `/jobs/{id}/sites/{k}` (one stack's curves and images), `/fleet`.
+//! histogram, per-site table), `/jobs/{id}/sites/{k}` (one stack's curves and images),
+//! `/jobs/{id}/slide` (the stitched slide), `/fleet` (every microscope, attention first) and
+//! `/fleet/{name}` (one microscope's focus quality).
 
 mod assets;
 mod fleet;
@@ -39,6 +41,7 @@ pub fn router() -> Router<AppState> {
         .route("/jobs/{job_id}/sites/{site_index}", get(review::site))
         .route("/jobs/{job_id}/slide", get(review::slide))
         .route("/fleet", get(fleet::show))
+        .route("/fleet/{name}", get(fleet::microscope))
         .route("/thumbs/{sha256}", get(thumbs::get))
         .route("/static/{file}", get(assets::get))
         // Browsers ask for /favicon.ico whatever the page says; send them to the icon.

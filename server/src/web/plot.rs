@@ -75,6 +75,11 @@ pub struct Chart {
     pub band: Option<(f64, f64, String)>,
     /// A fixed y range (a fraction's 0–1) instead of one fitted to the data.
     pub y_range: Option<(f64, f64)>,
+    /// The least y span drawn, in y units, so that noise in a nearly flat series (a lag that
+    /// varies by 0.1 µm) is not stretched over the whole height as if it were a trend.
+    pub min_y_span: f64,
+    /// A fixed x range instead of one fitted to the data (scan numbers 1…n).
+    pub x_range: Option<(f64, f64)>,
     /// Whole-number x ticks only (scan counts).
     pub whole_x: bool,
 }
@@ -106,17 +111,38 @@ pub fn ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
     out
 }
 
+/// Decimals needed to write every multiple of `step` exactly (0.25 needs 2, 0.5 needs 1).
+fn decimals(step: f64) -> usize {
+    (0..=6)
+        .find(|&d| {
+            let scaled = step * 10f64.powi(d as i32);
+            (scaled - scaled.round()).abs() < 1e-6 * scaled.abs().max(1.0)
+        })
+        .unwrap_or(6)
+}
+
 fn tick_text(v: f64, step: f64) -> String {
-    let digits = if step >= 1.0 {
-        0
+    let digits = decimals(step);
+    // Anything that rounds to zero is written as zero, not "-0.0".
+    let v = if v.abs() < 0.5 * 10f64.powi(-(digits as i32)) {
+        0.0
     } else {
-        (-step.log10().floor()) as usize
+        v
     };
-    let v = if v.abs() < step * 1e-9 { 0.0 } else { v };
     if v.abs() >= 1e5 {
         format!("{:.0}k", v / 1000.0)
     } else {
         format!("{v:.digits$}")
+    }
+}
+
+/// Widens `[lo, hi]` about its middle to at least `span`.
+fn at_least(lo: f64, hi: f64, span: f64) -> (f64, f64) {
+    if lo.is_finite() && hi.is_finite() && hi - lo < span {
+        let mid = (lo + hi) / 2.0;
+        (mid - span / 2.0, mid + span / 2.0)
+    } else {
+        (lo, hi)
     }
 }
 
@@ -178,10 +204,16 @@ pub fn chart(c: &Chart) -> Markup {
         x_lo = x_lo.min(*a);
         x_hi = x_hi.max(*b);
     }
-    let (x_lo, x_hi) = padded(x_lo, x_hi);
+    let (x_lo, x_hi) = match c.x_range {
+        Some((lo, hi)) if hi > lo => (lo, hi),
+        _ => padded(x_lo, x_hi),
+    };
     let (y_lo, y_hi) = match c.y_range {
         Some((lo, hi)) if hi > lo => padded(lo.min(y_lo), hi.max(y_hi)),
-        _ => padded(y_lo, y_hi),
+        _ => {
+            let (lo, hi) = at_least(y_lo, y_hi, c.min_y_span);
+            padded(lo, hi)
+        }
     };
     let plot_w = WIDTH - LEFT - RIGHT;
     let plot_h = HEIGHT - TOP - BOTTOM;
@@ -341,7 +373,9 @@ pub struct Bar {
 
 /// A vertical bar chart with the value over each bar.
 pub fn bars(title: &str, description: &str, x_label: &str, y_label: &str, bars: &[Bar]) -> Markup {
-    let top = bars.iter().map(|b| b.value).fold(0.0, f64::max).max(1.0);
+    let tallest = bars.iter().map(|b| b.value).fold(0.0, f64::max).max(1.0);
+    // Room above the tallest bar for its value, so no label is drawn on a bar.
+    let top = tallest * 1.15;
     let plot_w = WIDTH - LEFT - RIGHT;
     let plot_h = HEIGHT - TOP - BOTTOM;
     let slot = plot_w / bars.len().max(1) as f64;
@@ -379,7 +413,7 @@ pub fn bars(title: &str, description: &str, x_label: &str, y_label: &str, bars: 
             TOP + plot_h + 16.0,
             html! { (b.label) }.into_string(),
             x + slot * 0.35,
-            (TOP + plot_h - h - 4.0).max(TOP + 10.0),
+            TOP + plot_h - h - 5.0,
             b.value
         );
     }
@@ -396,6 +430,22 @@ pub fn bars(title: &str, description: &str, x_label: &str, y_label: &str, bars: 
         html! { (y_label) }.into_string(),
     );
     html! { figure.plot { (PreEscaped(svg)) } }
+}
+
+/// The range a sparkline of `values` is drawn over: their own, widened to at least `min_span`
+/// about its middle (so a flat series stays flat).
+pub fn range_of(values: &[f64], min_span: f64) -> (f64, f64) {
+    let (lo, hi) = values
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+            (lo.min(v), hi.max(v))
+        });
+    if lo.is_finite() {
+        at_least(lo, hi, min_span)
+    } else {
+        (0.0, 1.0)
+    }
 }
 
 /// A small line over `values` in order (older to newer), for a table cell.
@@ -487,6 +537,112 @@ mod tests {
         assert!(html.contains("empty (no data)"));
         assert!(html.contains("Sweep &lt;1&gt;"));
         assert!(!html.contains("Sweep <1>"));
+    }
+
+    #[test]
+    fn tick_labels_show_every_digit_their_step_needs() {
+        assert_eq!(decimals(0.25), 2);
+        assert_eq!(decimals(0.5), 1);
+        assert_eq!(decimals(20.0), 0);
+        assert_eq!(tick_text(0.25, 0.25), "0.25");
+        assert_eq!(tick_text(0.75, 0.25), "0.75");
+        assert_eq!(tick_text(-0.0000001, 0.5), "0.0");
+    }
+
+    fn y_ticks(html: &str) -> Vec<f64> {
+        html.split(r#"text-anchor="end">"#)
+            .skip(1)
+            .filter_map(|t| t.split('<').next()?.parse().ok())
+            .collect()
+    }
+
+    #[test]
+    fn a_nearly_flat_series_is_drawn_flat() {
+        let series = |points: Vec<(f64, f64)>| Series {
+            label: "lag".into(),
+            points,
+            mark: Mark::LineDots,
+            colour: 0,
+        };
+        let c = Chart {
+            title: "Lag".into(),
+            series: vec![series(vec![(1.0, 6.9), (2.0, 7.1), (3.0, 7.2)])],
+            min_y_span: 2.0,
+            x_range: Some((0.5, 3.5)),
+            whole_x: true,
+            ..Chart::default()
+        };
+        let t = y_ticks(&chart(&c).into_string());
+        let span = t.last().unwrap() - t.first().unwrap();
+        assert!(span >= 1.5, "a 0.3 µm span drawn over {t:?}");
+        // Without the minimum the same data fills the chart with tenths.
+        let t = y_ticks(
+            &chart(&Chart {
+                min_y_span: 0.0,
+                ..c
+            })
+            .into_string(),
+        );
+        assert!(t.last().unwrap() - t.first().unwrap() < 0.5, "{t:?}");
+    }
+
+    #[test]
+    fn one_scan_sits_on_its_own_number() {
+        let c = Chart {
+            title: "t".into(),
+            series: vec![Series {
+                label: "s".into(),
+                points: vec![(1.0, 0.5)],
+                mark: Mark::LineDots,
+                colour: 0,
+            }],
+            x_range: Some((0.5, 1.5)),
+            whole_x: true,
+            ..Chart::default()
+        };
+        let html = chart(&c).into_string();
+        let x_ticks: Vec<&str> = html
+            .split(r#"text-anchor="middle">"#)
+            .skip(1)
+            .filter_map(|t| t.split('<').next())
+            .filter(|t| t.parse::<f64>().is_ok())
+            .collect();
+        assert_eq!(x_ticks, vec!["1"]);
+    }
+
+    #[test]
+    fn the_tallest_bar_has_its_value_above_it() {
+        let b = bars(
+            "h",
+            "d",
+            "x",
+            "y",
+            &[Bar {
+                label: "5".into(),
+                value: 12.0,
+                highlight: true,
+            }],
+        )
+        .into_string();
+        let attr = |after: &str, name: &str| -> f64 {
+            let rest = &b[b.find(after).unwrap()..];
+            let v = &rest[rest.find(&format!(" {name}=\"")).unwrap() + name.len() + 3..];
+            v[..v.find('"').unwrap()].parse().unwrap()
+        };
+        let bar_top = attr(r#"class="bar""#, "y");
+        let label_y = attr(r#"class="value""#, "y");
+        // The label's baseline is above the bar, with room for its 11 px text above that.
+        assert!(
+            label_y < bar_top && label_y > TOP + 10.0,
+            "{label_y} vs {bar_top}"
+        );
+    }
+
+    #[test]
+    fn sparkline_ranges_keep_a_minimum_span() {
+        assert_eq!(range_of(&[7.0, 7.0], 2.0), (6.0, 8.0));
+        assert_eq!(range_of(&[0.0, 5.0], 2.0), (0.0, 5.0));
+        assert_eq!(range_of(&[f64::NAN], 2.0), (0.0, 1.0));
     }
 
     #[test]

@@ -128,7 +128,7 @@ fn site_table(job: &JobView, sites: &[SiteRecord]) -> Markup {
     let images = job.spec.stack.images;
     html! {
         div.table-wrap {
-            table #sites {
+            table #sites .cards {
                 thead { tr {
                     th scope="col" { "Site" } th scope="col" class="num" { "x, y (steps)" } th scope="col" { "Outcome" }
                     th scope="col" class="num" { "Sharpest" } th scope="col" class="num" { "Focused" }
@@ -140,17 +140,17 @@ fn site_table(job: &JobView, sites: &[SiteRecord]) -> Markup {
                     @for s in sites {
                         @let d = &s.diagnostics;
                         tr class=(site_class(d)) {
-                            td { a href={ "/jobs/" (job.id) "/sites/" (s.site_index) } { (s.site_index) } }
-                            td.num { (s.x_steps) ", " (s.y_steps) }
-                            td { (outcome_label(d.outcome)) }
-                            td.num { @match d.sharpest_index { Some(i) => { (i + 1) " of " (images) @if !centred(Some(i), images) { " " span.warning { "off-centre" } } }, None => "—" } }
-                            td.num { @match d.focused_index { Some(i) => { (i + 1) }, None => "—" } }
-                            td.num { @match d.fitted_peak_z_steps { Some(z) => { (format!("{:.2}", um(z))) }, None => "—" } }
-                            td.num { (d.restarts) }
-                            td.num { (d.extensions) }
-                            td { @for w in &d.warnings { div.warning { (w) } } }
-                            td.num { (duration(d.modelled_s)) }
-                            td.num { (duration(d.wall_s)) }
+                            th scope="row" data-label="Site" { a href={ "/jobs/" (job.id) "/sites/" (s.site_index) } { (s.site_index) } }
+                            td.num data-label="x, y (steps)" { (s.x_steps) ", " (s.y_steps) }
+                            td data-label="Outcome" { (outcome_label(d.outcome)) }
+                            td.num data-label="Sharpest" { @match d.sharpest_index { Some(i) => { (i + 1) " of " (images) @if !centred(Some(i), images) { " " span.warning { "off-centre" } } }, None => "—" } }
+                            td.num data-label="Focused" { @match d.focused_index { Some(i) => { (i + 1) }, None => "—" } }
+                            td.num data-label="Fitted peak (µm)" { @match d.fitted_peak_z_steps { Some(z) => { (format!("{:.2}", um(z))) }, None => "—" } }
+                            td.num data-label="Restarts" { (d.restarts) }
+                            td.num data-label="Extensions" { (d.extensions) }
+                            td data-label="Warnings" { @if d.warnings.is_empty() { span.muted { "—" } } @for w in &d.warnings { div.warning { (w) } } }
+                            td.num data-label="Modelled" { (duration(d.modelled_s)) }
+                            td.num data-label="Wall" { (duration(d.wall_s)) }
                         }
                     }
                 }

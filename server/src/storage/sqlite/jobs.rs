@@ -666,7 +666,11 @@ impl JobStore for SqliteJobStore {
         })
     }
 
-    async fn recent_stacks(&self, jobs: u32) -> Result<Vec<StackFacts>, JobError> {
+    async fn recent_stacks(
+        &self,
+        jobs: u32,
+        microscope: Option<&str>,
+    ) -> Result<Vec<StackFacts>, JobError> {
         // Each stack counts for the microscope whose attempt stored it.
         let rows: Vec<StackFactsRow> = sqlx::query_as(
             "SELECT m.name AS microscope, j.id AS job_id, j.sample_id,
@@ -679,10 +683,17 @@ impl JobStore for SqliteJobStore {
                JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
                JOIN microscopes m ON m.id = a.microscope_id
                JOIN jobs j ON j.id = s.job_id
-              WHERE s.job_id IN (SELECT id FROM jobs WHERE started_ms IS NOT NULL
-                                 ORDER BY started_ms DESC LIMIT ?)
+              WHERE s.job_id IN (SELECT j2.id FROM jobs j2
+                                  WHERE j2.started_ms IS NOT NULL
+                                    AND (?1 IS NULL OR EXISTS (
+                                        SELECT 1 FROM attempts a2
+                                          JOIN microscopes m2 ON m2.id = a2.microscope_id
+                                         WHERE a2.job_id = j2.id AND m2.name = ?1))
+                                  ORDER BY j2.started_ms DESC LIMIT ?2)
+                AND (?1 IS NULL OR m.name = ?1)
               ORDER BY m.name, at_ms, j.id, s.site_index",
         )
+        .bind(microscope)
         .bind(jobs)
         .fetch_all(self.db.reader())
         .await?;
