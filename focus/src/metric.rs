@@ -66,6 +66,14 @@ impl Metric {
         }
     }
 
+    /// What a score is counted in: bytes for `jpeg-size`, arbitrary units for the others.
+    pub fn unit(self) -> &'static str {
+        match self {
+            Metric::JpegSize => "bytes",
+            _ => "arbitrary units",
+        }
+    }
+
     /// True for `jpeg-size`, which scores encoded bytes rather than pixels.
     pub fn needs_encoded_frame(self) -> bool {
         self == Metric::JpegSize

@@ -462,7 +462,7 @@ fn trend(
             "{title} for each of the last {} scans, oldest first.",
             jobs.len()
         ),
-        x_label: format!("scan (1 = oldest of the last {})", jobs.len()),
+        x_label: "scan, oldest first".into(),
         y_label: y_label.into(),
         series: vec![Series {
             label: title.to_lowercase(),
@@ -534,7 +534,7 @@ pub async fn microscope(
             div.grid2 {
                 (trend("Fraction centred", "fraction of stacks centred", &jobs, |j| j.centred, 0, YAxis::Fixed(0.0, 1.0)))
                 (trend("Restarts per site", "autofocus restarts per site", &jobs, |j| j.restarts_per_site, 1, YAxis::Fixed(0.0, 1.0)))
-                (trend("Measured lag", "lag (µm): backlash + frame latency", &jobs, |j| j.lag_um, 2, YAxis::AtLeast(LAG_MIN_SPAN_UM)))
+                (trend("Measured lag (backlash + frame latency)", "lag (µm)", &jobs, |j| j.lag_um, 2, YAxis::AtLeast(LAG_MIN_SPAN_UM)))
                 (trend("Focal drift", "drift (µm/min)", &jobs, |j| j.drift_um_per_min, 4, YAxis::AtLeast(DRIFT_MIN_SPAN_UM_PER_MIN)))
             }
             p.muted { "A scan is flagged below " (percent(CENTRED_MIN)) " centred. Drift is fitted with the slide's tilt (a plane plus a steady drift over the scan's own time); it needs at least two rows of sites." }

@@ -448,6 +448,9 @@ pub fn range_of(values: &[f64], min_span: f64) -> (f64, f64) {
     }
 }
 
+/// The fewest values a sparkline's width is divided into.
+const SPARK_SLOTS: usize = 10;
+
 /// A small line over `values` in order (older to newer), for a table cell.
 pub fn sparkline(label: &str, values: &[f64], lo: f64, hi: f64) -> Markup {
     let (w, h) = (120.0, 28.0);
@@ -458,13 +461,16 @@ pub fn sparkline(label: &str, values: &[f64], lo: f64, hi: f64) -> Markup {
         .filter(|(_, v)| v.is_finite())
         .collect();
     let span = if hi > lo { hi - lo } else { 1.0 };
-    let n = values.len().max(2) - 1;
+    // One slot per value, the newest at the right edge, at least SPARK_SLOTS wide: rows of a
+    // table line up by age, and a microscope with few scans shows a short line, not a stretched one.
+    let slots = values.len().max(SPARK_SLOTS) - 1;
+    let offset = slots + 1 - values.len();
     let points: Vec<String> = finite
         .iter()
         .map(|&(k, v)| {
             format!(
                 "{:.1},{:.1}",
-                2.0 + k as f64 / n as f64 * (w - 4.0),
+                2.0 + (offset + k) as f64 / slots as f64 * (w - 4.0),
                 h - 2.0 - ((v - lo) / span).clamp(0.0, 1.0) * (h - 4.0)
             )
         })

@@ -271,7 +271,11 @@ fn curves_chart(d: &StackDiagnostics) -> Markup {
             "{metric} of preview frames against z during the initial sweep and the second curve, with their peaks and the final stack's range."
         ),
         x_label: "z (µm)".into(),
-        y_label: metric.to_owned(),
+        y_label: match metric.parse::<bloodscan_focus::Metric>().ok() {
+            Some(bloodscan_focus::Metric::JpegSize) => "preview JPEG size (bytes)".to_owned(),
+            Some(m) => format!("{metric} ({})", m.unit()),
+            None => metric.to_owned(),
+        },
         series,
         markers,
         band,

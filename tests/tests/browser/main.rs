@@ -1,7 +1,9 @@
 //! The web interface in headless Chromium (Debian's chromium and chromium-driver, driven over
 //! WebDriver): log in, submit a scan, watch a simulated agent finish it, review its mosaic,
 //! histogram and a stack's curves, cancel a scan; and what a reviewer and bad input get.
-//! Screenshots land in `$CARGO_TARGET_TMPDIR/screenshots/` (or `$BLOODSCAN_SCREENSHOTS`).
+//! Every page is photographed at 1280 and at 768 px wide (`NN-page-1280.png`, `NN-page-768.png`),
+//! and at 768 px nothing on it may scroll sideways. Screenshots land in
+//! `$CARGO_TARGET_TMPDIR/screenshots/` (or `$BLOODSCAN_SCREENSHOTS`).
 #![allow(clippy::unwrap_used, clippy::expect_used, missing_docs)]
 
 #[path = "../e2e/harness.rs"]
@@ -169,6 +171,30 @@ impl Browser {
         eprintln!("screenshot: {}", path.display());
     }
 
+    /// Screenshots at 1280 and 768 px wide; at 768 px neither the page nor any table, chart or
+    /// panel in it may be wider than the window (a tablet held upright scrolls only down).
+    async fn shots(&self, name: &str) {
+        self.screenshot(&format!("{name}-1280.png")).await;
+        self.client.set_window_size(768, 1000).await.unwrap();
+        self.until("the narrow window", "return window.innerWidth <= 800;")
+            .await;
+        let overflow = self
+            .js(r#"
+                const doc = document.documentElement;
+                const out = [];
+                if (doc.scrollWidth > doc.clientWidth + 1) out.push(`page ${doc.scrollWidth} > ${doc.clientWidth}`);
+                for (const el of document.querySelectorAll('.table-wrap, figure, .facts, .mosaic, .actions, form')) {
+                    if (el.scrollWidth > el.clientWidth + 1) out.push(`${el.tagName} ${el.id || el.className}: ${el.scrollWidth} > ${el.clientWidth}`);
+                }
+                return out;"#)
+            .await;
+        assert_eq!(overflow, json!([]), "{name} at 768 px scrolls sideways");
+        self.screenshot(&format!("{name}-768.png")).await;
+        self.client.set_window_size(1280, 1000).await.unwrap();
+        self.until("the wide window", "return window.innerWidth > 1000;")
+            .await;
+    }
+
     async fn log_in(&self, user: &str) {
         self.goto("/jobs").await;
         assert_eq!(
@@ -221,7 +247,7 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
     let b = Browser::start(&fleet.base, fleet.dir.join("chromium-1")).await;
 
     b.goto("/jobs").await;
-    b.screenshot("01-login.png").await;
+    b.shots("01-login").await;
     b.log_in("cora").await;
 
     // Submit a 2 × 2 scan whose sample id is markup; keep every image so the site page has them.
@@ -231,7 +257,7 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
     b.fill("#columns", "2").await;
     b.fill("#rows", "2").await;
     select(&b, "save_policy", "all").await;
-    b.screenshot("02-submit-form.png").await;
+    b.shots("02-submit-form").await;
     b.click("form[action='/jobs/new'] button[type=submit]")
         .await;
     b.until(
@@ -275,7 +301,7 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
             .await,
         1
     );
-    b.screenshot("03-review.png").await;
+    b.shots("03-review").await;
 
     // The whole slide: stitched on request, read by OpenSeadragon from the Deep Zoom pyramid,
     // each field outlined and linked to its stack.
@@ -297,7 +323,7 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
     );
     // Let the viewer's zoom animation settle before the picture.
     tokio::time::sleep(Duration::from_millis(1500)).await;
-    b.screenshot("03b-slide.png").await;
+    b.shots("03b-slide").await;
     b.goto(&format!("/jobs/{job_id}")).await;
 
     // One stack's page: the sweep, the second curve, the stack and its fit, and its images.
@@ -310,6 +336,21 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
     let points = |series: &str| {
         format!("return Number(document.querySelector('g[data-series={series}]').dataset.points);")
     };
+    // Every axis of the site's charts names its unit.
+    let axes = b
+        .js("return [...document.querySelectorAll('svg.chart text.axis')].map(t => t.textContent);")
+        .await;
+    let axes: Vec<&str> = axes
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a.as_str().unwrap())
+        .collect();
+    assert!(
+        axes.len() >= 4 && axes.iter().all(|a| a.contains('(')),
+        "{axes:?}"
+    );
+    assert!(axes.contains(&"preview JPEG size (bytes)"), "{axes:?}");
     let sweep = b.js(&points("initial-sweep")).await.as_u64().unwrap();
     assert!(sweep >= 10, "{sweep} sweep samples");
     assert!(b.js(&points("second-curve")).await.as_u64().unwrap() >= 5);
@@ -325,7 +366,7 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
     )
     .await;
     assert_eq!(b.count(".thumbs li.focused").await, 1);
-    b.screenshot("04-site.png").await;
+    b.shots("04-site").await;
     // A thumbnail opens the full image.
     let href = b
         .js("return document.querySelector('.thumbs li.focused a').getAttribute('href');")
@@ -360,20 +401,29 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
     )
     .await;
     assert_eq!(b.count("form[data-role=cancel]").await, 0);
-    b.screenshot("05-cancelled.png").await;
+    b.shots("05-cancelled").await;
     let view = fleet.api(&format!("/jobs/{second}")).await;
     assert_eq!(view["state"], "cancelled");
 
     // The fleet: the microscope online with its focus quality.
     b.goto("/fleet").await;
     assert_eq!(b.text("#fleet tbody tr .badge").await, "online");
-    assert_eq!(b.count("#m-scope-1 svg.chart").await, 4);
-    b.screenshot("06-fleet.png").await;
+    assert_eq!(b.count("#fleet tbody tr svg.spark").await, 4);
+    b.shots("06-fleet").await;
+    // Its own page holds its charts.
+    b.click("#fleet a[href='/fleet/scope-1']").await;
+    b.until(
+        "the microscope's page",
+        "return document.querySelectorAll('svg.chart').length === 4;",
+    )
+    .await;
+    assert_eq!(b.text("h1").await, "Microscope scope-1");
+    b.shots("06b-microscope").await;
 
     // The queue lists both scans.
     b.goto("/jobs").await;
     assert_eq!(b.count("tr[data-job-id]").await, 2);
-    b.screenshot("07-queue.png").await;
+    b.shots("07-queue").await;
     b.close().await;
 }
 
@@ -420,7 +470,7 @@ async fn bad_input_is_explained_double_clicks_submit_once_and_reviewers_only_rea
         .js("return document.getElementById('dz_um').getAttribute('aria-describedby');")
         .await;
     assert!(by.as_str().unwrap().contains("dz_um-error"));
-    b.screenshot("08-validation.png").await;
+    b.shots("08-validation").await;
     // Fixing the first errors brings the shared check's message for the grid.
     b.fill("#dz_um", "0.5").await;
     b.fill("#priority", "0").await;
@@ -463,7 +513,7 @@ async fn bad_input_is_explained_double_clicks_submit_once_and_reviewers_only_rea
     assert_eq!(b.count("form[data-role=cancel]").await, 0);
     b.goto("/jobs/new").await;
     assert!(b.text("main").await.contains("this needs a coordinator"));
-    b.screenshot("09-reviewer-forbidden.png").await;
+    b.shots("09-reviewer-forbidden").await;
     assert_eq!(fleet.api(&format!("/jobs/{job}")).await["state"], "queued");
     b.close().await;
 }
