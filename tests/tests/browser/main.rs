@@ -465,20 +465,22 @@ async fn bad_input_is_explained_double_clicks_submit_once_and_reviewers_only_rea
     .await;
     assert!(b.text("#dz_um-error").await.contains("0.05 µm"));
     assert!(b.text("#priority-error").await.contains("`high`"));
+    // Every field's error at once, the grid's too.
+    assert!(b.text("#columns-error").await.contains("1–100"));
     // The bad field is marked and its message is tied to it for screen readers.
     let by = b
         .js("return document.getElementById('dz_um').getAttribute('aria-describedby');")
         .await;
     assert!(by.as_str().unwrap().contains("dz_um-error"));
     b.shots("08-validation").await;
-    // Fixing the first errors brings the shared check's message for the grid.
+    // Fixing two leaves the grid's message alone (waiting for the new page: the old one has it).
     b.fill("#dz_um", "0.5").await;
     b.fill("#priority", "0").await;
     b.click("form[action='/jobs/new'] button[type=submit]")
         .await;
     b.until(
-        "the grid message",
-        "return !!document.getElementById('columns-error');",
+        "the grid message alone",
+        "return !document.getElementById('dz_um-error') && !!document.getElementById('columns-error');",
     )
     .await;
     assert!(b.text("#columns-error").await.contains("1–100"));
