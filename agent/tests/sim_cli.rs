@@ -205,6 +205,40 @@ fn sim_scan_refuses_a_folder_that_is_not_empty_unless_forced_and_then_replaces_o
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Every still in `dir`, by name, as bytes.
+fn stills(dir: &std::path::Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "jpeg"))
+        .map(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            (name, std::fs::read(&p).unwrap())
+        })
+        .collect()
+}
+
+#[test]
+fn sim_scan_with_a_seed_writes_the_same_stills_and_another_seed_other_ones() {
+    let base = std::env::temp_dir().join(format!("bloodscan-seeded-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&base);
+    let run = |name: &str, seed: &str| {
+        let dir = base.join(name);
+        let out = sim_scan(&dir, "2", &["--seed", seed]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        stills(&dir)
+    };
+    let a = run("a", "7");
+    assert_eq!(a.len(), 6);
+    assert_eq!(a, run("b", "7"), "same seed, same stills, byte for byte");
+    assert_ne!(a, run("c", "8"), "another seed, another slide");
+    std::fs::remove_dir_all(&base).unwrap();
+}
+
 #[test]
 fn compare_writes_every_file_and_key() {
     let dir = std::env::temp_dir().join(format!("bloodscan-eval-{}", std::process::id()));

@@ -113,6 +113,10 @@ pub enum SimCommand {
         /// Still resolution, WIDTHxHEIGHT.
         #[arg(long, default_value = "832x624")]
         resolution: String,
+        /// Seed of the slide, the stage's quirks and the noise, instead of the scenario's own
+        /// (the same seed and arguments write the same stills).
+        #[arg(long)]
+        seed: Option<u64>,
         /// Output directory: new or empty, unless --force.
         #[arg(long)]
         out: PathBuf,
@@ -378,6 +382,7 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
             method,
             save,
             resolution,
+            seed,
             out,
             force,
         } => {
@@ -396,7 +401,10 @@ fn sim(command: SimCommand) -> anyhow::Result<()> {
                 .ok_or_else(|| {
                     anyhow::anyhow!("--resolution must be WIDTHxHEIGHT, got {resolution}")
                 })?;
-            let scenario = load_scenario(scenario.as_ref())?;
+            let mut scenario = load_scenario(scenario.as_ref())?;
+            if let Some(seed) = seed {
+                scenario.seed = seed;
+            }
             let plan = ScanPlan {
                 nx,
                 ny,

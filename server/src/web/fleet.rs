@@ -386,7 +386,7 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
             (pager(view, start..end, total))
             div.table-wrap {
                 table #fleet .cards data-live="/api/v1/jobs?state=running&limit=200" {
-                    caption.muted { "Centred, restarts and lag over each microscope's last " (RECENT_FOR_CONCERN) " scans; the lines show its last scans, oldest at the left." }
+                    caption.muted { "Centred, restarts and lag over each microscope's last " (RECENT_FOR_CONCERN) " scans; each line is its last scans, newest at the right." }
                     thead { tr {
                         (heading(view, SortKey::Name, "Microscope", false))
                         (heading(view, SortKey::Status, "Status", false))
