@@ -1,6 +1,6 @@
 //! Files nobody will read again: blob files no row names (a crash between commit and record, or
 //! a lease lost while the body streamed in), and the temporary files of uploads, thumbnails and
-//! recordings that a crash cut off. Swept at start-up and then periodically; anything younger
+//! recordings and the half-built slide directories that a crash cut off. Swept at start-up and then periodically; anything younger
 //! than the grace period is left, since a write may still be on its way to it.
 
 use std::path::Path;
@@ -13,7 +13,7 @@ use crate::state::{AppState, SweepConfig};
 pub struct SweepReport {
     /// Blob files no row named.
     pub orphan_blobs: u64,
-    /// Temporary files of uploads, thumbnails and recordings.
+    /// Temporary files of uploads, thumbnails and recordings, and half-built slide directories.
     pub temporary_files: u64,
     /// Bytes freed.
     pub bytes: u64,
@@ -53,6 +53,8 @@ pub async fn run(state: &AppState, grace: Duration) -> Result<SweepReport, Sweep
         (state.staging_dir.clone(), 0, "part"),
         (dir.join("thumbs"), 1, "tmp"),
         (dir.join("recordings"), 0, "part"),
+        // A slide is built in `{key}.{token}.part/` and renamed into place whole.
+        (dir.join("slides"), 0, "part"),
     ];
     for (root, depth, extension) in temporary {
         let (files, bytes) = tokio::task::spawn_blocking(move || {
@@ -113,8 +115,8 @@ pub async fn run(state: &AppState, grace: Duration) -> Result<SweepReport, Sweep
     Ok(report)
 }
 
-/// Removes the files ending `.extension` under `root` (at `depth` directories below it) last
-/// written before `cutoff`; returns how many and their bytes.
+/// Removes the files (and whole directories) ending `.extension` under `root` (at `depth`
+/// directories below it) last written before `cutoff`; returns how many and their bytes.
 fn remove_stale(
     root: &Path,
     depth: u32,
@@ -131,14 +133,22 @@ fn remove_stale(
         let entry = entry?;
         let meta = entry.metadata()?;
         let path = entry.path();
-        if meta.is_dir() && depth > 0 {
+        let named = path.extension().is_some_and(|e| e == extension);
+        if meta.is_dir() && named && meta.modified()? <= cutoff {
+            let size = tree_bytes(&path)?;
+            match std::fs::remove_dir_all(&path) {
+                Ok(()) => {
+                    files += 1;
+                    bytes += size;
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(e),
+            }
+        } else if meta.is_dir() && depth > 0 {
             let (f, b) = remove_stale(&path, depth - 1, extension, cutoff)?;
             files += f;
             bytes += b;
-        } else if meta.is_file()
-            && path.extension().is_some_and(|e| e == extension)
-            && meta.modified()? <= cutoff
-        {
+        } else if meta.is_file() && named && meta.modified()? <= cutoff {
             match std::fs::remove_file(&path) {
                 Ok(()) => {
                     files += 1;
@@ -151,6 +161,21 @@ fn remove_stale(
         }
     }
     Ok((files, bytes))
+}
+
+/// The bytes of every file under `dir`.
+fn tree_bytes(dir: &Path) -> std::io::Result<u64> {
+    let mut total = 0;
+    for entry in std::fs::read_dir(dir)? {
+        let entry = entry?;
+        let meta = entry.metadata()?;
+        total += if meta.is_dir() {
+            tree_bytes(&entry.path())?
+        } else {
+            meta.len()
+        };
+    }
+    Ok(total)
 }
 
 /// Sweeps now and then every `config.every` until `stopped` changes, logging what went.

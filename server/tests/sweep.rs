@@ -73,6 +73,17 @@ async fn orphans_and_stale_temporary_files_go_and_everything_else_stays() {
         b"being written",
         Duration::ZERO,
     );
+    // A slide whose build a crash cut off goes whole; one being built and one finished stay.
+    let half_slide = data.join("slides/J-v1-4-running.k1.part");
+    plant(&half_slide.join("slide_files/0/0_0.jpg"), b"tile", 2 * HOUR);
+    let dir_file = std::fs::File::open(&half_slide).unwrap();
+    dir_file.set_modified(SystemTime::now() - 2 * HOUR).unwrap();
+    let building = plant(
+        &data.join("slides/J-v1-4-running.k2.part/slide_files/0/0_0.jpg"),
+        b"tile",
+        Duration::ZERO,
+    );
+    let built = plant(&data.join("slides/J-v1-4-done/slide.json"), b"{}", 2 * HOUR);
     // Not the sweep's: a finished recording and a cached thumbnail, however old.
     let finished = plant(&data.join("recordings/J-3-live.rrd"), b"rrd", 2 * HOUR);
     let thumb = plant(&data.join("thumbs/ab/ab12.jpg"), b"jpg", 2 * HOUR);
@@ -81,12 +92,16 @@ async fn orphans_and_stale_temporary_files_go_and_everything_else_stays() {
         .await
         .unwrap();
     assert_eq!(report.orphan_blobs, 1, "{report:?}");
-    assert_eq!(report.temporary_files, 3, "{report:?}");
+    assert_eq!(report.temporary_files, 4, "{report:?}");
+    assert!(!half_slide.exists(), "the cut-off slide build stayed");
     assert!(!orphan.exists());
     for path in &stale {
         assert!(!path.exists(), "{} stayed", path.display());
     }
-    for path in kept.iter().chain([&recent, &fresh, &finished, &thumb]) {
+    for path in kept
+        .iter()
+        .chain([&recent, &fresh, &finished, &thumb, &building, &built])
+    {
         assert!(path.exists(), "{} went", path.display());
     }
     // The stored site still reads back whole.
