@@ -357,7 +357,7 @@ async fn failed_logins_spread_over_two_servers_meet_one_limit() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn replicas_on_one_bucket_share_thumbnails_and_recordings() {
+async fn replicas_on_one_bucket_share_thumbnails_recordings_and_slides() {
     let (Some(database), Some(s3)) = (test_database("derived"), test_s3("derived")) else {
         return;
     };
@@ -424,5 +424,21 @@ async fn replicas_on_one_bucket_share_thumbnails_and_recordings() {
         let thumbs = server.config.data_dir.join("thumbs");
         assert!(!thumbs.exists(), "no thumbnail under {}", thumbs.display());
     }
+    // The whole slide A stitches goes into the bucket, and B copies it rather than stitching
+    // its own: its slide.json, which records the build's own duration, is A's byte for byte.
+    let get = |url: String| {
+        let request = a.http.get(url).bearer_auth(&a.reviewer);
+        async move {
+            let r = request.send().await.unwrap();
+            assert!(r.status().is_success(), "{}", r.status());
+            r.bytes().await.unwrap().to_vec()
+        }
+    };
+    let b_base = format!("http://{}", b.addr);
+    let slide_on_a = get(format!("{}/api/v1/jobs/{job}/slide.json", a.base)).await;
+    let slide_on_b = get(format!("{b_base}/api/v1/jobs/{job}/slide.json")).await;
+    assert!(slide_on_a == slide_on_b, "B stitched its own slide");
+    let tile = |base: &str| format!("{base}/api/v1/jobs/{job}/slide_files/0/0_0.jpg");
+    assert_eq!(get(tile(&a.base)).await, get(tile(&b_base)).await);
     b.stop().await.unwrap();
 }

@@ -1,6 +1,8 @@
 //! A scan's whole-slide image: its focused stills registered, placed and blended
 //! ([`stitch`]), cut into a Deep Zoom pyramid ([`pyramid`]), built on first request and kept under
-//! `data_dir/slides/` keyed, like recordings, by the sites stored and the job's state.
+//! `data_dir/slides/` keyed, like recordings, by the sites stored and the job's state. With
+//! images in a bucket, a built slide is shared there too, so a replica copies it rather than
+//! stitching it again.
 
 pub mod pyramid;
 pub mod stitch;
@@ -139,6 +141,10 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
     if dir.join("slide.json").exists() {
         return Ok(Built { dir });
     }
+    // Another replica may have built it: its files are in the shared cache.
+    if fetch_shared(state, &key, &root, &dir).await? {
+        return Ok(Built { dir });
+    }
     // The focused still of each site that kept one; its stage position in still pixels.
     let with_image: Vec<_> = sites
         .iter()
@@ -206,8 +212,14 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
             return Err(ApiError::Internal(format!("stitching job {job_id}: {e}")));
         }
     }
-    // Older versions of this job's slide are superseded.
-    if let Ok(entries) = std::fs::read_dir(&root) {
+    share(state, &key, &dir).await;
+    supersede(&root, job_id, &key);
+    Ok(Built { dir })
+}
+
+/// Removes this job's older slides (other keys), leaving builds under way.
+fn supersede(root: &Path, job_id: &str, key: &str) {
+    if let Ok(entries) = std::fs::read_dir(root) {
         for entry in entries.flatten() {
             let name = entry.file_name().to_string_lossy().into_owned();
             if name.starts_with(&format!("{job_id}-")) && name != key && !name.ends_with(".part") {
@@ -215,5 +227,188 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
             }
         }
     }
-    Ok(Built { dir })
+}
+
+/// Requests to the shared cache in flight at once while a slide's files move.
+const CACHE_CONCURRENCY: usize = 16;
+
+/// The files of a built slide, relative to its directory: `slide.dzi`, `slide.json` and every
+/// `slide_files/{level}/{col}_{row}.jpg`.
+fn files_of(dir: &Path) -> std::io::Result<Vec<String>> {
+    let mut out = vec!["slide.dzi".to_owned(), "slide.json".to_owned()];
+    let tiles = dir.join("slide_files");
+    for level in std::fs::read_dir(&tiles)? {
+        let level = level?;
+        let name = level.file_name().to_string_lossy().into_owned();
+        for tile in std::fs::read_dir(level.path())? {
+            let tile = tile?.file_name().to_string_lossy().into_owned();
+            out.push(format!("slide_files/{name}/{tile}"));
+        }
+    }
+    Ok(out)
+}
+
+/// True for a name a slide's manifest may list: nothing that could leave its directory.
+fn is_slide_file(name: &str) -> bool {
+    let digits = |s: &str| !s.is_empty() && s.len() <= 9 && s.bytes().all(|b| b.is_ascii_digit());
+    match name {
+        "slide.dzi" | "slide.json" => true,
+        _ => name
+            .strip_prefix("slide_files/")
+            .and_then(|rest| rest.split_once('/'))
+            .and_then(|(level, tile)| Some((level, tile.strip_suffix(".jpg")?.split_once('_')?)))
+            .is_some_and(|(level, (col, row))| digits(level) && digits(col) && digits(row)),
+    }
+}
+
+/// Puts the slide just built in `dir` into the replicas' shared cache: every file under
+/// `slides/{key}/`, then `manifest.json` naming them, last, so a replica that finds the manifest
+/// finds every file. Not fatal: a replica that misses it builds its own.
+async fn share(state: &AppState, key: &str, dir: &Path) {
+    use futures_util::StreamExt;
+    let Some(cache) = &state.shared_cache else {
+        return;
+    };
+    let listing = dir.to_owned();
+    let files = match tokio::task::spawn_blocking(move || files_of(&listing)).await {
+        Ok(Ok(files)) => files,
+        Ok(Err(e)) => return tracing::warn!(error = %e, key, "listing a slide to share"),
+        Err(e) => return tracing::warn!(error = %e, key, "listing a slide to share"),
+    };
+    // Owned futures, collected first: a stream of borrowing closures is not `Send` for every
+    // lifetime, which axum's handlers need.
+    let puts: Vec<_> = files
+        .iter()
+        .map(|name| {
+            let (cache, path) = (cache.clone(), dir.join(name));
+            let object = format!("slides/{key}/{name}");
+            async move {
+                let bytes = tokio::fs::read(path).await?;
+                cache.put(&object, bytes).await
+            }
+        })
+        .collect();
+    let mut puts = futures_util::stream::iter(puts).buffer_unordered(CACHE_CONCURRENCY);
+    let mut failed = None;
+    while let Some(r) = puts.next().await {
+        if let Err(e) = r {
+            failed = Some(e);
+            break;
+        }
+    }
+    drop(puts);
+    let shared = match failed {
+        Some(e) => Err(e),
+        None => match serde_json::to_vec(&files) {
+            Ok(manifest) => {
+                cache
+                    .put(&format!("slides/{key}/manifest.json"), manifest)
+                    .await
+            }
+            Err(e) => Err(std::io::Error::other(e)),
+        },
+    };
+    match shared {
+        Ok(()) => tracing::info!(key, files = files.len(), "whole-slide image shared"),
+        Err(e) => tracing::warn!(error = %e, key, "sharing a whole-slide image"),
+    }
+}
+
+/// Copies slide `key` from the replicas' shared cache into `dir` (through a `.part` directory
+/// renamed whole); false when no replica has shared it, there is no shared cache, or the cache
+/// fails (the caller then builds it here).
+async fn fetch_shared(
+    state: &AppState,
+    key: &str,
+    root: &Path,
+    dir: &Path,
+) -> Result<bool, ApiError> {
+    use futures_util::StreamExt;
+    let Some(cache) = &state.shared_cache else {
+        return Ok(false);
+    };
+    let manifest = match cache.get(&format!("slides/{key}/manifest.json")).await {
+        Ok(Some(bytes)) => bytes,
+        Ok(None) => return Ok(false),
+        Err(e) => {
+            tracing::warn!(error = %e, key, "reading a shared slide; building it here");
+            return Ok(false);
+        }
+    };
+    let files: Vec<String> = match serde_json::from_slice(&manifest) {
+        Ok(files) => files,
+        Err(e) => {
+            tracing::warn!(error = %e, key, "a shared slide's manifest is unreadable; building it here");
+            return Ok(false);
+        }
+    };
+    if let Some(bad) = files.iter().find(|f| !is_slide_file(f)) {
+        tracing::warn!(key, file = %bad, "a shared slide names a file outside it; building it here");
+        return Ok(false);
+    }
+    let tmp = root.join(format!("{key}.{}.part", crate::auth::new_token("")));
+    let copies: Vec<_> = files
+        .iter()
+        .map(|name| {
+            let (cache, path) = (cache.clone(), tmp.join(name));
+            let (object, name) = (format!("slides/{key}/{name}"), name.clone());
+            async move {
+                let bytes = cache
+                    .get(&object)
+                    .await?
+                    .ok_or_else(|| std::io::Error::other(format!("{name} is missing")))?;
+                if let Some(parent) = path.parent() {
+                    tokio::fs::create_dir_all(parent).await?;
+                }
+                tokio::fs::write(path, bytes).await
+            }
+        })
+        .collect();
+    let copied: std::io::Result<()> = async {
+        let mut copies = futures_util::stream::iter(copies).buffer_unordered(CACHE_CONCURRENCY);
+        while let Some(r) = copies.next().await {
+            r?;
+        }
+        drop(copies);
+        tokio::fs::rename(&tmp, dir).await
+    }
+    .await;
+    match copied {
+        Ok(()) => {
+            tracing::info!(
+                key,
+                files = files.len(),
+                "whole-slide image from the shared cache"
+            );
+            Ok(true)
+        }
+        Err(e) => {
+            let _ = tokio::fs::remove_dir_all(&tmp).await;
+            tracing::warn!(error = %e, key, "copying a shared slide; building it here");
+            Ok(false)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::is_slide_file;
+
+    #[test]
+    fn a_manifest_names_only_files_inside_the_slide() {
+        for ok in ["slide.dzi", "slide.json", "slide_files/12/3_4.jpg"] {
+            assert!(is_slide_file(ok), "{ok}");
+        }
+        for bad in [
+            "../x",
+            "slide_files/../../etc/passwd",
+            "slide_files/1/../../x.jpg",
+            "slide_files/1/a_b.jpg",
+            "slide_files/1/2_3.png",
+            "/slide.json",
+            "slide_files/1/2_3.jpg/x",
+        ] {
+            assert!(!is_slide_file(bad), "{bad}");
+        }
+    }
 }
