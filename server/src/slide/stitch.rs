@@ -215,9 +215,13 @@ pub fn register_all(fields: &[Field]) -> Vec<PairOffset> {
     pairs
 }
 
-/// Weight of the stage's position against a registered offset: small, so registration decides
-/// wherever it connects fields, and the stage only places what it does not reach.
-const PRIOR_WEIGHT: f64 = 1e-3;
+/// Weight of the stage's position against a registered offset: tiny, so registration decides
+/// wherever it connects fields, and the stage only places what it does not reach. The stage's
+/// error is mostly a scale error (its step size), the smoothest bend of the grid, which the
+/// pairs resist least (the lowest eigenvalue of a 10 × 10 grid's Laplacian is about 0.1): at
+/// 1e-3 the pull bent slides by up to 1.2 px (median 0.38 px over three benchmark slides); at
+/// 1e-6 the median is 0.16 px. Conjugate gradients still converge in well under 10 n steps.
+const PRIOR_WEIGHT: f64 = 1e-6;
 
 /// Every field's corner by least squares: offsets between registered pairs, plus a weak pull
 /// to the stage's position (which also fixes where the whole lies). Conjugate gradients on the
@@ -249,7 +253,7 @@ pub fn place(fields: &[Field], pairs: &[PairOffset]) -> Vec<[f64; 2]> {
         let mut r: Vec<f64> = rhs.iter().zip(&ax).map(|(b, a)| b - a).collect();
         let mut p = r.clone();
         let mut rr: f64 = r.iter().map(|v| v * v).sum();
-        for _ in 0..(4 * n).max(50) {
+        for _ in 0..(10 * n).max(200) {
             if rr < 1e-12 {
                 break;
             }
@@ -386,6 +390,47 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_stage_scale_error_does_not_bend_a_registered_grid() {
+        // A 10 × 10 grid whose stage overstates every step by 8 % (a step-size error: the
+        // smoothest bend of the grid), with exact pair offsets. The pairs must win everywhere.
+        let (n, step) = (10usize, 500.0);
+        let truth = |k: usize| [(k % n) as f64 * step, (k / n) as f64 * step];
+        let fields: Vec<Field> = (0..n * n)
+            .map(|k| Field {
+                width: 1,
+                height: 1,
+                rgb: Arc::new(vec![0; 3]),
+                predicted_px: [truth(k)[0] * 1.08, truth(k)[1] * 1.08],
+            })
+            .collect();
+        let mut pairs = Vec::new();
+        for k in 0..n * n {
+            for other in [k + 1, k + n] {
+                if other < n * n && (other != k + 1 || k % n != n - 1) {
+                    pairs.push(PairOffset {
+                        a: k,
+                        b: other,
+                        offset_px: [truth(other)[0] - truth(k)[0], truth(other)[1] - truth(k)[1]],
+                        quality: 20.0,
+                    });
+                }
+            }
+        }
+        let placed = place(&fields, &pairs);
+        // Compare shapes: the whole may sit anywhere, so take field 0 as the origin.
+        let worst = (0..n * n)
+            .map(|k| {
+                let d = [
+                    placed[k][0] - placed[0][0] - truth(k)[0],
+                    placed[k][1] - placed[0][1] - truth(k)[1],
+                ];
+                d[0].hypot(d[1])
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 0.05, "the stage bent the grid by {worst:.3} px");
     }
 
     #[test]
