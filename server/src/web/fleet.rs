@@ -4,7 +4,6 @@
 //! degrading before its scans fail.
 
 use std::cmp::Ordering;
-use std::collections::BTreeMap;
 
 use axum::extract::{Query, State};
 use bloodscan_protocol::api::{JobState, JobView, MicroscopeView};
@@ -355,17 +354,20 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
     let quality = quality(state).await?;
     let now_ms = state.clock.now_ms();
     let none: Vec<JobQuality> = Vec::new();
-    let needle = view.q.to_lowercase();
-    let mut rows: Vec<Row<'_>> = microscopes
+    let all: Vec<Row<'_>> = microscopes
         .iter()
-        .filter(|m| needle.is_empty() || m.name.to_lowercase().contains(&needle))
         .map(|m| Row::new(m, now_ms, &running, quality.get(&m.name).unwrap_or(&none)))
+        .collect();
+    let counts = summary(&all, &running);
+    let needle = view.q.to_lowercase();
+    let mut rows: Vec<Row<'_>> = all
+        .into_iter()
+        .filter(|r| needle.is_empty() || r.m.name.to_lowercase().contains(&needle))
         .collect();
     order(&mut rows, view.sort, view.descending);
     let total = rows.len();
     let start = ((view.page - 1) * PAGE_SIZE).min(total);
     let end = (start + PAGE_SIZE).min(total);
-    let counts = summary(&microscopes, now_ms, &quality, &running);
     let body = html! {
         p.summary data-role="fleet-summary" { (counts) }
         div.actions {
@@ -408,29 +410,13 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
 }
 
 /// "230 microscopes · 180 online · 12 scanning · 9 need attention".
-fn summary(
-    microscopes: &[MicroscopeView],
-    now_ms: i64,
-    quality: &BTreeMap<String, Vec<JobQuality>>,
-    running: &[JobView],
-) -> String {
-    let online = microscopes
-        .iter()
-        .filter(|m| admin::is_online(m, now_ms))
-        .count();
+fn summary(rows: &[Row<'_>], running: &[JobView]) -> String {
+    let online = rows.iter().filter(|r| r.online).count();
     let scanning = running.iter().filter(|j| j.microscope.is_some()).count();
-    let none = Vec::new();
-    let attention = microscopes
-        .iter()
-        .filter(|m| {
-            !Row::new(m, now_ms, running, quality.get(&m.name).unwrap_or(&none))
-                .concerns
-                .is_empty()
-        })
-        .count();
+    let attention = rows.iter().filter(|r| !r.concerns.is_empty()).count();
     format!(
         "{} microscopes · {online} online · {scanning} scanning · {attention} need attention",
-        microscopes.len()
+        rows.len()
     )
 }
 
