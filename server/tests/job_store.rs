@@ -347,6 +347,33 @@ async fn concurrent_claimers_each_get_a_different_job<F: Fixture + Send + Sync +
     assert_eq!(jobs.len(), 8, "no job claimed twice");
 }
 
+async fn one_microscope_claiming_at_once_holds_one_job<F: Fixture + Send + Sync + 'static>() {
+    // An agent's claim retried while the first is in flight (a timeout, two replicas): every
+    // answer is the one job it holds, never a second.
+    let case = Arc::new(Case::<F>::new("same-claimer").await);
+    for _ in 0..6 {
+        case.submit(spec(1)).await;
+    }
+    let a = Arc::new(case.fixture.microscope("a", "100x-oil").await);
+    let mut tasks = Vec::new();
+    for _ in 0..8 {
+        let (case, a) = (case.clone(), a.clone());
+        tasks.push(tokio::spawn(async move { case.claim(&a).await }));
+    }
+    let mut jobs = Vec::new();
+    for task in tasks {
+        if let Some(lease) = task.await.unwrap() {
+            jobs.push(lease.job_id);
+        }
+    }
+    assert!(!jobs.is_empty(), "no claim succeeded");
+    jobs.sort();
+    jobs.dedup();
+    assert_eq!(jobs.len(), 1, "one microscope got several jobs: {jobs:?}");
+    let running = case.queue.jobs(Some(JobState::Running), 100).await.unwrap();
+    assert_eq!(running.len(), 1, "{} jobs running", running.len());
+}
+
 async fn claims_take_priority_then_age_and_respect_targets<F: Fixture>() {
     let case = Case::<F>::new("order").await;
     let a = case.fixture.microscope("a", "100x-oil").await;
@@ -955,6 +982,13 @@ macro_rules! conformance {
                     return;
                 }
                 super::concurrent_claimers_each_get_a_different_job::<$fixture>().await;
+            }
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn one_microscope_claiming_at_once_holds_one_job() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
+                super::one_microscope_claiming_at_once_holds_one_job::<$fixture>().await;
             }
             #[tokio::test]
             async fn claims_take_priority_then_age_and_respect_targets() {

@@ -279,21 +279,115 @@ async fn replace_stack(
     insert_images(conn, stack_id, &columns.images_json).await
 }
 
+/// What the one-statement claim came to.
+enum FastClaim {
+    /// A queued job, claimed.
+    Claimed(Claimed),
+    /// Nothing for this microscope (or it is not active).
+    Nothing,
+    /// It holds a running job already, or a concurrent claim of its own won: take the
+    /// locking path.
+    Held,
+}
+
 impl PostgresJobStore {
-    /// Whether any job is claimable by `agent` (a cheap read before any lock).
-    async fn anything_for(&self, agent: &Agent) -> Result<bool, JobError> {
-        let (any,): (bool,) = sqlx::query_as(
-            "SELECT EXISTS (SELECT 1 FROM jobs WHERE
-                 (state = 'queued' AND (target_microscope = $1
-                    OR (target_microscope IS NULL AND target_objective = $2)))
-              OR (state = 'running' AND microscope_id = $3))",
+    /// The queue's hot path in one autocommitted statement: a microscope that holds no job
+    /// takes the best queued one, its attempt opened and the claim logged.
+    ///
+    /// The microscope row is share-locked, so a revocation either waits for this claim (and
+    /// then ends it) or has already committed (and then this finds the microscope revoked).
+    /// Whether it holds a job is read from the statement's snapshot, which a concurrent claim
+    /// of the same microscope may have outdated: the unique index of running jobs per
+    /// microscope then refuses the second one, and the locking path resumes the first.
+    async fn claim_queued(
+        &self,
+        agent: &Agent,
+        now_ms: i64,
+        lease_expires_ms: i64,
+    ) -> Result<FastClaim, JobError> {
+        type Row = (bool, bool, Option<String>, Option<i64>, Option<String>);
+        let row: Result<Row, sqlx::Error> = sqlx::query_as(
+            "WITH m AS (
+                SELECT id FROM microscopes WHERE id = $1 AND status = 'active' FOR SHARE),
+             held AS (
+                SELECT 1 FROM jobs WHERE state = 'running' AND microscope_id = $1 LIMIT 1),
+             pick AS (
+                SELECT j.id FROM jobs j
+                 WHERE j.state = 'queued'
+                   AND (j.target_microscope = $4
+                        OR (j.target_microscope IS NULL AND j.target_objective = $5))
+                   AND EXISTS (SELECT 1 FROM m) AND NOT EXISTS (SELECT 1 FROM held)
+                 ORDER BY j.priority DESC, j.created_ms, j.seq LIMIT 1
+                   FOR UPDATE OF j SKIP LOCKED),
+             taken AS (
+                UPDATE jobs j SET state = 'running', attempt = j.attempt + 1,
+                       microscope_id = $1, lease_expires_ms = $2,
+                       started_ms = COALESCE(j.started_ms, $3)
+                  FROM pick WHERE j.id = pick.id
+                RETURNING j.id, j.attempt, j.spec_json),
+             opened AS (
+                INSERT INTO attempts (job_id, attempt, microscope_id, started_ms)
+                SELECT id, attempt, $1, $3 FROM taken),
+             logged AS (
+                INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+                SELECT id, $3, $6, attempt, $7 FROM taken)
+             SELECT EXISTS (SELECT 1 FROM m), EXISTS (SELECT 1 FROM held),
+                    t.id, t.attempt, t.spec_json
+               FROM (SELECT 1) AS one LEFT JOIN taken t ON TRUE",
         )
+        .bind(agent.id)
+        .bind(lease_expires_ms)
+        .bind(now_ms)
         .bind(&agent.name)
         .bind(&agent.objective)
-        .bind(agent.id)
+        .bind(EventKind::Claimed.as_str())
+        .bind(format!("by {}", agent.name))
         .fetch_one(&self.pool)
-        .await?;
-        Ok(any)
+        .await;
+        let (active, held, job_id, attempt, spec_json) = match row {
+            Ok(row) => row,
+            // The unique index: this microscope's other claim took a job meanwhile.
+            Err(sqlx::Error::Database(e)) if e.code().as_deref() == Some("23505") => {
+                return Ok(FastClaim::Held);
+            }
+            Err(e) => return Err(e.into()),
+        };
+        Ok(match (job_id, attempt, spec_json) {
+            (Some(job_id), Some(attempt), Some(spec_json)) => {
+                FastClaim::Claimed(self.claimed(job_id, attempt, &spec_json).await?)
+            }
+            _ if active && held => FastClaim::Held,
+            _ => FastClaim::Nothing,
+        })
+    }
+
+    /// A claim's answer: the job's spec and, for a job claimed before, the sites already done.
+    /// Read after the commit: once this attempt holds the job, only it can store sites. A failed
+    /// site is not done: this attempt redoes it.
+    async fn claimed(
+        &self,
+        job_id: String,
+        attempt: i64,
+        spec_json: &str,
+    ) -> Result<Claimed, JobError> {
+        let attempt = u32::try_from(attempt).map_err(|e| JobError::Store(e.to_string()))?;
+        let completed: Vec<(i64,)> = if attempt > 1 {
+            sqlx::query_as(
+                "SELECT site_index FROM stacks WHERE job_id = $1 AND outcome <> 'failed'
+                  ORDER BY site_index",
+            )
+            .bind(&job_id)
+            .fetch_all(&self.pool)
+            .await?
+        } else {
+            Vec::new()
+        };
+        Ok(Claimed {
+            spec: spec_of(&job_id, spec_json)?,
+            job_id,
+            attempt,
+            completed_sites: completed.into_iter().map(|(i,)| count(i)).collect(),
+        })
     }
 }
 
@@ -395,8 +489,12 @@ impl JobStore for PostgresJobStore {
         now_ms: i64,
         lease_expires_ms: i64,
     ) -> Result<Option<Claimed>, JobError> {
-        if !self.anything_for(agent).await? {
-            return Ok(None);
+        match self.claim_queued(agent, now_ms, lease_expires_ms).await? {
+            FastClaim::Claimed(claimed) => return Ok(Some(claimed)),
+            FastClaim::Nothing => return Ok(None),
+            // Holding a job (resumed under a new attempt), or racing its own other claim: the
+            // locking path below decides.
+            FastClaim::Held => {}
         }
         let mut tx = self.pool.begin().await?;
         // One claim at a time per microscope, on whichever replica: it never holds two jobs.
@@ -434,39 +532,15 @@ impl JobStore for PostgresJobStore {
                 }
                 taken
             }
-            // The best queued job, its attempt opened and the claim logged in the same
-            // statement: one round trip where three were (this is the queue's hot path).
+            // What it held has ended meanwhile: a queued job, as the hot path takes one.
             None => {
-                sqlx::query_as(
-                    "WITH pick AS (
-                        SELECT id FROM jobs WHERE state = 'queued'
-                           AND (target_microscope = $4
-                                OR (target_microscope IS NULL AND target_objective = $5))
-                         ORDER BY priority DESC, created_ms, seq LIMIT 1
-                           FOR UPDATE SKIP LOCKED),
-                     taken AS (
-                        UPDATE jobs j SET state = 'running', attempt = j.attempt + 1,
-                               microscope_id = $1, lease_expires_ms = $2,
-                               started_ms = COALESCE(j.started_ms, $3)
-                          FROM pick WHERE j.id = pick.id
-                        RETURNING j.id, j.attempt, j.spec_json),
-                     opened AS (
-                        INSERT INTO attempts (job_id, attempt, microscope_id, started_ms)
-                        SELECT id, attempt, $1, $3 FROM taken),
-                     logged AS (
-                        INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
-                        SELECT id, $3, $6, attempt, $7 FROM taken)
-                     SELECT id, attempt, spec_json FROM taken",
-                )
-                .bind(agent.id)
-                .bind(lease_expires_ms)
-                .bind(now_ms)
-                .bind(&agent.name)
-                .bind(&agent.objective)
-                .bind(EventKind::Claimed.as_str())
-                .bind(format!("by {}", agent.name))
-                .fetch_optional(&mut *tx)
-                .await?
+                tx.rollback().await?;
+                return Ok(
+                    match self.claim_queued(agent, now_ms, lease_expires_ms).await? {
+                        FastClaim::Claimed(claimed) => Some(claimed),
+                        FastClaim::Nothing | FastClaim::Held => None,
+                    },
+                );
             }
         };
         let Some((job_id, attempt, spec_json)) = taken else {
@@ -474,26 +548,7 @@ impl JobStore for PostgresJobStore {
             return Ok(None);
         };
         tx.commit().await?;
-        let attempt = u32::try_from(attempt).map_err(|e| JobError::Store(e.to_string()))?;
-        // Read after the commit: once this attempt holds the job, only it can store sites.
-        // A failed site is not done: this attempt redoes it.
-        let completed: Vec<(i64,)> = if attempt > 1 {
-            sqlx::query_as(
-                "SELECT site_index FROM stacks WHERE job_id = $1 AND outcome <> 'failed'
-                  ORDER BY site_index",
-            )
-            .bind(&job_id)
-            .fetch_all(&self.pool)
-            .await?
-        } else {
-            Vec::new()
-        };
-        Ok(Some(Claimed {
-            spec: spec_of(&job_id, &spec_json)?,
-            job_id,
-            attempt,
-            completed_sites: completed.into_iter().map(|(i,)| count(i)).collect(),
-        }))
+        Ok(Some(self.claimed(job_id, attempt, &spec_json).await?))
     }
 
     async fn fence(&self, agent: &Agent, job_id: &str, attempt: u32) -> Result<Fenced, JobError> {
