@@ -54,13 +54,12 @@ pub enum JpegError {
     },
 }
 
-/// The frame's width and height from the first [`HEADER_BYTES`] of a file, if it fits `limits`.
-pub fn check(head: &[u8], limits: ImageLimits) -> Result<(usize, usize), JpegError> {
+/// The frame's width and height from the first [`HEADER_BYTES`] of a file, whatever its size.
+pub fn dimensions(head: &[u8]) -> Result<(usize, usize), JpegError> {
     let head = &head[..head.len().min(HEADER_BYTES)];
     if !head.starts_with(&[0xFF, 0xD8]) {
         return Err(JpegError::NotJpeg("no start-of-image marker".into()));
     }
-    // Read without the limit, so a frame too large is named as such.
     let mut decoder = JpegDecoder::new(ZCursor::new(head));
     decoder
         .decode_headers()
@@ -71,6 +70,13 @@ pub fn check(head: &[u8], limits: ImageLimits) -> Result<(usize, usize), JpegErr
     if width == 0 || height == 0 {
         return Err(JpegError::NotJpeg(format!("a {width} × {height} frame")));
     }
+    Ok((width, height))
+}
+
+/// The frame's width and height from the first [`HEADER_BYTES`] of a file, if it fits `limits`.
+pub fn check(head: &[u8], limits: ImageLimits) -> Result<(usize, usize), JpegError> {
+    // Read without the limit, so a frame too large is named as such.
+    let (width, height) = dimensions(head)?;
     if !limits.fits((width, height)) {
         return Err(JpegError::TooLarge {
             width,

@@ -218,10 +218,7 @@ async fn blocking<T: Send + 'static>(
 
 /// Width and height of a JPEG, from its header.
 fn jpeg_size(jpeg: &[u8]) -> Option<(u32, u32)> {
-    let mut decoder =
-        zune_jpeg::JpegDecoder::new(zune_jpeg::zune_core::bytestream::ZCursor::new(jpeg));
-    decoder.decode_headers().ok()?;
-    let (w, h) = decoder.dimensions()?;
+    let (w, h) = crate::jpeg::dimensions(jpeg).ok()?;
     Some((u32::try_from(w).ok()?, u32::try_from(h).ok()?))
 }
 
