@@ -166,8 +166,9 @@ async fn fetch_shared(
             return Ok(None);
         }
     };
-    // Temporary file then rename: a reader opens the whole file or none.
-    let tmp = path.with_extension(format!("{}.tmp", crate::auth::new_token("")));
+    // Temporary file then rename: a reader opens the whole file or none. `.part`, as the
+    // recording writer's own, so a copy a crash cut off is swept like one.
+    let tmp = path.with_extension(format!("{}.part", crate::auth::new_token("")));
     let written = match tokio::fs::write(&tmp, &bytes).await {
         Ok(()) => tokio::fs::rename(&tmp, path).await,
         Err(e) => Err(e),
