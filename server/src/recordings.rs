@@ -134,18 +134,30 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
         .await?
         .ok_or_else(|| ApiError::Internal(format!("the recording {} vanished", path.display())))?;
     share(state, &key, &path).await;
-    // Older finished recordings of this job are superseded (downloads of them hold them open);
-    // other builds' temporary files are theirs to rename.
-    if let Ok(entries) = std::fs::read_dir(&dir) {
-        for entry in entries.flatten() {
-            let name = entry.file_name().to_string_lossy().into_owned();
-            let stem = name.strip_suffix(".rrd");
-            if stem.is_some_and(|stem| stem.starts_with(&format!("{job_id}-"))) && name != key {
-                let _ = std::fs::remove_file(entry.path());
-            }
+    // Older recordings of this job are superseded (downloads of them hold them open).
+    remove_superseded(&dir, job_id, &key);
+    Ok(file)
+}
+
+/// Removes job `job_id`'s older derived files or directories under `root` (recordings,
+/// slides: named `{job_id}-…`), all but `keep`; builds under way (`.part`) are their builders'
+/// to rename.
+pub(crate) fn remove_superseded(root: &Path, job_id: &str, keep: &str) {
+    let Ok(entries) = std::fs::read_dir(root) else {
+        return;
+    };
+    let prefix = format!("{job_id}-");
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with(&prefix) && name != keep && !name.ends_with(".part") {
+            let path = entry.path();
+            let _ = if path.is_dir() {
+                std::fs::remove_dir_all(path)
+            } else {
+                std::fs::remove_file(path)
+            };
         }
     }
-    Ok(file)
 }
 
 /// The recording `key` from the replicas' shared cache, copied into this one's and open; None
@@ -199,7 +211,7 @@ async fn share(state: &AppState, key: &str, path: &Path) {
 }
 
 /// A stored still's bytes; a blob a stack names but the store lacks is a server fault.
-async fn read_blob(state: &AppState, sha256: &str) -> Result<Vec<u8>, ApiError> {
+pub(crate) async fn read_blob(state: &AppState, sha256: &str) -> Result<Vec<u8>, ApiError> {
     state
         .blobs
         .read(sha256)

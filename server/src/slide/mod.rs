@@ -160,11 +160,7 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
     let (tile_w_steps, tile_h_steps) =
         bloodscan_protocol::mosaic::tile_steps(&positions, job.spec.grid.overlap);
     for (s, sha) in &with_image {
-        let jpeg = state
-            .blobs
-            .read(sha)
-            .await
-            .map_err(|e| ApiError::Internal(format!("reading image {sha}: {e}")))?;
+        let jpeg = crate::recordings::read_blob(state, sha).await?;
         let limits = state.config.image_limits;
         let (w, h, rgb) =
             tokio::task::spawn_blocking(move || crate::jpeg::decode_rgb(&jpeg, limits))
@@ -213,20 +209,9 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
         }
     }
     share(state, &key, &dir).await;
-    supersede(&root, job_id, &key);
+    // Older versions of this job's slide are superseded.
+    crate::recordings::remove_superseded(&root, job_id, &key);
     Ok(Built { dir })
-}
-
-/// Removes this job's older slides (other keys), leaving builds under way.
-fn supersede(root: &Path, job_id: &str, key: &str) {
-    if let Ok(entries) = std::fs::read_dir(root) {
-        for entry in entries.flatten() {
-            let name = entry.file_name().to_string_lossy().into_owned();
-            if name.starts_with(&format!("{job_id}-")) && name != key && !name.ends_with(".part") {
-                let _ = std::fs::remove_dir_all(entry.path());
-            }
-        }
-    }
 }
 
 /// Requests to the shared cache in flight at once while a slide's files move.
