@@ -1,7 +1,8 @@
 //! Files nobody will read again: blob files no row names (a crash between commit and record, or
 //! a lease lost while the body streamed in), and the temporary files of uploads, thumbnails and
-//! recordings and the half-built slide directories that a crash cut off. Swept at start-up and then periodically; anything younger
-//! than the grace period is left, since a write may still be on its way to it.
+//! recordings and the half-built slide directories that a crash cut off. Swept at start-up and
+//! then periodically; anything younger than the grace period is left, since a write may still
+//! be on its way to it.
 
 use std::path::Path;
 use std::time::{Duration, SystemTime};
