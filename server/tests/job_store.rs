@@ -746,6 +746,67 @@ async fn a_failed_site_is_redone_by_the_next_attempt<F: Fixture>() {
     assert_eq!(conflict(&e), Some(Conflict::StackConflict));
 }
 
+async fn a_completion_racing_the_last_upload_agrees_with_it<F: Fixture + Send + Sync + 'static>() {
+    // The agent's redo of a failed site and its completion at once (a retry on another
+    // replica): whichever goes first, the job ends by what is stored. Stored, the redo makes
+    // the job succeed; refused, the job fails for want of a usable site.
+    let case = Arc::new(Case::<F>::new("racing-completion").await);
+    let a = Arc::new(case.fixture.microscope("a", "100x-oil").await);
+    let mut orders = [0; 2];
+    for _ in 0..12 {
+        let job = case.submit(spec(1)).await;
+        let first = case.claim(&a).await.unwrap();
+        case.store_outcome(&a, &first, 0, StackOutcome::Failed)
+            .await
+            .unwrap();
+        assert_eq!(
+            case.complete(&a, &first, AttemptOutcome::Failed).await,
+            JobState::Queued
+        );
+        let second = Arc::new(case.claim(&a).await.unwrap());
+        // The images are in; the stack and the completion race.
+        let images = site_images(&job, 0);
+        for bytes in &images {
+            let (sha256, size_bytes) = (sha256_hex(bytes), bytes.len() as u64);
+            case.queue
+                .record_blob(&a, &job, second.attempt, &sha256, size_bytes)
+                .await
+                .unwrap();
+        }
+        let stack = stack_upload(second.attempt, 0, &images);
+        let upload = {
+            let (case, a, job) = (case.clone(), a.clone(), job.clone());
+            tokio::spawn(async move {
+                let receipt = case.queue.store_stack(&a, &job, &stack).await;
+                receipt.map(|r| r.duplicate)
+            })
+        };
+        let completion = {
+            let (case, a, second) = (case.clone(), a.clone(), second.clone());
+            tokio::spawn(async move { case.complete(&a, &second, AttemptOutcome::Succeeded).await })
+        };
+        let stored = upload.await.unwrap();
+        let state = completion.await.unwrap();
+        assert_eq!(case.state(&job).await, state);
+        let records = case.queue.site_records(&job, Some(0)).await.unwrap();
+        match stored {
+            Ok(duplicate) => {
+                assert!(!duplicate);
+                assert_eq!(state, JobState::Succeeded, "a stored redo was not counted");
+                assert_eq!(records[0].attempt, second.attempt);
+                orders[0] += 1;
+            }
+            Err(e) => {
+                assert_eq!(state, JobState::Failed, "a refused redo: {e}");
+                assert_eq!(conflict(&e), Some(Conflict::StaleAttempt), "{e}");
+                assert_eq!(records[0].attempt, first.attempt);
+                orders[1] += 1;
+            }
+        }
+    }
+    eprintln!("redo first: {}, completion first: {}", orders[0], orders[1]);
+}
+
 async fn a_job_ends_by_what_its_sites_found<F: Fixture>() {
     let case = Case::<F>::new("outcomes").await;
     let a = case.fixture.microscope("a", "100x-oil").await;
@@ -906,6 +967,10 @@ async fn a_long_poll_is_woken_by_a_submission<F: Fixture + Send + Sync + 'static
         tokio::spawn(async move { case.queue.claim(&a, Duration::from_secs(20)).await })
     };
     while case.queue.waiting() == 0 {
+        // A claim that failed never waits: its error, rather than a hang.
+        if waiting.is_finished() {
+            panic!("the claim ended before waiting: {:?}", waiting.await);
+        }
         tokio::task::yield_now().await;
     }
     let job = case.submit(spec(1)).await;
@@ -971,6 +1036,79 @@ async fn recent_stacks_credit_the_microscope_that_stored_them<F: Fixture>() {
 }
 
 /// Instantiates every case of the suite for one fixture.
+/// PostgreSQL's hot paths are each one guarded statement: a healthy cycle never falls back to
+/// the locking path (which would pass every case above, only slower), and a retry does.
+#[tokio::test]
+async fn postgres_serves_a_healthy_cycle_without_the_locking_path() {
+    if !<Postgres as Fixture>::available() {
+        return;
+    }
+    let fixture = Postgres::open("hot-paths").await;
+    let store = PostgresJobStore::new(fixture.pool.clone());
+    let clock: Arc<dyn Clock> = fixture.clock();
+    let config = QueueConfig {
+        lease_ms: LEASE_MS,
+        max_attempts: 3,
+        max_run_ms: 3_600_000,
+        reap_batch: 2,
+    };
+    let queue = Queue::new(Arc::new(store.clone()), clock, config);
+    let user = fixture.coordinator().await;
+    let a = fixture.microscope("a", "100x-oil").await;
+    let submit = SubmitJob {
+        spec: spec(2),
+        idempotency_key: None,
+    };
+    let (job, _) = queue.submit(user, "coord", submit).await.unwrap();
+    let lease = queue.try_claim(&a).await.unwrap().unwrap();
+    let beat = Heartbeat {
+        attempt: lease.attempt,
+        progress: Progress {
+            sites_done: 0,
+            message: "scanning".into(),
+        },
+    };
+    assert!(!queue.heartbeat(&a, &job.id, &beat).await.unwrap().cancel);
+    for site in 0..2 {
+        let images = site_images(&job.id, site);
+        for bytes in &images {
+            let (sha256, size_bytes) = (sha256_hex(bytes), bytes.len() as u64);
+            queue
+                .record_blob(&a, &job.id, lease.attempt, &sha256, size_bytes)
+                .await
+                .unwrap();
+        }
+        let stack = stack_upload(lease.attempt, site, &images);
+        assert!(
+            !queue
+                .store_stack(&a, &job.id, &stack)
+                .await
+                .unwrap()
+                .duplicate
+        );
+    }
+    assert_eq!(store.locking_paths(), 0, "a claim, a heartbeat or a stack");
+    // A retried stack is judged by the rule, under the lock.
+    let images = site_images(&job.id, 1);
+    let again = stack_upload(lease.attempt, 1, &images);
+    assert!(
+        queue
+            .store_stack(&a, &job.id, &again)
+            .await
+            .unwrap()
+            .duplicate
+    );
+    assert_eq!(store.locking_paths(), 1);
+    let done = Complete {
+        attempt: lease.attempt,
+        outcome: AttemptOutcome::Succeeded,
+        reason: None,
+    };
+    let view = queue.complete(&a, &job.id, &done).await.unwrap();
+    assert_eq!(view.state, JobState::Succeeded);
+    assert_eq!(store.locking_paths(), 1, "the success");
+}
+
 macro_rules! conformance {
     ($module:ident, $fixture:ty) => {
         mod $module {
@@ -1045,6 +1183,13 @@ macro_rules! conformance {
                     return;
                 }
                 super::a_failed_site_is_redone_by_the_next_attempt::<$fixture>().await;
+            }
+            #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+            async fn a_completion_racing_the_last_upload_agrees_with_it() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
+                super::a_completion_racing_the_last_upload_agrees_with_it::<$fixture>().await;
             }
             #[tokio::test]
             async fn a_job_ends_by_what_its_sites_found() {

@@ -206,7 +206,7 @@ macro_rules! lifecycle_steps {
             let over: Vec<(String, String, i64)> = sqlx::query_as(concat!(
                 "SELECT id, state, attempt FROM jobs
                   WHERE state IN ('queued', 'running') AND started_ms IS NOT NULL
-                    AND started_ms + $1 < $2
+                    AND started_ms < $2 - $1
                   ORDER BY started_ms LIMIT $3",
                 $skip_locked
             ))

@@ -6,6 +6,14 @@
 //! another transaction holds (`SKIP LOCKED`), so replicas never queue behind each other for the
 //! same job. A lock is taken in a statement of its own: under READ COMMITTED the next statement
 //! then reads everything committed before the lock was granted.
+//!
+//! The hot paths (a claim, a heartbeat, a new site's stack, a success) are each one
+//! autocommitted statement with the fencing rule as the write's guard, the row locked by the
+//! statement itself; when such a write changes nothing, the locking path above judges why by
+//! the rule. Round trips are what a cycle costs here, so each of them counts.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use async_trait::async_trait;
 use bloodscan_protocol::StackDiagnostics;
@@ -40,6 +48,8 @@ pub struct PostgresJobStore {
     pool: PgPool,
     /// This server among those sharing the database: its own announcements are not news.
     server_id: String,
+    /// Requests the one-statement paths could not serve, judged on the locking path instead.
+    locking_paths: Arc<AtomicU64>,
 }
 
 /// The channel servers announce claimable jobs on (`<server id> <target key>`).
@@ -51,7 +61,20 @@ impl PostgresJobStore {
         Self {
             pool,
             server_id: uuid::Uuid::new_v4().simple().to_string(),
+            locking_paths: Arc::default(),
         }
+    }
+
+    /// How many requests took the locking path since the store opened: a retry, a stale or
+    /// foreign attempt, a failure, a resumed job. A healthy scan's claim, heartbeats, stacks
+    /// and success take none.
+    pub fn locking_paths(&self) -> u64 {
+        self.locking_paths.load(Ordering::Relaxed)
+    }
+
+    /// Counts one request onto the locking path.
+    fn onto_locking_path(&self) {
+        self.locking_paths.fetch_add(1, Ordering::Relaxed);
     }
 }
 
@@ -130,6 +153,27 @@ async fn fenced(
     fence::check(facts, job_id, agent.id, attempt)
 }
 
+/// The fencing rule ([`fence::check`]) as a write's guard on `jobs j`: attempt `$attempt` of
+/// job `$job` is the current one, held by microscope `$agent`, and the job runs. When a guarded
+/// write changes nothing, the store reads the facts and the rule says why.
+macro_rules! holds_lease {
+    ($job:literal, $attempt:literal, $agent:literal) => {
+        concat!(
+            "j.id = ",
+            $job,
+            " AND j.state = 'running' AND j.attempt = ",
+            $attempt,
+            " AND EXISTS (SELECT 1 FROM attempts a WHERE a.job_id = ",
+            $job,
+            " AND a.attempt = ",
+            $attempt,
+            " AND a.microscope_id = ",
+            $agent,
+            ")"
+        )
+    };
+}
+
 crate::storage::lifecycle_sql::lifecycle_steps!(
     PgConnection,
     lock: " FOR UPDATE",
@@ -192,22 +236,30 @@ async fn stored_stack(
     .await
 }
 
-/// Inserts a new site's stack with its image rows in one statement, or nothing: when the site
-/// is stored already (a retry, a conflict, a concurrent upload first) or one of its images'
-/// blobs is not the job's. The caller then judges which.
-async fn insert_stack(
-    conn: &mut PgConnection,
+/// Inserts a new site's stack with its image rows in one statement, or nothing: when the
+/// attempt does not hold the job (the fencing rule as the write's guard, the job's row
+/// share-locked until the statement's transaction ends), the site is outside the grid or
+/// stored already (a retry, a conflict, a concurrent upload first), or one of its images'
+/// blobs is not the job's. The caller then judges which, by the rule.
+async fn insert_stack<'c, E: sqlx::PgExecutor<'c>>(
+    conn: E,
+    agent: &Agent,
     job_id: &str,
     stack: &NewStack<'_>,
     columns: &StackColumns,
 ) -> Result<Option<i64>, sqlx::Error> {
     let upload = stack.upload;
-    let row: Option<(i64,)> = sqlx::query_as(
-        "WITH ins AS (
+    let row: Option<(i64,)> = sqlx::query_as(concat!(
+        "WITH lease AS (
+            SELECT j.id FROM jobs j WHERE ",
+        holds_lease!("$1", "$3", "$17"),
+        " AND $2 < j.sites_total FOR SHARE OF j),
+         ins AS (
             INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome,
                                 sharpest_index, focused_index, fitted_peak_z_steps, warnings_json,
                                 modelled_s, wall_s, diagnostics_json, content_sha256, created_ms)
             SELECT $1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $13, $14, $15
+              FROM lease
              WHERE NOT EXISTS (
                 SELECT 1 FROM jsonb_array_elements($16::jsonb) AS i(image)
                   LEFT JOIN job_blobs b ON b.job_id = $1 AND b.sha256 = i.image->>'sha256'
@@ -218,8 +270,8 @@ async fn insert_stack(
             SELECT ins.id, i.stack_index, i.z_steps, i.sha256
               FROM ins, jsonb_to_recordset($16::jsonb)
                    AS i(stack_index bigint, z_steps bigint, sha256 text))
-         SELECT id FROM ins",
-    )
+         SELECT id FROM ins"
+    ))
     .bind(job_id)
     .bind(i64::from(upload.site_index))
     .bind(i64::from(upload.attempt))
@@ -236,7 +288,8 @@ async fn insert_stack(
     .bind(stack.content_sha256)
     .bind(stack.now_ms)
     .bind(&columns.images_json)
-    .fetch_optional(&mut *conn)
+    .bind(agent.id)
+    .fetch_optional(conn)
     .await?;
     Ok(row.map(|(id,)| id))
 }
@@ -279,6 +332,47 @@ async fn replace_stack(
     insert_images(conn, stack_id, &columns.images_json).await
 }
 
+/// Completes a job whose current attempt holds it with every site stored and one usable, in
+/// one autocommitted statement; false when it changed nothing (the caller then judges why).
+///
+/// The fencing rule guards the job's `UPDATE`, which locks the row and rechecks the guard on
+/// its newest version. The sites are counted in the statement's snapshot, which may predate
+/// an upload the lock waited for: sites only ever get stored or redone, so a guard that holds
+/// on the older sites holds on the newer.
+async fn complete_succeeded(
+    pool: &PgPool,
+    agent: &Agent,
+    job_id: &str,
+    attempt: u32,
+    now_ms: i64,
+) -> Result<bool, sqlx::Error> {
+    let row: Option<(i64,)> = sqlx::query_as(concat!(
+        "WITH done AS (
+            UPDATE jobs j SET state = $5, lease_expires_ms = NULL, finished_ms = $4 WHERE ",
+        holds_lease!("$1", "$2", "$3"),
+        " AND (SELECT COUNT(*) FROM stacks s WHERE s.job_id = $1) >= j.sites_total
+               AND EXISTS (SELECT 1 FROM stacks s WHERE s.job_id = $1
+                            AND s.outcome NOT IN ('failed', 'no_sample'))
+            RETURNING j.id),
+         ended AS (
+            UPDATE attempts SET ended_ms = $4, outcome = $6
+             WHERE job_id = $1 AND attempt = $2 AND ended_ms IS NULL
+               AND EXISTS (SELECT 1 FROM done))
+         INSERT INTO job_events (job_id, at_ms, kind, attempt, detail)
+         SELECT id, $4, $7, $2, '' FROM done RETURNING id"
+    ))
+    .bind(job_id)
+    .bind(i64::from(attempt))
+    .bind(agent.id)
+    .bind(now_ms)
+    .bind(JobState::Succeeded.as_str())
+    .bind(AttemptEnd::Succeeded.as_str())
+    .bind(EventKind::Succeeded.as_str())
+    .fetch_optional(pool)
+    .await?;
+    Ok(row.is_some())
+}
+
 /// What the one-statement claim came to.
 enum FastClaim {
     /// A queued job, claimed.
@@ -292,7 +386,9 @@ enum FastClaim {
 
 impl PostgresJobStore {
     /// The queue's hot path in one autocommitted statement: a microscope that holds no job
-    /// takes the best queued one, its attempt opened and the claim logged.
+    /// takes the best queued one, its attempt opened and the claim logged. The best job named
+    /// for it and the best for its objective are each one ordered index walk; the better is
+    /// taken, and the other's lock ends with the statement.
     ///
     /// The microscope row is share-locked, so a revocation either waits for this claim (and
     /// then ends it) or has already committed (and then this finds the microscope revoked).
@@ -311,14 +407,22 @@ impl PostgresJobStore {
                 SELECT id FROM microscopes WHERE id = $1 AND status = 'active' FOR SHARE),
              held AS (
                 SELECT 1 FROM jobs WHERE state = 'running' AND microscope_id = $1 LIMIT 1),
-             pick AS (
-                SELECT j.id FROM jobs j
-                 WHERE j.state = 'queued'
-                   AND (j.target_microscope = $4
-                        OR (j.target_microscope IS NULL AND j.target_objective = $5))
+             named AS (
+                SELECT j.id, j.priority, j.created_ms, j.seq FROM jobs j
+                 WHERE j.state = 'queued' AND j.target_microscope = $4
                    AND EXISTS (SELECT 1 FROM m) AND NOT EXISTS (SELECT 1 FROM held)
                  ORDER BY j.priority DESC, j.created_ms, j.seq LIMIT 1
                    FOR UPDATE OF j SKIP LOCKED),
+             by_objective AS (
+                SELECT j.id, j.priority, j.created_ms, j.seq FROM jobs j
+                 WHERE j.state = 'queued' AND j.target_microscope IS NULL
+                   AND j.target_objective = $5
+                   AND EXISTS (SELECT 1 FROM m) AND NOT EXISTS (SELECT 1 FROM held)
+                 ORDER BY j.priority DESC, j.created_ms, j.seq LIMIT 1
+                   FOR UPDATE OF j SKIP LOCKED),
+             pick AS (
+                SELECT c.id FROM (SELECT * FROM named UNION ALL SELECT * FROM by_objective) AS c
+                 ORDER BY c.priority DESC, c.created_ms, c.seq LIMIT 1),
              taken AS (
                 UPDATE jobs j SET state = 'running', attempt = j.attempt + 1,
                        microscope_id = $1, lease_expires_ms = $2,
@@ -496,6 +600,7 @@ impl JobStore for PostgresJobStore {
             // locking path below decides.
             FastClaim::Held => {}
         }
+        self.onto_locking_path();
         let mut tx = self.pool.begin().await?;
         // One claim at a time per microscope, on whichever replica: it never holds two jobs.
         let active: Option<(i32,)> = sqlx::query_as(
@@ -566,6 +671,22 @@ impl JobStore for PostgresJobStore {
         progress_json: &str,
         lease_expires_ms: i64,
     ) -> Result<Beat, JobError> {
+        // The common case in one statement, the fencing rule as its guard.
+        let renewed = sqlx::query(concat!(
+            "UPDATE jobs j SET lease_expires_ms = $4, progress_json = $5 WHERE ",
+            holds_lease!("$1", "$2", "$3")
+        ))
+        .bind(job_id)
+        .bind(i64::from(attempt))
+        .bind(agent.id)
+        .bind(lease_expires_ms)
+        .bind(progress_json)
+        .execute(&self.pool)
+        .await?;
+        if renewed.rows_affected() == 1 {
+            return Ok(Beat::Renewed);
+        }
+        self.onto_locking_path();
         let mut tx = self.pool.begin().await?;
         let fence = fenced(&mut tx, agent, job_id, attempt, Hold::Update).await?;
         if fence.state != JobState::Running {
@@ -591,6 +712,13 @@ impl JobStore for PostgresJobStore {
         reason: &str,
         now_ms: i64,
     ) -> Result<Option<JobTarget>, JobError> {
+        if outcome == AttemptOutcome::Succeeded
+            && complete_succeeded(&self.pool, agent, job_id, attempt, now_ms).await?
+        {
+            return Ok(None);
+        }
+        // Not the common case: the rule says why, and the retry rule decides a failure.
+        self.onto_locking_path();
         let mut tx = self.pool.begin().await?;
         let fence = fenced(&mut tx, agent, job_id, attempt, Hold::Update).await?;
         fence.require_running(job_id)?;
@@ -637,6 +765,15 @@ impl JobStore for PostgresJobStore {
     ) -> Result<StackReceipt, JobError> {
         let upload = stack.upload;
         let columns = StackColumns::of(&stack)?;
+        // The common case in one autocommitted statement: the attempt holds the job, the site
+        // is new and in the grid, every blob is the job's.
+        if let Some(stack_id) = insert_stack(&self.pool, agent, job_id, &stack, &columns).await? {
+            return Ok(StackReceipt {
+                stack_id,
+                duplicate: false,
+            });
+        }
+        self.onto_locking_path();
         let mut tx = self.pool.begin().await?;
         // The fence, the site, a stored site (a retry or a conflict) and a missing blob are
         // judged in that order, as on every engine.
@@ -652,8 +789,9 @@ impl JobStore for PostgresJobStore {
             )
             .into());
         }
-        // The common case in one statement: a new site, every blob the job's.
-        if let Some(stack_id) = insert_stack(&mut tx, job_id, &stack, &columns).await? {
+        // Once more under the lock, the rule having let it through (a blob recorded since
+        // counts); what stops it now is judged below.
+        if let Some(stack_id) = insert_stack(&mut *tx, agent, job_id, &stack, &columns).await? {
             tx.commit().await?;
             return Ok(StackReceipt {
                 stack_id,
