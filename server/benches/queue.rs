@@ -412,11 +412,11 @@ async fn drive(
 
 /// Claim → stack → complete in process on PostgreSQL, from `agents` microscopes spread over
 /// `replicas` servers on one database.
-async fn cycles_on_postgres(quick: bool, url: &str, agents: i64, replicas: usize) {
+async fn cycles_on_postgres(quick: bool, url: &str, agents: i64, replicas: usize, pool: u32) {
     use bloodscan_server::storage::postgres::PgConfig;
     let mut pg = PgConfig::new(url);
     pg.schema = Some(format!("bench_{}", uuid::Uuid::new_v4().simple()));
-    pg.max_connections = 32;
+    pg.max_connections = pool;
     let mut states = Vec::new();
     for _ in 0..replicas {
         let mut config = bloodscan_server::ServerConfig::new(fresh_dir("inproc-pg"));
@@ -435,7 +435,7 @@ async fn cycles_on_postgres(quick: bool, url: &str, agents: i64, replicas: usize
     let per_s = f64::from(done) / started.elapsed().as_secs_f64();
     assert_eq!(done, jobs);
     println!(
-        "claim→stack→complete in process, {agents} agent(s), PostgreSQL, {replicas} replica(s): {per_s:.0} cycles/s (target ≥ 1000: {:.2}×)",
+        "claim→stack→complete in process, {agents} agent(s), PostgreSQL, {replicas} replica(s) of {pool} connections: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×)",
         per_s / 1000.0
     );
 }
@@ -796,10 +796,14 @@ fn main() {
         if run("in_process") && store != Some("sqlite") {
             match &postgres {
                 Some(url) => {
-                    cycles_on_postgres(quick, url, 1, 1).await;
-                    cycles_on_postgres(quick, url, 8, 1).await;
-                    cycles_on_postgres(quick, url, 32, 1).await;
-                    cycles_on_postgres(quick, url, 32, 2).await;
+                    // Pools sized for this 2-core box (`--database-pool`), and the target's
+                    // case beside larger pools: PostgreSQL loses to its own contention.
+                    cycles_on_postgres(quick, url, 1, 1, 8).await;
+                    cycles_on_postgres(quick, url, 8, 1, 8).await;
+                    cycles_on_postgres(quick, url, 32, 1, 8).await;
+                    for pool in [4, 8, 16, 32] {
+                        cycles_on_postgres(quick, url, 32, 2, pool).await;
+                    }
                 }
                 None if store == Some("postgres") => {
                     panic!("--store postgres needs BLOODSCAN_TEST_POSTGRES_URL (scripts/postgres)")

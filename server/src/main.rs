@@ -39,6 +39,10 @@ struct Cli {
     /// database's default; lets one database hold several deployments.
     #[arg(long, global = true, env = "BLOODSCAN_DATABASE_SCHEMA")]
     database_schema: Option<String>,
+    /// PostgreSQL connections this server opens at most [default: 16]. PostgreSQL serves
+    /// most with a few active connections per core: keep replicas × pool near 2–4 × its cores.
+    #[arg(long, global = true, env = "BLOODSCAN_DATABASE_POOL", value_parser = clap::value_parser!(u32).range(1..))]
+    database_pool: Option<u32>,
     #[command(subcommand)]
     command: Command,
 }
@@ -59,7 +63,7 @@ enum Command {
 struct ServeArgs {
     /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
     /// secure_cookies, trusted_proxies, max_connections, metrics_token, blobs, s3_endpoint,
-    /// s3_region, database_url, database_schema.
+    /// s3_region, database_url, database_schema, database_pool.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
@@ -127,6 +131,7 @@ struct ConfigFile {
     s3_region: Option<String>,
     database_url: Option<String>,
     database_schema: Option<String>,
+    database_pool: Option<u32>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -213,10 +218,10 @@ async fn open_stores(
 
 async fn run(cli: Cli) -> anyhow::Result<()> {
     let clock = SystemClock;
-    let database = pg_config(cli.database_url, cli.database_schema);
+    let database = pg_config(cli.database_url, cli.database_schema, cli.database_pool);
     let stores = || open_stores_for(&cli.data_dir, database.clone());
     match cli.command {
-        Command::Serve(args) => serve(cli.data_dir, database, args).await,
+        Command::Serve(args) => serve(cli.data_dir, database, cli.database_pool, args).await,
         Command::User(UserCommand::Add { name, role }) => {
             let Some(role) = Role::parse(&role) else {
                 bail!("--role `{role}`: use coordinator, reviewer or admin");
@@ -300,16 +305,21 @@ async fn open_stores_for(
 }
 
 /// The PostgreSQL database a URL (and a schema) names, if any.
-fn pg_config(url: Option<String>, schema: Option<String>) -> Option<PgConfig> {
-    url.map(|url| PgConfig {
-        schema,
-        ..PgConfig::new(&url)
+fn pg_config(url: Option<String>, schema: Option<String>, pool: Option<u32>) -> Option<PgConfig> {
+    url.map(|url| {
+        let defaults = PgConfig::new(&url);
+        PgConfig {
+            schema,
+            max_connections: pool.unwrap_or(defaults.max_connections),
+            ..defaults
+        }
     })
 }
 
 async fn serve(
     cli_data_dir: Option<PathBuf>,
     database: Option<PgConfig>,
+    pool: Option<u32>,
     args: ServeArgs,
 ) -> anyhow::Result<()> {
     let file: ConfigFile = match &args.config {
@@ -368,9 +378,15 @@ async fn serve(
         s3.region = args.s3_region.or(file.s3_region);
         config.blobs = BlobsConfig::S3(s3);
     }
-    let from_file = || pg_config(file.database_url.clone(), None);
+    let from_file = || pg_config(file.database_url.clone(), None, None);
     if let Some(mut database) = database.or_else(from_file) {
         database.schema = database.schema.or(file.database_schema);
+        if let Some(pool) = pool.or(file.database_pool) {
+            if pool == 0 {
+                bail!("database_pool: 0 connections; give at least 1");
+            }
+            database.max_connections = pool;
+        }
         config.database = DatabaseConfig::Postgres(database);
     }
     let server = bloodscan_server::start_with_clock(config, Arc::new(SystemClock)).await?;
