@@ -170,13 +170,8 @@ async fn fetch_shared(
     let Some(cache) = &state.shared_cache else {
         return Ok(None);
     };
-    let bytes = match cache.get(&format!("recordings/{key}")).await {
-        Ok(Some(bytes)) => bytes,
-        Ok(None) => return Ok(None),
-        Err(e) => {
-            tracing::warn!(error = %e, key, "reading a shared recording; making it here");
-            return Ok(None);
-        }
+    let Some(bytes) = cache.lookup(&format!("recordings/{key}")).await else {
+        return Ok(None);
     };
     // Temporary file then rename: a reader opens the whole file or none. `.part`, as the
     // recording writer's own, so a copy a crash cut off is swept like one.

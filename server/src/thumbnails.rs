@@ -92,11 +92,9 @@ async fn make(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbError> {
 pub async fn cached(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbError> {
     if let Some(cache) = &state.shared_cache {
         let name = format!("thumbs/{}/{sha256}.jpg", &sha256[..2]);
-        match cache.get(&name).await {
-            Ok(Some(bytes)) => return Ok(bytes),
-            Ok(None) => {}
-            // The cache is an optimisation: a failing one costs a decode, not the page.
-            Err(e) => tracing::warn!(error = %e, sha256, "reading a cached thumbnail"),
+        // A failing cache costs a decode, not the page.
+        if let Some(bytes) = cache.lookup(&name).await {
+            return Ok(bytes);
         }
         let thumb = make(state, sha256).await?;
         if let Err(e) = cache.put(&name, thumb.clone()).await {

@@ -312,13 +312,8 @@ async fn fetch_shared(
     let Some(cache) = &state.shared_cache else {
         return Ok(false);
     };
-    let manifest = match cache.get(&format!("slides/{key}/manifest.json")).await {
-        Ok(Some(bytes)) => bytes,
-        Ok(None) => return Ok(false),
-        Err(e) => {
-            tracing::warn!(error = %e, key, "reading a shared slide; building it here");
-            return Ok(false);
-        }
+    let Some(manifest) = cache.lookup(&format!("slides/{key}/manifest.json")).await else {
+        return Ok(false);
     };
     let files: Vec<String> = match serde_json::from_slice(&manifest) {
         Ok(files) => files,

@@ -92,6 +92,18 @@ impl ObjectCache {
         }
     }
 
+    /// The bytes cached under `name`, or None when they are not there or the cache fails
+    /// (logged): the cache only saves work, and what misses it is made again.
+    pub async fn lookup(&self, name: &str) -> Option<Vec<u8>> {
+        match self.get(name).await {
+            Ok(found) => found,
+            Err(e) => {
+                tracing::warn!(error = %e, object = name, "reading the shared cache; making it here");
+                None
+            }
+        }
+    }
+
     /// Caches `bytes` under `name` (a PUT is atomic: readers see all or nothing).
     pub async fn put(&self, name: &str, bytes: Vec<u8>) -> io::Result<()> {
         self.store
