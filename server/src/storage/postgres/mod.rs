@@ -67,7 +67,7 @@ pub struct PgConfig {
     /// `postgres://user:password@host:port/database`, with any libpq options.
     pub url: String,
     /// Most pooled connections (`--database-pool`). PostgreSQL does most with a few active
-    /// connections per core: on a 2-core database, 8 per replica beat 32 by about 1.4×.
+    /// connections per core: on a 2-core database, two replicas of 4 beat two of 32 by 1.5×.
     pub max_connections: u32,
     /// The schema to work in, when not the URL's default (the tests give each case its own).
     pub schema: Option<String>,
