@@ -211,9 +211,21 @@ impl<F: Fixture> Case<F> {
 
     async fn with(name: &str, max_attempts: u32, reap_batch: u32) -> Self {
         let fixture = F::open(name).await;
+        let store = fixture.store();
+        Self::over(fixture, store, max_attempts, reap_batch).await
+    }
+
+    /// A case whose queue runs on `store`, one the fixture opened (a test that reads the
+    /// store's own counters keeps it).
+    async fn over(
+        fixture: F,
+        store: Arc<dyn JobStore>,
+        max_attempts: u32,
+        reap_batch: u32,
+    ) -> Self {
         let clock: Arc<dyn Clock> = fixture.clock();
         let queue = Queue::new(
-            fixture.store(),
+            store,
             clock,
             QueueConfig {
                 lease_ms: LEASE_MS,
@@ -263,6 +275,25 @@ impl<F: Fixture> Case<F> {
         site: u32,
         outcome: StackOutcome,
     ) -> Result<bool, JobError> {
+        let images = self.record_images(agent, lease, site).await?;
+        let mut stack = stack_upload(lease.attempt, site, &images);
+        stack.diagnostics.outcome = outcome;
+        if outcome == StackOutcome::Failed {
+            stack.images.clear();
+        }
+        self.queue
+            .store_stack(agent, &lease.job_id, &stack)
+            .await
+            .map(|r| r.duplicate)
+    }
+
+    /// Uploads site `site`'s images for the lease's attempt; their bytes.
+    async fn record_images(
+        &self,
+        agent: &Agent,
+        lease: &Lease,
+        site: u32,
+    ) -> Result<Vec<Vec<u8>>, JobError> {
         let images = site_images(&lease.job_id, site);
         for bytes in &images {
             let size_bytes = bytes.len() as u64;
@@ -276,15 +307,7 @@ impl<F: Fixture> Case<F> {
                 )
                 .await?;
         }
-        let mut stack = stack_upload(lease.attempt, site, &images);
-        stack.diagnostics.outcome = outcome;
-        if outcome == StackOutcome::Failed {
-            stack.images.clear();
-        }
-        self.queue
-            .store_stack(agent, &lease.job_id, &stack)
-            .await
-            .map(|r| r.duplicate)
+        Ok(images)
     }
 
     async fn complete(&self, agent: &Agent, lease: &Lease, outcome: AttemptOutcome) -> JobState {
@@ -765,14 +788,7 @@ async fn a_completion_racing_the_last_upload_agrees_with_it<F: Fixture + Send + 
         );
         let second = Arc::new(case.claim(&a).await.unwrap());
         // The images are in; the stack and the completion race.
-        let images = site_images(&job, 0);
-        for bytes in &images {
-            let (sha256, size_bytes) = (sha256_hex(bytes), bytes.len() as u64);
-            case.queue
-                .record_blob(&a, &job, second.attempt, &sha256, size_bytes)
-                .await
-                .unwrap();
-        }
+        let images = case.record_images(&a, &second, 0).await.unwrap();
         let stack = stack_upload(second.attempt, 0, &images);
         let upload = {
             let (case, a, job) = (case.clone(), a.clone(), job.clone());
@@ -1045,22 +1061,10 @@ async fn postgres_serves_a_healthy_cycle_without_the_locking_path() {
     }
     let fixture = Postgres::open("hot-paths").await;
     let store = PostgresJobStore::new(fixture.pool.clone());
-    let clock: Arc<dyn Clock> = fixture.clock();
-    let config = QueueConfig {
-        lease_ms: LEASE_MS,
-        max_attempts: 3,
-        max_run_ms: 3_600_000,
-        reap_batch: 2,
-    };
-    let queue = Queue::new(Arc::new(store.clone()), clock, config);
-    let user = fixture.coordinator().await;
-    let a = fixture.microscope("a", "100x-oil").await;
-    let submit = SubmitJob {
-        spec: spec(2),
-        idempotency_key: None,
-    };
-    let (job, _) = queue.submit(user, "coord", submit).await.unwrap();
-    let lease = queue.try_claim(&a).await.unwrap().unwrap();
+    let case = Case::over(fixture, Arc::new(store.clone()), 3, 2).await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let job = case.submit(spec(2)).await;
+    let lease = case.claim(&a).await.unwrap();
     let beat = Heartbeat {
         attempt: lease.attempt,
         progress: Progress {
@@ -1068,44 +1072,18 @@ async fn postgres_serves_a_healthy_cycle_without_the_locking_path() {
             message: "scanning".into(),
         },
     };
-    assert!(!queue.heartbeat(&a, &job.id, &beat).await.unwrap().cancel);
+    assert!(!case.queue.heartbeat(&a, &job, &beat).await.unwrap().cancel);
     for site in 0..2 {
-        let images = site_images(&job.id, site);
-        for bytes in &images {
-            let (sha256, size_bytes) = (sha256_hex(bytes), bytes.len() as u64);
-            queue
-                .record_blob(&a, &job.id, lease.attempt, &sha256, size_bytes)
-                .await
-                .unwrap();
-        }
-        let stack = stack_upload(lease.attempt, site, &images);
-        assert!(
-            !queue
-                .store_stack(&a, &job.id, &stack)
-                .await
-                .unwrap()
-                .duplicate
-        );
+        assert!(!case.store_site(&a, &lease, site).await.unwrap());
     }
     assert_eq!(store.locking_paths(), 0, "a claim, a heartbeat or a stack");
     // A retried stack is judged by the rule, under the lock.
-    let images = site_images(&job.id, 1);
-    let again = stack_upload(lease.attempt, 1, &images);
-    assert!(
-        queue
-            .store_stack(&a, &job.id, &again)
-            .await
-            .unwrap()
-            .duplicate
-    );
+    assert!(case.store_site(&a, &lease, 1).await.unwrap());
     assert_eq!(store.locking_paths(), 1);
-    let done = Complete {
-        attempt: lease.attempt,
-        outcome: AttemptOutcome::Succeeded,
-        reason: None,
-    };
-    let view = queue.complete(&a, &job.id, &done).await.unwrap();
-    assert_eq!(view.state, JobState::Succeeded);
+    assert_eq!(
+        case.complete(&a, &lease, AttemptOutcome::Succeeded).await,
+        JobState::Succeeded
+    );
     assert_eq!(store.locking_paths(), 1, "the success");
 }
 
