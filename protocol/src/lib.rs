@@ -12,6 +12,9 @@ pub const API_PREFIX: &str = "/api/v1";
 /// Most sites one scan may have (a 100 × 100 grid already exceeds the 12 mm travel at 40×).
 pub const MAX_SITES: u32 = 10_000;
 
+/// Most columns (or rows) one scan's grid may have.
+pub const MAX_GRID_SIDE: u32 = 100;
+
 /// Nominal z movement of one motor half-step, µm (the paper's 50 nm): turns `*_z_steps` into µm.
 pub const NOMINAL_Z_STEP_UM: f64 = 0.05;
 

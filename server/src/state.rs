@@ -48,6 +48,8 @@ pub struct ServerConfig {
     pub blobs: BlobsConfig,
     /// Where the queue, users, sessions and microscopes are kept.
     pub database: DatabaseConfig,
+    /// How much slide, thumbnail and recording work may run at once.
+    pub derived: crate::derived::DerivedConfig,
 }
 
 /// Where the server keeps its state.
@@ -89,17 +91,25 @@ impl ServerConfig {
             metrics_token: None,
             blobs: BlobsConfig::DataDir,
             database: DatabaseConfig::DataDir,
+            derived: crate::derived::DerivedConfig::default(),
         }
     }
 }
 
-/// When the orphan and temporary files are swept (`crate::sweep`), and how old they must be.
+/// When the orphan and temporary files are swept (`crate::sweep`), how old they must be, how
+/// long trashed blobs are kept, and how much of the store one sweep may take.
 #[derive(Debug, Clone, Copy)]
 pub struct SweepConfig {
     /// Time between sweeps (the first runs at start-up).
     pub every: Duration,
     /// Files younger than this are left alone.
     pub grace: Duration,
+    /// Trashed blobs are deleted for good this long after they were trashed.
+    pub retention: Duration,
+    /// A sweep refuses when its orphans are more than this share of the store…
+    pub max_orphan_share: f64,
+    /// …and more than this many.
+    pub orphans_always_allowed: u64,
 }
 
 impl Default for SweepConfig {
@@ -108,6 +118,11 @@ impl Default for SweepConfig {
         Self {
             every: Duration::from_secs(3600),
             grace: Duration::from_secs(3600),
+            // Long enough to notice a wrong sweep and restore a backup over a holiday.
+            retention: Duration::from_secs(14 * 24 * 3600),
+            // A crash or a lost lease leaves a handful of orphans, never a twentieth of a store.
+            max_orphan_share: 0.05,
+            orphans_always_allowed: 10,
         }
     }
 }
@@ -121,6 +136,17 @@ pub enum StartError {
     /// PostgreSQL.
     #[error(transparent)]
     Postgres(#[from] crate::storage::postgres::PgError),
+    /// The database and the blob store do not belong together.
+    #[error("refusing to start on {location}: {reason}")]
+    Store {
+        /// Where the blob store is.
+        location: String,
+        /// Why.
+        reason: crate::jobs::identity::Mismatch,
+    },
+    /// Reading or writing the store identity.
+    #[error("checking the store identity: {0}")]
+    Identity(String),
     /// The data directory or the listener.
     #[error("{context}: {source}")]
     Io {
@@ -163,6 +189,10 @@ pub struct AppState {
     pub recording_builds: crate::gates::NamedGates,
     /// Blob commits against the orphan sweep.
     pub sweep_gate: crate::gates::CommitGate,
+    /// The identity the database and the blob store share (checked at start-up).
+    pub store_id: String,
+    /// The budget slides, thumbnails and recordings are made within.
+    pub derived: crate::derived::Budget,
 }
 
 impl AppState {
@@ -202,10 +232,13 @@ impl AppState {
             }
         };
         let (blobs, shared_cache) = open_blobs(dir, &config.blobs).await?;
+        let store_id = check_identity(jobs.as_ref(), blobs.as_ref(), clock.now_ms()).await?;
+        tracing::info!(store_id, blobs = %blobs.location(), "store identity");
         let staging_dir = dir.join("staging");
         clean_staging(&staging_dir)
             .map_err(io_context(format!("cleaning {}", staging_dir.display())))?;
         let queue = Queue::new(jobs, clock.clone(), config.queue);
+        let derived = crate::derived::Budget::new(config.derived);
         Ok(AppState {
             db,
             accounts,
@@ -219,8 +252,64 @@ impl AppState {
             logins,
             recording_builds: Default::default(),
             sweep_gate: Default::default(),
+            store_id,
+            derived,
         })
     }
+}
+
+/// Checks that the database and the blob store belong together (`jobs::identity`), marking
+/// whichever lacks the identity; the identity they share.
+pub async fn check_identity(
+    jobs: &dyn JobStore,
+    blobs: &dyn BlobStore,
+    now_ms: i64,
+) -> Result<String, StartError> {
+    use crate::jobs::identity::{Facts, Verdict, judge};
+    let fail = |e: &dyn std::fmt::Display| StartError::Identity(e.to_string());
+    let database_id = jobs.store_identity().await.map_err(|e| fail(&e))?;
+    let store_id = blobs.identity().await.map_err(|e| fail(&e))?;
+    // Counting the store costs listings: only when one side is unmarked.
+    let (recorded_blobs, store_holds_blobs) = match (&database_id, &store_id) {
+        (Some(_), Some(_)) => (0, false),
+        _ => (
+            jobs.recorded_blobs().await.map_err(|e| fail(&e))?,
+            blobs.holds_blobs().await.map_err(|e| fail(&e))?,
+        ),
+    };
+    let facts = Facts {
+        database_id,
+        store_id,
+        recorded_blobs,
+        store_holds_blobs,
+    };
+    let id = match judge(&facts) {
+        Verdict::Matched => return Ok(facts.database_id.unwrap_or_default()),
+        Verdict::Refuse(reason) => {
+            return Err(StartError::Store {
+                location: blobs.location(),
+                reason,
+            });
+        }
+        Verdict::Mark(id) => id,
+        Verdict::Mint => uuid::Uuid::new_v4().to_string(),
+    };
+    // The database first: of servers starting together it picks one identity for all.
+    let id = jobs
+        .claim_store_identity(&id, now_ms)
+        .await
+        .map_err(|e| fail(&e))?;
+    let marked = blobs.mark_identity(&id).await.map_err(|e| fail(&e))?;
+    if marked != id {
+        return Err(StartError::Store {
+            location: blobs.location(),
+            reason: crate::jobs::identity::Mismatch::Different {
+                database_id: id,
+                store_id: marked,
+            },
+        });
+    }
+    Ok(id)
 }
 
 /// The blob store `config` names, checked to answer before the server takes requests.

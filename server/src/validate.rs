@@ -1,5 +1,6 @@
 //! Checks on what people and agents send, each failure naming the field.
 
+use bloodscan_protocol::MAX_GRID_SIDE;
 use bloodscan_protocol::MAX_SITES;
 use bloodscan_protocol::api::{JobSpec, SubmitJob, Target};
 
@@ -136,7 +137,11 @@ pub fn spec_problems(spec: &JobSpec) -> Vec<Invalid> {
     let grid = spec.grid;
     // 100 × 100 is the largest scan (MAX_SITES): per-axis bounds the API document can state.
     check(
-        if grid.columns == 0 || grid.rows == 0 || grid.columns > 100 || grid.rows > 100 {
+        if grid.columns == 0
+            || grid.rows == 0
+            || grid.columns > MAX_GRID_SIDE
+            || grid.rows > MAX_GRID_SIDE
+        {
             Err(Invalid::new("spec.grid", "columns and rows must be 1–100"))
         } else if grid.sites() > MAX_SITES {
             Err(Invalid::new(

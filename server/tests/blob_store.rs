@@ -178,10 +178,58 @@ async fn listing_is_by_prefix_and_removal_is_idempotent<F: Fixture>() {
         .collect();
     listed.sort();
     assert_eq!(listed.iter().collect::<Vec<_>>(), expected);
-    store.remove(&names[0]).await.unwrap();
-    store.remove(&names[0]).await.unwrap();
+    // Removal is two-phase: trashed (twice is no error), listed as trashed, then put back or
+    // purged; a trashed blob is not listed among the blobs.
+    store.trash(&names[0]).await.unwrap();
+    store.trash(&names[0]).await.unwrap();
     assert!(!store.contains(&names[0]).await.unwrap());
     assert!(store.contains(&names[1]).await.unwrap());
+    assert!(
+        !store
+            .list(prefix)
+            .await
+            .unwrap()
+            .iter()
+            .any(|e| e.sha256 == names[0])
+    );
+    let trashed = store.trashed().await.unwrap();
+    assert_eq!(
+        trashed.iter().map(|e| &e.sha256).collect::<Vec<_>>(),
+        [&names[0]]
+    );
+    // Dated by its trashing, not its commit.
+    let age = std::time::SystemTime::now()
+        .duration_since(trashed[0].modified)
+        .unwrap_or_default();
+    assert!(age < std::time::Duration::from_secs(60), "{age:?}");
+    store.restore(&names[0]).await.unwrap();
+    assert!(store.contains(&names[0]).await.unwrap());
+    assert!(store.trashed().await.unwrap().is_empty());
+    store.trash(&names[0]).await.unwrap();
+    store.purge(&names[0]).await.unwrap();
+    store.purge(&names[0]).await.unwrap();
+    store.restore(&names[0]).await.unwrap();
+    assert!(!store.contains(&names[0]).await.unwrap());
+    assert!(store.trashed().await.unwrap().is_empty());
+}
+
+async fn the_first_identity_marked_stays_and_blobs_are_seen<F: Fixture>() {
+    let (store, staging) = F::open("identity").await;
+    assert_eq!(store.identity().await.unwrap(), None);
+    assert!(!store.holds_blobs().await.unwrap());
+    assert_eq!(store.mark_identity("one").await.unwrap(), "one");
+    // A second marking (another replica starting at once) finds the first.
+    assert_eq!(store.mark_identity("two").await.unwrap(), "one");
+    assert_eq!(store.identity().await.unwrap().as_deref(), Some("one"));
+    // The mark is not a blob.
+    assert!(!store.holds_blobs().await.unwrap());
+    let bytes = jpeg_like("identity", 2_000);
+    let mut blob = staged(store.as_ref(), &staging, &bytes).await;
+    store.commit(&mut blob).await.unwrap();
+    assert!(store.holds_blobs().await.unwrap());
+    // A trashed blob is no longer held.
+    store.trash(&sha256_hex(&bytes)).await.unwrap();
+    assert!(!store.holds_blobs().await.unwrap());
 }
 
 async fn concurrent_commits_of_one_blob_leave_it_whole<F: Fixture>() {
@@ -225,6 +273,7 @@ macro_rules! conformance {
             case!(staging_refuses_a_wrong_hash_and_an_oversized_body);
             case!(listing_is_by_prefix_and_removal_is_idempotent);
             case!(concurrent_commits_of_one_blob_leave_it_whole);
+            case!(the_first_identity_marked_stays_and_blobs_are_seen);
         }
     };
 }

@@ -190,6 +190,10 @@ async fn acknowledged_stacks_survive_kill_9() {
     let mut files = 0;
     for shard in walk(&data.join("blobs")) {
         let name = shard.file_name().unwrap().to_str().unwrap().to_owned();
+        // The store identity's mark sits beside the blobs.
+        if name == bloodscan_server::storage::blobs::IDENTITY_FILE {
+            continue;
+        }
         assert_eq!(sha256_hex(&std::fs::read(&shard).unwrap()), name);
         files += 1;
     }

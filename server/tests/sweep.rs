@@ -123,14 +123,18 @@ async fn orphans_and_stale_temporary_files_go_and_everything_else_stays() {
 
 #[tokio::test]
 async fn the_server_sweeps_at_start_up() {
-    let mut planted = Vec::new();
-    let t = start_with("sweep-start", |config| {
-        let data = &config.data_dir;
-        let orphan = jpeg_like("left by a crash", 5000);
-        planted.push(plant(&blob_path(data, &orphan), &orphan, 2 * HOUR));
-        planted.push(plant(&data.join("thumbs/cd/.y.tmp"), b"half", 2 * HOUR));
-    })
-    .await;
+    // A store the server has started on once (planted into a store it never saw, the files
+    // would be an empty database over images, which it refuses to start on).
+    let first = start("sweep-start").await;
+    let config = (*first.server.state.config).clone();
+    first.server.stop().await.unwrap();
+    let data = &config.data_dir;
+    let orphan = jpeg_like("left by a crash", 5000);
+    let planted = [
+        plant(&blob_path(data, &orphan), &orphan, 2 * HOUR),
+        plant(&data.join("thumbs/cd/.y.tmp"), b"half", 2 * HOUR),
+    ];
+    let server = bloodscan_server::start(config.clone()).await.unwrap();
     // The first sweep runs in the background as the server starts: wait for it, boundedly.
     let deadline = tokio::time::Instant::now() + Duration::from_secs(20);
     while planted.iter().any(|p| p.exists()) {
@@ -140,5 +144,12 @@ async fn the_server_sweeps_at_start_up() {
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    assert!(t.server.state.config.data_dir.join("blobs").exists());
+    // The orphan waits in the trash; the temporary file is gone.
+    let trashed = data.join("blobs/trash").join(sha256_hex(&orphan));
+    assert!(
+        trashed.exists(),
+        "{} is not in the trash",
+        trashed.display()
+    );
+    server.stop().await.unwrap();
 }

@@ -6,6 +6,8 @@
 
 pub mod error;
 pub mod fence;
+pub mod grid;
+pub mod identity;
 pub mod lifecycle;
 pub mod store;
 pub mod uploads;
@@ -445,7 +447,17 @@ impl Queue {
         job_id: &str,
         upload: &StackUpload,
     ) -> Result<StackReceipt, JobError> {
-        if let Err(e) = uploads::check(upload) {
+        let placed = match self.store.site_positions(job_id, upload.site_index).await? {
+            Some(near) => grid::check(
+                &near.grid,
+                &near.placed,
+                upload.site_index,
+                upload.x_steps,
+                upload.y_steps,
+            ),
+            None => Ok(()),
+        };
+        if let Err(e) = uploads::check(upload).and(placed) {
             // The fence speaks first: a stale attempt, or another's job, with a bad stack is that.
             self.require_lease(agent, job_id, upload.attempt).await?;
             return Err(e.into());
@@ -510,6 +522,11 @@ impl Queue {
         sha256: &str,
     ) -> Result<Option<u64>, JobError> {
         self.store.held_blob_size(job_id, sha256).await
+    }
+
+    /// The store identity the database carries.
+    pub async fn store_identity(&self) -> Result<Option<String>, JobError> {
+        self.store.store_identity().await
     }
 
     /// Those of `candidates` no blob row names.

@@ -173,6 +173,8 @@ pub struct SiteRecord {
     pub diagnostics: StackDiagnostics,
     /// Kept images in stack order.
     pub images: Vec<ImageRef>,
+    /// When the server stored it, ms (its stills were taken shortly before).
+    pub stored_ms: i64,
 }
 
 impl SiteRecord {
@@ -277,6 +279,24 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
 
     /// The size of a recorded blob (its bytes are then durable in the blob store).
     async fn blob_size(&self, sha256: &str) -> Result<Option<u64>, JobError>;
+
+    /// The store identity written at the first start, if any.
+    async fn store_identity(&self) -> Result<Option<String>, JobError>;
+
+    /// Writes `store_id` as the store identity unless one is written already; the identity the
+    /// database then carries (of two servers starting at once, the first one's).
+    async fn claim_store_identity(&self, store_id: &str, now_ms: i64) -> Result<String, JobError>;
+
+    /// How many blobs the database records.
+    async fn recorded_blobs(&self) -> Result<u64, JobError>;
+
+    /// A job's grid and the stage positions of its stored sites near `around` (within
+    /// [`super::grid::neighbourhood`]); None for an unknown job.
+    async fn site_positions(
+        &self,
+        job_id: &str,
+        around: u32,
+    ) -> Result<Option<super::grid::Neighbourhood>, JobError>;
 
     /// Those of `candidates` no blob row names (files the blob store holds for nobody).
     async fn unrecorded_blobs(&self, candidates: &[String]) -> Result<Vec<String>, JobError>;

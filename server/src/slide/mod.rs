@@ -13,6 +13,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use crate::http::ApiError;
+use crate::jobs::grid::Placed;
 use crate::state::AppState;
 use stitch::Field;
 
@@ -35,6 +36,9 @@ pub struct PlacedField {
     pub outcome: String,
     /// How many registered pairs this field is in (0: placed by the stage alone).
     pub pairs: usize,
+    /// Its stored stage position was far from its grid place: drawn where the grid puts it.
+    #[serde(default)]
+    pub out_of_place: bool,
 }
 
 /// What a built slide is: its size and fields, as `slide.json`.
@@ -70,7 +74,19 @@ pub fn build_into(
 ) -> Result<SlideInfo, String> {
     let started = std::time::Instant::now();
     let registered = stitch::register_all(fields);
-    let (corners, pairs) = stitch::place_robust(fields, &registered);
+    let (mut corners, pairs) = stitch::place_robust(fields, &registered);
+    // No placement leaves a field more than its own size from its grid place, so the canvas is
+    // bounded by the grid whatever was registered.
+    for (c, f) in corners.iter_mut().zip(fields) {
+        c[0] = c[0].clamp(
+            f.predicted_px[0] - f.width as f64,
+            f.predicted_px[0] + f.width as f64,
+        );
+        c[1] = c[1].clamp(
+            f.predicted_px[1] - f.height as f64,
+            f.predicted_px[1] + f.height as f64,
+        );
+    }
     let (image, at) = pyramid::compose(fields, &corners);
     let (width, height) = (image.width, image.height);
     let tiles_dir = dir.join("slide_files");
@@ -94,6 +110,7 @@ pub fn build_into(
             class: crate::quality::site_class(d).into(),
             outcome: format!("{:?}", d.outcome).to_lowercase(),
             pairs: pairs.iter().filter(|p| p.a == i || p.b == i).count(),
+            out_of_place: false,
         })
         .collect();
     let info = SlideInfo {
@@ -109,6 +126,116 @@ pub fn build_into(
     let json = serde_json::to_vec(&info).map_err(|e| e.to_string())?;
     std::fs::write(dir.join("slide.json"), json).map_err(|e| e.to_string())?;
     Ok(info)
+}
+
+/// Stored sites a running scan adds before its slide is built again: a tenth of the grid, at
+/// least 5.
+fn rebuild_every(grid_sites: u32) -> usize {
+    (grid_sites as usize / 10).max(5)
+}
+
+/// The number of stored sites a built slide's directory was made from (`{job}-v1-{n}-{state}`).
+fn built_sites(dir: &Path, job_id: &str) -> Option<usize> {
+    let name = dir.file_name()?.to_str()?;
+    let rest = name.strip_prefix(job_id)?.strip_prefix("-v1-")?;
+    rest.split('-').next()?.parse().ok()
+}
+
+/// The scale a slide is built at and the memory it is admitted for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ScalePlan {
+    /// Times each still is halved before stitching (0: full resolution).
+    pub halvings: u32,
+    /// Memory the build is estimated to need, bytes.
+    pub estimate_bytes: u64,
+}
+
+/// The least halving of `fields` stills of `width` × `height` on `grid` whose build fits within
+/// `budget_bytes`: the decoded fields, the canvas (bounded by the grid, with room for a field to
+/// stray its own size), its pyramid's smaller levels and blending bands, and one still decoded
+/// at full size. Past six halvings it stops and is admitted alone.
+pub fn plan_scale(
+    grid: &bloodscan_protocol::api::Grid,
+    fields: usize,
+    width: usize,
+    height: usize,
+    budget_bytes: u64,
+) -> ScalePlan {
+    let keep = (1.0 - grid.overlap).max(0.05);
+    let estimate = |halvings: u32| {
+        let (w, h) = (
+            (width >> halvings).max(1) as f64,
+            (height >> halvings).max(1) as f64,
+        );
+        let canvas_w = (f64::from(grid.columns) * keep + 2.0 + grid.overlap) * w;
+        let canvas_h = (f64::from(grid.rows) * keep + 2.0 + grid.overlap) * h;
+        let fields_bytes = fields as f64 * w * h * 3.0;
+        // The canvas, its pyramid's smaller levels (a third more), and a band of 256 rows of
+        // f32 sums and weights (16 bytes a pixel) on each core.
+        let bands = 2.0 * 256.0 * canvas_w * 16.0;
+        let canvas_bytes = canvas_w * canvas_h * 3.0 * (1.0 + 1.0 / 3.0) + bands;
+        (fields_bytes + canvas_bytes) as u64
+            + crate::derived::decode_bytes(width, height)
+            + 32 * 1024 * 1024
+    };
+    let mut halvings = 0;
+    while halvings < 6 && estimate(halvings) > budget_bytes {
+        halvings += 1;
+    }
+    ScalePlan {
+        halvings,
+        estimate_bytes: estimate(halvings),
+    }
+}
+
+/// Where the grid puts a site's field, slide pixels: its cell at the grid's pitch (a tile's
+/// unshared part), moved by how far the stage position strays from the fitted lattice, in pixels
+/// at the lattice's scale. A position out of place is not followed (false returned): its field is
+/// drawn at its cell, so no stored position can stretch the slide beyond its grid.
+fn grid_place_px(
+    grid: &bloodscan_protocol::api::Grid,
+    lattice: Option<&crate::jobs::grid::Lattice>,
+    site: &crate::jobs::SiteRecord,
+    width_px: usize,
+    height_px: usize,
+) -> ([f64; 2], bool) {
+    let keep = (1.0 - grid.overlap).max(0.05);
+    let (col, row) = crate::jobs::grid::cell(grid, site.site_index);
+    let pitch_px = [keep * width_px as f64, keep * height_px as f64];
+    let Some(lattice) = lattice else {
+        return ([col as f64 * pitch_px[0], row as f64 * pitch_px[1]], true);
+    };
+    let pitches =
+        [lattice.x.pitch_steps, lattice.y.pitch_steps].map(|p| p.filter(|p| p.abs() >= 1.0));
+    // Pixels per step on each axis; an axis the sites never step along borrows the other's.
+    let scale = [
+        pitches[0].map(|p| pitch_px[0] / p.abs()),
+        pitches[1].map(|p| pitch_px[1] / p.abs()),
+    ];
+    let scale = [scale[0].or(scale[1]), scale[1].or(scale[0])];
+    let in_place = lattice.holds(grid, site.site_index, site.x_steps, site.y_steps);
+    let (ex, ey) = lattice.expected(grid, site.site_index);
+    let sign = |p: Option<f64>| {
+        if p.is_some_and(|p| p < 0.0) {
+            -1.0
+        } else {
+            1.0
+        }
+    };
+    let mut at = [
+        sign(pitches[0]) * col as f64 * pitch_px[0],
+        sign(pitches[1]) * row as f64 * pitch_px[1],
+    ];
+    if in_place {
+        for (axis, stray) in [site.x_steps as f64 - ex, site.y_steps as f64 - ey]
+            .into_iter()
+            .enumerate()
+        {
+            let px = stray * scale[axis].unwrap_or(0.0);
+            at[axis] += px.clamp(-pitch_px[axis], pitch_px[axis]);
+        }
+    }
+    (at, in_place)
 }
 
 /// The directory of `job_id`'s slide, if one has been built (a newer build removes older ones).
@@ -136,6 +263,14 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
     if dir.join("slide.json").exists() {
         return Ok(Built { dir });
     }
+    // A running scan's slide is rebuilt only every few sites: each build stitches every field.
+    if !job.state.is_final()
+        && let Some(built) = built_dir(state, job_id)
+        && built_sites(&built, job_id)
+            .is_some_and(|n| sites.len() < n + rebuild_every(job.spec.grid.sites()))
+    {
+        return Ok(Built { dir: built });
+    }
     let gate = state.recording_builds.gate(&format!("slide-{key}"));
     let _building = gate.lock().await;
     if dir.join("slide.json").exists() {
@@ -156,23 +291,77 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
         )));
     }
     let mut fields = Vec::with_capacity(with_image.len());
-    let positions: Vec<(i64, i64)> = sites.iter().map(|s| (s.x_steps, s.y_steps)).collect();
-    let (tile_w_steps, tile_h_steps) =
-        bloodscan_protocol::mosaic::tile_steps(&positions, job.spec.grid.overlap);
+    let mut out_of_place = Vec::new();
+    let grid = job.spec.grid;
+    let placed: Vec<Placed> = sites
+        .iter()
+        .map(|s| Placed {
+            site_index: s.site_index,
+            x_steps: s.x_steps,
+            y_steps: s.y_steps,
+        })
+        .collect();
+    let lattice = crate::jobs::grid::fit(&grid, &placed);
+    // Sized before anything is decoded: the fields at a scale that fits the budget, admitted
+    // for their estimate (stills arrive in the camera's one size, the first one's header says).
+    let first = crate::recordings::read_blob(state, &with_image[0].1).await?;
+    let (w0, h0) = crate::jpeg::dimensions(&first)
+        .map_err(|e| ApiError::Internal(format!("reading image {}: {e}", with_image[0].1)))?;
+    drop(first);
+    let plan = plan_scale(
+        &grid,
+        with_image.len(),
+        w0,
+        h0,
+        state.derived.memory_bytes(),
+    );
+    let _admitted = state
+        .derived
+        .admit("whole-slide images", plan.estimate_bytes)
+        .await?;
+    if plan.halvings > 0 {
+        tracing::info!(
+            job_id,
+            halvings = plan.halvings,
+            estimate_bytes = plan.estimate_bytes,
+            "whole-slide image built at a reduced scale to fit the derived-work budget"
+        );
+    }
     for (s, sha) in &with_image {
         let jpeg = crate::recordings::read_blob(state, sha).await?;
         let limits = state.config.image_limits;
-        let (w, h, rgb) =
-            tokio::task::spawn_blocking(move || crate::jpeg::decode_rgb(&jpeg, limits))
-                .await
-                .map_err(|e| ApiError::Internal(e.to_string()))?
-                .map_err(|e| ApiError::Internal(format!("decoding image {sha}: {e}")))?;
-        let (spx, spy) = (tile_w_steps / w as f64, tile_h_steps / h as f64);
+        let halvings = plan.halvings;
+        let (w, h, rgb) = tokio::task::spawn_blocking(move || {
+            let (w, h, rgb) = crate::jpeg::decode_rgb(&jpeg, limits)?;
+            let mut image = pyramid::Rgb {
+                width: w,
+                height: h,
+                data: rgb,
+            };
+            for _ in 0..halvings {
+                image = image.halved();
+            }
+            Ok::<_, String>((image.width, image.height, image.data))
+        })
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .map_err(|e| ApiError::Internal(format!("decoding image {sha}: {e}")))?;
+        let (predicted_px, in_place) = grid_place_px(&grid, lattice.as_ref(), s, w, h);
+        if !in_place {
+            tracing::warn!(
+                job_id,
+                site_index = s.site_index,
+                x_steps = s.x_steps,
+                y_steps = s.y_steps,
+                "a site's stage position is far from its grid place; drawn where the grid puts it"
+            );
+        }
+        out_of_place.push(!in_place);
         fields.push(Field {
             width: w,
             height: h,
             rgb: Arc::new(rgb),
-            predicted_px: [s.x_steps as f64 / spx, s.y_steps as f64 / spy],
+            predicted_px,
         });
     }
     let meta: Vec<(u32, bloodscan_protocol::StackDiagnostics)> = with_image
@@ -185,7 +374,13 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
         std::fs::create_dir_all(&work_dir).map_err(|e| e.to_string())?;
         let sites: Vec<(u32, &bloodscan_protocol::StackDiagnostics)> =
             meta.iter().map(|(k, d)| (*k, d)).collect();
-        let info = build_into(&work_dir, &fields, &sites)?;
+        let mut info = build_into(&work_dir, &fields, &sites)?;
+        for (placed, out) in info.fields.iter_mut().zip(out_of_place) {
+            placed.out_of_place = out;
+        }
+        // slide.json again, with the flags build_into cannot know.
+        let json = serde_json::to_vec(&info).map_err(|e| e.to_string())?;
+        std::fs::write(work_dir.join("slide.json"), json).map_err(|e| e.to_string())?;
         // Whole or not at all: readers look for the finished directory only.
         std::fs::rename(&work_dir, &final_dir).map_err(|e| e.to_string())?;
         Ok::<_, String>(info)
@@ -372,7 +567,116 @@ async fn fetch_shared(
 
 #[cfg(test)]
 mod tests {
-    use super::is_slide_file;
+    use super::{grid_place_px, is_slide_file, plan_scale};
+    use crate::jobs::SiteRecord;
+    use crate::jobs::grid::{Placed, fit};
+    use bloodscan_protocol::api::Grid;
+
+    fn site(site_index: u32, x_steps: i64, y_steps: i64) -> SiteRecord {
+        SiteRecord {
+            site_index,
+            attempt: 1,
+            x_steps,
+            y_steps,
+            diagnostics: serde_json::from_value(serde_json::json!({
+                "method": "smart", "outcome": "accepted", "focused_index": null,
+                "sharpest_index": null, "fitted_peak_z_steps": null, "initial_sweep": null,
+                "second_curve": null, "lag_steps": null, "stack": [], "fit": null, "moves": [],
+                "decisions": [], "restarts": 0, "extensions": 0, "retakes": 0, "warnings": [],
+                "modelled_s": 0.0, "wall_s": 0.0, "error": null
+            }))
+            .unwrap(),
+            images: vec![],
+            stored_ms: 0,
+        }
+    }
+
+    #[test]
+    fn no_stored_position_stretches_a_slide_beyond_its_grid() {
+        // The finding's positions on a 2 × 2 grid of 64 × 48 px fields.
+        let grid = Grid {
+            columns: 2,
+            rows: 2,
+            overlap: 0.4,
+        };
+        let sites = [site(0, 0, 0), site(1, 10, 10), site(2, 200_000, 200_000)];
+        let placed: Vec<Placed> = sites
+            .iter()
+            .map(|s| Placed {
+                site_index: s.site_index,
+                x_steps: s.x_steps,
+                y_steps: s.y_steps,
+            })
+            .collect();
+        let lattice = fit(&grid, &placed).unwrap();
+        let corners: Vec<[f64; 2]> = sites
+            .iter()
+            .map(|s| grid_place_px(&grid, Some(&lattice), s, 64, 48).0)
+            .collect();
+        for c in &corners {
+            // Within a field of the grid's own 2 × 2 cells (pitch 38.4 × 28.8 px).
+            assert!(
+                c[0].abs() <= 2.0 * 64.0 && c[1].abs() <= 2.0 * 48.0,
+                "{corners:?}"
+            );
+        }
+        // Three sites are too few for the medians to outvote the stray one, but it is flagged.
+        assert!(
+            !grid_place_px(&grid, Some(&lattice), &sites[2], 64, 48).1,
+            "flagged"
+        );
+    }
+
+    #[test]
+    fn an_honest_grid_is_placed_where_its_stage_put_it() {
+        let grid = Grid {
+            columns: 3,
+            rows: 2,
+            overlap: 0.4,
+        };
+        // 600 × 450 steps a tile step, 1000 × 750 steps a field of 100 × 75 px: 0.1 px a step.
+        let sites: Vec<SiteRecord> = (0..6)
+            .map(|i| {
+                let (c, r) = crate::jobs::grid::cell(&grid, i);
+                site(i, 600 * c + if i == 4 { 7 } else { 0 }, 450 * r)
+            })
+            .collect();
+        let placed: Vec<Placed> = sites
+            .iter()
+            .map(|s| Placed {
+                site_index: s.site_index,
+                x_steps: s.x_steps,
+                y_steps: s.y_steps,
+            })
+            .collect();
+        let lattice = fit(&grid, &placed).unwrap();
+        let at = |i: usize| grid_place_px(&grid, Some(&lattice), &sites[i], 100, 75).0;
+        assert_eq!(at(1), [60.0, 0.0]);
+        assert_eq!(at(3), [120.0, 45.0]);
+        // Site 4's 7-step stray is 0.7 px.
+        assert!((at(4)[0] - 60.7).abs() < 1e-9, "{:?}", at(4));
+    }
+
+    #[test]
+    fn a_slide_too_large_for_the_budget_is_planned_at_a_smaller_scale() {
+        let grid = Grid {
+            columns: 10,
+            rows: 10,
+            overlap: 0.4,
+        };
+        let budget = 640 * 1024 * 1024;
+        let small = plan_scale(&grid, 100, 832, 624, budget);
+        assert_eq!(small.halvings, 0, "{small:?}");
+        let full = plan_scale(&grid, 100, 3280, 2464, budget);
+        assert!(
+            full.halvings >= 1 && full.estimate_bytes <= budget,
+            "{full:?}"
+        );
+        // Each halving quarters the fields and the canvas.
+        let at_full = plan_scale(&grid, 100, 3280, 2464, u64::MAX);
+        assert_eq!(at_full.halvings, 0);
+        assert!(at_full.estimate_bytes > 4 * budget, "{at_full:?}");
+    }
 
     #[test]
     fn a_manifest_names_only_files_inside_the_slide() {

@@ -28,7 +28,7 @@ pub struct Rgb {
 
 impl Rgb {
     /// Half the size (rounded up), each pixel the mean of the 2 × 2 it covers.
-    fn halved(&self) -> Rgb {
+    pub fn halved(&self) -> Rgb {
         let (w, h) = (
             self.width.div_ceil(2).max(1),
             self.height.div_ceil(2).max(1),

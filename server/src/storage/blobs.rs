@@ -147,8 +147,32 @@ pub trait BlobStore: Send + Sync + std::fmt::Debug + 'static {
     fn contains<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<bool>>;
     /// The blobs whose names start with `prefix` (two hex digits: one 256th of the store).
     fn list<'a>(&'a self, prefix: &'a str) -> BoxFuture<'a, io::Result<Vec<BlobEntry>>>;
-    /// Removes a blob; one already gone is no error.
-    fn remove<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>>;
+    /// Moves a blob aside into the store's trash (the first phase of removal, undone by
+    /// [`BlobStore::restore`]); one already gone is no error. The trashed copy is dated now.
+    fn trash<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>>;
+    /// The blobs in the trash, each dated when it was trashed.
+    fn trashed(&self) -> BoxFuture<'_, io::Result<Vec<BlobEntry>>>;
+    /// Puts a trashed blob back where it was; one not in the trash is no error.
+    fn restore<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>>;
+    /// Deletes a trashed blob for good (the second phase); one already gone is no error.
+    fn purge<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>>;
+    /// The identity this store was marked with at its first start, if any.
+    fn identity(&self) -> BoxFuture<'_, io::Result<Option<String>>>;
+    /// Marks the store with `id` unless it is marked already; the identity it then carries.
+    fn mark_identity<'a>(&'a self, id: &'a str) -> BoxFuture<'a, io::Result<String>>;
+    /// True when the store holds at least one blob (trash not counted).
+    fn holds_blobs(&self) -> BoxFuture<'_, io::Result<bool>> {
+        Box::pin(async move {
+            for shard in 0..=255u8 {
+                if !self.list(&format!("{shard:02x}")).await?.is_empty() {
+                    return Ok(true);
+                }
+            }
+            Ok(false)
+        })
+    }
+    /// Where the store is, for messages (a directory or `s3://bucket/prefix`).
+    fn location(&self) -> String;
     /// True when a commit keeps the staged file itself (renamed into place), so staging must
     /// make it durable first; a store that copies it elsewhere and is durable there says false.
     fn keeps_staged_file(&self) -> bool {
@@ -178,6 +202,15 @@ impl LocalDiskStore {
     pub fn open(root: PathBuf) -> io::Result<Self> {
         std::fs::create_dir_all(&root)?;
         Ok(Self { root })
+    }
+
+    /// Where trashed blobs wait out the retention period (never listed as blobs: not a shard).
+    fn trash_dir(&self) -> PathBuf {
+        self.root.join("trash")
+    }
+
+    fn trash_path(&self, sha256: &str) -> PathBuf {
+        self.trash_dir().join(sha256)
     }
 
     /// The path a blob lives at.
@@ -244,14 +277,138 @@ impl BlobStore for LocalDiskStore {
         })
     }
 
-    fn remove<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
+    fn trash<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
+        let (from, to, trash) = (
+            self.path_of(sha256),
+            self.trash_path(sha256),
+            self.trash_dir(),
+        );
         Box::pin(async move {
-            match tokio::fs::remove_file(self.path_of(sha256)).await {
+            tokio::task::spawn_blocking(move || {
+                std::fs::create_dir_all(&trash)?;
+                match std::fs::rename(&from, &to) {
+                    Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
+                    other => other?,
+                }
+                // Dated by its trashing, which the retention period counts from.
+                std::fs::File::options()
+                    .write(true)
+                    .open(&to)?
+                    .set_modified(std::time::SystemTime::now())?;
+                sync_dir(&trash)?;
+                from.parent().map_or(Ok(()), sync_dir)
+            })
+            .await
+            .map_err(io::Error::other)?
+        })
+    }
+
+    fn trashed(&self) -> BoxFuture<'_, io::Result<Vec<BlobEntry>>> {
+        let trash = self.trash_dir();
+        Box::pin(async move {
+            tokio::task::spawn_blocking(move || list_files(&trash))
+                .await
+                .map_err(io::Error::other)?
+        })
+    }
+
+    fn restore<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
+        let (from, to, root) = (
+            self.trash_path(sha256),
+            self.path_of(sha256),
+            self.root.clone(),
+        );
+        Box::pin(async move {
+            tokio::task::spawn_blocking(move || {
+                let shard = to.parent().unwrap_or(&root).to_owned();
+                std::fs::create_dir_all(&shard)?;
+                match std::fs::rename(&from, &to) {
+                    Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
+                    other => other?,
+                }
+                sync_dir(&shard)
+            })
+            .await
+            .map_err(io::Error::other)?
+        })
+    }
+
+    fn purge<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
+        Box::pin(async move {
+            match tokio::fs::remove_file(self.trash_path(sha256)).await {
                 Err(e) if e.kind() != io::ErrorKind::NotFound => Err(e),
                 _ => Ok(()),
             }
         })
     }
+
+    fn identity(&self) -> BoxFuture<'_, io::Result<Option<String>>> {
+        Box::pin(async move {
+            match tokio::fs::read_to_string(self.root.join(IDENTITY_FILE)).await {
+                Ok(id) => Ok(Some(id.trim().to_owned())),
+                Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
+                Err(e) => Err(e),
+            }
+        })
+    }
+
+    fn mark_identity<'a>(&'a self, id: &'a str) -> BoxFuture<'a, io::Result<String>> {
+        let root = self.root.clone();
+        let id = id.to_owned();
+        Box::pin(async move {
+            tokio::task::spawn_blocking(move || {
+                let path = root.join(IDENTITY_FILE);
+                let tmp = root.join(format!("{IDENTITY_FILE}.{}.tmp", uuid::Uuid::new_v4()));
+                std::fs::write(&tmp, format!("{id}\n"))?;
+                std::fs::File::open(&tmp)?.sync_all()?;
+                // A hard link refuses to replace: the first identity written stays.
+                let linked = std::fs::hard_link(&tmp, &path);
+                std::fs::remove_file(&tmp)?;
+                match linked {
+                    Ok(()) => sync_dir(&root)?,
+                    Err(e) if e.kind() == io::ErrorKind::AlreadyExists => {}
+                    Err(e) => return Err(e),
+                }
+                Ok(std::fs::read_to_string(&path)?.trim().to_owned())
+            })
+            .await
+            .map_err(io::Error::other)?
+        })
+    }
+
+    fn location(&self) -> String {
+        self.root.display().to_string()
+    }
+}
+
+/// The file (or object) under a store's root that names its identity.
+pub const IDENTITY_FILE: &str = "STORE_ID";
+
+/// Every blob-named file directly in `dir`; a missing directory is empty.
+fn list_files(dir: &Path) -> io::Result<Vec<BlobEntry>> {
+    let mut found = Vec::new();
+    let files = match std::fs::read_dir(dir) {
+        Ok(files) => files,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(found),
+        Err(e) => return Err(e),
+    };
+    for file in files {
+        let file = file?;
+        let name = file.file_name().to_string_lossy().into_owned();
+        // Only blob names: anything else in the tree is not the store's to judge.
+        if !crate::hash::is_sha256_hex(&name) {
+            continue;
+        }
+        let meta = file.metadata()?;
+        if meta.is_file() {
+            found.push(BlobEntry {
+                sha256: name,
+                size_bytes: meta.len(),
+                modified: meta.modified()?,
+            });
+        }
+    }
+    Ok(found)
 }
 
 /// Every blob file under one top-level shard directory (`root/ab/*/`); a missing one is empty.
@@ -264,24 +421,8 @@ fn list_shards(top: &Path) -> io::Result<Vec<BlobEntry>> {
     };
     for shard in shards {
         let shard = shard?;
-        if !shard.file_type()?.is_dir() {
-            continue;
-        }
-        for file in std::fs::read_dir(shard.path())? {
-            let file = file?;
-            let name = file.file_name().to_string_lossy().into_owned();
-            // Only blob names: anything else in the tree is not the store's to judge.
-            if !crate::hash::is_sha256_hex(&name) {
-                continue;
-            }
-            let meta = file.metadata()?;
-            if meta.is_file() {
-                found.push(BlobEntry {
-                    sha256: name,
-                    size_bytes: meta.len(),
-                    modified: meta.modified()?,
-                });
-            }
+        if shard.file_type()?.is_dir() {
+            found.extend(list_files(&shard.path())?);
         }
     }
     Ok(found)

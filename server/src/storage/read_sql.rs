@@ -80,7 +80,7 @@ macro_rules! job_reads {
         ) -> Result<Vec<SiteRecord>, JobError> {
             let site = site.map(i64::from);
             let rows: Vec<SiteRow> = sqlx::query_as(
-                "SELECT id, site_index, attempt, x_steps, y_steps, diagnostics_json FROM stacks
+                "SELECT id, site_index, attempt, x_steps, y_steps, diagnostics_json, created_ms FROM stacks
                   WHERE job_id = $1 AND (CAST($2 AS BIGINT) IS NULL OR site_index = $2) ORDER BY site_index",
             )
             .bind(job_id)
@@ -122,6 +122,58 @@ macro_rules! job_reads {
             .fetch_optional(pool)
             .await?;
             Ok(row.map(|(n,)| u64::try_from(n).unwrap_or(0)))
+        }
+
+        async fn read_store_identity(pool: $pool) -> Result<Option<String>, JobError> {
+            let row: Option<(String,)> =
+                sqlx::query_as("SELECT store_id FROM store_identity WHERE only_row = 1")
+                    .fetch_optional(pool)
+                    .await?;
+            Ok(row.map(|(id,)| id))
+        }
+
+        async fn read_recorded_blobs(pool: $pool) -> Result<u64, JobError> {
+            let (n,): (i64,) = sqlx::query_as("SELECT COUNT(*) FROM blobs")
+                .fetch_one(pool)
+                .await?;
+            Ok(u64::try_from(n).unwrap_or(0))
+        }
+
+        async fn read_site_positions(
+            pool: $pool,
+            job_id: &str,
+            around: u32,
+        ) -> Result<Option<crate::jobs::grid::Neighbourhood>, JobError> {
+            // Two rows either side of the widest grid (100 columns); the caller narrows it to the
+            // job's own grid.
+            let reach = 2 * i64::from(bloodscan_protocol::MAX_GRID_SIDE) + 1;
+            let rows: Vec<(String, Option<i64>, Option<i64>, Option<i64>)> = sqlx::query_as(
+                "SELECT j.spec_json, s.site_index, s.x_steps, s.y_steps FROM jobs j
+                   LEFT JOIN stacks s ON s.job_id = j.id AND s.site_index BETWEEN $2 AND $3
+                  WHERE j.id = $1 ORDER BY s.site_index",
+            )
+            .bind(job_id)
+            .bind(i64::from(around) - reach)
+            .bind(i64::from(around) + reach)
+            .fetch_all(pool)
+            .await?;
+            let Some((spec_json, ..)) = rows.first() else {
+                return Ok(None);
+            };
+            let grid = crate::storage::rows::spec_of(job_id, spec_json)?.grid;
+            let range = crate::jobs::grid::neighbourhood(&grid, around);
+            let placed = rows
+                .iter()
+                .filter_map(|&(_, site, x_steps, y_steps)| {
+                    let site_index = u32::try_from(site?).ok()?;
+                    range.contains(&site_index).then_some(crate::jobs::grid::Placed {
+                        site_index,
+                        x_steps: x_steps?,
+                        y_steps: y_steps?,
+                    })
+                })
+                .collect();
+            Ok(Some(crate::jobs::grid::Neighbourhood { grid, placed }))
         }
     };
 }

@@ -358,7 +358,9 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
     StackUpload {
         attempt,
         site_index: site,
-        x_steps: i64::from(site) * 1000,
+        // One stage position for every site: consistent with any grid's lattice (the server
+        // refuses a site far from where the job's grid puts it, `jobs::grid`).
+        x_steps: 0,
         y_steps: 0,
         diagnostics: StackDiagnostics {
             method: "smart".into(),

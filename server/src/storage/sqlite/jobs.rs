@@ -612,6 +612,40 @@ impl JobStore for SqliteJobStore {
         read_blob_size(self.db.reader(), sha256).await
     }
 
+    async fn store_identity(&self) -> Result<Option<String>, JobError> {
+        read_store_identity(self.db.reader()).await
+    }
+
+    async fn claim_store_identity(&self, store_id: &str, now_ms: i64) -> Result<String, JobError> {
+        let mut tx = self.db.write().await?;
+        sqlx::query(
+            "INSERT INTO store_identity (only_row, store_id, created_ms) VALUES (1, $1, $2)
+              ON CONFLICT (only_row) DO NOTHING",
+        )
+        .bind(store_id)
+        .bind(now_ms)
+        .execute(&mut *tx)
+        .await?;
+        let (id,): (String,) =
+            sqlx::query_as("SELECT store_id FROM store_identity WHERE only_row = 1")
+                .fetch_one(&mut *tx)
+                .await?;
+        tx.commit().await?;
+        Ok(id)
+    }
+
+    async fn recorded_blobs(&self) -> Result<u64, JobError> {
+        read_recorded_blobs(self.db.reader()).await
+    }
+
+    async fn site_positions(
+        &self,
+        job_id: &str,
+        around: u32,
+    ) -> Result<Option<crate::jobs::grid::Neighbourhood>, JobError> {
+        read_site_positions(self.db.reader(), job_id, around).await
+    }
+
     async fn unrecorded_blobs(&self, candidates: &[String]) -> Result<Vec<String>, JobError> {
         let names = json(&candidates)?;
         let rows: Vec<(String,)> = sqlx::query_as(
