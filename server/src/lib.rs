@@ -13,6 +13,8 @@ pub mod app;
 pub mod archive;
 pub mod auth;
 pub mod clock;
+pub mod derived;
+pub mod disk;
 pub mod gates;
 pub mod hash;
 pub mod http;
@@ -115,8 +117,12 @@ pub async fn start_with_clock(
         shutdown.subscribe(),
     ));
     let app = app::router(state.clone());
-    let mut limits = state.config.connections;
+    let mut limits = state.config.connections.clone();
     limits.max_connections = serve::fit_to_descriptors(limits.max_connections);
+    // A trusted proxy speaks for every client behind it.
+    limits
+        .unlimited_addresses
+        .extend(state.config.trusted_proxies.iter().copied());
     tracing::info!(
         max_connections = limits.max_connections,
         header_read_timeout_s = limits.header_read_timeout.as_secs_f64(),

@@ -1,10 +1,11 @@
 //! Serving connections: HTTP/1.1 through hyper with a header-read timeout (which also ends a
-//! keep-alive connection left idle between requests) and a cap on open connections, drained
-//! gracefully on shutdown. `axum::serve` offers neither option, so the accept loop is ours and
+//! keep-alive connection left idle between requests), request bodies held to a minimum rate and
+//! a total deadline, a cap on open connections in all and per client address, drained
+//! gracefully on shutdown. `axum::serve` offers none of these, so the accept loop is ours and
 //! the limits are hyper's and tokio's own.
 
 use std::future::Future;
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -18,7 +19,7 @@ use tokio::sync::Semaphore;
 use tower::ServiceExt;
 
 /// What one client can hold of the server's connections and time.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct ConnectionLimits {
     /// Open connections at most; past this, new ones wait in the kernel's backlog.
     pub max_connections: usize,
@@ -27,6 +28,12 @@ pub struct ConnectionLimits {
     pub header_read_timeout: Duration,
     /// Longest a shutdown waits for requests in flight.
     pub drain_timeout: Duration,
+    /// Open connections one client address may hold; past this its new ones are closed at once.
+    pub max_per_address: usize,
+    /// Addresses the per-address cap does not apply to (a reverse proxy speaks for many).
+    pub unlimited_addresses: Vec<IpAddr>,
+    /// How request bodies must arrive.
+    pub body: BodyLimits,
 }
 
 impl Default for ConnectionLimits {
@@ -35,6 +42,185 @@ impl Default for ConnectionLimits {
             max_connections: 4096,
             header_read_timeout: Duration::from_secs(10),
             drain_timeout: Duration::from_secs(30),
+            // A microscope uses one or two; a clinic's NAT shares one address among dozens.
+            max_per_address: 256,
+            unlimited_addresses: Vec::new(),
+            body: BodyLimits::default(),
+        }
+    }
+}
+
+/// The pace a request body must keep: after `grace`, at least `min_bytes_per_s` on average,
+/// and all of it within `deadline`. A body that falls behind fails its request (a 4xx), and the
+/// connection closes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BodyLimits {
+    /// Slowest average rate accepted once the grace period is over, bytes/s.
+    pub min_bytes_per_s: f64,
+    /// Time a body may take to start flowing.
+    pub grace: Duration,
+    /// Longest any body may take.
+    pub deadline: Duration,
+}
+
+impl Default for BodyLimits {
+    fn default() -> Self {
+        // 1 KiB/s is far below a 2G link (~6 KB/s); a 6 MB still at it would need 100 min, so
+        // the deadline, not the rate, is what bounds a large upload on a slow link.
+        Self {
+            min_bytes_per_s: 1024.0,
+            grace: Duration::from_secs(10),
+            deadline: Duration::from_secs(600),
+        }
+    }
+}
+
+/// Why a request body was cut off.
+#[derive(Debug, thiserror::Error)]
+pub enum BodyTimeout {
+    /// Bytes arrived slower than the minimum rate.
+    #[error(
+        "the request body arrived slower than {min_bytes_per_s} bytes/s ({received_bytes} bytes in {elapsed_s:.0} s)"
+    )]
+    TooSlow {
+        /// The limit.
+        min_bytes_per_s: f64,
+        /// What had arrived.
+        received_bytes: u64,
+        /// Since the headers.
+        elapsed_s: f64,
+    },
+    /// The whole body took longer than the deadline.
+    #[error("the request body took longer than {deadline_s} s")]
+    TooLong {
+        /// The deadline.
+        deadline_s: f64,
+    },
+}
+
+/// A request body held to [`BodyLimits`]: it fails as soon as it falls behind the minimum rate
+/// (a timer set to when the bytes so far stop being enough) or passes the deadline.
+pub struct TimedBody<B> {
+    inner: B,
+    limits: BodyLimits,
+    started: tokio::time::Instant,
+    received_bytes: u64,
+    behind: std::pin::Pin<Box<tokio::time::Sleep>>,
+    deadline: std::pin::Pin<Box<tokio::time::Sleep>>,
+}
+
+impl<B> TimedBody<B> {
+    /// `inner`, timed from now.
+    pub fn new(inner: B, limits: BodyLimits) -> Self {
+        let started = tokio::time::Instant::now();
+        Self {
+            inner,
+            limits,
+            started,
+            received_bytes: 0,
+            behind: Box::pin(tokio::time::sleep_until(started + limits.grace)),
+            deadline: Box::pin(tokio::time::sleep_until(started + limits.deadline)),
+        }
+    }
+
+    /// When the bytes received so far stop meeting the minimum rate.
+    fn due(&self) -> tokio::time::Instant {
+        let covered_s = self.received_bytes as f64 / self.limits.min_bytes_per_s.max(1.0);
+        self.started + self.limits.grace + Duration::from_secs_f64(covered_s.min(1e9))
+    }
+}
+
+impl<B> http_body::Body for TimedBody<B>
+where
+    B: http_body::Body<Data = bytes::Bytes> + Unpin,
+    B::Error: Into<Box<dyn std::error::Error + Send + Sync>>,
+{
+    type Data = bytes::Bytes;
+    type Error = Box<dyn std::error::Error + Send + Sync>;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
+        use std::task::Poll;
+        let this = &mut *self;
+        match std::pin::Pin::new(&mut this.inner).poll_frame(cx) {
+            Poll::Ready(Some(Ok(frame))) => {
+                if let Some(data) = frame.data_ref() {
+                    this.received_bytes += data.len() as u64;
+                    let due = this.due();
+                    this.behind.as_mut().reset(due);
+                }
+                return Poll::Ready(Some(Ok(frame)));
+            }
+            Poll::Ready(Some(Err(e))) => return Poll::Ready(Some(Err(e.into()))),
+            Poll::Ready(None) => return Poll::Ready(None),
+            Poll::Pending => {}
+        }
+        if this.deadline.as_mut().poll(cx).is_ready() {
+            let deadline_s = this.limits.deadline.as_secs_f64();
+            return Poll::Ready(Some(Err(Box::new(BodyTimeout::TooLong { deadline_s }))));
+        }
+        if this.behind.as_mut().poll(cx).is_ready() {
+            return Poll::Ready(Some(Err(Box::new(BodyTimeout::TooSlow {
+                min_bytes_per_s: this.limits.min_bytes_per_s,
+                received_bytes: this.received_bytes,
+                elapsed_s: this.started.elapsed().as_secs_f64(),
+            }))));
+        }
+        Poll::Pending
+    }
+
+    fn is_end_stream(&self) -> bool {
+        self.inner.is_end_stream()
+    }
+
+    fn size_hint(&self) -> http_body::SizeHint {
+        self.inner.size_hint()
+    }
+}
+
+/// Open connections per client address, counted as they open and close.
+#[derive(Debug, Default, Clone)]
+struct PerAddress(Arc<std::sync::Mutex<std::collections::HashMap<IpAddr, usize>>>);
+
+/// One counted connection; uncounted when dropped.
+struct Counted {
+    table: PerAddress,
+    ip: IpAddr,
+}
+
+impl PerAddress {
+    /// Counts a connection from `ip` unless it already holds `cap`.
+    fn admit(&self, ip: IpAddr, cap: usize) -> Option<Counted> {
+        let mut table = self
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let open = table.entry(ip).or_insert(0);
+        if *open >= cap {
+            return None;
+        }
+        *open += 1;
+        Some(Counted {
+            table: self.clone(),
+            ip,
+        })
+    }
+}
+
+impl Drop for Counted {
+    fn drop(&mut self) {
+        let mut table = self
+            .table
+            .0
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(open) = table.get_mut(&self.ip) {
+            *open -= 1;
+            if *open == 0 {
+                table.remove(&self.ip);
+            }
         }
     }
 }
@@ -78,6 +264,7 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send,
 ) {
     let permits = Arc::new(Semaphore::new(limits.max_connections.max(1)));
+    let per_address = PerAddress::default();
     let graceful = GracefulShutdown::new();
     let mut http = hyper::server::conn::http1::Builder::new();
     http.timer(TokioTimer::new())
@@ -103,9 +290,25 @@ pub async fn serve(
             },
             () = &mut shutdown => break,
         };
+        let counted = if limits.unlimited_addresses.contains(&peer.ip()) {
+            None
+        } else {
+            match per_address.admit(peer.ip(), limits.max_per_address.max(1)) {
+                Some(counted) => Some(counted),
+                None => {
+                    // Closed at once: one address cannot hold the server's connections.
+                    tracing::debug!(%peer, "refused a connection past the per-address cap");
+                    drop(stream);
+                    continue;
+                }
+            }
+        };
         let _ = stream.set_nodelay(true);
         let router = app.clone();
-        let service = hyper::service::service_fn(move |mut request: hyper::Request<Incoming>| {
+        let body_limits = limits.body;
+        let service = hyper::service::service_fn(move |request: hyper::Request<Incoming>| {
+            let mut request =
+                request.map(|body| axum::body::Body::new(TimedBody::new(body, body_limits)));
             // Handlers read the peer (the login limit counts by address).
             request
                 .extensions_mut()
@@ -118,6 +321,7 @@ pub async fn serve(
                 tracing::debug!(error = %e, %peer, "connection ended");
             }
             drop(permit);
+            drop(counted);
         });
     }
     drop(listener);

@@ -327,3 +327,181 @@ async fn pages_and_api_replies_carry_the_security_headers() {
         assert_eq!(h.get("referrer-policy").unwrap(), "same-origin", "{path}");
     }
 }
+
+/// Opens a connection to `to` from the loopback address `from` (all of 127/8 is this host).
+async fn connect_from(from: [u8; 4], to: std::net::SocketAddr) -> tokio::net::TcpStream {
+    let socket = tokio::net::TcpSocket::new_v4().unwrap();
+    socket.bind(std::net::SocketAddr::from((from, 0))).unwrap();
+    socket.connect(to).await.unwrap()
+}
+
+#[tokio::test]
+async fn slow_bodies_are_cut_off_and_one_address_cannot_hold_every_connection() {
+    use tokio::io::AsyncWriteExt;
+    let t = start_with("slow-bodies", |c| {
+        c.connections.max_connections = 64;
+        c.connections.max_per_address = 16;
+        c.connections.body.grace = std::time::Duration::from_millis(500);
+    })
+    .await;
+    // The finding: bodies of 100 kB announced, a byte every few hundred ms, no token.
+    let sha = "ab".repeat(32);
+    let head = format!(
+        "PUT /api/v1/jobs/x/blobs/{sha}?attempt=1 HTTP/1.1\r\nHost: x\r\nContent-Length: 100000\r\n\r\n"
+    );
+    let mut slow = Vec::new();
+    for _ in 0..40 {
+        let mut s = connect_from([127, 0, 0, 2], t.server.addr).await;
+        let _ = s.write_all(head.as_bytes()).await;
+        slow.push(s);
+    }
+    let started = std::time::Instant::now();
+    let drip = tokio::spawn(async move {
+        let mut open = slow;
+        let mut closed_at = Vec::new();
+        while !open.is_empty() && started.elapsed() < std::time::Duration::from_secs(20) {
+            let mut still = Vec::new();
+            for mut s in open {
+                // A write to a connection the server closed fails (or a read sees its end).
+                let mut probe = [0u8; 512];
+                let ended = match tokio::time::timeout(
+                    std::time::Duration::from_millis(5),
+                    tokio::io::AsyncReadExt::read(&mut s, &mut probe),
+                )
+                .await
+                {
+                    Ok(Ok(0)) | Ok(Err(_)) => true,
+                    Ok(Ok(_)) => false,
+                    Err(_) => s.write_all(b"x").await.is_err(),
+                };
+                if ended {
+                    closed_at.push(started.elapsed());
+                } else {
+                    still.push(s);
+                }
+            }
+            open = still;
+            tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+        }
+        (closed_at, open.len())
+    });
+    // Other clients are served meanwhile.
+    let http = reqwest::Client::builder()
+        .timeout(std::time::Duration::from_secs(5))
+        .build()
+        .unwrap();
+    for _ in 0..10 {
+        let r = http
+            .get(format!("{}/healthz", t.base))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status().as_u16(), 200);
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    let (closed_at, still_open) = drip.await.unwrap();
+    assert_eq!(
+        still_open, 0,
+        "slow bodies still held their connections after 20 s"
+    );
+    // Past the per-address cap they are closed at once; the rest once they fall behind.
+    let latest = closed_at.iter().max().unwrap();
+    assert!(
+        *latest < std::time::Duration::from_secs(15),
+        "the last slow body held on for {latest:?}"
+    );
+}
+
+#[tokio::test]
+async fn one_account_is_locked_after_a_hundred_failures_from_many_addresses() {
+    use bloodscan_server::auth::ACCOUNT_FAILURES;
+    let t = start_with("account-lock", |c| {
+        c.trusted_proxies = vec!["127.0.0.1".parse().unwrap()];
+    })
+    .await;
+    // The finding: guesses spread over 40 addresses, 5 each, pass every per-address limit.
+    let mut refused_at = None;
+    for k in 0..(ACCOUNT_FAILURES as usize + 20) {
+        let address = format!("10.1.{}.{}", k / 5 / 250, (k / 5) % 250 + 1);
+        match try_login(&t, "ada", "not the password", Some(&address)).await {
+            401 => {}
+            429 => {
+                refused_at = Some(k);
+                break;
+            }
+            other => panic!("attempt {k}: {other}"),
+        }
+    }
+    assert_eq!(
+        refused_at,
+        Some(ACCOUNT_FAILURES as usize),
+        "locked after the hundredth"
+    );
+    // Locked: even the right password, from a fresh address, waits.
+    assert_eq!(try_login(&t, "ada", PASSWORD, Some("10.9.9.9")).await, 429);
+    // Others are not.
+    assert_eq!(try_login(&t, "cora", PASSWORD, Some("10.9.9.9")).await, 200);
+    // An admin lifts the lock (the CLI's `user unlock`), and the right password works again.
+    assert!(t.server.state.accounts.unlock_user("ada").await.unwrap());
+    assert_eq!(try_login(&t, "ada", PASSWORD, Some("10.9.9.8")).await, 200);
+}
+
+/// Stores `site` of the lease's job at stage position (`x`, `y`); the reply.
+async fn store_at(
+    t: &TestServer,
+    m: &str,
+    lease: &bloodscan_protocol::api::Lease,
+    site: u32,
+    x: i64,
+    y: i64,
+) -> Reply {
+    let images = site_images(&lease.job_id, site);
+    for bytes in &images {
+        let r = t
+            .put_blob(m, &lease.job_id, lease.attempt, bytes.clone())
+            .await;
+        assert!(r.status.is_success(), "{}", r.body);
+    }
+    let mut upload = stack_upload(lease.attempt, site, &images);
+    upload.x_steps = x;
+    upload.y_steps = y;
+    t.post(
+        Some(m),
+        &format!("/jobs/{}/stacks", lease.job_id),
+        &serde_json::to_value(&upload).unwrap(),
+    )
+    .await
+}
+
+#[tokio::test]
+async fn a_stage_position_far_from_the_grid_is_refused_and_the_slide_stays_within_the_grid() {
+    let t = start("positions").await;
+    let job = t.submit(&spec(2, 2)).await;
+    let m = t.microscope("m", "100x-oil").await;
+    let lease = t.claim(&m).await.unwrap();
+    // The finding: (0, 0), (10, 10), then (200000, 200000) on a 2 × 2 job.
+    assert_eq!(store_at(&t, &m, &lease, 0, 0, 0).await.status, 201);
+    assert_eq!(store_at(&t, &m, &lease, 1, 10, 10).await.status, 201);
+    let r = store_at(&t, &m, &lease, 2, 200_000, 200_000).await;
+    r.error(422, "invalid");
+    assert_eq!(r.body["field"], "x_steps", "{}", r.body);
+    // Beyond any stage's travel, whatever else is stored.
+    let r = store_at(&t, &m, &lease, 2, 10, i64::MAX).await;
+    assert_eq!(r.body["field"], "y_steps", "{}", r.body);
+    // Where the grid puts it is fine.
+    assert_eq!(store_at(&t, &m, &lease, 2, 10, 16).await.status, 201);
+    // The slide of what is stored spans the grid (16 × 16 px stills, 40 % overlap), not the
+    // stage's numbers.
+    let slide = t
+        .get(Some(&t.reviewer), &format!("/jobs/{job}/slide.json"))
+        .await;
+    assert_eq!(slide.status, 200, "{}", slide.body);
+    let (w, h) = (
+        slide.body["width_px"].as_u64().unwrap(),
+        slide.body["height_px"].as_u64().unwrap(),
+    );
+    assert!(
+        w <= 16 * 5 && h <= 16 * 5,
+        "{w} × {h} px for a 2 × 2 grid of 16 px fields"
+    );
+}

@@ -40,7 +40,8 @@ pub(super) struct AttemptQuery {
     request_body(content = Vec<u8>, content_type = "image/jpeg"),
     responses((status = 201, body = BlobReceipt), (status = 200, description = "Already stored", body = BlobReceipt),
               (status = 409, body = ErrorBody), (status = 413, body = ErrorBody),
-              (status = 422, description = "Body does not match its SHA-256, or is not a JPEG within the camera's frame", body = ErrorBody)))]
+              (status = 422, description = "Body does not match its SHA-256, or is not a JPEG within the camera's frame", body = ErrorBody),
+              (status = 507, description = "The server's disk is full: nothing was stored; try again later", body = ErrorBody)))]
 /// Streams one image in, verified against its SHA-256 and durable before it is acknowledged.
 pub(super) async fn put_blob(
     State(state): State<AppState>,
@@ -60,17 +61,20 @@ pub(super) async fn put_blob(
             "blob exceeds the limit of {limit} bytes"
         )));
     }
-    let early = match agent {
-        Ok(agent) => before_blob(&state, &agent, &job_id, query.attempt, &sha256)
-            .await
-            .map(|held| (agent, held)),
-        Err(e) => Err(e),
+    // Nobody unauthenticated gets more of the server than a short read of their body.
+    let agent = match agent {
+        Ok(agent) => agent,
+        Err(e) => {
+            drain(body, UNAUTHENTICATED_DRAIN_BYTES).await;
+            return Err(e);
+        }
     };
-    let agent = match early {
-        Ok((agent, None)) => agent,
+    let agent = match before_blob(&state, &agent, &job_id, query.attempt, &sha256).await {
+        Ok(None) => agent,
         // Replying before the body is read makes a client that is still sending see a broken
-        // connection instead of the reply (a duplicate looked like an outage): read it first.
-        Ok((_, Some(receipt))) => {
+        // connection instead of the reply (a duplicate looked like an outage, a fenced attempt
+        // missed its 409): read it first, at the pace the connection's limits allow.
+        Ok(Some(receipt)) => {
             drain(body, limit).await;
             return Ok((StatusCode::OK, Json(receipt)).into_response());
         }
@@ -105,6 +109,10 @@ pub(super) async fn put_blob(
     };
     Ok((status, Json(receipt)).into_response())
 }
+
+/// The most of a refused body read before an unauthenticated request is answered (the
+/// connection then closes instead of reading on).
+const UNAUTHENTICATED_DRAIN_BYTES: u64 = 64 * 1024;
 
 /// Reads and discards a body, at most `limit` bytes.
 async fn drain(body: Body, limit: u64) {
@@ -148,6 +156,9 @@ impl From<blobs::StageError> for ApiError {
                 ApiError::Invalid(crate::validate::Invalid::new("body", e))
             }
             StageError::Body(_) => ApiError::BadRequest(e.to_string()),
+            StageError::Io(io) if io.kind() == std::io::ErrorKind::StorageFull => {
+                crate::http::error::disk_full(&io.to_string())
+            }
             StageError::Io(_) => ApiError::Internal(e.to_string()),
         }
     }
@@ -199,7 +210,10 @@ async fn commit_blob(
         .blobs
         .commit(&mut staged)
         .await
-        .map_err(|e| ApiError::Unavailable(format!("storing blob: {e}; try again")))?;
+        .map_err(|e| match e.kind() {
+            std::io::ErrorKind::StorageFull => crate::http::error::disk_full(&e.to_string()),
+            _ => ApiError::Unavailable(format!("storing blob: {e}; try again")),
+        })?;
     let recorded = state
         .queue
         .record_blob(

@@ -47,7 +47,8 @@ pub struct LoadReport {
     pub unfinished: Vec<String>,
     /// Sites of succeeded jobs missing from the store.
     pub lost: usize,
-    /// Sites stored more than once.
+    /// Sites the server acknowledged as newly stored more than once (a retry must be answered
+    /// `duplicate: true`; a second new store would have replaced the first one's images).
     pub duplicated: usize,
     /// Writes of a superseded attempt the server accepted.
     pub fenced_through: usize,
@@ -110,6 +111,8 @@ struct Shared {
     fenced_refused: AtomicU64,
     zombie_other: AtomicU64,
     latency: Mutex<BTreeMap<&'static str, Vec<f64>>>,
+    /// Per job and site, the stack uploads the server answered as newly stored.
+    new_stores: Mutex<BTreeMap<(String, u32), usize>>,
 }
 
 impl Shared {
@@ -202,6 +205,9 @@ pub async fn two_replicas(
         c.queue.lease_ms = lease_ms;
         // A job killed under several agents in a row must not fail for it.
         c.queue.max_attempts = 20;
+        // Every simulated agent connects from loopback: the per-address cap would count them
+        // as one client.
+        c.connections.max_per_address = 100_000;
         c
     };
     let a = bloodscan_server::start(config("a")).await.unwrap();
@@ -304,6 +310,7 @@ pub async fn run(fleet: Fleet, plan: LoadPlan) -> LoadReport {
         fenced_refused: AtomicU64::new(0),
         zombie_other: AtomicU64::new(0),
         latency: Mutex::new(BTreeMap::new()),
+        new_stores: Mutex::new(BTreeMap::new()),
     });
     let started = Instant::now();
     let mut agents = Vec::new();
@@ -364,14 +371,20 @@ pub async fn run(fleet: Fleet, plan: LoadPlan) -> LoadReport {
             *counts.entry(s["site_index"].as_u64().unwrap()).or_default() += 1;
         }
         for site in 0..u64::from(plan.sites) {
-            match counts.get(&site).copied().unwrap_or(0) {
-                0 if succeeded => report.lost += 1,
-                0 => {}
-                1 => {}
-                _ => report.duplicated += 1,
+            if counts.get(&site).copied().unwrap_or(0) == 0 && succeeded {
+                report.lost += 1;
             }
         }
     }
+    // `UNIQUE (job_id, site_index)` makes a second row impossible, so a duplicate is counted
+    // where it can happen: the server answering two uploads of one site as new.
+    report.duplicated = shared
+        .new_stores
+        .lock()
+        .await
+        .values()
+        .filter(|&&n| n > 1)
+        .count();
     let mut latency = std::mem::take(&mut *shared.latency.lock().await);
     for v in latency.values_mut() {
         v.sort_by(f64::total_cmp);
@@ -475,7 +488,17 @@ async fn upload_site(shared: &Shared, base: &str, token: &str, lease: &Lease, si
             .await
         {
             Some((409, _)) => return false,
-            Some((s, _)) if s < 300 => return true,
+            Some((s, receipt)) if s < 300 => {
+                if receipt["duplicate"] == false {
+                    *shared
+                        .new_stores
+                        .lock()
+                        .await
+                        .entry((lease.job_id.clone(), site))
+                        .or_default() += 1;
+                }
+                return true;
+            }
             _ => tokio::time::sleep(Duration::from_millis(100)).await,
         }
     }

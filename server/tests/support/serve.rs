@@ -25,6 +25,9 @@ pub fn serve_with(
         .arg("--data-dir")
         .arg(data)
         .args(["serve", "--listen", "127.0.0.1:0"])
+        // Every client of a test or bench connects from loopback: the per-address cap would
+        // count a fleet of simulated agents as one client (`limits.rs` tests the cap itself).
+        .args(["--max-connections-per-address", "100000"])
         .args(args)
         .envs(envs.iter().copied())
         .env("RUST_LOG", "warn")
