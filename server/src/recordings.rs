@@ -35,6 +35,9 @@ fn dir(state: &AppState) -> Result<PathBuf, ApiError> {
     Ok(dir)
 }
 
+/// Memory a recording's writer holds besides the stills, bytes (the SDK's batches).
+const RECORDING_OVERHEAD_BYTES: u64 = 64 * 1024 * 1024;
+
 /// A recording made, open for reading (a newer version may replace the name meanwhile).
 #[derive(Debug)]
 pub struct Recording {
@@ -85,6 +88,19 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
         Some(img) => Some((img.sha256.clone(), read_blob(state, &img.sha256).await?)),
         None => None,
     };
+    // Written site by site: one site's stills (as JPEGs, twice: read and encoded) at a time,
+    // and the SDK's buffers.
+    let still_bytes = first_still
+        .as_ref()
+        .map_or(0, |(_, jpeg)| jpeg.len() as u64);
+    let most_images = sites.iter().map(|s| s.images.len()).max().unwrap_or(0) as u64;
+    let _admitted = state
+        .derived
+        .admit(
+            "recordings",
+            2 * still_bytes * most_images + RECORDING_OVERHEAD_BYTES,
+        )
+        .await?;
     let header = ScanHeader {
         job_id: job.id.clone(),
         sample_id: job.spec.sample_id.clone(),
@@ -170,17 +186,21 @@ async fn fetch_shared(
     let Some(cache) = &state.shared_cache else {
         return Ok(None);
     };
-    let Some(bytes) = cache.lookup(&format!("recordings/{key}")).await else {
-        return Ok(None);
-    };
     // Temporary file then rename: a reader opens the whole file or none. `.part`, as the
-    // recording writer's own, so a copy a crash cut off is swept like one.
+    // recording writer's own, so a copy a crash cut off is swept like one. Streamed, so a
+    // large recording never sits in memory.
     let tmp = path.with_extension(format!("{}.part", crate::auth::new_token("")));
-    let written = match tokio::fs::write(&tmp, &bytes).await {
-        Ok(()) => tokio::fs::rename(&tmp, path).await,
-        Err(e) => Err(e),
-    };
-    if let Err(e) = written {
+    match cache.get_to_file(&format!("recordings/{key}"), &tmp).await {
+        Ok(true) => {}
+        Ok(false) => return Ok(None),
+        Err(e) => {
+            // The cache only saves work: a miss is made here.
+            let _ = tokio::fs::remove_file(&tmp).await;
+            tracing::warn!(error = %e, key, "reading a shared recording; making it here");
+            return Ok(None);
+        }
+    }
+    if let Err(e) = tokio::fs::rename(&tmp, path).await {
         let _ = tokio::fs::remove_file(&tmp).await;
         return Err(ApiError::Internal(format!(
             "writing {}: {e}",
@@ -195,10 +215,7 @@ async fn share(state: &AppState, key: &str, path: &Path) {
     let Some(cache) = &state.shared_cache else {
         return;
     };
-    let shared = match tokio::fs::read(path).await {
-        Ok(bytes) => cache.put(&format!("recordings/{key}"), bytes).await,
-        Err(e) => Err(e),
-    };
+    let shared = cache.put_file(&format!("recordings/{key}"), path).await;
     // Not fatal: another replica asked for it makes its own.
     if let Err(e) = shared {
         tracing::warn!(error = %e, key, "sharing a recording");

@@ -26,6 +26,9 @@ pub enum ThumbError {
     /// The worker thread failed.
     #[error("thumbnail worker: {0}")]
     Worker(String),
+    /// No room in the derived-work budget now.
+    #[error(transparent)]
+    Busy(crate::derived::Busy),
 }
 
 /// A JPEG thumbnail of `jpeg`, at most [`THUMB_WIDTH`] wide (smaller images are only re-encoded);
@@ -82,6 +85,15 @@ async fn make(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbError> {
         .await
         .map_err(|e| ThumbError::Read(format!("blob {sha256}: {e}")))?;
     let limits = state.config.image_limits;
+    // The whole still is decoded: admitted for its pixels first, so a page of first-time
+    // thumbnails of full-size stills queues instead of piling up memory.
+    let (w, h) = crate::jpeg::dimensions(&jpeg).map_err(|e| ThumbError::Decode(e.to_string()))?;
+    let estimate = jpeg.len() as u64 + crate::derived::decode_bytes(w, h);
+    let _admitted = state
+        .derived
+        .admit("thumbnails", estimate)
+        .await
+        .map_err(ThumbError::Busy)?;
     tokio::task::spawn_blocking(move || thumbnail(&jpeg, limits))
         .await
         .map_err(|e| ThumbError::Worker(e.to_string()))?

@@ -21,7 +21,8 @@ pub fn router() -> Router<AppState> {
 #[utoipa::path(get, path = "/api/v1/jobs/{job_id}/recording.rrd", tag = "coordinator",
     params(("job_id" = String, Path, description = "Job id")),
     responses((status = 200, description = "The scan as a Rerun recording (made on demand, cached)", content_type = "application/vnd.rerun.rrd", body = Vec<u8>),
-              (status = 404, body = ErrorBody)))]
+              (status = 404, body = ErrorBody),
+              (status = 503, description = "Busy making derived files for others; `Retry-After` says when to come back", body = ErrorBody)))]
 /// A scan's Rerun recording: mosaic, stack images, curves against z, moves and decisions.
 pub(super) async fn job_recording(
     State(state): State<AppState>,

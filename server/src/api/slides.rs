@@ -30,7 +30,8 @@ async fn read(path: std::path::PathBuf) -> Result<Vec<u8>, ApiError> {
 #[utoipa::path(get, path = "/api/v1/jobs/{job_id}/slide.dzi", tag = "coordinator",
     params(("job_id" = String, Path, description = "Job id")),
     responses((status = 200, description = "The Deep Zoom descriptor of the scan's stitched image (tiles under slide_files/)", content_type = "application/xml", body = String),
-              (status = 404, body = ErrorBody)))]
+              (status = 404, body = ErrorBody),
+              (status = 503, description = "Busy making derived files for others; `Retry-After` says when to come back", body = ErrorBody)))]
 /// The whole-slide image's Deep Zoom descriptor; stitches the scan first if needed.
 pub(super) async fn slide_dzi(
     State(state): State<AppState>,
@@ -45,7 +46,8 @@ pub(super) async fn slide_dzi(
 #[utoipa::path(get, path = "/api/v1/jobs/{job_id}/slide.json", tag = "coordinator",
     params(("job_id" = String, Path, description = "Job id")),
     responses((status = 200, description = "Where each field went in the stitched image and how its focus went", content_type = "application/json", body = Object),
-              (status = 404, body = ErrorBody)))]
+              (status = 404, body = ErrorBody),
+              (status = 503, description = "Busy making derived files for others; `Retry-After` says when to come back", body = ErrorBody)))]
 /// Every field's place in the whole-slide image and its focus outcome.
 pub(super) async fn slide_json(
     State(state): State<AppState>,

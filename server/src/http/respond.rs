@@ -21,12 +21,19 @@ pub fn jpeg(bytes: Vec<u8>) -> Response {
 }
 
 /// A Rerun recording file as a download named `name`.
-pub async fn rrd_download(mut file: tokio::fs::File, name: &str) -> Result<Response, ApiError> {
-    use tokio::io::AsyncReadExt;
-    let mut bytes = Vec::new();
-    file.read_to_end(&mut bytes)
+pub async fn rrd_download(file: tokio::fs::File, name: &str) -> Result<Response, ApiError> {
+    // Streamed from the open file, a chunk at a time: a download costs no more memory than
+    // its buffer, however large the recording (the file stays readable even if a newer
+    // version replaces its name meanwhile).
+    let length = file
+        .metadata()
         .await
-        .map_err(|e| ApiError::Internal(format!("reading {name}: {e}")))?;
+        .map_err(|e| ApiError::Internal(format!("reading {name}: {e}")))?
+        .len();
+    let body = axum::body::Body::from_stream(tokio_util::io::ReaderStream::with_capacity(
+        file,
+        256 * 1024,
+    ));
     Ok((
         [
             (header::CONTENT_TYPE, "application/vnd.rerun.rrd".to_owned()),
@@ -34,8 +41,9 @@ pub async fn rrd_download(mut file: tokio::fs::File, name: &str) -> Result<Respo
                 header::CONTENT_DISPOSITION,
                 format!("attachment; filename=\"{name}\""),
             ),
+            (header::CONTENT_LENGTH, length.to_string()),
         ],
-        bytes,
+        body,
     )
         .into_response())
 }

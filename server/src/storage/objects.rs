@@ -104,6 +104,42 @@ impl ObjectCache {
         }
     }
 
+    /// Copies the object `name` into a new file at `path`, a chunk at a time; false when it is
+    /// not cached.
+    pub async fn get_to_file(&self, name: &str, path: &std::path::Path) -> io::Result<bool> {
+        use tokio::io::AsyncWriteExt;
+        let got = match self.store.get(&self.key(name)).await {
+            Ok(got) => got,
+            Err(object_store::Error::NotFound { .. }) => return Ok(false),
+            Err(e) => return Err(io_error(e)),
+        };
+        let mut file = tokio::fs::File::create(path).await?;
+        let mut chunks = got.into_stream();
+        while let Some(chunk) = chunks.next().await {
+            file.write_all(&chunk.map_err(io_error)?).await?;
+        }
+        file.flush().await?;
+        Ok(true)
+    }
+
+    /// Caches the file at `path` under `name`, streamed in parts (a large recording never sits
+    /// in memory whole); the object appears only once complete.
+    pub async fn put_file(&self, name: &str, path: &std::path::Path) -> io::Result<()> {
+        let mut file = tokio::fs::File::open(path).await?;
+        let mut upload = object_store::buffered::BufWriter::new(self.store.clone(), self.key(name));
+        let copied = tokio::io::copy(&mut file, &mut upload).await;
+        match copied {
+            Ok(_) => {
+                use tokio::io::AsyncWriteExt;
+                upload.shutdown().await
+            }
+            Err(e) => {
+                let _ = upload.abort().await;
+                Err(e)
+            }
+        }
+    }
+
     /// Caches `bytes` under `name` (a PUT is atomic: readers see all or nothing).
     pub async fn put(&self, name: &str, bytes: Vec<u8>) -> io::Result<()> {
         self.store
@@ -195,6 +231,37 @@ impl ObjectBlobStore {
         ObjectPath::from(format!("{}/{a}/{b}/{sha256}", self.root))
     }
 
+    /// Where a trashed blob waits out the retention period.
+    fn trash_key(&self, sha256: &str) -> ObjectPath {
+        ObjectPath::from(format!("{}/trash/{sha256}", self.root))
+    }
+
+    fn identity_key(&self) -> ObjectPath {
+        ObjectPath::from(format!("{}/{}", self.root, super::blobs::IDENTITY_FILE))
+    }
+
+    /// The blob-named objects under `under`.
+    async fn entries(&self, under: &ObjectPath) -> io::Result<Vec<BlobEntry>> {
+        let objects: Vec<_> = self
+            .store
+            .list(Some(under))
+            .try_collect()
+            .await
+            .map_err(io_error)?;
+        Ok(objects
+            .into_iter()
+            .filter_map(|meta| {
+                let name = meta.location.filename()?.to_owned();
+                // Only blob names: anything else under the prefix is not the store's.
+                crate::hash::is_sha256_hex(&name).then(|| BlobEntry {
+                    sha256: name,
+                    size_bytes: meta.size,
+                    modified: meta.last_modified.into(),
+                })
+            })
+            .collect())
+    }
+
     /// Fails unless the store answers: a listing of one key.
     pub async fn check(&self) -> io::Result<()> {
         let prefix = ObjectPath::from(self.root.as_str());
@@ -250,34 +317,111 @@ impl BlobStore for ObjectBlobStore {
     fn list<'a>(&'a self, prefix: &'a str) -> BoxFuture<'a, io::Result<Vec<BlobEntry>>> {
         Box::pin(async move {
             let under = ObjectPath::from(format!("{}/{prefix}", self.root));
-            let objects: Vec<_> = self
-                .store
-                .list(Some(&under))
-                .try_collect()
-                .await
-                .map_err(io_error)?;
-            Ok(objects
-                .into_iter()
-                .filter_map(|meta| {
-                    let name = meta.location.filename()?.to_owned();
-                    // Only blob names: anything else under the prefix is not the store's.
-                    crate::hash::is_sha256_hex(&name).then(|| BlobEntry {
-                        sha256: name,
-                        size_bytes: meta.size,
-                        modified: meta.last_modified.into(),
-                    })
-                })
-                .collect())
+            self.entries(&under).await
         })
     }
 
-    fn remove<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
+    fn trash<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
         Box::pin(async move {
-            match self.store.delete(&self.key(sha256)).await {
+            // A copy is dated now: the retention period counts from it.
+            match self
+                .store
+                .rename(&self.key(sha256), &self.trash_key(sha256))
+                .await
+            {
                 Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
                 Err(e) => Err(io_error(e)),
             }
         })
+    }
+
+    fn trashed(&self) -> BoxFuture<'_, io::Result<Vec<BlobEntry>>> {
+        Box::pin(async move {
+            let under = ObjectPath::from(format!("{}/trash", self.root));
+            self.entries(&under).await
+        })
+    }
+
+    fn restore<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
+        Box::pin(async move {
+            match self
+                .store
+                .rename(&self.trash_key(sha256), &self.key(sha256))
+                .await
+            {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+                Err(e) => Err(io_error(e)),
+            }
+        })
+    }
+
+    fn purge<'a>(&'a self, sha256: &'a str) -> BoxFuture<'a, io::Result<()>> {
+        Box::pin(async move {
+            match self.store.delete(&self.trash_key(sha256)).await {
+                Ok(()) | Err(object_store::Error::NotFound { .. }) => Ok(()),
+                Err(e) => Err(io_error(e)),
+            }
+        })
+    }
+
+    fn identity(&self) -> BoxFuture<'_, io::Result<Option<String>>> {
+        Box::pin(async move {
+            match self.store.get(&self.identity_key()).await {
+                Ok(got) => {
+                    let bytes = got.bytes().await.map_err(io_error)?;
+                    Ok(Some(String::from_utf8_lossy(&bytes).trim().to_owned()))
+                }
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(io_error(e)),
+            }
+        })
+    }
+
+    fn mark_identity<'a>(&'a self, id: &'a str) -> BoxFuture<'a, io::Result<String>> {
+        Box::pin(async move {
+            // Put-if-absent: of two replicas marking a new bucket at once, the first one wins.
+            let put = self
+                .store
+                .put_opts(
+                    &self.identity_key(),
+                    PutPayload::from(format!("{id}\n")),
+                    object_store::PutMode::Create.into(),
+                )
+                .await;
+            match put {
+                Ok(_) | Err(object_store::Error::AlreadyExists { .. }) => {}
+                Err(e) => return Err(io_error(e)),
+            }
+            self.identity()
+                .await?
+                .ok_or_else(|| io::Error::other("the identity just written is not there"))
+        })
+    }
+
+    fn holds_blobs(&self) -> BoxFuture<'_, io::Result<bool>> {
+        Box::pin(async move {
+            // The top level's "directories" first: only the two-hex-digit shards hold blobs.
+            let root = ObjectPath::from(self.root.as_str());
+            let top = self
+                .store
+                .list_with_delimiter(Some(&root))
+                .await
+                .map_err(io_error)?;
+            for shard in top.common_prefixes {
+                let name = shard.filename().unwrap_or_default();
+                if name.len() == 2
+                    && name.bytes().all(|b| b.is_ascii_hexdigit())
+                    && !self.entries(&shard).await?.is_empty()
+                {
+                    return Ok(true);
+                }
+            }
+            Ok(false)
+        })
+    }
+
+    fn location(&self) -> String {
+        format!("{} under {}/", self.label, self.root)
     }
 }
 

@@ -19,6 +19,9 @@ pub async fn get(
     }
     let thumb = thumbnails::cached(&state, &sha256)
         .await
-        .map_err(|e| ApiError::Internal(format!("thumbnail of {sha256}: {e}")))?;
+        .map_err(|e| match e {
+            thumbnails::ThumbError::Busy(busy) => ApiError::from(busy),
+            e => ApiError::Internal(format!("thumbnail of {sha256}: {e}")),
+        })?;
     Ok(respond::jpeg(thumb))
 }
