@@ -26,6 +26,10 @@ pub struct Credentials {
     pub password_hash: String,
     /// The stored role name.
     pub role: String,
+    /// Failed logins since the last success.
+    pub failed_logins: i64,
+    /// Locked against logins until then, ms.
+    pub locked_until_ms: Option<i64>,
 }
 
 /// A live or expired session and whose it is.
@@ -85,6 +89,22 @@ pub trait AccountStore: Send + Sync + std::fmt::Debug + 'static {
 
     /// A user's credentials, by name.
     async fn credentials(&self, username: &str) -> Result<Option<Credentials>, AccountError>;
+
+    /// Counts a failed login of user `id`; the count reaching `limit` locks the account until
+    /// `lock_until_ms`.
+    async fn note_failed_login(
+        &self,
+        id: i64,
+        limit: i64,
+        lock_until_ms: i64,
+    ) -> Result<(), AccountError>;
+
+    /// Forgets user `id`'s failed logins and lock (a success).
+    async fn clear_failed_logins(&self, id: i64) -> Result<(), AccountError>;
+
+    /// Lifts a user's login lock and failure count (an admin's); false when there is no such
+    /// user.
+    async fn unlock_user(&self, username: &str) -> Result<bool, AccountError>;
 
     /// Opens a session.
     async fn open_session(

@@ -1,7 +1,7 @@
 //! Credentials: agent tokens and user sessions (random bearer tokens stored as SHA-256),
 //! one-time enrolment codes, Argon2id passwords, and the extractors that authenticate a request.
 
-use argon2::{Argon2, PasswordHasher, PasswordVerifier};
+use argon2::{Argon2, PasswordHasher};
 use axum::extract::FromRequestParts;
 use axum::http::header::AUTHORIZATION;
 use axum::http::request::Parts;
@@ -22,6 +22,12 @@ pub const SESSION_MS: i64 = 12 * 3600 * 1000;
 pub const SESSION_COOKIE: &str = "bloodscan_session";
 /// Last-seen is written at most this often per microscope, ms (a write per poll would not scale).
 const LAST_SEEN_EVERY_MS: i64 = 10_000;
+
+/// Failed logins in a row after which an account is locked (NIST SP 800-63B §5.2.2 allows at
+/// most 100), whatever addresses they came from.
+pub const ACCOUNT_FAILURES: i64 = 100;
+/// How long such a lock lasts, ms; each failure after it locks the account again.
+pub const ACCOUNT_LOCK_MS: i64 = 15 * 60 * 1000;
 
 /// A real Argon2id hash to verify against when the user is unknown, so a login's timing does
 /// not reveal which user names exist.
@@ -72,11 +78,48 @@ pub fn hash_password(password: &str) -> Result<String, ApiError> {
         .map_err(|e| ApiError::Internal(format!("hashing a password: {e}")))
 }
 
-/// True when `password` matches the stored PHC string.
+/// True when `password` matches the stored PHC string. Argon2's memory (19 MiB a check) comes
+/// from a pool of blocks reused from check to check: allocated fresh each time, the allocator
+/// kept every freed block resident (about 19 MiB more per check, never returned). At most as
+/// many blocks exist as checks run at once, which the login limiter bounds.
 pub fn verify_password(password: &str, phc: &str) -> bool {
-    Argon2::default()
-        .verify_password(password.as_bytes(), phc)
-        .is_ok()
+    let mut memory = VERIFY_MEMORY
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .pop()
+        .unwrap_or_default();
+    let ok = verify_password_in(password, phc, &mut memory).is_some();
+    VERIFY_MEMORY
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+        .push(memory);
+    ok
+}
+
+/// Argon2 memory blocks of earlier checks, for the next (one per check running at once).
+static VERIFY_MEMORY: std::sync::Mutex<Vec<Vec<argon2::Block>>> = std::sync::Mutex::new(Vec::new());
+
+/// [`verify_password`] with `memory` as Argon2's working memory (grown as the hash needs);
+/// Some when the password matches.
+fn verify_password_in(password: &str, phc: &str, memory: &mut Vec<argon2::Block>) -> Option<()> {
+    let hash = argon2::PasswordHash::new(phc).ok()?;
+    let (salt, expected) = (hash.salt.as_ref()?, hash.hash.as_ref()?);
+    let params = argon2::Params::try_from(&hash).ok()?;
+    let algorithm = argon2::Algorithm::try_from(hash.algorithm.as_str()).ok()?;
+    let version = match hash.version {
+        Some(v) => argon2::Version::try_from(v).ok()?,
+        None => argon2::Version::default(),
+    };
+    let blocks = params.block_count();
+    if memory.len() < blocks {
+        memory.resize(blocks, argon2::Block::new());
+    }
+    let mut out = vec![0u8; expected.len()];
+    Argon2::new(algorithm, version, params)
+        .hash_password_into_with_memory(password.as_bytes(), salt, &mut out, &mut memory[..blocks])
+        .ok()?;
+    // Output's comparison takes the same time whatever the bytes.
+    (argon2::password_hash::phc::Output::new(&out).ok()? == *expected).then_some(())
 }
 
 /// A user's role; each includes the rights of those before it.
@@ -285,6 +328,28 @@ pub async fn log_in(
         }
     };
     let row = state.accounts.credentials(username).await?;
+    // An account locked by failures in a row is refused unchecked, however many addresses the
+    // guesses come from, until the lock runs out or an admin lifts it.
+    if let Some(until_ms) = row
+        .as_ref()
+        .and_then(|c| c.locked_until_ms)
+        .filter(|&until| until > now_ms)
+    {
+        drop(permit);
+        attempt.withdrawn().await;
+        tracing::warn!(username, address, "login to a locked account refused");
+        return Err(ApiError::TooManyRequests {
+            message: format!(
+                "this account is locked after {ACCOUNT_FAILURES} failed logins in a row; try again in {} min or ask an admin to unlock it",
+                (until_ms - now_ms + 59_999) / 60_000
+            ),
+            retry_after_s: u64::try_from(until_ms - now_ms)
+                .unwrap_or(0)
+                .div_ceil(1000)
+                .max(1),
+        });
+    }
+    let failed_before = row.as_ref().map_or(0, |c| c.failed_logins);
     // Verify against a fixed hash when the user is unknown, so timing does not tell.
     let (id, phc, role) = match row {
         Some(c) => (Some(c.id), Some(c.password_hash), c.role),
@@ -300,12 +365,22 @@ pub async fn log_in(
     .await
     .map_err(|e| ApiError::Internal(e.to_string()))?;
     let Some(id) = id.filter(|_| ok) else {
-        // The attempt stays counted (it was reserved as a failure).
+        // The attempt stays counted (it was reserved as a failure), and the account's count
+        // of failures in a row grows.
         drop(attempt);
+        if let Some(id) = id {
+            state
+                .accounts
+                .note_failed_login(id, ACCOUNT_FAILURES, now_ms + ACCOUNT_LOCK_MS)
+                .await?;
+        }
         tracing::warn!(username, address, "failed login");
         return Err(wrong());
     };
     attempt.succeeded().await;
+    if failed_before > 0 {
+        state.accounts.clear_failed_logins(id).await?;
+    }
     let token = new_token(USER_TOKEN_PREFIX);
     let expires_ms = now_ms + SESSION_MS;
     state
@@ -335,4 +410,41 @@ pub async fn log_out(state: &AppState, token: &str) -> Result<(), ApiError> {
         .accounts
         .end_session(&sha256_hex(token.as_bytes()))
         .await?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn passwords_are_checked_as_argon2_checks_them_in_reused_memory() {
+        use argon2::PasswordVerifier;
+        let phc = hash_password("giemsa stained smear").unwrap();
+        for (password, right) in [
+            ("giemsa stained smear", true),
+            ("giemsa stained smeaR", false),
+        ] {
+            assert_eq!(verify_password(password, &phc), right, "{password}");
+            let theirs = Argon2::default()
+                .verify_password(
+                    password.as_bytes(),
+                    &argon2::PasswordHash::new(&phc).unwrap(),
+                )
+                .is_ok();
+            assert_eq!(theirs, right);
+        }
+        assert!(!verify_password("x", "not a phc string"));
+        // One check at a time leaves one block of memory, sized to the hash, however many.
+        let mut memory = Vec::new();
+        for _ in 0..3 {
+            verify_password_in("x", &phc, &mut memory);
+        }
+        let params = argon2::Params::default();
+        assert_eq!(memory.len(), params.block_count());
+        let pool = VERIFY_MEMORY
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .len();
+        assert!(pool <= 2, "{pool} blocks pooled by sequential checks");
+    }
 }

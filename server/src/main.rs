@@ -50,7 +50,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Serve the API until SIGINT or SIGTERM.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Manage people.
     #[command(subcommand)]
     User(UserCommand),
@@ -62,8 +62,10 @@ enum Command {
 #[derive(Debug, clap::Args)]
 struct ServeArgs {
     /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
-    /// secure_cookies, trusted_proxies, max_connections, metrics_token, blobs, s3_endpoint,
-    /// s3_region, database_url, database_schema, database_pool.
+    /// secure_cookies, trusted_proxies, max_connections, max_connections_per_address,
+    /// body_min_rate, body_timeout_s, sweep_retention_days, derived_jobs, derived_memory_mb,
+    /// metrics_token, blobs, s3_endpoint, s3_region, database_url, database_schema,
+    /// database_pool.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
@@ -96,6 +98,25 @@ struct ServeArgs {
     /// Open connections at most (also kept under the descriptor limit) [default: 4096].
     #[arg(long, env = "BLOODSCAN_MAX_CONNECTIONS")]
     max_connections: Option<usize>,
+    /// Open connections one client address may hold (trusted proxies are exempt) [default: 256].
+    #[arg(long, env = "BLOODSCAN_MAX_CONNECTIONS_PER_ADDRESS")]
+    max_connections_per_address: Option<usize>,
+    /// Slowest average rate a request body may arrive at after its first 10 s, bytes/s
+    /// [default: 1024].
+    #[arg(long, env = "BLOODSCAN_BODY_MIN_RATE")]
+    body_min_rate: Option<u32>,
+    /// Longest any request body may take, s [default: 600].
+    #[arg(long, env = "BLOODSCAN_BODY_TIMEOUT_S")]
+    body_timeout_s: Option<u32>,
+    /// Days an orphan image stays in the store's trash before it is deleted [default: 14].
+    #[arg(long, env = "BLOODSCAN_SWEEP_RETENTION_DAYS")]
+    sweep_retention_days: Option<u32>,
+    /// Slides, thumbnails and recordings made at once [default: 2].
+    #[arg(long, env = "BLOODSCAN_DERIVED_JOBS")]
+    derived_jobs: Option<usize>,
+    /// Memory those may use together, MiB [default: 768].
+    #[arg(long, env = "BLOODSCAN_DERIVED_MEMORY_MB")]
+    derived_memory_mb: Option<u64>,
     /// `/metrics` answers only `Authorization: Bearer TOKEN` (Prometheus's `authorization`
     /// setting); open when unset.
     #[arg(long, env = "BLOODSCAN_METRICS_TOKEN", hide_env_values = true)]
@@ -125,6 +146,12 @@ struct ConfigFile {
     secure_cookies: Option<bool>,
     trusted_proxies: Option<Vec<std::net::IpAddr>>,
     max_connections: Option<usize>,
+    max_connections_per_address: Option<usize>,
+    body_min_rate: Option<u32>,
+    body_timeout_s: Option<u32>,
+    sweep_retention_days: Option<u32>,
+    derived_jobs: Option<usize>,
+    derived_memory_mb: Option<u64>,
     metrics_token: Option<String>,
     blobs: Option<String>,
     s3_endpoint: Option<String>,
@@ -146,6 +173,11 @@ enum UserCommand {
     },
     /// End every session of a user now (a leaked token, a person leaving).
     Revoke {
+        /// Login name.
+        name: String,
+    },
+    /// Lift the lock that failed logins in a row put on a user's account.
+    Unlock {
         /// Login name.
         name: String,
     },
@@ -221,7 +253,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     let database = pg_config(cli.database_url, cli.database_schema, cli.database_pool);
     let stores = || open_stores_for(&cli.data_dir, database.clone());
     match cli.command {
-        Command::Serve(args) => serve(cli.data_dir, database, cli.database_pool, args).await,
+        Command::Serve(args) => serve(cli.data_dir, database, cli.database_pool, *args).await,
         Command::User(UserCommand::Add { name, role }) => {
             let Some(role) = Role::parse(&role) else {
                 bail!("--role `{role}`: use coordinator, reviewer or admin");
@@ -247,6 +279,14 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             let (accounts, _) = stores().await?;
             let revoked = bloodscan_server::auth::revoke_sessions(accounts.as_ref(), &name).await?;
             println!("revoked {revoked} session(s) of {name}");
+            Ok(())
+        }
+        Command::User(UserCommand::Unlock { name }) => {
+            let (accounts, _) = stores().await?;
+            if !accounts.unlock_user(&name).await? {
+                bail!("no user named {name}");
+            }
+            println!("unlocked {name}");
             Ok(())
         }
         Command::Microscope(MicroscopeCommand::Add { name }) => {
@@ -358,6 +398,42 @@ async fn serve(
             bail!("max_connections must be at least 1");
         }
         config.connections.max_connections = n;
+    }
+    if let Some(n) = args
+        .max_connections_per_address
+        .or(file.max_connections_per_address)
+    {
+        if n == 0 {
+            bail!("max_connections_per_address must be at least 1");
+        }
+        config.connections.max_per_address = n;
+    }
+    if let Some(rate) = args.body_min_rate.or(file.body_min_rate) {
+        if rate == 0 {
+            bail!("body_min_rate must be at least 1 byte/s");
+        }
+        config.connections.body.min_bytes_per_s = f64::from(rate);
+    }
+    if let Some(s) = args.body_timeout_s.or(file.body_timeout_s) {
+        if s < 10 {
+            bail!("body_timeout_s {s}: use at least 10 s");
+        }
+        config.connections.body.deadline = std::time::Duration::from_secs(u64::from(s));
+    }
+    if let Some(days) = args.sweep_retention_days.or(file.sweep_retention_days) {
+        config.sweep.retention = std::time::Duration::from_secs(u64::from(days) * 86_400);
+    }
+    if let Some(n) = args.derived_jobs.or(file.derived_jobs) {
+        if n == 0 {
+            bail!("derived_jobs must be at least 1");
+        }
+        config.derived.jobs = n;
+    }
+    if let Some(mb) = args.derived_memory_mb.or(file.derived_memory_mb) {
+        if mb < 64 {
+            bail!("derived_memory_mb {mb}: use at least 64 MiB");
+        }
+        config.derived.memory_bytes = mb * 1024 * 1024;
     }
     config.metrics_token = args.metrics_token.or(file.metrics_token);
     if config

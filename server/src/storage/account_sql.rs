@@ -33,16 +33,65 @@ macro_rules! account_store {
             }
 
             async fn credentials(&self, username: &str) -> Result<Option<Credentials>, AccountError> {
-                let row: Option<(i64, String, String)> =
-                    sqlx::query_as("SELECT id, password_hash, role FROM users WHERE username = $1")
-                        .bind(username)
-                        .fetch_optional($crate::storage::account_sql::read!(self, $this, $read))
-                        .await?;
-                Ok(row.map(|(id, password_hash, role)| Credentials {
+                let row: Option<(i64, String, String, i64, Option<i64>)> = sqlx::query_as(
+                    "SELECT id, password_hash, role, CAST(failed_logins AS BIGINT), locked_until_ms
+                       FROM users WHERE username = $1",
+                )
+                .bind(username)
+                .fetch_optional($crate::storage::account_sql::read!(self, $this, $read))
+                .await?;
+                Ok(row.map(|(id, password_hash, role, failed_logins, locked_until_ms)| Credentials {
                     id,
                     password_hash,
                     role,
+                    failed_logins,
+                    locked_until_ms,
                 }))
+            }
+
+            async fn note_failed_login(
+                &self,
+                id: i64,
+                limit: i64,
+                lock_until_ms: i64,
+            ) -> Result<(), AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                sqlx::query(
+                    "UPDATE users SET failed_logins = failed_logins + 1,
+                            locked_until_ms = CASE WHEN failed_logins + 1 >= $2 THEN $3
+                                                   ELSE locked_until_ms END
+                      WHERE id = $1",
+                )
+                .bind(id)
+                .bind(limit)
+                .bind(lock_until_ms)
+                .execute(&mut *tx)
+                .await?;
+                tx.commit().await?;
+                Ok(())
+            }
+
+            async fn clear_failed_logins(&self, id: i64) -> Result<(), AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                sqlx::query("UPDATE users SET failed_logins = 0, locked_until_ms = NULL WHERE id = $1")
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?;
+                tx.commit().await?;
+                Ok(())
+            }
+
+            async fn unlock_user(&self, username: &str) -> Result<bool, AccountError> {
+                let mut tx = $crate::storage::account_sql::write!(self, $this, $write);
+                let done = sqlx::query(
+                    "UPDATE users SET failed_logins = 0, locked_until_ms = NULL WHERE username = $1",
+                )
+                .bind(username)
+                .execute(&mut *tx)
+                .await?
+                .rows_affected();
+                tx.commit().await?;
+                Ok(done > 0)
             }
 
             async fn open_session(
