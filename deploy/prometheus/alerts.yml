@@ -50,3 +50,14 @@ groups:
         annotations:
           summary: "A scan has been queued for {{ $value | humanizeDuration }}"
           description: "The queue page marks a job no enrolled microscope can take as unschedulable."
+
+      - alert: BloodscanDiskLow
+        # Under a tenth of the data directory's filesystem free: uploads stage there (and SQLite
+        # writes there); once it is full they are refused with 507 and agents keep their spools.
+        expr: bloodscan_disk_free_bytes / bloodscan_disk_size_bytes < 0.10
+        for: 10m
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanizePercentage }} of the server's data disk is free"
+          description: "Free space (old recordings and slides under the data directory can go), or grow the disk, before uploads are refused."

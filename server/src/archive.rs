@@ -24,9 +24,12 @@ pub fn folder_name(job_id: &str) -> String {
     format!("bloodscan-{job_id}")
 }
 
-/// The names of a site's stills, OpenFlexure's `x_y_z.jpeg`; two kept at one height (a
-/// retake) get the record index after, which the stitcher's name pattern still reads as x, y.
+/// The names of a site's stills, OpenFlexure's `x_y_z.jpeg`; a name already taken (a retake at
+/// one height, or another site at the same stage position) gets the record index after, then
+/// the site's index, which the stitcher's name pattern still reads as x, y. No two entries share
+/// a name, so unzipping overwrites nothing.
 fn image_names(
+    site_index: u32,
     (x_steps, y_steps): (i64, i64),
     images: &[ImageRef],
     taken: &mut HashSet<String>,
@@ -34,19 +37,40 @@ fn image_names(
     images
         .iter()
         .map(|img| {
-            let plain = format!("{x_steps}_{y_steps}_{}.jpeg", img.z_steps);
-            let name = if taken.contains(&plain) {
-                format!(
-                    "{x_steps}_{y_steps}_{}_{}.jpeg",
-                    img.z_steps, img.record_index
-                )
-            } else {
-                plain
-            };
+            let base = format!("{x_steps}_{y_steps}_{}", img.z_steps);
+            let record = img.record_index;
+            let name = [
+                format!("{base}.jpeg"),
+                format!("{base}_{record}.jpeg"),
+                format!("{base}_{record}_{site_index}.jpeg"),
+            ]
+            .into_iter()
+            .chain((1..).map(|n| format!("{base}_{record}_{site_index}_{n}.jpeg")))
+            .find(|name| !taken.contains(name))
+            .unwrap_or_default();
             taken.insert(name.clone());
             name
         })
         .collect()
+}
+
+/// An entry readable by everyone who unzips it (0644), dated `at_ms` (UTC).
+fn entry(name: String, compression: Compression, at_ms: i64) -> ZipEntryBuilder {
+    use chrono::{Datelike, Timelike};
+    let mut builder = ZipEntryBuilder::new(name.into(), compression).unix_permissions(0o644);
+    if let Some(at) = chrono::DateTime::from_timestamp_millis(at_ms) {
+        builder = builder.last_modification_date(
+            async_zip::ZipDateTimeBuilder::new()
+                .year(at.year())
+                .month(at.month())
+                .day(at.day())
+                .hour(at.hour())
+                .minute(at.minute())
+                .second(at.second())
+                .build(),
+        );
+    }
+    builder
 }
 
 /// `scan.json`: the job's plan and every stored site's diagnostics, as `sim scan` writes it.
@@ -93,6 +117,7 @@ async fn write<W: AsyncWrite + Unpin>(
     let zip_error = |e: async_zip::error::ZipError| std::io::Error::other(e.to_string());
     for site in sites {
         for (img, name) in site.images.iter().zip(image_names(
+            site.site_index,
             (site.x_steps, site.y_steps),
             &site.images,
             &mut taken,
@@ -104,15 +129,27 @@ async fn write<W: AsyncWrite + Unpin>(
                 )
             })?;
             // JPEGs do not compress further: stored, so the archive is written as fast as read.
-            let entry =
-                ZipEntryBuilder::new(format!("{folder}/{name}").into(), Compression::Stored);
+            let entry = entry(
+                format!("{folder}/{name}"),
+                Compression::Stored,
+                site.stored_ms,
+            );
             zip.write_entry_whole(entry, &jpeg)
                 .await
                 .map_err(zip_error)?;
         }
     }
     let json = scan_json(job, sites).map_err(std::io::Error::other)?;
-    let entry = ZipEntryBuilder::new(format!("{folder}/scan.json").into(), Compression::Deflate);
+    let written_ms = sites
+        .iter()
+        .map(|s| s.stored_ms)
+        .max()
+        .unwrap_or(job.created_ms);
+    let entry = entry(
+        format!("{folder}/scan.json"),
+        Compression::Deflate,
+        written_ms,
+    );
     zip.write_entry_whole(entry, &json)
         .await
         .map_err(zip_error)?;
@@ -167,6 +204,7 @@ mod tests {
     fn names_are_openflexures_and_a_retake_at_one_height_gets_its_record() {
         let mut taken = HashSet::new();
         let names = image_names(
+            4,
             (-120, 45),
             &images(&[(10, 0), (20, 1), (20, 3)]),
             &mut taken,
@@ -174,6 +212,32 @@ mod tests {
         assert_eq!(
             names,
             ["-120_45_10.jpeg", "-120_45_20.jpeg", "-120_45_20_3.jpeg"]
+        );
+    }
+
+    #[test]
+    fn sites_at_one_stage_position_never_share_a_name() {
+        // The finding: three sites stored at (0, 0), each one still at z 0, record 0.
+        let mut taken = HashSet::new();
+        let names: Vec<String> = (0..4)
+            .flat_map(|site| image_names(site, (0, 0), &images(&[(0, 0)]), &mut taken))
+            .collect();
+        assert_eq!(
+            names,
+            [
+                "0_0_0.jpeg",
+                "0_0_0_0.jpeg",
+                "0_0_0_0_2.jpeg",
+                "0_0_0_0_3.jpeg"
+            ]
+        );
+        // Even a name already used by another pattern moves on.
+        let mut taken: HashSet<String> = ["0_0_0_0_1.jpeg".to_owned()].into();
+        taken.insert("0_0_0.jpeg".into());
+        taken.insert("0_0_0_0.jpeg".into());
+        assert_eq!(
+            image_names(1, (0, 0), &images(&[(0, 0)]), &mut taken),
+            ["0_0_0_0_1_1.jpeg"]
         );
     }
 }

@@ -54,6 +54,8 @@ pub struct Snapshot {
     pub oldest_queued_s: f64,
     /// Microscopes by status.
     pub microscopes: MicroscopeCounts,
+    /// The data directory's filesystem, if it could be read.
+    pub disk: Option<crate::disk::DiskSpace>,
 }
 
 /// Microscopes by what the fleet page would show.
@@ -80,6 +82,8 @@ pub struct Metrics {
     oldest_queued: Gauge<f64, std::sync::atomic::AtomicU64>,
     microscopes: Family<StatusLabels, Gauge>,
     requests: Family<RouteLabels, Histogram>,
+    disk_free: Gauge,
+    disk_size: Gauge,
 }
 
 impl Default for Metrics {
@@ -146,6 +150,18 @@ impl Metrics {
             "Microscopes by status: online (heard from in the last 90 s), offline, revoked",
             microscopes.clone(),
         );
+        let disk_free = Gauge::default();
+        registry.register(
+            "disk_free_bytes",
+            "Bytes free to the server on the data directory's filesystem (staging, SQLite, caches)",
+            disk_free.clone(),
+        );
+        let disk_size = Gauge::default();
+        registry.register(
+            "disk_size_bytes",
+            "Size of the data directory's filesystem",
+            disk_size.clone(),
+        );
         let requests = Family::<RouteLabels, Histogram>::new_with_constructor(|| {
             // 0.5 ms to ~30 s: a long-poll claim lands in the top buckets.
             Histogram::new(exponential_buckets(0.0005, 2.5, 13))
@@ -166,6 +182,8 @@ impl Metrics {
             oldest_queued,
             microscopes,
             requests,
+            disk_free,
+            disk_size,
         }
     }
 
@@ -215,6 +233,12 @@ impl Metrics {
             if *state == JobState::Running {
                 self.leases.set(*n);
             }
+        }
+        if let Some(disk) = now.disk {
+            self.disk_free
+                .set(i64::try_from(disk.free_bytes).unwrap_or(i64::MAX));
+            self.disk_size
+                .set(i64::try_from(disk.size_bytes).unwrap_or(i64::MAX));
         }
         let mut out = String::new();
         prometheus_client::encoding::text::encode(&mut out, &self.registry)?;

@@ -291,6 +291,23 @@ async fn a_database_lost_mid_scan_answers_503_and_the_scan_resumes_when_it_retur
     assert_eq!(r.status, 503, "{}", r.body);
     let r = t.get(Some(&t.reviewer), &format!("/jobs/{job}")).await;
     assert_eq!(r.status, 503, "{}", r.body);
+    // Each 503 comes within the pool's one-second wait, not after sqlx's reconnection attempts,
+    // and says when to come back.
+    let asked = std::time::Instant::now();
+    let r = t
+        .http
+        .get(t.url(&format!("/jobs/{job}")))
+        .bearer_auth(&t.reviewer)
+        .send()
+        .await
+        .unwrap();
+    let waited = asked.elapsed();
+    assert_eq!(r.status(), 503);
+    assert!(r.headers().contains_key("retry-after"), "{:?}", r.headers());
+    assert!(
+        waited < bloodscan_server::storage::postgres::ACQUIRE_TIMEOUT * 3,
+        "the 503 took {waited:?}"
+    );
 
     cluster.resume();
     // The same attempt goes on: the pool reconnects, nothing acknowledged was lost.

@@ -194,7 +194,8 @@ async fn pages_send_strangers_to_the_login_and_back() {
         )
         .await;
     assert_eq!(p.status, StatusCode::SEE_OTHER);
-    assert_eq!(p.location.as_deref(), Some("/jobs"));
+    // Anything not a local ASCII path goes to `/` (which shows the queue).
+    assert_eq!(p.location.as_deref(), Some("/"));
     let p = b.get("/jobs").await;
     assert_eq!(p.status, StatusCode::OK);
     assert!(p.body.contains("cora"), "{}", p.body);

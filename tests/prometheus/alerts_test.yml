@@ -78,3 +78,22 @@ tests:
             exp_annotations:
               summary: "A scan has been queued for 1h 15m 0s"
               description: "The queue page marks a job no enrolled microscope can take as unschedulable."
+
+  - interval: 1m
+    input_series:
+      # A 100 GB disk filling from 50 GB free to 5 GB free over the first 45 minutes.
+      - series: 'bloodscan_disk_size_bytes'
+        values: '100000000000x60'
+      - series: 'bloodscan_disk_free_bytes'
+        values: '50000000000-1000000000x45 5000000000x15'
+    alert_rule_test:
+      - eval_time: 30m
+        alertname: BloodscanDiskLow
+        exp_alerts: []
+      - eval_time: 55m
+        alertname: BloodscanDiskLow
+        exp_alerts:
+          - exp_labels: {severity: warning}
+            exp_annotations:
+              summary: "5% of the server's data disk is free"
+              description: "Free space (old recordings and slides under the data directory can go), or grow the disk, before uploads are refused."

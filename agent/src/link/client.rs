@@ -336,10 +336,20 @@ impl Client {
         job_id: &str,
         upload: &StackUpload,
     ) -> Result<StackReceipt, LinkError> {
-        Self::required(
+        let receipt: StackReceipt = Self::required(
             self.post(&format!("/jobs/{job_id}/stacks"), upload).await?,
             "stack upload",
-        )
+        )?;
+        // One line per acknowledgement: a site acknowledged as new twice is a server that
+        // stored it twice (the end-to-end tests count these).
+        tracing::info!(
+            job_id,
+            site_index = upload.site_index,
+            stack_id = receipt.stack_id,
+            duplicate = receipt.duplicate,
+            "stack acknowledged"
+        );
+        Ok(receipt)
     }
 
     /// Ends the attempt.

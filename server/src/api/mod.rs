@@ -50,10 +50,21 @@ pub fn router() -> Router<AppState> {
         .route("/metrics", get(metrics))
 }
 
-/// Liveness: the database answers.
-async fn healthz(State(state): State<AppState>) -> Result<&'static str, ApiError> {
+/// Liveness: the database answers and the data directory has room; the free space follows.
+async fn healthz(State(state): State<AppState>) -> Result<String, ApiError> {
     state.accounts.ping().await?;
-    Ok("ok\n")
+    let dir = &state.config.data_dir;
+    let disk = crate::disk::space(dir).map_err(|e| {
+        ApiError::Internal(format!("reading the free space of {}: {e}", dir.display()))
+    })?;
+    if disk.free_bytes < crate::disk::MIN_FREE_BYTES {
+        return Err(ApiError::InsufficientStorage(format!(
+            "out of disk space: {} bytes free on {}",
+            disk.free_bytes,
+            dir.display()
+        )));
+    }
+    Ok(format!("ok\ndisk_free_bytes {}\n", disk.free_bytes))
 }
 
 async fn metrics(
@@ -87,6 +98,7 @@ async fn metrics(
         waiting: state.queue.waiting(),
         oldest_queued_s: state.queue.oldest_queued_age_s().await?,
         microscopes: counts,
+        disk: crate::disk::space(&state.config.data_dir).ok(),
     };
     let text = state
         .metrics

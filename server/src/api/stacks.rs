@@ -24,7 +24,9 @@ pub fn router() -> Router<AppState> {
     params(("job_id" = String, Path, description = "Job id")),
     request_body = StackUpload,
     responses((status = 201, body = StackReceipt), (status = 200, description = "Already stored", body = StackReceipt),
-              (status = 409, body = ErrorBody), (status = 422, body = ErrorBody)))]
+              (status = 409, body = ErrorBody),
+              (status = 422, description = "Invalid, naming the field: images that are not the stack's, or a stage position beyond any travel or far from where the job's grid puts the site", body = ErrorBody),
+              (status = 507, description = "The server's disk is full: nothing was stored; try again later", body = ErrorBody)))]
 /// Stores a finished site, once.
 pub(super) async fn post_stack(
     State(state): State<AppState>,

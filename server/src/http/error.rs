@@ -51,6 +51,9 @@ pub enum ApiError {
     /// 503: the server is shutting down or overloaded, or its image store does not answer.
     #[error("{0}")]
     Unavailable(String),
+    /// 507: the disk that would hold it is full.
+    #[error("{0}")]
+    InsufficientStorage(String),
     /// 500: our fault; details go to the log, not the client.
     #[error("internal error: {0}")]
     Internal(String),
@@ -69,6 +72,9 @@ impl ApiError {
             ApiError::Invalid(_) => (StatusCode::UNPROCESSABLE_ENTITY, "invalid"),
             ApiError::TooManyRequests { .. } => (StatusCode::TOO_MANY_REQUESTS, "rate_limited"),
             ApiError::Unavailable(_) => (StatusCode::SERVICE_UNAVAILABLE, "unavailable"),
+            ApiError::InsufficientStorage(_) => {
+                (StatusCode::INSUFFICIENT_STORAGE, "insufficient_storage")
+            }
             ApiError::Internal(_) => (StatusCode::INTERNAL_SERVER_ERROR, "internal"),
         }
     }
@@ -94,20 +100,31 @@ impl IntoResponse for ApiError {
             field,
         };
         let mut response = (status, Json(body)).into_response();
-        if let ApiError::TooManyRequests { retry_after_s, .. } = self {
+        let retry_after_s = match self {
+            ApiError::TooManyRequests { retry_after_s, .. } => Some(retry_after_s),
+            // Every 503 is worth another try soon: the store, the budget or a restart.
+            ApiError::Unavailable(_) => Some(UNAVAILABLE_RETRY_AFTER_S),
+            _ => None,
+        };
+        if let Some(s) = retry_after_s {
             response.headers_mut().insert(
                 axum::http::header::RETRY_AFTER,
-                axum::http::HeaderValue::from(retry_after_s),
+                axum::http::HeaderValue::from(s),
             );
         }
         response
     }
 }
 
+/// Seconds a 503 asks a client to wait before trying again.
+pub const UNAVAILABLE_RETRY_AFTER_S: u64 = 5;
+
 impl From<sqlx::Error> for ApiError {
     fn from(e: sqlx::Error) -> Self {
         if crate::storage::rows::unreachable(&e) {
             store_unavailable(&e.to_string())
+        } else if crate::storage::rows::storage_full(&e) {
+            disk_full(&e.to_string())
         } else {
             ApiError::Internal(e.to_string())
         }
@@ -123,10 +140,24 @@ impl From<crate::accounts::AccountError> for ApiError {
     }
 }
 
+/// 507 for a full disk, which the operator must free: its details in the log.
+pub fn disk_full(detail: &str) -> ApiError {
+    tracing::error!(%detail, "out of disk space");
+    ApiError::InsufficientStorage(
+        "the server is out of disk space; nothing was stored (free space, then try again)".into(),
+    )
+}
+
 /// 503 for a database that does not answer: retryable, its details in the log only.
 fn store_unavailable(detail: &str) -> ApiError {
     tracing::warn!(%detail, "the database is not answering");
     ApiError::Unavailable("the database is not answering; try again".into())
+}
+
+impl From<crate::derived::Busy> for ApiError {
+    fn from(e: crate::derived::Busy) -> Self {
+        ApiError::Unavailable(e.to_string())
+    }
 }
 
 impl From<Invalid> for ApiError {
@@ -146,6 +177,7 @@ impl From<JobError> for ApiError {
                 message,
             },
             JobError::Unavailable(detail) => store_unavailable(&detail),
+            JobError::StorageFull(detail) => disk_full(&detail),
             JobError::Store(m) => ApiError::Internal(m),
         }
     }

@@ -54,6 +54,9 @@ pub enum JobError {
     /// The store cannot be reached now (a lost database); trying again later may succeed.
     #[error("job store unavailable: {0}")]
     Unavailable(String),
+    /// The store's disk is full; nothing was written.
+    #[error("job store: no disk space left: {0}")]
+    StorageFull(String),
     /// The store failed; details for the log.
     #[error("job store: {0}")]
     Store(String),

@@ -15,6 +15,8 @@ impl From<sqlx::Error> for JobError {
     fn from(e: sqlx::Error) -> Self {
         if unreachable(&e) {
             JobError::Unavailable(e.to_string())
+        } else if storage_full(&e) {
+            JobError::StorageFull(e.to_string())
         } else {
             JobError::Store(e.to_string())
         }
@@ -28,6 +30,16 @@ impl From<sqlx::Error> for crate::accounts::AccountError {
         } else {
             crate::accounts::AccountError::Failed(e.to_string())
         }
+    }
+}
+
+/// True when `e` says the database's disk is full (SQLite's SQLITE_FULL, PostgreSQL's 53100):
+/// nothing was written, and nothing will be until space is freed.
+pub fn storage_full(e: &sqlx::Error) -> bool {
+    match e {
+        sqlx::Error::Database(db) => db.code().is_some_and(|c| matches!(&*c, "13" | "53100")),
+        sqlx::Error::Io(io) => io.kind() == std::io::ErrorKind::StorageFull,
+        _ => false,
     }
 }
 
@@ -233,7 +245,7 @@ pub fn stack_summaries(
 }
 
 /// `(id, site_index, attempt, x_steps, y_steps, diagnostics_json)` of a stored site.
-pub type SiteRow = (i64, i64, i64, i64, i64, String);
+pub type SiteRow = (i64, i64, i64, i64, i64, String, i64);
 
 /// Site records from their rows and their images' `(stack_id, stack_index, z_steps, sha256)`.
 pub fn site_records(
@@ -249,18 +261,21 @@ pub fn site_records(
         });
     }
     rows.into_iter()
-        .map(|(id, site_index, attempt, x_steps, y_steps, json)| {
-            let diagnostics: StackDiagnostics = serde_json::from_str(&json)
-                .map_err(|e| JobError::Store(format!("stack {id}: {e}")))?;
-            Ok(SiteRecord {
-                site_index: count(site_index),
-                attempt: count(attempt),
-                x_steps,
-                y_steps,
-                diagnostics,
-                images: by_stack.remove(&id).unwrap_or_default(),
-            })
-        })
+        .map(
+            |(id, site_index, attempt, x_steps, y_steps, json, stored_ms)| {
+                let diagnostics: StackDiagnostics = serde_json::from_str(&json)
+                    .map_err(|e| JobError::Store(format!("stack {id}: {e}")))?;
+                Ok(SiteRecord {
+                    site_index: count(site_index),
+                    attempt: count(attempt),
+                    x_steps,
+                    y_steps,
+                    diagnostics,
+                    images: by_stack.remove(&id).unwrap_or_default(),
+                    stored_ms,
+                })
+            },
+        )
         .collect()
 }
 

@@ -122,13 +122,15 @@ fn to_login(parts: &Parts) -> Response {
     Redirect::to(&format!("/login?{query}")).into_response()
 }
 
-/// Only same-site paths may be a login's destination (no `//host` or `https://…`).
+/// Only local paths of printable ASCII may be a login's destination (no `//host`,
+/// `https://…`, spaces or other characters a `Location` header cannot carry); anything else
+/// goes to `/`.
 fn safe_next(next: &str) -> &str {
     let ok = next.starts_with('/')
         && !next.starts_with("//")
         && !next.starts_with("/\\")
-        && !next.chars().any(char::is_control);
-    if ok { next } else { "/jobs" }
+        && next.bytes().all(|b| b.is_ascii_graphic());
+    if ok { next } else { "/" }
 }
 
 /// A failure shown as a page with the API error's status.
@@ -194,8 +196,11 @@ mod tests {
             "/\\evil",
             "jobs",
             "",
+            "/\u{3000}",
+            "/jobs x",
+            "/caf\u{e9}",
         ] {
-            assert_eq!(safe_next(bad), "/jobs", "{bad}");
+            assert_eq!(safe_next(bad), "/", "{bad}");
         }
     }
 

@@ -214,7 +214,9 @@ impl Fleet {
     /// Every expected site of `job`: stored once, missing, or duplicated (by site and by image).
     pub async fn check(&self, job: &str, sites: u32, images_per_site: usize) -> Verdict {
         let stacks = self.api(&format!("/jobs/{job}/stacks")).await;
-        Verdict::of(&stacks, sites, images_per_site)
+        let mut verdict = Verdict::of(&stacks, sites, images_per_site);
+        verdict.duplicated = acknowledged_twice(&self.dir.join("agents"), job);
+        verdict
     }
 }
 
@@ -239,15 +241,46 @@ pub fn spec(columns: u32, rows: u32, save_policy: &str) -> JobSpec {
     }
 }
 
+/// The sites of `job` that the server acknowledged as newly stored more than once, from every
+/// agent's log under `agents_dir` (`agents/NAME/agent.log`; each acknowledgement is a line).
+/// `UNIQUE (job_id, site_index)` makes a second row impossible, so counting rows could never
+/// find a duplicate; a second "new" acknowledgement is what a double store looks like.
+pub fn acknowledged_twice(agents_dir: &std::path::Path, job: &str) -> Vec<u32> {
+    let mut new: BTreeMap<u32, u32> = BTreeMap::new();
+    let field = |line: &str, name: &str| -> Option<String> {
+        let at = line.find(&format!(" {name}="))? + name.len() + 2;
+        let value = line[at..].split(' ').next()?;
+        Some(value.trim_matches('"').to_owned())
+    };
+    for entry in std::fs::read_dir(agents_dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        let log = std::fs::read_to_string(entry.path().join("agent.log")).unwrap_or_default();
+        for line in log.lines().filter(|l| l.contains("stack acknowledged")) {
+            if field(line, "job_id").as_deref() == Some(job)
+                && field(line, "duplicate").as_deref() == Some("false")
+                && let Some(site) = field(line, "site_index").and_then(|s| s.parse().ok())
+            {
+                *new.entry(site).or_default() += 1;
+            }
+        }
+    }
+    new.into_iter()
+        .filter(|&(_, n)| n > 1)
+        .map(|(site, _)| site)
+        .collect()
+}
+
 impl Verdict {
-    /// Classifies every expected site in a job's stack list (`GET /jobs/{id}/stacks`).
+    /// Classifies every expected site in a job's stack list (`GET /jobs/{id}/stacks`); the
+    /// duplicates come from the agents' acknowledgements ([`acknowledged_twice`]).
     pub fn of(stacks: &Value, sites: u32, images_per_site: usize) -> Verdict {
-        let mut counts: BTreeMap<u32, u32> = BTreeMap::new();
+        let mut stored = std::collections::BTreeSet::new();
         let mut images_ok = true;
         for s in stacks.as_array().unwrap() {
-            *counts
-                .entry(s["site_index"].as_u64().unwrap() as u32)
-                .or_default() += 1;
+            stored.insert(s["site_index"].as_u64().unwrap() as u32);
             images_ok &= s["images"].as_array().unwrap().len() == images_per_site;
         }
         let mut verdict = Verdict {
@@ -257,10 +290,10 @@ impl Verdict {
             images_ok,
         };
         for site in 0..sites {
-            match counts.get(&site).copied().unwrap_or(0) {
-                0 => verdict.missing.push(site),
-                1 => verdict.once += 1,
-                _ => verdict.duplicated.push(site),
+            if stored.contains(&site) {
+                verdict.once += 1;
+            } else {
+                verdict.missing.push(site);
             }
         }
         verdict

@@ -82,12 +82,39 @@ async fn the_agent_spools_through_a_server_outage_and_catches_up() {
     fleet
         .wait_for(&job, LIMIT, |v| v["sites_done"].as_u64().unwrap() >= 1)
         .await;
+    let stored_before = fleet.api(&format!("/jobs/{job}")).await["sites_done"]
+        .as_u64()
+        .unwrap();
     fleet.stop_server().await;
-    // Real seconds: the agent is a real process with a real clock; the lease (60 s) outlives it.
-    tokio::time::sleep(Duration::from_secs(4)).await;
+    // The agent scans on with the server gone: sites it finishes wait in its spool (it removes
+    // a site only once the server acknowledges it). Real seconds: the agent is a real process
+    // with a real clock; the lease (60 s) outlives the outage.
+    let spool = agent.config.parent().unwrap().join("spool").join(&job);
+    let spooled = || {
+        std::fs::read_dir(&spool)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.file_name().to_string_lossy().starts_with("site-"))
+            .count()
+    };
+    let deadline = std::time::Instant::now() + Duration::from_secs(90);
+    while spooled() < 2 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the agent spooled {} site(s) in 90 s with the server down ({stored_before} stored before)",
+            spooled()
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     fleet.restart_server().await;
     fleet.wait_for(&job, LIMIT, succeeded).await;
     assert_eq!(fleet.check(&job, 9, IMAGES).await, Verdict::all_once(9));
+    assert_eq!(
+        spooled(),
+        0,
+        "the spool is empty once every site is acknowledged"
+    );
     drop(agent);
 }
 

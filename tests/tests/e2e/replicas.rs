@@ -375,7 +375,8 @@ async fn killed_replica(reach: Reach) {
     .await;
     for job in &jobs {
         let stacks = on_b.get(&format!("/jobs/{job}/stacks")).await;
-        let v = Verdict::of(&stacks, SITES, 3);
+        let mut v = Verdict::of(&stacks, SITES, 3);
+        v.duplicated = crate::harness::acknowledged_twice(&dir.join("agents"), job);
         assert_eq!(
             (v.once, v.missing, v.duplicated),
             (SITES, vec![], vec![]),

@@ -34,6 +34,27 @@ async fn a_scan_downloaded_as_zip_stitches_with_openflexure_stitch() {
     );
     let zip = fleet.dir.join("scan.zip");
     std::fs::write(&zip, r.bytes().await.unwrap()).unwrap();
+    // As unzip sees it (Python's zipfile): names unique, files readable by all (0644), dated.
+    let listing = std::process::Command::new("python3")
+        .args([
+            "-c",
+            "import json,sys,zipfile\nz=zipfile.ZipFile(sys.argv[1])\nprint(json.dumps([[i.filename,(i.external_attr>>16)&0o7777,list(i.date_time)] for i in z.infolist()]))",
+        ])
+        .arg(&zip)
+        .output()
+        .unwrap();
+    assert!(
+        listing.status.success(),
+        "{}",
+        String::from_utf8_lossy(&listing.stderr)
+    );
+    let entries: Vec<(String, u32, Vec<u32>)> = serde_json::from_slice(&listing.stdout).unwrap();
+    let names: std::collections::HashSet<&String> = entries.iter().map(|e| &e.0).collect();
+    assert_eq!(names.len(), entries.len(), "a name repeats: {entries:?}");
+    for (name, mode, date) in &entries {
+        assert_eq!(*mode, 0o644, "{name}: mode {mode:o}");
+        assert!(date[0] >= 2024, "{name}: dated {date:?}");
+    }
     let report = check::run(env!("CARGO_MANIFEST_DIR"), &zip, &fleet.dir.join("stitch"));
     assert_eq!(report["scan_json_sites"], 9, "{report}");
     // The agent's simulated stage has its own backlash and step size; see judge.

@@ -84,6 +84,9 @@ impl PgConfig {
     }
 }
 
+/// Longest a request waits for a pooled connection (or a new one to a database that is down).
+pub const ACQUIRE_TIMEOUT: Duration = Duration::from_secs(1);
+
 /// How long a pooled connection may sit idle before it is checked on its way out of the pool.
 const PING_WHEN_IDLE_FOR: Duration = Duration::from_secs(1);
 
@@ -121,7 +124,9 @@ pub async fn open(config: &PgConfig) -> Result<PgPool, PgError> {
     }
     let pool = PgPoolOptions::new()
         .max_connections(config.max_connections)
-        .acquire_timeout(Duration::from_secs(5))
+        // A database that is down fails a request within a second (a 503 with Retry-After),
+        // rather than every request waiting out sqlx's reconnection attempts.
+        .acquire_timeout(ACQUIRE_TIMEOUT)
         // sqlx pings every connection it hands out, a round trip per request beside the one
         // it already makes on release: only a connection idle long enough to have gone stale
         // (the server restarted, a proxy dropped it) is pinged before use.
