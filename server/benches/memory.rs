@@ -383,6 +383,8 @@ async fn main() {
     // Ten different 10 × 10 slides of 832 × 624 stills, requested at once.
     let mut jobs = Vec::new();
     for j in 0..10u32 {
+        // A microscope per job: the one holding a job is handed it again by every claim.
+        let token = server.microscope(&format!("m{j}")).await;
         let job = server.job(&token, 10, 10).await;
         for site in 0..100 {
             let bytes = still(j * 1000 + site, 832, 624);
@@ -418,6 +420,7 @@ async fn main() {
     // Two 6 × 6 slides of full-size stills at once.
     let mut full = Vec::new();
     for j in 0..2u32 {
+        let token = server.microscope(&format!("full{j}")).await;
         let job = server.job(&token, 6, 6).await;
         for site in 0..36 {
             let bytes = still(50_000 + j * 100 + site, 3280, 2464);
