@@ -136,11 +136,12 @@ impl Server {
         r["token"].as_str().unwrap().to_owned()
     }
 
-    /// Submits a `columns` × `rows` job, claims it as `token`; (job id, attempt).
-    async fn job(&self, token: &str, columns: u32, rows: u32) -> (String, u32) {
+    /// Submits a `columns` × `rows` job for microscope `name`, claims it as `token`; (job id,
+    /// attempt).
+    async fn job(&self, name: &str, token: &str, columns: u32, rows: u32) -> (String, u32) {
         let spec = JobSpec {
             sample_id: "memory".into(),
-            target: Target::Objective("100x-oil".into()),
+            target: Target::Microscope(name.into()),
             grid: Grid {
                 columns,
                 rows,
@@ -363,7 +364,7 @@ async fn main() {
     // The finding: three fields of one 64 × 48 JPEG at (0, 0), (10, 10), (200000, 200000).
     let before = sampler.reset();
     let tiny = still(1, 64, 48);
-    let attack = server.job(&token, 2, 2).await;
+    let attack = server.job("m", &token, 2, 2).await;
     let mut codes = Vec::new();
     for (i, at) in [(0, 0), (10, 10), (200_000, 200_000)]
         .into_iter()
@@ -385,7 +386,7 @@ async fn main() {
     for j in 0..10u32 {
         // A microscope per job: the one holding a job is handed it again by every claim.
         let token = server.microscope(&format!("m{j}")).await;
-        let job = server.job(&token, 10, 10).await;
+        let job = server.job(&format!("m{j}"), &token, 10, 10).await;
         for site in 0..100 {
             let bytes = still(j * 1000 + site, 832, 624);
             assert_eq!(
@@ -421,7 +422,7 @@ async fn main() {
     let mut full = Vec::new();
     for j in 0..2u32 {
         let token = server.microscope(&format!("full{j}")).await;
-        let job = server.job(&token, 6, 6).await;
+        let job = server.job(&format!("full{j}"), &token, 6, 6).await;
         for site in 0..36 {
             let bytes = still(50_000 + j * 100 + site, 3280, 2464);
             assert_eq!(
