@@ -178,6 +178,15 @@ pub struct SiteRecord {
 }
 
 impl SiteRecord {
+    /// Its stage position, as the grid fit reads it.
+    pub fn placed(&self) -> super::grid::Placed {
+        super::grid::Placed {
+            site_index: self.site_index,
+            x_steps: self.x_steps,
+            y_steps: self.y_steps,
+        }
+    }
+
     /// The focused image, if it was kept.
     pub fn focused_image(&self) -> Option<&ImageRef> {
         let record = u32::try_from(self.diagnostics.focused_record()?).ok()?;

@@ -293,21 +293,15 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
     let mut fields = Vec::with_capacity(with_image.len());
     let mut out_of_place = Vec::new();
     let grid = job.spec.grid;
-    let placed: Vec<Placed> = sites
-        .iter()
-        .map(|s| Placed {
-            site_index: s.site_index,
-            x_steps: s.x_steps,
-            y_steps: s.y_steps,
-        })
-        .collect();
+    let placed: Vec<Placed> = sites.iter().map(crate::jobs::SiteRecord::placed).collect();
     let lattice = crate::jobs::grid::fit(&grid, &placed);
     // Sized before anything is decoded: the fields at a scale that fits the budget, admitted
     // for their estimate (stills arrive in the camera's one size, the first one's header says).
     let first = crate::recordings::read_blob(state, &with_image[0].1).await?;
     let (w0, h0) = crate::jpeg::dimensions(&first)
         .map_err(|e| ApiError::Internal(format!("reading image {}: {e}", with_image[0].1)))?;
-    drop(first);
+    // Decoded first in the loop below rather than read from the store again.
+    let mut first = Some(first);
     let plan = plan_scale(
         &grid,
         with_image.len(),
@@ -328,7 +322,10 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
         );
     }
     for (s, sha) in &with_image {
-        let jpeg = crate::recordings::read_blob(state, sha).await?;
+        let jpeg = match first.take() {
+            Some(jpeg) => jpeg,
+            None => crate::recordings::read_blob(state, sha).await?,
+        };
         let limits = state.config.image_limits;
         let halvings = plan.halvings;
         let (w, h, rgb) = tokio::task::spawn_blocking(move || {
@@ -600,14 +597,7 @@ mod tests {
             overlap: 0.4,
         };
         let sites = [site(0, 0, 0), site(1, 10, 10), site(2, 200_000, 200_000)];
-        let placed: Vec<Placed> = sites
-            .iter()
-            .map(|s| Placed {
-                site_index: s.site_index,
-                x_steps: s.x_steps,
-                y_steps: s.y_steps,
-            })
-            .collect();
+        let placed: Vec<Placed> = sites.iter().map(SiteRecord::placed).collect();
         let lattice = fit(&grid, &placed).unwrap();
         let corners: Vec<[f64; 2]> = sites
             .iter()
@@ -641,14 +631,7 @@ mod tests {
                 site(i, 600 * c + if i == 4 { 7 } else { 0 }, 450 * r)
             })
             .collect();
-        let placed: Vec<Placed> = sites
-            .iter()
-            .map(|s| Placed {
-                site_index: s.site_index,
-                x_steps: s.x_steps,
-                y_steps: s.y_steps,
-            })
-            .collect();
+        let placed: Vec<Placed> = sites.iter().map(SiteRecord::placed).collect();
         let lattice = fit(&grid, &placed).unwrap();
         let at = |i: usize| grid_place_px(&grid, Some(&lattice), &sites[i], 100, 75).0;
         assert_eq!(at(1), [60.0, 0.0]);
