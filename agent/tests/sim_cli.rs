@@ -260,7 +260,7 @@ fn compare_writes_every_file_and_key() {
     // A short table for people, the methods side by side; the rest is in the files.
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
-        stdout.starts_with("| | plain | smart-paper | smart |"),
+        stdout.starts_with("| 9 × 10 steps | plain | smart-paper | smart |"),
         "{stdout}"
     );
     assert!(stdout.contains("| unflagged misses |"), "{stdout}");
@@ -287,7 +287,10 @@ fn compare_writes_every_file_and_key() {
             "failsafe_trips",
             "warnings",
             "modelled_s_per_site",
-            "modelled_min_per_10x10x9_scan",
+            "modelled_min_per_10x10_scan",
+            "accepted_out_of_focus",
+            "images",
+            "dz_steps",
         ] {
             assert!(!s[key].is_null(), "{m}: {key} missing");
         }
@@ -305,6 +308,52 @@ fn compare_writes_every_file_and_key() {
 }
 
 #[test]
+fn evaluate_takes_any_stack_a_job_may_ask_for() {
+    for (images, dz) in [("3", "10"), ("15", "6")] {
+        let dir = std::env::temp_dir().join(format!(
+            "bloodscan-eval-shape-{images}-{}",
+            std::process::id()
+        ));
+        let out = agent(&[
+            "evaluate",
+            "--sites",
+            "2",
+            "--images",
+            images,
+            "--dz-steps",
+            dz,
+            "--out",
+            dir.to_str().unwrap(),
+        ]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            stdout.starts_with(&format!("| {images} × {dz} steps | smart |")),
+            "{stdout}"
+        );
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap())
+                .unwrap();
+        let n: usize = images.parse().unwrap();
+        assert_eq!(s["images"], n);
+        assert_eq!(s["sharpest_index_histogram"].as_array().unwrap().len(), n);
+        // Both sites focused: a 3-image job is judged over 7 and keeps the central 3.
+        assert_eq!(s["failed"], 0, "{stdout}");
+        assert_eq!(s["accepted_out_of_focus"], 0, "{stdout}");
+        let csv = std::fs::read_to_string(dir.join("stacks.csv")).unwrap();
+        assert!(
+            csv.lines().skip(1).all(|l| l.contains(",accepted,")),
+            "{csv}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
+
+#[test]
 fn bad_evaluation_arguments_fail_before_any_motion() {
     let dir = std::env::temp_dir().join(format!("bloodscan-eval-bad-{}", std::process::id()));
     for (args, needle) in [
@@ -312,6 +361,9 @@ fn bad_evaluation_arguments_fail_before_any_motion() {
         (vec!["--sites", "0"], "--sites"),
         (vec!["--method", "plain,smart"], "--compare"),
         (vec!["--sites", "100000000"], "--sites"),
+        (vec!["--images", "4"], "--images must be odd, 3–31, got 4"),
+        (vec!["--images", "33"], "--images must be odd, 3–31, got 33"),
+        (vec!["--dz-steps", "0"], "--dz-steps must be 1–200, got 0"),
     ] {
         let out = agent(&[&["evaluate", "--out", dir.to_str().unwrap()][..], &args].concat());
         assert_refused(&out, 1, needle);

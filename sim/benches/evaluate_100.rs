@@ -37,6 +37,6 @@ fn main() {
     );
     println!(
         "  central three {:.3}, p95 focus error {:.3} µm, {:.1} min per 10x10x9 scan",
-        s.central_three_fraction, s.focus_error_um.p95, s.modelled_min_per_10x10x9_scan
+        s.central_three_fraction, s.focus_error_um.p95, s.modelled_min_per_10x10_scan
     );
 }

@@ -35,6 +35,7 @@ fn main() {
         EvalMethod::Scan(Method::Smart),
         sites,
         1,
+        bloodscan_sim::evaluate::StackShape::default(),
         &out,
         |_, _, _| {},
     )

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use bloodscan_microscope::hardware::openflexure::ApiVersion;
 use clap::Subcommand;
 
+use crate::evaluate::StackShape;
 use crate::fault::Fault;
 use crate::realtime::RealtimeSim;
 use crate::scenario::Scenario;
@@ -38,6 +39,12 @@ pub enum Command {
         /// Seed of the simulated microscope and slide.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Images per stack, as a job asks for them: odd, 3–31.
+        #[arg(long, default_value_t = 9)]
+        images: usize,
+        /// Spacing of the stack's images, steps (10 = the paper's 0.5 µm): 1–200.
+        #[arg(long, default_value_t = 10)]
+        dz_steps: i64,
         /// Output directory for stacks.csv and summary.json.
         #[arg(long)]
         out: PathBuf,
@@ -66,10 +73,20 @@ pub fn run(command: Command) -> anyhow::Result<()> {
             method,
             sites,
             seed,
+            images,
+            dz_steps,
             out,
             via,
             ..
-        } => suite(&dir, method, sites, seed, &out, &via),
+        } => suite(
+            &dir,
+            method,
+            sites,
+            seed,
+            StackShape { images, dz_steps },
+            &out,
+            &via,
+        ),
         Command::Evaluate {
             scenario,
             suite: None,
@@ -77,10 +94,22 @@ pub fn run(command: Command) -> anyhow::Result<()> {
             compare,
             sites,
             seed,
+            images,
+            dz_steps,
             out,
             via,
             json,
-        } => evaluate(scenario, method, compare, sites, seed, &out, &via, json),
+        } => evaluate(
+            scenario,
+            method,
+            compare,
+            sites,
+            seed,
+            StackShape { images, dz_steps },
+            &out,
+            &via,
+            json,
+        ),
         Command::Sim { command } => sim(command),
     }
 }
@@ -227,10 +256,12 @@ fn suite(
     method: Option<String>,
     sites: usize,
     seed: u64,
+    shape: StackShape,
     out: &std::path::Path,
     via: &str,
 ) -> anyhow::Result<()> {
     use crate::evaluate::{EvalMethod, Via};
+    shape.validate()?;
     if via.parse::<Via>()? != Via::Direct {
         anyhow::bail!("--suite runs on the simulator directly (no --via)");
     }
@@ -242,7 +273,7 @@ fn suite(
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
         .progress_chars("=> "),
     );
-    let rows = crate::suite::run(dir, method, sites, seed, out, |name, done, _| {
+    let rows = crate::suite::run(dir, method, sites, seed, shape, out, |name, done, _| {
         bar.set_prefix(name.to_string());
         bar.set_position(done as u64);
     })?;
@@ -254,7 +285,10 @@ fn suite(
         out.join("suite.json"),
         serde_json::to_string_pretty(&rows)? + "\n",
     )?;
-    println!("{method}, {sites} sites per scenario, seed {seed}\n\n{table}");
+    println!(
+        "{method}, {sites} sites per scenario, stacks of {} × {} steps, seed {seed}\n\n{table}",
+        shape.images, shape.dz_steps
+    );
     Ok(())
 }
 
@@ -265,6 +299,7 @@ fn evaluate(
     compare: bool,
     sites: usize,
     seed: u64,
+    shape: StackShape,
     out: &std::path::Path,
     via: &str,
     json: bool,
@@ -298,7 +333,7 @@ fn evaluate(
         );
         bar.set_prefix(m.name());
         let (rows, diags, summary) =
-            evaluate::evaluate_via(&scenario, m, sites, seed, via, |done, _| {
+            evaluate::evaluate_via(&scenario, m, sites, seed, shape, via, |done, _| {
                 bar.set_position(done as u64)
             })?;
         bar.finish();

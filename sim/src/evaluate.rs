@@ -160,6 +160,8 @@ pub struct StackRow {
     pub focus_error_um: Option<f64>,
     /// True defocus (signed) of the focused image, µm.
     pub focus_defocus_um: Option<f64>,
+    /// True |defocus| of the final stack's image nearest focus, µm (none without a stack).
+    pub nearest_image_um: Option<f64>,
     /// Restarts.
     pub restarts: u32,
     /// Extensions.
@@ -205,6 +207,9 @@ pub struct Summary {
     pub unflagged_misses: usize,
     /// Stacks flagged for review: accepted with a warning, or not accepted.
     pub flagged: usize,
+    /// Stacks accepted though every image of them lies beyond the depth of field: a stack of
+    /// nothing called focused.
+    pub accepted_out_of_focus: usize,
     /// Sites reported as holding no sample.
     pub no_sample: usize,
     /// Restarts in all.
@@ -223,8 +228,12 @@ pub struct Summary {
     pub procedure_s_mean: f64,
     /// Its standard deviation, s.
     pub procedure_s_sd: f64,
-    /// A 10×10×9 scan at that rate, minutes.
-    pub modelled_min_per_10x10x9_scan: f64,
+    /// A 10 × 10 scan of these stacks at that rate, minutes.
+    pub modelled_min_per_10x10_scan: f64,
+    /// Images per stack.
+    pub images: usize,
+    /// Their spacing, steps.
+    pub dz_steps: i64,
     /// Depth of field used for the thresholds, µm.
     pub depth_of_field_um: f64,
     /// The seed.
@@ -264,8 +273,46 @@ fn under_test(microscope: SimMicroscope, via: Via) -> Result<UnderTest, Evaluate
     })
 }
 
-/// Runs `method` over `sites` sites of `scenario`, reproducibly from `seed`; `progress(done, total)`
-/// after each site.
+/// The stack each site takes, as a job asks for it: images and their spacing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct StackShape {
+    /// Images per stack: odd, 3–31 (what the API accepts).
+    pub images: usize,
+    /// Spacing, steps: 1–200 (what the API accepts).
+    pub dz_steps: i64,
+}
+
+impl Default for StackShape {
+    fn default() -> Self {
+        let s = StackSettings::default();
+        Self {
+            images: s.images,
+            dz_steps: s.dz_steps,
+        }
+    }
+}
+
+impl StackShape {
+    /// Refuses a shape no job could ask for, before anything moves.
+    pub fn validate(&self) -> Result<(), EvaluateError> {
+        if !(3..=31).contains(&self.images) || self.images.is_multiple_of(2) {
+            return Err(EvaluateError::Invalid(format!(
+                "--images must be odd, 3–31, got {}",
+                self.images
+            )));
+        }
+        if !(1..=200).contains(&self.dz_steps) {
+            return Err(EvaluateError::Invalid(format!(
+                "--dz-steps must be 1–200, got {}",
+                self.dz_steps
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// Runs `method` over `sites` sites of `scenario` with the default stack, reproducibly from
+/// `seed`; `progress(done, total)` after each site.
 pub fn evaluate(
     scenario: &Scenario,
     method: EvalMethod,
@@ -273,10 +320,19 @@ pub fn evaluate(
     seed: u64,
     progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<StackRow>, Vec<StackDiagnostics>, Summary), EvaluateError> {
-    evaluate_via(scenario, method, sites, seed, Via::Direct, progress)
+    evaluate_via(
+        scenario,
+        method,
+        sites,
+        seed,
+        StackShape::default(),
+        Via::Direct,
+        progress,
+    )
 }
 
-/// [`evaluate`] with the procedures reaching the simulator `via` a backend and its double.
+/// [`evaluate`] with stacks of `shape` and the procedures reaching the simulator `via` a
+/// backend and its double.
 /// Through a double, durations are real seconds at the double's speed and frames are
 /// rendered as the clock demands, so outcomes match the direct run within noise, not exactly.
 pub fn evaluate_via(
@@ -284,9 +340,11 @@ pub fn evaluate_via(
     method: EvalMethod,
     sites: usize,
     seed: u64,
+    shape: StackShape,
     via: Via,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<(Vec<StackRow>, Vec<StackDiagnostics>, Summary), EvaluateError> {
+    shape.validate()?;
     if sites == 0 || sites > MAX_SITES as usize {
         return Err(EvaluateError::Invalid(format!(
             "--sites must be 1–{MAX_SITES}, got {sites}"
@@ -335,9 +393,12 @@ pub fn evaluate_via(
         .sites(&stage.travel())
         .map_err(|e| EvaluateError::Invalid(e.to_string()))?;
     let mut focus = match method {
-        EvalMethod::Scan(m) => {
-            EvalFocus::Scan(Box::new(MethodFocus::new(m, Resolution::DOWNSAMPLED)))
-        }
+        EvalMethod::Scan(m) => EvalFocus::Scan(Box::new(MethodFocus::configured(
+            m,
+            Resolution::DOWNSAMPLED,
+            shape.images,
+            shape.dz_steps,
+        ))),
         other => EvalFocus::AutofocusOnly(other),
     };
     let (mut rows, mut diags) = (Vec::with_capacity(sites), Vec::with_capacity(sites));
@@ -362,6 +423,10 @@ pub fn evaluate_via(
                 .and_then(|k| mine.get(k))
                 .map(|&(_, dz)| dz)
         };
+        let nearest_image_um = (0..d.stack.len())
+            .filter(|&k| d.stack[k].in_final_stack)
+            .filter_map(|k| mine.get(k).map(|&(_, dz)| dz.abs()))
+            .min_by(f64::total_cmp);
         let now = clock.now_s();
         rows.push(StackRow {
             site: site.index,
@@ -372,6 +437,7 @@ pub fn evaluate_via(
             focused_index: d.focused_index,
             focus_error_um: defocus.map(f64::abs),
             focus_defocus_um: defocus,
+            nearest_image_um,
             restarts: d.restarts,
             extensions: d.extensions,
             warnings: d.warnings.len(),
@@ -390,7 +456,10 @@ pub fn evaluate_via(
         &diags,
         dof,
         seed,
-        focus.images(),
+        StackShape {
+            images: focus.images(),
+            dz_steps: shape.dz_steps,
+        },
         wall.elapsed().as_secs_f64(),
     );
     Ok((rows, diags, summary))
@@ -463,9 +532,10 @@ fn summarise(
     diags: &[StackDiagnostics],
     dof: f64,
     seed: u64,
-    images: usize,
+    shape: StackShape,
     wall_s: f64,
 ) -> Summary {
+    let images = shape.images;
     let mut hist = vec![0u64; images];
     for r in rows {
         if let Some(i) = r.sharpest_index.filter(|&i| (i as usize) < images) {
@@ -513,6 +583,12 @@ fn summarise(
             .filter(|(r, d)| !flagged(d) && r.focus_error_um.is_none_or(|e| e > dof))
             .count(),
         flagged: diags.iter().filter(|d| flagged(d)).count(),
+        accepted_out_of_focus: rows
+            .iter()
+            .filter(|r| {
+                r.outcome == StackOutcome::Accepted && r.nearest_image_um.is_none_or(|e| e > dof)
+            })
+            .count(),
         no_sample: rows
             .iter()
             .filter(|r| r.outcome == StackOutcome::NoSample)
@@ -531,7 +607,9 @@ fn summarise(
         modelled_s_per_site,
         procedure_s_mean,
         procedure_s_sd,
-        modelled_min_per_10x10x9_scan: modelled_s_per_site * 100.0 / 60.0,
+        modelled_min_per_10x10_scan: modelled_s_per_site * 100.0 / 60.0,
+        images,
+        dz_steps: shape.dz_steps,
         depth_of_field_um: dof,
         seed,
         wall_s,
@@ -555,12 +633,12 @@ pub fn write(
     };
     std::fs::create_dir_all(dir).map_err(err(dir))?;
     let mut csv = String::from(
-        "site,x_steps,y_steps,outcome,sharpest_index,focused_index,focus_error_um,focus_defocus_um,restarts,extensions,warnings,modelled_s,procedure_s\n",
+        "site,x_steps,y_steps,outcome,sharpest_index,focused_index,focus_error_um,focus_defocus_um,nearest_image_um,restarts,extensions,warnings,modelled_s,procedure_s\n",
     );
     let opt = |v: Option<String>| v.unwrap_or_default();
     for r in rows {
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{:.3},{:.3}\n",
             r.site,
             r.x_steps,
             r.y_steps,
@@ -572,6 +650,7 @@ pub fn write(
             opt(r.focused_index.map(|v| v.to_string())),
             opt(r.focus_error_um.map(|v| format!("{v:.4}"))),
             opt(r.focus_defocus_um.map(|v| format!("{v:.4}"))),
+            opt(r.nearest_image_um.map(|v| format!("{v:.4}"))),
             r.restarts,
             r.extensions,
             r.warnings,
@@ -612,7 +691,7 @@ pub fn summary_table(summaries: &[Summary]) -> String {
         }
     }
     type Row = (&'static str, fn(&Summary) -> String);
-    let rows: [Row; 8] = [
+    let rows: [Row; 9] = [
         ("stacks", |s| s.stacks.to_string()),
         ("sharpest image in the central three", |s| {
             pct(s.central_three_fraction)
@@ -627,15 +706,22 @@ pub fn summary_table(summaries: &[Summary]) -> String {
             )
         }),
         ("unflagged misses", |s| s.unflagged_misses.to_string()),
+        ("accepted with every image out of focus", |s| {
+            s.accepted_out_of_focus.to_string()
+        }),
         ("flagged for review", |s| s.flagged.to_string()),
         ("restarts / extensions", |s| {
             format!("{} / {}", s.restarts, s.extensions)
         }),
-        ("10 × 10 × 9 scan, modelled", |s| {
-            format!("{:.0} min", s.modelled_min_per_10x10x9_scan)
+        ("10 × 10 scan of these stacks, modelled", |s| {
+            format!("{:.0} min", s.modelled_min_per_10x10_scan)
         }),
     ];
-    let mut table = String::from("|");
+    // The corner names the stack: images × spacing.
+    let mut table = summaries.first().map_or_else(
+        || "|".to_string(),
+        |s| format!("| {} × {} steps", s.images, s.dz_steps),
+    );
     for s in summaries {
         table.push_str(&format!(" | {}", s.method.name()));
     }

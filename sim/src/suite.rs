@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Serialize;
 
-use crate::evaluate::{self, EvalMethod, EvaluateError, Summary};
+use crate::evaluate::{self, EvalMethod, EvaluateError, StackShape, Summary, Via};
 use crate::scenario::{SampleKind, Scenario};
 
 /// The suite's scenarios: every `*.toml` in `dir`, by name.
@@ -50,22 +50,29 @@ pub struct SuiteRow {
     pub summary: Summary,
 }
 
-/// Evaluates `method` on every scenario of `dir` over `sites` sites from `seed`, writing each
-/// one's `stacks.csv`, `summary.json` and `diagnostics.jsonl` under `out/NAME/`; `progress(scenario, done, total)`.
+/// Evaluates `method` on every scenario of `dir` over `sites` sites of stacks of `shape` from
+/// `seed`, writing each one's `stacks.csv`, `summary.json` and `diagnostics.jsonl` under
+/// `out/NAME/`; `progress(scenario, done, total)`.
 pub fn run(
     dir: &Path,
     method: EvalMethod,
     sites: usize,
     seed: u64,
+    shape: StackShape,
     out: &Path,
     mut progress: impl FnMut(&str, usize, usize),
 ) -> Result<Vec<SuiteRow>, EvaluateError> {
     let mut rows = Vec::new();
     for (name, scenario) in scenarios(dir)? {
-        let (stacks, diags, summary) =
-            evaluate::evaluate(&scenario, method, sites, seed, |done, total| {
-                progress(&name, done, total)
-            })?;
+        let (stacks, diags, summary) = evaluate::evaluate_via(
+            &scenario,
+            method,
+            sites,
+            seed,
+            shape,
+            Via::Direct,
+            |done, total| progress(&name, done, total),
+        )?;
         evaluate::write(&out.join(&name), &stacks, &diags, &summary)?;
         rows.push(SuiteRow {
             has_sample: scenario.sample.kind != SampleKind::Empty,
@@ -77,28 +84,29 @@ pub fn run(
 }
 
 /// The table as Markdown: centred (central three), exact centre, p95 and max true error,
-/// unflagged misses, flagged, failed, no-sample sites, modelled minutes per 10 × 10 × 9 scan and
-/// per site.
+/// unflagged misses, stacks accepted with every image out of focus, flagged, failed, no-sample
+/// sites, modelled minutes per 10 × 10 scan and per site.
 pub fn table(rows: &[SuiteRow]) -> String {
     let mut t = String::from(
-        "| scenario | centred | exact centre | p95 µm | max µm | unflagged | flagged | failed | no sample | min/scan | s/site |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| scenario | centred | exact centre | p95 µm | max µm | unflagged | accepted out of focus | flagged | failed | no sample | min/scan | s/site |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let s = &r.summary;
         let _ = writeln!(
             t,
-            "| {} | {:.1} % | {:.1} % | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} |",
+            "| {} | {:.1} % | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} |",
             r.scenario,
             100.0 * s.central_three_fraction,
             100.0 * s.exact_centre_fraction,
             um(s.focus_error_um.p95),
             um(s.focus_error_um.max),
             s.unflagged_misses,
+            s.accepted_out_of_focus,
             s.flagged,
             s.failed,
             s.no_sample,
-            s.modelled_min_per_10x10x9_scan,
+            s.modelled_min_per_10x10_scan,
             s.modelled_s_per_site,
         );
     }

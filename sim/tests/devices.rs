@@ -19,7 +19,7 @@ use bloodscan_microscope::hardware::{
 };
 use bloodscan_protocol::Method;
 use bloodscan_sim::SimMicroscope;
-use bloodscan_sim::evaluate::{EvalMethod, Via, evaluate_via};
+use bloodscan_sim::evaluate::{EvalMethod, StackShape, Via, evaluate_via};
 use bloodscan_sim::fault::Fault;
 use bloodscan_sim::realtime::RealtimeSim;
 use bloodscan_sim::scenario::Scenario;
@@ -324,6 +324,7 @@ fn outcomes(via: Via, sites: usize) -> Outcome {
         EvalMethod::Scan(Method::Smart),
         sites,
         3,
+        StackShape::default(),
         via,
         |_, _| {},
     )

@@ -152,3 +152,40 @@ fn capture_failures_are_retaken_and_never_pass_unflagged() {
         "a rejected still stays out of the final stack"
     );
 }
+
+#[test]
+fn every_stack_size_a_job_may_ask_for_is_centred_and_none_is_accepted_out_of_focus() {
+    use bloodscan_sim::evaluate::{StackShape, Via, evaluate_via};
+    let sc = Scenario::default_blood();
+    // The smallest stack and a small one (both judged over 7, the central 3 or 5 kept) and a
+    // large one, on seeds of their own.
+    let runs: Vec<_> = std::thread::scope(|scope| {
+        let handles: Vec<_> = [(3, 10, 7), (5, 10, 8), (15, 10, 9)]
+            .map(|(images, dz_steps, seed)| {
+                let sc = &sc;
+                scope.spawn(move || {
+                    let shape = StackShape { images, dz_steps };
+                    let m = EvalMethod::Scan(Method::Smart);
+                    let s = evaluate_via(sc, m, 9, seed, shape, Via::Direct, |_, _| {})
+                        .unwrap()
+                        .2;
+                    (images, s)
+                })
+            })
+            .into();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (images, s) in runs {
+        assert_eq!(s.images, images);
+        assert_eq!(s.sharpest_index_histogram.len(), images);
+        assert_eq!(s.failed, 0, "{images} images: {s:?}");
+        assert!(
+            s.central_three_fraction >= 0.99,
+            "{images} images: {:?}",
+            s.sharpest_index_histogram
+        );
+        assert!(s.focus_error_um.p95 <= 0.5, "{images} images: {s:?}");
+        assert_eq!(s.unflagged_misses, 0, "{images} images");
+        assert_eq!(s.accepted_out_of_focus, 0, "{images} images");
+    }
+}

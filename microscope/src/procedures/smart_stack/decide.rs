@@ -9,7 +9,7 @@
 use bloodscan_focus::{CurveAnalysis, LagMethod, LagSearch, PeakVerdict, ReadoutLine, curve_lag};
 use bloodscan_protocol::{CurveRecord, CurveSample, FitRecord, StackOutcome};
 
-use super::judge::{Next, Shot, StackMetric, Verdict, fit_record, judge, outlier};
+use super::judge::{Evidence, Next, Shot, StackMetric, Verdict, fit_record, judge, outlier};
 use super::memory::SiteMemory;
 use super::settings::{
     FAINT_PEAK_OF_BACKGROUND, LOCAL_WEIGHT, SURFACE_AGREES_STEPS, SmartStackSettings,
@@ -30,6 +30,25 @@ fn relative_spread(sweep: &Sweep) -> Option<f64> {
     v.sort_by(f64::total_cmp);
     let median = v[v.len() / 2];
     (median > 0.0).then(|| (v[v.len() - 1] - v[0]) / median)
+}
+
+/// A sweep needs this many frames for its estimate to be trusted over a neighbour's peak.
+const STRONG_SWEEP_FRAMES: usize = 12;
+
+/// Why a sweep's estimate of focus is weak, if it is: few frames, a peak not clear, or a lag
+/// assumed rather than measured.
+fn sweep_weakness(frames: usize, verdict: &PeakVerdict, lag_measured: bool) -> Option<String> {
+    let mut why = Vec::new();
+    if frames < STRONG_SWEEP_FRAMES {
+        why.push(format!("{frames} frames"));
+    }
+    if *verdict != PeakVerdict::Clear {
+        why.push(verdict.to_string());
+    }
+    if !lag_measured {
+        why.push("lag assumed".to_string());
+    }
+    (!why.is_empty()).then(|| why.join(", "))
 }
 
 /// What the hardware just did, as the machine needs to know it.
@@ -135,6 +154,8 @@ pub struct Learned {
     pub offset_seen_steps: Option<f64>,
     /// The site and its fitted peak: (x, y, z) steps.
     pub focused: (i64, i64, f64),
+    /// The final stack's sharpest still, bytes (JPEG-judged stacks only).
+    pub focus_still_bytes: Option<f64>,
 }
 
 /// A note for the site's record, in the order decided.
@@ -221,6 +242,10 @@ pub struct SmartStack {
     /// Images still to take below the stack, and those taken so far.
     below_left: usize,
     below: Vec<Shot>,
+    /// Why the sweep's estimate is weak (few frames, a misshapen peak, a lag assumed), if it is.
+    sweep_weak: Option<String>,
+    /// The z ranges of the stacks judged so far, steps: where focus was looked for.
+    tried: Vec<(i64, i64)>,
 }
 
 fn um_to_steps(um: f64) -> f64 {
@@ -264,6 +289,8 @@ impl SmartStack {
             retakes_here: 0,
             below_left: 0,
             below: Vec::new(),
+            sweep_weak: None,
+            tried: Vec::new(),
         })
     }
 
@@ -277,9 +304,19 @@ impl SmartStack {
         &self.findings
     }
 
-    /// The records of the stack as it stands (the final stack once done).
+    /// The records of the stack as it stands (the final stack once done): the central
+    /// `stack.images` of the images judged.
     pub fn current_records(&self) -> Vec<usize> {
-        self.shots.iter().map(|s| s.record).collect()
+        self.shots[self.kept()].iter().map(|s| s.record).collect()
+    }
+
+    /// Which of the judged images are kept: all of them, or the central `stack.images` of a
+    /// stack judged over more (a small stack's).
+    fn kept(&self) -> std::ops::Range<usize> {
+        let n = self.shots.len();
+        let k = self.s.stack.images.min(n);
+        let start = (n - k) / 2;
+        start..start + k
     }
 
     fn decide_note(&mut self, text: String) {
@@ -417,17 +454,7 @@ impl SmartStack {
                 "JPEG size unusable here ({}): this site is focused with the binned Laplacian",
                 a1.verdict
             ));
-            let step = um_to_steps(LAPLACIAN_SEARCH_STEP_UM).round().max(1.0) as i64;
-            let half = um_to_steps(self.range_um / 2.0).round() as i64;
-            let centre = self.centre_z_steps.round() as i64;
-            self.sweep_range_z_steps = (centre - half, centre + half);
-            self.search_step_z_steps = step;
-            self.search_next_z_steps = centre - half;
-            self.phase = Phase::BelowLaplacianSearch;
-            return Ok(Step::MoveTo {
-                z_steps: centre - half - self.s.approach_margin_steps,
-                purpose: "laplacian search: below the range",
-            });
+            return Ok(self.start_laplacian_search());
         }
         // 2. Back below focus, then a second, shorter curve on the rising flank.
         let p1 = um_to_steps(a1.peak.z_um);
@@ -442,6 +469,23 @@ impl SmartStack {
             to_z_steps: z2_end,
             purpose: "second curve",
         })
+    }
+
+    /// The stepwise Laplacian search through the sweep's range (slow, but it needs no frame
+    /// stream and peaks at focus where JPEG size does not).
+    fn start_laplacian_search(&mut self) -> Step {
+        let step = um_to_steps(LAPLACIAN_SEARCH_STEP_UM).round().max(1.0) as i64;
+        let half = um_to_steps(self.range_um / 2.0).round() as i64;
+        let centre = self.centre_z_steps.round() as i64;
+        self.sweep_range_z_steps = (centre - half, centre + half);
+        self.search_step_z_steps = step;
+        self.search_next_z_steps = centre - half;
+        self.search.clear();
+        self.phase = Phase::BelowLaplacianSearch;
+        Step::MoveTo {
+            z_steps: centre - half - self.s.approach_margin_steps,
+            purpose: "laplacian search: below the range",
+        }
     }
 
     fn laplacian_searched(&mut self) -> Result<Step, ProcedureError> {
@@ -487,6 +531,7 @@ impl SmartStack {
                 "smart stack: a second curve without a first".into(),
             ));
         };
+        let mut lag_measured = true;
         let lag_um = match (first.curve(), second.curve()) {
             (Ok(c1), Ok(c2)) => match curve_lag(
                 &c1,
@@ -502,14 +547,17 @@ impl SmartStack {
                     self.warn(format!(
                         "second curve: lag not measurable ({e}); assuming none"
                     ));
+                    lag_measured = false;
                     0.0
                 }
             },
             _ => {
                 self.warn("second curve: too few frames; assuming no lag".into());
+                lag_measured = false;
                 0.0
             }
         };
+        self.sweep_weak = sweep_weakness(first.samples.len(), &a1.verdict, lag_measured);
         let lag = um_to_steps(lag_um);
         self.findings.lag_steps = Some(lag);
         let p1 = um_to_steps(a1.peak.z_um);
@@ -525,7 +573,18 @@ impl SmartStack {
         if self.s.improvements.surface_prediction
             && let Some(local) = self.memory.predict_next(self.at.x_steps, self.at.y_steps)
         {
-            if (local - predicted).abs() <= SURFACE_AGREES_STEPS {
+            if let Some(weak) = self.sweep_weak.clone()
+                && (local - predicted).abs() > SURFACE_AGREES_STEPS
+            {
+                // Weak evidence does not overrule a neighbour's fitted peak: a stack's peak is
+                // good to a step or two, a misshapen sweep of a few frames to tens of µm.
+                self.decide_note(format!(
+                    "the last site's fitted peak says z {local:.0}, {:.0} steps from the sweep, \
+                     whose estimate is weak ({weak}): trusting the last site",
+                    local - predicted
+                ));
+                predicted = local;
+            } else if (local - predicted).abs() <= SURFACE_AGREES_STEPS {
                 let combined = LOCAL_WEIGHT * local + (1.0 - LOCAL_WEIGHT) * predicted;
                 self.decide_note(format!(
                     "the last site's fitted peak, carried along the focal plane, puts focus at z \
@@ -565,7 +624,7 @@ impl SmartStack {
 
     /// Step 3: a (possibly undershooting) move to the stack start, approached from below.
     fn begin_attempt(&mut self) -> Step {
-        let n = self.s.stack.images as i64;
+        let n = self.s.judged_images() as i64;
         let dz = self.s.stack.dz_steps;
         let half_stack = (n - 1) / 2;
         self.start_z_steps =
@@ -649,7 +708,7 @@ impl SmartStack {
             return self.judged();
         }
         self.shots.push(shot);
-        let n = self.s.stack.images;
+        let n = self.s.judged_images();
         if self.shots.len() < n {
             return Ok(Step::Capture {
                 z_steps: self.start_z_steps + self.shots.len() as i64 * self.s.stack.dz_steps,
@@ -662,8 +721,17 @@ impl SmartStack {
 
     /// Step 4: judge the full stack; accept, restart lower, or extend upward, all bounded.
     fn judged(&mut self) -> Result<Step, ProcedureError> {
-        let verdict = judge(&self.shots, &self.s, self.reference.as_ref())?;
+        let evidence = Evidence {
+            sweep: self.reference.as_ref(),
+            focus_still_bytes: (self.sweep_weak.is_some() && self.metric == StackMetric::JpegSize)
+                .then(|| self.memory.focus_still_reference())
+                .flatten(),
+        };
+        let verdict = judge(&self.shots, &self.s, &evidence)?;
         self.findings.fit = Some(fit_record(&verdict.fit));
+        if let (Some(first), Some(last)) = (self.shots.first(), self.shots.last()) {
+            self.tried.push((first.z_steps, last.z_steps));
+        }
         if let Next::Extend(why) | Next::ExtendDown(why, _) = &verdict.next
             && self.extensions >= self.s.max_extensions
         {
@@ -679,10 +747,16 @@ impl SmartStack {
                 self.accept(&verdict)?;
                 let peak = verdict.peak_z_steps;
                 // The offset belongs to the JPEG sweep; a Laplacian site teaches nothing of it.
+                let jpeg = self.metric == StackMetric::JpegSize;
                 let learned = Learned {
-                    offset_seen_steps: (self.metric == StackMetric::JpegSize)
-                        .then_some(peak - self.sweep_prediction_z_steps),
+                    offset_seen_steps: jpeg.then_some(peak - self.sweep_prediction_z_steps),
                     focused: (self.at.x_steps, self.at.y_steps, peak),
+                    focus_still_bytes: jpeg.then(|| {
+                        self.shots[self.kept()]
+                            .iter()
+                            .map(|s| s.still_size_bytes)
+                            .fold(f64::MIN, f64::max)
+                    }),
                 };
                 Ok(self.done(StackOutcome::Accepted, Some(learned)))
             }
@@ -707,6 +781,7 @@ impl SmartStack {
                 self.attempt += 1;
                 Ok(self.begin_attempt())
             }
+            Next::Elsewhere(why) => self.look_elsewhere(why),
             Next::ExtendDown(why, k) => {
                 let bottom = self.shots.first().map_or(self.z_steps, |s| s.z_steps);
                 self.start_z_steps = bottom - k as i64 * self.s.stack.dz_steps;
@@ -750,20 +825,74 @@ impl SmartStack {
         }
     }
 
+    /// A stack that shows no focus: restart where other evidence puts focus and no stack has
+    /// looked yet (the last site's peak carried here, the sweep's own estimate), else search
+    /// the range with the Laplacian, else give up with the reason. Never an acceptance.
+    fn look_elsewhere(&mut self, why: String) -> Result<Step, ProcedureError> {
+        self.findings.restarts += 1;
+        let looked = |z: f64, tried: &[(i64, i64)]| {
+            tried
+                .iter()
+                .any(|&(lo, hi)| z >= lo as f64 && z <= hi as f64)
+        };
+        let local = self
+            .s
+            .improvements
+            .surface_prediction
+            .then(|| self.memory.predict_next(self.at.x_steps, self.at.y_steps))
+            .flatten();
+        let candidates = [
+            (local, "the last site's fitted peak"),
+            (Some(self.sweep_prediction_z_steps), "the sweep's estimate"),
+        ];
+        let target = candidates
+            .into_iter()
+            .find_map(|(z, what)| z.filter(|&z| !looked(z, &self.tried)).map(|z| (z, what)));
+        self.shots.clear();
+        if self.attempt >= self.s.max_restarts {
+            self.warn(format!(
+                "no focus found after {} restarts: {why}",
+                self.s.max_restarts
+            ));
+            return Ok(self.done(StackOutcome::Unverified, None));
+        }
+        self.attempt += 1;
+        if let Some((z, what)) = target {
+            self.decide_note(format!(
+                "restart {}: {why}; {what} puts focus at z {z:.0}, where no stack has looked",
+                self.attempt
+            ));
+            self.predicted_z_steps = z;
+            return Ok(self.begin_attempt());
+        }
+        if self.s.improvements.sparse_fallback && self.metric == StackMetric::JpegSize {
+            self.decide_note(format!(
+                "restart {}: {why}; no other estimate of focus is left: searching the range with \
+                 the Laplacian",
+                self.attempt
+            ));
+            return Ok(self.start_laplacian_search());
+        }
+        self.warn(format!("no focus found: {why}"));
+        Ok(self.done(StackOutcome::Unverified, None))
+    }
+
     /// Marks the focused image: closest to the fitted peak, or the Laplacian's choice.
     fn accept(&mut self, verdict: &Verdict) -> Result<(), ProcedureError> {
         let peak = verdict.peak_z_steps;
-        let closest = (0..self.shots.len())
+        // Indices below are into the kept images: the final stack.
+        let kept = self.kept();
+        let closest = kept
+            .clone()
             .min_by(|&a, &b| {
                 (self.shots[a].z_steps as f64 - peak)
                     .abs()
                     .total_cmp(&(self.shots[b].z_steps as f64 - peak).abs())
             })
-            .unwrap_or(0);
+            .map_or(0, |k| k - kept.start);
         let mut focused = closest;
         if self.s.improvements.second_opinion {
-            let lap: Vec<f64> = self
-                .shots
+            let lap: Vec<f64> = self.shots[kept.clone()]
                 .iter()
                 .map(|s| {
                     s.laplacian.ok_or_else(|| {
@@ -785,9 +914,10 @@ impl SmartStack {
         }
         // Sharpest by the stack's own metric: on a sparse sample JPEG size inverts, so its
         // largest still is the least sharp one.
+        let finals = &self.shots[kept];
         let scores: Vec<f64> = match self.metric {
-            StackMetric::JpegSize => self.shots.iter().map(|s| s.still_size_bytes).collect(),
-            StackMetric::Laplacian => self.shots.iter().map(|s| s.score).collect(),
+            StackMetric::JpegSize => finals.iter().map(|s| s.still_size_bytes).collect(),
+            StackMetric::Laplacian => finals.iter().map(|s| s.score).collect(),
         };
         self.findings.fitted_peak_z_steps = Some(peak);
         self.findings.sharpest_index = argmax(&scores).map(|i| i as u32);
@@ -1014,11 +1144,24 @@ mod tests {
         assert!(z.windows(2).all(|w| w[1] - w[0] == 10), "{z:?}");
     }
 
+    /// Feeds stills from `size(z)` until the machine asks for something other than a capture.
+    fn stack_with(m: &mut SmartStack, first: Step, size: impl Fn(f64) -> f64) -> Step {
+        let mut next = first;
+        for _ in 0..60 {
+            let Step::Capture { z_steps, .. } = next else {
+                return next;
+            };
+            next = captured(m, z_steps, size(z_steps as f64));
+        }
+        panic!("the stack never ended");
+    }
+
     #[test]
     fn a_peak_below_the_stack_restarts_it_lower_from_below() {
         let mut m = machine();
         let first = to_first_capture(&mut m);
-        let next = stack_until_decided(&mut m, first, FOCUS_Z_STEPS - 200.0);
+        // 10 µm below, on the curve's broad flank: sizes fall through the stack.
+        let next = stack_with(&mut m, first, |z| curve(z, FOCUS_Z_STEPS - 200.0, 0.8, 6.0));
         let Step::MoveTo { z_steps, purpose } = next else {
             panic!("{next:?}");
         };
@@ -1036,7 +1179,8 @@ mod tests {
         let mut m = machine();
         let mut next = to_first_capture(&mut m);
         for _ in 0..20 {
-            next = stack_until_decided(&mut m, next, -50_000.0);
+            // Sizes falling through every stack: focus always lower still.
+            next = stack_with(&mut m, next, |z| 200_000.0 - 40.0 * z);
             match next {
                 Step::MoveTo { z_steps, .. } => {
                     next = step(&mut m, Observation::Moved { z_steps });

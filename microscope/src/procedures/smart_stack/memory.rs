@@ -9,6 +9,10 @@ pub struct SiteMemory {
     pub offset_steps: Option<f64>,
     /// Focused sites so far: (x, y, z) steps.
     pub focused: Vec<(i64, i64, f64)>,
+    /// The sharpest still's JPEG size of each JPEG-judged accepted stack, bytes: what focus
+    /// looks like on this slide, for judging a stack the sweep placed on weak evidence.
+    #[serde(default)]
+    pub focus_still_bytes: Vec<f64>,
 }
 
 impl SiteMemory {
@@ -29,6 +33,19 @@ impl SiteMemory {
         match self.plane() {
             Some(plane) => Some(z0 + plane(x_steps, y_steps) - plane(x0, y0)),
             None => self.predict_recent(x_steps, y_steps),
+        }
+    }
+
+    /// The median sharpest-still size of the last [`RECENT_SITES`] JPEG-judged stacks, bytes.
+    pub fn focus_still_reference(&self) -> Option<f64> {
+        let recent =
+            &self.focus_still_bytes[self.focus_still_bytes.len().saturating_sub(RECENT_SITES)..];
+        let mut v: Vec<f64> = recent.iter().copied().filter(|b| b.is_finite()).collect();
+        v.sort_by(f64::total_cmp);
+        match v.len() {
+            0 => None,
+            n if n % 2 == 1 => Some(v[n / 2]),
+            n => Some(0.5 * (v[n / 2 - 1] + v[n / 2])),
         }
     }
 
@@ -103,7 +120,19 @@ mod tests {
         SiteMemory {
             offset_steps: None,
             focused: focused.to_vec(),
+            focus_still_bytes: Vec::new(),
         }
+    }
+
+    #[test]
+    fn the_focus_still_reference_is_the_median_of_the_recent_sites() {
+        let mut m = memory(&[]);
+        assert_eq!(m.focus_still_reference(), None);
+        m.focus_still_bytes = vec![1.0e6, 100.0, 300.0, 200.0, 250.0];
+        // The oldest is forgotten; the median of the last four is between 200 and 250.
+        assert_eq!(m.focus_still_reference(), Some(225.0));
+        m.focus_still_bytes = vec![100.0, f64::NAN, 300.0];
+        assert_eq!(m.focus_still_reference(), Some(200.0));
     }
 
     #[test]

@@ -10,6 +10,16 @@
 //!    peak is below the stack, extend upward (drop the lowest, add one above) when it is unclear
 //!    or above the centre, and stop at a break height far above the predicted peak.
 //!
+//! Every stack size a job may ask for (3–31 images) is judged honestly: the fit's order leaves
+//! two residual degrees of freedom (a 3- or 5-image job is judged over 7 images, of which it
+//! keeps the central 3 or 5), a peak must stand clear of that residual noise, a stack
+//! whose fit does not vary beyond it is featureless, and a measure (JPEG size or Laplacian)
+//! whose sharpest image is an end image sends the stack that way. A featureless stack, or one
+//! far less sharp than the last sites showed at focus when the sweep was weak, is never
+//! accepted: it restarts where other evidence puts focus, or searches with the Laplacian.
+//! A weak sweep (few frames, a misshapen peak, a lag assumed) does not overrule the last site's
+//! fitted peak.
+//!
 //! bloodscan adds: a field with no sample decided from the first sweep; the Laplacian where a
 //! sparse sample makes JPEG size faint or inverted; capture failures found in each still and
 //! retaken; the stack placed by the last sites' fitted peaks as well as the sweep; and a peak
@@ -64,6 +74,9 @@ pub fn smart_stack(
                         Some(memory.offset_steps.map_or(seen, |o| 0.5 * o + 0.5 * seen));
                 }
                 memory.focused.push(learned.focused);
+                if let Some(bytes) = learned.focus_still_bytes {
+                    memory.focus_still_bytes.push(bytes);
+                }
             }
             let finals = ending
                 .final_records

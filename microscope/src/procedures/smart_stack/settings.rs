@@ -65,12 +65,16 @@ pub struct SmartStackSettings {
     pub max_restarts: u32,
     /// The tall-narrow-peak test.
     pub criteria: PeakCriteria,
-    /// Order of the Chebyshev fit.
+    /// Highest order of the Chebyshev fit; a stack of few images gets a lower one, so that
+    /// every fit keeps [`MIN_RESIDUAL_DOF`] residual degrees of freedom to measure its noise.
     pub fit_order: usize,
     /// The stack's best preview size must rise this fraction of the sweep's peak above background.
     pub min_similarity: f64,
     /// Margin below a target when a reversal is needed before approaching it from below, steps.
     pub approach_margin_steps: i64,
+    /// The fewest images a stack is judged over (odd, ≥ 5): a smaller job's stack is its
+    /// central images.
+    pub min_judged_images: usize,
     /// Most retakes of one stack image whose still carries a capture failure; one more failure
     /// is a camera fault.
     pub max_retakes: u32,
@@ -99,6 +103,7 @@ impl SmartStackSettings {
             min_similarity: 0.6,
             approach_margin_steps: 400,
             max_retakes: 3,
+            min_judged_images: MIN_JUDGED_IMAGES,
             no_sample_max_spread: NO_SAMPLE_MAX_SPREAD,
             improvements: Improvements::NONE,
         }
@@ -138,15 +143,48 @@ impl SmartStackSettings {
                 "undershoot must be ≥ 0 and the second curve must end below the peak".into(),
             ));
         }
-        if self.stack.images < self.fit_order + 1 {
+        if self.min_judged_images < 3 + MIN_RESIDUAL_DOF || self.min_judged_images.is_multiple_of(2)
+        {
             return Err(ProcedureError::Invalid(format!(
-                "{} images cannot carry an order-{} fit",
-                self.stack.images, self.fit_order
+                "min_judged_images must be odd and at least {}, got {}",
+                3 + MIN_RESIDUAL_DOF,
+                self.min_judged_images
+            )));
+        }
+        if self.fit_order < 2 {
+            return Err(ProcedureError::Invalid(format!(
+                "a fit of order {} cannot show a peak (order 2 at least)",
+                self.fit_order
             )));
         }
         Ok(())
     }
+
+    /// Images taken and judged per stack: the job's, or `min_judged_images` for a smaller
+    /// stack, of which the central `stack.images` are kept.
+    pub fn judged_images(&self) -> usize {
+        self.stack.images.max(self.min_judged_images)
+    }
+
+    /// The fit's order over `images` images: [`Self::fit_order`] at most, and low enough to
+    /// leave [`MIN_RESIDUAL_DOF`] degrees of freedom, never below a parabola.
+    pub fn fit_order_for(&self, images: usize) -> usize {
+        self.fit_order
+            .min(images.saturating_sub(1 + MIN_RESIDUAL_DOF))
+            .max(2)
+    }
 }
+
+/// Residual degrees of freedom every stack fit keeps: a fit through as many coefficients as
+/// points interpolates noise and always shows a peak (5 images under an order-4 fit did).
+pub const MIN_RESIDUAL_DOF: usize = 2;
+
+/// The fewest images a stack is judged over by default: an order-4 fit and two degrees of freedom. A
+/// parabola through 5 images cannot tell the in-focus peak from noise: on the default slide the
+/// peak is narrower than 5 images of 0.5 µm, its residuals (σ 3.3 kB) hide a 9 kB rise, and 5
+/// images of noise on the real server fit it as well. A 3- or 5-image job takes 7 and keeps
+/// the central 3 or 5.
+pub const MIN_JUDGED_IMAGES: usize = 5 + MIN_RESIDUAL_DOF;
 
 /// Preview JPEG sizes over a 150 µm sweep of an empty slide vary by under 1 %; sparse beads or a
 /// lone edge, the sparsest samples, by 10–15 %.
