@@ -144,6 +144,7 @@ mod tests {
             "beads",
             "empty",
             "edge",
+            "few-frames",
         ] {
             assert!(
                 names.contains(&expected),

@@ -76,6 +76,10 @@ pub struct Evidence<'a> {
 const PEAK_RISE_RESIDUALS: f64 = 3.0;
 /// …and by this fraction of its value.
 const PEAK_RISE_FRACTION: f64 = 0.002;
+/// A stack whose fit varies by less than this many residual σ over it is featureless: what it
+/// shows cannot be told from its noise. (Between this and a clear peak the stack is walked
+/// towards where its fit leans, as the paper does.)
+const FEATURELESS_RESIDUALS: f64 = 2.0;
 /// A stack whose sharpest still is under this fraction of what the last sites showed at focus
 /// is not at focus (sites of the default slide differ by ±8 %; 4 µm of defocus loses 17 %).
 const NEIGHBOUR_SIMILARITY: f64 = 0.8;
@@ -139,7 +143,9 @@ pub fn judge(
         && max.value - at(bottom) > threshold
         && max.value - at(top) > threshold;
     let lowest = z.iter().map(|&z| at(z)).fold(f64::MAX, f64::min);
-    let featureless = max.value - lowest <= threshold;
+    let featureless_below =
+        (FEATURELESS_RESIDUALS * sigma).max(PEAK_RISE_FRACTION * max.value.abs());
+    let featureless = max.value - lowest <= featureless_below;
     // Is the stack as sharp as the sweep said focus is? (Preview sizes: the sweep's metric.)
     // Without a JPEG reference (a Laplacian site) only the fit's shape is judged.
     let best_preview = shots
@@ -181,8 +187,8 @@ pub fn judge(
     let accept_above = 0.5 * dz;
     let next = if featureless {
         Next::Elsewhere(format!(
-            "featureless stack: its fit varies by {:.0} over the stack, within its noise \
-             ({threshold:.0})",
+            "featureless stack: its fit varies by {:.0} over the stack, within twice its \
+             noise ({featureless_below:.0})",
             max.value - lowest
         ))
     } else if let Some(focus) = unlike_neighbours {
@@ -388,27 +394,42 @@ mod tests {
         }
     }
 
-    #[test]
-    fn noise_around_a_background_is_featureless_whatever_the_order_would_interpolate() {
-        // The real server's stack: five JPEG sizes of noise, 134 steps above focus.
-        let sizes = [24_443.0, 24_427.0, 24_830.0, 22_623.0, 22_836.0];
-        let z = heights(5, 154);
-        let noise: Vec<Shot> = shots(&z, |_| 0.0, |_| 10.0)
+    fn scored(z: &[i64], values: &[f64]) -> Vec<Shot> {
+        shots(z, |_| 0.0, |_| 10.0)
             .into_iter()
-            .zip(sizes)
-            .map(|(s, v)| Shot {
+            .zip(values)
+            .map(|(s, &v)| Shot {
                 score: v,
                 still_size_bytes: v,
                 ..s
             })
-            .collect();
-        let v = judged(&noise, 5);
+            .collect()
+    }
+
+    #[test]
+    fn the_real_servers_noise_stack_is_not_a_peak_under_a_fit_that_can_fail() {
+        // Five JPEG sizes of noise, 134 steps above focus: an order-4 fit interpolated them.
+        let sizes = [24_443.0, 24_427.0, 24_830.0, 22_623.0, 22_836.0];
+        let v = judged(&scored(&heights(5, 154), &sizes), 5);
+        assert_eq!(v.fit.order(), 2, "a parabola through five points");
+        assert!(
+            matches!(&v.next, Next::Restart(..) | Next::Elsewhere(..)),
+            "{:?}",
+            v.next
+        );
+    }
+
+    #[test]
+    fn a_flat_stack_is_featureless() {
+        let flat = [
+            24_000.0, 24_050.0, 23_980.0, 24_020.0, 24_010.0, 23_990.0, 24_030.0,
+        ];
+        let v = judged(&scored(&heights(7, 500), &flat), 7);
         assert!(
             matches!(&v.next, Next::Elsewhere(why) if why.starts_with("featureless")),
             "{:?}",
             v.next
         );
-        assert_eq!(v.fit.order(), 2, "a parabola through five points");
     }
 
     #[test]
