@@ -746,10 +746,12 @@ impl SmartStack {
             Next::Accept => {
                 self.accept(&verdict)?;
                 let peak = verdict.peak_z_steps;
-                // The offset belongs to the JPEG sweep; a Laplacian site teaches nothing of it.
+                // The offset belongs to the JPEG sweep; a Laplacian site teaches nothing of it,
+                // and a weak sweep's error is its own, not an offset the next sweep shares.
                 let jpeg = self.metric == StackMetric::JpegSize;
                 let learned = Learned {
-                    offset_seen_steps: jpeg.then_some(peak - self.sweep_prediction_z_steps),
+                    offset_seen_steps: (jpeg && self.sweep_weak.is_none())
+                        .then_some(peak - self.sweep_prediction_z_steps),
                     focused: (self.at.x_steps, self.at.y_steps, peak),
                     focus_still_bytes: jpeg.then(|| {
                         self.shots[self.kept()]
