@@ -31,15 +31,16 @@ const DOF_STEPS: i64 = 25;
 #[path = "../../tests/openflexure/framework.rs"]
 mod framework;
 
-/// A 3 × 3 smart-stack scan through the backend; every site's result.
-fn scan(focus_z: i64) -> Vec<SiteResult> {
+/// A 3 × 3 smart-stack scan of `images`-image stacks through the backend; every site's result.
+fn scan(focus_z: i64, images: usize) -> Vec<SiteResult> {
     let focus = focus_z.to_string();
     let server = framework::start(env!("CARGO_MANIFEST_DIR"), &["--focus-z", &focus]);
-    scan_through(&server, 3)
+    scan_through(&server, 3, images)
 }
 
-/// An `n` × `n` smart-stack scan through the backend on `server`; every site's result.
-fn scan_through(server: &framework::Framework, n: u32) -> Vec<SiteResult> {
+/// An `n` × `n` smart-stack scan through the backend on `server`, stacks of `images` images
+/// 10 steps apart; every site's result.
+fn scan_through(server: &framework::Framework, n: u32, images: usize) -> Vec<SiteResult> {
     let device = Device::Openflexure(OpenflexureDevice {
         url: server.url.clone(),
         api: None,
@@ -55,9 +56,11 @@ fn scan_through(server: &framework::Framework, n: u32) -> Vec<SiteResult> {
         centre: Steps3::default(),
     };
     let sites = plan.sites(&rig.stage.travel()).unwrap();
-    let mut focus = MethodFocus::new(
+    let mut focus = MethodFocus::configured(
         Method::Smart,
         bloodscan_microscope::hardware::Resolution::DOWNSAMPLED,
+        images,
+        10,
     );
     let mut hw = Hardware {
         stage: rig.stage.as_mut(),
@@ -121,12 +124,13 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
 
 #[test]
 fn a_scan_through_the_framework_focuses_every_site_with_focus_at_the_start() {
-    assert_every_site_focused(&scan(0), 0);
+    assert_every_site_focused(&scan(0, 9), 0);
 }
 
 #[test]
-fn a_scan_through_the_framework_finds_focus_600_steps_away() {
-    assert_every_site_focused(&scan(600), 600);
+fn a_scan_of_five_image_stacks_through_the_framework_finds_focus_600_steps_away() {
+    // The stack of the real server's site that accepted noise: five images of 10 steps.
+    assert_every_site_focused(&scan(600, 5), 600);
 }
 
 #[test]
@@ -165,7 +169,7 @@ fn faulty_site(fault: &str, after: u32) -> (SiteResult, framework::Framework) {
         env!("CARGO_MANIFEST_DIR"),
         &["--fault", fault, "--fault-after", &after],
     );
-    let mut results = scan_through(&server, 1);
+    let mut results = scan_through(&server, 1, 9);
     assert_eq!(results.len(), 1);
     (results.remove(0), server)
 }
