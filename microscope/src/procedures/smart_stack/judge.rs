@@ -72,13 +72,15 @@ pub struct Evidence<'a> {
     pub focus_still_bytes: Option<f64>,
 }
 
-/// A peak must rise above both stack ends by this many residual σ of the fit…
-const PEAK_RISE_RESIDUALS: f64 = 3.0;
+/// A peak must rise above both stack ends by this many residual σ of the fit (unbiased: at 9
+/// images and order 4 exactly the 3 × RMS the judgement used before it counted degrees of
+/// freedom; 3σ walked beads' noisy Laplacian stacks to twice the time)…
+const PEAK_RISE_RESIDUALS: f64 = 2.0;
 /// …and by this fraction of its value.
 const PEAK_RISE_FRACTION: f64 = 0.002;
 /// A stack whose fit varies by less than this many residual σ over it is featureless: what it
-/// shows cannot be told from its noise. (Between this and a clear peak the stack is walked
-/// towards where its fit leans, as the paper does.)
+/// shows cannot be told from its noise. (A stack that varies more but whose peak does not
+/// clear both ends is walked towards where its fit leans, as the paper does.)
 const FEATURELESS_RESIDUALS: f64 = 2.0;
 /// A stack whose sharpest still is under this fraction of what the last sites showed at focus
 /// is not at focus (sites of the default slide differ by ±8 %; 4 µm of defocus loses 17 %).
