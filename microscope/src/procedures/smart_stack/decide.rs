@@ -764,7 +764,6 @@ impl SmartStack {
             }
             Next::Restart(why, target) => {
                 self.decide_note(format!("restart {}: {why}", self.attempt + 1));
-                self.findings.restarts += 1;
                 // The focus lies lower than this stack: aim at the target, and on the first
                 // restart distrust the learned offset (fall back to the sweep's own estimate).
                 let mut next = self.predicted_z_steps.min(target);
@@ -772,15 +771,10 @@ impl SmartStack {
                     next = next.min(self.sweep_prediction_z_steps);
                 }
                 self.predicted_z_steps = next;
-                self.shots.clear();
-                if self.attempt >= self.s.max_restarts {
-                    self.warn(format!(
-                        "no centred stack after {} restarts",
-                        self.s.max_restarts
-                    ));
-                    return Ok(self.done(StackOutcome::Unverified, None));
+                if let Some(end) = self.restart(|n| format!("no centred stack after {n} restarts"))
+                {
+                    return Ok(end);
                 }
-                self.attempt += 1;
                 Ok(self.begin_attempt())
             }
             Next::Elsewhere(why) => self.look_elsewhere(why),
@@ -827,11 +821,24 @@ impl SmartStack {
         }
     }
 
+    /// Counts a restart and drops the current stack; once `max_restarts` are spent, ends the
+    /// site unverified instead, warning `gave_up(max_restarts)`.
+    fn restart(&mut self, gave_up: impl FnOnce(u32) -> String) -> Option<Step> {
+        self.findings.restarts += 1;
+        self.shots.clear();
+        if self.attempt >= self.s.max_restarts {
+            let text = gave_up(self.s.max_restarts);
+            self.warn(text);
+            return Some(self.done(StackOutcome::Unverified, None));
+        }
+        self.attempt += 1;
+        None
+    }
+
     /// A stack that shows no focus: restart where other evidence puts focus and no stack has
     /// looked yet (the last site's peak carried here, the sweep's own estimate), else search
     /// the range with the Laplacian, else give up with the reason. Never an acceptance.
     fn look_elsewhere(&mut self, why: String) -> Result<Step, ProcedureError> {
-        self.findings.restarts += 1;
         let looked = |z: f64, tried: &[(i64, i64)]| {
             tried
                 .iter()
@@ -850,15 +857,9 @@ impl SmartStack {
         let target = candidates
             .into_iter()
             .find_map(|(z, what)| z.filter(|&z| !looked(z, &self.tried)).map(|z| (z, what)));
-        self.shots.clear();
-        if self.attempt >= self.s.max_restarts {
-            self.warn(format!(
-                "no focus found after {} restarts: {why}",
-                self.s.max_restarts
-            ));
-            return Ok(self.done(StackOutcome::Unverified, None));
+        if let Some(end) = self.restart(|n| format!("no focus found after {n} restarts: {why}")) {
+            return Ok(end);
         }
-        self.attempt += 1;
         if let Some((z, what)) = target {
             self.decide_note(format!(
                 "restart {}: {why}; {what} puts focus at z {z:.0}, where no stack has looked",
@@ -1043,14 +1044,7 @@ mod tests {
     /// Feeds stills whose sizes peak at `peak_z_steps` until the machine asks for something
     /// other than a capture; returns that step.
     fn stack_until_decided(m: &mut SmartStack, first: Step, peak_z_steps: f64) -> Step {
-        let mut next = first;
-        for _ in 0..60 {
-            let Step::Capture { z_steps, .. } = next else {
-                return next;
-            };
-            next = captured(m, z_steps, curve(z_steps as f64, peak_z_steps, 0.8, 1.5));
-        }
-        panic!("the stack never ended");
+        stack_with(m, first, |z| curve(z, peak_z_steps, 0.8, 1.5))
     }
 
     #[test]
