@@ -125,6 +125,15 @@ mod tests {
     }
 
     #[test]
+    fn a_memory_saved_before_it_kept_still_sizes_still_loads() {
+        // An agent's state file from the release before: no `focus_still_bytes`.
+        let old = r#"{"offset_steps":12.5,"focused":[[0,0,300.0]]}"#;
+        let m: SiteMemory = serde_json::from_str(old).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(m.focused, vec![(0, 0, 300.0)]);
+        assert_eq!(m.focus_still_reference(), None);
+    }
+
+    #[test]
     fn the_focus_still_reference_is_the_median_of_the_recent_sites() {
         let mut m = memory(&[]);
         assert_eq!(m.focus_still_reference(), None);
