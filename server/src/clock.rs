@@ -3,8 +3,9 @@
 use std::sync::atomic::{AtomicI64, Ordering};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-/// Milliseconds since the Unix epoch.
-pub trait Clock: Send + Sync + std::fmt::Debug + 'static {
+/// Wall-clock time in ms since the Unix epoch (leases, events): the agent's procedures keep
+/// their own monotonic seconds (`bloodscan_microscope::hardware::Clock`).
+pub trait WallClock: Send + Sync + std::fmt::Debug + 'static {
     /// Now, ms since the epoch.
     fn now_ms(&self) -> i64;
 }
@@ -13,7 +14,7 @@ pub trait Clock: Send + Sync + std::fmt::Debug + 'static {
 #[derive(Debug, Default)]
 pub struct SystemClock;
 
-impl Clock for SystemClock {
+impl WallClock for SystemClock {
     fn now_ms(&self) -> i64 {
         SystemTime::now()
             .duration_since(UNIX_EPOCH)
@@ -41,7 +42,7 @@ impl ManualClock {
     }
 }
 
-impl Clock for ManualClock {
+impl WallClock for ManualClock {
     fn now_ms(&self) -> i64 {
         self.now_ms.load(Ordering::SeqCst)
     }

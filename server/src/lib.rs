@@ -10,10 +10,9 @@ pub mod accounts;
 pub mod admin;
 pub mod api;
 pub mod app;
-pub mod archive;
 pub mod auth;
 pub mod clock;
-pub mod derived;
+pub mod credentials;
 pub mod disk;
 pub mod gates;
 pub mod hash;
@@ -21,15 +20,12 @@ pub mod http;
 pub mod jobs;
 pub mod jpeg;
 pub mod metrics;
-pub mod quality;
 pub mod ratelimit;
-pub mod recordings;
+pub mod review;
 pub mod serve;
-pub mod slide;
 pub mod state;
 pub mod storage;
 pub mod sweep;
-pub mod thumbnails;
 pub mod validate;
 pub mod web;
 
@@ -38,7 +34,7 @@ use std::sync::Arc;
 
 pub use bloodscan_protocol::API_PREFIX;
 
-use crate::clock::{Clock, SystemClock};
+use crate::clock::{SystemClock, WallClock};
 use crate::state::io_context;
 pub use crate::state::{AppState, BlobsConfig, DatabaseConfig, ServerConfig, StartError};
 
@@ -75,7 +71,7 @@ pub async fn start(config: ServerConfig) -> Result<RunningServer, StartError> {
 /// [`start`] with a chosen clock.
 pub async fn start_with_clock(
     config: ServerConfig,
-    clock: Arc<dyn Clock>,
+    clock: Arc<dyn WallClock>,
 ) -> Result<RunningServer, StartError> {
     let listen = config.listen;
     let reap_every = config.reap_every;
@@ -111,11 +107,7 @@ pub async fn start_with_clock(
     let follower_queue = state.queue.clone();
     let follower_stopped = shutdown.subscribe();
     tokio::spawn(async move { follower_queue.follow_other_servers(follower_stopped).await });
-    tokio::spawn(sweep::periodically(
-        state.clone(),
-        state.config.sweep,
-        shutdown.subscribe(),
-    ));
+    tokio::spawn(sweep::periodically(state.sweeper(), shutdown.subscribe()));
     let app = app::router(state.clone());
     let mut limits = state.config.connections.clone();
     limits.max_connections = serve::fit_to_descriptors(limits.max_connections);

@@ -298,7 +298,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Microscope(MicroscopeCommand::List) => {
             let (accounts, _) = stores().await?;
-            let now_ms = bloodscan_server::clock::Clock::now_ms(&clock);
+            let now_ms = bloodscan_server::clock::WallClock::now_ms(&clock);
             println!("name\tstatus\tobjective\tagent_version\tlast_seen");
             for m in admin::microscopes(accounts.as_ref()).await? {
                 println!(

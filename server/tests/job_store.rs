@@ -16,7 +16,7 @@ use bloodscan_protocol::api::{
 };
 use bloodscan_server::admin;
 use bloodscan_server::auth::Role;
-use bloodscan_server::clock::{Clock, ManualClock};
+use bloodscan_server::clock::{ManualClock, WallClock};
 use bloodscan_server::hash::sha256_hex;
 use bloodscan_server::jobs::{Agent, Conflict, JobError, JobStore, Queue, QueueConfig};
 use bloodscan_server::storage::postgres::{PgConfig, PostgresJobStore, open as open_postgres};
@@ -223,7 +223,7 @@ impl<F: Fixture> Case<F> {
         max_attempts: u32,
         reap_batch: u32,
     ) -> Self {
-        let clock: Arc<dyn Clock> = fixture.clock();
+        let clock: Arc<dyn WallClock> = fixture.clock();
         let queue = Queue::new(
             store,
             clock,

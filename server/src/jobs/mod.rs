@@ -4,12 +4,14 @@
 //! cancellation, revocation, the reaper in bounded batches, and the fenced storage of each
 //! site's stack. State lives behind [`JobStore`]; this module speaks neither HTTP nor SQL.
 
+pub mod blobs;
 pub mod error;
 pub mod fence;
 pub mod grid;
 pub mod identity;
 pub mod lifecycle;
 pub mod store;
+pub mod submission;
 pub mod uploads;
 mod wakeups;
 
@@ -24,13 +26,14 @@ use bloodscan_protocol::api::{
 };
 use tokio::sync::Notify;
 
+pub use self::blobs::{BlobEntry, BlobStore, SharedCache, StagedBlob};
 pub use self::error::{Conflict, JobError};
 pub use self::fence::Fenced;
 pub use self::lifecycle::{AttemptEnd, EventKind, JobState};
 pub use self::store::{Agent, BlobRecorded, JobStore, JobTarget, SiteRecord, StackFacts};
 use self::store::{Beat, NewJob, NewStack, Submitted};
 use self::wakeups::{Waiters, Waiting};
-use crate::clock::Clock;
+use crate::clock::WallClock;
 use crate::validate;
 
 /// Lease and retry policy.
@@ -84,7 +87,7 @@ impl Reaped {
 #[derive(Debug, Clone)]
 pub struct Queue {
     store: Arc<dyn JobStore>,
-    clock: Arc<dyn Clock>,
+    clock: Arc<dyn WallClock>,
     config: QueueConfig,
     /// Long-polling claimers, woken one per job that becomes claimable.
     waiters: Arc<Waiters>,
@@ -94,7 +97,7 @@ pub struct Queue {
 
 impl Queue {
     /// A queue over `store` keeping time by `clock`.
-    pub fn new(store: Arc<dyn JobStore>, clock: Arc<dyn Clock>, config: QueueConfig) -> Self {
+    pub fn new(store: Arc<dyn JobStore>, clock: Arc<dyn WallClock>, config: QueueConfig) -> Self {
         Self {
             store,
             clock,
