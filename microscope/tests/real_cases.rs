@@ -18,7 +18,7 @@
 use bloodscan_microscope::hardware::Steps3;
 use bloodscan_microscope::procedures::Sweep;
 use bloodscan_microscope::procedures::smart_stack::decide::{
-    Capture, Note, Observation, SmartStack, Step,
+    Capture, Note, Observation, Purpose, SmartStack, Step,
 };
 use bloodscan_microscope::procedures::smart_stack::{SiteMemory, SmartStackSettings};
 use bloodscan_protocol::{CurveRecord, StackDiagnostics};
@@ -121,8 +121,11 @@ fn the_recorded_noise_stack_is_not_accepted() {
     match &next {
         // A restart (below the stack, or the Laplacian search of the range).
         Step::MoveTo { purpose, .. } => assert!(
-            purpose.starts_with("restart") || purpose.starts_with("laplacian search"),
-            "{purpose}: {said:?}"
+            matches!(
+                purpose,
+                Purpose::BelowRestartedStack | Purpose::BelowLaplacianSearch
+            ),
+            "{purpose:?}: {said:?}"
         ),
         Step::Done(end) => assert_ne!(
             end.outcome,

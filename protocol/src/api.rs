@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::{Method, SavePolicy, StackDiagnostics};
+use crate::{Method, RecordIx, SavePolicy, StackDiagnostics};
 
 /// The body of every error reply: a stable machine code and a sentence for people.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -343,7 +343,8 @@ pub struct ImageRef {
     /// Its record in the site's diagnostics (`diagnostics.stack[i]`, every capture, retakes
     /// included), not its position in the final stack; `stack_index` on the wire.
     #[serde(rename = "stack_index")]
-    pub record_index: u32,
+    #[cfg_attr(feature = "openapi", schema(value_type = u32))]
+    pub record_index: RecordIx,
     /// Stage z when taken, steps.
     pub z_steps: i64,
 }

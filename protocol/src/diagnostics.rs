@@ -3,6 +3,48 @@
 
 use serde::{Deserialize, Serialize};
 
+/// A capture's place in [`StackDiagnostics::stack`]: every capture of the site, retakes and
+/// dropped images included (`stack_index` on the wire and in the database).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct RecordIx(pub u32);
+
+/// An image's place in the final stack, 0 = lowest (what `focused_index` and `sharpest_index`
+/// count, and `final_index` in each JPEG's metadata).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct FinalIx(pub u32);
+
+impl RecordIx {
+    /// As an index into `stack`.
+    pub fn get(self) -> usize {
+        self.0 as usize
+    }
+
+    /// The record at `k` of `stack`, if `k` fits the wire's u32.
+    pub fn from_usize(k: usize) -> Option<Self> {
+        u32::try_from(k).ok().map(Self)
+    }
+}
+
+impl FinalIx {
+    /// As an index into the final stack.
+    pub fn get(self) -> usize {
+        self.0 as usize
+    }
+
+    /// The final image at `k`, if `k` fits the wire's u32.
+    pub fn from_usize(k: usize) -> Option<Self> {
+        u32::try_from(k).ok().map(Self)
+    }
+}
+
+impl std::fmt::Display for RecordIx {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "record {}", self.0)
+    }
+}
+
 /// One sample of a focus curve, in the stage's own units.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -203,25 +245,41 @@ impl StackDiagnostics {
         }
     }
 
-    /// Indices into `stack` of the images still in the final stack, lowest first (by reported
-    /// z; capture order breaks ties): a stack extended downward holds images captured last at
-    /// its bottom.
-    pub fn final_indices(&self) -> Vec<usize> {
+    /// The records of the final stack, lowest first (by reported z; capture order breaks ties):
+    /// position `FinalIx(i)` holds record `final_indices()[i]`. A stack extended downward holds
+    /// images captured last at its bottom.
+    pub fn final_indices(&self) -> Vec<RecordIx> {
         let mut finals: Vec<usize> = (0..self.stack.len())
             .filter(|&k| self.stack[k].in_final_stack)
             .collect();
         finals.sort_by_key(|&k| self.stack[k].z_steps);
         finals
+            .into_iter()
+            .filter_map(RecordIx::from_usize)
+            .collect()
     }
 
-    /// Index into `stack` of the focused image (`focused_index` counts the final stack only).
-    pub fn focused_record(&self) -> Option<usize> {
+    /// The final-stack position of `record`, if it is in the final stack.
+    pub fn final_of(&self, record: RecordIx) -> Option<FinalIx> {
+        let i = self.final_indices().iter().position(|&r| r == record)?;
+        FinalIx::from_usize(i)
+    }
+
+    /// The record of the focused image (`focused_index` counts the final stack only).
+    pub fn focused_record(&self) -> Option<RecordIx> {
         let f = self.focused_index? as usize;
         self.final_indices().get(f).copied()
     }
 
+    /// The capture a record names, if the record is in range.
+    pub fn record(&self, record: RecordIx) -> Option<&StackImage> {
+        self.stack.get(record.get())
+    }
+
     /// Reported z of the focused image, steps.
     pub fn focused_z_steps(&self) -> Option<i64> {
-        self.focused_record().map(|k| self.stack[k].z_steps)
+        self.focused_record()
+            .and_then(|k| self.record(k))
+            .map(|image| image.z_steps)
     }
 }

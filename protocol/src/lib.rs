@@ -25,7 +25,7 @@ pub mod mosaic;
 
 pub use api::DEFAULT_MAX_FAILED_SITES_IN_A_ROW;
 pub use diagnostics::{
-    CurveRecord, CurveSample, Decision, FitRecord, MoveRecord, StackDiagnostics, StackImage,
-    StackOutcome,
+    CurveRecord, CurveSample, Decision, FinalIx, FitRecord, MoveRecord, RecordIx, StackDiagnostics,
+    StackImage, StackOutcome,
 };
 pub use method::{Method, SavePolicy};

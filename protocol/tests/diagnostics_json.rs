@@ -4,7 +4,7 @@
 // Helpers in an integration test may panic: a panic is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use bloodscan_protocol::{StackDiagnostics, StackImage, StackOutcome};
+use bloodscan_protocol::{FinalIx, RecordIx, StackDiagnostics, StackImage, StackOutcome};
 
 fn record() -> StackDiagnostics {
     let image = |z_steps, in_final_stack| StackImage {
@@ -67,8 +67,17 @@ fn unknown_fields_are_refused() {
 #[test]
 fn the_focused_index_counts_the_final_stack_only() {
     let d = record();
-    assert_eq!(d.final_indices(), vec![1, 2, 3]);
-    assert_eq!(d.focused_record(), Some(2));
+    assert_eq!(
+        d.final_indices(),
+        vec![RecordIx(1), RecordIx(2), RecordIx(3)]
+    );
+    assert_eq!(d.focused_record(), Some(RecordIx(2)));
+    assert_eq!(d.final_of(RecordIx(3)), Some(FinalIx(2)));
+    assert_eq!(
+        d.final_of(RecordIx(0)),
+        None,
+        "a dropped record has no final place"
+    );
     assert_eq!(d.focused_z_steps(), Some(30));
     let none = StackDiagnostics {
         focused_index: Some(7),
@@ -89,7 +98,7 @@ fn a_stack_extended_downward_is_ordered_lowest_first() {
         rejected: None,
     });
     let finals = d.final_indices();
-    assert_eq!(finals[0], d.stack.len() - 1);
-    let z: Vec<i64> = finals.iter().map(|&k| d.stack[k].z_steps).collect();
+    assert_eq!(finals[0].get(), d.stack.len() - 1);
+    let z: Vec<i64> = finals.iter().map(|&k| d.stack[k.get()].z_steps).collect();
     assert!(z.windows(2).all(|w| w[0] <= w[1]), "{z:?}");
 }

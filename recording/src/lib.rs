@@ -26,7 +26,7 @@ mod live;
 use std::path::Path;
 
 use bloodscan_focus::ChebyshevFit;
-use bloodscan_protocol::{CurveRecord, StackDiagnostics, StackOutcome};
+use bloodscan_protocol::{CurveRecord, RecordIx, StackDiagnostics, StackOutcome};
 use rerun::RecordingStream;
 use rerun::blueprint::{
     Blueprint, BlueprintActivation, Horizontal, Spatial2DView, TextLogView, TimePanel,
@@ -66,7 +66,7 @@ fn rerun_err(e: impl std::fmt::Display) -> RecordingError {
 #[derive(Debug, Clone)]
 pub struct StackImageInput {
     /// Its record in `diagnostics.stack` (not its position in the final stack).
-    pub record_index: u32,
+    pub record_index: RecordIx,
     /// Its height, steps.
     pub z_steps: i64,
     /// The still as stored (logged as it is, never re-encoded).

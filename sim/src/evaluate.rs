@@ -20,7 +20,7 @@ use bloodscan_microscope::hardware::{
 use bloodscan_microscope::procedures::Hardware;
 use bloodscan_microscope::procedures::autofocus::FastAutofocus;
 use bloodscan_microscope::procedures::scan::{
-    MAX_SITES, ScanPlan, SiteFocus, SiteResult, run_scan,
+    MAX_SITES, ScanPlan, SiteFocus, SiteResult, TakenStill, run_scan,
 };
 use bloodscan_microscope::procedures::sink::{self, Flow};
 use bloodscan_microscope::procedures::stack::StackSettings;
@@ -420,7 +420,7 @@ pub fn evaluate_via(
         } else {
             // The chosen image's true defocus, from this site's share of the truth log.
             d.focused_record()
-                .and_then(|k| mine.get(k))
+                .and_then(|k| mine.get(k.get()))
                 .map(|&(_, dz)| dz)
         };
         let nearest_image_um = (0..d.stack.len())
@@ -489,7 +489,11 @@ impl SiteFocus for EvalFocus {
         }
     }
 
-    fn focus(&mut self, hw: &mut Hardware<'_>, centre_z: i64) -> (StackDiagnostics, Vec<Vec<u8>>) {
+    fn focus(
+        &mut self,
+        hw: &mut Hardware<'_>,
+        centre_z: i64,
+    ) -> (StackDiagnostics, Vec<TakenStill>) {
         match self {
             EvalFocus::Scan(f) => f.focus(hw, centre_z),
             EvalFocus::AutofocusOnly(m) => autofocus_only(hw, *m),
@@ -498,7 +502,10 @@ impl SiteFocus for EvalFocus {
 }
 
 /// One autofocus routine as a site's whole procedure.
-fn autofocus_only(hw: &mut Hardware<'_>, method: EvalMethod) -> (StackDiagnostics, Vec<Vec<u8>>) {
+fn autofocus_only(
+    hw: &mut Hardware<'_>,
+    method: EvalMethod,
+) -> (StackDiagnostics, Vec<TakenStill>) {
     use bloodscan_microscope::procedures::{Recorder, autofocus};
     let mut rec = Recorder::new(method.name(), hw.clock);
     let result = match method {

@@ -217,11 +217,7 @@ impl<F: FnMut(SiteInput, f64)> LiveSite<F> {
 
 /// A kept site as the live viewer takes it.
 pub fn live_input(site: &KeptSite) -> SiteInput {
-    let listed = || {
-        site.images
-            .iter()
-            .filter_map(|k| Some((k.record_index?, k)))
-    };
+    let listed = || site.images.iter().map(|k| (k.record_index, k));
     SiteInput {
         site_index: site.index,
         x_steps: site.position.x_steps,
@@ -294,8 +290,8 @@ mod tests {
     use super::*;
     use bloodscan_microscope::hardware::Steps3;
     use bloodscan_microscope::procedures::scan::KeptImage;
-    use bloodscan_protocol::StackDiagnostics;
     use bloodscan_protocol::api::Lease;
+    use bloodscan_protocol::{FinalIx, RecordIx, StackDiagnostics};
 
     fn temp_spool(label: &str) -> Spool {
         let dir = std::env::temp_dir().join(format!(
@@ -315,7 +311,7 @@ mod tests {
         }
     }
 
-    fn kept(index: u32, records: &[Option<u32>]) -> KeptSite {
+    fn kept(index: u32, records: &[u32]) -> KeptSite {
         KeptSite {
             index,
             position: Steps3::new(10, 20, 30),
@@ -327,8 +323,8 @@ mod tests {
                 .map(|(i, &record_index)| KeptImage {
                     name: format!("{i}.jpeg"),
                     jpeg: vec![0xff, 0xd8, i as u8, 0xff, 0xd9],
-                    final_index: i as u32,
-                    record_index,
+                    final_index: FinalIx(i as u32),
+                    record_index: RecordIx(record_index),
                     z_steps: 30 + i as i64,
                     focused: i == 1,
                 })
@@ -421,22 +417,18 @@ mod tests {
             spool: &spool,
             job_id: "job-1",
         };
-        let site = kept(3, &[Some(4), None, Some(7)]);
+        let site = kept(3, &[4, 7]);
         assert_eq!(sink.site(&site).unwrap(), Flow::Continue);
         let pending = spool.pending("job-1").unwrap();
         assert_eq!(pending.len(), 1);
         let (manifest, images) = spool.load(&pending[0]).unwrap();
         assert_eq!(manifest.site_index, 3);
         assert_eq!((manifest.x_steps, manifest.y_steps), (10, 20));
-        let records: Vec<u32> = manifest.images.iter().map(|i| i.record_index).collect();
-        assert_eq!(
-            records,
-            vec![4, 7],
-            "an image the diagnostics do not list is left out"
-        );
+        let records: Vec<u32> = manifest.images.iter().map(|i| i.record_index.0).collect();
+        assert_eq!(records, vec![4, 7], "each image goes with its record");
         assert_eq!(
             images,
-            vec![site.images[0].jpeg.clone(), site.images[2].jpeg.clone()]
+            vec![site.images[0].jpeg.clone(), site.images[1].jpeg.clone()]
         );
         std::fs::remove_dir_all(spool.root()).unwrap();
     }
@@ -488,13 +480,13 @@ mod tests {
         let mut sent = Vec::new();
         {
             let mut sink = LiveSite::new(|site: SiteInput, t_s: f64| sent.push((site, t_s)));
-            sink.site(&kept(0, &[Some(2), Some(3), None])).unwrap();
-            sink.site(&kept(1, &[None, None])).unwrap();
+            sink.site(&kept(0, &[2, 3])).unwrap();
+            sink.site(&kept(1, &[])).unwrap();
         }
         assert_eq!(sent.len(), 2);
         let (first, t0) = &sent[0];
         assert_eq!(*t0, 0.0);
-        let records: Vec<u32> = first.stack.iter().map(|i| i.record_index).collect();
+        let records: Vec<u32> = first.stack.iter().map(|i| i.record_index.0).collect();
         assert_eq!(records, vec![2, 3]);
         assert_eq!(
             first.focused_jpeg.as_deref(),
@@ -507,7 +499,7 @@ mod tests {
         );
         assert!(
             second.focused_jpeg.is_none(),
-            "an unlisted focused image is not streamed"
+            "a site without images streams no focused image"
         );
     }
 

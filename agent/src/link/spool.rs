@@ -145,14 +145,11 @@ impl Spool {
         fs::create_dir(&tmp)?;
         let mut refs = Vec::with_capacity(site.images.len());
         for image in &site.images {
-            let Some(record_index) = image.record_index else {
-                continue;
-            };
             let sha256 = hex::encode(Sha256::digest(&image.jpeg));
             write_synced(&tmp.join(format!("{sha256}.jpg")), &image.jpeg)?;
             refs.push(ImageRef {
                 sha256,
-                record_index,
+                record_index: image.record_index,
                 z_steps: image.z_steps,
             });
         }

@@ -5,7 +5,7 @@ use bloodscan_protocol::{Method, StackDiagnostics};
 
 use super::Hardware;
 use super::autofocus::FastAutofocus;
-use super::scan::SiteFocus;
+use super::scan::{SiteFocus, TakenStill};
 use super::smart_stack::{SiteMemory, SmartStackSettings, smart_stack};
 use super::stack::{StackSettings, plain_stack};
 use crate::hardware::Resolution;
@@ -77,7 +77,11 @@ impl SiteFocus for MethodFocus {
         self.method.name()
     }
 
-    fn focus(&mut self, hw: &mut Hardware<'_>, centre_z: i64) -> (StackDiagnostics, Vec<Vec<u8>>) {
+    fn focus(
+        &mut self,
+        hw: &mut Hardware<'_>,
+        centre_z: i64,
+    ) -> (StackDiagnostics, Vec<TakenStill>) {
         match self.method {
             Method::Plain => plain_stack(hw, &self.stack, &self.af),
             Method::SmartPaper | Method::Smart => smart_stack(

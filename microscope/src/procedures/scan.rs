@@ -2,7 +2,7 @@
 //! kept per a save policy with OpenFlexure-compatible metadata.
 
 pub use bloodscan_protocol::SavePolicy;
-use bloodscan_protocol::{StackDiagnostics, StackOutcome};
+use bloodscan_protocol::{FinalIx, RecordIx, StackDiagnostics, StackOutcome};
 
 use super::sink::{Flow, SiteSink};
 use super::{Hardware, MOVE_TIMEOUT_S, ProcedureError, Recorder};
@@ -91,7 +91,21 @@ pub trait SiteFocus {
     fn method(&self) -> &str;
 
     /// Focuses at the current x/y starting around `centre_z`.
-    fn focus(&mut self, hw: &mut Hardware<'_>, centre_z: i64) -> (StackDiagnostics, Vec<Vec<u8>>);
+    fn focus(
+        &mut self,
+        hw: &mut Hardware<'_>,
+        centre_z: i64,
+    ) -> (StackDiagnostics, Vec<TakenStill>);
+}
+
+/// A still of the final stack with the capture it is recorded as: stills are matched to their
+/// records by record, never by position.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TakenStill {
+    /// Its record in the site's diagnostics.
+    pub record: RecordIx,
+    /// The JPEG as the camera gave it.
+    pub jpeg: Vec<u8>,
 }
 
 /// What one site produced.
@@ -103,8 +117,8 @@ pub struct SiteResult {
     pub position: Steps3,
     /// The procedure's record.
     pub diagnostics: StackDiagnostics,
-    /// The final stack's stills, lowest first.
-    pub stills: Vec<Vec<u8>>,
+    /// The final stack's stills, each with its record.
+    pub stills: Vec<TakenStill>,
 }
 
 impl SiteResult {
@@ -209,10 +223,9 @@ pub struct KeptImage {
     /// JPEG with the EXIF UserComment.
     pub jpeg: Vec<u8>,
     /// Its position in the final stack (0 = lowest).
-    pub final_index: u32,
-    /// Its record in `diagnostics.stack` (every capture of the site, retakes included); none
-    /// when the diagnostics do not list it (a procedure that returned more stills than records).
-    pub record_index: Option<u32>,
+    pub final_index: FinalIx,
+    /// Its record in `diagnostics.stack` (every capture of the site, retakes included).
+    pub record_index: RecordIx,
     /// Its height, steps.
     pub z_steps: i64,
     /// Whether it is the focused image.
@@ -228,35 +241,47 @@ pub fn kept_images(
     height: u32,
 ) -> Result<Vec<KeptImage>, MetadataError> {
     let d = &site.diagnostics;
-    let finals = d.final_indices();
     let focused = d.focused_index.map(|f| f as usize);
     let matrix = plan.image_to_stage(width);
-    site.stills
-        .iter()
-        .enumerate()
-        .filter(|(i, _)| policy.keeps(*i, focused))
-        .map(|(i, jpeg)| {
-            let record = finals.get(i).copied();
-            let z = record.map_or(site.position.z_steps, |r| d.stack[r].z_steps);
-            let p = Steps3::new(site.position.x_steps, site.position.y_steps, z);
-            let extra = serde_json::json!({
-                "site": site.index,
-                "stack_index": i,
-                "focused": focused == Some(i),
-                "method": d.method,
-                "outcome": d.outcome,
-            });
-            let meta = image_metadata(p, matrix, (width, height), extra);
-            Ok(KeptImage {
-                name: file_name(p),
-                jpeg: with_user_comment(jpeg, &meta)?,
-                final_index: i as u32,
-                record_index: record.and_then(|r| u32::try_from(r).ok()),
-                z_steps: z,
-                focused: focused == Some(i),
-            })
-        })
-        .collect()
+    let mut kept = Vec::with_capacity(site.stills.len());
+    for still in &site.stills {
+        // A still whose record is not in the final stack (a procedure's bug) is not kept: its
+        // place, height and focus would be guesses.
+        let (Some(final_index), Some(image)) = (d.final_of(still.record), d.record(still.record))
+        else {
+            tracing::warn!(
+                site = site.index,
+                record = still.record.0,
+                "a still outside the final stack is not kept"
+            );
+            continue;
+        };
+        let i = final_index.get();
+        if !policy.keeps(i, focused) {
+            continue;
+        }
+        let p = Steps3::new(site.position.x_steps, site.position.y_steps, image.z_steps);
+        // `final_index`: the place in the final stack; the wire's and the database's
+        // `stack_index` is the record.
+        let extra = serde_json::json!({
+            "site": site.index,
+            "final_index": i,
+            "focused": focused == Some(i),
+            "method": d.method,
+            "outcome": d.outcome,
+        });
+        let meta = image_metadata(p, matrix, (width, height), extra);
+        kept.push(KeptImage {
+            name: file_name(p),
+            jpeg: with_user_comment(&still.jpeg, &meta)?,
+            final_index,
+            record_index: still.record,
+            z_steps: image.z_steps,
+            focused: focused == Some(i),
+        });
+    }
+    kept.sort_by_key(|k| k.final_index);
+    Ok(kept)
 }
 
 /// A finished site with the stills its save policy keeps: what is stored and streamed.
@@ -348,5 +373,79 @@ where
             images,
         };
         self.next.site(&kept)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+    use bloodscan_protocol::StackImage;
+
+    /// SOI, a JFIF APP0, then a stand-in for the image data, tagged `tag`.
+    fn jpeg(tag: u8) -> Vec<u8> {
+        let mut j = vec![0xFF, 0xD8, 0xFF, 0xE0, 0x00, 0x07];
+        j.extend_from_slice(b"JFIF\0");
+        j.extend_from_slice(&[0xFF, 0xDA, 0x00, 0x02, tag, 0xFF, 0xD9]);
+        j
+    }
+
+    #[test]
+    fn stills_go_with_their_records_not_their_positions() {
+        // Records: 0 a retake (set aside), 1..=3 the stack, and 3 captured lowest (an extension
+        // downward), so final place and record differ for every kept image.
+        let mut d = StackDiagnostics::empty("smart", StackOutcome::Accepted);
+        for (z_steps, in_final_stack) in [(100, false), (110, true), (120, true), (90, true)] {
+            d.stack.push(StackImage {
+                z_steps,
+                jpeg_size_bytes: 1,
+                t_s: 0.0,
+                in_final_stack,
+                rejected: None,
+            });
+        }
+        d.focused_index = Some(1);
+        let site = SiteResult {
+            index: 0,
+            position: Steps3::new(5, 6, 100),
+            diagnostics: d,
+            // Handed over out of order, with a still of the set-aside record.
+            stills: [2u32, 0, 3, 1]
+                .map(|r| TakenStill {
+                    record: RecordIx(r),
+                    jpeg: jpeg(r as u8),
+                })
+                .to_vec(),
+        };
+        let plan = ScanPlan {
+            nx: 1,
+            ny: 1,
+            overlap: 0.4,
+            fov_um: (100.0, 75.0),
+            xy_step_um: 0.1,
+            centre: Steps3::default(),
+        };
+        let kept = kept_images(&site, SavePolicy::All, &plan, 832, 624).unwrap();
+        let got: Vec<(u32, u32, i64, bool)> = kept
+            .iter()
+            .map(|k| (k.final_index.0, k.record_index.0, k.z_steps, k.focused))
+            .collect();
+        assert_eq!(
+            got,
+            vec![(0, 3, 90, false), (1, 1, 110, true), (2, 2, 120, false)],
+            "lowest first, each still with its own record's height; the set-aside one is not kept"
+        );
+        assert_eq!(kept[0].name, "5_6_90.jpeg");
+        let focused_only = kept_images(
+            &site,
+            SavePolicy::Focused { plus_minus: 0 },
+            &plan,
+            832,
+            624,
+        )
+        .unwrap();
+        assert_eq!(focused_only.len(), 1);
+        assert_eq!(focused_only[0].record_index, RecordIx(1));
     }
 }

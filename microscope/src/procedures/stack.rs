@@ -1,9 +1,10 @@
 //! Stack settings shared by every method, and the plain stack that produced the paper's
 //! historical data: autofocus, then images upward from below at a fixed step, unverified.
 
-use bloodscan_protocol::{StackDiagnostics, StackOutcome};
+use bloodscan_protocol::{RecordIx, StackDiagnostics, StackOutcome};
 
 use super::autofocus::{FastAutofocus, fast_autofocus};
+use super::scan::TakenStill;
 use super::{Hardware, ProcedureError, Recorder, capture, move_z};
 use crate::hardware::Resolution;
 
@@ -68,7 +69,7 @@ pub fn plain_stack(
     hw: &mut Hardware<'_>,
     s: &StackSettings,
     af: &FastAutofocus,
-) -> (StackDiagnostics, Vec<Vec<u8>>) {
+) -> (StackDiagnostics, Vec<TakenStill>) {
     let mut rec = Recorder::new("plain", hw.clock);
     let mut stills = Vec::new();
     let result = (|| -> Result<(), ProcedureError> {
@@ -89,7 +90,9 @@ pub fn plain_stack(
             }
             hw.clock.sleep(s.settle_s);
             let (_, jpeg, _) = capture(hw, &mut rec, s.resolution)?;
-            stills.push(jpeg);
+            let record = RecordIx::from_usize(rec.diag().stack.len() - 1)
+                .ok_or_else(|| ProcedureError::Measurement("too many captures".into()))?;
+            stills.push(TakenStill { record, jpeg });
         }
         Ok(())
     })();

@@ -189,7 +189,7 @@ impl SiteRecord {
 
     /// The focused image, if it was kept.
     pub fn focused_image(&self) -> Option<&ImageRef> {
-        let record = u32::try_from(self.diagnostics.focused_record()?).ok()?;
+        let record = self.diagnostics.focused_record()?;
         self.images.iter().find(|i| i.record_index == record)
     }
 }

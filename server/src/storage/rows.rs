@@ -3,8 +3,8 @@
 
 use std::collections::HashMap;
 
-use bloodscan_protocol::StackDiagnostics;
 use bloodscan_protocol::api::{ImageRef, JobSpec, JobView, StackSummary};
+use bloodscan_protocol::{RecordIx, StackDiagnostics};
 
 use crate::jobs::JobError;
 use crate::jobs::lifecycle::JobState;
@@ -256,7 +256,7 @@ pub fn site_records(
     for (stack_id, stack_index, z_steps, sha256) in images {
         by_stack.entry(stack_id).or_default().push(ImageRef {
             sha256,
-            record_index: count(stack_index),
+            record_index: RecordIx(count(stack_index)),
             z_steps,
         });
     }

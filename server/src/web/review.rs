@@ -5,7 +5,9 @@
 use axum::extract::State;
 use bloodscan_focus::ChebyshevFit;
 use bloodscan_protocol::api::JobView;
-use bloodscan_protocol::{CurveRecord, NOMINAL_Z_STEP_UM, StackDiagnostics, StackOutcome};
+use bloodscan_protocol::{
+    CurveRecord, NOMINAL_Z_STEP_UM, RecordIx, StackDiagnostics, StackOutcome,
+};
 use maud::{Markup, html};
 
 use super::jobs::cancel_form;
@@ -15,7 +17,7 @@ use super::{WebError, WebUser};
 use crate::http::ApiError;
 use crate::http::ApiPath;
 use crate::jobs::SiteRecord;
-use crate::quality::centred;
+use crate::review::quality::centred;
 use crate::state::AppState;
 
 fn um(z_steps: f64) -> f64 {
@@ -34,7 +36,7 @@ fn outcome_label(o: StackOutcome) -> &'static str {
 
 /// A site's CSS class: `bad`, `warned`, or none when fine.
 fn site_class(d: &StackDiagnostics) -> &'static str {
-    match crate::quality::site_class(d) {
+    match crate::review::quality::site_class(d) {
         "ok" => "",
         class => class,
     }
@@ -254,7 +256,8 @@ fn curves_chart(d: &StackDiagnostics) -> Markup {
     let finals: Vec<f64> = d
         .final_indices()
         .iter()
-        .map(|&k| um(d.stack[k].z_steps as f64))
+        .filter_map(|&k| d.record(k))
+        .map(|image| um(image.z_steps as f64))
         .collect();
     let band = match (finals.first(), finals.last()) {
         (Some(&a), Some(&b)) => Some((a.min(b), a.max(b), "final stack".to_owned())),
@@ -493,7 +496,7 @@ pub async fn site(
         } @else {
             ul.thumbs {
                 @for img in &site.images {
-                    @let is_focused = focused == Some(img.record_index as usize);
+                    @let is_focused = focused == Some(img.record_index);
                     li class=[is_focused.then_some("focused")] {
                         a href={ "/api/v1/blobs/" (img.sha256) } {
                             img src={ "/thumbs/" (img.sha256) } loading="lazy"
@@ -511,7 +514,7 @@ pub async fn site(
                 thead { tr { th scope="col" { "#" } th scope="col" class="num" { "z (µm)" } th scope="col" class="num" { "JPEG size (bytes)" } th scope="col" { "In final stack" } th scope="col" class="num" { "t (s)" } } }
                 tbody {
                     @for (k, s) in d.stack.iter().enumerate() {
-                        tr class=[(focused == Some(k)).then_some("focused")] {
+                        tr class=[(focused.map(RecordIx::get) == Some(k)).then_some("focused")] {
                             td { (k) } td.num { (format!("{:.2}", um(s.z_steps as f64))) } td.num { (s.jpeg_size_bytes) }
                             td { @if s.in_final_stack { "yes" } @else { span.muted { "no" } } } td.num { (format!("{:.1}", s.t_s)) }
                         }

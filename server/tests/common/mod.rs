@@ -9,7 +9,7 @@ use bloodscan_protocol::api::{
     Capabilities, EnrolRequest, Grid, ImageRef, JobSpec, Lease, StackSpec, StackUpload, SubmitJob,
     Target,
 };
-use bloodscan_protocol::{StackDiagnostics, StackImage, StackOutcome};
+use bloodscan_protocol::{RecordIx, StackDiagnostics, StackImage, StackOutcome};
 use bloodscan_server::auth::Role;
 use bloodscan_server::clock::ManualClock;
 use bloodscan_server::{RunningServer, ServerConfig, admin};
@@ -388,7 +388,7 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
             .enumerate()
             .map(|(i, b)| ImageRef {
                 sha256: sha256_hex(b),
-                record_index: i as u32,
+                record_index: RecordIx(i as u32),
                 z_steps: 100 + 10 * i as i64,
             })
             .collect(),

@@ -94,6 +94,43 @@ pub struct Capture {
     pub capture_failure: Option<ReadoutLine>,
 }
 
+/// Why the machine moves or sweeps; [`Purpose::as_str`] is what the diagnostics record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Purpose {
+    /// Below the initial sweep's range, so the sweep is approached from below.
+    BelowInitialSweep,
+    /// The initial sweep.
+    InitialSweep,
+    /// The second curve, over the first one's peak.
+    SecondCurve,
+    /// Below the Laplacian search's range.
+    BelowLaplacianSearch,
+    /// Below a restarted stack's start, after a reversal.
+    BelowRestartedStack,
+    /// Up to the stack start, undershooting it.
+    ToStackStart,
+    /// Below a downward extension's new bottom, after a reversal.
+    BelowNewBottom,
+    /// Up to that new bottom.
+    ToNewBottom,
+}
+
+impl Purpose {
+    /// The purpose as the diagnostics write it (their `moves[].purpose`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Purpose::BelowInitialSweep => "initial sweep: below the range",
+            Purpose::InitialSweep => "initial sweep",
+            Purpose::SecondCurve => "second curve",
+            Purpose::BelowLaplacianSearch => "laplacian search: below the range",
+            Purpose::BelowRestartedStack => "restart: below the stack",
+            Purpose::ToStackStart => "undershooting move to the stack start",
+            Purpose::BelowNewBottom => "extend downward: below the new bottom",
+            Purpose::ToNewBottom => "extend downward: up to the new bottom",
+        }
+    }
+}
+
 /// What the driver does next.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Step {
@@ -102,7 +139,7 @@ pub enum Step {
         /// Target, steps.
         z_steps: i64,
         /// Why, for the record.
-        purpose: &'static str,
+        purpose: Purpose,
     },
     /// Sweep z in one move reading preview frames (the sweep approaches its start first).
     Sweep {
@@ -110,8 +147,8 @@ pub enum Step {
         from_z_steps: i64,
         /// End, steps.
         to_z_steps: i64,
-        /// `initial sweep` or `second curve`.
-        purpose: &'static str,
+        /// The initial sweep or the second curve.
+        purpose: Purpose,
     },
     /// Move to a height, settle, and score a preview frame by its Laplacian.
     Sample {
@@ -171,17 +208,36 @@ pub enum Note {
 #[derive(Debug, Clone, PartialEq)]
 enum Phase {
     Begin,
-    BelowInitialSweep,
+    /// Below the initial sweep, whose range this is, steps.
+    BelowInitialSweep {
+        from_z_steps: i64,
+        to_z_steps: i64,
+    },
     InitialSweep,
-    BelowLaplacianSearch,
-    LaplacianSearch,
-    SecondCurve,
+    /// Below the Laplacian search's range.
+    BelowLaplacianSearch(Search),
+    LaplacianSearch(Search),
+    /// Sweeping the second curve; the first sweep and its analysis wait here for the lag.
+    SecondCurve {
+        first: Sweep,
+        analysis: CurveAnalysis,
+    },
     /// Below a stack start after a reversal; the move up to it is for this purpose.
-    BelowStart(&'static str),
+    BelowStart(Purpose),
     /// Moving up to the stack start (or a downward extension's new bottom).
     ToStart,
     Stacking,
     Done,
+}
+
+/// The stepwise Laplacian search in progress: its range and what it has sampled.
+#[derive(Debug, Clone, PartialEq)]
+struct Search {
+    from_z_steps: i64,
+    to_z_steps: i64,
+    step_z_steps: i64,
+    next_z_steps: i64,
+    samples: Vec<CurveSample>,
 }
 
 /// What the machine has written for the site's diagnostics.
@@ -223,12 +279,6 @@ pub struct SmartStack {
     z_steps: i64,
     centre_z_steps: f64,
     range_um: f64,
-    sweep_range_z_steps: (i64, i64),
-    first_sweep: Option<Sweep>,
-    first_analysis: Option<CurveAnalysis>,
-    search: Vec<CurveSample>,
-    search_next_z_steps: i64,
-    search_step_z_steps: i64,
     metric: StackMetric,
     reference: Option<CurveAnalysis>,
     predicted_z_steps: f64,
@@ -271,12 +321,6 @@ impl SmartStack {
             z_steps: centre_z_steps,
             centre_z_steps: centre_z_steps as f64,
             range_um: 0.0,
-            sweep_range_z_steps: (0, 0),
-            first_sweep: None,
-            first_analysis: None,
-            search: Vec::new(),
-            search_next_z_steps: 0,
-            search_step_z_steps: 1,
             metric: StackMetric::JpegSize,
             reference: None,
             predicted_z_steps: 0.0,
@@ -329,40 +373,46 @@ impl SmartStack {
 
     /// What to do after `observation`.
     pub fn decide(&mut self, observation: Observation) -> Result<Step, ProcedureError> {
-        match (&self.phase, observation) {
+        // The phase is taken out so its data moves with it; every arm leaves the next one.
+        match (std::mem::replace(&mut self.phase, Phase::Done), observation) {
             (Phase::Begin, Observation::Started { at }) => Ok(self.begin(at)),
-            (Phase::BelowInitialSweep, Observation::Moved { z_steps }) => {
+            (
+                Phase::BelowInitialSweep {
+                    from_z_steps,
+                    to_z_steps,
+                },
+                Observation::Moved { z_steps },
+            ) => {
                 self.z_steps = z_steps;
                 self.phase = Phase::InitialSweep;
-                let (lo, hi) = self.sweep_range_z_steps;
                 Ok(Step::Sweep {
-                    from_z_steps: lo,
-                    to_z_steps: hi,
-                    purpose: "initial sweep",
+                    from_z_steps,
+                    to_z_steps,
+                    purpose: Purpose::InitialSweep,
                 })
             }
             (Phase::InitialSweep, Observation::Swept(sweep)) => self.initial_sweep(sweep),
-            (Phase::BelowLaplacianSearch, Observation::Moved { z_steps }) => {
+            (Phase::BelowLaplacianSearch(search), Observation::Moved { z_steps }) => {
                 self.z_steps = z_steps;
-                self.phase = Phase::LaplacianSearch;
-                Ok(Step::Sample {
-                    z_steps: self.search_next_z_steps,
-                })
+                let next = search.next_z_steps;
+                self.phase = Phase::LaplacianSearch(search);
+                Ok(Step::Sample { z_steps: next })
             }
-            (Phase::LaplacianSearch, Observation::Sampled { sample, z_steps }) => {
+            (Phase::LaplacianSearch(mut search), Observation::Sampled { sample, z_steps }) => {
                 self.z_steps = z_steps;
-                self.search.push(sample);
-                self.search_next_z_steps += self.search_step_z_steps;
-                if self.search_next_z_steps <= self.sweep_range_z_steps.1 {
-                    return Ok(Step::Sample {
-                        z_steps: self.search_next_z_steps,
-                    });
+                search.samples.push(sample);
+                search.next_z_steps += search.step_z_steps;
+                if search.next_z_steps <= search.to_z_steps {
+                    let next = search.next_z_steps;
+                    self.phase = Phase::LaplacianSearch(search);
+                    return Ok(Step::Sample { z_steps: next });
                 }
-                self.laplacian_searched()
+                self.laplacian_searched(search)
             }
-            (Phase::SecondCurve, Observation::Swept(sweep)) => self.second_curve(sweep),
+            (Phase::SecondCurve { first, analysis }, Observation::Swept(sweep)) => {
+                self.second_curve(first, analysis, sweep)
+            }
             (Phase::BelowStart(purpose), Observation::Moved { z_steps }) => {
-                let purpose = *purpose;
                 self.z_steps = z_steps;
                 self.phase = Phase::ToStart;
                 Ok(Step::MoveTo {
@@ -379,10 +429,15 @@ impl SmartStack {
                     laplacian: self.wants_laplacian(),
                 })
             }
-            (Phase::Stacking, Observation::Captured(capture)) => self.captured(capture),
-            (phase, observation) => Err(ProcedureError::Measurement(format!(
-                "smart stack: {observation:?} does not follow {phase:?}"
-            ))),
+            (Phase::Stacking, Observation::Captured(capture)) => {
+                self.phase = Phase::Stacking;
+                self.captured(capture)
+            }
+            (phase, observation) => {
+                let text = format!("smart stack: {observation:?} does not follow {phase:?}");
+                self.phase = phase;
+                Err(ProcedureError::Measurement(text))
+            }
         }
     }
 
@@ -407,11 +462,13 @@ impl SmartStack {
         let half = um_to_steps(self.range_um / 2.0);
         let lo = (self.centre_z_steps - half).round() as i64;
         let hi = (self.centre_z_steps + half).round() as i64;
-        self.sweep_range_z_steps = (lo, hi);
-        self.phase = Phase::BelowInitialSweep;
+        self.phase = Phase::BelowInitialSweep {
+            from_z_steps: lo,
+            to_z_steps: hi,
+        };
         Step::MoveTo {
             z_steps: lo - self.s.approach_margin_steps,
-            purpose: "initial sweep: below the range",
+            purpose: Purpose::BelowInitialSweep,
         }
     }
 
@@ -461,13 +518,14 @@ impl SmartStack {
         self.decide_note(format!("initial sweep peak at z {p1:.0} ({})", a1.verdict));
         let z2 = (p1 - um_to_steps(self.s.second_below_um)).round() as i64;
         let z2_end = z2 + um_to_steps(self.s.second_range_um).round() as i64;
-        self.first_sweep = Some(sweep);
-        self.first_analysis = Some(a1);
-        self.phase = Phase::SecondCurve;
+        self.phase = Phase::SecondCurve {
+            first: sweep,
+            analysis: a1,
+        };
         Ok(Step::Sweep {
             from_z_steps: z2,
             to_z_steps: z2_end,
-            purpose: "second curve",
+            purpose: Purpose::SecondCurve,
         })
     }
 
@@ -477,23 +535,24 @@ impl SmartStack {
         let step = um_to_steps(LAPLACIAN_SEARCH_STEP_UM).round().max(1.0) as i64;
         let half = um_to_steps(self.range_um / 2.0).round() as i64;
         let centre = self.centre_z_steps.round() as i64;
-        self.sweep_range_z_steps = (centre - half, centre + half);
-        self.search_step_z_steps = step;
-        self.search_next_z_steps = centre - half;
-        self.search.clear();
-        self.phase = Phase::BelowLaplacianSearch;
+        self.phase = Phase::BelowLaplacianSearch(Search {
+            from_z_steps: centre - half,
+            to_z_steps: centre + half,
+            step_z_steps: step,
+            next_z_steps: centre - half,
+            samples: Vec::new(),
+        });
         Step::MoveTo {
             z_steps: centre - half - self.s.approach_margin_steps,
-            purpose: "laplacian search: below the range",
+            purpose: Purpose::BelowLaplacianSearch,
         }
     }
 
-    fn laplacian_searched(&mut self) -> Result<Step, ProcedureError> {
-        let (lo, hi) = self.sweep_range_z_steps;
+    fn laplacian_searched(&mut self, search: Search) -> Result<Step, ProcedureError> {
         let search = Sweep {
-            samples: std::mem::take(&mut self.search),
-            from_z_steps: lo,
-            to_z_steps: hi,
+            samples: search.samples,
+            from_z_steps: search.from_z_steps,
+            to_z_steps: search.to_z_steps,
         };
         let (mut record, analysis) = search.record("laplacian search", &self.s.criteria);
         record.metric = "laplacian".into();
@@ -522,15 +581,15 @@ impl SmartStack {
         Ok(self.begin_attempt())
     }
 
-    fn second_curve(&mut self, second: Sweep) -> Result<Step, ProcedureError> {
+    fn second_curve(
+        &mut self,
+        first: Sweep,
+        a1: CurveAnalysis,
+        second: Sweep,
+    ) -> Result<Step, ProcedureError> {
         self.z_steps = second.to_z_steps;
         let (record, _) = second.record("second curve", &self.s.criteria);
         self.findings.second_curve = Some(record);
-        let (Some(first), Some(a1)) = (self.first_sweep.take(), self.first_analysis.take()) else {
-            return Err(ProcedureError::Measurement(
-                "smart stack: a second curve without a first".into(),
-            ));
-        };
         let mut lag_measured = true;
         let lag_um = match (first.curve(), second.curve()) {
             (Ok(c1), Ok(c2)) => match curve_lag(
@@ -636,16 +695,16 @@ impl SmartStack {
         self.extensions = 0;
         if self.z_steps > self.start_z_steps {
             // A restart: go below and come back up, so the stack is approached from below.
-            self.phase = Phase::BelowStart("undershooting move to the stack start");
+            self.phase = Phase::BelowStart(Purpose::ToStackStart);
             return Step::MoveTo {
                 z_steps: self.start_z_steps - self.s.approach_margin_steps,
-                purpose: "restart: below the stack",
+                purpose: Purpose::BelowRestartedStack,
             };
         }
         self.phase = Phase::ToStart;
         Step::MoveTo {
             z_steps: self.start_z_steps,
-            purpose: "undershooting move to the stack start",
+            purpose: Purpose::ToStackStart,
         }
     }
 
@@ -791,10 +850,10 @@ impl SmartStack {
                 self.findings.extensions += 1;
                 // A reversal: below the new bottom first, so every image is approached from
                 // below.
-                self.phase = Phase::BelowStart("extend downward: up to the new bottom");
+                self.phase = Phase::BelowStart(Purpose::ToNewBottom);
                 Ok(Step::MoveTo {
                     z_steps: self.start_z_steps - self.s.approach_margin_steps,
-                    purpose: "extend downward: below the new bottom",
+                    purpose: Purpose::BelowNewBottom,
                 })
             }
             Next::Extend(why) => {
@@ -991,7 +1050,7 @@ mod tests {
         else {
             panic!("the site starts by going below the sweep");
         };
-        assert_eq!(purpose, "initial sweep: below the range");
+        assert_eq!(purpose, Purpose::BelowInitialSweep);
         let Step::Sweep {
             from_z_steps,
             to_z_steps,
@@ -1013,14 +1072,14 @@ mod tests {
         else {
             panic!("then a second curve");
         };
-        assert_eq!(purpose, "second curve");
+        assert_eq!(purpose, Purpose::SecondCurve);
         let second = sweep(from_z_steps, to_z_steps, |z| {
             curve(z, FOCUS_Z_STEPS, 1.5, 10.0)
         });
         let Step::MoveTo { z_steps, purpose } = step(m, Observation::Swept(second)) else {
             panic!("then to the stack start");
         };
-        assert_eq!(purpose, "undershooting move to the stack start");
+        assert_eq!(purpose, Purpose::ToStackStart);
         // Nine images 10 steps apart centred on focus, 3 steps of undershoot.
         assert!((z_steps - 957).abs() <= 2, "stack start {z_steps}");
         step(m, Observation::Moved { z_steps })
@@ -1120,12 +1179,12 @@ mod tests {
         let Step::MoveTo { z_steps, purpose } = next else {
             panic!("{next:?}");
         };
-        assert_eq!(purpose, "extend downward: below the new bottom");
+        assert_eq!(purpose, Purpose::BelowNewBottom);
         let bottom = m.shots[0].z_steps;
         let Step::MoveTo { z_steps, purpose } = step(&mut m, Observation::Moved { z_steps }) else {
             panic!("then up to the new bottom");
         };
-        assert_eq!(purpose, "extend downward: up to the new bottom");
+        assert_eq!(purpose, Purpose::ToNewBottom);
         assert_eq!(z_steps, bottom - 20, "two images below");
         let first_below = step(&mut m, Observation::Moved { z_steps });
         assert!(matches!(first_below, Step::Capture { moving: false, .. }));
@@ -1161,7 +1220,7 @@ mod tests {
         let Step::MoveTo { z_steps, purpose } = next else {
             panic!("{next:?}");
         };
-        assert_eq!(purpose, "restart: below the stack");
+        assert_eq!(purpose, Purpose::BelowRestartedStack);
         assert!(z_steps < 900, "{z_steps}");
         assert_eq!(m.findings().restarts, 1);
         assert!(
@@ -1357,7 +1416,7 @@ mod tests {
         let Step::MoveTo { z_steps, purpose } = step(&mut m, Observation::Swept(inverted)) else {
             panic!("to the search");
         };
-        assert_eq!(purpose, "laplacian search: below the range");
+        assert_eq!(purpose, Purpose::BelowLaplacianSearch);
         let mut next = step(&mut m, Observation::Moved { z_steps });
         let mut samples = 0;
         while let Step::Sample { z_steps } = next {

@@ -37,11 +37,12 @@ pub mod memory;
 pub mod settings;
 
 use bloodscan_focus::Metric;
-use bloodscan_protocol::{CurveSample, StackDiagnostics};
+use bloodscan_protocol::{CurveSample, RecordIx, StackDiagnostics};
 
 use self::decide::{Capture, Note, Observation, SmartStack, Step};
 pub use self::memory::SiteMemory;
 pub use self::settings::{Improvements, SmartStackSettings};
+use super::scan::TakenStill;
 use super::{Hardware, ProcedureError, Recorder, capture, move_z, sweep};
 
 /// Binning before the stack's Laplacian: down-sampled frames match the optics (the paper).
@@ -57,7 +58,7 @@ pub fn smart_stack(
     s: &SmartStackSettings,
     centre_z: i64,
     memory: &mut SiteMemory,
-) -> (StackDiagnostics, Vec<Vec<u8>>) {
+) -> (StackDiagnostics, Vec<TakenStill>) {
     let mut rec = Recorder::new(method, hw.clock);
     let mut machine = match SmartStack::new(s.clone(), centre_z, memory.clone()) {
         Ok(m) => m,
@@ -78,14 +79,17 @@ pub fn smart_stack(
                     memory.focus_still_bytes.push(bytes);
                 }
             }
+            // The final stack's stills, each with its record (a retaken or dropped still is
+            // not among them).
             let finals = ending
                 .final_records
                 .iter()
-                .filter_map(|k| {
-                    stills
-                        .iter()
-                        .position(|(r, _)| r == k)
-                        .map(|i| std::mem::take(&mut stills[i].1))
+                .filter_map(|&k| {
+                    let i = stills.iter().position(|(r, _)| *r == k)?;
+                    Some(TakenStill {
+                        record: RecordIx::from_usize(k)?,
+                        jpeg: std::mem::take(&mut stills[i].1),
+                    })
                 })
                 .collect();
             (rec.finish(hw.clock, ending.outcome), finals)
@@ -119,13 +123,13 @@ fn drive(
         }
         observation = match step? {
             Step::MoveTo { z_steps, purpose } => Observation::Moved {
-                z_steps: move_z(hw, rec, z_steps, purpose)?.z_steps,
+                z_steps: move_z(hw, rec, z_steps, purpose.as_str())?.z_steps,
             },
             Step::Sweep {
                 from_z_steps,
                 to_z_steps,
                 purpose,
-            } => Observation::Swept(sweep(hw, rec, from_z_steps, to_z_steps, purpose)?),
+            } => Observation::Swept(sweep(hw, rec, from_z_steps, to_z_steps, purpose.as_str())?),
             Step::Sample { z_steps } => {
                 let at = move_z(hw, rec, z_steps, "laplacian search: step")?;
                 hw.clock.sleep(LAPLACIAN_SEARCH_SETTLE_S);
