@@ -308,7 +308,7 @@ pub async fn run(
 
 /// What the scan thread reports.
 #[derive(Debug)]
-enum ScanEnd {
+enum ScanVerdict {
     /// Every site is spooled.
     Finished,
     /// Stopped early (cancelled, fenced, shutdown, disk full); the reason.
@@ -317,19 +317,174 @@ enum ScanEnd {
     Failed(String),
 }
 
-async fn run_job(
-    config: &AgentConfig,
-    client: &Client,
-    spool: &Spool,
-    machine: &Arc<Machine>,
-    lease: Lease,
-    shutdown: &watch::Receiver<bool>,
-) -> Result<(), AgentError> {
-    let job_id = lease.job_id.clone();
-    let attempt = lease.attempt;
-    let mut state = match spool.load_state(&job_id)? {
+/// How an attempt leaves its job: decided once, carried out once ([`Attempt::leave`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Exit {
+    /// A coordinator cancelled the job: nothing spooled will be wanted.
+    Cancelled,
+    /// Stopping, fenced, or not completed: the spool and the resume state stay for the next
+    /// life or lease.
+    Keep,
+    /// Completed (or its completion refused for good): the spool is done with.
+    Ended(AttemptOutcome),
+}
+
+/// A background task aborted when its owner drops it, however the owner ends.
+#[derive(Debug)]
+struct Task(tokio::task::JoinHandle<()>);
+
+impl Drop for Task {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// One attempt at a job: the heartbeat and the uploader it owns (aborted when it is dropped),
+/// and the flags the three tasks share.
+struct Attempt<'a> {
+    client: &'a Client,
+    spool: &'a Spool,
+    job_id: String,
+    number: u32,
+    flags: Arc<JobFlags>,
+    spooled: Arc<Notify>,
+    _heartbeat: Task,
+    uploader: Task,
+}
+
+impl<'a> Attempt<'a> {
+    /// Starts the heartbeat and the uploader for `lease`, `sites_done` of whose sites are done.
+    fn start(
+        config: &AgentConfig,
+        client: &'a Client,
+        spool: &'a Spool,
+        lease: &Lease,
+        sites_done: usize,
+    ) -> Self {
+        let flags = Arc::new(JobFlags::default());
+        flags
+            .sites_done
+            .store(u32::try_from(sites_done).unwrap_or(0), Ordering::SeqCst);
+        let spooled = Arc::new(Notify::new());
+        let heartbeat = Task(tokio::spawn(heartbeat_loop(
+            client.clone(),
+            lease.job_id.clone(),
+            lease.attempt,
+            flags.clone(),
+            Duration::from_secs_f64(config.heartbeat_s.max(0.05)),
+        )));
+        let uploader = Task(tokio::spawn(upload_loop(
+            client.clone(),
+            spool.clone(),
+            lease.job_id.clone(),
+            lease.attempt,
+            flags.clone(),
+            spooled.clone(),
+        )));
+        Attempt {
+            client,
+            spool,
+            job_id: lease.job_id.clone(),
+            number: lease.attempt,
+            flags,
+            spooled,
+            _heartbeat: heartbeat,
+            uploader,
+        }
+    }
+
+    /// After the scan: waits for every spooled site to reach the server, then completes the
+    /// attempt with what the scan and the server's refusals say; how the attempt leaves.
+    async fn conclude(&mut self, verdict: &ScanVerdict, shutdown: &watch::Receiver<bool>) -> Exit {
+        self.flags.scan_done.store(true, Ordering::SeqCst);
+        self.spooled.notify_one();
+        let mut shutdown = shutdown.clone();
+        if self.flags.cancelled.load(Ordering::SeqCst) {
+            return Exit::Cancelled;
+        }
+        if *shutdown.borrow() || self.flags.fenced.load(Ordering::SeqCst) {
+            return Exit::Keep;
+        }
+        // Everything spooled must reach the server before the job can end; a stop request ends
+        // the wait (the spool keeps what is left for the next life).
+        tokio::select! {
+            _ = &mut self.uploader.0 => {}
+            Ok(_) = shutdown.wait_for(|stop| *stop) => {
+                tracing::info!(job = %self.job_id, "stopping with uploads pending; the spool keeps them");
+                return Exit::Keep;
+            }
+        }
+        if self.flags.cancelled.load(Ordering::SeqCst) {
+            return Exit::Cancelled;
+        }
+        if self.flags.fenced.load(Ordering::SeqCst) {
+            return Exit::Keep;
+        }
+        let complete = self.completion(verdict);
+        let mut backoff = Backoff::new();
+        loop {
+            let tried = tokio::select! {
+                tried = self.client.complete(&self.job_id, &complete) => tried,
+                // Not completed: the lease lapses and the job is resumed or retried.
+                Ok(_) = shutdown.wait_for(|stop| *stop) => return Exit::Keep,
+            };
+            match tried {
+                Ok(()) => return Exit::Ended(complete.outcome),
+                Err(e) if e.is_retryable() => {
+                    tokio::select! {
+                        () = tokio::time::sleep(backoff.next()) => {}
+                        Ok(_) = shutdown.wait_for(|stop| *stop) => return Exit::Keep,
+                    }
+                }
+                Err(e) => {
+                    tracing::warn!(job = %self.job_id, error = %e, "completion refused");
+                    return Exit::Ended(complete.outcome);
+                }
+            }
+        }
+    }
+
+    /// The completion this attempt sends: failed with the server's refusal or the scan's
+    /// reason, else succeeded.
+    fn completion(&self, verdict: &ScanVerdict) -> Complete {
+        let failed = |reason: &str| Complete {
+            attempt: self.number,
+            outcome: AttemptOutcome::Failed,
+            reason: Some(reason.chars().take(900).collect()),
+        };
+        match (verdict, self.flags.refusal()) {
+            (_, Some(refusal)) => failed(refusal),
+            (ScanVerdict::Finished, None) => Complete {
+                attempt: self.number,
+                outcome: AttemptOutcome::Succeeded,
+                reason: None,
+            },
+            (ScanVerdict::Stopped(reason) | ScanVerdict::Failed(reason), None) => failed(reason),
+        }
+    }
+
+    /// Carries out `exit` on the spool; the tasks stop as the attempt drops.
+    fn leave(self, exit: Exit, state: &ResumeState) -> Result<(), AgentError> {
+        match exit {
+            Exit::Cancelled => {
+                self.spool.forget(&self.job_id)?;
+                tracing::info!(job = %self.job_id, "cancelled by a coordinator; spool cleared");
+            }
+            Exit::Keep => self.spool.save_state(state)?,
+            Exit::Ended(outcome) => {
+                self.spool.forget(&self.job_id)?;
+                tracing::info!(job = %self.job_id, ?outcome, "job ended");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The resume state for `lease` (the spool's, when this job was under way), and the sites done.
+fn resume(spool: &Spool, lease: &Lease) -> Result<(ResumeState, BTreeSet<u32>), AgentError> {
+    let state = match spool.load_state(&lease.job_id)? {
         Some(mut s) => {
-            tracing::info!(job = %job_id, spooled = s.spooled_sites.len(), "resuming from the spool");
+            tracing::info!(job = %lease.job_id, spooled = s.spooled_sites.len(), "resuming from the spool");
             s.lease = lease.clone();
             s
         }
@@ -341,36 +496,31 @@ async fn run_job(
         },
     };
     spool.save_state(&state)?;
-    let done: BTreeSet<u32> = lease
+    let done = lease
         .completed_sites
         .iter()
         .chain(&state.spooled_sites)
         .copied()
         .collect();
-    let flags = Arc::new(JobFlags::default());
-    flags
-        .sites_done
-        .store(u32::try_from(done.len()).unwrap_or(0), Ordering::SeqCst);
-    let spooled = Arc::new(Notify::new());
+    Ok((state, done))
+}
 
-    let heartbeat = tokio::spawn(heartbeat_loop(
-        client.clone(),
-        job_id.clone(),
-        attempt,
-        flags.clone(),
-        Duration::from_secs_f64(config.heartbeat_s.max(0.05)),
-    ));
-    let uploader = tokio::spawn(upload_loop(
-        client.clone(),
-        spool.clone(),
-        job_id.clone(),
-        attempt,
-        flags.clone(),
-        spooled.clone(),
-    ));
-
+async fn run_job(
+    config: &AgentConfig,
+    client: &Client,
+    spool: &Spool,
+    machine: &Arc<Machine>,
+    lease: Lease,
+    shutdown: &watch::Receiver<bool>,
+) -> Result<(), AgentError> {
+    let (state, done) = resume(spool, &lease)?;
+    let mut attempt = Attempt::start(config, client, spool, &lease, done.len());
     let scan = {
-        let (flags, spooled, spool) = (flags.clone(), spooled.clone(), spool.clone());
+        let (flags, spooled, spool) = (
+            attempt.flags.clone(),
+            attempt.spooled.clone(),
+            spool.clone(),
+        );
         let (machine, shutdown) = (machine.clone(), shutdown.clone());
         let min_free_bytes = config.min_free_mb * 1024 * 1024;
         let state = state.clone();
@@ -394,94 +544,15 @@ async fn run_job(
             scan_job(job, state)
         })
     };
-    let (end, final_state) = scan
-        .await
-        .unwrap_or_else(|e| (ScanEnd::Failed(format!("scan thread: {e}")), state.clone()));
-    state = final_state;
-    flags.scan_done.store(true, Ordering::SeqCst);
-    spooled.notify_one();
-    tracing::info!(job = %job_id, ?end, "scan ended");
-
-    let mut shutdown = shutdown.clone();
-    let stopping = *shutdown.borrow();
-    if flags.cancelled.load(Ordering::SeqCst) {
-        uploader.abort();
-        heartbeat.abort();
-        spool.forget(&job_id)?;
-        tracing::info!(job = %job_id, "cancelled by a coordinator; spool cleared");
-        return Ok(());
-    }
-    if stopping || flags.fenced.load(Ordering::SeqCst) {
-        // Leave the spool for the next life or lease; the state is already saved.
-        uploader.abort();
-        heartbeat.abort();
-        spool.save_state(&state)?;
-        return Ok(());
-    }
-    // Everything spooled must reach the server before the job can end; a stop request ends
-    // the wait (the spool keeps what is left for the next life).
-    let mut uploader = uploader;
-    tokio::select! {
-        _ = &mut uploader => {}
-        Ok(_) = shutdown.wait_for(|stop| *stop) => {
-            uploader.abort();
-            heartbeat.abort();
-            spool.save_state(&state)?;
-            tracing::info!(job = %job_id, "stopping with uploads pending; the spool keeps them");
-            return Ok(());
-        }
-    }
-    if flags.should_stop() {
-        heartbeat.abort();
-        return Ok(());
-    }
-    let failed = |reason: &str| Complete {
-        attempt,
-        outcome: AttemptOutcome::Failed,
-        reason: Some(reason.chars().take(900).collect()),
-    };
-    let complete = match (&end, flags.refusal()) {
-        (_, Some(refusal)) => failed(refusal),
-        (ScanEnd::Finished, None) => Complete {
-            attempt,
-            outcome: AttemptOutcome::Succeeded,
-            reason: None,
-        },
-        (ScanEnd::Stopped(reason) | ScanEnd::Failed(reason), None) => failed(reason),
-    };
-    let mut backoff = Backoff::new();
-    loop {
-        let tried = tokio::select! {
-            tried = client.complete(&job_id, &complete) => tried,
-            Ok(_) = shutdown.wait_for(|stop| *stop) => {
-                // Not completed: the lease lapses and the job is resumed or retried.
-                heartbeat.abort();
-                spool.save_state(&state)?;
-                return Ok(());
-            }
-        };
-        match tried {
-            Ok(()) => break,
-            Err(e) if e.is_retryable() => {
-                tokio::select! {
-                    () = tokio::time::sleep(backoff.next()) => {}
-                    Ok(_) = shutdown.wait_for(|stop| *stop) => {
-                        heartbeat.abort();
-                        spool.save_state(&state)?;
-                        return Ok(());
-                    }
-                }
-            }
-            Err(e) => {
-                tracing::warn!(job = %job_id, error = %e, "completion refused");
-                break;
-            }
-        }
-    }
-    heartbeat.abort();
-    spool.forget(&job_id)?;
-    tracing::info!(job = %job_id, outcome = ?complete.outcome, "job ended");
-    Ok(())
+    let (verdict, state) = scan.await.unwrap_or_else(|e| {
+        (
+            ScanVerdict::Failed(format!("scan thread: {e}")),
+            state.clone(),
+        )
+    });
+    tracing::info!(job = %lease.job_id, ?verdict, "scan ended");
+    let exit = attempt.conclude(&verdict, shutdown).await;
+    attempt.leave(exit, &state)
 }
 
 /// Renews the lease until aborted; notes cancellation and fencing.
@@ -661,14 +732,14 @@ struct ScanJob<'a> {
 
 /// The scan itself, on a blocking thread: every unfinished site, each through the sinks (spooled
 /// before the next).
-fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanEnd, ResumeState) {
+fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanVerdict, ResumeState) {
     let spec = state.lease.spec.clone();
     let job_id = state.lease.job_id.clone();
     let mut rig = match job.machine.open() {
         Ok(rig) => rig,
         Err(e) => {
             return (
-                ScanEnd::Failed(format!("opening the microscope: {e}")),
+                ScanVerdict::Failed(format!("opening the microscope: {e}")),
                 state,
             );
         }
@@ -683,14 +754,14 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanEnd, ResumeState) 
     };
     let sites = match plan.sites(&rig.stage.travel()) {
         Ok(s) => s,
-        Err(e) => return (ScanEnd::Failed(e.to_string()), state),
+        Err(e) => return (ScanVerdict::Failed(e.to_string()), state),
     };
     // Sites finish in order, so the unfinished ones start at the first gap.
     let start = (0..sites.len())
         .find(|i| !job.done.contains(&u32::try_from(*i).unwrap_or(u32::MAX)))
         .unwrap_or(sites.len());
     if start == sites.len() {
-        return (ScanEnd::Finished, state);
+        return (ScanVerdict::Finished, state);
     }
     let resolution = Resolution::DOWNSAMPLED;
     let mut focus = MethodFocus::configured(
@@ -737,15 +808,15 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanEnd, ResumeState) 
     };
     state.memory = focus.memory().clone();
     let end = match result {
-        Err(e) => ScanEnd::Failed(e.to_string()),
+        Err(e) => ScanVerdict::Failed(e.to_string()),
         Ok(end) => match end.stopped {
-            Some(reason) if tally.gave_up.is_some() => ScanEnd::Failed(reason),
-            Some(reason) => ScanEnd::Stopped(reason),
-            None if tally.all_failed() => ScanEnd::Failed(format!(
+            Some(reason) if tally.gave_up.is_some() => ScanVerdict::Failed(reason),
+            Some(reason) => ScanVerdict::Stopped(reason),
+            None if tally.all_failed() => ScanVerdict::Failed(format!(
                 "every site failed; the last: {}",
                 tally.last_reason
             )),
-            None => ScanEnd::Finished,
+            None => ScanVerdict::Finished,
         },
     };
     (end, state)
