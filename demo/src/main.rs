@@ -236,7 +236,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
     }
     println!("  API:     {base}/api/v1/openapi.json");
     for job_id in &jobs {
-        match bloodscan_server::recordings::scan(&state, job_id).await {
+        match state.review.scan_recording(job_id).await {
             Ok(made) => println!("  Rerun:   rerun {}", made.path.display()),
             Err(e) => println!("  Rerun:   the recording of {job_id} failed: {e}"),
         }

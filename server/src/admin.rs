@@ -4,36 +4,59 @@ use bloodscan_protocol::api::{EnrolRequest, EnrolResponse, Enrolment, Microscope
 
 use crate::accounts::{AccountStore, NewEnrolment};
 
-use crate::auth::{
+use crate::accounts::AccountError;
+use crate::clock::WallClock;
+use crate::credentials::{
     AGENT_TOKEN_PREFIX, Role, enrolment_code_sha256, hash_password, new_enrolment_code, new_token,
 };
-use crate::clock::Clock;
 use crate::hash::sha256_hex;
-use crate::http::ApiError;
 use crate::validate::{self, Invalid};
+
+/// Why an admin action was refused or failed; the HTTP layer gives each its status.
+#[derive(Debug, thiserror::Error)]
+pub enum AdminError {
+    /// A value is not acceptable (409 never: the field and why).
+    #[error(transparent)]
+    Invalid(#[from] Invalid),
+    /// A user or microscope of that name exists.
+    #[error("{0}")]
+    Exists(String),
+    /// The enrolment code is unknown or was used.
+    #[error("{0}")]
+    BadCode(String),
+    /// No user or microscope of that name.
+    #[error("{0}")]
+    NotFound(String),
+    /// The account store failed.
+    #[error(transparent)]
+    Accounts(#[from] AccountError),
+    /// Hashing or its worker failed.
+    #[error("{0}")]
+    Internal(String),
+}
 
 /// Adds a user; the password is hashed with Argon2id and never stored.
 pub async fn add_user(
     accounts: &dyn AccountStore,
-    clock: &dyn Clock,
+    clock: &dyn WallClock,
     username: &str,
     role: Role,
     password: &str,
-) -> Result<(), ApiError> {
+) -> Result<(), AdminError> {
     validate::name("username", username)?;
     password_policy(username, password)?;
     let password = password.to_owned();
     let phc = tokio::task::spawn_blocking(move || hash_password(&password))
         .await
-        .map_err(|e| ApiError::Internal(e.to_string()))??;
+        .map_err(|e| AdminError::Internal(e.to_string()))?
+        .map_err(|e| AdminError::Internal(e.to_string()))?;
     let created = accounts
         .add_user(username, &phc, role.as_str(), clock.now_ms())
         .await?;
     if !created {
-        return Err(ApiError::Conflict {
-            code: "exists",
-            message: format!("a user named {username} exists"),
-        });
+        return Err(AdminError::Exists(format!(
+            "a user named {username} exists"
+        )));
     }
     Ok(())
 }
@@ -64,10 +87,13 @@ pub fn password_policy(username: &str, password: &str) -> Result<(), Invalid> {
             format!("use at least {MIN_PASSWORD_CHARS} characters (a few words will do)"),
         ));
     }
-    if password.len() > crate::auth::MAX_PASSWORD_BYTES {
+    if password.len() > crate::credentials::MAX_PASSWORD_BYTES {
         return Err(Invalid::new(
             "password",
-            format!("use at most {} bytes", crate::auth::MAX_PASSWORD_BYTES),
+            format!(
+                "use at most {} bytes",
+                crate::credentials::MAX_PASSWORD_BYTES
+            ),
         ));
     }
     if username.chars().count() >= 3 && password.to_lowercase().contains(&username.to_lowercase()) {
@@ -94,19 +120,18 @@ pub fn password_policy(username: &str, password: &str) -> Result<(), Invalid> {
 /// Registers a microscope and returns its one-time enrolment code.
 pub async fn add_microscope(
     accounts: &dyn AccountStore,
-    clock: &dyn Clock,
+    clock: &dyn WallClock,
     name: &str,
-) -> Result<Enrolment, ApiError> {
+) -> Result<Enrolment, AdminError> {
     validate::name("name", name)?;
     let code = new_enrolment_code();
     let created = accounts
         .add_microscope(name, &enrolment_code_sha256(&code), clock.now_ms())
         .await?;
     if !created {
-        return Err(ApiError::Conflict {
-            code: "exists",
-            message: format!("a microscope named {name} exists"),
-        });
+        return Err(AdminError::Exists(format!(
+            "a microscope named {name} exists"
+        )));
     }
     Ok(Enrolment {
         name: name.to_owned(),
@@ -117,9 +142,9 @@ pub async fn add_microscope(
 /// Trades a one-time enrolment code for the microscope's token.
 pub async fn enrol(
     accounts: &dyn AccountStore,
-    clock: &dyn Clock,
+    clock: &dyn WallClock,
     request: &EnrolRequest,
-) -> Result<EnrolResponse, ApiError> {
+) -> Result<EnrolResponse, AdminError> {
     validate::name("capabilities.objective", &request.capabilities.objective)?;
     validate::text("agent_version", &request.agent_version, 64)?;
     let token = new_token(AGENT_TOKEN_PREFIX);
@@ -134,7 +159,7 @@ pub async fn enrol(
         })
         .await?;
     let Some(microscope) = enrolled else {
-        return Err(ApiError::Unauthorized(
+        return Err(AdminError::BadCode(
             "unknown or already used enrolment code".into(),
         ));
     };
@@ -142,7 +167,7 @@ pub async fn enrol(
 }
 
 /// Every microscope, by name.
-pub async fn microscopes(accounts: &dyn AccountStore) -> Result<Vec<MicroscopeView>, ApiError> {
+pub async fn microscopes(accounts: &dyn AccountStore) -> Result<Vec<MicroscopeView>, AdminError> {
     Ok(accounts.microscopes().await?)
 }
 

@@ -12,7 +12,15 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
-use crate::storage::sqlite::WriteCounters;
+/// An engine's writing transactions and the commits that made them durable (transactions ÷
+/// commits is the mean group size): counted by the engine, exported here.
+#[derive(Debug, Clone, Default)]
+pub struct WriteCounters {
+    /// Writing transactions committed.
+    pub transactions: Counter,
+    /// Commits that held at least one transaction (each one fsync under `Full`).
+    pub commits: Counter,
+}
 
 /// A route and its method.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]

@@ -19,7 +19,6 @@ use sha2::{Digest, Sha256};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
 use crate::accounts::{LoginFailures, Reserved};
-use crate::http::ApiError;
 
 /// The window failures are counted over, ms.
 pub const WINDOW_MS: i64 = 15 * 60 * 1000;
@@ -165,7 +164,7 @@ impl LoginLimiter {
         username: &str,
         address: Option<&str>,
         now_ms: i64,
-    ) -> Result<Attempt, ApiError> {
+    ) -> Result<Attempt, LoginRefused> {
         let mut attempt = self.reserve(username, address, now_ms)?;
         let Some(log) = &self.shared else {
             return Ok(attempt);
@@ -206,7 +205,7 @@ impl LoginLimiter {
         username: &str,
         address: Option<&str>,
         now_ms: i64,
-    ) -> Result<Attempt, ApiError> {
+    ) -> Result<Attempt, LoginRefused> {
         let keys = Self::keys(username, address);
         let mut windows = self.windows.lock().unwrap_or_else(|p| p.into_inner());
         let mut wait_ms = 0;
@@ -228,7 +227,7 @@ impl LoginLimiter {
             return Err(too_many(wait_ms));
         }
         if !windows.make_room(new_keys, now_ms) {
-            return Err(ApiError::Unavailable(
+            return Err(LoginRefused::Busy(
                 "too many failed logins from too many places; try again later".into(),
             ));
         }
@@ -251,8 +250,8 @@ impl LoginLimiter {
     }
 
     /// A permit to check one password, waiting for a free one (503 after a bounded wait).
-    pub async fn verifier(&self) -> Result<OwnedSemaphorePermit, ApiError> {
-        let busy = || ApiError::Unavailable("too many logins being checked; try again".into());
+    pub async fn verifier(&self) -> Result<OwnedSemaphorePermit, LoginRefused> {
+        let busy = || LoginRefused::Busy("too many logins being checked; try again".into());
         match tokio::time::timeout(VERIFY_WAIT, self.verifying.clone().acquire_owned()).await {
             Ok(Ok(permit)) => Ok(permit),
             _ => Err(busy()),
@@ -282,10 +281,30 @@ impl LoginLimiter {
     }
 }
 
-/// 429 for a place free again in `wait_ms`.
-fn too_many(wait_ms: i64) -> ApiError {
+/// Why a login was refused before its password was checked; the HTTP layer gives each its
+/// status (429 and 503).
+#[derive(Debug, thiserror::Error)]
+pub enum LoginRefused {
+    /// Too many failures from this name or address: free again in `retry_after_s`.
+    #[error("{message}")]
+    TooMany {
+        /// For the person.
+        message: String,
+        /// When to come back, s.
+        retry_after_s: u64,
+    },
+    /// Too many logins at once, or the limiter's memory is full.
+    #[error("{0}")]
+    Busy(String),
+    /// The shared failure log failed.
+    #[error(transparent)]
+    Accounts(#[from] crate::accounts::AccountError),
+}
+
+/// Refused, free again in `wait_ms`.
+fn too_many(wait_ms: i64) -> LoginRefused {
     let retry_after_s = u64::try_from(wait_ms).unwrap_or(1000).div_ceil(1000).max(1);
-    ApiError::TooManyRequests {
+    LoginRefused::TooMany {
         message: format!(
             "too many failed logins; try again in {} min",
             retry_after_s.div_ceil(60)
@@ -342,7 +361,7 @@ mod tests {
         for k in 0..PER_USER as i64 {
             fail(&limiter, "Ada", "10.0.0.1", k);
         }
-        let Err(ApiError::TooManyRequests { retry_after_s, .. }) =
+        let Err(LoginRefused::TooMany { retry_after_s, .. }) =
             limiter.reserve("ada", Some("10.0.0.1"), 10)
         else {
             panic!("the sixth attempt must be refused, whatever the case");

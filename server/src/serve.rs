@@ -18,62 +18,7 @@ use tokio::net::TcpListener;
 use tokio::sync::Semaphore;
 use tower::ServiceExt;
 
-/// What one client can hold of the server's connections and time.
-#[derive(Debug, Clone)]
-pub struct ConnectionLimits {
-    /// Open connections at most; past this, new ones wait in the kernel's backlog.
-    pub max_connections: usize,
-    /// A request's headers must arrive within this, and an idle keep-alive connection is
-    /// closed after it.
-    pub header_read_timeout: Duration,
-    /// Longest a shutdown waits for requests in flight.
-    pub drain_timeout: Duration,
-    /// Open connections one client address may hold; past this its new ones are closed at once.
-    pub max_per_address: usize,
-    /// Addresses the per-address cap does not apply to (a reverse proxy speaks for many).
-    pub unlimited_addresses: Vec<IpAddr>,
-    /// How request bodies must arrive.
-    pub body: BodyLimits,
-}
-
-impl Default for ConnectionLimits {
-    fn default() -> Self {
-        Self {
-            max_connections: 4096,
-            header_read_timeout: Duration::from_secs(10),
-            drain_timeout: Duration::from_secs(30),
-            // A microscope uses one or two; a clinic's NAT shares one address among dozens.
-            max_per_address: 256,
-            unlimited_addresses: Vec::new(),
-            body: BodyLimits::default(),
-        }
-    }
-}
-
-/// The pace a request body must keep: after `grace`, at least `min_bytes_per_s` on average,
-/// and all of it within `deadline`. A body that falls behind fails its request (a 4xx), and the
-/// connection closes.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct BodyLimits {
-    /// Slowest average rate accepted once the grace period is over, bytes/s.
-    pub min_bytes_per_s: f64,
-    /// Time a body may take to start flowing.
-    pub grace: Duration,
-    /// Longest any body may take.
-    pub deadline: Duration,
-}
-
-impl Default for BodyLimits {
-    fn default() -> Self {
-        // 1 KiB/s is far below a 2G link (~6 KB/s); a 6 MB still at it would need 100 min, so
-        // the deadline, not the rate, is what bounds a large upload on a slow link.
-        Self {
-            min_bytes_per_s: 1024.0,
-            grace: Duration::from_secs(10),
-            deadline: Duration::from_secs(600),
-        }
-    }
-}
+pub use crate::state::{BodyLimits, ConnectionLimits};
 
 /// Why a request body was cut off.
 #[derive(Debug, thiserror::Error)]

@@ -1,21 +1,25 @@
 //! What every handler shares: the configuration, the domain's queue, the database, the blob
 //! store, the clock and the counters, opened from the data directory.
 
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
 use crate::accounts::AccountStore;
-use crate::clock::Clock;
+use crate::clock::WallClock;
 use crate::jobs::JobStore;
+use crate::jobs::{BlobStore, SharedCache};
 use crate::jobs::{Queue, QueueConfig};
 use crate::metrics::Metrics;
 use crate::ratelimit;
-use crate::storage::blobs::{BlobStore, LocalDiskStore};
+use crate::review::Review;
+use crate::storage::blobs::LocalDiskStore;
 use crate::storage::objects::{ObjectBlobStore, ObjectCache};
 use crate::storage::postgres::{PostgresAccountStore, PostgresJobStore, PostgresLoginFailures};
 use crate::storage::sqlite::{self as db, Db, SqliteAccountStore, SqliteJobStore};
+pub use crate::sweep::SweepConfig;
+use crate::sweep::Sweeper;
 
 /// Everything `serve` needs.
 #[derive(Debug, Clone)]
@@ -37,7 +41,7 @@ pub struct ServerConfig {
     /// Proxies whose `X-Forwarded-For` names the client (the login limit counts by address).
     pub trusted_proxies: Vec<std::net::IpAddr>,
     /// Open connections and header-read (idle) timeout.
-    pub connections: crate::serve::ConnectionLimits,
+    pub connections: ConnectionLimits,
     /// The largest image frame accepted (the camera's full resolution).
     pub image_limits: crate::jpeg::ImageLimits,
     /// How often orphan and temporary files are swept, and how old they must be.
@@ -49,7 +53,64 @@ pub struct ServerConfig {
     /// Where the queue, users, sessions and microscopes are kept.
     pub database: DatabaseConfig,
     /// How much slide, thumbnail and recording work may run at once.
-    pub derived: crate::derived::DerivedConfig,
+    pub derived: crate::review::derived::DerivedConfig,
+}
+
+/// What one client can hold of the server's connections and time.
+#[derive(Debug, Clone)]
+pub struct ConnectionLimits {
+    /// Open connections at most; past this, new ones wait in the kernel's backlog.
+    pub max_connections: usize,
+    /// A request's headers must arrive within this, and an idle keep-alive connection is
+    /// closed after it.
+    pub header_read_timeout: Duration,
+    /// Longest a shutdown waits for requests in flight.
+    pub drain_timeout: Duration,
+    /// Open connections one client address may hold; past this its new ones are closed at once.
+    pub max_per_address: usize,
+    /// Addresses the per-address cap does not apply to (a reverse proxy speaks for many).
+    pub unlimited_addresses: Vec<IpAddr>,
+    /// How request bodies must arrive.
+    pub body: BodyLimits,
+}
+
+impl Default for ConnectionLimits {
+    fn default() -> Self {
+        Self {
+            max_connections: 4096,
+            header_read_timeout: Duration::from_secs(10),
+            drain_timeout: Duration::from_secs(30),
+            // A microscope uses one or two; a clinic's NAT shares one address among dozens.
+            max_per_address: 256,
+            unlimited_addresses: Vec::new(),
+            body: BodyLimits::default(),
+        }
+    }
+}
+
+/// The pace a request body must keep: after `grace`, at least `min_bytes_per_s` on average,
+/// and all of it within `deadline`. A body that falls behind fails its request (a 4xx), and the
+/// connection closes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BodyLimits {
+    /// Slowest average rate accepted once the grace period is over, bytes/s.
+    pub min_bytes_per_s: f64,
+    /// Time a body may take to start flowing.
+    pub grace: Duration,
+    /// Longest any body may take.
+    pub deadline: Duration,
+}
+
+impl Default for BodyLimits {
+    fn default() -> Self {
+        // 1 KiB/s is far below a 2G link (~6 KB/s); a 6 MB still at it would need 100 min, so
+        // the deadline, not the rate, is what bounds a large upload on a slow link.
+        Self {
+            min_bytes_per_s: 1024.0,
+            grace: Duration::from_secs(10),
+            deadline: Duration::from_secs(600),
+        }
+    }
 }
 
 /// Where the server keeps its state.
@@ -85,44 +146,13 @@ impl ServerConfig {
             durability: db::Durability::Full,
             secure_cookies: false,
             trusted_proxies: Vec::new(),
-            connections: crate::serve::ConnectionLimits::default(),
+            connections: ConnectionLimits::default(),
             image_limits: crate::jpeg::ImageLimits::default(),
             sweep: SweepConfig::default(),
             metrics_token: None,
             blobs: BlobsConfig::DataDir,
             database: DatabaseConfig::DataDir,
-            derived: crate::derived::DerivedConfig::default(),
-        }
-    }
-}
-
-/// When the orphan and temporary files are swept (`crate::sweep`), how old they must be, how
-/// long trashed blobs are kept, and how much of the store one sweep may take.
-#[derive(Debug, Clone, Copy)]
-pub struct SweepConfig {
-    /// Time between sweeps (the first runs at start-up).
-    pub every: Duration,
-    /// Files younger than this are left alone.
-    pub grace: Duration,
-    /// Trashed blobs are deleted for good this long after they were trashed.
-    pub retention: Duration,
-    /// A sweep refuses when its orphans are more than this share of the store…
-    pub max_orphan_share: f64,
-    /// …and more than this many.
-    pub orphans_always_allowed: u64,
-}
-
-impl Default for SweepConfig {
-    fn default() -> Self {
-        // An upload, thumbnail or recording being written is touched far more often than hourly.
-        Self {
-            every: Duration::from_secs(3600),
-            grace: Duration::from_secs(3600),
-            // Long enough to notice a wrong sweep and restore a backup over a holiday.
-            retention: Duration::from_secs(14 * 24 * 3600),
-            // A crash or a lost lease leaves a handful of orphans, never a twentieth of a store.
-            max_orphan_share: 0.05,
-            orphans_always_allowed: 10,
+            derived: crate::review::derived::DerivedConfig::default(),
         }
     }
 }
@@ -172,32 +202,31 @@ pub struct AppState {
     pub queue: Queue,
     /// Where images live.
     pub blobs: Arc<dyn BlobStore>,
-    /// Thumbnails and recordings every replica shares, beside the images in their bucket; with
-    /// images on local disk they are cached in the data directory instead.
-    pub shared_cache: Option<ObjectCache>,
     /// Where uploads are staged before commit (same filesystem as a local store).
     pub staging_dir: PathBuf,
     /// Time for leases and events.
-    pub clock: Arc<dyn Clock>,
+    pub clock: Arc<dyn WallClock>,
     /// Counters and histograms.
     pub metrics: Metrics,
     /// The configuration in force.
     pub config: Arc<ServerConfig>,
     /// Failed-login counters.
     pub logins: ratelimit::LoginLimiter,
-    /// Recordings being built, one build per version.
-    pub recording_builds: crate::gates::NamedGates,
     /// Blob commits against the orphan sweep.
     pub sweep_gate: crate::gates::CommitGate,
     /// The identity the database and the blob store share (checked at start-up).
     pub store_id: String,
-    /// The budget slides, thumbnails and recordings are made within.
-    pub derived: crate::derived::Budget,
+    /// What reviewers see: slides, recordings, thumbnails, archives, quality (made within one
+    /// budget, cached in the data directory and, with images in a bucket, shared through it).
+    pub review: Review,
 }
 
 impl AppState {
     /// Opens the data directory: database (migrated), blob store, a clean staging directory.
-    pub async fn open(config: ServerConfig, clock: Arc<dyn Clock>) -> Result<AppState, StartError> {
+    pub async fn open(
+        config: ServerConfig,
+        clock: Arc<dyn WallClock>,
+    ) -> Result<AppState, StartError> {
         let dir = &config.data_dir;
         std::fs::create_dir_all(dir).map_err(io_context(format!("creating {}", dir.display())))?;
         let (db, jobs, accounts, metrics, logins): (
@@ -238,23 +267,43 @@ impl AppState {
         clean_staging(&staging_dir)
             .map_err(io_context(format!("cleaning {}", staging_dir.display())))?;
         let queue = Queue::new(jobs, clock.clone(), config.queue);
-        let derived = crate::derived::Budget::new(config.derived);
+        let review = Review::new(
+            queue.clone(),
+            blobs.clone(),
+            shared_cache,
+            dir.clone(),
+            config.image_limits,
+            crate::review::derived::Budget::new(config.derived),
+        );
         Ok(AppState {
             db,
             accounts,
             queue,
             blobs,
-            shared_cache,
             staging_dir,
             clock,
             metrics,
             config: Arc::new(config),
             logins,
-            recording_builds: Default::default(),
             sweep_gate: Default::default(),
             store_id,
-            derived,
+            review,
         })
+    }
+}
+
+impl AppState {
+    /// The sweeper over this server's stores, with the identity it started with.
+    pub fn sweeper(&self) -> Sweeper {
+        Sweeper {
+            queue: self.queue.clone(),
+            blobs: self.blobs.clone(),
+            gate: self.sweep_gate.clone(),
+            store_id: self.store_id.clone(),
+            config: self.config.sweep,
+            data_dir: self.config.data_dir.clone(),
+            staging_dir: self.staging_dir.clone(),
+        }
     }
 }
 
@@ -312,12 +361,12 @@ pub async fn check_identity(
     Ok(id)
 }
 
-/// The blob store `config` names, checked to answer before the server takes requests.
-/// The blob store, and the cache of derived files beside it when that is shared (a bucket).
+/// The blob store `config` names, checked to answer before the server takes requests, and the
+/// cache of derived files beside it when that is shared (a bucket).
 async fn open_blobs(
     dir: &Path,
     config: &BlobsConfig,
-) -> Result<(Arc<dyn BlobStore>, Option<ObjectCache>), StartError> {
+) -> Result<(Arc<dyn BlobStore>, Option<Arc<dyn SharedCache>>), StartError> {
     match config {
         BlobsConfig::DataDir => {
             let store = LocalDiskStore::open(dir.join("blobs"))
@@ -337,7 +386,7 @@ async fn open_blobs(
                 .check()
                 .await
                 .map_err(io_context(format!("reaching {at}")))?;
-            let cache = ObjectCache::beside(&store);
+            let cache: Arc<dyn SharedCache> = Arc::new(ObjectCache::beside(&store));
             Ok((Arc::new(store), Some(cache)))
         }
     }

@@ -11,10 +11,63 @@
 //! only after the retention period for good; a trashed blob the database names again (a
 //! restored backup) is put back.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::{Duration, SystemTime};
 
-use crate::state::{AppState, SweepConfig};
+use crate::gates::CommitGate;
+use crate::jobs::{BlobEntry, BlobStore, Queue};
+
+/// When the orphan and temporary files are swept , how old they must be, how
+/// long trashed blobs are kept, and how much of the store one sweep may take.
+#[derive(Debug, Clone, Copy)]
+pub struct SweepConfig {
+    /// Time between sweeps (the first runs at start-up).
+    pub every: Duration,
+    /// Files younger than this are left alone.
+    pub grace: Duration,
+    /// Trashed blobs are deleted for good this long after they were trashed.
+    pub retention: Duration,
+    /// A sweep refuses when its orphans are more than this share of the store…
+    pub max_orphan_share: f64,
+    /// …and more than this many.
+    pub orphans_always_allowed: u64,
+}
+
+impl Default for SweepConfig {
+    fn default() -> Self {
+        // An upload, thumbnail or recording being written is touched far more often than hourly.
+        Self {
+            every: Duration::from_secs(3600),
+            grace: Duration::from_secs(3600),
+            // Long enough to notice a wrong sweep and restore a backup over a holiday.
+            retention: Duration::from_secs(14 * 24 * 3600),
+            // A crash or a lost lease leaves a handful of orphans, never a twentieth of a store.
+            max_orphan_share: 0.05,
+            orphans_always_allowed: 10,
+        }
+    }
+}
+
+/// What a sweep works on: the database (through the queue), the blob store, the gate commits
+/// take against it, the identity both must still carry, and the directories of temporary files.
+#[derive(Debug, Clone)]
+pub struct Sweeper {
+    /// The jobs domain, which names the blobs still wanted.
+    pub queue: Queue,
+    /// The blob store swept.
+    pub blobs: Arc<dyn BlobStore>,
+    /// Held exclusively while one shard is judged and trashed.
+    pub gate: CommitGate,
+    /// The identity the server started with.
+    pub store_id: String,
+    /// When and how much.
+    pub config: SweepConfig,
+    /// Holds `thumbs/`, `recordings/` and `slides/`.
+    pub data_dir: PathBuf,
+    /// Uploads being staged.
+    pub staging_dir: PathBuf,
+}
 
 /// What one sweep did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -86,10 +139,10 @@ pub fn too_much(orphans: u64, total: u64, config: &SweepConfig) -> bool {
 
 /// The blobs of one shard (`prefix`) old enough to judge, and how many it holds in all.
 async fn old_blobs(
-    state: &AppState,
+    state: &Sweeper,
     prefix: &str,
     cutoff: SystemTime,
-) -> Result<(Vec<crate::storage::blobs::BlobEntry>, u64), SweepError> {
+) -> Result<(Vec<BlobEntry>, u64), SweepError> {
     let all = state
         .blobs
         .list(prefix)
@@ -107,7 +160,7 @@ async fn old_blobs(
 
 /// Those of `names` no row names.
 async fn orphans_among(
-    state: &AppState,
+    state: &Sweeper,
     names: Vec<String>,
 ) -> Result<std::collections::HashSet<String>, SweepError> {
     Ok(state
@@ -120,7 +173,7 @@ async fn orphans_among(
 
 /// Fails unless the database and the blob store still carry the identity the server started
 /// with.
-async fn check_identity(state: &AppState) -> Result<(), SweepError> {
+async fn check_identity(state: &Sweeper) -> Result<(), SweepError> {
     let io = |source| SweepError::Io {
         what: "the store identity".into(),
         source,
@@ -141,13 +194,13 @@ async fn check_identity(state: &AppState) -> Result<(), SweepError> {
 
 /// Moves orphan blobs older than `grace` to the trash, puts back trashed blobs the database
 /// names, purges trashed ones past the retention period, and removes stale temporary files.
-pub async fn run(state: &AppState, grace: Duration) -> Result<SweepReport, SweepError> {
+pub async fn run(state: &Sweeper, grace: Duration) -> Result<SweepReport, SweepError> {
     check_identity(state).await?;
-    let config = state.config.sweep;
+    let config = state.config;
     let mut report = SweepReport::default();
     let now = SystemTime::now();
     let cutoff = now.checked_sub(grace).unwrap_or(SystemTime::UNIX_EPOCH);
-    let dir = &state.config.data_dir;
+    let dir = &state.data_dir;
     let temporary = [
         (state.staging_dir.clone(), 0, "part"),
         (dir.join("thumbs"), 1, "tmp"),
@@ -192,7 +245,7 @@ pub async fn run(state: &AppState, grace: Duration) -> Result<SweepReport, Sweep
         if old.is_empty() {
             continue;
         }
-        let _exclusive = state.sweep_gate.exclusive().await;
+        let _exclusive = state.gate.exclusive().await;
         let orphans = orphans_among(state, old.iter().map(|b| b.sha256.clone()).collect()).await?;
         for entry in old.iter().filter(|b| orphans.contains(&b.sha256)) {
             state
@@ -215,7 +268,7 @@ pub async fn run(state: &AppState, grace: Duration) -> Result<SweepReport, Sweep
 /// Puts back every trashed blob the database names, and purges the others trashed longer than
 /// `retention` ago.
 async fn review_trash(
-    state: &AppState,
+    state: &Sweeper,
     now: SystemTime,
     retention: Duration,
     report: &mut SweepReport,
@@ -228,7 +281,7 @@ async fn review_trash(
         .map_err(io("the trash".into()))?;
     let expired = now.checked_sub(retention).unwrap_or(SystemTime::UNIX_EPOCH);
     for chunk in trashed.chunks(1000) {
-        let _exclusive = state.sweep_gate.exclusive().await;
+        let _exclusive = state.gate.exclusive().await;
         let orphans =
             orphans_among(state, chunk.iter().map(|b| b.sha256.clone()).collect()).await?;
         for entry in chunk {
@@ -319,11 +372,8 @@ fn tree_bytes(dir: &Path) -> std::io::Result<u64> {
 }
 
 /// Sweeps now and then every `config.every` until `stopped` changes, logging what went.
-pub async fn periodically(
-    state: AppState,
-    config: SweepConfig,
-    mut stopped: tokio::sync::watch::Receiver<bool>,
-) {
+pub async fn periodically(state: Sweeper, mut stopped: tokio::sync::watch::Receiver<bool>) {
+    let config = state.config;
     let mut tick = tokio::time::interval(config.every);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {

@@ -9,7 +9,8 @@ use std::io;
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use bloodscan_server::storage::blobs::{BlobStore, LocalDiskStore, StageError, StagedBlob, stage};
+use bloodscan_server::jobs::blobs::{BlobStore, StageError, StagedBlob, stage};
+use bloodscan_server::storage::blobs::LocalDiskStore;
 use bloodscan_server::storage::objects::{ObjectBlobStore, S3Config};
 use common::{fresh_dir, jpeg_like, sha256_hex};
 

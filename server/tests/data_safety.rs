@@ -155,7 +155,7 @@ async fn a_sweep_that_would_take_most_of_the_store_refuses_and_moves_nothing() {
         age(&path, 2 * HOUR);
         planted.push(path);
     }
-    let e = bloodscan_server::sweep::run(&t.server.state, HOUR)
+    let e = bloodscan_server::sweep::run(&t.server.state.sweeper(), HOUR)
         .await
         .unwrap_err();
     assert!(
@@ -259,7 +259,7 @@ async fn a_sweep_against_an_old_backup_is_undone_by_restoring_the_newer_database
         assert!(tokio::time::Instant::now() < deadline, "not put back");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    let report = bloodscan_server::sweep::run(&server.state, HOUR)
+    let report = bloodscan_server::sweep::run(&server.state.sweeper(), HOUR)
         .await
         .unwrap();
     assert!(report.is_empty(), "{report:?}");
@@ -280,7 +280,7 @@ async fn a_trashed_blob_is_purged_only_after_the_retention_period() {
     std::fs::create_dir_all(path.parent().unwrap()).unwrap();
     std::fs::write(&path, &bytes).unwrap();
     age(&path, 2 * HOUR);
-    let report = bloodscan_server::sweep::run(&t.server.state, HOUR)
+    let report = bloodscan_server::sweep::run(&t.server.state.sweeper(), HOUR)
         .await
         .unwrap();
     assert_eq!(
@@ -291,14 +291,14 @@ async fn a_trashed_blob_is_purged_only_after_the_retention_period() {
     let trashed = data.join("blobs/trash").join(&sha);
     assert!(trashed.exists() && !path.exists());
     // Dated by its trashing: a second sweep now keeps it.
-    let report = bloodscan_server::sweep::run(&t.server.state, HOUR)
+    let report = bloodscan_server::sweep::run(&t.server.state.sweeper(), HOUR)
         .await
         .unwrap();
     assert!(report.is_empty(), "{report:?}");
     assert!(trashed.exists());
     // Past the retention period it goes for good.
     age(&trashed, 3 * HOUR);
-    let report = bloodscan_server::sweep::run(&t.server.state, HOUR)
+    let report = bloodscan_server::sweep::run(&t.server.state.sweeper(), HOUR)
         .await
         .unwrap();
     assert_eq!(report.purged_blobs, 1, "{report:?}");
@@ -311,7 +311,7 @@ async fn a_sweep_refuses_once_the_database_is_not_the_stores() {
     let data = t.server.state.config.data_dir.clone();
     // The store's mark replaced under a running server (another deployment's images mounted).
     std::fs::write(data.join("blobs/STORE_ID"), "someone-else\n").unwrap();
-    let e = bloodscan_server::sweep::run(&t.server.state, HOUR)
+    let e = bloodscan_server::sweep::run(&t.server.state.sweeper(), HOUR)
         .await
         .unwrap_err();
     assert!(

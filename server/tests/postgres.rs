@@ -42,9 +42,7 @@ async fn a_scan_runs_from_submission_to_success_on_postgres() {
     assert_eq!(r.body[0]["name"], "m1", "{}", r.body);
     assert_eq!(r.body[0]["status"], "active");
     // The fleet's focus quality reads the stacks' JSON in PostgreSQL's own dialect.
-    let quality = bloodscan_server::quality::quality(&t.server.state)
-        .await
-        .unwrap();
+    let quality = t.server.state.review.quality().await.unwrap();
     let scans = &quality["m1"];
     assert_eq!((scans.len(), scans[0].sites), (1, 2), "{scans:?}");
     assert!(scans[0].restarts_per_site.is_finite(), "{scans:?}");
@@ -425,17 +423,15 @@ async fn replicas_on_one_bucket_share_thumbnails_recordings_and_slides() {
         &bloodscan_server::storage::objects::ObjectBlobStore::s3(&s3).unwrap(),
     );
     let sha = sha256_hex(&site_images(&job, 0)[0]);
-    let made = bloodscan_server::thumbnails::cached(&a.server.state, &sha)
-        .await
-        .unwrap();
-    let cached = cache
-        .get(&format!("thumbs/{}/{sha}.jpg", &sha[..2]))
-        .await
-        .unwrap()
-        .expect("A cached the thumbnail in the bucket");
-    let on_b = bloodscan_server::thumbnails::cached(&b.state, &sha)
-        .await
-        .unwrap();
+    let made = a.server.state.review.thumbnail(&sha).await.unwrap();
+    let cached = bloodscan_server::jobs::SharedCache::get(
+        &cache,
+        &format!("thumbs/{}/{sha}.jpg", &sha[..2]),
+    )
+    .await
+    .unwrap()
+    .expect("A cached the thumbnail in the bucket");
+    let on_b = b.state.review.thumbnail(&sha).await.unwrap();
     assert!(on_b == cached && cached == made, "B made its own thumbnail");
     for server in [&a.server.state, &b.state] {
         let thumbs = server.config.data_dir.join("thumbs");

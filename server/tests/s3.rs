@@ -5,7 +5,7 @@
 
 mod common;
 
-use bloodscan_server::storage::blobs::BlobStore;
+use bloodscan_server::jobs::BlobStore;
 use bloodscan_server::storage::objects::{ObjectBlobStore, S3Config};
 use bloodscan_server::{BlobsConfig, ServerConfig};
 use common::*;

@@ -88,7 +88,7 @@ async fn orphans_and_stale_temporary_files_go_and_everything_else_stays() {
     let finished = plant(&data.join("recordings/J-3-live.rrd"), b"rrd", 2 * HOUR);
     let thumb = plant(&data.join("thumbs/ab/ab12.jpg"), b"jpg", 2 * HOUR);
 
-    let report = bloodscan_server::sweep::run(&t.server.state, HOUR)
+    let report = bloodscan_server::sweep::run(&t.server.state.sweeper(), HOUR)
         .await
         .unwrap();
     assert_eq!(report.orphan_blobs, 1, "{report:?}");
@@ -115,7 +115,7 @@ async fn orphans_and_stale_temporary_files_go_and_everything_else_stays() {
         .unwrap();
     assert_eq!(image.status(), 200);
     // A second sweep finds nothing more.
-    let again = bloodscan_server::sweep::run(&t.server.state, HOUR)
+    let again = bloodscan_server::sweep::run(&t.server.state.sweeper(), HOUR)
         .await
         .unwrap();
     assert!(again.is_empty(), "{again:?}");

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use bloodscan_protocol::StackDiagnostics;
-use bloodscan_server::slide::{build_into, stitch};
+use bloodscan_server::review::slide::{build_into, stitch};
 
 /// What one slide's stitch came to.
 struct Outcome {
@@ -23,7 +23,7 @@ struct Outcome {
     errors: Vec<f64>,
     /// The same placed by the stage alone, median, px.
     stage_median_px: f64,
-    info: bloodscan_server::slide::SlideInfo,
+    info: bloodscan_server::review::slide::SlideInfo,
     decode_s: f64,
 }
 

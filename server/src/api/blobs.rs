@@ -13,8 +13,9 @@ use serde::Deserialize;
 use crate::auth::{Agent, User};
 use crate::hash::is_sha256_hex;
 use crate::http::{ApiError, ApiPath, ApiQuery, detached, respond};
+use crate::jobs::StagedBlob;
+use crate::jobs::blobs;
 use crate::state::AppState;
-use crate::storage::blobs::{self, StagedBlob};
 
 /// The blob routes.
 pub fn router() -> Router<AppState> {

@@ -29,7 +29,7 @@ pub(super) async fn job_recording(
     _user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let file = crate::recordings::scan(&state, &job_id).await?;
+    let file = state.review.scan_recording(&job_id).await?;
     rrd_download(file.file, &format!("bloodscan-{job_id}.rrd")).await
 }
 
@@ -40,6 +40,6 @@ pub(super) async fn fleet_recording(
     State(state): State<AppState>,
     _user: User,
 ) -> Result<Response, ApiError> {
-    let file = crate::recordings::fleet(&state).await?;
+    let file = state.review.fleet_recording().await?;
     rrd_download(file.file, "bloodscan-fleet.rrd").await
 }

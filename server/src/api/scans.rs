@@ -27,10 +27,8 @@ pub(super) async fn scan_zip(
     _user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let job = state.queue.job(&job_id).await?;
-    let sites = state.queue.site_records(&job_id, None).await?;
-    let name = format!("{}.zip", crate::archive::folder_name(&job.id));
-    let body = Body::from_stream(crate::archive::stream(state.blobs.clone(), job, sites));
+    let (name, zip) = state.review.archive(&job_id).await?;
+    let body = Body::from_stream(zip);
     Ok((
         [
             (header::CONTENT_TYPE, "application/zip".to_owned()),

@@ -38,7 +38,7 @@ pub(super) async fn slide_dzi(
     _user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let built = crate::slide::slide(&state, &job_id).await?;
+    let built = state.review.slide(&job_id).await?;
     let xml = read(built.dir.join("slide.dzi")).await?;
     Ok(([(header::CONTENT_TYPE, "application/xml")], xml).into_response())
 }
@@ -54,7 +54,7 @@ pub(super) async fn slide_json(
     _user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let built = crate::slide::slide(&state, &job_id).await?;
+    let built = state.review.slide(&job_id).await?;
     let json = read(built.dir.join("slide.json")).await?;
     Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
 }
@@ -82,7 +82,7 @@ pub(super) async fn slide_tile(
     if !(valid(&level) && valid(col) && valid(row)) {
         return Err(not_found());
     }
-    let Some(dir) = crate::slide::built_dir(&state, &job_id) else {
+    let Some(dir) = state.review.slide_dir(&job_id) else {
         return Err(not_found());
     };
     let path = dir

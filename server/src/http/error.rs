@@ -119,14 +119,36 @@ impl IntoResponse for ApiError {
 /// Seconds a 503 asks a client to wait before trying again.
 pub const UNAVAILABLE_RETRY_AFTER_S: u64 = 5;
 
-impl From<sqlx::Error> for ApiError {
-    fn from(e: sqlx::Error) -> Self {
-        if crate::storage::rows::unreachable(&e) {
-            store_unavailable(&e.to_string())
-        } else if crate::storage::rows::storage_full(&e) {
-            disk_full(&e.to_string())
-        } else {
-            ApiError::Internal(e.to_string())
+impl From<crate::admin::AdminError> for ApiError {
+    fn from(e: crate::admin::AdminError) -> Self {
+        use crate::admin::AdminError;
+        match e {
+            AdminError::Invalid(invalid) => ApiError::Invalid(invalid),
+            AdminError::Exists(message) => ApiError::Conflict {
+                code: "exists",
+                message,
+            },
+            AdminError::BadCode(m) => ApiError::Unauthorized(m),
+            AdminError::NotFound(m) => ApiError::NotFound(m),
+            AdminError::Accounts(e) => e.into(),
+            AdminError::Internal(m) => ApiError::Internal(m),
+        }
+    }
+}
+
+impl From<crate::ratelimit::LoginRefused> for ApiError {
+    fn from(e: crate::ratelimit::LoginRefused) -> Self {
+        use crate::ratelimit::LoginRefused;
+        match e {
+            LoginRefused::TooMany {
+                message,
+                retry_after_s,
+            } => ApiError::TooManyRequests {
+                message,
+                retry_after_s,
+            },
+            LoginRefused::Busy(m) => ApiError::Unavailable(m),
+            LoginRefused::Accounts(e) => e.into(),
         }
     }
 }
@@ -154,9 +176,21 @@ fn store_unavailable(detail: &str) -> ApiError {
     ApiError::Unavailable("the database is not answering; try again".into())
 }
 
-impl From<crate::derived::Busy> for ApiError {
-    fn from(e: crate::derived::Busy) -> Self {
+impl From<crate::review::derived::Busy> for ApiError {
+    fn from(e: crate::review::derived::Busy) -> Self {
         ApiError::Unavailable(e.to_string())
+    }
+}
+
+impl From<crate::review::ReviewError> for ApiError {
+    fn from(e: crate::review::ReviewError) -> Self {
+        use crate::review::ReviewError;
+        match e {
+            ReviewError::Jobs(e) => e.into(),
+            ReviewError::Busy(busy) => busy.into(),
+            ReviewError::NotFound(m) => ApiError::NotFound(m),
+            ReviewError::Internal(m) => ApiError::Internal(m),
+        }
     }
 }
 

@@ -15,7 +15,7 @@ use object_store::{
     BackoffConfig, ClientOptions, ObjectStore, ObjectStoreExt, PutPayload, RetryConfig,
 };
 
-use super::blobs::{BlobEntry, BlobStore, StagedBlob};
+use crate::jobs::blobs::{BlobEntry, BlobStore, SharedCache, StagedBlob};
 
 /// The S3 client `config` names, with the `AWS_*` environment for what it leaves out.
 pub fn s3_client(config: &S3Config) -> Result<AmazonS3, object_store::Error> {
@@ -82,71 +82,75 @@ impl ObjectCache {
     fn key(&self, name: &str) -> ObjectPath {
         ObjectPath::from(format!("{}/{name}", self.root))
     }
+}
 
-    /// The bytes cached under `name` (`thumbs/ab/abcd….jpg`), if any.
-    pub async fn get(&self, name: &str) -> io::Result<Option<Vec<u8>>> {
-        match self.store.get(&self.key(name)).await {
-            Ok(got) => Ok(Some(got.bytes().await.map_err(io_error)?.to_vec())),
-            Err(object_store::Error::NotFound { .. }) => Ok(None),
-            Err(e) => Err(io_error(e)),
-        }
-    }
-
-    /// The bytes cached under `name`, or None when they are not there or the cache fails
-    /// (logged): the cache only saves work, and what misses it is made again.
-    pub async fn lookup(&self, name: &str) -> Option<Vec<u8>> {
-        match self.get(name).await {
-            Ok(found) => found,
-            Err(e) => {
-                tracing::warn!(error = %e, object = name, "reading the shared cache; making it here");
-                None
+impl SharedCache for ObjectCache {
+    fn get<'a>(&'a self, name: &'a str) -> BoxFuture<'a, io::Result<Option<Vec<u8>>>> {
+        Box::pin(async move {
+            match self.store.get(&self.key(name)).await {
+                Ok(got) => Ok(Some(got.bytes().await.map_err(io_error)?.to_vec())),
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
+                Err(e) => Err(io_error(e)),
             }
-        }
+        })
     }
 
-    /// Copies the object `name` into a new file at `path`, a chunk at a time; false when it is
-    /// not cached.
-    pub async fn get_to_file(&self, name: &str, path: &std::path::Path) -> io::Result<bool> {
-        use tokio::io::AsyncWriteExt;
-        let got = match self.store.get(&self.key(name)).await {
-            Ok(got) => got,
-            Err(object_store::Error::NotFound { .. }) => return Ok(false),
-            Err(e) => return Err(io_error(e)),
-        };
-        let mut file = tokio::fs::File::create(path).await?;
-        let mut chunks = got.into_stream();
-        while let Some(chunk) = chunks.next().await {
-            file.write_all(&chunk.map_err(io_error)?).await?;
-        }
-        file.flush().await?;
-        Ok(true)
-    }
-
-    /// Caches the file at `path` under `name`, streamed in parts (a large recording never sits
-    /// in memory whole); the object appears only once complete.
-    pub async fn put_file(&self, name: &str, path: &std::path::Path) -> io::Result<()> {
-        let mut file = tokio::fs::File::open(path).await?;
-        let mut upload = object_store::buffered::BufWriter::new(self.store.clone(), self.key(name));
-        let copied = tokio::io::copy(&mut file, &mut upload).await;
-        match copied {
-            Ok(_) => {
-                use tokio::io::AsyncWriteExt;
-                upload.shutdown().await
+    // A chunk at a time: a large recording never sits in memory whole.
+    fn get_to_file<'a>(
+        &'a self,
+        name: &'a str,
+        path: &'a std::path::Path,
+    ) -> BoxFuture<'a, io::Result<bool>> {
+        Box::pin(async move {
+            use tokio::io::AsyncWriteExt;
+            let got = match self.store.get(&self.key(name)).await {
+                Ok(got) => got,
+                Err(object_store::Error::NotFound { .. }) => return Ok(false),
+                Err(e) => return Err(io_error(e)),
+            };
+            let mut file = tokio::fs::File::create(path).await?;
+            let mut chunks = got.into_stream();
+            while let Some(chunk) = chunks.next().await {
+                file.write_all(&chunk.map_err(io_error)?).await?;
             }
-            Err(e) => {
-                let _ = upload.abort().await;
-                Err(e)
-            }
-        }
+            file.flush().await?;
+            Ok(true)
+        })
     }
 
-    /// Caches `bytes` under `name` (a PUT is atomic: readers see all or nothing).
-    pub async fn put(&self, name: &str, bytes: Vec<u8>) -> io::Result<()> {
-        self.store
-            .put(&self.key(name), PutPayload::from(bytes))
-            .await
-            .map(drop)
-            .map_err(io_error)
+    // Streamed in parts; the object appears only once complete.
+    fn put_file<'a>(
+        &'a self,
+        name: &'a str,
+        path: &'a std::path::Path,
+    ) -> BoxFuture<'a, io::Result<()>> {
+        Box::pin(async move {
+            let mut file = tokio::fs::File::open(path).await?;
+            let mut upload =
+                object_store::buffered::BufWriter::new(self.store.clone(), self.key(name));
+            let copied = tokio::io::copy(&mut file, &mut upload).await;
+            match copied {
+                Ok(_) => {
+                    use tokio::io::AsyncWriteExt;
+                    upload.shutdown().await
+                }
+                Err(e) => {
+                    let _ = upload.abort().await;
+                    Err(e)
+                }
+            }
+        })
+    }
+
+    // A PUT is atomic: readers see all or nothing.
+    fn put<'a>(&'a self, name: &'a str, bytes: Vec<u8>) -> BoxFuture<'a, io::Result<()>> {
+        Box::pin(async move {
+            self.store
+                .put(&self.key(name), PutPayload::from(bytes))
+                .await
+                .map(drop)
+                .map_err(io_error)
+        })
     }
 }
 

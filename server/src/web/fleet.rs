@@ -15,9 +15,8 @@ use super::plot::{self, Chart, Mark, Series};
 use super::{WebError, WebUser};
 use crate::admin;
 use crate::http::{ApiError, ApiPath};
-use crate::quality::{
-    CENTRED_MIN, Concern, JobQuality, RECENT_FOR_CONCERN, Recent, concerns, microscope_quality,
-    quality,
+use crate::review::quality::{
+    CENTRED_MIN, Concern, JobQuality, RECENT_FOR_CONCERN, Recent, concerns,
 };
 use crate::state::AppState;
 use crate::validate::Invalid;
@@ -351,7 +350,7 @@ fn pager(view: &View, shown: std::ops::Range<usize>, total: usize) -> Markup {
 async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup, WebError> {
     let microscopes = admin::microscopes(state.accounts.as_ref()).await?;
     let running = state.queue.jobs(Some(JobState::Running), 1000).await?;
-    let quality = quality(state).await?;
+    let quality = state.review.quality().await?;
     let now_ms = state.clock.now_ms();
     let none: Vec<JobQuality> = Vec::new();
     let all: Vec<Row<'_>> = microscopes
@@ -490,7 +489,7 @@ pub async fn microscope(
         .find(|m| m.name == name)
         .ok_or_else(|| ApiError::NotFound(format!("no microscope is named `{name}`")))?;
     let running = state.queue.jobs(Some(JobState::Running), 1000).await?;
-    let jobs = microscope_quality(&state, &name).await?;
+    let jobs = state.review.microscope_quality(&name).await?;
     let now_ms = state.clock.now_ms();
     let r = Row::new(m, now_ms, &running, &jobs);
     let body = html! {

@@ -143,14 +143,20 @@ impl From<ApiError> for WebError {
     }
 }
 
-impl From<crate::jobs::JobError> for WebError {
-    fn from(e: crate::jobs::JobError) -> Self {
+impl From<crate::admin::AdminError> for WebError {
+    fn from(e: crate::admin::AdminError) -> Self {
         WebError(e.into())
     }
 }
 
-impl From<sqlx::Error> for WebError {
-    fn from(e: sqlx::Error) -> Self {
+impl From<crate::review::ReviewError> for WebError {
+    fn from(e: crate::review::ReviewError) -> Self {
+        WebError(e.into())
+    }
+}
+
+impl From<crate::jobs::JobError> for WebError {
+    fn from(e: crate::jobs::JobError) -> Self {
         WebError(e.into())
     }
 }

@@ -6,7 +6,6 @@ use axum::response::Response;
 use super::{WebError, WebUser};
 use crate::http::{ApiError, ApiPath, respond};
 use crate::state::AppState;
-use crate::thumbnails;
 
 /// A stored image's thumbnail, made on first request and cached.
 pub async fn get(
@@ -17,11 +16,10 @@ pub async fn get(
     if !state.queue.has_blob(&sha256).await? {
         return Err(ApiError::NotFound(format!("no image {sha256}")).into());
     }
-    let thumb = thumbnails::cached(&state, &sha256)
+    let thumb = state
+        .review
+        .thumbnail(&sha256)
         .await
-        .map_err(|e| match e {
-            thumbnails::ThumbError::Busy(busy) => ApiError::from(busy),
-            e => ApiError::Internal(format!("thumbnail of {sha256}: {e}")),
-        })?;
+        .map_err(ApiError::from)?;
     Ok(respond::jpeg(thumb))
 }

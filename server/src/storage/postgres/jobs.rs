@@ -17,10 +17,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use async_trait::async_trait;
 use bloodscan_protocol::StackDiagnostics;
-use bloodscan_protocol::StackOutcome;
-use bloodscan_protocol::api::{
-    AttemptOutcome, JobEvent, JobView, StackReceipt, StackSummary, Target,
-};
+use bloodscan_protocol::api::{AttemptOutcome, JobEvent, JobView, StackReceipt, StackSummary};
 use futures_util::StreamExt;
 use sqlx::postgres::PgListener;
 use sqlx::{PgConnection, PgPool};
@@ -34,13 +31,13 @@ use crate::jobs::store::{
     Agent, Beat, BlobRecorded, Claimed, Ended, JobStore, JobTarget, NewBlob, NewJob, NewStack,
     ReapBatch, SiteRecord, StackFacts, Submitted,
 };
-use crate::jobs::uploads::outcome_name;
+use crate::jobs::submission;
+use crate::jobs::uploads::{StoredSite, Unstored, UnstoredFacts, judge_unstored};
 use crate::jobs::{Conflict, JobError};
 use crate::storage::rows::{
     JobRow, SiteRow, StackColumns, StackFactsRow, StackRow, count, depth_of, diagnostics_of,
     job_select, json, site_records, spec_of, stack_summaries, state_of,
 };
-use crate::validate::Invalid;
 
 /// The jobs domain's state in a PostgreSQL database.
 #[derive(Debug, Clone)]
@@ -218,22 +215,28 @@ async fn insert_images(
     Ok(())
 }
 
-/// The stored stack of a site: `(id, content_sha256, outcome, attempt)`.
-type StoredStack = (i64, String, String, i64);
-
+/// The stored stack of a site, if any.
 async fn stored_stack(
     conn: &mut PgConnection,
     job_id: &str,
     site_index: u32,
-) -> Result<Option<StoredStack>, sqlx::Error> {
-    sqlx::query_as(
+) -> Result<Option<StoredSite>, sqlx::Error> {
+    let row: Option<(i64, String, String, i64)> = sqlx::query_as(
         "SELECT id, content_sha256, outcome, attempt FROM stacks
           WHERE job_id = $1 AND site_index = $2",
     )
     .bind(job_id)
     .bind(i64::from(site_index))
     .fetch_optional(conn)
-    .await
+    .await?;
+    Ok(
+        row.map(|(stack_id, content_sha256, outcome, attempt)| StoredSite {
+            stack_id,
+            content_sha256,
+            outcome,
+            attempt,
+        }),
+    )
 }
 
 /// Inserts a new site's stack with its image rows in one statement, or nothing: when the
@@ -499,14 +502,10 @@ impl PostgresJobStore {
 impl JobStore for PostgresJobStore {
     async fn submit(&self, job: NewJob<'_>) -> Result<Submitted, JobError> {
         let spec_json = json(job.spec)?;
-        // Keys are each user's own, stored as `<user id>:<key>` as on SQLite.
         let scoped_key = job
             .idempotency_key
-            .map(|key| format!("{}:{key}", job.submitted_by));
-        let (target_microscope, target_objective) = match &job.spec.target {
-            Target::Microscope(name) => (Some(name.as_str()), None),
-            Target::Objective(objective) => (None, Some(objective.as_str())),
-        };
+            .map(|key| submission::scoped_key(job.submitted_by, key));
+        let (target_microscope, target_objective) = submission::target_columns(job.spec);
         let mut tx = self.pool.begin().await?;
         // Two submissions of one key race to the unique index; the loser finds the winner's job.
         let inserted: Option<(String,)> = sqlx::query_as(
@@ -541,13 +540,7 @@ impl JobStore for PostgresJobStore {
                     "a job without a conflicting key was not inserted".into(),
                 ));
             };
-            if stored != spec_json {
-                return Err(JobError::conflict(
-                    Conflict::IdempotencyKeyReused,
-                    format!("idempotency key `{key}` was used for a different scan"),
-                ));
-            }
-            return Ok(Submitted::Existing(id));
+            return submission::resubmission(key, id, &stored, &spec_json);
         }
         let detail = format!("by {}", job.username);
         event(
@@ -775,76 +768,51 @@ impl JobStore for PostgresJobStore {
         }
         self.onto_locking_path();
         let mut tx = self.pool.begin().await?;
-        // The fence, the site, a stored site (a retry or a conflict) and a missing blob are
-        // judged in that order, as on every engine.
+        // The fence first, then (the insert tried once more under the lock, a blob recorded
+        // since counting) the domain's judgement of the facts.
         let fence = fenced(&mut tx, agent, job_id, upload.attempt, Hold::Share).await?;
         fence.require_running(job_id)?;
-        if upload.site_index >= fence.sites_total {
-            return Err(Invalid::new(
-                "site_index",
-                format!(
-                    "{} is outside the job's {} sites",
-                    upload.site_index, fence.sites_total
-                ),
-            )
-            .into());
-        }
-        // Once more under the lock, the rule having let it through (a blob recorded since
-        // counts); what stops it now is judged below.
-        if let Some(stack_id) = insert_stack(&mut *tx, agent, job_id, &stack, &columns).await? {
-            tx.commit().await?;
-            return Ok(StackReceipt {
-                stack_id,
-                duplicate: false,
-            });
-        }
-        // Not inserted: the site is stored (by this upload before, another, or a concurrent
-        // one), or an image's blob is missing; judged in that order.
-        let stored = stored_stack(&mut tx, job_id, upload.site_index).await?;
-        let Some((stack_id, stored_sha, outcome, stored_attempt)) = stored else {
-            if let Some((i, sha256)) =
-                first_missing_blob(&mut tx, job_id, &columns.images_json).await?
-            {
-                return Err(Invalid::new(
-                    &format!("images[{i}]"),
-                    format!("blob {sha256} has not been uploaded"),
-                )
-                .into());
-            }
-            return Err(JobError::Store(
-                "the site's stack was neither inserted nor found".into(),
-            ));
-        };
-        if stored_sha == stack.content_sha256 {
-            tx.rollback().await?;
-            return Ok(StackReceipt {
-                stack_id,
-                duplicate: true,
-            });
-        }
-        // A site an earlier attempt stored as failed is redone by this one: its stack replaces
-        // the failure.
-        if outcome == outcome_name(StackOutcome::Failed)
-            && stored_attempt < i64::from(upload.attempt)
-            && first_missing_blob(&mut tx, job_id, &columns.images_json)
-                .await?
-                .is_none()
+        if upload.site_index < fence.sites_total
+            && let Some(stack_id) = insert_stack(&mut *tx, agent, job_id, &stack, &columns).await?
         {
-            replace_stack(&mut tx, stack_id, &stack, &columns).await?;
             tx.commit().await?;
             return Ok(StackReceipt {
                 stack_id,
                 duplicate: false,
             });
         }
-        tx.rollback().await?;
-        Err(JobError::conflict(
-            Conflict::StackConflict,
-            format!(
-                "site {} of job {job_id} is already stored with different content",
-                upload.site_index
-            ),
-        ))
+        let facts = UnstoredFacts {
+            job_id,
+            site_index: upload.site_index,
+            sites_total: fence.sites_total,
+            attempt: upload.attempt,
+            content_sha256: stack.content_sha256,
+            stored: stored_stack(&mut tx, job_id, upload.site_index).await?,
+            missing_blob: first_missing_blob(&mut tx, job_id, &columns.images_json)
+                .await?
+                .map(|(i, sha256)| (usize::try_from(i).unwrap_or(0), sha256)),
+        };
+        match judge_unstored(&facts) {
+            Ok(Unstored::Replace(stack_id)) => {
+                replace_stack(&mut tx, stack_id, &stack, &columns).await?;
+                tx.commit().await?;
+                Ok(StackReceipt {
+                    stack_id,
+                    duplicate: false,
+                })
+            }
+            Ok(Unstored::Duplicate(stack_id)) => {
+                tx.rollback().await?;
+                Ok(StackReceipt {
+                    stack_id,
+                    duplicate: true,
+                })
+            }
+            Err(e) => {
+                tx.rollback().await?;
+                Err(e)
+            }
+        }
     }
 
     async fn stacks(&self, job_id: &str) -> Result<Vec<StackSummary>, JobError> {
@@ -1045,7 +1013,7 @@ mod tests {
     fn image_json_carries_the_names_the_statements_read() {
         let image = ImageRef {
             sha256: "ab".into(),
-            record_index: 3,
+            record_index: bloodscan_protocol::RecordIx(3),
             z_steps: -7,
         };
         let text = json(&[image]).unwrap_or_default();

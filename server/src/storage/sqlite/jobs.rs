@@ -8,10 +8,10 @@
 //! affinity.
 
 use async_trait::async_trait;
+use bloodscan_protocol::StackDiagnostics;
 use bloodscan_protocol::api::{
-    AttemptOutcome, ImageRef, JobEvent, JobView, StackReceipt, StackSummary, Target,
+    AttemptOutcome, ImageRef, JobEvent, JobView, StackReceipt, StackSummary,
 };
-use bloodscan_protocol::{StackDiagnostics, StackOutcome};
 use sqlx::SqliteConnection;
 
 use super::Db;
@@ -24,13 +24,13 @@ use crate::jobs::store::{
     Agent, Beat, BlobRecorded, Claimed, Ended, JobStore, JobTarget, NewBlob, NewJob, NewStack,
     ReapBatch, SiteRecord, StackFacts, Submitted,
 };
-use crate::jobs::uploads::outcome_name;
+use crate::jobs::submission;
+use crate::jobs::uploads::{StoredSite, Unstored, UnstoredFacts, judge_unstored};
 use crate::jobs::{Conflict, JobError};
 use crate::storage::rows::{
     JobRow, SiteRow, StackColumns, StackFactsRow, StackRow, depth_of, diagnostics_of, job_select,
     json, site_records, spec_of, stack_summaries, state_of,
 };
-use crate::validate::Invalid;
 
 /// The jobs domain's state in the SQLite database.
 #[derive(Debug, Clone)]
@@ -236,10 +236,9 @@ impl SqliteJobStore {
 impl JobStore for SqliteJobStore {
     async fn submit(&self, job: NewJob<'_>) -> Result<Submitted, JobError> {
         let spec_json = json(job.spec)?;
-        // Keys are scoped to their user (see the migration that made them so).
         let scoped_key = job
             .idempotency_key
-            .map(|key| format!("{}:{key}", job.submitted_by));
+            .map(|key| submission::scoped_key(job.submitted_by, key));
         let mut tx = self.db.write().await?;
         if let (Some(key), Some(scoped)) = (job.idempotency_key, &scoped_key) {
             let existing: Option<(String, String)> =
@@ -249,21 +248,10 @@ impl JobStore for SqliteJobStore {
                     .await?;
             if let Some((id, stored)) = existing {
                 tx.rollback().await?;
-                if stored != spec_json {
-                    return Err(JobError::conflict(
-                        Conflict::IdempotencyKeyReused,
-                        format!("idempotency key `{key}` was used for a different scan"),
-                    ));
-                }
-                return Ok(Submitted::Existing(id));
+                return submission::resubmission(key, id, &stored, &spec_json);
             }
         }
-        // A job for a microscope not (yet) registered waits, marked unschedulable with the
-        // reason, like one for an objective no microscope has.
-        let (target_microscope, target_objective) = match &job.spec.target {
-            Target::Microscope(name) => (Some(name.as_str()), None),
-            Target::Objective(objective) => (None, Some(objective.as_str())),
-        };
+        let (target_microscope, target_objective) = submission::target_columns(job.spec);
         sqlx::query(
             "INSERT INTO jobs (id, idempotency_key, submitted_by, sample_id, spec_json,
                                target_microscope, target_objective, sites_total, priority,
@@ -521,70 +509,52 @@ impl JobStore for SqliteJobStore {
                 duplicate: false,
             });
         }
-        // Nothing written: the fence, the site, a stored site (a retry or a conflict) or a
-        // missing blob, in that order.
+        // Nothing written: the fence first, then the domain's judgement of the facts.
         let fence = fenced(&mut tx, agent, job_id, upload.attempt).await?;
         fence.require_running(job_id)?;
-        if upload.site_index >= fence.sites_total {
-            return Err(Invalid::new(
-                "site_index",
-                format!(
-                    "{} is outside the job's {} sites",
-                    upload.site_index, fence.sites_total
-                ),
-            )
-            .into());
-        }
-        let stored: Option<(i64, String, String, i64)> = sqlx::query_as(
+        let stored = sqlx::query_as::<_, (i64, String, String, i64)>(
             "SELECT id, content_sha256, outcome, attempt FROM stacks
               WHERE job_id = ? AND site_index = ?",
         )
         .bind(job_id)
         .bind(upload.site_index)
         .fetch_optional(&mut *tx)
-        .await?;
-        // A site an earlier attempt stored as failed is redone by this one: its stack replaces
-        // the failure.
-        if let Some((stack_id, stored, outcome, stored_attempt)) = &stored
-            && *stored != stack.content_sha256
-            && outcome == outcome_name(StackOutcome::Failed)
-            && *stored_attempt < i64::from(upload.attempt)
-            && self
-                .first_missing_blob(job_id, &upload.images)
-                .await?
-                .is_none()
-        {
-            replace_stack(&mut tx, *stack_id, &stack, &columns).await?;
-            tx.commit().await?;
-            return Ok(StackReceipt {
-                stack_id: *stack_id,
-                duplicate: false,
-            });
-        }
-        tx.rollback().await?;
-        match stored.map(|(id, sha, _, _)| (id, sha)) {
-            Some((stack_id, stored)) if stored == stack.content_sha256 => Ok(StackReceipt {
-                stack_id,
-                duplicate: true,
-            }),
-            Some(_) => Err(JobError::conflict(
-                Conflict::StackConflict,
-                format!(
-                    "site {} of job {job_id} is already stored with different content",
-                    upload.site_index
-                ),
-            )),
-            None => match self.first_missing_blob(job_id, &upload.images).await? {
-                Some((i, sha256)) => Err(Invalid::new(
-                    &format!("images[{i}]"),
-                    format!("blob {sha256} has not been uploaded"),
-                )
-                .into()),
-                None => Err(JobError::Store(
-                    "the stack was not stored though its fence, site and blobs all check out"
-                        .into(),
-                )),
-            },
+        .await?
+        .map(|(stack_id, content_sha256, outcome, attempt)| StoredSite {
+            stack_id,
+            content_sha256,
+            outcome,
+            attempt,
+        });
+        let facts = UnstoredFacts {
+            job_id,
+            site_index: upload.site_index,
+            sites_total: fence.sites_total,
+            attempt: upload.attempt,
+            content_sha256: stack.content_sha256,
+            stored,
+            missing_blob: self.first_missing_blob(job_id, &upload.images).await?,
+        };
+        match judge_unstored(&facts) {
+            Ok(Unstored::Replace(stack_id)) => {
+                replace_stack(&mut tx, stack_id, &stack, &columns).await?;
+                tx.commit().await?;
+                Ok(StackReceipt {
+                    stack_id,
+                    duplicate: false,
+                })
+            }
+            Ok(Unstored::Duplicate(stack_id)) => {
+                tx.rollback().await?;
+                Ok(StackReceipt {
+                    stack_id,
+                    duplicate: true,
+                })
+            }
+            Err(e) => {
+                tx.rollback().await?;
+                Err(e)
+            }
         }
     }
 

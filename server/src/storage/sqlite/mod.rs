@@ -22,6 +22,7 @@ mod jobs;
 pub use accounts::SqliteAccountStore;
 pub use jobs::SqliteJobStore;
 
+pub use crate::metrics::WriteCounters;
 use std::ops::{Deref, DerefMut};
 use std::path::Path;
 use std::str::FromStr;
@@ -29,7 +30,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
-use prometheus_client::metrics::counter::Counter;
 use sqlx::sqlite::{
     SqliteConnectOptions, SqliteConnection, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous,
 };
@@ -71,16 +71,6 @@ pub enum Durability {
     /// `synchronous=NORMAL` (WAL): survives a process crash; a power cut may lose the last
     /// commits. Blobs are fsynced either way.
     Normal,
-}
-
-/// Writing transactions and the commits that made them durable: transactions ÷ commits is the
-/// mean group size.
-#[derive(Debug, Clone, Default)]
-pub struct WriteCounters {
-    /// Writing transactions committed.
-    pub transactions: Counter,
-    /// SQLite commits that held at least one transaction (each one fsync under `Full`).
-    pub commits: Counter,
 }
 
 /// The outcome of a group's commit, as its members receive it.

@@ -12,9 +12,8 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use crate::http::ApiError;
+use super::{Review, ReviewError};
 use crate::jobs::grid::Placed;
-use crate::state::AppState;
 use stitch::Field;
 
 /// Where a field went in the slide and how its focus went, for the viewer's outlines.
@@ -107,7 +106,7 @@ pub fn build_into(
             y_px: c[1],
             width_px: f.width,
             height_px: f.height,
-            class: crate::quality::site_class(d).into(),
+            class: super::quality::site_class(d).into(),
             outcome: format!("{:?}", d.outcome).to_lowercase(),
             pairs: pairs.iter().filter(|p| p.a == i || p.b == i).count(),
             out_of_place: false,
@@ -175,7 +174,7 @@ pub fn plan_scale(
         let bands = 2.0 * 256.0 * canvas_w * 16.0;
         let canvas_bytes = canvas_w * canvas_h * 3.0 * (1.0 + 1.0 / 3.0) + bands;
         (fields_bytes + canvas_bytes) as u64
-            + crate::derived::decode_bytes(width, height)
+            + super::derived::decode_bytes(width, height)
             + 32 * 1024 * 1024
     };
     let mut halvings = 0;
@@ -239,8 +238,8 @@ fn grid_place_px(
 }
 
 /// The directory of `job_id`'s slide, if one has been built (a newer build removes older ones).
-pub fn built_dir(state: &AppState, job_id: &str) -> Option<PathBuf> {
-    let root = state.config.data_dir.join("slides");
+pub fn built_dir(review: &Review, job_id: &str) -> Option<PathBuf> {
+    let root = review.cache_dir.join("slides");
     let prefix = format!("{job_id}-v1-");
     std::fs::read_dir(&root)
         .ok()?
@@ -254,30 +253,30 @@ pub fn built_dir(state: &AppState, job_id: &str) -> Option<PathBuf> {
 }
 
 /// A scan's slide, built now unless one of the same sites is kept.
-pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
-    let job = state.queue.job(job_id).await?;
-    let sites = state.queue.site_records(job_id, None).await?;
-    let key = crate::recordings::content_key(&job, "v1", sites.len());
-    let root = state.config.data_dir.join("slides");
+pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> {
+    let job = review.queue.job(job_id).await?;
+    let sites = review.queue.site_records(job_id, None).await?;
+    let key = super::recordings::content_key(&job, "v1", sites.len());
+    let root = review.cache_dir.join("slides");
     let dir = root.join(&key);
     if dir.join("slide.json").exists() {
         return Ok(Built { dir });
     }
     // A running scan's slide is rebuilt only every few sites: each build stitches every field.
     if !job.state.is_final()
-        && let Some(built) = built_dir(state, job_id)
+        && let Some(built) = built_dir(review, job_id)
         && built_sites(&built, job_id)
             .is_some_and(|n| sites.len() < n + rebuild_every(job.spec.grid.sites()))
     {
         return Ok(Built { dir: built });
     }
-    let gate = state.recording_builds.gate(&format!("slide-{key}"));
+    let gate = review.builds.gate(&format!("slide-{key}"));
     let _building = gate.lock().await;
     if dir.join("slide.json").exists() {
         return Ok(Built { dir });
     }
     // Another replica may have built it: its files are in the shared cache.
-    if fetch_shared(state, &key, &root, &dir).await? {
+    if fetch_shared(review, &key, &root, &dir).await? {
         return Ok(Built { dir });
     }
     // The focused still of each site that kept one; its stage position in still pixels.
@@ -286,7 +285,7 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
         .filter_map(|s| s.focused_image().map(|img| (s, img.sha256.clone())))
         .collect();
     if with_image.is_empty() {
-        return Err(ApiError::NotFound(format!(
+        return Err(ReviewError::NotFound(format!(
             "job {job_id} has no focused stills to stitch yet"
         )));
     }
@@ -297,9 +296,9 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
     let lattice = crate::jobs::grid::fit(&grid, &placed);
     // Sized before anything is decoded: the fields at a scale that fits the budget, admitted
     // for their estimate (stills arrive in the camera's one size, the first one's header says).
-    let first = crate::recordings::read_blob(state, &with_image[0].1).await?;
+    let first = review.read_blob(&with_image[0].1).await?;
     let (w0, h0) = crate::jpeg::dimensions(&first)
-        .map_err(|e| ApiError::Internal(format!("reading image {}: {e}", with_image[0].1)))?;
+        .map_err(|e| ReviewError::Internal(format!("reading image {}: {e}", with_image[0].1)))?;
     // Decoded first in the loop below rather than read from the store again.
     let mut first = Some(first);
     let plan = plan_scale(
@@ -307,9 +306,9 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
         with_image.len(),
         w0,
         h0,
-        state.derived.memory_bytes(),
+        review.derived.memory_bytes(),
     );
-    let _admitted = state
+    let _admitted = review
         .derived
         .admit("whole-slide images", plan.estimate_bytes)
         .await?;
@@ -324,9 +323,9 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
     for (s, sha) in &with_image {
         let jpeg = match first.take() {
             Some(jpeg) => jpeg,
-            None => crate::recordings::read_blob(state, sha).await?,
+            None => review.read_blob(sha).await?,
         };
-        let limits = state.config.image_limits;
+        let limits = review.image_limits;
         let halvings = plan.halvings;
         let (w, h, rgb) = tokio::task::spawn_blocking(move || {
             let (w, h, rgb) = crate::jpeg::decode_rgb(&jpeg, limits)?;
@@ -341,8 +340,8 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
             Ok::<_, String>((image.width, image.height, image.data))
         })
         .await
-        .map_err(|e| ApiError::Internal(e.to_string()))?
-        .map_err(|e| ApiError::Internal(format!("decoding image {sha}: {e}")))?;
+        .map_err(|e| ReviewError::Internal(e.to_string()))?
+        .map_err(|e| ReviewError::Internal(format!("decoding image {sha}: {e}")))?;
         let (predicted_px, in_place) = grid_place_px(&grid, lattice.as_ref(), s, w, h);
         if !in_place {
             tracing::warn!(
@@ -365,7 +364,7 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
         .iter()
         .map(|(s, _)| (s.site_index, s.diagnostics.clone()))
         .collect();
-    let tmp = root.join(format!("{key}.{}.part", crate::auth::new_token("")));
+    let tmp = root.join(format!("{key}.{}.part", Review::temp_suffix()));
     let (work_dir, final_dir) = (tmp.clone(), dir.clone());
     let built = tokio::task::spawn_blocking(move || {
         std::fs::create_dir_all(&work_dir).map_err(|e| e.to_string())?;
@@ -383,7 +382,7 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
         Ok::<_, String>(info)
     })
     .await
-    .map_err(|e| ApiError::Internal(e.to_string()))?;
+    .map_err(|e| ReviewError::Internal(e.to_string()))?;
     match built {
         Ok(info) => {
             tracing::info!(
@@ -397,12 +396,14 @@ pub async fn slide(state: &AppState, job_id: &str) -> Result<Built, ApiError> {
         }
         Err(e) => {
             let _ = std::fs::remove_dir_all(&tmp);
-            return Err(ApiError::Internal(format!("stitching job {job_id}: {e}")));
+            return Err(ReviewError::Internal(format!(
+                "stitching job {job_id}: {e}"
+            )));
         }
     }
-    share(state, &key, &dir).await;
+    share(review, &key, &dir).await;
     // Older versions of this job's slide are superseded.
-    crate::recordings::remove_superseded(&root, job_id, &key);
+    super::recordings::remove_superseded(&root, job_id, &key);
     Ok(Built { dir })
 }
 
@@ -441,9 +442,9 @@ fn is_slide_file(name: &str) -> bool {
 /// Puts the slide just built in `dir` into the replicas' shared cache: every file under
 /// `slides/{key}/`, then `manifest.json` naming them, last, so a replica that finds the manifest
 /// finds every file. Not fatal: a replica that misses it builds its own.
-async fn share(state: &AppState, key: &str, dir: &Path) {
+async fn share(review: &Review, key: &str, dir: &Path) {
     use futures_util::StreamExt;
-    let Some(cache) = &state.shared_cache else {
+    let Some(cache) = &review.shared else {
         return;
     };
     let listing = dir.to_owned();
@@ -495,13 +496,13 @@ async fn share(state: &AppState, key: &str, dir: &Path) {
 /// renamed whole); false when no replica has shared it, there is no shared cache, or the cache
 /// fails (the caller then builds it here).
 async fn fetch_shared(
-    state: &AppState,
+    review: &Review,
     key: &str,
     root: &Path,
     dir: &Path,
-) -> Result<bool, ApiError> {
+) -> Result<bool, ReviewError> {
     use futures_util::StreamExt;
-    let Some(cache) = &state.shared_cache else {
+    let Some(cache) = &review.shared else {
         return Ok(false);
     };
     let Some(manifest) = cache.lookup(&format!("slides/{key}/manifest.json")).await else {
@@ -518,7 +519,7 @@ async fn fetch_shared(
         tracing::warn!(key, file = %bad, "a shared slide names a file outside it; building it here");
         return Ok(false);
     }
-    let tmp = root.join(format!("{key}.{}.part", crate::auth::new_token("")));
+    let tmp = root.join(format!("{key}.{}.part", Review::temp_suffix()));
     let copies: Vec<_> = files
         .iter()
         .map(|name| {

@@ -9,9 +9,7 @@ use std::path::{Path, PathBuf};
 use bloodscan_protocol::api::{JobState, JobView};
 use bloodscan_recording::{FleetPoint, ScanHeader, ScanWriter, SiteInput, StackImageInput};
 
-use crate::http::ApiError;
-use crate::quality::quality;
-use crate::state::AppState;
+use super::{Review, ReviewError};
 
 /// What a scan's derived file (recording, slide) is made from, as a name:
 /// `{job}-{version}-{sites stored}-{final state or live}`. Stacks are immutable once stored, so
@@ -28,10 +26,10 @@ pub fn content_key(job: &JobView, version: &str, sites: usize) -> String {
     )
 }
 
-fn dir(state: &AppState) -> Result<PathBuf, ApiError> {
-    let dir = state.config.data_dir.join("recordings");
+fn dir(review: &Review) -> Result<PathBuf, ReviewError> {
+    let dir = review.cache_dir.join("recordings");
     std::fs::create_dir_all(&dir)
-        .map_err(|e| ApiError::Internal(format!("creating {}: {e}", dir.display())))?;
+        .map_err(|e| ReviewError::Internal(format!("creating {}: {e}", dir.display())))?;
     Ok(dir)
 }
 
@@ -48,14 +46,14 @@ pub struct Recording {
 }
 
 /// The recording at `path`, open, if it has been made.
-async fn open_made(path: &Path) -> Result<Option<Recording>, ApiError> {
+async fn open_made(path: &Path) -> Result<Option<Recording>, ReviewError> {
     match tokio::fs::File::open(path).await {
         Ok(file) => Ok(Some(Recording {
             file,
             path: path.to_owned(),
         })),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(ApiError::Internal(format!(
+        Err(e) => Err(ReviewError::Internal(format!(
             "opening {}: {e}",
             path.display()
         ))),
@@ -63,29 +61,29 @@ async fn open_made(path: &Path) -> Result<Option<Recording>, ApiError> {
 }
 
 /// A scan's recording, open: made now unless one of the same sites is cached.
-pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError> {
-    let job = state.queue.job(job_id).await?;
-    let sites = state.queue.site_records(job_id, None).await?;
+pub async fn scan(review: &Review, job_id: &str) -> Result<Recording, ReviewError> {
+    let job = review.queue.job(job_id).await?;
+    let sites = review.queue.site_records(job_id, None).await?;
     // `v2`: full-resolution stills (older files held thumbnails).
     let key = format!("{}.rrd", content_key(&job, "v2", sites.len()));
-    let dir = dir(state)?;
+    let dir = dir(review)?;
     let path = dir.join(&key);
     if let Some(file) = open_made(&path).await? {
         return Ok(file);
     }
-    let gate = state.recording_builds.gate(&key);
+    let gate = review.builds.gate(&key);
     let _building = gate.lock().await;
     // Whoever held the gate before may have made it, here or on another replica.
     if let Some(file) = open_made(&path).await? {
         return Ok(file);
     }
-    if let Some(file) = fetch_shared(state, &key, &path).await? {
+    if let Some(file) = fetch_shared(review, &key, &path).await? {
         return Ok(file);
     }
     // The stills themselves, as uploaded: read site by site, so memory holds one site's.
     // The first still sizes the mosaic before any site is written, and is then written itself.
     let mut first_still = match sites.iter().flat_map(|s| s.images.first()).next() {
-        Some(img) => Some((img.sha256.clone(), read_blob(state, &img.sha256).await?)),
+        Some(img) => Some((img.sha256.clone(), review.read_blob(&img.sha256).await?)),
         None => None,
     };
     // Written site by site: one site's stills (as JPEGs, twice: read and encoded) at a time,
@@ -94,7 +92,7 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
         .as_ref()
         .map_or(0, |(_, jpeg)| jpeg.len() as u64);
     let most_images = sites.iter().map(|s| s.images.len()).max().unwrap_or(0) as u64;
-    let _admitted = state
+    let _admitted = review
         .derived
         .admit(
             "recordings",
@@ -121,7 +119,7 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
         for img in &s.images {
             let jpeg = match first_still.take_if(|(sha, _)| *sha == img.sha256) {
                 Some((_, jpeg)) => jpeg,
-                None => read_blob(state, &img.sha256).await?,
+                None => review.read_blob(&img.sha256).await?,
             };
             stack.push(StackImageInput {
                 record_index: img.record_index,
@@ -146,10 +144,10 @@ pub async fn scan(state: &AppState, job_id: &str) -> Result<Recording, ApiError>
         writer = blocking(move || writer.site(&site).map(|()| writer)).await?;
     }
     blocking(move || writer.finish()).await?;
-    let file = open_made(&path)
-        .await?
-        .ok_or_else(|| ApiError::Internal(format!("the recording {} vanished", path.display())))?;
-    share(state, &key, &path).await;
+    let file = open_made(&path).await?.ok_or_else(|| {
+        ReviewError::Internal(format!("the recording {} vanished", path.display()))
+    })?;
+    share(review, &key, &path).await;
     // Older recordings of this job are superseded (downloads of them hold them open).
     remove_superseded(&dir, job_id, &key);
     Ok(file)
@@ -179,17 +177,17 @@ pub(crate) fn remove_superseded(root: &Path, job_id: &str, keep: &str) {
 /// The recording `key` from the replicas' shared cache, copied into this one's and open; None
 /// when no replica has made it (or there is no shared cache).
 async fn fetch_shared(
-    state: &AppState,
+    review: &Review,
     key: &str,
     path: &Path,
-) -> Result<Option<Recording>, ApiError> {
-    let Some(cache) = &state.shared_cache else {
+) -> Result<Option<Recording>, ReviewError> {
+    let Some(cache) = &review.shared else {
         return Ok(None);
     };
     // Temporary file then rename: a reader opens the whole file or none. `.part`, as the
     // recording writer's own, so a copy a crash cut off is swept like one. Streamed, so a
     // large recording never sits in memory.
-    let tmp = path.with_extension(format!("{}.part", crate::auth::new_token("")));
+    let tmp = path.with_extension(format!("{}.part", Review::temp_suffix()));
     match cache.get_to_file(&format!("recordings/{key}"), &tmp).await {
         Ok(true) => {}
         Ok(false) => return Ok(None),
@@ -202,7 +200,7 @@ async fn fetch_shared(
     }
     if let Err(e) = tokio::fs::rename(&tmp, path).await {
         let _ = tokio::fs::remove_file(&tmp).await;
-        return Err(ApiError::Internal(format!(
+        return Err(ReviewError::Internal(format!(
             "writing {}: {e}",
             path.display()
         )));
@@ -211,8 +209,8 @@ async fn fetch_shared(
 }
 
 /// Puts the recording just made at `path` in the replicas' shared cache, if there is one.
-async fn share(state: &AppState, key: &str, path: &Path) {
-    let Some(cache) = &state.shared_cache else {
+async fn share(review: &Review, key: &str, path: &Path) {
+    let Some(cache) = &review.shared else {
         return;
     };
     let shared = cache.put_file(&format!("recordings/{key}"), path).await;
@@ -222,23 +220,14 @@ async fn share(state: &AppState, key: &str, path: &Path) {
     }
 }
 
-/// A stored still's bytes; a blob a stack names but the store lacks is a server fault.
-pub(crate) async fn read_blob(state: &AppState, sha256: &str) -> Result<Vec<u8>, ApiError> {
-    state
-        .blobs
-        .read(sha256)
-        .await
-        .map_err(|e| ApiError::Internal(format!("reading image {sha256}: {e}")))
-}
-
 /// Runs recording work off the async threads.
 async fn blocking<T: Send + 'static>(
     work: impl FnOnce() -> Result<T, bloodscan_recording::RecordingError> + Send + 'static,
-) -> Result<T, ApiError> {
+) -> Result<T, ReviewError> {
     tokio::task::spawn_blocking(work)
         .await
-        .map_err(|e| ApiError::Internal(e.to_string()))?
-        .map_err(|e| ApiError::Internal(format!("writing a recording: {e}")))
+        .map_err(|e| ReviewError::Internal(e.to_string()))?
+        .map_err(|e| ReviewError::Internal(format!("writing a recording: {e}")))
 }
 
 /// Width and height of a JPEG, from its header.
@@ -248,8 +237,8 @@ fn jpeg_size(jpeg: &[u8]) -> Option<(u32, u32)> {
 }
 
 /// The fleet's focus-quality recording, made now, open.
-pub async fn fleet(state: &AppState) -> Result<Recording, ApiError> {
-    let series: Vec<(String, Vec<FleetPoint>)> = quality(state)
+pub async fn fleet(review: &Review) -> Result<Recording, ReviewError> {
+    let series: Vec<(String, Vec<FleetPoint>)> = super::quality::quality(review)
         .await?
         .into_iter()
         .map(|(name, jobs)| {
@@ -266,22 +255,22 @@ pub async fn fleet(state: &AppState) -> Result<Recording, ApiError> {
             (name, points)
         })
         .collect();
-    let running = state.queue.jobs(Some(JobState::Running), 1).await?;
-    let path = dir(state)?.join(if running.is_empty() {
+    let running = review.queue.jobs(Some(JobState::Running), 1).await?;
+    let path = dir(review)?.join(if running.is_empty() {
         "fleet.rrd"
     } else {
         "fleet-live.rrd"
     });
-    let gate = state.recording_builds.gate(&path.to_string_lossy());
+    let gate = review.builds.gate(&path.to_string_lossy());
     let _building = gate.lock().await;
     let target = path.clone();
     tokio::task::spawn_blocking(move || bloodscan_recording::write_fleet(&target, &series))
         .await
-        .map_err(|e| ApiError::Internal(e.to_string()))?
-        .map_err(|e| ApiError::Internal(format!("writing the fleet recording: {e}")))?;
+        .map_err(|e| ReviewError::Internal(e.to_string()))?
+        .map_err(|e| ReviewError::Internal(format!("writing the fleet recording: {e}")))?;
     open_made(&path)
         .await?
-        .ok_or_else(|| ApiError::Internal(format!("the recording {} vanished", path.display())))
+        .ok_or_else(|| ReviewError::Internal(format!("the recording {} vanished", path.display())))
 }
 
 #[cfg(test)]

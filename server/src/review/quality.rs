@@ -6,8 +6,8 @@ use std::collections::BTreeMap;
 use bloodscan_focus::{DriftSample, FocalDrift};
 use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 
+use super::Review;
 use crate::jobs::{JobError, StackFacts};
-use crate::state::AppState;
 
 /// True when the sharpest image is in the central three of an odd stack of `images`.
 pub fn centred(sharpest: Option<u32>, images: u32) -> bool {
@@ -43,14 +43,14 @@ pub struct JobQuality {
 }
 
 /// Focus quality per microscope, newest scan last, from the stacks of the last few hundred scans.
-pub async fn quality(state: &AppState) -> Result<BTreeMap<String, Vec<JobQuality>>, JobError> {
-    let rows = state.queue.recent_stacks(RECENT_SCANS, None).await?;
+pub async fn quality(review: &Review) -> Result<BTreeMap<String, Vec<JobQuality>>, JobError> {
+    let rows = review.queue.recent_stacks(RECENT_SCANS, None).await?;
     Ok(by_microscope(&rows))
 }
 
 /// One microscope's focus quality over the last [`RECENT_JOBS`] scans it worked on, oldest first.
-pub async fn microscope_quality(state: &AppState, name: &str) -> Result<Vec<JobQuality>, JobError> {
-    let rows = state
+pub async fn microscope_quality(review: &Review, name: &str) -> Result<Vec<JobQuality>, JobError> {
+    let rows = review
         .queue
         .recent_stacks(RECENT_JOBS as u32, Some(name))
         .await?;

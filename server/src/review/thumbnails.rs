@@ -4,8 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
+use super::{Review, ReviewError};
 use crate::jpeg::ImageLimits;
-use crate::state::AppState;
 
 /// Widest thumbnail, pixels.
 pub const THUMB_WIDTH: usize = 256;
@@ -28,7 +28,7 @@ pub enum ThumbError {
     Worker(String),
     /// No room in the derived-work budget now.
     #[error(transparent)]
-    Busy(crate::derived::Busy),
+    Busy(super::derived::Busy),
 }
 
 /// A JPEG thumbnail of `jpeg`, at most [`THUMB_WIDTH`] wide (smaller images are only re-encoded);
@@ -70,26 +70,26 @@ pub fn thumbnail(jpeg: &[u8], limits: ImageLimits) -> Result<Vec<u8>, ThumbError
     Ok(encoded)
 }
 
-fn cache_path(data_dir: &Path, sha256: &str) -> PathBuf {
-    data_dir
+fn cache_path(cache_dir: &Path, sha256: &str) -> PathBuf {
+    cache_dir
         .join("thumbs")
         .join(&sha256[..2])
         .join(format!("{sha256}.jpg"))
 }
 
 /// A stored image's thumbnail, made now.
-async fn make(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbError> {
-    let jpeg = state
+async fn make(review: &Review, sha256: &str) -> Result<Vec<u8>, ThumbError> {
+    let jpeg = review
         .blobs
         .read(sha256)
         .await
         .map_err(|e| ThumbError::Read(format!("blob {sha256}: {e}")))?;
-    let limits = state.config.image_limits;
+    let limits = review.image_limits;
     // The whole still is decoded: admitted for its pixels first, so a page of first-time
     // thumbnails of full-size stills queues instead of piling up memory.
     let (w, h) = crate::jpeg::dimensions(&jpeg).map_err(|e| ThumbError::Decode(e.to_string()))?;
-    let estimate = jpeg.len() as u64 + crate::derived::decode_bytes(w, h);
-    let _admitted = state
+    let estimate = jpeg.len() as u64 + super::derived::decode_bytes(w, h);
+    let _admitted = review
         .derived
         .admit("thumbnails", estimate)
         .await
@@ -99,31 +99,41 @@ async fn make(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbError> {
         .map_err(|e| ThumbError::Worker(e.to_string()))?
 }
 
+impl Review {
+    /// The thumbnail of a stored image, from the cache or made (and cached) now.
+    pub async fn thumbnail(&self, sha256: &str) -> Result<Vec<u8>, ReviewError> {
+        cached(self, sha256).await.map_err(|e| match e {
+            ThumbError::Busy(busy) => ReviewError::Busy(busy),
+            e => super::internal(format_args!("thumbnail of {sha256}"), e),
+        })
+    }
+}
+
 /// The thumbnail of a stored image, from the cache or made (and cached) now: the bucket's shared
-/// cache when the images are in one, else the data directory.
-pub async fn cached(state: &AppState, sha256: &str) -> Result<Vec<u8>, ThumbError> {
-    if let Some(cache) = &state.shared_cache {
+/// cache when the images are in one, else the local cache directory.
+async fn cached(review: &Review, sha256: &str) -> Result<Vec<u8>, ThumbError> {
+    if let Some(cache) = &review.shared {
         let name = format!("thumbs/{}/{sha256}.jpg", &sha256[..2]);
         // A failing cache costs a decode, not the page.
         if let Some(bytes) = cache.lookup(&name).await {
             return Ok(bytes);
         }
-        let thumb = make(state, sha256).await?;
+        let thumb = make(review, sha256).await?;
         if let Err(e) = cache.put(&name, thumb.clone()).await {
             tracing::warn!(error = %e, sha256, "caching a thumbnail");
         }
         return Ok(thumb);
     }
-    let path = cache_path(&state.config.data_dir, sha256);
+    let path = cache_path(&review.cache_dir, sha256);
     if let Ok(bytes) = tokio::fs::read(&path).await {
         return Ok(bytes);
     }
-    let thumb = make(state, sha256).await?;
+    let thumb = make(review, sha256).await?;
     let written = thumb.clone();
     tokio::task::spawn_blocking(move || {
         // Temp file then rename: two requests racing both write whole files.
         if let Some(dir) = path.parent() {
-            let tmp = dir.join(format!(".{}.tmp", crate::auth::new_token("")));
+            let tmp = dir.join(format!(".{}.tmp", Review::temp_suffix()));
             let done = std::fs::create_dir_all(dir)
                 .and_then(|()| std::fs::write(&tmp, &written))
                 .and_then(|()| std::fs::rename(&tmp, &path));

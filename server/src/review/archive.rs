@@ -12,8 +12,8 @@ use bloodscan_protocol::api::{ImageRef, JobView};
 use futures_util::StreamExt;
 use tokio::io::{AsyncWrite, DuplexStream};
 
+use crate::jobs::BlobStore;
 use crate::jobs::SiteRecord;
-use crate::storage::blobs::BlobStore;
 
 /// Bytes buffered between the writer and the response: a few network packets' worth, so a
 /// slow download holds back reading the next image instead of piling them up.
@@ -38,7 +38,7 @@ fn image_names(
         .iter()
         .map(|img| {
             let base = format!("{x_steps}_{y_steps}_{}", img.z_steps);
-            let record = img.record_index;
+            let record = img.record_index.0;
             let name = [
                 format!("{base}.jpeg"),
                 format!("{base}_{record}.jpeg"),
@@ -189,12 +189,13 @@ pub fn stream(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bloodscan_protocol::RecordIx;
 
     fn images(list: &[(i64, u32)]) -> Vec<ImageRef> {
         list.iter()
             .map(|&(z_steps, record_index)| ImageRef {
                 sha256: "00".repeat(32),
-                record_index,
+                record_index: RecordIx(record_index),
                 z_steps,
             })
             .collect()
