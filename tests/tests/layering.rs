@@ -412,27 +412,167 @@ fn server_graph() -> BTreeMap<String, BTreeSet<String>> {
     graph
 }
 
-#[test]
-fn the_server_domain_speaks_neither_http_nor_sql() {
-    let root = workspace_root();
-    let mut offenders = Vec::new();
-    for file in rust_files(&root.join("server/src/jobs")) {
-        let text = std::fs::read_to_string(&file).unwrap();
-        for (n, line) in code_lines(&text) {
-            for word in [
-                "axum",
-                "sqlx",
-                "crate::http",
-                "crate::storage",
-                "crate::api",
-            ] {
-                if line.contains(word) {
-                    offenders.push(format!("{}:{n}: {}", file.display(), line.trim()));
-                }
+/// The server's layers, top down, as ARCHITECTURE.md's server section lists them, and the layers
+/// each may import (besides its own, without circles). Review and the engines stand side by side
+/// over the domain: reviewers' work reads the domain's interfaces, and only the wiring names an
+/// engine.
+const SERVER_LAYERS: [(&str, &[&str], &[&str]); 7] = [
+    (
+        "edge",
+        &["app", "serve"],
+        &["http", "wiring", "review", "engines", "domain", "base"],
+    ),
+    (
+        "http",
+        &["api", "web", "http", "auth"],
+        &["wiring", "review", "domain", "base"],
+    ),
+    // The edge's `AppState`, which the handlers take as their state: it opens the engines, so
+    // nothing above it need name one.
+    (
+        "wiring",
+        &["state"],
+        &["review", "engines", "domain", "base"],
+    ),
+    ("review", &["review"], &["domain", "base"]),
+    ("engines", &["storage"], &["domain", "base"]),
+    (
+        "domain",
+        &[
+            "jobs",
+            "accounts",
+            "admin",
+            "credentials",
+            "ratelimit",
+            "validate",
+            "sweep",
+        ],
+        &["base"],
+    ),
+    (
+        "base",
+        &["clock", "hash", "jpeg", "disk", "gates", "metrics"],
+        &[],
+    ),
+];
+
+/// Words no code of the review, domain or base layers may contain: an HTTP framework, a SQL
+/// driver, or a path into the layers above or beside them.
+const BELOW_HTTP_FORBIDS: [&str; 8] = [
+    "axum",
+    "sqlx",
+    "crate::http",
+    "crate::api",
+    "crate::web",
+    "crate::storage",
+    "crate::state",
+    "AppState",
+];
+
+fn layer_of(module: &str) -> Option<&'static str> {
+    SERVER_LAYERS
+        .iter()
+        .find(|(_, modules, _)| modules.contains(&module))
+        .map(|(name, _, _)| *name)
+}
+
+/// Every import of `graph` that goes to a layer its module's layer may not import, and every
+/// module that belongs to no layer.
+fn layer_violations(graph: &BTreeMap<String, BTreeSet<String>>) -> Vec<String> {
+    let mut out = Vec::new();
+    for (module, targets) in graph {
+        let Some(layer) = layer_of(module) else {
+            out.push(format!("{module} is in no layer of SERVER_LAYERS"));
+            continue;
+        };
+        let allowed = SERVER_LAYERS
+            .iter()
+            .find(|(name, _, _)| *name == layer)
+            .map(|(_, _, allowed)| *allowed)
+            .unwrap_or_default();
+        for target in targets {
+            let Some(target_layer) = layer_of(target) else {
+                continue;
+            };
+            if target_layer != layer && !allowed.contains(&target_layer) {
+                out.push(format!(
+                    "{module} ({layer}) imports {target} ({target_layer})"
+                ));
             }
         }
     }
+    out
+}
+
+/// The lines of `text` (a file of a layer below HTTP) that name what such a layer may not.
+fn forbidden_words(text: &str) -> Vec<(usize, String)> {
+    code_lines(text)
+        .filter(|(_, line)| BELOW_HTTP_FORBIDS.iter().any(|w| line.contains(w)))
+        .map(|(n, line)| (n, line.trim().to_owned()))
+        .collect()
+}
+
+#[test]
+fn server_modules_import_only_the_layers_below_them() {
+    let graph = server_graph();
+    let violations = layer_violations(&graph);
+    assert!(violations.is_empty(), "{violations:#?}");
+    // Below HTTP, not even a word of it: no framework, no driver, no path upward.
+    let src = workspace_root().join("server/src");
+    let mut offenders = Vec::new();
+    for file in rust_files(&src) {
+        let Some(module) = server_module(&src, &file) else {
+            continue;
+        };
+        if !matches!(layer_of(&module), Some("review" | "domain" | "base")) {
+            continue;
+        }
+        let text = std::fs::read_to_string(&file).unwrap();
+        for (n, line) in forbidden_words(&text) {
+            offenders.push(format!("{}:{n}: {line}", file.display()));
+        }
+    }
     assert!(offenders.is_empty(), "{offenders:#?}");
+    // The review layer exists and holds what reviewers see.
+    assert!(graph.contains_key("review"), "{graph:?}");
+    assert!(graph["review"].contains("jobs"), "{:?}", graph["review"]);
+}
+
+#[test]
+fn the_layer_check_catches_a_domain_module_reaching_up_or_sideways() {
+    let graph = |edges: &[(&str, &str)]| {
+        let mut g: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+        for (from, to) in edges {
+            g.entry((*from).into()).or_default().insert((*to).into());
+        }
+        g
+    };
+    // Allowed: HTTP over review over the domain over the base.
+    assert!(
+        layer_violations(&graph(&[
+            ("api", "review"),
+            ("review", "jobs"),
+            ("jobs", "clock")
+        ]))
+        .is_empty()
+    );
+    for bad in [
+        ("jobs", "storage"),
+        ("jobs", "http"),
+        ("review", "storage"),
+        ("review", "state"),
+        ("api", "storage"),
+        ("metrics", "jobs"),
+    ] {
+        assert_eq!(layer_violations(&graph(&[bad])).len(), 1, "{bad:?} passed");
+    }
+    assert_eq!(layer_violations(&graph(&[("newthing", "jobs")])).len(), 1);
+    assert_eq!(
+        forbidden_words("use axum::Router;\n// axum in a comment\n").len(),
+        1
+    );
+    assert_eq!(forbidden_words("use crate::storage::sqlite::Db;").len(), 1);
+    assert!(forbidden_words("use crate::jobs::JobStore;").is_empty());
 }
 
 #[test]
@@ -483,7 +623,7 @@ fn server_modules_import_in_one_direction() {
             "server modules import in a circle: {cycle:?}"
         );
     }
-    // Storage sits below the domain, the domain below HTTP.
+    // The engines implement the domain's interfaces; the domain never names an engine.
     assert!(graph["storage"].contains("jobs"), "{:?}", graph["storage"]);
     assert!(!graph["jobs"].contains("storage"));
 }
