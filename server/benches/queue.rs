@@ -435,9 +435,204 @@ async fn cycles_on_postgres(quick: bool, url: &str, agents: i64, replicas: usize
     let per_s = f64::from(done) / started.elapsed().as_secs_f64();
     assert_eq!(done, jobs);
     println!(
-        "claim→stack→complete in process, {agents} agent(s), PostgreSQL, {replicas} replica(s) of {pool} connections: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×)",
+        "claim→stack→complete in one process, {agents} agent(s), PostgreSQL, {replicas} in-process replica(s) of {pool} connections: {per_s:.0} cycles/s (target ≥ 1000: {:.2}×)",
         per_s / 1000.0
     );
+}
+
+/// How durable the PostgreSQL at `pool` is, as its own settings say (`fsync`, `synchronous_commit`).
+async fn pg_durability(pool: &sqlx::PgPool) -> String {
+    let show = |name: &'static str| async move {
+        sqlx::query_scalar::<_, String>("SELECT current_setting($1)")
+            .bind(name)
+            .fetch_one(pool)
+            .await
+            .unwrap()
+    };
+    format!(
+        "fsync {}, synchronous_commit {}",
+        show("fsync").await,
+        show("synchronous_commit").await
+    )
+}
+
+/// The database's committed transactions and WAL flushes so far (`pg_stat_database`,
+/// `pg_stat_wal`): per cycle, the round trips that wrote and the fsyncs that bound a durable run.
+async fn pg_counters(pool: &sqlx::PgPool) -> (i64, i64) {
+    // Statistics are reported at transaction end and read from a snapshot: clear it first.
+    sqlx::query("SELECT pg_stat_clear_snapshot()")
+        .execute(pool)
+        .await
+        .unwrap();
+    let commits: i64 = sqlx::query_scalar(
+        "SELECT xact_commit FROM pg_stat_database WHERE datname = current_database()",
+    )
+    .fetch_one(pool)
+    .await
+    .unwrap();
+    let syncs: i64 = sqlx::query_scalar("SELECT wal_sync FROM pg_stat_wal")
+        .fetch_one(pool)
+        .await
+        .unwrap();
+    (commits, syncs)
+}
+
+/// One replica process's share of a run, from the bench binary itself started with
+/// `--replica-worker URL SCHEMA POOL FIRST COUNT`: it opens its own server state (its own pool)
+/// on the schema the parent seeded, says `ready`, waits for a line on stdin, drives microscopes
+/// `m{FIRST}`… until the queue is empty, and prints `done CYCLES`.
+fn replica_worker(args: &[String]) {
+    let [url, schema, pool, first, count] = args else {
+        panic!("--replica-worker URL SCHEMA POOL FIRST COUNT");
+    };
+    let (pool, first, count): (u32, i64, i64) = (
+        pool.parse().unwrap(),
+        first.parse().unwrap(),
+        count.parse().unwrap(),
+    );
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    runtime.block_on(async {
+        use bloodscan_server::storage::postgres::PgConfig;
+        let mut pg = PgConfig::new(url);
+        pg.schema = Some(schema.clone());
+        pg.max_connections = pool;
+        let mut config = bloodscan_server::ServerConfig::new(fresh_dir("replica"));
+        config.database = bloodscan_server::DatabaseConfig::Postgres(pg);
+        let clock = Arc::new(bloodscan_server::clock::SystemClock);
+        let state = bloodscan_server::AppState::open(config, clock)
+            .await
+            .unwrap();
+        // The seed made microscope `m{i}` with id i + 1.
+        let microscopes: Vec<_> = (first..first + count)
+            .map(|i| bloodscan_server::auth::Agent {
+                id: i + 1,
+                name: format!("m{i}"),
+                objective: "100x-oil".into(),
+            })
+            .collect();
+        println!("ready");
+        std::io::stdout().flush().unwrap();
+        let mut go = String::new();
+        std::io::stdin().read_line(&mut go).unwrap();
+        let done = drive(std::slice::from_ref(&state), microscopes).await;
+        println!("done {done}");
+    });
+}
+
+/// Claim → stack → complete on PostgreSQL from `agents` microscopes spread over `replicas`
+/// replica *processes* (each its own pool of `pool` connections), as a fleet behind a proxy
+/// runs them; `runs` times, each on a fresh schema; cycles/s per run and their median.
+async fn cycles_on_postgres_processes(
+    quick: bool,
+    url: &str,
+    agents: i64,
+    replicas: i64,
+    pool: u32,
+    runs: usize,
+) -> f64 {
+    use bloodscan_server::storage::postgres::PgConfig;
+    let jobs = if quick { 300 } else { 3000 };
+    let mut rates = Vec::new();
+    let mut durability = String::new();
+    let mut per_cycle = (0.0, 0.0);
+    for _ in 0..runs {
+        let schema = format!("bench_{}", uuid::Uuid::new_v4().simple());
+        let mut pg = PgConfig::new(url);
+        pg.schema = Some(schema.clone());
+        pg.max_connections = 4;
+        let mut config = bloodscan_server::ServerConfig::new(fresh_dir("seed-pg"));
+        config.database = bloodscan_server::DatabaseConfig::Postgres(pg);
+        let clock = Arc::new(bloodscan_server::clock::SystemClock);
+        let state = bloodscan_server::AppState::open(config, clock)
+            .await
+            .unwrap();
+        let seeded = seed(&state, agents, jobs).await;
+        assert!(
+            seeded
+                .iter()
+                .enumerate()
+                .all(|(i, a)| a.id == i as i64 + 1 && a.name == format!("m{i}")),
+            "the workers rebuild the seed's microscopes by index"
+        );
+        let admin = sqlx::PgPool::connect(url).await.unwrap();
+        durability = pg_durability(&admin).await;
+        let exe = std::env::current_exe().unwrap();
+        let per = agents / replicas;
+        let mut children: Vec<Child> = (0..replicas)
+            .map(|r| {
+                let count = if r == replicas - 1 {
+                    agents - per * r
+                } else {
+                    per
+                };
+                Command::new(&exe)
+                    .args(["--replica-worker", url, &schema, &pool.to_string()])
+                    .args([(per * r).to_string(), count.to_string()])
+                    .stdin(Stdio::piped())
+                    .stdout(Stdio::piped())
+                    .spawn()
+                    .unwrap()
+            })
+            .collect();
+        let mut outputs: Vec<_> = children
+            .iter_mut()
+            .map(|c| std::io::BufReader::new(c.stdout.take().unwrap()))
+            .collect();
+        for out in &mut outputs {
+            let mut line = String::new();
+            std::io::BufRead::read_line(out, &mut line).unwrap();
+            assert_eq!(line.trim(), "ready", "a replica did not start");
+        }
+        let before = pg_counters(&admin).await;
+        let started = Instant::now();
+        for c in &mut children {
+            writeln!(c.stdin.as_mut().unwrap(), "go").unwrap();
+        }
+        let mut done = 0u32;
+        for (c, out) in children.iter_mut().zip(&mut outputs) {
+            let mut line = String::new();
+            std::io::BufRead::read_line(out, &mut line).unwrap();
+            done += line
+                .trim()
+                .strip_prefix("done ")
+                .unwrap()
+                .parse::<u32>()
+                .unwrap();
+            assert!(c.wait().unwrap().success());
+        }
+        let per_s = f64::from(done) / started.elapsed().as_secs_f64();
+        assert_eq!(done, jobs);
+        // Give the statistics collector its moment: counters are flushed at most every 500 ms
+        // (PostgreSQL 15's `pgstat` interval for idle backends is 1 s).
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        let after = pg_counters(&admin).await;
+        per_cycle = (
+            (after.0 - before.0) as f64 / f64::from(done),
+            (after.1 - before.1) as f64 / f64::from(done),
+        );
+        rates.push(per_s);
+        state.queue.close();
+        // The schema's name is ours (`bench_` and a UUID's hex).
+        sqlx::query(sqlx::AssertSqlSafe(format!("DROP SCHEMA {schema} CASCADE")))
+            .execute(&admin)
+            .await
+            .unwrap();
+        admin.close().await;
+    }
+    let runs_text: Vec<String> = rates.iter().map(|r| format!("{r:.0}")).collect();
+    rates.sort_by(f64::total_cmp);
+    let median = rates[rates.len() / 2];
+    println!(
+        "claim→stack→complete, {agents} agents over {replicas} replica process(es) of {pool} connections, PostgreSQL ({durability}): median {median:.0} cycles/s of runs [{}] (target ≥ 1000: {:.2}×); per cycle {:.1} transactions, {:.2} WAL flushes",
+        runs_text.join(", "),
+        median / 1000.0,
+        per_cycle.0,
+        per_cycle.1
+    );
+    median
 }
 
 /// Claim → stack → complete, over HTTP from `agents` concurrent agents.
@@ -589,17 +784,19 @@ async fn long_poll(quick: bool) {
     let rss_polling = server.rss_mb();
     let mut latencies_ms = Vec::new();
     for _ in 0..jobs {
+        // From the submit's request: an agent woken before the submit's reply arrives counts
+        // its full wait, not zero.
+        let sent = Instant::now();
         client.submit(1).await;
-        let queued = Instant::now();
         let claimed = rx.recv().await.unwrap();
-        latencies_ms.push(claimed.saturating_duration_since(queued).as_secs_f64() * 1000.0);
+        latencies_ms.push(claimed.saturating_duration_since(sent).as_secs_f64() * 1000.0);
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     let rss_after = server.rss_mb();
     latencies_ms.sort_by(f64::total_cmp);
     let p = |q: f64| latencies_ms[((latencies_ms.len() - 1) as f64 * q).round() as usize];
     println!(
-        "{agents} agents long-polling, {jobs} jobs queued one by one: claim latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 < 100: {:.2}× headroom)",
+        "{agents} agents long-polling, {jobs} jobs queued one by one: claim latency from the submit's request p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 < 100: {:.2}× headroom)",
         p(0.5),
         p(0.99),
         p(1.0),
@@ -734,6 +931,8 @@ async fn long_poll_on_postgres(quick: bool) {
     let mut latencies_ms = Vec::new();
     for _ in 0..jobs {
         let body = json!({"spec": load::load_spec(1), "idempotency_key": null});
+        // From the submit's request, as above.
+        let sent = Instant::now();
         let r = http
             .post(format!("{}/api/v1/jobs", fleet.replicas[0]))
             .bearer_auth(&fleet.admin)
@@ -742,15 +941,14 @@ async fn long_poll_on_postgres(quick: bool) {
             .await
             .unwrap();
         assert_eq!(r.status(), 201);
-        let queued = Instant::now();
         let claimed = rx.recv().await.unwrap();
-        latencies_ms.push(claimed.saturating_duration_since(queued).as_secs_f64() * 1000.0);
+        latencies_ms.push(claimed.saturating_duration_since(sent).as_secs_f64() * 1000.0);
         tokio::time::sleep(Duration::from_millis(10)).await;
     }
     latencies_ms.sort_by(f64::total_cmp);
     let p = |q: f64| latencies_ms[((latencies_ms.len() - 1) as f64 * q).round() as usize];
     println!(
-        "{agents} agents long-polling over 2 replicas (PostgreSQL), {jobs} jobs queued one by one on one: claim latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 < 100: {:.2}× headroom)",
+        "{agents} agents long-polling over 2 replicas (PostgreSQL), {jobs} jobs queued one by one on one: claim latency from the submit's request p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms (target p99 < 100: {:.2}× headroom)",
         p(0.5),
         p(0.99),
         p(1.0),
@@ -763,6 +961,10 @@ async fn long_poll_on_postgres(quick: bool) {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
+    if let Some(at) = args.iter().position(|a| a == "--replica-worker") {
+        replica_worker(&args[at + 1..]);
+        return;
+    }
     // `cargo test --benches` runs this with no `--bench`: keep that quick.
     let quick = args.iter().any(|a| a == "--quick") || !args.iter().any(|a| a == "--bench");
     let runtime = tokio::runtime::Builder::new_multi_thread()
@@ -803,6 +1005,12 @@ fn main() {
                     cycles_on_postgres(quick, url, 32, 1, 8).await;
                     for pool in [4, 8, 16, 32] {
                         cycles_on_postgres(quick, url, 32, 2, pool).await;
+                    }
+                    // Replicas as they run: processes of their own, each with its own pool.
+                    let runs = if quick { 1 } else { 3 };
+                    cycles_on_postgres_processes(quick, url, 32, 1, 8, runs).await;
+                    for pool in [4, 8, 16, 32] {
+                        cycles_on_postgres_processes(quick, url, 32, 2, pool, runs).await;
                     }
                 }
                 None if store == Some("postgres") => {

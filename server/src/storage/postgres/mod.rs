@@ -67,7 +67,8 @@ pub struct PgConfig {
     /// `postgres://user:password@host:port/database`, with any libpq options.
     pub url: String,
     /// Most pooled connections (`--database-pool`). PostgreSQL does most with a few active
-    /// connections per core: on a 2-core database, two replicas of 4 beat two of 32 by 1.5×.
+    /// connections per core: on a 2-core database, two replica processes of 4 or 8 beat two of
+    /// 32 by 1.2–1.3× durable and 2× with `fsync` off (the queue benchmark's medians).
     pub max_connections: u32,
     /// The schema to work in, when not the URL's default (the tests give each case its own).
     pub schema: Option<String>,
