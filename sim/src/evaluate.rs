@@ -403,7 +403,7 @@ pub fn evaluate_via(
     };
     let (mut rows, mut diags) = (Vec::with_capacity(sites), Vec::with_capacity(sites));
     let (mut seen, mut t_prev) = (0usize, clock.now_s());
-    let z0 = stage.position()?.z_steps;
+    let z0_steps = stage.position()?.z_steps;
     let mut hw = Hardware {
         stage: stage.as_mut(),
         camera: &mut camera,
@@ -449,7 +449,7 @@ pub fn evaluate_via(
         progress(site.index + 1, sites);
         Ok::<_, EvaluateError>(Flow::Continue)
     });
-    run_scan(&mut hw, &grid[..sites], 0, z0, &mut focus, &mut sink)?;
+    run_scan(&mut hw, &grid[..sites], 0, z0_steps, &mut focus, &mut sink)?;
     let summary = summarise(
         method,
         &rows,
@@ -492,10 +492,10 @@ impl SiteFocus for EvalFocus {
     fn focus(
         &mut self,
         hw: &mut Hardware<'_>,
-        centre_z: i64,
+        centre_z_steps: i64,
     ) -> (StackDiagnostics, Vec<TakenStill>) {
         match self {
-            EvalFocus::Scan(f) => f.focus(hw, centre_z),
+            EvalFocus::Scan(f) => f.focus(hw, centre_z_steps),
             EvalFocus::AutofocusOnly(m) => autofocus_only(hw, *m),
         }
     }

@@ -776,7 +776,7 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanVerdict, ResumeSta
         camera: rig.camera.as_mut(),
         clock: rig.clock.as_ref(),
     };
-    let z = state.next_z_steps;
+    let z_steps = state.next_z_steps;
     let mut tally = FailureTally::new(spec.max_failed_sites_in_a_row);
     let result = {
         let kept = SpoolSite {
@@ -804,7 +804,7 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanVerdict, ResumeSta
         let size_px = (resolution.width, resolution.height);
         // The tally comes last: a failed site is spooled before its count may stop the scan.
         let mut sink = Keep::new(spec.save_policy, &plan, size_px, kept).then(&mut tally);
-        run_scan(&mut hw, &sites, start, z, &mut focus, &mut sink)
+        run_scan(&mut hw, &sites, start, z_steps, &mut focus, &mut sink)
     };
     state.memory = focus.memory().clone();
     let end = match result {

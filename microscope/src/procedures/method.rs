@@ -80,7 +80,7 @@ impl SiteFocus for MethodFocus {
     fn focus(
         &mut self,
         hw: &mut Hardware<'_>,
-        centre_z: i64,
+        centre_z_steps: i64,
     ) -> (StackDiagnostics, Vec<TakenStill>) {
         match self.method {
             Method::Plain => plain_stack(hw, &self.stack, &self.af),
@@ -88,7 +88,7 @@ impl SiteFocus for MethodFocus {
                 hw,
                 self.method.name(),
                 &self.settings,
-                centre_z,
+                centre_z_steps,
                 &mut self.memory,
             ),
         }

@@ -90,11 +90,11 @@ pub trait SiteFocus {
     /// The method's name, as diagnostics record it.
     fn method(&self) -> &str;
 
-    /// Focuses at the current x/y starting around `centre_z`.
+    /// Focuses at the current x/y starting around `centre_z_steps`.
     fn focus(
         &mut self,
         hw: &mut Hardware<'_>,
-        centre_z: i64,
+        centre_z_steps: i64,
     ) -> (StackDiagnostics, Vec<TakenStill>);
 }
 
@@ -123,7 +123,7 @@ pub struct SiteResult {
 
 impl SiteResult {
     /// Where the next site's focus search should centre: the fitted peak, else the focused image.
-    pub fn next_z(&self) -> Option<i64> {
+    pub fn next_z_steps(&self) -> Option<i64> {
         let d = &self.diagnostics;
         if let Some(peak) = d.fitted_peak_z_steps {
             return Some(peak.round() as i64);
@@ -148,7 +148,7 @@ pub fn run_scan<S>(
     hw: &mut Hardware<'_>,
     sites: &[Steps3],
     start: usize,
-    mut z: i64,
+    mut z_steps: i64,
     focus: &mut dyn SiteFocus,
     sink: &mut S,
 ) -> Result<ScanEnd, S::Error>
@@ -158,9 +158,9 @@ where
 {
     let mut done = 0;
     for (index, &site) in sites.iter().enumerate().skip(start) {
-        let position = Steps3::new(site.x_steps, site.y_steps, z);
+        let position = Steps3::new(site.x_steps, site.y_steps, z_steps);
         let (diagnostics, stills) = match hw.stage.move_to(position, MOVE_TIMEOUT_S) {
-            Ok(_) => focus.focus(hw, z),
+            Ok(_) => focus.focus(hw, z_steps),
             // The site is recorded as failed like any other, with the reason.
             Err(e) => {
                 let rec = Recorder::new(focus.method(), hw.clock);
@@ -185,10 +185,10 @@ where
             result.diagnostics.outcome,
             StackOutcome::Failed | StackOutcome::FailsafeTripped | StackOutcome::NoSample
         );
-        if let Some(next) = result.next_z() {
-            z = next;
+        if let Some(next) = result.next_z_steps() {
+            z_steps = next;
         } else if usable {
-            z = hw.stage.position().map_err(ProcedureError::from)?.z_steps;
+            z_steps = hw.stage.position().map_err(ProcedureError::from)?.z_steps;
         }
         done += 1;
         if let Flow::Stop(reason) = sink.site(&result)? {
@@ -368,7 +368,7 @@ where
         let kept = KeptSite {
             index: u32::try_from(site.index).map_err(|_| KeepError::Index(site.index))?,
             position: site.position,
-            next_z_steps: site.next_z().unwrap_or(site.position.z_steps),
+            next_z_steps: site.next_z_steps().unwrap_or(site.position.z_steps),
             diagnostics: site.diagnostics.clone(),
             images,
         };

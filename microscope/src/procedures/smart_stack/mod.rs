@@ -51,16 +51,16 @@ const LAPLACIAN_BIN: usize = 2;
 /// fresh, s.
 const LAPLACIAN_SEARCH_SETTLE_S: f64 = 0.1;
 
-/// Runs the smart stack around `centre_z`; returns the record and the final stack's stills.
+/// Runs the smart stack around `centre_z_steps`; returns the record and the final stack's stills.
 pub fn smart_stack(
     hw: &mut Hardware<'_>,
     method: &str,
     s: &SmartStackSettings,
-    centre_z: i64,
+    centre_z_steps: i64,
     memory: &mut SiteMemory,
 ) -> (StackDiagnostics, Vec<TakenStill>) {
     let mut rec = Recorder::new(method, hw.clock);
-    let mut machine = match SmartStack::new(s.clone(), centre_z, memory.clone()) {
+    let mut machine = match SmartStack::new(s.clone(), centre_z_steps, memory.clone()) {
         Ok(m) => m,
         Err(e) => return (rec.fail(hw.clock, &e), Vec::new()),
     };
