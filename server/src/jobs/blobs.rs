@@ -26,29 +26,6 @@ pub struct StagedBlob {
 }
 
 impl StagedBlob {
-    /// An empty upload about to be written to `path` (deleted on drop unless committed).
-    pub fn new(path: PathBuf) -> Self {
-        Self {
-            path,
-            sha256: String::new(),
-            size_bytes: 0,
-            head: Vec::new(),
-            committed: false,
-        }
-    }
-
-    /// Adds `chunk` to the running size and keeps up to `head_bytes` of the first bytes.
-    pub fn received(&mut self, chunk: &[u8], head_bytes: usize) {
-        self.size_bytes += chunk.len() as u64;
-        let room = head_bytes.saturating_sub(self.head.len());
-        self.head.extend_from_slice(&chunk[..room.min(chunk.len())]);
-    }
-
-    /// Names the upload by its verified hash.
-    pub fn verified(&mut self, sha256: String) {
-        self.sha256 = sha256;
-    }
-
     /// The verified SHA-256.
     pub fn sha256(&self) -> &str {
         &self.sha256
@@ -125,13 +102,24 @@ where
     E: std::fmt::Display,
 {
     let path = dir.join(format!("{}.part", uuid::Uuid::new_v4()));
-    let mut staged = StagedBlob::new(path);
+    // Made before the file, so the file is removed however staging ends.
+    let mut staged = StagedBlob {
+        path,
+        sha256: String::new(),
+        size_bytes: 0,
+        head: Vec::new(),
+        committed: false,
+    };
     let mut file = tokio::fs::File::create(staged.path()).await?;
     let mut hasher = Sha256::new();
     while let Some(chunk) = body.next().await {
         let chunk = chunk.map_err(|e| StageError::Body(e.to_string()))?;
-        staged.received(&chunk, head_bytes);
-        if staged.size_bytes() > limit_bytes {
+        staged.size_bytes += chunk.len() as u64;
+        let room = head_bytes.saturating_sub(staged.head.len());
+        staged
+            .head
+            .extend_from_slice(&chunk[..room.min(chunk.len())]);
+        if staged.size_bytes > limit_bytes {
             return Err(StageError::TooLarge { limit_bytes });
         }
         hasher.update(&chunk);
@@ -150,7 +138,7 @@ where
             actual,
         });
     }
-    staged.verified(actual);
+    staged.sha256 = actual;
     Ok(staged)
 }
 
