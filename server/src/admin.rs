@@ -24,9 +24,6 @@ pub enum AdminError {
     /// The enrolment code is unknown or was used.
     #[error("{0}")]
     BadCode(String),
-    /// No user or microscope of that name.
-    #[error("{0}")]
-    NotFound(String),
     /// The account store failed.
     #[error(transparent)]
     Accounts(#[from] AccountError),

@@ -129,7 +129,6 @@ impl From<crate::admin::AdminError> for ApiError {
                 message,
             },
             AdminError::BadCode(m) => ApiError::Unauthorized(m),
-            AdminError::NotFound(m) => ApiError::NotFound(m),
             AdminError::Accounts(e) => e.into(),
             AdminError::Internal(m) => ApiError::Internal(m),
         }
