@@ -254,7 +254,7 @@ impl AppState {
                     None,
                     Arc::new(PostgresJobStore::new(pool.clone())),
                     Arc::new(PostgresAccountStore::new(pool.clone())),
-                    Metrics::new(&db::WriteCounters::default()),
+                    Metrics::new(&crate::metrics::WriteCounters::default()),
                     ratelimit::LoginLimiter::new()
                         .with_shared(Arc::new(PostgresLoginFailures::new(pool))),
                 )

@@ -18,8 +18,8 @@ use std::time::{Duration, SystemTime};
 use crate::gates::CommitGate;
 use crate::jobs::{BlobEntry, BlobStore, Queue};
 
-/// When the orphan and temporary files are swept , how old they must be, how
-/// long trashed blobs are kept, and how much of the store one sweep may take.
+/// When the orphan and temporary files are swept, how old they must be, how long trashed
+/// blobs are kept, and how much of the store one sweep may take.
 #[derive(Debug, Clone, Copy)]
 pub struct SweepConfig {
     /// Time between sweeps (the first runs at start-up).

@@ -22,7 +22,6 @@ mod jobs;
 pub use accounts::SqliteAccountStore;
 pub use jobs::SqliteJobStore;
 
-pub use crate::metrics::WriteCounters;
 use std::ops::{Deref, DerefMut};
 use std::path::Path;
 use std::str::FromStr;
@@ -35,6 +34,8 @@ use sqlx::sqlite::{
 };
 use sqlx::{AssertSqlSafe, Connection, SqlitePool};
 use tokio::sync::{Mutex, OwnedMutexGuard, oneshot};
+
+use crate::metrics::WriteCounters;
 
 /// The migrations in `migrations/`, embedded in the binary.
 pub static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
