@@ -1,15 +1,41 @@
 //! The lifecycle's writing steps that read the same in every engine's SQL (an event, a final
 //! state, an attempt's end, a re-queue, the retry rule, a reported attempt's end, cancellation, the reaper's batch,
-//! revocation), written once: `lifecycle_steps!(Conn)`
+//! revocation, and the stored site a refused stack is judged by), written once: `lifecycle_steps!(Conn)`
 //! defines them as free functions over the engine's connection type in the calling module.
 //! The statements use only what SQLite and PostgreSQL share (`$N` parameters, `RETURNING`).
 
 /// Defines `event`, `finish`, `end_attempt`, `open_attempt`, `requeue`, `end_unsuccessful`,
-/// `end_each`, `end_reported`, `cancel_in`, `reap_in` and `revoke_in` over `&mut $conn`; `$lock` and
+/// `end_each`, `end_reported`, `cancel_in`, `reap_in`, `revoke_in` and `stored_stack` over
+/// `&mut $conn`; `$lock` and
 /// `$skip_locked` end the statements that pick rows to change (PostgreSQL's row locks, empty
 /// on SQLite, whose one writer already serialises them).
 macro_rules! lifecycle_steps {
     ($conn:ty, lock: $lock:literal, skip_locked: $skip_locked:literal) => {
+        /// The site's stored stack, if any: the facts `jobs::uploads::judge_unstored` weighs
+        /// when a stack's insert wrote nothing.
+        async fn stored_stack(
+            conn: &mut $conn,
+            job_id: &str,
+            site_index: u32,
+        ) -> Result<Option<StoredSite>, sqlx::Error> {
+            let row: Option<(i64, String, String, i64)> = sqlx::query_as(
+                "SELECT id, content_sha256, outcome, attempt FROM stacks
+                  WHERE job_id = $1 AND site_index = $2",
+            )
+            .bind(job_id)
+            .bind(i64::from(site_index))
+            .fetch_optional(conn)
+            .await?;
+            Ok(
+                row.map(|(stack_id, content_sha256, outcome, attempt)| StoredSite {
+                    stack_id,
+                    content_sha256,
+                    outcome,
+                    attempt,
+                }),
+            )
+        }
+
         /// Appends to a job's event log inside the caller's transaction.
         async fn event(
             conn: &mut $conn,

@@ -215,30 +215,6 @@ async fn insert_images(
     Ok(())
 }
 
-/// The stored stack of a site, if any.
-async fn stored_stack(
-    conn: &mut PgConnection,
-    job_id: &str,
-    site_index: u32,
-) -> Result<Option<StoredSite>, sqlx::Error> {
-    let row: Option<(i64, String, String, i64)> = sqlx::query_as(
-        "SELECT id, content_sha256, outcome, attempt FROM stacks
-          WHERE job_id = $1 AND site_index = $2",
-    )
-    .bind(job_id)
-    .bind(i64::from(site_index))
-    .fetch_optional(conn)
-    .await?;
-    Ok(
-        row.map(|(stack_id, content_sha256, outcome, attempt)| StoredSite {
-            stack_id,
-            content_sha256,
-            outcome,
-            attempt,
-        }),
-    )
-}
-
 /// Inserts a new site's stack with its image rows in one statement, or nothing: when the
 /// attempt does not hold the job (the fencing rule as the write's guard, the job's row
 /// share-locked until the statement's transaction ends), the site is outside the grid or

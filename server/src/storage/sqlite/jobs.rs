@@ -512,27 +512,13 @@ impl JobStore for SqliteJobStore {
         // Nothing written: the fence first, then the domain's judgement of the facts.
         let fence = fenced(&mut tx, agent, job_id, upload.attempt).await?;
         fence.require_running(job_id)?;
-        let stored = sqlx::query_as::<_, (i64, String, String, i64)>(
-            "SELECT id, content_sha256, outcome, attempt FROM stacks
-              WHERE job_id = ? AND site_index = ?",
-        )
-        .bind(job_id)
-        .bind(upload.site_index)
-        .fetch_optional(&mut *tx)
-        .await?
-        .map(|(stack_id, content_sha256, outcome, attempt)| StoredSite {
-            stack_id,
-            content_sha256,
-            outcome,
-            attempt,
-        });
         let facts = UnstoredFacts {
             job_id,
             site_index: upload.site_index,
             sites_total: fence.sites_total,
             attempt: upload.attempt,
             content_sha256: stack.content_sha256,
-            stored,
+            stored: stored_stack(&mut tx, job_id, upload.site_index).await?,
             missing_blob: self.first_missing_blob(job_id, &upload.images).await?,
         };
         match judge_unstored(&facts) {
