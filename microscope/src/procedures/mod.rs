@@ -11,7 +11,8 @@ pub mod stack;
 
 use bloodscan_focus::{CurvePoint, FocusCurve, FocusError, PeakCriteria};
 use bloodscan_protocol::{
-    CurveRecord, CurveSample, Decision, MoveRecord, StackDiagnostics, StackImage, StackOutcome,
+    CurveRecord, CurveSample, Decision, MoveRecord, RecordIx, StackDiagnostics, StackImage,
+    StackOutcome,
 };
 use thiserror::Error;
 
@@ -244,21 +245,41 @@ pub fn sweep(
     })
 }
 
-/// Captures a still and records it as a stack image; returns its JPEG size and bytes.
+/// A still just captured and recorded as a stack image.
+#[derive(Debug)]
+pub struct Captured {
+    /// Its record in the site's diagnostics.
+    pub record: RecordIx,
+    /// Its JPEG size, bytes.
+    pub size_bytes: u64,
+    /// The JPEG.
+    pub jpeg: Vec<u8>,
+    /// Reported stage z when taken, steps.
+    pub z_steps: i64,
+}
+
+/// Captures a still and records it as a stack image.
 pub fn capture(
     hw: &mut Hardware<'_>,
     rec: &mut Recorder,
     resolution: Resolution,
-) -> Result<(u64, Vec<u8>, i64), ProcedureError> {
-    let z = hw.stage.position()?.z_steps;
+) -> Result<Captured, ProcedureError> {
+    let z_steps = hw.stage.position()?.z_steps;
     let still = hw.camera.capture_still(resolution)?;
-    let size = still.jpeg.len() as u64;
+    let size_bytes = still.jpeg.len() as u64;
+    let record = RecordIx::from_usize(rec.diag().stack.len())
+        .ok_or_else(|| ProcedureError::Measurement("too many captures for one site".into()))?;
     rec.diag().stack.push(StackImage {
-        z_steps: z,
-        jpeg_size_bytes: size,
+        z_steps,
+        jpeg_size_bytes: size_bytes,
         t_s: still.t_s,
         in_final_stack: true,
         rejected: None,
     });
-    Ok((size, still.jpeg, z))
+    Ok(Captured {
+        record,
+        size_bytes,
+        jpeg: still.jpeg,
+        z_steps,
+    })
 }

@@ -1,7 +1,7 @@
 //! Stack settings shared by every method, and the plain stack that produced the paper's
 //! historical data: autofocus, then images upward from below at a fixed step, unverified.
 
-use bloodscan_protocol::{RecordIx, StackDiagnostics, StackOutcome};
+use bloodscan_protocol::{StackDiagnostics, StackOutcome};
 
 use super::autofocus::{FastAutofocus, fast_autofocus};
 use super::scan::TakenStill;
@@ -89,10 +89,11 @@ pub fn plain_stack(
                 move_z(hw, &mut rec, start + i * s.dz_steps, "plain stack: step up")?;
             }
             hw.clock.sleep(s.settle_s);
-            let (_, jpeg, _) = capture(hw, &mut rec, s.resolution)?;
-            let record = RecordIx::from_usize(rec.diag().stack.len() - 1)
-                .ok_or_else(|| ProcedureError::Measurement("too many captures".into()))?;
-            stills.push(TakenStill { record, jpeg });
+            let still = capture(hw, &mut rec, s.resolution)?;
+            stills.push(TakenStill {
+                record: still.record,
+                jpeg: still.jpeg,
+            });
         }
         Ok(())
     })();

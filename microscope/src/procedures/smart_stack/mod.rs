@@ -37,7 +37,7 @@ pub mod memory;
 pub mod settings;
 
 use bloodscan_focus::Metric;
-use bloodscan_protocol::{CurveSample, RecordIx, StackDiagnostics};
+use bloodscan_protocol::{CurveSample, StackDiagnostics};
 
 use self::decide::{Capture, Note, Observation, SmartStack, Step};
 pub use self::memory::SiteMemory;
@@ -64,7 +64,7 @@ pub fn smart_stack(
         Ok(m) => m,
         Err(e) => return (rec.fail(hw.clock, &e), Vec::new()),
     };
-    let mut stills: Vec<(usize, Vec<u8>)> = Vec::new();
+    let mut stills: Vec<TakenStill> = Vec::new();
     let result = drive(hw, &mut rec, s, &mut machine, &mut stills);
     write_findings(&machine, rec.diag());
     match result {
@@ -85,11 +85,8 @@ pub fn smart_stack(
                 .final_records
                 .iter()
                 .filter_map(|&k| {
-                    let i = stills.iter().position(|(r, _)| *r == k)?;
-                    Some(TakenStill {
-                        record: RecordIx::from_usize(k)?,
-                        jpeg: std::mem::take(&mut stills[i].1),
-                    })
+                    let i = stills.iter().position(|still| still.record.get() == k)?;
+                    Some(stills.swap_remove(i))
                 })
                 .collect();
             (rec.finish(hw.clock, ending.outcome), finals)
@@ -108,7 +105,7 @@ fn drive(
     rec: &mut Recorder,
     s: &SmartStackSettings,
     machine: &mut SmartStack,
-    stills: &mut Vec<(usize, Vec<u8>)>,
+    stills: &mut Vec<TakenStill>,
 ) -> Result<decide::Ending, ProcedureError> {
     let mut observation = Observation::Started {
         at: hw.stage.position()?,
@@ -170,11 +167,11 @@ fn shoot(
     rec: &mut Recorder,
     s: &SmartStackSettings,
     laplacian: bool,
-    stills: &mut Vec<(usize, Vec<u8>)>,
+    stills: &mut Vec<TakenStill>,
 ) -> Result<Capture, ProcedureError> {
-    let (still_size, jpeg, z_steps) = capture(hw, rec, s.stack.resolution)?;
-    let record = rec.diag().stack.len() - 1;
-    let grey = bloodscan_focus::GreyImage::from_jpeg(&jpeg)?;
+    let still = capture(hw, rec, s.stack.resolution)?;
+    let (record, z_steps, still_size) = (still.record.get(), still.z_steps, still.size_bytes);
+    let grey = bloodscan_focus::GreyImage::from_jpeg(&still.jpeg)?;
     let capture_failure = bloodscan_focus::readout_line(&grey, grey.width() / 20);
     if capture_failure.is_some() {
         // Taken again at once: neither the preview frame nor the Laplacian of a failed still.
@@ -194,7 +191,10 @@ fn shoot(
     } else {
         None
     };
-    stills.push((record, jpeg));
+    stills.push(TakenStill {
+        record: still.record,
+        jpeg: still.jpeg,
+    });
     Ok(Capture {
         z_steps,
         record,
