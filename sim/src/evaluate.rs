@@ -136,6 +136,12 @@ impl Camera for TruthTap {
     fn next_preview_frame(&mut self) -> Result<PreviewFrame, HardwareError> {
         self.inner.next_preview_frame()
     }
+    fn preview_frame_since(&mut self, since_s: f64) -> Result<PreviewFrame, HardwareError> {
+        self.inner.preview_frame_since(since_s)
+    }
+    fn preview_rate_hz(&self) -> Option<f64> {
+        self.inner.preview_rate_hz()
+    }
     fn preview_resolution(&self) -> Resolution {
         self.inner.preview_resolution()
     }

@@ -430,22 +430,30 @@ impl Camera for SimCamera {
     }
 
     fn next_preview_frame(&mut self) -> Result<PreviewFrame, HardwareError> {
+        let now_s = World::lock(&self.world).now_s;
+        self.preview_frame_since(now_s)
+    }
+
+    fn preview_frame_since(&mut self, since_s: f64) -> Result<PreviewFrame, HardwareError> {
         let mut w = World::lock(&self.world);
         let (fps, latency) = (
             w.scenario.timing.preview_fps,
             w.scenario.timing.preview_latency_s,
         );
-        // The next frame that has not been handed out and arrives no earlier than now.
-        let first_fresh = ((w.now_s - latency) * fps).ceil().max(0.0) as u64;
-        let k = w
-            .last_frame
-            .map_or(first_fresh, |last| (last + 1).max(first_fresh));
+        // The next frame that has not been handed out and arrives no earlier than `since_s`
+        // (an earlier one is handed out without waiting: it is already here).
+        let first = ((since_s - latency) * fps).ceil().max(0.0) as u64;
+        let k = w.last_frame.map_or(first, |last| (last + 1).max(first));
         w.last_frame = Some(k);
         let exposure_t = k as f64 / fps;
         let jpeg = w.preview_jpeg(exposure_t)?;
         let arrival = exposure_t + latency;
         w.advance_to(arrival);
         Ok(PreviewFrame { t_s: arrival, jpeg })
+    }
+
+    fn preview_rate_hz(&self) -> Option<f64> {
+        Some(World::lock(&self.world).scenario.timing.preview_fps)
     }
 
     fn preview_resolution(&self) -> Resolution {

@@ -281,8 +281,24 @@ pub trait Camera {
     /// Captures a still at `resolution` (blocks for the capture time).
     fn capture_still(&mut self, resolution: Resolution) -> Result<Still, HardwareError>;
 
-    /// The next preview frame after the previous one returned (blocks until it arrives).
+    /// The next fresh preview frame: taken no earlier than now and after the previous one
+    /// returned (blocks until it arrives).
     fn next_preview_frame(&mut self) -> Result<PreviewFrame, HardwareError>;
+
+    /// The next preview frame after the previous one returned and taken no earlier than
+    /// `since_s`, even if it arrived while nobody asked: a sweep reads from its move's start,
+    /// though the request that started the move may block for a second (LabThings 1.x). A
+    /// camera that keeps no frames gives fresh ones.
+    fn preview_frame_since(&mut self, since_s: f64) -> Result<PreviewFrame, HardwareError> {
+        let _ = since_s;
+        self.next_preview_frame()
+    }
+
+    /// The rate at which preview frames arrive now, Hz, measured over the last few frames;
+    /// `None` before there are enough. It falls with defocus and load on a real camera.
+    fn preview_rate_hz(&self) -> Option<f64> {
+        None
+    }
 
     /// The preview stream's resolution.
     fn preview_resolution(&self) -> Resolution;

@@ -1,5 +1,9 @@
 //! The camera through an OpenFlexure server: stills by resolution name, and the MJPEG preview on
 //! a reader thread, frames stamped on arrival less the latency measured with `grab_jpeg`.
+//!
+//! The stream is opened, and its latency measured, when the camera is built: before any move,
+//! so no sweep spends its frames on the measurement. The reader keeps every frame's arrival, so
+//! the camera can say the rate the stream gives now (it falls with defocus and load).
 
 // The connection's imports and helpers, shared by its parts.
 #[allow(clippy::wildcard_imports)]
@@ -9,8 +13,13 @@ use super::*;
 #[derive(Debug, Default)]
 struct FrameBuffer {
     frames: VecDeque<PreviewFrame>,
+    /// Arrival times of the last [`RATE_FRAMES`] frames on the camera's clock, read or not.
+    arrivals: VecDeque<f64>,
     error: Option<String>,
 }
+
+/// Frames the stream's rate is measured over.
+const RATE_FRAMES: usize = 8;
 
 /// The reader thread's shared state.
 #[derive(Debug)]
@@ -30,48 +39,34 @@ impl StreamShared {
 }
 
 impl OpenFlexure {
-    /// The camera; preview frames are stamped on `clock`.
+    /// The camera; preview frames are stamped on `clock`. The stream opens now and, on v3, its
+    /// latency is measured now (a few frames' time), so the first sweep gets every frame.
     pub fn camera(&self, clock: RealClock) -> OpenFlexureCamera {
-        OpenFlexureCamera {
-            of: self.clone(),
-            clock,
-            stream: None,
-            last_frame_s: f64::NEG_INFINITY,
-        }
-    }
-}
-
-/// The camera of an OpenFlexure server.
-#[derive(Debug)]
-pub struct OpenFlexureCamera {
-    of: OpenFlexure,
-    clock: RealClock,
-    stream: Option<Arc<StreamShared>>,
-    last_frame_s: f64,
-}
-
-impl OpenFlexureCamera {
-    fn stream(&mut self) -> Arc<StreamShared> {
-        if let Some(s) = &self.stream {
-            return s.clone();
-        }
         let shared = Arc::new(StreamShared {
             buffer: Mutex::new(FrameBuffer::default()),
             arrived: Condvar::new(),
             stop: AtomicBool::new(false),
             latency_s: AtomicU64::new(0.0f64.to_bits()),
         });
-        let (of, clock, s) = (self.of.clone(), self.clock.clone(), shared.clone());
+        let (of, reader_clock, s) = (self.clone(), clock.clone(), shared.clone());
         std::thread::Builder::new()
             .name("mjpeg-reader".into())
-            .spawn(move || read_stream(&of, &clock, &s))
+            .spawn(move || read_stream(&of, &reader_clock, &s))
             .ok();
-        self.stream = Some(shared.clone());
-        if self.of.api == ApiVersion::V3 {
-            match self.measure_latency_s(&shared) {
+        let camera = OpenFlexureCamera {
+            of: self.clone(),
+            clock,
+            stream: shared,
+            last_frame_s: f64::NEG_INFINITY,
+            capture_names: Mutex::new(None),
+        };
+        if self.api == ApiVersion::V3 {
+            *camera.names() = camera.of.capture_names();
+            match camera.measure_latency_s() {
                 Ok(latency_s) => {
                     tracing::info!(latency_ms = latency_s * 1e3, "preview stream latency");
-                    shared
+                    camera
+                        .stream
                         .latency_s
                         .store(latency_s.to_bits(), Ordering::SeqCst);
                 }
@@ -80,13 +75,28 @@ impl OpenFlexureCamera {
                 }
             }
         }
-        shared
+        camera
     }
+}
 
+/// The camera of an OpenFlexure server.
+#[derive(Debug)]
+pub struct OpenFlexureCamera {
+    of: OpenFlexure,
+    clock: RealClock,
+    stream: Arc<StreamShared>,
+    last_frame_s: f64,
+    /// The names v3's `capture_jpeg` takes for `resolution`, from the camera Thing's
+    /// description (or a refusal's `detail`); `None` until known.
+    capture_names: Mutex<Option<Vec<String>>>,
+}
+
+impl OpenFlexureCamera {
     /// The stream's latency: the server's `grab_jpeg` hands back the next frame of the same
     /// stream and times it (`timeCompleted`); the same bytes arriving here, later, give the
     /// delay. The median of a few grabs, never negative.
-    fn measure_latency_s(&self, shared: &StreamShared) -> Result<f64, HardwareError> {
+    fn measure_latency_s(&self) -> Result<f64, HardwareError> {
+        let shared = &self.stream;
         let url = self.of.url("/camera/grab_jpeg");
         let mut delays = Vec::new();
         for _ in 0..LATENCY_GRABS {
@@ -129,9 +139,7 @@ impl OpenFlexureCamera {
 
 impl Drop for OpenFlexureCamera {
     fn drop(&mut self) {
-        if let Some(s) = &self.stream {
-            s.stop.store(true, Ordering::SeqCst);
-        }
+        self.stream.stop.store(true, Ordering::SeqCst);
     }
 }
 
@@ -199,11 +207,16 @@ fn read_one_connection(
         }
         parser.push(&chunk[..n]);
         while let Some(jpeg) = parser.next_frame().map_err(|e| e.to_string())? {
+            let arrived_s = clock.now_s();
             let frame = PreviewFrame {
-                t_s: clock.now_s() - shared.latency_s(),
+                t_s: arrived_s - shared.latency_s(),
                 jpeg,
             };
             let mut b = shared.buffer.lock().unwrap_or_else(|p| p.into_inner());
+            if b.arrivals.len() >= RATE_FRAMES {
+                b.arrivals.pop_front();
+            }
+            b.arrivals.push_back(arrived_s);
             if b.frames.len() >= FRAME_BUFFER {
                 b.frames.pop_front();
             }
@@ -258,6 +271,94 @@ impl OpenFlexureCamera {
     }
 }
 
+impl OpenFlexureCamera {
+    fn names(&self) -> std::sync::MutexGuard<'_, Option<Vec<String>>> {
+        self.capture_names.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A v3 still by the best name the camera takes for `resolution`. The action's only
+    /// argument sent is `resolution` (OpenFlexure's simulated camera refuses `wait`, and
+    /// `"lores"`); a refusal that lists the names it takes is learnt from and tried once more.
+    fn v3_capture(&self, resolution: Resolution, t_s: f64) -> Result<Still, HardwareError> {
+        let url = self.of.url("/camera/capture_jpeg");
+        let mut retried = false;
+        loop {
+            let name = v3_resolution(resolution, self.names().as_deref());
+            let body = json!({"resolution": name});
+            let inv = match self.of.invoke(&url, &body) {
+                Ok(inv) => inv,
+                Err(HardwareError::Protocol { message, .. })
+                    if !retried && message.contains("HTTP 422") =>
+                {
+                    let Some(names) = names_in_refusal(&message) else {
+                        return Err(protocol(message));
+                    };
+                    tracing::info!(?names, refused = name, "the camera's capture resolutions");
+                    *self.names() = Some(names);
+                    retried = true;
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
+            let done = self.of.wait(inv, CAPTURE_TIMEOUT)?;
+            let jpeg = self
+                .of
+                .output_jpeg(&done, &url, "capture", CAPTURE_TIMEOUT)?;
+            return Ok(Still {
+                jpeg,
+                resolution: v3_size(name).unwrap_or(resolution),
+                t_s,
+            });
+        }
+    }
+}
+
+impl OpenFlexure {
+    /// The names the v3 camera Thing's `capture_jpeg` takes for `resolution`, from its Thing
+    /// Description (`actions.capture_jpeg.input.properties.resolution`: an `enum`, or `anyOf`
+    /// consts); `None` if it does not say.
+    fn capture_names(&self) -> Option<Vec<String>> {
+        let td: Value = match self.get_json(&self.url("/camera/")) {
+            Ok(td) => td,
+            Err(e) => {
+                tracing::warn!(error = %e, "no camera Thing Description; capture names assumed");
+                return None;
+            }
+        };
+        let schema = td.pointer("/actions/capture_jpeg/input/properties/resolution")?;
+        let strings = |v: &Value| -> Vec<String> {
+            v.as_array()
+                .map(|a| {
+                    a.iter()
+                        .filter_map(Value::as_str)
+                        .map(str::to_owned)
+                        .collect()
+                })
+                .unwrap_or_default()
+        };
+        let mut names = strings(schema.get("enum").unwrap_or(&Value::Null));
+        if let Some(any) = schema.get("anyOf").and_then(Value::as_array) {
+            for alt in any {
+                names.extend(strings(alt.get("enum").unwrap_or(&Value::Null)));
+                names.extend(alt.get("const").and_then(Value::as_str).map(str::to_owned));
+            }
+        }
+        (!names.is_empty()).then_some(names)
+    }
+}
+
+/// The names a FastAPI refusal of `resolution` lists: `Input should be 'main' or 'full'`.
+fn names_in_refusal(message: &str) -> Option<Vec<String>> {
+    let (_, expected) = message.split_once("Input should be ")?;
+    let names: Vec<String> = expected
+        .split('\'')
+        .skip(1)
+        .step_by(2)
+        .map(str::to_owned)
+        .collect();
+    (!names.is_empty()).then_some(names)
+}
+
 impl Camera for OpenFlexureCamera {
     fn capture_still(&mut self, resolution: Resolution) -> Result<Still, HardwareError> {
         let t_s = self.clock.now_s();
@@ -266,10 +367,14 @@ impl Camera for OpenFlexureCamera {
                 // The video port gives the down-sampled still at once, inline as a JPEG.
                 let url = self.of.url("/api/v2/actions/camera/ram-capture");
                 let body = json!({"use_video_port": true, "bayer": false});
+                // LabThings 1.x hands an action's own response back only to a client that
+                // asks for its type: under `*/*` it picks JSON and fails (HTTP 500, "Object of
+                // type Response is not JSON serializable"), as the official client knows.
                 let r = self
                     .of
                     .http
                     .post(&url)
+                    .header(reqwest::header::ACCEPT, "image/jpeg")
                     .timeout(CAPTURE_TIMEOUT)
                     .json(&body)
                     .send()
@@ -286,16 +391,7 @@ impl Camera for OpenFlexureCamera {
             // 1 s as a background action, so `ram-capture` cannot hand the image back: capture
             // a temporary file instead, download it and delete it, as the official client does.
             ApiVersion::V2 => self.v2_still_port(resolution)?,
-            ApiVersion::V3 => {
-                // The action takes `resolution` and `wait` only (unknown keys are 422); the
-                // server's own stream sizes stand in for ours.
-                let url = self.of.url("/camera/capture_jpeg");
-                let body = json!({"resolution": v3_resolution(resolution)});
-                let inv = self.of.invoke(&url, &body)?;
-                let done = self.of.wait(inv, CAPTURE_TIMEOUT)?;
-                self.of
-                    .output_jpeg(&done, &url, "capture", CAPTURE_TIMEOUT)?
-            }
+            ApiVersion::V3 => return self.v3_capture(resolution, t_s),
         };
         Ok(Still {
             jpeg,
@@ -305,14 +401,17 @@ impl Camera for OpenFlexureCamera {
     }
 
     fn next_preview_frame(&mut self) -> Result<PreviewFrame, HardwareError> {
-        let shared = self.stream();
         // Only frames that arrive from now on (with a little slack for the reader thread; their
         // stamps are earlier by the stream's latency): frames buffered while nobody asked are
         // stale, as the simulator's are.
-        let since_s = self
-            .last_frame_s
-            .max(self.clock.now_s() - shared.latency_s() - 0.02);
+        let since_s = self.clock.now_s() - self.stream.latency_s() - 0.02;
+        self.preview_frame_since(since_s)
+    }
+
+    fn preview_frame_since(&mut self, since_s: f64) -> Result<PreviewFrame, HardwareError> {
+        let since_s = self.last_frame_s.max(since_s);
         let deadline = std::time::Instant::now() + FRAME_TIMEOUT;
+        let shared = self.stream.clone();
         let mut b = shared.buffer.lock().unwrap_or_else(|p| p.into_inner());
         loop {
             while let Some(f) = b.frames.pop_front() {
@@ -342,6 +441,13 @@ impl Camera for OpenFlexureCamera {
         }
     }
 
+    fn preview_rate_hz(&self) -> Option<f64> {
+        let b = self.stream.buffer.lock().unwrap_or_else(|p| p.into_inner());
+        // Counted up to now, not to the last arrival: a stream that has gone quiet is slow.
+        let first = *b.arrivals.front()?;
+        rate_hz(b.arrivals.len(), first, self.clock.now_s())
+    }
+
     fn preview_resolution(&self) -> Resolution {
         match self.of.api {
             ApiVersion::V2 => Resolution::DOWNSAMPLED,
@@ -350,15 +456,41 @@ impl Camera for OpenFlexureCamera {
     }
 }
 
-/// The v3 camera's name for the stream nearest `resolution`: `full` (the sensor), `lores` (the
-/// 320 × 240 preview) or `main` (the down-sampled capture).
-fn v3_resolution(resolution: Resolution) -> &'static str {
-    if resolution == Resolution::FULL {
-        "full"
+/// The rate of `frames` frames that arrived from `first_s` until `now_s`: `frames − 1`
+/// intervals, and the time since the last counts against the stream. `None` below 3 frames.
+fn rate_hz(frames: usize, first_s: f64, now_s: f64) -> Option<f64> {
+    let span_s = now_s - first_s;
+    (frames >= 3 && span_s > 0.0).then(|| (frames - 1) as f64 / span_s)
+}
+
+/// The v3 camera's name for the stream nearest `resolution` among those it takes (`None`: all
+/// three): `full` (the sensor), `main` (the down-sampled capture) or `lores` (the 320 × 240
+/// preview); the next larger one where the nearest is not taken, else the largest there is.
+fn v3_resolution(resolution: Resolution, taken: Option<&[String]>) -> &'static str {
+    const ALL: [&str; 3] = ["lores", "main", "full"];
+    let wanted = if resolution == Resolution::FULL {
+        2
     } else if resolution.width <= Resolution::LORES.width {
-        "lores"
+        0
     } else {
-        "main"
+        1
+    };
+    let takes = |n: &str| taken.is_none_or(|t| t.iter().any(|x| x == n));
+    ALL[wanted..]
+        .iter()
+        .chain(ALL[..wanted].iter().rev())
+        .copied()
+        .find(|n| takes(n))
+        .unwrap_or(ALL[wanted])
+}
+
+/// The size of a v3 capture name.
+fn v3_size(name: &str) -> Option<Resolution> {
+    match name {
+        "full" => Some(Resolution::FULL),
+        "main" => Some(Resolution::DOWNSAMPLED),
+        "lores" => Some(Resolution::LORES),
+        _ => None,
     }
 }
 
@@ -369,9 +501,38 @@ mod tests {
     use super::*;
 
     #[test]
-    fn stills_ask_for_the_v3_cameras_stream_names() {
-        assert_eq!(v3_resolution(Resolution::FULL), "full");
-        assert_eq!(v3_resolution(Resolution::DOWNSAMPLED), "main");
-        assert_eq!(v3_resolution(Resolution::LORES), "lores");
+    fn stills_ask_for_the_v3_cameras_stream_names_it_takes() {
+        assert_eq!(v3_resolution(Resolution::FULL, None), "full");
+        assert_eq!(v3_resolution(Resolution::DOWNSAMPLED, None), "main");
+        assert_eq!(v3_resolution(Resolution::LORES, None), "lores");
+        // OpenFlexure's simulated camera takes only these two.
+        let real = ["main".to_string(), "full".to_string()];
+        assert_eq!(v3_resolution(Resolution::LORES, Some(&real)), "main");
+        assert_eq!(v3_resolution(Resolution::FULL, Some(&real)), "full");
+        let full_only = ["full".to_string()];
+        assert_eq!(
+            v3_resolution(Resolution::DOWNSAMPLED, Some(&full_only)),
+            "full"
+        );
+        let small = ["lores".to_string()];
+        assert_eq!(v3_resolution(Resolution::FULL, Some(&small)), "lores");
+    }
+
+    #[test]
+    fn a_refusal_of_the_resolution_names_what_the_camera_takes() {
+        let said = "http://pi/camera/capture_jpeg: HTTP 422 Unprocessable Entity: \
+                    [\"body\",\"resolution\"] Input should be 'main' or 'full'";
+        assert_eq!(
+            names_in_refusal(said),
+            Some(vec!["main".to_string(), "full".to_string()])
+        );
+        assert_eq!(names_in_refusal("HTTP 422: Field required"), None);
+    }
+
+    #[test]
+    fn the_stream_rate_counts_the_quiet_since_the_last_frame() {
+        assert_eq!(rate_hz(2, 0.0, 1.0), None);
+        assert_eq!(rate_hz(8, 0.0, 0.7), Some(10.0));
+        assert_eq!(rate_hz(8, 0.0, 7.0), Some(1.0));
     }
 }

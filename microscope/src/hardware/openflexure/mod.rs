@@ -59,6 +59,8 @@ const POLL: Duration = Duration::from_millis(10);
 const CANCEL_TIMEOUT: Duration = Duration::from_secs(5);
 /// Longest wait for a preview frame before the stream counts as dead.
 const FRAME_TIMEOUT: Duration = Duration::from_secs(5);
+/// Longest one-way delay to the server assumed when placing its clock, s.
+const ONE_WAY_MAX_S: f64 = 0.005;
 /// `grab_jpeg`s that time the preview stream at start-up.
 const LATENCY_GRABS: usize = 3;
 /// Preview frames kept for a slow reader; older ones are dropped.
@@ -193,8 +195,11 @@ impl OpenFlexure {
             .map_err(|e| transport(&e))?;
         let inv: Invocation = json_body(r, url)?;
         if let Some(requested) = inv.time_requested.as_deref().and_then(parse_iso_s) {
-            let mid = (sent_unix_s + super::unix_now_s()) / 2.0;
-            self.server_clock.add(requested, mid);
+            // The server stamps a request when it arrives: half the round trip after it was
+            // sent on a quick answer, but LabThings 1.x holds an action's answer up to 1 s,
+            // so no more than a LAN's one-way delay is assumed.
+            let one_way_s = ((super::unix_now_s() - sent_unix_s) / 2.0).min(ONE_WAY_MAX_S);
+            self.server_clock.add(requested, sent_unix_s + one_way_s);
         }
         Ok(inv)
     }
@@ -265,14 +270,17 @@ impl OpenFlexure {
         tracing::warn!(url, "a cancelled action is still running");
     }
 
-    /// The span of a finished invocation on `clock`, from the server's own timestamps.
+    /// The span of a finished invocation on `clock`, from the server's own timestamps: from
+    /// `timeStarted` (v3), or `timeRequested` where the server sends no start (LabThings 1.x
+    /// starts the action's thread as the request arrives), to `timeCompleted`.
     fn span_s(&self, inv: &Invocation, clock: &RealClock) -> Option<(f64, f64)> {
         let at = |t: &Option<String>| {
             self.server_clock
                 .to_unix_s(t.as_deref()?)
                 .map(|u| clock.at_unix_s(u))
         };
-        Some((at(&inv.time_started)?, at(&inv.time_completed)?))
+        let start = at(&inv.time_started).or_else(|| at(&inv.time_requested))?;
+        Some((start, at(&inv.time_completed)?))
     }
 
     /// A JPEG from `url` within `timeout`.
