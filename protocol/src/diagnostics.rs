@@ -81,6 +81,29 @@ pub struct CurveRecord {
     pub verdict: String,
     /// True when the verdict is a clear peak.
     pub clear: bool,
+    /// How a sweep was paced and what the preview stream gave it (absent for a stepwise search
+    /// and in records from before pacing).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pace: Option<SweepPace>,
+}
+
+/// How a sweep was paced for the preview stream it had, and what the stream gave it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct SweepPace {
+    /// The preview rate the sweep was planned for, Hz (measured before it; absent if unknown).
+    pub planned_rate_hz: Option<f64>,
+    /// Frames per second the sweep actually received.
+    pub frame_rate_hz: f64,
+    /// Its speed over the whole range, µm/s (nominal step), stops included.
+    pub speed_um_per_s: f64,
+    /// Moves it was made of: 1 is one continuous move; more stop for a frame at rest between.
+    pub segments: u32,
+    /// Frames that fell within the peak's width (or the expected width, without a peak).
+    pub frames_across_peak: u32,
+    /// Whether this is the slower re-run of a sweep that got too few frames.
+    pub rerun: bool,
 }
 
 /// One image of a z-stack.

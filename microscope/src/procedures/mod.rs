@@ -12,7 +12,7 @@ pub mod stack;
 use bloodscan_focus::{CurvePoint, FocusCurve, FocusError, PeakCriteria};
 use bloodscan_protocol::{
     CurveRecord, CurveSample, Decision, MoveRecord, RecordIx, StackDiagnostics, StackImage,
-    StackOutcome,
+    StackOutcome, SweepPace,
 };
 use thiserror::Error;
 
@@ -24,6 +24,12 @@ pub use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 pub const MOVE_TIMEOUT_S: f64 = 30.0;
 /// Most preview frames one sweep may read (a bound, not a target).
 pub const MAX_SWEEP_FRAMES: usize = 2_000;
+/// Preview frames a paced sweep plans to put across a JPEG-size peak whose width it measured.
+pub const FRAMES_ACROSS_PEAK: usize = 5;
+/// …and across a peak of the expected width (an upper guess: the sweep only has to find it).
+pub const FRAMES_ACROSS_EXPECTED_PEAK: usize = 3;
+/// Most moves one paced sweep is made of (a bound: a stream this slow is searched stepwise).
+pub const MAX_SWEEP_SEGMENTS: u32 = 160;
 
 /// Why a procedure stopped early, by kind: settings refused before any motion, a fault of the
 /// hardware, a measurement too poor to analyse, or a finding about the sample.
@@ -127,7 +133,8 @@ pub fn move_z(
     )?)
 }
 
-/// A JPEG-size sweep: preview frames during one continuous move, each tagged with z.
+/// A JPEG-size sweep: preview frames during one move (or a paced series of them), each tagged
+/// with z.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sweep {
     /// Samples in the order taken (z in steps, by time interpolation).
@@ -136,6 +143,90 @@ pub struct Sweep {
     pub from_z_steps: i64,
     /// Commanded end, steps.
     pub to_z_steps: i64,
+    /// How it was paced and what the stream gave it (`None` for a stepwise search).
+    pub pace: Option<Paced>,
+}
+
+/// How a sweep was paced and what the preview stream gave it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Paced {
+    /// The plan it ran.
+    pub pace: Pace,
+    /// From the move's start to its end, s (stops included).
+    pub duration_s: f64,
+    /// Frames it received during that time.
+    pub frames: usize,
+    /// The stage's speed while it moved, steps/s (stops excluded), if it moved.
+    pub stage_speed_steps_per_s: Option<f64>,
+}
+
+impl Paced {
+    /// The rate the stream gave the sweep, Hz.
+    pub fn frame_rate_hz(&self) -> f64 {
+        self.frames as f64 / self.duration_s.max(1e-9)
+    }
+}
+
+/// How to pace a sweep for the stream it has: one continuous move, or `segments` equal moves
+/// each followed by a frame taken at rest, so a slow stream still puts enough frames across
+/// the peak.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pace {
+    /// Moves the sweep is made of (1: continuous).
+    pub segments: u32,
+    /// The preview rate planned for, Hz, if it was known.
+    pub planned_rate_hz: Option<f64>,
+    /// The stage's speed planned for, steps/s, if it was known.
+    pub planned_speed_steps_per_s: Option<f64>,
+    /// Whether this is the slower re-run of a sweep that got too few frames.
+    pub rerun: bool,
+}
+
+impl Pace {
+    /// One continuous move, as OpenFlexure sweeps.
+    pub const CONTINUOUS: Pace = Pace {
+        segments: 1,
+        planned_rate_hz: None,
+        planned_speed_steps_per_s: None,
+        rerun: false,
+    };
+
+    /// The pace that puts `frames` frames across a peak `peak_width_steps` wide over
+    /// `range_steps`, on a stream of `rate_hz` and a stage moving `speed_steps_per_s`.
+    /// A continuous move gives `rate · width / speed` frames across it; each stop adds one
+    /// taken at rest, so segments of `width / (N − that)` steps give N. Unknown figures give
+    /// the continuous move; at most [`MAX_SWEEP_SEGMENTS`].
+    pub fn plan(
+        range_steps: i64,
+        peak_width_steps: f64,
+        frames: usize,
+        rate_hz: Option<f64>,
+        speed_steps_per_s: Option<f64>,
+        rerun: bool,
+    ) -> Pace {
+        let mut pace = Pace {
+            planned_rate_hz: rate_hz,
+            planned_speed_steps_per_s: speed_steps_per_s,
+            rerun,
+            ..Pace::CONTINUOUS
+        };
+        let (Some(rate), Some(speed)) = (rate_hz, speed_steps_per_s) else {
+            return pace;
+        };
+        let usable = |v: f64| v.is_finite() && v > 0.0;
+        if !(usable(rate) && usable(speed) && usable(peak_width_steps)) || range_steps == 0 {
+            return pace;
+        }
+        let moving = rate * peak_width_steps / speed;
+        let wanted = frames.max(1) as f64;
+        if moving >= wanted {
+            return pace;
+        }
+        let segment_steps = (peak_width_steps / (wanted - moving)).max(1.0);
+        let segments = (range_steps.unsigned_abs() as f64 / segment_steps).ceil();
+        pace.segments = segments.clamp(1.0, f64::from(MAX_SWEEP_SEGMENTS)) as u32;
+        pace
+    }
 }
 
 impl Sweep {
@@ -161,13 +252,68 @@ impl Sweep {
             .map(|p| p.z_steps.round() as i64)
     }
 
-    /// Analyses the sweep and packs it as a diagnostics record.
+    /// Samples within `width_steps / 2` of `centre_z_steps`: how well a peak there is sampled.
+    pub fn frames_within(&self, centre_z_steps: f64, width_steps: f64) -> usize {
+        self.samples
+            .iter()
+            .filter(|s| (s.z_steps - centre_z_steps).abs() <= width_steps / 2.0)
+            .count()
+    }
+
+    /// Frames across the peak: those at or above its half height (between its half-height
+    /// crossings), or, where it shows none, within `expected_width_steps` of its highest frame.
+    pub fn frames_across_peak(
+        &self,
+        analysis: Option<&bloodscan_focus::CurveAnalysis>,
+        expected_width_steps: f64,
+    ) -> usize {
+        match analysis {
+            Some(a) => match (a.half_max_low_um, a.half_max_high_um) {
+                (Some(lo), Some(hi)) => self
+                    .samples
+                    .iter()
+                    .filter(|s| (lo..=hi).contains(&(s.z_steps * NOMINAL_Z_STEP_UM)))
+                    .count(),
+                _ => self.frames_within(a.peak.z_um / NOMINAL_Z_STEP_UM, expected_width_steps),
+            },
+            None => self
+                .samples
+                .iter()
+                .max_by(|a, b| a.value.total_cmp(&b.value))
+                .map_or(0, |p| self.frames_within(p.z_steps, expected_width_steps)),
+        }
+    }
+
+    /// Analyses the sweep and packs it as a diagnostics record; a paced sweep's frames across
+    /// the peak are counted against `expected_width_steps` where it shows no width.
     pub fn record(
         &self,
         label: &str,
         criteria: &PeakCriteria,
     ) -> (CurveRecord, Option<bloodscan_focus::CurveAnalysis>) {
+        self.record_expecting(label, criteria, 0.0)
+    }
+
+    /// [`Self::record`], counting frames across the peak against `expected_width_steps`.
+    pub fn record_expecting(
+        &self,
+        label: &str,
+        criteria: &PeakCriteria,
+        expected_width_steps: f64,
+    ) -> (CurveRecord, Option<bloodscan_focus::CurveAnalysis>) {
         let analysis = self.curve().and_then(|c| c.analyse(criteria)).ok();
+        let pace = self.pace.map(|p| SweepPace {
+            planned_rate_hz: p.pace.planned_rate_hz,
+            frame_rate_hz: p.frame_rate_hz(),
+            speed_um_per_s: (self.to_z_steps - self.from_z_steps).abs() as f64 * NOMINAL_Z_STEP_UM
+                / p.duration_s.max(1e-9),
+            segments: p.pace.segments,
+            frames_across_peak: u32::try_from(
+                self.frames_across_peak(analysis.as_ref(), expected_width_steps),
+            )
+            .unwrap_or(u32::MAX),
+            rerun: p.pace.rerun,
+        });
         let rec = CurveRecord {
             label: label.to_string(),
             metric: "jpeg-size".into(),
@@ -183,14 +329,14 @@ impl Sweep {
             clear: analysis
                 .as_ref()
                 .is_some_and(|a| a.verdict == bloodscan_focus::PeakVerdict::Clear),
+            pace,
         };
         (rec, analysis)
     }
 }
 
-/// Sweeps z from `from` to `to` in one move, reading preview frames while it runs. As
-/// OpenFlexure does, each frame's z is interpolated linearly in time between the logged move
-/// start and end (constant speed assumed; the camera's latency is not known here).
+/// Sweeps z from `from` to `to` in one continuous move, reading preview frames while it runs,
+/// as OpenFlexure does.
 pub fn sweep(
     hw: &mut Hardware<'_>,
     rec: &mut Recorder,
@@ -198,51 +344,130 @@ pub fn sweep(
     to_z: i64,
     purpose: &str,
 ) -> Result<Sweep, ProcedureError> {
+    sweep_paced(hw, rec, from_z, to_z, purpose, Pace::CONTINUOUS)
+}
+
+/// Sweeps z from `from` to `to` at `pace`, reading preview frames throughout. The sweep starts
+/// only once a fresh frame has arrived (the stream flows; it is the first sample, at rest), and
+/// reads every frame from its move's start on, even those that arrived while the request that
+/// started it blocked. Each frame's z is interpolated in time along the stage's path: linear
+/// within each move between its start and end (the device's own timing where it gives one),
+/// constant at each stop between moves.
+pub fn sweep_paced(
+    hw: &mut Hardware<'_>,
+    rec: &mut Recorder,
+    from_z: i64,
+    to_z: i64,
+    purpose: &str,
+    pace: Pace,
+) -> Result<Sweep, ProcedureError> {
     move_z(hw, rec, from_z, &format!("{purpose}: to sweep start"))?;
     let here = hw.stage.position()?;
+    let ready = hw.camera.next_preview_frame()?;
     rec.diag().moves.push(MoveRecord {
         t_s: hw.clock.now_s(),
         from_z_steps: here.z_steps,
         to_z_steps: to_z,
         purpose: format!("{purpose}: sweep"),
     });
-    let t0 = hw.clock.now_s();
-    hw.stage
-        .start_move_to(Steps3::new(here.x_steps, here.y_steps, to_z))?;
-    let mut frames = Vec::new();
-    while hw.stage.is_moving()? {
-        if frames.len() >= MAX_SWEEP_FRAMES {
-            hw.stage.stop()?;
-            return Err(ProcedureError::Measurement(format!(
-                "the sweep exceeded {MAX_SWEEP_FRAMES} frames"
-            )));
+    let segments = i64::from(pace.segments.max(1));
+    // The path: (t, z) knots, z linear between them.
+    let mut path = vec![(ready.t_s, here.z_steps as f64)];
+    let mut frames = vec![(ready.t_s, ready.size_bytes() as f64)];
+    let mut at = here;
+    let (mut moving_s, mut moved_steps) = (0.0, 0u64);
+    let t_start = hw.clock.now_s();
+    for k in 1..=segments {
+        let target_z = here.z_steps + (to_z - here.z_steps) * k / segments;
+        let t0 = hw.clock.now_s();
+        hw.stage
+            .start_move_to(Steps3::new(here.x_steps, here.y_steps, target_z))?;
+        while hw.stage.is_moving()? {
+            read_frame(hw, &mut frames, t0)?;
         }
-        let f = hw.camera.next_preview_frame()?;
-        frames.push((f.t_s, f.size_bytes() as f64));
+        let end = hw.stage.wait_until_stopped(MOVE_TIMEOUT_S)?;
+        // The device's own timing of the move where it gives one: a move noticed only between
+        // polls would otherwise look longer than it was and squeeze the time→z mapping.
+        let (a, b) = hw
+            .stage
+            .last_move_span_s()
+            .filter(|(a, b)| a.is_finite() && b.is_finite() && b > a)
+            .unwrap_or((t0, hw.clock.now_s()));
+        let last_t = path.last().map_or(a, |p| p.0);
+        moving_s += b - a;
+        moved_steps += (end.z_steps - at.z_steps).unsigned_abs();
+        path.push((a.max(last_t), at.z_steps as f64));
+        path.push((b.max(last_t), end.z_steps as f64));
+        at = end;
+        if k < segments {
+            // A frame taken at rest, after the move ended: the stop's own sample.
+            let rest_from = b;
+            loop {
+                read_frame(hw, &mut frames, t0)?;
+                if frames.last().is_some_and(|f| f.0 > rest_from) {
+                    break;
+                }
+            }
+        }
     }
-    let end = hw.stage.wait_until_stopped(MOVE_TIMEOUT_S)?;
-    // The device's own timing of the move where it gives one: a move noticed only between
-    // polls would otherwise look longer than it was and squeeze the time→z mapping.
-    let (t0, t1) = hw
-        .stage
-        .last_move_span_s()
-        .filter(|(a, b)| a.is_finite() && b.is_finite() && b > a)
-        .unwrap_or((t0, hw.clock.now_s()));
-    let span = (t1 - t0).max(1e-9);
-    let samples = frames
+    let t_end = path.last().map_or(t_start, |p| p.0);
+    let samples: Vec<CurveSample> = frames
         .into_iter()
-        .filter(|(t, _)| *t >= t0 && *t <= t1)
-        .map(|(t, v)| CurveSample {
-            z_steps: here.z_steps as f64 + (end.z_steps - here.z_steps) as f64 * (t - t0) / span,
-            value: v,
-            t_s: t,
+        .filter_map(|(t, v)| {
+            Some(CurveSample {
+                z_steps: z_on_path(&path, t)?,
+                value: v,
+                t_s: t,
+            })
         })
         .collect();
+    let paced = Paced {
+        pace,
+        duration_s: (t_end - t_start).max(1e-9),
+        frames: samples.len(),
+        stage_speed_steps_per_s: (moving_s > 0.0 && moved_steps > 0)
+            .then(|| moved_steps as f64 / moving_s),
+    };
     Ok(Sweep {
         samples,
         from_z_steps: here.z_steps,
-        to_z_steps: end.z_steps,
+        to_z_steps: at.z_steps,
+        pace: Some(paced),
     })
+}
+
+/// Reads the next preview frame taken since `since_s` into `frames`, within the sweep's bound.
+fn read_frame(
+    hw: &mut Hardware<'_>,
+    frames: &mut Vec<(f64, f64)>,
+    since_s: f64,
+) -> Result<(), ProcedureError> {
+    if frames.len() >= MAX_SWEEP_FRAMES {
+        hw.stage.stop()?;
+        return Err(ProcedureError::Measurement(format!(
+            "the sweep exceeded {MAX_SWEEP_FRAMES} frames"
+        )));
+    }
+    let f = hw.camera.preview_frame_since(since_s)?;
+    frames.push((f.t_s, f.size_bytes() as f64));
+    Ok(())
+}
+
+/// z at time `t_s` along a path of (t, z) knots in time order: linear between knots; `None`
+/// outside the path (before the sweep's first frame or after its last move ended).
+fn z_on_path(path: &[(f64, f64)], t_s: f64) -> Option<f64> {
+    let (first, last) = (path.first()?, path.last()?);
+    if t_s < first.0 || t_s > last.0 {
+        return None;
+    }
+    let i = path
+        .partition_point(|p| p.0 <= t_s)
+        .clamp(1, path.len() - 1);
+    let ((ta, za), (tb, zb)) = (path[i - 1], path[i]);
+    if tb <= ta {
+        return Some(zb);
+    }
+    Some(za + (zb - za) * (t_s - ta) / (tb - ta))
 }
 
 /// A still just captured and recorded as a stack image.

@@ -6,17 +6,22 @@
 //! Heights carry their space in their names: `*_z_steps` are motor steps (what the stage and the
 //! stack speak), `*_um` are µm at the nominal step size (what the focus curves speak).
 
-use bloodscan_focus::{CurveAnalysis, LagMethod, LagSearch, PeakVerdict, ReadoutLine, curve_lag};
+use bloodscan_focus::{
+    CurveAnalysis, LagMethod, LagSearch, Misshapen, PeakVerdict, ReadoutLine, curve_lag,
+};
 use bloodscan_protocol::{CurveRecord, CurveSample, FitRecord, StackOutcome};
 
 use super::judge::{Evidence, Next, Shot, StackMetric, Verdict, fit_record, judge, outlier};
 use super::memory::SiteMemory;
 use super::settings::{
-    FAINT_PEAK_OF_BACKGROUND, LOCAL_WEIGHT, SURFACE_AGREES_STEPS, SmartStackSettings,
+    FAINT_PEAK_OF_BACKGROUND, LOCAL_WEIGHT, MIN_FRAMES_ACROSS_PEAK, SURFACE_AGREES_STEPS,
+    SmartStackSettings,
 };
 use crate::hardware::{HardwareError, Steps3};
 use crate::procedures::stack::argmax;
-use crate::procedures::{NOMINAL_Z_STEP_UM, ProcedureError, Sweep};
+use crate::procedures::{
+    FRAMES_ACROSS_EXPECTED_PEAK, FRAMES_ACROSS_PEAK, NOMINAL_Z_STEP_UM, ProcedureError, Sweep,
+};
 
 /// Step of the sparse-sample Laplacian search, µm (the binned Laplacian's peak is ~4 µm wide).
 const LAPLACIAN_SEARCH_STEP_UM: f64 = 2.0;
@@ -31,6 +36,9 @@ fn relative_spread(sweep: &Sweep) -> Option<f64> {
     let median = v[v.len() / 2];
     (median > 0.0).then(|| (v[v.len() - 1] - v[0]) / median)
 }
+
+/// A second curve must rise this many of the first curve's noise σ to measure a lag.
+const SECOND_CURVE_MIN_RISE_NOISE: f64 = 6.0;
 
 /// A sweep needs this many frames for its estimate to be trusted over a neighbour's peak.
 const STRONG_SWEEP_FRAMES: usize = 12;
@@ -131,6 +139,27 @@ impl Purpose {
     }
 }
 
+/// How the machine wants a sweep paced; the driver turns it into moves from what it has measured
+/// of the stream and the stage (the machine reads neither).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PaceRequest {
+    /// Enough frames across a peak this wide, steps, for the stream as it is now.
+    Plan {
+        /// The peak's width, steps.
+        peak_width_steps: f64,
+        /// Frames wanted across it.
+        frames: usize,
+        /// Whether this re-runs a sweep that got too few frames (slower, once).
+        rerun: bool,
+    },
+    /// As an earlier sweep ran, so their curves (and their lags) compare: moves of at most
+    /// this many steps, or `None` for one continuous move.
+    Like {
+        /// The earlier sweep's segment length, steps.
+        segment_steps: Option<f64>,
+    },
+}
+
 /// What the driver does next.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Step {
@@ -149,6 +178,8 @@ pub enum Step {
         to_z_steps: i64,
         /// The initial sweep or the second curve.
         purpose: Purpose,
+        /// How to pace it for the preview stream.
+        pace: PaceRequest,
     },
     /// Move to a height, settle, and score a preview frame by its Laplacian.
     Sample {
@@ -208,12 +239,16 @@ pub enum Note {
 #[derive(Debug, Clone, PartialEq)]
 enum Phase {
     Begin,
-    /// Below the initial sweep, whose range this is, steps.
+    /// Below the initial sweep, whose range this is, steps; `rerun` for its slower re-run.
     BelowInitialSweep {
         from_z_steps: i64,
         to_z_steps: i64,
+        rerun: bool,
     },
-    InitialSweep,
+    /// The initial sweep (or its re-run) is running.
+    InitialSweep {
+        rerun: bool,
+    },
     /// Below the Laplacian search's range.
     BelowLaplacianSearch(Search),
     LaplacianSearch(Search),
@@ -296,6 +331,9 @@ pub struct SmartStack {
     sweep_weak: Option<String>,
     /// The z ranges of the stacks judged so far, steps: where focus was looked for.
     tried: Vec<(i64, i64)>,
+    /// The JPEG-size peak's width sweeps are paced for, steps: the expected one, narrowed to
+    /// what a sweep measured.
+    peak_width_steps: f64,
 }
 
 fn um_to_steps(um: f64) -> f64 {
@@ -311,6 +349,7 @@ impl SmartStack {
         memory: SiteMemory,
     ) -> Result<Self, ProcedureError> {
         s.validate()?;
+        let peak_width_steps = um_to_steps(s.expected_peak_fwhm_um);
         Ok(Self {
             s,
             memory,
@@ -335,6 +374,7 @@ impl SmartStack {
             below: Vec::new(),
             sweep_weak: None,
             tried: Vec::new(),
+            peak_width_steps,
         })
     }
 
@@ -380,18 +420,32 @@ impl SmartStack {
                 Phase::BelowInitialSweep {
                     from_z_steps,
                     to_z_steps,
+                    rerun,
                 },
                 Observation::Moved { z_steps },
             ) => {
                 self.z_steps = z_steps;
-                self.phase = Phase::InitialSweep;
+                self.phase = Phase::InitialSweep { rerun };
                 Ok(Step::Sweep {
                     from_z_steps,
                     to_z_steps,
                     purpose: Purpose::InitialSweep,
+                    pace: PaceRequest::Plan {
+                        peak_width_steps: self.peak_width_steps,
+                        // The first sweep only has to find the peak (its width is a guess);
+                        // a re-run measures it.
+                        frames: if rerun {
+                            FRAMES_ACROSS_PEAK
+                        } else {
+                            FRAMES_ACROSS_EXPECTED_PEAK
+                        },
+                        rerun,
+                    },
                 })
             }
-            (Phase::InitialSweep, Observation::Swept(sweep)) => self.initial_sweep(sweep),
+            (Phase::InitialSweep { rerun }, Observation::Swept(sweep)) => {
+                self.initial_sweep(sweep, rerun)
+            }
             (Phase::BelowLaplacianSearch(search), Observation::Moved { z_steps }) => {
                 self.z_steps = z_steps;
                 let next = search.next_z_steps;
@@ -465,6 +519,7 @@ impl SmartStack {
         self.phase = Phase::BelowInitialSweep {
             from_z_steps: lo,
             to_z_steps: hi,
+            rerun: false,
         };
         Step::MoveTo {
             z_steps: lo - self.s.approach_margin_steps,
@@ -472,10 +527,36 @@ impl SmartStack {
         }
     }
 
-    fn initial_sweep(&mut self, sweep: Sweep) -> Result<Step, ProcedureError> {
+    fn initial_sweep(&mut self, sweep: Sweep, rerun: bool) -> Result<Step, ProcedureError> {
         self.z_steps = sweep.to_z_steps;
-        let (record, analysis) = sweep.record("initial sweep", &self.s.criteria);
+        let (record, analysis) =
+            sweep.record_expecting("initial sweep", &self.s.criteria, self.peak_width_steps);
+        let across = record.pace.as_ref().map_or_else(
+            || sweep.frames_across_peak(analysis.as_ref(), self.peak_width_steps),
+            |p| p.frames_across_peak as usize,
+        );
         self.findings.initial_sweep = Some(record);
+        // The paper's procedure has neither the re-run nor the Laplacian to hand over to.
+        let starved = self.s.improvements.sparse_fallback
+            && (analysis.is_none() || across < MIN_FRAMES_ACROSS_PEAK);
+        if starved && !rerun {
+            let (lo, hi) = self.rerun_range(&sweep, analysis.as_ref(), across);
+            self.decide_note(format!(
+                "initial sweep: {} frames, {across} across the peak: sweeping z {lo}..{hi} \
+                 again, slower, for a peak {:.0} steps wide",
+                sweep.samples.len(),
+                self.peak_width_steps
+            ));
+            self.phase = Phase::BelowInitialSweep {
+                from_z_steps: lo,
+                to_z_steps: hi,
+                rerun: true,
+            };
+            return Ok(Step::MoveTo {
+                z_steps: lo - self.s.approach_margin_steps,
+                purpose: Purpose::BelowInitialSweep,
+            });
+        }
         if let Some(spread) = relative_spread(&sweep)
             && spread < self.s.no_sample_max_spread
         {
@@ -486,6 +567,16 @@ impl SmartStack {
             );
             self.warn(text);
             return Ok(self.done(StackOutcome::NoSample, None));
+        }
+        if starved {
+            // Slowed once and still starved: the stepwise Laplacian search needs one frame per
+            // height, not a stream, so too few frames never fails a site on its own.
+            self.decide_note(format!(
+                "initial sweep re-run slower: {} frames, {across} across the peak; focusing \
+                 with the stepwise Laplacian search",
+                sweep.samples.len()
+            ));
+            return Ok(self.start_laplacian_search());
         }
         let a1 = analysis.ok_or_else(|| {
             ProcedureError::Measurement("the initial sweep gave too few frames to analyse".into())
@@ -518,6 +609,21 @@ impl SmartStack {
         self.decide_note(format!("initial sweep peak at z {p1:.0} ({})", a1.verdict));
         let z2 = (p1 - um_to_steps(self.s.second_below_um)).round() as i64;
         let z2_end = z2 + um_to_steps(self.s.second_range_um).round() as i64;
+        // A peak narrower than the gap between the second curve's end and the peak leaves the
+        // curve on the background, where any lag fits: no second curve then.
+        let flank_um = self.s.second_below_um - self.s.second_range_um;
+        if let Some(w) = a1.fwhm_um.filter(|&w| w < flank_um / 2.0) {
+            self.decide_note(format!(
+                "peak {w:.1} µm wide: narrower than the second curve's flank ({flank_um} µm \
+                 below it); lag not measured, none assumed"
+            ));
+            self.findings.lag_steps = Some(0.0);
+            return self.place_stack(&sweep, a1, 0.0, false);
+        }
+        // Paced as the first, so the two curves' lags compare.
+        let segment_steps = sweep.pace.filter(|p| p.pace.segments > 1).map(|p| {
+            (sweep.to_z_steps - sweep.from_z_steps).abs() as f64 / f64::from(p.pace.segments)
+        });
         self.phase = Phase::SecondCurve {
             first: sweep,
             analysis: a1,
@@ -526,7 +632,52 @@ impl SmartStack {
             from_z_steps: z2,
             to_z_steps: z2_end,
             purpose: Purpose::SecondCurve,
+            pace: PaceRequest::Like { segment_steps },
         })
+    }
+
+    /// Where a starved sweep is re-run, and (in `peak_width_steps`) for how wide a peak. The
+    /// width is what the sweep showed: its FWHM, or for a spike (fewer than three frames above
+    /// half height) the frames' spacing times those frames, halved; else half the width it was
+    /// planned for. Around a peak it showed, the re-run covers three such widths either side
+    /// (and two of the sweep's spacings), within the sweep's range; with none, all of it.
+    fn rerun_range(
+        &mut self,
+        sweep: &Sweep,
+        analysis: Option<&CurveAnalysis>,
+        across: usize,
+    ) -> (i64, i64) {
+        let (lo, hi) = (
+            sweep.from_z_steps.min(sweep.to_z_steps),
+            sweep.from_z_steps.max(sweep.to_z_steps),
+        );
+        let spacing = (hi - lo) as f64 / sweep.samples.len().saturating_sub(1).max(1) as f64;
+        let shown = analysis.and_then(|a| {
+            let spike = matches!(
+                a.verdict,
+                PeakVerdict::Misshapen(Misshapen::TooNarrow { .. })
+            );
+            if spike {
+                Some(spacing * across.max(1) as f64 / 2.0)
+            } else {
+                a.fwhm_um.map(um_to_steps)
+            }
+        });
+        self.peak_width_steps = shown
+            .unwrap_or(self.peak_width_steps / 2.0)
+            .min(self.peak_width_steps)
+            .max(1.0);
+        match analysis {
+            Some(a) => {
+                let centre = um_to_steps(a.peak.z_um);
+                let half = (3.0 * self.peak_width_steps).max(2.0 * spacing);
+                (
+                    ((centre - half).round() as i64).clamp(lo, hi),
+                    ((centre + half).round() as i64).clamp(lo, hi),
+                )
+            }
+            None => (lo, hi),
+        }
     }
 
     /// The stepwise Laplacian search through the sweep's range (slow, but it needs no frame
@@ -553,6 +704,7 @@ impl SmartStack {
             samples: search.samples,
             from_z_steps: search.from_z_steps,
             to_z_steps: search.to_z_steps,
+            pace: None,
         };
         let (mut record, analysis) = search.record("laplacian search", &self.s.criteria);
         record.metric = "laplacian".into();
@@ -591,7 +743,22 @@ impl SmartStack {
         let (record, _) = second.record("second curve", &self.s.criteria);
         self.findings.second_curve = Some(record);
         let mut lag_measured = true;
+        // A second curve that does not rise above the first's noise lies on the background
+        // (a peak narrower than the 30 µm the paper's flank assumes): any lag would fit it.
+        let rise = second
+            .samples
+            .iter()
+            .map(|p| p.value)
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+                (a.min(v), b.max(v))
+            });
+        let flat = rise.1 - rise.0 < SECOND_CURVE_MIN_RISE_NOISE * a1.noise;
         let lag_um = match (first.curve(), second.curve()) {
+            _ if flat && second.samples.len() >= 2 => {
+                self.warn("second curve: flat, below the peak's flank; assuming no lag".into());
+                lag_measured = false;
+                0.0
+            }
             (Ok(c1), Ok(c2)) => match curve_lag(
                 &c1,
                 &c2,
@@ -616,6 +783,18 @@ impl SmartStack {
                 0.0
             }
         };
+        self.place_stack(&first, a1, lag_um, lag_measured)
+    }
+
+    /// After the sweeps: the stack placed at the sweep's peak, shifted by the lag the second
+    /// curve measured (or none) and what the last sites taught.
+    fn place_stack(
+        &mut self,
+        first: &Sweep,
+        a1: CurveAnalysis,
+        lag_um: f64,
+        lag_measured: bool,
+    ) -> Result<Step, ProcedureError> {
         self.sweep_weak = sweep_weakness(first.samples.len(), &a1.verdict, lag_measured);
         let lag = um_to_steps(lag_um);
         self.findings.lag_steps = Some(lag);
@@ -1027,6 +1206,7 @@ mod tests {
             samples,
             from_z_steps: from,
             to_z_steps: to,
+            pace: None,
         }
     }
 

@@ -13,6 +13,9 @@ pub struct SiteMemory {
     /// looks like on this slide, for judging a stack the sweep placed on weak evidence.
     #[serde(default)]
     pub focus_still_bytes: Vec<f64>,
+    /// The stage's z speed as the last moves measured it, steps/s: what sweeps are paced by.
+    #[serde(default)]
+    pub stage_speed_steps_per_s: Option<f64>,
 }
 
 impl SiteMemory {

@@ -39,11 +39,11 @@ pub mod settings;
 use bloodscan_focus::Metric;
 use bloodscan_protocol::{CurveSample, StackDiagnostics};
 
-use self::decide::{Capture, Note, Observation, SmartStack, Step};
+use self::decide::{Capture, Note, Observation, PaceRequest, SmartStack, Step};
 pub use self::memory::SiteMemory;
 pub use self::settings::{Improvements, SmartStackSettings};
 use super::scan::TakenStill;
-use super::{Hardware, ProcedureError, Recorder, capture, move_z, sweep};
+use super::{Hardware, Pace, ProcedureError, Recorder, capture, move_z, sweep_paced};
 
 /// Binning before the stack's Laplacian: down-sampled frames match the optics (the paper).
 const LAPLACIAN_BIN: usize = 2;
@@ -65,7 +65,7 @@ pub fn smart_stack(
         Err(e) => return (rec.fail(hw.clock, &e), Vec::new()),
     };
     let mut stills: Vec<TakenStill> = Vec::new();
-    let result = drive(hw, &mut rec, s, &mut machine, &mut stills);
+    let result = drive(hw, &mut rec, s, &mut machine, &mut stills, memory);
     write_findings(&machine, rec.diag());
     match result {
         Ok(ending) => {
@@ -106,10 +106,13 @@ fn drive(
     s: &SmartStackSettings,
     machine: &mut SmartStack,
     stills: &mut Vec<TakenStill>,
+    memory: &mut SiteMemory,
 ) -> Result<decide::Ending, ProcedureError> {
     let mut observation = Observation::Started {
         at: hw.stage.position()?,
     };
+    // The rate the last sweep got, Hz: the stream as this site has found it.
+    let mut swept_rate_hz: Option<f64> = None;
     loop {
         let step = machine.decide(observation);
         for note in machine.take_notes() {
@@ -119,14 +122,71 @@ fn drive(
             }
         }
         observation = match step? {
-            Step::MoveTo { z_steps, purpose } => Observation::Moved {
-                z_steps: move_z(hw, rec, z_steps, purpose.as_str())?.z_steps,
-            },
+            Step::MoveTo { z_steps, purpose } => {
+                let (from, t0) = (hw.stage.position()?.z_steps, hw.clock.now_s());
+                let to = move_z(hw, rec, z_steps, purpose.as_str())?.z_steps;
+                let span = hw
+                    .stage
+                    .last_move_span_s()
+                    .unwrap_or((t0, hw.clock.now_s()));
+                if let Some(v) = speed_steps_per_s(to - from, span) {
+                    memory.stage_speed_steps_per_s = Some(v);
+                }
+                Observation::Moved { z_steps: to }
+            }
             Step::Sweep {
                 from_z_steps,
                 to_z_steps,
                 purpose,
-            } => Observation::Swept(sweep(hw, rec, from_z_steps, to_z_steps, purpose.as_str())?),
+                pace,
+            } => {
+                let pace = match pace {
+                    PaceRequest::Plan {
+                        peak_width_steps,
+                        frames,
+                        rerun,
+                    } => {
+                        // The slower of the stream now and what the last sweep got: the rate
+                        // falls with defocus and load.
+                        let rate = [hw.camera.preview_rate_hz(), swept_rate_hz]
+                            .into_iter()
+                            .flatten()
+                            .min_by(f64::total_cmp);
+                        Pace::plan(
+                            to_z_steps - from_z_steps,
+                            peak_width_steps,
+                            frames,
+                            rate,
+                            memory.stage_speed_steps_per_s,
+                            rerun,
+                        )
+                    }
+                    PaceRequest::Like { segment_steps } => Pace {
+                        segments: segment_steps.map_or(1, |l| {
+                            ((to_z_steps - from_z_steps).unsigned_abs() as f64 / l.max(1.0))
+                                .ceil()
+                                .clamp(1.0, f64::from(super::MAX_SWEEP_SEGMENTS))
+                                as u32
+                        }),
+                        ..Pace::CONTINUOUS
+                    },
+                };
+                let swept = sweep_paced(hw, rec, from_z_steps, to_z_steps, purpose.as_str(), pace)?;
+                if let Some(p) = swept.pace {
+                    swept_rate_hz = Some(p.frame_rate_hz());
+                    if let Some(v) = p.stage_speed_steps_per_s {
+                        memory.stage_speed_steps_per_s = Some(v);
+                    }
+                    tracing::debug!(
+                        purpose = purpose.as_str(),
+                        segments = p.pace.segments,
+                        frames = p.frames,
+                        rate_hz = p.frame_rate_hz(),
+                        "swept"
+                    );
+                }
+                Observation::Swept(swept)
+            }
             Step::Sample { z_steps } => {
                 let at = move_z(hw, rec, z_steps, "laplacian search: step")?;
                 hw.clock.sleep(LAPLACIAN_SEARCH_SETTLE_S);
@@ -158,6 +218,13 @@ fn drive(
             Step::Done(ending) => return Ok(ending),
         };
     }
+}
+
+/// The speed of a move of `dz_steps` over `span` (start, end) s, if it moved far enough to say
+/// (short moves are all acceleration and request overhead).
+fn speed_steps_per_s(dz_steps: i64, (a, b): (f64, f64)) -> Option<f64> {
+    let dt = b - a;
+    (dz_steps.abs() >= 200 && dt.is_finite() && dt > 0.0).then(|| dz_steps.abs() as f64 / dt)
 }
 
 /// Captures a still and the preview frame after it, and measures the still: its capture

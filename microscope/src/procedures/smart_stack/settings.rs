@@ -65,6 +65,9 @@ pub struct SmartStackSettings {
     pub max_restarts: u32,
     /// The tall-narrow-peak test.
     pub criteria: PeakCriteria,
+    /// The JPEG-size peak's expected width (FWHM), µm: sweeps are paced to put enough preview
+    /// frames across it (the paper's ~25 µm on blood at 100×), narrowed to what a sweep shows.
+    pub expected_peak_fwhm_um: f64,
     /// Highest order of the Chebyshev fit; a stack of few images gets a lower one, so that
     /// every fit keeps [`MIN_RESIDUAL_DOF`] residual degrees of freedom to measure its noise.
     pub fit_order: usize,
@@ -99,6 +102,7 @@ impl SmartStackSettings {
             max_extensions: 20,
             max_restarts: 3,
             criteria: PeakCriteria::default(),
+            expected_peak_fwhm_um: 25.0,
             fit_order: 4,
             min_similarity: 0.6,
             approach_margin_steps: 400,
@@ -127,6 +131,7 @@ impl SmartStackSettings {
             ("min_sweep_range_um", self.min_sweep_range_um),
             ("second_range_um", self.second_range_um),
             ("break_above_um", self.break_above_um),
+            ("expected_peak_fwhm_um", self.expected_peak_fwhm_um),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -189,6 +194,10 @@ pub const MIN_JUDGED_IMAGES: usize = 5 + MIN_RESIDUAL_DOF;
 /// Preview JPEG sizes over a 150 µm sweep of an empty slide vary by under 1 %; sparse beads or a
 /// lone edge, the sparsest samples, by 10–15 %.
 pub(super) const NO_SAMPLE_MAX_SPREAD: f64 = 0.03;
+
+/// A sweep with fewer frames than this across its peak is re-run slower once, then handed to
+/// the Laplacian search: the peak test needs three samples at or above half height.
+pub(super) const MIN_FRAMES_ACROSS_PEAK: usize = 3;
 
 /// A sweep peak rising less than this fraction above its background is faint: a sparse sample
 /// (a blood smear rises 1–3×, beads and a lone edge 5–15 %).
