@@ -34,6 +34,7 @@ fn sweep(record: &CurveRecord) -> Sweep {
         samples: record.samples.clone(),
         from_z_steps: record.from_z_steps,
         to_z_steps: record.to_z_steps,
+        pace: None,
     }
 }
 

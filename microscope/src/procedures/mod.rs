@@ -508,3 +508,51 @@ pub fn capture(
         z_steps,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fast_enough_stream_sweeps_in_one_move_and_a_slow_one_in_stops() {
+        // 25 fps at 2,000 steps/s: 6 frames across a 500-step peak on the move alone.
+        let fast = Pace::plan(3000, 500.0, 5, Some(25.0), Some(2000.0), false);
+        assert_eq!(fast.segments, 1);
+        // 2 fps: 0.5 frames on the move; 500 / (5 − 0.5) ≈ 111-step moves, 27 of them.
+        let slow = Pace::plan(3000, 500.0, 5, Some(2.0), Some(2000.0), false);
+        assert_eq!(slow.segments, 27);
+        assert_eq!(slow.planned_rate_hz, Some(2.0));
+        // Unknown figures: the continuous sweep; an absurd plan is bounded.
+        assert_eq!(
+            Pace::plan(3000, 500.0, 5, None, Some(2000.0), false).segments,
+            1
+        );
+        assert_eq!(
+            Pace::plan(3000, 500.0, 5, Some(f64::NAN), Some(1.0), false).segments,
+            1
+        );
+        let bounded = Pace::plan(3000, 1.0, 5, Some(0.1), Some(2000.0), true);
+        assert_eq!(bounded.segments, MAX_SWEEP_SEGMENTS);
+        assert!(bounded.rerun);
+    }
+
+    #[test]
+    fn frames_take_their_z_from_the_stages_path_moving_and_at_rest() {
+        // At rest at 0 until 1 s, to 100 by 2 s, resting there until 3 s, to 300 by 4 s.
+        let path = [
+            (0.0, 0.0),
+            (1.0, 0.0),
+            (2.0, 100.0),
+            (3.0, 100.0),
+            (4.0, 300.0),
+        ];
+        assert_eq!(z_on_path(&path, 0.5), Some(0.0));
+        assert_eq!(z_on_path(&path, 1.5), Some(50.0));
+        assert_eq!(z_on_path(&path, 2.5), Some(100.0));
+        assert_eq!(z_on_path(&path, 3.25), Some(150.0));
+        assert_eq!(z_on_path(&path, 4.0), Some(300.0));
+        assert_eq!(z_on_path(&path, -0.1), None, "before the first frame");
+        assert_eq!(z_on_path(&path, 4.1), None, "after the last move ended");
+        assert_eq!(z_on_path(&[], 1.0), None);
+    }
+}

@@ -254,7 +254,7 @@ enum Phase {
     LaplacianSearch(Search),
     /// Sweeping the second curve; the first sweep and its analysis wait here for the lag.
     SecondCurve {
-        first: Sweep,
+        first: Box<Sweep>,
         analysis: CurveAnalysis,
     },
     /// Below a stack start after a reversal; the move up to it is for this purpose.
@@ -464,7 +464,7 @@ impl SmartStack {
                 self.laplacian_searched(search)
             }
             (Phase::SecondCurve { first, analysis }, Observation::Swept(sweep)) => {
-                self.second_curve(first, analysis, sweep)
+                self.second_curve(*first, analysis, sweep)
             }
             (Phase::BelowStart(purpose), Observation::Moved { z_steps }) => {
                 self.z_steps = z_steps;
@@ -536,6 +536,17 @@ impl SmartStack {
             |p| p.frames_across_peak as usize,
         );
         self.findings.initial_sweep = Some(record);
+        if let Some(spread) = relative_spread(&sweep)
+            && spread < self.s.no_sample_max_spread
+        {
+            let text = format!(
+                "no sample in this field: preview JPEG sizes vary by {:.1} % over the {} µm sweep",
+                100.0 * spread,
+                self.range_um
+            );
+            self.warn(text);
+            return Ok(self.done(StackOutcome::NoSample, None));
+        }
         // The paper's procedure has neither the re-run nor the Laplacian to hand over to.
         let starved = self.s.improvements.sparse_fallback
             && (analysis.is_none() || across < MIN_FRAMES_ACROSS_PEAK);
@@ -557,17 +568,7 @@ impl SmartStack {
                 purpose: Purpose::BelowInitialSweep,
             });
         }
-        if let Some(spread) = relative_spread(&sweep)
-            && spread < self.s.no_sample_max_spread
-        {
-            let text = format!(
-                "no sample in this field: preview JPEG sizes vary by {:.1} % over the {} µm sweep",
-                100.0 * spread,
-                self.range_um
-            );
-            self.warn(text);
-            return Ok(self.done(StackOutcome::NoSample, None));
-        }
+
         if starved {
             // Slowed once and still starved: the stepwise Laplacian search needs one frame per
             // height, not a stream, so too few frames never fails a site on its own.
@@ -625,7 +626,7 @@ impl SmartStack {
             (sweep.to_z_steps - sweep.from_z_steps).abs() as f64 / f64::from(p.pace.segments)
         });
         self.phase = Phase::SecondCurve {
-            first: sweep,
+            first: Box::new(sweep),
             analysis: a1,
         };
         Ok(Step::Sweep {
@@ -1248,6 +1249,7 @@ mod tests {
             from_z_steps,
             to_z_steps,
             purpose,
+            ..
         } = step(m, Observation::Swept(first))
         else {
             panic!("then a second curve");
@@ -1620,6 +1622,148 @@ mod tests {
             };
         }
         panic!("a flat search must end in a sample finding, not {next:?}");
+    }
+
+    /// A sweep of `n` samples evenly over `from..to`, peaked at focus.
+    fn sparse_sweep(from: i64, to: i64, n: i64) -> Sweep {
+        let samples = (0..n)
+            .map(|i| {
+                let z = (from + (to - from) * i / (n - 1).max(1)) as f64;
+                CurveSample {
+                    z_steps: z,
+                    value: curve(z, FOCUS_Z_STEPS, 1.5, 10.0),
+                    t_s: i as f64,
+                }
+            })
+            .collect();
+        Sweep {
+            samples,
+            from_z_steps: from,
+            to_z_steps: to,
+            pace: None,
+        }
+    }
+
+    #[test]
+    fn a_starved_sweep_is_run_again_slower_once_then_the_laplacian_search_takes_over() {
+        let mut m = machine();
+        let Step::MoveTo { z_steps, .. } =
+            step(&mut m, Observation::Started { at: Steps3::z(900) })
+        else {
+            panic!("below");
+        };
+        let Step::Sweep {
+            from_z_steps,
+            to_z_steps,
+            pace,
+            ..
+        } = step(&mut m, Observation::Moved { z_steps })
+        else {
+            panic!("sweep");
+        };
+        let PaceRequest::Plan {
+            rerun: false,
+            frames: first_frames,
+            peak_width_steps: first_width,
+        } = pace
+        else {
+            panic!("a first sweep is planned: {pace:?}");
+        };
+        // Four frames over 150 µm: too few to analyse.
+        let starved = sparse_sweep(from_z_steps, to_z_steps, 4);
+        let Step::MoveTo { z_steps, purpose } = step(&mut m, Observation::Swept(starved)) else {
+            panic!("below the re-run");
+        };
+        assert_eq!(purpose, Purpose::BelowInitialSweep);
+        let Step::Sweep {
+            from_z_steps: lo,
+            to_z_steps: hi,
+            pace,
+            ..
+        } = step(&mut m, Observation::Moved { z_steps })
+        else {
+            panic!("the re-run");
+        };
+        // Nothing to centre on: the whole range again, for a narrower peak and more frames.
+        assert_eq!((lo, hi), (from_z_steps, to_z_steps));
+        let PaceRequest::Plan {
+            rerun: true,
+            frames,
+            peak_width_steps,
+        } = pace
+        else {
+            panic!("a re-run is planned slower: {pace:?}");
+        };
+        assert!(
+            frames > first_frames && peak_width_steps < first_width,
+            "{pace:?}"
+        );
+        assert!(
+            m.take_notes()
+                .iter()
+                .any(|n| matches!(n, Note::Decide(t) if t.contains("again, slower"))),
+        );
+        // Starved again: the stepwise search, never a failure for lack of frames.
+        let Step::MoveTo { purpose, .. } =
+            step(&mut m, Observation::Swept(sparse_sweep(lo, hi, 4)))
+        else {
+            panic!("to the search");
+        };
+        assert_eq!(purpose, Purpose::BelowLaplacianSearch);
+        assert!(
+            m.take_notes()
+                .iter()
+                .any(|n| matches!(n, Note::Decide(t) if t.contains("stepwise Laplacian search"))),
+        );
+    }
+
+    #[test]
+    fn a_sweep_with_a_peak_but_too_few_frames_on_it_is_re_run_around_the_peak() {
+        let mut m = machine();
+        let Step::MoveTo { z_steps, .. } =
+            step(&mut m, Observation::Started { at: Steps3::z(900) })
+        else {
+            panic!("below");
+        };
+        let Step::Sweep {
+            from_z_steps,
+            to_z_steps,
+            ..
+        } = step(&mut m, Observation::Moved { z_steps })
+        else {
+            panic!("sweep");
+        };
+        // A narrow peak (σ 2 µm) seen by frames 150 steps apart: one or two above half height.
+        let coarse = Sweep {
+            samples: (0..=20)
+                .map(|i| {
+                    let z = (from_z_steps + 150 * i) as f64;
+                    CurveSample {
+                        z_steps: z,
+                        value: curve(z, FOCUS_Z_STEPS, 2.0, 2.0),
+                        t_s: i as f64,
+                    }
+                })
+                .collect(),
+            from_z_steps,
+            to_z_steps,
+            pace: None,
+        };
+        let Step::MoveTo { z_steps, .. } = step(&mut m, Observation::Swept(coarse)) else {
+            panic!("below the re-run");
+        };
+        let Step::Sweep {
+            from_z_steps: lo,
+            to_z_steps: hi,
+            ..
+        } = step(&mut m, Observation::Moved { z_steps })
+        else {
+            panic!("the re-run");
+        };
+        assert!(
+            lo > from_z_steps && hi < to_z_steps && (lo..=hi).contains(&(FOCUS_Z_STEPS as i64)),
+            "the re-run narrows to the peak: {lo}..{hi} of {from_z_steps}..{to_z_steps}"
+        );
     }
 
     #[test]

@@ -124,6 +124,7 @@ mod tests {
             offset_steps: None,
             focused: focused.to_vec(),
             focus_still_bytes: Vec::new(),
+            stage_speed_steps_per_s: None,
         }
     }
 
