@@ -1,10 +1,15 @@
-//! The `openflexure` backend against the real framework: `tests/openflexure/server.py`, an
-//! OpenFlexure-v3-shaped server on LabThings-FastAPI 0.0.10 (installed from PyPI by `.ci/run`),
-//! with a simulated camera whose blur grows with the distance from a focus height. The backend
-//! runs the smart stack over a 3 × 3 grid with focus at the start height and 600 steps away.
+//! The `openflexure` backend against the real frameworks: `tests/openflexure/server.py`, an
+//! OpenFlexure-v3-shaped server on LabThings-FastAPI 0.0.10, and `server_v2.py`, the v2 routes on
+//! LabThings 1.3.2 (Flask: a POST that blocks up to 1 s, UUID ids, no `timeStarted`), both
+//! installed from PyPI by `.ci/run`, with a simulated camera whose blur grows with the distance
+//! from a focus height. The backend runs the smart stack over a 3 × 3 grid with focus at the
+//! start height and 600–900 steps away, on each.
 //!
-//! The simulation's depth of field is ±25 steps (blur under half a pixel, `DOF_STEPS` in the
-//! server); every site must be accepted with its focused image within it.
+//! The server's camera costs time per frame as OpenFlexure's simulated camera does, more the
+//! more blurred (by that camera's σ = |dz|/25 px), so the stream falls from 10 fps in focus to
+//! about 1 fps far out; a starved run holds it to 2 fps. The simulation's depth of field is ±25
+//! steps (blur under half a pixel, `DOF_STEPS` in the server); every site must be accepted, none
+//! failed for lack of frames, with its focused image within it and the p95 within 5 steps.
 //!
 //! The same server with `--fault` misbehaves as broken hardware does (a move that never ends,
 //! one that loses steps, a still that is not a JPEG, a process that dies mid-move): the site fails
@@ -27,14 +32,32 @@ use bloodscan_protocol::{Method, StackOutcome};
 
 /// The simulation's depth of field, steps (the server's `DOF_STEPS`).
 const DOF_STEPS: i64 = 25;
+/// The target for the focused images' p95 distance from focus, steps.
+const P95_STEPS: i64 = 5;
 
 #[path = "../../tests/openflexure/framework.rs"]
 mod framework;
 
 /// A 3 × 3 smart-stack scan of `images`-image stacks through the backend; every site's result.
 fn scan(focus_z: i64, images: usize) -> Vec<SiteResult> {
+    scan_with(focus_z, images, &[])
+}
+
+/// [`scan`] on a server started with `args` besides its focus.
+fn scan_with(focus_z: i64, images: usize, args: &[&str]) -> Vec<SiteResult> {
     let focus = focus_z.to_string();
-    let server = framework::start(env!("CARGO_MANIFEST_DIR"), &["--focus-z", &focus]);
+    let mut all = vec!["--focus-z", &focus];
+    all.extend_from_slice(args);
+    let server = framework::start(env!("CARGO_MANIFEST_DIR"), &all);
+    scan_through(&server, 3, images)
+}
+
+/// [`scan_with`] through the v2 server on LabThings 1.x (`server_v2.py`).
+fn scan_v2(focus_z: i64, images: usize, args: &[&str]) -> Vec<SiteResult> {
+    let focus = focus_z.to_string();
+    let mut all = vec!["--focus-z", &focus];
+    all.extend_from_slice(args);
+    let server = framework::start_v2(env!("CARGO_MANIFEST_DIR"), &all);
     scan_through(&server, 3, images)
 }
 
@@ -106,9 +129,34 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
         .copied()
         .unwrap_or(0);
     let seconds: Vec<f64> = results.iter().map(|r| r.diagnostics.modelled_s).collect();
+    let paces: Vec<String> = results
+        .iter()
+        .map(|r| {
+            let d = &r.diagnostics;
+            let sweep = d.initial_sweep.as_ref().and_then(|c| c.pace.as_ref());
+            let laplacian = d
+                .decisions
+                .iter()
+                .any(|n| n.text.contains("stepwise Laplacian search"));
+            sweep.map_or_else(
+                || "no sweep".to_string(),
+                |p| {
+                    format!(
+                        "{:.1} Hz, {:.0} µm/s, {} segments, {} across{}{}",
+                        p.frame_rate_hz,
+                        p.speed_um_per_s,
+                        p.segments,
+                        p.frames_across_peak,
+                        if p.rerun { ", re-run" } else { "" },
+                        if laplacian { ", laplacian" } else { "" }
+                    )
+                },
+            )
+        })
+        .collect();
     println!(
-        "focus at {focus_z}: |focused z - focus| steps {errors:?}; p95 {:.2} µm, max {:.2} µm; \
-         {:.1} s per site (procedure, mean)",
+        "focus at {focus_z}: |focused z - focus| steps {errors:?}; p95 {:.2} µm ({p95} steps), \
+         max {:.2} µm; {:.1} s per site (procedure, mean); initial sweeps: {paces:?}",
         um(p95),
         um(errors.last().copied().unwrap_or(0)),
         seconds.iter().sum::<f64>() / seconds.len().max(1) as f64
@@ -119,7 +167,14 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
         assert_eq!(d.outcome, StackOutcome::Accepted, "{report:#?}");
         let z = d.focused_z_steps().unwrap();
         assert!((z - focus_z).abs() <= DOF_STEPS, "{report:#?}");
+        let sweep = d.initial_sweep.as_ref().unwrap();
+        let pace = sweep.pace.as_ref().expect("a sweep records its pace");
+        assert!(
+            pace.frame_rate_hz > 0.0 && pace.speed_um_per_s > 0.0 && pace.segments >= 1,
+            "{pace:?}"
+        );
     }
+    assert!(p95 <= P95_STEPS, "p95 {p95} steps: {errors:?}");
 }
 
 #[test]
@@ -131,6 +186,40 @@ fn a_scan_through_the_framework_focuses_every_site_with_focus_at_the_start() {
 fn a_scan_of_five_image_stacks_through_the_framework_finds_focus_600_steps_away() {
     // The stack of the real server's site that accepted noise: five images of 10 steps.
     assert_every_site_focused(&scan(600, 5), 600);
+}
+
+#[test]
+fn a_scan_on_a_stream_starved_to_2_fps_focuses_every_site_600_steps_away() {
+    // A busy Pi or a slow network: the stream never exceeds 2 fps, and far out it gives 1.
+    assert_every_site_focused(&scan_with(600, 9, &["--max-fps", "2"]), 600);
+}
+
+#[test]
+fn a_v2_scan_through_labthings_1_focuses_every_site_with_focus_at_the_start() {
+    assert_every_site_focused(&scan_v2(0, 9, &[]), 0);
+}
+
+#[test]
+fn a_v2_scan_through_labthings_1_finds_focus_600_steps_away_and_keeps_the_first_second() {
+    let results = scan_v2(600, 9, &[]);
+    assert_every_site_focused(&results, 600);
+    // LabThings 1.x holds a move's POST for up to a second: the frames of that second (a third
+    // of the 150 µm sweep at its 50 µm/s) are kept, mapped by the action's own timestamps.
+    for r in &results {
+        let sweep = r.diagnostics.initial_sweep.as_ref().unwrap();
+        let (from, to) = (sweep.from_z_steps as f64, sweep.to_z_steps as f64);
+        let first_third = sweep
+            .samples
+            .iter()
+            .filter(|s| s.z_steps > from + 1.0 && s.z_steps < from + (to - from) / 3.0)
+            .count();
+        assert!(first_third >= 1, "site {}: {sweep:?}", r.index);
+    }
+}
+
+#[test]
+fn a_v2_scan_on_a_stream_starved_to_2_fps_focuses_every_site_600_steps_away() {
+    assert_every_site_focused(&scan_v2(600, 9, &["--max-fps", "2"]), 600);
 }
 
 #[test]

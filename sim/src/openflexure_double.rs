@@ -13,11 +13,12 @@
 //! `log[]`; a non-UUID id is 422 and an unknown one 404 `{"detail": …}`; `DELETE` answers 200
 //! `null` while running (the stage stops where it is) and 503 once finished; two moves at once
 //! both run and end in the wrong place; a move names only the axes it moves; `/stage/position`
-//! changes only when a move ends; `capture_jpeg` takes `resolution` (`lores | main | full`) and
-//! `wait` only; `grab_jpeg` is an action returning the stream's next frame as a blob; stream
-//! parts carry no `Content-Length` and come slower the more blurred the field (the scenario's
-//! preview rate in focus, half of it 75 µm away and beyond; LabThings' own simulated camera was
-//! measured at 10 and 2 fps). One camera feeds every stream and grab, as on the real server.
+//! changes only when a move ends; `capture_jpeg` takes `resolution` (`main | full`: OpenFlexure's
+//! simulated camera refuses `lores` and `wait`) only; `grab_jpeg` is an action returning the
+//! stream's next frame as a blob; stream parts carry no `Content-Length` and come slower the
+//! more blurred the field, as the real simulated camera's frames cost (the scenario's preview
+//! rate in focus, half about 15 µm out, ~1 fps by 95 µm). One camera feeds every stream and
+//! grab, as on the real server.
 //! The autofocus Thing serves `fast_autofocus` (down dz/2, sweep up dz on the stream's JPEG
 //! sizes, down again, up to the peak), returning the sizes and times as the server does.
 
@@ -37,7 +38,7 @@ use serde_json::{Value, json};
 
 use crate::fault::Fault;
 use crate::realtime::RealtimeSim;
-use bloodscan_microscope::hardware::mjpeg::{encode_part, encode_part_without_length};
+use bloodscan_microscope::hardware::mjpeg::encode_part_without_length;
 use bloodscan_microscope::hardware::openflexure::ApiVersion;
 use bloodscan_microscope::hardware::unix_now_s;
 use bloodscan_microscope::hardware::{Resolution, Steps3};
@@ -97,16 +98,15 @@ struct Action {
     cancel: Arc<AtomicBool>,
 }
 
-/// The zone the v3 double's naive timestamps are in, s east of UTC: not the agent's, as a Pi's
-/// need not be.
-const V3_ZONE_S: f64 = 3600.0;
+/// The zone the double's naive timestamps are in (both frameworks write local time), s east of
+/// UTC: not the agent's, as a Pi's need not be.
+const SERVER_ZONE_S: f64 = 3600.0;
 
 impl Double {
     fn id(&self) -> String {
-        match self.api {
-            ApiVersion::V2 => format!("{:08x}", self.next_id.fetch_add(1, Ordering::SeqCst) + 1),
-            ApiVersion::V3 => uuid_v4(),
-        }
+        // Both frameworks name actions by UUID (LabThings 1.x `uuid.uuid4()`).
+        self.next_id.fetch_add(1, Ordering::SeqCst);
+        uuid_v4()
     }
 
     fn href(&self, id: &str) -> String {
@@ -122,20 +122,28 @@ impl Double {
                 // LabThings 1.x links every action to itself, absolutely (the official client
                 // polls `links.self.href` as it is).
                 let href = format!("http://{}{}", self.addr, self.href(id));
+                // LabThings 1.3.2's ActionSchema: no `timeStarted`, naive local times.
+                let time =
+                    |t: Option<f64>| t.map_or(Value::Null, |u| json!(naive_iso(u + SERVER_ZONE_S)));
                 json!({
+                    "action": a.path,
                     "id": id,
                     "status": a.status,
-                    "output": a.output,
-                    "log": [],
-                    "href": href,
                     "progress": Value::Null,
+                    "data": {},
+                    "timeRequested": time(Some(a.requested_unix_s)),
+                    "timeCompleted": time(a.completed_unix_s),
+                    "log": [],
+                    "input": a.input,
+                    "output": a.output,
+                    "href": href,
                     "links": {"self": {"href": href, "mimetype": "application/json"}},
                 })
             }
             ApiVersion::V3 => {
                 let href = self.href(id);
                 let time =
-                    |t: Option<f64>| t.map_or(Value::Null, |u| json!(naive_iso(u + V3_ZONE_S)));
+                    |t: Option<f64>| t.map_or(Value::Null, |u| json!(naive_iso(u + SERVER_ZONE_S)));
                 json!({
                     "status": a.status,
                     "id": id,
@@ -187,7 +195,7 @@ impl Double {
                 "levelno": 40,
                 "lineno": 0,
                 "filename": "double.py",
-                "created": naive_iso(unix_now_s() + V3_ZONE_S),
+                "created": naive_iso(unix_now_s() + SERVER_ZONE_S),
             }));
         }
     }
@@ -290,11 +298,14 @@ async fn next_frame(frames: &mut tokio::sync::watch::Receiver<Option<Frame>>) ->
     frames.borrow_and_update().clone()
 }
 
-/// The v3 stream's extra pause after a frame, virtual s, by defocus: none in focus, up to one
-/// frame interval 75 µm away and beyond, so the rate falls to about half (the framework's
-/// stream is slower the more blurred the field).
+/// The v3 stream's pause after a frame, virtual s, by defocus: what a frame costs OpenFlexure's
+/// simulated camera, whose blur σ = |z|/25 px (z in 50 nm steps) costs 3 ms in focus and about
+/// 10 ms per pixel of σ (98 ms at 15 µm, 0.8 s at 95 µm), less the frame interval it already
+/// waits: so the rate halves about 15 µm out and falls to ~1 fps by 95 µm, as the real one's.
 fn v3_blur_pause_s(defocus_um: f64, fps: f64) -> f64 {
-    (defocus_um.abs() / 75.0).min(1.0) / fps.max(1.0)
+    let sigma_px = defocus_um.abs() / 0.05 / 25.0;
+    let cost_s = 0.003 + 0.0103 * sigma_px;
+    (cost_s - 1.0 / fps.max(1.0)).max(0.0)
 }
 
 /// A random version-4 UUID, as LabThings names invocations.
@@ -593,6 +604,7 @@ async fn start_move(
             // The reply is written before the action's thread can mark it running.
             let reply = d.created(&id);
             let (sim, dd) = (d.sim.clone(), d.clone());
+            let (done, finished) = tokio::sync::oneshot::channel::<()>();
             std::thread::spawn(move || {
                 dd.set(&action, "running", Value::Null);
                 let end = sim.wait_until_stopped(&|| {
@@ -612,8 +624,18 @@ async fn start_move(
                 if cancel.load(Ordering::SeqCst) {
                     dd.set(&action, "cancelled", Value::Null);
                 } else {
-                    dd.set(&action, "completed", Value::Null);
+                    // v2's move returns the position it reached (LabThings keeps it as the
+                    // action's output); v3's returns nothing.
+                    let output = match dd.api {
+                        ApiVersion::V2 => {
+                            let p = dd.reported(shown);
+                            json!({"x": p.x_steps, "y": p.y_steps, "z": p.z_steps})
+                        }
+                        ApiVersion::V3 => Value::Null,
+                    };
+                    dd.set(&action, "completed", output);
                 }
+                let _ = done.send(());
             });
             if d.fault == Fault::HangUpMidMove && d.moves.load(Ordering::SeqCst) > 0 {
                 let dd = d.clone();
@@ -623,6 +645,13 @@ async fn start_move(
                     dd.hung_up.store(true, Ordering::SeqCst);
                     dd.hang_up.notify_one();
                 });
+            }
+            if d.api == ApiVersion::V2 {
+                // LabThings 1.x holds the POST until the action ends or 1 s passes, then
+                // answers with the action as it stands.
+                let inline = Duration::from_secs_f64(V2_INLINE_WAIT_S / d.sim.speed());
+                let _ = tokio::time::timeout(inline, finished).await;
+                return d.created(&id);
             }
             reply
         }
@@ -706,15 +735,13 @@ struct Size {
     height: u32,
 }
 
-/// v3 `capture_jpeg` arguments: nothing else is allowed.
+/// v3 `capture_jpeg` arguments: nothing else is allowed (OpenFlexure's simulated camera takes
+/// no `wait`).
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct CaptureV3 {
     #[serde(default = "main_stream")]
     resolution: String,
-    #[serde(default)]
-    #[allow(dead_code)] // Accepted as the server accepts it.
-    wait: Option<Value>,
 }
 
 fn main_stream() -> String {
@@ -744,10 +771,10 @@ fn capture_resolution_v3(body: &Bytes) -> Result<Resolution, Response> {
     }
     let value: Value = serde_json::from_slice(body)
         .map_err(|e| unprocessable("json_invalid", &["body"], &e.to_string()))?;
-    if let Some(extra) = value.as_object().and_then(|o| {
-        o.keys()
-            .find(|k| !matches!(k.as_str(), "resolution" | "wait"))
-    }) {
+    if let Some(extra) = value
+        .as_object()
+        .and_then(|o| o.keys().find(|k| k.as_str() != "resolution"))
+    {
         return Err(unprocessable(
             "extra_forbidden",
             &["body", extra.as_str()],
@@ -756,14 +783,14 @@ fn capture_resolution_v3(body: &Bytes) -> Result<Resolution, Response> {
     }
     let args: CaptureV3 = serde_json::from_value(value)
         .map_err(|e| unprocessable("model_attributes_type", &["body"], &e.to_string()))?;
+    // The lores stream is no still on the real simulated camera: "main" or "full" only.
     match args.resolution.as_str() {
-        "lores" => Ok(Resolution::LORES),
         "main" => Ok(Resolution::DOWNSAMPLED),
         "full" => Ok(Resolution::FULL),
         _ => Err(unprocessable(
             "literal_error",
             &["body", "resolution"],
-            "Input should be 'lores', 'main' or 'full'",
+            "Input should be 'main' or 'full'",
         )),
     }
 }
@@ -775,16 +802,36 @@ fn jpeg(bytes: impl Into<Body>) -> Response {
 /// How long LabThings 1.x waits for an action before answering it as a background one, s.
 const V2_INLINE_WAIT_S: f64 = 1.0;
 
-async fn ram_capture(State(d): State<Arc<Double>>, body: Bytes) -> Response {
+async fn ram_capture(
+    State(d): State<Arc<Double>>,
+    headers: axum::http::HeaderMap,
+    body: Bytes,
+) -> Response {
     d.answering().await;
     let res = match capture_resolution(&body) {
         Ok(r) => r,
         Err(e) => return e,
     };
+    // LabThings 1.x returns the action's own JPEG response only to a client asking for
+    // `image/jpeg`; otherwise it picks its JSON representation and fails on the response.
+    let asks_jpeg = headers
+        .get_all(header::ACCEPT)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .any(|v| v.contains("image/jpeg"));
     let sim = d.sim.clone();
     let capture = tokio::task::spawn_blocking(move || sim.capture_still(res));
     let inline = Duration::from_secs_f64(V2_INLINE_WAIT_S / d.sim.speed());
     match tokio::time::timeout(inline, capture).await {
+        Ok(Ok(Ok(_))) if !asks_jpeg => (
+            StatusCode::INTERNAL_SERVER_ERROR,
+            axum::Json(json!({
+                "code": 500,
+                "message": "Object of type Response is not JSON serializable",
+                "name": "TypeError",
+            })),
+        )
+            .into_response(),
         Ok(Ok(Ok(bytes))) => jpeg(bytes),
         Ok(Ok(Err(e))) => bad_request(e.to_string()),
         Ok(Err(_)) => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
@@ -1010,7 +1057,8 @@ async fn stream(State(d): State<Arc<Double>>) -> Response {
     let body = futures_util::stream::unfold(frames, move |mut rx| async move {
         let frame = next_frame(&mut rx).await?;
         let part = match api {
-            ApiVersion::V2 => encode_part("frame", &frame.jpeg),
+            // OpenFlexure's v2 stream writes no Content-Length either.
+            ApiVersion::V2 => encode_part_without_length("frame", &frame.jpeg),
             ApiVersion::V3 => encode_part_without_length("frame", &frame.jpeg),
         };
         Some((Ok::<_, std::convert::Infallible>(Bytes::from(part)), rx))
@@ -1209,7 +1257,7 @@ fn camera_description() -> Value {
                     "title": "capture_jpeg_input",
                     "type": "object",
                     "properties": {
-                        "resolution": {"title": "Resolution", "enum": ["lores", "main", "full"], "default": "main", "type": "string"}
+                        "resolution": {"title": "Resolution", "enum": ["main", "full"], "default": "main", "type": "string"}
                     }
                 },
                 "output": blob_output("capture_jpeg"),

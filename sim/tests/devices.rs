@@ -217,13 +217,19 @@ fn openflexure_session(api: ApiVersion) {
     let still = camera.capture_still(Resolution::DOWNSAMPLED).unwrap();
     assert_eq!(jpeg_size(&still.jpeg), (832, 624));
 
-    // Frames keep arriving during a move, each stamped when it arrived.
+    // Frames keep arriving during a move, each stamped when it arrived, and those that arrived
+    // while LabThings 1.x held the move's request are handed out too.
+    let t0 = clock.now_s();
     stage.start_move_to(Steps3::z(2000)).unwrap();
     let mut frames = Vec::new();
     while stage.is_moving().unwrap() {
-        frames.push(camera.next_preview_frame().unwrap());
+        frames.push(camera.preview_frame_since(t0).unwrap());
     }
     assert_eq!(stage.wait_until_stopped(10.0).unwrap(), Steps3::z(2000));
+    let stopped = clock.now_s();
+    while frames.last().is_none_or(|f| f.t_s < stopped) {
+        frames.push(camera.preview_frame_since(t0).unwrap());
+    }
     assert!(
         frames.len() >= 10,
         "{} frames in a 0.5 s move",

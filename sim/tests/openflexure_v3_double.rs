@@ -76,7 +76,22 @@ fn capture_takes_resolution_and_wait_only() {
         (status, body["detail"][0]["type"].as_str()),
         (422, Some("literal_error"))
     );
-    let (status, inv) = post(&http, url, &json!({"resolution": "main", "wait": 0.1}));
+    // OpenFlexure's simulated camera refuses `wait` and the lores stream as a still.
+    let (status, body) = post(
+        &http,
+        url.clone(),
+        &json!({"resolution": "main", "wait": 0.1}),
+    );
+    assert_eq!(
+        (status, body["detail"][0]["type"].as_str()),
+        (422, Some("extra_forbidden"))
+    );
+    let (status, body) = post(&http, url.clone(), &json!({"resolution": "lores"}));
+    assert_eq!(
+        (status, body["detail"][0]["msg"].as_str()),
+        (422, Some("Input should be 'main' or 'full'"))
+    );
+    let (status, inv) = post(&http, url, &json!({"resolution": "main"}));
     assert_eq!(status, 201);
     let done = finish(&http, inv["href"].as_str().unwrap());
     let blob = done["output"]["href"].as_str().unwrap();

@@ -38,18 +38,37 @@ fn drive(url: &str) -> Value {
     serde_json::from_slice(&out.stdout).unwrap()
 }
 
+/// How much faster than real time the double's simulator runs.
+const SPEED: f64 = 4.0;
+
 #[test]
 fn thing_client_sees_the_double_as_it_sees_the_framework() {
     let framework = framework::start(env!("CARGO_MANIFEST_DIR"), &[]);
-    let sim = RealtimeSim::new(SimMicroscope::new(Scenario::default_blood()), 4.0).unwrap();
+    let sim = RealtimeSim::new(SimMicroscope::new(Scenario::default_blood()), SPEED).unwrap();
     let double =
         openflexure_double::spawn(sim, ApiVersion::V3, Fault::None, ([127, 0, 0, 1], 0).into())
             .unwrap();
 
-    let real = drive(&framework.url);
-    let ours = drive(&double.url());
+    let mut real = drive(&framework.url);
+    let mut ours = drive(&double.url());
     drop(framework);
 
+    // Frame rates differ by design (the double runs the simulator 4× fast, its stream at the
+    // scenario's rate); far from focus both must fall as the real camera's does.
+    let (real_rates, our_rates) = (real["rates"].take(), ours["rates"].take());
+    let rate = |v: &Value, k: &str| v[k].as_f64().unwrap();
+    let real_far = rate(&real_rates, "far");
+    let our_far = rate(&our_rates, "far") / SPEED;
+    println!("stream rates: framework {real_rates}, double {our_rates} (at {SPEED}× speed)");
+    assert!(
+        rate(&real_rates, "far") < 0.5 * rate(&real_rates, "here"),
+        "the framework's stream slows with defocus: {real_rates}"
+    );
+    assert!(
+        our_far < 2.0 * real_far && our_far > 0.5 * real_far,
+        "75 µm out the double gives {our_far:.1} fps a simulated second, the framework \
+         {real_far:.1}: {our_rates} vs {real_rates}"
+    );
     assert_eq!(ours, real, "the double and the framework differ");
     // And what they agree on is what the OpenFlexure server does.
     assert_eq!(
@@ -65,4 +84,12 @@ fn thing_client_sees_the_double_as_it_sees_the_framework() {
         serde_json::json!([422, "extra_forbidden"])
     );
     assert_eq!(real["stream"]["content_length"], false);
+    assert_eq!(
+        real["capture_resolutions"],
+        serde_json::json!(["main", "full"])
+    );
+    assert_eq!(
+        real["capture_refused"],
+        serde_json::json!([[422, "literal_error"], [422, "extra_forbidden"]])
+    );
 }

@@ -8,11 +8,18 @@ OpenFlexure Things' names, signatures, properties and streams (`move_relative`, 
 framework does (invocations, their timestamps and logs, absolute links, blobs, 422s, MJPEG parts
 without a length) is the framework's own, not ours.
 
-The camera is simulated: a seeded field of dark cells, blurred by a Gaussian whose width grows
-with the distance of the stage's z from a focus height, so JPEG size peaks at focus. Its depth of
-field (the blur is invisible within about +-DOF_STEPS) is stated for the tests that use it.
+The camera (camera_model.py, shared with server_v2.py) is simulated as OpenFlexure's own
+simulated camera behaves: a seeded field of dark
+cells, blurred by a Gaussian whose width grows with the distance of the stage's z from a focus
+height, so JPEG size peaks at focus; and, as there, a frame costs time
+growing with that blur (3 ms in focus, ~0.13 s at 300 steps, ~0.8 s at 1,900), so the stream
+slows down with defocus: at most --fps in focus, about 1 fps far out. `--max-fps` holds the
+stream lower still, as a busy Pi or a slow network does. Its depth of field (the blur is
+invisible within about +-DOF_STEPS) is stated for the tests that use it. `capture_jpeg` takes
+"main" or "full" only, as the real simulated camera does (it refuses "lores").
 
-    python server.py --port 5123 --focus-z 600 [--step-time 0.001] [--fault KIND --fault-after N]
+    python server.py --port 5123 --focus-z 600 [--step-time 0.001] [--fps 10] [--max-fps 2]
+                     [--fault KIND --fault-after N]
 
 `--fault` makes the server misbehave as broken hardware does, after N good moves (or stills):
 `hang` (a move stops halfway and never ends until cancelled), `short` (a move completes
@@ -25,7 +32,6 @@ prints `listening on http://127.0.0.1:PORT` once it serves.
 from __future__ import annotations
 
 import argparse
-import io
 import math
 import os
 import threading
@@ -34,17 +40,13 @@ from collections.abc import Mapping
 from typing import Literal
 
 import labthings_fastapi as lt
-import numpy as np
 import uvicorn
 from labthings_fastapi.dependencies.blocking_portal import BlockingPortal
 from labthings_fastapi.outputs.blob import Blob
 from labthings_fastapi.outputs.mjpeg_stream import MJPEGStreamDescriptor
-from PIL import Image, ImageFilter
 
-# Blur sigma in pixels per step of defocus (lores 320x240), and the defocus within which the blur
-# is under half a pixel: the simulation's depth of field, in steps.
-BLUR_PX_PER_STEP = 0.02
-DOF_STEPS = 25
+from camera_model import BLUR_PX_PER_STEP, FocusCamera
+
 # The z travel this stage allows either side of zero, steps (less than the agent's default).
 Z_TRAVEL_STEPS = 30_000
 # Steps a `short` move loses in z.
@@ -170,7 +172,8 @@ class Camera(lt.Thing):
         stage: Stage,
         focus_z: int,
         seed: int = 1,
-        fps: float = 20.0,
+        fps: float = 10.0,
+        max_fps: float | None = None,
         garbage_after: int | None = None,
         **kwargs,
     ):
@@ -179,16 +182,8 @@ class Camera(lt.Thing):
         self.garbage_after = garbage_after
         self.stills = 0
         self.focus_z = focus_z
-        self.fps = fps
-        rng = np.random.default_rng(seed)
-        # Dark, cell-sized discs on a bright field, larger than the stage's x/y travel needs.
-        self.field = np.full((1200, 1600), 230, dtype=np.uint8)
-        for _ in range(900):
-            cx, cy, r = rng.uniform(12, 1588), rng.uniform(12, 1188), rng.uniform(4, 12)
-            x0, y0 = int(cx - r), int(cy - r)
-            yy, xx = np.mgrid[y0 : int(cy + r) + 1, x0 : int(cx + r) + 1]
-            disc = (xx - cx) ** 2 + (yy - cy) ** 2 < r * r
-            self.field[yy[disc], xx[disc]] = rng.integers(40, 120)
+        self.fps = min(fps, max_fps) if max_fps else fps
+        self.model = FocusCamera(stage, focus_z, seed)
         self._stop = threading.Event()
 
     def __enter__(self):
@@ -198,37 +193,35 @@ class Camera(lt.Thing):
     def __exit__(self, _exc_type, _exc_value, _traceback):
         self._stop.set()
 
+    def _cost_s(self) -> float:
+        return self.model.cost_s()
+
     def _frame(self, size: tuple[int, int]) -> bytes:
-        pos = self.stage.instantaneous_position
-        # 1 step of x/y is a tenth of a field pixel here; wrap around the field.
-        x0 = int(pos["x"] / 10) % (1600 - 640)
-        y0 = int(pos["y"] / 10) % (1200 - 480)
-        crop = Image.fromarray(self.field[y0 : y0 + 480, x0 : x0 + 640]).resize(size)
-        # Beyond ~12 px (lores) the field is featureless anyway; the cap keeps frames cheap.
-        sigma = min(abs(pos["z"] - self.focus_z) * BLUR_PX_PER_STEP, 12.0) * size[0] / 320
-        if sigma > 0.3:
-            crop = crop.filter(ImageFilter.GaussianBlur(sigma))
-        out = io.BytesIO()
-        crop.convert("RGB").save(out, format="JPEG", quality=90)
-        return out.getvalue()
+        return self.model.frame(size)
 
     def _run(self):
         k = 0
         while not self._stop.is_set():
+            t0 = time.time()
             portal = self._labthings_blocking_portal
+            # The field is taken now; the frame is ready only once its cost has passed.
+            cost = self._cost_s()
+            lores = self._frame((320, 240))
+            # The main stream is for people; a quarter of the rate spares the CPU.
+            main = self._frame((832, 624)) if k % 4 == 0 else None
+            time.sleep(max(0.0, cost - (time.time() - t0)))
             if portal is not None:
-                self.lores_mjpeg_stream.add_frame(self._frame((320, 240)), portal)
-                # The main stream is for people; a quarter of the rate spares the CPU.
-                if k % 4 == 0:
-                    self.mjpeg_stream.add_frame(self._frame((832, 624)), portal)
+                self.lores_mjpeg_stream.add_frame(lores, portal)
+                if main is not None:
+                    self.mjpeg_stream.add_frame(main, portal)
             k += 1
-            time.sleep(1.0 / self.fps)
+            time.sleep(max(0.0, 1.0 / self.fps - (time.time() - t0)))
 
     @lt.thing_action
-    def capture_jpeg(self, resolution: Literal["lores", "main", "full"] = "main") -> JPEGBlob:
+    def capture_jpeg(self, resolution: Literal["main", "full"] = "main") -> JPEGBlob:
         """Acquire one image from the camera and return as a JPEG blob"""
-        size = {"lores": (320, 240), "main": (832, 624), "full": (3280, 2464)}[resolution]
-        time.sleep(0.05)
+        size = {"main": (832, 624), "full": (3280, 2464)}[resolution]
+        time.sleep(0.05 + self._cost_s())
         self.stills += 1
         if self.garbage_after is not None and self.stills > self.garbage_after:
             return JPEGBlob.from_bytes(b"<html>camera fault</html>")
@@ -276,6 +269,8 @@ def main() -> None:
     parser.add_argument("--port", type=int, default=5000)
     parser.add_argument("--focus-z", type=int, default=0)
     parser.add_argument("--step-time", type=float, default=0.001)
+    parser.add_argument("--fps", type=float, default=10.0, help="the stream's rate in focus")
+    parser.add_argument("--max-fps", type=float, default=None, help="hold the stream below this")
     parser.add_argument("--settings", default=None)
     parser.add_argument("--fault", choices=FAULTS, default="none")
     parser.add_argument("--fault-after", type=int, default=0)
@@ -285,7 +280,13 @@ def main() -> None:
     stage = Stage(step_time=args.step_time, fault=stage_fault, fault_after=args.fault_after)
     server.add_thing(stage, "/stage/")
     garbage_after = args.fault_after if args.fault == "garbage" else None
-    camera = Camera(stage, focus_z=args.focus_z, garbage_after=garbage_after)
+    camera = Camera(
+        stage,
+        focus_z=args.focus_z,
+        fps=args.fps,
+        max_fps=args.max_fps,
+        garbage_after=garbage_after,
+    )
     server.add_thing(camera, "/camera/")
     add_connect_stubs(server.app, camera)
     config = uvicorn.Config(server.app, host="127.0.0.1", port=args.port, log_level="warning")

@@ -54,6 +54,22 @@ def stream_frames(base: str, n: int) -> dict:
     }
 
 
+def stream_rate(base: str, seconds: float = 3.0) -> float:
+    """Frames per second the lores stream delivers over `seconds` (after its first frame)."""
+    import time
+
+    frames, t0 = 0, None
+    with httpx.stream("GET", f"{base}/camera/lores_mjpeg_stream", timeout=20) as r:
+        for chunk in r.iter_bytes():
+            n = chunk.count(b"\xff\xd8")
+            if n and t0 is None:
+                t0, n = time.time(), n - 1
+            frames += n
+            if t0 is not None and time.time() - t0 >= seconds:
+                break
+    return frames / max(time.time() - (t0 or time.time()), 1e-9)
+
+
 def main() -> None:
     base = sys.argv[1].rstrip("/")
     stage = ThingClient.from_url(f"{base}/stage/")
@@ -74,9 +90,16 @@ def main() -> None:
     seen["moving_after"] = stage.moving
     stage.set_zero_position()
     seen["zeroed"] = stage.position
-    blob = camera.capture_jpeg(resolution="lores")
-    seen["capture_lores"] = jpeg_size(blob.content)
+    blob = camera.capture_jpeg(resolution="main")
+    seen["capture_main"] = jpeg_size(blob.content)
     seen["capture_media_type"] = blob.media_type
+    # What OpenFlexure's simulated camera refuses: the lores stream as a still, and `wait`.
+    seen["capture_resolutions"] = camera.thing_description["actions"]["capture_jpeg"]["input"][
+        "properties"
+    ]["resolution"]["enum"]
+    for refused in ({"resolution": "lores"}, {"resolution": "main", "wait": True}):
+        r = httpx.post(f"{base}/camera/capture_jpeg", json=refused)
+        seen.setdefault("capture_refused", []).append([r.status_code, r.json()["detail"][0]["type"]])
     grabbed = camera.grab_jpeg(stream_name="lores")
     seen["grab_lores"] = jpeg_size(grabbed.content)
     seen["grab_size_positive"] = camera.grab_jpeg_size(stream_name="lores") > 0
@@ -84,6 +107,13 @@ def main() -> None:
     r = httpx.post(f"{base}/camera/capture_jpeg", json={"resize": {"width": 1, "height": 1}})
     seen["extra_argument"] = [r.status_code, r.json()["detail"][0]["type"]]
     seen["stream"] = stream_frames(base, 5)
+    # The stream's rate where the stage is and 1,500 steps (75 um) further out: the real camera
+    # slows down with defocus. Rates differ between servers, so they are reported apart.
+    rates = {"here": stream_rate(base)}
+    stage.move_relative(z=1500)
+    rates["far"] = stream_rate(base)
+    stage.move_relative(z=-1500)
+    seen["rates"] = rates
     # The stubs that make OpenFlexure Connect take a v3 server for a v2 one.
     seen["connect_routes"] = httpx.get(f"{base}/routes").json()
     snapshot = httpx.get(f"{base}/api/v2/streams/snapshot")
