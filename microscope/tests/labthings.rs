@@ -22,7 +22,7 @@
 // Helpers in an integration test may panic: a panic is a failed test.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use bloodscan_microscope::device::{Device, OpenflexureDevice, RigOptics};
+use bloodscan_microscope::device::{Device, OpenflexureDevice, Rig, RigOptics};
 use bloodscan_microscope::hardware::Steps3;
 use bloodscan_microscope::procedures::method::MethodFocus;
 use bloodscan_microscope::procedures::scan::{ScanPlan, SiteResult, run_scan};
@@ -61,15 +61,20 @@ fn scan_v2(focus_z: i64, images: usize, args: &[&str]) -> Vec<SiteResult> {
     scan_through(&server, 3, images)
 }
 
-/// An `n` × `n` smart-stack scan through the backend on `server`, stacks of `images` images
-/// 10 steps apart; every site's result.
-fn scan_through(server: &framework::Framework, n: u32, images: usize) -> Vec<SiteResult> {
+/// The backend on `server`, its API probed.
+fn open(server: &framework::Framework) -> Rig {
     let device = Device::Openflexure(OpenflexureDevice {
         url: server.url.clone(),
         api: None,
         optics: RigOptics::default(),
     });
-    let mut rig = device.open().unwrap();
+    device.open().unwrap()
+}
+
+/// An `n` × `n` smart-stack scan through the backend on `server`, stacks of `images` images
+/// 10 steps apart; every site's result.
+fn scan_through(server: &framework::Framework, n: u32, images: usize) -> Vec<SiteResult> {
+    let mut rig = open(server);
     let plan = ScanPlan {
         nx: n,
         ny: n,
@@ -100,6 +105,7 @@ fn scan_through(server: &framework::Framework, n: u32, images: usize) -> Vec<Sit
 }
 
 fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
+    let run = std::thread::current().name().unwrap_or("scan").to_string();
     let report: Vec<String> = results
         .iter()
         .map(|r| {
@@ -155,7 +161,7 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
         })
         .collect();
     println!(
-        "focus at {focus_z}: |focused z - focus| steps {errors:?}; p95 {:.2} µm ({p95} steps), \
+        "{run}: focus at {focus_z}: |focused z - focus| steps {errors:?}; p95 {:.2} µm ({p95} steps), \
          max {:.2} µm; {:.1} s per site (procedure, mean); initial sweeps: {paces:?}",
         um(p95),
         um(errors.last().copied().unwrap_or(0)),
@@ -177,61 +183,112 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
     assert!(p95 <= P95_STEPS, "p95 {p95} steps: {errors:?}");
 }
 
-#[test]
-fn a_scan_through_the_framework_focuses_every_site_with_focus_at_the_start() {
+/// One of the conformance scans: its name and how to run and check it.
+type Run = (&'static str, fn());
+
+fn v3_at_focus() {
     assert_every_site_focused(&scan(0, 9), 0);
 }
 
-#[test]
-fn a_scan_of_five_image_stacks_through_the_framework_finds_focus_600_steps_away() {
+fn v3_far_five_images() {
     // The stack of the real server's site that accepted noise: five images of 10 steps.
     assert_every_site_focused(&scan(600, 5), 600);
 }
 
-#[test]
-fn a_scan_on_a_stream_starved_to_2_fps_focuses_every_site_600_steps_away() {
+fn v3_starved_far() {
     // A busy Pi or a slow network: the stream never exceeds 2 fps, and far out it gives 1.
     assert_every_site_focused(&scan_with(600, 9, &["--max-fps", "2"]), 600);
 }
 
-#[test]
-fn a_v2_scan_through_labthings_1_focuses_every_site_with_focus_at_the_start() {
+fn v2_at_focus() {
     assert_every_site_focused(&scan_v2(0, 9, &[]), 0);
 }
 
-#[test]
-fn a_v2_scan_through_labthings_1_finds_focus_600_steps_away_and_keeps_the_first_second() {
-    let results = scan_v2(600, 9, &[]);
-    assert_every_site_focused(&results, 600);
-    // LabThings 1.x holds a move's POST for up to a second: the frames of that second (a third
-    // of the 150 µm sweep at its 50 µm/s) are kept, mapped by the action's own timestamps.
-    for r in &results {
-        let sweep = r.diagnostics.initial_sweep.as_ref().unwrap();
-        let (from, to) = (sweep.from_z_steps as f64, sweep.to_z_steps as f64);
-        let first_third = sweep
-            .samples
-            .iter()
-            .filter(|s| s.z_steps > from + 1.0 && s.z_steps < from + (to - from) / 3.0)
-            .count();
-        assert!(first_third >= 1, "site {}: {sweep:?}", r.index);
-    }
+fn v2_far() {
+    assert_every_site_focused(&scan_v2(600, 9, &[]), 600);
+}
+
+fn v2_starved_far() {
+    assert_every_site_focused(&scan_v2(600, 9, &["--max-fps", "2"]), 600);
 }
 
 #[test]
-fn a_v2_scan_on_a_stream_starved_to_2_fps_focuses_every_site_600_steps_away() {
-    assert_every_site_focused(&scan_v2(600, 9, &["--max-fps", "2"]), 600);
+fn scans_through_both_frameworks_focus_every_site_at_focus_far_away_and_starved() {
+    // The scans run side by side: each waits on its server's real time, not on a core.
+    let runs: [Run; 6] = [
+        ("v3, focus at the start", v3_at_focus),
+        (
+            "v3, focus 600 steps away, 5-image stacks",
+            v3_far_five_images,
+        ),
+        ("v3, 600 steps away, stream held to 2 fps", v3_starved_far),
+        ("v2, focus at the start", v2_at_focus),
+        ("v2, focus 600 steps away", v2_far),
+        ("v2, 600 steps away, stream held to 2 fps", v2_starved_far),
+    ];
+    let failed: Vec<String> = std::thread::scope(|s| {
+        let handles: Vec<_> = runs
+            .iter()
+            .map(|&(name, run)| {
+                let thread = std::thread::Builder::new().name(name.to_string());
+                (
+                    name,
+                    thread.spawn_scoped(s, run).expect("a scan thread starts"),
+                )
+            })
+            .collect();
+        handles
+            .into_iter()
+            .filter_map(|(name, h)| {
+                h.join().err().map(|e| {
+                    let why = e
+                        .downcast_ref::<String>()
+                        .cloned()
+                        .or_else(|| e.downcast_ref::<&str>().map(|s| (*s).to_string()))
+                        .unwrap_or_default();
+                    format!("{name}: {why}")
+                })
+            })
+            .collect()
+    });
+    assert!(failed.is_empty(), "{failed:#?}");
+}
+
+#[test]
+fn a_v2_move_request_held_for_a_second_loses_none_of_its_frames() {
+    use bloodscan_microscope::hardware::Clock;
+    let server = framework::start_v2(env!("CARGO_MANIFEST_DIR"), &[]);
+    let mut rig = open(&server);
+    let clock = rig.clock.as_ref();
+    // A 3,000-step move at 1,000 steps/s: LabThings 1.x holds its POST for 1 s.
+    let t0 = clock.now_s();
+    rig.stage.start_move_to(Steps3::z(3000)).unwrap();
+    let held_s = clock.now_s() - t0;
+    assert!(held_s > 0.9, "the framework held the request {held_s:.2} s");
+    // The frames of that second are still handed out, from the move's start.
+    let first = rig.camera.preview_frame_since(t0).unwrap();
+    assert!(
+        first.t_s - t0 < 0.4,
+        "the first frame kept is {:.2} s after the move started",
+        first.t_s - t0
+    );
+    rig.stage.wait_until_stopped(10.0).unwrap();
+    // The move is timed from the action's own `timeRequested` (v2 sends no `timeStarted`).
+    let (a, b) = rig
+        .stage
+        .last_move_span_s()
+        .expect("a span from the action's timestamps");
+    assert!(
+        (a - t0).abs() < 0.2 && (b - a - 3.0).abs() < 0.3,
+        "{a:.2}..{b:.2} from {t0:.2}"
+    );
 }
 
 #[test]
 fn a_refusal_inside_a_framework_action_reaches_the_backend_in_the_servers_words() {
     use bloodscan_microscope::hardware::HardwareError;
     let server = framework::start(env!("CARGO_MANIFEST_DIR"), &[]);
-    let device = Device::Openflexure(OpenflexureDevice {
-        url: server.url.clone(),
-        api: None,
-        optics: RigOptics::default(),
-    });
-    let mut rig = device.open().unwrap();
+    let mut rig = open(&server);
     // Inside the agent's travel, beyond the stage's: the action raises, the framework logs it.
     match rig.stage.move_to(Steps3::z(35_000), 10.0) {
         Err(HardwareError::Protocol { message, .. }) => {

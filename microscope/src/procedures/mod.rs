@@ -383,6 +383,15 @@ pub fn sweep_paced(
         hw.stage
             .start_move_to(Steps3::new(here.x_steps, here.y_steps, target_z))?;
         while hw.stage.is_moving()? {
+            if hw.clock.now_s() - t0 > MOVE_TIMEOUT_S {
+                // A move that never ends is a fault, however many frames keep coming.
+                hw.stage.stop()?;
+                return Err(HardwareError::Timeout {
+                    device: "stage",
+                    timeout_s: MOVE_TIMEOUT_S,
+                }
+                .into());
+            }
             read_frame(hw, &mut frames, t0)?;
         }
         let end = hw.stage.wait_until_stopped(MOVE_TIMEOUT_S)?;
@@ -406,6 +415,11 @@ pub fn sweep_paced(
                 read_frame(hw, &mut frames, t0)?;
                 if frames.last().is_some_and(|f| f.0 > rest_from) {
                     break;
+                }
+                if hw.clock.now_s() - rest_from > MOVE_TIMEOUT_S {
+                    return Err(ProcedureError::Measurement(format!(
+                        "no preview frame taken at rest within {MOVE_TIMEOUT_S} s of a stop"
+                    )));
                 }
             }
         }

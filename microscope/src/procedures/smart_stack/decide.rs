@@ -37,6 +37,9 @@ fn relative_spread(sweep: &Sweep) -> Option<f64> {
     (median > 0.0).then(|| (v[v.len() - 1] - v[0]) / median)
 }
 
+/// Most stops of a paced second curve.
+const SECOND_CURVE_MAX_STOPS: f64 = 8.0;
+
 /// A second curve must rise this many of the first curve's noise σ to measure a lag.
 const SECOND_CURVE_MIN_RISE_NOISE: f64 = 6.0;
 
@@ -349,7 +352,12 @@ impl SmartStack {
         memory: SiteMemory,
     ) -> Result<Self, ProcedureError> {
         s.validate()?;
-        let peak_width_steps = um_to_steps(s.expected_peak_fwhm_um);
+        // The width the last sites' peaks showed, where narrower than the expected one.
+        let expected = um_to_steps(s.expected_peak_fwhm_um);
+        let peak_width_steps = memory
+            .peak_fwhm_steps
+            .filter(|w| w.is_finite() && *w >= 1.0)
+            .map_or(expected, |w| w.min(expected));
         Ok(Self {
             s,
             memory,
@@ -613,7 +621,7 @@ impl SmartStack {
         // A peak narrower than the gap between the second curve's end and the peak leaves the
         // curve on the background, where any lag fits: no second curve then.
         let flank_um = self.s.second_below_um - self.s.second_range_um;
-        if let Some(w) = a1.fwhm_um.filter(|&w| w < flank_um / 2.0) {
+        if let Some(w) = a1.fwhm_um.filter(|&w| w < flank_um) {
             self.decide_note(format!(
                 "peak {w:.1} µm wide: narrower than the second curve's flank ({flank_um} µm \
                  below it); lag not measured, none assumed"
@@ -621,9 +629,13 @@ impl SmartStack {
             self.findings.lag_steps = Some(0.0);
             return self.place_stack(&sweep, a1, 0.0, false);
         }
-        // Paced as the first, so the two curves' lags compare.
+        // Paced as the first (moves and stops, or one move), so the two curves' lags compare;
+        // a stop's frame carries no motion lag however long the moves, so a few suffice.
+        let second_steps = um_to_steps(self.s.second_range_um);
         let segment_steps = sweep.pace.filter(|p| p.pace.segments > 1).map(|p| {
-            (sweep.to_z_steps - sweep.from_z_steps).abs() as f64 / f64::from(p.pace.segments)
+            let first =
+                (sweep.to_z_steps - sweep.from_z_steps).abs() as f64 / f64::from(p.pace.segments);
+            first.max(second_steps / SECOND_CURVE_MAX_STOPS)
         });
         self.phase = Phase::SecondCurve {
             first: Box::new(sweep),
@@ -1223,6 +1235,24 @@ mod tests {
         m.decide(o).unwrap_or_else(|e| panic!("{e}"))
     }
 
+    /// Drives a machine from the start to its initial sweep; returns its range and pace.
+    fn to_initial_sweep(m: &mut SmartStack) -> (i64, i64, PaceRequest) {
+        let Step::MoveTo { z_steps, .. } = step(m, Observation::Started { at: Steps3::z(900) })
+        else {
+            panic!("below");
+        };
+        let Step::Sweep {
+            from_z_steps,
+            to_z_steps,
+            pace,
+            ..
+        } = step(m, Observation::Moved { z_steps })
+        else {
+            panic!("sweep");
+        };
+        (from_z_steps, to_z_steps, pace)
+    }
+
     /// Drives a machine from the start to its first stack capture over a blood-smear-like
     /// sweep peaked at focus; returns that step.
     fn to_first_capture(m: &mut SmartStack) -> Step {
@@ -1549,19 +1579,7 @@ mod tests {
     #[test]
     fn a_flat_sweep_is_a_field_with_no_sample_decided_at_once() {
         let mut m = machine();
-        let Step::MoveTo { z_steps, .. } =
-            step(&mut m, Observation::Started { at: Steps3::z(900) })
-        else {
-            panic!("below");
-        };
-        let Step::Sweep {
-            from_z_steps,
-            to_z_steps,
-            ..
-        } = step(&mut m, Observation::Moved { z_steps })
-        else {
-            panic!("sweep");
-        };
+        let (from_z_steps, to_z_steps, _) = to_initial_sweep(&mut m);
         let flat = sweep(from_z_steps, to_z_steps, |z| 1845.0 + (z as i64 % 3) as f64);
         let Step::Done(end) = step(&mut m, Observation::Swept(flat)) else {
             panic!("done after one sweep");
@@ -1578,19 +1596,7 @@ mod tests {
     #[test]
     fn an_inverted_sweep_turns_to_the_laplacian_search_and_a_flat_search_is_a_sample_finding() {
         let mut m = machine();
-        let Step::MoveTo { z_steps, .. } =
-            step(&mut m, Observation::Started { at: Steps3::z(900) })
-        else {
-            panic!("below");
-        };
-        let Step::Sweep {
-            from_z_steps,
-            to_z_steps,
-            ..
-        } = step(&mut m, Observation::Moved { z_steps })
-        else {
-            panic!("sweep");
-        };
+        let (from_z_steps, to_z_steps, _) = to_initial_sweep(&mut m);
         // Sparse beads: a dip at focus.
         let inverted = sweep(from_z_steps, to_z_steps, |z| {
             10_000.0 - 4_000.0 * (-((z - FOCUS_Z_STEPS) * 0.05).powi(2) / 200.0).exp()
@@ -1647,20 +1653,7 @@ mod tests {
     #[test]
     fn a_starved_sweep_is_run_again_slower_once_then_the_laplacian_search_takes_over() {
         let mut m = machine();
-        let Step::MoveTo { z_steps, .. } =
-            step(&mut m, Observation::Started { at: Steps3::z(900) })
-        else {
-            panic!("below");
-        };
-        let Step::Sweep {
-            from_z_steps,
-            to_z_steps,
-            pace,
-            ..
-        } = step(&mut m, Observation::Moved { z_steps })
-        else {
-            panic!("sweep");
-        };
+        let (from_z_steps, to_z_steps, pace) = to_initial_sweep(&mut m);
         let PaceRequest::Plan {
             rerun: false,
             frames: first_frames,
@@ -1720,19 +1713,7 @@ mod tests {
     #[test]
     fn a_sweep_with_a_peak_but_too_few_frames_on_it_is_re_run_around_the_peak() {
         let mut m = machine();
-        let Step::MoveTo { z_steps, .. } =
-            step(&mut m, Observation::Started { at: Steps3::z(900) })
-        else {
-            panic!("below");
-        };
-        let Step::Sweep {
-            from_z_steps,
-            to_z_steps,
-            ..
-        } = step(&mut m, Observation::Moved { z_steps })
-        else {
-            panic!("sweep");
-        };
+        let (from_z_steps, to_z_steps, _) = to_initial_sweep(&mut m);
         // A narrow peak (σ 2 µm) seen by frames 150 steps apart: one or two above half height.
         let coarse = Sweep {
             samples: (0..=20)
@@ -1769,19 +1750,7 @@ mod tests {
     #[test]
     fn a_faint_peak_is_judged_by_the_laplacian_and_flagged_as_sparse() {
         let mut m = machine();
-        let Step::MoveTo { z_steps, .. } =
-            step(&mut m, Observation::Started { at: Steps3::z(900) })
-        else {
-            panic!("below");
-        };
-        let Step::Sweep {
-            from_z_steps,
-            to_z_steps,
-            ..
-        } = step(&mut m, Observation::Moved { z_steps })
-        else {
-            panic!("sweep");
-        };
+        let (from_z_steps, to_z_steps, _) = to_initial_sweep(&mut m);
         let faint = |z| curve(z, FOCUS_Z_STEPS, 0.12, 10.0);
         let Step::Sweep {
             from_z_steps: a,

@@ -16,6 +16,10 @@ pub struct SiteMemory {
     /// The stage's z speed as the last moves measured it, steps/s: what sweeps are paced by.
     #[serde(default)]
     pub stage_speed_steps_per_s: Option<f64>,
+    /// The JPEG-size peak's width as the last accepted site's sweep measured it, steps: what
+    /// the next sites' sweeps are paced for.
+    #[serde(default)]
+    pub peak_fwhm_steps: Option<f64>,
 }
 
 impl SiteMemory {
@@ -125,6 +129,7 @@ mod tests {
             focused: focused.to_vec(),
             focus_still_bytes: Vec::new(),
             stage_speed_steps_per_s: None,
+            peak_fwhm_steps: None,
         }
     }
 

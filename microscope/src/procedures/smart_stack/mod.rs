@@ -75,6 +75,15 @@ pub fn smart_stack(
                         Some(memory.offset_steps.map_or(seen, |o| 0.5 * o + 0.5 * seen));
                 }
                 memory.focused.push(learned.focused);
+                if let Some(w) = rec
+                    .diag()
+                    .initial_sweep
+                    .as_ref()
+                    .and_then(|c| c.fwhm_um)
+                    .filter(|w| w.is_finite() && *w > 0.0)
+                {
+                    memory.peak_fwhm_steps = Some(w / super::NOMINAL_Z_STEP_UM);
+                }
                 if let Some(bytes) = learned.focus_still_bytes {
                     memory.focus_still_bytes.push(bytes);
                 }
