@@ -256,7 +256,6 @@ fn scans_through_both_frameworks_focus_every_site_at_focus_far_away_and_starved(
 
 #[test]
 fn a_v2_move_request_held_for_a_second_loses_none_of_its_frames() {
-    use bloodscan_microscope::hardware::Clock;
     let server = framework::start_v2(env!("CARGO_MANIFEST_DIR"), &[]);
     let mut rig = open(&server);
     let clock = rig.clock.as_ref();
