@@ -110,8 +110,14 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
         .iter()
         .map(|r| {
             let d = &r.diagnostics;
+            let decisions: Vec<String> = d
+                .decisions
+                .iter()
+                .map(|n| format!("{:.1} s {}", n.t_s, n.text))
+                .collect();
             format!(
-                "site {}: {:?}, focused z {:?}, {} restarts, error {:?}, warnings {:?}",
+                "site {}: {:?}, focused z {:?}, {} restarts, error {:?}, warnings {:?}, \
+                 decisions {decisions:#?}",
                 r.index,
                 d.outcome,
                 d.focused_z_steps(),

@@ -79,6 +79,8 @@ pub fn smart_stack(
                     .diag()
                     .initial_sweep
                     .as_ref()
+                    // Only a clear peak's width: a spike's is the frames' spacing.
+                    .filter(|c| c.clear)
                     .and_then(|c| c.fwhm_um)
                     .filter(|w| w.is_finite() && *w > 0.0)
                 {
