@@ -31,6 +31,7 @@ async fn read(path: std::path::PathBuf) -> Result<Vec<u8>, ApiError> {
     params(("job_id" = String, Path, description = "Job id")),
     responses((status = 200, description = "The Deep Zoom descriptor of the scan's stitched image (tiles under slide_files/)", content_type = "application/xml", body = String),
               (status = 404, body = ErrorBody),
+              (status = 409, description = "The scan has no focused still to stitch yet", body = ErrorBody),
               (status = 503, description = "Busy making derived files for others; `Retry-After` says when to come back", body = ErrorBody)))]
 /// The whole-slide image's Deep Zoom descriptor; stitches the scan first if needed.
 pub(super) async fn slide_dzi(
@@ -47,6 +48,7 @@ pub(super) async fn slide_dzi(
     params(("job_id" = String, Path, description = "Job id")),
     responses((status = 200, description = "Where each field went in the stitched image and how its focus went", content_type = "application/json", body = Object),
               (status = 404, body = ErrorBody),
+              (status = 409, description = "The scan has no focused still to stitch yet", body = ErrorBody),
               (status = 503, description = "Busy making derived files for others; `Retry-After` says when to come back", body = ErrorBody)))]
 /// Every field's place in the whole-slide image and its focus outcome.
 pub(super) async fn slide_json(

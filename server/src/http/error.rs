@@ -187,7 +187,10 @@ impl From<crate::review::ReviewError> for ApiError {
         match e {
             ReviewError::Jobs(e) => e.into(),
             ReviewError::Busy(busy) => busy.into(),
-            ReviewError::NotFound(m) => ApiError::NotFound(m),
+            ReviewError::NotReady(message) => ApiError::Conflict {
+                code: "not_ready",
+                message,
+            },
             ReviewError::Internal(m) => ApiError::Internal(m),
         }
     }

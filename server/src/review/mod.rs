@@ -28,9 +28,10 @@ pub enum ReviewError {
     /// No room in the derived-work budget now.
     #[error(transparent)]
     Busy(#[from] derived::Busy),
-    /// The thing asked for does not exist (yet): a slide of a scan with no stored image.
+    /// The job exists but what was asked of it cannot be made yet: a slide of a scan with no
+    /// stored image (a conflict with its state, not a missing resource).
     #[error("{0}")]
-    NotFound(String),
+    NotReady(String),
     /// A stored image, the disk, the shared cache or a worker failed.
     #[error("{0}")]
     Internal(String),

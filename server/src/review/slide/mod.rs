@@ -285,7 +285,7 @@ pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> 
         .filter_map(|s| s.focused_image().map(|img| (s, img.sha256.clone())))
         .collect();
     if with_image.is_empty() {
-        return Err(ReviewError::NotFound(format!(
+        return Err(ReviewError::NotReady(format!(
             "job {job_id} has no focused stills to stitch yet"
         )));
     }
