@@ -53,15 +53,15 @@ impl OpenFlexure {
             .name("mjpeg-reader".into())
             .spawn(move || read_stream(&of, &reader_clock, &s))
             .ok();
-        let camera = OpenFlexureCamera {
+        let mut camera = OpenFlexureCamera {
             of: self.clone(),
             clock,
             stream: shared,
             last_frame_s: f64::NEG_INFINITY,
-            capture_names: Mutex::new(None),
+            capture_names: None,
         };
         if self.api == ApiVersion::V3 {
-            *camera.names() = camera.of.capture_names();
+            camera.capture_names = camera.of.capture_names();
             match camera.measure_latency_s() {
                 Ok(latency_s) => {
                     tracing::info!(latency_ms = latency_s * 1e3, "preview stream latency");
@@ -88,7 +88,7 @@ pub struct OpenFlexureCamera {
     last_frame_s: f64,
     /// The names v3's `capture_jpeg` takes for `resolution`, from the camera Thing's
     /// description (or a refusal's `detail`); `None` until known.
-    capture_names: Mutex<Option<Vec<String>>>,
+    capture_names: Option<Vec<String>>,
 }
 
 impl OpenFlexureCamera {
@@ -272,18 +272,14 @@ impl OpenFlexureCamera {
 }
 
 impl OpenFlexureCamera {
-    fn names(&self) -> std::sync::MutexGuard<'_, Option<Vec<String>>> {
-        self.capture_names.lock().unwrap_or_else(|p| p.into_inner())
-    }
-
     /// A v3 still by the best name the camera takes for `resolution`. The action's only
     /// argument sent is `resolution` (OpenFlexure's simulated camera refuses `wait`, and
     /// `"lores"`); a refusal that lists the names it takes is learnt from and tried once more.
-    fn v3_capture(&self, resolution: Resolution, t_s: f64) -> Result<Still, HardwareError> {
+    fn v3_capture(&mut self, resolution: Resolution, t_s: f64) -> Result<Still, HardwareError> {
         let url = self.of.url("/camera/capture_jpeg");
         let mut retried = false;
         loop {
-            let name = v3_resolution(resolution, self.names().as_deref());
+            let name = v3_resolution(resolution, self.capture_names.as_deref());
             let body = json!({"resolution": name});
             let inv = match self.of.invoke(&url, &body) {
                 Ok(inv) => inv,
@@ -294,7 +290,7 @@ impl OpenFlexureCamera {
                         return Err(protocol(message));
                     };
                     tracing::info!(?names, refused = name, "the camera's capture resolutions");
-                    *self.names() = Some(names);
+                    self.capture_names = Some(names);
                     retried = true;
                     continue;
                 }

@@ -134,8 +134,10 @@ fn drive(
         }
         observation = match step? {
             Step::MoveTo { z_steps, purpose } => {
-                let (from, t0) = (hw.stage.position()?.z_steps, hw.clock.now_s());
+                let t0 = hw.clock.now_s();
                 let to = move_z(hw, rec, z_steps, purpose.as_str())?.z_steps;
+                // Where the move began, as `move_z` read and recorded it (no second request).
+                let from = rec.diag().moves.last().map_or(to, |m| m.from_z_steps);
                 let span = hw
                     .stage
                     .last_move_span_s()
