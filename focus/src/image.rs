@@ -52,25 +52,7 @@ impl GreyImage {
 
     /// Decodes JPEG bytes (colour or greyscale) and converts colour to the mean of R, G and B.
     pub fn from_jpeg(bytes: &[u8]) -> Result<Self> {
-        use zune_jpeg::zune_core::{
-            bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
-        };
-        let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
-        let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
-        let rgb = decoder
-            .decode()
-            // The decoder's messages may span lines; ours are one line.
-            .map_err(|e| {
-                FocusError::JpegDecode(
-                    e.to_string()
-                        .split_whitespace()
-                        .collect::<Vec<_>>()
-                        .join(" "),
-                )
-            })?;
-        let (width, height) = decoder
-            .dimensions()
-            .ok_or_else(|| FocusError::JpegDecode("no frame header".into()))?;
+        let (width, height, rgb) = decode_rgb8(bytes)?;
         Self::from_rgb8(width, height, &rgb)
     }
 
@@ -145,7 +127,36 @@ impl GreyImage {
     }
 }
 
-fn check_dims(width: usize, height: usize, channels: usize, actual: usize) -> Result<()> {
+/// Decodes JPEG bytes (colour or greyscale) to interleaved RGB8: (width, height, pixels).
+pub fn decode_rgb8(bytes: &[u8]) -> Result<(usize, usize, Vec<u8>)> {
+    use zune_jpeg::zune_core::{
+        bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions,
+    };
+    let options = DecoderOptions::default().jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    let rgb = decoder
+        .decode()
+        // The decoder's messages may span lines; ours are one line.
+        .map_err(|e| {
+            FocusError::JpegDecode(
+                e.to_string()
+                    .split_whitespace()
+                    .collect::<Vec<_>>()
+                    .join(" "),
+            )
+        })?;
+    let (width, height) = decoder
+        .dimensions()
+        .ok_or_else(|| FocusError::JpegDecode("no frame header".into()))?;
+    Ok((width, height, rgb))
+}
+
+pub(crate) fn check_dims(
+    width: usize,
+    height: usize,
+    channels: usize,
+    actual: usize,
+) -> Result<()> {
     if width == 0 || height == 0 {
         return Err(FocusError::EmptyImage { width, height });
     }

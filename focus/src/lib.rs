@@ -7,6 +7,8 @@
 //!   [`PeakVerdict`], and Sun et al.'s [`SunCriteria`].
 //! - [`curve_lag`]: the z offset between two curves of one sample (backlash).
 //! - [`ChebyshevFit`]: least-squares Chebyshev series with turning points and gradients.
+//! - [`DecodedStill`], [`stain_image`]: the stain alone (colourless phase contrast cancelled),
+//!   for the stain-aware stack judgement.
 //! - [`readout_line`]: the Pi camera's capture failure (a dark line with specks), from the image.
 //!
 //! ```
@@ -36,6 +38,7 @@ pub mod error;
 pub mod image;
 pub mod lag;
 pub mod metric;
+pub mod stain;
 
 pub use artefact::{ReadoutLine, readout_line};
 pub use chebyshev::{ChebyshevFit, FitMaximum, TurningKind, TurningPoint};
@@ -48,3 +51,4 @@ pub use error::{FocusError, Result};
 pub use image::GreyImage;
 pub use lag::{Lag, LagMethod, LagSearch, curve_lag};
 pub use metric::Metric;
+pub use stain::{DecodedStill, stain_image, stain_sharpness};

@@ -83,6 +83,7 @@ fn notes(m: &mut SmartStack) -> Vec<String> {
         .into_iter()
         .map(|n| match n {
             Note::Decide(t) => t,
+            Note::Inform(t) => format!("note: {t}"),
             Note::Warn(t) => format!("warning: {t}"),
         })
         .collect()
@@ -114,6 +115,8 @@ fn the_recorded_noise_stack_is_not_accepted() {
                 still_size_bytes: image.jpeg_size_bytes as f64,
                 preview_size_bytes: 7_180.0,
                 laplacian: Some(laplacians[k]),
+                // The recorded case predates the stain measure.
+                stain: None,
                 capture_failure: None,
             }))
             .unwrap();

@@ -232,8 +232,14 @@ pub struct StackDiagnostics {
     /// Stills taken again because the first carried a capture failure.
     #[serde(default)]
     pub retakes: u32,
-    /// Warnings for reviewers (absent or misshapen peaks, switched metrics, unverified stacks).
+    /// Warnings for reviewers: doubt about the chosen image (an unverified or failsafe stack,
+    /// measures that disagree and were not reconciled, an outlier, a suspected hardware fault).
+    /// Only these flag a stack.
     pub warnings: Vec<String>,
+    /// Notes for reviewers: what the procedure chose and why it is still sure (a stack judged by
+    /// the Laplacian or the stain, a lag assumed, a slower re-run); they never flag a stack.
+    #[serde(default)]
+    pub notes: Vec<String>,
     /// Modelled (procedure-clock) duration, s.
     pub modelled_s: f64,
     /// Wall-clock duration of the computation, s.
@@ -262,6 +268,7 @@ impl StackDiagnostics {
             extensions: 0,
             retakes: 0,
             warnings: Vec::new(),
+            notes: Vec::new(),
             modelled_s: 0.0,
             wall_s: 0.0,
             error: None,

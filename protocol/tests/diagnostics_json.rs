@@ -37,6 +37,7 @@ fn record() -> StackDiagnostics {
         extensions: 1,
         retakes: 0,
         warnings: vec!["a warning".into()],
+        notes: vec!["a note".into()],
         modelled_s: 12.5,
         wall_s: 0.01,
         error: None,

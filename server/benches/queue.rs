@@ -219,6 +219,7 @@ fn diagnostics(images: usize) -> StackDiagnostics {
         extensions: 0,
         retakes: 0,
         warnings: vec![],
+        notes: vec![],
         modelled_s: 30.0,
         wall_s: 0.0,
         error: None,

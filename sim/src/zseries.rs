@@ -4,7 +4,7 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use bloodscan_focus::{GreyImage, Metric};
+use bloodscan_focus::{DecodedStill, Metric, stain_sharpness};
 use thiserror::Error;
 
 use crate::{SimMicroscope, SimTruth};
@@ -56,6 +56,8 @@ pub struct ZSeriesRow {
     pub still_jpeg_size_bytes: usize,
     /// Laplacian of the still after 2×2 binning.
     pub laplacian_binned: f64,
+    /// Sharpness of the still's stain image (colour only) after 2×2 binning.
+    pub stain_binned: f64,
 }
 
 /// The heights `from, from+step, …` up to `to` inclusive (within rounding).
@@ -105,7 +107,8 @@ pub fn run(
         clock.sleep(SETTLE_S);
         let frame = camera.next_preview_frame()?;
         let still = camera.capture_still(still_resolution)?;
-        let grey = GreyImage::from_jpeg(&still.jpeg)?.binned(LAPLACIAN_BIN)?;
+        let decoded = DecodedStill::from_jpeg(&still.jpeg)?;
+        let grey = decoded.grey.binned(LAPLACIAN_BIN)?;
         let [x, y, _] = truth.physical_um();
         rows.push(ZSeriesRow {
             z_um: truth.defocus_um(),
@@ -115,6 +118,7 @@ pub fn run(
             jpeg_size_bytes: frame.size_bytes(),
             still_jpeg_size_bytes: still.jpeg.len(),
             laplacian_binned: Metric::Laplacian.score(&grey)?,
+            stain_binned: stain_sharpness(&decoded.stain, LAPLACIAN_BIN)?,
         });
         on_still(i, z, &still.jpeg)?;
     }
@@ -153,18 +157,19 @@ pub fn write(
     )?;
     let path = dir.join("curve.csv");
     let mut csv = String::from(
-        "z_um,jpeg_size_bytes,true_focus_um,laplacian_binned,requested_z_um,stage_z_steps,still_jpeg_size_bytes\n",
+        "z_um,jpeg_size_bytes,true_focus_um,laplacian_binned,requested_z_um,stage_z_steps,still_jpeg_size_bytes,stain_binned\n",
     );
     for r in &rows {
         csv.push_str(&format!(
-            "{:.4},{},{:.4},{:.9e},{:.4},{},{}\n",
+            "{:.4},{},{:.4},{:.9e},{:.4},{},{},{:.9e}\n",
             r.z_um,
             r.jpeg_size_bytes,
             r.true_focus_um,
             r.laplacian_binned,
             r.requested_z_um,
             r.stage_z_steps,
-            r.still_jpeg_size_bytes
+            r.still_jpeg_size_bytes,
+            r.stain_binned
         ));
     }
     std::fs::File::create(&path)

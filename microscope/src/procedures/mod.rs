@@ -88,9 +88,14 @@ impl Recorder {
         });
     }
 
-    /// Notes a warning for reviewers.
+    /// Notes a warning for reviewers: a doubt about the chosen image (it flags the stack).
     pub fn warn(&mut self, text: impl Into<String>) {
         self.diag.warnings.push(text.into());
+    }
+
+    /// Notes what the procedure chose for reviewers, without doubting the result.
+    pub fn note(&mut self, text: impl Into<String>) {
+        self.diag.notes.push(text.into());
     }
 
     /// The record so far (for procedures to fill in their fields).

@@ -488,6 +488,11 @@ pub async fn site(
             h2 { "Warnings" }
             ul #warnings { @for w in &d.warnings { li.warning { (w) } } }
         }
+        @if !d.notes.is_empty() {
+            h2 { "Notes" }
+            p.muted { "What the procedure chose; notes do not flag a stack." }
+            ul #notes { @for n in &d.notes { li { (n) } } }
+        }
         h2 { "Curves" }
         div.grid2 { (curves_chart(d)) (stack_chart(d)) }
         h2 { "Images" }

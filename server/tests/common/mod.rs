@@ -379,6 +379,7 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
             extensions: 0,
             retakes: 0,
             warnings: vec![],
+            notes: vec![],
             modelled_s: 12.5,
             wall_s: 0.1,
             error: None,

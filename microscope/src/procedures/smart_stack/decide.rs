@@ -14,8 +14,8 @@ use bloodscan_protocol::{CurveRecord, CurveSample, FitRecord, StackOutcome};
 use super::judge::{Evidence, Next, Shot, StackMetric, Verdict, fit_record, judge, outlier};
 use super::memory::SiteMemory;
 use super::settings::{
-    FAINT_PEAK_OF_BACKGROUND, LOCAL_WEIGHT, MIN_FRAMES_ACROSS_PEAK, SURFACE_AGREES_STEPS,
-    SmartStackSettings,
+    FAINT_PEAK_OF_BACKGROUND, LOCAL_WEIGHT, MIN_FRAMES_ACROSS_PEAK, STAIN_MIN_VARIATION,
+    SURFACE_AGREES_STEPS, SmartStackSettings,
 };
 use crate::hardware::{HardwareError, Steps3};
 use crate::procedures::stack::argmax;
@@ -101,6 +101,8 @@ pub struct Capture {
     pub preview_size_bytes: f64,
     /// The still's binned Laplacian, when the step asked for it.
     pub laplacian: Option<f64>,
+    /// The still's binned stain sharpness, measured with the Laplacian.
+    pub stain: Option<f64>,
     /// The capture failure found in the still, if any.
     pub capture_failure: Option<ReadoutLine>,
 }
@@ -227,6 +229,9 @@ pub struct Learned {
     pub focused: (i64, i64, f64),
     /// The final stack's sharpest still, bytes (JPEG-judged stacks only).
     pub focus_still_bytes: Option<f64>,
+    /// The achromatic peak's distance from the stain's, µm, where this site found them
+    /// disagreeing and judged by the stain.
+    pub stain_disagreement_um: Option<f64>,
 }
 
 /// A note for the site's record, in the order decided.
@@ -234,7 +239,9 @@ pub struct Learned {
 pub enum Note {
     /// A decision.
     Decide(String),
-    /// A warning for reviewers.
+    /// A note for reviewers: what the procedure chose, with no doubt about the result.
+    Inform(String),
+    /// A warning for reviewers: doubt about the chosen image (it flags the stack).
     Warn(String),
 }
 
@@ -337,6 +344,8 @@ pub struct SmartStack {
     /// The JPEG-size peak's width sweeps are paced for, steps: the expected one, narrowed to
     /// what a sweep measured.
     peak_width_steps: f64,
+    /// The achromatic (JPEG-size) stack peak where this site found the stain disagreeing, steps.
+    achromatic_peak_z_steps: Option<f64>,
 }
 
 fn um_to_steps(um: f64) -> f64 {
@@ -383,6 +392,7 @@ impl SmartStack {
             sweep_weak: None,
             tried: Vec::new(),
             peak_width_steps,
+            achromatic_peak_z_steps: None,
         })
     }
 
@@ -417,6 +427,10 @@ impl SmartStack {
 
     fn warn(&mut self, text: String) {
         self.notes.push(Note::Warn(text));
+    }
+
+    fn inform(&mut self, text: String) {
+        self.notes.push(Note::Inform(text));
     }
 
     /// What to do after `observation`.
@@ -552,7 +566,7 @@ impl SmartStack {
                 100.0 * spread,
                 self.range_um
             );
-            self.warn(text);
+            self.inform(text);
             return Ok(self.done(StackOutcome::NoSample, None));
         }
         // The paper's procedure has neither the re-run nor the Laplacian to hand over to.
@@ -591,7 +605,7 @@ impl SmartStack {
             ProcedureError::Measurement("the initial sweep gave too few frames to analyse".into())
         })?;
         if a1.verdict != PeakVerdict::Clear {
-            self.warn(format!("initial sweep: {}", a1.verdict));
+            self.inform(format!("initial sweep: {}", a1.verdict));
         }
         let sparse = matches!(
             a1.verdict,
@@ -607,7 +621,7 @@ impl SmartStack {
             // The sparse-sample search: steps upward through the range, scoring a preview frame
             // at each height with the Laplacian (which, unlike JPEG size, peaks at focus on
             // sparse samples).
-            self.warn(format!(
+            self.inform(format!(
                 "JPEG size unusable here ({}): this site is focused with the binned Laplacian",
                 a1.verdict
             ));
@@ -726,7 +740,7 @@ impl SmartStack {
             ProcedureError::Measurement("the Laplacian search was too short".into())
         })?;
         if a.verdict != PeakVerdict::Clear {
-            self.warn(format!("laplacian search: {}", a.verdict));
+            self.inform(format!("laplacian search: {}", a.verdict));
             if matches!(
                 a.verdict,
                 PeakVerdict::Absent | PeakVerdict::Inverted { .. }
@@ -768,7 +782,7 @@ impl SmartStack {
         let flat = rise.1 - rise.0 < SECOND_CURVE_MIN_RISE_NOISE * a1.noise;
         let lag_um = match (first.curve(), second.curve()) {
             _ if flat && second.samples.len() >= 2 => {
-                self.warn("second curve: flat, below the peak's flank; assuming no lag".into());
+                self.inform("second curve: flat, below the peak's flank; assuming no lag".into());
                 lag_measured = false;
                 0.0
             }
@@ -783,7 +797,7 @@ impl SmartStack {
             ) {
                 Ok(l) => l.lag_um,
                 Err(e) => {
-                    self.warn(format!(
+                    self.inform(format!(
                         "second curve: lag not measurable ({e}); assuming none"
                     ));
                     lag_measured = false;
@@ -791,7 +805,7 @@ impl SmartStack {
                 }
             },
             _ => {
-                self.warn("second curve: too few frames; assuming no lag".into());
+                self.inform("second curve: too few frames; assuming no lag".into());
                 lag_measured = false;
                 0.0
             }
@@ -856,18 +870,26 @@ impl SmartStack {
         let faint = self.s.improvements.sparse_fallback
             && a1.prominence < FAINT_PEAK_OF_BACKGROUND * a1.background;
         if faint {
-            self.warn(format!(
+            self.inform(format!(
                 "faint JPEG-size peak ({:.0} % above background): a sparse sample; the stack is \
                  judged by the binned Laplacian",
                 100.0 * a1.prominence / a1.background.max(f64::MIN_POSITIVE)
             ));
         }
-        self.metric = if faint {
-            StackMetric::Laplacian
-        } else {
-            StackMetric::JpegSize
+        let stain_leads = self.s.improvements.stain_aware && !faint;
+        self.metric = match self.memory.stain_disagreement_um {
+            _ if faint => StackMetric::Laplacian,
+            Some(apart) if stain_leads => {
+                self.inform(format!(
+                    "judged by the stain: an earlier site found the achromatic measures {apart:+.1} \
+                     µm from the stained structures' focus"
+                ));
+                StackMetric::Stain
+            }
+            _ => StackMetric::JpegSize,
         };
-        self.reference = (!faint).then_some(a1);
+        // The sweep's JPEG peak is the reference only for a stack judged by JPEG size.
+        self.reference = (self.metric == StackMetric::JpegSize).then_some(a1);
         self.predicted_z_steps = predicted;
         self.sweep_prediction_z_steps = p1 + lag;
         Ok(self.begin_attempt())
@@ -901,7 +923,9 @@ impl SmartStack {
     }
 
     fn wants_laplacian(&self) -> bool {
-        self.metric == StackMetric::Laplacian || self.s.improvements.second_opinion
+        self.metric != StackMetric::JpegSize
+            || self.s.improvements.second_opinion
+            || self.s.improvements.stain_aware
     }
 
     fn captured(&mut self, c: Capture) -> Result<Step, ProcedureError> {
@@ -931,12 +955,16 @@ impl SmartStack {
             StackMetric::Laplacian => c.laplacian.ok_or_else(|| {
                 ProcedureError::Measurement("a Laplacian-judged still came without one".into())
             })?,
+            StackMetric::Stain => c.stain.ok_or_else(|| {
+                ProcedureError::Measurement("a stain-judged still came without its stain".into())
+            })?,
         };
         let shot = Shot {
             z_steps: c.z_steps,
             still_size_bytes: c.still_size_bytes,
             preview_size_bytes: c.preview_size_bytes,
             laplacian: c.laplacian,
+            stain: c.stain,
             score,
             record: c.record,
         };
@@ -977,8 +1005,26 @@ impl SmartStack {
             focus_still_bytes: (self.sweep_weak.is_some() && self.metric == StackMetric::JpegSize)
                 .then(|| self.memory.focus_still_reference())
                 .flatten(),
+            without_laplacian: self.metric == StackMetric::Stain,
         };
-        let verdict = judge(&self.shots, &self.s, &evidence)?;
+        let mut verdict = judge(&self.shots, &self.s, &evidence)?;
+        if let Some((stain, apart_um)) = self.stain_disagrees(&verdict)? {
+            // Corrected, not flagged: the stain is blind to the phase term that shifts the
+            // achromatic measures, and from here the stack is judged (and placed) by it.
+            self.inform(format!(
+                "the stain's sharpness peaks at z {:.0}, the JPEG size's at z {:.0}: {apart_um:+.1} \
+                 µm apart, beyond the {} µm depth of field (a phase term of weakly stained cells \
+                 shifts the achromatic measures); judging by the stain",
+                stain.peak_z_steps, verdict.peak_z_steps, self.s.depth_of_field_um
+            ));
+            self.metric = StackMetric::Stain;
+            self.reference = None;
+            self.achromatic_peak_z_steps = Some(verdict.peak_z_steps);
+            for shot in &mut self.shots {
+                shot.score = shot.stain.unwrap_or(shot.score);
+            }
+            verdict = stain;
+        }
         self.findings.fit = Some(fit_record(&verdict.fit));
         if let (Some(first), Some(last)) = (self.shots.first(), self.shots.last()) {
             self.tried.push((first.z_steps, last.z_steps));
@@ -997,12 +1043,18 @@ impl SmartStack {
             Next::Accept => {
                 self.accept(&verdict)?;
                 let peak = verdict.peak_z_steps;
-                // The offset belongs to the JPEG sweep; a Laplacian site teaches nothing of it,
-                // and a weak sweep's error is its own, not an offset the next sweep shares.
+                // The offset belongs to the JPEG sweep (a stain-judged stack measures its bias);
+                // a Laplacian site teaches nothing of it, and a weak sweep's error is its own,
+                // not an offset the next sweep shares.
                 let jpeg = self.metric == StackMetric::JpegSize;
                 let learned = Learned {
-                    offset_seen_steps: (jpeg && self.sweep_weak.is_none())
-                        .then_some(peak - self.sweep_prediction_z_steps),
+                    offset_seen_steps: (self.metric != StackMetric::Laplacian
+                        && self.sweep_weak.is_none())
+                    .then_some(peak - self.sweep_prediction_z_steps),
+                    // Measured between the achromatic peak and the stain's accepted one.
+                    stain_disagreement_um: self
+                        .achromatic_peak_z_steps
+                        .map(|a| (a - peak) * NOMINAL_Z_STEP_UM),
                     focused: (self.at.x_steps, self.at.y_steps, peak),
                     focus_still_bytes: jpeg.then(|| {
                         self.shots[self.kept()]
@@ -1070,6 +1122,51 @@ impl SmartStack {
                 })
             }
         }
+    }
+
+    /// The stain's verdict on a JPEG-judged stack and how far apart (achromatic − stain, µm) the
+    /// two peaks lie, when the stain speaks (its sharpness varies over the stack, and not only
+    /// by noise) and disagrees by more than the depth of field.
+    fn stain_disagrees(&self, verdict: &Verdict) -> Result<Option<(Verdict, f64)>, ProcedureError> {
+        if !self.s.improvements.stain_aware || self.metric != StackMetric::JpegSize {
+            return Ok(None);
+        }
+        let Some(stain) = self
+            .shots
+            .iter()
+            .map(|s| s.stain)
+            .collect::<Option<Vec<f64>>>()
+        else {
+            return Ok(None);
+        };
+        let (lowest, highest) = stain
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &v| {
+                (a.min(v), b.max(v))
+            });
+        if !(lowest > 0.0 && highest - lowest >= STAIN_MIN_VARIATION * lowest) {
+            return Ok(None);
+        }
+        let shots: Vec<Shot> = self
+            .shots
+            .iter()
+            .zip(&stain)
+            .map(|(s, &v)| Shot {
+                score: v,
+                ..s.clone()
+            })
+            .collect();
+        let evidence = Evidence {
+            without_laplacian: true,
+            ..Evidence::default()
+        };
+        let stained = judge(&shots, &self.s, &evidence)?;
+        if matches!(stained.next, Next::Elsewhere(_)) {
+            // Featureless: the stain cannot be told from its noise here.
+            return Ok(None);
+        }
+        let apart_um = (verdict.peak_z_steps - stained.peak_z_steps) * NOMINAL_Z_STEP_UM;
+        Ok((apart_um.abs() > self.s.depth_of_field_um).then_some((stained, apart_um)))
     }
 
     /// Counts a restart and drops the current stack; once `max_restarts` are spent, ends the
@@ -1145,7 +1242,8 @@ impl SmartStack {
             })
             .map_or(0, |k| k - kept.start);
         let mut focused = closest;
-        if self.s.improvements.second_opinion {
+        // The Laplacian shares the achromatic bias a stain-judged stack corrects.
+        if self.s.improvements.second_opinion && self.metric != StackMetric::Stain {
             let lap: Vec<f64> = self.shots[kept.clone()]
                 .iter()
                 .map(|s| {
@@ -1171,7 +1269,7 @@ impl SmartStack {
         let finals = &self.shots[kept];
         let scores: Vec<f64> = match self.metric {
             StackMetric::JpegSize => finals.iter().map(|s| s.still_size_bytes).collect(),
-            StackMetric::Laplacian => finals.iter().map(|s| s.score).collect(),
+            StackMetric::Laplacian | StackMetric::Stain => finals.iter().map(|s| s.score).collect(),
         };
         self.findings.fitted_peak_z_steps = Some(peak);
         self.findings.sharpest_index = argmax(&scores).map(|i| i as u32);
@@ -1307,6 +1405,7 @@ mod tests {
                 still_size_bytes: still,
                 preview_size_bytes: curve(z_steps as f64, FOCUS_Z_STEPS, 1.5, 10.0),
                 laplacian: Some(still / 1000.0),
+                stain: None,
                 capture_failure: None,
             }),
         )
@@ -1344,6 +1443,121 @@ mod tests {
             "{learned:?}"
         );
         assert!(learned.offset_seen_steps.is_some());
+    }
+
+    /// Drives `m` from `first` to its ending, answering moves where asked and captures with
+    /// still sizes `jpeg(z)` and stain sharpness `stain(z)`; returns the ending and every note.
+    fn run_with_stain(
+        m: &mut SmartStack,
+        first: Step,
+        jpeg: impl Fn(f64) -> f64,
+        stain: impl Fn(f64) -> Option<f64>,
+    ) -> (Ending, Vec<Note>) {
+        let (mut next, mut notes, mut record) = (first, Vec::new(), 100);
+        for _ in 0..200 {
+            notes.extend(m.take_notes());
+            next = match next {
+                Step::Capture { z_steps, .. } => {
+                    record += 1;
+                    let z = z_steps as f64;
+                    step(
+                        m,
+                        Observation::Captured(Capture {
+                            z_steps,
+                            record,
+                            still_size_bytes: jpeg(z),
+                            preview_size_bytes: curve(z, FOCUS_Z_STEPS, 1.5, 10.0),
+                            laplacian: Some(jpeg(z) / 1000.0),
+                            stain: stain(z),
+                            capture_failure: None,
+                        }),
+                    )
+                }
+                Step::MoveTo { z_steps, .. } => step(m, Observation::Moved { z_steps }),
+                Step::Done(end) => {
+                    notes.extend(m.take_notes());
+                    return (end, notes);
+                }
+                other => panic!("unexpected {other:?}"),
+            };
+        }
+        panic!("no ending after 200 steps");
+    }
+
+    /// A stain-sharpness curve: low background and a narrow peak at `peak_z_steps`.
+    fn stain_curve(z_steps: f64, peak_z_steps: f64) -> f64 {
+        let d_um = (z_steps - peak_z_steps) * NOMINAL_Z_STEP_UM;
+        2.0 + 10.0 * (-(d_um * d_um) / (2.0 * 0.8 * 0.8)).exp()
+    }
+
+    #[test]
+    fn a_stain_peak_away_from_the_jpeg_peak_re_centres_the_stack_on_the_stain() {
+        // Weakly stained cells: JPEG size peaks at FOCUS, the stained structures 3 µm lower.
+        let stained_z = FOCUS_Z_STEPS - 60.0;
+        let mut m = machine();
+        let first = to_first_capture(&mut m);
+        let (end, notes) = run_with_stain(
+            &mut m,
+            first,
+            |z| curve(z, FOCUS_Z_STEPS, 0.8, 1.5),
+            |z| Some(stain_curve(z, stained_z)),
+        );
+        assert_eq!(end.outcome, StackOutcome::Accepted, "{notes:?}");
+        let peak = m.findings().fitted_peak_z_steps.unwrap_or(f64::NAN);
+        assert!((peak - stained_z).abs() < 6.0, "fitted {peak}: {notes:?}");
+        assert!(
+            notes
+                .iter()
+                .any(|n| matches!(n, Note::Inform(t) if t.contains("judging by the stain"))),
+            "{notes:?}"
+        );
+        assert!(
+            !notes.iter().any(|n| matches!(n, Note::Warn(_))),
+            "{notes:?}"
+        );
+        let learned = end
+            .learned
+            .unwrap_or_else(|| panic!("accepted stacks teach"));
+        let apart = learned.stain_disagreement_um.unwrap_or(f64::NAN);
+        assert!((apart - 3.0).abs() < 0.5, "disagreement {apart} µm");
+        // The next site is judged by the stain from its first stack.
+        let memory = SiteMemory {
+            stain_disagreement_um: Some(apart),
+            ..SiteMemory::default()
+        };
+        let mut next = SmartStack::new(SmartStackSettings::improved(), 900, memory)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let first = to_first_capture(&mut next);
+        let (end, notes) = run_with_stain(
+            &mut next,
+            first,
+            |z| curve(z, FOCUS_Z_STEPS, 0.8, 1.5),
+            |z| Some(stain_curve(z, stained_z)),
+        );
+        assert_eq!(end.outcome, StackOutcome::Accepted, "{notes:?}");
+        assert!(
+            notes
+                .iter()
+                .any(|n| matches!(n, Note::Inform(t) if t.starts_with("judged by the stain"))),
+            "{notes:?}"
+        );
+    }
+
+    #[test]
+    fn a_stain_that_agrees_or_shows_nothing_leaves_the_jpeg_judgement_alone() {
+        for stain in [
+            (|z| Some(stain_curve(z, FOCUS_Z_STEPS + 4.0))) as fn(f64) -> Option<f64>,
+            |_| Some(2.0),
+            |_| None,
+        ] {
+            let mut m = machine();
+            let first = to_first_capture(&mut m);
+            let (end, notes) =
+                run_with_stain(&mut m, first, |z| curve(z, FOCUS_Z_STEPS, 0.8, 1.5), stain);
+            assert_eq!(end.outcome, StackOutcome::Accepted);
+            assert_eq!(m.metric, StackMetric::JpegSize, "{notes:?}");
+            assert_eq!(end.learned.and_then(|l| l.stain_disagreement_um), None);
+        }
     }
 
     #[test]
@@ -1524,6 +1738,7 @@ mod tests {
                 still_size_bytes: 99_999.0,
                 preview_size_bytes: 0.0,
                 laplacian: None,
+                stain: None,
                 capture_failure: Some(line),
             })
         };
@@ -1557,6 +1772,7 @@ mod tests {
                 still_size_bytes: 1e9,
                 preview_size_bytes: 0.0,
                 laplacian: None,
+                stain: None,
                 capture_failure: Some(ReadoutLine {
                     row: 1,
                     start: 0,
@@ -1589,7 +1805,7 @@ mod tests {
         assert!(
             m.take_notes()
                 .iter()
-                .any(|n| matches!(n, Note::Warn(t) if t.starts_with("no sample in this field")))
+                .any(|n| matches!(n, Note::Inform(t) if t.starts_with("no sample in this field")))
         );
     }
 
@@ -1771,7 +1987,7 @@ mod tests {
         assert!(
             m.take_notes()
                 .iter()
-                .any(|n| matches!(n, Note::Warn(t) if t.starts_with("faint JPEG-size peak")))
+                .any(|n| matches!(n, Note::Inform(t) if t.starts_with("faint JPEG-size peak")))
         );
     }
 

@@ -15,6 +15,9 @@ pub enum StackMetric {
     JpegSize,
     /// Laplacian of the stills after 2×2 binning (sparse samples).
     Laplacian,
+    /// Laplacian of the stills' stain image after 2×2 binning (weakly stained cells, whose
+    /// phase term shifts every achromatic measure's peak).
+    Stain,
 }
 
 /// One image of the current stack, as measured.
@@ -28,6 +31,8 @@ pub struct Shot {
     pub preview_size_bytes: f64,
     /// The still's binned Laplacian, when measured.
     pub laplacian: Option<f64>,
+    /// The still's binned stain sharpness, when measured.
+    pub stain: Option<f64>,
     /// The stack metric's value.
     pub score: f64,
     /// Its record in the site's diagnostics.
@@ -70,6 +75,9 @@ pub struct Evidence<'a> {
     /// The sharpest still the last sites showed at focus, bytes: given when this site's sweep
     /// is weak, so that a stack it misplaced is measured against the slide's own focus.
     pub focus_still_bytes: Option<f64>,
+    /// Leave the Laplacian out of the edge tests (a stain-judged stack: the Laplacian shares the
+    /// achromatic bias the stain corrects).
+    pub without_laplacian: bool,
 }
 
 /// A peak must rise above both stack ends by this many residual σ of the fit (unbiased: at 9
@@ -165,7 +173,11 @@ pub fn judge(
         .focus_still_bytes
         .filter(|&focus| best_still < NEIGHBOUR_SIMILARITY * focus);
     // Every measure the stack has: its own score, and the Laplacian as a second opinion.
-    let laplacian: Option<Vec<f64>> = shots.iter().map(|s| s.laplacian).collect();
+    let laplacian: Option<Vec<f64>> = shots
+        .iter()
+        .map(|s| s.laplacian)
+        .collect::<Option<Vec<f64>>>()
+        .filter(|_| !evidence.without_laplacian);
     let laplacian_edge = laplacian.as_ref().and_then(|l| {
         let fit = ChebyshevFit::fit(&z_um, l, order).ok()?;
         edge(l, residual_sigma(&fit, n, order))
@@ -199,7 +211,9 @@ pub fn judge(
              last sites showed at focus ({focus:.0})",
             100.0 * NEIGHBOUR_SIMILARITY
         ))
-    } else if !max.interior && peak_z_steps <= bottom {
+    } else if !max.interior && peak_z_steps < centre {
+        // A maximum at an end, not a turning point: the low end (its position may read a
+        // fraction of a step inside the range).
         Next::Restart(
             format!("fitted peak at or below the stack bottom (z {peak_z_steps:.0})"),
             below,
@@ -336,6 +350,7 @@ mod tests {
                 still_size_bytes: score(z as f64),
                 preview_size_bytes: 0.0,
                 laplacian: Some(lap(z as f64)),
+                stain: None,
                 score: score(z as f64),
                 record: k,
             })
@@ -463,6 +478,7 @@ mod tests {
         let seen = |focus| Evidence {
             sweep: None,
             focus_still_bytes: Some(focus),
+            without_laplacian: false,
         };
         let v = judge(&stack, &s, &seen(140_000.0)).unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(v.next, Next::Accept, "as sharp as the last sites");

@@ -20,6 +20,10 @@ pub struct SiteMemory {
     /// the next sites' sweeps are paced for.
     #[serde(default)]
     pub peak_fwhm_steps: Option<f64>,
+    /// How far the stack's achromatic peak lay from the stain's where a site found them
+    /// disagreeing, µm (achromatic − stain): from then on stacks are judged by the stain.
+    #[serde(default)]
+    pub stain_disagreement_um: Option<f64>,
 }
 
 impl SiteMemory {
@@ -130,6 +134,7 @@ mod tests {
             focus_still_bytes: Vec::new(),
             stage_speed_steps_per_s: None,
             peak_fwhm_steps: None,
+            stain_disagreement_um: None,
         }
     }
 

@@ -75,6 +75,9 @@ pub fn smart_stack(
                         Some(memory.offset_steps.map_or(seen, |o| 0.5 * o + 0.5 * seen));
                 }
                 memory.focused.push(learned.focused);
+                if let Some(apart) = learned.stain_disagreement_um {
+                    memory.stain_disagreement_um = Some(apart);
+                }
                 if let Some(w) = rec
                     .diag()
                     .initial_sweep
@@ -129,6 +132,7 @@ fn drive(
         for note in machine.take_notes() {
             match note {
                 Note::Decide(text) => rec.decide(hw.clock, text),
+                Note::Inform(text) => rec.note(text),
                 Note::Warn(text) => rec.warn(text),
             }
         }
@@ -251,8 +255,9 @@ fn shoot(
 ) -> Result<Capture, ProcedureError> {
     let still = capture(hw, rec, s.stack.resolution)?;
     let (record, z_steps, still_size) = (still.record.get(), still.z_steps, still.size_bytes);
-    let grey = bloodscan_focus::GreyImage::from_jpeg(&still.jpeg)?;
-    let capture_failure = bloodscan_focus::readout_line(&grey, grey.width() / 20);
+    let decoded = bloodscan_focus::DecodedStill::from_jpeg(&still.jpeg)?;
+    let grey = &decoded.grey;
+    let capture_failure = bloodscan_focus::readout_line(grey, grey.width() / 20);
     if capture_failure.is_some() {
         // Taken again at once: neither the preview frame nor the Laplacian of a failed still.
         return Ok(Capture {
@@ -261,15 +266,22 @@ fn shoot(
             still_size_bytes: still_size as f64,
             preview_size_bytes: 0.0,
             laplacian: None,
+            stain: None,
             capture_failure,
         });
     }
     let preview_size_bytes = hw.camera.next_preview_frame()?.size_bytes() as f64;
-    let laplacian = if laplacian {
-        // The still is decoded once, for the failure check and the Laplacian alike.
-        Some(Metric::Laplacian.score(&grey.binned(LAPLACIAN_BIN)?)?)
+    let (laplacian, stain) = if laplacian {
+        // The still is decoded once, for the failure check and both measures alike.
+        (
+            Some(Metric::Laplacian.score(&grey.binned(LAPLACIAN_BIN)?)?),
+            Some(bloodscan_focus::stain_sharpness(
+                &decoded.stain,
+                LAPLACIAN_BIN,
+            )?),
+        )
     } else {
-        None
+        (None, None)
     };
     stills.push(TakenStill {
         record: still.record,
@@ -281,6 +293,7 @@ fn shoot(
         still_size_bytes: still_size as f64,
         preview_size_bytes,
         laplacian,
+        stain,
         capture_failure,
     })
 }

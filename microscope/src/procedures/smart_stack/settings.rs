@@ -21,6 +21,10 @@ pub struct Improvements {
     /// When the JPEG-size peak is inverted or absent (a sparse sample), search and judge the
     /// stack with the binned Laplacian instead, and say so.
     pub sparse_fallback: bool,
+    /// Check every JPEG-judged stack against the stain's own sharpness (colour only, blind to
+    /// the phase term of weakly stained cells); where they disagree by more than the depth of
+    /// field, judge by the stain, here and at the next sites.
+    pub stain_aware: bool,
 }
 
 impl Improvements {
@@ -31,6 +35,7 @@ impl Improvements {
         second_opinion: false,
         accept_central_three: false,
         sparse_fallback: false,
+        stain_aware: false,
     };
     /// All of them.
     pub const ALL: Improvements = Improvements {
@@ -39,6 +44,7 @@ impl Improvements {
         second_opinion: true,
         accept_central_three: true,
         sparse_fallback: true,
+        stain_aware: true,
     };
 }
 
@@ -68,6 +74,9 @@ pub struct SmartStackSettings {
     /// The JPEG-size peak's expected width (FWHM), µm: sweeps are paced to put enough preview
     /// frames across it (the paper's ~25 µm on blood at 100×), narrowed to what a sweep shows.
     pub expected_peak_fwhm_um: f64,
+    /// The objective's depth of field, µm (100×/1.25 oil: 0.55): measures whose peaks differ by
+    /// more disagree about focus.
+    pub depth_of_field_um: f64,
     /// Highest order of the Chebyshev fit; a stack of few images gets a lower one, so that
     /// every fit keeps [`MIN_RESIDUAL_DOF`] residual degrees of freedom to measure its noise.
     pub fit_order: usize,
@@ -103,6 +112,7 @@ impl SmartStackSettings {
             max_restarts: 3,
             criteria: PeakCriteria::default(),
             expected_peak_fwhm_um: 25.0,
+            depth_of_field_um: 0.55,
             fit_order: 4,
             min_similarity: 0.6,
             approach_margin_steps: 400,
@@ -132,6 +142,7 @@ impl SmartStackSettings {
             ("second_range_um", self.second_range_um),
             ("break_above_um", self.break_above_um),
             ("expected_peak_fwhm_um", self.expected_peak_fwhm_um),
+            ("depth_of_field_um", self.depth_of_field_um),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {
@@ -198,6 +209,11 @@ pub(super) const NO_SAMPLE_MAX_SPREAD: f64 = 0.03;
 /// A sweep with fewer frames than this across its peak is re-run slower once, then handed to
 /// the Laplacian search: the peak test needs three samples at or above half height.
 pub(super) const MIN_FRAMES_ACROSS_PEAK: usize = 3;
+
+/// A stack's stain sharpness must vary by this fraction of its lowest value for the stain to
+/// speak: stained smears vary by 70 % or more over a 4 µm stack, a clear slide, beads or a
+/// neutral edge (no stain) by 10–20 % of noise.
+pub(super) const STAIN_MIN_VARIATION: f64 = 0.4;
 
 /// A sweep peak rising less than this fraction above its background is faint: a sparse sample
 /// (a blood smear rises 1–3×, beads and a lone edge 5–15 %).
