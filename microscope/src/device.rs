@@ -12,6 +12,12 @@ use crate::hardware::{Camera, Clock, HardwareError, RealClock, Stage, Steps3, Tr
 pub const OIL_100X_FOV_WIDTH_UM: f64 = 140.0;
 /// x/y movement per half-step of the OpenFlexure Microscope's stage, µm.
 pub const OPENFLEXURE_XY_STEP_UM: f64 = 0.088;
+/// z movement per half-step of the OpenFlexure Microscope's stage, µm (what configs assume).
+pub const OPENFLEXURE_Z_STEP_UM: f64 = bloodscan_protocol::NOMINAL_Z_STEP_UM;
+/// How far above focus the objective may be commanded by default, µm: more than the paper's
+/// sweep needs (75 µm above the previous stack), less than the working distance of the
+/// 100×/1.25 oil objectives fitted to OpenFlexure microscopes.
+pub const DEFAULT_Z_CLEARANCE_UM: f64 = 100.0;
 /// Half of the OpenFlexure stage's x/y travel (12 mm) either side of where it was zeroed, steps.
 pub const OPENFLEXURE_XY_TRAVEL_STEPS: i64 = 68_000;
 /// Half of its z travel (4 mm) either side of where it was zeroed, steps.
@@ -69,6 +75,12 @@ pub struct RigOptics {
     pub fov_width_um: f64,
     /// x/y movement per half-step, µm.
     pub xy_step_um: f64,
+    /// z movement per half-step, µm: sweeps, stacks and clearances in µm are turned into steps
+    /// with it.
+    pub z_step_um: f64,
+    /// How far above focus the objective may go before it meets the slide or coverslip, µm:
+    /// no command goes further above the last known focus.
+    pub clearance_um: f64,
     /// Lowest position the agent may command, steps [x, y, z].
     pub travel_min_steps: [i64; 3],
     /// Highest position the agent may command, steps [x, y, z].
@@ -83,6 +95,8 @@ impl Default for RigOptics {
         Self {
             fov_width_um: OIL_100X_FOV_WIDTH_UM,
             xy_step_um: OPENFLEXURE_XY_STEP_UM,
+            z_step_um: OPENFLEXURE_Z_STEP_UM,
+            clearance_um: DEFAULT_Z_CLEARANCE_UM,
             travel_min_steps: [-xy, -xy, -z],
             travel_max_steps: [xy, xy, z],
         }
@@ -98,9 +112,15 @@ impl RigOptics {
                 "travel_min_steps must lie below travel_max_steps on every axis".into(),
             ));
         }
-        if !(self.fov_width_um > 0.0 && self.xy_step_um > 0.0) {
+        let positive = [
+            self.fov_width_um,
+            self.xy_step_um,
+            self.z_step_um,
+            self.clearance_um,
+        ];
+        if !positive.iter().all(|v| v.is_finite() && *v > 0.0) {
             return Err(HardwareError::Invalid(
-                "fov_width_um and xy_step_um must be positive".into(),
+                "fov_width_um, xy_step_um, z_step_um and clearance_um must be positive".into(),
             ));
         }
         Ok(Travel {
@@ -122,6 +142,10 @@ pub struct Rig {
     pub fov_um: (f64, f64),
     /// x/y movement per step, µm.
     pub xy_step_um: f64,
+    /// z movement per step as configured, µm.
+    pub z_step_um: f64,
+    /// The objective's clearance above focus as configured, µm.
+    pub clearance_um: f64,
 }
 
 impl std::fmt::Debug for Rig {
@@ -147,6 +171,8 @@ impl Device {
                     clock: Box::new(clock),
                     fov_um: fov_um(optics.fov_width_um),
                     xy_step_um: optics.xy_step_um,
+                    z_step_um: optics.z_step_um,
+                    clearance_um: optics.clearance_um,
                 })
             }
             #[cfg(unix)]
@@ -166,6 +192,8 @@ impl Device {
                     clock: Box::new(clock),
                     fov_um: fov_um(optics.fov_width_um),
                     xy_step_um: optics.xy_step_um,
+                    z_step_um: optics.z_step_um,
+                    clearance_um: optics.clearance_um,
                 })
             }
             #[cfg(not(unix))]

@@ -106,6 +106,22 @@ pub struct SweepPace {
     pub rerun: bool,
 }
 
+/// The stage's z step as configured, and as the JPEG-size peak's width implies it: the peak's
+/// expected width in µm over its measured width in steps.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct ZStepCheck {
+    /// The step the agent is configured with, µm.
+    pub configured_um: f64,
+    /// The step the peak's width implies, µm.
+    pub implied_um: f64,
+    /// The measured peak width, steps.
+    pub peak_fwhm_steps: f64,
+    /// Whether the two differ beyond what slides and objectives do (then a warning says so).
+    pub suspect: bool,
+}
+
 /// One image of a z-stack.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -240,6 +256,10 @@ pub struct StackDiagnostics {
     /// the Laplacian or the stain, a lag assumed, a slower re-run); they never flag a stack.
     #[serde(default)]
     pub notes: Vec<String>,
+    /// The stage's z step as configured against the one a full sweep's peak width implies
+    /// (absent until a sweep has measured it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub z_step: Option<ZStepCheck>,
     /// Modelled (procedure-clock) duration, s.
     pub modelled_s: f64,
     /// Wall-clock duration of the computation, s.
@@ -269,6 +289,7 @@ impl StackDiagnostics {
             retakes: 0,
             warnings: Vec::new(),
             notes: Vec::new(),
+            z_step: None,
             modelled_s: 0.0,
             wall_s: 0.0,
             error: None,

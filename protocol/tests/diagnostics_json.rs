@@ -38,6 +38,7 @@ fn record() -> StackDiagnostics {
         retakes: 0,
         warnings: vec!["a warning".into()],
         notes: vec!["a note".into()],
+        z_step: None,
         modelled_s: 12.5,
         wall_s: 0.01,
         error: None,

@@ -220,6 +220,7 @@ fn diagnostics(images: usize) -> StackDiagnostics {
         retakes: 0,
         warnings: vec![],
         notes: vec![],
+        z_step: None,
         modelled_s: 30.0,
         wall_s: 0.0,
         error: None,

@@ -372,6 +372,8 @@ pub fn evaluate_via(
         clock,
         fov_um,
         xy_step_um,
+        z_step_um,
+        clearance_um,
     } = rig;
     let log = std::rc::Rc::new(std::cell::RefCell::new(Vec::new()));
     let mut camera = TruthTap {
@@ -399,12 +401,10 @@ pub fn evaluate_via(
         .sites(&stage.travel())
         .map_err(|e| EvaluateError::Invalid(e.to_string()))?;
     let mut focus = match method {
-        EvalMethod::Scan(m) => EvalFocus::Scan(Box::new(MethodFocus::configured(
-            m,
-            Resolution::DOWNSAMPLED,
-            shape.images,
-            shape.dz_steps,
-        ))),
+        EvalMethod::Scan(m) => EvalFocus::Scan(Box::new(
+            MethodFocus::configured(m, Resolution::DOWNSAMPLED, shape.images, shape.dz_steps)
+                .with_z_stage(z_step_um, clearance_um),
+        )),
         other => EvalFocus::AutofocusOnly(other),
     };
     let (mut rows, mut diags) = (Vec::with_capacity(sites), Vec::with_capacity(sites));

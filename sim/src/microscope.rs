@@ -336,6 +336,10 @@ impl SimMicroscope {
             clock: Box::new(self.clock()),
             fov_um: scenario.optics.fov_um(),
             xy_step_um: scenario.stage.xy_step_um,
+            // What an agent's config assumes by default, whatever the simulated stage does:
+            // a mis-stated step is one of the scenarios.
+            z_step_um: bloodscan_microscope::device::OPENFLEXURE_Z_STEP_UM,
+            clearance_um: bloodscan_microscope::device::DEFAULT_Z_CLEARANCE_UM,
         }
     }
 }

@@ -769,7 +769,8 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanVerdict, ResumeSta
         resolution,
         spec.stack.images as usize,
         i64::from(spec.stack.dz_steps),
-    );
+    )
+    .with_z_stage(rig.z_step_um, rig.clearance_um);
     focus.set_memory(state.memory.clone());
     let mut hw = Hardware {
         stage: rig.stage.as_mut(),

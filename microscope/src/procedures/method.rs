@@ -56,6 +56,13 @@ impl MethodFocus {
         focus
     }
 
+    /// The stage as configured: its z step and the objective's clearance above focus, µm.
+    pub fn with_z_stage(mut self, z_step_um: f64, clearance_um: f64) -> Self {
+        self.settings.z_step_um = z_step_um;
+        self.settings.clearance_um = clearance_um;
+        self
+    }
+
     /// Images in each final stack.
     pub fn images(&self) -> usize {
         self.stack.images

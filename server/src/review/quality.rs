@@ -40,6 +40,8 @@ pub struct JobQuality {
     pub lag_um: f64,
     /// Focal drift from a plane-plus-drift fit, µm/min (NaN when the grid cannot separate them).
     pub drift_um_per_min: f64,
+    /// The z step its agent found suspect, and the configured one, µm (the last stack's).
+    pub z_step_suspect_um: Option<(f64, f64)>,
 }
 
 /// Focus quality per microscope, newest scan last, from the stacks of the last few hundred scans.
@@ -117,6 +119,10 @@ fn job_quality(rows: &[StackFacts]) -> JobQuality {
                 .map(|l| l * NOMINAL_Z_STEP_UM),
         ),
         drift_um_per_min: FocalDrift::fit(&samples).map_or(f64::NAN, |f| f.drift_um_per_min),
+        z_step_suspect_um: rows
+            .iter()
+            .rev()
+            .find_map(|r| r.z_step_suspect_um.zip(r.z_step_configured_um)),
     }
 }
 
@@ -230,6 +236,13 @@ pub enum Concern {
     },
     /// Registered, but the agent has never enrolled.
     NotEnrolled,
+    /// The stage's z step is not the configured one (from the JPEG-size peak's width).
+    ZStepMisstated {
+        /// The step the peak's width implies, µm.
+        implied_um: f64,
+        /// The configured step, µm.
+        configured_um: f64,
+    },
 }
 
 impl Concern {
@@ -239,6 +252,7 @@ impl Concern {
             Concern::OfflineMidScan { .. } => 0,
             Concern::Offline { .. } => 1,
             Concern::CentredLow { .. } => 2,
+            Concern::ZStepMisstated { .. } => 2,
             Concern::RestartsHigh { .. } => 3,
             Concern::LagChanged { .. } => 4,
             Concern::DriftFast { .. } => 5,
@@ -273,6 +287,13 @@ impl Concern {
                 "focus drifts {um_per_min:+.2} µm/min (want within ±{DRIFT_MAX_UM_PER_MIN})"
             ),
             Concern::NotEnrolled => "registered, agent never enrolled".into(),
+            Concern::ZStepMisstated {
+                implied_um,
+                configured_um,
+            } => format!(
+                "z step looks like {implied_um:.3} µm, configured {configured_um} µm: check \
+                 z_step_um (clearances are off by as much)"
+            ),
         }
     }
 }
@@ -329,6 +350,12 @@ pub fn concerns(
             });
         }
     }
+    if let Some((implied_um, configured_um)) = jobs.last().and_then(|j| j.z_step_suspect_um) {
+        out.push(Concern::ZStepMisstated {
+            implied_um,
+            configured_um,
+        });
+    }
     if recent.drift_um_per_min.abs() > DRIFT_MAX_UM_PER_MIN {
         out.push(Concern::DriftFast {
             um_per_min: recent.drift_um_per_min,
@@ -352,7 +379,30 @@ mod tests {
             restarts_per_site: restarts,
             lag_um,
             drift_um_per_min: drift,
+            z_step_suspect_um: None,
         }
+    }
+
+    #[test]
+    fn a_misstated_z_step_is_a_concern_until_a_scan_without_it() {
+        let mut jobs = vec![scan(1.0, 0.1, 6.9, 0.05); 3];
+        jobs[2].z_step_suspect_um = Some((0.08, 0.05));
+        let c = concerns("active", Some(0), true, false, &jobs);
+        assert_eq!(
+            c,
+            vec![Concern::ZStepMisstated {
+                implied_um: 0.08,
+                configured_um: 0.05
+            }]
+        );
+        assert!(
+            c[0].reason(0).contains("0.080 µm, configured 0.05 µm"),
+            "{}",
+            c[0].reason(0)
+        );
+        // Fixed in the config: the next scan's stacks carry no suspect step.
+        jobs.push(scan(1.0, 0.1, 6.9, 0.05));
+        assert_eq!(concerns("active", Some(0), true, false, &jobs), vec![]);
     }
 
     #[test]

@@ -338,6 +338,9 @@ pub struct StackFactsRow {
     restarts: Option<i64>,
     lag_steps: Option<f64>,
     images: Option<i64>,
+    z_step_suspect: Option<bool>,
+    z_step_implied_um: Option<f64>,
+    z_step_configured_um: Option<f64>,
 }
 
 impl From<StackFactsRow> for StackFacts {
@@ -355,6 +358,12 @@ impl From<StackFactsRow> for StackFacts {
             restarts: r.restarts,
             lag_steps: r.lag_steps,
             images: r.images,
+            z_step_suspect_um: r
+                .z_step_implied_um
+                .filter(|_| r.z_step_suspect == Some(true)),
+            z_step_configured_um: r
+                .z_step_configured_um
+                .filter(|_| r.z_step_suspect == Some(true)),
         }
     }
 }

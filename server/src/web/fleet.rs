@@ -574,6 +574,7 @@ mod tests {
             restarts_per_site: 0.1,
             lag_um: 6.9,
             drift_um_per_min: 0.0,
+            z_step_suspect_um: None,
         }
     }
 

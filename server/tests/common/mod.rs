@@ -380,6 +380,7 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
             retakes: 0,
             warnings: vec![],
             notes: vec![],
+            z_step: None,
             modelled_s: 12.5,
             wall_s: 0.1,
             error: None,

@@ -23,6 +23,9 @@ use crate::procedures::{
     FRAMES_ACROSS_EXPECTED_PEAK, FRAMES_ACROSS_PEAK, NOMINAL_Z_STEP_UM, ProcedureError, Sweep,
 };
 
+/// Margin kept below where the objective met the slide, µm.
+const STRIKE_MARGIN_UM: f64 = 10.0;
+
 /// Step of the sparse-sample Laplacian search, µm (the binned Laplacian's peak is ~4 µm wide).
 const LAPLACIAN_SEARCH_STEP_UM: f64 = 2.0;
 
@@ -86,6 +89,11 @@ pub enum Observation {
     },
     /// A still and the preview frame after it.
     Captured(Capture),
+    /// The last step was stopped: the objective met the slide here.
+    Refused {
+        /// Reported z where the stage stopped, steps.
+        z_steps: i64,
+    },
 }
 
 /// One still as measured by the driver.
@@ -232,6 +240,8 @@ pub struct Learned {
     /// The achromatic peak's distance from the stain's, µm, where this site found them
     /// disagreeing and judged by the stain.
     pub stain_disagreement_um: Option<f64>,
+    /// How far above this site's focus the objective met the slide, steps, where it did.
+    pub strike_above_focus_steps: Option<f64>,
 }
 
 /// A note for the site's record, in the order decided.
@@ -346,8 +356,11 @@ pub struct SmartStack {
     peak_width_steps: f64,
     /// The achromatic (JPEG-size) stack peak where this site found the stain disagreeing, steps.
     achromatic_peak_z_steps: Option<f64>,
+    /// Where the objective met the slide at this site, steps.
+    struck_z_steps: Option<i64>,
 }
 
+/// A curve's µm (nominal steps, the focus crate's space) back to steps.
 fn um_to_steps(um: f64) -> f64 {
     um / NOMINAL_Z_STEP_UM
 }
@@ -362,7 +375,7 @@ impl SmartStack {
     ) -> Result<Self, ProcedureError> {
         s.validate()?;
         // The width the last sites' peaks showed, where narrower than the expected one.
-        let expected = um_to_steps(s.expected_peak_fwhm_um);
+        let expected = s.expected_peak_fwhm_um / s.z_step_um;
         let peak_width_steps = memory
             .peak_fwhm_steps
             .filter(|w| w.is_finite() && *w >= 1.0)
@@ -393,6 +406,7 @@ impl SmartStack {
             tried: Vec::new(),
             peak_width_steps,
             achromatic_peak_z_steps: None,
+            struck_z_steps: None,
         })
     }
 
@@ -431,6 +445,67 @@ impl SmartStack {
 
     fn inform(&mut self, text: String) {
         self.notes.push(Note::Inform(text));
+    }
+
+    /// Whether the safe z envelope is on.
+    fn envelope(&self) -> bool {
+        self.s.improvements.z_envelope
+    }
+
+    /// `um` of physical height as steps of the stage as configured.
+    fn steps(&self, um: f64) -> f64 {
+        um / self.s.z_step_um
+    }
+
+    /// The highest z any command may reach, steps: the last known focus (the neighbour's fitted
+    /// peak carried here, else this site's start) plus the clearance, or below where the
+    /// objective met the slide (here, or above an earlier site's focus), less a margin.
+    fn ceiling_z_steps(&self) -> Option<f64> {
+        if !self.envelope() {
+            return None;
+        }
+        let known = self
+            .memory
+            .predict_next(self.at.x_steps, self.at.y_steps)
+            .unwrap_or(self.centre_z_steps);
+        let margin = self.steps(STRIKE_MARGIN_UM);
+        let mut above = self.steps(self.s.clearance_um);
+        if let Some(strike) = self.memory.strike_above_focus_steps {
+            above = above.min(strike - margin);
+        }
+        let mut ceiling = known + above;
+        if let Some(z) = self.struck_z_steps {
+            ceiling = ceiling.min(z as f64 - margin);
+        }
+        Some(ceiling)
+    }
+
+    /// Notes where the objective met the slide.
+    fn struck(&mut self, z_steps: i64) {
+        self.struck_z_steps = Some(self.struck_z_steps.map_or(z_steps, |z| z.min(z_steps)));
+    }
+
+    /// The objective met the slide during the initial sweep: the sweep runs again, as long, with
+    /// its top below the strike (once; a second strike fails the site).
+    fn struck_while_sweeping(&mut self, z_steps: i64, rerun: bool) -> Step {
+        self.struck(z_steps);
+        self.z_steps = z_steps;
+        let top = self.ceiling_z_steps().unwrap_or(z_steps as f64).round() as i64;
+        let lo = top - self.steps(self.range_um).round() as i64;
+        self.warn(format!(
+            "the objective met the slide at z {z_steps} during the initial sweep: sweeping z \
+             {lo}..{top} instead, and no command of this scan goes within {STRIKE_MARGIN_UM} µm \
+             of that height above focus"
+        ));
+        self.phase = Phase::BelowInitialSweep {
+            from_z_steps: lo,
+            to_z_steps: top,
+            rerun,
+        };
+        Step::MoveTo {
+            z_steps: lo - self.s.approach_margin_steps,
+            purpose: Purpose::BelowInitialSweep,
+        }
     }
 
     /// What to do after `observation`.
@@ -509,6 +584,34 @@ impl SmartStack {
                 self.phase = Phase::Stacking;
                 self.captured(capture)
             }
+            (Phase::InitialSweep { rerun }, Observation::Refused { z_steps })
+                if self.envelope() && self.struck_z_steps.is_none() =>
+            {
+                Ok(self.struck_while_sweeping(z_steps, rerun))
+            }
+            (Phase::LaplacianSearch(search), Observation::Refused { z_steps })
+                if self.envelope() && search.samples.len() >= 5 =>
+            {
+                self.struck(z_steps);
+                self.z_steps = z_steps;
+                self.inform(format!(
+                    "laplacian search stopped at z {z_steps}, where the objective met the slide"
+                ));
+                self.laplacian_searched(search)
+            }
+            (Phase::Stacking, Observation::Refused { z_steps }) if self.envelope() => {
+                self.struck(z_steps);
+                self.z_steps = z_steps;
+                self.warn(format!(
+                    "the objective met the slide at z {z_steps} while stacking: the stack stops there"
+                ));
+                Ok(self.done(StackOutcome::FailsafeTripped, None))
+            }
+            (_, Observation::Refused { z_steps }) => {
+                Err(ProcedureError::Hardware(HardwareError::Collision {
+                    z_steps,
+                }))
+            }
             (phase, observation) => {
                 let text = format!("smart stack: {observation:?} does not follow {phase:?}");
                 self.phase = phase;
@@ -535,9 +638,20 @@ impl SmartStack {
             );
             self.decide_note(text);
         }
-        let half = um_to_steps(self.range_um / 2.0);
-        let lo = (self.centre_z_steps - half).round() as i64;
-        let hi = (self.centre_z_steps + half).round() as i64;
+        let half = self.steps(self.range_um / 2.0);
+        let mut lo = (self.centre_z_steps - half).round() as i64;
+        let mut hi = (self.centre_z_steps + half).round() as i64;
+        if let Some(ceiling) = self.ceiling_z_steps()
+            && hi as f64 > ceiling
+        {
+            // Never above the clearance: the sweep keeps its length and climbs from lower.
+            let top = ceiling.floor() as i64;
+            (lo, hi) = (lo - (hi - top), top);
+            self.inform(format!(
+                "initial sweep capped at z {top}: at most {} µm above the last known focus",
+                self.s.clearance_um
+            ));
+        }
         self.phase = Phase::BelowInitialSweep {
             from_z_steps: lo,
             to_z_steps: hi,
@@ -630,12 +744,14 @@ impl SmartStack {
         // 2. Back below focus, then a second, shorter curve on the rising flank.
         let p1 = um_to_steps(a1.peak.z_um);
         self.decide_note(format!("initial sweep peak at z {p1:.0} ({})", a1.verdict));
-        let z2 = (p1 - um_to_steps(self.s.second_below_um)).round() as i64;
-        let z2_end = z2 + um_to_steps(self.s.second_range_um).round() as i64;
+        let z2 = (p1 - self.steps(self.s.second_below_um)).round() as i64;
+        let z2_end = z2 + self.steps(self.s.second_range_um).round() as i64;
         // A peak narrower than the gap between the second curve's end and the peak leaves the
         // curve on the background, where any lag fits: no second curve then.
         let flank_um = self.s.second_below_um - self.s.second_range_um;
-        if let Some(w) = a1.fwhm_um.filter(|&w| w < flank_um) {
+        // The curve's µm are nominal steps; the flank is physical.
+        let scale = self.s.z_step_um / NOMINAL_Z_STEP_UM;
+        if let Some(w) = a1.fwhm_um.map(|w| w * scale).filter(|&w| w < flank_um) {
             self.decide_note(format!(
                 "peak {w:.1} µm wide: narrower than the second curve's flank ({flank_um} µm \
                  below it); lag not measured, none assumed"
@@ -645,7 +761,7 @@ impl SmartStack {
         }
         // Paced as the first (moves and stops, or one move), so the two curves' lags compare;
         // a stop's frame carries no motion lag however long the moves, so a few suffice.
-        let second_steps = um_to_steps(self.s.second_range_um);
+        let second_steps = self.steps(self.s.second_range_um);
         let segment_steps = sweep.pace.filter(|p| p.pace.segments > 1).map(|p| {
             let first =
                 (sweep.to_z_steps - sweep.from_z_steps).abs() as f64 / f64::from(p.pace.segments);
@@ -710,12 +826,15 @@ impl SmartStack {
     /// The stepwise Laplacian search through the sweep's range (slow, but it needs no frame
     /// stream and peaks at focus where JPEG size does not).
     fn start_laplacian_search(&mut self) -> Step {
-        let step = um_to_steps(LAPLACIAN_SEARCH_STEP_UM).round().max(1.0) as i64;
-        let half = um_to_steps(self.range_um / 2.0).round() as i64;
+        let step = self.steps(LAPLACIAN_SEARCH_STEP_UM).round().max(1.0) as i64;
+        let half = self.steps(self.range_um / 2.0).round() as i64;
         let centre = self.centre_z_steps.round() as i64;
+        let top = self
+            .ceiling_z_steps()
+            .map_or(centre + half, |c| (centre + half).min(c.floor() as i64));
         self.phase = Phase::BelowLaplacianSearch(Search {
             from_z_steps: centre - half,
-            to_z_steps: centre + half,
+            to_z_steps: top,
             step_z_steps: step,
             next_z_steps: centre - half,
             samples: Vec::new(),
@@ -901,10 +1020,13 @@ impl SmartStack {
         let dz = self.s.stack.dz_steps;
         let half_stack = (n - 1) / 2;
         self.start_z_steps =
-            (self.predicted_z_steps - (half_stack * dz) as f64 - um_to_steps(self.s.undershoot_um))
+            (self.predicted_z_steps - (half_stack * dz) as f64 - self.steps(self.s.undershoot_um))
                 .round() as i64;
-        self.break_z_steps =
-            (self.predicted_z_steps + um_to_steps(self.s.break_above_um)).round() as i64;
+        let break_z = self.predicted_z_steps + self.steps(self.s.break_above_um);
+        self.break_z_steps = self
+            .ceiling_z_steps()
+            .map_or(break_z, |c| break_z.min(c))
+            .round() as i64;
         self.shots.clear();
         self.extensions = 0;
         if self.z_steps > self.start_z_steps {
@@ -1054,7 +1176,8 @@ impl SmartStack {
                     // Measured between the achromatic peak and the stain's accepted one.
                     stain_disagreement_um: self
                         .achromatic_peak_z_steps
-                        .map(|a| (a - peak) * NOMINAL_Z_STEP_UM),
+                        .map(|a| (a - peak) * self.s.z_step_um),
+                    strike_above_focus_steps: self.struck_z_steps.map(|z| z as f64 - peak),
                     focused: (self.at.x_steps, self.at.y_steps, peak),
                     focus_still_bytes: jpeg.then(|| {
                         self.shots[self.kept()]
@@ -1165,7 +1288,7 @@ impl SmartStack {
             // Featureless: the stain cannot be told from its noise here.
             return Ok(None);
         }
-        let apart_um = (verdict.peak_z_steps - stained.peak_z_steps) * NOMINAL_Z_STEP_UM;
+        let apart_um = (verdict.peak_z_steps - stained.peak_z_steps) * self.s.z_step_um;
         Ok((apart_um.abs() > self.s.depth_of_field_um).then_some((stained, apart_um)))
     }
 
@@ -1540,6 +1663,60 @@ mod tests {
                 .iter()
                 .any(|n| matches!(n, Note::Inform(t) if t.starts_with("judged by the stain"))),
             "{notes:?}"
+        );
+    }
+
+    #[test]
+    fn the_objective_meeting_the_slide_narrows_the_sweep_and_the_next_sites_stay_below() {
+        let mut m = machine();
+        let (from, to, _) = to_initial_sweep(&mut m);
+        assert_eq!((from, to), (-600, 2400));
+        // Struck at 1500 on the way up: the sweep runs again, as long, 10 µm below it.
+        let Step::MoveTo { z_steps, purpose } =
+            step(&mut m, Observation::Refused { z_steps: 1500 })
+        else {
+            panic!("below the narrowed sweep");
+        };
+        assert_eq!(purpose, Purpose::BelowInitialSweep);
+        assert!(
+            m.take_notes()
+                .iter()
+                .any(|n| matches!(n, Note::Warn(t) if t.contains("met the slide at z 1500"))),
+        );
+        let Step::Sweep {
+            from_z_steps,
+            to_z_steps,
+            ..
+        } = step(&mut m, Observation::Moved { z_steps })
+        else {
+            panic!("the narrowed sweep");
+        };
+        assert_eq!((from_z_steps, to_z_steps), (1300 - 3000, 1300));
+        // A second strike at this site fails it.
+        assert!(m.decide(Observation::Refused { z_steps: 1290 }).is_err());
+
+        // A site that learned the strike (500 steps above its focus) plans below it.
+        let memory = SiteMemory {
+            strike_above_focus_steps: Some(500.0),
+            ..SiteMemory::default()
+        };
+        let mut next = SmartStack::new(SmartStackSettings::improved(), 900, memory)
+            .unwrap_or_else(|e| panic!("{e}"));
+        let (_, top, _) = to_initial_sweep(&mut next);
+        assert_eq!(top, 900 + 500 - 200, "within 10 µm of the strike height");
+        // The clearance alone caps a sweep too: 20 µm above the start.
+        let mut s = SmartStackSettings::improved();
+        s.clearance_um = 20.0;
+        let mut tight = machine_with(s);
+        let (from, top, _) = to_initial_sweep(&mut tight);
+        assert_eq!((from, top), (1300 - 3000, 1300));
+        // The paper's procedure fails the site instead.
+        let mut paper = machine_with(SmartStackSettings::paper());
+        to_initial_sweep(&mut paper);
+        assert!(
+            paper
+                .decide(Observation::Refused { z_steps: 1500 })
+                .is_err()
         );
     }
 

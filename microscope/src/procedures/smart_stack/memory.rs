@@ -24,6 +24,13 @@ pub struct SiteMemory {
     /// disagreeing, µm (achromatic − stain): from then on stacks are judged by the stain.
     #[serde(default)]
     pub stain_disagreement_um: Option<f64>,
+    /// The least height above a site's focus at which the objective met the slide, steps:
+    /// no later command goes within a margin of it.
+    #[serde(default)]
+    pub strike_above_focus_steps: Option<f64>,
+    /// The z step the last full sweep's peak width implied, µm, and that peak's width, steps.
+    #[serde(default)]
+    pub z_step_implied: Option<(f64, f64)>,
 }
 
 impl SiteMemory {
@@ -135,6 +142,8 @@ mod tests {
             stage_speed_steps_per_s: None,
             peak_fwhm_steps: None,
             stain_disagreement_um: None,
+            strike_above_focus_steps: None,
+            z_step_implied: None,
         }
     }
 

@@ -67,6 +67,7 @@ pub fn smart_stack(
     let mut stills: Vec<TakenStill> = Vec::new();
     let result = drive(hw, &mut rec, s, &mut machine, &mut stills, memory);
     write_findings(&machine, rec.diag());
+    check_z_step(s, memory, &mut rec);
     match result {
         Ok(ending) => {
             if let Some(learned) = &ending.learned {
@@ -77,6 +78,13 @@ pub fn smart_stack(
                 memory.focused.push(learned.focused);
                 if let Some(apart) = learned.stain_disagreement_um {
                     memory.stain_disagreement_um = Some(apart);
+                }
+                if let Some(strike) = learned.strike_above_focus_steps {
+                    memory.strike_above_focus_steps = Some(
+                        memory
+                            .strike_above_focus_steps
+                            .map_or(strike, |s| s.min(strike)),
+                    );
                 }
                 if let Some(w) = rec
                     .diag()
@@ -136,103 +144,127 @@ fn drive(
                 Note::Warn(text) => rec.warn(text),
             }
         }
-        observation = match step? {
-            Step::MoveTo { z_steps, purpose } => {
-                let t0 = hw.clock.now_s();
-                let to = move_z(hw, rec, z_steps, purpose.as_str())?.z_steps;
-                // Where the move began, as `move_z` read and recorded it (no second request).
-                let from = rec.diag().moves.last().map_or(to, |m| m.from_z_steps);
-                let span = hw
-                    .stage
-                    .last_move_span_s()
-                    .unwrap_or((t0, hw.clock.now_s()));
-                if let Some(v) = speed_steps_per_s(to - from, span) {
-                    memory.stage_speed_steps_per_s = Some(v);
-                }
-                Observation::Moved { z_steps: to }
-            }
-            Step::Sweep {
-                from_z_steps,
-                to_z_steps,
-                purpose,
-                pace,
-            } => {
-                let pace = match pace {
-                    PaceRequest::Plan {
-                        peak_width_steps,
-                        frames,
-                        rerun,
-                    } => {
-                        // The slower of the stream now and what the last sweep got: the rate
-                        // falls with defocus and load.
-                        let rate = [hw.camera.preview_rate_hz(), swept_rate_hz]
-                            .into_iter()
-                            .flatten()
-                            .min_by(f64::total_cmp);
-                        Pace::plan(
-                            to_z_steps - from_z_steps,
-                            peak_width_steps,
-                            frames,
-                            rate,
-                            memory.stage_speed_steps_per_s,
-                            rerun,
-                        )
-                    }
-                    PaceRequest::Like { segment_steps } => Pace {
-                        segments: segment_steps.map_or(1, |l| {
-                            ((to_z_steps - from_z_steps).unsigned_abs() as f64 / l.max(1.0))
-                                .ceil()
-                                .clamp(1.0, f64::from(super::MAX_SWEEP_SEGMENTS))
-                                as u32
-                        }),
-                        ..Pace::CONTINUOUS
-                    },
-                };
-                let swept = sweep_paced(hw, rec, from_z_steps, to_z_steps, purpose.as_str(), pace)?;
-                if let Some(p) = swept.pace {
-                    swept_rate_hz = Some(p.frame_rate_hz());
-                    if let Some(v) = p.stage_speed_steps_per_s {
+        let step = step?;
+        if let Step::Done(ending) = step {
+            return Ok(ending);
+        }
+        let mut execute = || -> Result<Observation, ProcedureError> {
+            Ok(match step {
+                Step::MoveTo { z_steps, purpose } => {
+                    let t0 = hw.clock.now_s();
+                    let to = move_z(hw, rec, z_steps, purpose.as_str())?.z_steps;
+                    // Where the move began, as `move_z` read and recorded it (no second request).
+                    let from = rec.diag().moves.last().map_or(to, |m| m.from_z_steps);
+                    let span = hw
+                        .stage
+                        .last_move_span_s()
+                        .unwrap_or((t0, hw.clock.now_s()));
+                    if let Some(v) = speed_steps_per_s(to - from, span) {
                         memory.stage_speed_steps_per_s = Some(v);
                     }
-                    tracing::debug!(
-                        purpose = purpose.as_str(),
-                        segments = p.pace.segments,
-                        frames = p.frames,
-                        rate_hz = p.frame_rate_hz(),
-                        "swept"
-                    );
+                    Observation::Moved { z_steps: to }
                 }
-                Observation::Swept(swept)
-            }
-            Step::Sample { z_steps } => {
-                let at = move_z(hw, rec, z_steps, "laplacian search: step")?;
-                hw.clock.sleep(LAPLACIAN_SEARCH_SETTLE_S);
-                let frame = hw.camera.next_preview_frame()?;
-                let value = Metric::Laplacian.score_jpeg(&frame.jpeg, 1)?;
-                Observation::Sampled {
-                    sample: CurveSample {
-                        z_steps: z_steps as f64,
-                        value,
-                        t_s: frame.t_s,
-                    },
-                    z_steps: at.z_steps,
+                Step::Sweep {
+                    from_z_steps,
+                    to_z_steps,
+                    purpose,
+                    pace,
+                } => {
+                    let pace = match pace {
+                        PaceRequest::Plan {
+                            peak_width_steps,
+                            frames,
+                            rerun,
+                        } => {
+                            // The slower of the stream now and what the last sweep got: the rate
+                            // falls with defocus and load.
+                            let rate = [hw.camera.preview_rate_hz(), swept_rate_hz]
+                                .into_iter()
+                                .flatten()
+                                .min_by(f64::total_cmp);
+                            Pace::plan(
+                                to_z_steps - from_z_steps,
+                                peak_width_steps,
+                                frames,
+                                rate,
+                                memory.stage_speed_steps_per_s,
+                                rerun,
+                            )
+                        }
+                        PaceRequest::Like { segment_steps } => Pace {
+                            segments: segment_steps.map_or(1, |l| {
+                                ((to_z_steps - from_z_steps).unsigned_abs() as f64 / l.max(1.0))
+                                    .ceil()
+                                    .clamp(1.0, f64::from(super::MAX_SWEEP_SEGMENTS))
+                                    as u32
+                            }),
+                            ..Pace::CONTINUOUS
+                        },
+                    };
+                    let swept =
+                        sweep_paced(hw, rec, from_z_steps, to_z_steps, purpose.as_str(), pace)?;
+                    if let Some(p) = swept.pace {
+                        swept_rate_hz = Some(p.frame_rate_hz());
+                        if let Some(v) = p.stage_speed_steps_per_s {
+                            memory.stage_speed_steps_per_s = Some(v);
+                        }
+                        tracing::debug!(
+                            purpose = purpose.as_str(),
+                            segments = p.pace.segments,
+                            frames = p.frames,
+                            rate_hz = p.frame_rate_hz(),
+                            "swept"
+                        );
+                    }
+                    Observation::Swept(swept)
                 }
-            }
-            Step::Capture {
+                Step::Sample { z_steps } => {
+                    let at = move_z(hw, rec, z_steps, "laplacian search: step")?;
+                    hw.clock.sleep(LAPLACIAN_SEARCH_SETTLE_S);
+                    let frame = hw.camera.next_preview_frame()?;
+                    let value = Metric::Laplacian.score_jpeg(&frame.jpeg, 1)?;
+                    Observation::Sampled {
+                        sample: CurveSample {
+                            z_steps: z_steps as f64,
+                            value,
+                            t_s: frame.t_s,
+                        },
+                        z_steps: at.z_steps,
+                    }
+                }
+                Step::Capture {
+                    z_steps,
+                    moving,
+                    laplacian,
+                } => {
+                    if moving {
+                        move_z(hw, rec, z_steps, "stack: step up")?;
+                    }
+                    hw.clock.sleep(s.stack.settle_s);
+                    Observation::Captured(shoot(hw, rec, s, laplacian, stills)?)
+                }
+                Step::Retake { laplacian } => {
+                    Observation::Captured(shoot(hw, rec, s, laplacian, stills)?)
+                }
+                // Returned before `execute` runs.
+                Step::Done(_) => {
+                    return Err(ProcedureError::Measurement(
+                        "a finished site has no step".into(),
+                    ));
+                }
+            })
+        };
+        observation = match execute() {
+            Ok(o) => o,
+            // The objective met the slide and the stage stopped: the machine narrows its plan
+            // (or, where it cannot, fails the site with this error).
+            Err(ProcedureError::Hardware(crate::hardware::HardwareError::Collision {
                 z_steps,
-                moving,
-                laplacian,
-            } => {
-                if moving {
-                    move_z(hw, rec, z_steps, "stack: step up")?;
-                }
-                hw.clock.sleep(s.stack.settle_s);
-                Observation::Captured(shoot(hw, rec, s, laplacian, stills)?)
+            })) => {
+                tracing::warn!(z_steps, "the objective met the slide");
+                Observation::Refused { z_steps }
             }
-            Step::Retake { laplacian } => {
-                Observation::Captured(shoot(hw, rec, s, laplacian, stills)?)
-            }
-            Step::Done(ending) => return Ok(ending),
+            Err(e) => return Err(e),
         };
     }
 }
@@ -296,6 +328,58 @@ fn shoot(
         stain,
         capture_failure,
     })
+}
+
+/// A full sweep (at least [`Z_STEP_CHECK_RANGE_FWHMS`] expected peak widths) with a clear peak
+/// measures the peak's width in steps; the expected width in µm over it is the step the stage
+/// really makes. Every later record carries the check; the site that first finds it suspect warns.
+fn check_z_step(s: &SmartStackSettings, memory: &mut SiteMemory, rec: &mut Recorder) {
+    let measured = rec.diag().initial_sweep.as_ref().and_then(|c| {
+        let range_steps = (c.to_z_steps - c.from_z_steps).unsigned_abs() as f64;
+        let expected_steps = s.expected_peak_fwhm_um / s.z_step_um;
+        let width_steps = c.fwhm_um? / super::NOMINAL_Z_STEP_UM;
+        (c.clear
+            && range_steps >= Z_STEP_CHECK_RANGE_FWHMS * expected_steps
+            && width_steps.is_finite()
+            && width_steps > 0.0)
+            .then_some((s.expected_peak_fwhm_um / width_steps, width_steps))
+    });
+    let was_suspect = memory
+        .z_step_implied
+        .is_some_and(|(implied, _)| z_step_suspect(implied, s.z_step_um));
+    if let Some(m) = measured {
+        memory.z_step_implied = Some(m);
+    }
+    let Some((implied_um, peak_fwhm_steps)) = memory.z_step_implied else {
+        return;
+    };
+    let suspect = z_step_suspect(implied_um, s.z_step_um);
+    if suspect && !was_suspect {
+        rec.warn(format!(
+            "the z step looks like {implied_um:.3} µm, not the configured {} µm: the JPEG-size \
+             peak is {peak_fwhm_steps:.0} steps wide where {} µm is expected; check the stage's \
+             z_step_um (clearances and sweep ranges in µm are off by as much)",
+            s.z_step_um, s.expected_peak_fwhm_um
+        ));
+    }
+    rec.diag().z_step = Some(bloodscan_protocol::ZStepCheck {
+        configured_um: s.z_step_um,
+        implied_um,
+        peak_fwhm_steps,
+        suspect,
+    });
+}
+
+/// A sweep covers at least this many expected peak widths before its width is trusted (a
+/// shorter one reads its background on the peak's skirt, and the peak narrower).
+const Z_STEP_CHECK_RANGE_FWHMS: f64 = 5.0;
+
+/// Whether an implied z step is beyond what slides and objectives explain: steps half as large
+/// again as configured (commands reach further than the agent believes: the dangerous way), or
+/// under 0.4 of it (a 40× dry objective's peak is 1.6 times as wide as the 100× oil's).
+fn z_step_suspect(implied_um: f64, configured_um: f64) -> bool {
+    let ratio = implied_um / configured_um;
+    !(0.4..=1.5).contains(&ratio)
 }
 
 /// Copies what the machine found into the site's record, whatever the ending: only the

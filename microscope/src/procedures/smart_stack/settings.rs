@@ -25,6 +25,9 @@ pub struct Improvements {
     /// the phase term of weakly stained cells); where they disagree by more than the depth of
     /// field, judge by the stain, here and at the next sites.
     pub stain_aware: bool,
+    /// Keep every command below the last known focus plus the clearance, and let the
+    /// objective meeting the slide narrow the sweep instead of failing the site.
+    pub z_envelope: bool,
 }
 
 impl Improvements {
@@ -36,6 +39,7 @@ impl Improvements {
         accept_central_three: false,
         sparse_fallback: false,
         stain_aware: false,
+        z_envelope: false,
     };
     /// All of them.
     pub const ALL: Improvements = Improvements {
@@ -45,6 +49,7 @@ impl Improvements {
         accept_central_three: true,
         sparse_fallback: true,
         stain_aware: true,
+        z_envelope: true,
     };
 }
 
@@ -74,6 +79,10 @@ pub struct SmartStackSettings {
     /// The JPEG-size peak's expected width (FWHM), µm: sweeps are paced to put enough preview
     /// frames across it (the paper's ~25 µm on blood at 100×), narrowed to what a sweep shows.
     pub expected_peak_fwhm_um: f64,
+    /// The stage's z step as configured, µm: every height in µm here becomes steps with it.
+    pub z_step_um: f64,
+    /// How far above the last known focus a command may go, µm (with `z_envelope`).
+    pub clearance_um: f64,
     /// The objective's depth of field, µm (100×/1.25 oil: 0.55): measures whose peaks differ by
     /// more disagree about focus.
     pub depth_of_field_um: f64,
@@ -113,6 +122,8 @@ impl SmartStackSettings {
             criteria: PeakCriteria::default(),
             expected_peak_fwhm_um: 25.0,
             depth_of_field_um: 0.55,
+            z_step_um: crate::device::OPENFLEXURE_Z_STEP_UM,
+            clearance_um: crate::device::DEFAULT_Z_CLEARANCE_UM,
             fit_order: 4,
             min_similarity: 0.6,
             approach_margin_steps: 400,
@@ -143,6 +154,8 @@ impl SmartStackSettings {
             ("break_above_um", self.break_above_um),
             ("expected_peak_fwhm_um", self.expected_peak_fwhm_um),
             ("depth_of_field_um", self.depth_of_field_um),
+            ("z_step_um", self.z_step_um),
+            ("clearance_um", self.clearance_um),
         ];
         for (name, v) in positive {
             if !(v.is_finite() && v > 0.0) {

@@ -956,7 +956,13 @@ impl JobStore for PostgresJobStore {
                     s.x_steps, s.y_steps, s.sharpest_index, s.fitted_peak_z_steps, s.modelled_s,
                     (s.diagnostics_json::jsonb ->> 'restarts')::bigint AS restarts,
                     (s.diagnostics_json::jsonb ->> 'lag_steps')::float8 AS lag_steps,
-                    (j.spec_json::jsonb -> 'stack' ->> 'images')::bigint AS images
+                    (j.spec_json::jsonb -> 'stack' ->> 'images')::bigint AS images,
+                    (s.diagnostics_json::jsonb -> 'z_step' ->> 'suspect')::boolean
+                        AS z_step_suspect,
+                    (s.diagnostics_json::jsonb -> 'z_step' ->> 'implied_um')::float8
+                        AS z_step_implied_um,
+                    (s.diagnostics_json::jsonb -> 'z_step' ->> 'configured_um')::float8
+                        AS z_step_configured_um
                FROM stacks s
                JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
                JOIN microscopes m ON m.id = a.microscope_id

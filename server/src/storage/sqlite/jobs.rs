@@ -668,7 +668,11 @@ impl JobStore for SqliteJobStore {
                     s.x_steps, s.y_steps, s.sharpest_index, s.fitted_peak_z_steps, s.modelled_s,
                     json_extract(s.diagnostics_json, '$.restarts') AS restarts,
                     json_extract(s.diagnostics_json, '$.lag_steps') AS lag_steps,
-                    json_extract(j.spec_json, '$.stack.images') AS images
+                    json_extract(j.spec_json, '$.stack.images') AS images,
+                    json_extract(s.diagnostics_json, '$.z_step.suspect') = 1 AS z_step_suspect,
+                    json_extract(s.diagnostics_json, '$.z_step.implied_um') AS z_step_implied_um,
+                    json_extract(s.diagnostics_json, '$.z_step.configured_um')
+                        AS z_step_configured_um
                FROM stacks s
                JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
                JOIN microscopes m ON m.id = a.microscope_id
