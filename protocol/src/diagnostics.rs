@@ -122,6 +122,21 @@ pub struct ZStepCheck {
     pub suspect: bool,
 }
 
+/// Where a site's focus procedure spent its time, s on the procedure clock.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(deny_unknown_fields)]
+pub struct TimeSpent {
+    /// Sweeps and the stepwise Laplacian search, with their approach to the start.
+    pub sweeps_s: f64,
+    /// Stills: each stack image's step up, settle, capture and the preview frame after it.
+    pub stills_s: f64,
+    /// Other z moves: below a range, to the stack start, reversals.
+    pub z_moves_s: f64,
+    /// Deciding: the procedure's own computation (modelled as none on the simulator's clock).
+    pub decisions_s: f64,
+}
+
 /// One image of a z-stack.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -260,6 +275,9 @@ pub struct StackDiagnostics {
     /// (absent until a sweep has measured it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub z_step: Option<ZStepCheck>,
+    /// Where the procedure's modelled time went (absent for procedures that do not say).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub time_spent: Option<TimeSpent>,
     /// Modelled (procedure-clock) duration, s.
     pub modelled_s: f64,
     /// Wall-clock duration of the computation, s.
@@ -290,6 +308,7 @@ impl StackDiagnostics {
             warnings: Vec::new(),
             notes: Vec::new(),
             z_step: None,
+            time_spent: None,
             modelled_s: 0.0,
             wall_s: 0.0,
             error: None,

@@ -26,6 +26,6 @@ pub mod mosaic;
 pub use api::DEFAULT_MAX_FAILED_SITES_IN_A_ROW;
 pub use diagnostics::{
     CurveRecord, CurveSample, Decision, FinalIx, FitRecord, MoveRecord, RecordIx, StackDiagnostics,
-    StackImage, StackOutcome, SweepPace, ZStepCheck,
+    StackImage, StackOutcome, SweepPace, TimeSpent, ZStepCheck,
 };
 pub use method::{Method, SavePolicy};

@@ -39,6 +39,7 @@ fn record() -> StackDiagnostics {
         warnings: vec!["a warning".into()],
         notes: vec!["a note".into()],
         z_step: None,
+        time_spent: None,
         modelled_s: 12.5,
         wall_s: 0.01,
         error: None,

@@ -221,6 +221,7 @@ fn diagnostics(images: usize) -> StackDiagnostics {
         warnings: vec![],
         notes: vec![],
         z_step: None,
+        time_spent: None,
         modelled_s: 30.0,
         wall_s: 0.0,
         error: None,

@@ -178,6 +178,25 @@ pub struct StackRow {
     pub modelled_s: f64,
     /// Modelled duration of the focus procedure alone, s.
     pub procedure_s: f64,
+    /// Where the procedure's time went (procedures that say).
+    pub time_spent: Option<bloodscan_protocol::TimeSpent>,
+}
+
+/// Mean modelled time per site by what it was spent on, s.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct SiteTime {
+    /// Moving x/y to the site (and whatever the scan does between sites).
+    pub xy_move_s: f64,
+    /// Sweeps and the Laplacian search.
+    pub sweeps_s: f64,
+    /// Stack stills: step up, settle, capture, preview frame.
+    pub stills_s: f64,
+    /// Other z moves.
+    pub z_moves_s: f64,
+    /// Decisions.
+    pub decisions_s: f64,
+    /// The rest of the procedure (procedures that give no breakdown).
+    pub other_s: f64,
 }
 
 /// Median, 95th percentile and maximum.
@@ -236,6 +255,8 @@ pub struct Summary {
     pub procedure_s_sd: f64,
     /// A 10 × 10 scan of these stacks at that rate, minutes.
     pub modelled_min_per_10x10_scan: f64,
+    /// Where a site's time goes, mean per site.
+    pub time_per_site: SiteTime,
     /// Images per stack.
     pub images: usize,
     /// Their spacing, steps.
@@ -449,6 +470,7 @@ pub fn evaluate_via(
             warnings: d.warnings.len(),
             modelled_s: now - t_prev,
             procedure_s: d.modelled_s,
+            time_spent: d.time_spent.clone(),
         });
         t_prev = now;
         diags.push(d.clone());
@@ -539,6 +561,37 @@ fn flagged(d: &StackDiagnostics) -> bool {
     d.outcome != StackOutcome::Accepted || !d.warnings.is_empty()
 }
 
+/// The mean time per site by what it went on.
+fn site_time(rows: &[StackRow]) -> SiteTime {
+    let n = rows.len().max(1) as f64;
+    let mut t = SiteTime::default();
+    for r in rows {
+        t.xy_move_s += (r.modelled_s - r.procedure_s).max(0.0);
+        match &r.time_spent {
+            Some(s) => {
+                t.sweeps_s += s.sweeps_s;
+                t.stills_s += s.stills_s;
+                t.z_moves_s += s.z_moves_s;
+                t.decisions_s += s.decisions_s;
+                let known = s.sweeps_s + s.stills_s + s.z_moves_s + s.decisions_s;
+                t.other_s += (r.procedure_s - known).max(0.0);
+            }
+            None => t.other_s += r.procedure_s,
+        }
+    }
+    for v in [
+        &mut t.xy_move_s,
+        &mut t.sweeps_s,
+        &mut t.stills_s,
+        &mut t.z_moves_s,
+        &mut t.decisions_s,
+        &mut t.other_s,
+    ] {
+        *v /= n;
+    }
+    t
+}
+
 fn summarise(
     method: EvalMethod,
     rows: &[StackRow],
@@ -621,6 +674,7 @@ fn summarise(
         procedure_s_mean,
         procedure_s_sd,
         modelled_min_per_10x10_scan: modelled_s_per_site * 100.0 / 60.0,
+        time_per_site: site_time(rows),
         images,
         dz_steps: shape.dz_steps,
         depth_of_field_um: dof,
@@ -704,7 +758,7 @@ pub fn summary_table(summaries: &[Summary]) -> String {
         }
     }
     type Row = (&'static str, fn(&Summary) -> String);
-    let rows: [Row; 9] = [
+    let rows: [Row; 10] = [
         ("stacks", |s| s.stacks.to_string()),
         ("sharpest image in the central three", |s| {
             pct(s.central_three_fraction)
@@ -729,6 +783,20 @@ pub fn summary_table(summaries: &[Summary]) -> String {
         ("10 × 10 scan of these stacks, modelled", |s| {
             format!("{:.0} min", s.modelled_min_per_10x10_scan)
         }),
+        (
+            "per site: xy move · sweeps · stills · z moves · other",
+            |s| {
+                let t = &s.time_per_site;
+                format!(
+                    "{:.1} · {:.1} · {:.1} · {:.1} · {:.1} s",
+                    t.xy_move_s,
+                    t.sweeps_s,
+                    t.stills_s,
+                    t.z_moves_s,
+                    t.other_s + t.decisions_s
+                )
+            },
+        ),
     ];
     // The corner names the stack: images × spacing.
     let mut table = summaries.first().map_or_else(

@@ -88,14 +88,14 @@ pub fn run(
 /// sites, modelled minutes per 10 × 10 scan and per site.
 pub fn table(rows: &[SuiteRow]) -> String {
     let mut t = String::from(
-        "| scenario | centred | exact centre | p95 µm | max µm | unflagged | accepted out of focus | flagged | failed | no sample | min/scan | s/site |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| scenario | centred | exact centre | p95 µm | max µm | unflagged | accepted out of focus | flagged | failed | no sample | min/scan | s/site | xy · sweeps · stills · z moves · other s |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let s = &r.summary;
         let _ = writeln!(
             t,
-            "| {} | {:.1} % | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} |",
+            "| {} | {:.1} % | {:.1} % | {} | {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} · {:.1} · {:.1} · {:.1} · {:.1} |",
             r.scenario,
             100.0 * s.central_three_fraction,
             100.0 * s.exact_centre_fraction,
@@ -108,6 +108,11 @@ pub fn table(rows: &[SuiteRow]) -> String {
             s.no_sample,
             s.modelled_min_per_10x10_scan,
             s.modelled_s_per_site,
+            s.time_per_site.xy_move_s,
+            s.time_per_site.sweeps_s,
+            s.time_per_site.stills_s,
+            s.time_per_site.z_moves_s,
+            s.time_per_site.other_s + s.time_per_site.decisions_s,
         );
     }
     t

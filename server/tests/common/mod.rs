@@ -381,6 +381,7 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
             warnings: vec![],
             notes: vec![],
             z_step: None,
+            time_spent: None,
             modelled_s: 12.5,
             wall_s: 0.1,
             error: None,

@@ -23,6 +23,12 @@ use crate::procedures::{
     FRAMES_ACROSS_EXPECTED_PEAK, FRAMES_ACROSS_PEAK, NOMINAL_Z_STEP_UM, ProcedureError, Sweep,
 };
 
+/// A site skips its sweep when the last this many sites' fitted peaks agreed with the
+/// neighbour prediction…
+const SKIP_SWEEP_SITES: usize = 3;
+/// …within this, µm (about twice the prediction's own scatter on a smooth slide).
+const SKIP_SWEEP_AGREE_UM: f64 = 1.0;
+
 /// Margin kept below where the objective met the slide, µm.
 const STRIKE_MARGIN_UM: f64 = 10.0;
 
@@ -242,6 +248,9 @@ pub struct Learned {
     pub stain_disagreement_um: Option<f64>,
     /// How far above this site's focus the objective met the slide, steps, where it did.
     pub strike_above_focus_steps: Option<f64>,
+    /// How far the fitted peak lay from the neighbour prediction before the sweep, steps
+    /// (none without one, or for a Laplacian-judged stack).
+    pub prediction_error_steps: Option<f64>,
 }
 
 /// A note for the site's record, in the order decided.
@@ -358,6 +367,10 @@ pub struct SmartStack {
     achromatic_peak_z_steps: Option<f64>,
     /// Where the objective met the slide at this site, steps.
     struck_z_steps: Option<i64>,
+    /// Whether this site has swept (false while a skipped sweep's stack is judged).
+    swept: bool,
+    /// The neighbour prediction of focus here before any sweep, steps.
+    plane_prediction: Option<f64>,
 }
 
 /// A curve's µm (nominal steps, the focus crate's space) back to steps.
@@ -407,6 +420,8 @@ impl SmartStack {
             peak_width_steps,
             achromatic_peak_z_steps: None,
             struck_z_steps: None,
+            swept: false,
+            plane_prediction: None,
         })
     }
 
@@ -626,6 +641,12 @@ impl SmartStack {
         self.at = at;
         self.z_steps = at.z_steps;
         self.range_um = self.s.sweep_range_um;
+        self.plane_prediction = self
+            .s
+            .improvements
+            .surface_prediction
+            .then(|| self.memory.predict_next(at.x_steps, at.y_steps))
+            .flatten();
         if self.s.improvements.surface_prediction
             && let Some(z) = self.memory.predict_z(at.x_steps, at.y_steps)
         {
@@ -638,6 +659,15 @@ impl SmartStack {
             );
             self.decide_note(text);
         }
+        if let Some(step) = self.skip_sweep() {
+            return step;
+        }
+        self.plan_initial_sweep()
+    }
+
+    /// The initial sweep over `range_um` around `centre_z_steps`, below the ceiling.
+    fn plan_initial_sweep(&mut self) -> Step {
+        self.swept = true;
         let half = self.steps(self.range_um / 2.0);
         let mut lo = (self.centre_z_steps - half).round() as i64;
         let mut hi = (self.centre_z_steps + half).round() as i64;
@@ -661,6 +691,39 @@ impl SmartStack {
             z_steps: lo - self.s.approach_margin_steps,
             purpose: Purpose::BelowInitialSweep,
         }
+    }
+
+    /// No sweep where the focal surface is known: when the last [`SKIP_SWEEP_SITES`] sites'
+    /// fitted peaks all lay within [`SKIP_SWEEP_AGREE_UM`] of what the neighbour prediction
+    /// said before their sweeps, the stack goes straight to the prediction (judged by what the
+    /// last sites were judged by). A stack that then misses focus sweeps after all.
+    fn skip_sweep(&mut self) -> Option<Step> {
+        if !(self.s.improvements.skip_sweep && self.s.improvements.surface_prediction) {
+            return None;
+        }
+        let errors = &self.memory.prediction_errors_steps;
+        let agree = self.steps(SKIP_SWEEP_AGREE_UM);
+        let recent = errors.get(errors.len().checked_sub(SKIP_SWEEP_SITES)?..)?;
+        if !recent.iter().all(|e| e.is_some_and(|e| e <= agree)) {
+            return None;
+        }
+        let predicted = self.plane_prediction?;
+        let worst = recent.iter().flatten().copied().fold(0.0, f64::max) * self.s.z_step_um;
+        self.decide_note(format!(
+            "the last {SKIP_SWEEP_SITES} sites' fitted peaks lay within {worst:.2} µm of the \
+             focal-surface prediction: no sweep, the stack goes to its prediction z \
+             {predicted:.0}"
+        ));
+        self.metric = match self.memory.stain_disagreement_um {
+            Some(_) if self.s.improvements.stain_aware => StackMetric::Stain,
+            _ => StackMetric::JpegSize,
+        };
+        self.reference = None;
+        // No sweep to vouch for the stack: it must also look as sharp as the last sites did.
+        self.sweep_weak = Some("no sweep".into());
+        self.predicted_z_steps = predicted;
+        self.sweep_prediction_z_steps = predicted;
+        Some(self.begin_attempt())
     }
 
     fn initial_sweep(&mut self, sweep: Sweep, rerun: bool) -> Result<Step, ProcedureError> {
@@ -1161,6 +1224,43 @@ impl SmartStack {
             self.accept(&verdict)?;
             return Ok(self.done(StackOutcome::Unverified, None));
         }
+        if !self.swept
+            && verdict.next == Next::Accept
+            && self.s.improvements.accept_central_three
+            && self.extensions == 0
+        {
+            // Placed by prediction alone, the stack is re-centred on a peak an image low (one
+            // image below, from below) rather than accepted off-centre: the time the skipped
+            // sweep saved pays for it.
+            let centre = self.shots[self.shots.len() / 2].z_steps as f64;
+            let dz = self.s.stack.dz_steps as f64;
+            if verdict.peak_z_steps < centre - 0.5 * dz {
+                verdict.next = Next::ExtendDown(
+                    format!(
+                        "fitted peak z {:.0} below the centre image z {centre:.0} of a predicted \
+                         stack: re-centre",
+                        verdict.peak_z_steps
+                    ),
+                    1,
+                );
+            }
+        }
+        if !self.swept && matches!(verdict.next, Next::Restart(..) | Next::Elsewhere(_)) {
+            // The prediction missed: the site's ordinary procedure, sweep first.
+            let why = match &verdict.next {
+                Next::Restart(why, _) | Next::Elsewhere(why) => why.clone(),
+                _ => String::new(),
+            };
+            self.inform(format!(
+                "the stack at the predicted height missed focus ({why}): sweeping after all"
+            ));
+            self.shots.clear();
+            self.centre_z_steps = self.predicted_z_steps;
+            self.range_um = self.s.min_sweep_range_um;
+            self.sweep_weak = None;
+            self.metric = StackMetric::JpegSize;
+            return Ok(self.plan_initial_sweep());
+        }
         match verdict.next.clone() {
             Next::Accept => {
                 self.accept(&verdict)?;
@@ -1178,6 +1278,11 @@ impl SmartStack {
                         .achromatic_peak_z_steps
                         .map(|a| (a - peak) * self.s.z_step_um),
                     strike_above_focus_steps: self.struck_z_steps.map(|z| z as f64 - peak),
+                    // A Laplacian site's stack is judged by what a skipped sweep cannot use.
+                    prediction_error_steps: self
+                        .plane_prediction
+                        .filter(|_| self.metric != StackMetric::Laplacian)
+                        .map(|p| (peak - p).abs()),
                     focused: (self.at.x_steps, self.at.y_steps, peak),
                     focus_still_bytes: jpeg.then(|| {
                         self.shots[self.kept()]
@@ -1718,6 +1823,110 @@ mod tests {
                 .decide(Observation::Refused { z_steps: 1500 })
                 .is_err()
         );
+    }
+
+    /// A memory of five focused sites on a flat slide at FOCUS whose last `agreeing` sites'
+    /// fitted peaks lay within a step of the prediction.
+    fn agreeing_memory(agreeing: usize) -> SiteMemory {
+        let mut errors = vec![None; 3];
+        errors.extend(std::iter::repeat_n(Some(1.0), agreeing));
+        SiteMemory {
+            focused: vec![
+                (0, 0, FOCUS_Z_STEPS),
+                (1000, 0, FOCUS_Z_STEPS),
+                (0, 1000, FOCUS_Z_STEPS),
+                (1000, 1000, FOCUS_Z_STEPS),
+                (2000, 1000, FOCUS_Z_STEPS),
+            ],
+            prediction_errors_steps: errors,
+            ..SiteMemory::default()
+        }
+    }
+
+    #[test]
+    fn a_site_whose_neighbours_agreed_with_the_prediction_skips_its_sweep() {
+        let mut m = SmartStack::new(SmartStackSettings::improved(), 900, agreeing_memory(3))
+            .unwrap_or_else(|e| panic!("{e}"));
+        // Straight below the predicted stack, then up to its start: no sweep.
+        let Step::MoveTo { z_steps, purpose } = step(
+            &mut m,
+            Observation::Started {
+                at: Steps3::z(1040),
+            },
+        ) else {
+            panic!("a move");
+        };
+        assert_eq!(purpose, Purpose::BelowRestartedStack);
+        let Step::MoveTo { z_steps, purpose } = step(&mut m, Observation::Moved { z_steps }) else {
+            panic!("to the stack start");
+        };
+        assert_eq!(purpose, Purpose::ToStackStart);
+        assert!((z_steps - 957).abs() <= 2, "stack start {z_steps}");
+        let first = step(&mut m, Observation::Moved { z_steps });
+        let (end, notes) = run_with_stain(
+            &mut m,
+            first,
+            |z| curve(z, FOCUS_Z_STEPS, 0.8, 1.5),
+            |_| None,
+        );
+        assert_eq!(end.outcome, StackOutcome::Accepted, "{notes:?}");
+        assert!(m.findings().initial_sweep.is_none(), "no sweep was run");
+        assert!(
+            notes
+                .iter()
+                .any(|n| matches!(n, Note::Decide(t) if t.contains("no sweep"))),
+            "{notes:?}"
+        );
+        assert_eq!(
+            end.learned
+                .and_then(|l| l.prediction_error_steps)
+                .map(f64::round),
+            Some(0.0)
+        );
+    }
+
+    #[test]
+    fn a_predicted_stack_that_misses_sweeps_after_all_and_two_agreeing_sites_are_not_enough() {
+        // Focus 200 steps (10 µm) above where the neighbours say: the stack is featureless.
+        let mut m = SmartStack::new(SmartStackSettings::improved(), 900, agreeing_memory(3))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let Step::MoveTo { z_steps, .. } = step(
+            &mut m,
+            Observation::Started {
+                at: Steps3::z(1040),
+            },
+        ) else {
+            panic!("a move");
+        };
+        let Step::MoveTo { z_steps, .. } = step(&mut m, Observation::Moved { z_steps }) else {
+            panic!("to the stack start");
+        };
+        let mut next = step(&mut m, Observation::Moved { z_steps });
+        while let Step::Capture { z_steps, .. } = next {
+            next = captured(&mut m, z_steps, 5_000.0 + (z_steps % 3) as f64);
+        }
+        assert!(
+            m.take_notes()
+                .iter()
+                .any(|n| matches!(n, Note::Inform(t) if t.contains("sweeping after all"))),
+        );
+        let Step::MoveTo { purpose, .. } = next else {
+            panic!("{next:?}");
+        };
+        assert_eq!(purpose, Purpose::BelowInitialSweep);
+        assert_eq!(m.findings().restarts, 0, "falling back is not a restart");
+
+        let mut two = SmartStack::new(SmartStackSettings::improved(), 900, agreeing_memory(2))
+            .unwrap_or_else(|e| panic!("{e}"));
+        let Step::MoveTo { purpose, .. } = step(
+            &mut two,
+            Observation::Started {
+                at: Steps3::z(1040),
+            },
+        ) else {
+            panic!("a move");
+        };
+        assert_eq!(purpose, Purpose::BelowInitialSweep);
     }
 
     #[test]

@@ -31,6 +31,11 @@ pub struct SiteMemory {
     /// The z step the last full sweep's peak width implied, µm, and that peak's width, steps.
     #[serde(default)]
     pub z_step_implied: Option<(f64, f64)>,
+    /// How far each site's fitted peak lay from the neighbour prediction made before its sweep,
+    /// steps (none where there was no prediction, or the site was not accepted): what lets a
+    /// site skip its sweep.
+    #[serde(default)]
+    pub prediction_errors_steps: Vec<Option<f64>>,
 }
 
 impl SiteMemory {
@@ -144,6 +149,7 @@ mod tests {
             stain_disagreement_um: None,
             strike_above_focus_steps: None,
             z_step_implied: None,
+            prediction_errors_steps: Vec::new(),
         }
     }
 

@@ -76,6 +76,10 @@ pub fn smart_stack(
                         Some(memory.offset_steps.map_or(seen, |o| 0.5 * o + 0.5 * seen));
                 }
                 memory.focused.push(learned.focused);
+                push_bounded(
+                    &mut memory.prediction_errors_steps,
+                    learned.prediction_error_steps,
+                );
                 if let Some(apart) = learned.stain_disagreement_um {
                     memory.stain_disagreement_um = Some(apart);
                 }
@@ -100,6 +104,10 @@ pub fn smart_stack(
                 if let Some(bytes) = learned.focus_still_bytes {
                     memory.focus_still_bytes.push(bytes);
                 }
+            }
+            if ending.learned.is_none() {
+                // A site not accepted breaks the run of agreeing predictions.
+                push_bounded(&mut memory.prediction_errors_steps, None);
             }
             // The final stack's stills, each with its record (a retaken or dropped still is
             // not among them).
@@ -135,8 +143,12 @@ fn drive(
     };
     // The rate the last sweep got, Hz: the stream as this site has found it.
     let mut swept_rate_hz: Option<f64> = None;
+    let mut spent = bloodscan_protocol::TimeSpent::default();
     loop {
+        let t_decide = hw.clock.now_s();
         let step = machine.decide(observation);
+        spent.decisions_s += hw.clock.now_s() - t_decide;
+        rec.diag().time_spent = Some(spent.clone());
         for note in machine.take_notes() {
             match note {
                 Note::Decide(text) => rec.decide(hw.clock, text),
@@ -148,6 +160,12 @@ fn drive(
         if let Step::Done(ending) = step {
             return Ok(ending);
         }
+        let t_step = hw.clock.now_s();
+        let kind = match step {
+            Step::Sweep { .. } | Step::Sample { .. } => 0,
+            Step::Capture { .. } | Step::Retake { .. } => 1,
+            _ => 2,
+        };
         let mut execute = || -> Result<Observation, ProcedureError> {
             Ok(match step {
                 Step::MoveTo { z_steps, purpose } => {
@@ -254,7 +272,15 @@ fn drive(
                 }
             })
         };
-        observation = match execute() {
+        let executed = execute();
+        let dt = hw.clock.now_s() - t_step;
+        match kind {
+            0 => spent.sweeps_s += dt,
+            1 => spent.stills_s += dt,
+            _ => spent.z_moves_s += dt,
+        }
+        rec.diag().time_spent = Some(spent.clone());
+        observation = match executed {
             Ok(o) => o,
             // The objective met the slide and the stage stopped: the machine narrows its plan
             // (or, where it cannot, fails the site with this error).
@@ -328,6 +354,14 @@ fn shoot(
         stain,
         capture_failure,
     })
+}
+
+/// Appends `v`, keeping the last few (a scan's memory is persisted after every site).
+fn push_bounded<T>(values: &mut Vec<T>, v: T) {
+    const KEEP: usize = 8;
+    values.push(v);
+    let excess = values.len().saturating_sub(KEEP);
+    values.drain(..excess);
 }
 
 /// A full sweep (at least [`Z_STEP_CHECK_RANGE_FWHMS`] expected peak widths) with a clear peak

@@ -28,6 +28,9 @@ pub struct Improvements {
     /// Keep every command below the last known focus plus the clearance, and let the
     /// objective meeting the slide narrow the sweep instead of failing the site.
     pub z_envelope: bool,
+    /// Skip the sweeps where the last sites' fitted peaks agreed with the focal-surface
+    /// prediction (with `surface_prediction`), sweeping only when that stack misses.
+    pub skip_sweep: bool,
 }
 
 impl Improvements {
@@ -40,6 +43,7 @@ impl Improvements {
         sparse_fallback: false,
         stain_aware: false,
         z_envelope: false,
+        skip_sweep: false,
     };
     /// All of them.
     pub const ALL: Improvements = Improvements {
@@ -50,6 +54,7 @@ impl Improvements {
         sparse_fallback: true,
         stain_aware: true,
         z_envelope: true,
+        skip_sweep: true,
     };
 }
 
