@@ -174,17 +174,24 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
         seconds.iter().sum::<f64>() / seconds.len().max(1) as f64
     );
     assert_eq!(results.len(), 9, "{report:#?}");
+    // The first sites sweep; later ones may skip it where their neighbours' peaks agreed
+    // with the focal-surface prediction.
+    assert!(
+        results[..3].iter().all(|r| r.diagnostics.initial_sweep.is_some()),
+        "{report:#?}"
+    );
     for r in results {
         let d = &r.diagnostics;
         assert_eq!(d.outcome, StackOutcome::Accepted, "{report:#?}");
         let z = d.focused_z_steps().unwrap();
         assert!((z - focus_z).abs() <= DOF_STEPS, "{report:#?}");
-        let sweep = d.initial_sweep.as_ref().unwrap();
-        let pace = sweep.pace.as_ref().expect("a sweep records its pace");
-        assert!(
-            pace.frame_rate_hz > 0.0 && pace.speed_um_per_s > 0.0 && pace.segments >= 1,
-            "{pace:?}"
-        );
+        if let Some(sweep) = d.initial_sweep.as_ref() {
+            let pace = sweep.pace.as_ref().expect("a sweep records its pace");
+            assert!(
+                pace.frame_rate_hz > 0.0 && pace.speed_um_per_s > 0.0 && pace.segments >= 1,
+                "{pace:?}"
+            );
+        }
     }
     assert!(p95 <= P95_STEPS, "p95 {p95} steps: {errors:?}");
 }

@@ -87,6 +87,7 @@ pub struct Metrics {
     blobs_stored: Counter,
     bytes_stored: Counter,
     stacks_stored: Family<OutcomeLabels, Counter>,
+    stacks_warned: Counter,
     oldest_queued: Gauge<f64, std::sync::atomic::AtomicU64>,
     microscopes: Family<StatusLabels, Gauge>,
     requests: Family<RouteLabels, Histogram>,
@@ -146,6 +147,13 @@ impl Metrics {
             "Stacks newly stored, by outcome (accepted, unverified, failsafe_tripped, failed, no_sample)",
             stacks_stored.clone(),
         );
+        let stacks_warned = Counter::default();
+        registry.register(
+            "stacks_warned",
+            "Stacks newly stored with a warning for reviewers: a doubt about the chosen image \
+             (notes on what the procedure chose never count)",
+            stacks_warned.clone(),
+        );
         let oldest_queued = Gauge::<f64, std::sync::atomic::AtomicU64>::default();
         registry.register(
             "oldest_queued_job_age_seconds",
@@ -187,6 +195,7 @@ impl Metrics {
             blobs_stored,
             bytes_stored,
             stacks_stored,
+            stacks_warned,
             oldest_queued,
             microscopes,
             requests,
@@ -201,11 +210,15 @@ impl Metrics {
         self.bytes_stored.inc_by(size_bytes);
     }
 
-    /// Counts a newly stored stack by its outcome's stored name.
-    pub fn stack_stored(&self, outcome: &'static str) {
+    /// Counts a newly stored stack by its outcome's stored name, and whether it carries a
+    /// warning.
+    pub fn stack_stored(&self, outcome: &'static str, warned: bool) {
         self.stacks_stored
             .get_or_create(&OutcomeLabels { outcome })
             .inc();
+        if warned {
+            self.stacks_warned.inc();
+        }
     }
 
     /// Records one request's latency.

@@ -117,7 +117,7 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     let t = start("metrics-fleet").await;
     let m = t.microscope("m", "100x-oil").await;
     t.microscope("silent", "100x-oil").await;
-    let job = t.submit(&spec(1, 1)).await;
+    let job = t.submit(&spec(2, 1)).await;
     t.submit(&spec(1, 1)).await;
     // Both were heard from at enrolment; then only `m`, 60 s later, and 40 s pass.
     let lease = t.claim(&m).await.unwrap();
@@ -142,6 +142,14 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     }
     let mut upload = stack_upload(lease.attempt, 0, &images);
     upload.diagnostics.outcome = bloodscan_protocol::StackOutcome::Unverified;
+    // Only a warning counts as one: a note on what the procedure chose does not.
+    upload.diagnostics.notes = vec!["judged by the binned Laplacian".into()];
+    assert!(
+        metrics_text(&t)
+            .await
+            .contains("bloodscan_stacks_warned_total 0"),
+        "exported at zero before the first"
+    );
     let r = t
         .post(
             Some(&m),
@@ -155,6 +163,24 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
         text.contains("bloodscan_stacks_stored_total{outcome=\"unverified\"} 1"),
         "{text}"
     );
+    assert!(text.contains("bloodscan_stacks_warned_total 0"), "{text}");
+    // The next site carries a warning.
+    let images = site_images(&job, 1);
+    for bytes in &images {
+        t.put_blob(&m, &job, lease.attempt, bytes.clone()).await;
+    }
+    let mut upload = stack_upload(lease.attempt, 1, &images);
+    upload.diagnostics.warnings = vec!["no centred stack after 3 restarts".into()];
+    let r = t
+        .post(
+            Some(&m),
+            &format!("/jobs/{job}/stacks"),
+            &serde_json::to_value(&upload).unwrap(),
+        )
+        .await;
+    assert_eq!(r.status, 201, "{}", r.body);
+    let text = metrics_text(&t).await;
+    assert!(text.contains("bloodscan_stacks_warned_total 1"), "{text}");
 }
 
 #[tokio::test]

@@ -150,6 +150,12 @@ mod tests {
             "empty",
             "edge",
             "few-frames",
+            "weak-stain-mild",
+            "weak-stain",
+            "weak-stain-strong",
+            "misstated-step",
+            "short-working-distance",
+            "cheap-stream",
         ] {
             assert!(
                 names.contains(&expected),

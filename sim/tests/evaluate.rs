@@ -118,8 +118,9 @@ fn an_empty_slide_is_reported_site_by_site_as_no_sample_quickly() {
             r.procedure_s
         );
         assert_eq!(d.error, None, "a finding about the slide is not an error");
+        // The outcome says it; the reason is a note (no doubt about an image: there is none).
         assert!(
-            d.warnings
+            d.notes
                 .iter()
                 .any(|w| w.starts_with("no sample in this field"))
         );
@@ -188,4 +189,89 @@ fn every_stack_size_a_job_may_ask_for_is_centred_and_none_is_accepted_out_of_foc
         assert_eq!(s.unflagged_misses, 0, "{images} images");
         assert_eq!(s.accepted_out_of_focus, 0, "{images} images");
     }
+}
+
+/// A scenario file of the repository's suite.
+fn suite_scenario(name: &str) -> Scenario {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("scenarios")
+        .join(format!("{name}.toml"));
+    Scenario::load(&path).unwrap()
+}
+
+#[test]
+fn weakly_stained_cells_are_focused_on_their_stain_not_on_the_phase_peak() {
+    let sc = suite_scenario("weak-stain");
+    let (_, diags, s) = evaluate(&sc, EvalMethod::Scan(Method::Smart), 9, 2, |_, _| {}).unwrap();
+    assert!(s.focus_error_um.p95 <= 0.5, "{:?}", s.focus_error_um);
+    assert_eq!(s.unflagged_misses, 0, "{s:?}");
+    // The first site found the achromatic measures off and said so in a note, not a warning.
+    let switched = diags
+        .iter()
+        .filter(|d| d.notes.iter().any(|n| n.contains("judging by the stain")))
+        .count();
+    assert!(switched >= 1, "{:?}", diags[0].notes);
+    assert!(
+        diags.iter().all(|d| d.warnings.is_empty()),
+        "{:?}",
+        diags[0].warnings
+    );
+    // The paper's procedure, blind to colour, centres on the phase peak: microns off.
+    let (_, _, paper) =
+        evaluate(&sc, EvalMethod::Scan(Method::SmartPaper), 4, 2, |_, _| {}).unwrap();
+    assert!(
+        paper.focus_error_um.median > 1.0,
+        "{:?}",
+        paper.focus_error_um
+    );
+}
+
+#[test]
+fn a_stage_with_another_step_and_a_short_working_distance_loses_no_site() {
+    let sc = suite_scenario("misstated-step");
+    let (_, diags, s) = evaluate(&sc, EvalMethod::Scan(Method::Smart), 9, 3, |_, _| {}).unwrap();
+    assert_eq!(
+        s.failed,
+        0,
+        "{:?}",
+        diags.iter().map(|d| &d.error).collect::<Vec<_>>()
+    );
+    assert!(s.focus_error_um.p95 <= 0.5, "{:?}", s.focus_error_um);
+    // The first sweep met the slide once (a warning there); no later site did.
+    let struck: Vec<usize> = (0..diags.len())
+        .filter(|&k| {
+            diags[k]
+                .warnings
+                .iter()
+                .any(|w| w.contains("met the slide"))
+        })
+        .collect();
+    assert_eq!(struck, vec![0], "{:?}", diags[0].warnings);
+    assert!(s.flagged <= 2, "{s:?}");
+    // The full sweeps' peak widths gave the stage's real step away (one sweep's width is good
+    // to about 20 %; the last full sweep's stands), with one warning.
+    let check = diags.last().and_then(|d| d.z_step.clone()).unwrap();
+    assert!(
+        check.suspect && (check.implied_um - 0.08).abs() < 0.015,
+        "{check:?}"
+    );
+    let warned = diags
+        .iter()
+        .filter(|d| d.warnings.iter().any(|w| w.contains("z step looks like")))
+        .count();
+    assert_eq!(warned, 1);
+    // The default stage raises no such doubt.
+    let (_, diags, _) = evaluate(
+        &Scenario::default_blood(),
+        EvalMethod::Scan(Method::Smart),
+        2,
+        3,
+        |_, _| {},
+    )
+    .unwrap();
+    assert!(
+        diags
+            .iter()
+            .all(|d| d.z_step.as_ref().is_some_and(|c| !c.suspect))
+    );
 }

@@ -284,3 +284,58 @@ fn a_frame_is_the_same_whatever_number_of_threads_renders_it() {
     };
     assert_eq!(still(1), still(3));
 }
+
+/// The peak of a measure over a z-series, µm: an order-4 fit within 2.5 µm of its largest value.
+fn fitted_peak_um(rows: &[zseries::ZSeriesRow], f: &RowMetric) -> f64 {
+    let best = rows
+        .iter()
+        .max_by(|a, b| f(a).total_cmp(&f(b)))
+        .map(|r| r.z_um)
+        .unwrap();
+    let near: Vec<&zseries::ZSeriesRow> = rows
+        .iter()
+        .filter(|r| (r.z_um - best).abs() <= 2.5)
+        .collect();
+    let z: Vec<f64> = near.iter().map(|r| r.z_um).collect();
+    let v: Vec<f64> = near.iter().map(|r| f(r)).collect();
+    bloodscan_focus::ChebyshevFit::fit(&z, &v, 4)
+        .unwrap()
+        .maximum()
+        .z_um
+}
+
+#[test]
+fn a_phase_term_shifts_every_achromatic_peak_and_the_stain_peaks_at_focus() {
+    let heights = zseries::heights(-6.0, 6.0, 0.5).unwrap();
+    let metrics: [(&str, &RowMetric); 3] = [
+        ("still JPEG size", &|r| r.still_jpeg_size_bytes as f64),
+        ("binned Laplacian", &|r| r.laplacian_binned),
+        ("stain", &|r| r.stain_binned),
+    ];
+    for (absorbance, phase) in [(0.45, 0.0), (0.15, 0.004), (0.08, 0.007)] {
+        let mut sc = Scenario::default_blood();
+        sc.sample.rbc_absorbance = absorbance;
+        sc.sample.phase_strength = phase;
+        let (rows, _) = series(sc, &heights, Resolution::DOWNSAMPLED);
+        let peaks: Vec<(&str, f64)> = metrics
+            .iter()
+            .map(|(name, f)| (*name, fitted_peak_um(&rows, *f)))
+            .collect();
+        // The stain is blind to the phase term: at focus on every slide.
+        assert!(
+            peaks[2].1.abs() <= 0.3,
+            "absorbance {absorbance}, phase {phase}: {peaks:?}"
+        );
+        for &(name, z) in &peaks[..2] {
+            if phase == 0.0 {
+                assert!(z.abs() <= 0.3, "{name} on a stained smear: {peaks:?}");
+            } else {
+                // Beyond two depths of field at 100×.
+                assert!(
+                    z > 1.1,
+                    "{name}, absorbance {absorbance}, phase {phase}: {peaks:?}"
+                );
+            }
+        }
+    }
+}

@@ -160,10 +160,11 @@ fn an_inverted_jpeg_peak_fails_the_paper_and_switches_smart_to_the_laplacian() {
         &mut SiteMemory::default(),
     );
     assert_eq!(d.outcome, StackOutcome::Failed);
+    // What the sweep showed is a note: the failure (no usable peak) is the outcome.
     assert!(
-        d.warnings.iter().any(|w| w.contains("inverted")),
+        d.notes.iter().any(|w| w.contains("inverted")),
         "{:?}",
-        d.warnings
+        d.notes
     );
 
     let (d, truth) = site(
@@ -178,11 +179,13 @@ fn an_inverted_jpeg_peak_fails_the_paper_and_switches_smart_to_the_laplacian() {
         d.warnings,
         d.error
     );
+    // Judged by the Laplacian: a note on the method, not a doubt about the image.
     assert!(
-        d.warnings.iter().any(|w| w.contains("binned Laplacian")),
+        d.notes.iter().any(|w| w.contains("binned Laplacian")),
         "{:?}",
-        d.warnings
+        d.notes
     );
+    assert!(d.warnings.is_empty(), "{:?}", d.warnings);
     assert_eq!(d.second_curve.as_ref().unwrap().metric, "laplacian");
     assert!(
         focused_error_um(&d, &truth).abs() <= 0.6,
@@ -197,11 +200,11 @@ fn an_empty_slide_is_no_sample_after_one_sweep_not_a_failure() {
         let (d, truth) = site(scenario(SampleKind::Empty), &s, &mut SiteMemory::default());
         assert_eq!(d.outcome, StackOutcome::NoSample, "{:?}", d.decisions);
         assert!(
-            d.warnings
+            d.notes
                 .iter()
                 .any(|w| w.starts_with("no sample in this field")),
             "{:?}",
-            d.warnings
+            d.notes
         );
         assert_eq!(d.error, None, "a finding about the slide, not a fault");
         assert!(d.stack.is_empty());

@@ -35,11 +35,12 @@ pub(super) async fn post_stack(
     ApiJson(upload): ApiJson<StackUpload>,
 ) -> Result<Response, ApiError> {
     let outcome = crate::jobs::uploads::outcome_name(upload.diagnostics.outcome);
+    let warned = !upload.diagnostics.warnings.is_empty();
     let metrics = state.metrics.clone();
     let receipt =
         detached(async move { state.queue.store_stack(&agent, &job_id, &upload).await }).await?;
     if !receipt.duplicate {
-        metrics.stack_stored(outcome);
+        metrics.stack_stored(outcome, warned);
     }
     let status = if receipt.duplicate {
         StatusCode::OK

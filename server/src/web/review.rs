@@ -479,6 +479,14 @@ pub async fn site(
             ("Fitted peak", html! { @match d.fitted_peak_z_steps { Some(z) => { (format!("{:.2} µm", um(z))) }, None => "—" } }),
             ("Measured lag", html! { @match d.lag_steps { Some(l) => { (format!("{:.2} µm", um(l))) }, None => "—" } }),
             ("Restarts · extensions", html! { (d.restarts) " · " (d.extensions) }),
+            ("z step configured · implied", html! { @match &d.z_step {
+                Some(c) => { (format!("{} · {:.3} µm", c.configured_um, c.implied_um)) @if c.suspect { " " span.warning { "check z_step_um" } } },
+                None => "—",
+            } }),
+            ("Time: sweeps · stills · z moves", html! { @match &d.time_spent {
+                Some(t) => { (duration(t.sweeps_s)) " · " (duration(t.stills_s)) " · " (duration(t.z_moves_s)) },
+                None => "—",
+            } }),
             ("Time modelled · wall", html! { (duration(d.modelled_s)) " · " (duration(d.wall_s)) }),
             ("Method", html! { (d.method) }),
             ("Attempt", html! { (site.attempt) }),

@@ -46,6 +46,11 @@ fn relative_spread(sweep: &Sweep) -> Option<f64> {
     (median > 0.0).then(|| (v[v.len() - 1] - v[0]) / median)
 }
 
+/// The lag search's bound, µm (twice the paper's 6.9 µm backlash, and a frame's latency).
+const MAX_LAG_UM: f64 = 15.0;
+/// A lag within this fraction of the bound is at the bound.
+const LAG_AT_BOUND: f64 = 0.95;
+
 /// Most stops of a paced second curve.
 const SECOND_CURVE_MAX_STOPS: f64 = 8.0;
 
@@ -251,6 +256,8 @@ pub struct Learned {
     /// How far the fitted peak lay from the neighbour prediction before the sweep, steps
     /// (none without one, or for a Laplacian-judged stack).
     pub prediction_error_steps: Option<f64>,
+    /// The final stack's sharpest stain sharpness (stain-judged stacks only).
+    pub focus_stain: Option<f64>,
 }
 
 /// A note for the site's record, in the order decided.
@@ -972,11 +979,23 @@ impl SmartStack {
                 &c1,
                 &c2,
                 &LagSearch {
-                    max_lag_um: 15.0,
+                    max_lag_um: MAX_LAG_UM,
                     min_overlap_um: self.s.second_range_um * 0.5,
                     method: LagMethod::SquaredDifference,
                 },
             ) {
+                Ok(l) if l.lag_um.abs() >= LAG_AT_BOUND * MAX_LAG_UM => {
+                    // At the search's bound the best fit may lie beyond it (a worn stage) or
+                    // nowhere (a flank the phase term reshaped): kept, but not trusted over a
+                    // neighbour's fitted peak.
+                    self.inform(format!(
+                        "second curve: lag {:.1} µm at the search's bound ({MAX_LAG_UM} µm): \
+                         kept, but the sweep's estimate is weak",
+                        l.lag_um
+                    ));
+                    lag_measured = false;
+                    l.lag_um
+                }
                 Ok(l) => l.lag_um,
                 Err(e) => {
                     self.inform(format!(
@@ -1190,6 +1209,9 @@ impl SmartStack {
             focus_still_bytes: (self.sweep_weak.is_some() && self.metric == StackMetric::JpegSize)
                 .then(|| self.memory.focus_still_reference())
                 .flatten(),
+            focus_stain: (self.metric == StackMetric::Stain)
+                .then(|| self.memory.focus_stain_reference())
+                .flatten(),
             without_laplacian: self.metric == StackMetric::Stain,
         };
         let mut verdict = judge(&self.shots, &self.s, &evidence)?;
@@ -1279,6 +1301,12 @@ impl SmartStack {
                         .map(|a| (a - peak) * self.s.z_step_um),
                     strike_above_focus_steps: self.struck_z_steps.map(|z| z as f64 - peak),
                     // A Laplacian site's stack is judged by what a skipped sweep cannot use.
+                    focus_stain: (self.metric == StackMetric::Stain).then(|| {
+                        self.shots[self.kept()]
+                            .iter()
+                            .filter_map(|s| s.stain)
+                            .fold(f64::MIN, f64::max)
+                    }),
                     prediction_error_steps: self
                         .plane_prediction
                         .filter(|_| self.metric != StackMetric::Laplacian)

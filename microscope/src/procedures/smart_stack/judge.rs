@@ -75,6 +75,9 @@ pub struct Evidence<'a> {
     /// The sharpest still the last sites showed at focus, bytes: given when this site's sweep
     /// is weak, so that a stack it misplaced is measured against the slide's own focus.
     pub focus_still_bytes: Option<f64>,
+    /// The sharpest stain the last sites showed at focus: given for a stain-judged stack, whose
+    /// measure far from focus is noise that can pass for a peak.
+    pub focus_stain: Option<f64>,
     /// Leave the Laplacian out of the edge tests (a stain-judged stack: the Laplacian shares the
     /// achromatic bias the stain corrects).
     pub without_laplacian: bool,
@@ -93,6 +96,11 @@ const FEATURELESS_RESIDUALS: f64 = 2.0;
 /// A stack whose sharpest still is under this fraction of what the last sites showed at focus
 /// is not at focus (sites of the default slide differ by ±8 %; 4 µm of defocus loses 17 %).
 const NEIGHBOUR_SIMILARITY: f64 = 0.8;
+
+/// A stain-judged stack whose sharpest stain is under this fraction of what the last sites
+/// showed at focus is not at focus: the stain's sharpness falls by half within 2–3 µm of focus
+/// (weakly stained smears, 100×), and sites differ by ±20 %.
+const STAIN_NEIGHBOUR_SIMILARITY: f64 = 0.5;
 
 /// The residual standard deviation of a fit of `order` through `n` points (unbiased: the
 /// residual sum over the degrees of freedom left).
@@ -172,6 +180,13 @@ pub fn judge(
     let unlike_neighbours = evidence
         .focus_still_bytes
         .filter(|&focus| best_still < NEIGHBOUR_SIMILARITY * focus);
+    let best_stain = shots
+        .iter()
+        .filter_map(|s| s.stain)
+        .fold(f64::MIN, f64::max);
+    let unlike_stain = evidence
+        .focus_stain
+        .filter(|&focus| best_stain < STAIN_NEIGHBOUR_SIMILARITY * focus);
     // Every measure the stack has: its own score, and the Laplacian as a second opinion.
     let laplacian: Option<Vec<f64>> = shots
         .iter()
@@ -210,6 +225,12 @@ pub fn judge(
             "the stack's sharpest still ({best_still:.0} bytes) is under {:.0} % of what the \
              last sites showed at focus ({focus:.0})",
             100.0 * NEIGHBOUR_SIMILARITY
+        ))
+    } else if let Some(focus) = unlike_stain {
+        Next::Elsewhere(format!(
+            "the stack's sharpest stain ({best_stain:.2}) is under {:.0} % of what the last \
+             sites showed at focus ({focus:.2})",
+            100.0 * STAIN_NEIGHBOUR_SIMILARITY
         ))
     } else if !max.interior && peak_z_steps < centre {
         // A maximum at an end, not a turning point: the low end (its position may read a
@@ -478,6 +499,7 @@ mod tests {
         let seen = |focus| Evidence {
             sweep: None,
             focus_still_bytes: Some(focus),
+            focus_stain: None,
             without_laplacian: false,
         };
         let v = judge(&stack, &s, &seen(140_000.0)).unwrap_or_else(|e| panic!("{e}"));

@@ -36,6 +36,10 @@ pub struct SiteMemory {
     /// site skip its sweep.
     #[serde(default)]
     pub prediction_errors_steps: Vec<Option<f64>>,
+    /// The sharpest still's stain sharpness of each stain-judged accepted stack: what the
+    /// stained structures look like at focus on this slide.
+    #[serde(default)]
+    pub focus_stain: Vec<f64>,
 }
 
 impl SiteMemory {
@@ -61,15 +65,12 @@ impl SiteMemory {
 
     /// The median sharpest-still size of the last [`RECENT_SITES`] JPEG-judged stacks, bytes.
     pub fn focus_still_reference(&self) -> Option<f64> {
-        let recent =
-            &self.focus_still_bytes[self.focus_still_bytes.len().saturating_sub(RECENT_SITES)..];
-        let mut v: Vec<f64> = recent.iter().copied().filter(|b| b.is_finite()).collect();
-        v.sort_by(f64::total_cmp);
-        match v.len() {
-            0 => None,
-            n if n % 2 == 1 => Some(v[n / 2]),
-            n => Some(0.5 * (v[n / 2 - 1] + v[n / 2])),
-        }
+        median_of_recent(&self.focus_still_bytes)
+    }
+
+    /// The median sharpest stain sharpness of the last [`RECENT_SITES`] stain-judged stacks.
+    pub fn focus_stain_reference(&self) -> Option<f64> {
+        median_of_recent(&self.focus_stain)
     }
 
     /// The least-squares focal plane through the focused sites, as a function of (x, y).
@@ -132,6 +133,18 @@ impl SiteMemory {
     }
 }
 
+/// The median of the last [`RECENT_SITES`] finite values.
+fn median_of_recent(values: &[f64]) -> Option<f64> {
+    let recent = &values[values.len().saturating_sub(RECENT_SITES)..];
+    let mut v: Vec<f64> = recent.iter().copied().filter(|b| b.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => None,
+        n if n % 2 == 1 => Some(v[n / 2]),
+        n => Some(0.5 * (v[n / 2 - 1] + v[n / 2])),
+    }
+}
+
 /// Focused sites the local prediction draws on.
 pub const RECENT_SITES: usize = 4;
 
@@ -150,6 +163,7 @@ mod tests {
             strike_above_focus_steps: None,
             z_step_implied: None,
             prediction_errors_steps: Vec::new(),
+            focus_stain: Vec::new(),
         }
     }
 

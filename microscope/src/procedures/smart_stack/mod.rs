@@ -67,7 +67,6 @@ pub fn smart_stack(
     let mut stills: Vec<TakenStill> = Vec::new();
     let result = drive(hw, &mut rec, s, &mut machine, &mut stills, memory);
     write_findings(&machine, rec.diag());
-    check_z_step(s, memory, &mut rec);
     match result {
         Ok(ending) => {
             if let Some(learned) = &ending.learned {
@@ -104,6 +103,9 @@ pub fn smart_stack(
                 if let Some(bytes) = learned.focus_still_bytes {
                     memory.focus_still_bytes.push(bytes);
                 }
+                if let Some(stain) = learned.focus_stain.filter(|v| v.is_finite()) {
+                    push_bounded(&mut memory.focus_stain, stain);
+                }
             }
             if ending.learned.is_none() {
                 // A site not accepted breaks the run of agreeing predictions.
@@ -119,11 +121,13 @@ pub fn smart_stack(
                     Some(stills.swap_remove(i))
                 })
                 .collect();
+            check_z_step(s, memory, &mut rec);
             (rec.finish(hw.clock, ending.outcome), finals)
         }
         Err(e) => {
             // Never leave the stage moving after a fault.
             let _ = hw.stage.stop();
+            check_z_step(s, memory, &mut rec);
             (rec.fail(hw.clock, &e), Vec::new())
         }
     }
@@ -367,12 +371,23 @@ fn push_bounded<T>(values: &mut Vec<T>, v: T) {
 /// A full sweep (at least [`Z_STEP_CHECK_RANGE_FWHMS`] expected peak widths) with a clear peak
 /// measures the peak's width in steps; the expected width in µm over it is the step the stage
 /// really makes. Every later record carries the check; the site that first finds it suspect warns.
+/// Not on a slide whose achromatic measures the stain contradicted (a phase term narrows the
+/// peak as a larger step would). The width of one sweep is good to about 20 %.
 fn check_z_step(s: &SmartStackSettings, memory: &mut SiteMemory, rec: &mut Recorder) {
+    // A phase term (weakly stained cells) reshapes the JPEG-size curve: its width is then the
+    // sample's, not the optics', and says nothing of the step.
+    let phase_seen = memory.stain_disagreement_um.is_some();
+    if phase_seen {
+        // Widths measured before the stain spoke were the phase term's too.
+        memory.z_step_implied = None;
+        return;
+    }
     let measured = rec.diag().initial_sweep.as_ref().and_then(|c| {
         let range_steps = (c.to_z_steps - c.from_z_steps).unsigned_abs() as f64;
         let expected_steps = s.expected_peak_fwhm_um / s.z_step_um;
         let width_steps = c.fwhm_um? / super::NOMINAL_Z_STEP_UM;
         (c.clear
+            && !phase_seen
             && range_steps >= Z_STEP_CHECK_RANGE_FWHMS * expected_steps
             && width_steps.is_finite()
             && width_steps > 0.0)
