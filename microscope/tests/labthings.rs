@@ -177,7 +177,9 @@ fn assert_every_site_focused(results: &[SiteResult], focus_z: i64) {
     // The first sites sweep; later ones may skip it where their neighbours' peaks agreed
     // with the focal-surface prediction.
     assert!(
-        results[..3].iter().all(|r| r.diagnostics.initial_sweep.is_some()),
+        results[..3]
+            .iter()
+            .all(|r| r.diagnostics.initial_sweep.is_some()),
         "{report:#?}"
     );
     for r in results {

@@ -135,52 +135,55 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     ] {
         assert!(text.contains(line), "{line} not in\n{text}");
     }
-    // Stacks are counted by outcome, which the focus-quality alert divides.
-    let images = site_images(&job, 0);
-    for bytes in &images {
-        t.put_blob(&m, &job, lease.attempt, bytes.clone()).await;
-    }
-    let mut upload = stack_upload(lease.attempt, 0, &images);
-    upload.diagnostics.outcome = bloodscan_protocol::StackOutcome::Unverified;
-    // Only a warning counts as one: a note on what the procedure chose does not.
-    upload.diagnostics.notes = vec!["judged by the binned Laplacian".into()];
+    // Stacks are counted by outcome, which the focus-quality alert divides, and by warning.
     assert!(
         metrics_text(&t)
             .await
             .contains("bloodscan_stacks_warned_total 0"),
         "exported at zero before the first"
     );
-    let r = t
-        .post(
-            Some(&m),
-            &format!("/jobs/{job}/stacks"),
-            &serde_json::to_value(&upload).unwrap(),
-        )
-        .await;
-    assert_eq!(r.status, 201, "{}", r.body);
-    let text = metrics_text(&t).await;
+    // Only a warning counts as one: a note on what the procedure chose does not.
+    let text = store_site(&t, &m, &job, lease.attempt, 0, |d| {
+        d.outcome = bloodscan_protocol::StackOutcome::Unverified;
+        d.notes = vec!["judged by the binned Laplacian".into()];
+    })
+    .await;
     assert!(
         text.contains("bloodscan_stacks_stored_total{outcome=\"unverified\"} 1"),
         "{text}"
     );
     assert!(text.contains("bloodscan_stacks_warned_total 0"), "{text}");
-    // The next site carries a warning.
-    let images = site_images(&job, 1);
+    let text = store_site(&t, &m, &job, lease.attempt, 1, |d| {
+        d.warnings = vec!["no centred stack after 3 restarts".into()];
+    })
+    .await;
+    assert!(text.contains("bloodscan_stacks_warned_total 1"), "{text}");
+}
+
+/// Stores site `site` of `job` with its diagnostics as `edit` leaves them; returns `/metrics`.
+async fn store_site(
+    t: &TestServer,
+    microscope: &str,
+    job: &str,
+    attempt: u32,
+    site: u32,
+    edit: impl FnOnce(&mut bloodscan_protocol::StackDiagnostics),
+) -> String {
+    let images = site_images(job, site);
     for bytes in &images {
-        t.put_blob(&m, &job, lease.attempt, bytes.clone()).await;
+        t.put_blob(microscope, job, attempt, bytes.clone()).await;
     }
-    let mut upload = stack_upload(lease.attempt, 1, &images);
-    upload.diagnostics.warnings = vec!["no centred stack after 3 restarts".into()];
+    let mut upload = stack_upload(attempt, site, &images);
+    edit(&mut upload.diagnostics);
     let r = t
         .post(
-            Some(&m),
+            Some(microscope),
             &format!("/jobs/{job}/stacks"),
             &serde_json::to_value(&upload).unwrap(),
         )
         .await;
     assert_eq!(r.status, 201, "{}", r.body);
-    let text = metrics_text(&t).await;
-    assert!(text.contains("bloodscan_stacks_warned_total 1"), "{text}");
+    metrics_text(t).await
 }
 
 #[tokio::test]

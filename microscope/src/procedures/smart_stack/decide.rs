@@ -1871,26 +1871,45 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_site_whose_neighbours_agreed_with_the_prediction_skips_its_sweep() {
-        let mut m = SmartStack::new(SmartStackSettings::improved(), 900, agreeing_memory(3))
-            .unwrap_or_else(|e| panic!("{e}"));
-        // Straight below the predicted stack, then up to its start: no sweep.
-        let Step::MoveTo { z_steps, purpose } = step(
-            &mut m,
+    /// A machine with [`agreeing_memory`]`(agreeing)`.
+    fn agreeing_machine(agreeing: usize) -> SmartStack {
+        SmartStack::new(
+            SmartStackSettings::improved(),
+            900,
+            agreeing_memory(agreeing),
+        )
+        .unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// Starts a site with the stage at z 1040 (the top of the last site's stack).
+    fn start_at_1040(m: &mut SmartStack) -> Step {
+        step(
+            m,
             Observation::Started {
                 at: Steps3::z(1040),
             },
-        ) else {
+        )
+    }
+
+    /// Straight below the predicted stack, then up to its start, with no sweep: returns the
+    /// stack start and the first capture.
+    fn to_predicted_stack(m: &mut SmartStack) -> (i64, Step) {
+        let Step::MoveTo { z_steps, purpose } = start_at_1040(m) else {
             panic!("a move");
         };
         assert_eq!(purpose, Purpose::BelowRestartedStack);
-        let Step::MoveTo { z_steps, purpose } = step(&mut m, Observation::Moved { z_steps }) else {
+        let Step::MoveTo { z_steps, purpose } = step(m, Observation::Moved { z_steps }) else {
             panic!("to the stack start");
         };
         assert_eq!(purpose, Purpose::ToStackStart);
-        assert!((z_steps - 957).abs() <= 2, "stack start {z_steps}");
-        let first = step(&mut m, Observation::Moved { z_steps });
+        (z_steps, step(m, Observation::Moved { z_steps }))
+    }
+
+    #[test]
+    fn a_site_whose_neighbours_agreed_with_the_prediction_skips_its_sweep() {
+        let mut m = agreeing_machine(3);
+        let (start, first) = to_predicted_stack(&mut m);
+        assert!((start - 957).abs() <= 2, "stack start {start}");
         let (end, notes) = run_with_stain(
             &mut m,
             first,
@@ -1916,20 +1935,9 @@ mod tests {
     #[test]
     fn a_predicted_stack_that_misses_sweeps_after_all_and_two_agreeing_sites_are_not_enough() {
         // Focus 200 steps (10 µm) above where the neighbours say: the stack is featureless.
-        let mut m = SmartStack::new(SmartStackSettings::improved(), 900, agreeing_memory(3))
-            .unwrap_or_else(|e| panic!("{e}"));
-        let Step::MoveTo { z_steps, .. } = step(
-            &mut m,
-            Observation::Started {
-                at: Steps3::z(1040),
-            },
-        ) else {
-            panic!("a move");
-        };
-        let Step::MoveTo { z_steps, .. } = step(&mut m, Observation::Moved { z_steps }) else {
-            panic!("to the stack start");
-        };
-        let mut next = step(&mut m, Observation::Moved { z_steps });
+        let mut m = agreeing_machine(3);
+        let (_, first) = to_predicted_stack(&mut m);
+        let mut next = first;
         while let Step::Capture { z_steps, .. } = next {
             next = captured(&mut m, z_steps, 5_000.0 + (z_steps % 3) as f64);
         }
@@ -1944,14 +1952,8 @@ mod tests {
         assert_eq!(purpose, Purpose::BelowInitialSweep);
         assert_eq!(m.findings().restarts, 0, "falling back is not a restart");
 
-        let mut two = SmartStack::new(SmartStackSettings::improved(), 900, agreeing_memory(2))
-            .unwrap_or_else(|e| panic!("{e}"));
-        let Step::MoveTo { purpose, .. } = step(
-            &mut two,
-            Observation::Started {
-                at: Steps3::z(1040),
-            },
-        ) else {
+        let mut two = agreeing_machine(2);
+        let Step::MoveTo { purpose, .. } = start_at_1040(&mut two) else {
             panic!("a move");
         };
         assert_eq!(purpose, Purpose::BelowInitialSweep);
