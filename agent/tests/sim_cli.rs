@@ -264,7 +264,11 @@ fn compare_writes_every_file_and_key() {
         "{stdout}"
     );
     assert!(stdout.contains("| unflagged misses |"), "{stdout}");
-    assert!(stdout.lines().count() <= 12, "{stdout}");
+    assert!(
+        stdout.contains("| per site: xy move · sweeps · stills · z moves · other |"),
+        "{stdout}"
+    );
+    assert!(stdout.lines().count() <= 13, "{stdout}");
     let all: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("comparison.json")).unwrap())
             .unwrap();
