@@ -253,7 +253,9 @@ fn a_camera_that_sees_nothing_ends_the_site_in_bounded_work() {
     let t0 = clock.now_s();
     let (d, _) = smart_stack(&mut hw, "smart", &s, 0, &mut SiteMemory::default());
     assert_ne!(d.outcome, StackOutcome::Accepted);
-    assert!(!d.warnings.is_empty() || d.error.is_some());
+    // The outcome flags it; the record says why (a blind camera's flat sweep is `no_sample`,
+    // with its reason as a note).
+    assert!(!d.warnings.is_empty() || !d.notes.is_empty() || d.error.is_some());
     assert!(d.stack.len() <= capture_bound(&s));
     assert!(
         clock.now_s() - t0 < 600.0,
