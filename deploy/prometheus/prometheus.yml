@@ -1,6 +1,8 @@
 # A scrape job for the bloodscan server, to merge into /etc/prometheus/prometheus.yml.
+# Rule files are found relative to this file: install alerts.yml beside it (in
+# /etc/prometheus/ with the merged prometheus.yml). `promtool check config` checks both.
 rule_files:
-  - /etc/prometheus/bloodscan-alerts.yml   # deploy/prometheus/alerts.yml
+  - alerts.yml
 
 scrape_configs:
   - job_name: bloodscan

@@ -226,6 +226,17 @@ pub enum StackOutcome {
     NoSample,
 }
 
+impl StackOutcome {
+    /// Every outcome, in the order above.
+    pub const ALL: [StackOutcome; 5] = [
+        StackOutcome::Accepted,
+        StackOutcome::Unverified,
+        StackOutcome::FailsafeTripped,
+        StackOutcome::Failed,
+        StackOutcome::NoSample,
+    ];
+}
+
 /// Everything one site's focus procedure measured and decided.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]

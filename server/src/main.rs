@@ -70,7 +70,7 @@ struct ServeArgs {
     #[arg(long, env = "BLOODSCAN_CONFIG")]
     config: Option<PathBuf>,
     /// Address to listen on [default: 127.0.0.1:8080].
-    #[arg(long, env = "BLOODSCAN_LISTEN")]
+    #[arg(long, env = "BLOODSCAN_LISTEN", value_parser = parse_listen)]
     listen: Option<SocketAddr>,
     /// A lease lasts this long without a heartbeat, s [default: 60].
     #[arg(long, env = "BLOODSCAN_LEASE_S")]
@@ -133,11 +133,35 @@ struct ServeArgs {
     s3_region: Option<String>,
 }
 
+/// An address to listen on, with the fix named for a host name (`localhost:8080`): a socket is
+/// bound to an address, and `localhost` may be IPv4 or IPv6.
+fn parse_listen(s: &str) -> Result<SocketAddr, String> {
+    s.parse().map_err(|_| match s.rsplit_once(':') {
+        Some((host, port)) if host.eq_ignore_ascii_case("localhost") => {
+            format!("`{s}` names a host; listen on an address: 127.0.0.1:{port} (or [::1]:{port})")
+        }
+        Some((_, port)) if port.parse::<u16>().is_ok() => format!(
+            "`{s}`: listen on an IP address and port, e.g. 127.0.0.1:{port} or 0.0.0.0:{port}"
+        ),
+        _ => format!("`{s}`: an IP address and port, e.g. 127.0.0.1:8080"),
+    })
+}
+
+/// The config file's `listen`, read as [`parse_listen`] reads the flag.
+fn listen_from_file<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<Option<SocketAddr>, D::Error> {
+    let text = Option::<String>::deserialize(d)?;
+    text.map(|t| parse_listen(&t).map_err(serde::de::Error::custom))
+        .transpose()
+}
+
 /// The config file: the same settings as the flags.
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ConfigFile {
     data_dir: Option<PathBuf>,
+    #[serde(default, deserialize_with = "listen_from_file")]
     listen: Option<SocketAddr>,
     lease_s: Option<u32>,
     max_attempts: Option<u32>,

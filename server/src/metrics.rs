@@ -147,6 +147,13 @@ impl Metrics {
             "Stacks newly stored, by outcome (accepted, unverified, failsafe_tripped, failed, no_sample)",
             stacks_stored.clone(),
         );
+        // Every outcome from the start, at zero: a first failure is then an increase, which
+        // `increase()` sees (a series born at 1 it does not).
+        for outcome in bloodscan_protocol::StackOutcome::ALL {
+            let _ = stacks_stored.get_or_create(&OutcomeLabels {
+                outcome: crate::jobs::uploads::outcome_name(outcome),
+            });
+        }
         let stacks_warned = Counter::default();
         registry.register(
             "stacks_warned",

@@ -117,3 +117,19 @@ async fn a_microscope_heard_from_is_listed_with_the_time_and_how_long_ago() {
         "{stdout}"
     );
 }
+
+#[test]
+fn a_host_name_to_listen_on_is_refused_with_the_address_to_use() {
+    let data = fresh_dir("cli-listen");
+    let out = run(&data, &["serve", "--listen", "localhost:18180"], "");
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("127.0.0.1:18180"), "{stderr}");
+    // The same from the config file.
+    let config = data.join("server.toml");
+    std::fs::write(&config, "listen = \"localhost:18181\"\n").unwrap();
+    let out = run(&data, &["serve", "--config", config.to_str().unwrap()], "");
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("127.0.0.1:18181"), "{stderr}");
+}

@@ -136,12 +136,22 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
         assert!(text.contains(line), "{line} not in\n{text}");
     }
     // Stacks are counted by outcome, which the focus-quality alert divides, and by warning.
+    let before = metrics_text(&t).await;
     assert!(
-        metrics_text(&t)
-            .await
-            .contains("bloodscan_stacks_warned_total 0"),
+        before.contains("bloodscan_stacks_warned_total 0"),
         "exported at zero before the first"
     );
+    // Every outcome too, so the first failure is an increase `increase()` sees.
+    for outcome in [
+        "accepted",
+        "unverified",
+        "failsafe_tripped",
+        "failed",
+        "no_sample",
+    ] {
+        let line = format!("bloodscan_stacks_stored_total{{outcome=\"{outcome}\"}} 0");
+        assert!(before.contains(&line), "{line} not in\n{before}");
+    }
     // Only a warning counts as one: a note on what the procedure chose does not.
     let text = store_site(&t, &m, &job, lease.attempt, 0, |d| {
         d.outcome = bloodscan_protocol::StackOutcome::Unverified;

@@ -84,6 +84,9 @@ impl<'de> Deserialize<'de> for Servers {
         if urls.is_empty() {
             return Err(serde::de::Error::custom("server: name at least one URL"));
         }
+        for url in &urls {
+            check_server_url(url).map_err(serde::de::Error::custom)?;
+        }
         Ok(Servers(urls))
     }
 }
@@ -159,6 +162,37 @@ fn trust(config: &AgentConfig) -> Result<Trust, AgentError> {
             }
             Ok(Trust::SystemRoots)
         }
+    }
+}
+
+/// Refuses, in one line, a server URL the agent could never reach bloodscan at: no scheme (the
+/// client would retry "relative URL without a base" forever), another scheme, or a path (the
+/// API's own `/api/v1` is added to the server's root, so a path doubles it into a 404).
+fn check_server_url(url: &str) -> Result<(), String> {
+    let parsed = reqwest::Url::parse(url);
+    let root = |u: &reqwest::Url| {
+        let host = u.host_str().unwrap_or_default();
+        match u.port() {
+            Some(port) => format!("{}://{host}:{port}", u.scheme()),
+            None => format!("{}://{host}", u.scheme()),
+        }
+    };
+    match parsed {
+        Ok(u) if !matches!(u.scheme(), "http" | "https") || !u.has_host() => {
+            // `127.0.0.1:8080` parses with `127.0.0.1` as its scheme.
+            Err(format!(
+                "server `{url}`: give the scheme, e.g. `http://{url}` or `https://{url}`"
+            ))
+        }
+        Ok(u) if u.path() != "/" || u.query().is_some() || u.fragment().is_some() => Err(format!(
+            "server `{url}`: name the server's root, `{}`, without a path (the agent adds \
+             /api/v1 itself)",
+            root(&u)
+        )),
+        Ok(_) => Ok(()),
+        Err(e) => Err(format!(
+            "server `{url}`: {e}; give the scheme, e.g. `http://{url}`"
+        )),
     }
 }
 
@@ -825,6 +859,39 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanVerdict, ResumeSta
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_server_url_without_a_scheme_or_with_a_path_is_refused_in_one_line() {
+        for (url, says) in [
+            (
+                "127.0.0.1:18181",
+                "give the scheme, e.g. `http://127.0.0.1:18181`",
+            ),
+            ("localhost:8080", "give the scheme"),
+            ("bloodscan.clinic.lan", "give the scheme"),
+            ("ftp://bloodscan.lan", "give the scheme"),
+            (
+                "http://127.0.0.1:8080/api/v1",
+                "root, `http://127.0.0.1:8080`, without a path",
+            ),
+            ("https://bloodscan.lan/bloodscan/", "without a path"),
+            ("http://127.0.0.1:8080/?x=1", "without a path"),
+        ] {
+            let text = format!("server = \"{url}\"\nstate_dir = \"/tmp/s\"\n");
+            let err = toml::from_str::<super::AgentConfig>(&text)
+                .err()
+                .map(|e| e.to_string())
+                .unwrap_or_default();
+            assert!(err.contains(says), "{url}: {err}");
+        }
+        for url in [
+            "http://127.0.0.1:8080",
+            "https://bloodscan.lan/",
+            "http://[::1]:8080",
+        ] {
+            assert_eq!(super::check_server_url(url), Ok(()), "{url}");
+        }
+    }
+
     use super::{Servers, is_loopback};
 
     #[test]
