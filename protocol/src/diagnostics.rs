@@ -235,6 +235,18 @@ impl StackOutcome {
         StackOutcome::Failed,
         StackOutcome::NoSample,
     ];
+
+    /// Its stored and wire name (`accepted`, `unverified`, `failsafe_tripped`, `failed`,
+    /// `no_sample`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StackOutcome::Accepted => "accepted",
+            StackOutcome::Unverified => "unverified",
+            StackOutcome::FailsafeTripped => "failsafe_tripped",
+            StackOutcome::Failed => "failed",
+            StackOutcome::NoSample => "no_sample",
+        }
+    }
 }
 
 /// Everything one site's focus procedure measured and decided.

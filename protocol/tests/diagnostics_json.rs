@@ -105,3 +105,13 @@ fn a_stack_extended_downward_is_ordered_lowest_first() {
     let z: Vec<i64> = finals.iter().map(|&k| d.stack[k.get()].z_steps).collect();
     assert!(z.windows(2).all(|w| w[0] <= w[1]), "{z:?}");
 }
+
+#[test]
+fn every_outcome_is_named_as_serde_writes_it() {
+    for outcome in bloodscan_protocol::StackOutcome::ALL {
+        assert_eq!(
+            serde_json::to_value(outcome).unwrap(),
+            serde_json::Value::String(outcome.as_str().into())
+        );
+    }
+}

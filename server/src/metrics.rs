@@ -151,7 +151,7 @@ impl Metrics {
         // `increase()` sees (a series born at 1 it does not).
         for outcome in bloodscan_protocol::StackOutcome::ALL {
             let _ = stacks_stored.get_or_create(&OutcomeLabels {
-                outcome: crate::jobs::uploads::outcome_name(outcome),
+                outcome: outcome.as_str(),
             });
         }
         let stacks_warned = Counter::default();

@@ -165,13 +165,7 @@ pub fn judge_unstored(facts: &UnstoredFacts<'_>) -> Result<Unstored, JobError> {
 
 /// The stored name of a stack's outcome.
 pub fn outcome_name(outcome: StackOutcome) -> &'static str {
-    match outcome {
-        StackOutcome::Accepted => "accepted",
-        StackOutcome::Unverified => "unverified",
-        StackOutcome::FailsafeTripped => "failsafe_tripped",
-        StackOutcome::Failed => "failed",
-        StackOutcome::NoSample => "no_sample",
-    }
+    outcome.as_str()
 }
 
 #[cfg(test)]
