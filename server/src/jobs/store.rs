@@ -369,10 +369,9 @@ pub struct StackFacts {
     pub lag_steps: Option<f64>,
     /// Images per stack in the job's spec.
     pub images: Option<i64>,
-    /// The z step the agent flagged as suspect (implied by a full sweep's peak width), µm.
-    pub z_step_suspect_um: Option<f64>,
-    /// The z step the agent was configured with, where it flagged one as suspect, µm.
-    pub z_step_configured_um: Option<f64>,
+    /// The z step the agent flagged as suspect (implied by a full sweep's peak width) and the
+    /// one it was configured with, µm; none when it flagged none.
+    pub z_step_suspect_um: Option<(f64, f64)>,
 }
 
 /// A blob an attempt uploaded, committed to the blob store.

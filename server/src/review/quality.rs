@@ -119,10 +119,7 @@ fn job_quality(rows: &[StackFacts]) -> JobQuality {
                 .map(|l| l * NOMINAL_Z_STEP_UM),
         ),
         drift_um_per_min: FocalDrift::fit(&samples).map_or(f64::NAN, |f| f.drift_um_per_min),
-        z_step_suspect_um: rows
-            .iter()
-            .rev()
-            .find_map(|r| r.z_step_suspect_um.zip(r.z_step_configured_um)),
+        z_step_suspect_um: rows.iter().rev().find_map(|r| r.z_step_suspect_um),
     }
 }
 

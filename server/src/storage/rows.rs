@@ -360,9 +360,7 @@ impl From<StackFactsRow> for StackFacts {
             images: r.images,
             z_step_suspect_um: r
                 .z_step_implied_um
-                .filter(|_| r.z_step_suspect == Some(true)),
-            z_step_configured_um: r
-                .z_step_configured_um
+                .zip(r.z_step_configured_um)
                 .filter(|_| r.z_step_suspect == Some(true)),
         }
     }

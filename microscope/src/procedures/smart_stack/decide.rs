@@ -1267,12 +1267,10 @@ impl SmartStack {
                 );
             }
         }
-        if !self.swept && matches!(verdict.next, Next::Restart(..) | Next::Elsewhere(_)) {
+        if !self.swept
+            && let Next::Restart(why, _) | Next::Elsewhere(why) = &verdict.next
+        {
             // The prediction missed: the site's ordinary procedure, sweep first.
-            let why = match &verdict.next {
-                Next::Restart(why, _) | Next::Elsewhere(why) => why.clone(),
-                _ => String::new(),
-            };
             self.inform(format!(
                 "the stack at the predicted height missed focus ({why}): sweeping after all"
             ));
@@ -1300,13 +1298,13 @@ impl SmartStack {
                         .achromatic_peak_z_steps
                         .map(|a| (a - peak) * self.s.z_step_um),
                     strike_above_focus_steps: self.struck_z_steps.map(|z| z as f64 - peak),
-                    // A Laplacian site's stack is judged by what a skipped sweep cannot use.
                     focus_stain: (self.metric == StackMetric::Stain).then(|| {
                         self.shots[self.kept()]
                             .iter()
                             .filter_map(|s| s.stain)
                             .fold(f64::MIN, f64::max)
                     }),
+                    // A Laplacian site's stack is judged by what a skipped sweep cannot use.
                     prediction_error_steps: self
                         .plane_prediction
                         .filter(|_| self.metric != StackMetric::Laplacian)

@@ -37,7 +37,7 @@ pub mod memory;
 pub mod settings;
 
 use bloodscan_focus::Metric;
-use bloodscan_protocol::{CurveSample, StackDiagnostics};
+use bloodscan_protocol::{CurveSample, StackDiagnostics, TimeSpent};
 
 use self::decide::{Capture, Note, Observation, PaceRequest, SmartStack, Step};
 pub use self::memory::SiteMemory;
@@ -147,12 +147,10 @@ fn drive(
     };
     // The rate the last sweep got, Hz: the stream as this site has found it.
     let mut swept_rate_hz: Option<f64> = None;
-    let mut spent = bloodscan_protocol::TimeSpent::default();
     loop {
         let t_decide = hw.clock.now_s();
         let step = machine.decide(observation);
-        spent.decisions_s += hw.clock.now_s() - t_decide;
-        rec.diag().time_spent = Some(spent.clone());
+        time_spent(rec).decisions_s += hw.clock.now_s() - t_decide;
         for note in machine.take_notes() {
             match note {
                 Note::Decide(text) => rec.decide(hw.clock, text),
@@ -165,10 +163,11 @@ fn drive(
             return Ok(ending);
         }
         let t_step = hw.clock.now_s();
-        let kind = match step {
-            Step::Sweep { .. } | Step::Sample { .. } => 0,
-            Step::Capture { .. } | Step::Retake { .. } => 1,
-            _ => 2,
+        // Where the step's time is counted.
+        let bucket: fn(&mut TimeSpent) -> &mut f64 = match step {
+            Step::Sweep { .. } | Step::Sample { .. } => |t| &mut t.sweeps_s,
+            Step::Capture { .. } | Step::Retake { .. } => |t| &mut t.stills_s,
+            _ => |t| &mut t.z_moves_s,
         };
         let mut execute = || -> Result<Observation, ProcedureError> {
             Ok(match step {
@@ -277,13 +276,7 @@ fn drive(
             })
         };
         let executed = execute();
-        let dt = hw.clock.now_s() - t_step;
-        match kind {
-            0 => spent.sweeps_s += dt,
-            1 => spent.stills_s += dt,
-            _ => spent.z_moves_s += dt,
-        }
-        rec.diag().time_spent = Some(spent.clone());
+        *bucket(time_spent(rec)) += hw.clock.now_s() - t_step;
         observation = match executed {
             Ok(o) => o,
             // The objective met the slide and the stage stopped: the machine narrows its plan
@@ -297,6 +290,11 @@ fn drive(
             Err(e) => return Err(e),
         };
     }
+}
+
+/// The site record's time breakdown, started at zero by the first step.
+fn time_spent(rec: &mut Recorder) -> &mut TimeSpent {
+    rec.diag().time_spent.get_or_insert_with(TimeSpent::default)
 }
 
 /// The speed of a move of `dz_steps` over `span` (start, end) s, if it moved far enough to say
@@ -376,8 +374,7 @@ fn push_bounded<T>(values: &mut Vec<T>, v: T) {
 fn check_z_step(s: &SmartStackSettings, memory: &mut SiteMemory, rec: &mut Recorder) {
     // A phase term (weakly stained cells) reshapes the JPEG-size curve: its width is then the
     // sample's, not the optics', and says nothing of the step.
-    let phase_seen = memory.stain_disagreement_um.is_some();
-    if phase_seen {
+    if memory.stain_disagreement_um.is_some() {
         // Widths measured before the stain spoke were the phase term's too.
         memory.z_step_implied = None;
         return;
@@ -387,7 +384,6 @@ fn check_z_step(s: &SmartStackSettings, memory: &mut SiteMemory, rec: &mut Recor
         let expected_steps = s.expected_peak_fwhm_um / s.z_step_um;
         let width_steps = c.fwhm_um? / super::NOMINAL_Z_STEP_UM;
         (c.clear
-            && !phase_seen
             && range_steps >= Z_STEP_CHECK_RANGE_FWHMS * expected_steps
             && width_steps.is_finite()
             && width_steps > 0.0)
