@@ -152,6 +152,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
             save_policy: bloodscan_protocol::SavePolicy::Focused { plus_minus: 1 },
             priority: 0,
             max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
+            sites: None,
         };
         let (job, _) = state
             .queue

@@ -153,6 +153,42 @@ pub struct JobSpec {
     #[serde(default = "default_max_failed_sites_in_a_row")]
     #[cfg_attr(feature = "openapi", schema(minimum = 1, maximum = 1000, default = 3))]
     pub max_failed_sites_in_a_row: u32,
+    /// Only these sites of the grid (indices in snake order, each inside the grid, none twice):
+    /// a rescan of marked fields; absent, the whole grid.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::site_list))]
+    pub sites: Option<Vec<u32>>,
+}
+
+impl JobSpec {
+    /// How many sites the scan visits: its list's, else the whole grid's.
+    pub fn site_count(&self) -> u32 {
+        match &self.sites {
+            Some(list) => u32::try_from(list.len()).unwrap_or(u32::MAX),
+            None => self.grid.sites(),
+        }
+    }
+
+    /// True when the scan visits `site_index`.
+    pub fn visits(&self, site_index: u32) -> bool {
+        match &self.sites {
+            Some(list) => list.contains(&site_index),
+            None => site_index < self.grid.sites(),
+        }
+    }
+
+    /// The sites the scan visits, ascending.
+    pub fn visited(&self) -> Vec<u32> {
+        match &self.sites {
+            Some(list) => {
+                let mut list = list.clone();
+                list.sort_unstable();
+                list.dedup();
+                list
+            }
+            None => (0..self.grid.sites()).collect(),
+        }
+    }
 }
 
 /// Failed sites in a row after which a scan stops when the job does not say.
@@ -259,6 +295,15 @@ pub struct JobView {
     pub unschedulable: Option<String>,
     /// Why it failed, was cancelled or timed out.
     pub reason: Option<String>,
+    /// Where its review stands.
+    #[serde(default)]
+    pub review_status: crate::review::ReviewStatus,
+    /// The scan whose marked fields this one scans again, if it is a rescan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rescan_of: Option<String>,
+    /// Who submitted it (gone when the account was removed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub submitted_by: Option<String>,
     /// Submitted, ms since the epoch.
     pub created_ms: i64,
     /// First claimed.
@@ -598,6 +643,24 @@ pub(crate) mod schemas {
         let pair = utoipa::openapi::RefOr::T(utoipa::openapi::schema::Schema::Array(pair));
         ArrayBuilder::new()
             .items(ArrayItems::RefOrSchema(Box::new(pair)))
+            .build()
+    }
+
+    /// A site list: unique indices inside the largest grid.
+    pub fn site_list() -> utoipa::openapi::schema::Array {
+        use utoipa::openapi::schema::{ArrayBuilder, ArrayItems};
+        let index = ObjectBuilder::new()
+            .schema_type(Type::Integer)
+            .minimum(Some(0))
+            .maximum(Some(crate::MAX_SITES - 1))
+            .build();
+        let index = utoipa::openapi::RefOr::T(utoipa::openapi::schema::Schema::Object(index));
+        ArrayBuilder::new()
+            .schema_type(SchemaType::from_iter([Type::Array, Type::Null]))
+            .items(ArrayItems::RefOrSchema(Box::new(index)))
+            .min_items(Some(1))
+            .max_items(Some(crate::MAX_SITES as usize))
+            .unique_items(true)
             .build()
     }
 

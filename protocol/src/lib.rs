@@ -22,6 +22,7 @@ pub mod api;
 pub mod diagnostics;
 pub mod method;
 pub mod mosaic;
+pub mod review;
 
 pub use api::DEFAULT_MAX_FAILED_SITES_IN_A_ROW;
 pub use diagnostics::{
@@ -29,3 +30,4 @@ pub use diagnostics::{
     StackImage, StackOutcome, SweepPace, TimeSpent, ZStepCheck,
 };
 pub use method::{Method, SavePolicy};
+pub use review::{FieldMark, ReviewStatus};

@@ -155,6 +155,7 @@ impl Server {
             save_policy: "all".parse().unwrap(),
             priority: 0,
             max_failed_sites_in_a_row: 3,
+            sites: None,
         };
         let r: Value = self
             .http

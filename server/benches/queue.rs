@@ -181,6 +181,7 @@ impl Client {
             save_policy: bloodscan_protocol::SavePolicy::All,
             priority: 0,
             max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
+            sites: None,
         };
         let r = self
             .post(
@@ -347,6 +348,7 @@ async fn seed(
             save_policy: bloodscan_protocol::SavePolicy::All,
             priority: 0,
             max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
+            sites: None,
         };
         state
             .queue

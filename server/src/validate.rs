@@ -182,5 +182,33 @@ pub fn spec_problems(spec: &JobSpec) -> Vec<Invalid> {
     if !(-100..=100).contains(&spec.priority) {
         check(Err(Invalid::new("spec.priority", "must be -100–100")));
     }
+    if let Some(sites) = &spec.sites {
+        check(site_list(sites, grid.sites()));
+    }
     problems
+}
+
+/// A scan's site list: 1 to all of the grid's sites, each inside it, none twice.
+fn site_list(sites: &[u32], grid_sites: u32) -> Result<(), Invalid> {
+    let field = "spec.sites";
+    if sites.is_empty() {
+        return Err(Invalid::new(
+            field,
+            "lists no site: leave it out to scan the grid",
+        ));
+    }
+    if let Some(outside) = sites.iter().find(|&&s| s >= grid_sites) {
+        return Err(Invalid::new(
+            field,
+            format!(
+                "site {outside} is outside the grid's {grid_sites} sites (0–{})",
+                grid_sites.saturating_sub(1)
+            ),
+        ));
+    }
+    let mut seen = std::collections::BTreeSet::new();
+    if let Some(twice) = sites.iter().find(|&&s| !seen.insert(s)) {
+        return Err(Invalid::new(field, format!("site {twice} is listed twice")));
+    }
+    Ok(())
 }

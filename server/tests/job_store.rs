@@ -1087,6 +1087,235 @@ async fn postgres_serves_a_healthy_cycle_without_the_locking_path() {
     assert_eq!(store.locking_paths(), 1, "the success");
 }
 
+/// The review loop on the store: the status rules, marks on stored fields only, the rescan of
+/// exactly the marked fields linked both ways, scanned as a site list, each field's newest
+/// version, and the marks against the machine's verdicts.
+async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
+    use bloodscan_protocol::review::{
+        FieldMark, MarkField, RequestRescan, ReviewStatus, SetReview,
+    };
+    use bloodscan_server::jobs::review::{Agreement, agreement};
+    let case = Case::<F>::new("review").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let job = case.submit(common::spec(2, 2)).await;
+    let set = |status| SetReview {
+        status,
+        comment: Some("looked at it".into()),
+    };
+    // Queued: nothing to review; a field not stored cannot be marked.
+    let e = case
+        .queue
+        .set_review("rita", &job, &set(ReviewStatus::InReview))
+        .await
+        .unwrap_err();
+    assert_eq!(conflict(&e), Some(Conflict::ReviewState), "{e}");
+    let lease = case.claim(&a).await.unwrap();
+    for site in 0..4 {
+        let outcome = if site == 3 {
+            StackOutcome::Unverified
+        } else {
+            StackOutcome::Accepted
+        };
+        case.store_outcome(&a, &lease, site, outcome).await.unwrap();
+    }
+    let mark = |mark| MarkField { mark, note: None };
+    let e = case
+        .queue
+        .mark_field("rita", &job, 9, Some(&mark(FieldMark::OutOfFocus)))
+        .await
+        .unwrap_err();
+    assert!(matches!(e, JobError::NotFound(_)), "{e}");
+    // `other` needs a note.
+    let e = case
+        .queue
+        .mark_field("rita", &job, 0, Some(&mark(FieldMark::Other)))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(&e, JobError::Invalid(i) if i.field == "note"),
+        "{e}"
+    );
+    // The first mark puts the scan in review.
+    let review = case
+        .queue
+        .mark_field("rita", &job, 1, Some(&mark(FieldMark::OutOfFocus)))
+        .await
+        .unwrap();
+    assert_eq!(review.status, ReviewStatus::InReview);
+    assert_eq!(review.reviewer.as_deref(), Some("rita"));
+    case.queue
+        .mark_field(
+            "rita",
+            &job,
+            2,
+            Some(&MarkField {
+                mark: FieldMark::Artefact,
+                note: Some("oil bubble".into()),
+            }),
+        )
+        .await
+        .unwrap();
+    case.queue
+        .mark_field("rita", &job, 3, Some(&mark(FieldMark::InFocus)))
+        .await
+        .unwrap();
+    case.queue
+        .mark_field("rita", &job, 0, Some(&mark(FieldMark::NoSample)))
+        .await
+        .unwrap();
+    // A mark changed, then cleared: the latest stands; the log has every change.
+    case.queue.mark_field("rita", &job, 0, None).await.unwrap();
+    let review = case.queue.review(&job).await.unwrap();
+    let marked: Vec<(u32, FieldMark)> = review
+        .marks
+        .iter()
+        .map(|m| (m.site_index, m.mark))
+        .collect();
+    assert_eq!(
+        marked,
+        vec![
+            (1, FieldMark::OutOfFocus),
+            (2, FieldMark::Artefact),
+            (3, FieldMark::InFocus)
+        ]
+    );
+    assert_eq!(review.sites_to_rescan(), vec![1, 2]);
+    // The machine against the person: site 1 accepted but blurred, site 3 flagged but fine.
+    let verdicts: Vec<(u32, Agreement)> = {
+        let mut v: Vec<_> = case
+            .queue
+            .marked_stacks(Some("a"))
+            .await
+            .unwrap()
+            .iter()
+            .map(|m| (m.site_index, agreement(m)))
+            .collect();
+        v.sort_by_key(|x| x.0);
+        v
+    };
+    assert_eq!(
+        verdicts,
+        vec![
+            (1, Agreement::Missed),
+            (2, Agreement::Unjudged),
+            (3, Agreement::FalseAlarm)
+        ]
+    );
+    assert!(
+        case.queue
+            .marked_stacks(Some("b"))
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    // Not accepted while it runs.
+    let e = case
+        .queue
+        .set_review("rita", &job, &set(ReviewStatus::Accepted))
+        .await
+        .unwrap_err();
+    assert_eq!(conflict(&e), Some(Conflict::ReviewState), "{e}");
+    assert_eq!(
+        case.complete(&a, &lease, AttemptOutcome::Succeeded).await,
+        JobState::Succeeded
+    );
+    // The rescan: exactly the marked fields, on the same microscope; asked twice, one job.
+    let (rescan, created) = case
+        .queue
+        .request_rescan(case.user, "cora", &job, &RequestRescan::default())
+        .await
+        .unwrap();
+    assert!(created);
+    let (again, created) = case
+        .queue
+        .request_rescan(case.user, "cora", &job, &RequestRescan::default())
+        .await
+        .unwrap();
+    assert!(!created);
+    assert_eq!(again.id, rescan.id);
+    assert_eq!(rescan.spec.sites, Some(vec![1, 2]));
+    assert_eq!(rescan.sites_total, 2);
+    assert_eq!(rescan.rescan_of.as_deref(), Some(job.as_str()));
+    assert_eq!(rescan.spec.target, Target::Microscope("a".into()));
+    let review = case.queue.review(&job).await.unwrap();
+    assert_eq!(review.status, ReviewStatus::RescanRequested);
+    assert_eq!(review.rescans, vec![rescan.id.clone()]);
+    assert_eq!(
+        case.queue
+            .review(&rescan.id)
+            .await
+            .unwrap()
+            .rescan_of
+            .as_deref(),
+        Some(job.as_str())
+    );
+    // Accepting waits for the rescan.
+    let e = case
+        .queue
+        .set_review("rita", &job, &set(ReviewStatus::Accepted))
+        .await
+        .unwrap_err();
+    assert!(e.to_string().contains(&rescan.id), "{e}");
+    // The rescan runs as a site list: a site outside it is refused, its two complete it.
+    let lease = case.claim(&a).await.unwrap();
+    assert_eq!(lease.job_id, rescan.id);
+    let e = case.store_site(&a, &lease, 0).await.unwrap_err();
+    assert!(
+        matches!(&e, JobError::Invalid(i) if i.field == "site_index"),
+        "{e}"
+    );
+    case.store_site(&a, &lease, 1).await.unwrap();
+    case.store_site(&a, &lease, 2).await.unwrap();
+    assert_eq!(
+        case.complete(&a, &lease, AttemptOutcome::Succeeded).await,
+        JobState::Succeeded
+    );
+    // Each field's newest version: the rescan's for 1 and 2.
+    let newest: Vec<(u32, bool)> = case
+        .queue
+        .newest_sites(&job)
+        .await
+        .unwrap()
+        .iter()
+        .map(|(from, s)| (s.site_index, *from == rescan.id))
+        .collect();
+    assert_eq!(newest, vec![(0, false), (1, true), (2, true), (3, false)]);
+    let review = case
+        .queue
+        .set_review("rita", &job, &set(ReviewStatus::Accepted))
+        .await
+        .unwrap();
+    assert_eq!(review.status, ReviewStatus::Accepted);
+    assert_eq!(review.comment.as_deref(), Some("looked at it"));
+    assert_eq!(
+        case.queue.job(&job).await.unwrap().review_status,
+        ReviewStatus::Accepted
+    );
+    let kinds: Vec<String> = case
+        .queue
+        .events(&job)
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|e| e.kind)
+        .collect();
+    for kind in ["field_marked", "rescan_requested", "reviewed"] {
+        assert!(
+            kinds.iter().any(|k| k == kind),
+            "{kind} missing from {kinds:?}"
+        );
+    }
+    assert_eq!(kinds.iter().filter(|k| *k == "field_marked").count(), 5);
+    // Nothing to rescan: a clear refusal.
+    let plain = case.submit(common::spec(1, 1)).await;
+    let e = case
+        .queue
+        .request_rescan(case.user, "cora", &plain, &RequestRescan::default())
+        .await
+        .unwrap_err();
+    assert_eq!(conflict(&e), Some(Conflict::NothingToRescan), "{e}");
+}
+
 macro_rules! conformance {
     ($module:ident, $fixture:ty) => {
         mod $module {
@@ -1224,6 +1453,13 @@ macro_rules! conformance {
                     return;
                 }
                 super::a_long_poll_is_woken_by_a_submission::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn a_review_marks_fields_and_their_rescan_replaces_them() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
+                super::a_review_marks_fields_and_their_rescan_replaces_them::<$fixture>().await;
             }
         }
     };

@@ -11,7 +11,7 @@ use std::time::Duration;
 use bloodscan_microscope::hardware::{Resolution, Steps3};
 use bloodscan_microscope::procedures::Hardware;
 use bloodscan_microscope::procedures::method::MethodFocus;
-use bloodscan_microscope::procedures::scan::{Keep, ScanPlan, run_scan};
+use bloodscan_microscope::procedures::scan::{Keep, ScanPlan, run_sites};
 use bloodscan_microscope::procedures::sink::SiteSink;
 use bloodscan_protocol::api::{AttemptOutcome, Complete, Heartbeat, Lease, Progress};
 use bloodscan_recording::LiveStream;
@@ -790,11 +790,15 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanVerdict, ResumeSta
         Ok(s) => s,
         Err(e) => return (ScanVerdict::Failed(e.to_string()), state),
     };
-    // Sites finish in order, so the unfinished ones start at the first gap.
-    let start = (0..sites.len())
-        .find(|i| !job.done.contains(&u32::try_from(*i).unwrap_or(u32::MAX)))
-        .unwrap_or(sites.len());
-    if start == sites.len() {
+    // The job's sites (all of the grid, or a rescan's list) not yet stored or spooled, in scan
+    // order.
+    let visit: Vec<usize> = spec
+        .visited()
+        .into_iter()
+        .filter(|i| !job.done.contains(i))
+        .filter_map(|i| usize::try_from(i).ok())
+        .collect();
+    if visit.is_empty() {
         return (ScanVerdict::Finished, state);
     }
     let resolution = Resolution::DOWNSAMPLED;
@@ -839,7 +843,7 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanVerdict, ResumeSta
         let size_px = (resolution.width, resolution.height);
         // The tally comes last: a failed site is spooled before its count may stop the scan.
         let mut sink = Keep::new(spec.save_policy, &plan, size_px, kept).then(&mut tally);
-        run_scan(&mut hw, &sites, start, z_steps, &mut focus, &mut sink)
+        run_sites(&mut hw, &sites, &visit, z_steps, &mut focus, &mut sink)
     };
     state.memory = focus.memory().clone();
     let end = match result {

@@ -148,6 +148,25 @@ pub fn run_scan<S>(
     hw: &mut Hardware<'_>,
     sites: &[Steps3],
     start: usize,
+    z_steps: i64,
+    focus: &mut dyn SiteFocus,
+    sink: &mut S,
+) -> Result<ScanEnd, S::Error>
+where
+    S: SiteSink<SiteResult> + ?Sized,
+    S::Error: From<ProcedureError>,
+{
+    let visit: Vec<usize> = (start..sites.len()).collect();
+    run_sites(hw, sites, &visit, z_steps, focus, sink)
+}
+
+/// Runs `focus` at the sites `visit` names (indices into `sites`, in the order given; a rescan's
+/// marked fields, or what a resumed scan has still to do), as [`run_scan`] does; an index past
+/// the grid is skipped.
+pub fn run_sites<S>(
+    hw: &mut Hardware<'_>,
+    sites: &[Steps3],
+    visit: &[usize],
     mut z_steps: i64,
     focus: &mut dyn SiteFocus,
     sink: &mut S,
@@ -157,7 +176,10 @@ where
     S::Error: From<ProcedureError>,
 {
     let mut done = 0;
-    for (index, &site) in sites.iter().enumerate().skip(start) {
+    for (index, &site) in visit
+        .iter()
+        .filter_map(|&i| sites.get(i).map(|site| (i, site)))
+    {
         let position = Steps3::new(site.x_steps, site.y_steps, z_steps);
         let (diagnostics, stills) = match hw.stage.move_to(position, MOVE_TIMEOUT_S) {
             Ok(_) => focus.focus(hw, z_steps),

@@ -6,6 +6,7 @@ pub mod claims;
 pub mod jobs;
 pub mod microscopes;
 pub mod recordings;
+pub mod reviews;
 pub mod scans;
 pub mod sessions;
 pub mod slides;
@@ -39,6 +40,7 @@ pub fn router() -> Router<AppState> {
         .merge(jobs::router())
         .merge(blobs::router())
         .merge(stacks::router())
+        .merge(reviews::router())
         .merge(recordings::router())
         .merge(scans::router())
         .merge(slides::router())
@@ -139,6 +141,11 @@ async fn metrics(
         jobs::cancel,
         stacks::list_stacks,
         stacks::get_stack,
+        reviews::get_review,
+        reviews::set_review,
+        reviews::mark_field,
+        reviews::clear_mark,
+        reviews::request_rescan,
         blobs::get_blob,
         recordings::job_recording,
         recordings::fleet_recording,

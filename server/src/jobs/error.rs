@@ -16,6 +16,10 @@ pub enum Conflict {
     StackConflict,
     /// An idempotency key came back with a different scan.
     IdempotencyKeyReused,
+    /// The review cannot move so from where the job stands (queued, a rescan still to run).
+    ReviewState,
+    /// A rescan was asked for with no field marked for one.
+    NothingToRescan,
 }
 
 impl Conflict {
@@ -27,6 +31,8 @@ impl Conflict {
             Conflict::SitesMissing => "sites_missing",
             Conflict::StackConflict => "stack_conflict",
             Conflict::IdempotencyKeyReused => "idempotency_key_reused",
+            Conflict::ReviewState => "review_state",
+            Conflict::NothingToRescan => "nothing_to_rescan",
         }
     }
 }

@@ -13,8 +13,10 @@ pub struct FenceFacts {
     pub state: JobState,
     /// The job's current attempt.
     pub current_attempt: i64,
-    /// Sites in the grid.
+    /// Sites the job scans (its list's, else its grid's).
     pub sites_total: i64,
+    /// Sites in its grid.
+    pub grid_sites: i64,
     /// The microscope the asked-for attempt was granted to, if it ever was.
     pub holder: Option<i64>,
     /// How the asked-for attempt ended, if it has.
@@ -28,8 +30,10 @@ pub struct FenceFacts {
 pub struct Fenced {
     /// The job's state (running, or cancelled/timed out for the attempt that held it).
     pub state: JobState,
-    /// Sites in the grid.
+    /// Sites the job scans (its list's, else its grid's).
     pub sites_total: u32,
+    /// Sites in its grid.
+    pub grid_sites: u32,
     /// Sites stored so far, by any attempt.
     pub sites_stored: u32,
 }
@@ -91,6 +95,7 @@ pub fn check(
     Ok(Fenced {
         state: f.state,
         sites_total: u32::try_from(f.sites_total).unwrap_or(0),
+        grid_sites: u32::try_from(f.grid_sites).unwrap_or(0),
         sites_stored: u32::try_from(f.sites_stored).unwrap_or(0),
     })
 }
@@ -104,6 +109,7 @@ mod tests {
             state: JobState::Running,
             current_attempt: 2,
             sites_total: 4,
+            grid_sites: 4,
             holder: Some(7),
             ended: None,
             sites_stored: 1,

@@ -33,6 +33,8 @@ pub struct Neighbourhood {
     pub grid: Grid,
     /// Stored sites near it, in site order.
     pub placed: Vec<Placed>,
+    /// The job's site list, when it scans only some of the grid (a rescan).
+    pub sites: Option<Vec<u32>>,
 }
 
 /// Column and row of a site in the grid's snake order (odd rows run right to left).

@@ -74,11 +74,17 @@ pub enum EventKind {
     Cancelled,
     /// Past the cap on running time.
     TimedOut,
+    /// Its review status was set.
+    Reviewed,
+    /// A field was marked (or its mark cleared).
+    FieldMarked,
+    /// A rescan of marked fields was queued (logged on both scans).
+    RescanRequested,
 }
 
 impl EventKind {
     /// Every kind.
-    pub const ALL: [EventKind; 9] = [
+    pub const ALL: [EventKind; 12] = [
         EventKind::Queued,
         EventKind::Claimed,
         EventKind::Succeeded,
@@ -88,6 +94,9 @@ impl EventKind {
         EventKind::Requeued,
         EventKind::Cancelled,
         EventKind::TimedOut,
+        EventKind::Reviewed,
+        EventKind::FieldMarked,
+        EventKind::RescanRequested,
     ];
 
     /// The stored and wire name.
@@ -102,6 +111,9 @@ impl EventKind {
             EventKind::Requeued => "requeued",
             EventKind::Cancelled => "cancelled",
             EventKind::TimedOut => "timed_out",
+            EventKind::Reviewed => "reviewed",
+            EventKind::FieldMarked => "field_marked",
+            EventKind::RescanRequested => "rescan_requested",
         }
     }
 

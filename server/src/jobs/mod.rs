@@ -10,6 +10,7 @@ pub mod fence;
 pub mod grid;
 pub mod identity;
 pub mod lifecycle;
+pub mod review;
 pub mod store;
 pub mod submission;
 pub mod uploads;
@@ -24,6 +25,7 @@ use bloodscan_protocol::api::{
     Complete, Heartbeat, HeartbeatReply, JobEvent, JobView, Lease, MAX_PROGRESS_MESSAGE_CHARS,
     Progress, StackReceipt, StackSummary, StackUpload, SubmitJob, Target,
 };
+use bloodscan_protocol::review::{FieldMark, MarkField, RequestRescan, ReviewView, SetReview};
 use tokio::sync::Notify;
 
 pub use self::blobs::{BlobEntry, BlobStore, SharedCache, StagedBlob};
@@ -184,10 +186,24 @@ impl Queue {
         &self,
         user_id: i64,
         username: &str,
-        mut submit: SubmitJob,
+        submit: SubmitJob,
     ) -> Result<(JobView, bool), JobError> {
         validate::submission(&submit)?;
+        self.submit_checked(user_id, username, submit, None).await
+    }
+
+    /// Queues a checked submission (a rescan's, with the job it redoes fields of).
+    async fn submit_checked(
+        &self,
+        user_id: i64,
+        username: &str,
+        mut submit: SubmitJob,
+        rescan_of: Option<&str>,
+    ) -> Result<(JobView, bool), JobError> {
         submit.spec.sample_id = validate::normalised(&submit.spec.sample_id);
+        if let Some(sites) = &mut submit.spec.sites {
+            sites.sort_unstable();
+        }
         let id = uuid::Uuid::new_v4().to_string();
         let submitted = self
             .store
@@ -198,6 +214,7 @@ impl Queue {
                 idempotency_key: submit.idempotency_key.as_deref(),
                 spec: &submit.spec,
                 max_attempts: self.config.max_attempts,
+                rescan_of,
                 now_ms: self.clock.now_ms(),
             })
             .await?;
@@ -451,6 +468,20 @@ impl Queue {
         upload: &StackUpload,
     ) -> Result<StackReceipt, JobError> {
         let placed = match self.store.site_positions(job_id, upload.site_index).await? {
+            Some(near)
+                if near
+                    .sites
+                    .as_ref()
+                    .is_some_and(|list| !list.contains(&upload.site_index)) =>
+            {
+                Err(validate::Invalid::new(
+                    "site_index",
+                    format!(
+                        "site {} is not one of the sites this scan was asked for",
+                        upload.site_index
+                    ),
+                ))
+            }
             Some(near) => grid::check(
                 &near.grid,
                 &near.placed,
@@ -516,6 +547,130 @@ impl Queue {
         microscope: Option<&str>,
     ) -> Result<Vec<StackFacts>, JobError> {
         self.store.recent_stacks(jobs, microscope).await
+    }
+
+    /// A job's review: status, marks and rescans.
+    pub async fn review(&self, job_id: &str) -> Result<ReviewView, JobError> {
+        self.store
+            .review(job_id)
+            .await?
+            .ok_or_else(|| JobError::NotFound(format!("no job {job_id}")))
+    }
+
+    /// Sets a job's review status for reviewer `by`.
+    pub async fn set_review(
+        &self,
+        by: &str,
+        job_id: &str,
+        request: &SetReview,
+    ) -> Result<ReviewView, JobError> {
+        let comment = match &request.comment {
+            Some(c) => {
+                validate::text("comment", c, 1000)?;
+                Some(validate::normalised(c))
+            }
+            None => None,
+        };
+        self.store
+            .set_review(review::StatusChange {
+                job_id,
+                status: request.status,
+                by,
+                comment: comment.as_deref(),
+                now_ms: self.clock.now_ms(),
+            })
+            .await?;
+        self.review(job_id).await
+    }
+
+    /// Sets (or, with no mark, clears) a stored field's mark for reviewer `by`.
+    pub async fn mark_field(
+        &self,
+        by: &str,
+        job_id: &str,
+        site_index: u32,
+        request: Option<&MarkField>,
+    ) -> Result<ReviewView, JobError> {
+        let note = match request.and_then(|r| r.note.as_ref()) {
+            Some(n) => {
+                validate::text("note", n, 1000)?;
+                Some(validate::normalised(n))
+            }
+            None => None,
+        };
+        let mark = request.map(|r| r.mark);
+        if mark == Some(FieldMark::Other) && note.is_none() {
+            return Err(validate::Invalid::new(
+                "note",
+                "a mark of `other` needs a note saying what",
+            )
+            .into());
+        }
+        self.store
+            .mark_field(review::MarkChange {
+                job_id,
+                site_index,
+                mark,
+                note: note.as_deref(),
+                by,
+                now_ms: self.clock.now_ms(),
+            })
+            .await?;
+        self.review(job_id).await
+    }
+
+    /// Queues a follow-up scan of a job's fields marked for a rescan, linked both ways; the
+    /// same marks asked for twice make one job (true when this call made it).
+    pub async fn request_rescan(
+        &self,
+        user_id: i64,
+        username: &str,
+        job_id: &str,
+        request: &RequestRescan,
+    ) -> Result<(JobView, bool), JobError> {
+        let job = self.job(job_id).await?;
+        let sites = self.review(job_id).await?.sites_to_rescan();
+        let objective = match (&job.spec.target, &job.microscope) {
+            (Target::Objective(objective), _) => Some(objective.clone()),
+            (Target::Microscope(_), Some(name)) => self.store.objective_of(name).await?,
+            (Target::Microscope(name), None) => self.store.objective_of(name).await?,
+        };
+        let key =
+            crate::hash::sha256_hex(format!("{job_id} {sites:?} {:?}", request.on).as_bytes());
+        let spec = review::rescan_spec(
+            &job.spec,
+            sites,
+            request.on,
+            job.microscope.as_deref(),
+            objective.as_deref(),
+        )?;
+        let submit = SubmitJob {
+            spec,
+            idempotency_key: Some(format!("rescan:{}", &key[..32])),
+        };
+        self.submit_checked(user_id, username, submit, Some(job_id))
+            .await
+    }
+
+    /// Each field of a job in its newest version: the job's own sites, each replaced by the
+    /// last of its rescans that stored it; with the job each came from.
+    pub async fn newest_sites(&self, job_id: &str) -> Result<Vec<(String, SiteRecord)>, JobError> {
+        let review = self.review(job_id).await?;
+        let own = self.store.site_records(job_id, None).await?;
+        let mut rescans = Vec::with_capacity(review.rescans.len());
+        for rescan in review.rescans {
+            let sites = self.store.site_records(&rescan, None).await?;
+            rescans.push((rescan, sites));
+        }
+        Ok(review::newest_versions(job_id, own, rescans))
+    }
+
+    /// Every marked field with the machine's verdict on it (one microscope's, when given).
+    pub async fn marked_stacks(
+        &self,
+        microscope: Option<&str>,
+    ) -> Result<Vec<store::MarkedStack>, JobError> {
+        self.store.marked_stacks(microscope).await
     }
 
     /// The size of a blob the job holds (one of its attempts uploaded it), if it does.

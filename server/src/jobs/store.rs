@@ -81,6 +81,8 @@ pub struct NewJob<'a> {
     pub spec: &'a JobSpec,
     /// Attempts before the job fails.
     pub max_attempts: u32,
+    /// The job whose marked fields it scans again, if it is a rescan.
+    pub rescan_of: Option<&'a str>,
     /// When.
     pub now_ms: i64,
 }
@@ -340,6 +342,44 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
         jobs: u32,
         microscope: Option<&str>,
     ) -> Result<Vec<StackFacts>, JobError>;
+
+    /// A job's review: status, marks and rescans; None for an unknown job.
+    async fn review(
+        &self,
+        job_id: &str,
+    ) -> Result<Option<bloodscan_protocol::review::ReviewView>, JobError>;
+
+    /// Sets a job's review status as [`super::review::judge_status`] allows, logged.
+    async fn set_review(&self, change: super::review::StatusChange<'_>) -> Result<(), JobError>;
+
+    /// Sets or clears a stored field's mark, logged; the first mark puts the scan in review.
+    async fn mark_field(&self, change: super::review::MarkChange<'_>) -> Result<(), JobError>;
+
+    /// The objective the microscope `name` enrolled with, if known.
+    async fn objective_of(&self, name: &str) -> Result<Option<String>, JobError>;
+
+    /// Every marked field with the machine's verdict (only `microscope`'s, when given), newest
+    /// mark first.
+    async fn marked_stacks(&self, microscope: Option<&str>) -> Result<Vec<MarkedStack>, JobError>;
+}
+
+/// A field a reviewer marked, with the machine's verdict on it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct MarkedStack {
+    /// The microscope whose attempt stored it.
+    pub microscope: String,
+    /// Its job.
+    pub job_id: String,
+    /// Its site.
+    pub site_index: u32,
+    /// The machine flagged it for a reviewer ([`super::review::machine_flagged`]).
+    pub machine_flagged: bool,
+    /// The machine kept a usable image (not failed, sample found).
+    pub machine_usable: bool,
+    /// The reviewer's mark.
+    pub mark: bloodscan_protocol::FieldMark,
+    /// When it was set, ms.
+    pub marked_ms: i64,
 }
 
 /// One stored stack, as the fleet's focus-quality review reads it.

@@ -93,7 +93,7 @@ pub struct UnstoredFacts<'a> {
     /// The site sent.
     pub site_index: u32,
     /// Sites in the job's grid.
-    pub sites_total: u32,
+    pub grid_sites: u32,
     /// The upload's attempt.
     pub attempt: u32,
     /// The upload's content hash.
@@ -117,12 +117,12 @@ pub enum Unstored {
 /// grid, then the stored site (a retry of the same content, a failure an earlier attempt left
 /// to redo, or a conflict), then a missing blob, in that order.
 pub fn judge_unstored(facts: &UnstoredFacts<'_>) -> Result<Unstored, JobError> {
-    if facts.site_index >= facts.sites_total {
+    if facts.site_index >= facts.grid_sites {
         return Err(Invalid::new(
             "site_index",
             format!(
                 "{} is outside the job's {} sites",
-                facts.site_index, facts.sites_total
+                facts.site_index, facts.grid_sites
             ),
         )
         .into());
@@ -176,7 +176,7 @@ mod tests {
         UnstoredFacts {
             job_id: "j1",
             site_index: 2,
-            sites_total: 4,
+            grid_sites: 4,
             attempt: 2,
             content_sha256: "new",
             stored: stored.map(|(sha, outcome, attempt)| StoredSite {

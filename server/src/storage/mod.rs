@@ -7,5 +7,6 @@ pub(crate) mod lifecycle_sql;
 pub mod objects;
 pub mod postgres;
 pub(crate) mod read_sql;
+pub(crate) mod review_sql;
 pub mod rows;
 pub mod sqlite;

@@ -160,7 +160,8 @@ macro_rules! job_reads {
             let Some((spec_json, ..)) = rows.first() else {
                 return Ok(None);
             };
-            let grid = crate::storage::rows::spec_of(job_id, spec_json)?.grid;
+            let spec = crate::storage::rows::spec_of(job_id, spec_json)?;
+            let grid = spec.grid;
             let range = crate::jobs::grid::neighbourhood(&grid, around);
             let placed = rows
                 .iter()
@@ -173,7 +174,11 @@ macro_rules! job_reads {
                     })
                 })
                 .collect();
-            Ok(Some(crate::jobs::grid::Neighbourhood { grid, placed }))
+            Ok(Some(crate::jobs::grid::Neighbourhood {
+                grid,
+                placed,
+                sites: spec.sites,
+            }))
         }
     };
 }

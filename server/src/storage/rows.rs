@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 
 use bloodscan_protocol::api::{ImageRef, JobSpec, JobView, StackSummary};
-use bloodscan_protocol::{RecordIx, StackDiagnostics};
+use bloodscan_protocol::{RecordIx, ReviewStatus, StackDiagnostics};
 
 use crate::jobs::JobError;
 use crate::jobs::lifecycle::JobState;
@@ -77,6 +77,9 @@ pub struct JobRow {
     target_objective: Option<String>,
     unschedulable: bool,
     reason: Option<String>,
+    review_status: String,
+    rescan_of: Option<String>,
+    submitter: Option<String>,
     created_ms: i64,
     started_ms: Option<i64>,
     finished_ms: Option<i64>,
@@ -99,8 +102,10 @@ macro_rules! job_select {
                         WHERE t.status = 'active' AND (t.name = j.target_microscope
                            OR (j.target_microscope IS NULL AND t.objective = j.target_objective))))
                         AS unschedulable,
-                    j.reason, j.created_ms, j.started_ms, j.finished_ms
-               FROM jobs j LEFT JOIN microscopes m ON m.id = j.microscope_id ",
+                    j.reason, j.review_status, j.rescan_of, u.username AS submitter,
+                    j.created_ms, j.started_ms, j.finished_ms
+               FROM jobs j LEFT JOIN microscopes m ON m.id = j.microscope_id
+                           LEFT JOIN users u ON u.id = j.submitted_by ",
             $tail
         )
     };
@@ -110,6 +115,11 @@ pub(crate) use job_select;
 /// A stored job state.
 pub fn state_of(stored: &str) -> Result<JobState, JobError> {
     JobState::parse(stored).ok_or_else(|| JobError::Store(format!("job state `{stored}`")))
+}
+
+/// A stored review status.
+pub fn review_status_of(stored: &str) -> Result<ReviewStatus, JobError> {
+    ReviewStatus::parse(stored).ok_or_else(|| JobError::Store(format!("review status `{stored}`")))
 }
 
 /// A stored scan spec.
@@ -151,6 +161,9 @@ impl JobRow {
             sites_done: count(self.sites_done),
             sites_total: count(self.sites_total),
             reason: self.reason,
+            review_status: review_status_of(&self.review_status)?,
+            rescan_of: self.rescan_of,
+            submitted_by: self.submitter,
             created_ms: self.created_ms,
             started_ms: self.started_ms,
             finished_ms: self.finished_ms,

@@ -254,6 +254,7 @@ impl SubmitForm {
             save_policy: save_policy.unwrap_or(SavePolicy::Focused { plus_minus: 0 }),
             priority: priority.unwrap_or(0),
             max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
+            sites: None,
         };
         for invalid in crate::validate::spec_problems(&spec) {
             errors

@@ -14,6 +14,7 @@ mod layout;
 mod login;
 pub mod plot;
 mod review;
+mod reviewing;
 mod thumbs;
 
 use axum::Router;
@@ -38,6 +39,12 @@ pub fn router() -> Router<AppState> {
         .route("/jobs/new", get(jobs::new_form).post(jobs::submit))
         .route("/jobs/{job_id}", get(review::job))
         .route("/jobs/{job_id}/cancel", post(jobs::cancel))
+        .route("/jobs/{job_id}/review", post(reviewing::set_review))
+        .route("/jobs/{job_id}/rescan", post(reviewing::rescan))
+        .route(
+            "/jobs/{job_id}/sites/{site_index}/mark",
+            post(reviewing::mark),
+        )
         .route("/jobs/{job_id}/sites/{site_index}", get(review::site))
         .route("/jobs/{job_id}/slide", get(review::slide))
         .route("/fleet", get(fleet::show))

@@ -13,12 +13,14 @@ use maud::{Markup, html};
 use super::jobs::cancel_form;
 use super::layout::{duration, page, percent, progress, state_badge, time};
 use super::plot::{self, Bar, Chart, Mark, Marker, Series};
+use super::reviewing;
 use super::{WebError, WebUser};
 use crate::http::ApiError;
 use crate::http::ApiPath;
 use crate::jobs::SiteRecord;
 use crate::review::quality::centred;
 use crate::state::AppState;
+use bloodscan_protocol::review::FieldMarkView;
 
 fn um(z_steps: f64) -> f64 {
     z_steps * NOMINAL_Z_STEP_UM
@@ -42,11 +44,35 @@ fn site_class(d: &StackDiagnostics) -> &'static str {
     }
 }
 
+/// Each shown field: the job its newest version came from, that version and its mark.
+struct Shown<'a> {
+    from: &'a str,
+    site: &'a SiteRecord,
+    mark: Option<&'a FieldMarkView>,
+}
+
+/// The fields of a scan as the page shows them: each in its newest version (a rescan's, where
+/// one stored it) with the mark set on that version.
+fn shown<'a>(newest: &'a [(String, SiteRecord)], marks: &'a Marks) -> Vec<Shown<'a>> {
+    newest
+        .iter()
+        .map(|(from, site)| Shown {
+            from,
+            site,
+            mark: marks.get(&(from.clone(), site.site_index)),
+        })
+        .collect()
+}
+
+/// Marks by job and site.
+type Marks = std::collections::HashMap<(String, u32), FieldMarkView>;
+
 /// The focused images placed by stage position, each linking to its site.
-fn mosaic(job: &JobView, sites: &[SiteRecord]) -> Markup {
-    if sites.is_empty() {
+fn mosaic(job: &JobView, shown: &[Shown<'_>]) -> Markup {
+    if shown.is_empty() {
         return html! { p.muted { "No sites stored yet." } };
     }
+    let sites: Vec<&SiteRecord> = shown.iter().map(|s| s.site).collect();
     let positions: Vec<(i64, i64)> = sites.iter().map(|s| (s.x_steps, s.y_steps)).collect();
     let (tile_w, tile_h) =
         bloodscan_protocol::mosaic::tile_steps(&positions, job.spec.grid.overlap);
@@ -66,8 +92,9 @@ fn mosaic(job: &JobView, sites: &[SiteRecord]) -> Markup {
     html! {
         div.mosaic role="group" aria-label="Focused images placed by stage position" data-tiles=(sites.len())
             style={ "aspect-ratio:" (format!("{width:.0} / {height:.0}")) } {
-            @for s in sites {
-                @let href = format!("/jobs/{}/sites/{}", job.id, s.site_index);
+            @for f in shown {
+                @let s = f.site;
+                @let href = format!("/jobs/{}/sites/{}", f.from, s.site_index);
                 @if let Some(img) = s.focused_image() {
                     a class=(site_class(&s.diagnostics)) href=(href) style=(style(s))
                         title={ "Site " (s.site_index) ": " (outcome_label(s.diagnostics.outcome)) } {
@@ -126,7 +153,7 @@ fn histogram(job: &JobView, sites: &[SiteRecord]) -> Markup {
     }
 }
 
-fn site_table(job: &JobView, sites: &[SiteRecord]) -> Markup {
+fn site_table(job: &JobView, shown: &[Shown<'_>]) -> Markup {
     let images = job.spec.stack.images;
     html! {
         div.table-wrap {
@@ -137,12 +164,15 @@ fn site_table(job: &JobView, sites: &[SiteRecord]) -> Markup {
                     th scope="col" class="num" { "Fitted peak (µm)" } th scope="col" class="num" { "Restarts" }
                     th scope="col" class="num" { "Extensions" } th scope="col" { "Warnings" }
                     th scope="col" class="num" { "Modelled" } th scope="col" class="num" { "Wall" }
+                    th scope="col" { "Reviewer's mark" }
                 } }
                 tbody {
-                    @for s in sites {
+                    @for f in shown {
+                        @let s = f.site;
                         @let d = &s.diagnostics;
-                        tr class=(site_class(d)) {
-                            th scope="row" data-label="Site" { a href={ "/jobs/" (job.id) "/sites/" (s.site_index) } { (s.site_index) } }
+                        tr class=(site_class(d)) data-site=(s.site_index) {
+                            th scope="row" data-label="Site" { a href={ "/jobs/" (f.from) "/sites/" (s.site_index) } { (s.site_index) }
+                                @if f.from != job.id { " " span.muted title="This field's newest version, from a rescan" { "(rescan)" } } }
                             td.num data-label="x, y (steps)" { (s.x_steps) ", " (s.y_steps) }
                             td data-label="Outcome" { (outcome_label(d.outcome)) }
                             td.num data-label="Sharpest" { @match d.sharpest_index { Some(i) => { (i + 1) " of " (images) @if !centred(Some(i), images) { " " span.warning { "off-centre" } } }, None => "—" } }
@@ -153,6 +183,7 @@ fn site_table(job: &JobView, sites: &[SiteRecord]) -> Markup {
                             td data-label="Warnings" { @if d.warnings.is_empty() { span.muted { "—" } } @for w in &d.warnings { div.warning { (w) } } }
                             td.num data-label="Modelled" { (duration(d.modelled_s)) }
                             td.num data-label="Wall" { (duration(d.wall_s)) }
+                            td data-label="Mark" { (reviewing::mark_label(f.mark)) }
                         }
                     }
                 }
@@ -172,7 +203,20 @@ pub async fn job(
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Markup, WebError> {
     let job = state.queue.job(&job_id).await?;
-    let sites = state.queue.site_records(&job_id, None).await?;
+    let review = state.queue.review(&job_id).await?;
+    let newest = state.queue.newest_sites(&job_id).await?;
+    let mut marks: Marks = review
+        .marks
+        .iter()
+        .map(|m| ((job.id.clone(), m.site_index), m.clone()))
+        .collect();
+    for rescan in &review.rescans {
+        for m in state.queue.review(rescan).await?.marks {
+            marks.insert((rescan.clone(), m.site_index), m);
+        }
+    }
+    let shown = shown(&newest, &marks);
+    let sites: Vec<SiteRecord> = newest.iter().map(|(_, s)| s.clone()).collect();
     let events = state.queue.events(&job_id).await?;
     let spec = &job.spec;
     let modelled_s: f64 = sites.iter().map(|s| s.diagnostics.modelled_s).sum();
@@ -210,11 +254,12 @@ pub async fn job(
             }
         }
         div.grid2 {
-            section { h2 { "Mosaic" } (mosaic(&job, &sites)) p.muted { "Outlined: orange, a warning; red, a failed stack. Select a field to see its stack." } }
+            section { h2 { "Mosaic" } (mosaic(&job, &shown)) p.muted { "Outlined: orange, a warning; red, a failed stack. Select a field to see its stack." } }
             section { h2 { "Where the sharpest image fell" } (histogram(&job, &sites)) }
         }
+        (reviewing::panel(&user, &job, &review))
         h2 { "Sites" }
-        (site_table(&job, &sites))
+        (site_table(&job, &shown))
         h2 { "Events" }
         ol.log {
             @for e in &events {
@@ -445,6 +490,14 @@ pub async fn site(
                 "site {site_index} of this scan is not stored (yet)"
             ))
         })?;
+    let review = state.queue.review(&job_id).await?;
+    let mark = review.marks.iter().find(|m| m.site_index == site_index);
+    let visited = job.spec.visited();
+    let here = visited.iter().position(|&s| s == site_index);
+    let previous = here
+        .and_then(|k| k.checked_sub(1))
+        .and_then(|k| visited.get(k));
+    let next = here.and_then(|k| visited.get(k + 1));
     let d = &site.diagnostics;
     let images = job.spec.stack.images;
     let focused = d.focused_record();
@@ -468,9 +521,10 @@ pub async fn site(
     let body = html! {
         nav.actions aria-label="Sites" {
             a href={ "/jobs/" (job.id) } { "← Scan " (job.spec.sample_id) }
-            @if site_index > 0 { a href={ "/jobs/" (job.id) "/sites/" (site_index - 1) } { "Previous site" } }
-            @if site_index + 1 < job.sites_total { a href={ "/jobs/" (job.id) "/sites/" (site_index + 1) } { "Next site" } }
+            @if let Some(p) = previous { a rel="prev" href={ "/jobs/" (job.id) "/sites/" (p) } aria-keyshortcuts="ArrowLeft" { "← Previous site" } }
+            @if let Some(n) = next { a rel="next" href={ "/jobs/" (job.id) "/sites/" (n) } aria-keyshortcuts="ArrowRight" { "Next site →" } }
         }
+        (reviewing::mark_form(&user, &job.id, site_index, mark))
         (facts(vec![
             ("Outcome", html! { span class={ "badge " (site_class(d)) } { (outcome_label(d.outcome)) } }),
             ("Position (steps)", html! { (site.x_steps) ", " (site.y_steps) }),

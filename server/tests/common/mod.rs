@@ -320,6 +320,7 @@ pub fn spec(columns: u32, rows: u32) -> JobSpec {
         save_policy: bloodscan_protocol::SavePolicy::All,
         priority: 0,
         max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
+        sites: None,
     }
 }
 

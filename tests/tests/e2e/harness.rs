@@ -238,6 +238,7 @@ pub fn spec(columns: u32, rows: u32, save_policy: &str) -> JobSpec {
         save_policy: save_policy.parse().unwrap(),
         priority: 0,
         max_failed_sites_in_a_row: bloodscan_protocol::DEFAULT_MAX_FAILED_SITES_IN_A_ROW,
+        sites: None,
     }
 }
 

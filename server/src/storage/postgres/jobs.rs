@@ -99,7 +99,7 @@ async fn hold(conn: &mut PgConnection, job_id: &str, how: Hold) -> Result<bool, 
 
 /// What fencing reads: job state, current attempt, sites, the attempt's holder and outcome,
 /// and sites stored.
-type FenceRow = (String, i64, i64, Option<i64>, Option<String>, i64);
+type FenceRow = (String, i64, i64, i64, Option<i64>, Option<String>, i64);
 
 /// Reads the facts [`fence::check`] judges, in one statement.
 async fn fence_facts(
@@ -108,7 +108,8 @@ async fn fence_facts(
     attempt: u32,
 ) -> Result<Option<FenceFacts>, JobError> {
     let row: Option<FenceRow> = sqlx::query_as(
-        "SELECT j.state, j.attempt, j.sites_total, a.microscope_id, a.outcome,
+        "SELECT j.state, j.attempt, j.sites_total, COALESCE(j.grid_sites, j.sites_total),
+                a.microscope_id, a.outcome,
                 (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id)
            FROM jobs j LEFT JOIN attempts a ON a.job_id = j.id AND a.attempt = $2
           WHERE j.id = $1",
@@ -117,7 +118,8 @@ async fn fence_facts(
     .bind(i64::from(attempt))
     .fetch_optional(conn)
     .await?;
-    let Some((state, current_attempt, sites_total, holder, ended, sites_stored)) = row else {
+    let Some((state, current_attempt, sites_total, grid_sites, holder, ended, sites_stored)) = row
+    else {
         return Ok(None);
     };
     let ended = match ended {
@@ -131,6 +133,7 @@ async fn fence_facts(
         state: state_of(&state)?,
         current_attempt,
         sites_total,
+        grid_sites,
         holder,
         ended,
         sites_stored,
@@ -177,6 +180,7 @@ crate::storage::lifecycle_sql::lifecycle_steps!(
     skip_locked: " FOR UPDATE SKIP LOCKED"
 );
 crate::storage::read_sql::job_reads!(&PgPool);
+crate::storage::review_sql::review_steps!(PgConnection, &PgPool, lock: " FOR UPDATE");
 
 /// The first of `images` (JSON, as [`StackColumns::images_json`]) whose blob job `job_id`
 /// does not hold, by position.
@@ -232,7 +236,7 @@ async fn insert_stack<'c, E: sqlx::PgExecutor<'c>>(
         "WITH lease AS (
             SELECT j.id FROM jobs j WHERE ",
         holds_lease!("$1", "$3", "$17"),
-        " AND $2 < j.sites_total FOR SHARE OF j),
+        " AND $2 < COALESCE(j.grid_sites, j.sites_total) FOR SHARE OF j),
          ins AS (
             INSERT INTO stacks (job_id, site_index, attempt, x_steps, y_steps, outcome,
                                 sharpest_index, focused_index, fitted_peak_z_steps, warnings_json,
@@ -487,8 +491,8 @@ impl JobStore for PostgresJobStore {
         let inserted: Option<(String,)> = sqlx::query_as(
             "INSERT INTO jobs (id, idempotency_key, submitted_by, sample_id, spec_json,
                                target_microscope, target_objective, sites_total, priority,
-                               state, max_attempts, created_ms)
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, 'queued', $10, $11)
+                               state, max_attempts, created_ms, grid_sites, rescan_of)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, 'queued', $10, $11, $12, $13)
              ON CONFLICT (idempotency_key) DO NOTHING RETURNING id",
         )
         .bind(job.id)
@@ -498,10 +502,12 @@ impl JobStore for PostgresJobStore {
         .bind(&spec_json)
         .bind(target_microscope)
         .bind(target_objective)
-        .bind(i64::from(job.spec.grid.sites()))
+        .bind(i64::from(job.spec.site_count()))
         .bind(i64::from(job.spec.priority))
         .bind(i64::from(job.max_attempts))
         .bind(job.now_ms)
+        .bind(i64::from(job.spec.grid.sites()))
+        .bind(job.rescan_of)
         .fetch_optional(&mut *tx)
         .await?;
         if inserted.is_none() {
@@ -528,6 +534,9 @@ impl JobStore for PostgresJobStore {
             &detail,
         )
         .await?;
+        if let Some(original) = job.rescan_of {
+            link_rescan_in(&mut tx, &job, original).await?;
+        }
         tx.commit().await?;
         Ok(Submitted::New(job.id.to_owned()))
     }
@@ -748,7 +757,7 @@ impl JobStore for PostgresJobStore {
         // since counting) the domain's judgement of the facts.
         let fence = fenced(&mut tx, agent, job_id, upload.attempt, Hold::Share).await?;
         fence.require_running(job_id)?;
-        if upload.site_index < fence.sites_total
+        if upload.site_index < fence.grid_sites
             && let Some(stack_id) = insert_stack(&mut *tx, agent, job_id, &stack, &columns).await?
         {
             tx.commit().await?;
@@ -760,7 +769,7 @@ impl JobStore for PostgresJobStore {
         let facts = UnstoredFacts {
             job_id,
             site_index: upload.site_index,
-            sites_total: fence.sites_total,
+            grid_sites: fence.grid_sites,
             attempt: upload.attempt,
             content_sha256: stack.content_sha256,
             stored: stored_stack(&mut tx, job_id, upload.site_index).await?,
@@ -942,6 +951,44 @@ impl JobStore for PostgresJobStore {
             std::future::ready(target)
         });
         Ok(Some(Box::pin(stream)))
+    }
+
+    async fn review(
+        &self,
+        job_id: &str,
+    ) -> Result<Option<bloodscan_protocol::review::ReviewView>, JobError> {
+        read_review(&self.pool, job_id).await
+    }
+
+    async fn set_review(
+        &self,
+        change: crate::jobs::review::StatusChange<'_>,
+    ) -> Result<(), JobError> {
+        let mut tx = self.pool.begin().await?;
+        set_review_in(&mut tx, &change).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn mark_field(
+        &self,
+        change: crate::jobs::review::MarkChange<'_>,
+    ) -> Result<(), JobError> {
+        let mut tx = self.pool.begin().await?;
+        mark_field_in(&mut tx, &change).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn objective_of(&self, name: &str) -> Result<Option<String>, JobError> {
+        read_objective(&self.pool, name).await
+    }
+
+    async fn marked_stacks(
+        &self,
+        microscope: Option<&str>,
+    ) -> Result<Vec<crate::jobs::store::MarkedStack>, JobError> {
+        read_marked_stacks(&self.pool, microscope).await
     }
 
     async fn recent_stacks(

@@ -58,10 +58,11 @@ macro_rules! holds_lease {
 
 crate::storage::lifecycle_sql::lifecycle_steps!(SqliteConnection, lock: "", skip_locked: "");
 crate::storage::read_sql::job_reads!(&sqlx::SqlitePool);
+crate::storage::review_sql::review_steps!(SqliteConnection, &sqlx::SqlitePool, lock: "");
 
 /// What fencing reads: job state, current attempt, sites, the attempt's holder and outcome,
 /// and sites stored.
-type FenceRow = (String, i64, i64, Option<i64>, Option<String>, i64);
+type FenceRow = (String, i64, i64, i64, Option<i64>, Option<String>, i64);
 
 /// Reads the facts [`fence::check`] judges, in one statement.
 async fn fence_facts(
@@ -70,7 +71,8 @@ async fn fence_facts(
     attempt: u32,
 ) -> Result<Option<FenceFacts>, JobError> {
     let row: Option<FenceRow> = sqlx::query_as(
-        "SELECT j.state, j.attempt, j.sites_total, a.microscope_id, a.outcome,
+        "SELECT j.state, j.attempt, j.sites_total, COALESCE(j.grid_sites, j.sites_total),
+                a.microscope_id, a.outcome,
                 (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id)
            FROM jobs j LEFT JOIN attempts a ON a.job_id = j.id AND a.attempt = +?2
           WHERE j.id = +?1",
@@ -79,7 +81,8 @@ async fn fence_facts(
     .bind(attempt)
     .fetch_optional(conn)
     .await?;
-    let Some((state, current_attempt, sites_total, holder, ended, sites_stored)) = row else {
+    let Some((state, current_attempt, sites_total, grid_sites, holder, ended, sites_stored)) = row
+    else {
         return Ok(None);
     };
     let ended = match ended {
@@ -93,6 +96,7 @@ async fn fence_facts(
         state: state_of(&state)?,
         current_attempt,
         sites_total,
+        grid_sites,
         holder,
         ended,
         sites_stored,
@@ -135,7 +139,7 @@ const STORE_STACK: &str = concat!(
     SELECT ?1, ?4, ?2, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, ?16
      WHERE ",
     holds_lease!(),
-    " AND +?4 < (SELECT sites_total FROM jobs WHERE id = +?1)
+    " AND +?4 < (SELECT COALESCE(grid_sites, sites_total) FROM jobs WHERE id = +?1)
        AND NOT EXISTS (SELECT 1 FROM json_each(?17) i
                          LEFT JOIN job_blobs b
                                 ON b.job_id = ?1 AND b.sha256 = json_extract(i.value, '$.sha256')
@@ -255,8 +259,8 @@ impl JobStore for SqliteJobStore {
         sqlx::query(
             "INSERT INTO jobs (id, idempotency_key, submitted_by, sample_id, spec_json,
                                target_microscope, target_objective, sites_total, priority,
-                               state, max_attempts, created_ms)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
+                               state, max_attempts, created_ms, grid_sites, rescan_of)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'queued', ?, ?, ?, ?)",
         )
         .bind(job.id)
         .bind(&scoped_key)
@@ -265,10 +269,12 @@ impl JobStore for SqliteJobStore {
         .bind(&spec_json)
         .bind(target_microscope)
         .bind(target_objective)
-        .bind(job.spec.grid.sites())
+        .bind(job.spec.site_count())
         .bind(job.spec.priority)
         .bind(job.max_attempts)
         .bind(job.now_ms)
+        .bind(job.spec.grid.sites())
+        .bind(job.rescan_of)
         .execute(&mut *tx)
         .await?;
         let detail = format!("by {}", job.username);
@@ -281,6 +287,9 @@ impl JobStore for SqliteJobStore {
             &detail,
         )
         .await?;
+        if let Some(original) = job.rescan_of {
+            link_rescan_in(&mut tx, &job, original).await?;
+        }
         tx.commit().await?;
         Ok(Submitted::New(job.id.to_owned()))
     }
@@ -515,7 +524,7 @@ impl JobStore for SqliteJobStore {
         let facts = UnstoredFacts {
             job_id,
             site_index: upload.site_index,
-            sites_total: fence.sites_total,
+            grid_sites: fence.grid_sites,
             attempt: upload.attempt,
             content_sha256: stack.content_sha256,
             stored: stored_stack(&mut tx, job_id, upload.site_index).await?,
@@ -654,6 +663,44 @@ impl JobStore for SqliteJobStore {
             new_blob,
             new_for_job,
         })
+    }
+
+    async fn review(
+        &self,
+        job_id: &str,
+    ) -> Result<Option<bloodscan_protocol::review::ReviewView>, JobError> {
+        read_review(self.db.reader(), job_id).await
+    }
+
+    async fn set_review(
+        &self,
+        change: crate::jobs::review::StatusChange<'_>,
+    ) -> Result<(), JobError> {
+        let mut tx = self.db.write().await?;
+        set_review_in(&mut tx, &change).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn mark_field(
+        &self,
+        change: crate::jobs::review::MarkChange<'_>,
+    ) -> Result<(), JobError> {
+        let mut tx = self.db.write().await?;
+        mark_field_in(&mut tx, &change).await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn objective_of(&self, name: &str) -> Result<Option<String>, JobError> {
+        read_objective(self.db.reader(), name).await
+    }
+
+    async fn marked_stacks(
+        &self,
+        microscope: Option<&str>,
+    ) -> Result<Vec<crate::jobs::store::MarkedStack>, JobError> {
+        read_marked_stacks(self.db.reader(), microscope).await
     }
 
     async fn recent_stacks(
