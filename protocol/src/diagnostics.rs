@@ -301,6 +301,10 @@ pub struct StackDiagnostics {
     /// Where the procedure's modelled time went (absent for procedures that do not say).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub time_spent: Option<TimeSpent>,
+    /// The stills' pixel size at the sample, µm (the field of view over the still's width, from
+    /// the microscope's optics): a slide's scale bar and its OME-TIFF's physical size.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pixel_size_um: Option<f64>,
     /// Modelled (procedure-clock) duration, s.
     pub modelled_s: f64,
     /// Wall-clock duration of the computation, s.
@@ -332,6 +336,7 @@ impl StackDiagnostics {
             notes: Vec::new(),
             z_step: None,
             time_spent: None,
+            pixel_size_um: None,
             modelled_s: 0.0,
             wall_s: 0.0,
             error: None,

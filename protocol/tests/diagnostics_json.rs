@@ -40,6 +40,7 @@ fn record() -> StackDiagnostics {
         notes: vec!["a note".into()],
         z_step: None,
         time_spent: None,
+        pixel_size_um: None,
         modelled_s: 12.5,
         wall_s: 0.01,
         error: None,

@@ -124,17 +124,36 @@ window.addEventListener("load", async () => {
     tileSources: el.dataset.dzi,
     showNavigationControl: false,
     showNavigator: true,
+    // The overview sits beside the image (below it on a narrow screen), never over it.
+    navigatorId: "slide-overview",
     maxZoomPixelRatio: 4,
     // Tiles as plain same-origin images (the session cookie goes with them): fetched by XHR,
     // OpenSeadragon would show them through blob: URLs, which the Content-Security-Policy refuses.
   });
+  const fields = [];
+  const name = document.querySelector("[data-role=field-name]");
+  let current = -1;
+  const show = (k) => {
+    if (!fields.length) return;
+    current = (k + fields.length) % fields.length;
+    const { a, f } = fields[current];
+    viewer.viewport.fitBounds(viewer.viewport.imageToViewportRectangle(
+      f.x_px - f.width_px * 0.1, f.y_px - f.height_px * 0.1, f.width_px * 1.2, f.height_px * 1.2));
+    for (const o of fields) o.a.classList.toggle("current", o.a === a);
+    if (name) name.textContent = a.title;
+  };
   viewer.addHandler("open", () => {
-    for (const f of info.fields) {
+    const sorted = [...info.fields].sort((p, q) => p.site_index - q.site_index);
+    for (const f of sorted) {
       const a = document.createElement("a");
       a.className = "field " + f.class;
-      a.href = el.dataset.sites + f.site_index;
-      a.title = "Site " + f.site_index + ": " + f.outcome;
+      a.href = f.job ? "/jobs/" + f.job + "/sites/" + f.site_index : el.dataset.sites + f.site_index;
+      a.title = "Site " + f.site_index + ": " + f.outcome + (f.job ? " (rescan)" : "");
       a.dataset.site = f.site_index;
+      const label = document.createElement("span");
+      label.className = "site-number";
+      label.textContent = f.site_index;
+      a.appendChild(label);
       viewer.addOverlay({
         element: a,
         location: viewer.viewport.imageToViewportRectangle(f.x_px, f.y_px, f.width_px, f.height_px),
@@ -144,7 +163,60 @@ window.addEventListener("load", async () => {
         element: a,
         clickHandler: (e) => { if (e.quick) window.location.href = a.href; },
       });
+      fields.push({ a, f });
     }
     el.dataset.ready = "true";
   });
+  // The scale bar: a round length in µm drawn 60–150 screen pixels long at the current zoom.
+  const bar = el.querySelector("[data-role=scale-bar]");
+  const um = Number(info.pixel_size_um) || 0;
+  const scale = () => {
+    if (!bar || !um || !viewer.world.getItemCount()) return;
+    const screenPerImage = viewer.viewport.viewportToImageZoom(viewer.viewport.getZoom(true));
+    const umPerScreen = um / screenPerImage;
+    let length = 1e-3;
+    for (const step of [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000, 10000]) {
+      length = step;
+      if (step / umPerScreen >= 60) break;
+    }
+    bar.hidden = false;
+    bar.style.width = (length / umPerScreen).toFixed(1) + "px";
+    bar.querySelector("span").textContent = length >= 1000 ? (length / 1000) + " mm" : length + " µm";
+    bar.dataset.um = length;
+  };
+  viewer.addHandler("animation", scale);
+  viewer.addHandler("open", scale);
+  viewer.addHandler("resize", scale);
+  for (const b of document.querySelectorAll("[data-zoom]")) {
+    b.addEventListener("click", () => {
+      if (b.dataset.zoom === "in") viewer.viewport.zoomBy(1.5);
+      else if (b.dataset.zoom === "out") viewer.viewport.zoomBy(1 / 1.5);
+      else viewer.viewport.goHome();
+      viewer.viewport.applyConstraints();
+    });
+  }
+  for (const t of document.querySelectorAll("[data-toggle]")) {
+    t.addEventListener("change", () => el.classList.toggle("hide-" + t.dataset.toggle, !t.checked));
+  }
+  // Keys: arrows move from field to field, + and − zoom, 0 shows the whole slide, Enter opens
+  // the field shown.
+  el.addEventListener("keydown", (e) => {
+    if (e.key === "ArrowRight") show(current + 1);
+    else if (e.key === "ArrowLeft") show(current - 1);
+    else if (e.key === "+" || e.key === "=") viewer.viewport.zoomBy(1.5);
+    else if (e.key === "-") viewer.viewport.zoomBy(1 / 1.5);
+    else if (e.key === "0") viewer.viewport.goHome();
+    else if (e.key === "Enter" && current >= 0) window.location.href = fields[current].a.href;
+    else return;
+    e.preventDefault();
+  });
+});
+
+// A site page: the arrow keys go to the previous and next site (not while typing).
+document.addEventListener("keydown", (e) => {
+  if (e.target.closest && e.target.closest("input, textarea, select, .slide")) return;
+  if (e.altKey || e.ctrlKey || e.metaKey) return;
+  const rel = e.key === "ArrowLeft" ? "prev" : e.key === "ArrowRight" ? "next" : null;
+  const link = rel && document.querySelector("a[rel=" + rel + "]");
+  if (link) { e.preventDefault(); window.location.href = link.href; }
 });

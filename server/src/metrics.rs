@@ -51,6 +51,13 @@ struct OutcomeLabels {
     outcome: &'static str,
 }
 
+/// A microscope and how a reviewer's mark stood against its verdict.
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct MarkLabels {
+    microscope: String,
+    verdict: &'static str,
+}
+
 /// What `/metrics` reads from the store each time it is scraped.
 #[derive(Debug, Clone, Default)]
 pub struct Snapshot {
@@ -64,6 +71,9 @@ pub struct Snapshot {
     pub microscopes: MicroscopeCounts,
     /// The data directory's filesystem, if it could be read.
     pub disk: Option<crate::disk::DiskSpace>,
+    /// Reviewers' field marks by microscope and how each stood against the machine's verdict
+    /// (`agreed`, `missed`, `false_alarm`, `unjudged`), every pair present.
+    pub review_marks: Vec<(String, &'static str, i64)>,
 }
 
 /// Microscopes by what the fleet page would show.
@@ -93,6 +103,7 @@ pub struct Metrics {
     requests: Family<RouteLabels, Histogram>,
     disk_free: Gauge,
     disk_size: Gauge,
+    review_marks: Family<MarkLabels, Gauge>,
 }
 
 impl Default for Metrics {
@@ -185,6 +196,14 @@ impl Metrics {
             "Size of the data directory's filesystem",
             disk_size.clone(),
         );
+        let review_marks = Family::<MarkLabels, Gauge>::default();
+        registry.register(
+            "review_marks",
+            "Fields reviewers marked, by microscope and how the mark stood against the smart \
+             stack's verdict: agreed; missed (accepted, marked out of focus); false_alarm \
+             (flagged, marked in focus); unjudged (the mark says nothing of focus)",
+            review_marks.clone(),
+        );
         let requests = Family::<RouteLabels, Histogram>::new_with_constructor(|| {
             // 0.5 ms to ~30 s: a long-poll claim lands in the top buckets.
             Histogram::new(exponential_buckets(0.0005, 2.5, 13))
@@ -208,6 +227,7 @@ impl Metrics {
             requests,
             disk_free,
             disk_size,
+            review_marks,
         }
     }
 
@@ -267,6 +287,16 @@ impl Metrics {
                 .set(i64::try_from(disk.free_bytes).unwrap_or(i64::MAX));
             self.disk_size
                 .set(i64::try_from(disk.size_bytes).unwrap_or(i64::MAX));
+        }
+        // Recounted from the store each scrape: a mark changed or cleared changes its count.
+        self.review_marks.clear();
+        for (microscope, verdict, n) in &now.review_marks {
+            self.review_marks
+                .get_or_create(&MarkLabels {
+                    microscope: microscope.clone(),
+                    verdict,
+                })
+                .set(*n);
         }
         let mut out = String::new();
         prometheus_client::encoding::text::encode(&mut out, &self.registry)?;

@@ -168,6 +168,46 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     })
     .await;
     assert!(text.contains("bloodscan_stacks_warned_total 1"), "{text}");
+    // Reviewers' marks against the machine, per microscope: every verdict at zero first.
+    for line in [
+        "bloodscan_review_marks{microscope=\"m\",verdict=\"missed\"} 0",
+        "bloodscan_review_marks{microscope=\"silent\",verdict=\"false_alarm\"} 0",
+    ] {
+        assert!(text.contains(line), "{line} not in\n{text}");
+    }
+    // Site 1 was accepted (with a warning, so flagged) and site 0 unverified: a reviewer finds
+    // both in focus, two false alarms; then marks site 0 blurred after all.
+    for site in [0, 1] {
+        let r = t
+            .put(
+                Some(&t.reviewer),
+                &format!("/jobs/{job}/stacks/{site}/mark"),
+                &serde_json::json!({"mark": "in_focus"}),
+            )
+            .await;
+        assert_eq!(r.status, 200, "{}", r.body);
+    }
+    let text = metrics_text(&t).await;
+    assert!(
+        text.contains("bloodscan_review_marks{microscope=\"m\",verdict=\"false_alarm\"} 2"),
+        "{text}"
+    );
+    let r = t
+        .put(
+            Some(&t.reviewer),
+            &format!("/jobs/{job}/stacks/0/mark"),
+            &serde_json::json!({"mark": "out_of_focus"}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    assert_eq!(r.body["status"], "in_review", "{}", r.body);
+    let text = metrics_text(&t).await;
+    for line in [
+        "bloodscan_review_marks{microscope=\"m\",verdict=\"false_alarm\"} 1",
+        "bloodscan_review_marks{microscope=\"m\",verdict=\"agreed\"} 1",
+    ] {
+        assert!(text.contains(line), "{line} not in\n{text}");
+    }
 }
 
 /// Stores site `site` of `job` with its diagnostics as `edit` leaves them; returns `/metrics`.

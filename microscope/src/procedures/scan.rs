@@ -387,11 +387,16 @@ where
                 source,
             }
         })?;
+        let mut diagnostics = site.diagnostics.clone();
+        let fov_um = self.plan.fov_um.0;
+        if w > 0 && fov_um.is_finite() && fov_um > 0.0 {
+            diagnostics.pixel_size_um = Some(fov_um / f64::from(w));
+        }
         let kept = KeptSite {
             index: u32::try_from(site.index).map_err(|_| KeepError::Index(site.index))?,
             position: site.position,
             next_z_steps: site.next_z_steps().unwrap_or(site.position.z_steps),
-            diagnostics: site.diagnostics.clone(),
+            diagnostics,
             images,
         };
         self.next.site(&kept)

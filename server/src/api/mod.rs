@@ -95,7 +95,9 @@ async fn metrics(
             counts.offline += 1;
         }
     }
+    let review_marks = review_marks(&microscopes, &state.queue.marked_stacks(None).await?);
     let snapshot = crate::metrics::Snapshot {
+        review_marks,
         depth: state.queue.depth().await?,
         waiting: state.queue.waiting(),
         oldest_queued_s: state.queue.oldest_queued_age_s().await?,
@@ -117,6 +119,29 @@ async fn metrics(
         text,
     )
         .into_response())
+}
+
+/// Reviewers' marks counted by microscope and verdict, every enrolled microscope's every verdict
+/// present (at zero), so the first disagreement is an increase.
+fn review_marks(
+    microscopes: &[bloodscan_protocol::api::MicroscopeView],
+    marked: &[crate::jobs::store::MarkedStack],
+) -> Vec<(String, &'static str, i64)> {
+    use crate::jobs::review::{Agreement, agreement};
+    let mut counts: std::collections::BTreeMap<(String, &'static str), i64> = microscopes
+        .iter()
+        .filter(|m| m.status != "revoked")
+        .flat_map(|m| Agreement::ALL.map(|a| ((m.name.clone(), a.as_str()), 0)))
+        .collect();
+    for m in marked {
+        *counts
+            .entry((m.microscope.clone(), agreement(m).as_str()))
+            .or_default() += 1;
+    }
+    counts
+        .into_iter()
+        .map(|((microscope, verdict), n)| (microscope, verdict, n))
+        .collect()
 }
 
 /// The OpenAPI document, generated from the handlers and wire types.

@@ -1,12 +1,14 @@
 //! Focus quality per microscope and scan: the fraction of stacks centred, restarts per site, the
 //! measured lag (backlash plus frame latency) and the focal drift, from the stored stacks.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 
 use bloodscan_focus::{DriftSample, FocalDrift};
 use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 
 use super::Review;
+use crate::jobs::review::{Agreement, agreement};
+use crate::jobs::store::MarkedStack;
 use crate::jobs::{JobError, StackFacts};
 
 /// True when the sharpest image is in the central three of an odd stack of `images`.
@@ -233,6 +235,11 @@ pub enum Concern {
     },
     /// Registered, but the agent has never enrolled.
     NotEnrolled,
+    /// Reviewers often disagree with the smart stack's verdicts on its fields.
+    ReviewersDisagree {
+        /// Its counts.
+        marks: ReviewerAgreement,
+    },
     /// The stage's z step is not the configured one (from the JPEG-size peak's width).
     ZStepMisstated {
         /// The step the peak's width implies, µm.
@@ -251,6 +258,7 @@ impl Concern {
             Concern::CentredLow { .. } => 2,
             Concern::ZStepMisstated { .. } => 2,
             Concern::RestartsHigh { .. } => 3,
+            Concern::ReviewersDisagree { .. } => 3,
             Concern::LagChanged { .. } => 4,
             Concern::DriftFast { .. } => 5,
             Concern::NotEnrolled => 6,
@@ -284,6 +292,15 @@ impl Concern {
                 "focus drifts {um_per_min:+.2} µm/min (want within ±{DRIFT_MAX_UM_PER_MIN})"
             ),
             Concern::NotEnrolled => "registered, agent never enrolled".into(),
+            Concern::ReviewersDisagree { marks } => format!(
+                "reviewers disagreed on {} of {} fields ({} accepted but blurred, {} flagged but \
+                 fine; want ≤ {:.0} %)",
+                marks.missed + marks.false_alarms,
+                marks.judged,
+                marks.missed,
+                marks.false_alarms,
+                DISAGREE_MAX * 100.0
+            ),
             Concern::ZStepMisstated {
                 implied_um,
                 configured_um,
@@ -304,6 +321,7 @@ pub fn concerns(
     online: bool,
     scanning: bool,
     jobs: &[JobQuality],
+    reviewers: &ReviewerAgreement,
 ) -> Vec<Concern> {
     let mut out = Vec::new();
     match status {
@@ -358,8 +376,66 @@ pub fn concerns(
             um_per_min: recent.drift_um_per_min,
         });
     }
+    if reviewers.judged >= DISAGREE_MIN_MARKS && reviewers.rate() > DISAGREE_MAX {
+        out.push(Concern::ReviewersDisagree { marks: *reviewers });
+    }
     out.sort_by_key(Concern::rank);
     out
+}
+
+/// Fields judged by reviewers before their disagreement rate can raise a concern.
+pub const DISAGREE_MIN_MARKS: u32 = 5;
+
+/// Largest share of a microscope's judged fields reviewers may disagree on without a concern.
+pub const DISAGREE_MAX: f64 = 0.2;
+
+/// Reviewers' marks against the smart stack's verdicts on a microscope's fields: the fields
+/// whose mark says something of focus, and the two ways the two can disagree.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReviewerAgreement {
+    /// Fields marked in or out of focus where the machine kept a usable image.
+    pub judged: u32,
+    /// Accepted by the machine, marked out of focus.
+    pub missed: u32,
+    /// Flagged by the machine, marked in focus.
+    pub false_alarms: u32,
+}
+
+impl ReviewerAgreement {
+    /// The counts over `marked`.
+    pub fn of<'a>(marked: impl IntoIterator<Item = &'a MarkedStack>) -> Self {
+        let mut out = ReviewerAgreement::default();
+        for m in marked {
+            match agreement(m) {
+                Agreement::Unjudged => continue,
+                Agreement::Missed => out.missed += 1,
+                Agreement::FalseAlarm => out.false_alarms += 1,
+                Agreement::Agreed => {}
+            }
+            out.judged += 1;
+        }
+        out
+    }
+
+    /// The counts of each microscope in `marked`.
+    pub fn by_microscope(marked: &[MarkedStack]) -> HashMap<String, ReviewerAgreement> {
+        let mut by: HashMap<String, Vec<&MarkedStack>> = HashMap::new();
+        for m in marked {
+            by.entry(m.microscope.clone()).or_default().push(m);
+        }
+        by.into_iter()
+            .map(|(name, marks)| (name, ReviewerAgreement::of(marks)))
+            .collect()
+    }
+
+    /// The share of judged fields disagreed on (NaN with none judged).
+    pub fn rate(&self) -> f64 {
+        if self.judged == 0 {
+            f64::NAN
+        } else {
+            f64::from(self.missed + self.false_alarms) / f64::from(self.judged)
+        }
+    }
 }
 
 #[cfg(test)]
@@ -384,7 +460,14 @@ mod tests {
     fn a_misstated_z_step_is_a_concern_until_a_scan_without_it() {
         let mut jobs = vec![scan(1.0, 0.1, 6.9, 0.05); 3];
         jobs[2].z_step_suspect_um = Some((0.08, 0.05));
-        let c = concerns("active", Some(0), true, false, &jobs);
+        let c = concerns(
+            "active",
+            Some(0),
+            true,
+            false,
+            &jobs,
+            &ReviewerAgreement::default(),
+        );
         assert_eq!(
             c,
             vec![Concern::ZStepMisstated {
@@ -399,22 +482,59 @@ mod tests {
         );
         // Fixed in the config: the next scan's stacks carry no suspect step.
         jobs.push(scan(1.0, 0.1, 6.9, 0.05));
-        assert_eq!(concerns("active", Some(0), true, false, &jobs), vec![]);
+        assert_eq!(
+            concerns(
+                "active",
+                Some(0),
+                true,
+                false,
+                &jobs,
+                &ReviewerAgreement::default()
+            ),
+            vec![]
+        );
     }
 
     #[test]
     fn a_healthy_microscope_raises_nothing() {
         let jobs = vec![scan(1.0, 0.1, 6.9, 0.05); 6];
-        assert_eq!(concerns("active", Some(0), true, false, &jobs), vec![]);
+        assert_eq!(
+            concerns(
+                "active",
+                Some(0),
+                true,
+                false,
+                &jobs,
+                &ReviewerAgreement::default()
+            ),
+            vec![]
+        );
         // With no scans yet there is nothing to judge either.
-        assert_eq!(concerns("active", Some(0), true, false, &[]), vec![]);
+        assert_eq!(
+            concerns(
+                "active",
+                Some(0),
+                true,
+                false,
+                &[],
+                &ReviewerAgreement::default()
+            ),
+            vec![]
+        );
     }
 
     #[test]
     fn concerns_come_most_urgent_first() {
         let mut jobs = vec![scan(1.0, 0.1, 6.9, 0.05); 5];
         jobs.push(scan(0.6, 2.9, 8.4, 0.8));
-        let c = concerns("active", Some(1_000), false, true, &jobs);
+        let c = concerns(
+            "active",
+            Some(1_000),
+            false,
+            true,
+            &jobs,
+            &ReviewerAgreement::default(),
+        );
         let ranks: Vec<u8> = c.iter().map(Concern::rank).collect();
         assert_eq!(ranks, vec![0, 2, 3, 4, 5], "{c:?}");
         // The last five scans, weighted by sites: four at 100 % and one at 60 %.
@@ -434,9 +554,26 @@ mod tests {
     #[test]
     fn a_retired_microscope_is_left_alone_and_a_new_one_waits_for_its_agent() {
         let bad = vec![scan(0.1, 3.0, 1.0, 4.0); 5];
-        assert!(concerns("revoked", None, false, false, &bad).is_empty());
+        assert!(
+            concerns(
+                "revoked",
+                None,
+                false,
+                false,
+                &bad,
+                &ReviewerAgreement::default()
+            )
+            .is_empty()
+        );
         assert_eq!(
-            concerns("pending", None, false, false, &[]),
+            concerns(
+                "pending",
+                None,
+                false,
+                false,
+                &[],
+                &ReviewerAgreement::default()
+            ),
             vec![Concern::NotEnrolled]
         );
     }
@@ -444,6 +581,66 @@ mod tests {
     #[test]
     fn a_lag_change_needs_a_history_to_compare_with() {
         let jobs = vec![scan(1.0, 0.1, 6.9, 0.0), scan(1.0, 0.1, 9.0, 0.0)];
-        assert!(concerns("active", Some(0), true, false, &jobs).is_empty());
+        assert!(
+            concerns(
+                "active",
+                Some(0),
+                true,
+                false,
+                &jobs,
+                &ReviewerAgreement::default()
+            )
+            .is_empty()
+        );
+    }
+
+    #[test]
+    fn reviewers_disagreeing_on_a_fifth_of_enough_fields_raise_a_concern() {
+        use bloodscan_protocol::FieldMark;
+        let marked = |flagged: bool, mark| MarkedStack {
+            microscope: "m1".into(),
+            job_id: "j".into(),
+            site_index: 0,
+            machine_flagged: flagged,
+            machine_usable: true,
+            mark,
+            marked_ms: 0,
+        };
+        // 2 of 6 judged (an artefact mark says nothing of focus).
+        let marks = vec![
+            marked(false, FieldMark::OutOfFocus),
+            marked(true, FieldMark::InFocus),
+            marked(false, FieldMark::InFocus),
+            marked(false, FieldMark::InFocus),
+            marked(true, FieldMark::OutOfFocus),
+            marked(false, FieldMark::InFocus),
+            marked(false, FieldMark::Artefact),
+        ];
+        let counts = ReviewerAgreement::of(&marks);
+        assert_eq!(
+            counts,
+            ReviewerAgreement {
+                judged: 6,
+                missed: 1,
+                false_alarms: 1
+            }
+        );
+        let raised = concerns("active", Some(0), true, false, &[], &counts);
+        assert!(
+            matches!(raised.as_slice(), [Concern::ReviewersDisagree { .. }]),
+            "{raised:?}"
+        );
+        assert!(
+            raised[0].reason(0).contains("2 of 6"),
+            "{}",
+            raised[0].reason(0)
+        );
+        // Too few judged fields to tell: nothing.
+        let few = ReviewerAgreement::of(&marks[..2]);
+        assert!(concerns("active", Some(0), true, false, &[], &few).is_empty());
+        // Agreeing reviewers: nothing.
+        let fine = ReviewerAgreement::of(&marks[2..4]);
+        assert_eq!(fine.rate(), 0.0);
+        assert_eq!(ReviewerAgreement::by_microscope(&marks)["m1"], counts);
     }
 }

@@ -16,7 +16,7 @@ use super::{WebError, WebUser};
 use crate::admin;
 use crate::http::{ApiError, ApiPath};
 use crate::review::quality::{
-    CENTRED_MIN, Concern, JobQuality, RECENT_FOR_CONCERN, Recent, concerns,
+    CENTRED_MIN, Concern, JobQuality, RECENT_FOR_CONCERN, Recent, ReviewerAgreement, concerns,
 };
 use crate::state::AppState;
 use crate::validate::Invalid;
@@ -156,6 +156,7 @@ struct Row<'a> {
     running: Vec<&'a JobView>,
     jobs: &'a [JobQuality],
     recent: Recent,
+    reviewers: ReviewerAgreement,
     concerns: Vec<Concern>,
 }
 
@@ -165,19 +166,28 @@ impl<'a> Row<'a> {
         now_ms: i64,
         running: &'a [JobView],
         jobs: &'a [JobQuality],
+        reviewers: ReviewerAgreement,
     ) -> Row<'a> {
         let online = admin::is_online(m, now_ms);
         let running: Vec<&JobView> = running
             .iter()
             .filter(|j| j.microscope.as_deref() == Some(m.name.as_str()))
             .collect();
-        let concerns = concerns(&m.status, m.last_seen_ms, online, !running.is_empty(), jobs);
+        let concerns = concerns(
+            &m.status,
+            m.last_seen_ms,
+            online,
+            !running.is_empty(),
+            jobs,
+            &reviewers,
+        );
         Row {
             m,
             online,
             running,
             jobs,
             recent: Recent::of(jobs),
+            reviewers,
             concerns,
         }
     }
@@ -326,6 +336,7 @@ fn row(r: &Row<'_>, now_ms: i64) -> Markup {
             (figure_cell("Restarts per site", num(r.recent.restarts_per_site, 2), name, &restarts, (0.0, restarts_top)))
             (figure_cell("Lag (µm)", num(r.recent.lag_um, 1), name, &lags, plot::range_of(&lags, LAG_MIN_SPAN_UM)))
             (figure_cell("Drift (µm/min)", num(r.recent.drift_um_per_min, 2), name, &drifts, plot::range_of(&drifts, DRIFT_MIN_SPAN_UM_PER_MIN)))
+            td.num data-label="Reviewers disagree" data-role="disagreement" { (disagreement(&r.reviewers)) }
         }
     }
 }
@@ -351,11 +362,21 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
     let microscopes = admin::microscopes(state.accounts.as_ref()).await?;
     let running = state.queue.jobs(Some(JobState::Running), 1000).await?;
     let quality = state.review.quality().await?;
+    let reviewers = ReviewerAgreement::by_microscope(&state.queue.marked_stacks(None).await?);
     let now_ms = state.clock.now_ms();
     let none: Vec<JobQuality> = Vec::new();
     let all: Vec<Row<'_>> = microscopes
         .iter()
-        .map(|m| Row::new(m, now_ms, &running, quality.get(&m.name).unwrap_or(&none)))
+        .map(|m| {
+            let judged = reviewers.get(&m.name).copied().unwrap_or_default();
+            Row::new(
+                m,
+                now_ms,
+                &running,
+                quality.get(&m.name).unwrap_or(&none),
+                judged,
+            )
+        })
         .collect();
     let counts = summary(&all, &running);
     let needle = view.q.to_lowercase();
@@ -398,6 +419,7 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
                         (heading(view, SortKey::Restarts, "Restarts / site", true))
                         (heading(view, SortKey::Lag, "Lag (µm)", true))
                         (heading(view, SortKey::Drift, "Drift (µm/min)", true))
+                        th scope="col" class="num" title="Fields reviewers marked against the smart stack's verdict" { "Reviewers disagree" }
                     } }
                     tbody { @for r in &rows[start..end] { (row(r, now_ms)) } }
                 }
@@ -406,6 +428,18 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
         }
     };
     Ok(page("Fleet", Some(user), body))
+}
+
+/// Reviewers' disagreement with the machine: `2 of 9 (22 %)`, or a dash with nothing judged.
+fn disagreement(r: &ReviewerAgreement) -> Markup {
+    html! {
+        @if r.judged == 0 { span.muted { "—" } }
+        @else {
+            span title={ (r.missed) " accepted but marked out of focus, " (r.false_alarms) " flagged but marked in focus" } {
+                (r.missed + r.false_alarms) " of " (r.judged) " (" (percent(r.rate())) ")"
+            }
+        }
+    }
 }
 
 /// "230 microscopes · 180 online · 12 scanning · 9 need attention".
@@ -491,7 +525,8 @@ pub async fn microscope(
     let running = state.queue.jobs(Some(JobState::Running), 1000).await?;
     let jobs = state.review.microscope_quality(&name).await?;
     let now_ms = state.clock.now_ms();
-    let r = Row::new(m, now_ms, &running, &jobs);
+    let reviewers = ReviewerAgreement::of(&state.queue.marked_stacks(Some(&name)).await?);
+    let r = Row::new(m, now_ms, &running, &jobs, reviewers);
     let body = html! {
         nav.actions aria-label="Fleet" { a href="/fleet" { "← Fleet" } }
         dl.facts {
@@ -596,7 +631,10 @@ mod tests {
             "e-blurry" => &blurry,
             _ => &none,
         };
-        let mut rows: Vec<Row<'_>> = ms.iter().map(|m| Row::new(m, now, &[], jobs(m))).collect();
+        let mut rows: Vec<Row<'_>> = ms
+            .iter()
+            .map(|m| Row::new(m, now, &[], jobs(m), ReviewerAgreement::default()))
+            .collect();
         order(&mut rows, SortKey::Attention, false);
         let names: Vec<&str> = rows.iter().map(|r| r.m.name.as_str()).collect();
         assert_eq!(

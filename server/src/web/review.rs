@@ -454,15 +454,33 @@ pub async fn slide(
         p { a href={ "/jobs/" (job.id) } { "← Scan " (job.spec.sample_id) } }
         p.muted {
             "The focused still of every site, registered to its neighbours and blended. "
-            "Scroll or pinch to zoom to full resolution, drag to pan; click a field to open its stack. "
+            "Scroll or pinch to zoom to full resolution, drag to pan; click a field to open its stack (and mark it). "
             "Outlines: " span.legend-ok { "accepted" } ", " span.legend-warned { "warned or unverified" } ", "
             span.legend-bad { "failed" } "."
         }
-        div #slide .slide role="img" aria-label={ "Whole-slide image of scan " (job.spec.sample_id) }
-            data-dzi={ "/api/v1/jobs/" (job.id) "/slide.dzi" }
-            data-fields={ "/api/v1/jobs/" (job.id) "/slide.json" }
-            data-sites={ "/jobs/" (job.id) "/sites/" } {
-            p.muted data-role="slide-status" { "Stitching the scan…" }
+        div.viewer {
+            div.viewer-main {
+                div.slide-tools role="toolbar" aria-label="Slide view" aria-controls="slide" {
+                    button type="button" data-zoom="in" aria-label="Zoom in" aria-keyshortcuts="+" { "+" }
+                    button type="button" data-zoom="out" aria-label="Zoom out" aria-keyshortcuts="-" { "−" }
+                    button type="button" data-zoom="home" aria-label="Whole slide" aria-keyshortcuts="0" { "Home" }
+                    label { input type="checkbox" data-toggle="outlines" checked; " outlines" }
+                    label { input type="checkbox" data-toggle="numbers" checked; " site numbers" }
+                    span.muted data-role="field-nav" { "← → move between fields" }
+                }
+                div #slide .slide role="img" aria-label={ "Whole-slide image of scan " (job.spec.sample_id) }
+                    tabindex="0" aria-keyshortcuts="ArrowLeft ArrowRight + - 0"
+                    data-dzi={ "/api/v1/jobs/" (job.id) "/slide.dzi" }
+                    data-fields={ "/api/v1/jobs/" (job.id) "/slide.json" }
+                    data-sites={ "/jobs/" (job.id) "/sites/" } {
+                    p.muted data-role="slide-status" { "Stitching the scan…" }
+                    div.scale-bar data-role="scale-bar" hidden { span {} }
+                }
+            }
+            aside.viewer-side aria-label="Overview" {
+                div #slide-overview .overview {}
+                p.muted data-role="field-name" aria-live="polite" {}
+            }
         }
         script src="/static/openseadragon.min.js" defer {}
     };

@@ -184,6 +184,14 @@ impl TestServer {
         reply(request.send().await.unwrap()).await
     }
 
+    pub async fn put(&self, token: Option<&str>, path: &str, body: &Value) -> Reply {
+        let mut request = self.http.put(self.url(path)).json(body);
+        if let Some(token) = token {
+            request = request.bearer_auth(token);
+        }
+        reply(request.send().await.unwrap()).await
+    }
+
     pub async fn get(&self, token: Option<&str>, path: &str) -> Reply {
         let mut request = self.http.get(self.url(path));
         if let Some(token) = token {
@@ -383,6 +391,7 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
             notes: vec![],
             z_step: None,
             time_spent: None,
+            pixel_size_um: None,
             modelled_s: 12.5,
             wall_s: 0.1,
             error: None,

@@ -38,6 +38,9 @@ pub struct PlacedField {
     /// Its stored stage position was far from its grid place: drawn where the grid puts it.
     #[serde(default)]
     pub out_of_place: bool,
+    /// The rescan this field's newest version came from (none: the scan's own).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub job: Option<String>,
 }
 
 /// What a built slide is: its size and fields, as `slide.json`.
@@ -55,6 +58,10 @@ pub struct SlideInfo {
     pub tiles: usize,
     /// Time to stitch and tile, s.
     pub build_s: f64,
+    /// A slide pixel at the sample, µm (the stills' pixel size at the scale the slide was
+    /// built), when the microscope said.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pixel_size_um: Option<f64>,
 }
 
 /// A built slide's directory: `slide.dzi`, `slide.json`, `slide_files/{level}/{col}_{row}.jpg`.
@@ -110,6 +117,7 @@ pub fn build_into(
             outcome: format!("{:?}", d.outcome).to_lowercase(),
             pairs: pairs.iter().filter(|p| p.a == i || p.b == i).count(),
             out_of_place: false,
+            job: None,
         })
         .collect();
     let info = SlideInfo {
@@ -119,6 +127,7 @@ pub fn build_into(
         pairs_registered: pairs.len(),
         tiles,
         build_s: started.elapsed().as_secs_f64(),
+        pixel_size_um: None,
     };
     std::fs::write(dir.join("slide.dzi"), pyramid::dzi_xml(width, height))
         .map_err(|e| e.to_string())?;
@@ -255,8 +264,12 @@ pub fn built_dir(review: &Review, job_id: &str) -> Option<PathBuf> {
 /// A scan's slide, built now unless one of the same sites is kept.
 pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> {
     let job = review.queue.job(job_id).await?;
-    let sites = review.queue.site_records(job_id, None).await?;
-    let key = super::recordings::content_key(&job, "v1", sites.len());
+    // Each field in its newest version: a rescan's replaces the scan's own.
+    let newest = review.queue.newest_sites(job_id).await?;
+    let rescanned = newest.iter().filter(|(from, _)| from != job_id).count();
+    let (from, sites): (Vec<String>, Vec<crate::jobs::SiteRecord>) = newest.into_iter().unzip();
+    // Every stored version counts, so a rescan's new field makes a new slide.
+    let key = super::recordings::content_key(&job, "v1", sites.len() + rescanned);
     let root = review.cache_dir.join("slides");
     let dir = root.join(&key);
     if dir.join("slide.json").exists() {
@@ -282,7 +295,8 @@ pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> 
     // The focused still of each site that kept one; its stage position in still pixels.
     let with_image: Vec<_> = sites
         .iter()
-        .filter_map(|s| s.focused_image().map(|img| (s, img.sha256.clone())))
+        .zip(&from)
+        .filter_map(|(s, from)| s.focused_image().map(|img| (s, img.sha256.clone(), from)))
         .collect();
     if with_image.is_empty() {
         return Err(ReviewError::NotReady(format!(
@@ -320,7 +334,7 @@ pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> 
             "whole-slide image built at a reduced scale to fit the derived-work budget"
         );
     }
-    for (s, sha) in &with_image {
+    for (s, sha, _) in &with_image {
         let jpeg = match first.take() {
             Some(jpeg) => jpeg,
             None => review.read_blob(sha).await?,
@@ -362,7 +376,16 @@ pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> 
     }
     let meta: Vec<(u32, bloodscan_protocol::StackDiagnostics)> = with_image
         .iter()
-        .map(|(s, _)| (s.site_index, s.diagnostics.clone()))
+        .map(|(s, ..)| (s.site_index, s.diagnostics.clone()))
+        .collect();
+    let pixel_size_um = with_image
+        .iter()
+        .find_map(|(s, ..)| s.diagnostics.pixel_size_um)
+        .filter(|p| p.is_finite() && *p > 0.0)
+        .map(|p| p * f64::from(1u32 << plan.halvings.min(16)));
+    let sources: Vec<Option<String>> = with_image
+        .iter()
+        .map(|(.., from)| (from.as_str() != job_id).then(|| (*from).clone()))
         .collect();
     let tmp = root.join(format!("{key}.{}.part", Review::temp_suffix()));
     let (work_dir, final_dir) = (tmp.clone(), dir.clone());
@@ -371,9 +394,11 @@ pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> 
         let sites: Vec<(u32, &bloodscan_protocol::StackDiagnostics)> =
             meta.iter().map(|(k, d)| (*k, d)).collect();
         let mut info = build_into(&work_dir, &fields, &sites)?;
-        for (placed, out) in info.fields.iter_mut().zip(out_of_place) {
+        for ((placed, out), source) in info.fields.iter_mut().zip(out_of_place).zip(sources) {
             placed.out_of_place = out;
+            placed.job = source;
         }
+        info.pixel_size_um = pixel_size_um;
         // slide.json again, with the flags build_into cannot know.
         let json = serde_json::to_vec(&info).map_err(|e| e.to_string())?;
         std::fs::write(work_dir.join("slide.json"), json).map_err(|e| e.to_string())?;
