@@ -27,13 +27,6 @@ pub enum Backend {
     Sangaboard(SangaboardDevice),
 }
 
-/// The `[backend]` of a config that names none: the simulator (a build with the `sim` feature;
-/// a device build requires the table).
-#[cfg(feature = "sim")]
-pub fn default_backend() -> Backend {
-    Backend::Sim
-}
-
 impl From<Device> for Backend {
     fn from(device: Device) -> Self {
         match device {

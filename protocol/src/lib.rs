@@ -9,6 +9,10 @@ pub const API_VERSION: &str = "v1";
 /// The path prefix of every API route.
 pub const API_PREFIX: &str = "/api/v1";
 
+/// The header a bloodscan server's `/healthz` always carries (its value `bloodscan-server/VERSION`),
+/// by which an agent tells it from anything else listening at a configured address.
+pub const SERVER_HEADER: &str = "x-bloodscan-server";
+
 /// Most sites one scan may have (a 100 × 100 grid already exceeds the 12 mm travel at 40×).
 pub const MAX_SITES: u32 = 10_000;
 

@@ -21,6 +21,10 @@ pub fn router(state: AppState) -> Router {
         .merge(api::router())
         .merge(web::router())
         .fallback(not_found)
+        .layer(middleware::from_fn_with_state(
+            state.clone(),
+            web::error_pages_know_the_user,
+        ))
         .layer(DefaultBodyLimit::max(api::JSON_LIMIT_BYTES))
         .layer(middleware::from_fn(close_after_refused_body));
     with_security_headers(router)

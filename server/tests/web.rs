@@ -670,3 +670,151 @@ async fn the_queue_says_why_a_job_waits_and_counts_failed_sites() {
     assert_eq!(view.body["unschedulable"], why);
     assert_eq!(view.body["sites_failed"], 0);
 }
+
+#[tokio::test]
+async fn error_pages_keep_the_navigation_and_offer_no_login_to_the_logged_in() {
+    let t = start("web-errors").await;
+    let mut b = Browser::new(&t);
+    // A stranger's 404: "Log in" offered, no navigation.
+    let p = b.get("/no/such/page").await;
+    assert_eq!(p.status, StatusCode::NOT_FOUND);
+    assert!(p.body.contains(">Log in<"), "{}", p.body);
+    assert!(!p.body.contains(r#"nav aria-label="Main""#), "{}", p.body);
+    b.log_in("rene", PASSWORD).await;
+    for path in [
+        "/no/such/page",
+        "/jobs/no-such-job",
+        "/jobs/no-such-job/sites/3",
+    ] {
+        let p = b.get(path).await;
+        assert_eq!(p.status, StatusCode::NOT_FOUND, "{path}");
+        assert!(
+            p.body.contains(r#"nav aria-label="Main""#),
+            "{path}: {}",
+            p.body
+        );
+        assert!(p.body.contains("Log out"), "{path}");
+        assert!(!p.body.contains(">Log in<"), "{path}: {}", p.body);
+    }
+}
+
+#[tokio::test]
+async fn a_reviewer_marks_fields_and_sets_the_status_from_the_pages() {
+    let t = start("web-review").await;
+    let m = t.microscope("m1", "100x-oil").await;
+    let job = t.submit(&spec(2, 1)).await;
+    let lease = t.claim(&m).await.unwrap();
+    for site in 0..2 {
+        assert!(t.upload_site(&m, &lease, site).await.status.is_success());
+    }
+    let mut rene = Browser::new(&t);
+    rene.log_in("rene", PASSWORD).await;
+    let csrf = rene.csrf().await;
+    // The site page offers the mark form; a mark set there shows on the scan's page.
+    let site = rene.get(&format!("/jobs/{job}/sites/1")).await;
+    assert!(
+        site.body.contains(r#"name="mark" value="out_of_focus""#),
+        "{}",
+        site.body
+    );
+    assert!(site.body.contains(r#"rel="prev""#), "{}", site.body);
+    let p = rene
+        .post(
+            &format!("/jobs/{job}/sites/1/mark"),
+            &[
+                ("csrf", &csrf),
+                ("mark", "out_of_focus"),
+                ("note", "blurred top left"),
+            ],
+        )
+        .await;
+    assert_eq!(p.status, StatusCode::SEE_OTHER, "{}", p.body);
+    let page = rene.get(&format!("/jobs/{job}")).await;
+    assert!(
+        page.body.contains(r#"data-mark="out_of_focus""#),
+        "{}",
+        page.body
+    );
+    assert!(
+        page.body.contains(r#"data-review="in_review""#),
+        "{}",
+        page.body
+    );
+    // A reviewer cannot ask for the rescan (a coordinator's act) and is not offered it.
+    assert!(
+        !page.body.contains(r#"data-role="rescan""#),
+        "{}",
+        page.body
+    );
+    let p = rene
+        .post(
+            &format!("/jobs/{job}/rescan"),
+            &[("csrf", &csrf), ("on", "same_microscope")],
+        )
+        .await;
+    assert_eq!(p.status, StatusCode::FORBIDDEN);
+    // Accepting a running scan is refused with the reason, on a page that keeps the navigation.
+    let p = rene
+        .post(
+            &format!("/jobs/{job}/review"),
+            &[("csrf", &csrf), ("status", "accepted"), ("comment", "")],
+        )
+        .await;
+    assert_eq!(p.status, StatusCode::CONFLICT, "{}", p.body);
+    assert!(
+        p.body
+            .contains("only a scan that succeeded can be accepted"),
+        "{}",
+        p.body
+    );
+    assert!(p.body.contains("Log out"), "{}", p.body);
+    // A form from elsewhere is refused.
+    let p = rene
+        .post(
+            &format!("/jobs/{job}/sites/0/mark"),
+            &[("csrf", "forged"), ("mark", "in_focus")],
+        )
+        .await;
+    assert_eq!(p.status, StatusCode::FORBIDDEN);
+    // The coordinator sees the rescan button once the scan is done, and it makes the follow-up.
+    assert_eq!(
+        t.complete(&m, &job, lease.attempt, "succeeded")
+            .await
+            .status,
+        200
+    );
+    let mut cora = Browser::new(&t);
+    cora.log_in("cora", PASSWORD).await;
+    let csrf = cora.csrf().await;
+    let page = cora.get(&format!("/jobs/{job}")).await;
+    assert!(
+        page.body.contains("Rescan 1 marked field(s)"),
+        "{}",
+        page.body
+    );
+    let p = cora
+        .post(
+            &format!("/jobs/{job}/rescan"),
+            &[("csrf", &csrf), ("on", "same_microscope")],
+        )
+        .await;
+    assert_eq!(p.status, StatusCode::SEE_OTHER, "{}", p.body);
+    let follow_up = p.location.unwrap();
+    let rescan = cora.get(&follow_up).await;
+    assert!(
+        rescan.body.contains("A rescan of fields of"),
+        "{}",
+        rescan.body
+    );
+    let page = cora.get(&format!("/jobs/{job}")).await;
+    assert!(
+        page.body.contains(r#"data-role="rescan-link""#),
+        "{}",
+        page.body
+    );
+    assert!(
+        page.body.contains(r#"data-review="rescan_requested""#),
+        "{}",
+        page.body
+    );
+}

@@ -277,6 +277,36 @@ impl Client {
         })
     }
 
+    /// Checks that the configured server is bloodscan's: its `/healthz` carries the identity
+    /// header whatever its health. Refused (one line naming what answered) when something else
+    /// answers; unreachable when nothing does (the caller retries those).
+    pub async fn identify(&self) -> Result<String, LinkError> {
+        let base = self.server().to_owned();
+        let url = format!("{base}/healthz");
+        let response = self
+            .http
+            .get(&url)
+            .send()
+            .await
+            .map_err(|e| LinkError::Unreachable(chain(&e)))?;
+        if let Some(version) = response
+            .headers()
+            .get(bloodscan_protocol::SERVER_HEADER)
+            .and_then(|v| v.to_str().ok())
+        {
+            return Ok(version.to_owned());
+        }
+        let status = response.status();
+        Err(LinkError::Refused {
+            status: status.as_u16(),
+            message: format!(
+                "{base} is not a bloodscan server: its /healthz answered {status} without the \
+                 `{}` header (is `server` the bloodscan server's address, and its root?)",
+                bloodscan_protocol::SERVER_HEADER
+            ),
+        })
+    }
+
     /// Trades the one-time code for a token.
     pub async fn enrol(&self, code: &str, objective: &str) -> Result<EnrolResponse, LinkError> {
         let request = EnrolRequest {
@@ -396,6 +426,36 @@ mod tests {
     const BAD_GATEWAY: &str =
         "HTTP/1.1 502 Bad Gateway\r\ncontent-length: 0\r\nconnection: close\r\n\r\n";
     const UNAVAILABLE: &str = "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\ncontent-length: 44\r\nconnection: close\r\n\r\n{\"error\":\"unavailable\",\"message\":\"try again\"}";
+
+    #[tokio::test]
+    async fn something_that_is_not_bloodscan_at_the_server_address_is_named_in_one_line() {
+        let (other, _) = answering(
+            "HTTP/1.1 404 Not Found\r\ncontent-length: 9\r\nconnection: close\r\n\r\nnot here\n",
+        )
+        .await;
+        let client = Client::new(&other, None).unwrap();
+        let err = client.identify().await.unwrap_err();
+        let text = err.to_string();
+        assert!(
+            matches!(err, LinkError::Refused { status: 404, .. }),
+            "{text}"
+        );
+        assert!(text.contains("is not a bloodscan server"), "{text}");
+        assert!(text.contains("404"), "{text}");
+        assert_eq!(text.lines().count(), 1, "{text}");
+        // A bloodscan server, even an unhealthy one, is known by its header.
+        let (sick, _) = answering(
+            "HTTP/1.1 507 Insufficient Storage\r\nx-bloodscan-server: bloodscan-server/9\r\ncontent-length: 0\r\nconnection: close\r\n\r\n",
+        )
+        .await;
+        assert_eq!(
+            Client::new(&sick, None).unwrap().identify().await.unwrap(),
+            "bloodscan-server/9"
+        );
+        // Nothing answering is for the caller to wait out.
+        let dead = Client::new(&dead_port().await, None).unwrap();
+        assert!(dead.identify().await.unwrap_err().is_retryable());
+    }
 
     #[tokio::test]
     async fn a_replica_that_does_not_answer_is_passed_over_and_the_next_kept() {

@@ -45,7 +45,6 @@ pub struct AgentConfig {
     #[serde(default = "default_objective")]
     pub objective: String,
     /// The hardware (the simulator when absent, in a build that has it).
-    #[cfg_attr(feature = "sim", serde(default = "crate::backend::default_backend"))]
     pub backend: Backend,
     /// Seconds between heartbeats (the server's lease is 60 s by default).
     #[serde(default = "default_heartbeat_s")]
@@ -109,8 +108,46 @@ impl AgentConfig {
     pub fn load(path: &Path) -> Result<AgentConfig, AgentError> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| AgentError::Config(format!("reading {}: {e}", path.display())))?;
-        toml::from_str(&text).map_err(|e| AgentError::Config(format!("{}: {e}", path.display())))
+        // A config without a `[backend]` must not quietly scan a simulated slide.
+        if let Ok(table) = toml::from_str::<toml::Table>(&text)
+            && !table.contains_key("backend")
+        {
+            return Err(AgentError::Config(format!(
+                "{}: no [backend] table: name the microscope (kind = \"openflexure\" or \
+                 \"sangaboard\"; kind = \"sim\" for the simulator, in a build with it)",
+                path.display()
+            )));
+        }
+        toml::from_str(&text).map_err(|e| {
+            // toml's message spans lines (the source excerpt); its last line says what is wrong.
+            let text = e.to_string();
+            let what = text
+                .lines()
+                .rev()
+                .find(|l| !l.trim().is_empty())
+                .unwrap_or("");
+            let at = e
+                .span()
+                .map(|span| {
+                    let line = text_line(
+                        &std::fs::read_to_string(path).unwrap_or_default(),
+                        span.start,
+                    );
+                    format!(" (line {line})")
+                })
+                .unwrap_or_default();
+            AgentError::Config(format!("{}{at}: {what}", path.display()))
+        })
     }
+}
+
+/// The 1-based line of byte `at` in `text`.
+fn text_line(text: &str, at: usize) -> usize {
+    text.as_bytes()[..at.min(text.len())]
+        .iter()
+        .filter(|&&b| b == b'\n')
+        .count()
+        + 1
 }
 
 /// Why the agent stopped.
@@ -125,6 +162,14 @@ pub enum AgentError {
     /// The local disk failed.
     #[error("state directory: {0}")]
     Io(#[from] std::io::Error),
+    /// A path the agent needs cannot be used.
+    #[error("{path}: {source}")]
+    Path {
+        /// The path, and what it is for.
+        path: String,
+        /// Why not.
+        source: std::io::Error,
+    },
     /// The hardware could not be set up.
     #[error("hardware: {0}")]
     Hardware(String),
@@ -244,9 +289,26 @@ async fn token(
             Err(e) => return Err(AgentError::Refused(e.to_string())),
         }
     };
-    write_private(&path, &enrolled.token)?;
+    write_private(&path, &enrolled.token).map_err(|source| AgentError::Path {
+        path: format!("the token file {}", path.display()),
+        source,
+    })?;
     tracing::info!(microscope = %enrolled.microscope, "enrolled");
     Ok(Some(enrolled.token))
+}
+
+/// Refuses, naming it, a state directory the agent cannot create or write (the token and the
+/// spool live there): found at start, not after a scan's first site.
+fn usable_state_dir(dir: &Path) -> Result<(), AgentError> {
+    let named = |source| AgentError::Path {
+        path: format!("state_dir {}", dir.display()),
+        source,
+    };
+    std::fs::create_dir_all(dir).map_err(named)?;
+    let probe = dir.join(".writable");
+    std::fs::write(&probe, b"").map_err(named)?;
+    std::fs::remove_file(&probe).map_err(named)?;
+    Ok(())
 }
 
 /// Writes the token readable by its owner only.
@@ -303,9 +365,23 @@ pub async fn run(
         .await
         .map_err(|e| AgentError::Hardware(e.to_string()))?
         .map_err(|e| AgentError::Hardware(e.to_string()))?;
-    let spool = Spool::open(config.state_dir.join("spool"))?;
+    usable_state_dir(&config.state_dir)?;
+    let spool_dir = config.state_dir.join("spool");
+    let spool = Spool::open(spool_dir.clone()).map_err(|source| AgentError::Path {
+        path: format!("the spool {}", spool_dir.display()),
+        source,
+    })?;
     // Read once: the CA file, and the warning about plain http.
     let trust = trust(&config)?;
+    // Something that is not bloodscan at the configured address is refused now, before a
+    // one-time code is spent on it; a server not up yet is waited for as ever.
+    let probe = Client::with_trust(&config.server.0, None, &trust)
+        .map_err(|e| AgentError::Refused(e.to_string()))?;
+    match probe.identify().await {
+        Ok(version) => tracing::info!(server = %probe.server(), %version, "server identified"),
+        Err(LinkError::Refused { message, .. }) => return Err(AgentError::Refused(message)),
+        Err(e) => tracing::warn!(error = %e, "server not answering yet; will keep trying"),
+    }
     let Some(token) = token(&config, &trust, &mut shutdown).await? else {
         return Ok(RunEnd::Shutdown);
     };
@@ -863,6 +939,54 @@ fn scan_job(job: ScanJob<'_>, mut state: ResumeState) -> (ScanVerdict, ResumeSta
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_config_without_a_backend_is_refused_in_one_line_not_simulated() {
+        let dir = scratch("backend");
+        let path = dir.join("agent.toml");
+        std::fs::write(
+            &path,
+            "server = \"http://127.0.0.1:8080\"\nstate_dir = \"/tmp/s\"\n",
+        )
+        .unwrap();
+        let err = super::AgentConfig::load(&path).unwrap_err().to_string();
+        assert!(err.contains("no [backend] table"), "{err}");
+        assert!(err.contains(&path.display().to_string()), "{err}");
+        assert_eq!(err.lines().count(), 1, "{err}");
+        // Any other mistake: one line, with where it is.
+        std::fs::write(
+            &path,
+            "server = \"http://127.0.0.1:8080\"\nstate_dir = \"/tmp/s\"\npoll_s = \"often\"\n[backend]\nkind = \"sim\"\n",
+        )
+        .unwrap();
+        let err = super::AgentConfig::load(&path).unwrap_err().to_string();
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert!(err.contains("line 3"), "{err}");
+    }
+
+    #[test]
+    fn a_state_dir_that_cannot_be_used_is_named() {
+        let dir = scratch("state-dir");
+        let file = dir.join("a-file");
+        std::fs::write(&file, "").unwrap();
+        let state_dir = file.join("state");
+        let err = super::usable_state_dir(&state_dir).unwrap_err().to_string();
+        assert!(
+            err.starts_with(&format!("state_dir {}:", state_dir.display())),
+            "{err}"
+        );
+        assert_eq!(err.lines().count(), 1, "{err}");
+        assert!(super::usable_state_dir(&dir.join("fine")).is_ok());
+    }
+
+    /// A fresh directory of this test process.
+    fn scratch(name: &str) -> std::path::PathBuf {
+        let dir =
+            std::env::temp_dir().join(format!("bloodscan-agent-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
     #[test]
     fn a_server_url_without_a_scheme_or_with_a_path_is_refused_in_one_line() {
         for (url, says) in [

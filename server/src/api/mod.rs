@@ -52,8 +52,19 @@ pub fn router() -> Router<AppState> {
         .route("/metrics", get(metrics))
 }
 
-/// Liveness: the database answers and the data directory has room; the free space follows.
-async fn healthz(State(state): State<AppState>) -> Result<String, ApiError> {
+/// Liveness, answered with the server's identity header whatever the verdict (an agent checks
+/// it at start to tell a bloodscan server from anything else at its configured address).
+async fn healthz(State(state): State<AppState>) -> Response {
+    let mut response = health(&state).await.into_response();
+    response.headers_mut().insert(
+        bloodscan_protocol::SERVER_HEADER,
+        header::HeaderValue::from_static(concat!("bloodscan-server/", env!("CARGO_PKG_VERSION"))),
+    );
+    response
+}
+
+/// The database answers and the data directory has room; the free space follows.
+async fn health(state: &AppState) -> Result<String, ApiError> {
     state.accounts.ping().await?;
     let dir = &state.config.data_dir;
     let disk = crate::disk::space(dir).map_err(|e| {

@@ -45,14 +45,19 @@ pub fn page(title: &str, user: Option<&WebUser>, body: Markup) -> Markup {
     }
 }
 
-/// A page saying what went wrong.
-pub fn error_page(status: StatusCode, title: &str, message: &str) -> Markup {
+/// A page saying what went wrong, with the navigation of `user` (and "Log in" only for nobody).
+pub fn error_page(
+    status: StatusCode,
+    title: &str,
+    message: &str,
+    user: Option<&WebUser>,
+) -> Markup {
     page(
         title,
-        None,
+        user,
         html! {
             p.error-message role="alert" { (message) }
-            p { a href="/jobs" { "Back to the scans" } " · " a href="/login" { "Log in" } }
+            p { a href="/jobs" { "Back to the scans" } @if user.is_none() { " · " a href="/login" { "Log in" } } }
             p.muted { "HTTP " (status.as_u16()) }
         },
     )

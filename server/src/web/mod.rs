@@ -179,21 +179,73 @@ impl IntoResponse for WebError {
             other => other.to_string(),
         };
         let title = status.canonical_reason().unwrap_or("Error");
-        (status, layout::error_page(status, title, &message)).into_response()
+        ErrorPage {
+            status,
+            title: title.to_owned(),
+            message,
+        }
+        .into_response()
+    }
+}
+
+/// An error page as rendered for nobody, and what [`error_pages_know_the_user`] needs to render
+/// it again for the person who asked.
+#[derive(Debug, Clone)]
+struct ErrorPage {
+    status: StatusCode,
+    title: String,
+    message: String,
+}
+
+impl IntoResponse for ErrorPage {
+    fn into_response(self) -> Response {
+        let page = layout::error_page(self.status, &self.title, &self.message, None);
+        let mut response = (self.status, page).into_response();
+        response.extensions_mut().insert(self);
+        response
     }
 }
 
 /// The page for a path no route knows.
 pub fn not_found_page() -> Response {
-    (
-        StatusCode::NOT_FOUND,
-        layout::error_page(
-            StatusCode::NOT_FOUND,
-            "Not found",
-            "There is no page at this address.",
-        ),
+    ErrorPage {
+        status: StatusCode::NOT_FOUND,
+        title: "Not found".into(),
+        message: "There is no page at this address.".into(),
+    }
+    .into_response()
+}
+
+/// Error pages keep the navigation of the person who asked: a page's error is rendered again
+/// for the session its request carried (a request with none keeps the page with "Log in").
+pub async fn error_pages_know_the_user(
+    axum::extract::State(state): axum::extract::State<AppState>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let (parts, body) = request.into_parts();
+    let token = session_cookie(&parts);
+    let request = axum::extract::Request::from_parts(parts, body);
+    let response = next.run(request).await;
+    let (Some(page), Some(token)) = (response.extensions().get::<ErrorPage>(), token) else {
+        return response;
+    };
+    let Ok(user) = user_for_token(&state, &token).await else {
+        return response;
+    };
+    let user = WebUser { user, token };
+    let mut again = (
+        page.status,
+        layout::error_page(page.status, &page.title, &page.message, Some(&user)),
     )
-        .into_response()
+        .into_response();
+    // The headers the handler set (`Retry-After`, say) stay.
+    for (name, value) in response.headers() {
+        if name != axum::http::header::CONTENT_LENGTH {
+            again.headers_mut().insert(name.clone(), value.clone());
+        }
+    }
+    again
 }
 
 #[cfg(test)]

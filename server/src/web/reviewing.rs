@@ -43,7 +43,7 @@ pub fn panel(user: &WebUser, job: &JobView, review: &ReviewView) -> Markup {
                 p { "Rescans: "
                     @for (k, r) in review.rescans.iter().enumerate() {
                         @if k > 0 { ", " }
-                        a href={ "/jobs/" (r) } data-role="rescan" { (short(r)) }
+                        a href={ "/jobs/" (r) } data-role="rescan-link" { (short(r)) }
                     }
                     ". Their fields replace these on the mosaic and the slide."
                 }

@@ -129,7 +129,7 @@ impl Fleet {
         let state_dir = self.dir.join("agents").join(name);
         std::fs::create_dir_all(&state_dir).unwrap();
         let config = format!(
-            "server = \"{}\"\nstate_dir = \"{}\"\nenrolment_code = \"{}\"\nheartbeat_s = 0.5\npoll_s = 1\n",
+            "server = \"{}\"\nstate_dir = \"{}\"\nenrolment_code = \"{}\"\nheartbeat_s = 0.5\npoll_s = 1\n[backend]\nkind = \"sim\"\n",
             self.base,
             state_dir.display(),
             enrolment.enrolment_code
@@ -415,9 +415,10 @@ impl Drop for DoubleProcess {
     }
 }
 
-/// Appends a `[backend]` table to an agent config.
+/// Puts a device's `[backend]` table in an agent config, in place of the simulator's.
 pub fn set_backend(config: &PathBuf, backend: &str) {
-    let mut text = std::fs::read_to_string(config).unwrap();
+    let text = std::fs::read_to_string(config).unwrap();
+    let mut text = text.replace("[backend]\nkind = \"sim\"\n", "");
     text.push_str("\n[backend]\n");
     text.push_str(backend);
     std::fs::write(config, text).unwrap();

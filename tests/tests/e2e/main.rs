@@ -431,7 +431,7 @@ async fn sigterm_ends_every_wait_within_five_seconds() {
     std::fs::write(
         &nowhere,
         format!(
-            "server = \"http://127.0.0.1:9\"\nstate_dir = \"{}\"\nenrolment_code = \"bse_x\"\n",
+            "server = \"http://127.0.0.1:9\"\nstate_dir = \"{}\"\nenrolment_code = \"bse_x\"\n[backend]\nkind = \"sim\"\n",
             fleet.dir.join("nowhere").display()
         ),
     )

@@ -261,6 +261,7 @@ fn agent_config(
     if let Some(ca) = ca_file {
         config.push_str(&format!("ca_file = \"{}\"\n", ca.display()));
     }
+    config.push_str("[backend]\nkind = \"sim\"\n");
     let path = state_dir.join("agent.toml");
     std::fs::write(&path, config).unwrap();
     path
