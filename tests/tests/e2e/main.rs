@@ -474,3 +474,88 @@ async fn sigterm_ends_every_wait_within_five_seconds() {
     fleet.wait_for(&job, LIMIT, succeeded).await;
     assert_eq!(fleet.check(&job, 2, IMAGES).await, Verdict::all_once(2));
 }
+
+/// The review loop with a real agent: two fields marked, a rescan of exactly them, scanned by
+/// the agent as a site list, and the slide of the original showing the newer fields.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rescan_of_marked_fields_is_scanned_as_a_site_list_and_replaces_them() {
+    let fleet = Fleet::start("rescan", |_| {}).await;
+    let job = fleet.submit(3, 1).await;
+    let _agent = AgentProcess::spawn(&fleet.microscope("a").await);
+    fleet.wait_for(&job, LIMIT, succeeded).await;
+    let send = |method: reqwest::Method, path: String, body: serde_json::Value| {
+        let request = fleet
+            .http
+            .request(method, format!("{}/api/v1{path}", fleet.base))
+            .bearer_auth(&fleet.token)
+            .json(&body);
+        async move {
+            let r = request.send().await.unwrap();
+            (r.status().as_u16(), r.json::<serde_json::Value>().await.unwrap())
+        }
+    };
+    for site in [0, 2] {
+        let (status, body) = send(
+            reqwest::Method::PUT,
+            format!("/jobs/{job}/stacks/{site}/mark"),
+            serde_json::json!({"mark": "out_of_focus", "note": "blurred"}),
+        )
+        .await;
+        assert_eq!(status, 200, "{body}");
+    }
+    let (status, rescan) = send(
+        reqwest::Method::POST,
+        format!("/jobs/{job}/rescan"),
+        serde_json::json!({}),
+    )
+    .await;
+    assert_eq!(status, 201, "{rescan}");
+    assert_eq!(rescan["spec"]["sites"], serde_json::json!([0, 2]), "{rescan}");
+    assert_eq!(rescan["spec"]["target"]["microscope"], "a", "{rescan}");
+    let follow_up = rescan["id"].as_str().unwrap().to_owned();
+    fleet.wait_for(&follow_up, LIMIT, succeeded).await;
+    let stacks = fleet.api(&format!("/jobs/{follow_up}/stacks")).await;
+    let sites: Vec<u64> = stacks
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["site_index"].as_u64().unwrap())
+        .collect();
+    assert_eq!(sites, vec![0, 2], "{stacks}");
+    let review = fleet.api(&format!("/jobs/{job}/review")).await;
+    assert_eq!(review["status"], "rescan_requested", "{review}");
+    assert_eq!(review["rescans"], serde_json::json!([follow_up]), "{review}");
+    // The original's slide: the rescan's fields 0 and 2, its own field 1.
+    let slide = fleet.api(&format!("/jobs/{job}/slide.json")).await;
+    let mut from: Vec<(u64, Option<String>)> = slide["fields"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            (
+                f["site_index"].as_u64().unwrap(),
+                f["job"].as_str().map(str::to_owned),
+            )
+        })
+        .collect();
+    from.sort();
+    assert_eq!(
+        from,
+        vec![
+            (0, Some(follow_up.clone())),
+            (1, None),
+            (2, Some(follow_up.clone()))
+        ],
+        "{slide}"
+    );
+    assert!(slide["pixel_size_um"].as_f64().is_some_and(|p| p > 0.0), "{slide}");
+    // The newer fields reviewed, the original is accepted.
+    let (status, body) = send(
+        reqwest::Method::PUT,
+        format!("/jobs/{job}/review"),
+        serde_json::json!({"status": "accepted", "comment": "rescanned fields are sharp"}),
+    )
+    .await;
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(body["status"], "accepted");
+}
