@@ -305,6 +305,9 @@ pub struct StackDiagnostics {
     /// the microscope's optics): a slide's scale bar and its OME-TIFF's physical size.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pixel_size_um: Option<f64>,
+    /// The stills' field of view at the sample, width and height, µm (a scan's area).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub field_of_view_um: Option<[f64; 2]>,
     /// Modelled (procedure-clock) duration, s.
     pub modelled_s: f64,
     /// Wall-clock duration of the computation, s.
@@ -337,6 +340,7 @@ impl StackDiagnostics {
             z_step: None,
             time_spent: None,
             pixel_size_um: None,
+            field_of_view_um: None,
             modelled_s: 0.0,
             wall_s: 0.0,
             error: None,

@@ -41,6 +41,7 @@ fn record() -> StackDiagnostics {
         z_step: None,
         time_spent: None,
         pixel_size_um: None,
+        field_of_view_um: None,
         modelled_s: 12.5,
         wall_s: 0.01,
         error: None,

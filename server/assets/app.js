@@ -29,6 +29,31 @@ for (const select of document.querySelectorAll("select[data-autosubmit]")) {
   select.addEventListener("change", () => select.form && select.form.submit());
 }
 
+// The submission form's estimate, kept current as the grid changes: sites, time at the fleet's
+// pace and area from the last scan's field of view (each shown only when the server knew it).
+const estimate = document.getElementById("estimate");
+if (estimate) {
+  const value = (name) => Number((document.querySelector("[name=" + name + "]") || {}).value);
+  const recompute = () => {
+    const cols = value("columns"), rows = value("rows"), overlap = value("overlap_pct") / 100;
+    if (!(cols > 0 && rows > 0)) return;
+    const sites = cols * rows;
+    estimate.querySelector("[data-role=estimate-sites]").textContent = sites + " sites";
+    const t = estimate.querySelector("[data-role=estimate-time]");
+    if (t && estimate.dataset.sPerSite) t.textContent = duration(sites * Number(estimate.dataset.sPerSite));
+    const a = estimate.querySelector("[data-role=estimate-area]");
+    if (a && estimate.dataset.fieldUm && overlap >= 0 && overlap < 0.95) {
+      const [w, h] = estimate.dataset.fieldUm.split(" ").map(Number);
+      const span = (n, f) => f * (1 + (n - 1) * (1 - overlap)) / 1000;
+      a.textContent = span(cols, w).toFixed(2) + " × " + span(rows, h).toFixed(2) + " mm";
+    }
+  };
+  for (const name of ["columns", "rows", "overlap_pct"]) {
+    const input = document.querySelector("[name=" + name + "]");
+    if (input) input.addEventListener("input", recompute);
+  }
+}
+
 // Seconds as the server writes them (layout::duration): `1 h 20 min`, `4 min 10 s`, `12.3 s`.
 function duration(s) {
   const whole = Math.round(s);

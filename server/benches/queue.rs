@@ -224,6 +224,7 @@ fn diagnostics(images: usize) -> StackDiagnostics {
         z_step: None,
         time_spent: None,
         pixel_size_um: None,
+        field_of_view_um: None,
         modelled_s: 30.0,
         wall_s: 0.0,
         error: None,

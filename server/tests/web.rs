@@ -818,3 +818,66 @@ async fn a_reviewer_marks_fields_and_sets_the_status_from_the_pages() {
         page.body
     );
 }
+
+#[tokio::test]
+async fn the_coordinator_sees_time_review_and_submitter_and_no_invented_figures() {
+    let t = start("web-coordinator").await;
+    let m = t.microscope("m1", "100x-oil").await;
+    let done = t.submit(&spec(2, 1)).await;
+    let lease = t.claim(&m).await.unwrap();
+    for site in 0..2 {
+        assert!(t.upload_site(&m, &lease, site).await.status.is_success());
+    }
+    assert_eq!(
+        t.complete(&m, &done, lease.attempt, "succeeded")
+            .await
+            .status,
+        200
+    );
+    let queued = t.submit(&spec(3, 3)).await;
+    let mut cora = Browser::new(&t);
+    cora.log_in("cora", PASSWORD).await;
+    let list = cora.get("/jobs").await;
+    assert!(
+        list.body.contains(r#"data-role="submitter""#),
+        "{}",
+        list.body
+    );
+    assert!(list.body.contains("took "), "{}", list.body);
+    assert!(
+        list.body.contains(r#"data-review="unreviewed""#),
+        "{}",
+        list.body
+    );
+    // The review filter: nothing is accepted yet.
+    let accepted = cora.get("/jobs?review=accepted").await;
+    assert!(
+        !accepted.body.contains(&done) && !accepted.body.contains(&queued),
+        "{}",
+        accepted.body
+    );
+    let unreviewed = cora.get("/jobs?review=unreviewed").await;
+    assert!(unreviewed.body.contains(&done) && unreviewed.body.contains(&queued));
+    assert_eq!(
+        cora.get("/jobs?review=maybe").await.status,
+        StatusCode::UNPROCESSABLE_ENTITY
+    );
+    // A queued job's page invents no scan time and no stack count.
+    let page = cora.get(&format!("/jobs/{queued}")).await;
+    assert!(!page.body.contains("0.0 s"), "{}", page.body);
+    assert!(!page.body.contains(" of 0 stacks"), "{}", page.body);
+    assert!(page.body.contains("No stacks yet"), "{}", page.body);
+    // The form: the pace of the fleet's stored stacks, the area from their field of view (the
+    // test's stacks carry none), the queue ahead.
+    let form = cora.get("/jobs/new").await;
+    assert!(
+        form.body.contains("at the fleet's recent pace"),
+        "{}",
+        form.body
+    );
+    assert!(
+        form.body.contains(r#"data-role="queue-position">1<"#),
+        "{}",
+        form.body
+    );
+}

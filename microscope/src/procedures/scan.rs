@@ -391,6 +391,7 @@ where
         let fov_um = self.plan.fov_um.0;
         if w > 0 && fov_um.is_finite() && fov_um > 0.0 {
             diagnostics.pixel_size_um = Some(fov_um / f64::from(w));
+            diagnostics.field_of_view_um = Some([fov_um, self.plan.fov_um.1]);
         }
         let kept = KeptSite {
             index: u32::try_from(site.index).map_err(|_| KeepError::Index(site.index))?,

@@ -8,7 +8,7 @@ use axum::http::StatusCode;
 use axum::response::{IntoResponse, Redirect, Response};
 use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 use bloodscan_protocol::api::{Grid, JobSpec, JobState, JobView, StackSpec, SubmitJob, Target};
-use bloodscan_protocol::{Method, SavePolicy};
+use bloodscan_protocol::{Method, ReviewStatus, SavePolicy};
 use maud::{Markup, html};
 use serde::Deserialize;
 
@@ -26,6 +26,26 @@ use crate::validate::Invalid;
 #[serde(default)]
 pub struct ListQuery {
     state: String,
+    review: String,
+}
+
+/// A job's time on the queue page: how long it took once finished, how long it has run (and,
+/// from the pace of its sites so far, about how long it has left), or nothing yet when queued.
+fn job_time(job: &JobView, now_ms: i64) -> Markup {
+    let s = |ms: i64| super::layout::duration(ms.max(0) as f64 / 1000.0);
+    html! {
+        @match (job.started_ms, job.finished_ms) {
+            (Some(start), Some(end)) => { "took " (s(end - start)) }
+            (Some(start), None) => {
+                "running " (s(now_ms - start))
+                @if job.sites_done > 0 && job.sites_total > job.sites_done {
+                    @let per_site = (now_ms - start) / i64::from(job.sites_done);
+                    br; span.muted data-role="eta" { "about " (s(per_site * i64::from(job.sites_total - job.sites_done))) " left" }
+                }
+            }
+            _ => span.muted { "—" },
+        }
+    }
 }
 
 /// A cancel button for a job that can still be cancelled.
@@ -52,7 +72,18 @@ pub async fn list(
             ApiError::from(Invalid::new("state", format!("`{s}` is not a job state")))
         })?),
     };
-    let jobs = state.queue.jobs(filter, 200).await?;
+    let review = match query.review.as_str() {
+        "" => None,
+        s => Some(ReviewStatus::parse(s).ok_or_else(|| {
+            ApiError::from(Invalid::new(
+                "review",
+                format!("`{s}` is not a review status"),
+            ))
+        })?),
+    };
+    let mut jobs = state.queue.jobs(filter, 200).await?;
+    jobs.retain(|j| review.is_none_or(|r| j.review_status == r));
+    let now_ms = state.clock.now_ms();
     let body = html! {
         div.actions {
             @if user.can_submit() { a href="/jobs/new" { button.primary type="button" tabindex="-1" { "New scan" } } }
@@ -62,6 +93,13 @@ pub async fn list(
                     option value="" selected[filter.is_none()] { "all states" }
                     @for s in JobState::ALL {
                         option value=(s.as_str()) selected[filter == Some(s)] { (super::layout::state_label(s)) }
+                    }
+                }
+                label for="review-filter" { " review " }
+                select #review-filter name="review" data-autosubmit {
+                    option value="" selected[review.is_none()] { "any" }
+                    @for r in ReviewStatus::ALL {
+                        option value=(r.as_str()) selected[review == Some(r)] { (r.label()) }
                     }
                 }
                 noscript { button type="submit" { "Filter" } }
@@ -75,6 +113,7 @@ pub async fn list(
                     caption.muted { (jobs.len()) " most recent scans" }
                     thead { tr {
                         th scope="col" { "Sample" } th scope="col" { "State" } th scope="col" { "Progress" }
+                        th scope="col" { "Time" } th scope="col" { "Review" }
                         th scope="col" { "Microscope" } th scope="col" { "Submitted" } th scope="col" { span.muted { "Actions" } }
                     } }
                     tbody {
@@ -89,8 +128,10 @@ pub async fn list(
                                     }
                                     @if let Some(why) = &job.unschedulable { br; span.warning data-role="unschedulable" { "Waiting: " (why) } }
                                 }
+                                td data-label="Time" data-role="time" { (job_time(job, now_ms)) }
+                                td data-label="Review" { (super::reviewing::status_badge(job.review_status)) }
                                 td data-role="microscope" data-label="Microscope" { (job.microscope.as_deref().unwrap_or("—")) }
-                                td data-label="Submitted" { (time(job.created_ms)) }
+                                td data-label="Submitted" { (time(job.created_ms)) @if let Some(by) = &job.submitted_by { br; span.muted data-role="submitter" { "by " (by) } } }
                                 td data-label="" { (cancel_form(&user, job)) }
                             }
                         }
@@ -394,10 +435,64 @@ async fn submit_page(
                 (field("Priority", "priority", Some("−100 to 100; higher runs first."), errors,
                     input("priority", &form.priority, true, true, errors)))
             }
+            (estimate(state, form).await?)
             button.primary type="submit" { "Queue the scan" }
         }
     };
     Ok(page("New scan", Some(user), body))
+}
+
+/// What the form's scan will take, from what the fleet measured: the time at its recent pace
+/// (modelled seconds a site over the last scans' stacks), the area from the last scan's field of
+/// view, and the scans queued ahead of it; each said only when it is known, kept current by the
+/// page's script as the grid changes.
+async fn estimate(state: &AppState, form: &SubmitForm) -> Result<Markup, WebError> {
+    let recent = state.queue.recent_stacks(10, None).await?;
+    let s_per_site = (!recent.is_empty())
+        .then(|| recent.iter().map(|s| s.modelled_s).sum::<f64>() / recent.len() as f64)
+        .filter(|s| s.is_finite() && *s > 0.0);
+    let field_um = match state
+        .queue
+        .jobs(Some(JobState::Succeeded), 1)
+        .await?
+        .first()
+    {
+        Some(last) => state
+            .queue
+            .site_records(&last.id, None)
+            .await?
+            .iter()
+            .find_map(|s| s.diagnostics.field_of_view_um),
+        None => None,
+    };
+    let priority: i32 = form.priority.trim().parse().unwrap_or(0);
+    let ahead = state
+        .queue
+        .jobs(Some(JobState::Queued), 1000)
+        .await?
+        .iter()
+        .filter(|j| j.spec.priority >= priority)
+        .count();
+    let columns: f64 = form.columns.trim().parse().unwrap_or(0.0);
+    let rows: f64 = form.rows.trim().parse().unwrap_or(0.0);
+    let overlap = form.overlap_pct.trim().parse::<f64>().unwrap_or(0.0) / 100.0;
+    let sites = columns * rows;
+    let span = |n: f64, fov: f64| fov * (1.0 + (n - 1.0).max(0.0) * (1.0 - overlap));
+    Ok(html! {
+        p.estimate #estimate aria-live="polite"
+            data-s-per-site=[s_per_site.map(|s| format!("{s:.1}"))]
+            data-field-um=[field_um.map(|f| format!("{:.1} {:.1}", f[0], f[1]))] {
+            span data-role="estimate-sites" { (sites) " sites" }
+            @if let Some(s) = s_per_site {
+                " · about " span data-role="estimate-time" { (super::layout::duration(s * sites)) }
+                " at the fleet's recent pace (" (format!("{s:.0}")) " s a site)"
+            } @else { " · time: known once the fleet has scanned" }
+            @if let Some(f) = field_um {
+                " · " span data-role="estimate-area" { (format!("{:.2} × {:.2} mm", span(columns, f[0]) / 1000.0, span(rows, f[1]) / 1000.0)) }
+            }
+            " · " span data-role="queue-position" { (ahead) } " scan(s) queued ahead of it"
+        }
+    })
 }
 
 /// `GET /jobs/new`: the submission form.

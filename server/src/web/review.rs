@@ -138,6 +138,9 @@ fn histogram(job: &JobView, sites: &[SiteRecord]) -> Markup {
     } else {
         f64::NAN
     };
+    if counted == 0 {
+        return html! { p #centred-summary .muted { "No stacks yet: the figure appears with the first stored site." } };
+    }
     html! {
         p #centred-summary {
             strong { (percent(fraction)) } " of " (counted) " stacks have their sharpest image in the central three (positions "
@@ -243,7 +246,7 @@ pub async fn job(
                     ("Submitted", time(job.created_ms)),
                     ("Finished", html! { @match job.finished_ms { Some(t) => (time(t)), None => "—" } }),
                     ("Attempts", html! { (job.attempt) }),
-                    ("Scan time (modelled)", html! { (duration(modelled_s)) }),
+                    ("Scan time (modelled)", html! { @if sites.is_empty() { span.muted { "—" } } @else { (duration(modelled_s)) } }),
                     ("Time left", eta(&job, modelled_s, sites.len())),
                     ("Restarts · sites warned", html! { (restarts) " · " (warned) }),
                     ("Sites failed · flagged", html! { span data-role="failed" { (job.sites_failed) } " · " (job.sites_flagged) }),

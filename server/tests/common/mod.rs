@@ -392,6 +392,7 @@ pub fn stack_upload(attempt: u32, site: u32, images: &[Vec<u8>]) -> StackUpload 
             z_step: None,
             time_spent: None,
             pixel_size_um: None,
+            field_of_view_um: None,
             modelled_s: 12.5,
             wall_s: 0.1,
             error: None,

@@ -491,7 +491,10 @@ async fn a_rescan_of_marked_fields_is_scanned_as_a_site_list_and_replaces_them()
             .json(&body);
         async move {
             let r = request.send().await.unwrap();
-            (r.status().as_u16(), r.json::<serde_json::Value>().await.unwrap())
+            (
+                r.status().as_u16(),
+                r.json::<serde_json::Value>().await.unwrap(),
+            )
         }
     };
     for site in [0, 2] {
@@ -510,7 +513,11 @@ async fn a_rescan_of_marked_fields_is_scanned_as_a_site_list_and_replaces_them()
     )
     .await;
     assert_eq!(status, 201, "{rescan}");
-    assert_eq!(rescan["spec"]["sites"], serde_json::json!([0, 2]), "{rescan}");
+    assert_eq!(
+        rescan["spec"]["sites"],
+        serde_json::json!([0, 2]),
+        "{rescan}"
+    );
     assert_eq!(rescan["spec"]["target"]["microscope"], "a", "{rescan}");
     let follow_up = rescan["id"].as_str().unwrap().to_owned();
     fleet.wait_for(&follow_up, LIMIT, succeeded).await;
@@ -524,7 +531,11 @@ async fn a_rescan_of_marked_fields_is_scanned_as_a_site_list_and_replaces_them()
     assert_eq!(sites, vec![0, 2], "{stacks}");
     let review = fleet.api(&format!("/jobs/{job}/review")).await;
     assert_eq!(review["status"], "rescan_requested", "{review}");
-    assert_eq!(review["rescans"], serde_json::json!([follow_up]), "{review}");
+    assert_eq!(
+        review["rescans"],
+        serde_json::json!([follow_up]),
+        "{review}"
+    );
     // The original's slide: the rescan's fields 0 and 2, its own field 1.
     let slide = fleet.api(&format!("/jobs/{job}/slide.json")).await;
     let mut from: Vec<(u64, Option<String>)> = slide["fields"]
@@ -548,7 +559,10 @@ async fn a_rescan_of_marked_fields_is_scanned_as_a_site_list_and_replaces_them()
         ],
         "{slide}"
     );
-    assert!(slide["pixel_size_um"].as_f64().is_some_and(|p| p > 0.0), "{slide}");
+    assert!(
+        slide["pixel_size_um"].as_f64().is_some_and(|p| p > 0.0),
+        "{slide}"
+    );
     // The newer fields reviewed, the original is accepted.
     let (status, body) = send(
         reqwest::Method::PUT,
