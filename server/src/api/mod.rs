@@ -189,6 +189,7 @@ fn review_marks(
         slides::slide_dzi,
         slides::slide_json,
         slides::slide_tile,
+        slides::slide_ome_tiff,
         sessions::login,
         sessions::logout,
         sessions::revoke,

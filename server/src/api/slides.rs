@@ -19,6 +19,43 @@ pub fn router() -> Router<AppState> {
         .route("/jobs/{job_id}/slide.dzi", get(slide_dzi))
         .route("/jobs/{job_id}/slide.json", get(slide_json))
         .route("/jobs/{job_id}/slide_files/{level}/{tile}", get(slide_tile))
+        .route("/jobs/{job_id}/slide.ome.tiff", get(slide_ome_tiff))
+}
+
+#[utoipa::path(get, path = "/api/v1/jobs/{job_id}/slide.ome.tiff", tag = "coordinator",
+    params(("job_id" = String, Path, description = "Job id")),
+    responses((status = 200, description = "The stitched slide as a tiled, pyramidal OME-TIFF (BigTIFF, Deflate, the physical pixel size in its OME-XML) for QuPath, OMERO, Bio-Formats or OpenSlide", content_type = "image/tiff", body = Vec<u8>),
+              (status = 404, body = ErrorBody),
+              (status = 409, description = "The scan has no focused still to stitch yet", body = ErrorBody),
+              (status = 503, description = "Busy making derived files for others; `Retry-After` says when to come back", body = ErrorBody)))]
+/// The whole-slide image as an OME-TIFF, made once from the stitched slide.
+pub(super) async fn slide_ome_tiff(
+    State(state): State<AppState>,
+    _user: User,
+    ApiPath(job_id): ApiPath<String>,
+) -> Result<Response, ApiError> {
+    let path = state.review.slide_ome_tiff(&job_id).await?;
+    let file = tokio::fs::File::open(&path)
+        .await
+        .map_err(|e| ApiError::Internal(format!("opening {}: {e}", path.display())))?;
+    let length = file
+        .metadata()
+        .await
+        .map_err(|e| ApiError::Internal(format!("reading {}: {e}", path.display())))?
+        .len();
+    let body = axum::body::Body::from_stream(tokio_util::io::ReaderStream::new(file));
+    Ok((
+        [
+            (header::CONTENT_TYPE, "image/tiff".to_owned()),
+            (header::CONTENT_LENGTH, length.to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{job_id}.ome.tiff\""),
+            ),
+        ],
+        body,
+    )
+        .into_response())
 }
 
 async fn read(path: std::path::PathBuf) -> Result<Vec<u8>, ApiError> {

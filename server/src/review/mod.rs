@@ -108,6 +108,11 @@ impl Review {
         slide::slide(self, job_id).await
     }
 
+    /// A scan's slide as a tiled, pyramidal OME-TIFF file, made once.
+    pub async fn slide_ome_tiff(&self, job_id: &str) -> Result<PathBuf, ReviewError> {
+        slide::ome_tiff(self, job_id).await
+    }
+
     /// The directory of job `job_id`'s newest built slide, if any.
     pub fn slide_dir(&self, job_id: &str) -> Option<PathBuf> {
         slide::built_dir(self, job_id)

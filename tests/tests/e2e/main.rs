@@ -10,6 +10,9 @@ mod tls;
 use std::time::Duration;
 
 use harness::{AgentProcess, DoubleProcess, Fleet, Verdict, set_backend};
+
+#[path = "../../slide/check.rs"]
+mod slide_check;
 use serde_json::json;
 
 /// focused:1 keeps the focused image and one either side.
@@ -559,10 +562,66 @@ async fn a_rescan_of_marked_fields_is_scanned_as_a_site_list_and_replaces_them()
         ],
         "{slide}"
     );
-    assert!(
-        slide["pixel_size_um"].as_f64().is_some_and(|p| p > 0.0),
-        "{slide}"
+    let pixel_size_um = slide["pixel_size_um"].as_f64().unwrap_or(0.0);
+    assert!(pixel_size_um > 0.0, "{slide}");
+    // The same slide as an OME-TIFF, as tifffile and OpenSlide read it.
+    let r = fleet
+        .http
+        .get(format!("{}/api/v1/jobs/{job}/slide.ome.tiff", fleet.base))
+        .bearer_auth(&fleet.token)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "image/tiff");
+    let tiff = fleet.dir.join("slide.ome.tiff");
+    std::fs::write(&tiff, r.bytes().await.unwrap()).unwrap();
+    let seen = slide_check::run(&tiff);
+    eprintln!("OME-TIFF as the tools read it: {seen}");
+    let (w, h) = (
+        slide["width_px"].as_u64().unwrap(),
+        slide["height_px"].as_u64().unwrap(),
     );
+    assert_eq!(seen["is_ome"], true, "{seen}");
+    assert_eq!(seen["tiled"], true, "{seen}");
+    assert_eq!(seen["ome_size"], serde_json::json!([w, h, 3]), "{seen}");
+    assert_eq!(seen["levels"][0], serde_json::json!([h, w, 3]), "{seen}");
+    let levels = seen["levels"].as_array().unwrap();
+    for pair in levels.windows(2) {
+        // Each level a halving (rounded up) of the one before.
+        assert_eq!(
+            pair[1][0],
+            pair[0][0].as_u64().unwrap().div_ceil(2),
+            "{seen}"
+        );
+        assert_eq!(
+            pair[1][1],
+            pair[0][1].as_u64().unwrap().div_ceil(2),
+            "{seen}"
+        );
+    }
+    let last = levels.last().unwrap();
+    assert!(
+        last[0].as_u64().unwrap() <= 512 && last[1].as_u64().unwrap() <= 512,
+        "{seen}"
+    );
+    let physical = seen["physical_size_um"][0].as_f64().unwrap();
+    assert!((physical - pixel_size_um).abs() < 1e-9, "{seen}");
+    assert_eq!(seen["physical_unit"], "µm", "{seen}");
+    assert_eq!(
+        seen["openslide_dimensions"],
+        serde_json::json!([w, h]),
+        "{seen}"
+    );
+    let mpp: f64 = seen["openslide_mpp"][0].as_str().unwrap().parse().unwrap();
+    assert!((mpp - pixel_size_um).abs() / pixel_size_um < 1e-3, "{seen}");
+    // The image is there, and both tools read the same pixels.
+    assert!(seen["full_nonzero"].as_f64().unwrap() > 0.5, "{seen}");
+    let (a, b) = (
+        seen["openslide_region_mean"].as_f64().unwrap(),
+        seen["tifffile_region_mean"].as_f64().unwrap(),
+    );
+    assert!(a > 20.0 && (a - b).abs() < 0.5, "{seen}");
     // The newer fields reviewed, the original is accepted.
     let (status, body) = send(
         reqwest::Method::PUT,

@@ -4,6 +4,7 @@
 //! images in a bucket, a built slide is shared there too, so a replica copies it rather than
 //! stitching it again.
 
+pub mod ome_tiff;
 pub mod pyramid;
 pub mod stitch;
 
@@ -430,6 +431,98 @@ pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> 
     // Older versions of this job's slide are superseded.
     super::recordings::remove_superseded(&root, job_id, &key);
     Ok(Built { dir })
+}
+
+/// A scan's slide as a tiled, pyramidal OME-TIFF (`slide.ome.tiff` beside its Deep Zoom
+/// pyramid, made once from the pyramid's full-resolution tiles within the derived-work budget).
+pub async fn ome_tiff(review: &Review, job_id: &str) -> Result<PathBuf, ReviewError> {
+    let built = slide(review, job_id).await?;
+    let path = built.dir.join("slide.ome.tiff");
+    if path.exists() {
+        return Ok(path);
+    }
+    let gate = review.builds.gate(&format!("ome-{}", built.dir.display()));
+    let _building = gate.lock().await;
+    if path.exists() {
+        return Ok(path);
+    }
+    let internal = |e: String| ReviewError::Internal(format!("OME-TIFF of job {job_id}: {e}"));
+    let info: SlideInfo = serde_json::from_slice(
+        &tokio::fs::read(built.dir.join("slide.json"))
+            .await
+            .map_err(|e| internal(e.to_string()))?,
+    )
+    .map_err(|e| internal(e.to_string()))?;
+    let job = review.queue.job(job_id).await?;
+    // The full resolution, its halvings (a third more) and a tile being encoded.
+    let full_bytes = (info.width_px as u64) * (info.height_px as u64) * 3;
+    let _admitted = review
+        .derived
+        .admit("OME-TIFFs", full_bytes + full_bytes / 3 + (1 << 20))
+        .await?;
+    let (dir, limits) = (built.dir.clone(), review.image_limits);
+    let tmp = built
+        .dir
+        .join(format!("slide.ome.tiff.{}.part", Review::temp_suffix()));
+    let (work, done) = (tmp.clone(), path.clone());
+    let written = tokio::task::spawn_blocking(move || {
+        let full = full_resolution(&dir, info.width_px, info.height_px, limits)?;
+        let about = ome_tiff::Description {
+            name: &job.spec.sample_id,
+            pixel_size_um: info.pixel_size_um,
+        };
+        let file = std::fs::File::create(&work).map_err(|e| e.to_string())?;
+        let mut out = std::io::BufWriter::new(file);
+        ome_tiff::write(&mut out, &ome_tiff::levels(full), &about).map_err(|e| e.to_string())?;
+        let file = out.into_inner().map_err(|e| e.to_string())?;
+        file.sync_all().map_err(|e| e.to_string())?;
+        std::fs::rename(&work, &done).map_err(|e| e.to_string())
+    })
+    .await
+    .map_err(|e| internal(e.to_string()))?;
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(internal(e));
+    }
+    Ok(path)
+}
+
+/// The slide at full resolution, put together from its Deep Zoom tiles (each less its overlap).
+fn full_resolution(
+    dir: &Path,
+    width: usize,
+    height: usize,
+    limits: crate::jpeg::ImageLimits,
+) -> Result<pyramid::Rgb, String> {
+    use pyramid::{OVERLAP_PX, TILE_PX};
+    let level = pyramid::max_level(width, height);
+    let mut data = vec![0u8; width * height * 3];
+    for row in 0..height.div_ceil(TILE_PX) {
+        for col in 0..width.div_ceil(TILE_PX) {
+            let file = dir
+                .join("slide_files")
+                .join(level.to_string())
+                .join(format!("{col}_{row}.jpg"));
+            let jpeg = std::fs::read(&file).map_err(|e| format!("{}: {e}", file.display()))?;
+            let (tw, th, rgb) = crate::jpeg::decode_rgb(&jpeg, limits)?;
+            let (left, top) = (
+                usize::from(col > 0) * OVERLAP_PX,
+                usize::from(row > 0) * OVERLAP_PX,
+            );
+            let (x0, y0) = (col * TILE_PX, row * TILE_PX);
+            let w = (width - x0).min(TILE_PX).min(tw.saturating_sub(left));
+            for y in 0..(height - y0).min(TILE_PX).min(th.saturating_sub(top)) {
+                let from = ((top + y) * tw + left) * 3;
+                let to = ((y0 + y) * width + x0) * 3;
+                data[to..to + w * 3].copy_from_slice(&rgb[from..from + w * 3]);
+            }
+        }
+    }
+    Ok(pyramid::Rgb {
+        width,
+        height,
+        data,
+    })
 }
 
 /// Requests to the shared cache in flight at once while a slide's files move.
