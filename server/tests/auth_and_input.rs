@@ -366,6 +366,10 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
         "/api/v1/jobs/{job_id}/slide.dzi",
         "/api/v1/jobs/{job_id}/slide.json",
         "/api/v1/jobs/{job_id}/slide_files/{level}/{tile}",
+        "/api/v1/jobs/{job_id}/slide.ome.tiff",
+        "/api/v1/jobs/{job_id}/review",
+        "/api/v1/jobs/{job_id}/stacks/{site_index}/mark",
+        "/api/v1/jobs/{job_id}/rescan",
         "/api/v1/sessions",
         "/api/v1/sessions/current",
         "/api/v1/users/{username}/sessions",
@@ -379,7 +383,7 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
     }
     assert_eq!(
         paths.len(),
-        23,
+        27,
         "a route was added without documenting it, or vice versa"
     );
     let schemas = doc.body["components"]["schemas"].as_object().unwrap();

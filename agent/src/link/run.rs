@@ -955,7 +955,7 @@ mod tests {
         // Any other mistake: one line, with where it is.
         std::fs::write(
             &path,
-            "server = \"http://127.0.0.1:8080\"\nstate_dir = \"/tmp/s\"\npoll_s = \"often\"\n[backend]\nkind = \"sim\"\n",
+            "server = \"http://127.0.0.1:8080\"\nstate_dir = \"/tmp/s\"\npoll_s = \"often\"\n[backend]\nkind = \"openflexure\"\nurl = \"http://pi:5000\"\n",
         )
         .unwrap();
         let err = super::AgentConfig::load(&path).unwrap_err().to_string();

@@ -52,7 +52,7 @@ pub fn panel(user: &WebUser, job: &JobView, review: &ReviewView) -> Markup {
             form.review-form method="post" action={ "/jobs/" (job.id) "/review" } {
                 input type="hidden" name="csrf" value=(user.csrf());
                 label { "Status "
-                    select name="status" {
+                    select #review-status name="status" {
                         @for s in ReviewStatus::ALL {
                             option value=(s.as_str()) selected[s == review.status] { (s.label()) }
                         }

@@ -519,3 +519,168 @@ async fn bad_input_is_explained_double_clicks_submit_once_and_reviewers_only_rea
     assert_eq!(fleet.api(&format!("/jobs/{job}")).await["state"], "queued");
     b.close().await;
 }
+
+/// The whole review loop in Chromium: a reviewer opens fields from the slide and marks two, a
+/// coordinator asks for their rescan, the follow-up runs on the simulated agent, the slide shows
+/// the new fields, and the scan is accepted; screenshots at 1280 and 768 px.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_reviewer_marks_fields_a_rescan_replaces_them_and_the_scan_is_accepted() {
+    let fleet = Fleet::start("browser-review", |_| {}).await;
+    add_user(&fleet, "rita", Role::Reviewer).await;
+    add_user(&fleet, "cora", Role::Coordinator).await;
+    let _agent = AgentProcess::spawn(&fleet.microscope("scope-1").await);
+    let job = fleet.submit(3, 1).await;
+    fleet
+        .wait_for(&job, LIMIT, |v| v["state"] == "succeeded")
+        .await;
+    let b = Browser::start(&fleet.base, fleet.dir.join("chromium-review")).await;
+    b.log_in("rita").await;
+
+    // The slide: outlines, site numbers, a µm scale bar, the overview beside the image.
+    b.goto(&format!("/jobs/{job}/slide")).await;
+    b.until(
+        "the slide's fields",
+        "const s = document.getElementById('slide'); return !!s && s.dataset.ready === 'true' && document.querySelectorAll('#slide a.field').length === 3;",
+    )
+    .await;
+    b.until(
+        "the scale bar",
+        "const bar = document.querySelector('[data-role=scale-bar]'); return !!bar && !bar.hidden && / (µm|mm)$/.test(bar.textContent);",
+    )
+    .await;
+    assert_eq!(
+        b.js("return [...document.querySelectorAll('#slide .site-number')].map(s => s.textContent).sort().join(',');")
+            .await,
+        json!("0,1,2")
+    );
+    // The overview never covers the image.
+    let covers = b
+        .js("const o = document.getElementById('slide-overview').getBoundingClientRect(), s = document.getElementById('slide').getBoundingClientRect(); return !(o.right <= s.left || o.left >= s.right || o.bottom <= s.top || o.top >= s.bottom);")
+        .await;
+    assert_eq!(covers, json!(false), "the overview covers the slide");
+    // Zoom in, toggle the outlines, come home, step between fields with the keyboard.
+    let zoom =
+        "return window.__zoom = document.querySelector('[data-role=scale-bar]').style.width;";
+    let before = b.js(zoom).await;
+    b.click("button[data-zoom=in]").await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    assert_ne!(b.js(zoom).await, before, "zooming in changes the scale bar");
+    b.click("input[data-toggle=outlines]").await;
+    assert_eq!(
+        b.js("return document.getElementById('slide').classList.contains('hide-outlines');")
+            .await,
+        json!(true)
+    );
+    b.click("input[data-toggle=outlines]").await;
+    b.click("button[data-zoom=home]").await;
+    b.js("document.getElementById('slide').focus(); document.getElementById('slide').dispatchEvent(new KeyboardEvent('keydown', {key: 'ArrowRight', bubbles: true}));")
+        .await;
+    b.until(
+        "a field chosen by key",
+        "return document.querySelectorAll('#slide a.field.current').length === 1;",
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    b.shots("10-slide-controls").await;
+
+    // Field 0's link on the slide opens its stack, where the reviewer marks it out of focus.
+    let href = b
+        .js("return document.querySelector('#slide a.field[data-site=\"0\"]').getAttribute('href');")
+        .await;
+    assert_eq!(href, json!(format!("/jobs/{job}/sites/0")));
+    b.goto(href.as_str().unwrap()).await;
+    b.click("input[name=mark][value=out_of_focus]").await;
+    b.fill("form.mark-form input[name=note]", "blurred rim")
+        .await;
+    b.shots("11-mark-form").await;
+    b.click("form.mark-form button[type=submit]").await;
+    b.until(
+        "the mark saved",
+        "return location.pathname.endsWith('/sites/0') && !!document.querySelector('#mark [data-mark=out_of_focus]');",
+    )
+    .await;
+    // The arrow key goes on to the next sites; field 2 gets an artefact.
+    for site in [1, 2] {
+        b.js("document.body.dispatchEvent(new KeyboardEvent('keydown', {key: 'ArrowRight', bubbles: true}));")
+            .await;
+        b.until(
+            "the next site",
+            &format!("return location.pathname.endsWith('/sites/{site}');"),
+        )
+        .await;
+    }
+    b.click("input[name=mark][value=artefact]").await;
+    b.click("form.mark-form button[type=submit]").await;
+    b.until(
+        "the second mark",
+        "return !!document.querySelector('#mark [data-mark=artefact]');",
+    )
+    .await;
+    // The scan's page shows the marks and that it is in review; a reviewer has no rescan button.
+    b.goto(&format!("/jobs/{job}")).await;
+    assert_eq!(b.count("table#sites [data-mark]").await, 2);
+    assert_eq!(b.text("#review [data-review]").await, "in review");
+    assert_eq!(b.count("form[data-role=rescan]").await, 0);
+    b.shots("12-review-marked").await;
+
+    // The coordinator asks for the rescan of the two marked fields.
+    b.click("form.logout button").await;
+    b.log_in("cora").await;
+    b.goto(&format!("/jobs/{job}")).await;
+    assert_eq!(
+        b.text("form[data-role=rescan] button").await,
+        "Rescan 2 marked field(s)"
+    );
+    b.click("form[data-role=rescan] button").await;
+    b.until(
+        "the follow-up's page",
+        &format!("return /^\\/jobs\\/[0-9a-f-]{{36}}$/.test(location.pathname) && !location.pathname.endsWith('{job}');"),
+    )
+    .await;
+    let follow_up = b.path().await.trim_start_matches("/jobs/").to_owned();
+    b.until(
+        "the rescan to run on the agent",
+        "const s = document.querySelector('section[data-job-id] [data-role=state]'); return !!s && s.textContent === 'succeeded';",
+    )
+    .await;
+    assert_eq!(b.count("table#sites tbody tr").await, 2);
+    b.shots("13-rescan").await;
+
+    // The original's slide: fields 0 and 2 are the rescan's now.
+    b.goto(&format!("/jobs/{job}/slide")).await;
+    b.until(
+        "the slide with the new fields",
+        &format!("const a = [...document.querySelectorAll('#slide a.field')].map(x => x.getAttribute('href')); return a.length === 3 && a.filter(h => h.startsWith('/jobs/{follow_up}/')).length === 2;"),
+    )
+    .await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    b.shots("14-slide-rescanned").await;
+
+    // Accepted, with a comment.
+    b.goto(&format!("/jobs/{job}")).await;
+    assert_eq!(b.count("table#sites .muted[title^='This field']").await, 2);
+    select(&b, "review-status", "accepted").await;
+    b.fill(
+        "form.review-form input[name=comment]",
+        "rescanned fields sharp",
+    )
+    .await;
+    b.click("form.review-form button[type=submit]").await;
+    b.until(
+        "the accepted review",
+        "const r = document.querySelector('#review [data-review]'); return !!r && r.dataset.review === 'accepted';",
+    )
+    .await;
+    assert_eq!(
+        b.text("[data-role=review-comment]").await,
+        "rescanned fields sharp"
+    );
+    b.shots("15-accepted").await;
+    let review = fleet.api(&format!("/jobs/{job}/review")).await;
+    assert_eq!(review["status"], "accepted", "{review}");
+    // The queue filters by review status.
+    b.goto("/jobs?review=accepted").await;
+    assert_eq!(b.count("tr[data-job-id]").await, 1);
+    b.shots("16-queue-accepted").await;
+    b.close().await;
+}
