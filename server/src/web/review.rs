@@ -219,6 +219,11 @@ pub async fn job(
         }
     }
     let shown = shown(&newest, &marks);
+    let rescanned: Vec<u32> = newest
+        .iter()
+        .filter(|(from, _)| *from != job.id)
+        .map(|(_, s)| s.site_index)
+        .collect();
     let sites: Vec<SiteRecord> = newest.iter().map(|(_, s)| s.clone()).collect();
     let events = state.queue.events(&job_id).await?;
     let spec = &job.spec;
@@ -260,7 +265,7 @@ pub async fn job(
             section { h2 { "Mosaic" } (mosaic(&job, &shown)) p.muted { "Outlined: orange, a warning; red, a failed stack. Select a field to see its stack." } }
             section { h2 { "Where the sharpest image fell" } (histogram(&job, &sites)) }
         }
-        (reviewing::panel(&user, &job, &review))
+        (reviewing::panel(&user, &job, &review, &rescanned))
         h2 { "Sites" }
         (site_table(&job, &shown))
         h2 { "Events" }

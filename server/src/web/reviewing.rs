@@ -25,8 +25,14 @@ pub fn status_badge(status: ReviewStatus) -> Markup {
 }
 
 /// The job page's review panel: where the review stands, the form to move it, the rescans.
-pub fn panel(user: &WebUser, job: &JobView, review: &ReviewView) -> Markup {
-    let to_rescan = review.sites_to_rescan();
+/// `rescanned` are the sites whose newest version a rescan stored: marks on their older
+/// version ask for nothing more.
+pub fn panel(user: &WebUser, job: &JobView, review: &ReviewView, rescanned: &[u32]) -> Markup {
+    let to_rescan: Vec<u32> = review
+        .sites_to_rescan()
+        .into_iter()
+        .filter(|s| !rescanned.contains(s))
+        .collect();
     html! {
         section #review aria-labelledby="review-heading" {
             h2 #review-heading { "Review" }

@@ -625,6 +625,8 @@ async fn a_reviewer_marks_fields_a_rescan_replaces_them_and_the_scan_is_accepted
 
     // The coordinator asks for the rescan of the two marked fields.
     b.click("form.logout button").await;
+    b.until("the log-out", "return location.pathname === '/login'")
+        .await;
     b.log_in("cora").await;
     b.goto(&format!("/jobs/{job}")).await;
     assert_eq!(
@@ -659,6 +661,8 @@ async fn a_reviewer_marks_fields_a_rescan_replaces_them_and_the_scan_is_accepted
     // Accepted, with a comment.
     b.goto(&format!("/jobs/{job}")).await;
     assert_eq!(b.count("table#sites .muted[title^='This field']").await, 2);
+    // Both marked fields have their newer version: nothing is left to rescan.
+    assert_eq!(b.count("form[data-role=rescan]").await, 0);
     select(&b, "review-status", "accepted").await;
     b.fill(
         "form.review-form input[name=comment]",
