@@ -113,6 +113,16 @@ impl Review {
         slide::ome_tiff(self, job_id).await
     }
 
+    /// The built slide's field placements, if a slide is built.
+    pub fn slide_info(&self, job_id: &str) -> Option<slide::SlideInfo> {
+        slide::built_info(self, job_id)
+    }
+
+    /// The built slide as one JPEG for the review page, if a slide is built.
+    pub async fn slide_preview(&self, job_id: &str) -> Result<Option<Vec<u8>>, ReviewError> {
+        slide::preview(self, job_id).await
+    }
+
     /// The directory of job `job_id`'s newest built slide, if any.
     pub fn slide_dir(&self, job_id: &str) -> Option<PathBuf> {
         slide::built_dir(self, job_id)

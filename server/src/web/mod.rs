@@ -47,6 +47,10 @@ pub fn router() -> Router<AppState> {
         )
         .route("/jobs/{job_id}/sites/{site_index}", get(review::site))
         .route("/jobs/{job_id}/slide", get(review::slide))
+        .route(
+            "/jobs/{job_id}/slide-preview.jpg",
+            get(review::slide_preview),
+        )
         .route("/fleet", get(fleet::show))
         .route("/fleet/{name}", get(fleet::microscope))
         .route("/thumbs/{sha256}", get(thumbs::get))

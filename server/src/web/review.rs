@@ -19,6 +19,7 @@ use crate::http::ApiError;
 use crate::http::ApiPath;
 use crate::jobs::SiteRecord;
 use crate::review::quality::centred;
+use crate::review::slide::SlideInfo;
 use crate::state::AppState;
 use bloodscan_protocol::review::FieldMarkView;
 
@@ -67,10 +68,37 @@ fn shown<'a>(newest: &'a [(String, SiteRecord)], marks: &'a Marks) -> Vec<Shown<
 /// Marks by job and site.
 type Marks = std::collections::HashMap<(String, u32), FieldMarkView>;
 
-/// The focused images placed by stage position, each linking to its site.
-fn mosaic(job: &JobView, shown: &[Shown<'_>]) -> Markup {
+/// The registered slide (when one is built for these fields) with each field outlined and
+/// linking to its site; else the focused images placed by stage position.
+fn mosaic(job: &JobView, shown: &[Shown<'_>], slide: Option<&SlideInfo>) -> Markup {
     if shown.is_empty() {
         return html! { p.muted { "No sites stored yet." } };
+    }
+    let with_image = shown
+        .iter()
+        .filter(|f| f.site.focused_image().is_some())
+        .count();
+    if let Some(info) =
+        slide.filter(|i| i.fields.len() == with_image && i.width_px > 0 && i.height_px > 0)
+    {
+        let (w, h) = (info.width_px as f64, info.height_px as f64);
+        let overlap = job.spec.grid.overlap.clamp(0.0, 0.95);
+        return html! {
+            div.mosaic.registered role="group" aria-label="The registered slide, each field linked to its stack"
+                data-tiles=(info.fields.len()) style={ "aspect-ratio:" (format!("{w:.0} / {h:.0}")) } {
+                img.slide-preview src={ "/jobs/" (job.id) "/slide-preview.jpg" } alt={ "The stitched slide of scan " (job.spec.sample_id) };
+                @for f in &info.fields {
+                    @let from = f.job.as_deref().unwrap_or(&job.id);
+                    // Each field's own share of the slide (its centre, less half the overlap
+                    // on each side), so neighbours' links do not cover each other.
+                    @let (fw, fh) = (f.width_px as f64, f.height_px as f64);
+                    @let (mx, my) = (fw * overlap / 2.0, fh * overlap / 2.0);
+                    a class=(match f.class.as_str() { "ok" => "", c => c }) href={ "/jobs/" (from) "/sites/" (f.site_index) }
+                        style=(format!("left:{:.3}%;top:{:.3}%;width:{:.3}%;height:{:.3}%", (f.x_px + mx) / w * 100.0, (f.y_px + my) / h * 100.0, (fw - 2.0 * mx) / w * 100.0, (fh - 2.0 * my) / h * 100.0))
+                        title={ "Site " (f.site_index) ": " (f.outcome) } aria-label={ "Site " (f.site_index) ", " (f.outcome) } {}
+                }
+            }
+        };
     }
     let sites: Vec<&SiteRecord> = shown.iter().map(|s| s.site).collect();
     let positions: Vec<(i64, i64)> = sites.iter().map(|s| (s.x_steps, s.y_steps)).collect();
@@ -226,6 +254,7 @@ pub async fn job(
         .collect();
     let sites: Vec<SiteRecord> = newest.iter().map(|(_, s)| s.clone()).collect();
     let events = state.queue.events(&job_id).await?;
+    let slide = state.review.slide_info(&job_id);
     let spec = &job.spec;
     let modelled_s: f64 = sites.iter().map(|s| s.diagnostics.modelled_s).sum();
     let restarts: u32 = sites.iter().map(|s| s.diagnostics.restarts).sum();
@@ -262,7 +291,9 @@ pub async fn job(
             }
         }
         div.grid2 {
-            section { h2 { "Mosaic" } (mosaic(&job, &shown)) p.muted { "Outlined: orange, a warning; red, a failed stack. Select a field to see its stack." } }
+            section { h2 { "Mosaic" } (mosaic(&job, &shown, slide.as_ref()))
+                @if slide.is_none() { p.muted { "Placed by stage position until the slide is stitched (open the whole slide)." } }
+                p.muted { "Outlined: orange, a warning; red, a failed stack. Select a field to see its stack." } }
             section { h2 { "Where the sharpest image fell" } (histogram(&job, &sites)) }
         }
         (reviewing::panel(&user, &job, &review, &rescanned))
@@ -446,6 +477,19 @@ fn eta(job: &JobView, modelled_s: f64, stored: usize) -> Markup {
         span data-role="eta" data-s-per-site=(format!("{per_site_s:.1}")) {
             "about " (duration(per_site_s * f64::from(left)))
         }
+    }
+}
+
+/// `GET /jobs/{id}/slide-preview.jpg`: the built slide as one JPEG, the registered mosaic.
+pub async fn slide_preview(
+    State(state): State<AppState>,
+    _user: WebUser,
+    ApiPath(job_id): ApiPath<String>,
+) -> Result<axum::response::Response, WebError> {
+    state.queue.job(&job_id).await?;
+    match state.review.slide_preview(&job_id).await? {
+        Some(jpeg) => Ok(crate::http::respond::jpeg(jpeg)),
+        None => Err(ApiError::NotFound(format!("job {job_id}'s slide is not stitched yet")).into()),
     }
 }
 

@@ -658,8 +658,19 @@ async fn a_reviewer_marks_fields_a_rescan_replaces_them_and_the_scan_is_accepted
     tokio::time::sleep(Duration::from_millis(1500)).await;
     b.shots("14-slide-rescanned").await;
 
-    // Accepted, with a comment.
+    // Accepted, with a comment. The scan's mosaic is the registered slide now, each field
+    // linked to its newest version.
     b.goto(&format!("/jobs/{job}")).await;
+    b.until(
+        "the registered mosaic",
+        "const i = document.querySelector('.mosaic.registered img.slide-preview'); return !!i && i.complete && i.naturalWidth > 100;",
+    )
+    .await;
+    assert_eq!(
+        b.js(&format!("return [...document.querySelectorAll('.mosaic.registered a')].filter(a => a.getAttribute('href').startsWith('/jobs/{follow_up}/')).length;"))
+            .await,
+        json!(2)
+    );
     assert_eq!(b.count("table#sites .muted[title^='This field']").await, 2);
     // Both marked fields have their newer version: nothing is left to rescan.
     assert_eq!(b.count("form[data-role=rescan]").await, 0);

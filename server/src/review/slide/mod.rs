@@ -494,8 +494,24 @@ fn full_resolution(
     height: usize,
     limits: crate::jpeg::ImageLimits,
 ) -> Result<pyramid::Rgb, String> {
+    level_image(
+        dir,
+        pyramid::max_level(width, height),
+        width,
+        height,
+        limits,
+    )
+}
+
+/// Deep Zoom level `level` (`width` × `height` pixels) put together from its tiles.
+fn level_image(
+    dir: &Path,
+    level: u32,
+    width: usize,
+    height: usize,
+    limits: crate::jpeg::ImageLimits,
+) -> Result<pyramid::Rgb, String> {
     use pyramid::{OVERLAP_PX, TILE_PX};
-    let level = pyramid::max_level(width, height);
     let mut data = vec![0u8; width * height * 3];
     for row in 0..height.div_ceil(TILE_PX) {
         for col in 0..width.div_ceil(TILE_PX) {
@@ -523,6 +539,66 @@ fn full_resolution(
         height,
         data,
     })
+}
+
+/// Widest preview of a slide the review page shows, pixels.
+pub const PREVIEW_MAX_PX: usize = 1200;
+
+/// The built slide's `slide.json`, if one is built (no stitching for it).
+pub fn built_info(review: &Review, job_id: &str) -> Option<SlideInfo> {
+    let dir = built_dir(review, job_id)?;
+    serde_json::from_slice(&std::fs::read(dir.join("slide.json")).ok()?).ok()
+}
+
+/// The built slide as one JPEG at most [`PREVIEW_MAX_PX`] wide (its Deep Zoom level of that
+/// size, made once beside it): the review page's mosaic of the registered fields. None when no
+/// slide is built.
+pub async fn preview(review: &Review, job_id: &str) -> Result<Option<Vec<u8>>, ReviewError> {
+    let Some(dir) = built_dir(review, job_id) else {
+        return Ok(None);
+    };
+    let path = dir.join("preview.jpg");
+    if let Ok(bytes) = tokio::fs::read(&path).await {
+        return Ok(Some(bytes));
+    }
+    let Some(info) = built_info(review, job_id) else {
+        return Ok(None);
+    };
+    let internal = |e: String| ReviewError::Internal(format!("slide preview of job {job_id}: {e}"));
+    let (mut level, mut w, mut h) = (
+        pyramid::max_level(info.width_px, info.height_px),
+        info.width_px,
+        info.height_px,
+    );
+    while w > PREVIEW_MAX_PX && level > 0 {
+        (w, h, level) = (w.div_ceil(2).max(1), h.div_ceil(2).max(1), level - 1);
+    }
+    let _admitted = review
+        .derived
+        .admit("slide previews", (w * h * 3) as u64 + (1 << 20))
+        .await?;
+    let limits = review.image_limits;
+    let tmp = dir.join(format!("preview.jpg.{}.part", Review::temp_suffix()));
+    let bytes = tokio::task::spawn_blocking(move || {
+        let image = level_image(&dir, level, w, h, limits)?;
+        let mut jpeg = Vec::new();
+        jpeg_encoder::Encoder::new(&mut jpeg, 85)
+            .encode(
+                &image.data,
+                u16::try_from(image.width).map_err(|e| e.to_string())?,
+                u16::try_from(image.height).map_err(|e| e.to_string())?,
+                jpeg_encoder::ColorType::Rgb,
+            )
+            .map_err(|e| e.to_string())?;
+        // Whole or not at all, as the slide's other files.
+        std::fs::write(&tmp, &jpeg).map_err(|e| e.to_string())?;
+        std::fs::rename(&tmp, &path).map_err(|e| e.to_string())?;
+        Ok::<_, String>(jpeg)
+    })
+    .await
+    .map_err(|e| internal(e.to_string()))?
+    .map_err(internal)?;
+    Ok(Some(bytes))
 }
 
 /// Requests to the shared cache in flight at once while a slide's files move.
