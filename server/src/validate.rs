@@ -105,6 +105,17 @@ pub fn cleaned(value: &str, max_chars: usize) -> String {
         .collect()
 }
 
+/// An optional piece of text people typed, checked as [`text`] and stored in Unicode NFC.
+pub fn optional_text(
+    field: &str,
+    value: Option<&str>,
+    max: usize,
+) -> Result<Option<String>, Invalid> {
+    value
+        .map(|v| text(field, v, max).map(|()| normalised(v)))
+        .transpose()
+}
+
 /// Everything about a submission that can be checked without the database.
 pub fn submission(submit: &SubmitJob) -> Result<(), Invalid> {
     if let Some(key) = &submit.idempotency_key {

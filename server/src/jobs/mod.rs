@@ -564,13 +564,7 @@ impl Queue {
         job_id: &str,
         request: &SetReview,
     ) -> Result<ReviewView, JobError> {
-        let comment = match &request.comment {
-            Some(c) => {
-                validate::text("comment", c, 1000)?;
-                Some(validate::normalised(c))
-            }
-            None => None,
-        };
+        let comment = validate::optional_text("comment", request.comment.as_deref(), 1000)?;
         self.store
             .set_review(review::StatusChange {
                 job_id,
@@ -591,13 +585,7 @@ impl Queue {
         site_index: u32,
         request: Option<&MarkField>,
     ) -> Result<ReviewView, JobError> {
-        let note = match request.and_then(|r| r.note.as_ref()) {
-            Some(n) => {
-                validate::text("note", n, 1000)?;
-                Some(validate::normalised(n))
-            }
-            None => None,
-        };
+        let note = validate::optional_text("note", request.and_then(|r| r.note.as_deref()), 1000)?;
         let mark = request.map(|r| r.mark);
         if mark == Some(FieldMark::Other) && note.is_none() {
             return Err(validate::Invalid::new(
