@@ -10,7 +10,9 @@ use anyhow::Context;
 use bloodscan_agent::link::run::{AgentConfig, Backend, run};
 use bloodscan_protocol::api::{Grid, JobSpec, JobState, StackSpec, SubmitJob, Target};
 use bloodscan_server::ServerConfig;
-use bloodscan_server::auth::{Role, User};
+use bloodscan_server::admin::NewRoles;
+use bloodscan_server::auth::GlobalRole;
+use bloodscan_server::jobs::Access;
 use bloodscan_sim::SimMicroscope;
 use bloodscan_sim::scenario::Scenario;
 use bloodscan_sim::via::{self, Via};
@@ -92,15 +94,11 @@ async fn demo(args: Args) -> anyhow::Result<()> {
         state.accounts.as_ref(),
         &clock,
         "demo",
-        Role::Admin,
+        NewRoles::global(GlobalRole::Admin),
         "giemsa stained smear",
     )
     .await?;
-    let user = User {
-        id: 1,
-        username: "demo".into(),
-        role: Role::Admin,
-    };
+    let user = Access::admin(1, "demo");
 
     let via: Via = args.via.parse()?;
     let (stop, stopped) = tokio::sync::watch::channel(false);
@@ -111,7 +109,8 @@ async fn demo(args: Args) -> anyhow::Result<()> {
     for i in 1..=args.microscopes {
         let name = format!("sim-{i}");
         let enrolment =
-            bloodscan_server::admin::add_microscope(state.accounts.as_ref(), &clock, &name).await?;
+            bloodscan_server::admin::add_microscope(state.accounts.as_ref(), &clock, &name, None)
+                .await?;
         let agent = AgentConfig {
             server: bloodscan_agent::link::run::Servers(vec![base.clone()]),
             ca_file: None,
@@ -157,11 +156,11 @@ async fn demo(args: Args) -> anyhow::Result<()> {
         let (job, _) = state
             .queue
             .submit(
-                user.id,
-                &user.username,
+                &user,
                 SubmitJob {
                     spec,
                     idempotency_key: None,
+                    clinic: None,
                 },
             )
             .await
@@ -194,7 +193,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
         for (job_id, bar) in jobs.iter().zip(&progress) {
             let job = state
                 .queue
-                .job(job_id)
+                .job(&user, job_id)
                 .await
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
             bar.set_position(u64::from(job.sites_done));
@@ -212,7 +211,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
     for job_id in &jobs {
         let job = state
             .queue
-            .job(job_id)
+            .job(&user, job_id)
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         let verdict = if job.state == JobState::Succeeded {
@@ -237,7 +236,7 @@ async fn demo(args: Args) -> anyhow::Result<()> {
     }
     println!("  API:     {base}/api/v1/openapi.json");
     for job_id in &jobs {
-        match state.review.scan_recording(job_id).await {
+        match state.review.scan_recording(&user, job_id).await {
             Ok(made) => println!("  Rerun:   rerun {}", made.path.display()),
             Err(e) => println!("  Rerun:   the recording of {job_id} failed: {e}"),
         }

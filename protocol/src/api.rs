@@ -209,6 +209,10 @@ pub struct SubmitJob {
     /// keys are their own).
     #[cfg_attr(feature = "openapi", schema(schema_with = schemas::optional_text_128))]
     pub idempotency_key: Option<String>,
+    /// The clinic it is for: one the submitter coordinates (may be left out when that is one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::optional_name))]
+    pub clinic: Option<String>,
 }
 
 /// The life of a job.
@@ -304,6 +308,9 @@ pub struct JobView {
     /// Who submitted it (gone when the account was removed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub submitted_by: Option<String>,
+    /// The clinic it was submitted in, for good.
+    #[serde(default)]
+    pub clinic: String,
     /// Submitted, ms since the epoch.
     pub created_ms: i64,
     /// First claimed.
@@ -478,8 +485,11 @@ pub struct Login {
 pub struct Session {
     /// Bearer token.
     pub token: String,
-    /// The user's role: `coordinator`, `reviewer` or `admin`.
+    /// The user's strongest role: `admin`, `programme`, `coordinator` or `reviewer`.
     pub role: String,
+    /// Their role in each clinic.
+    #[serde(default)]
+    pub clinics: Vec<crate::clinics::Membership>,
     /// When it stops working.
     pub expires_ms: i64,
 }
@@ -551,6 +561,9 @@ pub struct MicroscopeView {
     pub agent_version: Option<String>,
     /// Last request, ms since the epoch.
     pub last_seen_ms: Option<i64>,
+    /// The clinic it belongs to.
+    #[serde(default)]
+    pub clinic: String,
 }
 
 /// An admin registering a microscope.
@@ -561,6 +574,10 @@ pub struct NewMicroscope {
     /// Its name: 1–64 of `A-Z a-z 0-9 . _ -`, not starting with a dot.
     #[cfg_attr(feature = "openapi", schema(schema_with = schemas::name))]
     pub name: String,
+    /// Its clinic (may be left out while the server has one clinic).
+    #[serde(default)]
+    #[cfg_attr(feature = "openapi", schema(schema_with = schemas::optional_name))]
+    pub clinic: Option<String>,
 }
 
 /// A registered microscope's one-time enrolment code, shown once.
@@ -609,6 +626,14 @@ pub(crate) mod schemas {
     pub fn name() -> Object {
         ObjectBuilder::new()
             .schema_type(Type::String)
+            .pattern(Some(NAME_PATTERN))
+            .build()
+    }
+
+    /// A name, or null.
+    pub fn optional_name() -> Object {
+        ObjectBuilder::new()
+            .schema_type(SchemaType::from_iter([Type::String, Type::Null]))
             .pattern(Some(NAME_PATTERN))
             .build()
     }

@@ -23,6 +23,7 @@ pub const MAX_GRID_SIDE: u32 = 100;
 pub const NOMINAL_Z_STEP_UM: f64 = 0.05;
 
 pub mod api;
+pub mod clinics;
 pub mod diagnostics;
 pub mod method;
 pub mod mosaic;

@@ -164,6 +164,7 @@ impl Server {
             .json(&SubmitJob {
                 spec,
                 idempotency_key: None,
+                clinic: None,
             })
             .send()
             .await

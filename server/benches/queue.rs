@@ -294,27 +294,25 @@ async fn seed(
     jobs: u32,
 ) -> Vec<bloodscan_server::auth::Agent> {
     use bloodscan_protocol::api::SubmitJob;
-    use bloodscan_server::auth::{Agent, Role, User};
+    use bloodscan_server::admin::NewRoles;
+    use bloodscan_server::auth::{Agent, GlobalRole};
+    use bloodscan_server::jobs::Access;
     let clock = bloodscan_server::clock::SystemClock;
     bloodscan_server::admin::add_user(
         state.accounts.as_ref(),
         &clock,
         "ada",
-        Role::Admin,
+        NewRoles::global(GlobalRole::Admin),
         "bench password",
     )
     .await
     .unwrap();
-    let user = User {
-        id: 1,
-        username: "ada".into(),
-        role: Role::Admin,
-    };
+    let user = Access::admin(1, "ada");
     let mut microscopes = Vec::new();
     for i in 0..agents {
         let name = format!("m{i}");
         let enrolment =
-            bloodscan_server::admin::add_microscope(state.accounts.as_ref(), &clock, &name)
+            bloodscan_server::admin::add_microscope(state.accounts.as_ref(), &clock, &name, None)
                 .await
                 .unwrap();
         let request = bloodscan_protocol::api::EnrolRequest {
@@ -331,6 +329,7 @@ async fn seed(
             id: i + 1,
             name,
             objective: "100x-oil".into(),
+            clinic_id: 1,
         });
     }
     for _ in 0..jobs {
@@ -355,11 +354,11 @@ async fn seed(
         state
             .queue
             .submit(
-                user.id,
-                &user.username,
+                &user,
                 SubmitJob {
                     spec,
                     idempotency_key: None,
+                    clinic: None,
                 },
             )
             .await
@@ -518,6 +517,7 @@ fn replica_worker(args: &[String]) {
                 id: i + 1,
                 name: format!("m{i}"),
                 objective: "100x-oil".into(),
+                clinic_id: 1,
             })
             .collect();
         println!("ready");

@@ -24,8 +24,6 @@ pub struct Credentials {
     pub id: i64,
     /// Argon2id PHC string.
     pub password_hash: String,
-    /// The stored role name.
-    pub role: String,
     /// Failed logins since the last success.
     pub failed_logins: i64,
     /// Locked against logins until then, ms.
@@ -39,10 +37,41 @@ pub struct SessionRecord {
     pub user_id: i64,
     /// Their name.
     pub username: String,
-    /// The stored role name.
-    pub role: String,
+    /// Their global role's stored name, if any.
+    pub global_role: Option<String>,
     /// When the session ends.
     pub expires_ms: i64,
+    /// Their role in each clinic: the clinic's id, its name and the role's stored name.
+    pub memberships: Vec<(i64, String, String)>,
+}
+
+/// A person's roles, by name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RolesRecord {
+    /// Their global role's stored name, if any.
+    pub global_role: Option<String>,
+    /// Their role in each clinic: the clinic's name and the role's stored name, by clinic name.
+    pub memberships: Vec<(String, String)>,
+}
+
+/// A change to a person's roles.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RoleChange<'a> {
+    /// Grants (Some: a stored role name) or revokes (None) their role in the clinic of this id.
+    Clinic(i64, Option<&'a str>),
+    /// Grants (Some) or revokes (None) their global role.
+    Global(Option<&'a str>),
+}
+
+/// What a rename of a clinic found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Renamed {
+    /// Done.
+    Done,
+    /// No clinic has the old name.
+    NoClinic,
+    /// A clinic has the new name.
+    NameTaken,
 }
 
 /// A microscope as its token finds it.
@@ -54,6 +83,8 @@ pub struct MicroscopeRecord {
     pub name: String,
     /// `pending`, `active` or `revoked`.
     pub status: String,
+    /// The clinic it belongs to now.
+    pub clinic_id: i64,
     /// Its objective, once enrolled.
     pub objective: Option<String>,
     /// When it was last heard from.
@@ -78,14 +109,39 @@ pub struct NewEnrolment<'a> {
 /// People, sessions and microscopes.
 #[async_trait]
 pub trait AccountStore: Send + Sync + std::fmt::Debug + 'static {
-    /// Adds a user with a role's stored name; false when the name is taken.
+    /// Adds a user with a global role and a role in one clinic (its id), either optional, as
+    /// stored names; false when the name is taken.
     async fn add_user(
         &self,
         username: &str,
         password_hash: &str,
-        role: &str,
+        global_role: Option<&str>,
+        clinic_role: Option<(i64, &str)>,
         now_ms: i64,
     ) -> Result<bool, AccountError>;
+
+    /// Changes a person's roles; a person left with none loses every session in the same step.
+    /// The sessions ended, or None when there is no such user.
+    async fn change_role(
+        &self,
+        username: &str,
+        change: RoleChange<'_>,
+    ) -> Result<Option<u64>, AccountError>;
+
+    /// A person's roles, or None when there is no such user.
+    async fn roles(&self, username: &str) -> Result<Option<RolesRecord>, AccountError>;
+
+    /// Adds a clinic; false when the name is taken.
+    async fn add_clinic(&self, name: &str, now_ms: i64) -> Result<bool, AccountError>;
+
+    /// Renames a clinic (its jobs, microscopes and people stay with it).
+    async fn rename_clinic(&self, name: &str, new_name: &str) -> Result<Renamed, AccountError>;
+
+    /// The id of the clinic of this name.
+    async fn clinic_id(&self, name: &str) -> Result<Option<i64>, AccountError>;
+
+    /// Every clinic with its counts, by name.
+    async fn clinics(&self) -> Result<Vec<bloodscan_protocol::clinics::ClinicView>, AccountError>;
 
     /// A user's credentials, by name.
     async fn credentials(&self, username: &str) -> Result<Option<Credentials>, AccountError>;
@@ -124,11 +180,13 @@ pub trait AccountStore: Send + Sync + std::fmt::Debug + 'static {
     /// Ends every session of a user: how many, or None when there is no such user.
     async fn end_sessions_of(&self, username: &str) -> Result<Option<u64>, AccountError>;
 
-    /// Registers a microscope awaiting enrolment; false when the name is taken.
+    /// Registers a microscope awaiting enrolment in the clinic of this id; false when the name
+    /// is taken.
     async fn add_microscope(
         &self,
         name: &str,
         code_sha256: &str,
+        clinic_id: i64,
         now_ms: i64,
     ) -> Result<bool, AccountError>;
 
@@ -145,7 +203,7 @@ pub trait AccountStore: Send + Sync + std::fmt::Debug + 'static {
     /// Records that a microscope was heard from.
     async fn seen(&self, microscope_id: i64, now_ms: i64) -> Result<(), AccountError>;
 
-    /// Every microscope, by name.
+    /// Every microscope, by name, each with its clinic.
     async fn microscopes(&self) -> Result<Vec<MicroscopeView>, AccountError>;
 
     /// Fails unless the database answers (the readiness check).

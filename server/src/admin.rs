@@ -1,13 +1,14 @@
-//! Users and microscopes: what the admin subcommands and the admin API routes do.
+//! Clinics, users and microscopes: what the admin subcommands and the admin API routes do.
 
 use bloodscan_protocol::api::{EnrolRequest, EnrolResponse, Enrolment, MicroscopeView};
+use bloodscan_protocol::clinics::{ClinicRole, ClinicView, GlobalRole, Membership, UserRoles};
 
-use crate::accounts::{AccountStore, NewEnrolment};
+use crate::accounts::{AccountStore, NewEnrolment, Renamed, RoleChange};
 
 use crate::accounts::AccountError;
 use crate::clock::WallClock;
 use crate::credentials::{
-    AGENT_TOKEN_PREFIX, Role, enrolment_code_sha256, hash_password, new_enrolment_code, new_token,
+    AGENT_TOKEN_PREFIX, enrolment_code_sha256, hash_password, new_enrolment_code, new_token,
 };
 use crate::hash::sha256_hex;
 use crate::validate::{self, Invalid};
@@ -18,9 +19,12 @@ pub enum AdminError {
     /// A value is not acceptable (409 never: the field and why).
     #[error(transparent)]
     Invalid(#[from] Invalid),
-    /// A user or microscope of that name exists.
+    /// A clinic, user or microscope of that name exists.
     #[error("{0}")]
     Exists(String),
+    /// No clinic, user or microscope has that name.
+    #[error("{0}")]
+    NotFound(String),
     /// The enrolment code is unknown or was used.
     #[error("{0}")]
     BadCode(String),
@@ -32,23 +36,123 @@ pub enum AdminError {
     Internal(String),
 }
 
-/// Adds a user; the password is hashed with Argon2id and never stored.
+/// The roles a new user starts with: a role in a clinic, a global role, or both.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NewRoles<'a> {
+    /// The clinic of `role`; may be left out while the server has one clinic.
+    pub clinic: Option<&'a str>,
+    /// A role in that clinic.
+    pub role: Option<ClinicRole>,
+    /// A role across every clinic.
+    pub global: Option<GlobalRole>,
+}
+
+impl NewRoles<'static> {
+    /// A role in the server's only clinic.
+    pub fn clinic(role: ClinicRole) -> Self {
+        NewRoles {
+            role: Some(role),
+            ..NewRoles::default()
+        }
+    }
+
+    /// A role in every clinic.
+    pub fn global(role: GlobalRole) -> Self {
+        NewRoles {
+            global: Some(role),
+            ..NewRoles::default()
+        }
+    }
+}
+
+/// A role as the command line names it: a clinic role, or a global one.
+pub fn parse_role(name: &str) -> Result<Result<ClinicRole, GlobalRole>, Invalid> {
+    match (ClinicRole::parse(name), GlobalRole::parse(name)) {
+        (Some(role), _) => Ok(Ok(role)),
+        (None, Some(global)) => Ok(Err(global)),
+        (None, None) => Err(Invalid::new(
+            "role",
+            format!(
+                "`{name}`: use coordinator or reviewer (in a clinic), or admin or programme (everywhere)"
+            ),
+        )),
+    }
+}
+
+/// The clinic `name` names, or with no name the server's only clinic: (id, name).
+pub async fn clinic(
+    accounts: &dyn AccountStore,
+    name: Option<&str>,
+) -> Result<(i64, String), AdminError> {
+    if let Some(name) = name {
+        let id = accounts
+            .clinic_id(name)
+            .await?
+            .ok_or_else(|| AdminError::NotFound(format!("no clinic named {name}")))?;
+        return Ok((id, name.to_owned()));
+    }
+    let clinics = accounts.clinics().await?;
+    match clinics.as_slice() {
+        [only] => {
+            let id = accounts
+                .clinic_id(&only.name)
+                .await?
+                .ok_or_else(|| AdminError::NotFound(format!("no clinic named {}", only.name)))?;
+            Ok((id, only.name.clone()))
+        }
+        _ => Err(Invalid::new(
+            "clinic",
+            format!(
+                "this server has {} clinics: name one ({})",
+                clinics.len(),
+                clinics
+                    .iter()
+                    .map(|c| c.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        )
+        .into()),
+    }
+}
+
+/// Adds a user with their first roles; the password is hashed with Argon2id and never stored.
 pub async fn add_user(
     accounts: &dyn AccountStore,
     clock: &dyn WallClock,
     username: &str,
-    role: Role,
+    roles: NewRoles<'_>,
     password: &str,
 ) -> Result<(), AdminError> {
     validate::name("username", username)?;
+    if roles.role.is_none() && roles.global.is_none() {
+        return Err(Invalid::new(
+            "role",
+            "give a role: coordinator or reviewer in a clinic, or admin or programme",
+        )
+        .into());
+    }
+    if roles.clinic.is_some() && roles.role.is_none() {
+        return Err(Invalid::new("role", "a clinic needs the role held in it").into());
+    }
     password_policy(username, password)?;
+    let clinic_role = match roles.role {
+        Some(role) => Some((clinic(accounts, roles.clinic).await?.0, role.as_str())),
+        None => None,
+    };
     let password = password.to_owned();
     let phc = tokio::task::spawn_blocking(move || hash_password(&password))
         .await
         .map_err(|e| AdminError::Internal(e.to_string()))?
         .map_err(|e| AdminError::Internal(e.to_string()))?;
     let created = accounts
-        .add_user(username, &phc, role.as_str(), clock.now_ms())
+        .add_user(
+            username,
+            &phc,
+            roles.global.map(GlobalRole::as_str),
+            clinic_role,
+            clock.now_ms(),
+        )
         .await?;
     if !created {
         return Err(AdminError::Exists(format!(
@@ -114,16 +218,126 @@ pub fn password_policy(username: &str, password: &str) -> Result<(), Invalid> {
     Ok(())
 }
 
-/// Registers a microscope and returns its one-time enrolment code.
+/// Grants (`Some`) or revokes (`None`) a user's role in a clinic; one left with no role loses
+/// every session at once.
+pub async fn set_clinic_role(
+    accounts: &dyn AccountStore,
+    username: &str,
+    clinic_name: &str,
+    role: Option<ClinicRole>,
+) -> Result<UserRoles, AdminError> {
+    let (id, _) = clinic(accounts, Some(clinic_name)).await?;
+    let ended = accounts
+        .change_role(
+            username,
+            RoleChange::Clinic(id, role.map(ClinicRole::as_str)),
+        )
+        .await?;
+    roles_after(accounts, username, ended).await
+}
+
+/// Grants (`Some`) or revokes (`None`) a user's global role; one left with no role loses every
+/// session at once.
+pub async fn set_global_role(
+    accounts: &dyn AccountStore,
+    username: &str,
+    role: Option<GlobalRole>,
+) -> Result<UserRoles, AdminError> {
+    let ended = accounts
+        .change_role(username, RoleChange::Global(role.map(GlobalRole::as_str)))
+        .await?;
+    roles_after(accounts, username, ended).await
+}
+
+/// A user's roles.
+pub async fn user_roles(
+    accounts: &dyn AccountStore,
+    username: &str,
+) -> Result<UserRoles, AdminError> {
+    roles_after(accounts, username, Some(0)).await
+}
+
+/// A user's roles after a change that ended `ended` sessions (None: no such user).
+async fn roles_after(
+    accounts: &dyn AccountStore,
+    username: &str,
+    ended: Option<u64>,
+) -> Result<UserRoles, AdminError> {
+    let no_user = || AdminError::NotFound(format!("no user named {username}"));
+    let ended = ended.ok_or_else(no_user)?;
+    let record = accounts.roles(username).await?.ok_or_else(no_user)?;
+    if ended > 0 {
+        tracing::info!(username, ended, "no role left: sessions ended");
+    }
+    Ok(UserRoles {
+        username: username.to_owned(),
+        global_role: record.global_role.as_deref().and_then(GlobalRole::parse),
+        clinics: record
+            .memberships
+            .into_iter()
+            .filter_map(|(clinic, role)| {
+                Some(Membership {
+                    clinic,
+                    role: ClinicRole::parse(&role)?,
+                })
+            })
+            .collect(),
+        sessions_ended: ended,
+    })
+}
+
+/// Adds a clinic.
+pub async fn add_clinic(
+    accounts: &dyn AccountStore,
+    clock: &dyn WallClock,
+    name: &str,
+) -> Result<(), AdminError> {
+    validate::name("name", name)?;
+    if !accounts.add_clinic(name, clock.now_ms()).await? {
+        return Err(AdminError::Exists(format!("a clinic named {name} exists")));
+    }
+    Ok(())
+}
+
+/// Renames a clinic; its scans, microscopes and people stay with it.
+pub async fn rename_clinic(
+    accounts: &dyn AccountStore,
+    name: &str,
+    new_name: &str,
+) -> Result<(), AdminError> {
+    validate::name("name", new_name)?;
+    match accounts.rename_clinic(name, new_name).await? {
+        Renamed::Done => Ok(()),
+        Renamed::NoClinic => Err(AdminError::NotFound(format!("no clinic named {name}"))),
+        Renamed::NameTaken => Err(AdminError::Exists(format!(
+            "a clinic named {new_name} exists"
+        ))),
+    }
+}
+
+/// Every clinic with its counts, by name.
+pub async fn clinics(accounts: &dyn AccountStore) -> Result<Vec<ClinicView>, AdminError> {
+    Ok(accounts.clinics().await?)
+}
+
+/// Registers a microscope in a clinic (with none named, the server's only one) and returns its
+/// one-time enrolment code.
 pub async fn add_microscope(
     accounts: &dyn AccountStore,
     clock: &dyn WallClock,
     name: &str,
+    clinic_name: Option<&str>,
 ) -> Result<Enrolment, AdminError> {
     validate::name("name", name)?;
+    let (clinic_id, _) = clinic(accounts, clinic_name).await?;
     let code = new_enrolment_code();
     let created = accounts
-        .add_microscope(name, &enrolment_code_sha256(&code), clock.now_ms())
+        .add_microscope(
+            name,
+            &enrolment_code_sha256(&code),
+            clinic_id,
+            clock.now_ms(),
+        )
         .await?;
     if !created {
         return Err(AdminError::Exists(format!(
@@ -166,6 +380,19 @@ pub async fn enrol(
 /// Every microscope, by name.
 pub async fn microscopes(accounts: &dyn AccountStore) -> Result<Vec<MicroscopeView>, AdminError> {
     Ok(accounts.microscopes().await?)
+}
+
+/// The microscopes `who` may see, by name: every clinic's for a global role (admin,
+/// programme), else those of the clinics they hold a role in.
+pub async fn microscopes_for(
+    accounts: &dyn AccountStore,
+    who: &crate::jobs::Access,
+) -> Result<Vec<MicroscopeView>, AdminError> {
+    let mut all = accounts.microscopes().await?;
+    if who.global.is_none() {
+        all.retain(|m| who.clinics.iter().any(|c| c.clinic == m.clinic));
+    }
+    Ok(all)
 }
 
 #[cfg(test)]

@@ -15,11 +15,13 @@ use crate::state::AppState;
 const LAST_SEEN_EVERY_MS: i64 = 10_000;
 
 pub use crate::credentials::{
-    ACCOUNT_FAILURES, ACCOUNT_LOCK_MS, AGENT_TOKEN_PREFIX, DUMMY_PHC, MAX_PASSWORD_BYTES, Role,
+    ACCOUNT_FAILURES, ACCOUNT_LOCK_MS, AGENT_TOKEN_PREFIX, DUMMY_PHC, MAX_PASSWORD_BYTES,
     SESSION_COOKIE, SESSION_MS, USER_TOKEN_PREFIX, enrolment_code_sha256, hash_password,
     new_enrolment_code, new_token, verify_password,
 };
 use crate::hash::sha256_hex;
+use crate::jobs::access::{Access, Member};
+pub use bloodscan_protocol::clinics::{ClinicRole, GlobalRole};
 
 /// An authenticated person.
 #[derive(Debug, Clone)]
@@ -28,23 +30,64 @@ pub struct User {
     pub id: i64,
     /// Login name.
     pub username: String,
-    /// What they may do.
-    pub role: Role,
+    /// Their global role, if any.
+    pub global: Option<GlobalRole>,
+    /// Their role in each clinic, by clinic name.
+    pub clinics: Vec<Member>,
 }
 
 impl User {
-    /// Refuses (403) unless the user has at least `role`.
-    pub fn require(&self, role: Role) -> Result<(), ApiError> {
-        if self.role >= role {
-            Ok(())
-        } else {
-            Err(ApiError::Forbidden(format!(
-                "{} is a {}; this needs a {}",
-                self.username,
-                self.role.as_str(),
-                role.as_str()
-            )))
+    /// What the jobs domain lets them reach.
+    pub fn access(&self) -> Access {
+        Access {
+            user_id: self.id,
+            username: self.username.clone(),
+            global: self.global,
+            clinics: self.clinics.clone(),
         }
+    }
+
+    /// True for a global admin.
+    pub fn is_admin(&self) -> bool {
+        self.global == Some(GlobalRole::Admin)
+    }
+
+    /// Their strongest role's name: `admin`, `programme`, `coordinator`, `reviewer` or `none`.
+    pub fn role_name(&self) -> &'static str {
+        match (self.global, self.clinics.iter().map(|m| m.role).max()) {
+            (Some(global), _) => global.as_str(),
+            (None, Some(role)) => role.as_str(),
+            (None, None) => "none",
+        }
+    }
+
+    /// Refuses (403) unless the user is a global admin.
+    pub fn require_admin(&self) -> Result<(), ApiError> {
+        if self.is_admin() {
+            return Ok(());
+        }
+        Err(ApiError::Forbidden(format!(
+            "{} is {}; this needs an admin",
+            self.username,
+            self.role_name()
+        )))
+    }
+
+    /// Refuses (403) unless the user holds at least `role` in some clinic (an admin does in
+    /// every one); which clinic's job it may touch the jobs domain decides.
+    pub fn require(&self, role: ClinicRole) -> Result<(), ApiError> {
+        if self.is_admin() || self.clinics.iter().any(|m| m.role >= role) {
+            return Ok(());
+        }
+        Err(ApiError::Forbidden(format!(
+            "{} is {} in no clinic; this needs a {}",
+            self.username,
+            match role {
+                ClinicRole::Reviewer => "a reviewer or coordinator",
+                ClinicRole::Coordinator => "a coordinator",
+            },
+            role.as_str()
+        )))
     }
 }
 
@@ -88,6 +131,7 @@ impl FromRequestParts<AppState> for Agent {
             id,
             name,
             status,
+            clinic_id,
             objective,
             last_seen_ms,
         }) = record
@@ -107,6 +151,7 @@ impl FromRequestParts<AppState> for Agent {
             id,
             name,
             objective: objective.unwrap_or_default(),
+            clinic_id,
         })
     }
 }
@@ -150,8 +195,9 @@ pub async fn user_for_token(state: &AppState, token: &str) -> Result<User, ApiEr
     let Some(SessionRecord {
         user_id: id,
         username,
-        role,
+        global_role,
         expires_ms,
+        memberships,
     }) = session
     else {
         return Err(ApiError::Unauthorized("unknown session".into()));
@@ -161,8 +207,27 @@ pub async fn user_for_token(state: &AppState, token: &str) -> Result<User, ApiEr
             "session expired; log in again".into(),
         ));
     }
-    let role = Role::parse(&role).ok_or_else(|| ApiError::Internal(format!("role {role}")))?;
-    Ok(User { id, username, role })
+    let global = global_role
+        .map(|r| GlobalRole::parse(&r).ok_or_else(|| ApiError::Internal(format!("role {r}"))))
+        .transpose()?;
+    let clinics = memberships
+        .into_iter()
+        .map(|(clinic_id, clinic, role)| {
+            let role = ClinicRole::parse(&role)
+                .ok_or_else(|| ApiError::Internal(format!("role {role}")))?;
+            Ok(Member {
+                clinic_id,
+                clinic,
+                role,
+            })
+        })
+        .collect::<Result<_, ApiError>>()?;
+    Ok(User {
+        id,
+        username,
+        global,
+        clinics,
+    })
 }
 
 /// Checks a user name and password (rate-limited per name and address) and opens a session.
@@ -214,9 +279,9 @@ pub async fn log_in(
     }
     let failed_before = row.as_ref().map_or(0, |c| c.failed_logins);
     // Verify against a fixed hash when the user is unknown, so timing does not tell.
-    let (id, phc, role) = match row {
-        Some(c) => (Some(c.id), Some(c.password_hash), c.role),
-        None => (None, None, String::new()),
+    let (id, phc) = match row {
+        Some(c) => (Some(c.id), Some(c.password_hash)),
+        None => (None, None),
     };
     let password = password.to_owned();
     // Argon2 costs tens of ms and 19 MiB: off the async threads, one per permit.
@@ -250,9 +315,29 @@ pub async fn log_in(
         .accounts
         .open_session(&sha256_hex(token.as_bytes()), id, now_ms, expires_ms)
         .await?;
+    let user = user_for_token(state, &token).await?;
+    if user.role_name() == "none" {
+        // Every role was revoked: there is nothing to be logged in for.
+        state
+            .accounts
+            .end_session(&sha256_hex(token.as_bytes()))
+            .await?;
+        tracing::warn!(username, "login of a user with no role refused");
+        return Err(ApiError::Forbidden(format!(
+            "{username} holds no role in any clinic; ask an admin to grant one"
+        )));
+    }
     Ok(Session {
+        role: user.role_name().to_owned(),
+        clinics: user
+            .clinics
+            .iter()
+            .map(|m| bloodscan_protocol::clinics::Membership {
+                clinic: m.clinic.clone(),
+                role: m.role,
+            })
+            .collect(),
         token,
-        role,
         expires_ms,
     })
 }

@@ -1,5 +1,5 @@
 //! Credentials, in no protocol's terms: random bearer tokens (stored as SHA-256), one-time
-//! enrolment codes, Argon2id passwords checked in reused memory, roles, and the login limits'
+//! enrolment codes, Argon2id passwords checked in reused memory, and the login limits'
 //! constants. `auth` builds the HTTP extractors on them; `admin` and the engines use them too.
 
 use argon2::{Argon2, PasswordHasher};
@@ -115,38 +115,6 @@ fn verify_password_in(password: &str, phc: &str, memory: &mut Vec<argon2::Block>
         .ok()?;
     // Output's comparison takes the same time whatever the bytes.
     (argon2::password_hash::phc::Output::new(&out).ok()? == *expected).then_some(())
-}
-
-/// A user's role; each includes the rights of those before it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub enum Role {
-    /// Reads jobs, stacks and images.
-    Reviewer,
-    /// Also submits and cancels scans.
-    Coordinator,
-    /// Also manages microscopes and users.
-    Admin,
-}
-
-impl Role {
-    /// Parses the stored name.
-    pub fn parse(s: &str) -> Option<Role> {
-        match s {
-            "reviewer" => Some(Role::Reviewer),
-            "coordinator" => Some(Role::Coordinator),
-            "admin" => Some(Role::Admin),
-            _ => None,
-        }
-    }
-
-    /// The stored name.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Role::Reviewer => "reviewer",
-            Role::Coordinator => "coordinator",
-            Role::Admin => "admin",
-        }
-    }
 }
 
 /// Longest password checked, bytes: NIST SP 800-63B asks for at least 64 characters to be

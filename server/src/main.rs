@@ -8,7 +8,6 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use bloodscan_server::accounts::AccountStore;
-use bloodscan_server::auth::Role;
 use bloodscan_server::clock::SystemClock;
 use bloodscan_server::jobs::JobStore;
 use bloodscan_server::jobs::{Queue, QueueConfig};
@@ -51,7 +50,10 @@ struct Cli {
 enum Command {
     /// Serve the API until SIGINT or SIGTERM.
     Serve(Box<ServeArgs>),
-    /// Manage people.
+    /// Manage clinics.
+    #[command(subcommand)]
+    Clinic(ClinicCommand),
+    /// Manage people and their roles.
     #[command(subcommand)]
     User(UserCommand),
     /// Manage microscopes.
@@ -64,7 +66,7 @@ struct ServeArgs {
     /// A TOML file with any of: data_dir, listen, lease_s, max_attempts, max_run_min, blob_limit_mb,
     /// secure_cookies, trusted_proxies, max_connections, max_connections_per_address,
     /// body_min_rate, body_timeout_s, sweep_retention_days, derived_jobs, derived_memory_mb,
-    /// metrics_token, blobs, s3_endpoint, s3_region, database_url, database_schema,
+    /// metrics_token, metrics_clinics, blobs, s3_endpoint, s3_region, database_url, database_schema,
     /// database_pool.
     /// Flags and environment variables override it.
     #[arg(long, env = "BLOODSCAN_CONFIG")]
@@ -121,6 +123,10 @@ struct ServeArgs {
     /// setting); open when unset.
     #[arg(long, env = "BLOODSCAN_METRICS_TOKEN", hide_env_values = true)]
     metrics_token: Option<String>,
+    /// Clinics `/metrics` labels by name, the first made; later ones count as `other`
+    /// [default: 20].
+    #[arg(long, env = "BLOODSCAN_METRICS_CLINICS", value_parser = clap::value_parser!(u32).range(0..=1000))]
+    metrics_clinics: Option<u32>,
     /// Keep images in an S3-compatible bucket, `s3://BUCKET/PREFIX`, instead of the data
     /// directory; credentials come from AWS_ACCESS_KEY_ID and AWS_SECRET_ACCESS_KEY.
     #[arg(long, env = "BLOODSCAN_BLOBS")]
@@ -177,6 +183,7 @@ struct ConfigFile {
     derived_jobs: Option<usize>,
     derived_memory_mb: Option<u64>,
     metrics_token: Option<String>,
+    metrics_clinics: Option<u32>,
     blobs: Option<String>,
     s3_endpoint: Option<String>,
     s3_region: Option<String>,
@@ -186,17 +193,63 @@ struct ConfigFile {
 }
 
 #[derive(Debug, Subcommand)]
+enum ClinicCommand {
+    /// Add a clinic: its microscopes, scans and people are its own.
+    Add {
+        /// Its name: 1–64 of A-Z a-z 0-9 . _ -
+        name: String,
+    },
+    /// List clinics with their microscopes, people and scans.
+    List,
+    /// Rename a clinic; its scans, microscopes and people stay with it.
+    Rename {
+        /// Its current name.
+        name: String,
+        /// Its new name.
+        new_name: String,
+    },
+}
+
+#[derive(Debug, Subcommand)]
 enum UserCommand {
     /// Add a user; the password is read from the first line of standard input.
     Add {
         /// Login name.
         name: String,
-        /// coordinator (submits and cancels scans), reviewer (reads), or admin (everything).
+        /// In a clinic: coordinator (submits, cancels, rescans) or reviewer (reads, marks);
+        /// everywhere: admin (everything) or programme (every clinic's figures, no samples).
         #[arg(long)]
         role: String,
+        /// The clinic of a coordinator or reviewer (may be left out while there is one).
+        #[arg(long)]
+        clinic: Option<String>,
+    },
+    /// Grant a role: in a clinic (`--clinic C --role coordinator|reviewer`, replacing the one
+    /// held there) or everywhere (`--role admin|programme`).
+    Grant {
+        /// Login name.
+        name: String,
+        /// coordinator, reviewer, admin or programme.
+        #[arg(long)]
+        role: String,
+        /// The clinic of a coordinator or reviewer role (may be left out while there is one).
+        #[arg(long)]
+        clinic: Option<String>,
+    },
+    /// Revoke a role: the one held in a clinic (`--clinic C`) or the global one (`--role
+    /// admin|programme`); a user left with no role is logged out everywhere.
+    Revoke {
+        /// Login name.
+        name: String,
+        /// The clinic whose role to revoke.
+        #[arg(long, conflicts_with = "role")]
+        clinic: Option<String>,
+        /// The global role to revoke: admin or programme.
+        #[arg(long)]
+        role: Option<String>,
     },
     /// End every session of a user now (a leaked token, a person leaving).
-    Revoke {
+    Logout {
         /// Login name.
         name: String,
     },
@@ -209,13 +262,24 @@ enum UserCommand {
 
 #[derive(Debug, Subcommand)]
 enum MicroscopeCommand {
-    /// Register a microscope and print its one-time enrolment code.
+    /// Register a microscope in a clinic and print its one-time enrolment code.
     Add {
         /// Its name: 1–64 of A-Z a-z 0-9 . _ -
         name: String,
+        /// Its clinic (may be left out while there is one).
+        #[arg(long)]
+        clinic: Option<String>,
     },
-    /// List microscopes with status, objective and last contact.
+    /// List microscopes with clinic, status, objective and last contact.
     List,
+    /// Move a microscope to another clinic; a scan it is running finishes under its own.
+    Move {
+        /// Its name.
+        name: String,
+        /// The clinic it now serves.
+        #[arg(long)]
+        clinic: String,
+    },
     /// Revoke a microscope's token; any job it holds goes back in the queue.
     Revoke {
         /// Its name.
@@ -278,9 +342,25 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
     let stores = || open_stores_for(&cli.data_dir, database.clone());
     match cli.command {
         Command::Serve(args) => serve(cli.data_dir, database, cli.database_pool, *args).await,
-        Command::User(UserCommand::Add { name, role }) => {
-            let Some(role) = Role::parse(&role) else {
-                bail!("--role `{role}`: use coordinator, reviewer or admin");
+        Command::Clinic(command) => {
+            clinic_command(command, stores().await?.0.as_ref(), &clock).await
+        }
+        Command::User(UserCommand::Add { name, role, clinic }) => {
+            let parsed = admin::parse_role(&role).map_err(|e| anyhow::anyhow!("--{e}"))?;
+            let roles = match parsed {
+                Ok(clinic_role) => admin::NewRoles {
+                    clinic: clinic.as_deref(),
+                    role: Some(clinic_role),
+                    global: None,
+                },
+                Err(global) if clinic.is_none() => admin::NewRoles {
+                    global: Some(global),
+                    ..Default::default()
+                },
+                Err(global) => bail!(
+                    "--role {}: a role in every clinic takes no --clinic",
+                    global.as_str()
+                ),
             };
             let mut password = String::new();
             std::io::stdin()
@@ -290,19 +370,62 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             let password = password.trim_end_matches(['\r', '\n']);
             if password.is_empty() {
                 bail!(
-                    "no password on standard input: pipe one in, e.g. `echo 'a long password' | bloodscan-server user add {name} --role {}`",
-                    role.as_str()
+                    "no password on standard input: pipe one in, e.g. `echo 'a long password' | bloodscan-server user add {name} --role {role}`"
                 );
             }
             let (accounts, _) = stores().await?;
-            admin::add_user(accounts.as_ref(), &clock, &name, role, password).await?;
-            println!("added {} {name}", role.as_str());
+            admin::add_user(accounts.as_ref(), &clock, &name, roles, password).await?;
+            let roles = admin::user_roles(accounts.as_ref(), &name).await?;
+            println!("added {name}: {}", roles_line(&roles));
             Ok(())
         }
-        Command::User(UserCommand::Revoke { name }) => {
+        Command::User(UserCommand::Grant { name, role, clinic }) => {
+            let (accounts, _) = stores().await?;
+            let roles = match admin::parse_role(&role).map_err(|e| anyhow::anyhow!("--{e}"))? {
+                Ok(clinic_role) => {
+                    let (_, clinic) = admin::clinic(accounts.as_ref(), clinic.as_deref()).await?;
+                    admin::set_clinic_role(accounts.as_ref(), &name, &clinic, Some(clinic_role))
+                        .await?
+                }
+                Err(global) if clinic.is_none() => {
+                    admin::set_global_role(accounts.as_ref(), &name, Some(global)).await?
+                }
+                Err(global) => bail!(
+                    "--role {}: a role in every clinic takes no --clinic",
+                    global.as_str()
+                ),
+            };
+            println!("{name}: {}", roles_line(&roles));
+            Ok(())
+        }
+        Command::User(UserCommand::Revoke { name, clinic, role }) => {
+            let (accounts, _) = stores().await?;
+            let roles = match (clinic, role) {
+                (Some(clinic), _) => {
+                    admin::set_clinic_role(accounts.as_ref(), &name, &clinic, None).await?
+                }
+                (None, Some(role)) => {
+                    match admin::parse_role(&role).map_err(|e| anyhow::anyhow!("--{e}"))? {
+                        Err(_) => admin::set_global_role(accounts.as_ref(), &name, None).await?,
+                        Ok(_) => bail!(
+                            "--role {role}: a clinic role is revoked with --clinic C (the role held there)"
+                        ),
+                    }
+                }
+                (None, None) => bail!(
+                    "name the role to revoke: --clinic C (the role held there) or --role admin|programme; `user logout {name}` ends their sessions"
+                ),
+            };
+            println!("{name}: {}", roles_line(&roles));
+            if roles.sessions_ended > 0 {
+                println!("no role left: ended {} session(s)", roles.sessions_ended);
+            }
+            Ok(())
+        }
+        Command::User(UserCommand::Logout { name }) => {
             let (accounts, _) = stores().await?;
             let revoked = bloodscan_server::auth::revoke_sessions(accounts.as_ref(), &name).await?;
-            println!("revoked {revoked} session(s) of {name}");
+            println!("ended {revoked} session(s) of {name}");
             Ok(())
         }
         Command::User(UserCommand::Unlock { name }) => {
@@ -313,9 +436,10 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             println!("unlocked {name}");
             Ok(())
         }
-        Command::Microscope(MicroscopeCommand::Add { name }) => {
+        Command::Microscope(MicroscopeCommand::Add { name, clinic }) => {
             let (accounts, _) = stores().await?;
-            let enrolment = admin::add_microscope(accounts.as_ref(), &clock, &name).await?;
+            let enrolment =
+                admin::add_microscope(accounts.as_ref(), &clock, &name, clinic.as_deref()).await?;
             println!("{}", enrolment.enrolment_code);
             eprintln!("enrolment code for {name}: it works once; put it in the agent's config");
             Ok(())
@@ -323,11 +447,12 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Microscope(MicroscopeCommand::List) => {
             let (accounts, _) = stores().await?;
             let now_ms = bloodscan_server::clock::WallClock::now_ms(&clock);
-            println!("name\tstatus\tobjective\tagent_version\tlast_seen");
+            println!("name\tclinic\tstatus\tobjective\tagent_version\tlast_seen");
             for m in admin::microscopes(accounts.as_ref()).await? {
                 println!(
-                    "{}\t{}\t{}\t{}\t{}",
+                    "{}\t{}\t{}\t{}\t{}\t{}",
                     m.name,
+                    m.clinic,
                     m.status,
                     m.capabilities.map(|c| c.objective).unwrap_or_default(),
                     m.agent_version.unwrap_or_default(),
@@ -335,6 +460,17 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                         .map(|t| last_seen(now_ms, t))
                         .unwrap_or_else(|| "never".into())
                 );
+            }
+            Ok(())
+        }
+        Command::Microscope(MicroscopeCommand::Move { name, clinic }) => {
+            let (accounts, store) = stores().await?;
+            let (clinic_id, _) = admin::clinic(accounts.as_ref(), Some(&clinic)).await?;
+            let queue = Queue::new(store, Arc::new(clock), QueueConfig::default());
+            let moved = queue.move_microscope(&name, clinic_id).await?;
+            println!("moved {name} from {} to {}", moved.from, moved.to);
+            if let Some(job) = moved.running_job {
+                println!("its running scan {job} finishes under {}", moved.from);
             }
             Ok(())
         }
@@ -347,6 +483,46 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             println!("revoked {name}");
             Ok(())
         }
+    }
+}
+
+/// The clinic subcommands.
+async fn clinic_command(
+    command: ClinicCommand,
+    accounts: &dyn AccountStore,
+    clock: &SystemClock,
+) -> anyhow::Result<()> {
+    match command {
+        ClinicCommand::Add { name } => {
+            admin::add_clinic(accounts, clock, &name).await?;
+            println!("added clinic {name}");
+        }
+        ClinicCommand::List => {
+            println!("name\tmicroscopes\tpeople\tscans");
+            for c in admin::clinics(accounts).await? {
+                println!("{}\t{}\t{}\t{}", c.name, c.microscopes, c.people, c.jobs);
+            }
+        }
+        ClinicCommand::Rename { name, new_name } => {
+            admin::rename_clinic(accounts, &name, &new_name).await?;
+            println!("renamed clinic {name} to {new_name}");
+        }
+    }
+    Ok(())
+}
+
+/// A user's roles in one line: `admin; coordinator in kisumu, reviewer in lodwar`.
+fn roles_line(roles: &bloodscan_protocol::clinics::UserRoles) -> String {
+    let clinics: Vec<String> = roles
+        .clinics
+        .iter()
+        .map(|m| format!("{} in {}", m.role.as_str(), m.clinic))
+        .collect();
+    match (roles.global_role, clinics.is_empty()) {
+        (None, true) => "no role".to_owned(),
+        (None, false) => clinics.join(", "),
+        (Some(g), true) => g.as_str().to_owned(),
+        (Some(g), false) => format!("{}; {}", g.as_str(), clinics.join(", ")),
     }
 }
 
@@ -460,6 +636,12 @@ async fn serve(
         config.derived.memory_bytes = mb * 1024 * 1024;
     }
     config.metrics_token = args.metrics_token.or(file.metrics_token);
+    if let Some(n) = args.metrics_clinics.or(file.metrics_clinics) {
+        if n > 1000 {
+            bail!("metrics_clinics {n}: use at most 1000 (each clinic adds a few dozen series)");
+        }
+        config.metrics_clinics = n as usize;
+    }
     if config
         .metrics_token
         .as_deref()

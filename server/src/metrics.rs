@@ -1,6 +1,7 @@
 //! `/metrics` in OpenMetrics text: queue depth by state and the oldest queued job's age, active
 //! leases, microscopes online and offline, uploads, bytes stored, stacks by outcome, and request
-//! latencies by route.
+//! latencies by route. Jobs, microscopes and reviewers' marks carry a `clinic` label, bounded:
+//! the first clinics made (a configured number) by name, every later one as `other`.
 
 use std::sync::Arc;
 
@@ -33,16 +34,52 @@ pub struct RouteLabels {
     pub status: String,
 }
 
-/// A job state.
+/// A job state in a clinic.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct StateLabels {
     state: String,
+    clinic: String,
 }
 
-/// A microscope status: `online`, `offline` (active but silent) or `revoked`.
+/// A microscope status in a clinic: `online`, `offline` (active but silent) or `revoked`.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct StatusLabels {
     status: &'static str,
+    clinic: String,
+}
+
+/// The `clinic` label a clinic's series carry, bounded: the first `max` clinics made keep
+/// their name, every later one is `other`, so the series stay few however many clinics join.
+#[derive(Debug, Clone)]
+pub struct ClinicLabels {
+    named: std::collections::HashSet<String>,
+}
+
+/// The label of the clinics past the bound.
+pub const OTHER_CLINICS: &str = "other";
+
+impl ClinicLabels {
+    /// From every clinic as (id, name): ids give the order they were made in.
+    pub fn new(clinics: &[(i64, String)], max: usize) -> Self {
+        let mut by_age: Vec<&(i64, String)> = clinics.iter().collect();
+        by_age.sort_by_key(|(id, _)| *id);
+        Self {
+            named: by_age
+                .into_iter()
+                .take(max)
+                .map(|(_, name)| name.clone())
+                .collect(),
+        }
+    }
+
+    /// The label of the clinic `name`.
+    pub fn of(&self, name: &str) -> String {
+        if self.named.contains(name) {
+            name.to_owned()
+        } else {
+            OTHER_CLINICS.to_owned()
+        }
+    }
 }
 
 /// A stack's outcome, by its stored name (a closed set).
@@ -51,27 +88,27 @@ struct OutcomeLabels {
     outcome: &'static str,
 }
 
-/// A microscope and how a reviewer's mark stood against its verdict.
+/// A clinic and how a reviewer's mark stood against the verdict of its microscopes.
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct MarkLabels {
-    microscope: String,
+    clinic: String,
     verdict: &'static str,
 }
 
 /// What `/metrics` reads from the store each time it is scraped.
 #[derive(Debug, Clone, Default)]
 pub struct Snapshot {
-    /// Jobs by state.
-    pub depth: Vec<(JobState, i64)>,
+    /// Jobs by clinic label and state.
+    pub depth: Vec<(String, JobState, i64)>,
     /// Claimers long-polling now.
     pub waiting: usize,
     /// Age of the oldest queued job, s (0 when none waits).
     pub oldest_queued_s: f64,
-    /// Microscopes by status.
-    pub microscopes: MicroscopeCounts,
+    /// Microscopes by clinic label and status.
+    pub microscopes: Vec<(String, MicroscopeCounts)>,
     /// The data directory's filesystem, if it could be read.
     pub disk: Option<crate::disk::DiskSpace>,
-    /// Reviewers' field marks by microscope and how each stood against the machine's verdict
+    /// Reviewers' field marks by clinic label and how each stood against the machine's verdict
     /// (`agreed`, `missed`, `false_alarm`, `unjudged`), every pair present.
     pub review_marks: Vec<(String, &'static str, i64)>,
 }
@@ -258,30 +295,41 @@ impl Metrics {
         self.waiting
             .set(i64::try_from(now.waiting).unwrap_or(i64::MAX));
         self.oldest_queued.set(now.oldest_queued_s);
-        let MicroscopeCounts {
-            online,
-            offline,
-            revoked,
-        } = now.microscopes;
-        for (status, n) in [
-            ("online", online),
-            ("offline", offline),
-            ("revoked", revoked),
-        ] {
-            self.microscopes
-                .get_or_create(&StatusLabels { status })
-                .set(n);
+        // Recounted each scrape: a renamed or emptied clinic's series go, not linger.
+        self.microscopes.clear();
+        for (clinic, counts) in &now.microscopes {
+            let MicroscopeCounts {
+                online,
+                offline,
+                revoked,
+            } = *counts;
+            for (status, n) in [
+                ("online", online),
+                ("offline", offline),
+                ("revoked", revoked),
+            ] {
+                self.microscopes
+                    .get_or_create(&StatusLabels {
+                        status,
+                        clinic: clinic.clone(),
+                    })
+                    .inc_by(n);
+            }
         }
-        for (state, n) in &now.depth {
+        self.jobs.clear();
+        let mut leases = 0;
+        for (clinic, state, n) in &now.depth {
             self.jobs
                 .get_or_create(&StateLabels {
                     state: state.as_str().to_owned(),
+                    clinic: clinic.clone(),
                 })
-                .set(*n);
+                .inc_by(*n);
             if *state == JobState::Running {
-                self.leases.set(*n);
+                leases += *n;
             }
         }
+        self.leases.set(leases);
         if let Some(disk) = now.disk {
             self.disk_free
                 .set(i64::try_from(disk.free_bytes).unwrap_or(i64::MAX));
@@ -290,13 +338,13 @@ impl Metrics {
         }
         // Recounted from the store each scrape: a mark changed or cleared changes its count.
         self.review_marks.clear();
-        for (microscope, verdict, n) in &now.review_marks {
+        for (clinic, verdict, n) in &now.review_marks {
             self.review_marks
                 .get_or_create(&MarkLabels {
-                    microscope: microscope.clone(),
+                    clinic: clinic.clone(),
                     verdict,
                 })
-                .set(*n);
+                .inc_by(*n);
         }
         let mut out = String::new();
         prometheus_client::encoding::text::encode(&mut out, &self.registry)?;

@@ -21,6 +21,9 @@ use crate::storage::sqlite::{self as db, Db, SqliteAccountStore, SqliteJobStore}
 pub use crate::sweep::SweepConfig;
 use crate::sweep::Sweeper;
 
+/// Clinics labelled by name in `/metrics` unless configured: a few hundred series at most.
+pub const DEFAULT_METRICS_CLINICS: usize = 20;
+
 /// Everything `serve` needs.
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
@@ -48,6 +51,8 @@ pub struct ServerConfig {
     pub sweep: SweepConfig,
     /// When set, `/metrics` answers only `Authorization: Bearer` with this token.
     pub metrics_token: Option<String>,
+    /// Clinics whose series `/metrics` labels by name (the first made); the rest are `other`.
+    pub metrics_clinics: usize,
     /// Where images are kept.
     pub blobs: BlobsConfig,
     /// Where the queue, users, sessions and microscopes are kept.
@@ -150,6 +155,7 @@ impl ServerConfig {
             image_limits: crate::jpeg::ImageLimits::default(),
             sweep: SweepConfig::default(),
             metrics_token: None,
+            metrics_clinics: DEFAULT_METRICS_CLINICS,
             blobs: BlobsConfig::DataDir,
             database: DatabaseConfig::DataDir,
             derived: crate::review::derived::DerivedConfig::default(),

@@ -505,7 +505,7 @@ async fn weak_passwords_are_refused_when_a_user_is_added() {
             state.accounts.as_ref(),
             t.clock.as_ref(),
             "eve",
-            bloodscan_server::auth::Role::Reviewer,
+            bloodscan_server::admin::NewRoles::clinic(bloodscan_server::auth::ClinicRole::Reviewer),
             weak,
         )
         .await
@@ -516,7 +516,7 @@ async fn weak_passwords_are_refused_when_a_user_is_added() {
         state.accounts.as_ref(),
         t.clock.as_ref(),
         "eve",
-        bloodscan_server::auth::Role::Reviewer,
+        bloodscan_server::admin::NewRoles::clinic(bloodscan_server::auth::ClinicRole::Reviewer),
         "lanterns over the river delta",
     )
     .await
@@ -587,7 +587,7 @@ async fn idempotency_keys_are_each_users_own() {
         t.server.state.accounts.as_ref(),
         t.clock.as_ref(),
         "cleo",
-        bloodscan_server::auth::Role::Coordinator,
+        bloodscan_server::admin::NewRoles::clinic(bloodscan_server::auth::ClinicRole::Coordinator),
         PASSWORD,
     )
     .await

@@ -15,9 +15,12 @@ use bloodscan_protocol::api::{
     Progress, SubmitJob, Target,
 };
 use bloodscan_server::admin;
-use bloodscan_server::auth::Role;
+use bloodscan_server::admin::NewRoles;
+use bloodscan_server::auth::ClinicRole;
 use bloodscan_server::clock::{ManualClock, WallClock};
 use bloodscan_server::hash::sha256_hex;
+use bloodscan_server::jobs::access::Member;
+use bloodscan_server::jobs::{Access, JobFilter, Scope};
 use bloodscan_server::jobs::{Agent, Conflict, JobError, JobStore, Queue, QueueConfig};
 use bloodscan_server::storage::postgres::{PgConfig, PostgresJobStore, open as open_postgres};
 use bloodscan_server::storage::sqlite::{Db, SqliteAccountStore, SqliteJobStore};
@@ -31,8 +34,16 @@ trait Fixture: Sized {
     fn store(&self) -> Arc<dyn JobStore>;
     /// The clock.
     fn clock(&self) -> Arc<ManualClock>;
-    /// Registers and enrols a microscope.
-    async fn microscope(&self, name: &str, objective: &str) -> Agent;
+    /// Registers and enrols a microscope in the default clinic.
+    async fn microscope(&self, name: &str, objective: &str) -> Agent {
+        self.microscope_in(name, objective, "default").await
+    }
+    /// Registers and enrols a microscope in the clinic of this name.
+    async fn microscope_in(&self, name: &str, objective: &str, clinic: &str) -> Agent;
+    /// Adds a clinic: its id.
+    async fn clinic(&self, name: &str) -> i64;
+    /// Adds a person with a role in one clinic: their user id.
+    async fn member(&self, name: &str, clinic: &str, role: ClinicRole) -> i64;
     /// A coordinator's user id.
     async fn coordinator(&self) -> i64;
     /// Whether the engine is there to test (a skip is said on stderr; CI never skips).
@@ -66,9 +77,33 @@ impl Fixture for Sqlite {
         self.clock.clone()
     }
 
-    async fn microscope(&self, name: &str, objective: &str) -> Agent {
+    async fn clinic(&self, name: &str) -> i64 {
+        admin::add_clinic(&self.accounts(), self.clock.as_ref(), name)
+            .await
+            .unwrap();
+        admin::clinic(&self.accounts(), Some(name)).await.unwrap().0
+    }
+
+    async fn member(&self, name: &str, clinic: &str, role: ClinicRole) -> i64 {
+        let roles = NewRoles {
+            clinic: Some(clinic),
+            role: Some(role),
+            global: None,
+        };
+        admin::add_user(&self.accounts(), self.clock.as_ref(), name, roles, PASSWORD)
+            .await
+            .unwrap();
+        let (id,): (i64,) = sqlx::query_as("SELECT id FROM users WHERE username = ?")
+            .bind(name)
+            .fetch_one(self.db.reader())
+            .await
+            .unwrap();
+        id
+    }
+
+    async fn microscope_in(&self, name: &str, objective: &str, clinic: &str) -> Agent {
         let clock = self.clock.as_ref();
-        let enrolment = admin::add_microscope(&self.accounts(), clock, name)
+        let enrolment = admin::add_microscope(&self.accounts(), clock, name, Some(clinic))
             .await
             .unwrap();
         admin::enrol(
@@ -84,15 +119,17 @@ impl Fixture for Sqlite {
         )
         .await
         .unwrap();
-        let (id,): (i64,) = sqlx::query_as("SELECT id FROM microscopes WHERE name = ?")
-            .bind(name)
-            .fetch_one(self.db.reader())
-            .await
-            .unwrap();
+        let (id, clinic_id): (i64, i64) =
+            sqlx::query_as("SELECT id, clinic_id FROM microscopes WHERE name = ?")
+                .bind(name)
+                .fetch_one(self.db.reader())
+                .await
+                .unwrap();
         Agent {
             id,
             name: name.into(),
             objective: objective.into(),
+            clinic_id,
         }
     }
 
@@ -102,7 +139,7 @@ impl Fixture for Sqlite {
             &self.accounts(),
             clock,
             "coord",
-            Role::Coordinator,
+            NewRoles::clinic(ClinicRole::Coordinator),
             PASSWORD,
         )
         .await
@@ -145,15 +182,51 @@ impl Fixture for Postgres {
         self.clock.clone()
     }
 
-    async fn microscope(&self, name: &str, objective: &str) -> Agent {
-        // Registration and enrolment are not the job store's; their rows are.
+    async fn clinic(&self, name: &str) -> i64 {
+        let (id,): (i64,) =
+            sqlx::query_as("INSERT INTO clinics (name, created_ms) VALUES ($1, $2) RETURNING id")
+                .bind(name)
+                .bind(self.clock.now_ms())
+                .fetch_one(&self.pool)
+                .await
+                .unwrap();
+        id
+    }
+
+    async fn member(&self, name: &str, clinic: &str, role: ClinicRole) -> i64 {
         let (id,): (i64,) = sqlx::query_as(
-            "INSERT INTO microscopes (name, status, objective, agent_version, created_ms)
-             VALUES ($1, 'active', $2, 'test', $3) RETURNING id",
+            "INSERT INTO users (username, password_hash, created_ms) VALUES ($1, 'not a hash', $2)
+             RETURNING id",
+        )
+        .bind(name)
+        .bind(self.clock.now_ms())
+        .fetch_one(&self.pool)
+        .await
+        .unwrap();
+        sqlx::query(
+            "INSERT INTO user_roles (user_id, clinic_id, role)
+             VALUES ($1, (SELECT id FROM clinics WHERE name = $2), $3)",
+        )
+        .bind(id)
+        .bind(clinic)
+        .bind(role.as_str())
+        .execute(&self.pool)
+        .await
+        .unwrap();
+        id
+    }
+
+    async fn microscope_in(&self, name: &str, objective: &str, clinic: &str) -> Agent {
+        // Registration and enrolment are not the job store's; their rows are.
+        let (id, clinic_id): (i64, i64) = sqlx::query_as(
+            "INSERT INTO microscopes (name, status, objective, agent_version, created_ms, clinic_id)
+             VALUES ($1, 'active', $2, 'test', $3, (SELECT id FROM clinics WHERE name = $4))
+             RETURNING id, clinic_id",
         )
         .bind(name)
         .bind(objective)
         .bind(self.clock.now_ms())
+        .bind(clinic)
         .fetch_one(&self.pool)
         .await
         .unwrap();
@@ -161,16 +234,24 @@ impl Fixture for Postgres {
             id,
             name: name.into(),
             objective: objective.into(),
+            clinic_id,
         }
     }
 
     async fn coordinator(&self) -> i64 {
         let (id,): (i64,) = sqlx::query_as(
-            "INSERT INTO users (username, password_hash, role, created_ms)
-             VALUES ('coord', 'not a hash', 'coordinator', $1) RETURNING id",
+            "INSERT INTO users (username, password_hash, created_ms)
+             VALUES ('coord', 'not a hash', $1) RETURNING id",
         )
         .bind(self.clock.now_ms())
         .fetch_one(&self.pool)
+        .await
+        .unwrap();
+        sqlx::query(
+            "INSERT INTO user_roles (user_id, clinic_id, role) VALUES ($1, 1, 'coordinator')",
+        )
+        .bind(id)
+        .execute(&self.pool)
         .await
         .unwrap();
         id
@@ -195,11 +276,26 @@ impl Sqlite {
     }
 }
 
+/// A coordinator of the clinic every existing server's data moved into.
+fn coordinator_of_default(user_id: i64, username: &str) -> Access {
+    Access {
+        user_id,
+        username: username.to_owned(),
+        global: None,
+        clinics: vec![Member {
+            clinic_id: 1,
+            clinic: "default".into(),
+            role: ClinicRole::Coordinator,
+        }],
+    }
+}
+
 /// A queue over the fixture's store, with a small lease and reaper batch.
 struct Case<F> {
     fixture: F,
     queue: Queue,
-    user: i64,
+    /// The coordinator of the default clinic the cases submit as.
+    who: Access,
 }
 
 const LEASE_MS: i64 = 10_000;
@@ -234,23 +330,29 @@ impl<F: Fixture> Case<F> {
                 reap_batch,
             },
         );
-        let user = fixture.coordinator().await;
+        let user_id = fixture.coordinator().await;
+        let who = coordinator_of_default(user_id, "coord");
         Case {
             fixture,
             queue,
-            user,
+            who,
         }
+    }
+
+    /// The coordinator acting under another name (the event log says who).
+    fn person(&self, username: &str) -> Access {
+        coordinator_of_default(self.who.user_id, username)
     }
 
     async fn submit(&self, spec: JobSpec) -> String {
         let (job, created) = self
             .queue
             .submit(
-                self.user,
-                "coord",
+                &self.who,
                 SubmitJob {
                     spec,
                     idempotency_key: None,
+                    clinic: None,
                 },
             )
             .await
@@ -324,7 +426,7 @@ impl<F: Fixture> Case<F> {
     }
 
     async fn state(&self, job: &str) -> JobState {
-        self.queue.job(job).await.unwrap().state
+        self.queue.job(&self.who, job).await.unwrap().state
     }
 
     fn advance(&self, ms: i64) {
@@ -335,6 +437,184 @@ impl<F: Fixture> Case<F> {
 /// `sites` sites in a row, three images a stack, for any 100× oil microscope.
 fn spec(sites: u32) -> JobSpec {
     common::spec(sites, 1)
+}
+
+/// The message a refused read gets: the same 404 an unknown id gets.
+fn not_found(e: JobError) -> String {
+    match e {
+        JobError::NotFound(m) => m,
+        other => panic!("expected a 404, got {other:?}"),
+    }
+}
+
+/// Clinics: each person reads only their clinics' scans (another's is the same 404 as an unknown
+/// id, its images absent), targets only their clinic's microscopes, a microscope takes only its
+/// clinic's queued scans, and one moved mid-scan finishes the scan under the scan's own clinic.
+async fn clinics_scope_reads_claims_and_a_microscope_moved_mid_scan<F: Fixture>() {
+    let case = Case::<F>::new("clinics").await;
+    let north_id = case.fixture.clinic("north").await;
+    let a = case.fixture.microscope("a", "100x-oil").await;
+    let n = case.fixture.microscope_in("n", "100x-oil", "north").await;
+    assert_eq!(n.clinic_id, north_id);
+    let north_user = case
+        .fixture
+        .member("nora", "north", ClinicRole::Coordinator)
+        .await;
+    let north = Access {
+        user_id: north_user,
+        username: "nora".into(),
+        global: None,
+        clinics: vec![Member {
+            clinic_id: north_id,
+            clinic: "north".into(),
+            role: ClinicRole::Coordinator,
+        }],
+    };
+    let admin = Access::admin(0, "ada");
+    let submit = |who: &Access, spec: JobSpec, clinic: Option<&str>| {
+        let request = SubmitJob {
+            spec,
+            idempotency_key: None,
+            clinic: clinic.map(str::to_owned),
+        };
+        let (queue, who) = (case.queue.clone(), who.clone());
+        async move { queue.submit(&who, request).await }
+    };
+    let ours = case.submit(spec(1)).await;
+    let (theirs, _) = submit(&north, spec(1), None).await.unwrap();
+    assert_eq!(theirs.clinic, "north");
+    // Another clinic's microscope reads as no microscope; another clinic is not one's to choose.
+    let named = JobSpec {
+        target: Target::Microscope("a".into()),
+        ..spec(1)
+    };
+    match submit(&north, named, None).await.unwrap_err() {
+        JobError::Invalid(i) => assert_eq!(i.field, "spec.target.microscope"),
+        other => panic!("{other:?}"),
+    }
+    match submit(&north, spec(1), Some("default")).await.unwrap_err() {
+        JobError::Invalid(i) => assert_eq!(i.field, "clinic"),
+        other => panic!("{other:?}"),
+    }
+    // Reads: one's own clinic's, all for an admin; another's is the 404 of an unknown id.
+    let ids = |jobs: Vec<bloodscan_protocol::api::JobView>| {
+        jobs.into_iter().map(|j| j.id).collect::<Vec<_>>()
+    };
+    let all = JobFilter::default();
+    assert_eq!(
+        ids(case.queue.jobs(&north, all, 10).await.unwrap()),
+        [theirs.id.clone()]
+    );
+    assert_eq!(
+        ids(case.queue.jobs(&case.who, all, 10).await.unwrap()),
+        [ours.clone()]
+    );
+    assert_eq!(case.queue.jobs(&admin, all, 10).await.unwrap().len(), 2);
+    let only_north = JobFilter {
+        clinic: Some("north"),
+        ..JobFilter::default()
+    };
+    assert_eq!(
+        case.queue.jobs(&admin, only_north, 10).await.unwrap().len(),
+        1
+    );
+    assert!(
+        case.queue
+            .jobs(&case.who, only_north, 10)
+            .await
+            .unwrap()
+            .is_empty()
+    );
+    let unknown = "00000000-0000-0000-0000-000000000000";
+    let same = |m: String| m.replace(&ours, unknown);
+    let refused = not_found(case.queue.job(&north, &ours).await.unwrap_err());
+    assert_eq!(
+        same(refused),
+        not_found(case.queue.job(&north, unknown).await.unwrap_err())
+    );
+    not_found(case.queue.events(&north, &ours).await.unwrap_err());
+    not_found(case.queue.stacks(&north, &ours).await.unwrap_err());
+    not_found(case.queue.review(&north, &ours).await.unwrap_err());
+    not_found(
+        case.queue
+            .site_records(&north, &ours, None)
+            .await
+            .unwrap_err(),
+    );
+    not_found(case.queue.cancel(&north, &ours, None).await.unwrap_err());
+    // Claims: each microscope its own clinic's queued scan.
+    let lease_n = case.claim(&n).await.unwrap();
+    assert_eq!(lease_n.job_id, theirs.id);
+    let lease_a = case.claim(&a).await.unwrap();
+    assert_eq!(lease_a.job_id, ours);
+    case.store_site(&a, &lease_a, 0).await.unwrap();
+    let image = case.queue.stacks(&case.who, &ours).await.unwrap()[0].images[0].clone();
+    assert!(case.queue.has_blob(&case.who, &image).await.unwrap());
+    assert!(!case.queue.has_blob(&north, &image).await.unwrap());
+    assert!(case.queue.has_blob(&admin, &image).await.unwrap());
+    // Figures follow the scans' clinics: north's include none of ours.
+    let north_stacks = case
+        .queue
+        .recent_stacks(north.jobs(), 10, None)
+        .await
+        .unwrap();
+    assert!(
+        north_stacks.iter().all(|s| s.clinic == "north"),
+        "{north_stacks:?}"
+    );
+    assert_eq!(
+        case.queue
+            .recent_stacks(case.who.jobs(), 10, None)
+            .await
+            .unwrap()
+            .len(),
+        1
+    );
+    // Moved mid-scan: the scan stays the default clinic's, says so, and finishes.
+    let moved = case.queue.move_microscope("a", north_id).await.unwrap();
+    assert_eq!(
+        (moved.from.as_str(), moved.to.as_str()),
+        ("default", "north")
+    );
+    assert_eq!(moved.running_job.as_deref(), Some(ours.as_str()));
+    let events = case.queue.events(&case.who, &ours).await.unwrap();
+    let logged = events
+        .iter()
+        .find(|e| e.kind == "microscope_moved")
+        .expect("the move is in the scan's log");
+    assert!(
+        logged.detail.contains("finishes under default"),
+        "{}",
+        logged.detail
+    );
+    not_found(case.queue.job(&north, &ours).await.unwrap_err());
+    assert_eq!(
+        case.complete(&a, &lease_a, AttemptOutcome::Succeeded).await,
+        JobState::Succeeded
+    );
+    assert_eq!(
+        case.queue.job(&case.who, &ours).await.unwrap().clinic,
+        "default"
+    );
+    // From now on it takes north's scans, not the default clinic's.
+    let left_behind = case.submit(spec(1)).await;
+    let (for_north, _) = submit(&north, spec(1), None).await.unwrap();
+    assert_eq!(case.claim(&a).await.unwrap().job_id, for_north.id);
+    let waiting = case.queue.job(&case.who, &left_behind).await.unwrap();
+    assert_eq!(waiting.state, JobState::Queued);
+    assert!(
+        waiting.unschedulable.is_some(),
+        "no microscope of default is left"
+    );
+    let depth = case.queue.depth().await.unwrap();
+    assert!(
+        depth.contains(&("north".to_owned(), JobState::Running, 2)),
+        "{depth:?}"
+    );
+    assert!(
+        depth.contains(&("default".to_owned(), JobState::Queued, 1)),
+        "{depth:?}"
+    );
 }
 
 fn conflict(e: &JobError) -> Option<Conflict> {
@@ -393,7 +673,18 @@ async fn one_microscope_claiming_at_once_holds_one_job<F: Fixture + Send + Sync 
     jobs.sort();
     jobs.dedup();
     assert_eq!(jobs.len(), 1, "one microscope got several jobs: {jobs:?}");
-    let running = case.queue.jobs(Some(JobState::Running), 100).await.unwrap();
+    let running = case
+        .queue
+        .jobs(
+            &case.who,
+            JobFilter {
+                state: Some(JobState::Running),
+                ..Default::default()
+            },
+            100,
+        )
+        .await
+        .unwrap();
     assert_eq!(running.len(), 1, "{} jobs running", running.len());
 }
 
@@ -427,25 +718,43 @@ async fn claims_take_priority_then_age_and_respect_targets<F: Fixture>() {
         JobState::Succeeded
     );
     assert_eq!(case.claim(&a).await.unwrap().job_id, old);
-    // A submission naming a microscope that does not exist waits, saying why.
-    let (unknown, _) = case
+    // A submission naming a microscope the clinic does not have is refused, naming the field.
+    let unknown = case
         .queue
         .submit(
-            case.user,
-            "coord",
+            &case.who,
             SubmitJob {
                 spec: JobSpec {
                     target: Target::Microscope("nobody".into()),
                     ..spec(1)
                 },
                 idempotency_key: None,
+                clinic: None,
             },
         )
         .await
-        .unwrap();
+        .unwrap_err();
+    match unknown {
+        JobError::Invalid(i) => assert_eq!(i.field, "spec.target.microscope", "{}", i.message),
+        other => panic!("{other:?}"),
+    }
+    // One registered but not active waits, saying why.
+    case.fixture.microscope("c", "100x-oil").await;
+    case.queue.revoke("c").await.unwrap();
+    let waiting = case
+        .submit(JobSpec {
+            target: Target::Microscope("c".into()),
+            ..spec(1)
+        })
+        .await;
     assert_eq!(
-        unknown.unschedulable.as_deref(),
-        Some("microscope `nobody` is not enrolled and active")
+        case.queue
+            .job(&case.who, &waiting)
+            .await
+            .unwrap()
+            .unschedulable
+            .as_deref(),
+        Some("microscope `c` is not enrolled and active in clinic default")
     );
 }
 
@@ -546,13 +855,17 @@ async fn stacks_are_stored_once<F: Fixture>() {
         matches!(&e, JobError::Invalid(i) if i.field == "images[0]"),
         "{e:?}"
     );
-    let stacks = case.queue.stacks(&job).await.unwrap();
+    let stacks = case.queue.stacks(&case.who, &job).await.unwrap();
     assert_eq!(stacks.len(), 1);
     let names: Vec<String> = images.iter().map(|b| sha256_hex(b)).collect();
     assert_eq!(stacks[0].images, names);
-    let records = case.queue.site_records(&job, Some(0)).await.unwrap();
+    let records = case
+        .queue
+        .site_records(&case.who, &job, Some(0))
+        .await
+        .unwrap();
     assert_eq!(records[0].focused_image().map(|i| i.z_steps), Some(110));
-    assert!(case.queue.diagnostics(&job, 1).await.is_err());
+    assert!(case.queue.diagnostics(&case.who, &job, 1).await.is_err());
 }
 
 async fn concurrent_uploads_store_each_site_once<F: Fixture + Send + Sync + 'static>() {
@@ -579,7 +892,7 @@ async fn concurrent_uploads_store_each_site_once<F: Fixture + Send + Sync + 'sta
         new_per_site, [1; 4],
         "each site stored once, the rest duplicates"
     );
-    assert_eq!(case.queue.stacks(&job).await.unwrap().len(), 4);
+    assert_eq!(case.queue.stacks(&case.who, &job).await.unwrap().len(), 4);
     assert_eq!(
         case.complete(&a, &lease, AttemptOutcome::Succeeded).await,
         JobState::Succeeded
@@ -688,12 +1001,12 @@ async fn an_expired_lease_requeues_until_the_retry_limit<F: Fixture>() {
     case.advance(LEASE_MS + 1);
     let reaped = case.queue.reap().await.unwrap();
     assert_eq!((reaped.requeued, reaped.failed), (0, 1));
-    let view = case.queue.job(&job).await.unwrap();
+    let view = case.queue.job(&case.who, &job).await.unwrap();
     assert_eq!(view.state, JobState::Failed);
     assert!(view.reason.unwrap_or_default().contains("retry limit 2"));
     let kinds: Vec<String> = case
         .queue
-        .events(&job)
+        .events(&case.who, &job)
         .await
         .unwrap()
         .into_iter()
@@ -722,7 +1035,7 @@ async fn a_failed_attempt_requeues_and_the_last_fails_the_job<F: Fixture>() {
     );
     let reason = case
         .queue
-        .job(&job)
+        .job(&case.who, &job)
         .await
         .unwrap()
         .reason
@@ -739,7 +1052,10 @@ async fn a_failed_site_is_redone_by_the_next_attempt<F: Fixture>() {
         .await
         .unwrap();
     case.store_site(&a, &first, 1).await.unwrap();
-    assert_eq!(case.queue.job(&job).await.unwrap().sites_failed, 1);
+    assert_eq!(
+        case.queue.job(&case.who, &job).await.unwrap().sites_failed,
+        1
+    );
     assert_eq!(
         case.complete(&a, &first, AttemptOutcome::Failed).await,
         JobState::Queued
@@ -749,14 +1065,18 @@ async fn a_failed_site_is_redone_by_the_next_attempt<F: Fixture>() {
     let second = case.claim(&a).await.unwrap();
     assert_eq!(second.completed_sites, vec![1]);
     assert!(!case.store_site(&a, &second, 0).await.unwrap());
-    let records = case.queue.site_records(&job, Some(0)).await.unwrap();
+    let records = case
+        .queue
+        .site_records(&case.who, &job, Some(0))
+        .await
+        .unwrap();
     assert_eq!(records[0].attempt, second.attempt);
     assert_eq!(records[0].images.len(), 3);
     assert_eq!(
         case.complete(&a, &second, AttemptOutcome::Succeeded).await,
         JobState::Succeeded
     );
-    let view = case.queue.job(&job).await.unwrap();
+    let view = case.queue.job(&case.who, &job).await.unwrap();
     assert_eq!((view.sites_done, view.sites_failed), (2, 0));
     // Within one attempt a stored failure stays as it is: the same attempt cannot rewrite it.
     let other = case.submit(spec(1)).await;
@@ -804,7 +1124,11 @@ async fn a_completion_racing_the_last_upload_agrees_with_it<F: Fixture + Send + 
         let stored = upload.await.unwrap();
         let state = completion.await.unwrap();
         assert_eq!(case.state(&job).await, state);
-        let records = case.queue.site_records(&job, Some(0)).await.unwrap();
+        let records = case
+            .queue
+            .site_records(&case.who, &job, Some(0))
+            .await
+            .unwrap();
         match stored {
             Ok(duplicate) => {
                 assert!(!duplicate);
@@ -838,7 +1162,7 @@ async fn a_job_ends_by_what_its_sites_found<F: Fixture>() {
         case.complete(&a, &lease, AttemptOutcome::Succeeded).await,
         JobState::Failed
     );
-    let view = case.queue.job(&job).await.unwrap();
+    let view = case.queue.job(&case.who, &job).await.unwrap();
     assert_eq!(view.reason.as_deref(), Some("no usable site: all 2 failed"));
     // Some sites failed or flagged: succeeded, with the counts shown.
     let job = case.submit(spec(3)).await;
@@ -854,7 +1178,7 @@ async fn a_job_ends_by_what_its_sites_found<F: Fixture>() {
         case.complete(&a, &lease, AttemptOutcome::Succeeded).await,
         JobState::Succeeded
     );
-    let view = case.queue.job(&job).await.unwrap();
+    let view = case.queue.job(&case.who, &job).await.unwrap();
     assert_eq!(
         (view.sites_done, view.sites_failed, view.sites_flagged),
         (3, 1, 1)
@@ -896,15 +1220,25 @@ async fn a_job_no_microscope_can_take_says_so<F: Fixture>() {
             ..spec(1)
         })
         .await;
-    let view = case.queue.job(&job).await.unwrap();
+    let view = case.queue.job(&case.who, &job).await.unwrap();
     assert_eq!(
         view.unschedulable.as_deref(),
-        Some("no enrolled microscope has the objective `40x`")
+        Some("no enrolled microscope of clinic default has the objective `40x`")
     );
     let fine = case.submit(spec(1)).await;
-    assert_eq!(case.queue.job(&fine).await.unwrap().unschedulable, None);
+    assert_eq!(
+        case.queue
+            .job(&case.who, &fine)
+            .await
+            .unwrap()
+            .unschedulable,
+        None
+    );
     case.fixture.microscope("b", "40x").await;
-    assert_eq!(case.queue.job(&job).await.unwrap().unschedulable, None);
+    assert_eq!(
+        case.queue.job(&case.who, &job).await.unwrap().unschedulable,
+        None
+    );
 }
 
 async fn cancellation_stops_the_holder_and_is_final<F: Fixture>() {
@@ -914,7 +1248,7 @@ async fn cancellation_stops_the_holder_and_is_final<F: Fixture>() {
     let lease = case.claim(&a).await.unwrap();
     let view = case
         .queue
-        .cancel("coord", &job, Some("wrong slide"))
+        .cancel(&case.who, &job, Some("wrong slide"))
         .await
         .unwrap();
     assert_eq!(view.state, JobState::Cancelled);
@@ -927,7 +1261,7 @@ async fn cancellation_stops_the_holder_and_is_final<F: Fixture>() {
     assert!(case.queue.heartbeat(&a, &job, &beat).await.unwrap().cancel);
     let e = case.store_site(&a, &lease, 0).await.unwrap_err();
     assert_eq!(conflict(&e), Some(Conflict::JobFinished));
-    let again = case.queue.cancel("coord", &job, None).await.unwrap_err();
+    let again = case.queue.cancel(&case.who, &job, None).await.unwrap_err();
     assert_eq!(conflict(&again), Some(Conflict::JobFinished));
     assert!(case.claim(&a).await.is_none());
 }
@@ -972,7 +1306,10 @@ async fn the_reaper_works_in_bounded_batches_and_reports_them<F: Fixture>() {
     assert!(idle.is_empty());
     assert_eq!(idle.batches, 1);
     let depth = case.queue.depth().await.unwrap();
-    assert!(depth.contains(&(JobState::Queued, 5)), "{depth:?}");
+    assert!(
+        depth.contains(&("default".to_owned(), JobState::Queued, 5)),
+        "{depth:?}"
+    );
 }
 
 async fn a_long_poll_is_woken_by_a_submission<F: Fixture + Send + Sync + 'static>() {
@@ -1017,7 +1354,11 @@ async fn recent_stacks_credit_the_microscope_that_stored_them<F: Fixture>() {
         case.store_site(&a, &lease_a, site).await.unwrap();
         case.store_site(&b, &lease_b, site).await.unwrap();
     }
-    let all = case.queue.recent_stacks(10, None).await.unwrap();
+    let all = case
+        .queue
+        .recent_stacks(Scope::ALL, 10, None)
+        .await
+        .unwrap();
     let seen: Vec<(&str, &str)> = all
         .iter()
         .map(|r| (r.microscope.as_str(), r.job_id.as_str()))
@@ -1032,10 +1373,14 @@ async fn recent_stacks_credit_the_microscope_that_stored_them<F: Fixture>() {
         ]
     );
     // The newest started scan only.
-    let newest = case.queue.recent_stacks(1, None).await.unwrap();
+    let newest = case.queue.recent_stacks(Scope::ALL, 1, None).await.unwrap();
     assert!(newest.iter().all(|r| r.job_id == second) && newest.len() == 2);
     // One microscope's: its own scans, even when others started later.
-    let of_a = case.queue.recent_stacks(1, Some("a")).await.unwrap();
+    let of_a = case
+        .queue
+        .recent_stacks(Scope::ALL, 1, Some("a"))
+        .await
+        .unwrap();
     assert!(
         of_a.iter()
             .all(|r| r.microscope == "a" && r.job_id == first),
@@ -1044,7 +1389,7 @@ async fn recent_stacks_credit_the_microscope_that_stored_them<F: Fixture>() {
     assert_eq!(of_a.len(), 2);
     assert!(
         case.queue
-            .recent_stacks(10, Some("nobody"))
+            .recent_stacks(Scope::ALL, 10, Some("nobody"))
             .await
             .unwrap()
             .is_empty()
@@ -1105,7 +1450,7 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     // Queued: nothing to review; a field not stored cannot be marked.
     let e = case
         .queue
-        .set_review("rita", &job, &set(ReviewStatus::InReview))
+        .set_review(&case.person("rita"), &job, &set(ReviewStatus::InReview))
         .await
         .unwrap_err();
     assert_eq!(conflict(&e), Some(Conflict::ReviewState), "{e}");
@@ -1121,14 +1466,19 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     let mark = |mark| MarkField { mark, note: None };
     let e = case
         .queue
-        .mark_field("rita", &job, 9, Some(&mark(FieldMark::OutOfFocus)))
+        .mark_field(
+            &case.person("rita"),
+            &job,
+            9,
+            Some(&mark(FieldMark::OutOfFocus)),
+        )
         .await
         .unwrap_err();
     assert!(matches!(e, JobError::NotFound(_)), "{e}");
     // `other` needs a note.
     let e = case
         .queue
-        .mark_field("rita", &job, 0, Some(&mark(FieldMark::Other)))
+        .mark_field(&case.person("rita"), &job, 0, Some(&mark(FieldMark::Other)))
         .await
         .unwrap_err();
     assert!(
@@ -1138,14 +1488,19 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     // The first mark puts the scan in review.
     let review = case
         .queue
-        .mark_field("rita", &job, 1, Some(&mark(FieldMark::OutOfFocus)))
+        .mark_field(
+            &case.person("rita"),
+            &job,
+            1,
+            Some(&mark(FieldMark::OutOfFocus)),
+        )
         .await
         .unwrap();
     assert_eq!(review.status, ReviewStatus::InReview);
     assert_eq!(review.reviewer.as_deref(), Some("rita"));
     case.queue
         .mark_field(
-            "rita",
+            &case.person("rita"),
             &job,
             2,
             Some(&MarkField {
@@ -1156,16 +1511,29 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
         .await
         .unwrap();
     case.queue
-        .mark_field("rita", &job, 3, Some(&mark(FieldMark::InFocus)))
+        .mark_field(
+            &case.person("rita"),
+            &job,
+            3,
+            Some(&mark(FieldMark::InFocus)),
+        )
         .await
         .unwrap();
     case.queue
-        .mark_field("rita", &job, 0, Some(&mark(FieldMark::NoSample)))
+        .mark_field(
+            &case.person("rita"),
+            &job,
+            0,
+            Some(&mark(FieldMark::NoSample)),
+        )
         .await
         .unwrap();
     // A mark changed, then cleared: the latest stands; the log has every change.
-    case.queue.mark_field("rita", &job, 0, None).await.unwrap();
-    let review = case.queue.review(&job).await.unwrap();
+    case.queue
+        .mark_field(&case.person("rita"), &job, 0, None)
+        .await
+        .unwrap();
+    let review = case.queue.review(&case.who, &job).await.unwrap();
     let marked: Vec<(u32, FieldMark)> = review
         .marks
         .iter()
@@ -1184,7 +1552,7 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     let verdicts: Vec<(u32, Agreement)> = {
         let mut v: Vec<_> = case
             .queue
-            .marked_stacks(Some("a"))
+            .marked_stacks(Scope::ALL, Some("a"))
             .await
             .unwrap()
             .iter()
@@ -1203,7 +1571,7 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     );
     assert!(
         case.queue
-            .marked_stacks(Some("b"))
+            .marked_stacks(Scope::ALL, Some("b"))
             .await
             .unwrap()
             .is_empty()
@@ -1211,7 +1579,7 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     // Not accepted while it runs.
     let e = case
         .queue
-        .set_review("rita", &job, &set(ReviewStatus::Accepted))
+        .set_review(&case.person("rita"), &job, &set(ReviewStatus::Accepted))
         .await
         .unwrap_err();
     assert_eq!(conflict(&e), Some(Conflict::ReviewState), "{e}");
@@ -1222,13 +1590,13 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     // The rescan: exactly the marked fields, on the same microscope; asked twice, one job.
     let (rescan, created) = case
         .queue
-        .request_rescan(case.user, "cora", &job, &RequestRescan::default())
+        .request_rescan(&case.person("cora"), &job, &RequestRescan::default())
         .await
         .unwrap();
     assert!(created);
     let (again, created) = case
         .queue
-        .request_rescan(case.user, "cora", &job, &RequestRescan::default())
+        .request_rescan(&case.person("cora"), &job, &RequestRescan::default())
         .await
         .unwrap();
     assert!(!created);
@@ -1237,12 +1605,12 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     assert_eq!(rescan.sites_total, 2);
     assert_eq!(rescan.rescan_of.as_deref(), Some(job.as_str()));
     assert_eq!(rescan.spec.target, Target::Microscope("a".into()));
-    let review = case.queue.review(&job).await.unwrap();
+    let review = case.queue.review(&case.who, &job).await.unwrap();
     assert_eq!(review.status, ReviewStatus::RescanRequested);
     assert_eq!(review.rescans, vec![rescan.id.clone()]);
     assert_eq!(
         case.queue
-            .review(&rescan.id)
+            .review(&case.who, &rescan.id)
             .await
             .unwrap()
             .rescan_of
@@ -1252,7 +1620,7 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     // Accepting waits for the rescan.
     let e = case
         .queue
-        .set_review("rita", &job, &set(ReviewStatus::Accepted))
+        .set_review(&case.person("rita"), &job, &set(ReviewStatus::Accepted))
         .await
         .unwrap_err();
     assert!(e.to_string().contains(&rescan.id), "{e}");
@@ -1273,7 +1641,7 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     // Each field's newest version: the rescan's for 1 and 2.
     let newest: Vec<(u32, bool)> = case
         .queue
-        .newest_sites(&job)
+        .newest_sites(&case.who, &job)
         .await
         .unwrap()
         .iter()
@@ -1282,18 +1650,18 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     assert_eq!(newest, vec![(0, false), (1, true), (2, true), (3, false)]);
     let review = case
         .queue
-        .set_review("rita", &job, &set(ReviewStatus::Accepted))
+        .set_review(&case.person("rita"), &job, &set(ReviewStatus::Accepted))
         .await
         .unwrap();
     assert_eq!(review.status, ReviewStatus::Accepted);
     assert_eq!(review.comment.as_deref(), Some("looked at it"));
     assert_eq!(
-        case.queue.job(&job).await.unwrap().review_status,
+        case.queue.job(&case.who, &job).await.unwrap().review_status,
         ReviewStatus::Accepted
     );
     let kinds: Vec<String> = case
         .queue
-        .events(&job)
+        .events(&case.who, &job)
         .await
         .unwrap()
         .into_iter()
@@ -1310,7 +1678,7 @@ async fn a_review_marks_fields_and_their_rescan_replaces_them<F: Fixture>() {
     let plain = case.submit(common::spec(1, 1)).await;
     let e = case
         .queue
-        .request_rescan(case.user, "cora", &plain, &RequestRescan::default())
+        .request_rescan(&case.person("cora"), &plain, &RequestRescan::default())
         .await
         .unwrap_err();
     assert_eq!(conflict(&e), Some(Conflict::NothingToRescan), "{e}");
@@ -1453,6 +1821,14 @@ macro_rules! conformance {
                     return;
                 }
                 super::a_long_poll_is_woken_by_a_submission::<$fixture>().await;
+            }
+            #[tokio::test]
+            async fn clinics_scope_reads_claims_and_a_microscope_moved_mid_scan() {
+                if !<$fixture as Fixture>::available() {
+                    return;
+                }
+                super::clinics_scope_reads_claims_and_a_microscope_moved_mid_scan::<$fixture>()
+                    .await;
             }
             #[tokio::test]
             async fn a_review_marks_fields_and_their_rescan_replaces_them() {

@@ -42,7 +42,13 @@ async fn a_scan_runs_from_submission_to_success_on_postgres() {
     assert_eq!(r.body[0]["name"], "m1", "{}", r.body);
     assert_eq!(r.body[0]["status"], "active");
     // The fleet's focus quality reads the stacks' JSON in PostgreSQL's own dialect.
-    let quality = t.server.state.review.quality().await.unwrap();
+    let quality = t
+        .server
+        .state
+        .review
+        .quality(bloodscan_server::jobs::Scope::ALL)
+        .await
+        .unwrap();
     let scans = &quality["m1"];
     assert_eq!((scans.len(), scans[0].sites), (1, 2), "{scans:?}");
     assert!(scans[0].restarts_per_site.is_finite(), "{scans:?}");

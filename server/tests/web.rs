@@ -244,7 +244,7 @@ async fn forms_without_this_sessions_csrf_token_are_refused() {
         t.server
             .state
             .queue
-            .jobs(None, 10)
+            .jobs_in(bloodscan_server::jobs::Scope::ALL, Default::default(), 10)
             .await
             .unwrap()
             .is_empty()
@@ -378,7 +378,7 @@ async fn submission_validates_beside_each_field_and_happens_once() {
         t.server
             .state
             .queue
-            .jobs(None, 10)
+            .jobs_in(bloodscan_server::jobs::Scope::ALL, Default::default(), 10)
             .await
             .unwrap()
             .is_empty()
@@ -389,7 +389,13 @@ async fn submission_validates_beside_each_field_and_happens_once() {
     let second = b.post("/jobs/new", &good).await;
     assert_eq!(first.status, StatusCode::SEE_OTHER);
     assert_eq!(first.location, second.location);
-    let jobs = t.server.state.queue.jobs(None, 10).await.unwrap();
+    let jobs = t
+        .server
+        .state
+        .queue
+        .jobs_in(bloodscan_server::jobs::Scope::ALL, Default::default(), 10)
+        .await
+        .unwrap();
     assert_eq!(jobs.len(), 1);
     assert_eq!(first.location.unwrap(), format!("/jobs/{}", jobs[0].id));
     assert_eq!(jobs[0].spec.stack.dz_steps, 10);
@@ -418,7 +424,14 @@ async fn reviewers_read_but_neither_submit_nor_cancel() {
         .await;
     assert_eq!(p.status, StatusCode::FORBIDDEN);
     assert_eq!(
-        t.server.state.queue.job(&job).await.unwrap().state.as_str(),
+        t.server
+            .state
+            .queue
+            .job(&bloodscan_server::jobs::Access::admin(1, "ada"), &job)
+            .await
+            .unwrap()
+            .state
+            .as_str(),
         "queued"
     );
     // A coordinator cancels from the page.
@@ -434,7 +447,13 @@ async fn reviewers_read_but_neither_submit_nor_cancel() {
         .post(&format!("/jobs/{job}/cancel"), &[("csrf", &csrf)])
         .await;
     assert_eq!(p.status, StatusCode::SEE_OTHER);
-    let view = t.server.state.queue.job(&job).await.unwrap();
+    let view = t
+        .server
+        .state
+        .queue
+        .job(&bloodscan_server::jobs::Access::admin(1, "ada"), &job)
+        .await
+        .unwrap();
     assert_eq!(view.state.as_str(), "cancelled");
     assert!(view.reason.unwrap().contains("cora"));
     // Cancelling twice says why instead of failing silently.

@@ -134,10 +134,10 @@ async fn drain(body: Body, limit: u64) {
 /// An image.
 pub(super) async fn get_blob(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(sha256): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    if !state.queue.has_blob(&sha256).await? {
+    if !state.queue.has_blob(&user.access(), &sha256).await? {
         return Err(ApiError::NotFound(format!("no blob {sha256}")));
     }
     let bytes = state

@@ -11,7 +11,7 @@ use bloodscan_protocol::api::{
 };
 use serde::Deserialize;
 
-use crate::auth::{Agent, Role, User};
+use crate::auth::{Agent, User};
 use crate::http::{ApiError, ApiJson, ApiPath, ApiQuery, detached};
 use crate::state::AppState;
 use crate::validate::Invalid;
@@ -37,9 +37,8 @@ pub(super) async fn submit(
     user: User,
     ApiJson(request): ApiJson<SubmitJob>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Coordinator)?;
     let (job, created) =
-        detached(async move { state.queue.submit(user.id, &user.username, request).await }).await?;
+        detached(async move { state.queue.submit(&user.access(), request).await }).await?;
     let status = if created {
         StatusCode::CREATED
     } else {
@@ -56,6 +55,9 @@ pub(super) struct JobsQuery {
     /// Only jobs in this state.
     #[param(value_type = Option<bloodscan_protocol::api::JobState>)]
     pub(super) state: Option<String>,
+    /// Only jobs of the clinic of this name.
+    #[param(pattern = "^[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}$")]
+    pub(super) clinic: Option<String>,
     /// At most this many (default 100).
     #[param(minimum = 1, maximum = 1000)]
     pub(super) limit: Option<u32>,
@@ -66,10 +68,10 @@ pub(super) struct JobsQuery {
 /// Jobs, newest first.
 pub(super) async fn list_jobs(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiQuery(query): ApiQuery<JobsQuery>,
 ) -> Result<Json<Vec<JobView>>, ApiError> {
-    let filter = match query.state.as_deref() {
+    let state_filter = match query.state.as_deref() {
         None => None,
         Some(s) => Some(
             JobState::parse(s)
@@ -80,7 +82,12 @@ pub(super) async fn list_jobs(
     if !(1..=1000).contains(&limit) {
         return Err(Invalid::new("limit", format!("must be 1–1000, got {limit}")).into());
     }
-    Ok(Json(state.queue.jobs(filter, limit).await?))
+    let filter = crate::jobs::JobFilter {
+        state: state_filter,
+        clinic: query.clinic.as_deref(),
+        review: None,
+    };
+    Ok(Json(state.queue.jobs(&user.access(), filter, limit).await?))
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{job_id}", tag = "coordinator",
@@ -89,10 +96,10 @@ pub(super) async fn list_jobs(
 /// One job.
 pub(super) async fn get_job(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Json<JobView>, ApiError> {
-    Ok(Json(state.queue.job(&job_id).await?))
+    Ok(Json(state.queue.job(&user.access(), &job_id).await?))
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{job_id}/events", tag = "coordinator",
@@ -101,10 +108,10 @@ pub(super) async fn get_job(
 /// A job's event log.
 pub(super) async fn job_events(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Json<Vec<JobEvent>>, ApiError> {
-    Ok(Json(state.queue.events(&job_id).await?))
+    Ok(Json(state.queue.events(&user.access(), &job_id).await?))
 }
 
 #[utoipa::path(post, path = "/api/v1/jobs/{job_id}/cancel", tag = "coordinator",
@@ -118,11 +125,10 @@ pub(super) async fn cancel(
     ApiPath(job_id): ApiPath<String>,
     ApiJson(request): ApiJson<Cancel>,
 ) -> Result<Json<JobView>, ApiError> {
-    user.require(Role::Coordinator)?;
     detached(async move {
         state
             .queue
-            .cancel(&user.username, &job_id, request.reason.as_deref())
+            .cancel(&user.access(), &job_id, request.reason.as_deref())
             .await
     })
     .await

@@ -11,7 +11,7 @@ use bloodscan_protocol::api::{
 };
 
 use crate::admin;
-use crate::auth::{Role, User};
+use crate::auth::User;
 use crate::http::{ApiError, ApiJson, ApiPath, detached};
 use crate::state::AppState;
 
@@ -41,12 +41,14 @@ pub(super) async fn enrol(
 
 #[utoipa::path(get, path = "/api/v1/microscopes", tag = "coordinator",
     responses((status = 200, body = Vec<MicroscopeView>)))]
-/// The fleet.
+/// The microscopes of the caller's clinics (every clinic's for a global role).
 pub(super) async fn list_microscopes(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
 ) -> Result<Json<Vec<MicroscopeView>>, ApiError> {
-    Ok(Json(admin::microscopes(state.accounts.as_ref()).await?))
+    Ok(Json(
+        admin::microscopes_for(state.accounts.as_ref(), &user.access()).await?,
+    ))
 }
 
 #[utoipa::path(post, path = "/api/v1/microscopes", tag = "admin",
@@ -58,9 +60,15 @@ pub(super) async fn add_microscope(
     user: User,
     ApiJson(request): ApiJson<NewMicroscope>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Admin)?;
+    user.require_admin()?;
     let enrolment = detached(async move {
-        admin::add_microscope(state.accounts.as_ref(), state.clock.as_ref(), &request.name).await
+        admin::add_microscope(
+            state.accounts.as_ref(),
+            state.clock.as_ref(),
+            &request.name,
+            request.clinic.as_deref(),
+        )
+        .await
     })
     .await?;
     Ok((StatusCode::CREATED, Json(enrolment)).into_response())
@@ -75,7 +83,7 @@ pub(super) async fn revoke_microscope(
     user: User,
     ApiPath(name): ApiPath<String>,
 ) -> Result<StatusCode, ApiError> {
-    user.require(Role::Admin)?;
+    user.require_admin()?;
     detached(async move {
         state.queue.revoke(&name).await?;
         Ok::<_, ApiError>(StatusCode::NO_CONTENT)

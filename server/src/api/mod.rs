@@ -3,6 +3,7 @@
 
 pub mod blobs;
 pub mod claims;
+pub mod clinics;
 pub mod jobs;
 pub mod microscopes;
 pub mod recordings;
@@ -36,6 +37,7 @@ pub const JSON_LIMIT_BYTES: usize = 4 * 1024 * 1024;
 pub fn router() -> Router<AppState> {
     let v1 = Router::new()
         .merge(microscopes::router())
+        .merge(clinics::router())
         .merge(claims::router())
         .merge(jobs::router())
         .merge(blobs::router())
@@ -95,9 +97,15 @@ async fn metrics(
         }
     }
     let now_ms = state.clock.now_ms();
+    let clinics = state.queue.clinics().await?;
+    let label = crate::metrics::ClinicLabels::new(&clinics, state.config.metrics_clinics);
     let microscopes = crate::admin::microscopes(state.accounts.as_ref()).await?;
-    let mut counts = crate::metrics::MicroscopeCounts::default();
+    let mut counts: std::collections::BTreeMap<String, crate::metrics::MicroscopeCounts> = clinics
+        .iter()
+        .map(|(_, name)| (label.of(name), Default::default()))
+        .collect();
     for m in &microscopes {
+        let counts = counts.entry(label.of(&m.clinic)).or_default();
         if crate::admin::is_online(m, now_ms) {
             counts.online += 1;
         } else if m.status != "active" {
@@ -106,13 +114,24 @@ async fn metrics(
             counts.offline += 1;
         }
     }
-    let review_marks = review_marks(&microscopes, &state.queue.marked_stacks(None).await?);
+    let marked = state
+        .queue
+        .marked_stacks(crate::jobs::Scope::ALL, None)
+        .await?;
+    let review_marks = review_marks(&clinics, &label, &marked);
+    let depth = state
+        .queue
+        .depth()
+        .await?
+        .into_iter()
+        .map(|(clinic, job_state, n)| (label.of(&clinic), job_state, n))
+        .collect();
     let snapshot = crate::metrics::Snapshot {
         review_marks,
-        depth: state.queue.depth().await?,
+        depth,
         waiting: state.queue.waiting(),
         oldest_queued_s: state.queue.oldest_queued_age_s().await?,
-        microscopes: counts,
+        microscopes: counts.into_iter().collect(),
         disk: crate::disk::space(&state.config.data_dir).ok(),
     };
     let text = state
@@ -132,26 +151,26 @@ async fn metrics(
         .into_response())
 }
 
-/// Reviewers' marks counted by microscope and verdict, every enrolled microscope's every verdict
-/// present (at zero), so the first disagreement is an increase.
+/// Reviewers' marks counted by clinic label and verdict, every clinic's every verdict present
+/// (at zero), so the first disagreement is an increase.
 fn review_marks(
-    microscopes: &[bloodscan_protocol::api::MicroscopeView],
+    clinics: &[(i64, String)],
+    label: &crate::metrics::ClinicLabels,
     marked: &[crate::jobs::store::MarkedStack],
 ) -> Vec<(String, &'static str, i64)> {
     use crate::jobs::review::{Agreement, agreement};
-    let mut counts: std::collections::BTreeMap<(String, &'static str), i64> = microscopes
+    let mut counts: std::collections::BTreeMap<(String, &'static str), i64> = clinics
         .iter()
-        .filter(|m| m.status != "revoked")
-        .flat_map(|m| Agreement::ALL.map(|a| ((m.name.clone(), a.as_str()), 0)))
+        .flat_map(|(_, name)| Agreement::ALL.map(|a| ((label.of(name), a.as_str()), 0)))
         .collect();
     for m in marked {
         *counts
-            .entry((m.microscope.clone(), agreement(m).as_str()))
+            .entry((label.of(&m.clinic), agreement(m).as_str()))
             .or_default() += 1;
     }
     counts
         .into_iter()
-        .map(|((microscope, verdict), n)| (microscope, verdict, n))
+        .map(|((clinic, verdict), n)| (clinic, verdict, n))
         .collect()
 }
 
@@ -195,7 +214,16 @@ fn review_marks(
         sessions::revoke,
         microscopes::list_microscopes,
         microscopes::add_microscope,
-        microscopes::revoke_microscope
+        microscopes::revoke_microscope,
+        clinics::list_clinics,
+        clinics::add_clinic,
+        clinics::rename_clinic,
+        clinics::add_user,
+        clinics::grant_role,
+        clinics::revoke_role,
+        clinics::grant_global_role,
+        clinics::revoke_global_role,
+        clinics::move_microscope
     ),
     components(schemas(ErrorBody)),
     modifiers(&Conventions)

@@ -26,10 +26,10 @@ pub fn router() -> Router<AppState> {
 /// A scan's Rerun recording: mosaic, stack images, curves against z, moves and decisions.
 pub(super) async fn job_recording(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let file = state.review.scan_recording(&job_id).await?;
+    let file = state.review.scan_recording(&user.access(), &job_id).await?;
     rrd_download(file.file, &format!("bloodscan-{job_id}.rrd")).await
 }
 
@@ -38,8 +38,11 @@ pub(super) async fn job_recording(
 /// The fleet's focus quality over time as a Rerun recording.
 pub(super) async fn fleet_recording(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
 ) -> Result<Response, ApiError> {
-    let file = state.review.fleet_recording().await?;
+    let file = state
+        .review
+        .fleet_recording(user.access().figures())
+        .await?;
     rrd_download(file.file, "bloodscan-fleet.rrd").await
 }

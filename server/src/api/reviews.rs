@@ -9,7 +9,7 @@ use axum::{Json, Router};
 use bloodscan_protocol::api::{ErrorBody, JobView};
 use bloodscan_protocol::review::{MarkField, RequestRescan, ReviewView, SetReview};
 
-use crate::auth::{Role, User};
+use crate::auth::User;
 use crate::http::{ApiError, ApiJson, ApiPath, detached};
 use crate::state::AppState;
 
@@ -30,10 +30,10 @@ pub fn router() -> Router<AppState> {
 /// A scan's review: status, reviewer, comment, field marks and rescans.
 pub(super) async fn get_review(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Json<ReviewView>, ApiError> {
-    Ok(Json(state.queue.review(&job_id).await?))
+    Ok(Json(state.queue.review(&user.access(), &job_id).await?))
 }
 
 #[utoipa::path(put, path = "/api/v1/jobs/{job_id}/review", tag = "reviewer",
@@ -49,11 +49,10 @@ pub(super) async fn set_review(
     ApiPath(job_id): ApiPath<String>,
     ApiJson(request): ApiJson<SetReview>,
 ) -> Result<Json<ReviewView>, ApiError> {
-    user.require(Role::Reviewer)?;
     detached(async move {
         state
             .queue
-            .set_review(&user.username, &job_id, &request)
+            .set_review(&user.access(), &job_id, &request)
             .await
     })
     .await
@@ -71,11 +70,10 @@ pub(super) async fn mark_field(
     ApiPath((job_id, site_index)): ApiPath<(String, u32)>,
     ApiJson(request): ApiJson<MarkField>,
 ) -> Result<Json<ReviewView>, ApiError> {
-    user.require(Role::Reviewer)?;
     detached(async move {
         state
             .queue
-            .mark_field(&user.username, &job_id, site_index, Some(&request))
+            .mark_field(&user.access(), &job_id, site_index, Some(&request))
             .await
     })
     .await
@@ -91,11 +89,10 @@ pub(super) async fn clear_mark(
     user: User,
     ApiPath((job_id, site_index)): ApiPath<(String, u32)>,
 ) -> Result<Json<ReviewView>, ApiError> {
-    user.require(Role::Reviewer)?;
     detached(async move {
         state
             .queue
-            .mark_field(&user.username, &job_id, site_index, None)
+            .mark_field(&user.access(), &job_id, site_index, None)
             .await
     })
     .await
@@ -116,11 +113,10 @@ pub(super) async fn request_rescan(
     ApiPath(job_id): ApiPath<String>,
     ApiJson(request): ApiJson<RequestRescan>,
 ) -> Result<Response, ApiError> {
-    user.require(Role::Coordinator)?;
     let (job, created) = detached(async move {
         state
             .queue
-            .request_rescan(user.id, &user.username, &job_id, &request)
+            .request_rescan(&user.access(), &job_id, &request)
             .await
     })
     .await?;

@@ -24,10 +24,10 @@ pub fn router() -> Router<AppState> {
 /// A scan's stored stills and diagnostics as a zip, streamed as it is written.
 pub(super) async fn scan_zip(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let (name, zip) = state.review.archive(&job_id).await?;
+    let (name, zip) = state.review.archive(&user.access(), &job_id).await?;
     let body = Body::from_stream(zip);
     Ok((
         [

@@ -6,7 +6,7 @@ use axum::routing::{delete, post};
 use axum::{Json, Router};
 use bloodscan_protocol::api::{ErrorBody, Login, Session};
 
-use crate::auth::{Role, User, bearer_token, log_in, log_out, revoke_sessions};
+use crate::auth::{User, bearer_token, log_in, log_out, revoke_sessions};
 use crate::http::ClientAddr;
 use crate::http::{ApiError, ApiJson, ApiPath, detached};
 use crate::state::AppState;
@@ -50,7 +50,7 @@ pub(super) async fn revoke(
     user: User,
     ApiPath(username): ApiPath<String>,
 ) -> Result<Json<Revoked>, ApiError> {
-    user.require(Role::Admin)?;
+    user.require_admin()?;
     detached(async move { revoke_sessions(state.accounts.as_ref(), &username).await })
         .await
         .map(|revoked| Json(Revoked { revoked }))

@@ -31,10 +31,10 @@ pub fn router() -> Router<AppState> {
 /// The whole-slide image as an OME-TIFF, made once from the stitched slide.
 pub(super) async fn slide_ome_tiff(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let path = state.review.slide_ome_tiff(&job_id).await?;
+    let path = state.review.slide_ome_tiff(&user.access(), &job_id).await?;
     let file = tokio::fs::File::open(&path)
         .await
         .map_err(|e| ApiError::Internal(format!("opening {}: {e}", path.display())))?;
@@ -73,10 +73,10 @@ async fn read(path: std::path::PathBuf) -> Result<Vec<u8>, ApiError> {
 /// The whole-slide image's Deep Zoom descriptor; stitches the scan first if needed.
 pub(super) async fn slide_dzi(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let built = state.review.slide(&job_id).await?;
+    let built = state.review.slide(&user.access(), &job_id).await?;
     let xml = read(built.dir.join("slide.dzi")).await?;
     Ok(([(header::CONTENT_TYPE, "application/xml")], xml).into_response())
 }
@@ -90,10 +90,10 @@ pub(super) async fn slide_dzi(
 /// Every field's place in the whole-slide image and its focus outcome.
 pub(super) async fn slide_json(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Response, ApiError> {
-    let built = state.review.slide(&job_id).await?;
+    let built = state.review.slide(&user.access(), &job_id).await?;
     let json = read(built.dir.join("slide.json")).await?;
     Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
 }
@@ -107,7 +107,7 @@ pub(super) async fn slide_json(
 /// One tile of a whole-slide image already built (by a request for its `slide.dzi`).
 pub(super) async fn slide_tile(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath((job_id, level, tile)): ApiPath<(String, String, String)>,
 ) -> Result<Response, ApiError> {
     let not_found =
@@ -121,7 +121,7 @@ pub(super) async fn slide_tile(
     if !(valid(&level) && valid(col) && valid(row)) {
         return Err(not_found());
     }
-    let Some(dir) = state.review.slide_dir(&job_id) else {
+    let Some(dir) = state.review.slide_dir(&user.access(), &job_id).await? else {
         return Err(not_found());
     };
     let path = dir

@@ -56,10 +56,10 @@ pub(super) async fn post_stack(
 /// A job's stored stacks.
 pub(super) async fn list_stacks(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Json<Vec<StackSummary>>, ApiError> {
-    Ok(Json(state.queue.stacks(&job_id).await?))
+    Ok(Json(state.queue.stacks(&user.access(), &job_id).await?))
 }
 
 #[utoipa::path(get, path = "/api/v1/jobs/{job_id}/stacks/{site_index}", tag = "coordinator",
@@ -68,8 +68,13 @@ pub(super) async fn list_stacks(
 /// One stack's full diagnostics.
 pub(super) async fn get_stack(
     State(state): State<AppState>,
-    _user: User,
+    user: User,
     ApiPath((job_id, site_index)): ApiPath<(String, u32)>,
 ) -> Result<Json<StackDiagnostics>, ApiError> {
-    Ok(Json(state.queue.diagnostics(&job_id, site_index).await?))
+    Ok(Json(
+        state
+            .queue
+            .diagnostics(&user.access(), &job_id, site_index)
+            .await?,
+    ))
 }

@@ -128,6 +128,7 @@ impl From<crate::admin::AdminError> for ApiError {
                 code: "exists",
                 message,
             },
+            AdminError::NotFound(m) => ApiError::NotFound(m),
             AdminError::BadCode(m) => ApiError::Unauthorized(m),
             AdminError::Accounts(e) => e.into(),
             AdminError::Internal(m) => ApiError::Internal(m),

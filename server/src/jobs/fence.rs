@@ -23,6 +23,8 @@ pub struct FenceFacts {
     pub ended: Option<AttemptEnd>,
     /// Sites stored so far, by any attempt.
     pub sites_stored: i64,
+    /// The job's clinic.
+    pub clinic_id: i64,
 }
 
 /// The job state an attempt's request finds, once fencing has let it through.
@@ -53,18 +55,25 @@ impl Fenced {
     }
 }
 
-/// Judges `attempt` of `job_id` for microscope `agent_id`: not found for no such job,
-/// forbidden for another microscope's attempt, stale for a superseded attempt or a job that no
-/// longer runs under it.
+/// Judges `attempt` of `job_id` for microscope `agent`: not found for no such job (or one of
+/// another clinic the microscope never held that attempt of: it learns nothing of it), forbidden
+/// for another microscope's attempt, stale for a superseded attempt or a job that no longer
+/// runs under it.
 pub fn check(
     facts: Option<FenceFacts>,
     job_id: &str,
-    agent_id: i64,
+    agent: &super::Agent,
     attempt: u32,
 ) -> Result<Fenced, JobError> {
+    let agent_id = agent.id;
+    let unknown = || JobError::NotFound(format!("no job {job_id}"));
     let Some(f) = facts else {
-        return Err(JobError::NotFound(format!("no job {job_id}")));
+        return Err(unknown());
     };
+    // A microscope moved to another clinic still holds the attempts it was granted.
+    if f.holder != Some(agent_id) && f.clinic_id != agent.clinic_id {
+        return Err(unknown());
+    }
     let Some(holder) = f.holder else {
         return Err(JobError::stale(format!(
             "job {job_id} never granted attempt {attempt}"
@@ -113,11 +122,26 @@ mod tests {
             holder: Some(7),
             ended: None,
             sites_stored: 1,
+            clinic_id: 1,
         }
     }
 
-    fn refusal(facts: Option<FenceFacts>, agent: i64, attempt: u32) -> String {
-        match check(facts, "j", agent, attempt) {
+    /// Microscope `id` of clinic 1.
+    fn agent(id: i64) -> super::super::Agent {
+        agent_of(id, 1)
+    }
+
+    fn agent_of(id: i64, clinic_id: i64) -> super::super::Agent {
+        super::super::Agent {
+            id,
+            name: format!("m{id}"),
+            objective: "100x-oil".into(),
+            clinic_id,
+        }
+    }
+
+    fn refusal(facts: Option<FenceFacts>, agent: super::super::Agent, attempt: u32) -> String {
+        match check(facts, "j", &agent, attempt) {
             Err(JobError::NotFound(_)) => "not_found".into(),
             Err(JobError::Forbidden(_)) => "forbidden".into(),
             Err(JobError::Conflict { kind, .. }) => kind.code().into(),
@@ -128,7 +152,7 @@ mod tests {
 
     #[test]
     fn the_current_attempt_of_its_holder_passes() {
-        let fenced = check(Some(running()), "j", 7, 2).unwrap();
+        let fenced = check(Some(running()), "j", &agent(7), 2).unwrap();
         assert_eq!(fenced.sites_total, 4);
         assert_eq!(fenced.sites_stored, 1);
         assert!(fenced.require_running("j").is_ok());
@@ -136,24 +160,42 @@ mod tests {
 
     #[test]
     fn everyone_else_is_refused_with_the_reason() {
-        assert_eq!(refusal(None, 7, 2), "not_found");
-        assert_eq!(refusal(Some(running()), 8, 2), "forbidden");
+        assert_eq!(refusal(None, agent(7), 2), "not_found");
+        assert_eq!(refusal(Some(running()), agent(8), 2), "forbidden");
         let never = FenceFacts {
             holder: None,
             ..running()
         };
-        assert_eq!(refusal(Some(never), 7, 3), "stale_attempt");
+        assert_eq!(refusal(Some(never), agent(7), 3), "stale_attempt");
         let superseded = FenceFacts {
             current_attempt: 3,
             ..running()
         };
-        assert_eq!(refusal(Some(superseded), 7, 2), "stale_attempt");
+        assert_eq!(refusal(Some(superseded), agent(7), 2), "stale_attempt");
         let requeued = FenceFacts {
             state: JobState::Queued,
             ended: Some(AttemptEnd::LeaseExpired),
             ..running()
         };
-        assert_eq!(refusal(Some(requeued), 7, 2), "stale_attempt");
+        assert_eq!(refusal(Some(requeued), agent(7), 2), "stale_attempt");
+    }
+
+    #[test]
+    fn another_clinics_microscope_learns_nothing_and_a_moved_holder_keeps_its_attempt() {
+        // Of clinic 2: the same 404 as no job at all, whatever the attempt.
+        for attempt in [1, 2, 3] {
+            assert_eq!(
+                refusal(Some(running()), agent_of(8, 2), attempt),
+                "not_found"
+            );
+        }
+        // The holder moved to clinic 2 mid-scan still holds its attempt.
+        assert!(check(Some(running()), "j", &agent_of(7, 2), 2).is_ok());
+        let never = FenceFacts {
+            holder: None,
+            ..running()
+        };
+        assert_eq!(refusal(Some(never), agent_of(7, 2), 3), "not_found");
     }
 
     #[test]
@@ -163,7 +205,7 @@ mod tests {
             ended: Some(AttemptEnd::Cancelled),
             ..running()
         };
-        let fenced = check(Some(cancelled.clone()), "j", 7, 2).unwrap();
+        let fenced = check(Some(cancelled.clone()), "j", &agent(7), 2).unwrap();
         assert!(matches!(
             fenced.require_running("j"),
             Err(JobError::Conflict {
@@ -176,6 +218,6 @@ mod tests {
             ended: Some(AttemptEnd::LeaseExpired),
             ..cancelled
         };
-        assert_eq!(refusal(Some(after), 7, 2), "stale_attempt");
+        assert_eq!(refusal(Some(after), agent(7), 2), "stale_attempt");
     }
 }

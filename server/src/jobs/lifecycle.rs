@@ -80,11 +80,13 @@ pub enum EventKind {
     FieldMarked,
     /// A rescan of marked fields was queued (logged on both scans).
     RescanRequested,
+    /// The microscope running it moved to another clinic; the job stays its own clinic's.
+    MicroscopeMoved,
 }
 
 impl EventKind {
     /// Every kind.
-    pub const ALL: [EventKind; 12] = [
+    pub const ALL: [EventKind; 13] = [
         EventKind::Queued,
         EventKind::Claimed,
         EventKind::Succeeded,
@@ -97,6 +99,7 @@ impl EventKind {
         EventKind::Reviewed,
         EventKind::FieldMarked,
         EventKind::RescanRequested,
+        EventKind::MicroscopeMoved,
     ];
 
     /// The stored and wire name.
@@ -114,6 +117,7 @@ impl EventKind {
             EventKind::Reviewed => "reviewed",
             EventKind::FieldMarked => "field_marked",
             EventKind::RescanRequested => "rescan_requested",
+            EventKind::MicroscopeMoved => "microscope_moved",
         }
     }
 

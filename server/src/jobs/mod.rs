@@ -4,6 +4,7 @@
 //! cancellation, revocation, the reaper in bounded batches, and the fenced storage of each
 //! site's stack. State lives behind [`JobStore`]; this module speaks neither HTTP nor SQL.
 
+pub mod access;
 pub mod blobs;
 pub mod error;
 pub mod fence;
@@ -28,11 +29,14 @@ use bloodscan_protocol::api::{
 use bloodscan_protocol::review::{FieldMark, MarkField, RequestRescan, ReviewView, SetReview};
 use tokio::sync::Notify;
 
+pub use self::access::{Access, Scope};
 pub use self::blobs::{BlobEntry, BlobStore, SharedCache, StagedBlob};
 pub use self::error::{Conflict, JobError};
 pub use self::fence::Fenced;
 pub use self::lifecycle::{AttemptEnd, EventKind, JobState};
-pub use self::store::{Agent, BlobRecorded, JobStore, JobTarget, SiteRecord, StackFacts};
+pub use self::store::{
+    Agent, BlobRecorded, JobFilter, JobStore, JobTarget, SiteRecord, StackFacts,
+};
 use self::store::{Beat, NewJob, NewStack, Submitted};
 use self::wakeups::{Waiters, Waiting};
 use crate::clock::WallClock;
@@ -180,23 +184,25 @@ impl Queue {
         self.config
     }
 
-    /// Queues a scan for user `user_id` (`username` for the log); a repeated idempotency key
-    /// returns the first job (`false`: not new).
+    /// Queues a scan in the clinic `who` names or means (one they coordinate); a repeated
+    /// idempotency key returns the first job (`false`: not new).
     pub async fn submit(
         &self,
-        user_id: i64,
-        username: &str,
+        who: &Access,
         submit: SubmitJob,
     ) -> Result<(JobView, bool), JobError> {
         validate::submission(&submit)?;
-        self.submit_checked(user_id, username, submit, None).await
+        let clinics = self.store.clinics().await?;
+        let clinic_id = who.submission_clinic(submit.clinic.as_deref(), &clinics)?;
+        self.submit_checked(who, clinic_id, submit, None).await
     }
 
-    /// Queues a checked submission (a rescan's, with the job it redoes fields of).
+    /// Queues a checked submission in clinic `clinic_id` (a rescan's, with the job it redoes
+    /// fields of).
     async fn submit_checked(
         &self,
-        user_id: i64,
-        username: &str,
+        who: &Access,
+        clinic_id: i64,
         mut submit: SubmitJob,
         rescan_of: Option<&str>,
     ) -> Result<(JobView, bool), JobError> {
@@ -209,8 +215,9 @@ impl Queue {
             .store
             .submit(NewJob {
                 id: &id,
-                submitted_by: user_id,
-                username,
+                submitted_by: who.user_id,
+                username: &who.username,
+                clinic_id,
                 idempotency_key: submit.idempotency_key.as_deref(),
                 spec: &submit.spec,
                 max_attempts: self.config.max_attempts,
@@ -222,35 +229,79 @@ impl Queue {
             Submitted::New(id) => {
                 self.claimable(&[match &submit.spec.target {
                     Target::Microscope(name) => JobTarget::Microscope(name.clone()),
-                    Target::Objective(objective) => JobTarget::Objective(objective.clone()),
+                    Target::Objective(objective) => JobTarget::Objective {
+                        clinic_id,
+                        objective: objective.clone(),
+                    },
                 }])
                 .await;
-                Ok((self.job(&id).await?, true))
+                Ok((self.job(who, &id).await?, true))
             }
-            Submitted::Existing(id) => Ok((self.job(&id).await?, false)),
+            Submitted::Existing(id) => Ok((self.job(who, &id).await?, false)),
         }
     }
 
-    /// One job.
-    pub async fn job(&self, id: &str) -> Result<JobView, JobError> {
+    /// One job `who` may read: one of another clinic is the same 404 as an unknown id.
+    pub async fn job(&self, who: &Access, id: &str) -> Result<JobView, JobError> {
         self.store
-            .job(id)
+            .job(id, who.jobs())
             .await?
             .ok_or_else(|| JobError::NotFound(format!("no job {id}")))
     }
 
-    /// Jobs, newest first, optionally in one state.
+    /// Jobs `who` may read that pass `filter`, newest first.
     pub async fn jobs(
         &self,
-        state: Option<JobState>,
+        who: &Access,
+        filter: JobFilter<'_>,
         limit: u32,
     ) -> Result<Vec<JobView>, JobError> {
-        self.store.jobs(state, limit).await
+        self.store.jobs(who.jobs(), filter, limit).await
+    }
+
+    /// Jobs within `scope` that pass `filter`, newest first (the server's own reads, and the
+    /// fleet's figures, which carry no sample).
+    pub async fn jobs_in(
+        &self,
+        scope: Scope,
+        filter: JobFilter<'_>,
+        limit: u32,
+    ) -> Result<Vec<JobView>, JobError> {
+        self.store.jobs(scope, filter, limit).await
+    }
+
+    /// Every clinic, as (id, name), by name.
+    pub async fn clinics(&self) -> Result<Vec<(i64, String)>, JobError> {
+        self.store.clinics().await
+    }
+
+    /// Moves a microscope to the clinic `clinic_id` (an admin's): a job it runs finishes under
+    /// its own clinic, logged; from its next claim it takes only its new clinic's jobs.
+    pub async fn move_microscope(
+        &self,
+        name: &str,
+        clinic_id: i64,
+    ) -> Result<bloodscan_protocol::clinics::Moved, JobError> {
+        let moved = self
+            .store
+            .move_microscope(name, clinic_id, self.clock.now_ms())
+            .await?
+            .ok_or_else(|| JobError::NotFound(format!("no microscope named {name}")))?;
+        tracing::info!(
+            microscope = name,
+            from = moved.from,
+            to = moved.to,
+            running_job = moved.running_job,
+            "microscope moved"
+        );
+        // Its new clinic's queued jobs may be its to take now.
+        self.wake();
+        Ok(moved)
     }
 
     /// A job's event log, oldest first.
-    pub async fn events(&self, id: &str) -> Result<Vec<JobEvent>, JobError> {
-        self.job(id).await?;
+    pub async fn events(&self, who: &Access, id: &str) -> Result<Vec<JobEvent>, JobError> {
+        self.job(who, id).await?;
         self.store.events(id).await
     }
 
@@ -277,7 +328,9 @@ impl Queue {
     /// Claims, waiting up to `wait` for a job to become claimable.
     pub async fn claim(&self, agent: &Agent, wait: Duration) -> Result<Option<Lease>, JobError> {
         let deadline = tokio::time::Instant::now() + wait;
-        let [by_name, by_objective] = self.waiters.of(&agent.name, &agent.objective);
+        let [by_name, by_objective] =
+            self.waiters
+                .of(&agent.name, agent.clinic_id, &agent.objective);
         let mut woken_by: Option<&Notify> = None;
         loop {
             // Registered before looking, so a job queued in between still wakes us.
@@ -352,6 +405,7 @@ impl Queue {
         job_id: &str,
         complete: &Complete,
     ) -> Result<JobView, JobError> {
+        // The job is the microscope's while it holds it, whatever clinic it has moved to.
         if let Some(reason) = &complete.reason {
             // The fence speaks first: a stale attempt with a bad reason is stale.
             if let Err(e) = validate::text("reason", reason, 1000) {
@@ -374,25 +428,35 @@ impl Queue {
         if let Some(target) = requeued {
             self.claimable(&[target]).await;
         }
-        self.job(job_id).await
+        self.store
+            .job(job_id, Scope::ALL)
+            .await?
+            .ok_or_else(|| JobError::NotFound(format!("no job {job_id}")))
     }
 
-    /// Cancels a queued or running job; a running one learns it from its next heartbeat.
+    /// Cancels a queued or running job of a clinic `who` coordinates; a running one learns it
+    /// from its next heartbeat.
     pub async fn cancel(
         &self,
-        username: &str,
+        who: &Access,
         job_id: &str,
         reason: Option<&str>,
     ) -> Result<JobView, JobError> {
+        let job = self.job(who, job_id).await?;
+        who.require(
+            &job.clinic,
+            bloodscan_protocol::clinics::ClinicRole::Coordinator,
+        )?;
         if let Some(r) = reason {
             validate::text("reason", r, 1000)?;
         }
         let why = format!(
-            "cancelled by {username}: {}",
+            "cancelled by {}: {}",
+            who.username,
             reason.unwrap_or("no reason given")
         );
         self.store.cancel(job_id, &why, self.clock.now_ms()).await?;
-        self.job(job_id).await
+        self.job(who, job_id).await
     }
 
     /// Revokes a microscope: its token stops working, and the jobs it held end their attempt
@@ -430,8 +494,8 @@ impl Queue {
         }
     }
 
-    /// Jobs by state, for `/metrics`.
-    pub async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
+    /// Jobs by clinic and state, for `/metrics`.
+    pub async fn depth(&self) -> Result<Vec<(String, JobState, i64)>, JobError> {
         self.store.depth().await
     }
 
@@ -511,17 +575,19 @@ impl Queue {
     }
 
     /// A job's stored stacks in site order.
-    pub async fn stacks(&self, job_id: &str) -> Result<Vec<StackSummary>, JobError> {
-        self.job(job_id).await?;
+    pub async fn stacks(&self, who: &Access, job_id: &str) -> Result<Vec<StackSummary>, JobError> {
+        self.job(who, job_id).await?;
         self.store.stacks(job_id).await
     }
 
     /// One stack's full diagnostics record.
     pub async fn diagnostics(
         &self,
+        who: &Access,
         job_id: &str,
         site_index: u32,
     ) -> Result<StackDiagnostics, JobError> {
+        self.job(who, job_id).await?;
         self.store
             .diagnostics(job_id, site_index)
             .await?
@@ -533,37 +599,43 @@ impl Queue {
     /// A job's stored sites in site order, or only `site` when given.
     pub async fn site_records(
         &self,
+        who: &Access,
         job_id: &str,
         site: Option<u32>,
     ) -> Result<Vec<SiteRecord>, JobError> {
+        self.job(who, job_id).await?;
         self.store.site_records(job_id, site).await
     }
 
-    /// The stacks of the `jobs` most recently started scans, or of one microscope's (the fleet's
-    /// focus quality).
+    /// The stacks of the `jobs` most recently started scans within `scope`, or of one
+    /// microscope's (the fleet's focus quality).
     pub async fn recent_stacks(
         &self,
+        scope: Scope,
         jobs: u32,
         microscope: Option<&str>,
     ) -> Result<Vec<StackFacts>, JobError> {
-        self.store.recent_stacks(jobs, microscope).await
+        self.store.recent_stacks(scope, jobs, microscope).await
     }
 
     /// A job's review: status, marks and rescans.
-    pub async fn review(&self, job_id: &str) -> Result<ReviewView, JobError> {
+    pub async fn review(&self, who: &Access, job_id: &str) -> Result<ReviewView, JobError> {
+        self.job(who, job_id).await?;
         self.store
             .review(job_id)
             .await?
             .ok_or_else(|| JobError::NotFound(format!("no job {job_id}")))
     }
 
-    /// Sets a job's review status for reviewer `by`.
+    /// Sets a job's review status for `who` (any role in its clinic).
     pub async fn set_review(
         &self,
-        by: &str,
+        who: &Access,
         job_id: &str,
         request: &SetReview,
     ) -> Result<ReviewView, JobError> {
+        self.job(who, job_id).await?;
+        let by = who.username.as_str();
         let comment = validate::optional_text("comment", request.comment.as_deref(), 1000)?;
         self.store
             .set_review(review::StatusChange {
@@ -574,17 +646,19 @@ impl Queue {
                 now_ms: self.clock.now_ms(),
             })
             .await?;
-        self.review(job_id).await
+        self.review(who, job_id).await
     }
 
-    /// Sets (or, with no mark, clears) a stored field's mark for reviewer `by`.
+    /// Sets (or, with no mark, clears) a stored field's mark for `who` (any role in its clinic).
     pub async fn mark_field(
         &self,
-        by: &str,
+        who: &Access,
         job_id: &str,
         site_index: u32,
         request: Option<&MarkField>,
     ) -> Result<ReviewView, JobError> {
+        self.job(who, job_id).await?;
+        let by = who.username.as_str();
         let note = validate::optional_text("note", request.and_then(|r| r.note.as_deref()), 1000)?;
         let mark = request.map(|r| r.mark);
         if mark == Some(FieldMark::Other) && note.is_none() {
@@ -604,20 +678,23 @@ impl Queue {
                 now_ms: self.clock.now_ms(),
             })
             .await?;
-        self.review(job_id).await
+        self.review(who, job_id).await
     }
 
     /// Queues a follow-up scan of a job's fields marked for a rescan, linked both ways; the
     /// same marks asked for twice make one job (true when this call made it).
     pub async fn request_rescan(
         &self,
-        user_id: i64,
-        username: &str,
+        who: &Access,
         job_id: &str,
         request: &RequestRescan,
     ) -> Result<(JobView, bool), JobError> {
-        let job = self.job(job_id).await?;
-        let sites = self.review(job_id).await?.sites_to_rescan();
+        let job = self.job(who, job_id).await?;
+        who.require(
+            &job.clinic,
+            bloodscan_protocol::clinics::ClinicRole::Coordinator,
+        )?;
+        let sites = self.review(who, job_id).await?.sites_to_rescan();
         let objective = match (&job.spec.target, &job.microscope) {
             (Target::Objective(objective), _) => Some(objective.clone()),
             (Target::Microscope(_), Some(name)) => self.store.objective_of(name).await?,
@@ -633,17 +710,31 @@ impl Queue {
             objective.as_deref(),
         )?;
         let submit = SubmitJob {
+            clinic: None,
             spec,
             idempotency_key: Some(format!("rescan:{}", &key[..32])),
         };
-        self.submit_checked(user_id, username, submit, Some(job_id))
+        // The rescan is the original's clinic's, whichever clinics its requester coordinates.
+        let clinic_id = self
+            .store
+            .clinics()
+            .await?
+            .into_iter()
+            .find(|(_, name)| *name == job.clinic)
+            .map(|(id, _)| id)
+            .ok_or_else(|| JobError::Store(format!("job {job_id}'s clinic {}", job.clinic)))?;
+        self.submit_checked(who, clinic_id, submit, Some(job_id))
             .await
     }
 
     /// Each field of a job in its newest version: the job's own sites, each replaced by the
     /// last of its rescans that stored it; with the job each came from.
-    pub async fn newest_sites(&self, job_id: &str) -> Result<Vec<(String, SiteRecord)>, JobError> {
-        let review = self.review(job_id).await?;
+    pub async fn newest_sites(
+        &self,
+        who: &Access,
+        job_id: &str,
+    ) -> Result<Vec<(String, SiteRecord)>, JobError> {
+        let review = self.review(who, job_id).await?;
         let own = self.store.site_records(job_id, None).await?;
         let mut rescans = Vec::with_capacity(review.rescans.len());
         for rescan in review.rescans {
@@ -653,12 +744,14 @@ impl Queue {
         Ok(review::newest_versions(job_id, own, rescans))
     }
 
-    /// Every marked field with the machine's verdict on it (one microscope's, when given).
+    /// Every marked field within `scope` with the machine's verdict on it (one microscope's,
+    /// when given).
     pub async fn marked_stacks(
         &self,
+        scope: Scope,
         microscope: Option<&str>,
     ) -> Result<Vec<store::MarkedStack>, JobError> {
-        self.store.marked_stacks(microscope).await
+        self.store.marked_stacks(scope, microscope).await
     }
 
     /// The size of a blob the job holds (one of its attempts uploaded it), if it does.
@@ -680,8 +773,15 @@ impl Queue {
         self.store.unrecorded_blobs(candidates).await
     }
 
-    /// True when `sha256` names a stored blob (a malformed name never does).
-    pub async fn has_blob(&self, sha256: &str) -> Result<bool, JobError> {
+    /// True when `sha256` names a stored blob of a job `who` may read (a malformed name never
+    /// does): an image of another clinic's is as absent as one never stored.
+    pub async fn has_blob(&self, who: &Access, sha256: &str) -> Result<bool, JobError> {
+        Ok(crate::hash::is_sha256_hex(sha256)
+            && self.store.blob_visible(sha256, who.jobs()).await?)
+    }
+
+    /// True when `sha256` names a stored blob (the server's own checks).
+    pub async fn blob_stored(&self, sha256: &str) -> Result<bool, JobError> {
         Ok(crate::hash::is_sha256_hex(sha256) && self.store.blob_size(sha256).await?.is_some())
     }
 

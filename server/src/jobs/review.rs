@@ -280,6 +280,7 @@ mod tests {
     fn a_person_disagrees_when_an_accepted_field_is_blurred_or_a_flagged_one_is_fine() {
         let marked = |flagged, usable, mark| super::super::store::MarkedStack {
             microscope: "m1".into(),
+            clinic: "default".into(),
             job_id: "j".into(),
             site_index: 0,
             machine_flagged: flagged,

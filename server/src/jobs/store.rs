@@ -9,6 +9,7 @@ use bloodscan_protocol::api::{
     AttemptOutcome, ImageRef, JobEvent, JobSpec, JobView, StackReceipt, StackSummary, StackUpload,
 };
 
+use super::access::Scope;
 use super::error::JobError;
 use super::fence::Fenced;
 use super::lifecycle::JobState;
@@ -22,6 +23,8 @@ pub struct Agent {
     pub name: String,
     /// Its objective, for targeting.
     pub objective: String,
+    /// The clinic it belongs to now, whose queued jobs it may take.
+    pub clinic_id: i64,
 }
 
 /// Which claimers a job that became claimable can wake.
@@ -29,38 +32,56 @@ pub struct Agent {
 pub enum JobTarget {
     /// The one microscope of this name.
     Microscope(String),
-    /// Any microscope with this objective.
-    Objective(String),
+    /// Any microscope of this clinic with this objective.
+    Objective {
+        /// The job's clinic.
+        clinic_id: i64,
+        /// The objective.
+        objective: String,
+    },
     /// Not known to the caller: wake everyone.
     Unknown,
 }
 
 impl JobTarget {
-    /// The target as a short text (`m:NAME`, `o:OBJECTIVE`, `*`), for a message to other servers.
+    /// The target as a short text (`m:NAME`, `o:CLINIC:OBJECTIVE`, `*`), for a message to
+    /// other servers.
     pub fn key(&self) -> String {
         match self {
             JobTarget::Microscope(name) => format!("m:{name}"),
-            JobTarget::Objective(objective) => format!("o:{objective}"),
+            JobTarget::Objective {
+                clinic_id,
+                objective,
+            } => format!("o:{clinic_id}:{objective}"),
             JobTarget::Unknown => "*".to_owned(),
         }
     }
 
-    /// The target a [`JobTarget::key`] names.
+    /// The target a [`JobTarget::key`] names (anything else: everyone).
     pub fn from_key(key: &str) -> JobTarget {
         if let Some(name) = key.strip_prefix("m:") {
             JobTarget::Microscope(name.to_owned())
-        } else if let Some(objective) = key.strip_prefix("o:") {
-            JobTarget::Objective(objective.to_owned())
+        } else if let Some((clinic, objective)) =
+            key.strip_prefix("o:").and_then(|k| k.split_once(':'))
+            && let Ok(clinic_id) = clinic.parse()
+        {
+            JobTarget::Objective {
+                clinic_id,
+                objective: objective.to_owned(),
+            }
         } else {
             JobTarget::Unknown
         }
     }
 
-    /// From a job row's two target columns.
-    pub fn of(microscope: Option<String>, objective: Option<String>) -> JobTarget {
+    /// From a job row's two target columns and its clinic.
+    pub fn of(microscope: Option<String>, objective: Option<String>, clinic_id: i64) -> JobTarget {
         match (microscope, objective) {
             (Some(m), _) => JobTarget::Microscope(m),
-            (None, Some(o)) => JobTarget::Objective(o),
+            (None, Some(objective)) => JobTarget::Objective {
+                clinic_id,
+                objective,
+            },
             (None, None) => JobTarget::Unknown,
         }
     }
@@ -75,6 +96,8 @@ pub struct NewJob<'a> {
     pub submitted_by: i64,
     /// The submitting user's name, for the event log.
     pub username: &'a str,
+    /// The clinic it is submitted in (the submitter coordinates it).
+    pub clinic_id: i64,
     /// A repeated key of the same user returns the first job (keys are each user's own).
     pub idempotency_key: Option<&'a str>,
     /// The scan.
@@ -199,15 +222,37 @@ impl SiteRecord {
 /// The jobs domain's storage: queue state, attempts, events, stacks and blob records.
 #[async_trait]
 pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
-    /// Queues a job, or finds the idempotency key's earlier one; an unknown target microscope
-    /// is invalid and a reused key with another scan a conflict.
+    /// Queues a job, or finds the idempotency key's earlier one; a target microscope that is
+    /// not the job's clinic's (or unknown: the two read alike) is invalid, and a reused key with
+    /// another scan a conflict.
     async fn submit(&self, job: NewJob<'_>) -> Result<Submitted, JobError>;
 
-    /// One job, if it exists.
-    async fn job(&self, id: &str) -> Result<Option<JobView>, JobError>;
+    /// One job, if it exists within `scope` (one outside it is as absent as an unknown id).
+    async fn job(&self, id: &str, scope: Scope) -> Result<Option<JobView>, JobError>;
 
-    /// Jobs, newest first, optionally in one state.
-    async fn jobs(&self, state: Option<JobState>, limit: u32) -> Result<Vec<JobView>, JobError>;
+    /// Jobs within `scope` that pass `filter`, newest first.
+    async fn jobs(
+        &self,
+        scope: Scope,
+        filter: JobFilter<'_>,
+        limit: u32,
+    ) -> Result<Vec<JobView>, JobError>;
+
+    /// Every clinic, as (id, name), by name.
+    async fn clinics(&self) -> Result<Vec<(i64, String)>, JobError>;
+
+    /// Moves the microscope `name` to the clinic `clinic_id`: the queued jobs of its old clinic
+    /// are no longer its to take, and a job it is running finishes under the clinic it was
+    /// submitted in, as that job's event log says. None when there is no such microscope.
+    async fn move_microscope(
+        &self,
+        name: &str,
+        clinic_id: i64,
+        now_ms: i64,
+    ) -> Result<Option<bloodscan_protocol::clinics::Moved>, JobError>;
+
+    /// True when a job within `scope` holds the blob.
+    async fn blob_visible(&self, sha256: &str, scope: Scope) -> Result<bool, JobError>;
 
     /// A job's event log, oldest first.
     async fn events(&self, id: &str) -> Result<Vec<JobEvent>, JobError>;
@@ -257,8 +302,8 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
     /// attempt under the retry rule.
     async fn revoke(&self, name: &str, now_ms: i64) -> Result<Ended, JobError>;
 
-    /// Jobs by state, every state listed.
-    async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError>;
+    /// Jobs by clinic and state, every clinic's every state listed.
+    async fn depth(&self) -> Result<Vec<(String, JobState, i64)>, JobError>;
 
     /// When the oldest queued job was submitted, if one waits.
     async fn oldest_queued_ms(&self) -> Result<Option<i64>, JobError>;
@@ -339,6 +384,7 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
     /// with `microscope`, that microscope's stacks of the `jobs` scans it most recently worked on.
     async fn recent_stacks(
         &self,
+        scope: Scope,
         jobs: u32,
         microscope: Option<&str>,
     ) -> Result<Vec<StackFacts>, JobError>;
@@ -358,9 +404,24 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
     /// The objective the microscope `name` enrolled with, if known.
     async fn objective_of(&self, name: &str) -> Result<Option<String>, JobError>;
 
-    /// Every marked field with the machine's verdict (only `microscope`'s, when given), newest
-    /// mark first.
-    async fn marked_stacks(&self, microscope: Option<&str>) -> Result<Vec<MarkedStack>, JobError>;
+    /// Every marked field of a job within `scope` with the machine's verdict (only
+    /// `microscope`'s, when given), newest mark first.
+    async fn marked_stacks(
+        &self,
+        scope: Scope,
+        microscope: Option<&str>,
+    ) -> Result<Vec<MarkedStack>, JobError>;
+}
+
+/// Which jobs a list keeps.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct JobFilter<'a> {
+    /// Only jobs in this state.
+    pub state: Option<JobState>,
+    /// Only jobs of the clinic of this name.
+    pub clinic: Option<&'a str>,
+    /// Only jobs whose review stands so.
+    pub review: Option<bloodscan_protocol::ReviewStatus>,
 }
 
 /// A field a reviewer marked, with the machine's verdict on it.
@@ -368,6 +429,8 @@ pub trait JobStore: Send + Sync + std::fmt::Debug + 'static {
 pub struct MarkedStack {
     /// The microscope whose attempt stored it.
     pub microscope: String,
+    /// The job's clinic.
+    pub clinic: String,
     /// Its job.
     pub job_id: String,
     /// Its site.
@@ -387,6 +450,8 @@ pub struct MarkedStack {
 pub struct StackFacts {
     /// The microscope whose attempt stored it.
     pub microscope: String,
+    /// The job's clinic.
+    pub clinic: String,
     /// Its job.
     pub job_id: String,
     /// The job's sample.

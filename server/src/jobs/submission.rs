@@ -30,9 +30,10 @@ pub fn resubmission(
     Ok(Submitted::Existing(earlier_id))
 }
 
-/// The job's target as its two columns, `(microscope, objective)`: exactly one is set. A job for
-/// a microscope not (yet) registered waits, marked unschedulable with the reason, like one for
-/// an objective no microscope has.
+/// The job's target as its two columns, `(microscope, objective)`: exactly one is set. A named
+/// microscope must be registered in the job's clinic (the store checks, under its write); a job
+/// for one not yet enrolled waits, marked unschedulable with the reason, like one for an
+/// objective none of the clinic's microscopes has.
 pub fn target_columns(spec: &JobSpec) -> (Option<&str>, Option<&str>) {
     match &spec.target {
         Target::Microscope(name) => (Some(name.as_str()), None),

@@ -13,7 +13,7 @@ use super::store::JobTarget;
 /// The claimers waiting on this server.
 #[derive(Debug, Default)]
 pub(crate) struct Waiters {
-    /// One per microscope name (`m:` keys) and per objective (`o:` keys).
+    /// One per microscope name (`m:` keys) and per clinic and objective (`o:` keys).
     by_key: std::sync::Mutex<HashMap<String, Arc<Notify>>>,
     /// Every claimer: shutdown, and changes whose beneficiaries are unknown.
     pub(crate) everyone: Notify,
@@ -47,10 +47,10 @@ impl Waiters {
     }
 
     /// The two queues a microscope waits on: jobs for it by name, and jobs for its objective.
-    pub(crate) fn of(&self, name: &str, objective: &str) -> [Arc<Notify>; 2] {
+    pub(crate) fn of(&self, name: &str, clinic_id: i64, objective: &str) -> [Arc<Notify>; 2] {
         [
             self.get(format!("m:{name}")),
-            self.get(format!("o:{objective}")),
+            self.get(format!("o:{clinic_id}:{objective}")),
         ]
     }
 
@@ -59,7 +59,10 @@ impl Waiters {
     pub(crate) fn claimable(&self, target: &JobTarget) {
         match target {
             JobTarget::Microscope(name) => self.get(format!("m:{name}")).notify_one(),
-            JobTarget::Objective(objective) => self.get(format!("o:{objective}")).notify_one(),
+            JobTarget::Objective {
+                clinic_id,
+                objective,
+            } => self.get(format!("o:{clinic_id}:{objective}")).notify_one(),
             JobTarget::Unknown => self.everyone.notify_waiters(),
         }
     }

@@ -16,7 +16,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use crate::gates::NamedGates;
-use crate::jobs::{BlobStore, JobError, Queue, SharedCache};
+use crate::jobs::{Access, BlobStore, JobError, Queue, Scope, SharedCache};
 use crate::jpeg::ImageLimits;
 
 /// Why something a reviewer asked for could not be made.
@@ -104,58 +104,83 @@ impl Review {
 
 impl Review {
     /// A scan's whole-slide image, built now unless one of the same sites is kept.
-    pub async fn slide(&self, job_id: &str) -> Result<slide::Built, ReviewError> {
-        slide::slide(self, job_id).await
+    pub async fn slide(&self, who: &Access, job_id: &str) -> Result<slide::Built, ReviewError> {
+        slide::slide(self, who, job_id).await
     }
 
     /// A scan's slide as a tiled, pyramidal OME-TIFF file, made once.
-    pub async fn slide_ome_tiff(&self, job_id: &str) -> Result<PathBuf, ReviewError> {
-        slide::ome_tiff(self, job_id).await
+    pub async fn slide_ome_tiff(&self, who: &Access, job_id: &str) -> Result<PathBuf, ReviewError> {
+        slide::ome_tiff(self, who, job_id).await
     }
 
     /// The built slide's field placements, if a slide is built.
-    pub fn slide_info(&self, job_id: &str) -> Option<slide::SlideInfo> {
-        slide::built_info(self, job_id)
+    pub async fn slide_info(
+        &self,
+        who: &Access,
+        job_id: &str,
+    ) -> Result<Option<slide::SlideInfo>, ReviewError> {
+        self.queue.job(who, job_id).await?;
+        Ok(slide::built_info(self, job_id))
     }
 
     /// The built slide as one JPEG for the review page, if a slide is built.
-    pub async fn slide_preview(&self, job_id: &str) -> Result<Option<Vec<u8>>, ReviewError> {
+    pub async fn slide_preview(
+        &self,
+        who: &Access,
+        job_id: &str,
+    ) -> Result<Option<Vec<u8>>, ReviewError> {
+        self.queue.job(who, job_id).await?;
         slide::preview(self, job_id).await
     }
 
     /// The directory of job `job_id`'s newest built slide, if any.
-    pub fn slide_dir(&self, job_id: &str) -> Option<PathBuf> {
-        slide::built_dir(self, job_id)
+    pub async fn slide_dir(
+        &self,
+        who: &Access,
+        job_id: &str,
+    ) -> Result<Option<PathBuf>, ReviewError> {
+        self.queue.job(who, job_id).await?;
+        Ok(slide::built_dir(self, job_id))
     }
 
     /// A scan's Rerun recording, open: made now unless one of the same sites is cached.
-    pub async fn scan_recording(&self, job_id: &str) -> Result<recordings::Recording, ReviewError> {
-        recordings::scan(self, job_id).await
+    pub async fn scan_recording(
+        &self,
+        who: &Access,
+        job_id: &str,
+    ) -> Result<recordings::Recording, ReviewError> {
+        recordings::scan(self, who, job_id).await
     }
 
-    /// The fleet's focus-quality recording, made now, open.
-    pub async fn fleet_recording(&self) -> Result<recordings::Recording, ReviewError> {
-        recordings::fleet(self).await
+    /// The focus-quality recording of the fleet within `scope`, made now, open.
+    pub async fn fleet_recording(
+        &self,
+        scope: Scope,
+    ) -> Result<recordings::Recording, ReviewError> {
+        recordings::fleet(self, scope).await
     }
 
-    /// Focus quality per microscope over the last few hundred scans.
+    /// Focus quality per microscope over the last few hundred scans within `scope`.
     pub async fn quality(
         &self,
+        scope: Scope,
     ) -> Result<std::collections::BTreeMap<String, Vec<quality::JobQuality>>, ReviewError> {
-        Ok(quality::quality(self).await?)
+        Ok(quality::quality(self, scope).await?)
     }
 
     /// One microscope's focus quality over its last scans, oldest first.
     pub async fn microscope_quality(
         &self,
+        scope: Scope,
         name: &str,
     ) -> Result<Vec<quality::JobQuality>, ReviewError> {
-        Ok(quality::microscope_quality(self, name).await?)
+        Ok(quality::microscope_quality(self, scope, name).await?)
     }
 
     /// A scan as the folder OpenFlexure writes, zipped while it streams: its name and its bytes.
     pub async fn archive(
         &self,
+        who: &Access,
         job_id: &str,
     ) -> Result<
         (
@@ -164,8 +189,8 @@ impl Review {
         ),
         ReviewError,
     > {
-        let job = self.queue.job(job_id).await?;
-        let sites = self.queue.site_records(job_id, None).await?;
+        let job = self.queue.job(who, job_id).await?;
+        let sites = self.queue.site_records(who, job_id, None).await?;
         let name = format!("{}.zip", archive::folder_name(&job.id));
         Ok((name, archive::stream(self.blobs.clone(), job, sites)))
     }

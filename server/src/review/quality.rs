@@ -9,7 +9,7 @@ use bloodscan_protocol::NOMINAL_Z_STEP_UM;
 use super::Review;
 use crate::jobs::review::{Agreement, agreement};
 use crate::jobs::store::MarkedStack;
-use crate::jobs::{JobError, StackFacts};
+use crate::jobs::{JobError, Scope, StackFacts};
 
 /// True when the sharpest image is in the central three of an odd stack of `images`.
 pub fn centred(sharpest: Option<u32>, images: u32) -> bool {
@@ -30,6 +30,8 @@ pub struct JobQuality {
     pub job_id: String,
     /// Its sample.
     pub sample_id: String,
+    /// Its clinic.
+    pub clinic: String,
     /// When it began.
     pub at_ms: i64,
     /// Sites this microscope stored.
@@ -47,16 +49,26 @@ pub struct JobQuality {
 }
 
 /// Focus quality per microscope, newest scan last, from the stacks of the last few hundred scans.
-pub async fn quality(review: &Review) -> Result<BTreeMap<String, Vec<JobQuality>>, JobError> {
-    let rows = review.queue.recent_stacks(RECENT_SCANS, None).await?;
+pub async fn quality(
+    review: &Review,
+    scope: Scope,
+) -> Result<BTreeMap<String, Vec<JobQuality>>, JobError> {
+    let rows = review
+        .queue
+        .recent_stacks(scope, RECENT_SCANS, None)
+        .await?;
     Ok(by_microscope(&rows))
 }
 
 /// One microscope's focus quality over the last [`RECENT_JOBS`] scans it worked on, oldest first.
-pub async fn microscope_quality(review: &Review, name: &str) -> Result<Vec<JobQuality>, JobError> {
+pub async fn microscope_quality(
+    review: &Review,
+    scope: Scope,
+    name: &str,
+) -> Result<Vec<JobQuality>, JobError> {
     let rows = review
         .queue
-        .recent_stacks(RECENT_JOBS as u32, Some(name))
+        .recent_stacks(scope, RECENT_JOBS as u32, Some(name))
         .await?;
     Ok(by_microscope(&rows).remove(name).unwrap_or_default())
 }
@@ -111,6 +123,7 @@ fn job_quality(rows: &[StackFacts]) -> JobQuality {
     JobQuality {
         job_id: first.job_id.clone(),
         sample_id: first.sample_id.clone(),
+        clinic: first.clinic.clone(),
         at_ms: first.at_ms,
         sites: rows.len(),
         centred: centred_n as f64 / rows.len() as f64,
@@ -402,6 +415,15 @@ pub struct ReviewerAgreement {
 }
 
 impl ReviewerAgreement {
+    /// The two counts together (a clinic's over its microscopes').
+    pub fn plus(&self, other: &ReviewerAgreement) -> ReviewerAgreement {
+        ReviewerAgreement {
+            judged: self.judged + other.judged,
+            missed: self.missed + other.missed,
+            false_alarms: self.false_alarms + other.false_alarms,
+        }
+    }
+
     /// The counts over `marked`.
     pub fn of<'a>(marked: impl IntoIterator<Item = &'a MarkedStack>) -> Self {
         let mut out = ReviewerAgreement::default();
@@ -446,6 +468,7 @@ mod tests {
         JobQuality {
             job_id: "j".into(),
             sample_id: "s".into(),
+            clinic: "default".into(),
             at_ms: 0,
             sites: 20,
             centred,
@@ -599,6 +622,7 @@ mod tests {
         use bloodscan_protocol::FieldMark;
         let marked = |flagged: bool, mark| MarkedStack {
             microscope: "m1".into(),
+            clinic: "default".into(),
             job_id: "j".into(),
             site_index: 0,
             machine_flagged: flagged,

@@ -10,6 +10,7 @@ use bloodscan_protocol::api::{JobState, JobView};
 use bloodscan_recording::{FleetPoint, ScanHeader, ScanWriter, SiteInput, StackImageInput};
 
 use super::{Review, ReviewError};
+use crate::jobs::{Access, Scope};
 
 /// What a scan's derived file (recording, slide) is made from, as a name:
 /// `{job}-{version}-{sites stored}-{final state or live}`. Stacks are immutable once stored, so
@@ -61,9 +62,9 @@ async fn open_made(path: &Path) -> Result<Option<Recording>, ReviewError> {
 }
 
 /// A scan's recording, open: made now unless one of the same sites is cached.
-pub async fn scan(review: &Review, job_id: &str) -> Result<Recording, ReviewError> {
-    let job = review.queue.job(job_id).await?;
-    let sites = review.queue.site_records(job_id, None).await?;
+pub async fn scan(review: &Review, who: &Access, job_id: &str) -> Result<Recording, ReviewError> {
+    let job = review.queue.job(who, job_id).await?;
+    let sites = review.queue.site_records(who, job_id, None).await?;
     // `v2`: full-resolution stills (older files held thumbnails).
     let key = format!("{}.rrd", content_key(&job, "v2", sites.len()));
     let dir = dir(review)?;
@@ -237,8 +238,8 @@ fn jpeg_size(jpeg: &[u8]) -> Option<(u32, u32)> {
 }
 
 /// The fleet's focus-quality recording, made now, open.
-pub async fn fleet(review: &Review) -> Result<Recording, ReviewError> {
-    let series: Vec<(String, Vec<FleetPoint>)> = super::quality::quality(review)
+pub async fn fleet(review: &Review, scope: Scope) -> Result<Recording, ReviewError> {
+    let series: Vec<(String, Vec<FleetPoint>)> = super::quality::quality(review, scope)
         .await?
         .into_iter()
         .map(|(name, jobs)| {
@@ -255,12 +256,25 @@ pub async fn fleet(review: &Review) -> Result<Recording, ReviewError> {
             (name, points)
         })
         .collect();
-    let running = review.queue.jobs(Some(JobState::Running), 1).await?;
-    let path = dir(review)?.join(if running.is_empty() {
-        "fleet.rrd"
-    } else {
-        "fleet-live.rrd"
-    });
+    let running = review
+        .queue
+        .jobs_in(
+            Scope::ALL,
+            crate::jobs::JobFilter {
+                state: Some(JobState::Running),
+                ..Default::default()
+            },
+            1,
+        )
+        .await?;
+    // One file per scope: a clinic's recording never holds another's microscopes.
+    let name = match (scope.all, running.is_empty()) {
+        (true, true) => "fleet.rrd".to_owned(),
+        (true, false) => "fleet-live.rrd".to_owned(),
+        (false, true) => format!("fleet-user{}.rrd", scope.user_id),
+        (false, false) => format!("fleet-user{}-live.rrd", scope.user_id),
+    };
+    let path = dir(review)?.join(name);
     let gate = review.builds.gate(&path.to_string_lossy());
     let _building = gate.lock().await;
     let target = path.clone();

@@ -125,14 +125,14 @@ macro_rules! lifecycle_steps {
 
         /// Back to the queue, stored sites kept; returns whom to wake.
         async fn requeue(conn: &mut $conn, job_id: &str) -> Result<JobTarget, sqlx::Error> {
-            let row: Option<(Option<String>, Option<String>)> = sqlx::query_as(
+            let row: Option<(Option<String>, Option<String>, i64)> = sqlx::query_as(
                 "UPDATE jobs SET state = 'queued', lease_expires_ms = NULL WHERE id = $1
-                 RETURNING target_microscope, target_objective",
+                 RETURNING target_microscope, target_objective, clinic_id",
             )
             .bind(job_id)
             .fetch_optional(conn)
             .await?;
-            Ok(row.map_or(JobTarget::Unknown, |(m, o)| JobTarget::of(m, o)))
+            Ok(row.map_or(JobTarget::Unknown, |(m, o, clinic)| JobTarget::of(m, o, clinic)))
         }
 
         /// Ends the attempt of a running job without success and applies the retry rule: back in the

@@ -3,6 +3,7 @@
 
 pub(crate) mod account_sql;
 pub mod blobs;
+pub(crate) mod clinic_sql;
 pub(crate) mod lifecycle_sql;
 pub mod objects;
 pub mod postgres;

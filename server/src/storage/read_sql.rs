@@ -23,14 +23,6 @@ macro_rules! job_reads {
                 .collect())
         }
 
-        async fn read_depth(pool: $pool) -> Result<Vec<(JobState, i64)>, JobError> {
-            let rows: Vec<(String, i64)> =
-                sqlx::query_as("SELECT state, COUNT(*) FROM jobs GROUP BY state")
-                    .fetch_all(pool)
-                    .await?;
-            Ok(depth_of(&rows))
-        }
-
         async fn read_oldest_queued_ms(pool: $pool) -> Result<Option<i64>, JobError> {
             let (oldest,): (Option<i64>,) =
                 sqlx::query_as("SELECT MIN(created_ms) FROM jobs WHERE state = 'queued'")

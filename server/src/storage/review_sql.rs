@@ -223,27 +223,34 @@ macro_rules! review_steps {
         /// stored it (optionally only that microscope's), newest mark first.
         async fn read_marked_stacks(
             pool: $pool,
+            scope: crate::jobs::access::Scope,
             microscope: Option<&str>,
         ) -> Result<Vec<crate::jobs::store::MarkedStack>, JobError> {
             use bloodscan_protocol::review::FieldMark;
-            type MarkedRow = (String, String, i64, String, String, String, i64);
-            let rows: Vec<MarkedRow> = sqlx::query_as(
-                "SELECT m.name, s.job_id, s.site_index, s.outcome, s.warnings_json, f.mark,
+            type MarkedRow = (String, String, String, i64, String, String, String, i64);
+            let rows: Vec<MarkedRow> = sqlx::query_as(concat!(
+                "SELECT m.name, c.name, s.job_id, s.site_index, s.outcome, s.warnings_json, f.mark,
                         f.marked_ms
                    FROM field_marks f
                    JOIN stacks s ON s.job_id = f.job_id AND s.site_index = f.site_index
                    JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
                    JOIN microscopes m ON m.id = a.microscope_id
-                  WHERE (CAST($1 AS TEXT) IS NULL OR m.name = $1)
-                  ORDER BY f.marked_ms DESC, s.job_id, s.site_index",
-            )
+                   JOIN jobs j ON j.id = s.job_id
+                   JOIN clinics c ON c.id = j.clinic_id
+                  WHERE (CAST($1 AS TEXT) IS NULL OR m.name = $1) AND ",
+                crate::storage::clinic_sql::in_scope!("$2", "$3"),
+                " ORDER BY f.marked_ms DESC, s.job_id, s.site_index"
+            ))
             .bind(microscope)
+            .bind(scope.all)
+            .bind(scope.user_id)
             .fetch_all(pool)
             .await?;
             rows.into_iter()
-                .map(|(microscope, job_id, site, outcome, warnings_json, mark, marked_ms)| {
+                .map(|(microscope, clinic, job_id, site, outcome, warnings_json, mark, marked_ms)| {
                     Ok(crate::jobs::store::MarkedStack {
                         microscope,
+                        clinic,
                         job_id,
                         site_index: crate::storage::rows::count(site),
                         machine_flagged: crate::jobs::review::machine_flagged(

@@ -80,6 +80,7 @@ pub struct JobRow {
     review_status: String,
     rescan_of: Option<String>,
     submitter: Option<String>,
+    clinic: String,
     created_ms: i64,
     started_ms: Option<i64>,
     finished_ms: Option<i64>,
@@ -88,7 +89,7 @@ pub struct JobRow {
 /// The job view's query, in SQL both engines speak, completed by a static tail (sqlx accepts
 /// only static SQL).
 macro_rules! job_select {
-    ($tail:literal) => {
+    ($($tail:tt)+) => {
         concat!(
             "SELECT j.id, j.state, j.spec_json, j.attempt, m.name AS microscope,
                     (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id) AS sites_done,
@@ -99,14 +100,16 @@ macro_rules! job_select {
                         AND (s.outcome <> 'accepted' OR s.warnings_json <> '[]')) AS sites_flagged,
                     j.sites_total, j.target_microscope, j.target_objective,
                     (j.state = 'queued' AND NOT EXISTS (SELECT 1 FROM microscopes t
-                        WHERE t.status = 'active' AND (t.name = j.target_microscope
+                        WHERE t.status = 'active' AND t.clinic_id = j.clinic_id
+                          AND (t.name = j.target_microscope
                            OR (j.target_microscope IS NULL AND t.objective = j.target_objective))))
                         AS unschedulable,
                     j.reason, j.review_status, j.rescan_of, u.username AS submitter,
-                    j.created_ms, j.started_ms, j.finished_ms
-               FROM jobs j LEFT JOIN microscopes m ON m.id = j.microscope_id
+                    c.name AS clinic, j.created_ms, j.started_ms, j.finished_ms
+               FROM jobs j JOIN clinics c ON c.id = j.clinic_id
+                           LEFT JOIN microscopes m ON m.id = j.microscope_id
                            LEFT JOIN users u ON u.id = j.submitted_by ",
-            $tail
+            $($tail)+
         )
     };
 }
@@ -143,9 +146,13 @@ impl JobRow {
     pub fn view(self) -> Result<JobView, JobError> {
         let unschedulable = match (&self.target_microscope, &self.target_objective) {
             _ if !self.unschedulable => None,
-            (Some(name), _) => Some(format!("microscope `{name}` is not enrolled and active")),
+            (Some(name), _) => Some(format!(
+                "microscope `{name}` is not enrolled and active in clinic {}",
+                self.clinic
+            )),
             (None, Some(objective)) => Some(format!(
-                "no enrolled microscope has the objective `{objective}`"
+                "no enrolled microscope of clinic {} has the objective `{objective}`",
+                self.clinic
             )),
             (None, None) => Some("the job names no target".to_owned()),
         };
@@ -164,6 +171,7 @@ impl JobRow {
             review_status: review_status_of(&self.review_status)?,
             rescan_of: self.rescan_of,
             submitted_by: self.submitter,
+            clinic: self.clinic,
             created_ms: self.created_ms,
             started_ms: self.started_ms,
             finished_ms: self.finished_ms,
@@ -297,16 +305,22 @@ pub fn diagnostics_of(json: &str) -> Result<StackDiagnostics, JobError> {
     serde_json::from_str(json).map_err(|e| JobError::Store(e.to_string()))
 }
 
-/// Per-state counts with every state listed (0 for a state no row has).
-pub fn depth_of(rows: &[(String, i64)]) -> Vec<(JobState, i64)> {
-    JobState::ALL
-        .into_iter()
-        .map(|state| {
-            let n = rows
-                .iter()
-                .find(|(s, _)| s == state.as_str())
-                .map_or(0, |(_, n)| *n);
-            (state, n)
+/// Counts by clinic and state from `(clinic, state, count)` rows, every clinic's every state
+/// listed (0 where no row has it).
+pub fn depth_by_clinic(
+    clinics: &[(i64, String)],
+    rows: &[(String, String, i64)],
+) -> Vec<(String, JobState, i64)> {
+    clinics
+        .iter()
+        .flat_map(|(_, clinic)| {
+            JobState::ALL.into_iter().map(move |state| {
+                let n = rows
+                    .iter()
+                    .find(|(c, s, _)| c == clinic && s == state.as_str())
+                    .map_or(0, |(.., n)| *n);
+                (clinic.clone(), state, n)
+            })
         })
         .collect()
 }
@@ -319,6 +333,7 @@ pub struct MicroscopeRow {
     objective: Option<String>,
     agent_version: Option<String>,
     last_seen_ms: Option<i64>,
+    clinic: String,
 }
 
 /// The fleet's views from their rows.
@@ -332,6 +347,7 @@ pub fn microscope_views(rows: Vec<MicroscopeRow>) -> Vec<bloodscan_protocol::api
                 .map(|objective| bloodscan_protocol::api::Capabilities { objective }),
             agent_version: m.agent_version,
             last_seen_ms: m.last_seen_ms,
+            clinic: m.clinic,
         })
         .collect()
 }
@@ -340,6 +356,7 @@ pub fn microscope_views(rows: Vec<MicroscopeRow>) -> Vec<bloodscan_protocol::api
 #[derive(sqlx::FromRow)]
 pub struct StackFactsRow {
     microscope: String,
+    clinic: String,
     job_id: String,
     sample_id: String,
     at_ms: i64,
@@ -360,6 +377,7 @@ impl From<StackFactsRow> for StackFacts {
     fn from(r: StackFactsRow) -> Self {
         StackFacts {
             microscope: r.microscope,
+            clinic: r.clinic,
             job_id: r.job_id,
             sample_id: r.sample_id,
             at_ms: r.at_ms,

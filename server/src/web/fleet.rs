@@ -15,6 +15,7 @@ use super::plot::{self, Chart, Mark, Series};
 use super::{WebError, WebUser};
 use crate::admin;
 use crate::http::{ApiError, ApiPath};
+use crate::jobs::{Access, JobFilter};
 use crate::review::quality::{
     CENTRED_MIN, Concern, JobQuality, RECENT_FOR_CONCERN, Recent, ReviewerAgreement, concerns,
 };
@@ -75,8 +76,8 @@ impl SortKey {
     }
 }
 
-/// The table's query string: `sort`, `order` (`asc`/`desc`), `page` (from 1) and `q` (part of
-/// a name).
+/// The table's query string: `sort`, `order` (`asc`/`desc`), `page` (from 1), `q` (part of
+/// a name) and `clinic` (only its microscopes).
 #[derive(Debug, Default, Deserialize)]
 #[serde(default)]
 pub struct FleetQuery {
@@ -84,6 +85,7 @@ pub struct FleetQuery {
     order: String,
     page: String,
     q: String,
+    clinic: String,
 }
 
 /// A checked [`FleetQuery`].
@@ -93,6 +95,7 @@ struct View {
     descending: bool,
     page: usize,
     q: String,
+    clinic: String,
 }
 
 impl View {
@@ -131,6 +134,7 @@ impl View {
             descending,
             page,
             q: query.q.trim().to_owned(),
+            clinic: query.clinic.trim().to_owned(),
         })
     }
 
@@ -144,6 +148,9 @@ impl View {
         }
         if !self.q.is_empty() {
             query.append_pair("q", &self.q);
+        }
+        if !self.clinic.is_empty() {
+            query.append_pair("clinic", &self.clinic);
         }
         format!("/fleet?{}", query.finish())
     }
@@ -288,12 +295,58 @@ fn figure_cell(label: &str, text: String, name: &str, values: &[f64], range: (f6
     }
 }
 
-fn current_scans(running: &[&JobView]) -> Markup {
+/// The scans running now: each one's sample and link only to someone with a role in its
+/// clinic (a programme's view counts sites, not patients).
+fn current_scans(running: &[&JobView], who: &Access) -> Markup {
     html! {
         @for j in running {
-            div data-job-id=(j.id) {
-                a href={ "/jobs/" (j.id) } { (j.spec.sample_id) } " "
-                (progress(j.sites_done, j.sites_total, &format!("Sites done for {}", j.spec.sample_id)))
+            @if who.role_in(&j.clinic).is_some() {
+                div data-job-id=(j.id) {
+                    a href={ "/jobs/" (j.id) } { (j.spec.sample_id) } " "
+                    (progress(j.sites_done, j.sites_total, &format!("Sites done for {}", j.spec.sample_id)))
+                }
+            } @else {
+                div { "a scan of clinic " (j.clinic) " " (progress(j.sites_done, j.sites_total, "Sites done")) }
+            }
+        }
+    }
+}
+
+/// Each clinic's fleet in one line: microscopes, online, centred over their recent scans and
+/// reviewers' disagreement (the programme's and admins' overview).
+fn by_clinic(rows: &[Row<'_>], view: &View) -> Markup {
+    let mut clinics: std::collections::BTreeMap<&str, Vec<&Row<'_>>> = Default::default();
+    for r in rows {
+        clinics.entry(r.m.clinic.as_str()).or_default().push(r);
+    }
+    html! {
+        div.table-wrap {
+            table #clinics .cards {
+                caption.muted { "Each clinic's microscopes; centred is over their last " (RECENT_FOR_CONCERN) " scans." }
+                thead { tr {
+                    th scope="col" { "Clinic" } th scope="col" class="num" { "Microscopes" }
+                    th scope="col" class="num" { "Online" } th scope="col" class="num" { "Need attention" }
+                    th scope="col" class="num" { "Centred" } th scope="col" class="num" { "Reviewers disagree" }
+                } }
+                tbody {
+                    @for (clinic, rs) in &clinics {
+                        @let judged = rs.iter().fold(ReviewerAgreement::default(), |a, r| a.plus(&r.reviewers));
+                        @let centred: Vec<f64> = rs.iter().map(|r| r.recent.centred).filter(|c| c.is_finite()).collect();
+                        tr data-clinic=(clinic) {
+                            th scope="row" data-label="Clinic" {
+                                a href=(View { clinic: (*clinic).to_owned(), page: 1, ..view.clone() }.href(view.sort, view.descending, 1)) { (clinic) }
+                            }
+                            td.num data-label="Microscopes" { (rs.len()) }
+                            td.num data-label="Online" { (rs.iter().filter(|r| r.online).count()) }
+                            td.num data-label="Need attention" { (rs.iter().filter(|r| !r.concerns.is_empty()).count()) }
+                            td.num data-label="Centred" {
+                                @if centred.is_empty() { span.muted { "—" } }
+                                @else { (percent(centred.iter().sum::<f64>() / centred.len() as f64)) }
+                            }
+                            td.num data-label="Reviewers disagree" { (disagreement(&judged)) }
+                        }
+                    }
+                }
             }
         }
     }
@@ -308,7 +361,7 @@ fn status_badge(r: &Row<'_>) -> Markup {
     html! { span class={ "badge " (class) } { (r.status()) } }
 }
 
-fn row(r: &Row<'_>, now_ms: i64) -> Markup {
+fn row(r: &Row<'_>, now_ms: i64, who: &Access, several: bool) -> Markup {
     let name = &r.m.name;
     let series = |f: fn(&JobQuality) -> f64| r.jobs.iter().map(f).collect::<Vec<f64>>();
     let restarts = series(|j| j.restarts_per_site);
@@ -322,6 +375,7 @@ fn row(r: &Row<'_>, now_ms: i64) -> Markup {
     html! {
         tr data-microscope=(name) class=[r.concerns.first().map(|c| if c.rank() <= 1 { "bad" } else { "warned" })] {
             th scope="row" data-label="Microscope" { a href={ "/fleet/" (name) } { (name) } }
+            @if several { td data-label="Clinic" { (r.m.clinic) } }
             td data-label="Status" { (status_badge(r)) }
             td.attention data-label="Needs attention" {
                 @if r.concerns.is_empty() { span.muted { "—" } }
@@ -330,7 +384,7 @@ fn row(r: &Row<'_>, now_ms: i64) -> Markup {
             td data-label="Last seen" { @match r.m.last_seen_ms { Some(t) => { (ago(now_ms, t)) }, None => "never" } }
             td data-label="Current scan" {
                 @if r.running.is_empty() { span.muted { "—" } }
-                (current_scans(&r.running))
+                (current_scans(&r.running, who))
             }
             (figure_cell(&format!("Centred, last {RECENT_FOR_CONCERN} scans"), percent(r.recent.centred), name, &series(|j| j.centred), (0.0, 1.0)))
             (figure_cell("Restarts per site", num(r.recent.restarts_per_site, 2), name, &restarts, (0.0, restarts_top)))
@@ -359,10 +413,27 @@ fn pager(view: &View, shown: std::ops::Range<usize>, total: usize) -> Markup {
 }
 
 async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup, WebError> {
-    let microscopes = admin::microscopes(state.accounts.as_ref()).await?;
-    let running = state.queue.jobs(Some(JobState::Running), 1000).await?;
-    let quality = state.review.quality().await?;
-    let reviewers = ReviewerAgreement::by_microscope(&state.queue.marked_stacks(None).await?);
+    let who = user.user.access();
+    let mut microscopes = admin::microscopes_for(state.accounts.as_ref(), &who).await?;
+    let clinics: std::collections::BTreeSet<String> =
+        microscopes.iter().map(|m| m.clinic.clone()).collect();
+    if !view.clinic.is_empty() {
+        microscopes.retain(|m| m.clinic == view.clinic);
+    }
+    let running = state
+        .queue
+        .jobs_in(
+            who.figures(),
+            JobFilter {
+                state: Some(JobState::Running),
+                ..JobFilter::default()
+            },
+            1000,
+        )
+        .await?;
+    let quality = state.review.quality(who.figures()).await?;
+    let reviewers =
+        ReviewerAgreement::by_microscope(&state.queue.marked_stacks(who.figures(), None).await?);
     let now_ms = state.clock.now_ms();
     let none: Vec<JobQuality> = Vec::new();
     let all: Vec<Row<'_>> = microscopes
@@ -379,6 +450,8 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
         })
         .collect();
     let counts = summary(&all, &running);
+    let several = clinics.len() > 1;
+    let overview = (several && view.clinic.is_empty()).then(|| by_clinic(&all, view));
     let needle = view.q.to_lowercase();
     let mut rows: Vec<Row<'_>> = all
         .into_iter()
@@ -390,10 +463,18 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
     let end = (start + PAGE_SIZE).min(total);
     let body = html! {
         p.summary data-role="fleet-summary" { (counts) }
+        @if let Some(overview) = overview { (overview) }
         div.actions {
             form.search method="get" action="/fleet" role="search" {
                 input type="hidden" name="sort" value=(view.sort.as_str());
                 input type="hidden" name="order" value=(if view.descending { "desc" } else { "asc" });
+                @if several {
+                    label for="fleet-clinic" { "Clinic " }
+                    select #fleet-clinic name="clinic" {
+                        option value="" selected[view.clinic.is_empty()] { "every clinic" }
+                        @for c in &clinics { option value=(c) selected[*c == view.clinic] { (c) } }
+                    }
+                }
                 label for="fleet-q" { "Find a microscope " }
                 input #fleet-q type="search" name="q" value=(view.q) placeholder="part of its name";
                 button type="submit" { "Find" }
@@ -411,6 +492,7 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
                     caption.muted { "Centred, restarts and lag over each microscope's last " (RECENT_FOR_CONCERN) " scans; each line is its last scans, newest at the right." }
                     thead { tr {
                         (heading(view, SortKey::Name, "Microscope", false))
+                        @if several { th scope="col" { "Clinic" } }
                         (heading(view, SortKey::Status, "Status", false))
                         (heading(view, SortKey::Attention, "Needs attention", false))
                         (heading(view, SortKey::LastSeen, "Last seen", false))
@@ -421,7 +503,7 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
                         (heading(view, SortKey::Drift, "Drift (µm/min)", true))
                         th scope="col" class="num" title="Fields reviewers marked against the smart stack's verdict" { "Reviewers disagree" }
                     } }
-                    tbody { @for r in &rows[start..end] { (row(r, now_ms)) } }
+                    tbody { @for r in &rows[start..end] { (row(r, now_ms, &who, several)) } }
                 }
             }
             @if total > PAGE_SIZE { (pager(view, start..end, total)) }
@@ -517,15 +599,35 @@ pub async fn microscope(
     user: WebUser,
     ApiPath(name): ApiPath<String>,
 ) -> Result<Markup, WebError> {
-    let microscopes = admin::microscopes(state.accounts.as_ref()).await?;
+    let who = user.user.access();
+    // Another clinic's microscope is as unknown as one never registered.
+    let microscopes = admin::microscopes_for(state.accounts.as_ref(), &who).await?;
     let m = microscopes
         .iter()
         .find(|m| m.name == name)
         .ok_or_else(|| ApiError::NotFound(format!("no microscope is named `{name}`")))?;
-    let running = state.queue.jobs(Some(JobState::Running), 1000).await?;
-    let jobs = state.review.microscope_quality(&name).await?;
+    let running = state
+        .queue
+        .jobs_in(
+            who.figures(),
+            JobFilter {
+                state: Some(JobState::Running),
+                ..JobFilter::default()
+            },
+            1000,
+        )
+        .await?;
+    let jobs = state
+        .review
+        .microscope_quality(who.figures(), &name)
+        .await?;
     let now_ms = state.clock.now_ms();
-    let reviewers = ReviewerAgreement::of(&state.queue.marked_stacks(Some(&name)).await?);
+    let reviewers = ReviewerAgreement::of(
+        &state
+            .queue
+            .marked_stacks(who.figures(), Some(&name))
+            .await?,
+    );
     let r = Row::new(m, now_ms, &running, &jobs, reviewers);
     let body = html! {
         nav.actions aria-label="Fleet" { a href="/fleet" { "← Fleet" } }
@@ -545,7 +647,7 @@ pub async fn microscope(
         }
         @if !r.running.is_empty() {
             h2 { "Scanning now" }
-            div #current data-live="/api/v1/jobs?state=running&limit=200" { (current_scans(&r.running)) }
+            div #current data-live="/api/v1/jobs?state=running&limit=200" { (current_scans(&r.running, &who)) }
         }
         h2 { "Focus quality" }
         @if jobs.is_empty() {
@@ -568,7 +670,10 @@ pub async fn microscope(
                     tbody {
                         @for j in jobs.iter().rev() {
                             tr class=[(j.centred < CENTRED_MIN).then_some("warned")] {
-                                th scope="row" data-label="Scan" { a href={ "/jobs/" (j.job_id) } { (j.sample_id) } }
+                                th scope="row" data-label="Scan" {
+                                    @if who.role_in(&j.clinic).is_some() { a href={ "/jobs/" (j.job_id) } { (j.sample_id) } }
+                                    @else { "a scan of clinic " (j.clinic) }
+                                }
                                 td data-label="Started" { (time(j.at_ms)) }
                                 td.num data-label="Sites" { (j.sites) }
                                 td.num data-label="Centred" { (percent(j.centred)) }
@@ -595,6 +700,7 @@ mod tests {
             status: status.into(),
             capabilities: None,
             agent_version: None,
+            clinic: "default".into(),
             last_seen_ms,
         }
     }
@@ -603,6 +709,7 @@ mod tests {
         JobQuality {
             job_id: "j".into(),
             sample_id: "s".into(),
+            clinic: "default".into(),
             at_ms: 0,
             sites: 10,
             centred,
@@ -662,6 +769,7 @@ mod tests {
             order: order.into(),
             page: page.into(),
             q: String::new(),
+            clinic: String::new(),
         };
         assert_eq!(View::parse(&q("colour", "", "")).unwrap_err().field, "sort");
         assert_eq!(View::parse(&q("", "up", "")).unwrap_err().field, "order");

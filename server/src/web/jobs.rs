@@ -15,9 +15,9 @@ use serde::Deserialize;
 use super::layout::{page, progress, state_badge, time};
 use super::{WebError, WebUser};
 use crate::admin;
-use crate::auth::Role;
+use crate::auth::ClinicRole;
 use crate::http::{ApiError, ApiPath, detached, run_detached};
-use crate::jobs::JobError;
+use crate::jobs::{JobError, JobFilter};
 use crate::state::AppState;
 use crate::validate::Invalid;
 
@@ -27,6 +27,7 @@ use crate::validate::Invalid;
 pub struct ListQuery {
     state: String,
     review: String,
+    clinic: String,
 }
 
 /// A job's time on the queue page: how long it took once finished, how long it has run (and,
@@ -48,10 +49,10 @@ fn job_time(job: &JobView, now_ms: i64) -> Markup {
     }
 }
 
-/// A cancel button for a job that can still be cancelled.
+/// A cancel button for a job that can still be cancelled, for a coordinator of its clinic.
 pub fn cancel_form(user: &WebUser, job: &JobView) -> Markup {
     html! {
-        @if user.can_submit() && !job.state.is_final() {
+        @if user.coordinates(&job.clinic) && !job.state.is_final() {
             form method="post" action={ "/jobs/" (job.id) "/cancel" } data-role="cancel" data-once {
                 input type="hidden" name="csrf" value=(user.csrf());
                 button.danger type="submit" aria-label={ "Cancel scan " (job.spec.sample_id) } { "Cancel" }
@@ -81,13 +82,35 @@ pub async fn list(
             ))
         })?),
     };
-    let mut jobs = state.queue.jobs(filter, 200).await?;
-    jobs.retain(|j| review.is_none_or(|r| j.review_status == r));
+    let who = user.user.access();
+    let clinic = Some(query.clinic.trim()).filter(|c| !c.is_empty());
+    let jobs = state
+        .queue
+        .jobs(
+            &who,
+            JobFilter {
+                state: filter,
+                clinic,
+                review,
+            },
+            200,
+        )
+        .await?;
+    let clinics = user.clinic_names(&state).await?;
+    let several = clinics.len() > 1;
     let now_ms = state.clock.now_ms();
     let body = html! {
         div.actions {
             @if user.can_submit() { a href="/jobs/new" { button.primary type="button" tabindex="-1" { "New scan" } } }
             form method="get" action="/jobs" {
+                @if several {
+                    label for="clinic-filter" { "Clinic " }
+                    select #clinic-filter name="clinic" data-autosubmit {
+                        option value="" selected[clinic.is_none()] { "all of mine" }
+                        @for c in &clinics { option value=(c) selected[clinic == Some(c.as_str())] { (c) } }
+                    }
+                    " "
+                }
                 label for="state-filter" { "Show " }
                 select #state-filter name="state" data-autosubmit {
                     option value="" selected[filter.is_none()] { "all states" }
@@ -114,7 +137,8 @@ pub async fn list(
                     thead { tr {
                         th scope="col" { "Sample" } th scope="col" { "State" } th scope="col" { "Progress" }
                         th scope="col" { "Time" } th scope="col" { "Review" }
-                        th scope="col" { "Microscope" } th scope="col" { "Submitted" } th scope="col" { span.muted { "Actions" } }
+                        th scope="col" { "Microscope" } @if several { th scope="col" { "Clinic" } }
+                        th scope="col" { "Submitted" } th scope="col" { span.muted { "Actions" } }
                     } }
                     tbody {
                         @for job in &jobs {
@@ -131,6 +155,7 @@ pub async fn list(
                                 td data-label="Time" data-role="time" { (job_time(job, now_ms)) }
                                 td data-label="Review" { (super::reviewing::status_badge(job.review_status)) }
                                 td data-role="microscope" data-label="Microscope" { (job.microscope.as_deref().unwrap_or("—")) }
+                                @if several { td data-label="Clinic" { (job.clinic) } }
                                 td data-label="Submitted" { (time(job.created_ms)) @if let Some(by) = &job.submitted_by { br; span.muted data-role="submitter" { "by " (by) } } }
                                 td data-label="" { (cancel_form(&user, job)) }
                             }
@@ -160,6 +185,7 @@ pub struct SubmitForm {
     method: String,
     save_policy: String,
     priority: String,
+    clinic: String,
 }
 
 impl Default for SubmitForm {
@@ -177,6 +203,7 @@ impl Default for SubmitForm {
             method: "smart".into(),
             save_policy: "focused".into(),
             priority: "0".into(),
+            clinic: String::new(),
         }
     }
 }
@@ -306,6 +333,7 @@ impl SubmitForm {
             Ok(SubmitJob {
                 spec,
                 idempotency_key: Some(self.idempotency_key.clone()),
+                clinic: Some(self.clinic.trim().to_owned()).filter(|c| !c.is_empty()),
             })
         } else {
             Err(errors)
@@ -326,6 +354,7 @@ fn form_field(field: &str) -> &'static str {
         "spec.method" => "method",
         "spec.save_policy" => "save_policy",
         "spec.priority" => "priority",
+        "clinic" => "clinic",
         _ => "form",
     }
 }
@@ -379,8 +408,9 @@ async fn submit_page(
     form: &SubmitForm,
     errors: &FieldErrors,
 ) -> Result<Markup, WebError> {
-    let fleet = admin::microscopes(state.accounts.as_ref()).await?;
+    let fleet = admin::microscopes_for(state.accounts.as_ref(), &user.user.access()).await?;
     let objectives = objectives(&fleet);
+    let clinics = user.coordinated_clinics(state).await?;
     let option = |value: String, label: String| {
         html! { option value=(value) selected[form.target == value] { (label) } }
     };
@@ -395,6 +425,14 @@ async fn submit_page(
             input type="hidden" name="csrf" value=(user.csrf());
             input type="hidden" name="idempotency_key" value=(form.idempotency_key);
             @if let Some(e) = error_of(errors, "form") { p.error-message role="alert" #form-error { (e) } }
+            @if clinics.len() > 1 {
+                (field("Clinic", "clinic", Some("The scan and its images belong to this clinic."), errors, html! {
+                    select #clinic name="clinic" aria-invalid=[errors.contains_key("clinic").then_some("true")] {
+                        option value="" selected[form.clinic.is_empty()] { "choose the clinic" }
+                        @for c in &clinics { option value=(c) selected[form.clinic == *c] { (c) } }
+                    }
+                }))
+            }
             (field("Sample id", "sample_id", Some("As written on the slide, up to 64 characters."), errors,
                 input("sample_id", &form.sample_id, false, true, errors)))
             (field("Microscope", "target", None, errors, html! {
@@ -403,8 +441,8 @@ async fn submit_page(
                         @for o in &objectives { (option(format!("objective:{o}"), format!("any with a {o} objective"))) }
                     }
                     optgroup label="A named microscope" {
-                        @for m in fleet.iter().filter(|m| m.status == "active") {
-                            (option(format!("microscope:{}", m.name), m.name.clone()))
+                        @for m in fleet.iter().filter(|m| m.status == "active" && (clinics.len() < 2 || clinics.contains(&m.clinic))) {
+                            (option(format!("microscope:{}", m.name), if clinics.len() > 1 { format!("{} ({})", m.name, m.clinic) } else { m.name.clone() }))
                         }
                     }
                 }
@@ -435,7 +473,7 @@ async fn submit_page(
                 (field("Priority", "priority", Some("−100 to 100; higher runs first."), errors,
                     input("priority", &form.priority, true, true, errors)))
             }
-            (estimate(state, form).await?)
+            (estimate(state, user, form).await?)
             button.primary type="submit" { "Queue the scan" }
         }
     };
@@ -446,29 +484,46 @@ async fn submit_page(
 /// (modelled seconds a site over the last scans' stacks), the area from the last scan's field of
 /// view, and the scans queued ahead of it; each said only when it is known, kept current by the
 /// page's script as the grid changes.
-async fn estimate(state: &AppState, form: &SubmitForm) -> Result<Markup, WebError> {
-    let recent = state.queue.recent_stacks(10, None).await?;
+async fn estimate(state: &AppState, user: &WebUser, form: &SubmitForm) -> Result<Markup, WebError> {
+    let who = user.user.access();
+    let recent = state.queue.recent_stacks(who.jobs(), 10, None).await?;
     let s_per_site = (!recent.is_empty())
         .then(|| recent.iter().map(|s| s.modelled_s).sum::<f64>() / recent.len() as f64)
         .filter(|s| s.is_finite() && *s > 0.0);
     let field_um = match state
         .queue
-        .jobs(Some(JobState::Succeeded), 1)
+        .jobs(
+            &who,
+            JobFilter {
+                state: Some(JobState::Succeeded),
+                ..JobFilter::default()
+            },
+            1,
+        )
         .await?
         .first()
     {
         Some(last) => state
             .queue
-            .site_records(&last.id, None)
+            .site_records(&who, &last.id, None)
             .await?
             .iter()
             .find_map(|s| s.diagnostics.field_of_view_um),
         None => None,
     };
     let priority: i32 = form.priority.trim().parse().unwrap_or(0);
+    // Queued scans of every clinic share the fleet's microscopes only within a clinic: count
+    // the ones this person's clinics queued.
     let ahead = state
         .queue
-        .jobs(Some(JobState::Queued), 1000)
+        .jobs(
+            &who,
+            JobFilter {
+                state: Some(JobState::Queued),
+                ..JobFilter::default()
+            },
+            1000,
+        )
         .await?
         .iter()
         .filter(|j| j.spec.priority >= priority)
@@ -497,8 +552,8 @@ async fn estimate(state: &AppState, form: &SubmitForm) -> Result<Markup, WebErro
 
 /// `GET /jobs/new`: the submission form.
 pub async fn new_form(State(state): State<AppState>, user: WebUser) -> Result<Markup, WebError> {
-    user.require(Role::Coordinator)?;
-    let fleet = admin::microscopes(state.accounts.as_ref()).await?;
+    user.require(ClinicRole::Coordinator)?;
+    let fleet = admin::microscopes_for(state.accounts.as_ref(), &user.user.access()).await?;
     let form = SubmitForm {
         target: format!("objective:{}", objectives(&fleet)[0]),
         ..SubmitForm::default()
@@ -512,19 +567,14 @@ pub async fn submit(
     user: WebUser,
     Form(form): Form<SubmitForm>,
 ) -> Result<Response, WebError> {
-    user.require(Role::Coordinator)?;
+    user.require(ClinicRole::Coordinator)?;
     user.check_csrf(&form.csrf)?;
     let errors = match form.parse() {
         Ok(request) => {
             let queued = {
                 let (state, account) = (state.clone(), user.user.clone());
-                run_detached(async move {
-                    state
-                        .queue
-                        .submit(account.id, &account.username, request)
-                        .await
-                })
-                .await?
+                run_detached(async move { state.queue.submit(&account.access(), request).await })
+                    .await?
             };
             match queued {
                 Ok((job, _created)) => {
@@ -557,7 +607,6 @@ pub async fn cancel(
     ApiPath(job_id): ApiPath<String>,
     Form(form): Form<CancelForm>,
 ) -> Result<Response, WebError> {
-    user.require(Role::Coordinator)?;
     user.check_csrf(&form.csrf)?;
     let reason = format!("cancelled by {} from the web page", user.user.username);
     let id = job_id.clone();
@@ -565,7 +614,7 @@ pub async fn cancel(
     detached(async move {
         state
             .queue
-            .cancel(&account.username, &id, Some(&reason))
+            .cancel(&account.access(), &id, Some(&reason))
             .await
     })
     .await?;
@@ -624,6 +673,7 @@ mod tests {
     fn shared_validation_failures_land_beside_their_fields() {
         let spec = |grid: bloodscan_protocol::api::Grid| SubmitJob {
             idempotency_key: None,
+            clinic: None,
             spec: JobSpec {
                 grid,
                 sample_id: "S-1".into(),

@@ -31,7 +31,7 @@ pub fn page(title: &str, user: Option<&WebUser>, body: Markup) -> Markup {
                         }
                         form.logout method="post" action="/logout" {
                             input type="hidden" name="csrf" value=(u.csrf());
-                            span.who { (u.user.username) " · " (u.user.role.as_str()) }
+                            span.who { (u.user.username) " · " (u.user.role_name()) }
                             button type="submit" { "Log out" }
                         }
                     }

@@ -24,7 +24,7 @@ use axum::http::request::Parts;
 use axum::response::{IntoResponse, Redirect, Response};
 use axum::routing::{get, post};
 
-use crate::auth::{Role, User, session_cookie, user_for_token};
+use crate::auth::{ClinicRole, User, session_cookie, user_for_token};
 use crate::hash::sha256_hex;
 use crate::http::ApiError;
 use crate::state::AppState;
@@ -88,14 +88,48 @@ impl WebUser {
         Ok(())
     }
 
-    /// True when this person may submit and cancel scans.
+    /// True when this person may submit scans (they coordinate a clinic, or are an admin).
     pub fn can_submit(&self) -> bool {
-        self.user.role >= Role::Coordinator
+        self.user.require(ClinicRole::Coordinator).is_ok()
     }
 
-    /// Refuses (403) unless the person has at least `role`.
-    pub fn require(&self, role: Role) -> Result<(), WebError> {
+    /// True when this person coordinates `clinic` (may cancel and rescan its scans).
+    pub fn coordinates(&self, clinic: &str) -> bool {
+        self.user.access().role_in(clinic) == Some(ClinicRole::Coordinator)
+    }
+
+    /// Refuses (403) unless the person holds at least `role` in some clinic.
+    pub fn require(&self, role: ClinicRole) -> Result<(), WebError> {
         self.user.require(role).map_err(WebError)
+    }
+
+    /// The clinics whose scans this person reads, by name (an admin's: every clinic).
+    pub async fn clinic_names(&self, state: &AppState) -> Result<Vec<String>, WebError> {
+        if self.user.is_admin() {
+            return Ok(state
+                .queue
+                .clinics()
+                .await
+                .map_err(ApiError::from)?
+                .into_iter()
+                .map(|(_, name)| name)
+                .collect());
+        }
+        Ok(self.user.clinics.iter().map(|m| m.clinic.clone()).collect())
+    }
+
+    /// The clinics this person may submit scans in, by name (an admin's: every clinic).
+    pub async fn coordinated_clinics(&self, state: &AppState) -> Result<Vec<String>, WebError> {
+        if self.user.is_admin() {
+            return self.clinic_names(state).await;
+        }
+        Ok(self
+            .user
+            .clinics
+            .iter()
+            .filter(|m| m.role == ClinicRole::Coordinator)
+            .map(|m| m.clinic.clone())
+            .collect())
     }
 }
 

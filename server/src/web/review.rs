@@ -233,16 +233,17 @@ pub async fn job(
     user: WebUser,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Markup, WebError> {
-    let job = state.queue.job(&job_id).await?;
-    let review = state.queue.review(&job_id).await?;
-    let newest = state.queue.newest_sites(&job_id).await?;
+    let who = user.user.access();
+    let job = state.queue.job(&who, &job_id).await?;
+    let review = state.queue.review(&who, &job_id).await?;
+    let newest = state.queue.newest_sites(&who, &job_id).await?;
     let mut marks: Marks = review
         .marks
         .iter()
         .map(|m| ((job.id.clone(), m.site_index), m.clone()))
         .collect();
     for rescan in &review.rescans {
-        for m in state.queue.review(rescan).await?.marks {
+        for m in state.queue.review(&who, rescan).await?.marks {
             marks.insert((rescan.clone(), m.site_index), m);
         }
     }
@@ -253,8 +254,8 @@ pub async fn job(
         .map(|(_, s)| s.site_index)
         .collect();
     let sites: Vec<SiteRecord> = newest.iter().map(|(_, s)| s.clone()).collect();
-    let events = state.queue.events(&job_id).await?;
-    let slide = state.review.slide_info(&job_id);
+    let events = state.queue.events(&who, &job_id).await?;
+    let slide = state.review.slide_info(&who, &job_id).await?;
     let spec = &job.spec;
     let modelled_s: f64 = sites.iter().map(|s| s.diagnostics.modelled_s).sum();
     let restarts: u32 = sites.iter().map(|s| s.diagnostics.restarts).sum();
@@ -483,11 +484,15 @@ fn eta(job: &JobView, modelled_s: f64, stored: usize) -> Markup {
 /// `GET /jobs/{id}/slide-preview.jpg`: the built slide as one JPEG, the registered mosaic.
 pub async fn slide_preview(
     State(state): State<AppState>,
-    _user: WebUser,
+    user: WebUser,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<axum::response::Response, WebError> {
-    state.queue.job(&job_id).await?;
-    match state.review.slide_preview(&job_id).await? {
+    state.queue.job(&user.user.access(), &job_id).await?;
+    match state
+        .review
+        .slide_preview(&user.user.access(), &job_id)
+        .await?
+    {
         Some(jpeg) => Ok(crate::http::respond::jpeg(jpeg)),
         None => Err(ApiError::NotFound(format!("job {job_id}'s slide is not stitched yet")).into()),
     }
@@ -501,7 +506,8 @@ pub async fn slide(
     user: WebUser,
     ApiPath(job_id): ApiPath<String>,
 ) -> Result<Markup, WebError> {
-    let job = state.queue.job(&job_id).await?;
+    let who = user.user.access();
+    let job = state.queue.job(&who, &job_id).await?;
     let body = html! {
         p { a href={ "/jobs/" (job.id) } { "← Scan " (job.spec.sample_id) } }
         p.muted {
@@ -549,10 +555,11 @@ pub async fn site(
     user: WebUser,
     ApiPath((job_id, site_index)): ApiPath<(String, u32)>,
 ) -> Result<Markup, WebError> {
-    let job = state.queue.job(&job_id).await?;
+    let who = user.user.access();
+    let job = state.queue.job(&who, &job_id).await?;
     let site = state
         .queue
-        .site_records(&job_id, Some(site_index))
+        .site_records(&who, &job_id, Some(site_index))
         .await?
         .pop()
         .ok_or_else(|| {
@@ -560,7 +567,7 @@ pub async fn site(
                 "site {site_index} of this scan is not stored (yet)"
             ))
         })?;
-    let review = state.queue.review(&job_id).await?;
+    let review = state.queue.review(&who, &job_id).await?;
     let mark = review.marks.iter().find(|m| m.site_index == site_index);
     let visited = job.spec.visited();
     let here = visited.iter().position(|&s| s == site_index);

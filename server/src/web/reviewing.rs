@@ -14,7 +14,6 @@ use serde::Deserialize;
 
 use super::layout::time;
 use super::{WebError, WebUser};
-use crate::auth::Role;
 use crate::http::{ApiError, ApiPath, detached};
 use crate::state::AppState;
 use crate::validate::Invalid;
@@ -67,7 +66,7 @@ pub fn panel(user: &WebUser, job: &JobView, review: &ReviewView, rescanned: &[u3
                 label { "Comment " input type="text" name="comment" maxlength="1000" value=[review.comment.as_deref()]; }
                 button type="submit" { "Save review" }
             }
-            @if user.can_submit() && !to_rescan.is_empty() {
+            @if user.coordinates(&job.clinic) && !to_rescan.is_empty() {
                 form method="post" action={ "/jobs/" (job.id) "/rescan" } data-role="rescan" data-once {
                     input type="hidden" name="csrf" value=(user.csrf());
                     label { "Run on "
@@ -144,7 +143,6 @@ pub async fn set_review(
     ApiPath(job_id): ApiPath<String>,
     Form(form): Form<ReviewForm>,
 ) -> Result<Response, WebError> {
-    user.require(Role::Reviewer)?;
     user.check_csrf(&form.csrf)?;
     let status = ReviewStatus::parse(&form.status).ok_or_else(|| {
         ApiError::from(Invalid::new(
@@ -157,8 +155,8 @@ pub async fn set_review(
         status,
         comment: (!comment.is_empty()).then(|| comment.to_owned()),
     };
-    let (id, by) = (job_id.clone(), user.user.username.clone());
-    detached(async move { state.queue.set_review(&by, &id, &request).await }).await?;
+    let (id, who) = (job_id.clone(), user.user.access());
+    detached(async move { state.queue.set_review(&who, &id, &request).await }).await?;
     Ok(Redirect::to(&format!("/jobs/{job_id}#review")).into_response())
 }
 
@@ -179,7 +177,6 @@ pub async fn mark(
     ApiPath((job_id, site_index)): ApiPath<(String, u32)>,
     Form(form): Form<MarkForm>,
 ) -> Result<Response, WebError> {
-    user.require(Role::Reviewer)?;
     user.check_csrf(&form.csrf)?;
     let request = match form.mark.as_str() {
         "" => None,
@@ -190,11 +187,11 @@ pub async fn mark(
             note: Some(form.note.trim().to_owned()).filter(|n| !n.is_empty()),
         }),
     };
-    let (id, by) = (job_id.clone(), user.user.username.clone());
+    let (id, who) = (job_id.clone(), user.user.access());
     detached(async move {
         state
             .queue
-            .mark_field(&by, &id, site_index, request.as_ref())
+            .mark_field(&who, &id, site_index, request.as_ref())
             .await
     })
     .await?;
@@ -216,7 +213,6 @@ pub async fn rescan(
     ApiPath(job_id): ApiPath<String>,
     Form(form): Form<RescanForm>,
 ) -> Result<Response, WebError> {
-    user.require(Role::Coordinator)?;
     user.check_csrf(&form.csrf)?;
     let on = match form.on.as_str() {
         "" | "same_microscope" => RescanOn::SameMicroscope,
@@ -231,12 +227,7 @@ pub async fn rescan(
     let (job, _) = detached(async move {
         state
             .queue
-            .request_rescan(
-                account.id,
-                &account.username,
-                &job_id,
-                &RequestRescan { on },
-            )
+            .request_rescan(&account.access(), &job_id, &RequestRescan { on })
             .await
     })
     .await?;

@@ -10,10 +10,10 @@ use crate::state::AppState;
 /// A stored image's thumbnail, made on first request and cached.
 pub async fn get(
     State(state): State<AppState>,
-    _user: WebUser,
+    user: WebUser,
     ApiPath(sha256): ApiPath<String>,
 ) -> Result<Response, WebError> {
-    if !state.queue.has_blob(&sha256).await? {
+    if !state.queue.has_blob(&user.user.access(), &sha256).await? {
         return Err(ApiError::NotFound(format!("no image {sha256}")).into());
     }
     let thumb = state

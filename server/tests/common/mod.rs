@@ -10,7 +10,8 @@ use bloodscan_protocol::api::{
     Target,
 };
 use bloodscan_protocol::{RecordIx, StackDiagnostics, StackImage, StackOutcome};
-use bloodscan_server::auth::Role;
+use bloodscan_server::admin::NewRoles;
+use bloodscan_server::auth::{ClinicRole, GlobalRole};
 use bloodscan_server::clock::ManualClock;
 use bloodscan_server::{RunningServer, ServerConfig, admin};
 use reqwest::StatusCode;
@@ -104,9 +105,9 @@ pub async fn start_with(label: &str, tweak: impl FnOnce(&mut ServerConfig)) -> T
         reviewer: String::new(),
     };
     for (name, role) in [
-        ("ada", Role::Admin),
-        ("cora", Role::Coordinator),
-        ("rene", Role::Reviewer),
+        ("ada", NewRoles::global(GlobalRole::Admin)),
+        ("cora", NewRoles::clinic(ClinicRole::Coordinator)),
+        ("rene", NewRoles::clinic(ClinicRole::Reviewer)),
     ] {
         admin::add_user(
             t.server.state.accounts.as_ref(),
@@ -226,6 +227,7 @@ impl TestServer {
         let submit = SubmitJob {
             spec: spec.clone(),
             idempotency_key: None,
+            clinic: None,
         };
         let r = self
             .post(

@@ -216,7 +216,7 @@ pub async fn two_replicas(
         a.state.accounts.as_ref(),
         &bloodscan_server::clock::SystemClock,
         "ada",
-        bloodscan_server::auth::Role::Admin,
+        bloodscan_server::admin::NewRoles::global(bloodscan_server::auth::GlobalRole::Admin),
         crate::common::PASSWORD,
     )
     .await
@@ -286,6 +286,7 @@ pub async fn run(fleet: Fleet, plan: LoadPlan) -> LoadReport {
         let body = SubmitJob {
             spec: load_spec(plan.sites),
             idempotency_key: None,
+            clinic: None,
         };
         let r = http
             .post(format!("{base}/api/v1/jobs"))

@@ -14,7 +14,8 @@ use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use bloodscan_server::auth::Role;
+use bloodscan_server::admin::NewRoles;
+use bloodscan_server::auth::ClinicRole;
 use bloodscan_server::clock::SystemClock;
 use fantoccini::{Client, ClientBuilder, Locator};
 use harness::{AgentProcess, Fleet};
@@ -216,7 +217,7 @@ impl Browser {
     }
 }
 
-async fn add_user(fleet: &Fleet, name: &str, role: Role) {
+async fn add_user(fleet: &Fleet, name: &str, role: NewRoles<'static>) {
     let accounts = fleet.server.as_ref().unwrap().state.accounts.clone();
     bloodscan_server::admin::add_user(accounts.as_ref(), &SystemClock, name, role, PASSWORD)
         .await
@@ -236,7 +237,7 @@ async fn select(b: &Browser, id: &str, value: &str) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_coordinator_submits_watches_reviews_and_cancels() {
     let fleet = Fleet::start("browser-scan", |_| {}).await;
-    add_user(&fleet, "cora", Role::Coordinator).await;
+    add_user(&fleet, "cora", NewRoles::clinic(ClinicRole::Coordinator)).await;
     let _agent = AgentProcess::spawn(&fleet.microscope("scope-1").await);
     // The form offers the objectives the fleet has: wait for the agent to enrol with its own.
     let started = Instant::now();
@@ -430,8 +431,8 @@ async fn a_coordinator_submits_watches_reviews_and_cancels() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_is_explained_double_clicks_submit_once_and_reviewers_only_read() {
     let fleet = Fleet::start("browser-input", |_| {}).await;
-    add_user(&fleet, "cora", Role::Coordinator).await;
-    add_user(&fleet, "rene", Role::Reviewer).await;
+    add_user(&fleet, "cora", NewRoles::clinic(ClinicRole::Coordinator)).await;
+    add_user(&fleet, "rene", NewRoles::clinic(ClinicRole::Reviewer)).await;
     let b = Browser::start(&fleet.base, fleet.dir.join("chromium-2")).await;
 
     // A wrong password says so on the page.
@@ -526,8 +527,8 @@ async fn bad_input_is_explained_double_clicks_submit_once_and_reviewers_only_rea
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_reviewer_marks_fields_a_rescan_replaces_them_and_the_scan_is_accepted() {
     let fleet = Fleet::start("browser-review", |_| {}).await;
-    add_user(&fleet, "rita", Role::Reviewer).await;
-    add_user(&fleet, "cora", Role::Coordinator).await;
+    add_user(&fleet, "rita", NewRoles::clinic(ClinicRole::Reviewer)).await;
+    add_user(&fleet, "cora", NewRoles::clinic(ClinicRole::Coordinator)).await;
     let _agent = AgentProcess::spawn(&fleet.microscope("scope-1").await);
     let job = fleet.submit(3, 1).await;
     fleet

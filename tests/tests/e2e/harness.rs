@@ -9,8 +9,10 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use bloodscan_protocol::api::{Grid, JobSpec, StackSpec, SubmitJob, Target};
-use bloodscan_server::auth::{Role, User};
+use bloodscan_server::admin::NewRoles;
+use bloodscan_server::auth::GlobalRole;
 use bloodscan_server::clock::SystemClock;
+use bloodscan_server::jobs::Access;
 use bloodscan_server::{RunningServer, ServerConfig};
 use serde_json::{Value, json};
 
@@ -88,7 +90,7 @@ impl Fleet {
             server.state.accounts.as_ref(),
             &SystemClock,
             "ada",
-            Role::Admin,
+            NewRoles::global(GlobalRole::Admin),
             "a long password",
         )
         .await
@@ -123,6 +125,7 @@ impl Fleet {
             self.state().accounts.as_ref(),
             &SystemClock,
             name,
+            None,
         )
         .await
         .unwrap();
@@ -145,20 +148,16 @@ impl Fleet {
 
     pub async fn submit_with(&self, columns: u32, rows: u32, save_policy: &str) -> String {
         let spec = spec(columns, rows, save_policy);
-        let user = User {
-            id: 1,
-            username: "ada".into(),
-            role: Role::Admin,
-        };
+        let user = Access::admin(1, "ada");
         let (job, _) = self
             .state()
             .queue
             .submit(
-                user.id,
-                &user.username,
+                &user,
                 SubmitJob {
                     spec,
                     idempotency_key: None,
+                    clinic: None,
                 },
             )
             .await

@@ -195,6 +195,7 @@ impl Api {
         let body = SubmitJob {
             spec: spec(columns, rows, "focused:1"),
             idempotency_key: None,
+            clinic: None,
         };
         let r = self
             .http

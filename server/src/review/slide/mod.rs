@@ -14,6 +14,7 @@ use std::sync::Arc;
 use serde::{Deserialize, Serialize};
 
 use super::{Review, ReviewError};
+use crate::jobs::Access;
 use crate::jobs::grid::Placed;
 use stitch::Field;
 
@@ -263,10 +264,10 @@ pub fn built_dir(review: &Review, job_id: &str) -> Option<PathBuf> {
 }
 
 /// A scan's slide, built now unless one of the same sites is kept.
-pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> {
-    let job = review.queue.job(job_id).await?;
+pub async fn slide(review: &Review, who: &Access, job_id: &str) -> Result<Built, ReviewError> {
+    let job = review.queue.job(who, job_id).await?;
     // Each field in its newest version: a rescan's replaces the scan's own.
-    let newest = review.queue.newest_sites(job_id).await?;
+    let newest = review.queue.newest_sites(who, job_id).await?;
     let rescanned = newest.iter().filter(|(from, _)| from != job_id).count();
     let (from, sites): (Vec<String>, Vec<crate::jobs::SiteRecord>) = newest.into_iter().unzip();
     // Every stored version counts, so a rescan's new field makes a new slide.
@@ -435,8 +436,8 @@ pub async fn slide(review: &Review, job_id: &str) -> Result<Built, ReviewError> 
 
 /// A scan's slide as a tiled, pyramidal OME-TIFF (`slide.ome.tiff` beside its Deep Zoom
 /// pyramid, made once from the pyramid's full-resolution tiles within the derived-work budget).
-pub async fn ome_tiff(review: &Review, job_id: &str) -> Result<PathBuf, ReviewError> {
-    let built = slide(review, job_id).await?;
+pub async fn ome_tiff(review: &Review, who: &Access, job_id: &str) -> Result<PathBuf, ReviewError> {
+    let built = slide(review, who, job_id).await?;
     let path = built.dir.join("slide.ome.tiff");
     if path.exists() {
         return Ok(path);
@@ -453,7 +454,7 @@ pub async fn ome_tiff(review: &Review, job_id: &str) -> Result<PathBuf, ReviewEr
             .map_err(|e| internal(e.to_string()))?,
     )
     .map_err(|e| internal(e.to_string()))?;
-    let job = review.queue.job(job_id).await?;
+    let job = review.queue.job(who, job_id).await?;
     // The full resolution, its halvings (a third more) and a tile being encoded.
     let full_bytes = (info.width_px as u64) * (info.height_px as u64) * 3;
     let _admitted = review

@@ -5,7 +5,8 @@ use bloodscan_protocol::api::MicroscopeView;
 use sqlx::PgPool;
 
 use crate::accounts::{
-    AccountError, AccountStore, Credentials, MicroscopeRecord, NewEnrolment, SessionRecord,
+    AccountError, AccountStore, Credentials, MicroscopeRecord, NewEnrolment, Renamed, RoleChange,
+    RolesRecord, SessionRecord,
 };
 use crate::storage::rows::{MicroscopeRow, microscope_views};
 

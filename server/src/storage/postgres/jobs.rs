@@ -22,21 +22,22 @@ use futures_util::StreamExt;
 use sqlx::postgres::PgListener;
 use sqlx::{PgConnection, PgPool};
 
+use crate::jobs::access::Scope;
 use crate::jobs::fence::{self, FenceFacts, Fenced};
 use crate::jobs::lifecycle::{
     AfterAttempt, AttemptEnd, EventKind, FAILURES, JobState, after_attempt,
     when_every_site_is_stored,
 };
 use crate::jobs::store::{
-    Agent, Beat, BlobRecorded, Claimed, Ended, JobStore, JobTarget, NewBlob, NewJob, NewStack,
-    ReapBatch, SiteRecord, StackFacts, Submitted,
+    Agent, Beat, BlobRecorded, Claimed, Ended, JobFilter, JobStore, JobTarget, NewBlob, NewJob,
+    NewStack, ReapBatch, SiteRecord, StackFacts, Submitted,
 };
 use crate::jobs::submission;
 use crate::jobs::uploads::{StoredSite, Unstored, UnstoredFacts, judge_unstored};
 use crate::jobs::{Conflict, JobError};
 use crate::storage::rows::{
-    JobRow, SiteRow, StackColumns, StackFactsRow, StackRow, count, depth_of, diagnostics_of,
-    job_select, json, site_records, spec_of, stack_summaries, state_of,
+    JobRow, SiteRow, StackColumns, StackFactsRow, StackRow, count, diagnostics_of, job_select,
+    json, site_records, spec_of, stack_summaries, state_of,
 };
 
 /// The jobs domain's state in a PostgreSQL database.
@@ -98,8 +99,8 @@ async fn hold(conn: &mut PgConnection, job_id: &str, how: Hold) -> Result<bool, 
 }
 
 /// What fencing reads: job state, current attempt, sites, the attempt's holder and outcome,
-/// and sites stored.
-type FenceRow = (String, i64, i64, i64, Option<i64>, Option<String>, i64);
+/// sites stored and the job's clinic.
+type FenceRow = (String, i64, i64, i64, Option<i64>, Option<String>, i64, i64);
 
 /// Reads the facts [`fence::check`] judges, in one statement.
 async fn fence_facts(
@@ -110,7 +111,7 @@ async fn fence_facts(
     let row: Option<FenceRow> = sqlx::query_as(
         "SELECT j.state, j.attempt, j.sites_total, COALESCE(j.grid_sites, j.sites_total),
                 a.microscope_id, a.outcome,
-                (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id)
+                (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id), j.clinic_id
            FROM jobs j LEFT JOIN attempts a ON a.job_id = j.id AND a.attempt = $2
           WHERE j.id = $1",
     )
@@ -118,7 +119,16 @@ async fn fence_facts(
     .bind(i64::from(attempt))
     .fetch_optional(conn)
     .await?;
-    let Some((state, current_attempt, sites_total, grid_sites, holder, ended, sites_stored)) = row
+    let Some((
+        state,
+        current_attempt,
+        sites_total,
+        grid_sites,
+        holder,
+        ended,
+        sites_stored,
+        clinic_id,
+    )) = row
     else {
         return Ok(None);
     };
@@ -137,6 +147,7 @@ async fn fence_facts(
         holder,
         ended,
         sites_stored,
+        clinic_id,
     }))
 }
 
@@ -150,7 +161,7 @@ async fn fenced(
 ) -> Result<Fenced, JobError> {
     hold(&mut *conn, job_id, how).await?;
     let facts = fence_facts(conn, job_id, attempt).await?;
-    fence::check(facts, job_id, agent.id, attempt)
+    fence::check(facts, job_id, agent, attempt)
 }
 
 /// The fencing rule ([`fence::check`]) as a write's guard on `jobs j`: attempt `$attempt` of
@@ -181,6 +192,7 @@ crate::storage::lifecycle_sql::lifecycle_steps!(
 );
 crate::storage::read_sql::job_reads!(&PgPool);
 crate::storage::review_sql::review_steps!(PgConnection, &PgPool, lock: " FOR UPDATE");
+crate::storage::clinic_sql::clinic_steps!(PgConnection, &PgPool, lock: " FOR UPDATE");
 
 /// The first of `images` (JSON, as [`StackColumns::images_json`]) whose blob job `job_id`
 /// does not hold, by position.
@@ -387,20 +399,20 @@ impl PostgresJobStore {
         type Row = (bool, bool, Option<String>, Option<i64>, Option<String>);
         let row: Result<Row, sqlx::Error> = sqlx::query_as(
             "WITH m AS (
-                SELECT id FROM microscopes WHERE id = $1 AND status = 'active' FOR SHARE),
+                SELECT id, clinic_id FROM microscopes WHERE id = $1 AND status = 'active' FOR SHARE),
              held AS (
                 SELECT 1 FROM jobs WHERE state = 'running' AND microscope_id = $1 LIMIT 1),
              named AS (
                 SELECT j.id, j.priority, j.created_ms, j.seq FROM jobs j
                  WHERE j.state = 'queued' AND j.target_microscope = $4
-                   AND EXISTS (SELECT 1 FROM m) AND NOT EXISTS (SELECT 1 FROM held)
+                   AND j.clinic_id = (SELECT clinic_id FROM m) AND NOT EXISTS (SELECT 1 FROM held)
                  ORDER BY j.priority DESC, j.created_ms, j.seq LIMIT 1
                    FOR UPDATE OF j SKIP LOCKED),
              by_objective AS (
                 SELECT j.id, j.priority, j.created_ms, j.seq FROM jobs j
                  WHERE j.state = 'queued' AND j.target_microscope IS NULL
                    AND j.target_objective = $5
-                   AND EXISTS (SELECT 1 FROM m) AND NOT EXISTS (SELECT 1 FROM held)
+                   AND j.clinic_id = (SELECT clinic_id FROM m) AND NOT EXISTS (SELECT 1 FROM held)
                  ORDER BY j.priority DESC, j.created_ms, j.seq LIMIT 1
                    FOR UPDATE OF j SKIP LOCKED),
              pick AS (
@@ -491,8 +503,8 @@ impl JobStore for PostgresJobStore {
         let inserted: Option<(String,)> = sqlx::query_as(
             "INSERT INTO jobs (id, idempotency_key, submitted_by, sample_id, spec_json,
                                target_microscope, target_objective, sites_total, priority,
-                               state, max_attempts, created_ms, grid_sites, rescan_of)
-             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, 'queued', $10, $11, $12, $13)
+                               state, max_attempts, created_ms, grid_sites, rescan_of, clinic_id)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, 'queued', $10, $11, $12, $13, $14)
              ON CONFLICT (idempotency_key) DO NOTHING RETURNING id",
         )
         .bind(job.id)
@@ -508,8 +520,15 @@ impl JobStore for PostgresJobStore {
         .bind(job.now_ms)
         .bind(i64::from(job.spec.grid.sites()))
         .bind(job.rescan_of)
+        .bind(job.clinic_id)
         .fetch_optional(&mut *tx)
         .await?;
+        if inserted.is_some()
+            && let Err(e) = target_in_clinic(&mut tx, target_microscope, job.clinic_id).await
+        {
+            tx.rollback().await?;
+            return Err(e);
+        }
         if inserted.is_none() {
             tx.rollback().await?;
             let existing: Option<(String, String)> =
@@ -541,20 +560,56 @@ impl JobStore for PostgresJobStore {
         Ok(Submitted::New(job.id.to_owned()))
     }
 
-    async fn job(&self, id: &str) -> Result<Option<JobView>, JobError> {
-        let row: Option<JobRow> = sqlx::query_as(job_select!("WHERE j.id = $1"))
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?;
+    async fn job(&self, id: &str, scope: Scope) -> Result<Option<JobView>, JobError> {
+        let row: Option<JobRow> = sqlx::query_as(job_select!(
+            "WHERE j.id = $1 AND ",
+            crate::storage::clinic_sql::in_scope!("$2", "$3")
+        ))
+        .bind(id)
+        .bind(scope.all)
+        .bind(scope.user_id)
+        .fetch_optional(&self.pool)
+        .await?;
         row.map(JobRow::view).transpose()
     }
 
-    async fn jobs(&self, state: Option<JobState>, limit: u32) -> Result<Vec<JobView>, JobError> {
+    async fn clinics(&self) -> Result<Vec<(i64, String)>, JobError> {
+        read_clinics(&self.pool).await
+    }
+
+    async fn move_microscope(
+        &self,
+        name: &str,
+        clinic_id: i64,
+        now_ms: i64,
+    ) -> Result<Option<bloodscan_protocol::clinics::Moved>, JobError> {
+        let mut tx = self.pool.begin().await?;
+        let moved = move_in(&mut tx, name, clinic_id, now_ms).await?;
+        tx.commit().await?;
+        Ok(moved)
+    }
+
+    async fn blob_visible(&self, sha256: &str, scope: Scope) -> Result<bool, JobError> {
+        read_blob_visible(&self.pool, sha256, scope).await
+    }
+
+    async fn jobs(
+        &self,
+        scope: Scope,
+        filter: JobFilter<'_>,
+        limit: u32,
+    ) -> Result<Vec<JobView>, JobError> {
         let rows: Vec<JobRow> = sqlx::query_as(job_select!(
-            "WHERE ($1::text IS NULL OR j.state = $1) ORDER BY j.created_ms DESC, j.seq DESC
-             LIMIT $2"
+            "WHERE ($1::text IS NULL OR j.state = $1) AND ($2::text IS NULL OR c.name = $2)
+               AND ($3::text IS NULL OR j.review_status = $3) AND ",
+            crate::storage::clinic_sql::in_scope!("$4", "$5"),
+            " ORDER BY j.created_ms DESC, j.seq DESC LIMIT $6"
         ))
-        .bind(state.map(JobState::as_str))
+        .bind(filter.state.map(JobState::as_str))
+        .bind(filter.clinic)
+        .bind(filter.review.map(bloodscan_protocol::ReviewStatus::as_str))
+        .bind(scope.all)
+        .bind(scope.user_id)
         .bind(i64::from(limit))
         .fetch_all(&self.pool)
         .await?;
@@ -638,7 +693,7 @@ impl JobStore for PostgresJobStore {
         // A read: one statement, no lock.
         let mut conn = self.pool.acquire().await?;
         let facts = fence_facts(&mut conn, job_id, attempt).await?;
-        fence::check(facts, job_id, agent.id, attempt)
+        fence::check(facts, job_id, agent, attempt)
     }
 
     async fn heartbeat(
@@ -727,7 +782,7 @@ impl JobStore for PostgresJobStore {
         Ok(done)
     }
 
-    async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
+    async fn depth(&self) -> Result<Vec<(String, JobState, i64)>, JobError> {
         read_depth(&self.pool).await
     }
 
@@ -986,19 +1041,21 @@ impl JobStore for PostgresJobStore {
 
     async fn marked_stacks(
         &self,
+        scope: Scope,
         microscope: Option<&str>,
     ) -> Result<Vec<crate::jobs::store::MarkedStack>, JobError> {
-        read_marked_stacks(&self.pool, microscope).await
+        read_marked_stacks(&self.pool, scope, microscope).await
     }
 
     async fn recent_stacks(
         &self,
+        scope: Scope,
         jobs: u32,
         microscope: Option<&str>,
     ) -> Result<Vec<StackFacts>, JobError> {
         // Each stack counts for the microscope whose attempt stored it.
-        let rows: Vec<StackFactsRow> = sqlx::query_as(
-            "SELECT m.name AS microscope, j.id AS job_id, j.sample_id,
+        let rows: Vec<StackFactsRow> = sqlx::query_as(concat!(
+            "SELECT m.name AS microscope, c.name AS clinic, j.id AS job_id, j.sample_id,
                     COALESCE(j.started_ms, j.created_ms) AS at_ms,
                     s.x_steps, s.y_steps, s.sharpest_index, s.fitted_peak_z_steps, s.modelled_s,
                     (s.diagnostics_json::jsonb ->> 'restarts')::bigint AS restarts,
@@ -1014,18 +1071,24 @@ impl JobStore for PostgresJobStore {
                JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
                JOIN microscopes m ON m.id = a.microscope_id
                JOIN jobs j ON j.id = s.job_id
-              WHERE s.job_id IN (SELECT j2.id FROM jobs j2
-                                  WHERE j2.started_ms IS NOT NULL
+               JOIN clinics c ON c.id = j.clinic_id
+              WHERE s.job_id IN (SELECT j.id FROM jobs j
+                                  WHERE j.started_ms IS NOT NULL
                                     AND ($2::text IS NULL OR EXISTS (
                                         SELECT 1 FROM attempts a2
                                           JOIN microscopes m2 ON m2.id = a2.microscope_id
-                                         WHERE a2.job_id = j2.id AND m2.name = $2))
-                                  ORDER BY j2.started_ms DESC LIMIT $1)
+                                         WHERE a2.job_id = j.id AND m2.name = $2))
+                                    AND ",
+            crate::storage::clinic_sql::in_scope!("$3", "$4"),
+            "
+                                  ORDER BY j.started_ms DESC LIMIT $1)
                 AND ($2::text IS NULL OR m.name = $2)
-              ORDER BY m.name, at_ms, j.id, s.site_index",
-        )
+              ORDER BY m.name, at_ms, j.id, s.site_index"
+        ))
         .bind(i64::from(jobs))
         .bind(microscope)
+        .bind(scope.all)
+        .bind(scope.user_id)
         .fetch_all(&self.pool)
         .await?;
         Ok(rows.into_iter().map(StackFacts::from).collect())

@@ -15,21 +15,22 @@ use bloodscan_protocol::api::{
 use sqlx::SqliteConnection;
 
 use super::Db;
+use crate::jobs::access::Scope;
 use crate::jobs::fence::{self, FenceFacts, Fenced};
 use crate::jobs::lifecycle::{
     AfterAttempt, AttemptEnd, EventKind, FAILURES, JobState, after_attempt,
     when_every_site_is_stored,
 };
 use crate::jobs::store::{
-    Agent, Beat, BlobRecorded, Claimed, Ended, JobStore, JobTarget, NewBlob, NewJob, NewStack,
-    ReapBatch, SiteRecord, StackFacts, Submitted,
+    Agent, Beat, BlobRecorded, Claimed, Ended, JobFilter, JobStore, JobTarget, NewBlob, NewJob,
+    NewStack, ReapBatch, SiteRecord, StackFacts, Submitted,
 };
 use crate::jobs::submission;
 use crate::jobs::uploads::{StoredSite, Unstored, UnstoredFacts, judge_unstored};
 use crate::jobs::{Conflict, JobError};
 use crate::storage::rows::{
-    JobRow, SiteRow, StackColumns, StackFactsRow, StackRow, depth_of, diagnostics_of, job_select,
-    json, site_records, spec_of, stack_summaries, state_of,
+    JobRow, SiteRow, StackColumns, StackFactsRow, StackRow, diagnostics_of, job_select, json,
+    site_records, spec_of, stack_summaries, state_of,
 };
 
 /// The jobs domain's state in the SQLite database.
@@ -59,10 +60,11 @@ macro_rules! holds_lease {
 crate::storage::lifecycle_sql::lifecycle_steps!(SqliteConnection, lock: "", skip_locked: "");
 crate::storage::read_sql::job_reads!(&sqlx::SqlitePool);
 crate::storage::review_sql::review_steps!(SqliteConnection, &sqlx::SqlitePool, lock: "");
+crate::storage::clinic_sql::clinic_steps!(SqliteConnection, &sqlx::SqlitePool, lock: "");
 
 /// What fencing reads: job state, current attempt, sites, the attempt's holder and outcome,
-/// and sites stored.
-type FenceRow = (String, i64, i64, i64, Option<i64>, Option<String>, i64);
+/// sites stored and the job's clinic.
+type FenceRow = (String, i64, i64, i64, Option<i64>, Option<String>, i64, i64);
 
 /// Reads the facts [`fence::check`] judges, in one statement.
 async fn fence_facts(
@@ -73,7 +75,7 @@ async fn fence_facts(
     let row: Option<FenceRow> = sqlx::query_as(
         "SELECT j.state, j.attempt, j.sites_total, COALESCE(j.grid_sites, j.sites_total),
                 a.microscope_id, a.outcome,
-                (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id)
+                (SELECT COUNT(*) FROM stacks s WHERE s.job_id = j.id), j.clinic_id
            FROM jobs j LEFT JOIN attempts a ON a.job_id = j.id AND a.attempt = +?2
           WHERE j.id = +?1",
     )
@@ -81,7 +83,16 @@ async fn fence_facts(
     .bind(attempt)
     .fetch_optional(conn)
     .await?;
-    let Some((state, current_attempt, sites_total, grid_sites, holder, ended, sites_stored)) = row
+    let Some((
+        state,
+        current_attempt,
+        sites_total,
+        grid_sites,
+        holder,
+        ended,
+        sites_stored,
+        clinic_id,
+    )) = row
     else {
         return Ok(None);
     };
@@ -100,6 +111,7 @@ async fn fence_facts(
         holder,
         ended,
         sites_stored,
+        clinic_id,
     }))
 }
 
@@ -110,7 +122,7 @@ async fn fenced(
     attempt: u32,
 ) -> Result<Fenced, JobError> {
     let facts = fence_facts(conn, job_id, attempt).await?;
-    fence::check(facts, job_id, agent.id, attempt)
+    fence::check(facts, job_id, agent, attempt)
 }
 
 /// Completes a job whose current attempt holds it with every site stored and one usable, in
@@ -160,6 +172,7 @@ const CLAIM_QUEUED: &str = "
      WHERE id = (SELECT id FROM jobs WHERE state = 'queued'
                    AND (target_microscope = +?4
                         OR (target_microscope IS NULL AND target_objective = +?5))
+                   AND clinic_id = (SELECT clinic_id FROM microscopes WHERE id = ?1)
                  ORDER BY priority DESC, created_ms, rowid LIMIT 1)
        AND NOT EXISTS (SELECT 1 FROM jobs WHERE state = 'running' AND microscope_id = ?1)
      RETURNING id, attempt, spec_json;
@@ -176,7 +189,8 @@ impl SqliteJobStore {
         let (n,): (i64,) = sqlx::query_as(
             "SELECT EXISTS (SELECT 1 FROM jobs WHERE
                  (state = 'queued' AND (target_microscope = ?1
-                    OR (target_microscope IS NULL AND target_objective = ?2)))
+                    OR (target_microscope IS NULL AND target_objective = ?2))
+                  AND clinic_id = (SELECT clinic_id FROM microscopes WHERE id = ?3))
               OR (state = 'running' AND microscope_id = ?3))",
         )
         .bind(&agent.name)
@@ -256,11 +270,15 @@ impl JobStore for SqliteJobStore {
             }
         }
         let (target_microscope, target_objective) = submission::target_columns(job.spec);
+        if let Err(e) = target_in_clinic(&mut tx, target_microscope, job.clinic_id).await {
+            tx.rollback().await?;
+            return Err(e);
+        }
         sqlx::query(
             "INSERT INTO jobs (id, idempotency_key, submitted_by, sample_id, spec_json,
                                target_microscope, target_objective, sites_total, priority,
-                               state, max_attempts, created_ms, grid_sites, rescan_of)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'queued', ?, ?, ?, ?)",
+                               state, max_attempts, created_ms, grid_sites, rescan_of, clinic_id)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, 'queued', ?, ?, ?, ?, ?)",
         )
         .bind(job.id)
         .bind(&scoped_key)
@@ -275,6 +293,7 @@ impl JobStore for SqliteJobStore {
         .bind(job.now_ms)
         .bind(job.spec.grid.sites())
         .bind(job.rescan_of)
+        .bind(job.clinic_id)
         .execute(&mut *tx)
         .await?;
         let detail = format!("by {}", job.username);
@@ -294,23 +313,60 @@ impl JobStore for SqliteJobStore {
         Ok(Submitted::New(job.id.to_owned()))
     }
 
-    async fn job(&self, id: &str) -> Result<Option<JobView>, JobError> {
-        let row: Option<JobRow> = sqlx::query_as(job_select!("WHERE j.id = +?"))
-            .bind(id)
-            .fetch_optional(self.db.reader())
-            .await?;
+    async fn job(&self, id: &str, scope: Scope) -> Result<Option<JobView>, JobError> {
+        let row: Option<JobRow> = sqlx::query_as(job_select!(
+            "WHERE j.id = +?1 AND ",
+            crate::storage::clinic_sql::in_scope!("?2", "?3")
+        ))
+        .bind(id)
+        .bind(scope.all)
+        .bind(scope.user_id)
+        .fetch_optional(self.db.reader())
+        .await?;
         row.map(JobRow::view).transpose()
     }
 
-    async fn jobs(&self, state: Option<JobState>, limit: u32) -> Result<Vec<JobView>, JobError> {
+    async fn jobs(
+        &self,
+        scope: Scope,
+        filter: JobFilter<'_>,
+        limit: u32,
+    ) -> Result<Vec<JobView>, JobError> {
         let rows: Vec<JobRow> = sqlx::query_as(job_select!(
-            "WHERE (?1 IS NULL OR j.state = ?1) ORDER BY j.created_ms DESC, j.rowid DESC LIMIT ?2"
+            "WHERE (?1 IS NULL OR j.state = ?1) AND (?2 IS NULL OR c.name = ?2)
+               AND (?3 IS NULL OR j.review_status = ?3) AND ",
+            crate::storage::clinic_sql::in_scope!("?4", "?5"),
+            " ORDER BY j.created_ms DESC, j.rowid DESC LIMIT ?6"
         ))
-        .bind(state.map(JobState::as_str))
+        .bind(filter.state.map(JobState::as_str))
+        .bind(filter.clinic)
+        .bind(filter.review.map(bloodscan_protocol::ReviewStatus::as_str))
+        .bind(scope.all)
+        .bind(scope.user_id)
         .bind(limit)
         .fetch_all(self.db.reader())
         .await?;
         rows.into_iter().map(JobRow::view).collect()
+    }
+
+    async fn clinics(&self) -> Result<Vec<(i64, String)>, JobError> {
+        read_clinics(self.db.reader()).await
+    }
+
+    async fn move_microscope(
+        &self,
+        name: &str,
+        clinic_id: i64,
+        now_ms: i64,
+    ) -> Result<Option<bloodscan_protocol::clinics::Moved>, JobError> {
+        let mut tx = self.db.write().await?;
+        let moved = move_in(&mut tx, name, clinic_id, now_ms).await?;
+        tx.commit().await?;
+        Ok(moved)
+    }
+
+    async fn blob_visible(&self, sha256: &str, scope: Scope) -> Result<bool, JobError> {
+        read_blob_visible(self.db.reader(), sha256, scope).await
     }
 
     async fn events(&self, id: &str) -> Result<Vec<JobEvent>, JobError> {
@@ -474,7 +530,7 @@ impl JobStore for SqliteJobStore {
         read_oldest_queued_ms(self.db.reader()).await
     }
 
-    async fn depth(&self) -> Result<Vec<(JobState, i64)>, JobError> {
+    async fn depth(&self) -> Result<Vec<(String, JobState, i64)>, JobError> {
         read_depth(self.db.reader()).await
     }
 
@@ -698,19 +754,21 @@ impl JobStore for SqliteJobStore {
 
     async fn marked_stacks(
         &self,
+        scope: Scope,
         microscope: Option<&str>,
     ) -> Result<Vec<crate::jobs::store::MarkedStack>, JobError> {
-        read_marked_stacks(self.db.reader(), microscope).await
+        read_marked_stacks(self.db.reader(), scope, microscope).await
     }
 
     async fn recent_stacks(
         &self,
+        scope: Scope,
         jobs: u32,
         microscope: Option<&str>,
     ) -> Result<Vec<StackFacts>, JobError> {
         // Each stack counts for the microscope whose attempt stored it.
-        let rows: Vec<StackFactsRow> = sqlx::query_as(
-            "SELECT m.name AS microscope, j.id AS job_id, j.sample_id,
+        let rows: Vec<StackFactsRow> = sqlx::query_as(concat!(
+            "SELECT m.name AS microscope, c.name AS clinic, j.id AS job_id, j.sample_id,
                     COALESCE(j.started_ms, j.created_ms) AS at_ms,
                     s.x_steps, s.y_steps, s.sharpest_index, s.fitted_peak_z_steps, s.modelled_s,
                     json_extract(s.diagnostics_json, '$.restarts') AS restarts,
@@ -724,18 +782,24 @@ impl JobStore for SqliteJobStore {
                JOIN attempts a ON a.job_id = s.job_id AND a.attempt = s.attempt
                JOIN microscopes m ON m.id = a.microscope_id
                JOIN jobs j ON j.id = s.job_id
-              WHERE s.job_id IN (SELECT j2.id FROM jobs j2
-                                  WHERE j2.started_ms IS NOT NULL
+               JOIN clinics c ON c.id = j.clinic_id
+              WHERE s.job_id IN (SELECT j.id FROM jobs j
+                                  WHERE j.started_ms IS NOT NULL
                                     AND (?1 IS NULL OR EXISTS (
                                         SELECT 1 FROM attempts a2
                                           JOIN microscopes m2 ON m2.id = a2.microscope_id
-                                         WHERE a2.job_id = j2.id AND m2.name = ?1))
-                                  ORDER BY j2.started_ms DESC LIMIT ?2)
+                                         WHERE a2.job_id = j.id AND m2.name = ?1))
+                                    AND ",
+            crate::storage::clinic_sql::in_scope!("?3", "?4"),
+            "
+                                  ORDER BY j.started_ms DESC LIMIT ?2)
                 AND (?1 IS NULL OR m.name = ?1)
-              ORDER BY m.name, at_ms, j.id, s.site_index",
-        )
+              ORDER BY m.name, at_ms, j.id, s.site_index"
+        ))
         .bind(microscope)
         .bind(jobs)
+        .bind(scope.all)
+        .bind(scope.user_id)
         .fetch_all(self.db.reader())
         .await?;
         Ok(rows.into_iter().map(StackFacts::from).collect())
