@@ -375,6 +375,12 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
         "/api/v1/users/{username}/sessions",
         "/api/v1/microscopes",
         "/api/v1/microscopes/{name}/revoke",
+        "/api/v1/microscopes/{name}/move",
+        "/api/v1/clinics",
+        "/api/v1/clinics/{name}",
+        "/api/v1/users",
+        "/api/v1/users/{username}/roles/{clinic}",
+        "/api/v1/users/{username}/global-role",
     ] {
         assert!(
             paths.contains_key(path),
@@ -383,7 +389,7 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
     }
     assert_eq!(
         paths.len(),
-        27,
+        33,
         "a route was added without documenting it, or vice versa"
     );
     let schemas = doc.body["components"]["schemas"].as_object().unwrap();
@@ -412,8 +418,8 @@ async fn openapi_describes_every_route_and_metrics_speak_prometheus() {
         .await
         .unwrap();
     for line in [
-        "bloodscan_jobs{state=\"queued\"} 1",
-        "bloodscan_jobs{state=\"running\"} 1",
+        "bloodscan_jobs{state=\"queued\",clinic=\"default\"} 1",
+        "bloodscan_jobs{state=\"running\",clinic=\"default\"} 1",
         "bloodscan_active_leases 1",
         "bloodscan_stacks_stored_total{outcome=\"accepted\"} 1",
         "bloodscan_blobs_stored_total 3",

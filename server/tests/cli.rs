@@ -52,20 +52,175 @@ async fn user_revoke_ends_a_users_sessions_on_a_running_server() {
     };
     assert_eq!(jobs(token.clone()).await, 200);
 
-    let revoked = run(&data, &["user", "revoke", "cora"], "");
+    let revoked = run(&data, &["user", "logout", "cora"], "");
     assert!(revoked.status.success());
     assert_eq!(
         String::from_utf8_lossy(&revoked.stdout).trim(),
-        "revoked 1 session(s) of cora"
+        "ended 1 session(s) of cora"
     );
     assert_eq!(jobs(token).await, 401, "the revoked token still works");
 
     // An unknown user: a non-zero exit and one line that says so.
-    let unknown = run(&data, &["user", "revoke", "nobody"], "");
+    let unknown = run(&data, &["user", "logout", "nobody"], "");
     assert!(!unknown.status.success());
     let stderr = String::from_utf8_lossy(&unknown.stderr);
     assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
     assert!(stderr.contains("nobody"), "{stderr}");
+    server.kill().unwrap();
+    server.wait().unwrap();
+}
+
+/// Clinics, roles and moves from the command line: each step one line, each mistake one line
+/// and a failing exit.
+#[tokio::test]
+async fn clinics_people_and_microscopes_are_managed_from_the_command_line() {
+    let data = fresh_dir("cli-clinics");
+    let ok = |args: &[&str], stdin: &str| {
+        let out = run(&data, args, stdin);
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        stdout
+    };
+    let refused = |args: &[&str], stdin: &str, says: &str| {
+        let out = run(&data, args, stdin);
+        let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+        assert!(stderr.contains(says), "{args:?}: {stderr}");
+    };
+    // One clinic: nothing to name, as before clinics.
+    assert_eq!(
+        ok(
+            &["user", "add", "cora", "--role", "coordinator"],
+            "a long password\n"
+        )
+        .trim(),
+        "added cora: coordinator in default"
+    );
+    ok(&["clinic", "add", "north"], "");
+    refused(&["clinic", "add", "north"], "", "exists");
+    // Two: a clinic role must name its clinic, and an unknown one is named.
+    refused(
+        &["user", "add", "rita", "--role", "reviewer"],
+        "a long password\n",
+        "name one (default, north)",
+    );
+    refused(
+        &[
+            "user", "add", "rita", "--role", "reviewer", "--clinic", "south",
+        ],
+        "a long password\n",
+        "no clinic named south",
+    );
+    refused(
+        &[
+            "user",
+            "add",
+            "pat",
+            "--role",
+            "programme",
+            "--clinic",
+            "north",
+        ],
+        "a long password\n",
+        "takes no --clinic",
+    );
+    assert_eq!(
+        ok(
+            &[
+                "user",
+                "add",
+                "nora",
+                "--role",
+                "coordinator",
+                "--clinic",
+                "north"
+            ],
+            "a long password\n"
+        )
+        .trim(),
+        "added nora: coordinator in north"
+    );
+    ok(
+        &["user", "add", "pat", "--role", "programme"],
+        "a long password\n",
+    );
+    assert_eq!(
+        ok(
+            &[
+                "user", "grant", "nora", "--role", "reviewer", "--clinic", "default"
+            ],
+            ""
+        )
+        .trim(),
+        "nora: reviewer in default, coordinator in north"
+    );
+    refused(&["user", "revoke", "nora"], "", "name the role to revoke");
+    ok(&["microscope", "add", "m-north", "--clinic", "north"], "");
+    refused(&["microscope", "add", "m-where"], "", "name one");
+    ok(
+        &["microscope", "add", "m-default", "--clinic", "default"],
+        "",
+    );
+    let moved = ok(
+        &["microscope", "move", "m-default", "--clinic", "north"],
+        "",
+    );
+    assert_eq!(moved.trim(), "moved m-default from default to north");
+    refused(
+        &["microscope", "move", "nothing", "--clinic", "north"],
+        "",
+        "no microscope named nothing",
+    );
+    ok(&["clinic", "rename", "north", "kisumu"], "");
+    let listed = ok(&["clinic", "list"], "");
+    assert_eq!(
+        listed,
+        "name\tmicroscopes\tpeople\tscans\ndefault\t0\t2\t0\nkisumu\t2\t1\t0\n"
+    );
+    // Revoking the last role ends the sessions of a server that is running.
+    let (mut server, base) = support::serve(BIN, &data, Stdio::null());
+    let http = reqwest::Client::new();
+    let login = http
+        .post(format!("{base}/api/v1/sessions"))
+        .json(&json!({"username": "nora", "password": "a long password"}))
+        .send()
+        .await
+        .unwrap();
+    let session: serde_json::Value = login.json().await.unwrap();
+    let token = session["token"].as_str().unwrap().to_owned();
+    let status = |token: String| {
+        let (http, url) = (http.clone(), format!("{base}/api/v1/jobs"));
+        async move {
+            http.get(url)
+                .bearer_auth(token)
+                .send()
+                .await
+                .unwrap()
+                .status()
+        }
+    };
+    assert_eq!(status(token.clone()).await, 200);
+    assert_eq!(
+        ok(&["user", "revoke", "nora", "--clinic", "kisumu"], "").trim(),
+        "nora: reviewer in default"
+    );
+    assert_eq!(status(token.clone()).await, 200, "one role is left");
+    let last = ok(&["user", "revoke", "nora", "--clinic", "default"], "");
+    assert!(last.contains("no role left: ended 1 session(s)"), "{last}");
+    assert_eq!(status(token).await, 401, "no role, no session");
+    // And she cannot log in to nothing.
+    let again = http
+        .post(format!("{base}/api/v1/sessions"))
+        .json(&json!({"username": "nora", "password": "a long password"}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(again.status(), 403);
     server.kill().unwrap();
     server.wait().unwrap();
 }
@@ -86,10 +241,14 @@ fn an_empty_password_is_named_as_missing_and_last_contact_is_shown_for_people() 
     let mut lines = stdout.lines();
     assert_eq!(
         lines.next(),
-        Some("name\tstatus\tobjective\tagent_version\tlast_seen")
+        Some("name\tclinic\tstatus\tobjective\tagent_version\tlast_seen")
     );
     let row: Vec<&str> = lines.next().unwrap().split('\t').collect();
-    assert_eq!((row[0], row[4]), ("clinic-3", "never"), "{stdout}");
+    assert_eq!(
+        (row[0], row[1], row[5]),
+        ("clinic-3", "default", "never"),
+        "{stdout}"
+    );
 }
 
 #[tokio::test]
@@ -113,7 +272,7 @@ async fn a_microscope_heard_from_is_listed_with_the_time_and_how_long_ago() {
     let row: Vec<&str> = stdout.lines().nth(1).unwrap().split('\t').collect();
     // e.g. "Fri, 18 Dec 2026 19:40:00 GMT (0 s ago)"
     assert!(
-        row[4].contains(" GMT (") && row[4].ends_with(" s ago)"),
+        row[5].contains(" GMT (") && row[5].ends_with(" s ago)"),
         "{stdout}"
     );
 }

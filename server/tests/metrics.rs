@@ -127,9 +127,9 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     t.clock.advance_ms(40_000);
     let text = metrics_text(&t).await;
     for line in [
-        "bloodscan_microscopes{status=\"online\"} 1",
-        "bloodscan_microscopes{status=\"offline\"} 1",
-        "bloodscan_microscopes{status=\"revoked\"} 0",
+        "bloodscan_microscopes{status=\"online\",clinic=\"default\"} 1",
+        "bloodscan_microscopes{status=\"offline\",clinic=\"default\"} 1",
+        "bloodscan_microscopes{status=\"revoked\",clinic=\"default\"} 0",
         // The second job has waited the 100 s the clock moved.
         "bloodscan_oldest_queued_job_age_seconds 100.0",
     ] {
@@ -168,10 +168,10 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     })
     .await;
     assert!(text.contains("bloodscan_stacks_warned_total 1"), "{text}");
-    // Reviewers' marks against the machine, per microscope: every verdict at zero first.
+    // Reviewers' marks against the machine, per clinic: every verdict at zero first.
     for line in [
-        "bloodscan_review_marks{microscope=\"m\",verdict=\"missed\"} 0",
-        "bloodscan_review_marks{microscope=\"silent\",verdict=\"false_alarm\"} 0",
+        "bloodscan_review_marks{clinic=\"default\",verdict=\"missed\"} 0",
+        "bloodscan_review_marks{clinic=\"default\",verdict=\"false_alarm\"} 0",
     ] {
         assert!(text.contains(line), "{line} not in\n{text}");
     }
@@ -189,7 +189,7 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     }
     let text = metrics_text(&t).await;
     assert!(
-        text.contains("bloodscan_review_marks{microscope=\"m\",verdict=\"false_alarm\"} 2"),
+        text.contains("bloodscan_review_marks{clinic=\"default\",verdict=\"false_alarm\"} 2"),
         "{text}"
     );
     let r = t
@@ -203,8 +203,8 @@ async fn the_alerts_series_say_what_the_fleet_and_queue_are_doing() {
     assert_eq!(r.body["status"], "in_review", "{}", r.body);
     let text = metrics_text(&t).await;
     for line in [
-        "bloodscan_review_marks{microscope=\"m\",verdict=\"false_alarm\"} 1",
-        "bloodscan_review_marks{microscope=\"m\",verdict=\"agreed\"} 1",
+        "bloodscan_review_marks{clinic=\"default\",verdict=\"false_alarm\"} 1",
+        "bloodscan_review_marks{clinic=\"default\",verdict=\"agreed\"} 1",
     ] {
         assert!(text.contains(line), "{line} not in\n{text}");
     }

@@ -239,7 +239,7 @@ async fn a_named_microscope_gets_its_job_and_others_do_not() {
     let job = t.submit(&named).await;
     assert!(t.claim(&a).await.is_none());
     assert_eq!(t.claim(&b).await.unwrap().job_id, job);
-    // A job naming a microscope not registered waits, saying why.
+    // A job naming a microscope its clinic has not registered is refused, naming the field.
     named.target = Target::Microscope("nobody".into());
     let r = t
         .post(
@@ -248,11 +248,8 @@ async fn a_named_microscope_gets_its_job_and_others_do_not() {
             &json!({"spec": named, "idempotency_key": null}),
         )
         .await;
-    assert_eq!(r.status, 201, "{}", r.body);
-    assert_eq!(
-        r.body["unschedulable"],
-        "microscope `nobody` is not enrolled and active"
-    );
+    r.error(422, "invalid");
+    assert_eq!(r.body["field"], "spec.target.microscope", "{}", r.body);
 }
 
 #[tokio::test]

@@ -679,7 +679,7 @@ async fn the_queue_says_why_a_job_waits_and_counts_failed_sites() {
     let waiting = t.submit(&lens).await;
     let mut b = Browser::new(&t);
     b.log_in("cora", PASSWORD).await;
-    let why = "no enrolled microscope has the objective `40x`";
+    let why = "no enrolled microscope of clinic default has the objective `40x`";
     let queue = b.get("/jobs").await;
     assert!(queue.body.contains(why), "{}", queue.body);
     let review = b.get(&format!("/jobs/{waiting}")).await;
