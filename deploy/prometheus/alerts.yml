@@ -64,17 +64,18 @@ groups:
 
       - alert: BloodscanReviewersDisagree
         # Over the last two days, reviewers disagreed with the smart stack on more than a fifth
-        # of one microscope's fields they judged for focus (accepted fields marked out of focus,
-        # flagged fields marked in focus), over at least 5 such marks: its focus-quality figures
-        # can no longer be trusted to judge themselves.
+        # of one clinic's fields they judged for focus (accepted fields marked out of focus,
+        # flagged fields marked in focus), over at least 5 such marks: its microscopes'
+        # focus-quality figures can no longer be trusted to judge themselves. By clinic, whose
+        # label stays bounded (`metrics_clinics`); the fleet page names the microscope.
         expr: |
           (
-            sum by (microscope) (delta(bloodscan_review_marks{verdict=~"missed|false_alarm"}[2d]))
-              / sum by (microscope) (delta(bloodscan_review_marks{verdict=~"agreed|missed|false_alarm"}[2d]))
+            sum by (clinic) (delta(bloodscan_review_marks{verdict=~"missed|false_alarm"}[2d]))
+              / sum by (clinic) (delta(bloodscan_review_marks{verdict=~"agreed|missed|false_alarm"}[2d]))
           ) > 0.20
-          and sum by (microscope) (delta(bloodscan_review_marks{verdict=~"agreed|missed|false_alarm"}[2d])) >= 5
+          and sum by (clinic) (delta(bloodscan_review_marks{verdict=~"agreed|missed|false_alarm"}[2d])) >= 5
         labels:
           severity: warning
         annotations:
-          summary: "Reviewers disagreed with {{ $labels.microscope }}'s focus verdicts on {{ $value | humanizePercentage }} of the fields they judged"
-          description: "The fleet page's Reviewers disagree column and the scans' field marks say where; check the microscope's z step, stain and illumination."
+          summary: "Reviewers in clinic {{ $labels.clinic }} disagreed with the focus verdicts on {{ $value | humanizePercentage }} of the fields they judged"
+          description: "The fleet page's Reviewers disagree column (filtered to the clinic) names the microscope; check its z step, stain and illumination."

@@ -280,6 +280,24 @@ async fn the_grafana_dashboard_asks_prometheus_only_for_what_the_server_exports(
         serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     let exprs = dashboard_exprs(&dashboard);
     assert!(exprs.len() >= 8, "{exprs:?}");
+    // The clinic variable lists the clinics /metrics names, and every panel over a series that
+    // carries the label follows it.
+    let variables = dashboard["templating"]["list"].as_array().unwrap();
+    let clinic = variables.iter().find(|v| v["name"] == "clinic").expect("a clinic variable");
+    assert_eq!(clinic["definition"], "label_values(bloodscan_jobs, clinic)");
+    for expr in &exprs {
+        for series in ["bloodscan_jobs", "bloodscan_microscopes", "bloodscan_review_marks"] {
+            let uses = expr.matches(series).count();
+            assert_eq!(
+                expr.matches(&format!("{series}{{")).count(),
+                uses,
+                "{expr}: {series} without a selector"
+            );
+            if uses > 0 {
+                assert_eq!(expr.matches("clinic=~\"$clinic\"").count(), uses, "{expr}");
+            }
+        }
+    }
 
     // Each series a panel names is one /metrics serves (a histogram's as `_bucket`), after a
     // little traffic: a stack stored, requests timed.

@@ -100,17 +100,17 @@ tests:
 
   - interval: 1h
     input_series:
-      # Microscope m1: reviewers agree on 1 field an hour; from hour 48 on, one field an hour is
-      # accepted but marked out of focus as well (a half disagreeing). m2 agrees throughout.
-      - series: 'bloodscan_review_marks{microscope="m1",verdict="agreed"}'
+      # Clinic kisumu: reviewers agree on 1 field an hour; from hour 48 on, one field an hour is
+      # accepted but marked out of focus as well (a half disagreeing). lodwar agrees throughout.
+      - series: 'bloodscan_review_marks{clinic="kisumu",verdict="agreed"}'
         values: '0+1x96'
-      - series: 'bloodscan_review_marks{microscope="m1",verdict="missed"}'
+      - series: 'bloodscan_review_marks{clinic="kisumu",verdict="missed"}'
         values: '0x48 0+1x48'
-      - series: 'bloodscan_review_marks{microscope="m1",verdict="false_alarm"}'
+      - series: 'bloodscan_review_marks{clinic="kisumu",verdict="false_alarm"}'
         values: '0x96'
-      - series: 'bloodscan_review_marks{microscope="m2",verdict="agreed"}'
+      - series: 'bloodscan_review_marks{clinic="lodwar",verdict="agreed"}'
         values: '0+2x96'
-      - series: 'bloodscan_review_marks{microscope="m2",verdict="missed"}'
+      - series: 'bloodscan_review_marks{clinic="lodwar",verdict="missed"}'
         values: '0x96'
     alert_rule_test:
       - eval_time: 47h
@@ -119,7 +119,7 @@ tests:
       - eval_time: 96h
         alertname: BloodscanReviewersDisagree
         exp_alerts:
-          - exp_labels: {severity: warning, microscope: m1}
+          - exp_labels: {severity: warning, clinic: kisumu}
             exp_annotations:
-              summary: "Reviewers disagreed with m1's focus verdicts on 49.47% of the fields they judged"
-              description: "The fleet page's Reviewers disagree column and the scans' field marks say where; check the microscope's z step, stain and illumination."
+              summary: "Reviewers in clinic kisumu disagreed with the focus verdicts on 49.47% of the fields they judged"
+              description: "The fleet page's Reviewers disagree column (filtered to the clinic) names the microscope; check its z step, stain and illumination."
