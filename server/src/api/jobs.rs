@@ -82,6 +82,9 @@ pub(super) async fn list_jobs(
     if !(1..=1000).contains(&limit) {
         return Err(Invalid::new("limit", format!("must be 1–1000, got {limit}")).into());
     }
+    if let Some(clinic) = &query.clinic {
+        crate::validate::name("clinic", clinic)?;
+    }
     let filter = crate::jobs::JobFilter {
         state: state_filter,
         clinic: query.clinic.as_deref(),
