@@ -283,10 +283,17 @@ async fn the_grafana_dashboard_asks_prometheus_only_for_what_the_server_exports(
     // The clinic variable lists the clinics /metrics names, and every panel over a series that
     // carries the label follows it.
     let variables = dashboard["templating"]["list"].as_array().unwrap();
-    let clinic = variables.iter().find(|v| v["name"] == "clinic").expect("a clinic variable");
+    let clinic = variables
+        .iter()
+        .find(|v| v["name"] == "clinic")
+        .expect("a clinic variable");
     assert_eq!(clinic["definition"], "label_values(bloodscan_jobs, clinic)");
     for expr in &exprs {
-        for series in ["bloodscan_jobs", "bloodscan_microscopes", "bloodscan_review_marks"] {
+        for series in [
+            "bloodscan_jobs",
+            "bloodscan_microscopes",
+            "bloodscan_review_marks",
+        ] {
             let uses = expr.matches(series).count();
             assert_eq!(
                 expr.matches(&format!("{series}{{")).count(),

@@ -129,7 +129,11 @@ pub async fn list(
             }
         }
         @if jobs.is_empty() {
-            p.muted { "No scans yet." @if user.can_submit() { " " a href="/jobs/new" { "Submit one." } } }
+            @if clinics.is_empty() {
+                p.muted data-role="no-clinic" { "Your role shows every clinic's figures, not their scans: see the " a href="/fleet" { "fleet" } "." }
+            } @else {
+                p.muted { "No scans yet." @if user.can_submit() { " " a href="/jobs/new" { "Submit one." } } }
+            }
         } @else {
             div.table-wrap {
                 table.cards data-live="/api/v1/jobs?limit=200" {

@@ -267,10 +267,15 @@ pub async fn job(
         bloodscan_protocol::api::Target::Microscope(m) => format!("microscope {m}"),
         bloodscan_protocol::api::Target::Objective(o) => format!("any with a {o} objective"),
     };
+    // The clinic is said to whoever reads more than one.
+    let mut clinic = vec![];
+    if user.clinic_names(&state).await?.len() > 1 {
+        clinic.push(("Clinic", html! { span data-role="clinic" { (job.clinic) } }));
+    }
     let body = html! {
         div data-live={ "/api/v1/jobs/" (job.id) } data-reload {
             section data-job-id=(job.id) data-state=(job.state.as_str()) data-done=(job.sites_done) {
-                (facts(vec![
+                (facts(clinic.into_iter().chain([
                     ("State", state_badge(job.state)),
                     ("Progress", progress(job.sites_done, job.sites_total, "Sites done")),
                     ("Microscope", html! { span data-role="microscope" { (job.microscope.as_deref().unwrap_or("—")) } }),
@@ -285,7 +290,7 @@ pub async fn job(
                     ("Time left", eta(&job, modelled_s, sites.len())),
                     ("Restarts · sites warned", html! { (restarts) " · " (warned) }),
                     ("Sites failed · flagged", html! { span data-role="failed" { (job.sites_failed) } " · " (job.sites_flagged) }),
-                ]))
+                ]).collect()))
                 @if let Some(why) = &job.unschedulable { p.warning role="status" { "Waiting: " (why) "." } }
                 @if let Some(reason) = &job.reason { p.muted { "Reason: " (reason) } }
                 div.actions { (cancel_form(&user, &job)) a href={ "/api/v1/jobs/" (job.id) "/recording.rrd" } download { "Rerun recording (.rrd)" } a href={ "/jobs/" (job.id) "/slide" } { "Whole slide (pan and zoom)" } a href={ "/api/v1/jobs/" (job.id) "/scan.zip" } download { "Images for openflexure-stitch (.zip)" } a href={ "/api/v1/jobs/" (job.id) "/stacks" } { "Diagnostics as JSON" } }
