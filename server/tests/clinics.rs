@@ -4,6 +4,8 @@
 //! clinic learns the scan exists: each refusal is byte for byte the reply an unknown id gets,
 //! and no reply to them carries its sample id.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use std::collections::BTreeMap;

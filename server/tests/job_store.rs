@@ -503,11 +503,11 @@ async fn clinics_scope_reads_claims_and_a_microscope_moved_mid_scan<F: Fixture>(
     let all = JobFilter::default();
     assert_eq!(
         ids(case.queue.jobs(&north, all, 10).await.unwrap()),
-        [theirs.id.clone()]
+        std::slice::from_ref(&theirs.id)
     );
     assert_eq!(
         ids(case.queue.jobs(&case.who, all, 10).await.unwrap()),
-        [ours.clone()]
+        std::slice::from_ref(&ours)
     );
     assert_eq!(case.queue.jobs(&admin, all, 10).await.unwrap().len(), 2);
     let only_north = JobFilter {

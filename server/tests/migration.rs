@@ -4,6 +4,8 @@
 //! server opens each, moves everything into the clinic `default`, and nobody notices: the same
 //! sessions work, each person may do what they could, and nothing stored is lost.
 
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
 mod common;
 
 use std::sync::Arc;
