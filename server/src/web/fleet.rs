@@ -412,6 +412,20 @@ fn pager(view: &View, shown: std::ops::Range<usize>, total: usize) -> Markup {
     }
 }
 
+/// The scans running now on microscopes whose figures `who` reads (each one's sample shown only
+/// to a role in its clinic, by [`current_scans`]).
+async fn running_scans(state: &AppState, who: &Access) -> Result<Vec<JobView>, WebError> {
+    let running = JobFilter {
+        state: Some(JobState::Running),
+        ..JobFilter::default()
+    };
+    Ok(state
+        .queue
+        .jobs_in(who.figures(), running, 1000)
+        .await
+        .map_err(ApiError::from)?)
+}
+
 async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup, WebError> {
     let who = user.user.access();
     let mut microscopes = admin::microscopes_for(state.accounts.as_ref(), &who).await?;
@@ -420,17 +434,7 @@ async fn render(state: &AppState, user: &WebUser, view: &View) -> Result<Markup,
     if !view.clinic.is_empty() {
         microscopes.retain(|m| m.clinic == view.clinic);
     }
-    let running = state
-        .queue
-        .jobs_in(
-            who.figures(),
-            JobFilter {
-                state: Some(JobState::Running),
-                ..JobFilter::default()
-            },
-            1000,
-        )
-        .await?;
+    let running = running_scans(state, &who).await?;
     let quality = state.review.quality(who.figures()).await?;
     let reviewers =
         ReviewerAgreement::by_microscope(&state.queue.marked_stacks(who.figures(), None).await?);
@@ -606,17 +610,7 @@ pub async fn microscope(
         .iter()
         .find(|m| m.name == name)
         .ok_or_else(|| ApiError::NotFound(format!("no microscope is named `{name}`")))?;
-    let running = state
-        .queue
-        .jobs_in(
-            who.figures(),
-            JobFilter {
-                state: Some(JobState::Running),
-                ..JobFilter::default()
-            },
-            1000,
-        )
-        .await?;
+    let running = running_scans(&state, &who).await?;
     let jobs = state
         .review
         .microscope_quality(who.figures(), &name)
