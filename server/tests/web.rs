@@ -900,3 +900,122 @@ async fn the_coordinator_sees_time_review_and_submitter_and_no_invented_figures(
         form.body
     );
 }
+
+/// A coordinator of two clinics chooses where a scan goes, sees each scan's clinic and switches
+/// between them; a coordinator of one sees none of this, and never the other clinic's scan.
+#[tokio::test]
+async fn a_coordinator_of_two_clinics_picks_one_and_switches_between_them() {
+    let t = start("web-two-clinics").await;
+    let r = t
+        .post(
+            Some(&t.admin),
+            "/clinics",
+            &serde_json::json!({"name": "north"}),
+        )
+        .await;
+    assert_eq!(r.status, 201, "{}", r.body);
+    let r = t
+        .put(
+            Some(&t.admin),
+            "/users/cora/roles/north",
+            &serde_json::json!({"role": "coordinator"}),
+        )
+        .await;
+    assert_eq!(r.status, 200, "{}", r.body);
+    assert_eq!(r.body["clinics"].as_array().unwrap().len(), 2, "{}", r.body);
+    let mut b = Browser::new(&t);
+    b.log_in("cora", PASSWORD).await;
+    let form = b.get("/jobs/new").await;
+    assert!(
+        form.body.contains(r#"<select id="clinic" name="clinic""#),
+        "{}",
+        form.body
+    );
+    // Not choosing is refused beside the field, with the choice named.
+    let csrf = b.csrf().await;
+    let mut fields = submission(&csrf, "two-clinics-1", "NORTH-1");
+    let refused = b.post("/jobs/new", &fields).await;
+    assert_eq!(refused.status, StatusCode::UNPROCESSABLE_ENTITY);
+    assert!(
+        refused
+            .body
+            .contains("name the clinic this scan is for: one of default, north"),
+        "{}",
+        refused.body
+    );
+    fields.push(("clinic", "north"));
+    let queued = b.post("/jobs/new", &fields).await;
+    assert_eq!(queued.status, StatusCode::SEE_OTHER, "{}", queued.body);
+    let job = queued
+        .location
+        .unwrap()
+        .trim_start_matches("/jobs/")
+        .to_owned();
+    assert_eq!(
+        t.get(Some(&t.admin), &format!("/jobs/{job}")).await.body["clinic"],
+        "north"
+    );
+    let page = b.get(&format!("/jobs/{job}")).await;
+    assert!(
+        page.body
+            .contains(r#"<span data-role="clinic">north</span>"#),
+        "{}",
+        page.body
+    );
+    // Through the API too, a coordinator of two clinics names one.
+    let r = t
+        .post(
+            Some(&t.coordinator),
+            "/jobs",
+            &serde_json::json!({"spec": spec(1, 1)}),
+        )
+        .await;
+    assert_eq!(r.body["field"], "clinic", "{}", r.body);
+    let r = t
+        .post(
+            Some(&t.coordinator),
+            "/jobs",
+            &serde_json::json!({"spec": spec(1, 1), "clinic": "default"}),
+        )
+        .await;
+    assert_eq!(r.status, 201, "{}", r.body);
+    // The queue: a switcher and a clinic column; each clinic's scans alone when switched.
+    let queue = b.get("/jobs").await;
+    assert!(
+        queue.body.contains(r#"id="clinic-filter""#),
+        "{}",
+        queue.body
+    );
+    assert!(queue.body.contains("NORTH-1") && queue.body.contains("S-001"));
+    let north = b.get("/jobs?clinic=north").await;
+    assert!(
+        north.body.contains("NORTH-1") && !north.body.contains("S-001"),
+        "{}",
+        north.body
+    );
+    // A coordinator of the default clinic only: no switcher, no clinic field, no north scan.
+    let mut other = Browser::new(&t);
+    let r = t
+        .post(
+            Some(&t.admin),
+            "/users",
+            &serde_json::json!({"username": "dora", "password": PASSWORD, "role": "coordinator", "clinic": "default"}),
+        )
+        .await;
+    assert_eq!(r.status, 201, "{}", r.body);
+    other.log_in("dora", PASSWORD).await;
+    let queue = other.get("/jobs").await;
+    assert!(!queue.body.contains("clinic-filter") && !queue.body.contains("NORTH-1"));
+    assert!(queue.body.contains("S-001"));
+    assert!(
+        !other
+            .get("/jobs/new")
+            .await
+            .body
+            .contains(r#"name="clinic""#)
+    );
+    assert_eq!(
+        other.get(&format!("/jobs/{job}")).await.status,
+        StatusCode::NOT_FOUND
+    );
+}
