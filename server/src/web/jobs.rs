@@ -102,7 +102,7 @@ pub async fn list(
     let body = html! {
         div.actions {
             @if user.can_submit() { a href="/jobs/new" { button.primary type="button" tabindex="-1" { "New scan" } } }
-            form method="get" action="/jobs" {
+            form.filters method="get" action="/jobs" {
                 @if several {
                     label for="clinic-filter" { "Clinic " }
                     select #clinic-filter name="clinic" data-autosubmit {

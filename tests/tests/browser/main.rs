@@ -700,3 +700,95 @@ async fn a_reviewer_marks_fields_a_rescan_replaces_them_and_the_scan_is_accepted
     b.shots("16-queue-accepted").await;
     b.close().await;
 }
+
+/// Two clinics in Chromium: the programme's fleet groups every clinic's microscopes with their
+/// figures and shows no sample; a central reviewer of both switches the queue between them and
+/// finds each clinic's scans alone; screenshots at 1280 and 768 px.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_programme_sees_every_clinic_and_a_central_reviewer_switches_between_them() {
+    let fleet = Fleet::start("browser-clinics", |_| {}).await;
+    let _agent = AgentProcess::spawn(&fleet.microscope("scope-1").await);
+    let job = fleet.submit(1, 1).await;
+    fleet
+        .wait_for(&job, LIMIT, |v| v["state"] == "succeeded")
+        .await;
+    // A second clinic with a microscope of its own, the programme, and a reviewer of both.
+    let accounts = fleet.server.as_ref().unwrap().state.accounts.clone();
+    let accounts = accounts.as_ref();
+    bloodscan_server::admin::add_clinic(accounts, &SystemClock, "north")
+        .await
+        .unwrap();
+    bloodscan_server::admin::add_microscope(accounts, &SystemClock, "north-1", Some("north"))
+        .await
+        .unwrap();
+    add_user(
+        &fleet,
+        "pat",
+        NewRoles::global(bloodscan_server::auth::GlobalRole::Programme),
+    )
+    .await;
+    let both = NewRoles {
+        clinic: Some("default"),
+        role: Some(ClinicRole::Reviewer),
+        global: None,
+    };
+    bloodscan_server::admin::add_user(accounts, &SystemClock, "wanjiru", both, PASSWORD)
+        .await
+        .unwrap();
+    bloodscan_server::admin::set_clinic_role(
+        accounts,
+        "wanjiru",
+        "north",
+        Some(ClinicRole::Reviewer),
+    )
+    .await
+    .unwrap();
+
+    let b = Browser::start(&fleet.base, fleet.dir.join("chromium-clinics")).await;
+    b.log_in("pat").await;
+    // The queue has nothing for the programme, and says where to look.
+    assert_eq!(b.count("[data-role=no-clinic]").await, 1);
+    assert_eq!(b.count("table.cards tbody tr").await, 0);
+    b.goto("/fleet").await;
+    assert_eq!(b.count("#clinics tbody tr[data-clinic]").await, 2);
+    assert_eq!(
+        b.text("#clinics tr[data-clinic=default] td[data-label=Microscopes]")
+            .await,
+        "1"
+    );
+    assert_eq!(b.count("#fleet tbody tr[data-microscope]").await, 2);
+    let main = b.text("main").await;
+    assert!(
+        !main.contains("E2E"),
+        "the programme sees a sample id: {main}"
+    );
+    b.shots("clinics-01-programme-fleet").await;
+    // Its clinic's link filters the table to it.
+    b.click("#clinics tr[data-clinic=north] a").await;
+    b.until(
+        "north's microscopes alone",
+        "return document.querySelectorAll('#fleet tbody tr[data-microscope]').length === 1 && !!document.querySelector('tr[data-microscope=\"north-1\"]');",
+    )
+    .await;
+    b.click("form.logout button").await;
+    b.until("the login page", "return location.pathname === '/login';")
+        .await;
+
+    // The central reviewer: both clinics' scans, a switcher, a clinic column.
+    b.log_in("wanjiru").await;
+    assert_eq!(b.count("#clinic-filter").await, 1);
+    assert_eq!(b.count(&format!("tr[data-job-id='{job}']")).await, 1);
+    select(&b, "clinic-filter", "north").await;
+    b.js("document.getElementById('clinic-filter').form.submit(); return true;")
+        .await;
+    b.until(
+        "north's queue",
+        "return location.search === '?state=&review=&clinic=north' || location.search.includes('clinic=north');",
+    )
+    .await;
+    assert_eq!(b.count(&format!("tr[data-job-id='{job}']")).await, 0);
+    b.shots("clinics-02-reviewer-north").await;
+    b.goto(&format!("/jobs/{job}")).await;
+    assert_eq!(b.text("[data-role=clinic]").await, "default");
+    b.close().await;
+}
