@@ -96,11 +96,6 @@ impl Access {
         }
     }
 
-    /// True when the figures may name samples and link scans (not the programme's view).
-    pub fn sees_samples(&self) -> bool {
-        self.is_admin() || !self.clinics.is_empty()
-    }
-
     /// Refuses (403) unless this person holds `role` in `clinic` (whose job they can already
     /// see: to one who cannot, the job is a 404 before this is asked).
     pub fn require(&self, clinic: &str, role: ClinicRole) -> Result<(), JobError> {
@@ -226,11 +221,10 @@ mod tests {
         );
         let admin = person(Some(GlobalRole::Admin), &[]);
         assert_eq!(admin.role_in("lodwar"), Some(ClinicRole::Coordinator));
-        assert!(admin.jobs().all && admin.figures().all && admin.sees_samples());
+        assert!(admin.jobs().all && admin.figures().all);
         let programme = person(Some(GlobalRole::Programme), &[]);
         assert_eq!(programme.role_in("kisumu"), None);
         assert!(!programme.jobs().all && programme.figures().all);
-        assert!(!programme.sees_samples());
     }
 
     #[test]
