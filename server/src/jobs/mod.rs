@@ -405,7 +405,6 @@ impl Queue {
         job_id: &str,
         complete: &Complete,
     ) -> Result<JobView, JobError> {
-        // The job is the microscope's while it holds it, whatever clinic it has moved to.
         if let Some(reason) = &complete.reason {
             // The fence speaks first: a stale attempt with a bad reason is stale.
             if let Err(e) = validate::text("reason", reason, 1000) {
@@ -428,6 +427,8 @@ impl Queue {
         if let Some(target) = requeued {
             self.claimable(&[target]).await;
         }
+        // The fence let it through: the job is this microscope's, whatever clinic it has
+        // moved to since.
         self.store
             .job(job_id, Scope::ALL)
             .await?
