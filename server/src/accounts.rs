@@ -137,8 +137,8 @@ pub trait AccountStore: Send + Sync + std::fmt::Debug + 'static {
     /// Renames a clinic (its jobs, microscopes and people stay with it).
     async fn rename_clinic(&self, name: &str, new_name: &str) -> Result<Renamed, AccountError>;
 
-    /// The id of the clinic of this name.
-    async fn clinic_id(&self, name: &str) -> Result<Option<i64>, AccountError>;
+    /// Every clinic as (id, name), by name: no counts (what a command naming a clinic reads).
+    async fn clinic_ids(&self) -> Result<Vec<(i64, String)>, AccountError>;
 
     /// Every clinic with its counts, by name.
     async fn clinics(&self) -> Result<Vec<bloodscan_protocol::clinics::ClinicView>, AccountError>;

@@ -79,27 +79,21 @@ pub fn parse_role(name: &str) -> Result<Result<ClinicRole, GlobalRole>, Invalid>
     }
 }
 
-/// The clinic `name` names, or with no name the server's only clinic: (id, name).
+/// The clinic `name` names, or with no name the server's only clinic: (id, name), from one
+/// read of the clinics' ids (no counts).
 pub async fn clinic(
     accounts: &dyn AccountStore,
     name: Option<&str>,
 ) -> Result<(i64, String), AdminError> {
+    let clinics = accounts.clinic_ids().await?;
     if let Some(name) = name {
-        let id = accounts
-            .clinic_id(name)
-            .await?
-            .ok_or_else(|| AdminError::NotFound(format!("no clinic named {name}")))?;
-        return Ok((id, name.to_owned()));
+        return clinics
+            .into_iter()
+            .find(|(_, n)| n == name)
+            .ok_or_else(|| AdminError::NotFound(format!("no clinic named {name}")));
     }
-    let clinics = accounts.clinics().await?;
     match clinics.as_slice() {
-        [only] => {
-            let id = accounts
-                .clinic_id(&only.name)
-                .await?
-                .ok_or_else(|| AdminError::NotFound(format!("no clinic named {}", only.name)))?;
-            Ok((id, only.name.clone()))
-        }
+        [only] => Ok(only.clone()),
         _ => Err(Invalid::new(
             "clinic",
             format!(
@@ -107,7 +101,7 @@ pub async fn clinic(
                 clinics.len(),
                 clinics
                     .iter()
-                    .map(|c| c.name.as_str())
+                    .map(|(_, name)| name.as_str())
                     .collect::<Vec<_>>()
                     .join(", ")
             ),

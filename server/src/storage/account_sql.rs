@@ -157,12 +157,10 @@ macro_rules! account_store {
                 Ok(Renamed::Done)
             }
 
-            async fn clinic_id(&self, name: &str) -> Result<Option<i64>, AccountError> {
-                let row: Option<(i64,)> = sqlx::query_as("SELECT id FROM clinics WHERE name = $1")
-                    .bind(name)
-                    .fetch_optional($crate::storage::account_sql::read!(self, $this, $read))
-                    .await?;
-                Ok(row.map(|(id,)| id))
+            async fn clinic_ids(&self) -> Result<Vec<(i64, String)>, AccountError> {
+                Ok(sqlx::query_as($crate::storage::clinic_sql::CLINICS)
+                    .fetch_all($crate::storage::account_sql::read!(self, $this, $read))
+                    .await?)
             }
 
             async fn clinics(&self) -> Result<Vec<bloodscan_protocol::clinics::ClinicView>, AccountError> {

@@ -18,13 +18,16 @@ macro_rules! in_scope {
 }
 pub(crate) use in_scope;
 
+/// Every clinic as (id, name), by name: the one statement both stores list clinics with.
+pub(crate) const CLINICS: &str = "SELECT id, name FROM clinics ORDER BY name";
+
 /// Defines `read_clinics`, `read_blob_visible`, `read_depth`, `target_in_clinic` and `move_in` over the engine's
 /// pool `$pool` and connection `$conn`; `$lock` ends the statements that pick rows to change
 /// (PostgreSQL's row locks, empty on SQLite).
 macro_rules! clinic_steps {
     ($conn:ty, $pool:ty, lock: $lock:literal) => {
         async fn read_clinics(pool: $pool) -> Result<Vec<(i64, String)>, JobError> {
-            Ok(sqlx::query_as("SELECT id, name FROM clinics ORDER BY name")
+            Ok(sqlx::query_as(crate::storage::clinic_sql::CLINICS)
                 .fetch_all(pool)
                 .await?)
         }
