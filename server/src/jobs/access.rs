@@ -70,13 +70,7 @@ impl Access {
 
     /// The role this person acts with in `clinic`: an admin coordinates everywhere.
     pub fn role_in(&self, clinic: &str) -> Option<ClinicRole> {
-        if self.is_admin() {
-            return Some(ClinicRole::Coordinator);
-        }
-        self.clinics
-            .iter()
-            .find(|m| m.clinic == clinic)
-            .map(|m| m.role)
+        role_in(self.global, &self.clinics, clinic)
     }
 
     /// The jobs this person may read: an admin's every clinic, anyone else's own clinics.
@@ -166,6 +160,15 @@ impl Access {
             .into()),
         }
     }
+}
+
+/// The role someone with `global` and `clinics` acts with in `clinic`: an admin coordinates
+/// everywhere (the rule [`Access::role_in`] and the pages both ask).
+pub fn role_in(global: Option<GlobalRole>, clinics: &[Member], clinic: &str) -> Option<ClinicRole> {
+    if global == Some(GlobalRole::Admin) {
+        return Some(ClinicRole::Coordinator);
+    }
+    clinics.iter().find(|m| m.clinic == clinic).map(|m| m.role)
 }
 
 fn names(clinics: &[(i64, &str)]) -> String {

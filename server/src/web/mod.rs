@@ -95,7 +95,8 @@ impl WebUser {
 
     /// True when this person coordinates `clinic` (may cancel and rescan its scans).
     pub fn coordinates(&self, clinic: &str) -> bool {
-        self.user.access().role_in(clinic) == Some(ClinicRole::Coordinator)
+        crate::jobs::access::role_in(self.user.global, &self.user.clinics, clinic)
+            == Some(ClinicRole::Coordinator)
     }
 
     /// Refuses (403) unless the person holds at least `role` in some clinic.
